@@ -1,0 +1,1 @@
+"""Trajectory predictors: physics baselines, CoverNet-style image / text / joint models, training."""

@@ -1,0 +1,127 @@
+"""The `simeval` command line: argument parsing and dispatch to `simeval.commands.<name>.run`."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from simeval.errors import UserError
+
+MODELS = ["cv", "oracle", "image", "text", "text-discrete", "joint"]
+TRAINABLE = ["image", "text", "text-discrete", "joint"]
+HIGHWAY_ENVS = ["highway-v0", "highway-fast-v0", "merge-v0", "roundabout-v0", "intersection-v0", "racetrack-v0"]
+
+
+def _dataset_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("dataset (default: the embedded nuScenes-format dataset, generated on first use)")
+    g.add_argument("--dataroot", metavar="DIR", help="nuScenes root folder holding v1.0-*/ and maps/ (with the v1.3 map expansion)")
+    g.add_argument("--version", metavar="V", help="nuScenes version folder: v1.0-mini or v1.0-trainval (default: the one found in --dataroot)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="simeval",
+        description="Evaluate trajectory predictors (image, text and joint CoverNet models, physics baselines) "
+        "open loop on nuScenes and closed loop as driving policies in highway-env and nuScenes log replay.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("nuscenes", help="open-loop nuScenes metrics (the paper's Table I) and the closed-loop replay table",
+                       description="Predict every sample of a nuScenes prediction-challenge split and print minADE_k, minFDE_k and "
+                       "MissRate_k (k = 1, 5, 10) in the layout of the paper's Table I, then the closed-loop nuScenes-replay table.")
+    p.add_argument("--model", required=True, choices=MODELS + ["all"], help="predictor to evaluate; 'all' runs every baseline and model")
+    _dataset_options(p)
+    p.add_argument("--split", help="challenge split: val (default), train, train_val, mini_train, mini_val (default on v1.0-mini)")
+    p.add_argument("--modes", type=int, choices=[64, 415, 2206], help="trajectory-set size, i.e. epsilon 8, 4 or 2 m (default 64)")
+    p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder to evaluate instead of the cached default")
+    p.add_argument("--out", metavar="DIR", help="output folder for metrics.json, metrics.csv and the submission (default runs/<timestamp>)")
+    p.add_argument("--limit", type=int, metavar="N", help="evaluate only the first N tokens of the split")
+    p.add_argument("--batch-size", type=int, default=32, metavar="B", help="prediction batch size (default 32)")
+    p.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default cpu)")
+    p.add_argument("--offroad", action="store_true", help="also compute the devkit's OffRoadRate (slow: rasterizes whole maps)")
+    p.add_argument("--open-loop-only", action="store_true", help="skip the closed-loop nuScenes-replay table")
+
+    p = sub.add_parser("highway", help="closed-loop episodes in highway-env: collisions, off-road, progress",
+                       description="Drive a predictor as a policy in highway-env and report collisions, off-road driving, "
+                       "progress, speed and time to collision per episode, beside the idm and cv baselines on the same seeds.")
+    p.add_argument("--episodes", type=int, default=50, metavar="N", help="episodes per policy (default 50)")
+    p.add_argument("--env", default="highway-fast-v0", choices=HIGHWAY_ENVS, help="highway-env environment (default highway-fast-v0)")
+    p.add_argument("--model", default="joint", choices=MODELS + ["idm"], help="predictor driven as the policy (default joint)")
+    p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder instead of the cached default")
+    p.add_argument("--action", default="continuous", choices=["continuous", "meta"], help="action space the policy drives through (default continuous)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the first episode; episode i uses S + i (default 0)")
+    p.add_argument("--video", metavar="DIR", help="write one mp4 per episode into DIR")
+    p.add_argument("--workers", type=int, default=1, metavar="N", help="episodes run in N parallel processes (same results as serial)")
+    p.add_argument("--out", metavar="DIR", help="output folder for episodes.jsonl and the summary (default runs/<timestamp>)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out, skipping finished episodes")
+
+    p = sub.add_parser("train", help="train an image, text, text-discrete or joint predictor",
+                       description="Train a CoverNet-style predictor on a nuScenes(-format) training split; the best model "
+                       "by validation loss is kept as safetensors plus a JSON config.")
+    p.add_argument("--model", required=True, choices=TRAINABLE, help="model to train")
+    _dataset_options(p)
+    p.add_argument("--profile", default="default", choices=["default", "paper"], help="default: sized for a 2-core CPU; paper: the paper's settings (GPU)")
+    eps = p.add_mutually_exclusive_group()
+    eps.add_argument("--modes", type=int, choices=[64, 415, 2206], help="trajectory-set size (official nuScenes sets)")
+    eps.add_argument("--epsilon", type=float, choices=[8.0, 4.0, 2.0], help="greedy set-cover tolerance [m] for a set built from the training futures")
+    p.add_argument("--epochs", type=int, metavar="N", help="training epochs (default from the profile)")
+    p.add_argument("--batch-size", type=int, metavar="B", help="batch size (default from the profile)")
+    p.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default cpu)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    p.add_argument("--out", metavar="DIR", help="checkpoint folder (default: the user cache folder)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted training run in --out")
+
+    p = sub.add_parser("data", help="generate the embedded dataset, or print dataset and prompt statistics",
+                       description="Work with nuScenes-format data.")
+    dsub = p.add_subparsers(dest="data_command", metavar="ACTION")
+    g = dsub.add_parser("generate", help="write a dataset in the genuine nuScenes format",
+                        description="Simulate traffic (IDM + MOBIL) on a generated road network and write it as nuScenes tables, "
+                        "map expansion and prediction splits, loadable by the unmodified nuscenes-devkit.")
+    g.add_argument("--out", required=True, metavar="DIR", help="dataroot to write")
+    g.add_argument("--scenes", type=int, metavar="N", help="number of scenes (default: the embedded default's size)")
+    g.add_argument("--seed", type=int, default=0, metavar="S", help="random seed; the same seed writes byte-identical files (default 0)")
+    s = dsub.add_parser("stats", help="scenes and samples per split, prompt token lengths, Bézier fit error",
+                        description="Dataset statistics: scenes and samples per split, Bézier vs discretized prompt token lengths "
+                        "(the paper's 352 vs 804 tokens), Bézier fit error, speed distribution of the futures.")
+    _dataset_options(s)
+    s.add_argument("--split", help="challenge split to analyse (default val)")
+    s.add_argument("--limit", type=int, metavar="N", help="analyse only the first N tokens")
+
+    p = sub.add_parser("show", help="draw one sample: raster, ground truth, top-5 predictions and the prompt",
+                       description="Write one picture of a sample: the raster with the ground-truth future and the top-5 predicted "
+                       "trajectories (probabilities in the legend), and the prompt text beside it.")
+    p.add_argument("--model", default="cv", choices=MODELS, help="predictor whose trajectories are drawn (default cv)")
+    _dataset_options(p)
+    p.add_argument("--split", help="challenge split (default val)")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--index", type=int, default=0, metavar="I", help="index of the sample in the split (default 0)")
+    which.add_argument("--token", metavar="INSTANCE_SAMPLE", help="prediction token instance_sample")
+    p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder")
+    p.add_argument("--out", default="show.png", metavar="FILE.png", help="picture to write (default show.png)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        module = importlib.import_module(f"simeval.commands.{args.command.replace('-', '_')}")
+        run = getattr(module, "run")
+    except (ModuleNotFoundError, AttributeError):
+        print(f"simeval {args.command}: not built yet in this version of simeval", file=sys.stderr)
+        return 2
+    try:
+        return int(run(args) or 0)
+    except UserError as exc:
+        print(f"simeval {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"simeval {args.command}: interrupted; results written so far are kept", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

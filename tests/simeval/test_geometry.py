@@ -1,0 +1,105 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from simeval.geometry import (
+    agent_to_world,
+    bezier_fit_error,
+    bezier_points,
+    fit_cubic_bezier,
+    resample_polyline,
+    world_to_agent,
+    yaw_agent_to_world,
+    yaw_world_to_agent,
+)
+from simeval.scene import Pose
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.7, np.pi / 2, -2.5, np.pi])
+def test_frame_round_trip(yaw):
+    pose = Pose(120.0, -35.0, yaw)
+    pts = np.random.default_rng(0).uniform(-50, 50, size=(20, 2))
+    np.testing.assert_allclose(agent_to_world(world_to_agent(pts, pose), pose), pts, atol=1e-9)
+    yaws = np.linspace(-3, 3, 7)
+    np.testing.assert_allclose(np.cos(yaw_agent_to_world(yaw_world_to_agent(yaws, pose), pose)), np.cos(yaws), atol=1e-12)
+
+
+def test_agent_frame_convention():
+    # heading along world +x: a point ahead is +y, a point to the left is -x; the agent's own heading is pi/2
+    pose = Pose(10.0, 5.0, 0.0)
+    np.testing.assert_allclose(world_to_agent([[13.0, 5.0]], pose), [[0.0, 3.0]], atol=1e-12)
+    np.testing.assert_allclose(world_to_agent([[10.0, 7.0]], pose), [[-2.0, 0.0]], atol=1e-12)
+    assert yaw_world_to_agent(0.0, pose) == pytest.approx(np.pi / 2)
+
+
+def test_matches_devkit_local_frame():
+    from nuscenes.prediction.helper import convert_global_coords_to_local, quaternion_yaw  # noqa: F401
+    from pyquaternion import Quaternion
+
+    yaw = 0.9
+    q = Quaternion(axis=[0, 0, 1], angle=yaw)
+    pts = np.random.default_rng(1).uniform(-30, 30, size=(12, 2))
+    ref = convert_global_coords_to_local(pts, (3.0, 4.0, 0.0), tuple(q))
+    np.testing.assert_allclose(world_to_agent(pts, Pose(3.0, 4.0, yaw)), ref, atol=1e-9)
+
+
+def test_resample_every_metre():
+    q = resample_polyline([[0, 0], [0, 10.5]])
+    assert len(q) == 12
+    np.testing.assert_allclose(np.diff(q[:, 1])[:-1], 1.0)
+    np.testing.assert_allclose(q[-1], [0, 10.5])
+
+
+@pytest.mark.parametrize(
+    "ctrl",
+    [
+        [[0, 0], [1, 10], [-3, 20], [2, 30]],  # S-curve
+        [[0, 0], [0, 3], [2, 4], [5, 4]],  # tight turn
+        [[0, 0], [0, 60], [40, 60], [100, 100]],  # long
+    ],
+)
+def test_fit_recovers_a_bezier_exactly(ctrl):
+    ctrl = np.array(ctrl, dtype=float)
+    pts = bezier_points(ctrl, 20001)
+    fitted = fit_cubic_bezier(pts, refine=True)
+    assert np.abs(fitted - ctrl).max() < 1e-6
+
+
+def test_fit_arc_within_15cm():
+    theta = np.linspace(0, 50 / 30, 200)  # 50 m of a radius-30 m arc
+    arc = np.stack([30 * np.cos(theta) - 30, 30 * np.sin(theta)], axis=1)
+    ctrl = fit_cubic_bezier(arc)
+    max_err, mean_err = bezier_fit_error(arc, ctrl)
+    assert max_err < 0.15 and mean_err < max_err
+    np.testing.assert_allclose(ctrl[0], arc[0])
+    np.testing.assert_allclose(ctrl[-1], arc[-1])
+    assert bezier_fit_error(arc, fit_cubic_bezier(arc, refine=True))[0] < max_err
+
+
+@pytest.mark.parametrize(
+    "pts",
+    [
+        [[0, 0], [0, 9]],  # 2 points
+        [[0, 0], [0, 0.5], [0, 1.0]],  # very short
+        [[0, 0], [0, 40], [0, 80]],  # straight
+        np.stack([np.zeros(600), np.arange(600.0)], 1),  # very long
+    ],
+)
+def test_fit_straight_and_degenerate(pts):
+    pts = np.asarray(pts, dtype=float)
+    ctrl = fit_cubic_bezier(pts)
+    assert ctrl.shape == (4, 2)
+    np.testing.assert_allclose(ctrl[:, 0], 0.0, atol=1e-9)
+    assert bezier_fit_error(pts, ctrl)[0] < 1e-6
+
+
+def test_two_point_lane_control_points_at_thirds():
+    ctrl = fit_cubic_bezier([[0.0, 0.0], [3.0, 9.0]])
+    np.testing.assert_allclose(ctrl, [[0, 0], [1, 3], [2, 6], [3, 9]])
+
+
+@pytest.mark.parametrize("bad", [[[0, 0]], [[0, 0], [np.nan, 1]], np.zeros((3, 3))])
+def test_fit_rejects_bad_lanes(bad):
+    with pytest.raises(ValueError):
+        fit_cubic_bezier(bad)
