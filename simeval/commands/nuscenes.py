@@ -1,0 +1,274 @@
+"""`simeval nuscenes`: open-loop nuScenes evaluation (the paper's Table I), then the closed-loop replay table.
+
+For each requested predictor: predict every token of the split in batches, write the devkit-format
+submission as predictions come, compute the devkit metrics vectorized over the split, print the
+Table I layout and write metrics.json / metrics.csv beside the submissions in --out.
+"""
+from __future__ import annotations
+
+import inspect
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Sequence
+
+from tqdm import tqdm
+
+from simeval.errors import UserError
+from simeval.metrics import K_TO_REPORT, MAX_MODES, MISS_TOLERANCE_M, evaluate
+from simeval.report import ModelResult, table_i, write_metrics_csv, write_metrics_json
+from simeval.submission import SubmissionWriter, submission_record
+
+ALL_MODELS = ["cv", "oracle", "image", "text", "text-discrete", "joint"]
+TRAINABLE = {"image", "text", "text-discrete", "joint"}
+DEFAULT_MODES = 64
+# which inputs each built-in predictor reads (Table I's Image / Text check marks); a predictor may
+# override with `uses_image` / `uses_text` attributes
+_INPUTS = {"cv": (False, False), "oracle": (False, False), "image": (True, False), "text": (False, True),
+           "text-discrete": (False, True), "joint": (True, True)}
+
+
+def say(msg: str) -> None:
+    """Progress line on stderr (the table goes to stdout)."""
+    print(f"[simeval] {msg}", file=sys.stderr, flush=True)
+
+
+def detect_version(dataroot: str | None) -> str | None:
+    """The nuScenes version folder found in `dataroot` (trainval preferred), None when there is none."""
+    if dataroot is None:
+        return None
+    for v in ("v1.0-trainval", "v1.0-mini"):
+        if (Path(dataroot) / v).is_dir():
+            return v
+    return None
+
+
+def default_split(split: str | None, dataroot: str | None, version: str | None) -> str:
+    """--split, else mini_val on a v1.0-mini dataroot, else val."""
+    if split:
+        return split
+    version = version or detect_version(dataroot)
+    return "mini_val" if version and "mini" in version else "val"
+
+
+def open_source(dataroot: str | None, version: str | None, split: str):
+    """NuScenesSource for the split, with every way it can be wrong turned into a one-line UserError."""
+    from scenarios.nuscenes import NuScenesSource
+
+    if dataroot is not None and not Path(dataroot).is_dir():
+        raise UserError(f"--dataroot {dataroot}: no such folder; give the nuScenes root that holds v1.0-*/ and maps/")
+    where = dataroot or "the embedded dataset"
+    if dataroot is None:
+        say("opening the embedded nuScenes-format dataset (generated on first use)")
+    try:
+        source = NuScenesSource(dataroot=dataroot, version=version, split=split)
+    except UserError:
+        raise
+    except (ValueError, KeyError, FileNotFoundError, AssertionError) as exc:
+        raise UserError(f"cannot open split {split!r} of {where}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from exc
+    if len(source.tokens) == 0:
+        others = _splits_with_tokens(source)
+        hint = f"splits with tokens there: {', '.join(others)}" if others else "its prediction_scenes.json lists no tokens at all"
+        raise UserError(f"split {split!r} of {where} is empty ({hint}); choose one with --split")
+    missing = [t for t in source.tokens if not _sample_exists(source, t)]
+    if missing:
+        raise UserError(f"split {split!r} lists {len(missing)} sample(s) that {where} "
+                        f"({getattr(source.nusc, 'version', '?')}) does not have, e.g. {missing[0]}; "
+                        "choose the matching --version or --split")
+    return source
+
+
+def _sample_exists(source, token: str) -> bool:
+    try:
+        source.nusc.get("sample", token.split("_", 1)[1])
+        return True
+    except (KeyError, IndexError):
+        return False
+
+
+def _splits_with_tokens(source) -> list[str]:
+    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+
+    found = []
+    for s in ("mini_train", "mini_val", "train", "train_val", "val"):
+        try:
+            if get_prediction_challenge_split(s, dataroot=source.nusc.dataroot):
+                found.append(s)
+        except (OSError, ValueError, KeyError):
+            pass
+    return found
+
+
+def _call(fn, *args, **kwargs):
+    """Call fn with only the keyword arguments it accepts (the predictor API may take device or not)."""
+    params = inspect.signature(fn).parameters
+    if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        kwargs = {k: v for k, v in kwargs.items() if k in params}
+    return fn(*args, **kwargs)
+
+
+def trajectory_set_size(predictor) -> int | None:
+    ts = getattr(predictor, "trajectory_set", None)
+    return None if ts is None else int(len(ts))
+
+
+def load_predictor(name: str, checkpoint: str | None, modes: int | None, dataroot: str | None,
+                   version: str | None, device: str):
+    """(predictor, checkpoint folder or "") for a registry name, training the cached default if missing."""
+    import predictors
+
+    load = getattr(predictors, "load", None)
+    if checkpoint is not None:
+        if not Path(checkpoint).exists():
+            raise UserError(f"--checkpoint {checkpoint}: no such file or folder")
+        if load is None:
+            raise UserError("--checkpoint needs predictors.load, which this version of simeval does not have yet")
+        predictor = _call(load, checkpoint, device=device)
+        size = trajectory_set_size(predictor)
+        if modes is not None and size is not None and size != modes:
+            raise UserError(f"--checkpoint {checkpoint} was trained for a {size}-mode trajectory set, not --modes {modes}; "
+                            f"pass --modes {size} or a checkpoint trained with --modes {modes}")
+        return predictor, str(checkpoint)
+    if name in TRAINABLE:
+        from predictors.train import ensure_trained
+
+        path = _call(ensure_trained, name, dataroot=dataroot, version=version, modes=modes or DEFAULT_MODES,
+                     profile="default", device=device)
+        predictor = _call(load, str(path), device=device)
+        size = trajectory_set_size(predictor)
+        if size is not None and size != (modes or DEFAULT_MODES) and modes is not None:
+            raise UserError(f"cached checkpoint {path} has a {size}-mode trajectory set, not --modes {modes}")
+        return predictor, str(path)
+    if load is not None:
+        return _call(load, name, device=device), ""
+    from predictors.base import create
+
+    return create(name), ""
+
+
+def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int, checkpoint: str,
+              offroad_metric=None) -> ModelResult:
+    """Predict all scenes, stream the submission, compute the metrics; returns the Table I row."""
+    t0 = time.perf_counter()
+    sub_name = f"submission_{name}.json"
+    predictions = []
+    records = []
+    with SubmissionWriter(out / sub_name) as writer, tqdm(total=len(scenes), desc=f"predicting {name}", unit="sample",
+                                                        file=sys.stderr, leave=False) as bar:
+        for start in range(0, len(scenes), batch_size):
+            batch = scenes[start:start + batch_size]
+            preds = predictor.predict(batch)
+            if len(preds) != len(batch):
+                raise RuntimeError(f"predictor {name} returned {len(preds)} predictions for {len(batch)} scenes")
+            for scene, pred in zip(batch, preds):
+                rec = submission_record(scene, pred)
+                writer.write(rec)
+                if offroad_metric is not None:
+                    records.append(rec)
+            predictions.extend(preds)
+            bar.update(len(batch))
+    metrics = evaluate(scenes, predictions, K_TO_REPORT, MISS_TOLERANCE_M, MAX_MODES)
+    if offroad_metric is not None:
+        metrics = _with_offroad(metrics, records, offroad_metric, name)
+    image, text = _INPUTS.get(name, (False, False))
+    modes = trajectory_set_size(predictor) or max(len(p.probabilities) for p in predictions)
+    return ModelResult(method=name, image=bool(getattr(predictor, "uses_image", image)),
+                       text=bool(getattr(predictor, "uses_text", text)), modes=int(modes),
+                       params=int(predictor.num_parameters()), metrics=metrics.summary(), samples=len(scenes),
+                       seconds=time.perf_counter() - t0, checkpoint=checkpoint, submission=sub_name,
+                       devkit=metrics.devkit_results())
+
+
+def offroad_metric_for(source):
+    """The devkit's OffRoadRate for the source's maps (rasterizes every map at 10 px/m: slow, GBs)."""
+    from nuscenes.eval.prediction.metrics import OffRoadRate, RowMean
+
+    say("--offroad: rasterizing the drivable area of all four maps for the devkit's OffRoadRate (slow)")
+    return OffRoadRate(source.helper, [RowMean()])
+
+
+def _with_offroad(metrics, records, metric, name):
+    import dataclasses
+
+    import numpy as np
+    from nuscenes.eval.prediction.data_classes import Prediction as DevkitPrediction
+
+    values = np.array([metric(None, DevkitPrediction.deserialize(r))[0]
+                       for r in tqdm(records, desc=f"off-road {name}", unit="sample", file=sys.stderr, leave=False)])
+    return dataclasses.replace(metrics, offroad=values)
+
+
+def output_folder(out: str | None) -> Path:
+    if out:
+        path = Path(out)
+    else:
+        stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+        path = Path("runs") / stamp
+        i = 1
+        while path.exists():
+            path = Path("runs") / f"{stamp}-{i}"
+            i += 1
+    if path.exists() and not path.is_dir():
+        raise UserError(f"--out {path}: exists and is not a folder")
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def closed_loop_tables(loaded: list[tuple[str, Any]], source, limit: int | None) -> None:
+    """The nuScenes-replay table after the open-loop one (simeval.closed_loop, the closed-loop issue)."""
+    try:
+        from simeval.closed_loop import replay_table
+    except ImportError:
+        say("closed-loop nuScenes replay: not in this version of simeval yet (simeval.closed_loop); "
+            "pass --open-loop-only to skip this note")
+        return
+    for name, predictor in loaded:
+        say(f"closed-loop nuScenes replay of {name}")
+        result = replay_table(predictor, source, limit=limit)
+        print()
+        print(result if isinstance(result, str) else getattr(result, "table", result))
+
+
+def run(args) -> int:
+    if args.limit is not None and args.limit <= 0:
+        raise UserError(f"--limit {args.limit}: must be a positive number of tokens (or leave it out for the whole split)")
+    if args.batch_size is not None and args.batch_size <= 0:
+        raise UserError(f"--batch-size {args.batch_size}: must be positive")
+    if args.model == "all" and args.checkpoint:
+        raise UserError("--checkpoint is for one model; with --model all every model uses its cached default checkpoint")
+    if args.checkpoint and args.model not in TRAINABLE:
+        raise UserError(f"--checkpoint: {args.model} is a baseline without a checkpoint; use it with "
+                        f"{', '.join(sorted(TRAINABLE))}")
+    names = ALL_MODELS if args.model == "all" else [args.model]
+    split = default_split(args.split, args.dataroot, args.version)
+    source = open_source(args.dataroot, args.version, split)
+    tokens = list(source.tokens)[: args.limit] if args.limit else list(source.tokens)
+    out = output_folder(args.out)
+    say(f"split {split}: {len(tokens)} of {len(source.tokens)} tokens; output in {out}")
+
+    # load (and train when missing) every predictor before the long prediction loop
+    loaded = []
+    for name in names:
+        predictor, ckpt = load_predictor(name, args.checkpoint, args.modes, args.dataroot, args.version, args.device)
+        loaded.append((name, predictor, ckpt))
+
+    scenes = [source.scene(t) for t in tqdm(tokens, desc="building scenes", unit="sample", file=sys.stderr, leave=False)]
+    offroad = offroad_metric_for(source) if args.offroad else None
+    results = []
+    for name, predictor, ckpt in loaded:
+        say(f"evaluating {name} on {len(scenes)} samples")
+        results.append(run_model(name, predictor, scenes, out, args.batch_size, ckpt, offroad))
+
+    meta = {"dataroot": args.dataroot or "embedded", "version": getattr(source.nusc, "version", args.version),
+            "split": split, "tokens": len(tokens), "split_tokens": len(source.tokens), "limit": args.limit,
+            "fingerprint": getattr(source, "fingerprint", ""), "config": "predict_2020_icra.json",
+            "k": list(K_TO_REPORT), "miss_tolerance_m": MISS_TOLERANCE_M, "max_modes": MAX_MODES,
+            "created": datetime.now().isoformat(timespec="seconds")}
+    write_metrics_json(out / "metrics.json", results, meta)
+    write_metrics_csv(out / "metrics.csv", results)
+    print(table_i(results, title=f"Open loop, nuScenes {meta['version']} {split} ({len(tokens)} samples)"))
+    print(f"\nwritten: {out / 'metrics.json'}, {out / 'metrics.csv'}, " + ", ".join(str(out / r.submission) for r in results))
+    if not args.open_loop_only:
+        closed_loop_tables([(n, p) for n, p, _ in loaded], source, args.limit)
+    return 0

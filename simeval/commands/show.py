@@ -1,0 +1,113 @@
+"""`simeval show`: one sample as a picture -- raster, ground-truth future, top-5 predictions, and the prompt beside it."""
+from __future__ import annotations
+
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+
+from simeval.errors import UserError
+
+FIGURE_SIZE_IN = (16.0, 8.0)  # [inch] raster panel left, prompt panel right
+FIGURE_DPI = 100  # -> a 1600 x 800 px PNG
+TOP_MODES = 5
+# the raster window in the agent frame [m] (DESIGN.md: 40 m ahead, 10 m behind, 25 m left and right)
+RASTER_EXTENT_M = (-25.0, 25.0, -10.0, 40.0)  # (x_min, x_max, y_min, y_max)
+_MODE_COLOURS = ["#ff3b30", "#ff9500", "#ffcc00", "#34c759", "#af52de"]
+
+
+def raster_extent(raster: np.ndarray) -> tuple[float, float, float, float]:
+    """Agent-frame window [m] the raster covers, from simeval.representations when it says, else the paper's."""
+    try:
+        from simeval import representations as rep
+
+        cfg = getattr(rep, "RasterConfig", None)
+        if cfg is not None:
+            c = cfg()
+            ahead, behind = getattr(c, "ahead_m"), getattr(c, "behind_m")
+            side = getattr(c, "side_m", None) or getattr(c, "left_m")
+            return (-side, side, -behind, ahead)
+    except (ImportError, AttributeError, TypeError):
+        pass
+    return RASTER_EXTENT_M
+
+
+def render_sample(raster: np.ndarray, scene, prediction, prompt: str, path: str | Path, title: str = "",
+                  top: int = TOP_MODES) -> Path:
+    """Write a PNG (FIGURE_SIZE_IN at FIGURE_DPI): raster with ground truth and the `top` most probable modes, prompt text.
+
+    raster: (H, W, 3) uint8, agent heading up; scene: its Scene (agent frame); prediction: predictors.base.Prediction.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ranked = prediction.ranked()
+    fig, (ax_img, ax_txt) = plt.subplots(1, 2, figsize=FIGURE_SIZE_IN, dpi=FIGURE_DPI,
+                                         gridspec_kw={"width_ratios": [1, 1.15]})
+    try:
+        x0, x1, y0, y1 = raster_extent(raster)
+        ax_img.imshow(raster, extent=(x0, x1, y0, y1), origin="upper", interpolation="nearest")
+        for i in range(min(top, len(ranked.probabilities))):
+            traj = np.vstack([[0.0, 0.0], ranked.trajectories[i]])  # (13, 2) from the current position
+            ax_img.plot(traj[:, 0], traj[:, 1], "-o", ms=2.5, lw=1.6, color=_MODE_COLOURS[i % len(_MODE_COLOURS)],
+                        label=f"mode {i + 1}: p = {ranked.probabilities[i]:.3f}")
+        if scene.future_xy is not None:
+            gt = np.vstack([[0.0, 0.0], scene.future_xy])
+            ax_img.plot(gt[:, 0], gt[:, 1], "-s", ms=2.5, lw=2.2, color="#00c7ff", label="ground truth")
+        ax_img.set_xlim(x0, x1)
+        ax_img.set_ylim(y0, y1)
+        ax_img.set_xlabel("x [m] (agent frame, left = -x)")
+        ax_img.set_ylabel("y [m] (heading)")
+        ax_img.legend(loc="lower right", fontsize=8, framealpha=0.85)
+        ax_img.set_title(title, fontsize=9)
+        ax_txt.axis("off")
+        lines = []
+        for line in prompt.splitlines():
+            lines.extend(textwrap.wrap(line, 105) or [""])
+        size = 7.0 if len(lines) <= 80 else max(3.0, 7.0 * 80 / len(lines))
+        ax_txt.text(0.0, 1.0, "\n".join(lines), va="top", ha="left", family="monospace", fontsize=size,
+                    transform=ax_txt.transAxes)
+        fig.subplots_adjust(left=0.05, right=0.99, top=0.95, bottom=0.07, wspace=0.05)
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=FIGURE_DPI)
+    finally:
+        plt.close(fig)
+    return path
+
+
+def pick_token(tokens: list[str], index: int | None, token: str | None) -> str:
+    """The token chosen by --token or --index, with a clear error when it is not in the split."""
+    if token is not None:
+        if token not in tokens:
+            raise UserError(f"--token {token}: not in this split ({len(tokens)} tokens; format INSTANCE_SAMPLE, "
+                            f"e.g. {tokens[0]})")
+        return token
+    index = 0 if index is None else index
+    if not 0 <= index < len(tokens):
+        raise UserError(f"--index {index}: the split has {len(tokens)} tokens; use 0 .. {len(tokens) - 1}")
+    return tokens[index]
+
+
+def run(args) -> int:
+    from simeval.commands.nuscenes import default_split, load_predictor, open_source, say
+    from simeval.representations import bezier_prompt, discretized_prompt, rasterize
+
+    if not str(args.out).lower().endswith(".png"):
+        raise UserError(f"--out {args.out}: the picture is written as PNG; give a FILE.png")
+    split = default_split(args.split, args.dataroot, args.version)
+    source = open_source(args.dataroot, args.version, split)
+    token = pick_token(list(source.tokens), args.index, args.token)
+    scene = source.scene(token)
+    predictor, _ = load_predictor(args.model, args.checkpoint, None, args.dataroot, args.version, "cpu")
+    prediction = predictor.predict([scene])[0]
+    prompt = discretized_prompt(scene) if args.model == "text-discrete" else bezier_prompt(scene)
+    raster = rasterize(scene)
+    path = render_sample(raster, scene, prediction, prompt, args.out,
+                         title=f"{args.model} on {split} {token} ({scene.target.category}, {scene.target.speed_mps:.1f} m/s)")
+    say(f"wrote {path}")
+    print(path, file=sys.stdout)
+    return 0

@@ -1,0 +1,144 @@
+"""Result tables: a plain-text table printer, the paper's Table I layout, and metrics.json / metrics.csv.
+
+`format_table(headers, rows)` is generic (the closed-loop tables use it too); `table_i(results)`
+prints open-loop results with the columns of the paper's Table I.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+TABLE_I_COLUMNS = ["Method", "Image", "Text", "#Modes", "minADE_1", "minADE_5", "minADE_10",
+                   "MissRate_1", "MissRate_5", "MissRate_10", "minFDE_1", "Params"]
+# Table I column -> key of OpenLoopMetrics.summary() (the devkit's flatten_metrics names)
+_METRIC_KEYS = {"minADE_1": "MinADEK_1", "minADE_5": "MinADEK_5", "minADE_10": "MinADEK_10",
+                "MissRate_1": "MissRateTopK_2_1", "MissRate_5": "MissRateTopK_2_5", "MissRate_10": "MissRateTopK_2_10",
+                "minFDE_1": "MinFDEK_1", "minFDE_5": "MinFDEK_5", "minFDE_10": "MinFDEK_10", "OffRoadRate": "OffRoadRate"}
+CSV_COLUMNS = ["method", "image", "text", "modes", "minADE_1", "minADE_5", "minADE_10", "MissRate_1", "MissRate_5",
+               "MissRate_10", "minFDE_1", "minFDE_5", "minFDE_10", "OffRoadRate", "params", "samples", "seconds"]
+
+
+@dataclass(frozen=True)
+class ModelResult:
+    """Open-loop result of one predictor on one split.
+
+    method:      registry name of the predictor ("cv", "joint", ...).
+    image, text: whether the predictor reads the raster / the text prompt (Table I's check marks).
+    modes:       number of modes the predictor outputs (its trajectory-set size for CoverNet models).
+    params:      parameter count (0 for physics baselines).
+    metrics:     split means keyed like the devkit's flatten_metrics (MinADEK_1, MissRateTopK_2_1, ...).
+    samples:     number of evaluated prediction tokens.
+    seconds:     [s] wall time of prediction + metrics.
+    checkpoint:  checkpoint folder the predictor came from ("" for baselines).
+    submission:  file name of its devkit-format submission inside the output folder.
+    devkit:      the nested dict compute_metrics returns for the same predictions.
+    """
+
+    method: str
+    image: bool
+    text: bool
+    modes: int
+    params: int
+    metrics: dict[str, float]
+    samples: int
+    seconds: float = 0.0
+    checkpoint: str = ""
+    submission: str = ""
+    devkit: dict[str, Any] = field(default_factory=dict)
+
+
+def format_table(headers: Sequence[str], rows: Sequence[Sequence[Any]], title: str | None = None,
+                 left_columns: int = 1) -> str:
+    """A readable fixed-width table with a rule under the header.
+
+    The first `left_columns` columns are left-aligned (names), the rest right-aligned (numbers).
+    Floats print with 2 decimals (NaN as N/A), booleans as "x" / "".
+    """
+    cells = [[_cell(v) for v in row] for row in rows]
+    widths = [max([len(h)] + [len(r[i]) for r in cells]) for i, h in enumerate(headers)]
+
+    def line(values: Sequence[str]) -> str:
+        return "  ".join(v.ljust(w) if i < left_columns else v.rjust(w)
+                         for i, (v, w) in enumerate(zip(values, widths))).rstrip()
+
+    out = [title] if title else []
+    out += [line(list(headers)), "  ".join("-" * w for w in widths)]
+    out += [line(r) for r in cells]
+    return "\n".join(out)
+
+
+def _cell(v: Any) -> str:
+    if isinstance(v, bool):
+        return "x" if v else ""
+    if isinstance(v, float):
+        return "N/A" if math.isnan(v) else f"{v:.2f}"
+    return str(v)
+
+
+def format_params(n: int) -> str:
+    """Parameter count as in the paper's brackets: 159M, 2.3M, 45K, 0."""
+    if n >= 10**8:
+        return f"{n / 1e6:.0f}M"
+    if n >= 10**6:
+        return f"{n / 1e6:.1f}M"
+    if n >= 10**3:
+        return f"{n / 1e3:.0f}K"
+    return str(n)
+
+
+def table_i_rows(results: Sequence[ModelResult]) -> list[list[Any]]:
+    """Rows of Table I (columns TABLE_I_COLUMNS); metric cells are floats, N/A when missing."""
+    rows = []
+    for r in results:
+        vals = [r.metrics.get(_METRIC_KEYS[c], float("nan")) for c in TABLE_I_COLUMNS[4:-1]]
+        rows.append([r.method, r.image, r.text, r.modes, *vals, format_params(r.params)])
+    return rows
+
+
+def table_i(results: Sequence[ModelResult], title: str | None = None) -> str:
+    """Open-loop results in the layout of the paper's Table I (+ OffRoadRate when computed)."""
+    headers = list(TABLE_I_COLUMNS)
+    rows = table_i_rows(results)
+    if any("OffRoadRate" in r.metrics for r in results):
+        headers.insert(-1, "OffRoad")
+        for row, r in zip(rows, results):
+            row.insert(-1, r.metrics.get("OffRoadRate", float("nan")))
+    return format_table(headers, rows, title)
+
+
+def csv_row(r: ModelResult) -> dict[str, Any]:
+    row: dict[str, Any] = {"method": r.method, "image": int(r.image), "text": int(r.text), "modes": r.modes,
+                           "params": r.params, "samples": r.samples, "seconds": round(r.seconds, 3)}
+    for c in CSV_COLUMNS:
+        if c in _METRIC_KEYS:
+            row[c] = r.metrics.get(_METRIC_KEYS[c], "")
+    return row
+
+
+def write_metrics_csv(path: str | Path, results: Sequence[ModelResult]) -> Path:
+    """One row per model with the Table I columns plus minFDE_5/10, OffRoadRate, samples and seconds."""
+    path = Path(path)
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+        w.writeheader()
+        for r in results:
+            w.writerow(csv_row(r))
+    return path
+
+
+def write_metrics_json(path: str | Path, results: Sequence[ModelResult], meta: dict[str, Any]) -> Path:
+    """{"meta": run settings, "models": [ModelResult as dict, ...]}."""
+    path = Path(path)
+    payload = {"meta": meta, "models": [asdict(r) for r in results]}
+    path.write_text(json.dumps(payload, indent=2) + "\n")
+    return path
+
+
+def read_metrics_json(path: str | Path) -> tuple[dict[str, Any], list[ModelResult]]:
+    """Inverse of write_metrics_json."""
+    payload = json.loads(Path(path).read_text())
+    return payload["meta"], [ModelResult(**m) for m in payload["models"]]
