@@ -402,3 +402,26 @@ def _current_and_outgoing(network, vehicle, pose: Pose) -> tuple[Lane | None, li
             if len(smp.centre) >= 2:
                 outgoing.append(Lane(smp.token, world_to_agent(smp.centre, pose)))
     return current, outgoing
+
+
+def ego_to_idm(env) -> None:
+    """Hand the ego over to highway-env's IDM (longitudinal) + MOBIL (lane change) driver, in place.
+
+    The new IDMVehicle keeps the ego's state, takes its current speed as target speed and, where the
+    environment has a destination (intersection-v0), plans its route there. Actions given to `step`
+    are then ignored: IDMVehicle.act decides on its own.
+    """
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    u = env.unwrapped
+    old = u.vehicle
+    new = IDMVehicle(u.road, old.position.copy(), heading=old.heading, speed=old.speed,
+                     target_lane_index=old.lane_index, target_speed=max(float(old.speed), 1.0),
+                     route=list(getattr(old, "route", None) or []) or None)
+    destination = u.config.get("destination")
+    if destination and not new.route:
+        new.plan_route_to(destination)
+    if hasattr(old, "color"):
+        new.color = old.color
+    u.road.vehicles[u.road.vehicles.index(old)] = new
+    u.controlled_vehicles = [new if v is old else v for v in u.controlled_vehicles]
