@@ -184,7 +184,8 @@ def compute_open_loop(stacked: StackedPredictions, ks: Sequence[int] = K_TO_REPO
     if len(stacked) == 0:
         raise ValueError("compute_open_loop: no predictions to evaluate")
     counts = stacked.num_modes  # (N,)
-    dist = np.linalg.norm(stacked.trajectories - stacked.ground_truth[:, None], axis=-1)  # (N, K, 12)
+    diff = stacked.trajectories - stacked.ground_truth[:, None]  # (N, K, 12, 2)
+    dist = np.sqrt(np.einsum("nktc,nktc->nkt", diff, diff))  # (N, K, 12) pointwise L2, 2-3x faster than linalg.norm
     ade = dist.mean(axis=-1)  # (N, K)
     fde = dist[..., -1]  # (N, K)
     miss = (dist.max(axis=-1) >= tolerance_m).astype(np.float64)  # (N, K)
