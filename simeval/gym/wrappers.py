@@ -1,0 +1,61 @@
+"""SceneObservation: turns any highway-env environment's observation into a raster, a prompt and a state vector."""
+from __future__ import annotations
+
+import string
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from scenarios.highway import SceneTracker, make_env
+from simeval.scene import Scene
+
+RASTER_SHAPE = (500, 500, 3)  # (H, W, RGB) uint8: the paper's 0.1 m/px raster
+PROMPT_MAX_CHARS = 32768  # far above the longest Bézier prompt of a highway-env scene
+PROMPT_CHARSET = string.printable
+STATE_SIZE = 3  # speed [m/s], acceleration [m/s^2], yaw rate [rad/s]
+
+
+def scene_observation_space() -> spaces.Dict:
+    """Dict(raster: Box uint8 (500, 500, 3), prompt: Text, state: Box float32 (3,))."""
+    return spaces.Dict({
+        "raster": spaces.Box(0, 255, RASTER_SHAPE, dtype=np.uint8),
+        "prompt": spaces.Text(max_length=PROMPT_MAX_CHARS, min_length=0, charset=PROMPT_CHARSET),
+        "state": spaces.Box(-np.inf, np.inf, (STATE_SIZE,), dtype=np.float32),
+    })
+
+
+def scene_observation(scene: Scene) -> dict:
+    """The observation of a Scene: {"raster": (500, 500, 3) uint8, "prompt": str, "state": (3,) float32}."""
+    from simeval.representations import bezier_prompt, rasterize
+
+    prompt = bezier_prompt(scene)
+    if len(prompt) > PROMPT_MAX_CHARS:
+        raise ValueError(f"scene_observation: the prompt has {len(prompt)} characters, more than the "
+                         f"observation space's {PROMPT_MAX_CHARS}; raise PROMPT_MAX_CHARS")
+    return {"raster": np.ascontiguousarray(rasterize(scene), dtype=np.uint8), "prompt": prompt,
+            "state": scene.target.state_vector.astype(np.float32)}
+
+
+class SceneObservation(gym.ObservationWrapper):
+    """Wraps a highway-env environment so each observation is the ego's Scene as raster + prompt + state.
+
+    The Scene itself stays available as `wrapper.scene` (policies predict from it).
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.tracker = SceneTracker(env)
+        self.observation_space = scene_observation_space()
+        self.scene: Scene | None = None
+
+    def observation(self, observation) -> dict:
+        self.tracker.observe()
+        self.scene = self.tracker.scene()
+        return scene_observation(self.scene)
+
+
+def make_highway(env: str = "highway-fast-v0", render_mode: str | None = None, config: dict | None = None,
+                 action: str = "continuous") -> SceneObservation:
+    """Entry point of `simeval/Highway-v0`: a highway-env environment (continuous actions) with SceneObservation."""
+    return SceneObservation(make_env(env, action=action, render_mode=render_mode, config=config))
