@@ -1,0 +1,87 @@
+"""`simeval highway`: drive a predictor closed loop in highway-env beside the idm and cv baselines, same seeds."""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+from simeval.closed_loop import EpisodeSpec, run_episodes, summarize_by_policy, summary_table
+from simeval.errors import UserError
+
+BASELINES = ("idm", "cv")
+RUN_FILE = "run.json"
+EPISODES_FILE = "episodes.jsonl"
+
+
+def policies_for(model: str) -> list[str]:
+    """The model first, then the baselines it is not itself."""
+    return [model] + [b for b in BASELINES if b != model]
+
+
+def _run_settings(args: argparse.Namespace) -> dict:
+    return {"env": args.env, "action": args.action, "seed": args.seed, "episodes": args.episodes,
+            "policies": policies_for(args.model), "checkpoint": args.checkpoint}
+
+
+def _check_resume(out: Path, settings: dict) -> None:
+    run_file = out / RUN_FILE
+    if not (out / EPISODES_FILE).exists():
+        raise UserError(f"--resume: no {EPISODES_FILE} in {out}; start the run without --resume")
+    if run_file.exists():
+        old = json.loads(run_file.read_text())
+        for key in ("env", "action", "seed", "checkpoint"):
+            if old.get(key) != settings.get(key):
+                raise UserError(f"--resume: {out} was run with {key}={old.get(key)!r}, not {settings.get(key)!r}; "
+                                f"pass the same options or a new --out")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.episodes < 1:
+        raise UserError(f"--episodes must be at least 1, got {args.episodes}")
+    if args.workers < 1:
+        raise UserError(f"--workers must be at least 1, got {args.workers}")
+    out = Path(args.out) if args.out else Path("runs") / datetime.now(timezone.utc).strftime("highway-%Y%m%d-%H%M%S")
+    settings = _run_settings(args)
+    if args.resume:
+        if not args.out:
+            raise UserError("--resume needs --out DIR, the folder of the run to continue")
+        _check_resume(out, settings)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / RUN_FILE).write_text(json.dumps(settings, indent=2) + "\n")
+    if args.video:
+        Path(args.video).mkdir(parents=True, exist_ok=True)
+
+    policies = settings["policies"]
+    specs = [EpisodeSpec(policy=p, env=args.env, seed=args.seed + i, action=args.action, video_dir=args.video,
+                         checkpoint=args.checkpoint if p == args.model else None)
+             for p in policies for i in range(args.episodes)]
+    if args.model not in BASELINES:
+        # fail fast on a model that cannot be loaded, before any episode runs
+        from simeval.closed_loop import load_predictor
+
+        load_predictor(args.model, args.checkpoint)
+    start = time.perf_counter()
+    rows = run_episodes(specs, out / EPISODES_FILE, workers=args.workers, resume=args.resume)
+    elapsed = time.perf_counter() - start
+
+    summaries = summarize_by_policy(rows, policies)
+    title = f"Closed loop, {args.env}, {args.episodes} episodes per policy, seeds {args.seed}..{args.seed + args.episodes - 1}, {args.action} actions"
+    print(summary_table(summaries, title=title))
+    errors = [r for r in rows if r.get("error")]
+    if errors:
+        print(f"{len(errors)} episode(s) raised; their errors are in {out / EPISODES_FILE}, e.g. "
+              f"{errors[0]['policy']} seed {errors[0]['seed']}: {errors[0]['error']}")
+    (out / "summary.json").write_text(json.dumps({"settings": settings, "summaries": summaries,
+                                                  "wall_s": round(elapsed, 1)}, indent=2) + "\n")
+    with open(out / "summary.csv", "w", newline="") as fh:
+        keys = ["policy"] + list(next(iter(summaries.values())).keys())
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        for p, s in summaries.items():
+            w.writerow({"policy": p, **{k: (json.dumps(v) if isinstance(v, list) else v) for k, v in s.items()}})
+    print(f"wrote {out / EPISODES_FILE}, {out / 'summary.json'}, {out / 'summary.csv'}"
+          + (f" and videos in {args.video}" if args.video else "") + f" ({elapsed:.0f} s)")
+    return 0
