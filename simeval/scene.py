@@ -116,16 +116,22 @@ class Lane:
 
     token:  id of the lane in its source (nuScenes lane / lane connector token, highway-env edge).
     points: (N >= 2, 2) [m], agent frame, in driving order.
+    yaw_rad: (N,) [rad], agent frame, the lane heading at each point (the devkit's
+            discretized lane poses, which the raster colours by), or None: the
+            raster then uses the direction of each segment.
     """
 
     token: str
     points: np.ndarray
+    yaw_rad: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         pts = _as_array(f"Lane({self.token!r}).points", self.points, (None, 2))
         if len(pts) < 2:
             raise ValueError(f"Lane({self.token!r}).points: a lane needs at least 2 points, got {len(pts)}: {pts.tolist()!r}")
         object.__setattr__(self, "points", pts)
+        if self.yaw_rad is not None:
+            object.__setattr__(self, "yaw_rad", _as_array(f"Lane({self.token!r}).yaw_rad", self.yaw_rad, (len(pts),)))
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,270 @@
+"""The CoverNet raster of a Scene: nuscenes-devkit layout, layers and colours, drawn directly in the agent frame.
+
+`rasterize(scene)` gives the image the devkit's
+`InputRepresentation(StaticLayerRasterizer, AgentBoxesWithFadedHistory, Rasterizer)`
+gives for the same sample -- (500, 500, 3) uint8 RGB at 0.1 m/px, 40 m ahead,
+10 m behind, 25 m left and right, heading up, the target's centre at row 400,
+column 250 -- but from the `Scene` alone and with OpenCV on one uint8 image, no
+map query and no float image warp.
+
+What is copied from the devkit (nuscenes/prediction/input_representation/):
+- layers in the devkit's order, each later one painting over the earlier ones
+  where it is not black (`combinators.Rasterizer`): drivable area (255, 255, 255)
+  with its holes cut out, pedestrian crossings (119, 136, 153), walkways
+  (0, 0, 255), lanes, then agents;
+- lanes as 5 px lines between consecutive 1 m poses, each segment coloured by
+  the heading of its first pose relative to the target (`color_by_yaw`: HSV hue
+  = heading difference + pi, so lanes along the target are cyan-blue);
+- agent boxes (`AgentBoxesWithFadedHistory`): the target red, vehicles yellow,
+  humans/animals orange, objects violet (`default_colors`), one box per history
+  step, oldest first, darkened with `fade_color` over the steps shown;
+- the devkit's pixel snapping: map polygons are rounded to pixels in a 2 x max
+  extent canvas and flipped (which puts the polygons' agent row at 399), lanes
+  and boxes are truncated to pixels in the world-aligned canvas and rotated about
+  the agent (this needs `scene.pose`); colours are truncated to integers;
+- with `devkit_clip=True`, lanes and agents outside the devkit's world-aligned
+  80 m x 80 m canvas are not drawn (the devkit loses them at the raster's
+  corners when the heading is diagonal).
+What differs: the devkit rotates its lane and agent layers with bilinear
+interpolation, so their outlines are blurred by about one pixel; ours are crisp.
+The target is drawn after the other agents (the devkit uses the order of the
+sample's annotations).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from nuscenes.prediction.input_representation.agents import default_colors, fade_color
+
+from simeval.geometry import agent_to_world, wrap_angle, yaw_agent_to_world
+from simeval.scene import HISTORY_HZ, Pose, Scene
+
+Color = tuple[int, int, int]
+_SHIFT = 4  # fixed-point bits of the OpenCV drawing calls: 1/16 px
+_ONE = 1 << _SHIFT
+
+
+@dataclass(frozen=True)
+class RasterConfig:
+    """Raster geometry and style; the defaults are the devkit's and the paper's.
+
+    resolution_m_per_px: [m/px] size of a pixel.
+    meters_ahead, meters_behind, meters_left, meters_right: [m] extent around the target;
+        the image is (ahead + behind) / resolution rows by (left + right) / resolution columns.
+    lane_thickness_px:   [px] lane line thickness (devkit: 5).
+    seconds_of_history:  [s] history boxes drawn per agent, at 2 Hz (devkit default in CoverNet: 2).
+    drivable_area_color, ped_crossing_color, walkway_color, target_color: RGB.
+    devkit_clip:         drop lanes and agents outside the devkit's world-aligned
+                         2 x max-extent canvas, as the devkit does.
+    """
+
+    resolution_m_per_px: float = 0.1
+    meters_ahead: float = 40.0
+    meters_behind: float = 10.0
+    meters_left: float = 25.0
+    meters_right: float = 25.0
+    lane_thickness_px: int = 5
+    seconds_of_history: float = 2.0
+    drivable_area_color: Color = (255, 255, 255)
+    ped_crossing_color: Color = (119, 136, 153)
+    walkway_color: Color = (0, 0, 255)
+    target_color: Color = (255, 0, 0)
+    devkit_clip: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.resolution_m_per_px > 0:
+            raise ValueError(f"RasterConfig.resolution_m_per_px: expected a positive number, got {self.resolution_m_per_px!r}")
+        for name in ("meters_ahead", "meters_behind", "meters_left", "meters_right", "seconds_of_history"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"RasterConfig.{name}: expected a number >= 0, got {getattr(self, name)!r}")
+        if self.meters_ahead + self.meters_behind <= 0 or self.meters_left + self.meters_right <= 0:
+            raise ValueError(f"RasterConfig: the raster would be empty ({self.shape})")
+        if int(self.lane_thickness_px) < 1:
+            raise ValueError(f"RasterConfig.lane_thickness_px: expected an integer >= 1, got {self.lane_thickness_px!r}")
+        for name in ("drivable_area_color", "ped_crossing_color", "walkway_color", "target_color"):
+            c = getattr(self, name)
+            if len(c) != 3 or not all(0 <= v <= 255 for v in c):
+                raise ValueError(f"RasterConfig.{name}: expected an RGB triple in 0..255, got {c!r}")
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(rows, columns, 3) of the raster."""
+        res = self.resolution_m_per_px
+        return (int((self.meters_ahead + self.meters_behind) / res), int((self.meters_left + self.meters_right) / res), 3)
+
+    @property
+    def agent_pixel(self) -> tuple[int, int]:
+        """(row, column) of the target's centre."""
+        return int(self.meters_ahead / self.resolution_m_per_px), int(self.meters_left / self.resolution_m_per_px)
+
+    @property
+    def history_steps(self) -> int:
+        """Past boxes drawn per agent (the devkit's int(2 Hz x seconds))."""
+        return int(HISTORY_HZ * self.seconds_of_history)
+
+
+DEFAULT_CONFIG = RasterConfig()
+
+
+def lane_colors(relative_yaw_rad: np.ndarray) -> np.ndarray:
+    """(N,) lane headings relative to the target [rad] -> (N, 3) int RGB, the devkit's `color_by_yaw` vectorized.
+
+    hue = (heading difference + pi) / 2pi, full saturation and value, truncated to integers
+    as the devkit's float image is when it becomes uint8.
+    """
+    # devkit: angle_diff(agent, lane, 2pi) + pi, with angle_diff in [-pi, pi)
+    diff = (-np.asarray(relative_yaw_rad, dtype=np.float64) + np.pi) % (2 * np.pi) - np.pi
+    diff = np.where(diff > np.pi, diff - 2 * np.pi, diff)
+    hue6 = (diff + np.pi) * 180 / np.pi / 360 * 6.0  # colorsys: i = int(h * 6), f = h * 6 - i
+    i = np.floor(hue6).astype(int) % 6
+    f = hue6 - np.floor(hue6)
+    one, falling, rising, zero = np.ones_like(f), 1.0 - f, f, np.zeros_like(f)
+    table = np.stack([np.stack(t, -1) for t in (
+        (one, rising, zero), (falling, one, zero), (zero, one, rising),
+        (zero, falling, one), (rising, zero, one), (one, zero, falling))], 0)  # (6, N, 3)
+    rgb = table[i, np.arange(len(f))] * 255
+    return np.floor(rgb + 1e-6).astype(int)
+
+
+def agent_color(category: str) -> Color:
+    """The devkit's unfaded box colour for a nuScenes category name (vehicle / human, animal / object)."""
+    try:
+        return default_colors(category)
+    except ValueError:
+        raise ValueError(f"rasterize: no raster colour for agent category {category!r}; "
+                         "expected a nuScenes name containing 'vehicle', 'human', 'animal' or 'object'") from None
+
+
+def _floor_color(color) -> Color:
+    return tuple(int(np.floor(float(c) + 1e-6)) for c in color)
+
+
+class _Frame:
+    """Pixel geometry of one raster: the devkit's snapping, rotation and crop for one target pose."""
+
+    def __init__(self, pose: Pose, config: RasterConfig) -> None:
+        res = config.resolution_m_per_px
+        self.res = res
+        self.rows, self.cols = config.shape[:2]
+        self.agent_row, self.agent_col = config.agent_pixel
+        # devkit canvas: side 2 * max extent, the agent at its centre
+        self.half = int(2 * max(config.meters_ahead, config.meters_behind, config.meters_left, config.meters_right) / res) / 2
+        self.yaw = pose.yaw_rad
+        self.world_rot = Pose(0.0, 0.0, pose.yaw_rad)  # agent frame -> world offsets from the target
+        angle_deg = (np.pi / 2 + np.sign(-self.yaw) * np.abs(self.yaw)) * 180 / np.pi  # devkit angle_of_rotation
+        self.rot = cv2.getRotationMatrix2D((self.half, self.half), angle_deg, 1)[:, :2]  # (2, 2)
+
+    def snapped_offsets(self, xy: np.ndarray) -> np.ndarray:
+        """(N, 2) agent-frame points -> (N, 2) integer pixel offsets (col, row) from the target in the devkit's world-aligned canvas."""
+        d = agent_to_world(xy, self.world_rot)
+        col = np.trunc(self.half + d[:, 0] / self.res) - self.half
+        row = np.trunc(self.half - d[:, 1] / self.res) - self.half
+        return np.stack([col, row], axis=1)
+
+    def to_image(self, offsets: np.ndarray) -> np.ndarray:
+        """(N, 2) world-aligned pixel offsets (col, row) -> (N, 2) fixed-point raster coordinates (x, y) for OpenCV."""
+        uv = offsets @ self.rot.T + (self.agent_col, self.agent_row)
+        return np.round(uv * _ONE).astype(np.int32)
+
+    def map_polygon(self, ring: np.ndarray) -> np.ndarray:
+        """(N, 2) agent-frame ring -> int32 (x, y) pixels in the unflipped static canvas (the devkit's rounding)."""
+        col = np.round(ring[:, 0] / self.res + self.half) - self.half + self.agent_col
+        row_unflipped = np.round(ring[:, 1] / self.res + self.half) - self.half
+        # final row = agent_row - 1 - row_unflipped; the canvas is flipped afterwards
+        return np.stack([col, row_unflipped + self.rows - self.agent_row], axis=1).astype(np.int32)
+
+    def canvas_mask(self) -> np.ndarray | None:
+        """uint8 mask of the raster pixels inside the devkit's world-aligned canvas, or None when it covers them all."""
+        side = 2 * self.half
+        corners = np.array([[0, 0], [side - 1, 0], [side - 1, side - 1], [0, side - 1]], dtype=np.float64) - self.half
+        uv = corners @ self.rot.T + (self.agent_col, self.agent_row)
+        inv = np.linalg.inv(self.rot)
+        crop = np.array([[0, 0], [self.cols - 1, 0], [self.cols - 1, self.rows - 1], [0, self.rows - 1]], dtype=np.float64)
+        src = (crop - (self.agent_col, self.agent_row)) @ inv.T + self.half
+        if np.all((src >= 0) & (src <= side - 1)):
+            return None
+        mask = np.zeros((self.rows, self.cols), np.uint8)
+        cv2.fillPoly(mask, [np.round(uv * _ONE).astype(np.int32)], 255, lineType=cv2.LINE_8, shift=_SHIFT)
+        return mask
+
+
+def _draw_map(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConfig) -> None:
+    layers = scene.map
+    canvas = np.zeros_like(image)
+    for rings, color in ((layers.drivable_area, config.drivable_area_color), (layers.drivable_holes, (0, 0, 0)),
+                         (layers.ped_crossings, config.ped_crossing_color), (layers.walkways, config.walkway_color)):
+        if rings:
+            cv2.fillPoly(canvas, [frame.map_polygon(r) for r in rings], color)
+    image[:] = canvas[::-1]
+
+
+def _draw_lanes(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConfig) -> None:
+    thickness = int(config.lane_thickness_px)
+    for lane in scene.nearby_lanes:
+        pts = lane.points
+        if lane.yaw_rad is not None:
+            yaws = lane.yaw_rad[:-1]
+        else:
+            d = np.diff(pts, axis=0)
+            yaws = np.arctan2(d[:, 1], d[:, 0])
+        colors = lane_colors(wrap_angle(yaws - np.pi / 2))
+        px = frame.to_image(frame.snapped_offsets(pts))
+        for (x0, y0), (x1, y1), c in zip(px[:-1], px[1:], colors):
+            cv2.line(image, (int(x0), int(y0)), (int(x1), int(y1)), (int(c[0]), int(c[1]), int(c[2])),
+                     thickness=thickness, lineType=cv2.LINE_8, shift=_SHIFT)
+
+
+def _box(frame: _Frame, xy: np.ndarray, yaw_agent_rad: float, length_m: float, width_m: float) -> np.ndarray:
+    """The devkit's `get_track_box` corners, snapped like it, in fixed-point raster coordinates."""
+    col, row = frame.snapped_offsets(np.asarray(xy, dtype=np.float64)[None])[0] + frame.half
+    yaw_world = float(yaw_agent_to_world(yaw_agent_rad, Pose(0.0, 0.0, frame.yaw)))
+    corners = cv2.boxPoints(((col, row), (length_m / frame.res, width_m / frame.res), -yaw_world * 180 / np.pi))
+    return frame.to_image(np.intp(corners).astype(np.float64) - frame.half)
+
+
+def _draw_track(image: np.ndarray, frame: _Frame, base: Color, xy_now, yaw_now: float,
+                past_xy: np.ndarray, past_yaw: np.ndarray, length_m: float, width_m: float, steps: int) -> None:
+    past_xy, past_yaw = past_xy[len(past_xy) - steps:] if steps else past_xy[:0], past_yaw[len(past_yaw) - steps:] if steps else past_yaw[:0]
+    positions = list(past_xy) + [np.asarray(xy_now, dtype=np.float64)]
+    yaws = list(past_yaw) + [yaw_now]
+    n = len(positions)
+    for i, (xy, yaw) in enumerate(zip(positions, yaws)):
+        color = fade_color(base, i, n - 1) if n > 1 else base
+        cv2.fillPoly(image, [_box(frame, xy, float(yaw), length_m, width_m)], _floor_color(color),
+                     lineType=cv2.LINE_8, shift=_SHIFT)
+
+
+def _draw_agents(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConfig) -> None:
+    steps = config.history_steps
+    for agent in scene.agents:
+        _draw_track(image, frame, agent_color(agent.category), agent.xy, agent.yaw_rad, agent.past_xy,
+                    agent.past_yaw_rad, agent.length_m, agent.width_m, steps)
+    t = scene.target
+    _draw_track(image, frame, tuple(config.target_color), (0.0, 0.0), np.pi / 2, t.past_xy, t.past_yaw_rad,
+                t.length_m, t.width_m, steps)
+
+
+def rasterize(scene: Scene, config: RasterConfig | None = None) -> np.ndarray:
+    """(rows, cols, 3) uint8 RGB raster of `scene` -- (500, 500, 3) with the default config; see the module docstring."""
+    if not isinstance(scene, Scene):
+        raise ValueError(f"rasterize: expected a simeval.scene.Scene, got {type(scene).__name__}")
+    config = DEFAULT_CONFIG if config is None else config
+    if not isinstance(config, RasterConfig):
+        raise ValueError(f"rasterize: config must be a RasterConfig or None, got {type(config).__name__}")
+    frame = _Frame(scene.pose, config)
+    image = np.zeros(config.shape, np.uint8)
+    _draw_map(image, scene, frame, config)
+    mask = frame.canvas_mask() if config.devkit_clip else None
+    if mask is None:
+        _draw_lanes(image, scene, frame, config)
+        _draw_agents(image, scene, frame, config)
+        return image
+    dynamic = np.zeros_like(image)  # lanes and agents, then cut to the devkit's canvas and laid over the map
+    _draw_lanes(dynamic, scene, frame, config)
+    _draw_agents(dynamic, scene, frame, config)
+    dynamic = cv2.bitwise_and(dynamic, dynamic, mask=mask)
+    drawn = dynamic.any(axis=2)
+    image[drawn] = dynamic[drawn]
+    return image

@@ -1,0 +1,259 @@
+"""Tests of the paper's prompts (golden Figure 2 text) and of the devkit-style raster."""
+from __future__ import annotations
+
+import colorsys
+
+import numpy as np
+import pytest
+from nuscenes.prediction.input_representation.agents import fade_color
+from nuscenes.prediction.input_representation.static_layers import color_by_yaw
+
+from simeval.geometry import bezier_points, fit_cubic_bezier, resample_polyline
+from simeval.representations import (
+    PromptStats, RasterConfig, bezier_prompt, bezier_prompt_from_controls, discretized_prompt, lane_colors,
+    prompt_stats, rasterize,
+)
+from simeval.scene import Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent
+
+# The numbers printed in the paper's Figure 2.
+FIG_PAST = [(0.36, -11.63), (0.27, -8.8), (0.19, -5.97), (0.09, -3.15)]
+FIG_CURRENT = np.array([[0.54, -19.47], [0.53, -6.59], [0.27, 6.32], [-0.23, 19.19]])
+FIG_OUTGOING = np.array([[-0.23, 19.19], [-0.71, 29.89], [-0.62, 40.59], [-0.98, 51.29]])
+
+GOLDEN = """\
+You are an expert self-driving-car model, that can predict the future trajectory for a given vehicle, while also \
+incorporating its current and past states, its current and possible future lanes and also information about other \
+vehicles, pedestrians, drivable areas and other important sets of features.
+
+Task:
+Please predict the future trajectory for the given vehicle for the next 6 seconds, from a set number of fixed trajectories.
+
+Context Information:
+The 2D coordinate system (x,y) is from the prediction vehicle's own frame of view.
+Lane information is encoded as the 4 control points of a cubic Bezier curve. The first and last control point match \
+with the beginning and end of the lane.
+
+Prediction Vehicle:
+Category: vehicle.car
+Current Speed: 6.28[m/s]
+Current Acceleration: 1.26[m/s²]
+Current Yaw rate: 0.67[rad/s]
+Past (x,y) positions in meters, sampled at 2 Hertz:
+Time[s]\tx[m]\ty[m]
+-2.0\t0.36\t-11.63
+-1.5\t0.27\t-8.80
+-1.0\t0.19\t-5.97
+-0.5\t0.09\t-3.15
+
+Current Lane Information (Bezier curve, as explained above):
+x[m]\ty[m]
+0.54\t-19.47
+0.53\t-6.59
+0.27\t6.32
+-0.23\t19.19
+
+Possible Outgoing Lane Information (Bezier curve, as explained above):
+x[m]\ty[m]
+-0.23\t19.19
+-0.71\t29.89
+-0.62\t40.59
+-0.98\t51.29
+
+Predicted trajectory number:"""
+
+
+def _target(past=FIG_PAST) -> TargetAgent:
+    return TargetAgent("vehicle.car", speed_mps=6.28, accel_mps2=1.26, yaw_rate_radps=0.67, length_m=4.5, width_m=1.9,
+                       past_xy=np.array(past, dtype=float).reshape(-1, 2))
+
+
+def _figure_scene() -> Scene:
+    """The Figure 2 scene: lanes are the figure's Béziers sampled densely, so their fit gives the printed points back."""
+    current = Lane("current", bezier_points(FIG_CURRENT, 3000))
+    outgoing = Lane("outgoing", bezier_points(FIG_OUTGOING, 3000))
+    return Scene(_target(), Pose(0.0, 0.0, np.pi / 2), current_lane=current, outgoing_lanes=(outgoing,),
+                 nearby_lanes=(current, outgoing))
+
+
+def test_bezier_prompt_from_controls_is_figure_2():
+    assert bezier_prompt_from_controls(_target(), FIG_CURRENT, [FIG_OUTGOING]) == GOLDEN
+
+
+def test_bezier_prompt_of_the_figure_scene_is_figure_2():
+    assert bezier_prompt(_figure_scene(), refine=True) == GOLDEN
+
+
+def test_closed_form_fit_is_close_to_the_figure():
+    text = bezier_prompt(_figure_scene())  # chord-length parameters: near, not exact, on a Bézier lane
+    head = GOLDEN.index("x[m]\ty[m]")
+    assert text[:head] == GOLDEN[:head]
+    ctrl = fit_cubic_bezier(_figure_scene().current_lane.points)
+    assert np.abs(ctrl - FIG_CURRENT).max() < 0.5
+
+
+def test_several_outgoing_lanes_get_one_table_each():
+    text = bezier_prompt_from_controls(_target(), FIG_CURRENT, [FIG_OUTGOING, FIG_OUTGOING + (3.0, 0.0)])
+    tail = text.split("Possible Outgoing Lane Information (Bezier curve, as explained above):\n")[1]
+    assert tail.count("x[m]\ty[m]") == 2
+    assert "2.77\t19.19" in tail and "-0.23\t19.19" in tail
+    assert text.count("Possible Outgoing Lane Information") == 1
+
+
+def test_missing_pieces_are_said_in_a_sentence():
+    scene = Scene(_target(past=[]), Pose(0.0, 0.0, 0.0))
+    text = bezier_prompt(scene)
+    assert "No past positions: the vehicle has just appeared." in text
+    assert "Time[s]" not in text
+    assert "No current lane: the vehicle is not on a mapped lane." in text
+    assert "No possible outgoing lane." in text
+    assert text.endswith("Predicted trajectory number:")
+
+
+def test_short_history_counts_back_from_the_newest():
+    text = bezier_prompt(Scene(_target(past=[(0.0, -2.0), (0.0, -1.0)]), Pose(0.0, 0.0, 0.0)))
+    assert "-1.0\t0.00\t-2.00\n-0.5\t0.00\t-1.00\n" in text
+    assert "-2.0\t" not in text
+
+
+def test_negative_zero_is_printed_as_zero():
+    target = TargetAgent("vehicle.car", -0.001, 0.0, -0.004, 4.0, 2.0)
+    text = bezier_prompt(Scene(target, Pose(0.0, 0.0, 0.0)))
+    assert "Current Speed: 0.00[m/s]" in text and "Current Yaw rate: 0.00[rad/s]" in text and "-0.00" not in text
+
+
+def test_bad_control_points_are_rejected():
+    with pytest.raises(ValueError, match=r"current_lane: expected points of shape \(4, 2\)"):
+        bezier_prompt_from_controls(_target(), FIG_CURRENT[:3], [])
+
+
+def test_discretized_prompt_lists_points_every_metre():
+    scene = _figure_scene()
+    text = discretized_prompt(scene)
+    assert "Lane information is encoded as the (x,y) points of the lane centre line sampled every 1 meter." in text
+    section = text.split("Current Lane Information (points every 1 meter, as explained above):\n")[1].split("\n\n")[0]
+    rows = section.splitlines()
+    assert rows[0] == "x[m]\ty[m]"
+    expected = resample_polyline(scene.current_lane.points, 1.0)
+    assert len(rows) - 1 == len(expected) > 30
+    got = np.array([[float(v) for v in r.split("\t")] for r in rows[1:]])
+    np.testing.assert_allclose(got, expected, atol=0.005 + 1e-9)
+    assert np.allclose(np.linalg.norm(np.diff(got, axis=0), axis=1)[:-1], 1.0, atol=0.02)
+    # the same template otherwise
+    assert text.splitlines()[:7] == GOLDEN.splitlines()[:7]
+    assert len(text) > len(bezier_prompt(scene)) + 500
+
+
+@pytest.fixture(scope="module")
+def tokenizer():
+    from transformers import AutoTokenizer
+
+    from simeval.textmodel import minilm_path
+    return AutoTokenizer.from_pretrained(minilm_path())
+
+
+def test_minilm_path_holds_the_model():
+    from simeval.textmodel import minilm_path
+    folder = minilm_path()
+    assert (folder / "tokenizer.json").is_file() and (folder / "model.safetensors").is_file()
+
+
+def test_prompt_stats_with_the_real_tokenizer(tokenizer):
+    scene = _figure_scene()
+    prompts = [bezier_prompt(scene), discretized_prompt(scene), "short"]
+    stats = prompt_stats(prompts, tokenizer, max_length=512)
+    assert isinstance(stats, PromptStats)
+    lengths = [len(tokenizer(p)["input_ids"]) for p in prompts]
+    assert stats.count == 3 and stats.max_length == 512
+    assert stats.max_tokens == max(lengths) and stats.median_tokens == float(np.median(lengths))
+    assert stats.mean_tokens == pytest.approx(np.mean(lengths))
+    assert stats.truncated_fraction == pytest.approx(np.mean([n > 512 for n in lengths]))
+    assert lengths[2] == 3  # [CLS] short [SEP]
+    assert lengths[1] > 512 > lengths[0] > 100  # the paper's point: discretized prompts overflow, Bézier ones fit
+    with pytest.raises(ValueError, match="no prompts"):
+        prompt_stats([], tokenizer)
+
+
+# ---------------------------------------------------------------- raster
+
+def _raster_scene(yaw=0.7, **kwargs) -> Scene:
+    target = TargetAgent("vehicle.car", 5.0, 0.0, 0.0, length_m=4.0, width_m=2.0,
+                         past_xy=[(0.0, -4.0), (0.0, -3.0), (0.0, -2.0), (0.0, -1.0)])
+    return Scene(target, Pose(1000.0, 500.0, yaw), **kwargs)
+
+
+def test_raster_shape_and_target_box():
+    img = rasterize(_raster_scene())
+    assert img.shape == (500, 500, 3) and img.dtype == np.uint8
+    assert tuple(img[400, 250]) == (255, 0, 0)
+    red = (img[..., 0] == 255) & (img[..., 1] == 0) & (img[..., 2] == 0)
+    rows, cols = np.nonzero(red)
+    assert abs(rows.mean() - 400) <= 1.5 and abs(cols.mean() - 250) <= 1.5
+    assert 35 <= rows.max() - rows.min() + 1 <= 43 and 16 <= cols.max() - cols.min() + 1 <= 23  # 4 m x 2 m
+    # history boxes below the target, darker: the devkit's fade over the 4 past steps
+    assert tuple(img[425, 250]) == tuple(int(v) for v in np.floor(fade_color((255, 0, 0), 3, 4)))
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.7, -2.5])
+def test_lane_straight_ahead_is_a_vertical_line_above_the_agent(yaw):
+    lane = Lane("ahead", np.stack([np.zeros(41), np.arange(5.0, 46.0)], 1))
+    img = rasterize(_raster_scene(yaw, nearby_lanes=(lane,)))
+    drawn = img.any(axis=2)
+    drawn[370:, :] = False  # the target and its history
+    rows, cols = np.nonzero(drawn)
+    # from 5 m to the top (40 m); axis-aligned headings lose row 0 as in the devkit (its canvas ends there)
+    assert rows.min() <= 1 and 340 < rows.max() < 360
+    assert abs(cols.mean() - 250) < 1.5 and cols.max() - cols.min() <= 8
+    assert tuple(img[200, 250]) == (0, 255, 255)  # along the target: cyan, as color_by_yaw gives
+
+
+def test_lane_to_the_left_is_left_of_column_250():
+    lane = Lane("left", np.stack([np.full(30, -7.0), np.arange(-5.0, 25.0)], 1))
+    img = rasterize(_raster_scene(1.9, nearby_lanes=(lane,)))
+    rows, cols = np.nonzero(img[:300].any(axis=2))
+    assert cols.max() < 250 and abs(cols.mean() - 180) < 1.5
+
+
+def test_agent_behind_is_below_row_400_and_yellow():
+    other = OtherAgent("vehicle.truck", xy=(4.0, -7.0), yaw_rad=np.pi / 2, length_m=4.0, width_m=2.0)
+    img = rasterize(_raster_scene(-1.0, agents=(other,)))
+    yellow = (img[..., 0] == 255) & (img[..., 1] == 255) & (img[..., 2] == 0)
+    rows, cols = np.nonzero(yellow)
+    assert rows.min() > 400 and abs(rows.mean() - 470) < 2.5 and abs(cols.mean() - 290) < 2.5
+    ped = OtherAgent("human.pedestrian.adult", xy=(5.0, 5.0), yaw_rad=0.0, length_m=0.8, width_m=0.8)
+    img = rasterize(_raster_scene(agents=(ped,)))
+    assert tuple(img[350, 300]) == (255, 153, 51)
+
+
+def test_map_layers_in_devkit_colours_and_order():
+    square = lambda x0, y0, x1, y1: [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+    layers = MapLayers(drivable_area=[square(-10, -10, 10, 40)], drivable_holes=[square(6, 20, 9, 30)],
+                       ped_crossings=[square(-10, 10, 10, 13)], walkways=[square(-20, -10, -10, 40)])
+    img = rasterize(_raster_scene(0.3, map=layers))
+    assert tuple(img[200, 200]) == (255, 255, 255)  # drivable
+    assert tuple(img[150, 325]) == (0, 0, 0)  # the hole
+    assert tuple(img[285, 250]) == (119, 136, 153)  # crossing over drivable
+    assert tuple(img[200, 100]) == (0, 0, 255)  # walkway
+    assert tuple(img[200, 30]) == (0, 0, 0)  # nothing
+    assert tuple(img[400, 250]) == (255, 0, 0)  # agents on top
+
+
+def test_lane_colours_are_the_devkits():
+    rel = np.linspace(-np.pi, np.pi, 721)
+    agent_yaw = 0.4
+    expected = np.array([np.floor(np.array(color_by_yaw(agent_yaw, agent_yaw + r)) + 1e-6) for r in rel]).astype(int)
+    np.testing.assert_array_equal(lane_colors(rel), expected)
+    assert tuple(lane_colors(np.array([0.0]))[0]) == tuple(int(255 * c) for c in colorsys.hsv_to_rgb(0.5, 1, 1))
+
+
+def test_raster_config_and_bad_input():
+    cfg = RasterConfig(resolution_m_per_px=0.2, meters_ahead=20, meters_behind=10, meters_left=10, meters_right=20)
+    img = rasterize(_raster_scene(), cfg)
+    assert img.shape == (150, 150, 3) and cfg.agent_pixel == (100, 50)
+    assert tuple(img[100, 50]) == (255, 0, 0)
+    with pytest.raises(ValueError, match="resolution_m_per_px"):
+        RasterConfig(resolution_m_per_px=0)
+    with pytest.raises(ValueError, match="expected a simeval.scene.Scene"):
+        rasterize("token_abc")
+    other = OtherAgent("static.thing", xy=(0.0, 10.0), yaw_rad=0.0, length_m=1.0, width_m=1.0)
+    with pytest.raises(ValueError, match="no raster colour for agent category 'static.thing'"):
+        rasterize(_raster_scene(agents=(other,)))
