@@ -201,49 +201,59 @@ def _draw_map(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConf
 
 
 def _draw_lanes(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConfig) -> None:
+    """5 px lines between consecutive lane poses, in scene order, coloured by the first pose's heading."""
+    if not scene.nearby_lanes:
+        return
     thickness = int(config.lane_thickness_px)
+    starts, ends, yaws = [], [], []
     for lane in scene.nearby_lanes:
-        pts = lane.points
+        px = frame.to_image(frame.snapped_offsets(lane.points))
+        starts.append(px[:-1])
+        ends.append(px[1:])
         if lane.yaw_rad is not None:
-            yaws = lane.yaw_rad[:-1]
+            yaws.append(lane.yaw_rad[:-1])
         else:
-            d = np.diff(pts, axis=0)
-            yaws = np.arctan2(d[:, 1], d[:, 0])
-        colors = lane_colors(wrap_angle(yaws - np.pi / 2))
-        px = frame.to_image(frame.snapped_offsets(pts))
-        for (x0, y0), (x1, y1), c in zip(px[:-1], px[1:], colors):
-            cv2.line(image, (int(x0), int(y0)), (int(x1), int(y1)), (int(c[0]), int(c[1]), int(c[2])),
-                     thickness=thickness, lineType=cv2.LINE_8, shift=_SHIFT)
+            d = np.diff(lane.points, axis=0)
+            yaws.append(np.arctan2(d[:, 1], d[:, 0]))
+    colors = lane_colors(wrap_angle(np.concatenate(yaws) - np.pi / 2)).tolist()
+    for p0, p1, c in zip(np.concatenate(starts).tolist(), np.concatenate(ends).tolist(), colors):
+        cv2.line(image, p0, p1, c, thickness=thickness, lineType=cv2.LINE_8, shift=_SHIFT)
 
 
-def _box(frame: _Frame, xy: np.ndarray, yaw_agent_rad: float, length_m: float, width_m: float) -> np.ndarray:
-    """The devkit's `get_track_box` corners, snapped like it, in fixed-point raster coordinates."""
-    col, row = frame.snapped_offsets(np.asarray(xy, dtype=np.float64)[None])[0] + frame.half
-    yaw_world = float(yaw_agent_to_world(yaw_agent_rad, Pose(0.0, 0.0, frame.yaw)))
-    corners = cv2.boxPoints(((col, row), (length_m / frame.res, width_m / frame.res), -yaw_world * 180 / np.pi))
-    return frame.to_image(np.intp(corners).astype(np.float64) - frame.half)
-
-
-def _draw_track(image: np.ndarray, frame: _Frame, base: Color, xy_now, yaw_now: float,
-                past_xy: np.ndarray, past_yaw: np.ndarray, length_m: float, width_m: float, steps: int) -> None:
-    past_xy, past_yaw = past_xy[len(past_xy) - steps:] if steps else past_xy[:0], past_yaw[len(past_yaw) - steps:] if steps else past_yaw[:0]
-    positions = list(past_xy) + [np.asarray(xy_now, dtype=np.float64)]
-    yaws = list(past_yaw) + [yaw_now]
-    n = len(positions)
-    for i, (xy, yaw) in enumerate(zip(positions, yaws)):
-        color = fade_color(base, i, n - 1) if n > 1 else base
-        cv2.fillPoly(image, [_box(frame, xy, float(yaw), length_m, width_m)], _floor_color(color),
-                     lineType=cv2.LINE_8, shift=_SHIFT)
+def _box_points(center: np.ndarray, size: np.ndarray, angle_deg: np.ndarray) -> np.ndarray:
+    """`cv2.boxPoints` for many boxes at once, in its float32 arithmetic: (B, 2), (B, 2), (B,) -> (B, 4, 2)."""
+    c = center.astype(np.float32)
+    w, h = size[:, 0].astype(np.float32), size[:, 1].astype(np.float32)
+    theta = angle_deg.astype(np.float32).astype(np.float64) * np.pi / 180.0
+    b = np.cos(theta).astype(np.float32) * np.float32(0.5)
+    a = np.sin(theta).astype(np.float32) * np.float32(0.5)
+    p0 = np.stack([c[:, 0] - a * h - b * w, c[:, 1] + b * h - a * w], 1)
+    p1 = np.stack([c[:, 0] + a * h - b * w, c[:, 1] - b * h - a * w], 1)
+    return np.stack([p0, p1, np.float32(2) * c - p0, np.float32(2) * c - p1], 1)
 
 
 def _draw_agents(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConfig) -> None:
+    """Every agent's boxes, oldest first and faded like the devkit's `draw_agent_boxes`; the target last."""
     steps = config.history_steps
-    for agent in scene.agents:
-        _draw_track(image, frame, agent_color(agent.category), agent.xy, agent.yaw_rad, agent.past_xy,
-                    agent.past_yaw_rad, agent.length_m, agent.width_m, steps)
     t = scene.target
-    _draw_track(image, frame, tuple(config.target_color), (0.0, 0.0), np.pi / 2, t.past_xy, t.past_yaw_rad,
-                t.length_m, t.width_m, steps)
+    tracks = [(agent_color(a.category), a.xy, a.yaw_rad, a.past_xy, a.past_yaw_rad, a.length_m, a.width_m)
+              for a in scene.agents]
+    tracks.append((tuple(config.target_color), np.zeros(2), np.pi / 2, t.past_xy, t.past_yaw_rad, t.length_m, t.width_m))
+    xy, yaw, size, colors = [], [], [], []
+    for base, xy_now, yaw_now, past_xy, past_yaw, length_m, width_m in tracks:
+        keep = min(steps, len(past_xy))
+        n = keep + 1
+        xy += [past_xy[len(past_xy) - keep:], np.asarray(xy_now, dtype=np.float64)[None]]
+        yaw += [past_yaw[len(past_yaw) - keep:], [yaw_now]]
+        size += [(length_m / frame.res, width_m / frame.res)] * n
+        colors += [_floor_color(fade_color(base, i, n - 1) if n > 1 else base) for i in range(n)]
+    xy, size = np.concatenate(xy), np.array(size, dtype=np.float64)
+    yaw_world = yaw_agent_to_world(np.concatenate(yaw), Pose(0.0, 0.0, frame.yaw))
+    centers = frame.snapped_offsets(xy) + frame.half  # the devkit's convert_to_pixel_coords
+    corners = np.trunc(_box_points(centers, size, -yaw_world * 180 / np.pi)).astype(np.float64) - frame.half  # np.intp
+    px = frame.to_image(corners.reshape(-1, 2)).reshape(-1, 4, 2)
+    for poly, color in zip(px, colors):
+        cv2.fillPoly(image, [poly], color, lineType=cv2.LINE_8, shift=_SHIFT)
 
 
 def rasterize(scene: Scene, config: RasterConfig | None = None) -> np.ndarray:
@@ -264,7 +274,7 @@ def rasterize(scene: Scene, config: RasterConfig | None = None) -> np.ndarray:
     dynamic = np.zeros_like(image)  # lanes and agents, then cut to the devkit's canvas and laid over the map
     _draw_lanes(dynamic, scene, frame, config)
     _draw_agents(dynamic, scene, frame, config)
-    dynamic = cv2.bitwise_and(dynamic, dynamic, mask=mask)
-    drawn = dynamic.any(axis=2)
-    image[drawn] = dynamic[drawn]
+    # the devkit's combinator: a foreground pixel counts where its grey value is not 0
+    drawn = cv2.threshold(cv2.cvtColor(dynamic, cv2.COLOR_BGR2GRAY), 0, 255, cv2.THRESH_BINARY)[1]
+    cv2.copyTo(dynamic, cv2.bitwise_and(drawn, mask), image)
     return image
