@@ -319,7 +319,7 @@ def load_predictor(name: str, checkpoint: str | None = None):
 
         loader = getattr(predictors, "load", None)
         if loader is not None:
-            _PREDICTORS[key] = loader(name, checkpoint=checkpoint) if checkpoint else loader(name)
+            _PREDICTORS[key] = loader(checkpoint, model=name) if checkpoint else loader(name)
         else:
             _PREDICTORS[key] = create(name)
     return _PREDICTORS[key]
@@ -350,7 +350,7 @@ def run_highway_episode(spec: EpisodeSpec) -> dict[str, Any]:
 
 
 def _highway_episode(spec: EpisodeSpec) -> EpisodeMetrics:
-    from scenarios.highway import POLICY_HZ, SceneTracker, ego_to_idm, make_env
+    from scenarios.highway import ego_to_idm, make_env
 
     env = make_env(spec.env, action=spec.action, render_mode="rgb_array" if spec.video_dir else None)
     try:
@@ -358,31 +358,46 @@ def _highway_episode(spec: EpisodeSpec) -> EpisodeMetrics:
         policy = make_policy(spec, env)
         if policy is None:
             ego_to_idm(env)
-            idle = np.zeros(env.action_space.shape, dtype=np.float32) if spec.action == "continuous" else 1
-        else:
-            policy.reset()
-        tracker = SceneTracker(env)
-        tracker.observe()
-        scene = tracker.scene()
-        metrics = MetricsAccumulator(dt_s=1.0 / POLICY_HZ)
-        metrics.start(scene)
-        frames = [_frame(env)] if spec.video_dir else []
-        limit = spec.max_steps or 10**6
-        for _ in range(limit):
-            action = idle if policy is None else policy.act(scene)
-            _, _, terminated, truncated, _ = env.step(action)
-            tracker.observe()
-            scene = tracker.scene()
-            metrics.update(scene, collided=bool(env.unwrapped.vehicle.crashed))
-            if spec.video_dir:
-                frames.append(_frame(env))
-            if terminated or truncated:
-                break
-        if spec.video_dir:
-            write_video(Path(spec.video_dir) / f"{spec.policy}_{spec.env}_{spec.seed}.mp4", frames, fps=POLICY_HZ)
-        return metrics.result()
+        frames: list[np.ndarray] | None = [] if spec.video_dir else None
+        metrics = drive_highway(env, policy, max_steps=spec.max_steps, frames=frames)
+        if frames:
+            write_video(Path(spec.video_dir) / f"{spec.policy}_{spec.env}_{spec.seed}.mp4", frames, fps=env.unwrapped.config["policy_frequency"])
+        return metrics
     finally:
         env.close()
+
+
+def drive_highway(env, policy, max_steps: int | None = None, frames: list | None = None) -> EpisodeMetrics:
+    """Drive a reset highway-env environment until it terminates or truncates; returns the episode's metrics.
+
+    policy: anything with reset() and act(scene) -> action (a PredictorPolicy), or None to send a neutral
+    action (for an ego already handed to IDM with `scenarios.highway.ego_to_idm`).
+    frames: a list to append the env's rgb_array frames to (the env must render rgb_array), or None.
+    """
+    from scenarios.highway import SceneTracker
+
+    u = env.unwrapped
+    if policy is not None:
+        policy.reset()
+    neutral = np.zeros(env.action_space.shape, dtype=np.float32) if env.action_space.shape else 1
+    tracker = SceneTracker(env)
+    tracker.observe()
+    scene = tracker.scene()
+    metrics = MetricsAccumulator(dt_s=1.0 / u.config["policy_frequency"])
+    metrics.start(scene)
+    if frames is not None:
+        frames.append(_frame(env))
+    for _ in range(max_steps or 10**6):
+        action = neutral if policy is None else policy.act(scene)
+        _, _, terminated, truncated, _ = env.step(action)
+        tracker.observe()
+        scene = tracker.scene()
+        metrics.update(scene, collided=bool(u.vehicle.crashed))
+        if frames is not None:
+            frames.append(_frame(env))
+        if terminated or truncated:
+            break
+    return metrics.result()
 
 
 def _frame(env) -> np.ndarray:
