@@ -180,9 +180,8 @@ class _Frame:
         side = 2 * self.half
         corners = np.array([[0, 0], [side - 1, 0], [side - 1, side - 1], [0, side - 1]], dtype=np.float64) - self.half
         uv = corners @ self.rot.T + (self.agent_col, self.agent_row)
-        inv = np.linalg.inv(self.rot)
         crop = np.array([[0, 0], [self.cols - 1, 0], [self.cols - 1, self.rows - 1], [0, self.rows - 1]], dtype=np.float64)
-        src = (crop - (self.agent_col, self.agent_row)) @ inv.T + self.half
+        src = (crop - (self.agent_col, self.agent_row)) @ self.rot + self.half  # a rotation: inverse = transpose
         if np.all((src >= 0) & (src <= side - 1)):
             return None
         mask = np.zeros((self.rows, self.cols), np.uint8)
