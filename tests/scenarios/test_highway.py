@@ -1,0 +1,132 @@
+"""highway-env -> Scene on every highway-env environment, the right-handed frame (left lane change), history."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import shapely
+from shapely.geometry import Point, Polygon
+
+from scenarios.highway import ENV_NAMES, History, SceneTracker, ego_to_idm, make_env, vehicle_pose
+from simeval.errors import UserError
+from simeval.geometry import agent_to_world
+from simeval.representations import DEFAULT_CONFIG, bezier_prompt, rasterize
+
+
+def _drivable(scene):
+    area = shapely.union_all([Polygon(p) for p in scene.map.drivable_area])
+    if scene.map.drivable_holes:
+        area = area.difference(shapely.union_all([Polygon(h) for h in scene.map.drivable_holes]))
+    return area
+
+
+@pytest.mark.parametrize("name", ENV_NAMES)
+def test_scene_of_every_environment(name):
+    env = make_env(name)
+    env.reset(seed=1)
+    tracker = SceneTracker(env)
+    tracker.observe()
+    for _ in range(3):
+        env.step(np.zeros(2, dtype=np.float32))
+        tracker.observe()
+    ego = env.unwrapped.vehicle
+    scene = tracker.scene()
+    assert scene.target.speed_mps == pytest.approx(ego.speed)
+    assert len(scene.target.past_xy) == 3  # 1.5 s driven: 3 past points at 2 Hz
+    assert np.all(scene.target.past_xy[:, 1] < 0)  # driving forwards: the past is behind (+y is the heading)
+    # the current lane passes under the ego, along its heading
+    lane = scene.current_lane.points
+    lateral = abs(ego.lane.local_coordinates(ego.position)[1])
+    assert shapely.LineString(lane).distance(Point(0.0, 0.0)) == pytest.approx(lateral, abs=0.1)
+    assert lane[-1, 1] > lane[0, 1]
+    assert any(l.token.startswith(scene.current_lane.token) for l in scene.nearby_lanes)
+    # the drivable area covers the ego and every lane centre sample in the window
+    area = _drivable(scene)
+    assert area.contains(Point(0.0, 0.0))
+    inside = [p for l in scene.nearby_lanes for p in l.points if abs(p[0]) < 29 and -14 < p[1] < 44]
+    assert np.mean([area.buffer(0.05).contains(Point(p)) for p in inside]) > 0.99
+    # other vehicles are where highway-env has them
+    for agent in scene.agents:
+        obj = next(v for v in env.unwrapped.road.vehicles + env.unwrapped.road.objects
+                   if str(tracker.token_of(v)) == agent.token)
+        world = agent_to_world(agent.xy, scene.pose)
+        assert world == pytest.approx([obj.position[0], -obj.position[1]], abs=1e-6)
+
+
+def test_left_lane_change_is_on_the_left_of_raster_and_prompt():
+    env = make_env("highway-fast-v0", action="meta")
+    env.reset(seed=0)
+    u = env.unwrapped
+    u.road.vehicles = [u.vehicle]
+    tracker = SceneTracker(env)
+    tracker.observe()
+    start_lane = u.vehicle.lane_index
+    assert start_lane[2] >= 1, "the test needs a lane on the ego's left"
+    scene = tracker.scene()
+    left_token = f"{start_lane[0]}->{start_lane[1]}:{start_lane[2] - 1}"
+    left = next(l for l in scene.nearby_lanes if l.token == left_token)
+    assert np.allclose(left.points[:, 0], -4.0, atol=1e-6)  # highway-env's lane id - 1 is 4 m to the left: x < 0
+    raster = rasterize(scene)
+    row, col = DEFAULT_CONFIG.agent_pixel
+    px_per_m = 1 / DEFAULT_CONFIG.resolution_m_per_px
+    left_px = raster[row - 30, int(col - 4 * px_per_m)]
+    right_px = raster[row - 30, int(col + 4 * px_per_m)]
+    assert left_px.any() and not right_px.any()  # ego in the rightmost lane: road on the left, nothing on the right
+
+    env.step(u.action_type.actions_indexes["LANE_LEFT"])
+    tracker.observe()
+    mid = tracker.scene()
+    assert mid.pose.yaw_rad > 0  # veering left turns counter-clockwise in the right-handed world
+    for _ in range(3):
+        env.step(u.action_type.actions_indexes["IDLE"])
+        tracker.observe()
+    after = tracker.scene()
+    assert u.vehicle.lane_index[2] == start_lane[2] - 1
+    assert after.current_lane.token == left_token
+    assert np.all(after.target.past_xy[:, 0] > 0)  # it came from the right
+    prompt = bezier_prompt(after)
+    past_rows = prompt.split("sampled at 2 Hertz:")[1].split("\n\n")[0].strip().splitlines()[1:]
+    assert past_rows and all(float(r.split("\t")[1]) > 0 for r in past_rows)
+
+
+def test_history_is_resampled_at_2_hz():
+    h = History()
+    for k in range(11):  # 0 .. 5 s, one record per 0.5 s, moving 10 m/s along x
+        h.record(0.5 * k, 7, (10.0 * 0.5 * k, 0.0), 0.0)
+    xy, yaw = h.past(7, 5.0)
+    assert xy[:, 0] == pytest.approx([30.0, 35.0, 40.0, 45.0])
+    h2 = History()
+    for k in range(6):  # one record per second: interpolated at the half seconds
+        h2.record(float(k), 1, (float(k), 0.0), 0.0)
+    assert h2.past(1, 5.0)[0][:, 0] == pytest.approx([3.0, 3.5, 4.0, 4.5])
+    assert len(h2.past(1, 0.0)[0]) == 0 and len(h.past(99, 5.0)[0]) == 0
+
+
+def test_scene_of_another_vehicle_sees_the_ego():
+    env = make_env("highway-fast-v0")
+    env.reset(seed=2)
+    tracker = SceneTracker(env)
+    tracker.observe()
+    ego = env.unwrapped.vehicle
+    other = min((v for v in env.unwrapped.road.vehicles if v is not ego),
+                key=lambda v: np.linalg.norm(v.position - ego.position))
+    scene = tracker.scene(other)
+    assert scene.pose == vehicle_pose(other)
+    assert str(tracker.token_of(ego)) in {a.token for a in scene.agents}
+
+
+def test_idm_takes_over_the_ego():
+    env = make_env("highway-fast-v0")
+    env.reset(seed=0)
+    ego_to_idm(env)
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    assert isinstance(env.unwrapped.vehicle, IDMVehicle) and env.unwrapped.vehicle in env.unwrapped.road.vehicles
+    env.step(np.array([1.0, 1.0], dtype=np.float32))  # ignored: IDM drives
+    assert abs(env.unwrapped.vehicle.heading) < 0.05
+
+
+def test_bad_names_are_user_errors():
+    with pytest.raises(UserError, match="highway-v0"):
+        make_env("highway-v9")
+    with pytest.raises(UserError, match="continuous or meta"):
+        make_env("highway-v0", action="discrete")
