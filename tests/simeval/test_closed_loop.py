@@ -1,0 +1,151 @@
+"""Closed-loop metrics and runs: a crash is counted, idm beats a policy that never brakes, resume, determinism."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from predictors.base import create
+from predictors.policy import PredictorPolicy
+from scenarios.highway import make_env
+from simeval.cli import main
+from simeval.closed_loop import (EpisodeSpec, at_fault, drive_highway, is_offroad, read_episodes, run_episodes,
+                                 run_highway_episode, summarize, summarize_by_policy, time_to_collision_s,
+                                 wilson_interval)
+from simeval.scene import MapLayers, OtherAgent, Pose, Scene, TargetAgent
+
+
+def _scene(agents=(), drivable=((-2.0, -10.0), (2.0, -10.0), (2.0, 40.0), (-2.0, 40.0)), speed=20.0):
+    return Scene(target=TargetAgent("vehicle.car", speed, 0.0, 0.0, 5.0, 2.0), pose=Pose(0, 0, 0),
+                 agents=tuple(agents), map=MapLayers(drivable_area=(np.array(drivable),)))
+
+
+def _car(x, y, speed=0.0, yaw=np.pi / 2):
+    return OtherAgent("vehicle.car", (x, y), yaw, 5.0, 2.0, speed_mps=speed, token="1")
+
+
+def test_drive_into_a_stopped_vehicle_collides_and_is_counted():
+    from highway_env.vehicle.kinematics import Vehicle
+
+    env = make_env("highway-fast-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    ego = u.vehicle
+    lane = ego.lane
+    s_ego = lane.local_coordinates(ego.position)[0]
+    stopped = Vehicle(u.road, lane.position(s_ego + 60.0, 0.0), heading=lane.heading_at(s_ego + 60.0), speed=0.0)
+    u.road.vehicles = [ego, stopped]
+    metrics = drive_highway(env, PredictorPolicy(create("cv")))
+    assert metrics.collision and ego.crashed
+    assert metrics.at_fault_collision is True  # it drove into the back of a stopped car
+    # 60 m gap minus the two half lengths at 25 m/s: the crash happens in the step ending at 2.5 s
+    assert metrics.time_to_first_collision_s == pytest.approx(2.5)
+    assert metrics.min_ttc_s < 0.5  # the step before the crash
+    assert metrics.drivable_area_compliance
+    assert summarize([dict(vars(metrics), error=None)])["collision_rate"] == 1.0
+
+
+def test_idm_collides_less_often_than_a_policy_that_never_brakes(tmp_path):
+    seeds = range(3)
+    specs = [EpisodeSpec(p, seed=s) for p in ("idm", "cv") for s in seeds]
+    rows = run_episodes(specs, tmp_path / "episodes.jsonl", progress=False)
+    summary = summarize_by_policy(rows, ["idm", "cv"])
+    assert summary["idm"]["errors"] == summary["cv"]["errors"] == 0
+    assert summary["idm"]["collision_rate"] < summary["cv"]["collision_rate"]
+    assert summary["idm"]["episodes"] == summary["cv"]["episodes"] == 3
+
+
+def test_same_seed_gives_identical_episodes_jsonl(tmp_path):
+    for run in ("a", "b"):
+        assert main(["highway", "--episodes", "1", "--model", "cv", "--seed", "5", "--out", str(tmp_path / run)]) == 0
+    a = (tmp_path / "a" / "episodes.jsonl").read_bytes()
+    assert a == (tmp_path / "b" / "episodes.jsonl").read_bytes()
+    assert [(r["policy"], r["seed"]) for r in read_episodes(tmp_path / "a" / "episodes.jsonl")] == \
+        [("cv", 5), ("idm", 5)]
+
+
+def test_resume_after_an_interrupted_run_gives_the_same_summary(tmp_path, capsys):
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert main(["highway", "--episodes", "1", "--model", "cv", "--out", str(full)]) == 0
+    full_table = capsys.readouterr().out.splitlines()[:5]
+    assert main(["highway", "--episodes", "1", "--model", "cv", "--out", str(cut)]) == 0
+    capsys.readouterr()
+    # interrupt it: keep the first episode (cv) and half of the second line (idm), as a kill during a write leaves it
+    lines = (cut / "episodes.jsonl").read_text().splitlines(keepends=True)
+    (cut / "episodes.jsonl").write_text(lines[0] + lines[1][: len(lines[1]) // 2])
+    assert main(["highway", "--episodes", "1", "--model", "cv", "--out", str(cut), "--resume"]) == 0
+    assert capsys.readouterr().out.splitlines()[:5] == full_table
+    assert (cut / "episodes.jsonl").read_bytes() == (full / "episodes.jsonl").read_bytes()
+    assert json.loads((cut / "summary.json").read_text())["summaries"] == \
+        json.loads((full / "summary.json").read_text())["summaries"]
+
+
+def test_resume_refuses_a_different_run(tmp_path):
+    assert main(["highway", "--episodes", "1", "--model", "cv", "--out", str(tmp_path)]) == 0
+    assert main(["highway", "--episodes", "1", "--model", "cv", "--env", "merge-v0", "--out", str(tmp_path), "--resume"]) == 2
+
+
+def test_workers_give_the_same_rows_as_serial(tmp_path):
+    specs = [EpisodeSpec("cv", seed=s, max_steps=8) for s in (0, 1)]
+    serial = run_episodes(specs, tmp_path / "serial.jsonl", progress=False)
+    parallel = run_episodes(specs, tmp_path / "parallel.jsonl", workers=2, progress=False)
+    assert serial == parallel
+    assert (tmp_path / "serial.jsonl").read_bytes() == (tmp_path / "parallel.jsonl").read_bytes()
+
+
+def test_an_episode_that_raises_is_recorded_and_the_run_goes_on(tmp_path):
+    rows = run_episodes([EpisodeSpec("no-such-model"), EpisodeSpec("cv", max_steps=2)], tmp_path / "e.jsonl", progress=False)
+    assert "no-such-model" in rows[0]["error"]
+    assert rows[1]["error"] is None and rows[1]["steps"] == 2
+    assert summarize(rows)["errors"] == 1
+
+
+@pytest.mark.parametrize("env_name", ["merge-v0", "roundabout-v0", "intersection-v0", "racetrack-v0"])
+def test_every_environment_runs_with_continuous_actions(env_name):
+    row = run_highway_episode(EpisodeSpec("cv", env=env_name, max_steps=3))
+    assert row["error"] is None and row["steps"] >= 1
+
+
+def test_meta_actions_drive_too():
+    row = run_highway_episode(EpisodeSpec("cv", action="meta", max_steps=4))
+    assert row["error"] is None and row["steps"] == 4
+
+
+def test_video_writes_one_mp4_per_episode(tmp_path):
+    import cv2
+
+    row = run_highway_episode(EpisodeSpec("cv", max_steps=3, video_dir=str(tmp_path)))
+    assert row["error"] is None
+    (video,) = tmp_path.glob("*.mp4")
+    cap = cv2.VideoCapture(str(video))
+    frames = 0
+    while cap.read()[0]:
+        frames += 1
+    assert frames == 4  # the reset frame and one per step
+
+
+def test_time_to_collision_and_fault_rules():
+    ahead = _scene([_car(0.0, 25.0, speed=10.0)])
+    assert time_to_collision_s(ahead) == pytest.approx((25.0 - 5.0) / (20.0 - 10.0))
+    assert time_to_collision_s(_scene([_car(4.0, 25.0)])) == float("inf")  # another lane
+    assert time_to_collision_s(_scene([_car(0.0, 25.0, speed=30.0)])) == float("inf")  # pulling away
+    assert at_fault(_scene([_car(0.0, -4.5, speed=30.0)]), 0) is False  # rear-ended
+    assert at_fault(_scene([_car(0.0, 4.5)]), 0) is True
+    assert at_fault(_scene([_car(0.0, 4.5)], speed=0.0), 0) is False  # stopped
+    assert at_fault(_scene(), None) is None
+
+
+def test_offroad_uses_the_box_corners_with_nuplan_tolerance():
+    assert not is_offroad(_scene())
+    assert not is_offroad(_scene(drivable=((-0.8, -10), (2, -10), (2, 40), (-0.8, 40))))  # 0.2 m over: tolerated
+    assert is_offroad(_scene(drivable=((-0.5, -10), (2, -10), (2, 40), (-0.5, 40))))  # 0.5 m over
+    assert is_offroad(_scene(drivable=((5, -10), (9, -10), (9, 40), (5, 40))))
+
+
+def test_wilson_interval_known_values():
+    assert wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    assert wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
+    s = summarize([{"collision": True, "at_fault_collision": None, "progress_m": 1.0, "error": None},
+                   {"collision": False, "at_fault_collision": None, "progress_m": 3.0, "error": None}])
+    assert s["collision_rate"] == 0.5 and s["undecided_faults"] == 1 and s["progress_m"] == 2.0
