@@ -25,8 +25,12 @@ What is copied from the devkit (nuscenes/prediction/input_representation/):
 - with `devkit_clip=True`, lanes and agents outside the devkit's world-aligned
   80 m x 80 m canvas are not drawn (the devkit loses them at the raster's
   corners when the heading is diagonal).
-What differs: the devkit rotates its lane and agent layers with bilinear
-interpolation, so their outlines are blurred by about one pixel; ours are crisp.
+What differs by default: the devkit rotates its lane and agent layers with
+bilinear interpolation, so their outlines are blurred by about one pixel; ours
+are crisp (identical pixels when the heading is axis-aligned, ~95-98 % of
+pixels otherwise, the rest on the outlines). `RasterConfig(devkit_resampling=True)`
+draws those two layers the devkit's way instead (world-aligned float canvas,
+bilinear rotation) and matches its drawing code pixel for pixel, ~5x slower.
 The target is drawn after the other agents (the devkit uses the order of the
 sample's annotations).
 """
@@ -58,6 +62,10 @@ class RasterConfig:
     drivable_area_color, ped_crossing_color, walkway_color, target_color: RGB.
     devkit_clip:         drop lanes and agents outside the devkit's world-aligned
                          2 x max-extent canvas, as the devkit does.
+    devkit_resampling:   draw lanes and agents as the devkit does, in a world-aligned float
+                         canvas rotated into the raster with bilinear interpolation: the
+                         devkit's blurred outlines pixel for pixel, a few ms slower. False
+                         (default): crisp, drawn directly in the agent frame on uint8.
     """
 
     resolution_m_per_px: float = 0.1
@@ -72,6 +80,7 @@ class RasterConfig:
     walkway_color: Color = (0, 0, 255)
     target_color: Color = (255, 0, 0)
     devkit_clip: bool = True
+    devkit_resampling: bool = False
 
     def __post_init__(self) -> None:
         if not self.resolution_m_per_px > 0:
@@ -108,12 +117,8 @@ class RasterConfig:
 DEFAULT_CONFIG = RasterConfig()
 
 
-def lane_colors(relative_yaw_rad: np.ndarray) -> np.ndarray:
-    """(N,) lane headings relative to the target [rad] -> (N, 3) int RGB, the devkit's `color_by_yaw` vectorized.
-
-    hue = (heading difference + pi) / 2pi, full saturation and value, truncated to integers
-    as the devkit's float image is when it becomes uint8.
-    """
+def _lane_colors_float(relative_yaw_rad: np.ndarray) -> np.ndarray:
+    """(N,) headings relative to the target [rad] -> (N, 3) float RGB in 0..255, the devkit's `color_by_yaw`."""
     # devkit: angle_diff(agent, lane, 2pi) + pi, with angle_diff in [-pi, pi)
     diff = (-np.asarray(relative_yaw_rad, dtype=np.float64) + np.pi) % (2 * np.pi) - np.pi
     diff = np.where(diff > np.pi, diff - 2 * np.pi, diff)
@@ -124,8 +129,16 @@ def lane_colors(relative_yaw_rad: np.ndarray) -> np.ndarray:
     table = np.stack([np.stack(t, -1) for t in (
         (one, rising, zero), (falling, one, zero), (zero, one, rising),
         (zero, falling, one), (rising, zero, one), (one, zero, falling))], 0)  # (6, N, 3)
-    rgb = table[i, np.arange(len(f))] * 255
-    return np.floor(rgb + 1e-6).astype(int)
+    return table[i, np.arange(len(f))] * 255
+
+
+def lane_colors(relative_yaw_rad: np.ndarray) -> np.ndarray:
+    """(N,) lane headings relative to the target [rad] -> (N, 3) int RGB, the devkit's `color_by_yaw` vectorized.
+
+    hue = (heading difference + pi) / 2pi, full saturation and value, truncated to integers
+    as the devkit's float image is when it becomes uint8.
+    """
+    return np.floor(_lane_colors_float(relative_yaw_rad) + 1e-6).astype(int)
 
 
 def agent_color(category: str) -> Color:
@@ -153,8 +166,8 @@ class _Frame:
         self.half = int(2 * max(config.meters_ahead, config.meters_behind, config.meters_left, config.meters_right) / res) / 2
         self.yaw = pose.yaw_rad
         self.world_rot = Pose(0.0, 0.0, pose.yaw_rad)  # agent frame -> world offsets from the target
-        angle_deg = (np.pi / 2 + np.sign(-self.yaw) * np.abs(self.yaw)) * 180 / np.pi  # devkit angle_of_rotation
-        self.rot = cv2.getRotationMatrix2D((self.half, self.half), angle_deg, 1)[:, :2]  # (2, 2)
+        self.angle_deg = (np.pi / 2 + np.sign(-self.yaw) * np.abs(self.yaw)) * 180 / np.pi  # devkit angle_of_rotation
+        self.rot = cv2.getRotationMatrix2D((self.half, self.half), self.angle_deg, 1)[:, :2]  # (2, 2)
 
     def snapped_offsets(self, xy: np.ndarray) -> np.ndarray:
         """(N, 2) agent-frame points -> (N, 2) integer pixel offsets (col, row) from the target in the devkit's world-aligned canvas."""
@@ -199,14 +212,12 @@ def _draw_map(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConf
     image[:] = canvas[::-1]
 
 
-def _draw_lanes(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConfig) -> None:
-    """5 px lines between consecutive lane poses, in scene order, coloured by the first pose's heading."""
-    if not scene.nearby_lanes:
-        return
-    thickness = int(config.lane_thickness_px)
+def _lane_segments(scene: Scene, frame: _Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Lane lines as the devkit draws them: (K, 2) start and end pixels (col, row) in its world-aligned canvas
+    (integers), and (K, 3) float colours of each segment's first pose; lanes in scene order."""
     starts, ends, yaws = [], [], []
     for lane in scene.nearby_lanes:
-        px = frame.to_image(frame.snapped_offsets(lane.points))
+        px = frame.snapped_offsets(lane.points) + frame.half
         starts.append(px[:-1])
         ends.append(px[1:])
         if lane.yaw_rad is not None:
@@ -214,9 +225,9 @@ def _draw_lanes(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterCo
         else:
             d = np.diff(lane.points, axis=0)
             yaws.append(np.arctan2(d[:, 1], d[:, 0]))
-    colors = lane_colors(wrap_angle(np.concatenate(yaws) - np.pi / 2)).tolist()
-    for p0, p1, c in zip(np.concatenate(starts).tolist(), np.concatenate(ends).tolist(), colors):
-        cv2.line(image, p0, p1, c, thickness=thickness, lineType=cv2.LINE_8, shift=_SHIFT)
+    if not starts:
+        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 3))
+    return np.concatenate(starts), np.concatenate(ends), _lane_colors_float(wrap_angle(np.concatenate(yaws) - np.pi / 2))
 
 
 def _box_points(center: np.ndarray, size: np.ndarray, angle_deg: np.ndarray) -> np.ndarray:
@@ -231,8 +242,9 @@ def _box_points(center: np.ndarray, size: np.ndarray, angle_deg: np.ndarray) -> 
     return np.stack([p0, p1, np.float32(2) * c - p0, np.float32(2) * c - p1], 1)
 
 
-def _draw_agents(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConfig) -> None:
-    """Every agent's boxes, oldest first and faded like the devkit's `draw_agent_boxes`; the target last."""
+def _agent_boxes(scene: Scene, frame: _Frame, config: RasterConfig) -> tuple[np.ndarray, list]:
+    """Every agent's boxes as the devkit's `draw_agent_boxes` draws them: (B, 4, 2) integer corners (col, row)
+    in its world-aligned canvas and B float colours, each track oldest first and faded; the target last."""
     steps = config.history_steps
     t = scene.target
     tracks = [(agent_color(a.category), a.xy, a.yaw_rad, a.past_xy, a.past_yaw_rad, a.length_m, a.width_m)
@@ -245,14 +257,68 @@ def _draw_agents(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterC
         xy += [past_xy[len(past_xy) - keep:], np.asarray(xy_now, dtype=np.float64)[None]]
         yaw += [past_yaw[len(past_yaw) - keep:], [yaw_now]]
         size += [(length_m / frame.res, width_m / frame.res)] * n
-        colors += [_floor_color(fade_color(base, i, n - 1) if n > 1 else base) for i in range(n)]
+        colors += [fade_color(base, i, n - 1) if n > 1 else base for i in range(n)]
     xy, size = np.concatenate(xy), np.array(size, dtype=np.float64)
     yaw_world = yaw_agent_to_world(np.concatenate(yaw), Pose(0.0, 0.0, frame.yaw))
     centers = frame.snapped_offsets(xy) + frame.half  # the devkit's convert_to_pixel_coords
-    corners = np.trunc(_box_points(centers, size, -yaw_world * 180 / np.pi)).astype(np.float64) - frame.half  # np.intp
-    px = frame.to_image(corners.reshape(-1, 2)).reshape(-1, 4, 2)
-    for poly, color in zip(px, colors):
-        cv2.fillPoly(image, [poly], color, lineType=cv2.LINE_8, shift=_SHIFT)
+    corners = np.trunc(_box_points(centers, size, -yaw_world * 180 / np.pi)).astype(np.float64)  # np.intp
+    return corners, colors
+
+
+def _overlay(image: np.ndarray, layer: np.ndarray, mask: np.ndarray | None = None) -> None:
+    """The devkit's combinator: `layer` replaces `image` where its grey value is not 0 (and `mask` is set)."""
+    drawn = cv2.threshold(cv2.cvtColor(layer, cv2.COLOR_BGR2GRAY), 0, 255, cv2.THRESH_BINARY)[1]
+    cv2.copyTo(layer, drawn if mask is None else cv2.bitwise_and(drawn, mask), image)
+
+
+def _draw_crisp(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConfig) -> None:
+    """Lanes and agents straight into the agent-frame raster (uint8, 1/16 px vertices)."""
+    mask = frame.canvas_mask() if config.devkit_clip else None
+    target = image if mask is None else np.zeros_like(image)
+    starts, ends, colors = _lane_segments(scene, frame)
+    thickness = int(config.lane_thickness_px)
+    if len(starts):
+        p0s = frame.to_image(starts - frame.half).tolist()
+        p1s = frame.to_image(ends - frame.half).tolist()
+        for p0, p1, c in zip(p0s, p1s, np.floor(colors + 1e-6).astype(int).tolist()):
+            cv2.line(target, p0, p1, c, thickness=thickness, lineType=cv2.LINE_8, shift=_SHIFT)
+    corners, box_colors = _agent_boxes(scene, frame, config)
+    polys = frame.to_image(corners.reshape(-1, 2) - frame.half).reshape(-1, 4, 2)
+    for poly, color in zip(polys, box_colors):
+        cv2.fillPoly(target, [poly], _floor_color(color), lineType=cv2.LINE_8, shift=_SHIFT)
+    if mask is not None:
+        _overlay(image, target, mask)
+
+
+def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConfig) -> None:
+    """Lanes and agents the devkit's way: each layer in a world-aligned float canvas, rotated bilinearly."""
+    side = int(2 * frame.half)
+    matrix = cv2.getRotationMatrix2D((frame.half, frame.half), frame.angle_deg, 1)
+    # The devkit rotates the whole canvas and crops; OpenCV rounds the source position per destination
+    # column, so keep the devkit's column numbers (warp up to the crop's right edge, drop the left part)
+    # rather than fold the crop into the matrix, which moves some edge pixels by 1/32 px.
+    first_col = int(frame.half - frame.agent_col)
+    if first_col < 0:
+        matrix[0, 2] -= first_col
+        first_col = 0
+    matrix[1, 2] += frame.agent_row - frame.half  # 0 with the default extents
+    size = (first_col + frame.cols, frame.rows)
+
+    def rotate(canvas: np.ndarray) -> np.ndarray:
+        return cv2.warpAffine(canvas, matrix, size)[:, first_col:].astype(np.uint8)
+
+    starts, ends, colors = _lane_segments(scene, frame)
+    if len(starts):
+        canvas = np.zeros((side, side, 3), np.float32)
+        thickness = int(config.lane_thickness_px)
+        for p0, p1, c in zip(starts.astype(int).tolist(), ends.astype(int).tolist(), colors.tolist()):
+            cv2.line(canvas, p0, p1, c, thickness=thickness)
+        _overlay(image, rotate(canvas))
+    corners, box_colors = _agent_boxes(scene, frame, config)
+    canvas = np.zeros((side, side, 3), np.float32)
+    for poly, color in zip(corners.astype(np.int64), box_colors):
+        cv2.fillPoly(canvas, [poly], color)
+    _overlay(image, rotate(canvas))
 
 
 def rasterize(scene: Scene, config: RasterConfig | None = None) -> np.ndarray:
@@ -265,15 +331,5 @@ def rasterize(scene: Scene, config: RasterConfig | None = None) -> np.ndarray:
     frame = _Frame(scene.pose, config)
     image = np.zeros(config.shape, np.uint8)
     _draw_map(image, scene, frame, config)
-    mask = frame.canvas_mask() if config.devkit_clip else None
-    if mask is None:
-        _draw_lanes(image, scene, frame, config)
-        _draw_agents(image, scene, frame, config)
-        return image
-    dynamic = np.zeros_like(image)  # lanes and agents, then cut to the devkit's canvas and laid over the map
-    _draw_lanes(dynamic, scene, frame, config)
-    _draw_agents(dynamic, scene, frame, config)
-    # the devkit's combinator: a foreground pixel counts where its grey value is not 0
-    drawn = cv2.threshold(cv2.cvtColor(dynamic, cv2.COLOR_BGR2GRAY), 0, 255, cv2.THRESH_BINARY)[1]
-    cv2.copyTo(dynamic, cv2.bitwise_and(drawn, mask), image)
+    (_draw_resampled if config.devkit_resampling else _draw_crisp)(image, scene, frame, config)
     return image

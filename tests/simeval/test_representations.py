@@ -257,3 +257,85 @@ def test_raster_config_and_bad_input():
     other = OtherAgent("static.thing", xy=(0.0, 10.0), yaw_rad=0.0, length_m=1.0, width_m=1.0)
     with pytest.raises(ValueError, match="no raster colour for agent category 'static.thing'"):
         rasterize(_raster_scene(agents=(other,)))
+
+
+# ---------------------------------------------------------------- raster vs the devkit's own drawing code
+
+def _devkit_world(yaw: float, seed: int):
+    """Random world-frame lanes (1 m poses) and agent tracks in the devkit's record layout."""
+    from pyquaternion import Quaternion
+    rng = np.random.default_rng(seed)
+    ax, ay = rng.uniform(300, 1500, 2)
+    lanes = {}
+    for k in range(8):
+        s = np.arange(0, 70.0)
+        ang = rng.uniform(0, 2 * np.pi) + rng.uniform(-0.02, 0.02) * s
+        pts = np.array([ax, ay]) + rng.uniform(-35, 35, 2) + np.cumsum(np.stack([np.cos(ang), np.sin(ang)], 1), 0)
+        lanes[f"lane{k}"] = [(x, y, a) for (x, y), a in zip(pts, ang)]
+    history = {}
+    for i in range(9):
+        x, y = ax + rng.uniform(-35, 35), ay + rng.uniform(-35, 35)
+        h = rng.uniform(-np.pi, np.pi)
+        category = ["vehicle.car", "human.pedestrian.adult", "movable_object.barrier"][i % 3]
+        history[f"agent{i}"] = [{"instance_token": f"agent{i}", "category_name": category, "size": [1.9, 4.5, 1.5],
+                                 "translation": [x - k * 1.5 * np.cos(h), y - k * 1.5 * np.sin(h), 0.0],
+                                 "rotation": list(Quaternion(axis=[0, 0, 1], angle=h))} for k in range(4, -1, -1)]
+    history["target"] = [{"instance_token": "target", "category_name": "vehicle.car", "size": [2.0, 4.6, 1.5],
+                          "translation": [ax - k * 2 * np.cos(yaw), ay - k * 2 * np.sin(yaw), 0.0],
+                          "rotation": list(Quaternion(axis=[0, 0, 1], angle=yaw))} for k in range(4, -1, -1)]
+    return (ax, ay), lanes, history
+
+
+def _devkit_raster(center, yaw, lanes, history) -> np.ndarray:
+    """The devkit's lane and agent layers (StaticLayerRasterizer's lanes, AgentBoxesWithFadedHistory), combined."""
+    import cv2
+    from nuscenes.prediction.input_representation.agents import default_colors, draw_agent_boxes
+    from nuscenes.prediction.input_representation.combinators import Rasterizer
+    from nuscenes.prediction.input_representation.static_layers import draw_lanes_on_image
+    from nuscenes.prediction.input_representation.utils import get_crops, get_rotation_matrix
+    rows, cols = get_crops(40, 10, 25, 25, 0.1, 800)
+    lanes_img = draw_lanes_on_image(np.zeros((800, 800, 3)), lanes, center, yaw, (400, 400), 0.1)
+    lanes_img = cv2.warpAffine(lanes_img, get_rotation_matrix(lanes_img.shape, yaw), (800, 800)).astype("uint8")
+    agents_img = np.zeros((800, 800, 3))
+    draw_agent_boxes(history["target"][-1], (400.0, 400.0), history, agents_img, default_colors, 0.1)
+    agents_img = cv2.warpAffine(agents_img, get_rotation_matrix(agents_img.shape, yaw), (800, 800))
+    return Rasterizer().combine([lanes_img[rows, cols], agents_img[rows, cols].astype("uint8")])
+
+
+def _scene_of(center, yaw, lanes, history) -> Scene:
+    from pyquaternion import Quaternion
+
+    from simeval.geometry import world_to_agent, yaw_world_to_agent
+    pose = Pose(center[0], center[1], yaw)
+    scene_lanes = tuple(Lane(token, world_to_agent(np.array(p)[:, :2], pose),
+                             yaw_rad=yaw_world_to_agent(np.array(p)[:, 2], pose)) for token, p in lanes.items())
+
+    def track(records):
+        xy = world_to_agent(np.array([r["translation"][:2] for r in records]), pose)
+        yaws = yaw_world_to_agent(np.array([Quaternion(r["rotation"]).yaw_pitch_roll[0] for r in records]), pose)
+        return xy, yaws
+
+    agents = []
+    for token, records in history.items():
+        if token != "target":
+            xy, yaws = track(records)
+            agents.append(OtherAgent(records[0]["category_name"], xy[-1], yaws[-1], 4.5, 1.9, past_xy=xy[:-1],
+                                     past_yaw_rad=yaws[:-1], token=token))
+    xy, yaws = track(history["target"])
+    target = TargetAgent("vehicle.car", 4.0, 0.0, 0.0, 4.6, 2.0, past_xy=xy[:-1], past_yaw_rad=yaws[:-1])
+    return Scene(target, pose, nearby_lanes=scene_lanes, agents=tuple(agents))
+
+
+@pytest.mark.parametrize("yaw", [0.0, np.pi / 2, 0.3, -2.0, 2.9])
+def test_lanes_and_boxes_match_the_devkit_drawing_code(yaw):
+    center, lanes, history = _devkit_world(yaw, seed=int(abs(yaw) * 100))
+    expected = _devkit_raster(center, yaw, lanes, history)
+    scene = _scene_of(center, yaw, lanes, history)
+    resampled = rasterize(scene, RasterConfig(devkit_resampling=True))
+    assert (resampled == expected).all(axis=2).mean() >= 0.99999  # float32 vs the devkit's float64 canvas
+    crisp = (rasterize(scene) == expected).all(axis=2)
+    drawn = expected.any(axis=2)
+    axis_aligned = abs(np.sin(2 * yaw)) < 1e-9
+    # crisp outlines: everything but the devkit's one-pixel blur agrees
+    assert crisp.mean() >= (0.999 if axis_aligned else 0.94)
+    assert (crisp | ~drawn).mean() >= (0.999 if axis_aligned else 0.95)
