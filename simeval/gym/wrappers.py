@@ -12,7 +12,8 @@ from simeval.scene import Scene
 
 RASTER_SHAPE = (500, 500, 3)  # (H, W, RGB) uint8: the paper's 0.1 m/px raster
 PROMPT_MAX_CHARS = 32768  # far above the longest Bézier prompt of a highway-env scene
-PROMPT_CHARSET = string.printable
+PROMPT_CHARSET = string.printable + "²°"  # the template prints [m/s²]
+STATE_BOUND = 1000.0  # |speed| [m/s], |acceleration| [m/s^2], |yaw rate| [rad/s] far above anything a vehicle does
 STATE_SIZE = 3  # speed [m/s], acceleration [m/s^2], yaw rate [rad/s]
 
 
@@ -21,7 +22,7 @@ def scene_observation_space() -> spaces.Dict:
     return spaces.Dict({
         "raster": spaces.Box(0, 255, RASTER_SHAPE, dtype=np.uint8),
         "prompt": spaces.Text(max_length=PROMPT_MAX_CHARS, min_length=0, charset=PROMPT_CHARSET),
-        "state": spaces.Box(-np.inf, np.inf, (STATE_SIZE,), dtype=np.float32),
+        "state": spaces.Box(-STATE_BOUND, STATE_BOUND, (STATE_SIZE,), dtype=np.float32),
     })
 
 
