@@ -1,0 +1,418 @@
+"""Write a dataset in the genuine nuScenes format from simulated traffic on the embedded world.
+
+`generate_dataset(out, scenes, seed)` simulates IDM/MOBIL traffic (scenarios.traffic) on the embedded road
+network (scenarios.world), cuts 20 s scenes around ego vehicles in different parts of the map, and writes:
+
+    out/v1.0-trainval/{category,attribute,visibility,instance,sensor,calibrated_sensor,ego_pose,log,scene,
+                       sample,sample_data,sample_annotation,map}.json
+    out/maps/<semantic prior>.png                          (a tiny stub: nothing here reads it)
+    out/maps/expansion/{boston-seaport,singapore-*}.json  (map expansion v1.3; the three Singapore maps empty)
+    out/maps/prediction/prediction_scenes.json             (train / train_val / val / mini_train / mini_val)
+
+Scene names come from the official nuScenes split lists so the devkit's `get_prediction_challenge_split`
+accepts them. Same seed -> byte-identical files.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from shapely.geometry import MultiPolygon, Polygon
+from shapely.ops import unary_union
+
+from scenarios.traffic import DT_S, RECORD_EVERY, AgentState, Traffic
+from scenarios.world import MAP_EXTENT_M, MAP_NAME, World, build_world
+
+GENERATOR_VERSION = "1"  # bump when the output changes for a given seed (keys the embedded cache)
+VERSION = "v1.0-trainval"
+DEFAULT_SCENES = 80
+SCENE_SAMPLES = 40  # keyframes per scene (20 s at 2 Hz, as in nuScenes)
+ANNOTATION_RADIUS_M = 70.0  # [m] agents this close to the ego vehicle are annotated
+EGOS_PER_WINDOW = 8  # scenes cut from one 20 s stretch of simulation, around egos far apart
+EGO_SPACING_M = 220.0  # [m] minimum distance between the egos of one window
+WARMUP_S = 100.0  # [s] simulated before the first scene so every road is populated
+FUTURE_SAMPLES = 12  # 6 s at 2 Hz
+ALL_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
+SEMANTIC_PRIOR = "maps/36092f0b03a857c6a3403e25b4b7aab3.png"  # boston-seaport's prior file name in nuScenes
+MINI_TRAIN_IN_TRAIN = ["scene-0655", "scene-0757", "scene-1077", "scene-1094", "scene-1100"]
+MINI_TRAIN_IN_TRAIN_VAL = ["scene-0061"]
+MINI_IN_VAL = ["scene-0553", "scene-0796", "scene-0103", "scene-0916"]
+TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
+          "scene", "sample", "sample_data", "sample_annotation", "map")
+
+
+def _token(*parts) -> str:
+    """A 32-hex token from a name (no underscores: prediction tokens are instance_sample)."""
+    return hashlib.md5("/".join(str(p) for p in parts).encode()).hexdigest()
+
+
+def _r(x: float, nd: int = 4) -> float:
+    return round(float(x), nd) + 0.0  # +0.0 turns -0.0 into 0.0
+
+
+# --------------------------------------------------------------------------- scene plan
+
+@dataclass(frozen=True)
+class ScenePlan:
+    """Which official scene names go to which split, and how many scenes each simulation log provides."""
+
+    train: tuple[str, ...]
+    train_val: tuple[str, ...]
+    val: tuple[str, ...]
+
+
+def plan_scenes(n: int) -> ScenePlan:
+    """Split n scenes ~70 / 10 / 20 % into challenge train / train_val / val, mini scene names first."""
+    from nuscenes.utils.splits import create_splits_scenes
+
+    if n < 3:
+        raise ValueError(f"scenes: need at least 3 (one per challenge split), got {n}")
+    official = create_splits_scenes()
+    n_val = max(1, round(0.2 * n))
+    n_tv = max(1, round(0.1 * n))
+    n_train = n - n_val - n_tv
+
+    def take(first: list[str], pool: list[str], k: int) -> tuple[str, ...]:
+        names = first[:k] + [s for s in pool if s not in first][: max(0, k - len(first))]
+        return tuple(names[:k])
+
+    mini_val_first = ["scene-0103", "scene-0916", "scene-0553", "scene-0796"]
+    return ScenePlan(train=take(MINI_TRAIN_IN_TRAIN, official["train"][200:], n_train),
+                     train_val=take(MINI_TRAIN_IN_TRAIN_VAL, official["train"][:200], n_tv),
+                     val=take(mini_val_first, official["val"], n_val))
+
+
+# --------------------------------------------------------------------------- simulation
+
+AREAS = {  # road name -> area, so egos are spread over every kind of road
+    "highway": "highway", "ramp": "highway", "rural": "rural", "mainA": "fourway", "northX": "fourway",
+    "southX": "fourway", "fourway": "fourway", "mainB": "tee", "northT": "tee", "tee": "tee", "mainC": "tee",
+    "mainD": "roundabout", "ringE": "roundabout", "ringN": "roundabout", "ringS": "roundabout",
+    "roundabout": "roundabout",
+}
+
+
+def _simulate_log(world: World, seed: int, windows: int) -> tuple[list[dict[int, AgentState]], list[list[int]]]:
+    """Keyframes (aid -> state) of `windows` 20 s stretches after warm-up, and egos per window (vehicle ids)."""
+    rng = np.random.default_rng(seed)
+    traffic = Traffic(world, rng)
+    for _ in range(int(round(WARMUP_S / DT_S))):
+        traffic.step()
+    frames: list[dict[int, AgentState]] = []
+    area_of: dict[int, str] = {}
+    for _ in range(windows * SCENE_SAMPLES):
+        frames.append({a.aid: a for a in traffic.snapshot()})
+        for veh in traffic.vehicles.values():
+            area_of.setdefault(veh.vid, AREAS.get(world.lanes[veh.lane].road, "other"))
+        for _ in range(RECORD_EVERY):
+            traffic.step()
+    egos = []
+    for w in range(windows):
+        first, last = frames[w * SCENE_SAMPLES], frames[(w + 1) * SCENE_SAMPLES - 1]
+        mid = frames[w * SCENE_SAMPLES + SCENE_SAMPLES // 2]
+        cands = sorted(aid for aid, a in first.items()
+                       if aid in last and a.category == "vehicle.car" and not a.parked and a.speed_mps > 1.0)
+        moving = {f: np.array([(a.x_m, a.y_m) for a in fr.values() if a.category.startswith("vehicle") and not a.parked])
+                  for f, fr in (("first", first), ("mid", mid))}
+
+        def busy(aid: int) -> int:
+            # moving vehicles near the ego at the start and the middle of the window: dense scenes first
+            n = 0
+            for f, fr in (("first", first), ("mid", mid)):
+                p = np.array([fr[aid].x_m, fr[aid].y_m])
+                n += int((((moving[f] - p) ** 2).sum(1) < 50.0**2).sum())
+            return n
+
+        score = {aid: busy(aid) for aid in cands}
+        by_area: dict[str, list[int]] = {}
+        for aid in sorted(cands, key=lambda a: (-score[a], a)):
+            by_area.setdefault(area_of.get(aid, "other"), []).append(aid)
+        chosen: list[int] = []
+        areas = sorted(by_area)
+        while len(chosen) < EGOS_PER_WINDOW and any(by_area.values()):
+            for area in areas:
+                while by_area[area]:
+                    aid = by_area[area].pop(0)
+                    p = np.array([first[aid].x_m, first[aid].y_m])
+                    if all(np.hypot(*(p - (first[c].x_m, first[c].y_m))) >= EGO_SPACING_M for c in chosen):
+                        chosen.append(aid)
+                        break
+                if len(chosen) >= EGOS_PER_WINDOW:
+                    break
+            if not any(by_area.values()):
+                break
+        egos.append(chosen)
+    return frames, egos
+
+
+# --------------------------------------------------------------------------- tables
+
+def _yaw_quaternion(yaw: float) -> list[float]:
+    return [_r(math.cos(yaw / 2), 8), 0.0, 0.0, _r(math.sin(yaw / 2), 8)]
+
+
+class _Tables:
+    """The 13 nuScenes tables being filled."""
+
+    def __init__(self) -> None:
+        self.t: dict[str, list[dict]] = {name: [] for name in TABLES}
+        self.categories: dict[str, str] = {}
+        self.prediction: dict[str, list[str]] = {}
+
+    def category(self, name: str) -> str:
+        if name not in self.categories:
+            tok = _token("category", name)
+            self.categories[name] = tok
+            self.t["category"].append({"token": tok, "name": name, "description": f"simulated {name}",
+                                       "index": len(self.categories) - 1})
+        return self.categories[name]
+
+
+def _write_scene(tables: _Tables, seed: int, log_token: str, name: str, frames: list[dict[int, AgentState]],
+                 start: int, ego: int, base_us: int) -> None:
+    """One scene: SCENE_SAMPLES keyframes from frames[start:], agents within ANNOTATION_RADIUS_M of the ego."""
+    scene_token = _token(seed, "scene", name)
+    samples = [_token(seed, "sample", name, k) for k in range(SCENE_SAMPLES)]
+    for k, tok in enumerate(samples):
+        tables.t["sample"].append({"token": tok, "timestamp": base_us + (start + k) * 500_000,
+                                   "prev": samples[k - 1] if k else "", "next": samples[k + 1] if k + 1 < SCENE_SAMPLES else "",
+                                   "scene_token": scene_token})
+    tables.t["scene"].append({"token": scene_token, "log_token": log_token, "nbr_samples": SCENE_SAMPLES,
+                              "first_sample_token": samples[0], "last_sample_token": samples[-1], "name": name,
+                              "description": f"simulated traffic around vehicle {ego}"})
+    # contiguous runs of each agent inside the annotation radius
+    runs: dict[tuple[int, int], list[int]] = {}
+    run_no: dict[int, int] = {}
+    open_run: dict[int, bool] = {}
+    for k in range(SCENE_SAMPLES):
+        frame = frames[start + k]
+        e = frame[ego]
+        inside = set()
+        for aid, a in frame.items():
+            if aid != ego and (a.x_m - e.x_m) ** 2 + (a.y_m - e.y_m) ** 2 <= ANNOTATION_RADIUS_M**2:
+                inside.add(aid)
+        for aid in sorted(inside):
+            if not open_run.get(aid):
+                run_no[aid] = run_no.get(aid, -1) + 1
+                open_run[aid] = True
+            runs.setdefault((aid, run_no[aid]), []).append(k)
+        for aid in list(open_run):
+            if aid not in inside:
+                open_run[aid] = False
+    preds = []
+    for (aid, rn), ks in sorted(runs.items()):
+        inst = _token(seed, "instance", name, aid, rn)
+        anns = [_token(seed, "ann", name, aid, rn, k) for k in ks]
+        first = frames[start + ks[0]][aid]
+        tables.t["instance"].append({"token": inst, "category_token": tables.category(first.category),
+                                     "nbr_annotations": len(ks), "first_annotation_token": anns[0],
+                                     "last_annotation_token": anns[-1]})
+        for i, k in enumerate(ks):
+            a = frames[start + k][aid]
+            tables.t["sample_annotation"].append({
+                "token": anns[i], "sample_token": samples[k], "instance_token": inst,
+                "visibility_token": "4", "attribute_tokens": [],
+                "translation": [_r(a.x_m), _r(a.y_m), _r(a.size[2] / 2)],
+                "size": [_r(a.size[0], 3), _r(a.size[1], 3), _r(a.size[2], 3)],
+                "rotation": _yaw_quaternion(a.yaw_rad),
+                "prev": anns[i - 1] if i else "", "next": anns[i + 1] if i + 1 < len(ks) else "",
+                "num_lidar_pts": 10, "num_radar_pts": 1})
+        if not first.category.startswith("vehicle") or first.parked:
+            continue
+        # prediction tokens: every keyframe with a full 6 s future
+        for i, k in enumerate(ks):
+            if i + FUTURE_SAMPLES < len(ks):
+                preds.append(f"{inst}_{samples[k]}")
+    tables.prediction[name] = preds
+
+
+# --------------------------------------------------------------------------- map expansion
+
+class _MapWriter:
+    """Collects nodes / lines / polygons with de-duplicated nodes (shared between adjacent records)."""
+
+    def __init__(self) -> None:
+        self.nodes: dict[tuple[int, int], str] = {}
+        self.node_list: list[dict] = []
+        self.polygons: list[dict] = []
+        self.lines: list[dict] = []
+
+    def node(self, x: float, y: float) -> str:
+        key = (int(round(x * 100)), int(round(y * 100)))  # 1 cm grid: adjacent lanes share their edge nodes
+        tok = self.nodes.get(key)
+        if tok is None:
+            tok = _token("map", "node", *key)
+            self.nodes[key] = tok
+            self.node_list.append({"token": tok, "x": key[0] / 100, "y": key[1] / 100})
+        return tok
+
+    def _ring(self, coords) -> list[str]:
+        out: list[str] = []
+        for x, y in coords:
+            t = self.node(x, y)
+            if not out or out[-1] != t:
+                out.append(t)
+        if len(out) > 1 and out[0] == out[-1]:
+            out.pop()
+        return out
+
+    def polygon(self, name: str, exterior, holes=()) -> str:
+        tok = _token("map", "polygon", name)
+        self.polygons.append({"token": tok, "exterior_node_tokens": self._ring(exterior),
+                              "holes": [{"node_tokens": self._ring(h)} for h in holes]})
+        return tok
+
+    def line(self, name: str, coords) -> str:
+        tok = _token("map", "line", name)
+        self.lines.append({"token": tok, "node_tokens": [self.node(x, y) for x, y in coords]})
+        return tok
+
+
+def _empty_map() -> dict:
+    keys = ["polygon", "line", "node", "drivable_area", "road_segment", "road_block", "lane", "ped_crossing",
+            "walkway", "stop_line", "carpark_area", "road_divider", "lane_divider", "traffic_light", "lane_connector"]
+    out: dict = {k: [] for k in keys}
+    out.update({"canvas_edge": [0.0, 0.0], "version": "1.3", "arcline_path_3": {}, "connectivity": {}})
+    return out
+
+
+def _polygons_of(geom) -> list[Polygon]:
+    if geom.is_empty:
+        return []
+    if isinstance(geom, Polygon):
+        return [geom]
+    return [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon)]
+
+
+def build_map_expansion(world: World) -> dict:
+    """The boston-seaport map expansion (v1.3) of the embedded world."""
+    mw = _MapWriter()
+    m = _empty_map()
+    m["canvas_edge"] = list(MAP_EXTENT_M)
+    lane_polys = []
+    for tok in sorted(world.lanes):
+        lane = world.lanes[tok]
+        ext = np.concatenate([lane.left_boundary, lane.right_boundary[::-1]])
+        lane_polys.append(Polygon(ext))
+        ptok = mw.polygon(f"lane/{tok}", ext)
+        if lane.kind == "lane":
+            m["lane"].append({"token": tok, "polygon_token": ptok, "lane_type": "CAR",
+                              "from_edge_line_token": mw.line(f"from/{tok}", [lane.right_boundary[0], lane.left_boundary[0]]),
+                              "to_edge_line_token": mw.line(f"to/{tok}", [lane.right_boundary[-1], lane.left_boundary[-1]]),
+                              "left_lane_divider_segments": [], "right_lane_divider_segments": []})
+        else:
+            m["lane_connector"].append({"token": tok, "polygon_token": ptok})
+        m["arcline_path_3"][tok] = [
+            {"start_pose": [_r(v, 6) for v in a["start_pose"]], "shape": a["shape"], "radius": _r(a["radius"], 6),
+             "segment_length": [_r(v, 6) for v in a["segment_length"]]} for a in lane.arclines]
+        m["connectivity"][tok] = {"incoming": list(lane.incoming), "outgoing": list(lane.outgoing)}
+    junctions = [Polygon(p) for _, p in sorted(world.junction_areas.items())]
+    parking = [Polygon(p) for p in world.parking]
+    drivable = unary_union(lane_polys + junctions + parking).buffer(0.02, join_style=2).buffer(-0.02, join_style=2)
+    da_polys = []
+    for i, poly in enumerate(sorted(_polygons_of(drivable), key=lambda p: (p.bounds[0], p.bounds[1]))):
+        poly = poly.simplify(0.01)
+        holes = [h.coords for h in poly.interiors if Polygon(h).area > 1.0]
+        da_polys.append(mw.polygon(f"drivable/{i}", poly.exterior.coords, holes))
+    da_token = _token("map", "drivable_area", 0)
+    m["drivable_area"].append({"token": da_token, "polygon_tokens": da_polys})
+    for name in sorted(world.road_areas):
+        geom = unary_union([Polygon(np.concatenate([world.lanes[t].left_boundary, world.lanes[t].right_boundary[::-1]]))
+                            for t in world.road_areas[name]])
+        for i, poly in enumerate(_polygons_of(geom)):
+            poly = poly.simplify(0.01)
+            m["road_segment"].append({"token": _token("map", "road_segment", name, i),
+                                      "polygon_token": mw.polygon(f"road/{name}/{i}", poly.exterior.coords),
+                                      "is_intersection": False, "drivable_area_token": da_token})
+    for name, ring in sorted(world.junction_areas.items()):
+        m["road_segment"].append({"token": _token("map", "road_segment", name), "polygon_token": mw.polygon(f"junction/{name}", ring),
+                                  "is_intersection": True, "drivable_area_token": da_token})
+    crossing_tokens = []
+    for i, c in enumerate(world.crossings):
+        tok = _token("map", "ped_crossing", i)
+        crossing_tokens.append(tok)
+        m["ped_crossing"].append({"token": tok, "polygon_token": mw.polygon(f"crossing/{i}", c.polygon),
+                                  "road_segment_token": ""})
+    for i, p in enumerate(world.walkways):
+        m["walkway"].append({"token": _token("map", "walkway", i), "polygon_token": mw.polygon(f"walkway/{i}", p)})
+    for i, (p, kind, crossings) in enumerate(world.stop_lines):
+        m["stop_line"].append({"token": _token("map", "stop_line", i), "polygon_token": mw.polygon(f"stop/{i}", p),
+                               "stop_line_type": kind, "ped_crossing_tokens": [crossing_tokens[c] for c in crossings],
+                               "traffic_light_tokens": [], "road_block_token": ""})
+    for i, p in enumerate(world.parking):
+        m["carpark_area"].append({"token": _token("map", "carpark_area", i), "polygon_token": mw.polygon(f"park/{i}", p),
+                                  "orientation": 0.0, "road_block_token": ""})
+    m["polygon"], m["line"], m["node"] = mw.polygons, mw.lines, mw.node_list
+    return m
+
+
+# --------------------------------------------------------------------------- writing
+
+def _dump(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(obj, f, separators=(",", ":"))
+
+
+def _write_png_stub(path: Path) -> None:
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ok, buf = cv2.imencode(".png", np.zeros((4, 4), np.uint8))
+    path.write_bytes(buf.tobytes())
+
+
+def generate_dataset(out: Path, scenes: int | None = None, seed: int = 0, progress: bool = False) -> Path:
+    """Simulate and write a nuScenes-format dataroot with `scenes` scenes (default DEFAULT_SCENES); returns `out`.
+
+    The version folder is `v1.0-trainval`. Existing files in `out` are overwritten.
+    """
+    out = Path(out)
+    n = DEFAULT_SCENES if scenes is None else int(scenes)
+    plan = plan_scenes(n)
+    world = build_world(lambda name: _token("map", "lane", name))
+    tables = _Tables()
+    for vis, level in (("1", "v0-40"), ("2", "v40-60"), ("3", "v60-80"), ("4", "v80-100")):
+        tables.t["visibility"].append({"token": vis, "level": level, "description": f"visibility of the instance is {level}"})
+    logs = (("train", plan.train + plan.train_val, 1_533_151_603_547_590), ("val", plan.val, 1_538_984_233_547_259))
+    log_tokens = []
+    for k, (log_name, names, base_us) in enumerate(logs):
+        if not names:
+            continue
+        log_token = _token(seed, "log", log_name)
+        log_tokens.append(log_token)
+        tables.t["log"].append({"token": log_token, "logfile": f"simeval-{log_name}-seed{seed}", "vehicle": "sim",
+                                "date_captured": "2018-08-01", "location": MAP_NAME})
+        windows = math.ceil(len(names) / EGOS_PER_WINDOW)
+        frames, egos = _simulate_log(world, seed * 1000 + k, windows + 1)
+        slots = [(w, e) for w in range(len(egos)) for e in egos[w]]
+        if len(slots) < len(names):
+            raise RuntimeError(f"the simulation found only {len(slots)} ego vehicles for {len(names)} scenes")
+        for name, (w, ego) in zip(names, slots):
+            _write_scene(tables, seed, log_token, name, frames, w * SCENE_SAMPLES, ego, base_us)
+    tables.t["map"].append({"token": _token("map", "semantic_prior", MAP_NAME), "log_tokens": log_tokens,
+                            "category": "semantic_prior", "filename": SEMANTIC_PRIOR})
+    version_dir = out / VERSION
+    for name in TABLES:
+        _dump(version_dir / f"{name}.json", tables.t[name])
+    _write_png_stub(out / SEMANTIC_PRIOR)
+    for loc in ALL_LOCATIONS:
+        _dump(out / "maps" / "expansion" / f"{loc}.json", build_map_expansion(world) if loc == MAP_NAME else _empty_map())
+    _dump(out / "maps" / "prediction" / "prediction_scenes.json", dict(sorted(tables.prediction.items())))
+    return out
+
+
+def dataset_digest(root: Path) -> str:
+    """sha256 over every file of a generated dataroot (relative path and bytes), for determinism checks."""
+    h = hashlib.sha256()
+    root = Path(root)
+    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+        h.update(str(path.relative_to(root)).encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()

@@ -1,0 +1,402 @@
+"""Scenes from any nuScenes dataroot (real v1.0-mini / v1.0-trainval or the embedded one) via the real devkit.
+
+`NuScenesSource(dataroot, version, split)` iterates a prediction-challenge split and builds a `Scene` for each
+`instance_sample` token with the devkit's own queries:
+
+- target state from `PredictHelper` (velocity, acceleration, heading change rate). NaN (an agent seen for the
+  first time, or a gap over 1.5 s) becomes 0, exactly as the devkit's physics baselines do
+  (`nuscenes.prediction.models.physics._kinematics_from_tokens`).
+- past: `get_past_for_agent(..., seconds=2)`, i.e. up to 4 keyframes within 2 s (+0.15 s buffer), fewer for
+  an agent seen for less time; the devkit raster (`AgentBoxesWithFadedHistory`) draws exactly these boxes and
+  fades over however many there are, so nothing is padded or invented.
+- future: `get_future_for_agent(..., seconds=6, in_agent_frame=True)` (12 points); None when shorter.
+- nearby lanes: every lane and lane connector whose polygon meets the 100 m square the devkit's
+  `StaticLayerRasterizer` queries (`get_lanes_in_radius(x, y, 50, 1 m)`), discretized by `discretize_lanes`,
+  in the devkit's drawing order (lanes, then connectors, in map order).
+- current lane: the closest lane or connector whose direction at the closest point is within 90 degrees of
+  the agent's heading (None beyond 5 m); outgoing lanes from the map's connectivity, a lane connector
+  continued by the lane(s) after it.
+- map polygons: drivable area, ped crossings, walkways and stop lines meeting the raster window, found
+  through a shapely STRtree built once per map (drivable area pre-cut into 50 m tiles), so the cost per
+  scene does not grow with the map.
+- agents: every other annotation of the sample with its 2 s history, as `AgentBoxesWithFadedHistory` draws.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import shapely
+from shapely.geometry import MultiPolygon, Polygon, box
+
+from simeval.errors import UserError
+from simeval.geometry import world_to_agent, yaw_world_to_agent
+from simeval.scene import FUTURE_STEPS, Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent
+
+SPLITS = ("mini_train", "mini_val", "train", "train_val", "val")
+TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
+          "scene", "sample", "sample_data", "sample_annotation", "map")
+LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
+LANE_QUERY_RADIUS_M = 50.0  # [m] StaticLayerRasterizer's get_lanes_in_radius radius
+LANE_DISCRETIZATION_M = 1.0  # [m] StaticLayerRasterizer's discretization
+PAST_SECONDS = 2.0  # [s] AgentBoxesWithFadedHistory's default history
+FUTURE_SECONDS = 6.0  # [s]
+WINDOW_M = (40.0, 10.0, 25.0, 25.0)  # [m] raster window ahead, behind, left, right
+WINDOW_MARGIN_M = 5.0  # [m] polygons are clipped this far outside the window
+CURRENT_LANE_RADIUS_M = 5.0  # [m]
+TILE_M = 50.0  # [m] drivable-area tile size of the spatial index
+
+DOWNLOADS = {
+    "version": "the nuScenes '{version}' metadata (https://www.nuscenes.org/download: 'Mini' for v1.0-mini, "
+               "'Trainval' metadata for v1.0-trainval), unpacked into the dataroot",
+    "expansion": "the 'Map expansion pack (v1.3)' (https://www.nuscenes.org/download), unpacked into DATAROOT/maps",
+    "prediction": "the 'Map expansion pack (v1.3)' (https://www.nuscenes.org/download), which holds "
+                  "maps/prediction/prediction_scenes.json",
+}
+
+
+def check_dataroot(dataroot: Path, version: str | None) -> str:
+    """Validate a dataroot's layout; returns the version folder to use. Raises UserError naming what is missing."""
+    dataroot = Path(dataroot)
+    if not dataroot.is_dir():
+        raise UserError(f"dataroot not found: {dataroot} (give --dataroot the folder that holds v1.0-*/ and maps/)")
+    if version is None:
+        found = sorted(p.name for p in dataroot.iterdir() if p.is_dir() and p.name.startswith("v1.0-"))
+        if not found:
+            raise UserError(f"no version folder (v1.0-mini or v1.0-trainval) in {dataroot}: download "
+                            + DOWNLOADS["version"].format(version="v1.0-mini"))
+        version = "v1.0-trainval" if "v1.0-trainval" in found else found[0]
+    table_root = dataroot / version
+    if not table_root.is_dir():
+        raise UserError(f"version folder not found: {table_root}: download " + DOWNLOADS["version"].format(version=version))
+    for name in TABLES:
+        if not (table_root / f"{name}.json").is_file():
+            raise UserError(f"nuScenes table missing: {table_root / (name + '.json')}: download "
+                            + DOWNLOADS["version"].format(version=version))
+    for loc in LOCATIONS:
+        path = dataroot / "maps" / "expansion" / f"{loc}.json"
+        if not path.is_file():
+            raise UserError(f"map expansion file missing: {path}: download {DOWNLOADS['expansion']}")
+    path = dataroot / "maps" / "prediction" / "prediction_scenes.json"
+    if not path.is_file():
+        raise UserError(f"prediction split file missing: {path}: download {DOWNLOADS['prediction']}")
+    return version
+
+
+def _json_error(path: Path) -> UserError | None:
+    try:
+        with open(path) as f:
+            json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        return UserError(f"corrupt or truncated JSON file {path}: {exc}; re-download or regenerate it")
+    return None
+
+
+def _find_bad_json(dataroot: Path, version: str) -> UserError | None:
+    paths = [dataroot / version / f"{t}.json" for t in TABLES]
+    paths += [dataroot / "maps" / "expansion" / f"{loc}.json" for loc in LOCATIONS]
+    paths.append(dataroot / "maps" / "prediction" / "prediction_scenes.json")
+    for p in paths:
+        err = _json_error(p)
+        if err is not None:
+            return err
+    return None
+
+
+@dataclass
+class _MapIndex:
+    """Per-map spatial indexes built once: lane polygons, map-layer polygons, discretized lanes (lazily)."""
+
+    nmap: object
+    lane_tokens: list[str]
+    lane_tree: shapely.STRtree
+    layer_polys: dict[str, list[Polygon]]
+    layer_trees: dict[str, shapely.STRtree]
+    discretized: dict[str, np.ndarray]
+
+    @classmethod
+    def build(cls, nmap) -> "_MapIndex":
+        lane_tokens = [r["token"] for r in nmap.lane] + [r["token"] for r in nmap.lane_connector]
+        polys = [nmap.extract_polygon(r["polygon_token"]) for r in nmap.lane + nmap.lane_connector]
+        layer_polys: dict[str, list[Polygon]] = {}
+        drivable = [nmap.extract_polygon(t) for r in nmap.drivable_area for t in r["polygon_tokens"]]
+        layer_polys["drivable_area"] = _tile(drivable)
+        # the devkit's _get_layer_polygon skips invalid polygons of every layer but the drivable area
+        for layer in ("ped_crossing", "walkway", "stop_line"):
+            ps = [nmap.extract_polygon(r["polygon_token"]) for r in getattr(nmap, layer)]
+            layer_polys[layer] = [p for p in ps if p.is_valid and not p.is_empty]
+        trees = {k: shapely.STRtree(v) for k, v in layer_polys.items()}
+        return cls(nmap, lane_tokens, shapely.STRtree(polys), layer_polys, trees, {})
+
+    def lanes_in_square(self, x: float, y: float, radius: float) -> list[str]:
+        """Tokens of lanes / connectors whose polygon meets the square of half-side `radius`, in devkit order."""
+        idx = self.lane_tree.query(box(x - radius, y - radius, x + radius, y + radius), predicate="intersects")
+        return [self.lane_tokens[i] for i in sorted(idx.tolist())]
+
+    def poses(self, token: str) -> np.ndarray:
+        """(N, 3) x, y, yaw of a lane discretized every 1 m by the devkit (cached)."""
+        out = self.discretized.get(token)
+        if out is None:
+            from nuscenes.map_expansion.arcline_path_utils import discretize_lane
+
+            out = np.array(discretize_lane(self.nmap.arcline_path_3.get(token, []), LANE_DISCRETIZATION_M),
+                           dtype=np.float64).reshape(-1, 3)
+            self.discretized[token] = out
+        return out
+
+    def polygons(self, layer: str, window: Polygon) -> list[Polygon]:
+        idx = self.layer_trees[layer].query(window, predicate="intersects")
+        return [self.layer_polys[layer][i] for i in sorted(idx.tolist())]
+
+
+def _tile(polys: list[Polygon]) -> list[Polygon]:
+    """Cut large polygons into TILE_M squares so a query touches only nearby pieces."""
+    out = []
+    for p in polys:
+        if p.is_empty:
+            continue
+        if not p.is_valid:
+            p = p.buffer(0)
+        x0, y0, x1, y1 = p.bounds
+        if max(x1 - x0, y1 - y0) <= TILE_M:
+            out.append(p)
+            continue
+        for gx in np.arange(math.floor(x0 / TILE_M) * TILE_M, x1, TILE_M):
+            for gy in np.arange(math.floor(y0 / TILE_M) * TILE_M, y1, TILE_M):
+                piece = p.intersection(box(gx, gy, gx + TILE_M, gy + TILE_M))
+                out.extend(_polys(piece))
+    return out
+
+
+def _polys(geom) -> list[Polygon]:
+    if geom.is_empty:
+        return []
+    if isinstance(geom, Polygon):
+        return [geom]
+    return [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon) and not g.is_empty]
+
+
+def _yaw(rotation) -> float:
+    """Heading [rad] of a nuScenes [w, x, y, z] rotation (the devkit's quaternion_yaw)."""
+    from nuscenes.eval.common.utils import quaternion_yaw
+    from pyquaternion import Quaternion
+
+    return float(quaternion_yaw(Quaternion(rotation)))
+
+
+def _finite_or_zero(v: float) -> float:
+    return 0.0 if v is None or not np.isfinite(v) else float(v)
+
+
+class NuScenesSource:
+    """Scenes of one nuScenes prediction-challenge split (see the module docstring for how each field is built).
+
+    dataroot=None uses the embedded dataset (generated once into the user cache folder).
+    """
+
+    def __init__(self, dataroot: str | Path | None = None, version: str | None = None, split: str = "val") -> None:
+        if dataroot is None:
+            from scenarios.embedded import default_dataroot
+
+            dataroot, default_version = default_dataroot()
+            version = version or default_version
+        self.dataroot = Path(dataroot)
+        if split not in SPLITS:
+            raise UserError(f"unknown split {split!r}: valid splits are {', '.join(SPLITS)}")
+        self.version = check_dataroot(self.dataroot, version)
+        self.split = split
+        from nuscenes import NuScenes
+        from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+        from nuscenes.prediction import PredictHelper
+
+        try:
+            self.nusc = NuScenes(self.version, str(self.dataroot), verbose=False)
+            self.tokens: list[str] = list(get_prediction_challenge_split(split, str(self.dataroot)))
+        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, AssertionError, TypeError, IndexError) as exc:
+            err = _find_bad_json(self.dataroot, self.version)
+            if err is not None:
+                raise err from exc
+            raise UserError(f"cannot read the nuScenes tables in {self.dataroot / self.version}: "
+                            f"{type(exc).__name__}: {exc}") from exc
+        self.helper = PredictHelper(self.nusc)
+        self._maps: dict[str, object] = {}
+        self._index: dict[str, _MapIndex] = {}
+        self._fingerprint: str | None = None
+
+    # ------------------------------------------------------------------ identity
+    def __len__(self) -> int:
+        return len(self.tokens)
+
+    @property
+    def maps(self) -> dict[str, object]:
+        """NuScenesMap per location used by this dataset's logs (loaded on first use)."""
+        for loc in sorted({log["location"] for log in self.nusc.log}):
+            self._map(loc)
+        return dict(self._maps)
+
+    def _map(self, location: str):
+        if location not in self._maps:
+            from nuscenes.map_expansion.map_api import NuScenesMap
+
+            try:
+                self._maps[location] = NuScenesMap(str(self.dataroot), map_name=location)
+            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                path = self.dataroot / "maps" / "expansion" / f"{location}.json"
+                raise UserError(f"corrupt or truncated JSON file {path}: {exc}; re-download the map expansion") from exc
+        return self._maps[location]
+
+    def map_index(self, location: str) -> _MapIndex:
+        if location not in self._index:
+            self._index[location] = _MapIndex.build(self._map(location))
+        return self._index[location]
+
+    @property
+    def fingerprint(self) -> str:
+        """A short hash of the data identity (version, split, table and map file sizes, split file bytes)."""
+        if self._fingerprint is None:
+            h = hashlib.sha256()
+            h.update(f"{self.version}/{self.split}".encode())
+            for name in TABLES:
+                p = self.dataroot / self.version / f"{name}.json"
+                h.update(f"{name}:{p.stat().st_size}".encode())
+            for loc in LOCATIONS:
+                p = self.dataroot / "maps" / "expansion" / f"{loc}.json"
+                h.update(f"{loc}:{p.stat().st_size}".encode())
+            h.update((self.dataroot / "maps" / "prediction" / "prediction_scenes.json").read_bytes())
+            self._fingerprint = h.hexdigest()[:16]
+        return self._fingerprint
+
+    # ------------------------------------------------------------------ scenes
+    def scenes(self, limit: int | None = None, progress: bool = True) -> Iterator[Scene]:
+        """Scenes of the split in token order (the first `limit`), with a tqdm progress bar."""
+        from tqdm import tqdm
+
+        tokens = self.tokens if limit is None else self.tokens[:limit]
+        for tok in tqdm(tokens, desc=f"scenes {self.split}", unit="scene", disable=not progress, leave=False):
+            yield self.scene(tok)
+
+    def scene(self, token: str) -> Scene:
+        """The Scene of one prediction token `instance_sample`."""
+        try:
+            instance, sample = token.split("_")
+            ann = self.helper.get_sample_annotation(instance, sample)
+        except (ValueError, KeyError) as exc:
+            raise UserError(f"unknown prediction token {token!r}: expected instance_sample of this dataset") from exc
+        helper = self.helper
+        x, y = ann["translation"][:2]
+        pose = Pose(x, y, _yaw(ann["rotation"]))
+        past = helper.get_past_for_agent(instance, sample, PAST_SECONDS, in_agent_frame=False, just_xy=False)[::-1]
+        past_xy = world_to_agent(np.array([r["translation"][:2] for r in past]).reshape(-1, 2), pose)
+        past_yaw = yaw_world_to_agent(np.array([_yaw(r["rotation"]) for r in past]), pose).reshape(-1)
+        target = TargetAgent(
+            category=ann["category_name"],
+            speed_mps=_finite_or_zero(helper.get_velocity_for_agent(instance, sample)),
+            accel_mps2=_finite_or_zero(helper.get_acceleration_for_agent(instance, sample)),
+            yaw_rate_radps=_finite_or_zero(helper.get_heading_change_rate_for_agent(instance, sample)),
+            length_m=ann["size"][1], width_m=ann["size"][0], past_xy=past_xy, past_yaw_rad=past_yaw)
+        future = helper.get_future_for_agent(instance, sample, FUTURE_SECONDS, in_agent_frame=True)
+        future_xy = np.asarray(future, dtype=np.float64).reshape(-1, 2) if len(future) == FUTURE_STEPS else None
+
+        location = helper.get_map_name_from_sample_token(sample)
+        index = self.map_index(location)
+        nearby_tokens = index.lanes_in_square(x, y, LANE_QUERY_RADIUS_M)
+        nearby = []
+        for tok in nearby_tokens:
+            pts = index.poses(tok)
+            if len(pts) >= 2:
+                nearby.append(Lane(tok, world_to_agent(pts[:, :2], pose)))
+        current_tok = self._current_lane(index, nearby_tokens, x, y, pose.yaw_rad)
+        current = outgoing = None
+        if current_tok is not None:
+            current = Lane(current_tok, world_to_agent(index.poses(current_tok)[:, :2], pose))
+            outgoing = tuple(self._outgoing(index, current_tok, pose))
+        agents = tuple(self._agents(sample, instance, pose))
+        return Scene(target=target, pose=pose, current_lane=current, outgoing_lanes=outgoing or (),
+                     nearby_lanes=tuple(nearby), agents=agents, map=self._map_layers(index, pose),
+                     future_xy=future_xy, instance_token=instance, sample_token=sample)
+
+    @staticmethod
+    def _current_lane(index: _MapIndex, candidates: list[str], x: float, y: float, yaw: float) -> str | None:
+        best, best_d = None, CURRENT_LANE_RADIUS_M
+        p = np.array([x, y])
+        for tok in candidates:
+            pts = index.poses(tok)
+            if len(pts) < 2:
+                continue
+            a, b = pts[:-1, :2], pts[1:, :2]
+            ab = b - a
+            t = np.clip(((p - a) * ab).sum(1) / np.maximum((ab**2).sum(1), 1e-12), 0.0, 1.0)
+            d = np.linalg.norm(a + t[:, None] * ab - p, axis=1)
+            i = int(np.argmin(d))
+            heading = math.atan2(ab[i, 1], ab[i, 0]) if (ab[i] ** 2).sum() > 1e-12 else pts[i, 2]
+            if abs(math.atan2(math.sin(heading - yaw), math.cos(heading - yaw))) > math.pi / 2:
+                continue
+            if d[i] < best_d:
+                best, best_d = tok, float(d[i])
+        return best
+
+    @staticmethod
+    def _outgoing(index: _MapIndex, token: str, pose: Pose) -> list[Lane]:
+        nmap = index.nmap
+        connectors = {r["token"] for r in nmap.lane_connector}
+        out = []
+        for nxt in nmap.connectivity.get(token, {}).get("outgoing", []):
+            pts = index.poses(nxt)
+            if len(pts) < 2:
+                continue
+            after = nmap.connectivity.get(nxt, {}).get("outgoing", []) if nxt in connectors else []
+            if not after:
+                out.append(Lane(nxt, world_to_agent(pts[:, :2], pose)))
+            for lane in after:
+                more = index.poses(lane)
+                joined = np.concatenate([pts[:, :2], more[:, :2]]) if len(more) else pts[:, :2]
+                out.append(Lane(f"{nxt}+{lane}", world_to_agent(joined, pose)))
+        return out
+
+    def _agents(self, sample: str, target_instance: str, pose: Pose) -> Iterator[OtherAgent]:
+        helper = self.helper
+        for ann in helper.get_annotations_for_sample(sample):
+            inst = ann["instance_token"]
+            if inst == target_instance:
+                continue
+            past = helper.get_past_for_agent(inst, sample, PAST_SECONDS, in_agent_frame=False, just_xy=False)[::-1]
+            xy = world_to_agent(np.array(ann["translation"][:2]), pose)
+            past_xy = world_to_agent(np.array([r["translation"][:2] for r in past]).reshape(-1, 2), pose)
+            past_yaw = yaw_world_to_agent(np.array([_yaw(r["rotation"]) for r in past]), pose).reshape(-1)
+            speed = 0.0
+            if past:
+                dt = 1e-6 * (self.nusc.get("sample", sample)["timestamp"] - self.nusc.get("sample", past[-1]["sample_token"])["timestamp"])
+                if 0 < dt <= 1.5:
+                    speed = float(np.hypot(*(np.array(ann["translation"][:2]) - past[-1]["translation"][:2])) / dt)
+            yield OtherAgent(category=ann["category_name"], xy=xy, yaw_rad=float(yaw_world_to_agent(_yaw(ann["rotation"]), pose)),
+                             length_m=ann["size"][1], width_m=ann["size"][0], past_xy=past_xy, past_yaw_rad=past_yaw,
+                             speed_mps=speed, token=inst)
+
+    @staticmethod
+    def _map_layers(index: _MapIndex, pose: Pose) -> MapLayers:
+        ahead, behind, left, right = (v + WINDOW_MARGIN_M for v in WINDOW_M)
+        from simeval.geometry import agent_to_world
+
+        corners = agent_to_world(np.array([[-left, -behind], [right, -behind], [right, ahead], [-left, ahead]]), pose)
+        window = Polygon(corners)
+        out: dict[str, list[np.ndarray]] = {"drivable_area": [], "ped_crossing": [], "walkway": [], "stop_line": []}
+        holes: list[np.ndarray] = []
+        for layer in out:
+            for poly in index.polygons(layer, window):
+                for piece in _polys(poly.intersection(window)):
+                    ring = world_to_agent(np.asarray(piece.exterior.coords)[:-1], pose)
+                    if len(ring) >= 3:
+                        out[layer].append(ring)
+                    if layer == "drivable_area":
+                        for interior in piece.interiors:
+                            h = world_to_agent(np.asarray(interior.coords)[:-1], pose)
+                            if len(h) >= 3:
+                                holes.append(h)
+        return MapLayers(drivable_area=tuple(out["drivable_area"]), ped_crossings=tuple(out["ped_crossing"]),
+                         walkways=tuple(out["walkway"]), stop_lines=tuple(out["stop_line"]),
+                         drivable_holes=tuple(holes))

@@ -1,0 +1,436 @@
+"""Traffic on the embedded world: IDM car following, MOBIL lane changes, junction rules and pedestrians.
+
+Vehicles follow their lane's centreline (the map's arcline paths) with the
+Intelligent Driver Model; they slow for curves (2.5 m/s^2 lateral), stop at
+stop signs, yield at junctions and roundabouts until the movements crossing
+theirs are clear, stop for pedestrians on crosswalks, pick a random movement
+at every junction and change lanes with MOBIL (mandatory at a lane drop or the
+end of an on-ramp's acceleration lane). Pedestrians walk walkway-crosswalk-
+walkway routes and wait at the curb for approaching cars. Parked cars stand in
+parking strips. The model is integrated at 10 Hz and recorded at 2 Hz.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from scenarios.world import CURVE_DECEL_MPS2, World
+
+DT_S = 0.1  # [s] integration step (10 Hz)
+RECORD_EVERY = 5  # steps between recorded keyframes (2 Hz)
+
+# kind -> (category, (length, width, height) [m], desired speed factor range, IDM max accel [m/s^2], comfortable decel)
+VEHICLE_TYPES: dict[str, tuple[str, tuple[float, float, float], tuple[float, float], float, float]] = {
+    "car": ("vehicle.car", (4.6, 1.9, 1.6), (0.85, 1.1), 1.6, 2.2),
+    "truck": ("vehicle.truck", (9.5, 2.6, 3.4), (0.75, 0.9), 1.0, 1.8),
+    "bus": ("vehicle.bus.rigid", (12.0, 2.6, 3.2), (0.8, 0.9), 1.0, 1.6),
+    "bicycle": ("vehicle.bicycle", (1.8, 0.7, 1.4), (0.3, 0.45), 1.0, 1.5),
+}
+PEDESTRIAN = ("human.pedestrian.adult", (0.7, 0.7, 1.75))
+MIN_GAP_M = 2.0  # [m] IDM jam distance s0
+HEADWAY_S = 1.3  # [s] IDM time headway T
+LANE_CHANGE_S = 3.5  # [s] duration of a lane change
+POLITENESS = 0.3  # MOBIL p
+LC_THRESHOLD = 0.25  # [m/s^2] MOBIL switching threshold
+SAFE_DECEL = 4.0  # [m/s^2] MOBIL safety limit for the new follower
+
+
+@dataclass
+class Vehicle:
+    """A simulated vehicle on a lane: arc length s [m] along it, speed v [m/s], lateral offset during a lane change."""
+
+    vid: int
+    kind: str
+    lane: str
+    s: float
+    v: float
+    v_factor: float
+    route: list[str] = field(default_factory=list)
+    a: float = 0.0
+    lc_d0: float = 0.0  # [m] lateral offset at the start of the current lane change
+    lc_t: float = LANE_CHANGE_S  # [s] time since the lane change began
+    lc_cooldown: float = 0.0  # [s]
+    granted: str | None = None  # connector this vehicle may enter
+    stopped_at_line: bool = False
+    pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def length(self) -> float:
+        return VEHICLE_TYPES[self.kind][1][0]
+
+
+@dataclass
+class Pedestrian:
+    """A pedestrian walking a route (index into World.ped_paths) forth and back at `speed` [m/s]."""
+
+    pid: int
+    path: int
+    s: float
+    direction: int
+    speed: float
+    pause: float = 0.0
+    pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class AgentState:
+    """One agent at one keyframe. x_m, y_m [m], yaw_rad [rad] world frame; speed [m/s]; size (w, l, h) [m]."""
+
+    aid: int
+    category: str
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    speed_mps: float
+    size: tuple[float, float, float]
+    parked: bool = False
+
+
+def _idm(v: float, v0: float, gap: float, dv: float, a_max: float, b: float) -> float:
+    """IDM acceleration [m/s^2] for speed v, desired speed v0, gap [m] to a leader approaching at dv = v - v_lead."""
+    v0 = max(v0, 0.1)
+    s_star = MIN_GAP_M + max(0.0, v * HEADWAY_S + v * dv / (2 * math.sqrt(a_max * b)))
+    return a_max * (1 - (v / v0) ** 4 - (s_star / max(gap, 0.1)) ** 2)
+
+
+class Traffic:
+    """The simulation state; `step()` advances 0.1 s, `snapshot()` lists every agent's state."""
+
+    def __init__(self, world: World, rng: np.random.Generator, parked_fraction: float = 0.45,
+                 peds_per_path: int = 1) -> None:
+        self.world = world
+        self.rng = rng
+        self.t = 0.0
+        self.vehicles: dict[int, Vehicle] = {}
+        self.next_id = 1
+        self.on_lane: dict[str, list[Vehicle]] = {}
+        self.reserved: dict[str, int] = {}  # connector -> vehicles granted to it, not yet on it
+        self.next_spawn = [float(rng.exponential(1.0 / sp.rate_per_s)) for sp in world.spawns]
+        self.parked: list[AgentState] = []
+        for x, y, h in world.parking_slots:
+            if rng.random() < parked_fraction:
+                cat, size, *_ = VEHICLE_TYPES["car"]
+                self.parked.append(AgentState(self._new_id(), cat, x, y, h, 0.0, (size[1], size[0], size[2]), True))
+        self.peds: list[Pedestrian] = []
+        for k, path in enumerate(world.ped_paths):
+            total = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+            for _ in range(peds_per_path):
+                self.peds.append(Pedestrian(self._new_id(), k, float(rng.uniform(0, total)), int(rng.choice([-1, 1])),
+                                            float(rng.uniform(1.1, 1.6))))
+        self._path_cum = [np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+                          for p in world.ped_paths]
+        self.crossing_busy = np.zeros(len(world.crossings), dtype=bool)
+        self._index()
+
+    def _new_id(self) -> int:
+        self.next_id += 1
+        return self.next_id - 1
+
+    # ------------------------------------------------------------------ bookkeeping
+    def _index(self) -> None:
+        self.on_lane = {}
+        for veh in self.vehicles.values():
+            self.on_lane.setdefault(veh.lane, []).append(veh)
+        for lst in self.on_lane.values():
+            lst.sort(key=lambda v: v.s)
+
+    def _extend_route(self, veh: Vehicle, horizon_m: float = 160.0) -> None:
+        lanes = self.world.lanes
+        ahead = lanes[veh.lane].length_m - veh.s
+        last = veh.lane
+        for tok in veh.route:
+            ahead += lanes[tok].length_m
+            last = tok
+        while ahead < horizon_m:
+            outs = lanes[last].outgoing
+            if not outs:
+                break
+            nxt = outs[0] if len(outs) == 1 else outs[int(self.rng.integers(len(outs)))]
+            veh.route.append(nxt)
+            ahead += lanes[nxt].length_m
+            last = nxt
+
+    # ------------------------------------------------------------------ perception
+    def _leader(self, veh: Vehicle, lane: str, s: float, route: list[str], horizon: float,
+                ignore: int | None = None) -> tuple[float, float]:
+        """(gap [m], leader speed [m/s]) ahead of arc length s on `lane` then `route`; (inf, 0) when free."""
+        lanes = self.world.lanes
+        offset = 0.0
+        tokens = [lane] + route
+        for n, tok in enumerate(tokens):
+            for other in self.on_lane.get(tok, ()):
+                if other.vid in (veh.vid, ignore):
+                    continue
+                if n == 0 and other.s <= s:
+                    continue
+                gap = offset + other.s - s - (other.length + veh.length) / 2
+                return gap, other.v
+            offset += lanes[tok].length_m - (s if n == 0 else 0.0)
+            if offset > horizon:
+                break
+        return math.inf, 0.0
+
+    def _zones_free(self, conn: str, me: int) -> bool:
+        lanes = self.world.lanes
+        for tok, s0, s1 in lanes[conn].zones:
+            if self.reserved.get(tok):
+                return False
+            for other in self.on_lane.get(tok, ()):
+                if other.vid != me and s0 <= other.s <= s1:
+                    return False
+        return True
+
+    def _obstacles(self, veh: Vehicle, horizon: float) -> tuple[float, float]:
+        """Distance [m] to the nearest place ahead where veh must stop, and the curve-limited desired speed."""
+        lanes = self.world.lanes
+        base = VEHICLE_TYPES[veh.kind]
+        v_des = veh.v_factor * lanes[veh.lane].speed_limit_mps
+        stop = math.inf
+        offset = -veh.s
+        tokens = [veh.lane] + veh.route
+        for n, tok in enumerate(tokens):
+            lane = lanes[tok]
+            # curve speed: what still allows every curve ahead with comfortable braking
+            if n == 0:
+                v2 = lane.anticipated_speed2(veh.s)
+            else:
+                v2 = lane.anticip2[0] + 2 * CURVE_DECEL_MPS2 * max(offset - 2.0, 0.0)
+            v_des = min(v_des, math.sqrt(v2) * min(1.0, veh.v_factor))
+            for s_in, _s_out, ci in lane.crossings:
+                if self.crossing_busy[ci] and offset + s_in - veh.length / 2 > 0.5:
+                    stop = min(stop, offset + s_in - 1.5)
+            nxt = tokens[n + 1] if n + 1 < len(tokens) else None
+            if lane.stop == "end" and nxt is None:
+                stop = min(stop, offset + lane.length_m)
+            if nxt is not None and lanes[nxt].kind == "connector" and lane.stop != "none" and veh.granted != nxt:
+                stop = min(stop, offset + lane.stop_s)
+            offset += lane.length_m
+            if offset > horizon:
+                break
+        return stop - veh.length / 2, v_des
+
+    # ------------------------------------------------------------------ one step
+    def step(self) -> None:
+        world, lanes, rng = self.world, self.world.lanes, self.rng
+        self._update_pedestrians()
+        for veh in self.vehicles.values():
+            self._extend_route(veh)
+            params = VEHICLE_TYPES[veh.kind]
+            a_max, b = params[3], params[4]
+            horizon = max(60.0, veh.v * 5 + 30)
+            gap, v_lead = self._leader(veh, veh.lane, veh.s, veh.route, horizon)
+            stop, v_des = self._obstacles(veh, horizon)
+            acc = _idm(veh.v, v_des, gap, veh.v - v_lead, a_max, b)
+            if stop < math.inf:
+                acc = min(acc, _idm(veh.v, v_des, stop + MIN_GAP_M - 0.5, veh.v, a_max, b))
+            veh.a = max(acc, -8.0)
+            # junction entry: ask for the movement once close to the stop position
+            cur = lanes[veh.lane]
+            nxt = veh.route[0] if veh.route else None
+            if nxt and lanes[nxt].kind == "connector" and cur.stop != "none" and veh.granted != nxt:
+                to_line = cur.stop_s - veh.s - veh.length / 2
+                if cur.stop == "stop" and to_line < 4.0 and veh.v < 0.5:
+                    veh.stopped_at_line = True
+                ask = to_line < max(6.0, veh.v**2 / (2 * b) + 4.0)
+                if ask and (cur.stop != "stop" or veh.stopped_at_line) and self._zones_free(nxt, veh.vid):
+                    veh.granted = nxt
+                    self.reserved[nxt] = self.reserved.get(nxt, 0) + 1
+        # MOBIL lane changes, staggered over vehicles (each considers once per second)
+        tick = int(round(self.t / DT_S))
+        for veh in list(self.vehicles.values()):
+            if (veh.vid + tick) % 10 == 0:
+                self._consider_lane_change(veh)
+        # integrate
+        gone = []
+        for veh in self.vehicles.values():
+            veh.v = max(0.0, veh.v + veh.a * DT_S)
+            veh.s += veh.v * DT_S
+            veh.lc_t += DT_S
+            veh.lc_cooldown -= DT_S
+            while veh.s > lanes[veh.lane].length_m:
+                veh.s -= lanes[veh.lane].length_m
+                if lanes[veh.lane].kind == "connector" and veh.granted == veh.lane:
+                    veh.granted = None
+                if not veh.route:
+                    gone.append(veh.vid)
+                    break
+                new = veh.route.pop(0)
+                if veh.granted == new:
+                    self.reserved[new] -= 1
+                veh.lane = new
+                veh.stopped_at_line = False
+            veh.pose = self._vehicle_pose(veh)
+        for vid in gone:
+            veh = self.vehicles.pop(vid)
+            if veh.granted and veh.granted != veh.lane and self.reserved.get(veh.granted):
+                self.reserved[veh.granted] -= 1
+        self._index()
+        self._spawn()
+        self.t += DT_S
+
+    def _vehicle_pose(self, veh: Vehicle) -> tuple[float, float, float]:
+        x, y, h = self.world.lanes[veh.lane].pose_at(veh.s)
+        if veh.lc_t < LANE_CHANGE_S:
+            f = veh.lc_t / LANE_CHANGE_S
+            d = veh.lc_d0 * 0.5 * (1 + math.cos(math.pi * f))
+            dd = -veh.lc_d0 * 0.5 * math.pi / LANE_CHANGE_S * math.sin(math.pi * f)  # [m/s]
+            x, y = x - d * math.sin(h), y + d * math.cos(h)
+            h = h + math.atan2(dd, max(veh.v, 1.0))
+        return (x, y, h)
+
+    def _consider_lane_change(self, veh: Vehicle) -> None:
+        lanes = self.world.lanes
+        cur = lanes[veh.lane]
+        if veh.kind == "bicycle" or veh.lc_t < LANE_CHANGE_S or veh.lc_cooldown > 0 or cur.kind != "lane":
+            return
+        ends = cur.stop == "end" or (veh.route and lanes[veh.route[-1]].stop == "end" and not lanes[veh.route[-1]].outgoing)
+        remaining = cur.length_m - veh.s + sum(lanes[t].length_m for t in veh.route[:1])
+        if not ends and (veh.route and lanes[veh.route[0]].kind == "connector") and cur.length_m - veh.s < 40:
+            return
+        params = VEHICLE_TYPES[veh.kind]
+        a_max, b = params[3], params[4]
+        _, v_des = self._obstacles(veh, 60.0)
+        gap, v_lead = self._leader(veh, veh.lane, veh.s, veh.route, 120.0)
+        a_cur = _idm(veh.v, v_des, gap, veh.v - v_lead, a_max, b)
+        if ends:
+            stop, _ = self._obstacles(veh, 200.0)
+            if stop < math.inf:
+                a_cur = min(a_cur, _idm(veh.v, v_des, stop + 1.5, veh.v, a_max, b))
+        best = None
+        for side, target in (("left", cur.left), ("right", cur.right)):
+            if target is None:
+                continue
+            tl = lanes[target]
+            xy = np.array(veh.pose[:2])
+            s_new = tl.project(xy)
+            if s_new < 1.0 or s_new > tl.length_m - 1.0:
+                continue
+            # new leader / follower on the target lane
+            lead_gap, lead_v = self._leader(veh, target, s_new, [], 120.0)
+            if lead_gap == math.inf and tl.outgoing:
+                rest = tl.outgoing[:1]
+                lead_gap, lead_v = self._leader(veh, target, s_new, rest, 120.0)
+            follower = None
+            for other in self.on_lane.get(target, ()):
+                if other.s <= s_new:
+                    follower = other
+            if lead_gap < 1.0:
+                continue
+            a_new = _idm(veh.v, v_des, lead_gap, veh.v - lead_v, a_max, b)
+            if tl.stop == "end" and not tl.outgoing:
+                continue
+            gain_f = 0.0
+            if follower is not None:
+                fp = VEHICLE_TYPES[follower.kind]
+                f_gap = s_new - follower.s - (veh.length + follower.length) / 2
+                if f_gap < 1.0:
+                    continue
+                fv_des = follower.v_factor * tl.speed_limit_mps
+                f_old_gap, f_old_v = self._leader(follower, target, follower.s, [], 120.0, ignore=veh.vid)
+                a_f_old = _idm(follower.v, fv_des, f_old_gap, follower.v - f_old_v, fp[3], fp[4])
+                a_f_new = _idm(follower.v, fv_des, f_gap, follower.v - veh.v, fp[3], fp[4])
+                if a_f_new < -SAFE_DECEL:
+                    continue
+                gain_f = a_f_new - a_f_old
+            incentive = a_new - a_cur + POLITENESS * gain_f + (0.1 if side == "right" else 0.0)
+            if ends:
+                incentive += 1.0 + 3.0 * max(0.0, 1.0 - remaining / 150.0)
+            if incentive > LC_THRESHOLD and (best is None or incentive > best[0]):
+                best = (incentive, target, s_new)
+        if best is None:
+            return
+        _, target, s_new = best
+        tl = lanes[target]
+        x, y, h = tl.pose_at(s_new)
+        d0 = -(veh.pose[0] - x) * math.sin(h) + (veh.pose[1] - y) * math.cos(h)
+        if veh.granted and self.reserved.get(veh.granted):
+            self.reserved[veh.granted] -= 1
+        veh.granted = None
+        veh.lane, veh.s, veh.route = target, s_new, []
+        veh.lc_d0, veh.lc_t, veh.lc_cooldown = d0, 0.0, LANE_CHANGE_S + 3.0
+        self._index()
+
+    def _spawn(self) -> None:
+        lanes = self.world.lanes
+        for k, sp in enumerate(self.world.spawns):
+            if self.t < self.next_spawn[k]:
+                continue
+            self.next_spawn[k] = self.t + float(self.rng.exponential(1.0 / sp.rate_per_s))
+            kinds, weights = zip(*sp.mix)
+            kind = kinds[int(self.rng.choice(len(kinds), p=np.array(weights) / sum(weights)))]
+            params = VEHICLE_TYPES[kind]
+            first = self.on_lane.get(sp.lane, [])
+            lane = lanes[sp.lane]
+            v_factor = float(self.rng.uniform(*params[2]))
+            v = v_factor * lane.speed_limit_mps * float(self.rng.uniform(0.7, 1.0))
+            if first:
+                gap = first[0].s - first[0].length / 2 - params[1][0] / 2
+                if gap < 8.0 + v * 1.0:
+                    continue  # no room: this arrival is skipped
+                v = min(v, first[0].v + 2.0)
+            veh = Vehicle(self._new_id(), kind, sp.lane, params[1][0] / 2, v, v_factor)
+            veh.pose = self._vehicle_pose(veh)
+            self.vehicles[veh.vid] = veh
+            self.on_lane.setdefault(sp.lane, []).insert(0, veh)
+
+    # ------------------------------------------------------------------ pedestrians
+    def _ped_xy(self, ped: Pedestrian) -> tuple[float, float, float]:
+        path, cum = self.world.ped_paths[ped.path], self._path_cum[ped.path]
+        s = min(max(ped.s, 0.0), cum[-1])
+        i = min(int(np.searchsorted(cum, s, side="right")) - 1, len(cum) - 2)
+        f = (s - cum[i]) / max(cum[i + 1] - cum[i], 1e-9)
+        p = path[i] + f * (path[i + 1] - path[i])
+        d = (path[i + 1] - path[i]) * ped.direction
+        return (float(p[0]), float(p[1]), math.atan2(d[1], d[0]))
+
+    def _crossing_clear_of_cars(self, ci: int) -> bool:
+        lanes = self.world.lanes
+        for tok in self.world.crossings[ci].lanes:
+            s_in = next(c[0] for c in lanes[tok].crossings if c[2] == ci)
+            for other in self.on_lane.get(tok, ()):
+                if other.s < s_in + 1.0 and (s_in - other.s) < 6.0 + other.v * 4.0:
+                    return False
+            for up in lanes[tok].incoming:
+                for other in self.on_lane.get(up, ()):
+                    dist = lanes[up].length_m - other.s + s_in
+                    if dist < 6.0 + other.v * 4.0:
+                        return False
+        return True
+
+    def _update_pedestrians(self) -> None:
+        busy = np.zeros(len(self.world.crossings), dtype=bool)
+        for ped in self.peds:
+            ci, s_in, s_out = self.world.ped_path_crossing[ped.path]
+            total = self._path_cum[ped.path][-1]
+            if ped.pause > 0:
+                ped.pause -= DT_S
+            else:
+                new_s = ped.s + ped.direction * ped.speed * DT_S
+                entering = (ped.direction > 0 and ped.s <= s_in < new_s) or (ped.direction < 0 and ped.s >= s_out > new_s)
+                if entering and not self._crossing_clear_of_cars(ci):
+                    new_s = ped.s  # wait at the curb
+                ped.s = new_s
+                if ped.s <= 0 or ped.s >= total:
+                    ped.s = min(max(ped.s, 0.0), total)
+                    ped.direction *= -1
+                    ped.pause = float(self.rng.uniform(0.0, 6.0))
+            if s_in - 0.5 <= ped.s <= s_out + 0.5:
+                busy[ci] = True
+            ped.pose = self._ped_xy(ped)
+        self.crossing_busy = busy
+
+    # ------------------------------------------------------------------ output
+    def snapshot(self) -> list[AgentState]:
+        """Every agent now: moving vehicles, parked cars and pedestrians."""
+        out = list(self.parked)
+        for veh in self.vehicles.values():
+            cat, (length, width, height), *_ = VEHICLE_TYPES[veh.kind]
+            x, y, h = veh.pose
+            out.append(AgentState(veh.vid, cat, x, y, h, veh.v, (width, length, height)))
+        for ped in self.peds:
+            x, y, h = ped.pose
+            cat, (length, width, height) = PEDESTRIAN
+            out.append(AgentState(ped.pid, cat, x, y, h, ped.speed if ped.pause <= 0 else 0.0, (width, length, height)))
+        return out
