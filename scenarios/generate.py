@@ -29,7 +29,7 @@ from shapely.ops import unary_union
 from scenarios.traffic import DT_S, RECORD_EVERY, AgentState, Traffic
 from scenarios.world import MAP_EXTENT_M, MAP_NAME, World, build_world
 
-GENERATOR_VERSION = "1"  # bump when the output changes for a given seed (keys the embedded cache)
+GENERATOR_VERSION = "2"  # bump when the output changes for a given seed (keys the embedded cache)
 VERSION = "v1.0-trainval"
 DEFAULT_SCENES = 80
 SCENE_SAMPLES = 40  # keyframes per scene (20 s at 2 Hz, as in nuScenes)
@@ -278,7 +278,9 @@ def _empty_map() -> dict:
     keys = ["polygon", "line", "node", "drivable_area", "road_segment", "road_block", "lane", "ped_crossing",
             "walkway", "stop_line", "carpark_area", "road_divider", "lane_divider", "traffic_light", "lane_connector"]
     out: dict = {k: [] for k in keys}
-    out.update({"canvas_edge": [0.0, 0.0], "version": "1.3", "arcline_path_3": {}, "connectivity": {}})
+    # non-zero: the devkit's NuScenesMapExplorer divides by the canvas size, and StaticLayerRasterizer
+    # loads all four maps, the empty ones too
+    out.update({"canvas_edge": [1.0, 1.0], "version": "1.3", "arcline_path_3": {}, "connectivity": {}})
     return out
 
 
