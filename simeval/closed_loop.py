@@ -450,7 +450,7 @@ def run_episodes(specs: Sequence[EpisodeSpec], out_path: Path, workers: int = 1,
     """Run specs, appending each finished row to `out_path` (JSON lines) at once, in spec order.
 
     resume=True skips specs whose row is already in the file (torn last line dropped first).
-    workers > 1 runs episodes in spawned processes; rows are written in spec order, so the file is the
+    workers > 1 runs episodes in worker processes (forkserver); rows are written in spec order, so the file is the
     same as a serial run's. Returns every row of the file that matches a spec.
     """
     from tqdm import tqdm
@@ -483,8 +483,11 @@ def run_episodes(specs: Sequence[EpisodeSpec], out_path: Path, workers: int = 1,
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
 
-            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                     initializer=_worker_init) as pool:
+            # forkserver: the workers fork from one clean process that imported the harness once (a plain fork
+            # of a parent whose torch thread pool is running can deadlock; spawn re-imports everything per worker)
+            ctx = mp.get_context("forkserver")
+            ctx.set_forkserver_preload(["simeval.closed_loop", "scenarios.highway", "highway_env", "torch"])
+            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
                 for row in pool.map(run_highway_episode, todo):
                     write(row)
     finally:
