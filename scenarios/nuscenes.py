@@ -309,7 +309,7 @@ class NuScenesSource:
         for tok in nearby_tokens:
             pts = index.poses(tok)
             if len(pts) >= 2:
-                nearby.append(Lane(tok, world_to_agent(pts[:, :2], pose)))
+                nearby.append(Lane(tok, world_to_agent(pts[:, :2], pose), yaw_rad=yaw_world_to_agent(pts[:, 2], pose)))
         current_tok = self._current_lane(index, nearby_tokens, x, y, pose.yaw_rad)
         current = outgoing = None
         if current_tok is not None:
