@@ -6,7 +6,6 @@ Table I layout and write metrics.json / metrics.csv beside the submissions in --
 """
 from __future__ import annotations
 
-import inspect
 import sys
 import time
 from datetime import datetime
@@ -100,51 +99,41 @@ def _splits_with_tokens(source) -> list[str]:
     return found
 
 
-def _call(fn, *args, **kwargs):
-    """Call fn with only the keyword arguments it accepts (the predictor API may take device or not)."""
-    params = inspect.signature(fn).parameters
-    if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
-        kwargs = {k: v for k, v in kwargs.items() if k in params}
-    return fn(*args, **kwargs)
-
-
 def trajectory_set_size(predictor) -> int | None:
     ts = getattr(predictor, "trajectory_set", None)
     return None if ts is None else int(len(ts))
 
 
+def expected_trajectory_set_sha(dataroot: str | None, version: str | None, modes: int) -> str:
+    """Hash of the trajectory set --modes selects for this data (greedy cover of its training futures)."""
+    from predictors.train import open_source as training_source
+    from predictors.trajectory_sets import trajectory_set_for
+
+    return trajectory_set_for(training_source(dataroot, version, "train"), modes=modes).sha
+
+
 def load_predictor(name: str, checkpoint: str | None, modes: int | None, dataroot: str | None,
-                   version: str | None, device: str):
-    """(predictor, checkpoint folder or "") for a registry name, training the cached default if missing."""
+                   version: str | None, device: str, batch_size: int = 64):
+    """(predictor, checkpoint folder or "") for a registry name, training the cached default when missing.
+
+    A --checkpoint must hold a `name` model trained for the trajectory set that --modes (default 64,
+    i.e. epsilon 8 m) selects on this data; anything else is a UserError saying which part differs.
+    """
     import predictors
 
-    load = getattr(predictors, "load", None)
     if checkpoint is not None:
-        if not Path(checkpoint).exists():
-            raise UserError(f"--checkpoint {checkpoint}: no such file or folder")
-        if load is None:
-            raise UserError("--checkpoint needs predictors.load, which this version of simeval does not have yet")
-        predictor = _call(load, checkpoint, device=device)
-        size = trajectory_set_size(predictor)
-        if modes is not None and size is not None and size != modes:
-            raise UserError(f"--checkpoint {checkpoint} was trained for a {size}-mode trajectory set, not --modes {modes}; "
-                            f"pass --modes {size} or a checkpoint trained with --modes {modes}")
+        if not Path(checkpoint).is_dir():
+            raise UserError(f"--checkpoint {checkpoint}: no such checkpoint folder")
+        sha = expected_trajectory_set_sha(dataroot, version, modes or DEFAULT_MODES)
+        predictor = predictors.load(checkpoint, device=device, batch_size=batch_size, model=name, trajectory_set_sha=sha)
         return predictor, str(checkpoint)
     if name in TRAINABLE:
         from predictors.train import ensure_trained
 
-        path = _call(ensure_trained, name, dataroot=dataroot, version=version, modes=modes or DEFAULT_MODES,
-                     profile="default", device=device)
-        predictor = _call(load, str(path), device=device)
-        size = trajectory_set_size(predictor)
-        if size is not None and size != (modes or DEFAULT_MODES) and modes is not None:
-            raise UserError(f"cached checkpoint {path} has a {size}-mode trajectory set, not --modes {modes}")
-        return predictor, str(path)
-    if load is not None:
-        return _call(load, name, device=device), ""
-    from predictors.base import create
-
-    return create(name), ""
+        folder = ensure_trained(name, dataroot=dataroot, version=version, modes=modes or DEFAULT_MODES,
+                                profile="default", device=device)
+        return predictors.load(folder, device=device, batch_size=batch_size, model=name), str(folder)
+    return predictors.load(name), ""
 
 
 def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int, checkpoint: str,
@@ -250,7 +239,8 @@ def run(args) -> int:
     # load (and train when missing) every predictor before the long prediction loop
     loaded = []
     for name in names:
-        predictor, ckpt = load_predictor(name, args.checkpoint, args.modes, args.dataroot, args.version, args.device)
+        predictor, ckpt = load_predictor(name, args.checkpoint, args.modes, args.dataroot, args.version, args.device,
+                                         args.batch_size)
         loaded.append((name, predictor, ckpt))
 
     scenes = [source.scene(t) for t in tqdm(tokens, desc="building scenes", unit="sample", file=sys.stderr, leave=False)]
