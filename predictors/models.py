@@ -1,0 +1,374 @@
+"""CoverNet-style image / text / joint predictors: model configs, the network, checkpoints and the Predictor.
+
+A model is an encoder (image, text, or both frozen and blended for `joint`)
+followed by the CoverNet head over a fixed trajectory set
+(predictors.covernet). A checkpoint is a folder with `model.safetensors`
+(every trained tensor and the trajectory set; layers kept as pre-trained are
+not stored but named, with a digest, in the config) and `config.json` (model
+kind, encoders, prompt type, trajectory-set hash, profile, data fingerprint,
+training record). `load_checkpoint` refuses a checkpoint that does not match
+what the caller expects and says which part differs.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from predictors.base import Prediction, Predictor, register
+from predictors.cache import FeatureCache, code_digest, digest, scene_digest
+from predictors.covernet import CoverNetHead, HeadConfig, covernet_loss
+from predictors.encoders import ImageEncoder, ImageEncoderConfig, TextEncoder, TextEncoderConfig, module_digest
+from simeval.errors import UserError
+from simeval.scene import Scene
+
+FORMAT = "simeval-covernet-1"
+KINDS = ("image", "text", "text-discrete", "joint")
+PROMPT_OF_KIND = {"text": "bezier", "text-discrete": "discretized"}
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything needed to rebuild a trained model (the joint model nests the image and text sub-configs)."""
+
+    model: str  # "image", "text", "text-discrete" or "joint"
+    num_modes: int  # size K of the trajectory set
+    trajectory_set_sha: str  # TrajectorySet.sha of the set the head classifies over
+    epsilon_m: float | None = None  # [m] cover tolerance of the set (None when unknown)
+    image: ImageEncoderConfig | None = None  # image and joint models
+    text: TextEncoderConfig | None = None  # text, text-discrete and joint models
+    head: HeadConfig = field(default_factory=HeadConfig)
+    blend_dim: int = 0  # joint: width of the dense layer that blends the two frozen embeddings
+    profile: str = "default"  # training profile the checkpoint came from
+    data_fingerprint: str = ""  # fingerprint of the training data (scenarios.nuscenes.NuScenesSource.fingerprint)
+    parts: dict[str, str] = field(default_factory=dict)  # joint: {"image": digest, "text": digest} of its sub-models
+
+    def __post_init__(self) -> None:
+        if self.model not in KINDS:
+            raise ValueError(f"ModelConfig.model: expected one of {KINDS}, got {self.model!r}")
+        if self.model in ("image", "joint") and self.image is None:
+            raise ValueError(f"ModelConfig: model {self.model!r} needs an image encoder config")
+        if self.model != "image" and self.text is None:
+            raise ValueError(f"ModelConfig: model {self.model!r} needs a text encoder config")
+        if self.model in PROMPT_OF_KIND and self.text.prompt != PROMPT_OF_KIND[self.model]:
+            raise ValueError(f"ModelConfig: model {self.model!r} uses {PROMPT_OF_KIND[self.model]} prompts, got {self.text.prompt!r}")
+        if self.model == "joint" and self.blend_dim <= 0:
+            raise ValueError(f"ModelConfig.blend_dim: the joint model needs a positive width, got {self.blend_dim!r}")
+
+    @property
+    def prompt(self) -> str | None:
+        return self.text.prompt if self.text is not None else None
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @staticmethod
+    def from_json(d: dict[str, Any]) -> "ModelConfig":
+        d = dict(d)
+        d["image"] = ImageEncoderConfig(**d["image"]) if d.get("image") else None
+        d["text"] = TextEncoderConfig(**d["text"]) if d.get("text") else None
+        head = dict(d.get("head") or {})
+        if "hidden" in head:
+            head["hidden"] = tuple(head["hidden"])
+        d["head"] = HeadConfig(**head)
+        return ModelConfig(**d)
+
+
+class CoverNetModel(nn.Module):
+    """Encoder(s) + CoverNet head. `forward(features, state, targets=None) -> (logits (B, K), loss or None)`.
+
+    `features` is a list of per-sample stage-1 tensors (see predictors.encoders); for
+    `joint` the stage-1 tensor is the concatenation of the frozen image and text embeddings.
+    """
+
+    def __init__(self, config: ModelConfig, trajectory_set: np.ndarray) -> None:
+        super().__init__()
+        self.config = config
+        traj = torch.tensor(np.array(trajectory_set, dtype=np.float32))
+        if traj.shape != (config.num_modes, 12, 2):
+            raise ValueError(f"CoverNetModel: trajectory set of shape {tuple(traj.shape)} does not match num_modes {config.num_modes}")
+        self.register_buffer("trajectory_set", traj)  # (K, 12, 2)
+        self.image = ImageEncoder(config.image) if config.image is not None else None
+        self.text = TextEncoder(config.text) if config.text is not None else None
+        if config.model == "joint":
+            self.image.requires_grad_(False)
+            self.text.requires_grad_(False)
+            self.blend = nn.Sequential(nn.Linear(self.image.dim + self.text.dim, config.blend_dim), nn.ReLU())
+            embed_dim = config.blend_dim
+        else:
+            self.blend = None
+            embed_dim = (self.image or self.text).dim
+        self.head = CoverNetHead(embed_dim, config.num_modes, config.head)
+        self._identity: str | None = None
+
+    # -- what is kept as pre-trained ----------------------------------------------------------
+
+    def pretrained_prefixes(self) -> tuple[str, ...]:
+        out: list[str] = []
+        if self.image is not None:
+            out += [f"image.{p}" for p in self.image.frozen_prefixes]
+        if self.text is not None:
+            out += [f"text.{p}" for p in self.text.frozen_prefixes]
+        return tuple(out)
+
+    def trained_state_dict(self) -> dict[str, torch.Tensor]:
+        """Every tensor except those left as pre-trained (which the config names)."""
+        pre = self.pretrained_prefixes()
+        return {k: v for k, v in self.state_dict().items() if not k.startswith(pre)}
+
+    def train(self, mode: bool = True) -> "CoverNetModel":
+        super().train(mode)
+        if self.config.model == "joint":  # the fine-tuned encoders stay frozen, in eval mode
+            self.image.eval()
+            self.text.eval()
+        return self
+
+    # -- stage 1: scenes -> per-sample tensors, cached when frozen -----------------------------
+
+    def stage1_identity(self) -> str | None:
+        """Identity of this model's stage 1 for the feature cache (None when stage 1 is not worth caching)."""
+        if self.config.model == "joint":
+            if self._identity is None:
+                self._identity = f"joint|{module_digest(self.image)}|{module_digest(self.text)}|{self.config.text.prompt}"
+            return self._identity
+        enc = self.image if self.config.model == "image" else self.text
+        return enc.cache_identity
+
+    def stage1(self, scenes: Sequence[Scene], use_cache: bool = True, cache_root: Path | None = None) -> list[torch.Tensor]:
+        """Per-sample stage-1 tensors for `scenes` (raster / prompt built here)."""
+        kind = self.config.model
+        ident = self.stage1_identity() if use_cache else None
+        if kind == "image":  # the image encoder caches its own frozen layers
+            return _image_stage1(self.image, scenes, use_cache, cache_root)
+        if kind == "joint":
+            if ident is None:
+                return self._joint_stage1(scenes, use_cache, cache_root)
+            keys = [digest(ident, scene_digest(s), code_digest("simeval.representations")) for s in scenes]
+            return FeatureCache(ident, cache_root).fetch(keys, lambda idx: self._joint_stage1([scenes[i] for i in idx], use_cache, cache_root))
+        return _text_stage1(self.text, [_prompt_fn(self.config.text.prompt)(s) for s in scenes], use_cache, cache_root)
+
+    def _joint_stage1(self, scenes: Sequence[Scene], use_cache: bool, cache_root: Path | None) -> list[torch.Tensor]:
+        img_feats = _image_stage1(self.image, scenes, use_cache, cache_root)
+        prompt_fn = _prompt_fn(self.config.text.prompt)
+        txt_feats = _text_stage1(self.text, [prompt_fn(s) for s in scenes], use_cache, cache_root)
+        out = []
+        with torch.inference_mode():
+            for s in range(0, len(scenes), 64):
+                e_img = self.image.stage2(img_feats[s:s + 64]).float().cpu()
+                e_txt = self.text.stage2(txt_feats[s:s + 64]).float().cpu()
+                out.extend(torch.cat([e_img, e_txt], dim=1).clone())
+        return out
+
+    # -- stage 2 + head --------------------------------------------------------------------------
+
+    def embed(self, features: Sequence[torch.Tensor]) -> torch.Tensor:
+        """list of stage-1 tensors -> (B, D) embedding fed to the head."""
+        kind = self.config.model
+        if kind == "image":
+            return self.image.stage2(features)
+        if kind == "joint":
+            return self.blend(torch.stack(list(features)).to(self.trajectory_set.device).float())
+        return self.text.stage2(features)
+
+    def forward(self, features: Sequence[torch.Tensor], state: torch.Tensor,
+                targets: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """features: B stage-1 tensors; state (B, 3); targets (B, 12, 2) [m] -> logits (B, K), loss."""
+        emb = self.embed(features)  # (B, D)
+        logits = self.head(emb.float(), state.to(emb.device).float())  # (B, K)
+        loss = None if targets is None else covernet_loss(logits, targets.to(logits.device).float(), self.trajectory_set)
+        return logits, loss
+
+
+def _prompt_fn(prompt: str) -> Callable[[Scene], str]:
+    from simeval import representations
+
+    return representations.bezier_prompt if prompt == "bezier" else representations.discretized_prompt
+
+
+def _image_stage1(encoder: ImageEncoder, scenes: Sequence[Scene], use_cache: bool, cache_root: Path | None) -> list[torch.Tensor]:
+    from simeval.representations import rasterize
+
+    ident = encoder.cache_identity if use_cache else None
+    if ident is None:
+        return encoder.stage1([rasterize(s) for s in scenes])
+    keys = [digest(ident, scene_digest(s), code_digest("simeval.representations")) for s in scenes]
+    return FeatureCache(ident, cache_root).fetch(keys, lambda idx: encoder.stage1([rasterize(scenes[i]) for i in idx]))
+
+
+def _text_stage1(encoder: TextEncoder, prompts: Sequence[str], use_cache: bool, cache_root: Path | None) -> list[torch.Tensor]:
+    ident = encoder.cache_identity if use_cache else None
+    if ident is None:
+        return encoder.stage1(prompts)
+    keys = [digest(ident, p) for p in prompts]
+    return FeatureCache(ident, cache_root).fetch(keys, lambda idx: encoder.stage1([prompts[i] for i in idx]))
+
+
+def state_tensor(scenes: Sequence[Scene]) -> torch.Tensor:
+    """(B, 3) agent state: speed [m/s], acceleration [m/s^2], yaw rate [rad/s]."""
+    return torch.from_numpy(np.stack([s.target.state_vector for s in scenes]))
+
+
+# --- checkpoints ------------------------------------------------------------------------------------
+
+
+def save_checkpoint(folder: str | Path, model: CoverNetModel, extra: dict[str, Any] | None = None,
+                    weights_name: str = "model.safetensors") -> Path:
+    """Write `weights_name` (trained tensors) and config.json into `folder`, atomically; returns the folder."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in model.trained_state_dict().items()}
+    tmp = folder / f".{weights_name}.tmp"
+    save_file(tensors, str(tmp), metadata={"format": FORMAT})
+    tmp.replace(folder / weights_name)
+    if weights_name == "model.safetensors":
+        cfg = {"format": FORMAT, **model.config.to_json(), "pretrained": _pretrained_record(model), **(extra or {})}
+        tmp = folder / ".config.json.tmp"
+        tmp.write_text(json.dumps(cfg, indent=2, sort_keys=True))
+        tmp.replace(folder / "config.json")
+    return folder
+
+
+def _pretrained_record(model: CoverNetModel) -> dict[str, str]:
+    out = {}
+    if model.image is not None:
+        out["image"] = f"{model.config.image.model}@{model.image.base_digest}"
+    if model.text is not None:
+        out["text"] = f"{model.config.text.model}@{model.text.base_digest}"
+    return out
+
+
+def read_config(folder: str | Path) -> dict[str, Any]:
+    """The config.json of a checkpoint folder (UserError when the folder is not a checkpoint)."""
+    folder = Path(folder)
+    path = folder / "config.json"
+    if not path.is_file() or not (folder / "model.safetensors").is_file():
+        raise UserError(f"{folder}: not a simeval checkpoint (expected config.json and model.safetensors in it)")
+    try:
+        cfg = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise UserError(f"{path}: unreadable checkpoint config ({exc})") from exc
+    if cfg.get("format") != FORMAT:
+        raise UserError(f"{path}: unknown checkpoint format {cfg.get('format')!r} (expected {FORMAT})")
+    return cfg
+
+
+def check_expectations(cfg: dict[str, Any], where: str, model: str | None = None, trajectory_set_sha: str | None = None,
+                       prompt: str | None = None, image_model: str | None = None, text_model: str | None = None) -> None:
+    """UserError naming the first mismatch between a checkpoint config and what the caller needs."""
+    if model is not None and cfg["model"] != model:
+        raise UserError(f"{where}: checkpoint is a {cfg['model']!r} model, not {model!r}")
+    if trajectory_set_sha is not None and cfg["trajectory_set_sha"] != trajectory_set_sha:
+        raise UserError(f"{where}: checkpoint was trained for trajectory set {cfg['trajectory_set_sha']} "
+                        f"({cfg['num_modes']} modes), not the requested set {trajectory_set_sha}")
+    text = cfg.get("text") or {}
+    if prompt is not None and text.get("prompt") != prompt:
+        raise UserError(f"{where}: checkpoint uses {text.get('prompt') or 'no'} prompts, not {prompt!r} prompts")
+    image = cfg.get("image") or {}
+    if image_model is not None and image.get("model") != image_model:
+        raise UserError(f"{where}: checkpoint's image encoder is {image.get('model')!r}, not {image_model!r}")
+    if text_model is not None and text.get("model") != text_model:
+        raise UserError(f"{where}: checkpoint's text encoder is {text.get('model')!r}, not {text_model!r}")
+
+
+def build_model(cfg: dict[str, Any] | ModelConfig, weights: dict[str, torch.Tensor], where: str = "checkpoint") -> CoverNetModel:
+    """Rebuild a CoverNetModel from a config and its trained tensors; checks pre-trained digests and tensor names."""
+    config = cfg if isinstance(cfg, ModelConfig) else ModelConfig.from_json({k: cfg[k] for k in ModelConfig.__dataclass_fields__ if k in cfg})
+    if "trajectory_set" not in weights:
+        raise UserError(f"{where}: the weights hold no trajectory_set")
+    model = CoverNetModel(config, weights["trajectory_set"].numpy())
+    if not isinstance(cfg, ModelConfig):
+        for part, rec in (cfg.get("pretrained") or {}).items():
+            now = _pretrained_record(model).get(part)
+            if now != rec:
+                raise UserError(f"{where}: the {part} encoder was trained from pre-trained weights {rec}, "
+                                f"but {now} is installed here; the checkpoint cannot be rebuilt")
+    missing, unexpected = model.load_state_dict(weights, strict=False)
+    pre = model.pretrained_prefixes()
+    missing = [k for k in missing if not k.startswith(pre)]
+    if missing or unexpected:
+        raise UserError(f"{where}: weights do not fit the {config.model} model of its config "
+                        f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
+    return model
+
+
+def load_model(folder: str | Path, device: str = "cpu", **expect) -> tuple[CoverNetModel, dict[str, Any]]:
+    """(model in eval mode on `device`, config dict) of a checkpoint folder; `expect` as in check_expectations."""
+    folder = Path(folder)
+    cfg = read_config(folder)
+    check_expectations(cfg, str(folder), **expect)
+    weights = load_file(str(folder / "model.safetensors"))
+    model = build_model(cfg, weights, str(folder))
+    from predictors.trajectory_sets import TrajectorySet
+
+    if TrajectorySet(model.trajectory_set.numpy()).sha != cfg["trajectory_set_sha"]:
+        raise UserError(f"{folder}: the stored trajectory set does not match the hash in its config (corrupted checkpoint)")
+    return model.to(device).eval(), cfg
+
+
+# --- the Predictor ----------------------------------------------------------------------------------
+
+
+class CoverNetPredictor(Predictor):
+    """A trained CoverNet model as a Predictor: every set trajectory with its softmax probability.
+
+    trajectory_set: (K, 12, 2) [m] agent frame; config: the checkpoint's config dict.
+    Frozen stages are looked up in the content-keyed feature cache (predictors.cache).
+    """
+
+    def __init__(self, model: CoverNetModel, config: dict[str, Any], device: str = "cpu", batch_size: int = 64,
+                 use_cache: bool = True, checkpoint: Path | None = None) -> None:
+        self.model = model.to(device).eval()
+        self.config = config
+        self.name = config["model"]
+        self.device = device
+        self.batch_size = batch_size
+        self.use_cache = use_cache
+        self.checkpoint = checkpoint
+        self.trajectory_set = model.trajectory_set.cpu().numpy().astype(np.float64)
+
+    def predict(self, scenes: Sequence[Scene]) -> list[Prediction]:
+        scenes = list(scenes)
+        out: list[Prediction] = []
+        for s in range(0, len(scenes), self.batch_size):
+            chunk = scenes[s:s + self.batch_size]
+            probs = self.probabilities(chunk)
+            out.extend(Prediction(self.trajectory_set, p) for p in probs)
+        return out
+
+    def probabilities(self, scenes: Sequence[Scene]) -> np.ndarray:
+        """(B, K) softmax over the trajectory set."""
+        with torch.inference_mode():
+            feats = self.model.stage1(scenes, use_cache=self.use_cache)
+            logits, _ = self.model(feats, state_tensor(scenes))
+            p = torch.softmax(logits.double(), dim=-1).cpu().numpy()
+        return p / p.sum(1, keepdims=True)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.model.parameters())
+
+
+def load_checkpoint(path: str | Path, device: str = "cpu", batch_size: int = 64, use_cache: bool = True, **expect) -> CoverNetPredictor:
+    """A checkpoint folder -> CoverNetPredictor; `expect` (model=, trajectory_set_sha=, prompt=, ...) must match."""
+    model, cfg = load_model(path, device, **expect)
+    return CoverNetPredictor(model, cfg, device, batch_size, use_cache, Path(path))
+
+
+def _trained(kind: str):
+    def factory(dataroot=None, version=None, modes: int = 64, profile: str = "default", device: str = "cpu", **kw) -> CoverNetPredictor:
+        from predictors.train import ensure_trained
+
+        folder = ensure_trained(kind, dataroot=dataroot, version=version, modes=modes, profile=profile, device=device)
+        return load_checkpoint(folder, device=device, model=kind, **kw)
+
+    factory.__doc__ = f"The cached default {kind!r} checkpoint (trained first when missing)."
+    return factory
+
+
+for _kind in KINDS:
+    register(_kind)(_trained(_kind))

@@ -1,0 +1,485 @@
+"""Training of the CoverNet image / text / joint predictors: profiles, the loop, checkpoints, resume, the default cache.
+
+`train(...)` fits one model on a nuScenes(-format) train split, validates on
+the val split after every epoch and keeps the best model by validation loss
+(as the paper does) as a checkpoint folder (predictors.models). After each
+epoch it also writes the last state (weights, AdamW moments, RNG) so an
+interrupted run continues with `resume=True` and ends exactly where an
+uninterrupted one would: batches are shuffled with a generator seeded by
+(seed, epoch). `ensure_trained(...)` returns the cached default checkpoint of a
+model, training it (and, for joint, its image and text parts) when missing.
+
+Profiles. `paper` follows the paper: BEiT-B and DistilBERT fully fine-tuned on
+the whole training split (GPU). `default` is sized for the README's first
+command on a 2-core CPU (image + text + joint in at most ~6 minutes): the text
+encoder (offline all-MiniLM-L6-v2) is frozen and its CLS embeddings cached;
+the image encoder (ImageNet EfficientNet-Lite0 on the raster resized to
+`image_size`) keeps its first blocks frozen and cached and fine-tunes the
+rest; each model trains on a seeded subset of the training split; joint
+trains only its blend layer and head on the cached frozen embeddings. See the
+README for the measured time and accuracy cost.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from predictors.covernet import HeadConfig
+from predictors.encoders import ImageEncoderConfig, TextEncoderConfig
+from predictors.models import (PROMPT_OF_KIND, CoverNetModel, ModelConfig, load_model, read_config, save_checkpoint,
+                               state_tensor)
+from predictors.trajectory_sets import EPSILON_TO_MODES, TrajectorySet, trajectory_set_for
+from simeval.errors import UserError
+from simeval.scene import Scene
+
+TRAINABLE = ("image", "text", "text-discrete", "joint")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings of one model."""
+
+    epochs: int = 10  # passes over the (sub-sampled) training split
+    batch_size: int = 64  # samples per step
+    lr: float = 1e-3  # AdamW learning rate
+    weight_decay: float = 1e-4  # AdamW weight decay
+    max_train: int | None = None  # training samples used, a seeded subset (None = the whole split)
+    max_val: int | None = None  # validation samples used (None = the whole split)
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A named set of encoder, head and optimisation settings."""
+
+    name: str
+    image: ImageEncoderConfig
+    text: TextEncoderConfig
+    head: HeadConfig
+    blend_dim: int  # joint: width of the dense layer blending the frozen embeddings
+    train: dict[str, TrainConfig] = field(default_factory=dict)  # per model kind
+
+
+PROFILES: dict[str, Profile] = {
+    # 2-core CPU, ~6 minutes for image + text + joint on the embedded data (see the README for the cost)
+    "default": Profile(
+        name="default",
+        image=ImageEncoderConfig(model="efficientnet-lite0", image_size=128, frozen_blocks=11),
+        text=TextEncoderConfig(model="all-MiniLM-L6-v2", max_length=512, frozen=True),
+        head=HeadConfig(hidden=(512,), dropout=0.1),
+        blend_dim=512,
+        train={
+            "image": TrainConfig(epochs=8, batch_size=64, lr=1e-3, max_train=2000),
+            "text": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=1200),
+            "text-discrete": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=1200),
+            "joint": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=1200),
+        },
+    ),
+    # the paper's encoders, fully fine-tuned on the whole split; meant for a GPU
+    "paper": Profile(
+        name="paper",
+        image=ImageEncoderConfig(model="microsoft/beit-base-patch16-224-pt22k-ft22k", image_size=224, frozen_blocks=0),
+        text=TextEncoderConfig(model="distilbert-base-uncased", max_length=512, frozen=False),
+        head=HeadConfig(hidden=(4096,), dropout=0.0),
+        blend_dim=1024,
+        train={
+            "image": TrainConfig(epochs=20, batch_size=16, lr=2e-5),
+            "text": TrainConfig(epochs=20, batch_size=16, lr=2e-5),
+            "text-discrete": TrainConfig(epochs=20, batch_size=16, lr=2e-5),
+            "joint": TrainConfig(epochs=20, batch_size=64, lr=1e-3),
+        },
+    ),
+}
+
+
+def get_profile(name: str) -> Profile:
+    if name not in PROFILES:
+        raise UserError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}")
+    return PROFILES[name]
+
+
+# --- data -----------------------------------------------------------------------------------------
+
+_SOURCES: dict[tuple, Any] = {}
+_SCENES: dict[tuple[str, str], Scene] = {}
+
+
+def open_source(dataroot=None, version=None, split: str = "train"):
+    """scenarios.nuscenes.NuScenesSource for a split, shared within the process."""
+    key = (str(dataroot) if dataroot else None, version, split)
+    if key not in _SOURCES:
+        from scenarios.nuscenes import NuScenesSource
+
+        _SOURCES[key] = NuScenesSource(dataroot=dataroot, version=version, split=split)
+    return _SOURCES[key]
+
+
+def _scenes(source, tokens: Sequence[str]) -> list[Scene]:
+    out = []
+    for t in tokens:
+        key = (source.fingerprint, t)
+        if key not in _SCENES:
+            _SCENES[key] = source.scene(t)
+        out.append(_SCENES[key])
+    return out
+
+
+def subset(tokens: Sequence[str], n: int | None, seed: int) -> list[str]:
+    """A seeded subset of n tokens (all when n is None or large enough), in a fixed order.
+
+    The same permutation serves every model, so smaller subsets are prefixes of larger ones
+    and the joint model's samples are ones its image and text parts were trained on.
+    """
+    tokens = sorted(tokens)
+    if n is None or n >= len(tokens):
+        return tokens
+    perm = np.random.default_rng(seed).permutation(len(tokens))
+    return [tokens[i] for i in perm[:n]]
+
+
+@dataclass
+class Samples:
+    """Stage-1 features, agent states (N, 3) and futures (N, 12, 2) [m] of a split, in token order."""
+
+    tokens: list[str]
+    features: list[torch.Tensor]
+    state: torch.Tensor
+    future: torch.Tensor
+
+
+def collect(model: CoverNetModel, source, tokens: Sequence[str], desc: str, progress: bool = True, chunk: int = 128) -> Samples:
+    """Build scenes and stage-1 features (cached when frozen) for `tokens`, with a progress bar."""
+    from tqdm.auto import tqdm
+
+    feats: list[torch.Tensor] = []
+    states, futures, kept = [], [], []
+    bar = tqdm(total=len(tokens), desc=desc, unit="sample", disable=not progress, leave=False)
+    for s in range(0, len(tokens), chunk):
+        scenes = [sc for sc in _scenes(source, tokens[s:s + chunk]) if sc.future_xy is not None]
+        if scenes:
+            feats.extend(model.stage1(scenes))
+            states.append(state_tensor(scenes))
+            futures.append(torch.from_numpy(np.stack([sc.future_xy for sc in scenes]).astype(np.float32)))
+            kept.extend(sc.token for sc in scenes)
+        bar.update(min(chunk, len(tokens) - s))
+    bar.close()
+    if not kept:
+        raise UserError(f"{desc}: no sample with a full 6 s future")
+    return Samples(kept, feats, torch.cat(states), torch.cat(futures))
+
+
+# --- the loop -------------------------------------------------------------------------------------
+
+
+def _batches(n: int, batch_size: int, generator: torch.Generator | None) -> list[torch.Tensor]:
+    order = torch.randperm(n, generator=generator) if generator is not None else torch.arange(n)
+    return [order[s:s + batch_size] for s in range(0, n, batch_size)]
+
+
+def evaluate_loss(model: CoverNetModel, samples: Samples, batch_size: int = 256) -> float:
+    """Mean CoverNet loss over `samples` (eval mode, no gradients)."""
+    model.eval()
+    total, n = 0.0, 0
+    with torch.inference_mode():
+        for idx in _batches(len(samples.tokens), batch_size, None):
+            _, loss = model([samples.features[i] for i in idx], samples.state[idx], samples.future[idx])
+            total += float(loss) * len(idx)
+            n += len(idx)
+    return total / max(n, 1)
+
+
+def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    sd = opt.state_dict()
+    tensors = {}
+    for pid, st in sd["state"].items():
+        for name, value in st.items():
+            tensors[f"{pid}.{name}"] = torch.as_tensor(value).detach().cpu().contiguous()
+    return tensors, {"param_groups": sd["param_groups"]}
+
+
+def _restore_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in tensors.items():
+        pid, name = key.split(".", 1)
+        state.setdefault(int(pid), {})[name] = value
+    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+
+
+def fit(model: CoverNetModel, train: Samples, val: Samples, tcfg: TrainConfig, out: Path, seed: int = 0,
+        resume: bool = False, extra: dict[str, Any] | None = None, progress: bool = True, device: str = "cpu") -> dict[str, Any]:
+    """Train, validate each epoch, keep the best checkpoint in `out`; returns the training record."""
+    from tqdm.auto import tqdm
+
+    model.to(device)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    steps_per_epoch = math.ceil(len(train.tokens) / tcfg.batch_size)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tcfg.lr, total_steps=max(1, tcfg.epochs * steps_per_epoch),
+                                                pct_start=0.1, anneal_strategy="cos")
+    state_path = out / "train_state.json"
+    record: dict[str, Any] = {"epochs": tcfg.epochs, "history": [], "best_epoch": None, "best_val_loss": None,
+                              "train_seconds": 0.0, "finished": False}
+    start = 0
+    if resume and state_path.is_file():
+        record = json.loads(state_path.read_text())
+        weights = load_file(str(out / "last.safetensors"))
+        model.load_state_dict(weights, strict=False)
+        opt_tensors = load_file(str(out / "last_optimizer.safetensors"))
+        _restore_optimizer(opt, {k[4:]: v for k, v in opt_tensors.items() if k.startswith("opt.")}, record["optimizer"])
+        sched.load_state_dict(record["scheduler"])
+        torch.set_rng_state(opt_tensors["rng"])
+        start = len(record["history"])
+    for epoch in range(start, tcfg.epochs):
+        t0 = time.perf_counter()
+        model.train()
+        gen = torch.Generator().manual_seed(seed * 100003 + epoch)
+        batches = _batches(len(train.tokens), tcfg.batch_size, gen)
+        bar = tqdm(batches, desc=f"train {model.config.model} epoch {epoch + 1}/{tcfg.epochs}", unit="batch",
+                   disable=not progress, leave=False, mininterval=1.0)
+        running, seen = 0.0, 0
+        for idx in bar:
+            _, loss = model([train.features[i] for i in idx], train.state[idx], train.future[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            running += loss.item() * len(idx)
+            seen += len(idx)
+            bar.set_postfix(loss=f"{running / seen:.3f}")
+        bar.close()
+        val_loss = evaluate_loss(model, val)
+        seconds = time.perf_counter() - t0
+        record["history"].append({"epoch": epoch + 1, "train_loss": running / max(seen, 1), "val_loss": val_loss, "seconds": seconds})
+        record["train_seconds"] += seconds
+        improved = record["best_val_loss"] is None or val_loss < record["best_val_loss"]
+        if improved:
+            record["best_val_loss"], record["best_epoch"] = val_loss, epoch + 1
+        if progress:
+            print(f"  {model.config.model} epoch {epoch + 1}/{tcfg.epochs}: train loss {running / max(seen, 1):.4f}, "
+                  f"val loss {val_loss:.4f}{' (best)' if improved else ''}", flush=True)
+        if improved:
+            save_checkpoint(out, model, extra={**(extra or {}), "training": _public(record)})
+        # the last state, for --resume
+        opt_tensors, opt_meta = _optimizer_tensors(opt)
+        save_checkpoint(out, model, weights_name="last.safetensors")
+        tensors = {f"opt.{k}": v for k, v in opt_tensors.items()}
+        tensors["rng"] = torch.get_rng_state()
+        save_file(tensors, str(out / ".last_optimizer.tmp"))
+        (out / ".last_optimizer.tmp").replace(out / "last_optimizer.safetensors")
+        record["optimizer"], record["scheduler"] = opt_meta, sched.state_dict()
+        _write_json(state_path, record)
+    record["finished"] = True
+    _write_json(state_path, record)
+    # the final record goes into the kept checkpoint's config too
+    cfg = read_config(out)
+    cfg["training"] = _public(record)
+    _write_json(out / "config.json", cfg)
+    return _public(record)
+
+
+def _public(record: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in record.items() if k not in ("optimizer", "scheduler")}
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str))
+    tmp.replace(path)
+
+
+# --- putting it together --------------------------------------------------------------------------
+
+
+def _model_config(kind: str, profile: Profile, tset: TrajectorySet, fingerprint: str, image_model: str | None,
+                  text_model: str | None) -> ModelConfig:
+    image = replace(profile.image, model=image_model) if image_model else profile.image
+    if image_model and image_model != "efficientnet-lite0" and image.frozen_blocks > 0:
+        image = replace(image, frozen_blocks=-1)  # transformers image models freeze all or nothing
+    text = replace(profile.text, model=text_model) if text_model else profile.text
+    text = replace(text, prompt=PROMPT_OF_KIND.get(kind, "bezier"))
+    return ModelConfig(model=kind, num_modes=len(tset), trajectory_set_sha=tset.sha, epsilon_m=tset.epsilon_m,
+                       image=image if kind in ("image", "joint") else None,
+                       text=text if kind != "image" else None,
+                       head=profile.head, blend_dim=profile.blend_dim if kind == "joint" else 0,
+                       profile=profile.name, data_fingerprint=fingerprint)
+
+
+def default_folder(kind: str, profile: str, tset_sha: str, fingerprint: str, overrides: dict[str, Any] | None = None) -> Path:
+    """cache_dir()/checkpoints/<model>-<profile>-<set hash>-<data fingerprint>[-<overrides hash>]."""
+    from simeval.paths import cache_dir
+
+    name = f"{kind}-{profile}-{tset_sha}-{hashlib.sha256(str(fingerprint).encode()).hexdigest()[:12]}"
+    if overrides:
+        name += "-" + hashlib.sha256(json.dumps(overrides, sort_keys=True).encode()).hexdigest()[:8]
+    return cache_dir() / "checkpoints" / name
+
+
+def _finished(folder: Path) -> bool:
+    state = folder / "train_state.json"
+    return (folder / "config.json").is_file() and state.is_file() and json.loads(state.read_text()).get("finished", False)
+
+
+def train(model: str, dataroot=None, version=None, profile: str = "default", modes: int | None = None,
+          epsilon: float | None = None, epochs: int | None = None, batch_size: int | None = None, device: str = "cpu",
+          out: str | Path | None = None, resume: bool = False, seed: int = 0, image_model: str | None = None,
+          text_model: str | None = None, max_train: int | None = None, max_val: int | None = None,
+          progress: bool = True) -> Path:
+    """Train `model` and return its checkpoint folder (the best epoch by validation loss).
+
+    The trajectory set is the greedy cover of the training futures for --modes / --epsilon (default 64 / 8 m).
+    `joint` first makes sure its image and text parts are trained (same data, set and profile).
+    Without `out` the checkpoint goes to the default cache folder (`default_folder`).
+    """
+    if model not in TRAINABLE:
+        raise UserError(f"cannot train {model!r}; trainable models: {', '.join(TRAINABLE)}")
+    prof = get_profile(profile)
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise UserError("--device cuda: no CUDA device is available here (use --device cpu)")
+    tcfg = prof.train[model]
+    overrides = {k: v for k, v in dict(epochs=epochs, batch_size=batch_size, max_train=max_train, max_val=max_val).items()
+                 if v is not None}
+    tcfg = replace(tcfg, **overrides)
+    if tcfg.epochs < 1 or tcfg.batch_size < 1:
+        raise UserError(f"--epochs and --batch-size must be positive, got {tcfg.epochs} and {tcfg.batch_size}")
+    torch.manual_seed(seed)
+    train_src = open_source(dataroot, version, "train")
+    val_src = open_source(dataroot, version, "val")
+    tset = trajectory_set_for(train_src, modes=modes, epsilon=epsilon)
+    cfg = _model_config(model, prof, tset, train_src.fingerprint, image_model, text_model)
+    key = _key_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, **overrides)
+    folder = Path(out) if out is not None else default_folder(model, profile, tset.sha, train_src.fingerprint, key)
+    folder.mkdir(parents=True, exist_ok=True)
+    if (folder / "train_state.json").is_file():
+        state = json.loads((folder / "train_state.json").read_text())
+        if state.get("finished") and (folder / "config.json").is_file() and (resume or out is None):
+            _check_same(folder, cfg, tcfg)
+            return folder
+        if not resume and out is not None:
+            raise UserError(f"{folder} already holds a training run; pass --resume to continue it or choose another --out")
+        _check_same(folder, cfg, tcfg)
+        resume = True
+    elif resume and out is not None:
+        raise UserError(f"--resume: {folder} holds no interrupted training run (no train_state.json)")
+
+    t_start = time.perf_counter()
+    if model == "joint":
+        mdl, cfg = _joint_model(cfg, tset, dataroot, version, profile, device, progress, seed)
+    else:
+        mdl = CoverNetModel(cfg, tset.trajectories)
+    mdl.to(device)
+    n_total = len(train_src.tokens)
+    tr_tokens = subset(train_src.tokens, tcfg.max_train, seed)
+    va_tokens = subset(val_src.tokens, tcfg.max_val, seed)
+    if progress:
+        print(f"simeval train: {model} ({profile} profile) on {len(tr_tokens)} of {n_total} training samples, "
+              f"{len(va_tokens)} validation samples, {len(tset)} trajectories (epsilon {tset.epsilon_m:g} m) -> {folder}", flush=True)
+    _write_json(folder / "train_request.json", {"model": cfg.to_json(), "train": asdict(tcfg), "seed": seed})
+    t0 = time.perf_counter()
+    tr = collect(mdl, train_src, tr_tokens, f"{model}: features of the training samples", progress)
+    va = collect(mdl, val_src, va_tokens, f"{model}: features of the validation samples", progress)
+    feature_seconds = time.perf_counter() - t0
+    extra = {"data": {"train_samples": len(tr.tokens), "val_samples": len(va.tokens), "train_split_size": n_total,
+                      "dataroot": str(dataroot) if dataroot else "embedded", "version": version},
+             "train_config": asdict(tcfg), "seed": seed, "trajectory_set": {"sha": tset.sha, "size": len(tset),
+                                                                            "epsilon_m": tset.epsilon_m, "source": tset.source}}
+    record = fit(mdl, tr, va, tcfg, folder, seed=seed, resume=resume, extra=extra, progress=progress, device=device)
+    total = time.perf_counter() - t_start
+    cfg_json = read_config(folder)
+    cfg_json["training"].update({"feature_seconds": feature_seconds, "total_seconds": total})
+    _write_json(folder / "config.json", cfg_json)
+    if progress:
+        print(f"simeval train: {model} done in {total:.0f} s (features {feature_seconds:.0f} s); best val loss "
+              f"{record['best_val_loss']:.4f} at epoch {record['best_epoch']}; checkpoint {folder}", flush=True)
+    return folder
+
+
+def _check_same(folder: Path, cfg: ModelConfig, tcfg: TrainConfig) -> None:
+    """A run found in `folder` must have been started with the same model, set, prompt and encoders."""
+    path = folder / "train_request.json"
+    if not path.is_file():
+        return
+    old = json.loads(path.read_text())
+    prev = ModelConfig.from_json(old["model"])
+    checks = [("model", prev.model, cfg.model), ("trajectory set", prev.trajectory_set_sha, cfg.trajectory_set_sha),
+              ("prompt type", prev.prompt, cfg.prompt),
+              ("image encoder", prev.image and prev.image.model, cfg.image and cfg.image.model),
+              ("text encoder", prev.text and prev.text.model, cfg.text and cfg.text.model),
+              ("data", prev.data_fingerprint, cfg.data_fingerprint), ("profile", prev.profile, cfg.profile)]
+    for what, a, b in checks:
+        if a != b:
+            raise UserError(f"{folder}: the run there was started for {what} {a!r}, not {b!r}; choose another --out")
+    if old.get("train") != asdict(tcfg):
+        raise UserError(f"{folder}: the run there used training settings {old.get('train')}, not {asdict(tcfg)}; "
+                        "resume with the same settings or choose another --out")
+
+
+def _joint_model(cfg: ModelConfig, tset: TrajectorySet, dataroot, version, profile: str, device: str, progress: bool,
+                 seed: int) -> tuple[CoverNetModel, ModelConfig]:
+    """The joint model built on its trained image and text parts (trained first when missing), encoders frozen."""
+    parts = {}
+    for part in ("image", "text"):
+        folder = ensure_trained(part, dataroot=dataroot, version=version, modes=EPSILON_TO_MODES[tset.epsilon_m],
+                                profile=profile, device=device, progress=progress, seed=seed,
+                                **({"image_model": cfg.image.model} if part == "image" else {"text_model": cfg.text.model}))
+        parts[part] = folder
+    part_models = {}
+    for part, folder in parts.items():
+        m, pcfg = load_model(folder, device="cpu", model=part, trajectory_set_sha=tset.sha)
+        part_models[part] = (m, pcfg)
+    img_cfg = part_models["image"][0].config.image
+    txt_cfg = part_models["text"][0].config.text
+    cfg = replace(cfg, image=img_cfg, text=txt_cfg,
+                  parts={p: f"{Path(f).name}@{_weights_digest(f)}" for p, f in parts.items()})
+    model = CoverNetModel(cfg, tset.trajectories)
+    model.image.load_state_dict(part_models["image"][0].image.state_dict())
+    model.text.load_state_dict(part_models["text"][0].text.state_dict())
+    model.image.requires_grad_(False)
+    model.text.requires_grad_(False)
+    return model, cfg
+
+
+def _weights_digest(folder: Path) -> str:
+    h = hashlib.sha256((Path(folder) / "model.safetensors").read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _key_overrides(profile: Profile, seed: int = 0, image_model: str | None = None, text_model: str | None = None,
+                   **settings: Any) -> dict[str, Any]:
+    """The settings that differ from the profile's defaults: they become part of the default folder's name."""
+    out = {k: v for k, v in settings.items() if v is not None}
+    if seed:
+        out["seed"] = seed
+    if image_model and image_model != profile.image.model:
+        out["image_model"] = image_model
+    if text_model and text_model != profile.text.model:
+        out["text_model"] = text_model
+    return out
+
+
+def ensure_trained(model: str, dataroot=None, version=None, modes: int = 64, profile: str = "default", device: str = "cpu",
+                   progress: bool = True, seed: int = 0, image_model: str | None = None, text_model: str | None = None) -> Path:
+    """The cached default checkpoint folder of `model`; trained first (one line, then tqdm progress) when missing.
+
+    Cached under `cache_dir()/checkpoints`, keyed by model, profile, trajectory-set hash and data fingerprint.
+    """
+    if model not in TRAINABLE:
+        raise UserError(f"{model!r} is not a trained model; trained models: {', '.join(TRAINABLE)}")
+    prof = get_profile(profile)
+    src = open_source(dataroot, version, "train")
+    tset = trajectory_set_for(src, modes=modes)
+    folder = default_folder(model, profile, tset.sha, src.fingerprint,
+                            _key_overrides(prof, seed=seed, image_model=image_model, text_model=text_model))
+    if _finished(folder):
+        return folder
+    print(f"simeval: no trained {model!r} checkpoint for these data yet; training it now ({profile} profile, "
+          f"{len(tset)} trajectories) into {folder}", flush=True)
+    return train(model, dataroot=dataroot, version=version, profile=profile, modes=modes, device=device, seed=seed,
+                 image_model=image_model, text_model=text_model, progress=progress)

@@ -1,0 +1,258 @@
+"""Fixed trajectory sets for CoverNet: greedy set cover of training futures, the official nuScenes files, caching.
+
+CoverNet classifies over a fixed set of trajectories that covers the training
+futures: every future lies within epsilon of some member under the max
+pointwise distance. The greedy cover (take the trajectory that covers the most
+still-uncovered futures, repeat) is CoverNet's construction; the official
+nuScenes sets `epsilon_8.pkl`, `epsilon_4.pkl`, `epsilon_2.pkl` hold 64, 415
+and 2206 trajectories. Those pickles are read with `load_official`, a
+restricted unpickler that accepts lists of float arrays (nested lists or numpy
+float arrays) and refuses every other global, so a crafted file cannot run
+code.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from simeval.errors import UserError
+from simeval.scene import FUTURE_STEPS
+
+MODES_TO_EPSILON = {64: 8.0, 415: 4.0, 2206: 2.0}  # official set size -> its tolerance [m]
+EPSILON_TO_MODES = {v: k for k, v in MODES_TO_EPSILON.items()}
+COVER_VERSION = "greedy-maxdist-v1"  # bump when the construction changes (part of the cache key)
+MAX_CANDIDATES = 20000  # futures used for the cover; more are subsampled (seeded) to bound memory
+
+
+@dataclass(frozen=True)
+class TrajectorySet:
+    """A fixed set of K trajectories the CoverNet head classifies over.
+
+    trajectories: (K, 12, 2) float32 [m], agent frame, 0.5 s .. 6 s at 2 Hz.
+    epsilon_m:    [m] cover tolerance it was built for (None when unknown).
+    source:       where it came from ("greedy cover of <fingerprint>" or a file path).
+    """
+
+    trajectories: np.ndarray
+    epsilon_m: float | None = None
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        traj = np.ascontiguousarray(np.asarray(self.trajectories, dtype=np.float32))
+        if traj.ndim != 3 or traj.shape[1:] != (FUTURE_STEPS, 2) or len(traj) == 0:
+            raise ValueError(f"TrajectorySet.trajectories: expected shape (K>0, {FUTURE_STEPS}, 2), got {traj.shape}")
+        if not np.all(np.isfinite(traj)):
+            raise ValueError("TrajectorySet.trajectories: contains NaN or inf")
+        traj.setflags(write=False)
+        object.__setattr__(self, "trajectories", traj)
+
+    def __len__(self) -> int:
+        return len(self.trajectories)
+
+    @property
+    def sha(self) -> str:
+        """Content hash (sha256 of the float32 trajectories, first 16 hex digits): checkpoints record it."""
+        return hashlib.sha256(self.trajectories.tobytes()).hexdigest()[:16]
+
+
+def max_pointwise_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, T, 2), (M, T, 2) -> (N, M) [m]: max over time of the Euclidean distance."""
+    d = np.sqrt(((a[:, None] - b[None]) ** 2).sum(-1))  # (N, M, T)
+    return d.max(-1)
+
+
+def greedy_cover(futures: np.ndarray, epsilon_m: float) -> np.ndarray:
+    """Indices of a greedy epsilon-cover of `futures` (N, T, 2) under the max pointwise distance.
+
+    Candidates are the futures themselves. A future l is covered by k when
+    max_t |k_t - l_t| < epsilon. Each step takes the candidate covering the most
+    uncovered futures (lowest index on ties), so the result is deterministic.
+    Returns (K,) int64 indices in selection order.
+    """
+    futures = np.asarray(futures, dtype=np.float32)
+    if futures.ndim != 3 or futures.shape[-1] != 2 or len(futures) == 0:
+        raise ValueError(f"greedy_cover: expected futures of shape (N>0, T, 2), got {futures.shape}")
+    if not epsilon_m > 0:
+        raise ValueError(f"greedy_cover: epsilon must be positive, got {epsilon_m!r}")
+    n = len(futures)
+    from scipy import sparse
+
+    chunk = max(8, 1_000_000 // n)  # rows per distance block: ~100 MB of temporaries
+
+    rows, cols = [], []
+    for start in range(0, n, chunk):  # the cover relation is symmetric; store it sparse
+        block = max_pointwise_distance(futures[start:start + chunk], futures) < epsilon_m  # (c, N)
+        r, c = np.nonzero(block)
+        rows.append(r + start)
+        cols.append(c)
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    cover = sparse.csr_matrix((np.ones(len(r), dtype=np.int32), (r, c)), shape=(n, n))
+    counts = np.asarray(cover.sum(axis=1)).ravel().astype(np.int64)  # uncovered futures each candidate covers
+    uncovered = np.ones(n, dtype=bool)
+    chosen = []
+    while uncovered.any():
+        j = int(np.argmax(counts))
+        chosen.append(j)
+        newly = cover.indices[cover.indptr[j]:cover.indptr[j + 1]]
+        newly = newly[uncovered[newly]]
+        uncovered[newly] = False
+        # every candidate that covered a newly covered future now covers one fewer (symmetry: column = row)
+        dec = np.bincount(np.concatenate([cover.indices[cover.indptr[i]:cover.indptr[i + 1]] for i in newly]), minlength=n)
+        counts -= dec
+    return np.asarray(chosen, dtype=np.int64)
+
+
+def build_cover_set(futures: np.ndarray, epsilon_m: float, source: str = "", seed: int = 0) -> TrajectorySet:
+    """Greedy cover of training futures (N, 12, 2) at `epsilon_m` [m]; more than MAX_CANDIDATES are subsampled."""
+    futures = np.asarray(futures, dtype=np.float32)
+    if len(futures) > MAX_CANDIDATES:
+        idx = np.sort(np.random.default_rng(seed).choice(len(futures), MAX_CANDIDATES, replace=False))
+        futures = futures[idx]
+    idx = greedy_cover(futures, epsilon_m)
+    return TrajectorySet(futures[idx], epsilon_m, source or f"greedy cover of {len(futures)} futures")
+
+
+def covers(tset: TrajectorySet, futures: np.ndarray) -> np.ndarray:
+    """(N,) bool: whether each future lies within the set's epsilon of some member."""
+    if tset.epsilon_m is None:
+        raise ValueError("covers: the trajectory set has no epsilon")
+    futures = np.asarray(futures, dtype=np.float32)
+    return np.concatenate([(max_pointwise_distance(futures[s:s + 512], tset.trajectories) < tset.epsilon_m).any(1)
+                           for s in range(0, len(futures), 512)])
+
+
+# --- the official nuScenes files -----------------------------------------------------------------
+
+
+class _SafeUnpickler(pickle.Unpickler):
+    """Allows only what a list of float arrays needs: numpy's array reconstruction with float dtypes."""
+
+    _RECONSTRUCT = {("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct")}
+    _DTYPE = {("numpy", "dtype")}
+    _NDARRAY = {("numpy", "ndarray")}
+
+    def find_class(self, module: str, name: str):
+        if (module, name) in self._RECONSTRUCT:
+            return _checked_reconstruct
+        if (module, name) in self._DTYPE:
+            return _checked_dtype
+        if (module, name) in self._NDARRAY:
+            return np.ndarray
+        raise pickle.UnpicklingError(
+            f"refusing to load {module}.{name}: a trajectory-set file may only hold lists of float arrays")
+
+
+def _checked_reconstruct(subtype, shape, dtype):
+    from numpy.core.multiarray import _reconstruct
+
+    if subtype is not np.ndarray:
+        raise pickle.UnpicklingError(f"refusing to build an array of type {subtype!r}")
+    return _reconstruct(np.ndarray, shape, _checked_dtype(dtype))
+
+
+def _checked_dtype(spec, align=False, copy=False):
+    if isinstance(spec, np.dtype):
+        dt = spec
+    elif isinstance(spec, (str, bytes)):
+        dt = np.dtype(spec.decode() if isinstance(spec, bytes) else spec)
+    else:
+        raise pickle.UnpicklingError(f"refusing dtype {spec!r}")
+    if dt.kind not in "fiub" or dt.hasobject:  # 'b' appears in the byte-placeholder dtype numpy pickles use
+        raise pickle.UnpicklingError(f"refusing array dtype {dt} (only numeric arrays are allowed)")
+    return np.dtype(dt, align, copy)
+
+
+def safe_unpickle(data: bytes):
+    """Unpickle `data` allowing only builtin containers, numbers and numeric numpy arrays."""
+    return _SafeUnpickler(io.BytesIO(data)).load()
+
+
+def load_official(path: str | Path) -> TrajectorySet:
+    """Load an official nuScenes trajectory set (`epsilon_8.pkl` etc.): a list of (12, 2) float arrays / lists."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"trajectory-set file not found: {path}")
+    try:
+        obj = safe_unpickle(path.read_bytes())
+    except pickle.UnpicklingError as exc:
+        raise UserError(f"{path}: not loaded: {exc}") from exc
+    except Exception as exc:  # truncated or garbled file
+        raise UserError(f"{path}: not a readable trajectory-set pickle ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(obj, (list, tuple, np.ndarray)) or len(obj) == 0:
+        raise UserError(f"{path}: expected a non-empty list of trajectories, got {type(obj).__name__}")
+    try:
+        arr = np.asarray([np.asarray(t, dtype=np.float64) for t in obj], dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise UserError(f"{path}: the trajectories are not all float arrays of one shape ({exc})") from exc
+    if arr.ndim != 3 or arr.shape[1:] != (FUTURE_STEPS, 2):
+        raise UserError(f"{path}: expected trajectories of shape (K, {FUTURE_STEPS}, 2), got {arr.shape}")
+    eps = {"epsilon_8": 8.0, "epsilon_4": 4.0, "epsilon_2": 2.0}.get(path.stem)
+    return TrajectorySet(arr, eps, str(path))
+
+
+# --- building from a dataset, with a cache -------------------------------------------------------
+
+
+def resolve_epsilon(modes: int | None = None, epsilon: float | None = None) -> float:
+    """--modes 64|415|2206 or --epsilon 8|4|2 -> epsilon [m] (default 8, i.e. 64 official modes)."""
+    if modes is not None and epsilon is not None:
+        raise UserError("give --modes or --epsilon, not both")
+    if epsilon is not None:
+        if float(epsilon) not in EPSILON_TO_MODES:
+            raise UserError(f"unsupported epsilon {epsilon!r}; choose one of 8, 4, 2 [m]")
+        return float(epsilon)
+    if modes is None:
+        return 8.0
+    if int(modes) not in MODES_TO_EPSILON:
+        raise UserError(f"unsupported --modes {modes!r}; choose one of {', '.join(map(str, MODES_TO_EPSILON))}")
+    return MODES_TO_EPSILON[int(modes)]
+
+
+def training_futures(source) -> np.ndarray:
+    """(N, 12, 2) [m] agent-frame futures of every token of `source` (a scenarios.nuscenes.NuScenesSource).
+
+    Read through the devkit's PredictHelper when the source has one (no map work), else
+    from its scenes; tokens with a future shorter than 6 s are skipped.
+    """
+    out = []
+    helper = getattr(source, "helper", None)
+    for token in source.tokens:
+        if helper is not None:
+            instance, sample = token.split("_")
+            fut = helper.get_future_for_agent(instance, sample, seconds=FUTURE_STEPS / 2.0, in_agent_frame=True)
+        else:  # a source without the devkit: read the futures from its scenes
+            fut = source.scene(token).future_xy
+        if fut is not None and len(fut) == FUTURE_STEPS:
+            out.append(fut)
+    if not out:
+        raise UserError(f"no token of {source!r} has a full 6 s future; cannot build a trajectory set")
+    return np.asarray(out, dtype=np.float32)
+
+
+def trajectory_set_for(source, modes: int | None = None, epsilon: float | None = None, cache: Path | None = None) -> TrajectorySet:
+    """The greedy-cover set of `source`'s futures (its training split) for --modes / --epsilon, cached.
+
+    Cached under `cache_dir()/trajectory_sets`, keyed by the source fingerprint, split, epsilon and
+    the construction version; the file holds only a float32 array (np.load without pickle).
+    """
+    from simeval.paths import cache_dir
+
+    eps = resolve_epsilon(modes, epsilon)
+    folder = Path(cache) if cache is not None else cache_dir() / "trajectory_sets"
+    folder.mkdir(parents=True, exist_ok=True)
+    split = getattr(source, "split", "train")
+    key = hashlib.sha256(f"{source.fingerprint}|{split}|{eps}|{COVER_VERSION}".encode()).hexdigest()[:16]
+    path = folder / f"eps{eps:g}_{key}.npy"
+    label = f"greedy cover (eps {eps:g} m) of the {split} futures of {source.fingerprint}"
+    if path.is_file():
+        return TrajectorySet(np.load(path, allow_pickle=False), eps, label)
+    tset = build_cover_set(training_futures(source), eps, label)
+    tmp = path.with_suffix(".tmp.npy")
+    np.save(tmp, tset.trajectories, allow_pickle=False)
+    tmp.replace(path)
+    return tset
