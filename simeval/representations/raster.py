@@ -271,6 +271,27 @@ def _overlay(image: np.ndarray, layer: np.ndarray, mask: np.ndarray | None = Non
     cv2.copyTo(layer, drawn if mask is None else cv2.bitwise_and(drawn, mask), image)
 
 
+def _segment_runs(p0: np.ndarray, p1: np.ndarray, colors: np.ndarray, frame: _Frame, thickness: int):
+    """Yield (points (M, 2), colour) polylines: consecutive segments that join end to start and share a colour.
+
+    OpenCV draws a polyline as its segments with a round cap at every vertex, exactly
+    the pixels of the separate `cv2.line` calls when the colour is the same, at a
+    fraction of the calls. Segments that cannot touch the raster are dropped first.
+    """
+    pad = (thickness + 2) * _ONE
+    lo = np.minimum(p0, p1)
+    hi = np.maximum(p0, p1)
+    visible = (hi[:, 0] >= -pad) & (lo[:, 0] <= frame.cols * _ONE + pad) & (hi[:, 1] >= -pad) & (lo[:, 1] <= frame.rows * _ONE + pad)
+    idx = np.flatnonzero(visible)
+    if len(idx) == 0:
+        return
+    p0, p1, colors = p0[idx], p1[idx], colors[idx]
+    joined = (idx[1:] == idx[:-1] + 1) & (p1[:-1] == p0[1:]).all(1) & (colors[1:] == colors[:-1]).all(1)
+    breaks = np.concatenate([[0], np.flatnonzero(~joined) + 1, [len(idx)]])
+    for a, b in zip(breaks[:-1].tolist(), breaks[1:].tolist()):
+        yield np.concatenate([p0[a:b], p1[b - 1:b]]), colors[a].tolist()
+
+
 def _draw_crisp(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConfig) -> None:
     """Lanes and agents straight into the agent-frame raster (uint8, 1/16 px vertices)."""
     mask = frame.canvas_mask() if config.devkit_clip else None
@@ -278,10 +299,9 @@ def _draw_crisp(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterCo
     starts, ends, colors = _lane_segments(scene, frame)
     thickness = int(config.lane_thickness_px)
     if len(starts):
-        p0s = frame.to_image(starts - frame.half).tolist()
-        p1s = frame.to_image(ends - frame.half).tolist()
-        for p0, p1, c in zip(p0s, p1s, np.floor(colors + 1e-6).astype(int).tolist()):
-            cv2.line(target, p0, p1, c, thickness=thickness, lineType=cv2.LINE_8, shift=_SHIFT)
+        for run, color in _segment_runs(frame.to_image(starts - frame.half), frame.to_image(ends - frame.half),
+                                        np.floor(colors + 1e-6).astype(int), frame, thickness):
+            cv2.polylines(target, [run], False, color, thickness=thickness, lineType=cv2.LINE_8, shift=_SHIFT)
     corners, box_colors = _agent_boxes(scene, frame, config)
     polys = frame.to_image(corners.reshape(-1, 2) - frame.half).reshape(-1, 4, 2)
     for poly, color in zip(polys, box_colors):
