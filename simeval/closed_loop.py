@@ -10,7 +10,8 @@ Metrics follow nuPlan's names where they match:
 - `mean_speed_mps`, `min_ttc_s` (nuPlan `time_to_collision_within_bound`, unbounded here: the smallest
   gap / closing speed to a vehicle ahead whose box overlaps the ego's lateral extent, constant velocities;
   None when nothing ahead was ever closing in), `time_to_first_collision_s`, `length_s`, `steps`.
-- replay only: `distance_to_log_m`, the mean distance from the ego to the logged ego path [m].
+- replay only: `distance_to_log_m`, the mean distance from the ego to where the logged ego was at the same
+  time [m] (a distance to the path alone would not see an ego that lags behind or stands still).
 Summary: the collision rate with its 95 % Wilson interval, the means of the rest.
 """
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 import shapely
-from shapely.geometry import LineString, Polygon
+from shapely.geometry import Polygon
 
 from simeval.scene import Scene
 
@@ -144,7 +145,7 @@ class EpisodeMetrics:
     min_ttc_s:                 [s] smallest time to collision (None: never closing in on anything).
     time_to_first_collision_s: [s] from the start to the first collision (None: no collision).
     length_s:                  [s] simulated duration; steps: policy steps.
-    distance_to_log_m:         [m] mean distance to the logged ego path (nuScenes replay; None elsewhere).
+    distance_to_log_m:         [m] mean distance to the logged ego at the same time (nuScenes replay; None elsewhere).
     """
 
     collision: bool
@@ -162,9 +163,8 @@ class EpisodeMetrics:
 class MetricsAccumulator:
     """Collects one episode's metrics from the Scene seen after each step."""
 
-    def __init__(self, dt_s: float, logged_path_world: np.ndarray | None = None) -> None:
+    def __init__(self, dt_s: float) -> None:
         self.dt_s = dt_s
-        self._path = LineString(logged_path_world) if logged_path_world is not None and len(logged_path_world) >= 2 else None
         self._prev_xy: np.ndarray | None = None
         self.steps = 0
         self.collision = False
@@ -182,8 +182,9 @@ class MetricsAccumulator:
         self.offroad |= is_offroad(scene)
         self.min_ttc = min(self.min_ttc, time_to_collision_s(scene))
 
-    def update(self, scene: Scene, collided: bool) -> None:
-        """The scene after one policy step; `collided` is the simulator's verdict for that step."""
+    def update(self, scene: Scene, collided: bool, log_distance_m: float | None = None) -> None:
+        """The scene after one policy step; `collided` is the simulator's verdict for that step,
+        `log_distance_m` [m] the distance to the logged ego at that time (replay only)."""
         self.steps += 1
         xy = np.array([scene.pose.x_m, scene.pose.y_m])
         if self._prev_xy is not None:
@@ -192,8 +193,8 @@ class MetricsAccumulator:
         self.speeds.append(float(scene.target.speed_mps))
         self.offroad |= is_offroad(scene)
         self.min_ttc = min(self.min_ttc, time_to_collision_s(scene))
-        if self._path is not None:
-            self.log_distances.append(float(self._path.distance(shapely.Point(xy))))
+        if log_distance_m is not None:
+            self.log_distances.append(float(log_distance_m))
         if collided and not self.collision:
             self.collision = True
             self.first_collision_s = self.steps * self.dt_s
@@ -541,11 +542,11 @@ def run_replay_episode(env, policy) -> EpisodeMetrics:
     """Drive one NuScenesReplay episode with a PredictorPolicy-like policy (act(scene) -> action)."""
     env.reset(seed=0)
     policy.reset()
-    metrics = MetricsAccumulator(dt_s=env.policy_dt_s, logged_path_world=env.logged_path_world)
+    metrics = MetricsAccumulator(dt_s=env.policy_dt_s)
     metrics.start(env.scene)
     while True:
         _, _, terminated, truncated, info = env.step(policy.act(env.scene))
-        metrics.update(env.scene, collided=bool(info["collision"]))
+        metrics.update(env.scene, collided=bool(info["collision"]), log_distance_m=info["distance_to_logged_ego_m"])
         if terminated or truncated:
             break
     return metrics.result()

@@ -149,3 +149,30 @@ def test_wilson_interval_known_values():
     s = summarize([{"collision": True, "at_fault_collision": None, "progress_m": 1.0, "error": None},
                    {"collision": False, "at_fault_collision": None, "progress_m": 3.0, "error": None}])
     assert s["collision_rate"] == 0.5 and s["undecided_faults"] == 1 and s["progress_m"] == 2.0
+
+
+class LogFollower:
+    """Test predictor: the logged future the replay env puts in each Scene."""
+
+    name = "log"
+
+    def predict(self, scenes):
+        from predictors.base import Prediction
+
+        return [Prediction(s.future_xy[None], np.ones(1)) for s in scenes]
+
+
+def test_replay_table_with_a_log_following_policy_stays_on_the_log(small_dataroot):
+    from scenarios.nuscenes import NuScenesSource
+    from simeval.closed_loop import replay_table
+    from simeval.gym.replay import replay_starts
+
+    source = NuScenesSource(dataroot=small_dataroot, version="v1.0-trainval", split="val")
+    rows, summary = replay_table(LogFollower(), source, progress=False)
+    assert len(rows) == len(replay_starts(source)) == len({source.nusc.get("sample", t.split("_")[1])["scene_token"]
+                                                            for t in source.tokens})
+    assert all(r["error"] is None for r in rows), rows
+    assert summary["collision_rate"] == 0.0 and summary["drivable_area_compliance"] == 1.0
+    assert summary["distance_to_log_m"] < 1.0  # pure pursuit + bicycle track the log within a metre
+    cv_rows, cv_summary = replay_table(create("cv"), source, limit=1, progress=False)
+    assert len(cv_rows) == 1 and cv_summary["distance_to_log_m"] >= 0.0

@@ -57,5 +57,42 @@ def test_nuscenes_replay_passes_check_env(small_dataroot):
         obs, reward, terminated, truncated, info = env.step(np.zeros(2, dtype=np.float32))
         steps += 1
     u = env.unwrapped
-    assert steps == u.max_steps  # the episode lasts the remaining log
-    assert "collision" in info and "offroad" in info
+    assert steps == u.max_steps or info["collision"]  # the episode lasts the remaining log (or ends in a crash)
+    assert "offroad" in info and info["time_s"] == pytest.approx(0.5 * steps)
+
+
+def test_replay_agents_follow_their_log(small_dataroot):
+    from scenarios.nuscenes import NuScenesSource
+    from simeval.geometry import agent_to_world
+    from simeval.gym.replay import NuScenesReplay
+
+    source = NuScenesSource(dataroot=small_dataroot, version="v1.0-trainval", split="val")
+    env = NuScenesReplay(source=source)
+    env.reset(seed=0)
+    start = source.nusc.get("sample", env.start_sample)
+    nxt = source.nusc.get("sample", start["next"])
+    dt = 1e-6 * (nxt["timestamp"] - start["timestamp"])
+    assert dt == pytest.approx(0.5, abs=1e-3)  # so policy step 1 is the next keyframe
+    env.step(np.array([1.0, 0.5], dtype=np.float32))  # whatever the ego does, the others replay
+    logged = {a["instance_token"]: a["translation"][:2] for a in source.helper.get_annotations_for_sample(nxt["token"])}
+    assert env.scene.agents
+    for agent in env.scene.agents:
+        assert agent_to_world(agent.xy, env.scene.pose) == pytest.approx(logged[agent.token], abs=1e-6)
+
+
+def test_replay_detects_collisions_and_offroad(small_dataroot):
+    from scenarios.nuscenes import NuScenesSource
+    from simeval.gym.replay import NuScenesReplay
+
+    source = NuScenesSource(dataroot=small_dataroot, version="v1.0-trainval", split="val")
+    env = NuScenesReplay(source=source)
+    env.reset(seed=0)
+    other = next(iter(env.tracks.values()))
+    xy, yaw = other.at(0.1)
+    env.state = [float(xy[0]), float(xy[1]), yaw, 0.0]  # parked on top of another agent
+    *_, terminated, _, info = env.step(np.zeros(2, dtype=np.float32))
+    assert info["collision"] and terminated
+    env.reset(seed=0)
+    env.state = [env.state[0] + 5000.0, env.state[1], env.state[2], 0.0]  # far from any road
+    *_, info = env.step(np.zeros(2, dtype=np.float32))
+    assert info["offroad"] and not info["collision"]
