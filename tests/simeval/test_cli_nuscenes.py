@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import csv
 import json
+import zlib
 
 import numpy as np
 import pytest
@@ -13,6 +14,20 @@ from simeval.geometry import agent_to_world
 from simeval.report import TABLE_I_COLUMNS, ModelResult, format_table, read_metrics_json, table_i, write_metrics_csv, write_metrics_json
 from simeval.scene import Pose, Scene, TargetAgent
 from simeval.submission import SubmissionWriter, load_submission, submission_record, validate_records
+
+
+@pytest.fixture(autouse=True, scope="module")
+def isolated_cache(tmp_path_factory):
+    """Trajectory sets and feature caches these tests build go to a temporary SIMEVAL_HOME, not the user's."""
+    import os
+
+    old = os.environ.get("SIMEVAL_HOME")
+    os.environ["SIMEVAL_HOME"] = str(tmp_path_factory.mktemp("simeval_home"))
+    yield
+    if old is None:
+        os.environ.pop("SIMEVAL_HOME", None)
+    else:
+        os.environ["SIMEVAL_HOME"] = old
 
 
 def toy_scene(yaw=0.6):
@@ -75,3 +90,178 @@ def test_format_table_aligns_columns():
     lines = text.splitlines()
     assert len({len(line) for line in lines[1:]}) == 1
     assert lines[3].endswith("12.35")
+
+
+# ---------------------------------------------------------------- end to end on the generated dataset
+
+def official_config_without_offroad():
+    """predict_2020_icra.json as the devkit loads it, minus OffRoadRate (it rasterizes whole maps: GBs, minutes)."""
+    from pathlib import Path
+
+    import nuscenes.eval.prediction as devkit_prediction
+    from nuscenes.eval.prediction.config import PredictionConfig
+    from nuscenes.eval.prediction.metrics import deserialize_metric
+
+    cfg = json.loads((Path(devkit_prediction.__file__).parent / "configs" / "predict_2020_icra.json").read_text())
+    return PredictionConfig([deserialize_metric(m, None) for m in cfg["metrics"] if m["name"] != "OffRoadRate"],
+                            seconds=cfg["seconds"])
+
+
+def assert_equals_devkit(records, helper, ours: dict):
+    from nuscenes.eval.prediction.compute_metrics import compute_metrics
+
+    theirs = compute_metrics(records, helper, official_config_without_offroad())
+    assert set(theirs) == set(ours) - {"OffRoadRate"}
+    for name, aggs in theirs.items():
+        np.testing.assert_allclose(ours[name]["RowMean"], aggs["RowMean"], atol=1e-6, rtol=0)
+
+
+class JitterPredictor:
+    """A real multi-mode predictor for the parity test: K_i modes around constant velocity, K_i in 1..30."""
+
+    name = "jitter"
+
+    def predict(self, scenes):
+        from predictors.physics import constant_velocity_heading
+
+        out = []
+        for s in scenes:
+            rng = np.random.default_rng(zlib.crc32(s.token.encode()))
+            k = int(rng.choice([1, 3, 7, 12, 30]))
+            base = constant_velocity_heading(s.target.speed_mps)[None]
+            traj = base + rng.normal(0, 1.5, size=(k, 12, 2)).cumsum(axis=1)
+            p = rng.random(k)
+            out.append(Prediction(traj, p / p.sum()))
+        return out
+
+    def num_parameters(self):
+        return 0
+
+
+@pytest.fixture(scope="module")
+def val_source(small_dataroot):
+    from scenarios.nuscenes import NuScenesSource
+
+    return NuScenesSource(dataroot=str(small_dataroot), version="v1.0-trainval", split="val")
+
+
+def test_end_to_end_parity_with_devkit_compute_metrics(val_source, tmp_path):
+    from simeval.commands.nuscenes import run_model
+
+    scenes = [val_source.scene(t) for t in val_source.tokens[:40]]
+    result = run_model("jitter", JitterPredictor(), scenes, tmp_path, batch_size=16, checkpoint="")
+    records = load_submission(tmp_path / result.submission)  # every record passes the devkit's is_valid
+    assert len(records) == 40 and max(len(r["probabilities"]) for r in records) == 25
+    assert_equals_devkit(records, val_source.helper, result.devkit)
+
+
+def test_cli_limit_writes_table_metrics_and_submission(small_dataroot, tmp_path, capsys):
+    from simeval.cli import main
+
+    out = tmp_path / "run"
+    rc = main(["nuscenes", "--model", "cv", "--dataroot", str(small_dataroot), "--version", "v1.0-trainval",
+               "--limit", "25", "--batch-size", "8", "--out", str(out), "--open-loop-only"])
+    assert rc == 0
+    stdout = capsys.readouterr().out
+    assert "minADE_1" in stdout and "MissRate_10" in stdout and "Params" in stdout
+    assert {p.name for p in out.iterdir()} == {"metrics.json", "metrics.csv", "submission_cv.json"}
+    records = json.loads((out / "submission_cv.json").read_text())
+    assert len(records) == 25
+    for rec in records:
+        DevkitPrediction.deserialize(rec)  # Prediction.is_valid
+    meta, results = read_metrics_json(out / "metrics.json")
+    assert meta["tokens"] == 25 and meta["split"] == "val" and results[0].samples == 25
+    from nuscenes import NuScenes
+    from nuscenes.prediction import PredictHelper
+
+    helper = PredictHelper(NuScenes("v1.0-trainval", dataroot=str(small_dataroot), verbose=False))
+    assert_equals_devkit(records, helper, results[0].devkit)
+    with open(out / "metrics.csv") as f:
+        row = next(csv.DictReader(f))
+    assert float(row["minADE_1"]) == pytest.approx(results[0].metrics["MinADEK_1"])
+
+
+@pytest.fixture(scope="module")
+def dataroot_without_val(small_dataroot, tmp_path_factory):
+    """The small dataroot (tables and maps linked) whose prediction split file lists no val scene."""
+    from nuscenes.utils.splits import create_splits_scenes
+
+    root = tmp_path_factory.mktemp("noval")
+    (root / "v1.0-trainval").symlink_to(small_dataroot / "v1.0-trainval")
+    (root / "maps" / "prediction").mkdir(parents=True)
+    for item in (small_dataroot / "maps").iterdir():
+        if item.name != "prediction":
+            (root / "maps" / item.name).symlink_to(item)
+    scenes = json.loads((small_dataroot / "maps" / "prediction" / "prediction_scenes.json").read_text())
+    val = set(create_splits_scenes()["val"])
+    kept = {name: toks for name, toks in scenes.items() if name not in val}
+    assert len(kept) < len(scenes)
+    (root / "maps" / "prediction" / "prediction_scenes.json").write_text(json.dumps(kept))
+    return root
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--limit", "0"], "--limit 0"),
+    (["--split", "val"], "split 'val'"),
+    (["--batch-size", "0"], "--batch-size 0"),
+    (["--model", "joint", "--checkpoint", ".", "--split", "mini_train"], "not a simeval checkpoint"),
+])
+def test_bad_input_is_one_line_and_exit_2(dataroot_without_val, tmp_path, capsys, argv, message):
+    from simeval.cli import main
+
+    rc = main(["nuscenes", "--model", "cv", "--dataroot", str(dataroot_without_val), "--out", str(tmp_path / "o"),
+               "--open-loop-only", *argv])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len([line for line in err if "error" in line]) == 1 and message in err[-1]
+
+
+def test_missing_dataroot_is_a_user_error(tmp_path, capsys):
+    from simeval.cli import main
+
+    rc = main(["nuscenes", "--model", "cv", "--dataroot", str(tmp_path / "nope"), "--open-loop-only"])
+    assert rc == 2 and "no such folder" in capsys.readouterr().err
+
+
+def text_checkpoint(folder, trajectories):
+    """A real (untrained-head) `text` checkpoint over `trajectories`: frozen offline MiniLM + CoverNet head."""
+    from predictors.covernet import HeadConfig
+    from predictors.encoders import TextEncoderConfig
+    from predictors.models import CoverNetModel, ModelConfig, save_checkpoint
+    from predictors.trajectory_sets import TrajectorySet
+
+    tset = TrajectorySet(trajectories)
+    cfg = ModelConfig(model="text", num_modes=len(tset), trajectory_set_sha=tset.sha,
+                      text=TextEncoderConfig(frozen=True, max_length=128), head=HeadConfig(hidden=(16,)))
+    torch = pytest.importorskip("torch")
+    torch.manual_seed(0)
+    return save_checkpoint(folder, CoverNetModel(cfg, tset.trajectories))
+
+
+def test_checkpoint_for_another_trajectory_set_is_refused(small_dataroot, tmp_path, capsys):
+    from simeval.cli import main
+
+    other = np.cumsum(np.random.default_rng(0).normal(size=(5, 12, 2)), axis=1)
+    ckpt = text_checkpoint(tmp_path / "ckpt", other)
+    rc = main(["nuscenes", "--model", "text", "--checkpoint", str(ckpt), "--dataroot", str(small_dataroot),
+               "--limit", "5", "--out", str(tmp_path / "o"), "--open-loop-only"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and "trajectory set" in err[-1] and "5 modes" in err[-1]
+
+
+def test_checkpoint_on_this_data_evaluates_multimode_with_devkit_parity(small_dataroot, val_source, tmp_path, capsys):
+    from predictors.train import open_source as training_source
+    from predictors.trajectory_sets import trajectory_set_for
+    from simeval.cli import main
+
+    tset = trajectory_set_for(training_source(str(small_dataroot), "v1.0-trainval", "train"), modes=64)
+    ckpt = text_checkpoint(tmp_path / "ckpt", tset.trajectories)
+    out = tmp_path / "run"
+    rc = main(["nuscenes", "--model", "text", "--checkpoint", str(ckpt), "--dataroot", str(small_dataroot),
+               "--limit", "12", "--out", str(out), "--open-loop-only"])
+    assert rc == 0, capsys.readouterr().err
+    _, results = read_metrics_json(out / "metrics.json")
+    assert results[0].modes == len(tset) and results[0].text and not results[0].image and results[0].params > 10**6
+    records = load_submission(out / "submission_text.json")
+    assert all(len(r["probabilities"]) == min(25, len(tset)) for r in records)
+    assert_equals_devkit(records, val_source.helper, results[0].devkit)
