@@ -32,7 +32,7 @@ def default_dataroot(seed: int = DEFAULT_SEED, progress: bool = True) -> tuple[P
     try:
         if progress:
             print(f"simeval: generating the embedded nuScenes-format dataset into {root} (once) ...", flush=True)
-        generate_dataset(tmp, seed=seed)
+        generate_dataset(tmp, seed=seed, workers=2)
         (tmp / _DONE_MARKER).write_text("ok\n")
         try:
             os.replace(tmp, root)

@@ -31,12 +31,12 @@ from scenarios.world import MAP_EXTENT_M, MAP_NAME, World, build_world
 
 GENERATOR_VERSION = "2"  # bump when the output changes for a given seed (keys the embedded cache)
 VERSION = "v1.0-trainval"
-DEFAULT_SCENES = 80
+DEFAULT_SCENES = 40
 SCENE_SAMPLES = 40  # keyframes per scene (20 s at 2 Hz, as in nuScenes)
 ANNOTATION_RADIUS_M = 70.0  # [m] agents this close to the ego vehicle are annotated
 EGOS_PER_WINDOW = 8  # scenes cut from one 20 s stretch of simulation, around egos far apart
 EGO_SPACING_M = 220.0  # [m] minimum distance between the egos of one window
-WARMUP_S = 100.0  # [s] simulated before the first scene so every road is populated
+WARMUP_S = 30.0  # [s] simulated after pre-populating the roads, so queues and gaps settle
 FUTURE_SAMPLES = 12  # 6 s at 2 Hz
 ALL_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
 SEMANTIC_PRIOR = "maps/36092f0b03a857c6a3403e25b4b7aab3.png"  # boston-seaport's prior file name in nuScenes
@@ -98,57 +98,63 @@ AREAS = {  # road name -> area, so egos are spread over every kind of road
 }
 
 
-def _simulate_log(world: World, seed: int, windows: int) -> tuple[list[dict[int, AgentState]], list[list[int]]]:
-    """Keyframes (aid -> state) of `windows` 20 s stretches after warm-up, and egos per window (vehicle ids)."""
+def _choose_egos(window: list[dict[int, AgentState]], area_of: dict[int, str]) -> list[int]:
+    """Up to EGOS_PER_WINDOW cars present for the whole window, far apart, round-robin over map areas,
+    the busiest (most vehicles moving faster than 2 m/s within 50 m) first."""
+    first, mid, last = window[0], window[len(window) // 2], window[-1]
+    cands = sorted(aid for aid, a in first.items()
+                   if aid in last and a.category == "vehicle.car" and not a.parked and a.speed_mps > 1.0)
+    moving = [np.array([(a.x_m, a.y_m) for a in fr.values() if a.category.startswith("vehicle") and a.speed_mps > 2.0])
+              for fr in (first, mid)]
+
+    def busy(aid: int) -> int:
+        n = 0
+        for pts, fr in zip(moving, (first, mid)):
+            n += int((((pts - (fr[aid].x_m, fr[aid].y_m)) ** 2).sum(1) < 50.0**2).sum())
+        return n
+
+    score = {aid: busy(aid) for aid in cands}
+    by_area: dict[str, list[int]] = {}
+    for aid in sorted(cands, key=lambda a: (-score[a], a)):
+        by_area.setdefault(area_of.get(aid, "other"), []).append(aid)
+    chosen: list[int] = []
+    areas = sorted(by_area)
+    while len(chosen) < EGOS_PER_WINDOW and any(by_area.values()):
+        for area in areas:
+            while by_area[area]:
+                aid = by_area[area].pop(0)
+                p = np.array([first[aid].x_m, first[aid].y_m])
+                if all(np.hypot(*(p - (first[c].x_m, first[c].y_m))) >= EGO_SPACING_M for c in chosen):
+                    chosen.append(aid)
+                    break
+            if len(chosen) >= EGOS_PER_WINDOW:
+                break
+    return chosen
+
+
+def _simulate_log(world: World, seed: int, scenes: int) -> tuple[list[dict[int, AgentState]], list[tuple[int, int]]]:
+    """Keyframes (aid -> state) of consecutive 20 s windows after warm-up, until `scenes` (window, ego) slots."""
     rng = np.random.default_rng(seed)
     traffic = Traffic(world, rng)
+    traffic.prepopulate()
     for _ in range(int(round(WARMUP_S / DT_S))):
         traffic.step()
     frames: list[dict[int, AgentState]] = []
     area_of: dict[int, str] = {}
-    for _ in range(windows * SCENE_SAMPLES):
-        frames.append({a.aid: a for a in traffic.snapshot()})
-        for veh in traffic.vehicles.values():
-            area_of.setdefault(veh.vid, AREAS.get(world.lanes[veh.lane].road, "other"))
-        for _ in range(RECORD_EVERY):
-            traffic.step()
-    egos = []
-    for w in range(windows):
-        first, last = frames[w * SCENE_SAMPLES], frames[(w + 1) * SCENE_SAMPLES - 1]
-        mid = frames[w * SCENE_SAMPLES + SCENE_SAMPLES // 2]
-        cands = sorted(aid for aid, a in first.items()
-                       if aid in last and a.category == "vehicle.car" and not a.parked and a.speed_mps > 1.0)
-        moving = {f: np.array([(a.x_m, a.y_m) for a in fr.values() if a.category.startswith("vehicle") and not a.parked])
-                  for f, fr in (("first", first), ("mid", mid))}
-
-        def busy(aid: int) -> int:
-            # moving vehicles near the ego at the start and the middle of the window: dense scenes first
-            n = 0
-            for f, fr in (("first", first), ("mid", mid)):
-                p = np.array([fr[aid].x_m, fr[aid].y_m])
-                n += int((((moving[f] - p) ** 2).sum(1) < 50.0**2).sum())
-            return n
-
-        score = {aid: busy(aid) for aid in cands}
-        by_area: dict[str, list[int]] = {}
-        for aid in sorted(cands, key=lambda a: (-score[a], a)):
-            by_area.setdefault(area_of.get(aid, "other"), []).append(aid)
-        chosen: list[int] = []
-        areas = sorted(by_area)
-        while len(chosen) < EGOS_PER_WINDOW and any(by_area.values()):
-            for area in areas:
-                while by_area[area]:
-                    aid = by_area[area].pop(0)
-                    p = np.array([first[aid].x_m, first[aid].y_m])
-                    if all(np.hypot(*(p - (first[c].x_m, first[c].y_m))) >= EGO_SPACING_M for c in chosen):
-                        chosen.append(aid)
-                        break
-                if len(chosen) >= EGOS_PER_WINDOW:
-                    break
-            if not any(by_area.values()):
-                break
-        egos.append(chosen)
-    return frames, egos
+    slots: list[tuple[int, int]] = []
+    w = 0
+    while len(slots) < scenes:
+        if w >= 4 * scenes + 4:
+            raise RuntimeError(f"the simulation found only {len(slots)} ego vehicles for {scenes} scenes")
+        for _ in range(SCENE_SAMPLES):
+            frames.append({a.aid: a for a in traffic.snapshot()})
+            for veh in traffic.vehicles.values():
+                area_of.setdefault(veh.vid, AREAS.get(world.lanes[veh.lane].road, "other"))
+            for _ in range(RECORD_EVERY):
+                traffic.step()
+        slots += [(w, ego) for ego in _choose_egos(frames[w * SCENE_SAMPLES:], area_of)]
+        w += 1
+    return frames, slots[:scenes]
 
 
 # --------------------------------------------------------------------------- tables
@@ -370,35 +376,66 @@ def _write_png_stub(path: Path) -> None:
     path.write_bytes(buf.tobytes())
 
 
-def generate_dataset(out: Path, scenes: int | None = None, seed: int = 0, progress: bool = False) -> Path:
+@dataclass(frozen=True)
+class _LogJob:
+    name: str
+    scenes: tuple[str, ...]
+    base_us: int  # [us] timestamp of the log's first keyframe
+    seed: int  # dataset seed
+    sim_seed: int
+
+
+def _run_log(job: _LogJob) -> _Tables:
+    """Simulate one log and fill the tables of its scenes (runs in a worker process when workers > 1)."""
+    world = build_world(_map_token)
+    tables = _Tables()
+    log_token = _token(job.seed, "log", job.name)
+    tables.t["log"].append({"token": log_token, "logfile": f"simeval-{job.name}-seed{job.seed}", "vehicle": "sim",
+                            "date_captured": "2018-08-01", "location": MAP_NAME})
+    frames, slots = _simulate_log(world, job.sim_seed, len(job.scenes))
+    for name, (w, ego) in zip(job.scenes, slots):
+        _write_scene(tables, job.seed, log_token, name, frames, w * SCENE_SAMPLES, ego, job.base_us)
+    return tables
+
+
+def _map_token(name: str) -> str:
+    return _token("map", "lane", name)
+
+
+def generate_dataset(out: Path, scenes: int | None = None, seed: int = 0, workers: int = 1) -> Path:
     """Simulate and write a nuScenes-format dataroot with `scenes` scenes (default DEFAULT_SCENES); returns `out`.
 
-    The version folder is `v1.0-trainval`. Existing files in `out` are overwritten.
+    The version folder is `v1.0-trainval`. Existing files in `out` are overwritten. The train (+ train_val) and
+    val scenes come from two independent simulation logs; `workers=2` runs them in parallel processes
+    (same bytes as serial).
     """
     out = Path(out)
     n = DEFAULT_SCENES if scenes is None else int(scenes)
     plan = plan_scenes(n)
-    world = build_world(lambda name: _token("map", "lane", name))
+    jobs = [_LogJob("train", plan.train + plan.train_val, 1_533_151_603_547_590, seed, seed * 1000 + 0),
+            _LogJob("val", plan.val, 1_538_984_233_547_259, seed, seed * 1000 + 1)]
+    if workers > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("fork")) as pool:
+            parts = list(pool.map(_run_log, jobs))
+    else:
+        parts = [_run_log(job) for job in jobs]
+    world = build_world(_map_token)
     tables = _Tables()
     for vis, level in (("1", "v0-40"), ("2", "v40-60"), ("3", "v60-80"), ("4", "v80-100")):
         tables.t["visibility"].append({"token": vis, "level": level, "description": f"visibility of the instance is {level}"})
-    logs = (("train", plan.train + plan.train_val, 1_533_151_603_547_590), ("val", plan.val, 1_538_984_233_547_259))
-    log_tokens = []
-    for k, (log_name, names, base_us) in enumerate(logs):
-        if not names:
-            continue
-        log_token = _token(seed, "log", log_name)
-        log_tokens.append(log_token)
-        tables.t["log"].append({"token": log_token, "logfile": f"simeval-{log_name}-seed{seed}", "vehicle": "sim",
-                                "date_captured": "2018-08-01", "location": MAP_NAME})
-        windows = math.ceil(len(names) / EGOS_PER_WINDOW)
-        frames, egos = _simulate_log(world, seed * 1000 + k, windows + 1)
-        slots = [(w, e) for w in range(len(egos)) for e in egos[w]]
-        if len(slots) < len(names):
-            raise RuntimeError(f"the simulation found only {len(slots)} ego vehicles for {len(names)} scenes")
-        for name, (w, ego) in zip(names, slots):
-            _write_scene(tables, seed, log_token, name, frames, w * SCENE_SAMPLES, ego, base_us)
-    tables.t["map"].append({"token": _token("map", "semantic_prior", MAP_NAME), "log_tokens": log_tokens,
+    for part in parts:
+        for name in TABLES:
+            if name != "category":
+                tables.t[name].extend(part.t[name])
+        tables.prediction.update(part.prediction)
+    for i, cat in enumerate(sorted({c["name"] for part in parts for c in part.t["category"]})):
+        tables.t["category"].append({"token": _token("category", cat), "name": cat, "description": f"simulated {cat}",
+                                     "index": i})
+    tables.t["map"].append({"token": _token("map", "semantic_prior", MAP_NAME),
+                            "log_tokens": [log["token"] for log in tables.t["log"]],
                             "category": "semantic_prior", "filename": SEMANTIC_PRIOR})
     version_dir = out / VERSION
     for name in TABLES:

@@ -124,6 +124,32 @@ class Traffic:
         self.crossing_busy = np.zeros(len(world.crossings), dtype=bool)
         self._index()
 
+    def prepopulate(self) -> None:
+        """Place moving vehicles on every plain lane at the density its road's inflow implies (saves warm-up time)."""
+        lanes, rng = self.world.lanes, self.rng
+        road_rate: dict[str, tuple[float, tuple]] = {}
+        for sp in self.world.spawns:
+            road = lanes[sp.lane].road
+            if sp.rate_per_s > road_rate.get(road, (0.0, ()))[0]:
+                road_rate[road] = (sp.rate_per_s, sp.mix)
+        for tok in sorted(lanes):
+            lane = lanes[tok]
+            if lane.kind != "lane" or lane.stop == "end" or lane.road not in road_rate:
+                continue
+            rate, mix = road_rate[lane.road]
+            kinds, weights = zip(*mix)
+            s = float(rng.uniform(3.0, 20.0))
+            while s < lane.length_m - 8.0:
+                kind = kinds[int(rng.choice(len(kinds), p=np.array(weights) / sum(weights)))]
+                params = VEHICLE_TYPES[kind]
+                v_factor = float(rng.uniform(*params[2]))
+                v = min(v_factor * lane.speed_limit_mps, math.sqrt(lane.anticipated_speed2(s)))
+                veh = Vehicle(self._new_id(), kind, tok, s, v, v_factor)
+                veh.pose = self._vehicle_pose(veh)
+                self.vehicles[veh.vid] = veh
+                s += max(params[1][0] + MIN_GAP_M + v * HEADWAY_S, float(rng.exponential(v / rate)))
+        self._index()
+
     def _new_id(self) -> int:
         self.next_id += 1
         return self.next_id - 1
@@ -157,7 +183,7 @@ class Traffic:
                 ignore: int | None = None) -> tuple[float, float]:
         """(gap [m], leader speed [m/s]) ahead of arc length s on `lane` then `route`; (inf, 0) when free."""
         lanes = self.world.lanes
-        offset = 0.0
+        offset = -s  # arc length from us to the start of the lane being searched
         tokens = [lane] + route
         for n, tok in enumerate(tokens):
             for other in self.on_lane.get(tok, ()):
@@ -165,20 +191,20 @@ class Traffic:
                     continue
                 if n == 0 and other.s <= s:
                     continue
-                gap = offset + other.s - s - (other.length + veh.length) / 2
+                gap = offset + other.s - (other.length + veh.length) / 2
                 return gap, other.v
-            offset += lanes[tok].length_m - (s if n == 0 else 0.0)
+            offset += lanes[tok].length_m
             if offset > horizon:
                 break
         return math.inf, 0.0
 
     def _zones_free(self, conn: str, me: int) -> bool:
         lanes = self.world.lanes
-        for tok, s0, s1 in lanes[conn].zones:
-            if self.reserved.get(tok):
+        for tok, s0, s1, moving_only in lanes[conn].zones:
+            if self.reserved.get(tok) and not moving_only:
                 return False
             for other in self.on_lane.get(tok, ()):
-                if other.vid != me and s0 <= other.s <= s1:
+                if other.vid != me and s0 <= other.s <= s1 and (not moving_only or other.v > 2.0):
                     return False
         return True
 
@@ -416,7 +442,7 @@ class Traffic:
                     ped.s = min(max(ped.s, 0.0), total)
                     ped.direction *= -1
                     ped.pause = float(self.rng.uniform(0.0, 6.0))
-            if s_in - 0.5 <= ped.s <= s_out + 0.5:
+            if s_in < ped.s < s_out:  # on the crossing (one waiting at the curb does not block it)
                 busy[ci] = True
             ped.pose = self._ped_xy(ped)
         self.crossing_busy = busy

@@ -14,6 +14,7 @@ conflict zones and spawn points.
 """
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -109,7 +110,8 @@ class LaneGeom:
     stop:     'none', 'yield' (enter only when the conflict zones are free) or 'stop' (full stop first), at the lane end.
     stop_s:   [m] where a vehicle waits for that rule (before a crosswalk when there is one).
     crossings: (s_enter [m], s_exit [m], crossing index) for every ped crossing over this lane.
-    zones:    for a connector entering a junction: [(lane token, s_from, s_to)] that must be free of vehicles to enter.
+    zones:    for a connector entering a junction: [(lane token, s_from, s_to, moving_only)] that must be free of
+              vehicles (of moving ones only, for approaching priority traffic) before a vehicle may enter.
     """
 
     token: str
@@ -127,7 +129,7 @@ class LaneGeom:
     stop: str = "none"
     stop_s: float = 0.0
     crossings: list[tuple[float, float, int]] = field(default_factory=list)
-    zones: list[tuple[str, float, float]] = field(default_factory=list)
+    zones: list[tuple[str, float, float, bool]] = field(default_factory=list)
     left_boundary: np.ndarray | None = None  # (M, 2) [m]
     right_boundary: np.ndarray | None = None  # (M, 2) [m]
     poses: np.ndarray = field(init=False)
@@ -144,6 +146,8 @@ class LaneGeom:
         self.poses = pts
         self.s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=1))])
         self.length_m = float(self.s[-1])
+        self._s_list = self.s.tolist()
+        self._pose_list = [tuple(p) for p in pts.tolist()]
         dyaw = np.abs(np.angle(np.exp(1j * np.diff(pts[:, 2]))))
         curv = np.concatenate([dyaw / np.maximum(np.diff(self.s), 1e-6), [0.0]])
         curv = np.maximum(curv, np.concatenate([[0.0], curv[:-1]]))
@@ -170,14 +174,18 @@ class LaneGeom:
 
     def pose_at(self, s: float) -> tuple[float, float, float]:
         """(x, y, yaw) at arc length s [m] (clamped to the lane)."""
+        s_list = self._s_list
         s = min(max(s, 0.0), self.length_m)
-        i = int(np.searchsorted(self.s, s, side="right")) - 1
-        i = min(max(i, 0), len(self.s) - 2)
-        ds = self.s[i + 1] - self.s[i]
-        f = 0.0 if ds <= 0 else (s - self.s[i]) / ds
-        a, b = self.poses[i], self.poses[i + 1]
-        yaw = a[2] + f * math.atan2(math.sin(b[2] - a[2]), math.cos(b[2] - a[2]))
-        return (a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]), yaw)
+        i = min(max(bisect.bisect_right(s_list, s) - 1, 0), len(s_list) - 2)
+        ds = s_list[i + 1] - s_list[i]
+        f = 0.0 if ds <= 0 else (s - s_list[i]) / ds
+        a, b = self._pose_list[i], self._pose_list[i + 1]
+        dyaw = b[2] - a[2]
+        if dyaw > math.pi:
+            dyaw -= 2 * math.pi
+        elif dyaw < -math.pi:
+            dyaw += 2 * math.pi
+        return (a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]), a[2] + f * dyaw)
 
     def anticipated_speed2(self, s: float) -> float:
         """[m^2/s^2] the squared speed at arc length s from which every curve ahead on this lane can be taken."""
@@ -396,14 +404,22 @@ def build_junction(world: World, name: str, arms: list[Arm], token, speed_mps: f
                 tok = token(f"{name}/c/{ia}.{i}-{ib}.{j}")
                 conns.append(world.add_connector(tok, a.inbound[i], b.outbound[j], radius, name, speed_mps).token)
                 _set_stop(world, a.inbound[i], a.stop)
-    lines = {c: LineString(world.lanes[c].poses[:, :2]) for c in conns}
     for c in conns:
-        src = world.lanes[c].incoming[0]
+        lc = world.lanes[c]
+        src = lc.incoming[0]
         for d in conns:
-            if d == c or world.lanes[d].incoming[0] == src:
+            ld = world.lanes[d]
+            if d == c or ld.incoming[0] == src:
                 continue
-            if lines[c].distance(lines[d]) < 2.5:
-                world.lanes[c].zones.append((d, 0.0, world.lanes[d].length_m))
+            dist = np.linalg.norm(lc.poses[:, None, :2] - ld.poses[None, :, :2], axis=2)  # (Nc, Nd)
+            close = np.nonzero(dist.min(axis=0) < 2.5)[0]
+            if len(close) == 0:
+                continue
+            # vehicles on d before (or in) the conflict area block c; those past it do not
+            lc.zones.append((d, 0.0, float(ld.s[close.max()]) + 3.0, False))
+            approach = world.lanes[ld.incoming[0]]
+            if approach.stop == "yield":  # priority traffic about to enter d blocks c too
+                lc.zones.append((approach.token, max(0.0, approach.length_m - 30.0), approach.length_m, True))
     hull = Polygon(np.concatenate([world.lanes[c].polygon().exterior.coords for c in conns])).convex_hull
     world.junction_areas[name] = np.array(hull.exterior.coords)[:-1]
     return conns
@@ -440,11 +456,11 @@ def build_roundabout(world: World, name: str, centre: tuple[float, float], radiu
             c = world.add_connector(tok, arm.inbound[-1], ring[n], 14.0, name, speed_mps)
             _set_stop(world, arm.inbound[-1], "yield")
             for up in (ring[n - 1], ring[n - 2]):
-                c.zones.append((up, 0.0, world.lanes[up].length_m))
+                c.zones.append((up, 0.0, world.lanes[up].length_m, False))
             # a vehicle already leaving the previous entry's connector is in the way too
             for other in world.lanes[ring[n - 1]].incoming:
                 if world.lanes[other].kind == "connector" and other != tok:
-                    c.zones.append((other, 0.0, world.lanes[other].length_m))
+                    c.zones.append((other, 0.0, world.lanes[other].length_m, False))
 
 
 # --------------------------------------------------------------------------- furniture
@@ -555,7 +571,7 @@ def build_world(token) -> World:
     # highway: several curve radii, 27 m/s limit, trucks; the on-ramp's acceleration lane ends (must merge)
     hw = build_road(w, Road("highway", (60.0, 150.0, 0.0),
                             [("S", 700.0), ("A", 700.0, deg(30)), ("S", 250.0), ("A", 350.0, deg(-60)), ("S", 150.0),
-                             ("A", 250.0, deg(30)), ("S", 550.0)], 3, 3, 27.0, median_m=3.0), token)
+                             ("A", 250.0, deg(30)), ("S", 550.0)], 3, 3, 30.0, median_m=3.0), token)
     acc = []
     acc_off = -(hw.median_m / 2 + 3 * LANE_WIDTH_M + LANE_WIDTH_M / 2)
     for j in (5, 6):
@@ -639,8 +655,8 @@ def build_world(token) -> World:
 
     car, truck, bus, bike = "car", "truck", "bus", "bicycle"
     spawn_plan = [
-        (hw.forward, 0, 0.45, ((car, 0.8), (truck, 0.2))),
-        (hw.backward, 0, 0.45, ((car, 0.8), (truck, 0.2))),
+        (hw.forward, 0, 0.35, ((car, 0.8), (truck, 0.2))),
+        (hw.backward, 0, 0.35, ((car, 0.8), (truck, 0.2))),
         (ramp.forward, 0, 0.15, ((car, 0.9), (truck, 0.1))),
         (rural.forward, 0, 0.15, ((car, 0.9), (truck, 0.1))),
         (rural.backward, 0, 0.15, ((car, 0.9), (truck, 0.1))),

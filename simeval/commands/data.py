@@ -1,0 +1,140 @@
+"""`simeval data generate|stats`: write the embedded-style nuScenes dataset, or print dataset and prompt statistics."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from simeval.errors import UserError
+
+SPEED_BINS_MPS = (0.0, 0.5, 2.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0, np.inf)  # [m/s] future mean-speed histogram
+DISTILBERT = "distilbert-base-uncased"
+
+
+def run(args) -> int:
+    action = getattr(args, "data_command", None)
+    if action == "generate":
+        return _generate(args)
+    if action == "stats":
+        return _stats(args)
+    raise UserError("choose an action: `simeval data generate --out DIR` or `simeval data stats`")
+
+
+# --------------------------------------------------------------------------- generate
+
+def _generate(args) -> int:
+    from scenarios.generate import DEFAULT_SCENES, VERSION, generate_dataset
+    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file; give a folder to write the dataroot into")
+    if args.scenes is not None and args.scenes < 3:
+        raise UserError(f"--scenes must be at least 3 (one per challenge split: train, train_val, val), got {args.scenes}")
+    start = time.perf_counter()
+    generate_dataset(out, scenes=args.scenes, seed=args.seed, workers=2)
+    took = time.perf_counter() - start
+    print(f"wrote {args.scenes or DEFAULT_SCENES} scenes ({VERSION}, seed {args.seed}) to {out} in {took:.1f} s")
+    rows = [(split, len(get_prediction_challenge_split(split, str(out))))
+            for split in ("train", "train_val", "val", "mini_train", "mini_val")]
+    _print_table(["split", "prediction tokens"], [[s, str(n)] for s, n in rows])
+    return 0
+
+
+# --------------------------------------------------------------------------- stats
+
+@dataclass(frozen=True)
+class SplitCount:
+    """Scenes, keyframes (samples) and prediction tokens of one challenge split."""
+
+    split: str
+    scenes: int
+    samples: int
+    tokens: int
+
+
+def split_counts(source) -> list[SplitCount]:
+    """Per challenge split: the scenes that hold its tokens, their keyframes, and the tokens."""
+    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+
+    nusc = source.nusc
+    out = []
+    for split in ("train", "train_val", "val", "mini_train", "mini_val"):
+        tokens = get_prediction_challenge_split(split, str(source.dataroot))
+        scenes = {nusc.get("sample", t.split("_")[1])["scene_token"] for t in tokens}
+        samples = sum(nusc.get("scene", s)["nbr_samples"] for s in scenes)
+        out.append(SplitCount(split, len(scenes), samples, len(tokens)))
+    return out
+
+
+def _tokenizers() -> list[tuple[str, object]]:
+    """The default tokenizer (all-MiniLM-L6-v2, shipped offline) and DistilBERT's when it is in the local cache."""
+    from transformers import AutoTokenizer
+
+    from simeval.textmodel import minilm_path
+
+    out = []
+    try:
+        out.append(("all-MiniLM-L6-v2", AutoTokenizer.from_pretrained(str(minilm_path()))))
+    except (OSError, FileNotFoundError) as exc:
+        raise UserError(f"cannot load the default tokenizer: {exc}") from exc
+    try:
+        out.append((DISTILBERT, AutoTokenizer.from_pretrained(DISTILBERT, local_files_only=True)))
+    except (OSError, ValueError):
+        pass  # not downloaded: only the default tokenizer is reported
+    return out
+
+
+def _stats(args) -> int:
+    from scenarios.nuscenes import NuScenesSource
+    from simeval.geometry import bezier_fit_error, fit_cubic_bezier
+    from simeval.representations import bezier_prompt, discretized_prompt, prompt_stats
+
+    split = args.split or ("mini_val" if args.version == "v1.0-mini" else "val")
+    source = NuScenesSource(dataroot=args.dataroot, version=args.version, split=split)
+    print(f"dataset: {source.dataroot} ({source.version}), split {split}: {len(source)} prediction tokens")
+    counts = split_counts(source)
+    _print_table(["split", "scenes", "samples", "prediction tokens"],
+                 [[c.split, str(c.scenes), str(c.samples), str(c.tokens)] for c in counts])
+    if len(source) == 0:
+        raise UserError(f"split {split!r} of {source.dataroot} has no prediction tokens; try another --split")
+    bez, disc, errors, speeds = [], [], [], []
+    for scene in source.scenes(limit=args.limit):
+        bez.append(bezier_prompt(scene))
+        disc.append(discretized_prompt(scene))
+        for lane in ((scene.current_lane,) if scene.current_lane is not None else ()) + scene.outgoing_lanes:
+            errors.append(bezier_fit_error(lane.points, fit_cubic_bezier(lane.points)))
+        if scene.future_xy is not None:
+            path = np.vstack([[0.0, 0.0], scene.future_xy])
+            speeds.append(float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum() / 6.0))
+    print(f"\nprompt lengths over {len(bez)} scenes (tokens incl. [CLS]/[SEP]; truncated = longer than 512):")
+    rows = []
+    for name, tok in _tokenizers():
+        for kind, prompts in (("bezier", bez), ("discretized", disc)):
+            st = prompt_stats(prompts, tok, max_length=512)
+            rows.append([name, kind, f"{st.mean_tokens:.0f}", f"{st.median_tokens:.0f}", str(st.max_tokens),
+                         f"{100 * st.truncated_fraction:.1f} %"])
+    _print_table(["tokenizer", "prompt", "mean", "median", "max", "truncated"], rows)
+    if errors:
+        err = np.array(errors)  # (N, 2) max, mean per lane [m]
+        print(f"\nBezier fit error over {len(err)} lanes (current + outgoing): mean {err[:, 1].mean():.3f} m, "
+              f"max {err[:, 0].max():.3f} m (per-lane max, mean over lanes {err[:, 0].mean():.3f} m)")
+    if speeds:
+        v = np.array(speeds)
+        hist, _ = np.histogram(v, bins=SPEED_BINS_MPS)
+        print(f"\nmean speed of the 6 s futures [m/s] over {len(v)} scenes: median {np.median(v):.1f}, "
+              f"90th percentile {np.percentile(v, 90):.1f}, max {v.max():.1f}")
+        labels = [f"{lo:g}-{hi:g}" if np.isfinite(hi) else f">{lo:g}" for lo, hi in zip(SPEED_BINS_MPS[:-1], SPEED_BINS_MPS[1:])]
+        _print_table(["speed [m/s]", "scenes", "share"],
+                     [[lab, str(n), f"{100 * n / len(v):.1f} %"] for lab, n in zip(labels, hist)])
+    return 0
+
+
+def _print_table(header: list[str], rows: list[list[str]]) -> None:
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
+    print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
+    print("  ".join("-" * w for w in widths))
+    for r in rows:
+        print("  ".join(c.ljust(w) for c, w in zip(r, widths)))
