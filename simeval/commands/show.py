@@ -12,25 +12,17 @@ from simeval.errors import UserError
 FIGURE_SIZE_IN = (16.0, 8.0)  # [inch] raster panel left, prompt panel right
 FIGURE_DPI = 100  # -> a 1600 x 800 px PNG
 TOP_MODES = 5
-# the raster window in the agent frame [m] (DESIGN.md: 40 m ahead, 10 m behind, 25 m left and right)
-RASTER_EXTENT_M = (-25.0, 25.0, -10.0, 40.0)  # (x_min, x_max, y_min, y_max)
-_MODE_COLOURS = ["#ff3b30", "#ff9500", "#ffcc00", "#34c759", "#af52de"]
+# modes 1..5 and the ground truth; chosen to stand out from the devkit raster's red / blue / cyan / white
+_MODE_COLOURS = ["#ffd60a", "#ff2dff", "#32ff32", "#ff9f0a", "#bf5af2"]
+_TRUTH_COLOUR = "#000000"
 
 
-def raster_extent(raster: np.ndarray) -> tuple[float, float, float, float]:
-    """Agent-frame window [m] the raster covers, from simeval.representations when it says, else the paper's."""
-    try:
-        from simeval import representations as rep
+def raster_extent(config=None) -> tuple[float, float, float, float]:
+    """(x_min, x_max, y_min, y_max) [m] agent frame that `simeval.representations.rasterize` covers (left = -x)."""
+    from simeval.representations import DEFAULT_CONFIG
 
-        cfg = getattr(rep, "RasterConfig", None)
-        if cfg is not None:
-            c = cfg()
-            ahead, behind = getattr(c, "ahead_m"), getattr(c, "behind_m")
-            side = getattr(c, "side_m", None) or getattr(c, "left_m")
-            return (-side, side, -behind, ahead)
-    except (ImportError, AttributeError, TypeError):
-        pass
-    return RASTER_EXTENT_M
+    c = config or DEFAULT_CONFIG
+    return (-c.meters_left, c.meters_right, -c.meters_behind, c.meters_ahead)
 
 
 def render_sample(raster: np.ndarray, scene, prediction, prompt: str, path: str | Path, title: str = "",
@@ -42,26 +34,37 @@ def render_sample(raster: np.ndarray, scene, prediction, prompt: str, path: str 
     import matplotlib
 
     matplotlib.use("Agg")
+    import matplotlib.patheffects as pe
     import matplotlib.pyplot as plt
 
-    ranked = prediction.ranked()
+    with plt.style.context("default"):  # independent of the user's matplotlibrc
+        return _render(plt, pe, raster, scene, prediction.ranked(), prompt, Path(path), title, top)
+
+
+def _render(plt, pe, raster, scene, ranked, prompt: str, path: Path, title: str, top: int) -> Path:
+    outline = [pe.Stroke(linewidth=3.6, foreground="white"), pe.Normal()]
     fig, (ax_img, ax_txt) = plt.subplots(1, 2, figsize=FIGURE_SIZE_IN, dpi=FIGURE_DPI,
                                          gridspec_kw={"width_ratios": [1, 1.15]})
     try:
-        x0, x1, y0, y1 = raster_extent(raster)
+        x0, x1, y0, y1 = raster_extent()
         ax_img.imshow(raster, extent=(x0, x1, y0, y1), origin="upper", interpolation="nearest")
-        for i in range(min(top, len(ranked.probabilities))):
-            traj = np.vstack([[0.0, 0.0], ranked.trajectories[i]])  # (13, 2) from the current position
-            ax_img.plot(traj[:, 0], traj[:, 1], "-o", ms=2.5, lw=1.6, color=_MODE_COLOURS[i % len(_MODE_COLOURS)],
-                        label=f"mode {i + 1}: p = {ranked.probabilities[i]:.3f}")
         if scene.future_xy is not None:
-            gt = np.vstack([[0.0, 0.0], scene.future_xy])
-            ax_img.plot(gt[:, 0], gt[:, 1], "-s", ms=2.5, lw=2.2, color="#00c7ff", label="ground truth")
+            gt = np.vstack([[0.0, 0.0], scene.future_xy])  # (13, 2) from the current position
+            ax_img.plot(gt[:, 0], gt[:, 1], "--s", ms=3, lw=2.0, color=_TRUTH_COLOUR, path_effects=outline,
+                        label="ground truth", zorder=3)
+        for i in range(min(top, len(ranked.probabilities))):
+            traj = np.vstack([[0.0, 0.0], ranked.trajectories[i]])  # (13, 2)
+            ax_img.plot(traj[:, 0], traj[:, 1], "-o", ms=3, lw=1.8, color=_MODE_COLOURS[i % len(_MODE_COLOURS)],
+                        path_effects=[pe.Stroke(linewidth=3.4, foreground="black"), pe.Normal()],
+                        label=f"mode {i + 1}: p = {ranked.probabilities[i]:.3f}", zorder=4 + top - i)
         ax_img.set_xlim(x0, x1)
         ax_img.set_ylim(y0, y1)
+        ax_img.grid(False)
         ax_img.set_xlabel("x [m] (agent frame, left = -x)")
         ax_img.set_ylabel("y [m] (heading)")
-        ax_img.legend(loc="lower right", fontsize=8, framealpha=0.85)
+        legend = ax_img.legend(loc="lower right", fontsize=8, facecolor="white", edgecolor="black", framealpha=0.9)
+        for text in legend.get_texts():
+            text.set_color("black")
         ax_img.set_title(title, fontsize=9)
         ax_txt.axis("off")
         lines = []
@@ -71,7 +74,6 @@ def render_sample(raster: np.ndarray, scene, prediction, prompt: str, path: str 
         ax_txt.text(0.0, 1.0, "\n".join(lines), va="top", ha="left", family="monospace", fontsize=size,
                     transform=ax_txt.transAxes)
         fig.subplots_adjust(left=0.05, right=0.99, top=0.95, bottom=0.07, wspace=0.05)
-        path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(path, dpi=FIGURE_DPI)
     finally:

@@ -35,3 +35,22 @@ def test_pick_token_errors():
         pick_token(tokens, 2, None)
     with pytest.raises(UserError, match="--token nope"):
         pick_token(tokens, None, "nope")
+
+
+def test_show_command_on_generated_data(small_dataroot, tmp_path, capsys):
+    from simeval.cli import main
+
+    out = tmp_path / "pic.png"
+    rc = main(["show", "--model", "cv", "--dataroot", str(small_dataroot), "--index", "3", "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    assert mpimg.imread(out).shape[:2] == EXPECTED_HW
+
+
+@pytest.mark.parametrize("argv, message", [(["--index", "100000"], "--index 100000"),
+                                           (["--token", "abc_def"], "--token abc_def"),
+                                           (["--out", "pic.jpg"], "PNG")])
+def test_show_bad_input_exit_2(small_dataroot, tmp_path, capsys, argv, message):
+    from simeval.cli import main
+
+    rc = main(["show", "--model", "cv", "--dataroot", str(small_dataroot), *argv])
+    assert rc == 2 and message in capsys.readouterr().err.strip().splitlines()[-1]
