@@ -204,19 +204,24 @@ def output_folder(out: str | None) -> Path:
     return path
 
 
-def closed_loop_tables(loaded: list[tuple[str, Any]], source, limit: int | None) -> None:
-    """The nuScenes-replay table after the open-loop one (simeval.closed_loop, the closed-loop issue)."""
+def closed_loop_tables(loaded: list[tuple[str, Any]], source, limit: int | None, out: Path) -> None:
+    """The closed-loop nuScenes-replay table after the open-loop one (simeval.closed_loop); episodes in replay.json."""
+    import json
+
     try:
-        from simeval.closed_loop import replay_table
+        from simeval.closed_loop import replay_table, summary_table
     except ImportError:
-        say("closed-loop nuScenes replay: not in this version of simeval yet (simeval.closed_loop); "
+        say("closed-loop nuScenes replay: not in this version of simeval (simeval.closed_loop); "
             "pass --open-loop-only to skip this note")
         return
+    summaries, episodes = {}, {}
     for name, predictor in loaded:
-        say(f"closed-loop nuScenes replay of {name}")
-        result = replay_table(predictor, source, limit=limit)
-        print()
-        print(result if isinstance(result, str) else getattr(result, "table", result))
+        say(f"closed-loop nuScenes replay of {name}" + (f" (first {limit} scenes)" if limit else ""))
+        episodes[name], summaries[name] = replay_table(predictor, source, limit=limit)
+    (out / "replay.json").write_text(json.dumps({"summaries": summaries, "episodes": episodes}, indent=1, default=str) + "\n")
+    print()
+    print(summary_table(summaries, title="Closed loop, nuScenes log replay", with_log=True))
+    print(f"\nwritten: {out / 'replay.json'}")
 
 
 def run(args) -> int:
@@ -260,5 +265,5 @@ def run(args) -> int:
     print(table_i(results, title=f"Open loop, nuScenes {meta['version']} {split} ({len(tokens)} samples)"))
     print(f"\nwritten: {out / 'metrics.json'}, {out / 'metrics.csv'}, " + ", ".join(str(out / r.submission) for r in results))
     if not args.open_loop_only:
-        closed_loop_tables([(n, p) for n, p, _ in loaded], source, args.limit)
+        closed_loop_tables([(n, p) for n, p, _ in loaded], source, args.limit, out)
     return 0
