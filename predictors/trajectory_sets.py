@@ -129,6 +129,10 @@ def covers(tset: TrajectorySet, futures: np.ndarray) -> np.ndarray:
 # --- the official nuScenes files -----------------------------------------------------------------
 
 
+class RefusedPickle(pickle.UnpicklingError):
+    """A pickle asked for something a trajectory-set file may not contain."""
+
+
 class _SafeUnpickler(pickle.Unpickler):
     """Allows only what a list of float arrays needs: numpy's array reconstruction with float dtypes."""
 
@@ -143,7 +147,7 @@ class _SafeUnpickler(pickle.Unpickler):
             return _checked_dtype
         if (module, name) in self._NDARRAY:
             return np.ndarray
-        raise pickle.UnpicklingError(
+        raise RefusedPickle(
             f"refusing to load {module}.{name}: a trajectory-set file may only hold lists of float arrays")
 
 
@@ -151,7 +155,7 @@ def _checked_reconstruct(subtype, shape, dtype):
     from numpy.core.multiarray import _reconstruct
 
     if subtype is not np.ndarray:
-        raise pickle.UnpicklingError(f"refusing to build an array of type {subtype!r}")
+        raise RefusedPickle(f"refusing to build an array of type {subtype!r}")
     return _reconstruct(np.ndarray, shape, _checked_dtype(dtype))
 
 
@@ -161,9 +165,9 @@ def _checked_dtype(spec, align=False, copy=False):
     elif isinstance(spec, (str, bytes)):
         dt = np.dtype(spec.decode() if isinstance(spec, bytes) else spec)
     else:
-        raise pickle.UnpicklingError(f"refusing dtype {spec!r}")
+        raise RefusedPickle(f"refusing dtype {spec!r}")
     if dt.kind not in "fiub" or dt.hasobject:  # 'b' appears in the byte-placeholder dtype numpy pickles use
-        raise pickle.UnpicklingError(f"refusing array dtype {dt} (only numeric arrays are allowed)")
+        raise RefusedPickle(f"refusing array dtype {dt} (only numeric arrays are allowed)")
     return np.dtype(dt, align, copy)
 
 
@@ -179,7 +183,7 @@ def load_official(path: str | Path) -> TrajectorySet:
         raise UserError(f"trajectory-set file not found: {path}")
     try:
         obj = safe_unpickle(path.read_bytes())
-    except pickle.UnpicklingError as exc:
+    except RefusedPickle as exc:
         raise UserError(f"{path}: not loaded: {exc}") from exc
     except Exception as exc:  # truncated or garbled file
         raise UserError(f"{path}: not a readable trajectory-set pickle ({type(exc).__name__}: {exc})") from exc

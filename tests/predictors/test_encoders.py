@@ -1,0 +1,105 @@
+"""Encoders: the offline ImageNet EfficientNet-Lite0 really is pre-trained, text CLS embeddings, transformers models."""
+from __future__ import annotations
+
+import matplotlib.cbook
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from predictors import efficientnet_lite as lite
+from predictors.encoders import (ImageEncoder, ImageEncoderConfig, TextEncoder, TextEncoderConfig, resize_raster,
+                                 resolve_pretrained)
+from simeval.errors import UserError
+
+MILITARY_UNIFORM = 652  # ImageNet class of the Grace Hopper portrait (the classic torchvision sample)
+
+
+def _grace_hopper(size: int = 224) -> torch.Tensor:
+    img = Image.open(matplotlib.cbook.get_sample_data("grace_hopper.jpg", asfileobj=False)).convert("RGB")
+    w, h = img.size
+    s = min(w, h)
+    img = img.crop(((w - s) // 2, (h - s) // 2, (w + s) // 2, (h + s) // 2)).resize((size, size), Image.BILINEAR)
+    x = torch.from_numpy(np.asarray(img).copy()).permute(2, 0, 1)[None].float() / 255
+    return (x - torch.tensor(lite.IMAGENET_MEAN).view(1, 3, 1, 1)) / torch.tensor(lite.IMAGENET_STD).view(1, 3, 1, 1)
+
+
+def test_efficientnet_lite0_weights_are_imagenet_pretrained():
+    model = lite.load_pretrained()
+    with torch.inference_mode():
+        probs = model(_grace_hopper()).softmax(-1)[0]
+        untrained = lite.EfficientNetLite0().eval()(_grace_hopper()).softmax(-1)[0]
+    assert int(probs.argmax()) == MILITARY_UNIFORM
+    assert float(probs[MILITARY_UNIFORM]) > 0.2
+    assert float(untrained.max()) < 0.05  # a random network is nowhere near as sure of anything
+    assert sum(p.numel() for p in model.parameters()) == pytest.approx(4.65e6, rel=0.02)  # EfficientNet-Lite0's size
+
+
+def test_image_encoder_frozen_stage_is_cached_shape_and_trained_part_gets_gradients():
+    enc = ImageEncoder(ImageEncoderConfig(image_size=64, frozen_blocks=12))
+    rasters = [np.random.default_rng(i).integers(0, 255, (500, 500, 3), dtype=np.uint8) for i in range(3)]
+    feats = enc.stage1(rasters)
+    assert feats[0].dtype == torch.float16 and feats[0].shape == (192, 2, 2)
+    enc.train()
+    emb = enc.stage2(feats)
+    assert emb.shape == (3, lite.FEATURE_DIM)
+    emb.sum().backward()
+    assert enc.net._blocks[0]._depthwise_conv.weight.grad is None  # frozen
+    assert enc.net._blocks[15]._project_conv.weight.grad is not None  # trained
+    assert not enc.net._blocks[0]._bn1.training and enc.net._blocks[15]._bn1.training
+
+
+def test_resize_keeps_thin_lines():
+    raster = np.zeros((500, 500, 3), np.uint8)
+    raster[:, 250] = 255  # a 1 px lane
+    small = resize_raster(raster, 100)
+    assert small.shape == (100, 100, 3) and small[:, 50].max() > 0
+
+
+@pytest.fixture(scope="module")
+def minilm():
+    return TextEncoder(TextEncoderConfig(frozen=True))
+
+
+def test_text_cls_embedding_with_dynamic_padding(minilm):
+    prompts = ["Current Speed: 3.20[m/s]", "Category: vehicle.car\nCurrent Speed: 12.00[m/s]\n" * 8]
+    alone = minilm.stage1(prompts[:1])[0]
+    batched = minilm.stage1(prompts)
+    assert alone.shape == (384,)
+    torch.testing.assert_close(batched[0], alone, atol=1e-4, rtol=1e-4)  # padding does not change the CLS vector
+    ids = minilm.tokenize(prompts)
+    assert ids[0][0] == minilm.tokenizer.cls_token_id and len(ids[0]) < len(ids[1])
+
+
+def test_text_is_truncated_at_max_length(minilm):
+    ids = minilm.tokenize(["lane 1.00 2.00 " * 400])
+    assert len(ids[0]) == 512
+
+
+def test_missing_weights_say_where_they_were_looked_for(tmp_path):
+    with pytest.raises(UserError, match=r"microsoft/resnet-152.*Hugging Face cache"):
+        ImageEncoder(ImageEncoderConfig(model="microsoft/resnet-152", frozen_blocks=0))
+    with pytest.raises(UserError, match="not found"):
+        resolve_pretrained(str(tmp_path / "no-such-model"))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(UserError, match="config.json"):
+        resolve_pretrained(str(tmp_path / "empty"))
+
+
+@pytest.mark.parametrize("kind", ["resnet", "beit"])
+def test_transformers_image_models_from_a_local_folder(tmp_path, kind):
+    # tiny randomly initialised models of the paper's architectures, saved and loaded through AutoModel
+    from transformers import BeitConfig, BeitModel, ResNetConfig, ResNetModel
+
+    if kind == "resnet":
+        model = ResNetModel(ResNetConfig(embedding_size=8, hidden_sizes=[8, 16], depths=[1, 1], layer_type="basic"))
+        dim = 16
+    else:
+        model = BeitModel(BeitConfig(image_size=32, patch_size=8, hidden_size=16, num_hidden_layers=1,
+                                     num_attention_heads=2, intermediate_size=32, use_mean_pooling=True))
+        dim = 16
+    model.save_pretrained(tmp_path / kind)
+    enc = ImageEncoder(ImageEncoderConfig(model=str(tmp_path / kind), image_size=32, frozen_blocks=0))
+    rasters = [np.full((500, 500, 3), 100 + i, np.uint8) for i in range(2)]
+    emb = enc.stage2(enc.stage1(rasters))
+    assert emb.shape == (2, dim) == (2, enc.dim)
