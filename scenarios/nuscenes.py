@@ -316,9 +316,12 @@ class NuScenesSource:
             current = Lane(current_tok, world_to_agent(index.poses(current_tok)[:, :2], pose))
             outgoing = tuple(self._outgoing(index, current_tok, pose))
         agents = tuple(self._agents(sample, instance, pose))
+        # the devkit raster draws boxes in the sample's annotation order: keep the target's place in it
+        order = [a["instance_token"] for a in helper.get_annotations_for_sample(sample)]
         return Scene(target=target, pose=pose, current_lane=current, outgoing_lanes=outgoing or (),
                      nearby_lanes=tuple(nearby), agents=agents, map=self._map_layers(index, pose),
-                     future_xy=future_xy, instance_token=instance, sample_token=sample)
+                     future_xy=future_xy, instance_token=instance, sample_token=sample,
+                     target_index=order.index(instance))
 
     @staticmethod
     def _current_lane(index: _MapIndex, candidates: list[str], x: float, y: float, yaw: float) -> str | None:

@@ -214,6 +214,9 @@ class Scene:
     map:             map polygons.
     future_xy:       (12, 2) [m], agent frame, ground-truth future at 2 Hz (0.5 s .. 6 s), or None.
     instance_token, sample_token: ids in the source (nuScenes tokens; "" elsewhere).
+    target_index:    where the target sits among `agents` in the source's annotation order
+                     (the devkit raster draws boxes in that order, later ones on top), or
+                     None: after all of them.
     """
 
     target: TargetAgent
@@ -226,6 +229,7 @@ class Scene:
     future_xy: np.ndarray | None = None
     instance_token: str = ""
     sample_token: str = ""
+    target_index: int | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.target, TargetAgent):
@@ -242,6 +246,9 @@ class Scene:
             object.__setattr__(self, name, items)
         if self.future_xy is not None:
             object.__setattr__(self, "future_xy", _as_array("Scene.future_xy", self.future_xy, (FUTURE_STEPS, 2)))
+        if self.target_index is not None and not (isinstance(self.target_index, (int, np.integer))
+                                                  and 0 <= self.target_index <= len(self.agents)):
+            raise ValueError(f"Scene.target_index: expected None or an integer in 0..{len(self.agents)}, got {self.target_index!r}")
 
     @property
     def token(self) -> str:

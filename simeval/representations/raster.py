@@ -31,8 +31,8 @@ are crisp (identical pixels when the heading is axis-aligned, ~95-98 % of
 pixels otherwise, the rest on the outlines). `RasterConfig(devkit_resampling=True)`
 draws those two layers the devkit's way instead (world-aligned float canvas,
 bilinear rotation) and matches its drawing code pixel for pixel, ~5x slower.
-The target is drawn after the other agents (the devkit uses the order of the
-sample's annotations).
+Agents are drawn in `scene.agents` order with the target at `scene.target_index`
+(the devkit's order, the sample's annotations, when the source sets it; last otherwise).
 """
 from __future__ import annotations
 
@@ -244,12 +244,14 @@ def _box_points(center: np.ndarray, size: np.ndarray, angle_deg: np.ndarray) -> 
 
 def _agent_boxes(scene: Scene, frame: _Frame, config: RasterConfig) -> tuple[np.ndarray, list]:
     """Every agent's boxes as the devkit's `draw_agent_boxes` draws them: (B, 4, 2) integer corners (col, row)
-    in its world-aligned canvas and B float colours, each track oldest first and faded; the target last."""
+    in its world-aligned canvas and B float colours, each track oldest first and faded, the target at
+    `scene.target_index` (last when None)."""
     steps = config.history_steps
     t = scene.target
     tracks = [(agent_color(a.category), a.xy, a.yaw_rad, a.past_xy, a.past_yaw_rad, a.length_m, a.width_m)
               for a in scene.agents]
-    tracks.append((tuple(config.target_color), np.zeros(2), np.pi / 2, t.past_xy, t.past_yaw_rad, t.length_m, t.width_m))
+    at = len(tracks) if scene.target_index is None else scene.target_index
+    tracks.insert(at, (tuple(config.target_color), np.zeros(2), np.pi / 2, t.past_xy, t.past_yaw_rad, t.length_m, t.width_m))
     xy, yaw, size, colors = [], [], [], []
     for base, xy_now, yaw_now, past_xy, past_yaw, length_m, width_m in tracks:
         keep = min(steps, len(past_xy))
