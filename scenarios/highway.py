@@ -80,8 +80,10 @@ def make_env(name: str = "highway-fast-v0", action: str = "continuous", render_m
     """A highway-env environment with simeval's settings, unwrapped (no gymnasium wrappers).
 
     action: "continuous" ([acceleration, steering] in [-1, 1], both axes on) or "meta" (DiscreteMetaAction).
-    Settings: 10 Hz simulation, 2 Hz policy (0.5 s steps); everything else is the environment's own default
-    (highway-fast-v0 keeps its 3 lanes, 20 vehicles, 30 s and ego-only collision checks).
+    Settings: 10 Hz simulation, 2 Hz policy (0.5 s steps); highway-env's own observation is replaced by a
+    free one (the `time` attribute): simeval observes through SceneTracker / SceneObservation, and the
+    Kinematics table (pandas) was ~30 % of a highway-fast step. Everything else is the environment's own
+    default (highway-fast-v0 keeps its 3 lanes, 20 vehicles, 30 s and ego-only collision checks).
     merge-v0 and roundabout-v0 get their lane-change reward term disabled under continuous actions,
     where it cannot be evaluated. `config` entries override all of this.
     """
@@ -101,7 +103,8 @@ def make_env(name: str = "highway-fast-v0", action: str = "continuous", render_m
         action_cfg = dict(base_action)
     else:
         action_cfg = {"type": "DiscreteMetaAction"}
-    cfg = {"action": action_cfg, "simulation_frequency": SIMULATION_HZ, "policy_frequency": POLICY_HZ}
+    cfg = {"action": action_cfg, "simulation_frequency": SIMULATION_HZ, "policy_frequency": POLICY_HZ,
+           "observation": {"type": "AttributesObservation", "attributes": ["time"]}}
     cfg.update(config or {})
     return cls(config=cfg, render_mode=render_mode)
 

@@ -27,6 +27,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
+from simeval.errors import UserError
 from simeval.scene import Scene
 
 OFFROAD_TOLERANCE_M = 0.3  # [m] nuPlan drivable_area_compliance max_violation_threshold
@@ -312,17 +313,26 @@ _PREDICTORS: dict[tuple, Any] = {}
 
 
 def load_predictor(name: str, checkpoint: str | None = None):
-    """A predictor by registry name, built once per process (trained models through `predictors.load`)."""
+    """A predictor by registry name, built once per process.
+
+    Trained models ("image", "text", "text-discrete", "joint") load `checkpoint`, else their cached default
+    checkpoint (trained on the embedded data first when missing, as `simeval nuscenes` does).
+    """
     key = (name, checkpoint)
     if key not in _PREDICTORS:
         import predictors
-        from predictors.base import create
+        from predictors.train import TRAINABLE
 
-        loader = getattr(predictors, "load", None)
-        if loader is not None:
-            _PREDICTORS[key] = loader(checkpoint, model=name) if checkpoint else loader(name)
+        if checkpoint is not None:
+            if not Path(checkpoint).is_dir():
+                raise UserError(f"--checkpoint {checkpoint}: no such checkpoint folder")
+            _PREDICTORS[key] = predictors.load(checkpoint, model=name)
+        elif name in TRAINABLE:
+            from predictors.train import ensure_trained
+
+            _PREDICTORS[key] = predictors.load(ensure_trained(name), model=name)
         else:
-            _PREDICTORS[key] = create(name)
+            _PREDICTORS[key] = predictors.load(name)
     return _PREDICTORS[key]
 
 

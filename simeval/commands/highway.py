@@ -41,6 +41,9 @@ def _check_resume(out: Path, settings: dict) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise UserError(f"--episodes must be at least 1, got {args.episodes}")
+    if args.model == "oracle":
+        raise UserError("--model oracle needs the ground-truth future, which highway-env does not have; "
+                        "use it with `simeval nuscenes`, or pick cv, idm or a trained model")
     if args.workers < 1:
         raise UserError(f"--workers must be at least 1, got {args.workers}")
     out = Path(args.out) if args.out else Path("runs") / datetime.now(timezone.utc).strftime("highway-%Y%m%d-%H%M%S")
