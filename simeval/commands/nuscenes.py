@@ -14,13 +14,13 @@ from typing import Any, Sequence
 
 from tqdm import tqdm
 
+from simeval.cli import MODELS as ALL_MODELS  # --model all: every name, in Table I order
+from simeval.cli import TRAINABLE
 from simeval.errors import UserError
 from simeval.metrics import K_TO_REPORT, MAX_MODES, MISS_TOLERANCE_M, evaluate
 from simeval.report import ModelResult, table_i, write_metrics_csv, write_metrics_json
 from simeval.submission import SubmissionWriter, submission_record
 
-ALL_MODELS = ["cv", "oracle", "image", "text", "text-discrete", "joint"]
-TRAINABLE = {"image", "text", "text-discrete", "joint"}
 DEFAULT_MODES = 64
 # which inputs each built-in predictor reads (Table I's Image / Text check marks); a predictor may
 # override with `uses_image` / `uses_text` attributes
@@ -249,13 +249,18 @@ def run(args) -> int:
         loaded.append((name, predictor, ckpt))
 
     scenes = [source.scene(t) for t in tqdm(tokens, desc="building scenes", unit="sample", file=sys.stderr, leave=False)]
+    no_future = [s.token for s in scenes if s.future_xy is None]
+    if no_future:
+        raise UserError(f"{len(no_future)} token(s) of split {split!r} have less than 6 s of future, e.g. {no_future[0]}; "
+                        "open-loop metrics need the full future (use a prediction-challenge split)")
     offroad = offroad_metric_for(source) if args.offroad else None
     results = []
     for name, predictor, ckpt in loaded:
         say(f"evaluating {name} on {len(scenes)} samples")
         results.append(run_model(name, predictor, scenes, out, args.batch_size, ckpt, offroad))
 
-    meta = {"dataroot": args.dataroot or "embedded", "version": getattr(source.nusc, "version", args.version),
+    meta = {"dataroot": str(getattr(source, "dataroot", args.dataroot)), "embedded": args.dataroot is None,
+            "version": getattr(source.nusc, "version", args.version),
             "split": split, "tokens": len(tokens), "split_tokens": len(source.tokens), "limit": args.limit,
             "fingerprint": getattr(source, "fingerprint", ""), "config": "predict_2020_icra.json",
             "k": list(K_TO_REPORT), "miss_tolerance_m": MISS_TOLERANCE_M, "max_modes": MAX_MODES,
