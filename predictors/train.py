@@ -37,7 +37,7 @@ from predictors.covernet import HeadConfig
 from predictors.encoders import ImageEncoderConfig, TextEncoderConfig
 from predictors.models import (PROMPT_OF_KIND, CoverNetModel, ModelConfig, load_model, read_config, save_checkpoint,
                                state_tensor)
-from predictors.trajectory_sets import EPSILON_TO_MODES, TrajectorySet, trajectory_set_for
+from predictors.trajectory_sets import EPSILON_TO_MODES, TrajectorySet, load_official, trajectory_set_for
 from simeval.errors import UserError
 from simeval.scene import Scene
 
@@ -331,10 +331,11 @@ def train(model: str, dataroot=None, version=None, profile: str = "default", mod
           epsilon: float | None = None, epochs: int | None = None, batch_size: int | None = None, device: str = "cpu",
           out: str | Path | None = None, resume: bool = False, seed: int = 0, image_model: str | None = None,
           text_model: str | None = None, max_train: int | None = None, max_val: int | None = None,
-          progress: bool = True) -> Path:
+          trajectory_set: str | Path | None = None, progress: bool = True) -> Path:
     """Train `model` and return its checkpoint folder (the best epoch by validation loss).
 
-    The trajectory set is the greedy cover of the training futures for --modes / --epsilon (default 64 / 8 m).
+    The trajectory set is the greedy cover of the training futures for --modes / --epsilon (default 64 / 8 m),
+    or an official nuScenes pickle given as `trajectory_set` (read with the restricted unpickler).
     `joint` first makes sure its image and text parts are trained (same data, set and profile).
     Without `out` the checkpoint goes to the default cache folder (`default_folder`).
     """
@@ -352,7 +353,7 @@ def train(model: str, dataroot=None, version=None, profile: str = "default", mod
     torch.manual_seed(seed)
     train_src = open_source(dataroot, version, "train")
     val_src = open_source(dataroot, version, "val")
-    tset = trajectory_set_for(train_src, modes=modes, epsilon=epsilon)
+    tset = _trajectory_set(train_src, modes, epsilon, trajectory_set)
     cfg = _model_config(model, prof, tset, train_src.fingerprint, image_model, text_model)
     key = _key_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, **overrides)
     folder = Path(out) if out is not None else default_folder(model, profile, tset.sha, train_src.fingerprint, key)
@@ -371,7 +372,7 @@ def train(model: str, dataroot=None, version=None, profile: str = "default", mod
 
     t_start = time.perf_counter()
     if model == "joint":
-        mdl, cfg = _joint_model(cfg, tset, dataroot, version, profile, device, progress, seed)
+        mdl, cfg = _joint_model(cfg, tset, dataroot, version, profile, device, progress, seed, trajectory_set)
     else:
         mdl = CoverNetModel(cfg, tset.trajectories)
     mdl.to(device)
@@ -380,7 +381,7 @@ def train(model: str, dataroot=None, version=None, profile: str = "default", mod
     va_tokens = subset(val_src.tokens, tcfg.max_val, seed)
     if progress:
         print(f"simeval train: {model} ({profile} profile) on {len(tr_tokens)} of {n_total} training samples, "
-              f"{len(va_tokens)} validation samples, {len(tset)} trajectories (epsilon {tset.epsilon_m:g} m) -> {folder}", flush=True)
+              f"{len(va_tokens)} validation samples, {len(tset)} trajectories ({tset.source}) -> {folder}", flush=True)
     _write_json(folder / "train_request.json", {"model": cfg.to_json(), "train": asdict(tcfg), "seed": seed})
     t0 = time.perf_counter()
     tr = collect(mdl, train_src, tr_tokens, f"{model}: features of the training samples", progress)
@@ -421,13 +422,22 @@ def _check_same(folder: Path, cfg: ModelConfig, tcfg: TrainConfig) -> None:
                         "resume with the same settings or choose another --out")
 
 
+def _trajectory_set(source, modes: int | None, epsilon: float | None, path: str | Path | None) -> TrajectorySet:
+    if path is not None:
+        if modes is not None or epsilon is not None:
+            raise UserError("give --trajectory-set or --modes / --epsilon, not both")
+        return load_official(path)
+    return trajectory_set_for(source, modes=modes, epsilon=epsilon)
+
+
 def _joint_model(cfg: ModelConfig, tset: TrajectorySet, dataroot, version, profile: str, device: str, progress: bool,
-                 seed: int) -> tuple[CoverNetModel, ModelConfig]:
+                 seed: int, trajectory_set: str | Path | None = None) -> tuple[CoverNetModel, ModelConfig]:
     """The joint model built on its trained image and text parts (trained first when missing), encoders frozen."""
     parts = {}
     for part in ("image", "text"):
-        folder = ensure_trained(part, dataroot=dataroot, version=version, modes=EPSILON_TO_MODES[tset.epsilon_m],
-                                profile=profile, device=device, progress=progress, seed=seed,
+        folder = ensure_trained(part, dataroot=dataroot, version=version,
+                                modes=None if trajectory_set is not None else EPSILON_TO_MODES[tset.epsilon_m],
+                                trajectory_set=trajectory_set, profile=profile, device=device, progress=progress, seed=seed,
                                 **({"image_model": cfg.image.model} if part == "image" else {"text_model": cfg.text.model}))
         parts[part] = folder
     part_models = {}
@@ -464,8 +474,9 @@ def _key_overrides(profile: Profile, seed: int = 0, image_model: str | None = No
     return out
 
 
-def ensure_trained(model: str, dataroot=None, version=None, modes: int = 64, profile: str = "default", device: str = "cpu",
-                   progress: bool = True, seed: int = 0, image_model: str | None = None, text_model: str | None = None) -> Path:
+def ensure_trained(model: str, dataroot=None, version=None, modes: int | None = 64, profile: str = "default", device: str = "cpu",
+                   progress: bool = True, seed: int = 0, image_model: str | None = None, text_model: str | None = None,
+                   trajectory_set: str | Path | None = None) -> Path:
     """The cached default checkpoint folder of `model`; trained first (one line, then tqdm progress) when missing.
 
     Cached under `cache_dir()/checkpoints`, keyed by model, profile, trajectory-set hash and data fingerprint.
@@ -474,12 +485,13 @@ def ensure_trained(model: str, dataroot=None, version=None, modes: int = 64, pro
         raise UserError(f"{model!r} is not a trained model; trained models: {', '.join(TRAINABLE)}")
     prof = get_profile(profile)
     src = open_source(dataroot, version, "train")
-    tset = trajectory_set_for(src, modes=modes)
+    tset = _trajectory_set(src, modes if trajectory_set is None else None, None, trajectory_set)
     folder = default_folder(model, profile, tset.sha, src.fingerprint,
                             _key_overrides(prof, seed=seed, image_model=image_model, text_model=text_model))
     if _finished(folder):
         return folder
     print(f"simeval: no trained {model!r} checkpoint for these data yet; training it now ({profile} profile, "
           f"{len(tset)} trajectories) into {folder}", flush=True)
-    return train(model, dataroot=dataroot, version=version, profile=profile, modes=modes, device=device, seed=seed,
-                 image_model=image_model, text_model=text_model, progress=progress)
+    return train(model, dataroot=dataroot, version=version, profile=profile, modes=modes if trajectory_set is None else None,
+                 device=device, seed=seed, image_model=image_model, text_model=text_model, trajectory_set=trajectory_set,
+                 progress=progress)

@@ -62,8 +62,15 @@ def build_parser() -> argparse.ArgumentParser:
     _dataset_options(p)
     p.add_argument("--profile", default="default", choices=["default", "paper"], help="default: sized for a 2-core CPU; paper: the paper's settings (GPU)")
     eps = p.add_mutually_exclusive_group()
-    eps.add_argument("--modes", type=int, choices=[64, 415, 2206], help="trajectory-set size (official nuScenes sets)")
+    eps.add_argument("--modes", type=int, choices=[64, 415, 2206], help="the official set sizes, i.e. epsilon 8, 4 or 2 m of a greedy cover of the training futures (default 64)")
     eps.add_argument("--epsilon", type=float, choices=[8.0, 4.0, 2.0], help="greedy set-cover tolerance [m] for a set built from the training futures")
+    eps.add_argument("--trajectory-set", metavar="FILE.pkl", help="an official nuScenes set (epsilon_8.pkl, ...), read with a restricted unpickler")
+    p.add_argument("--image-encoder", metavar="NAME", help="image encoder: efficientnet-lite0, microsoft/resnet-50, microsoft/resnet-152, "
+                   "microsoft/beit-base-patch16-224-pt22k-ft22k or a local folder (default from the profile)")
+    p.add_argument("--text-encoder", metavar="NAME", help="BERT-style text encoder: all-MiniLM-L6-v2 (offline), distilbert-base-uncased "
+                   "or a local folder (default from the profile)")
+    p.add_argument("--max-train", type=int, metavar="N", help="train on a seeded subset of N training samples (default from the profile)")
+    p.add_argument("--max-val", type=int, metavar="N", help="validate on a seeded subset of N validation samples (default from the profile)")
     p.add_argument("--epochs", type=int, metavar="N", help="training epochs (default from the profile)")
     p.add_argument("--batch-size", type=int, metavar="B", help="batch size (default from the profile)")
     p.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default cpu)")

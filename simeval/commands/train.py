@@ -1,0 +1,37 @@
+"""`simeval train`: train an image, text, text-discrete or joint CoverNet predictor and keep the best checkpoint."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from simeval.errors import UserError
+
+
+def run(args: argparse.Namespace) -> int:
+    from predictors.train import train
+
+    if args.version and not args.dataroot:
+        raise UserError("--version needs --dataroot (the embedded dataset has a single version)")
+    if args.resume and not args.out:
+        raise UserError("--resume needs --out: the folder of the interrupted run")
+    folder = train(args.model, dataroot=args.dataroot, version=args.version, profile=args.profile, modes=args.modes,
+                   epsilon=args.epsilon, trajectory_set=args.trajectory_set, epochs=args.epochs,
+                   batch_size=args.batch_size, device=args.device, out=args.out, resume=args.resume, seed=args.seed,
+                   image_model=args.image_encoder, text_model=args.text_encoder, max_train=args.max_train,
+                   max_val=args.max_val)
+    cfg = json.loads((Path(folder) / "config.json").read_text())
+    tr = cfg.get("training", {})
+    rows = [("model", cfg["model"]), ("profile", cfg["profile"]),
+            ("trajectory set", f"{cfg['num_modes']} modes, hash {cfg['trajectory_set_sha']}"),
+            ("image encoder", (cfg.get("image") or {}).get("model", "-")),
+            ("text encoder", (cfg.get("text") or {}).get("model", "-")),
+            ("prompt", (cfg.get("text") or {}).get("prompt", "-")),
+            ("samples (train / val)", f"{cfg['data']['train_samples']} / {cfg['data']['val_samples']}"),
+            ("best val loss", f"{tr.get('best_val_loss', float('nan')):.4f} (epoch {tr.get('best_epoch')} of {tr.get('epochs')})"),
+            ("time", f"{tr.get('total_seconds', tr.get('train_seconds', 0.0)):.0f} s"),
+            ("checkpoint", str(folder))]
+    width = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"{k:<{width}}  {v}")
+    return 0

@@ -1,0 +1,193 @@
+"""Training on generated nuScenes-format data: the loss goes down, checkpoints round-trip, resume is exact, joint reuses caches."""
+from __future__ import annotations
+
+import os
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+import predictors
+import predictors.train as T
+from predictors.encoders import ImageEncoder, TextEncoder
+from predictors.models import CoverNetModel, ModelConfig, load_checkpoint, save_checkpoint
+from simeval.cli import main
+from simeval.errors import UserError
+
+VERSION = "v1.0-trainval"
+TINY = {"image": T.TrainConfig(epochs=3, batch_size=16, lr=3e-3, max_train=48, max_val=24),
+        "text": T.TrainConfig(epochs=3, batch_size=16, lr=3e-3, max_train=16, max_val=8),
+        "text-discrete": T.TrainConfig(epochs=2, batch_size=16, lr=3e-3, max_train=8, max_val=8),
+        "joint": T.TrainConfig(epochs=3, batch_size=16, lr=3e-3, max_train=16, max_val=8)}
+
+
+@pytest.fixture(scope="module")
+def home(tmp_path_factory):
+    old = os.environ.get("SIMEVAL_HOME")
+    path = tmp_path_factory.mktemp("simeval_home")
+    os.environ["SIMEVAL_HOME"] = str(path)
+    yield path
+    if old is None:
+        os.environ.pop("SIMEVAL_HOME", None)
+    else:
+        os.environ["SIMEVAL_HOME"] = old
+
+
+def _tiny() -> T.Profile:
+    prof = T.PROFILES["default"]
+    return replace(prof, image=replace(prof.image, image_size=64, frozen_blocks=14), train=TINY)
+
+
+@pytest.fixture()
+def tiny_profile(monkeypatch):
+    monkeypatch.setitem(T.PROFILES, "default", _tiny())
+
+
+@pytest.fixture(scope="module")
+def full_image_run(home, small_dataroot, tmp_path_factory):
+    """A tiny image training run, uninterrupted."""
+    saved = T.PROFILES["default"]
+    T.PROFILES["default"] = _tiny()
+    try:
+        return _train(small_dataroot, tmp_path_factory.mktemp("runs") / "full", model="image")
+    finally:
+        T.PROFILES["default"] = saved
+
+
+@pytest.fixture(scope="module")
+def val_scenes(small_dataroot):
+    src = T.open_source(small_dataroot, VERSION, "val")
+    return [src.scene(t) for t in src.tokens[:10]]
+
+
+def _train(small_dataroot, out, **kw):
+    args = dict(dataroot=small_dataroot, version=VERSION, out=out, progress=False)
+    args.update(kw)
+    return T.train(**args)
+
+
+def test_tiny_image_training_lowers_the_loss_and_reloads_identically(full_image_run, val_scenes):
+    folder = full_image_run
+    p = load_checkpoint(folder)
+    hist = p.config["training"]["history"]
+    assert len(hist) == 3 and hist[-1]["train_loss"] < hist[0]["train_loss"]
+    assert p.config["training"]["best_val_loss"] == min(h["val_loss"] for h in hist)
+    # the config names what the checkpoint depends on
+    for key in ("trajectory_set_sha", "profile", "data_fingerprint", "image", "pretrained"):
+        assert p.config[key]
+    preds = p.predict(val_scenes)
+    assert len(preds) == len(val_scenes)
+    assert preds[0].trajectories.shape == (p.config["num_modes"], 12, 2)
+    assert all(abs(x.probabilities.sum() - 1) < 1e-9 for x in preds)
+    # fresh process-equivalent: no feature cache, weights read again
+    again = predictors.load(str(folder), use_cache=False).predict(val_scenes)
+    for a, b in zip(preds, again):
+        np.testing.assert_allclose(a.probabilities, b.probabilities, atol=1e-6)
+    assert p.num_parameters() > 4e6
+
+
+def test_save_load_gives_identical_predictions(home, tmp_path, val_scenes):
+    rng = np.random.default_rng(0)
+    tset = np.cumsum(rng.normal(0, 1, (20, 12, 2)), axis=1)
+    from predictors.encoders import ImageEncoderConfig
+    from predictors.covernet import HeadConfig
+    from predictors.trajectory_sets import TrajectorySet
+
+    ts = TrajectorySet(tset)
+    cfg = ModelConfig("image", 20, ts.sha, image=ImageEncoderConfig(image_size=64, frozen_blocks=12), head=HeadConfig((32,)))
+    torch.manual_seed(1)
+    model = CoverNetModel(cfg, ts.trajectories)
+    with torch.no_grad():
+        for prm in model.head.parameters():
+            prm.add_(torch.randn_like(prm))
+        model.image.net._blocks[15]._project_conv.weight.mul_(1.5)  # a trained (stored) layer differs from pre-trained
+    save_checkpoint(tmp_path / "ck", model)
+    p1 = predictors.models.CoverNetPredictor(model, {"model": "image"})
+    p2 = load_checkpoint(tmp_path / "ck")
+    for a, b in zip(p1.predict(val_scenes), p2.predict(val_scenes)):
+        np.testing.assert_array_equal(a.probabilities, b.probabilities)
+        np.testing.assert_array_equal(a.trajectories, b.trajectories)
+    stored = load_file(str(tmp_path / "ck" / "model.safetensors"))
+    assert not any(k.startswith("image.net._blocks.0.") for k in stored)  # pre-trained frozen layers are not stored
+    assert "image.net._blocks.15._project_conv.weight" in stored
+
+
+def test_resume_after_an_interruption_ends_like_an_uninterrupted_run(home, small_dataroot, tmp_path, monkeypatch, tiny_profile,
+                                                                    full_image_run):
+    full = full_image_run
+    calls = {"n": 0}
+    real = T.evaluate_loss
+
+    def interrupt_in_epoch_2(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(T, "evaluate_loss", interrupt_in_epoch_2)
+    with pytest.raises(KeyboardInterrupt):
+        _train(small_dataroot, tmp_path / "cut", model="image")
+    monkeypatch.setattr(T, "evaluate_loss", real)
+    with pytest.raises(UserError, match="--resume"):
+        _train(small_dataroot, tmp_path / "cut", model="image")
+    with pytest.raises(UserError, match="training settings"):
+        _train(small_dataroot, tmp_path / "cut", model="image", resume=True, epochs=5)
+    resumed = _train(small_dataroot, tmp_path / "cut", model="image", resume=True)
+    a, b = load_file(str(full / "last.safetensors")), load_file(str(resumed / "last.safetensors"))
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    ha = load_checkpoint(full).config["training"]["history"]
+    hb = load_checkpoint(resumed).config["training"]["history"]
+    assert [h["val_loss"] for h in ha] == [h["val_loss"] for h in hb]
+
+
+def test_joint_trains_on_cached_frozen_embeddings(home, small_dataroot, monkeypatch, tiny_profile, val_scenes):
+    image = T.ensure_trained("image", dataroot=small_dataroot, version=VERSION, progress=False)
+    text = T.ensure_trained("text", dataroot=small_dataroot, version=VERSION, progress=False)
+
+    def must_not_run(*a, **k):
+        raise AssertionError("joint training re-ran a frozen encoder stage instead of using the cache")
+
+    monkeypatch.setattr(TextEncoder, "encode_ids", must_not_run)
+    monkeypatch.setattr(ImageEncoder, "_frozen_part", must_not_run)
+    joint = T.ensure_trained("joint", dataroot=small_dataroot, version=VERSION, progress=False)
+    monkeypatch.undo()
+    cfg = predictors.models.read_config(joint)
+    assert cfg["model"] == "joint" and set(cfg["parts"]) == {"image", "text"}
+    assert cfg["image"] == predictors.models.read_config(image)["image"]
+    assert T.ensure_trained("joint", dataroot=small_dataroot, version=VERSION, progress=False) == joint  # cached
+    p = predictors.load(str(joint))
+    trainable = {n for n, prm in p.model.named_parameters() if prm.requires_grad}
+    assert trainable and all(n.startswith(("blend.", "head.")) for n in trainable)
+    preds = p.predict(val_scenes[:3])
+    assert preds[0].trajectories.shape[1:] == (12, 2)
+
+
+def test_checkpoint_mismatches_are_named(home, small_dataroot, tiny_profile):
+    text = T.ensure_trained("text", dataroot=small_dataroot, version=VERSION, progress=False)
+    with pytest.raises(UserError, match="trajectory set"):
+        load_checkpoint(text, trajectory_set_sha="0123456789abcdef")
+    with pytest.raises(UserError, match="'text' model, not 'image'"):
+        load_checkpoint(text, model="image")
+    with pytest.raises(UserError, match="bezier prompts, not 'discretized'"):
+        load_checkpoint(text, prompt="discretized")
+    with pytest.raises(UserError, match="text encoder"):
+        load_checkpoint(text, text_model="distilbert-base-uncased")
+    with pytest.raises(UserError, match="cv, image, joint, oracle, text, text-discrete"):
+        predictors.load("resnet")
+
+
+def test_cli_train(home, small_dataroot, tmp_path, capsys, tiny_profile):
+    args = ["train", "--model", "text-discrete", "--dataroot", str(small_dataroot), "--version", VERSION,
+            "--epochs", "1", "--out", str(tmp_path / "td")]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "best val loss" in out and "discretized" in out
+    assert main(args) == 2
+    assert "already holds a training run" in capsys.readouterr().err
+    assert main(args + ["--resume"]) == 0  # finished: nothing to do
+    assert main(["train", "--model", "text", "--resume"]) == 2
+    assert "--resume needs --out" in capsys.readouterr().err
