@@ -118,6 +118,8 @@ class _MapIndex:
     layer_polys: dict[str, list[Polygon]]
     layer_trees: dict[str, shapely.STRtree]
     discretized: dict[str, np.ndarray]
+    tile_owner: dict[int, int]  # id(tile) -> index of the drivable polygon it was cut from
+    tile_vertices: dict[int, set]  # owner index -> its own vertices (rounded), to tell them from tile seams
 
     @classmethod
     def build(cls, nmap) -> "_MapIndex":
@@ -125,13 +127,16 @@ class _MapIndex:
         polys = [nmap.extract_polygon(r["polygon_token"]) for r in nmap.lane + nmap.lane_connector]
         layer_polys: dict[str, list[Polygon]] = {}
         drivable = [nmap.extract_polygon(t) for r in nmap.drivable_area for t in r["polygon_tokens"]]
-        layer_polys["drivable_area"] = _tile(drivable)
+        tiles, owners = _tile(drivable)
+        layer_polys["drivable_area"] = tiles
         # the devkit's _get_layer_polygon skips invalid polygons of every layer but the drivable area
         for layer in ("ped_crossing", "walkway", "stop_line"):
             ps = [nmap.extract_polygon(r["polygon_token"]) for r in getattr(nmap, layer)]
             layer_polys[layer] = [p for p in ps if p.is_valid and not p.is_empty]
         trees = {k: shapely.STRtree(v) for k, v in layer_polys.items()}
-        return cls(nmap, lane_tokens, shapely.STRtree(polys), layer_polys, trees, {})
+        tile_owner = {id(t): o for t, o in zip(tiles, owners)}
+        tile_vertices = {k: _vertex_set(drivable[k]) for k in sorted(set(owners))}
+        return cls(nmap, lane_tokens, shapely.STRtree(polys), layer_polys, trees, {}, tile_owner, tile_vertices)
 
     def lanes_in_square(self, x: float, y: float, radius: float) -> list[str]:
         """Tokens of lanes / connectors whose polygon meets the square of half-side `radius`, in devkit order."""
@@ -149,28 +154,69 @@ class _MapIndex:
             self.discretized[token] = out
         return out
 
+    def merged_tiles(self, tiles: list[Polygon], clip: Polygon) -> list[Polygon]:
+        """Clip drivable-area tiles, merge the pieces of each original polygon and drop the tile seams."""
+        groups: dict[int, list] = {}
+        for t in tiles:
+            groups.setdefault(self.tile_owner[id(t)], []).append(t.intersection(clip))
+        out = []
+        for owner in sorted(groups):
+            pieces = groups[owner]
+            if len(pieces) == 1:
+                out.extend(_polys(pieces[0]))
+                continue
+            keep = self.tile_vertices[owner]
+            for poly in _polys(shapely.union_all(pieces)):
+                out.append(_drop_seams(poly, keep))
+        return out
+
     def polygons(self, layer: str, window: Polygon) -> list[Polygon]:
         idx = self.layer_trees[layer].query(window, predicate="intersects")
         return [self.layer_polys[layer][i] for i in sorted(idx.tolist())]
 
 
-def _tile(polys: list[Polygon]) -> list[Polygon]:
-    """Cut large polygons into TILE_M squares so a query touches only nearby pieces."""
-    out = []
-    for p in polys:
+def _tile(polys: list[Polygon]) -> tuple[list[Polygon], list[int]]:
+    """Cut large polygons into TILE_M squares so a query touches only nearby pieces; (tiles, owner index)."""
+    out, owners = [], []
+    for k, p in enumerate(polys):
         if p.is_empty:
             continue
-        if not p.is_valid:
-            p = p.buffer(0)
         x0, y0, x1, y1 = p.bounds
         if max(x1 - x0, y1 - y0) <= TILE_M:
             out.append(p)
+            owners.append(k)
             continue
+        q = p if p.is_valid else p.buffer(0)
         for gx in np.arange(math.floor(x0 / TILE_M) * TILE_M, x1, TILE_M):
             for gy in np.arange(math.floor(y0 / TILE_M) * TILE_M, y1, TILE_M):
-                piece = p.intersection(box(gx, gy, gx + TILE_M, gy + TILE_M))
-                out.extend(_polys(piece))
+                for piece in _polys(q.intersection(box(gx, gy, gx + TILE_M, gy + TILE_M))):
+                    out.append(piece)
+                    owners.append(k)
+    return out, owners
+
+
+def _vkey(x: float, y: float) -> tuple[int, int]:
+    return (round(x * 1e6), round(y * 1e6))
+
+
+def _vertex_set(poly: Polygon) -> set:
+    out = {_vkey(x, y) for x, y in poly.exterior.coords}
+    for ring in poly.interiors:
+        out.update(_vkey(x, y) for x, y in ring.coords)
     return out
+
+
+def _on_tile_line(x: float, y: float) -> bool:
+    return any(abs(v / TILE_M - round(v / TILE_M)) * TILE_M < 1e-6 for v in (x, y))
+
+
+def _drop_seams(poly: Polygon, originals: set) -> Polygon:
+    """Remove the vertices a tile cut added on the polygon's own edges (on a tile line, not an original vertex)."""
+    def ring(coords):
+        pts = [c for c in coords[:-1] if not (_on_tile_line(*c) and _vkey(*c) not in originals)]
+        return pts if len(pts) >= 3 else list(coords[:-1])
+
+    return Polygon(ring(list(poly.exterior.coords)), [ring(list(r.coords)) for r in poly.interiors])
 
 
 def _polys(geom) -> list[Polygon]:
@@ -382,24 +428,37 @@ class NuScenesSource:
 
     @staticmethod
     def _map_layers(index: _MapIndex, pose: Pose) -> MapLayers:
-        ahead, behind, left, right = (v + WINDOW_MARGIN_M for v in WINDOW_M)
-        from simeval.geometry import agent_to_world
+        """Map polygons clipped exactly as StaticLayerRasterizer clips them: by its rotated 80 m patch.
 
-        corners = agent_to_world(np.array([[-left, -behind], [right, -behind], [right, ahead], [-left, ahead]]), pose)
-        window = Polygon(corners)
+        Using the devkit's own clip polygon (`NuScenesMapExplorer.get_patch_coord`) gives the same vertices
+        where edges leave the patch, so edges that run on into the raster are drawn between the same ends.
+        The drivable area's 50 m index tiles of one polygon are merged back and their seams (collinear
+        vertices) removed, which leaves the polygon's own vertices only.
+        """
+        from nuscenes.map_expansion.map_api import NuScenesMapExplorer
+        from nuscenes.prediction.helper import angle_of_rotation
+        from nuscenes.prediction.input_representation.static_layers import correct_yaw
+
+        side = 2 * max(WINDOW_M)
+        angle_deg = angle_of_rotation(correct_yaw(pose.yaw_rad)) * 180 / np.pi
+        patch = NuScenesMapExplorer.get_patch_coord((pose.x_m, pose.y_m, side, side), angle_deg)
         out: dict[str, list[np.ndarray]] = {"drivable_area": [], "ped_crossing": [], "walkway": [], "stop_line": []}
         holes: list[np.ndarray] = []
         for layer in out:
-            for poly in index.polygons(layer, window):
-                for piece in _polys(poly.intersection(window)):
-                    ring = world_to_agent(np.asarray(piece.exterior.coords)[:-1], pose)
-                    if len(ring) >= 3:
-                        out[layer].append(ring)
-                    if layer == "drivable_area":
-                        for interior in piece.interiors:
-                            h = world_to_agent(np.asarray(interior.coords)[:-1], pose)
-                            if len(h) >= 3:
-                                holes.append(h)
+            polys = index.polygons(layer, patch)
+            if layer == "drivable_area":
+                polys = index.merged_tiles(polys, patch)
+            else:
+                polys = [piece for p in polys for piece in _polys(p.intersection(patch))]
+            for piece in polys:
+                ring = world_to_agent(np.asarray(piece.exterior.coords)[:-1], pose)
+                if len(ring) >= 3:
+                    out[layer].append(ring)
+                if layer == "drivable_area":
+                    for interior in piece.interiors:
+                        h = world_to_agent(np.asarray(interior.coords)[:-1], pose)
+                        if len(h) >= 3:
+                            holes.append(h)
         return MapLayers(drivable_area=tuple(out["drivable_area"]), ped_crossings=tuple(out["ped_crossing"]),
                          walkways=tuple(out["walkway"]), stop_lines=tuple(out["stop_line"]),
                          drivable_holes=tuple(holes))

@@ -11,6 +11,7 @@ parking strips. The model is integrated at 10 Hz and recorded at 2 Hz.
 """
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -55,6 +56,9 @@ class Vehicle:
     granted: str | None = None  # connector this vehicle may enter
     stopped_at_line: bool = False
     pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    wobble_m: float = 0.0  # [m] amplitude of the lane-keeping weave (nobody drives exactly on the centreline)
+    wobble_radps: float = 1.0  # [rad/s] its angular frequency
+    wobble_phase: float = 0.0  # [rad]
 
     @property
     def length(self) -> float:
@@ -112,7 +116,9 @@ class Traffic:
         for x, y, h in world.parking_slots:
             if rng.random() < parked_fraction:
                 cat, size, *_ = VEHICLE_TYPES["car"]
-                self.parked.append(AgentState(self._new_id(), cat, x, y, h, 0.0, (size[1], size[0], size[2]), True))
+                dx, dy, dh = rng.normal(0.0, 0.15), rng.normal(0.0, 0.15), rng.normal(0.0, 0.03)  # parked imperfectly
+                self.parked.append(AgentState(self._new_id(), cat, x + dx, y + dy, h + dh, 0.0,
+                                              (size[1], size[0], size[2]), True))
         self.peds: list[Pedestrian] = []
         for k, path in enumerate(world.ped_paths):
             total = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
@@ -144,9 +150,7 @@ class Traffic:
                 params = VEHICLE_TYPES[kind]
                 v_factor = float(rng.uniform(*params[2]))
                 v = min(v_factor * lane.speed_limit_mps, math.sqrt(lane.anticipated_speed2(s)))
-                veh = Vehicle(self._new_id(), kind, tok, s, v, v_factor)
-                veh.pose = self._vehicle_pose(veh)
-                self.vehicles[veh.vid] = veh
+                self._new_vehicle(kind, tok, s, v, v_factor)
                 s += max(params[1][0] + MIN_GAP_M + v * HEADWAY_S, float(rng.exponential(v / rate)))
         self._index()
 
@@ -211,27 +215,34 @@ class Traffic:
     def _obstacles(self, veh: Vehicle, horizon: float) -> tuple[float, float]:
         """Distance [m] to the nearest place ahead where veh must stop, and the curve-limited desired speed."""
         lanes = self.world.lanes
-        base = VEHICLE_TYPES[veh.kind]
         v_des = veh.v_factor * lanes[veh.lane].speed_limit_mps
+        factor = min(1.0, veh.v_factor)
         stop = math.inf
         offset = -veh.s
         tokens = [veh.lane] + veh.route
+        last = len(tokens) - 1
+        busy = self.crossing_busy
         for n, tok in enumerate(tokens):
             lane = lanes[tok]
             # curve speed: what still allows every curve ahead with comfortable braking
             if n == 0:
                 v2 = lane.anticipated_speed2(veh.s)
             else:
-                v2 = lane.anticip2[0] + 2 * CURVE_DECEL_MPS2 * max(offset - 2.0, 0.0)
-            v_des = min(v_des, math.sqrt(v2) * min(1.0, veh.v_factor))
+                v2 = lane.anticip2[0] + 2 * CURVE_DECEL_MPS2 * (offset - 2.0 if offset > 2.0 else 0.0)
+            v_lim = math.sqrt(v2) * factor
+            if v_lim < v_des:
+                v_des = v_lim
             for s_in, _s_out, ci in lane.crossings:
-                if self.crossing_busy[ci] and offset + s_in - veh.length / 2 > 0.5:
-                    stop = min(stop, offset + s_in - 1.5)
-            nxt = tokens[n + 1] if n + 1 < len(tokens) else None
-            if lane.stop == "end" and nxt is None:
-                stop = min(stop, offset + lane.length_m)
-            if nxt is not None and lanes[nxt].kind == "connector" and lane.stop != "none" and veh.granted != nxt:
-                stop = min(stop, offset + lane.stop_s)
+                if busy[ci] and offset + s_in - veh.length / 2 > 0.5 and offset + s_in - 1.5 < stop:
+                    stop = offset + s_in - 1.5
+            if lane.stop != "none":
+                if n == last:
+                    if lane.stop == "end" and offset + lane.length_m < stop:
+                        stop = offset + lane.length_m
+                else:
+                    nxt = tokens[n + 1]
+                    if lanes[nxt].kind == "connector" and veh.granted != nxt and offset + lane.stop_s < stop:
+                        stop = offset + lane.stop_s
             offset += lane.length_m
             if offset > horizon:
                 break
@@ -296,8 +307,22 @@ class Traffic:
         self._spawn()
         self.t += DT_S
 
+    def _new_vehicle(self, kind: str, lane: str, s: float, v: float, v_factor: float) -> Vehicle:
+        rng = self.rng
+        veh = Vehicle(self._new_id(), kind, lane, s, v, v_factor, wobble_m=float(rng.uniform(0.05, 0.3)),
+                      wobble_radps=2 * math.pi / float(rng.uniform(5.0, 12.0)), wobble_phase=float(rng.uniform(0, 2 * math.pi)))
+        veh.pose = self._vehicle_pose(veh)
+        self.vehicles[veh.vid] = veh
+        return veh
+
     def _vehicle_pose(self, veh: Vehicle) -> tuple[float, float, float]:
         x, y, h = self.world.lanes[veh.lane].pose_at(veh.s)
+        amp = veh.wobble_m * min(1.0, veh.v / 5.0)  # a stopped car does not weave
+        if amp > 0:
+            arg = veh.wobble_radps * self.t + veh.wobble_phase
+            d = amp * math.sin(arg)
+            x, y = x - d * math.sin(h), y + d * math.cos(h)
+            h = h + math.atan2(amp * veh.wobble_radps * math.cos(arg), max(veh.v, 1.0))
         if veh.lc_t < LANE_CHANGE_S:
             f = veh.lc_t / LANE_CHANGE_S
             d = veh.lc_d0 * 0.5 * (1 + math.cos(math.pi * f))
@@ -374,9 +399,13 @@ class Traffic:
         if veh.granted and self.reserved.get(veh.granted):
             self.reserved[veh.granted] -= 1
         veh.granted = None
+        old_list = self.on_lane.get(veh.lane, [])
+        if veh in old_list:
+            old_list.remove(veh)
         veh.lane, veh.s, veh.route = target, s_new, []
         veh.lc_d0, veh.lc_t, veh.lc_cooldown = d0, 0.0, LANE_CHANGE_S + 3.0
-        self._index()
+        new_list = self.on_lane.setdefault(target, [])
+        new_list.insert(bisect.bisect_left([v.s for v in new_list], s_new), veh)
 
     def _spawn(self) -> None:
         lanes = self.world.lanes
@@ -396,9 +425,7 @@ class Traffic:
                 if gap < 8.0 + v * 1.0:
                     continue  # no room: this arrival is skipped
                 v = min(v, first[0].v + 2.0)
-            veh = Vehicle(self._new_id(), kind, sp.lane, params[1][0] / 2, v, v_factor)
-            veh.pose = self._vehicle_pose(veh)
-            self.vehicles[veh.vid] = veh
+            veh = self._new_vehicle(kind, sp.lane, params[1][0] / 2, v, v_factor)
             self.on_lane.setdefault(sp.lane, []).insert(0, veh)
 
     # ------------------------------------------------------------------ pedestrians
