@@ -210,6 +210,40 @@ def top_modes(trajectories: np.ndarray, probabilities: np.ndarray, max_modes: in
     return trajectories[order], probabilities[order]
 
 
+def stack_top_modes(trajectories: Sequence[np.ndarray], probabilities: Sequence[np.ndarray],
+                    ground_truth: Sequence[np.ndarray] | np.ndarray, max_modes: int = MAX_MODES) -> StackedPredictions:
+    """Like `stack_predictions`, keeping each sample's `max_modes` most probable modes (most probable first).
+
+    Equal to `top_modes` per sample, but ranked in one argsort per distinct mode count.
+    """
+    n = len(trajectories)
+    if len(probabilities) != n or len(ground_truth) != n:
+        raise ValueError(f"stack_top_modes: got {n} trajectory sets, {len(probabilities)} probability vectors "
+                         f"and {len(ground_truth)} ground truths; they must match")
+    counts = np.array([len(p) for p in probabilities], dtype=np.int64)
+    if n and counts.min() < 1:
+        raise ValueError(f"stack_top_modes: sample {int(np.argmin(counts))} has no mode")
+    kept = np.minimum(counts, max_modes)
+    k_max = int(kept.max()) if n else 1
+    traj = np.zeros((n, k_max, FUTURE_STEPS, 2))  # (N, K, 12, 2)
+    prob = np.zeros((n, k_max))  # (N, K)
+    for k in np.unique(counts):  # one block per distinct mode count
+        rows = np.flatnonzero(counts == k)
+        block_p = np.stack([np.asarray(probabilities[i], dtype=np.float64) for i in rows])  # (n_k, k)
+        order = np.flip(block_p.argsort(axis=-1), axis=-1)[:, :max_modes]  # (n_k, kept), as top_modes
+        kk = order.shape[1]
+        prob[rows, :kk] = np.take_along_axis(block_p, order, axis=1)
+        for j, i in enumerate(rows):  # gather only the kept modes (a CoverNet set is shared, not worth stacking)
+            t = np.asarray(trajectories[i], dtype=np.float64)
+            if t.shape != (k, FUTURE_STEPS, 2):
+                raise ValueError(f"stack_top_modes: sample {i}: trajectories of shape {t.shape} for {k} probabilities; "
+                                 f"expected ({k}, {FUTURE_STEPS}, 2)")
+            traj[i, :kk] = t[order[j]]
+    mask = np.arange(k_max)[None, :] < kept[:, None]  # (N, K)
+    gt = np.asarray(ground_truth, dtype=np.float64).reshape(n, FUTURE_STEPS, 2)
+    return StackedPredictions(traj, prob, mask, gt)
+
+
 def evaluate(scenes: Sequence, predictions: Sequence, ks: Sequence[int] = K_TO_REPORT,
              tolerance_m: float = MISS_TOLERANCE_M, max_modes: int = MAX_MODES) -> OpenLoopMetrics:
     """Open-loop metrics of `predictions` (predictors.base.Prediction, agent frame) against the scenes' futures.
@@ -223,6 +257,6 @@ def evaluate(scenes: Sequence, predictions: Sequence, ks: Sequence[int] = K_TO_R
     if missing:
         raise ValueError(f"evaluate: {len(missing)} scene(s) have no ground-truth future, e.g. {missing[0]}; "
                          "open-loop metrics need scenes with future_xy")
-    cut = [top_modes(p.trajectories, p.probabilities, max_modes) for p in predictions]
-    stacked = stack_predictions([c[0] for c in cut], [c[1] for c in cut], [s.future_xy for s in scenes])
+    stacked = stack_top_modes([p.trajectories for p in predictions], [p.probabilities for p in predictions],
+                              [s.future_xy for s in scenes], max_modes)
     return compute_open_loop(stacked, ks, tolerance_m)

@@ -16,6 +16,7 @@ from simeval.metrics import (
     compute_open_loop,
     rank_modes,
     stack_predictions,
+    stack_top_modes,
     top_modes,
 )
 
@@ -161,3 +162,17 @@ def test_bad_stacks_raise_clear_errors(bad):
             stack_predictions([np.zeros((1, 12, 2))], [np.ones(1), np.ones(1)], [gt])
     with pytest.raises(ValueError, match="no predictions"):
         compute_open_loop(StackedPredictions(np.zeros((0, 1, 12, 2)), np.zeros((0, 1)), np.zeros((0, 1), bool), np.zeros((0, 12, 2))))
+
+
+@pytest.mark.parametrize("max_modes", [25, 3])
+def test_stack_top_modes_equals_top_modes_per_sample(max_modes):
+    rng = np.random.default_rng(8)
+    trajs, probs, gts = random_split(rng, 60, rng.choice([1, 4, 30, 64], size=60))
+    probs[1] = np.full(len(probs[1]), 1.0 / len(probs[1]))  # ties
+    stacked = stack_top_modes(trajs, probs, gts, max_modes)
+    for i in range(60):
+        t, p = top_modes(trajs[i], probs[i], max_modes)
+        n = len(p)
+        assert stacked.num_modes[i] == n
+        np.testing.assert_array_equal(stacked.trajectories[i, :n], t)
+        np.testing.assert_array_equal(stacked.probabilities[i, :n], p)
