@@ -15,7 +15,7 @@ import nuscenes.eval.prediction as devkit_prediction
 from nuscenes.eval.prediction.data_classes import Prediction as DevkitPrediction
 from nuscenes.eval.prediction.metrics import deserialize_metric
 
-from simeval.metrics import compute_open_loop, stack_predictions
+from simeval.metrics import compute_open_loop, stack_predictions, stack_top_modes
 
 
 def main(n: int = 9041, modes: int = 25) -> None:
@@ -43,6 +43,14 @@ def main(n: int = 9041, modes: int = 25) -> None:
                np.abs(ours.miss - rows["MissRateTopK_2"]).max())
     print(f"{n} samples x {modes} modes: simeval {t_ours * 1e3:.0f} ms, devkit loop {t_devkit * 1e3:.0f} ms "
           f"({t_devkit / t_ours:.0f}x), max |difference| {diff:.2e}")
+
+    # a CoverNet-shaped split: one shared 64-trajectory set, softmax probabilities, cut to the top 25
+    tset = rng.normal(0, 5, size=(64, 12, 2)).cumsum(axis=1)
+    p64 = rng.random((n, 64))
+    p64 /= p64.sum(axis=1, keepdims=True)
+    t0 = time.perf_counter()
+    compute_open_loop(stack_top_modes([tset] * n, list(p64), gts))
+    print(f"{n} samples x 64 modes (top 25 kept): simeval {(time.perf_counter() - t0) * 1e3:.0f} ms")
 
 
 if __name__ == "__main__":
