@@ -1,0 +1,238 @@
+"""NuScenesSource against the devkit on a generated dataroot: futures, state, lanes, agents, polygons, errors."""
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+from scenarios.nuscenes import LANE_QUERY_RADIUS_M, NuScenesSource
+from simeval.errors import UserError
+
+VERSION = "v1.0-trainval"
+
+
+@pytest.fixture(scope="module")
+def source(small_dataroot):
+    return NuScenesSource(small_dataroot, version=VERSION, split="val")
+
+
+@pytest.fixture(scope="module")
+def tokens(source):
+    return source.tokens[:: max(1, len(source.tokens) // 40)][:40]
+
+
+def _q(ann):
+    return ann["translation"], ann["rotation"]
+
+
+def test_tokens_and_scenes(source, tokens):
+    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+
+    assert source.tokens == get_prediction_challenge_split("val", str(source.dataroot))
+    assert len(source) == len(source.tokens) >= 50
+    scenes = list(source.scenes(limit=3, progress=False))
+    assert [s.token for s in scenes] == source.tokens[:3]
+    assert set(source.maps) == {"boston-seaport"}
+    assert len(source.fingerprint) == 16 and source.fingerprint == NuScenesSource(source.dataroot, split="val").fingerprint
+    assert source.fingerprint != NuScenesSource(source.dataroot, split="train").fingerprint
+
+
+def test_future_past_and_state_match_the_devkit(source, tokens):
+    from nuscenes.prediction.helper import convert_global_coords_to_local
+
+    helper = source.helper
+    for tok in tokens:
+        inst, samp = tok.split("_")
+        scene = source.scene(tok)
+        assert (scene.instance_token, scene.sample_token) == (inst, samp)
+        ann = helper.get_sample_annotation(inst, samp)
+        np.testing.assert_allclose(scene.future_xy, helper.get_future_for_agent(inst, samp, 6, in_agent_frame=True), atol=1e-9)
+        past = helper.get_past_for_agent(inst, samp, 2, in_agent_frame=True)
+        assert len(scene.target.past_xy) == len(past) <= 4
+        if len(past):
+            np.testing.assert_allclose(scene.target.past_xy, past[::-1], atol=1e-9)  # oldest first
+        for ours, theirs in ((scene.target.speed_mps, helper.get_velocity_for_agent(inst, samp)),
+                             (scene.target.accel_mps2, helper.get_acceleration_for_agent(inst, samp)),
+                             (scene.target.yaw_rate_radps, helper.get_heading_change_rate_for_agent(inst, samp))):
+            assert ours == pytest.approx(0.0 if np.isnan(theirs) else theirs, abs=1e-9)
+        assert (scene.pose.x_m, scene.pose.y_m) == tuple(ann["translation"][:2])
+        assert (scene.target.width_m, scene.target.length_m) == tuple(ann["size"][:2])
+        if scene.current_lane is not None:
+            world = np.array(source.map_index("boston-seaport").poses(scene.current_lane.token))[:, :2]
+            np.testing.assert_allclose(scene.current_lane.points, convert_global_coords_to_local(world, *_q(ann)), atol=1e-9)
+
+
+def test_agent_without_history_is_handled_like_the_devkit(source):
+    """An agent seen for the first time: the devkit's rates are NaN and its physics models use 0; no past boxes."""
+    helper = source.helper
+    new = [t for t in source.tokens if helper.get_sample_annotation(*t.split("_"))["prev"] == ""]
+    assert new, "the small dataset has no prediction token of a newly appeared agent"
+    scene = source.scene(new[0])
+    assert np.isnan(helper.get_velocity_for_agent(*new[0].split("_")))
+    assert scene.target.speed_mps == scene.target.accel_mps2 == scene.target.yaw_rate_radps == 0.0
+    assert scene.target.past_xy.shape == (0, 2)
+
+
+def test_nearby_lanes_are_the_devkit_raster_lanes(source, tokens):
+    from nuscenes.prediction.helper import convert_global_coords_to_local
+    from nuscenes.prediction.input_representation.static_layers import get_lanes_in_radius
+
+    nmap = source.maps["boston-seaport"]
+    for tok in tokens[:15]:
+        scene = source.scene(tok)
+        ann = source.helper.get_sample_annotation(*tok.split("_"))
+        x, y = ann["translation"][:2]
+        theirs = get_lanes_in_radius(x, y, LANE_QUERY_RADIUS_M, 1, nmap)
+        assert [lane.token for lane in scene.nearby_lanes] == list(theirs)  # same lanes, same drawing order
+        for lane in scene.nearby_lanes[:5]:
+            pts = np.array(theirs[lane.token])[:, :2]
+            np.testing.assert_allclose(lane.points, convert_global_coords_to_local(pts, *_q(ann)), atol=1e-9)
+
+
+def test_current_and_outgoing_lanes(source, tokens):
+    nmap = source.maps["boston-seaport"]
+    connectors = {r["token"] for r in nmap.lane_connector}
+    with_lane = 0
+    for tok in tokens:
+        scene = source.scene(tok)
+        if scene.current_lane is None:
+            continue
+        with_lane += 1
+        pts = scene.current_lane.points
+        seg = np.diff(pts, axis=0)
+        d = np.linalg.norm(pts, axis=1)
+        i = int(np.argmin(d))
+        assert d[i] < 5.0
+        # heading-consistent: the lane runs forward (+y) near the agent
+        assert seg[min(i, len(seg) - 1), 1] > 0
+        out = set(nmap.get_outgoing_lane_ids(scene.current_lane.token))
+        for lane in scene.outgoing_lanes:
+            first = lane.token.split("+")[0]
+            assert first in out
+            if first in connectors:
+                assert "+" in lane.token and lane.token.split("+")[1] in nmap.get_outgoing_lane_ids(first)
+    assert with_lane >= 0.9 * len(tokens)
+
+
+def test_agents_are_what_the_devkit_draws(source, tokens):
+    helper = source.helper
+    for tok in tokens[:15]:
+        inst, samp = tok.split("_")
+        scene = source.scene(tok)
+        anns = helper.get_annotations_for_sample(samp)
+        assert [a.token for a in scene.agents] == [a["instance_token"] for a in anns if a["instance_token"] != inst]
+        assert [a["instance_token"] for a in anns][scene.target_index] == inst
+        past = helper.get_past_for_sample(samp, 2, in_agent_frame=False, just_xy=False)
+        for agent in scene.agents:
+            assert len(agent.past_xy) == len(past[agent.token])
+
+
+def test_map_polygons_are_the_devkit_patch_polygons(source, tokens):
+    """Drivable area, crossings and walkways equal the devkit's clipped patch polygons (by area and position)."""
+    from nuscenes.prediction.helper import angle_of_rotation
+    from nuscenes.prediction.input_representation.static_layers import correct_yaw
+    from shapely import affinity
+    from shapely.geometry import Polygon
+    from shapely.ops import unary_union
+
+    from simeval.geometry import agent_to_world
+
+    explorer = source.maps["boston-seaport"].explorer
+    for tok in tokens[:10]:
+        scene = source.scene(tok)
+        angle = angle_of_rotation(correct_yaw(scene.pose.yaw_rad)) * 180 / np.pi
+        patch = (scene.pose.x_m, scene.pose.y_m, 80.0, 80.0)
+        for layer, rings in (("drivable_area", scene.map.drivable_area), ("ped_crossing", scene.map.ped_crossings),
+                             ("walkway", scene.map.walkways)):
+            theirs = unary_union([g for mp in explorer._get_layer_polygon(patch, angle, layer) for g in mp.geoms])
+            ours = unary_union([Polygon(agent_to_world(r, scene.pose)) for r in rings])
+            if layer == "drivable_area" and scene.map.drivable_holes:
+                ours = ours.difference(unary_union([Polygon(agent_to_world(h, scene.pose)) for h in scene.map.drivable_holes]))
+            # the devkit returns them in its patch frame: undo its translation and rotation
+            x, y = scene.pose.x_m, scene.pose.y_m
+            theirs = affinity.rotate(affinity.translate(theirs, x, y), angle, origin=(x, y), use_radians=False)
+            assert ours.area == pytest.approx(theirs.area, rel=1e-6, abs=1e-6), layer
+            assert ours.symmetric_difference(theirs).area < 1e-6, layer
+
+
+def test_scene_building_speed(source, tokens):
+    # not timed (benchmarks/ does that); only the cached per-map index is reused
+    source.scene(tokens[0])
+    index = source.map_index("boston-seaport")
+    source.scene(tokens[1])
+    assert source.map_index("boston-seaport") is index and len(index.discretized) > 0
+
+
+# --------------------------------------------------------------------------- bad input
+
+def _copy(small_dataroot, tmp_path):
+    root = tmp_path / "root"
+    shutil.copytree(small_dataroot, root)
+    return root
+
+
+def test_missing_dataroot(tmp_path):
+    with pytest.raises(UserError, match="dataroot not found: .*nowhere"):
+        NuScenesSource(tmp_path / "nowhere")
+
+
+def test_missing_version_folder(small_dataroot, tmp_path):
+    root = _copy(small_dataroot, tmp_path)
+    with pytest.raises(UserError, match=r"version folder not found: .*v1\.0-mini.*'Mini'"):
+        NuScenesSource(root, version="v1.0-mini")
+    shutil.rmtree(root / VERSION)
+    with pytest.raises(UserError, match="no version folder"):
+        NuScenesSource(root)
+
+
+def test_missing_map_expansion_and_split_file(small_dataroot, tmp_path):
+    root = _copy(small_dataroot, tmp_path)
+    (root / "maps" / "expansion" / "singapore-queenstown.json").unlink()
+    with pytest.raises(UserError, match=r"map expansion file missing: .*singapore-queenstown\.json.*Map expansion pack \(v1\.3\)"):
+        NuScenesSource(root)
+    root2 = _copy(small_dataroot, tmp_path / "b")
+    (root2 / "maps" / "prediction" / "prediction_scenes.json").unlink()
+    with pytest.raises(UserError, match=r"prediction split file missing: .*prediction_scenes\.json"):
+        NuScenesSource(root2)
+
+
+@pytest.mark.parametrize("table", ["sample.json", "sample_annotation.json"])
+def test_truncated_table_names_the_file(small_dataroot, tmp_path, table):
+    root = _copy(small_dataroot, tmp_path)
+    path = root / VERSION / table
+    path.write_text(path.read_text()[:1000])
+    with pytest.raises(UserError, match=rf"corrupt or truncated JSON file .*{table}"):
+        NuScenesSource(root)
+
+
+def test_corrupt_split_file_names_the_file(small_dataroot, tmp_path):
+    root = _copy(small_dataroot, tmp_path)
+    (root / "maps" / "prediction" / "prediction_scenes.json").write_text("{not json")
+    with pytest.raises(UserError, match="corrupt or truncated JSON file .*prediction_scenes.json"):
+        NuScenesSource(root)
+
+
+def test_unknown_split_lists_the_valid_ones(small_dataroot):
+    with pytest.raises(UserError, match="unknown split 'test': valid splits are mini_train, mini_val, train, train_val, val"):
+        NuScenesSource(small_dataroot, split="test")
+
+
+def test_unknown_token(source):
+    with pytest.raises(UserError, match="unknown prediction token"):
+        source.scene("nope_nope")
+
+
+def test_cli_data_stats_and_generate(small_dataroot, tmp_path, capsys):
+    from simeval.cli import main
+
+    assert main(["data", "stats", "--dataroot", str(small_dataroot), "--split", "val", "--limit", "20"]) == 0
+    out = capsys.readouterr().out
+    for text in ("train_val", "bezier", "discretized", "all-MiniLM-L6-v2", "Bezier fit error", "speed [m/s]"):
+        assert text in out
+    assert main(["data", "generate", "--out", str(tmp_path / "x"), "--scenes", "2"]) == 2
+    assert "at least 3" in capsys.readouterr().err
+    assert main(["data", "stats", "--dataroot", str(tmp_path / "missing")]) == 2
+    assert "dataroot not found" in capsys.readouterr().err
