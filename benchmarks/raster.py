@@ -3,7 +3,7 @@
     python benchmarks/raster.py [--dataroot DIR] [--tokens 50] [--split train]
 
 Ours counts scene building from the devkit tables (`NuScenesSource.scene(token)`)
-plus `rasterize`, in both drawing modes (crisp default and devkit_resampling);
+plus `rasterize`, in both drawing modes (default devkit_resampling, and crisp);
 the devkit's is `InputRepresentation(StaticLayerRasterizer, AgentBoxesWithFadedHistory,
 Rasterizer).make_input_representation`. Without --dataroot a small dataset is
 generated into a temporary folder first (not timed).
@@ -44,7 +44,7 @@ def main() -> None:
     tokens = source.tokens[:: max(1, len(source.tokens) // args.tokens)][: args.tokens]
     devkit = InputRepresentation(StaticLayerRasterizer(source.helper),
                                  AgentBoxesWithFadedHistory(source.helper, seconds_of_history=2), Rasterizer())
-    resampled = RasterConfig(devkit_resampling=True)
+    crisp_config = RasterConfig(devkit_resampling=False)
     # warm up both (map indexes, lazy imports) on the first token, untimed
     source.scene(tokens[0])
     devkit.make_input_representation(*tokens[0].split("_"))
@@ -57,18 +57,19 @@ def main() -> None:
     theirs, t_devkit = timed(lambda tok: devkit.make_input_representation(*tok.split("_")))
     scenes, t_scene = timed(source.scene)
     start = time.perf_counter()
-    crisp = [rasterize(s) for s in scenes]
+    crisp = [rasterize(s, crisp_config) for s in scenes]
     t_crisp = time.perf_counter() - start
     start = time.perf_counter()
-    exact = [rasterize(s, resampled) for s in scenes]
+    exact = [rasterize(s) for s in scenes]
     t_exact = time.perf_counter() - start
 
     n = len(tokens)
     agree = lambda ours: np.array([(a == b).all(axis=2).mean() for a, b in zip(ours, theirs)])
     rows = [
         ("devkit make_input_representation", n / t_devkit, 1.0, None),
-        ("ours: scene + rasterize (crisp, default)", n / (t_scene + t_crisp), t_devkit / (t_scene + t_crisp), agree(crisp)),
-        ("ours: scene + rasterize (devkit_resampling)", n / (t_scene + t_exact), t_devkit / (t_scene + t_exact), agree(exact)),
+        ("ours: scene + rasterize (crisp)", n / (t_scene + t_crisp), t_devkit / (t_scene + t_crisp), agree(crisp)),
+        ("ours: scene + rasterize (default, resampled)", n / (t_scene + t_exact), t_devkit / (t_scene + t_exact), agree(exact)),
+        ("ours: rasterize only (default, resampled)", n / t_exact, t_devkit / t_exact, None),
         ("ours: rasterize only (crisp)", n / t_crisp, t_devkit / t_crisp, None),
         ("ours: NuScenesSource.scene only", n / t_scene, t_devkit / t_scene, None),
     ]

@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from simeval.geometry import fit_cubic_bezier
-from simeval.representations import bezier_prompt, discretized_prompt, rasterize
+from simeval.representations import RasterConfig, bezier_prompt, discretized_prompt, rasterize
 from simeval.scene import Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent
 
 
@@ -60,12 +60,14 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     scenes = [synthetic_scene(rng) for _ in range(args.scenes)]
     lanes = [lane.points for s in scenes for lane in s.nearby_lanes]
+    crisp = RasterConfig(devkit_resampling=False)
     rows = [
         ("Bézier fits/s, closed form (60 m lanes)", rate(fit_cubic_bezier, lanes)),
         ("Bézier fits/s, refine=True", rate(lambda p: fit_cubic_bezier(p, refine=True), lanes[:300])),
         ("Bézier prompts/s (3 lanes, closed form)", rate(bezier_prompt, scenes)),
         ("discretized prompts/s (3 lanes)", rate(discretized_prompt, scenes)),
-        ("rasters/s (500x500, 12 lanes, 21 agents)", rate(rasterize, scenes)),
+        ("rasters/s (500x500, 12 lanes, 21 agents), default", rate(rasterize, scenes)),
+        ("rasters/s, crisp (devkit_resampling=False)", rate(lambda s: rasterize(s, crisp), scenes)),
     ]
     width = max(len(name) for name, _ in rows)
     for name, value in rows:

@@ -1,11 +1,10 @@
-"""The CoverNet raster of a Scene: nuscenes-devkit layout, layers and colours, drawn directly in the agent frame.
+"""The CoverNet raster of a Scene: nuscenes-devkit layout, layers and colours, from the Scene alone.
 
 `rasterize(scene)` gives the image the devkit's
 `InputRepresentation(StaticLayerRasterizer, AgentBoxesWithFadedHistory, Rasterizer)`
 gives for the same sample -- (500, 500, 3) uint8 RGB at 0.1 m/px, 40 m ahead,
 10 m behind, 25 m left and right, heading up, the target's centre at row 400,
-column 250 -- but from the `Scene` alone and with OpenCV on one uint8 image, no
-map query and no float image warp.
+column 250 -- but from the `Scene` alone: no map query, no full-canvas warp.
 
 What is copied from the devkit (nuscenes/prediction/input_representation/):
 - layers in the devkit's order, each later one painting over the earlier ones
@@ -14,28 +13,35 @@ What is copied from the devkit (nuscenes/prediction/input_representation/):
   (0, 0, 255), lanes, then agents;
 - lanes as 5 px lines between consecutive 1 m poses, each segment coloured by
   the heading of its first pose relative to the target (`color_by_yaw`: HSV hue
-  = heading difference + pi, so lanes along the target are cyan-blue);
+  = heading difference + pi, so lanes along the target are cyan);
 - agent boxes (`AgentBoxesWithFadedHistory`): the target red, vehicles yellow,
   humans/animals orange, objects violet (`default_colors`), one box per history
-  step, oldest first, darkened with `fade_color` over the steps shown;
+  step, oldest first, darkened with `fade_color` over the steps shown, drawn in
+  `scene.agents` order with the target at `scene.target_index` (the sample's
+  annotation order when the source sets it; last otherwise);
 - the devkit's pixel snapping: map polygons are rounded to pixels in a 2 x max
   extent canvas and flipped (which puts the polygons' agent row at 399), lanes
   and boxes are truncated to pixels in the world-aligned canvas and rotated about
-  the agent (this needs `scene.pose`); colours are truncated to integers;
-- with `devkit_clip=True`, lanes and agents outside the devkit's world-aligned
-  80 m x 80 m canvas are not drawn (the devkit loses them at the raster's
-  corners when the heading is diagonal).
-What differs by default: the devkit rotates its lane and agent layers with
-bilinear interpolation, so their outlines are blurred by about one pixel; ours
-are crisp (identical pixels when the heading is axis-aligned, ~95-98 % of
-pixels otherwise, the rest on the outlines). `RasterConfig(devkit_resampling=True)`
-draws those two layers the devkit's way instead (world-aligned float canvas,
-bilinear rotation) and matches its drawing code pixel for pixel, ~5x slower.
-Agents are drawn in `scene.agents` order with the target at `scene.target_index`
-(the devkit's order, the sample's annotations, when the source sets it; last otherwise).
+  the agent (this needs `scene.pose`); colours are truncated to integers.
+
+Map polygons are filled straight into the uint8 agent-frame raster. Lanes and
+boxes, by default (`devkit_resampling=True`), are rendered the devkit's way: into
+its world-aligned 800 x 800 float canvas, rotated with its bilinear
+interpolation (evaluated only near what is drawn, with OpenCV's own fixed-point
+maps, see `_DevkitWarp`) and truncated -- the devkit's lane and box drawing code
+bit for bit but for ~1 pixel in a million (float32 canvases where it has
+float64), including the ~1 px blurred outlines and the corners its canvas
+does not cover at diagonal headings. `devkit_resampling=False` draws them crisp,
+directly in the agent frame on uint8: ~2-4x faster, identical when the heading
+is axis-aligned, otherwise ~2-4 % of pixels differ (all on outlines).
+Either way, map polygons whose vertices fall exactly on half a pixel can round
+to the other side than in the devkit (its shapely transform of world
+coordinates vs our agent-frame coordinates): rare on real maps, common on the
+generated map's round numbers, a 1 px shift of an edge.
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import cv2
@@ -60,12 +66,13 @@ class RasterConfig:
     lane_thickness_px:   [px] lane line thickness (devkit: 5).
     seconds_of_history:  [s] history boxes drawn per agent, at 2 Hz (devkit default in CoverNet: 2).
     drivable_area_color, ped_crossing_color, walkway_color, target_color: RGB.
-    devkit_clip:         drop lanes and agents outside the devkit's world-aligned
-                         2 x max-extent canvas, as the devkit does.
-    devkit_resampling:   draw lanes and agents as the devkit does, in a world-aligned float
-                         canvas rotated into the raster with bilinear interpolation: the
-                         devkit's blurred outlines pixel for pixel, a few ms slower. False
-                         (default): crisp, drawn directly in the agent frame on uint8.
+    devkit_clip:         crisp drawing only (the devkit rendering has it built in): drop
+                         lanes and agents outside the devkit's world-aligned 2 x max-extent
+                         canvas, as the devkit does.
+    devkit_resampling:   True (default): render lanes and agents as the devkit does
+                         (world-aligned float canvas, bilinear rotation, truncation), its
+                         blurred outlines included. False: crisp, drawn directly in the
+                         agent frame on uint8, ~2-4x faster, ~97 % of pixels as the devkit's.
     """
 
     resolution_m_per_px: float = 0.1
@@ -80,7 +87,7 @@ class RasterConfig:
     walkway_color: Color = (0, 0, 255)
     target_color: Color = (255, 0, 0)
     devkit_clip: bool = True
-    devkit_resampling: bool = False
+    devkit_resampling: bool = True
 
     def __post_init__(self) -> None:
         if not self.resolution_m_per_px > 0:
@@ -180,6 +187,14 @@ class _Frame:
         """(N, 2) world-aligned pixel offsets (col, row) -> (N, 2) fixed-point raster coordinates (x, y) for OpenCV."""
         uv = offsets @ self.rot.T + (self.agent_col, self.agent_row)
         return np.round(uv * _ONE).astype(np.int32)
+
+    def shifted(self, margin: int) -> "_Frame":
+        """The same frame on a canvas `margin` px larger on every side."""
+        out = object.__new__(_Frame)
+        out.__dict__.update(self.__dict__)
+        out.rows, out.cols = self.rows + 2 * margin, self.cols + 2 * margin
+        out.agent_row, out.agent_col = self.agent_row + margin, self.agent_col + margin
+        return out
 
     def map_polygon(self, ring: np.ndarray) -> np.ndarray:
         """(N, 2) agent-frame ring -> int32 (x, y) pixels in the unflipped static canvas (the devkit's rounding)."""
@@ -294,53 +309,147 @@ def _segment_runs(p0: np.ndarray, p1: np.ndarray, colors: np.ndarray, frame: _Fr
         yield np.concatenate([p0[a:b], p1[b - 1:b]]), colors[a].tolist()
 
 
+def _draw_crisp_layers(target: np.ndarray, frame: _Frame, starts: np.ndarray, ends: np.ndarray, colors: np.ndarray,
+                       corners: np.ndarray, box_colors, thickness: int) -> None:
+    """Lane segments and boxes (devkit canvas pixels) drawn crisp into the agent-frame raster, 1/16 px vertices."""
+    if len(starts):
+        for run, color in _segment_runs(frame.to_image(starts - frame.half), frame.to_image(ends - frame.half),
+                                        np.floor(colors + 1e-6).astype(int), frame, thickness):
+            cv2.polylines(target, [run], False, color, thickness=thickness, lineType=cv2.LINE_8, shift=_SHIFT)
+    polys = frame.to_image(corners.reshape(-1, 2) - frame.half).reshape(-1, 4, 2)
+    for poly, color in zip(polys, box_colors):
+        cv2.fillPoly(target, [poly], _floor_color(color), lineType=cv2.LINE_8, shift=_SHIFT)
+
+
 def _draw_crisp(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConfig) -> None:
     """Lanes and agents straight into the agent-frame raster (uint8, 1/16 px vertices)."""
     mask = frame.canvas_mask() if config.devkit_clip else None
     target = image if mask is None else np.zeros_like(image)
     starts, ends, colors = _lane_segments(scene, frame)
-    thickness = int(config.lane_thickness_px)
-    if len(starts):
-        for run, color in _segment_runs(frame.to_image(starts - frame.half), frame.to_image(ends - frame.half),
-                                        np.floor(colors + 1e-6).astype(int), frame, thickness):
-            cv2.polylines(target, [run], False, color, thickness=thickness, lineType=cv2.LINE_8, shift=_SHIFT)
     corners, box_colors = _agent_boxes(scene, frame, config)
-    polys = frame.to_image(corners.reshape(-1, 2) - frame.half).reshape(-1, 4, 2)
-    for poly, color in zip(polys, box_colors):
-        cv2.fillPoly(target, [poly], _floor_color(color), lineType=cv2.LINE_8, shift=_SHIFT)
+    _draw_crisp_layers(target, frame, starts, ends, colors, corners, box_colors, int(config.lane_thickness_px))
     if mask is not None:
         _overlay(image, target, mask)
 
 
+class _DevkitWarp:
+    """The devkit's rotation of its world-aligned canvas into the raster (`cv2.warpAffine`, bilinear, then
+    a crop and `astype(uint8)`), evaluated only at the raster pixels that can be non-zero.
+
+    cv2.warpAffine maps destination pixel (x, y) to the source in fixed point -- X = (round((m1 y + m2)
+    1024) + 16 + round(m0 x 1024)) >> 5, the same for Y, i.e. 1/32 px -- and hands those maps to
+    cv2.remap. We build the same maps for the chosen pixels only and call cv2.remap on them: the
+    devkit's values bit for bit (checked against cv2.warpAffine in the tests) for a fraction of the work.
+    """
+
+    def __init__(self, frame: _Frame) -> None:
+        self.side = int(2 * frame.half)
+        self.rows, self.cols = frame.rows, frame.cols
+        matrix = cv2.getRotationMatrix2D((frame.half, frame.half), frame.angle_deg, 1)
+        # keep the devkit's destination numbering: it warps the whole canvas, then crops columns
+        # first_col.. (OpenCV rounds per column, so folding the crop into the matrix would move pixels)
+        self.first_col = int(frame.half - frame.agent_col)
+        if self.first_col < 0:  # only for extents unlike the devkit's
+            matrix[0, 2] -= self.first_col
+            self.first_col = 0
+        matrix[1, 2] += frame.agent_row - frame.half  # 0 with the default extents
+        m = matrix.reshape(-1).copy()  # cv2.warpAffine's inversion, operation for operation
+        det = m[0] * m[4] - m[1] * m[3]
+        det = 1.0 / det if det != 0 else 0.0
+        a11, a22 = m[4] * det, m[0] * det
+        m[0], m[1], m[3], m[4] = a11, m[1] * -det, m[3] * -det, a22
+        m[2], m[5] = -m[0] * m[2] - m[1] * m[5], -m[3] * m[2] - m[4] * m[5]
+        xs = np.arange(self.first_col, self.first_col + self.cols, dtype=np.float64)
+        ys = np.arange(self.rows, dtype=np.float64)
+        self.adelta = np.rint(m[0] * xs * 1024).astype(np.int32)
+        self.bdelta = np.rint(m[3] * xs * 1024).astype(np.int32)
+        self.x0 = np.rint((m[1] * ys + m[2]) * 1024).astype(np.int32) + 16
+        self.y0 = np.rint((m[4] * ys + m[5]) * 1024).astype(np.int32) + 16
+
+    def sample(self, canvas: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """(P, 3) uint8: the devkit's warped, truncated value of `canvas` at raster pixels (rows, cols)."""
+        big_x = (self.x0[rows] + self.adelta[cols]) >> 5
+        big_y = (self.y0[rows] + self.bdelta[cols]) >> 5
+        n = len(rows)
+        width = 1024  # remap wants maps under 32767 wide: lay the P pixels out as (ceil(P / 1024), 1024)
+        pad = -n % width
+        xy = np.stack([big_x >> 5, big_y >> 5], axis=-1).astype(np.int16)
+        alpha = ((big_y & 31) * 32 + (big_x & 31)).astype(np.uint16)
+        xy = np.concatenate([xy, np.full((pad, 2), -10, np.int16)]).reshape(-1, width, 2)
+        alpha = np.concatenate([alpha, np.zeros(pad, np.uint16)]).reshape(-1, width)
+        out = cv2.remap(canvas, xy, alpha, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return out.reshape(-1, canvas.shape[2])[:n].astype(np.uint8)
+
+
+def _draw_color_runs(canvas: np.ndarray, p0: np.ndarray, p1: np.ndarray, colors: np.ndarray, thickness: int) -> None:
+    """Lane segments (integer canvas pixels) as the devkit's `cv2.line` calls draw them, consecutive joined
+    segments of identical colour merged into one polyline (the same pixels: a round cap at every vertex)."""
+    if len(p0) == 0:
+        return
+    joined = (p1[:-1] == p0[1:]).all(1) & (colors[1:] == colors[:-1]).all(1)
+    breaks = np.concatenate([[0], np.flatnonzero(~joined) + 1, [len(p0)]]).tolist()
+    p0i, p1i = p0.astype(np.int32), p1.astype(np.int32)
+    starts, ends, color_list = p0i.tolist(), p1i.tolist(), colors.tolist()
+    for a, b in zip(breaks[:-1], breaks[1:]):
+        if b - a == 1:
+            cv2.line(canvas, starts[a], ends[a], color_list[a], thickness=thickness)
+        else:
+            run = np.concatenate([p0i[a:b], p1i[b - 1:b]])
+            cv2.polylines(canvas, [run], False, color_list[a], thickness=thickness)
+
+
+_REACH = np.ones((7, 7), np.uint8)  # [px] crisp footprint -> every pixel the bilinear rotation can reach
+
+
 def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConfig) -> None:
-    """Lanes and agents the devkit's way: each layer in a world-aligned float canvas, rotated bilinearly."""
-    side = int(2 * frame.half)
-    matrix = cv2.getRotationMatrix2D((frame.half, frame.half), frame.angle_deg, 1)
-    # The devkit rotates the whole canvas and crops; OpenCV rounds the source position per destination
-    # column, so keep the devkit's column numbers (warp up to the crop's right edge, drop the left part)
-    # rather than fold the crop into the matrix, which moves some edge pixels by 1/32 px.
-    first_col = int(frame.half - frame.agent_col)
-    if first_col < 0:
-        matrix[0, 2] -= first_col
-        first_col = 0
-    matrix[1, 2] += frame.agent_row - frame.half  # 0 with the default extents
-    size = (first_col + frame.cols, frame.rows)
-
-    def rotate(canvas: np.ndarray) -> np.ndarray:
-        return cv2.warpAffine(canvas, matrix, size)[:, first_col:].astype(np.uint8)
-
+    """Lanes and agents exactly as the devkit renders them: drawn into its world-aligned 800 x 800 float
+    canvas, rotated bilinearly (evaluated where the crisp drawing, grown by 3 px, says something can be),
+    truncated to uint8, each layer laid over the image by the devkit's combinator."""
+    warp = _DevkitWarp(frame)
+    side = warp.side
+    thickness = int(config.lane_thickness_px)
     starts, ends, colors = _lane_segments(scene, frame)
-    if len(starts):
-        canvas = np.zeros((side, side, 3), np.float32)
-        thickness = int(config.lane_thickness_px)
-        for p0, p1, c in zip(starts.astype(int).tolist(), ends.astype(int).tolist(), colors.tolist()):
-            cv2.line(canvas, p0, p1, c, thickness=thickness)
-        _overlay(image, rotate(canvas))
     corners, box_colors = _agent_boxes(scene, frame, config)
-    canvas = np.zeros((side, side, 3), np.float32)
-    for poly, color in zip(corners.astype(np.int64), box_colors):
-        cv2.fillPoly(canvas, [poly], color)
-    _overlay(image, rotate(canvas))
+    # where each layer's crisp drawing puts anything, on a canvas 3 px larger all round (a line just
+    # outside the raster still blurs into it), grown by 3 px: the only pixels the rotation can reach
+    margin = _REACH.shape[0] // 2
+    shifted = frame.shifted(margin)
+    reach = []
+    for seg, boxes in (((starts, ends), corners[:0]), ((starts[:0], ends[:0]), corners)):
+        mask = np.zeros((shifted.rows, shifted.cols), np.uint8)
+        _draw_crisp_layers(mask, shifted, seg[0], seg[1], np.full((len(seg[0]), 3), 255), boxes,
+                           [(255, 255, 255)] * len(boxes), thickness)
+        reach.append(np.nonzero(cv2.dilate(mask, _REACH)[margin:-margin, margin:-margin]))
+    lanes, agents = _canvases(side)
+    try:
+        _draw_color_runs(lanes, starts, ends, colors, thickness)
+        for poly, color in zip(corners.astype(np.int32), box_colors):
+            cv2.fillPoly(agents, [poly], color)
+        for canvas, (rows, cols) in zip((lanes, agents), reach):
+            if len(rows):
+                layer = np.zeros_like(image)
+                layer[rows, cols] = warp.sample(canvas, rows, cols)
+                _overlay(image, layer)
+    finally:  # hand the canvases back black, clearing only what was drawn
+        for canvas, pts in ((lanes, np.concatenate([starts, ends])), (agents, corners.reshape(-1, 2))):
+            if len(pts):
+                lo = np.clip(pts.min(axis=0).astype(int) - thickness - 2, 0, side)
+                hi = np.clip(pts.max(axis=0).astype(int) + thickness + 3, 0, side)
+                canvas[lo[1]:hi[1], lo[0]:hi[0]] = 0
+
+
+_CANVAS_CACHE = threading.local()
+
+
+def _canvases(side: int) -> tuple[np.ndarray, np.ndarray]:
+    """Two black (side, side, 3) float32 canvases, kept per thread: allocating and page-faulting 15 MB
+    per raster costs more than drawing on it. float32 rather than the devkit's float64: the same
+    values after truncation but for ~1 pixel in a million."""
+    cached = getattr(_CANVAS_CACHE, "canvases", None)
+    if cached is None or cached[0].shape[0] != side:
+        cached = (np.zeros((side, side, 3), np.float32), np.zeros((side, side, 3), np.float32))
+        _CANVAS_CACHE.canvases = cached
+    return cached
 
 
 def rasterize(scene: Scene, config: RasterConfig | None = None) -> np.ndarray:

@@ -181,8 +181,9 @@ def _raster_scene(yaw=0.7, **kwargs) -> Scene:
     return Scene(target, Pose(1000.0, 500.0, yaw), **kwargs)
 
 
-def test_raster_shape_and_target_box():
-    img = rasterize(_raster_scene())
+@pytest.mark.parametrize("resampled", [True, False])
+def test_raster_shape_and_target_box(resampled):
+    img = rasterize(_raster_scene(), RasterConfig(devkit_resampling=resampled))
     assert img.shape == (500, 500, 3) and img.dtype == np.uint8
     assert tuple(img[400, 250]) == (255, 0, 0)
     red = (img[..., 0] == 255) & (img[..., 1] == 0) & (img[..., 2] == 0)
@@ -193,16 +194,17 @@ def test_raster_shape_and_target_box():
     assert tuple(img[425, 250]) == tuple(int(v) for v in np.floor(fade_color((255, 0, 0), 3, 4)))
 
 
+@pytest.mark.parametrize("resampled", [True, False])
 @pytest.mark.parametrize("yaw", [0.0, 0.7, -2.5])
-def test_lane_straight_ahead_is_a_vertical_line_above_the_agent(yaw):
+def test_lane_straight_ahead_is_a_vertical_line_above_the_agent(yaw, resampled):
     lane = Lane("ahead", np.stack([np.zeros(41), np.arange(5.0, 46.0)], 1))
-    img = rasterize(_raster_scene(yaw, nearby_lanes=(lane,)))
+    img = rasterize(_raster_scene(yaw, nearby_lanes=(lane,)), RasterConfig(devkit_resampling=resampled))
     drawn = img.any(axis=2)
     drawn[370:, :] = False  # the target and its history
     rows, cols = np.nonzero(drawn)
     # from 5 m to the top (40 m); axis-aligned headings lose row 0 as in the devkit (its canvas ends there)
     assert rows.min() <= 1 and 340 < rows.max() < 360
-    assert abs(cols.mean() - 250) < 1.5 and cols.max() - cols.min() <= 8
+    assert abs(cols.mean() - 250) < 1.5 and cols.max() - cols.min() <= 10
     assert tuple(img[200, 250]) == (0, 255, 255)  # along the target: cyan, as color_by_yaw gives
 
 
@@ -331,11 +333,30 @@ def test_lanes_and_boxes_match_the_devkit_drawing_code(yaw):
     center, lanes, history = _devkit_world(yaw, seed=int(abs(yaw) * 100))
     expected = _devkit_raster(center, yaw, lanes, history)
     scene = _scene_of(center, yaw, lanes, history)
-    resampled = rasterize(scene, RasterConfig(devkit_resampling=True))
-    assert (resampled == expected).all(axis=2).mean() >= 0.99999  # float32 vs the devkit's float64 canvas
-    crisp = (rasterize(scene) == expected).all(axis=2)
+    resampled = rasterize(scene)  # the default: devkit_resampling=True
+    assert (resampled == expected).all(axis=2).mean() >= 0.99999  # float32 canvases vs the devkit's float64
+    crisp = (rasterize(scene, RasterConfig(devkit_resampling=False)) == expected).all(axis=2)
     drawn = expected.any(axis=2)
     axis_aligned = abs(np.sin(2 * yaw)) < 1e-9
     # crisp outlines: everything but the devkit's one-pixel blur agrees
     assert crisp.mean() >= (0.999 if axis_aligned else 0.94)
     assert (crisp | ~drawn).mean() >= (0.999 if axis_aligned else 0.95)
+
+
+@pytest.mark.parametrize("angle_deg", [0.0, 33.3, -71.9, 145.0])
+def test_sparse_warp_is_cv2_warp_affine(angle_deg):
+    """The devkit rotates with cv2.warpAffine; our sparse evaluation gives its values bit for bit."""
+    import cv2
+
+    from simeval.representations.raster import _DevkitWarp, _Frame
+    rng = np.random.default_rng(1)
+    canvas = np.zeros((800, 800, 3))
+    for _ in range(40):
+        p0, p1 = rng.integers(-50, 850, 2).tolist(), rng.integers(-50, 850, 2).tolist()
+        cv2.line(canvas, p0, p1, rng.uniform(0, 255, 3).tolist(), 5)
+    yaw = np.pi / 2 - np.deg2rad(angle_deg)
+    frame = _Frame(Pose(0.0, 0.0, yaw), RasterConfig())
+    devkit = cv2.warpAffine(canvas, cv2.getRotationMatrix2D((400, 400), frame.angle_deg, 1), (800, 800))[:500, 150:650]
+    rows, cols = np.nonzero(np.ones((500, 500), bool))
+    ours = _DevkitWarp(frame).sample(canvas, rows, cols).reshape(500, 500, 3)
+    np.testing.assert_array_equal(ours, devkit.astype(np.uint8))
