@@ -273,6 +273,7 @@ class NuScenesSource:
         self._maps: dict[str, object] = {}
         self._index: dict[str, _MapIndex] = {}
         self._fingerprint: str | None = None
+        self._yaws: dict[str, float] = {}
 
     # ------------------------------------------------------------------ identity
     def __len__(self) -> int:
@@ -317,6 +318,13 @@ class NuScenesSource:
             self._fingerprint = h.hexdigest()[:16]
         return self._fingerprint
 
+    def _ann_yaw(self, ann: dict) -> float:
+        """The devkit's quaternion_yaw of an annotation, memoised (every sample's agents recur in many scenes)."""
+        yaw = self._yaws.get(ann["token"])
+        if yaw is None:
+            yaw = self._yaws[ann["token"]] = _yaw(ann["rotation"])
+        return yaw
+
     # ------------------------------------------------------------------ scenes
     def scenes(self, limit: int | None = None, progress: bool = True) -> Iterator[Scene]:
         """Scenes of the split in token order (the first `limit`), with a tqdm progress bar."""
@@ -335,10 +343,10 @@ class NuScenesSource:
             raise UserError(f"unknown prediction token {token!r}: expected instance_sample of this dataset") from exc
         helper = self.helper
         x, y = ann["translation"][:2]
-        pose = Pose(x, y, _yaw(ann["rotation"]))
+        pose = Pose(x, y, self._ann_yaw(ann))
         past = helper.get_past_for_agent(instance, sample, PAST_SECONDS, in_agent_frame=False, just_xy=False)[::-1]
         past_xy = world_to_agent(np.array([r["translation"][:2] for r in past]).reshape(-1, 2), pose)
-        past_yaw = yaw_world_to_agent(np.array([_yaw(r["rotation"]) for r in past]), pose).reshape(-1)
+        past_yaw = yaw_world_to_agent(np.array([self._ann_yaw(r) for r in past]), pose).reshape(-1)
         target = TargetAgent(
             category=ann["category_name"],
             speed_mps=_finite_or_zero(helper.get_velocity_for_agent(instance, sample)),
@@ -416,13 +424,13 @@ class NuScenesSource:
             past = helper.get_past_for_agent(inst, sample, PAST_SECONDS, in_agent_frame=False, just_xy=False)[::-1]
             xy = world_to_agent(np.array(ann["translation"][:2]), pose)
             past_xy = world_to_agent(np.array([r["translation"][:2] for r in past]).reshape(-1, 2), pose)
-            past_yaw = yaw_world_to_agent(np.array([_yaw(r["rotation"]) for r in past]), pose).reshape(-1)
+            past_yaw = yaw_world_to_agent(np.array([self._ann_yaw(r) for r in past]), pose).reshape(-1)
             speed = 0.0
             if past:
                 dt = 1e-6 * (self.nusc.get("sample", sample)["timestamp"] - self.nusc.get("sample", past[-1]["sample_token"])["timestamp"])
                 if 0 < dt <= 1.5:
                     speed = float(np.hypot(*(np.array(ann["translation"][:2]) - past[-1]["translation"][:2])) / dt)
-            yield OtherAgent(category=ann["category_name"], xy=xy, yaw_rad=float(yaw_world_to_agent(_yaw(ann["rotation"]), pose)),
+            yield OtherAgent(category=ann["category_name"], xy=xy, yaw_rad=float(yaw_world_to_agent(self._ann_yaw(ann), pose)),
                              length_m=ann["size"][1], width_m=ann["size"][0], past_xy=past_xy, past_yaw_rad=past_yaw,
                              speed_mps=speed, token=inst)
 

@@ -36,6 +36,7 @@ LANE_CHANGE_S = 3.5  # [s] duration of a lane change
 POLITENESS = 0.3  # MOBIL p
 LC_THRESHOLD = 0.25  # [m/s^2] MOBIL switching threshold
 SAFE_DECEL = 4.0  # [m/s^2] MOBIL safety limit for the new follower
+MERGE_LOOKAHEAD_M = 30.0  # [m] vehicles this close to a merge point take turns with the other incoming lanes
 
 
 @dataclass
@@ -56,6 +57,8 @@ class Vehicle:
     granted: str | None = None  # connector this vehicle may enter
     stopped_at_line: bool = False
     pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    lc_from: str | None = None  # lane left by the current lane change (still partly occupied)
+    lc_ds: float = 0.0  # [m] arc length on lc_from minus arc length on the new lane, at the change
     wobble_m: float = 0.0  # [m] amplitude of the lane-keeping weave (nobody drives exactly on the centreline)
     wobble_radps: float = 1.0  # [rad/s] its angular frequency
     wobble_phase: float = 0.0  # [rad]
@@ -161,8 +164,11 @@ class Traffic:
     # ------------------------------------------------------------------ bookkeeping
     def _index(self) -> None:
         self.on_lane = {}
+        self.ghosts: dict[str, list[Vehicle]] = {}  # lane -> vehicles still half in it while changing out
         for veh in self.vehicles.values():
             self.on_lane.setdefault(veh.lane, []).append(veh)
+            if veh.lc_from is not None and veh.lc_t < 0.6 * LANE_CHANGE_S:
+                self.ghosts.setdefault(veh.lc_from, []).append(veh)
         for lst in self.on_lane.values():
             lst.sort(key=lambda v: v.s)
 
@@ -189,18 +195,42 @@ class Traffic:
         lanes = self.world.lanes
         offset = -s  # arc length from us to the start of the lane being searched
         tokens = [lane] + route
+        best_gap, best_v = math.inf, 0.0
         for n, tok in enumerate(tokens):
+            for other in self.ghosts.get(tok, ()):
+                ghost_s = other.s + other.lc_ds
+                if other.vid in (veh.vid, ignore) or (n == 0 and ghost_s <= s):
+                    continue
+                gap = offset + ghost_s - (other.length + veh.length) / 2
+                if gap < best_gap:
+                    best_gap, best_v = gap, other.v
             for other in self.on_lane.get(tok, ()):
                 if other.vid in (veh.vid, ignore):
                     continue
                 if n == 0 and other.s <= s:
                     continue
                 gap = offset + other.s - (other.length + veh.length) / 2
-                return gap, other.v
+                return (gap, other.v) if gap < best_gap else (best_gap, best_v)
             offset += lanes[tok].length_m
+            if n + 1 < len(tokens):
+                # a merge: whoever is closer to the merge point goes first (zipper), the other follows it
+                nxt = lanes[tokens[n + 1]]
+                if len(nxt.incoming) > 1 and offset < MERGE_LOOKAHEAD_M:
+                    for other_lane in nxt.incoming:
+                        if other_lane == tok:
+                            continue
+                        ol = lanes[other_lane].length_m
+                        for other in self.on_lane.get(other_lane, ()):
+                            d_other = ol - other.s
+                            if other.vid in (veh.vid, ignore) or d_other > MERGE_LOOKAHEAD_M:
+                                continue
+                            if (d_other, other.vid) < (offset, veh.vid):
+                                gap = offset - d_other - (other.length + veh.length) / 2
+                                if gap < best_gap:
+                                    best_gap, best_v = gap, other.v
             if offset > horizon:
                 break
-        return math.inf, 0.0
+        return best_gap, best_v
 
     def _zones_free(self, conn: str, me: int) -> bool:
         lanes = self.world.lanes
@@ -297,6 +327,7 @@ class Traffic:
                 if veh.granted == new:
                     self.reserved[new] -= 1
                 veh.lane = new
+                veh.lc_from = None  # the old lane's arc lengths no longer apply
                 veh.stopped_at_line = False
             veh.pose = self._vehicle_pose(veh)
         for vid in gone:
@@ -402,6 +433,8 @@ class Traffic:
         old_list = self.on_lane.get(veh.lane, [])
         if veh in old_list:
             old_list.remove(veh)
+        veh.lc_from, veh.lc_ds = veh.lane, veh.s - s_new
+        self.ghosts.setdefault(veh.lane, []).append(veh)
         veh.lane, veh.s, veh.route = target, s_new, []
         veh.lc_d0, veh.lc_t, veh.lc_cooldown = d0, 0.0, LANE_CHANGE_S + 3.0
         new_list = self.on_lane.setdefault(target, [])
