@@ -309,6 +309,13 @@ def _segment_runs(p0: np.ndarray, p1: np.ndarray, colors: np.ndarray, frame: _Fr
         yield np.concatenate([p0[a:b], p1[b - 1:b]]), colors[a].tolist()
 
 
+def _visible(pixels: np.ndarray) -> np.ndarray:
+    """(P,) bool of (P, 3) uint8 pixels: grey value > 0 in cv2.COLOR_BGR2GRAY's fixed-point arithmetic,
+    i.e. where the devkit's combinator lets a foreground pixel replace the background."""
+    p = pixels.astype(np.int32)
+    return (p[:, 0] * 1868 + p[:, 1] * 9617 + p[:, 2] * 4899 + 8192) >> 14 > 0
+
+
 def _draw_crisp_layers(target: np.ndarray, frame: _Frame, starts: np.ndarray, ends: np.ndarray, colors: np.ndarray,
                        corners: np.ndarray, box_colors, thickness: int) -> None:
     """Lane segments and boxes (devkit canvas pixels) drawn crisp into the agent-frame raster, 1/16 px vertices."""
@@ -419,7 +426,11 @@ def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: Rast
         mask = np.zeros((shifted.rows, shifted.cols), np.uint8)
         _draw_crisp_layers(mask, shifted, seg[0], seg[1], np.full((len(seg[0]), 3), 255), boxes,
                            [(255, 255, 255)] * len(boxes), thickness)
-        reach.append(np.nonzero(cv2.dilate(mask, _REACH)[margin:-margin, margin:-margin]))
+        grown = cv2.dilate(mask, _REACH)
+        grown[:margin], grown[-margin:], grown[:, :margin], grown[:, -margin:] = 0, 0, 0, 0
+        found = cv2.findNonZero(grown)  # (P, 1, 2) x, y; much faster than np.nonzero
+        found = np.zeros((0, 2), np.int64) if found is None else found[:, 0].astype(np.int64) - margin
+        reach.append((found[:, 1], found[:, 0]))
     lanes, agents = _canvases(side)
     try:
         _draw_color_runs(lanes, starts, ends, colors, thickness)
@@ -427,9 +438,9 @@ def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: Rast
             cv2.fillPoly(agents, [poly], color)
         for canvas, (rows, cols) in zip((lanes, agents), reach):
             if len(rows):
-                layer = np.zeros_like(image)
-                layer[rows, cols] = warp.sample(canvas, rows, cols)
-                _overlay(image, layer)
+                values = warp.sample(canvas, rows, cols)  # (P, 3)
+                shown = _visible(values)  # the combinator's test, on these pixels only
+                image[rows[shown], cols[shown]] = values[shown]
     finally:  # hand the canvases back black, clearing only what was drawn
         for canvas, pts in ((lanes, np.concatenate([starts, ends])), (agents, corners.reshape(-1, 2))):
             if len(pts):
