@@ -211,3 +211,33 @@ def test_same_seed_same_bytes_parallel_or_not(tmp_path, small_dataroot):
 
     again = generate_dataset(tmp_path / "again", scenes=SMALL_DATAROOT_SCENES, seed=0, workers=2)
     assert dataset_digest(again) == dataset_digest(small_dataroot)
+
+
+def test_embedded_default_is_generated_once_and_survives_an_interrupt(tmp_path, monkeypatch):
+    import scenarios.embedded as embedded
+
+    monkeypatch.setenv("SIMEVAL_HOME", str(tmp_path / "home"))
+    calls = []
+
+    def interrupted(out, seed, workers):
+        (out / "v1.0-trainval").mkdir(parents=True)
+        (out / "v1.0-trainval" / "sample.json").write_text("[")  # half written
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(embedded, "generate_dataset", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        embedded.default_dataroot()
+    root = embedded.embedded_root()
+    assert not root.exists() and not list(root.parent.iterdir())  # nothing half-written is left behind
+
+    def small(out, seed, workers):  # the real generator, at a test size
+        calls.append(out)
+        return generate_dataset(out, scenes=3, seed=seed, workers=1)
+
+    monkeypatch.setattr(embedded, "generate_dataset", small)
+    first = embedded.default_dataroot()
+    second = embedded.default_dataroot()
+    assert first == second == (root, "v1.0-trainval") and len(calls) == 1
+    from scenarios.nuscenes import NuScenesSource
+
+    assert len(NuScenesSource(split="val")) > 0  # dataroot=None -> the embedded dataset
