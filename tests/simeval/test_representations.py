@@ -360,3 +360,16 @@ def test_sparse_warp_is_cv2_warp_affine(angle_deg):
     rows, cols = np.nonzero(np.ones((500, 500), bool))
     ours = _DevkitWarp(frame).sample(canvas, rows, cols).reshape(500, 500, 3)
     np.testing.assert_array_equal(ours, devkit.astype(np.uint8))
+
+
+@pytest.mark.parametrize("resampled", [True, False])
+def test_sparse_scenes_and_far_away_things(resampled):
+    cfg = RasterConfig(devkit_resampling=resampled)
+    alone = Scene(TargetAgent("vehicle.car", 0.0, 0.0, 0.0, 4.0, 2.0), Pose(-5000.0, 12000.0, 2.2))
+    img = rasterize(alone, cfg)
+    assert tuple(img[400, 250]) == (255, 0, 0)
+    assert not img[..., 1:].any() and img[..., 0].sum() > 255 * 700  # only the (red) target, on black
+    far = Lane("far", np.stack([np.linspace(-3000.0, 3000.0, 7), np.full(7, 2000.0)], 1))
+    other = OtherAgent("vehicle.car", xy=(900.0, -800.0), yaw_rad=0.3, length_m=4.0, width_m=2.0)
+    img2 = rasterize(_raster_scene(0.4, nearby_lanes=(far,), agents=(other,)), cfg)
+    assert not img2[:300].any()  # nothing of them reaches the raster
