@@ -93,6 +93,7 @@ def make_env(name: str = "highway-fast-v0", action: str = "continuous", render_m
         raise UserError(f"unknown highway-env environment {name!r}; choose one of {', '.join(ENV_NAMES)}")
     if action not in ("continuous", "meta"):
         raise UserError(f"unknown action space {action!r}; choose continuous or meta")
+    restore_vehicle_defaults()
     cls = gym.envs.registration.load_env_creator(gym.spec(name).entry_point)
     if action == "continuous" and name in _DISCRETE_REWARD_ENVS:
         cls = _continuous_reward_safe(cls)
@@ -107,6 +108,30 @@ def make_env(name: str = "highway-fast-v0", action: str = "continuous", render_m
            "observation": {"type": "AttributesObservation", "attributes": ["time"]}}
     cfg.update(config or {})
     return cls(config=cfg, render_mode=render_mode)
+
+
+_VEHICLE_DEFAULTS: dict[type, dict[str, object]] = {}
+
+
+def restore_vehicle_defaults() -> None:
+    """Undo highway-env's class-level tuning between environments.
+
+    intersection-v0 sets IDMVehicle.DISTANCE_WANTED / COMFORT_ACC_MAX / COMFORT_ACC_MIN on the *class*,
+    so every later environment in the same process drove differently (and a worker process, which had
+    not run an intersection, differed from a serial run). The first call records the pristine values.
+    """
+    from highway_env.vehicle import behavior, controller, kinematics
+
+    classes = [c for mod in (behavior, controller, kinematics) for c in vars(mod).values()
+               if isinstance(c, type) and issubclass(c, kinematics.Vehicle)]
+    if not _VEHICLE_DEFAULTS:
+        for c in classes:
+            _VEHICLE_DEFAULTS[c] = {k: v for k, v in vars(c).items() if k.isupper()}
+    for c, attrs in _VEHICLE_DEFAULTS.items():
+        for k, v in attrs.items():
+            setattr(c, k, v)
+        for k in [k for k in vars(c) if k.isupper() and k not in attrs]:
+            delattr(c, k)
 
 
 _SAFE_CLASSES: dict[type, type] = {}
@@ -126,6 +151,9 @@ def sim_time_s(env) -> float:
     """[s] simulated time of a highway-env environment (its `time` counts policy steps only)."""
     u = env.unwrapped
     return u.steps / float(u.config["simulation_frequency"])
+
+
+restore_vehicle_defaults()  # records the pristine class attributes on import
 
 
 # ---------------------------------------------------------------- history

@@ -176,3 +176,11 @@ def test_replay_table_with_a_log_following_policy_stays_on_the_log(small_dataroo
     assert summary["distance_to_log_m"] < 1.0  # pure pursuit + bicycle track the log within a metre
     cv_rows, cv_summary = replay_table(create("cv"), source, limit=1, progress=False)
     assert len(cv_rows) == 1 and cv_summary["distance_to_log_m"] >= 0.0
+
+
+def test_an_intersection_episode_does_not_change_later_episodes():
+    """intersection-v0 retunes IDMVehicle on the class; make_env restores the defaults for every env."""
+    spec = EpisodeSpec("idm", seed=3, max_steps=20)  # without the fix: 222.99 m of progress, then 224.26 m
+    before = run_highway_episode(spec)
+    run_highway_episode(EpisodeSpec("cv", env="intersection-v0", max_steps=1))
+    assert run_highway_episode(spec) == before
