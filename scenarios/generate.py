@@ -180,6 +180,23 @@ class _Tables:
         return self.categories[name]
 
 
+ATTRIBUTES = ("vehicle.moving", "vehicle.stopped", "vehicle.parked", "cycle.with_rider",
+              "pedestrian.moving", "pedestrian.standing")
+
+
+def _attribute_token(a: AgentState) -> str:
+    """The nuScenes attribute of an agent state (moving / stopped / parked vehicle, cyclist, walking / standing)."""
+    if a.category.startswith("human"):
+        name = "pedestrian.moving" if a.speed_mps > 0.2 else "pedestrian.standing"
+    elif a.category == "vehicle.bicycle":
+        name = "cycle.with_rider"
+    elif a.parked:
+        name = "vehicle.parked"
+    else:
+        name = "vehicle.moving" if a.speed_mps > 0.5 else "vehicle.stopped"
+    return _token("attribute", name)
+
+
 def _write_scene(tables: _Tables, seed: int, log_token: str, name: str, frames: list[dict[int, AgentState]],
                  start: int, ego: int, base_us: int) -> None:
     """One scene: SCENE_SAMPLES keyframes from frames[start:], agents within ANNOTATION_RADIUS_M of the ego."""
@@ -223,7 +240,7 @@ def _write_scene(tables: _Tables, seed: int, log_token: str, name: str, frames: 
             a = frames[start + k][aid]
             tables.t["sample_annotation"].append({
                 "token": anns[i], "sample_token": samples[k], "instance_token": inst,
-                "visibility_token": "4", "attribute_tokens": [],
+                "visibility_token": "4", "attribute_tokens": [_attribute_token(a)],
                 "translation": [_r(a.x_m), _r(a.y_m), _r(a.size[2] / 2)],
                 "size": [_r(a.size[0], 3), _r(a.size[1], 3), _r(a.size[2], 3)],
                 "rotation": _yaw_quaternion(a.yaw_rad),
@@ -424,6 +441,8 @@ def generate_dataset(out: Path, scenes: int | None = None, seed: int = 0, worker
         parts = [_run_log(job) for job in jobs]
     world = build_world(_map_token)
     tables = _Tables()
+    for name in ATTRIBUTES:
+        tables.t["attribute"].append({"token": _token("attribute", name), "name": name, "description": name})
     for vis, level in (("1", "v0-40"), ("2", "v40-60"), ("3", "v60-80"), ("4", "v80-100")):
         tables.t["visibility"].append({"token": vis, "level": level, "description": f"visibility of the instance is {level}"})
     for part in parts:
