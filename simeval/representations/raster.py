@@ -222,8 +222,8 @@ def _draw_map(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConf
     canvas = np.zeros_like(image)
     for rings, color in ((layers.drivable_area, config.drivable_area_color), (layers.drivable_holes, (0, 0, 0)),
                          (layers.ped_crossings, config.ped_crossing_color), (layers.walkways, config.walkway_color)):
-        if rings:
-            cv2.fillPoly(canvas, [frame.map_polygon(r) for r in rings], color)
+        for ring in rings:  # one call each: a multi-contour fillPoly is even-odd and would empty overlaps
+            cv2.fillPoly(canvas, [frame.map_polygon(ring)], color)
     image[:] = canvas[::-1]
 
 

@@ -237,6 +237,9 @@ def test_map_layers_in_devkit_colours_and_order():
     assert tuple(img[200, 100]) == (0, 0, 255)  # walkway
     assert tuple(img[200, 30]) == (0, 0, 0)  # nothing
     assert tuple(img[400, 250]) == (255, 0, 0)  # agents on top
+    overlapping = MapLayers(drivable_area=[square(-10, -10, 10, 40), square(0, 0, 20, 20)])
+    img = rasterize(_raster_scene(0.3, map=overlapping))
+    assert tuple(img[300, 300]) == (255, 255, 255)  # the overlap of two drivable polygons stays drivable
 
 
 def test_lane_colours_are_the_devkits():
