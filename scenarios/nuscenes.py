@@ -176,22 +176,30 @@ class _MapIndex:
 
 
 def _tile(polys: list[Polygon]) -> tuple[list[Polygon], list[int]]:
-    """Cut large polygons into TILE_M squares so a query touches only nearby pieces; (tiles, owner index)."""
+    """Cut large polygons into pieces no wider than TILE_M (or with few vertices) so a query touches only nearby
+    pieces; (pieces, index of the polygon each came from). Cuts lie on multiples of TILE_M and halve the piece
+    each time, so a map-sized polygon costs O(n log n), not one intersection per grid cell."""
     out, owners = [], []
-    for k, p in enumerate(polys):
-        if p.is_empty:
-            continue
+
+    def split(p, owner: int) -> None:
         x0, y0, x1, y1 = p.bounds
-        if max(x1 - x0, y1 - y0) <= TILE_M:
+        if max(x1 - x0, y1 - y0) <= TILE_M or shapely.get_num_coordinates(p) <= 32:
             out.append(p)
-            owners.append(k)
-            continue
-        q = p if p.is_valid else p.buffer(0)
-        for gx in np.arange(math.floor(x0 / TILE_M) * TILE_M, x1, TILE_M):
-            for gy in np.arange(math.floor(y0 / TILE_M) * TILE_M, y1, TILE_M):
-                for piece in _polys(q.intersection(box(gx, gy, gx + TILE_M, gy + TILE_M))):
-                    out.append(piece)
-                    owners.append(k)
+            owners.append(owner)
+            return
+        if x1 - x0 >= y1 - y0:
+            cut = max(math.floor((x0 + x1) / 2 / TILE_M), math.floor(x0 / TILE_M) + 1) * TILE_M
+            halves = (box(x0 - 1, y0 - 1, cut, y1 + 1), box(cut, y0 - 1, x1 + 1, y1 + 1))
+        else:
+            cut = max(math.floor((y0 + y1) / 2 / TILE_M), math.floor(y0 / TILE_M) + 1) * TILE_M
+            halves = (box(x0 - 1, y0 - 1, x1 + 1, cut), box(x0 - 1, cut, x1 + 1, y1 + 1))
+        for h in halves:
+            for piece in _polys(p.intersection(h)):
+                split(piece, owner)
+
+    for k, p in enumerate(polys):
+        if not p.is_empty:
+            split(p if p.is_valid else p.buffer(0), k)
     return out, owners
 
 
