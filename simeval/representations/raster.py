@@ -46,7 +46,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from nuscenes.prediction.input_representation.agents import default_colors, fade_color
 
 from simeval.geometry import agent_to_world, wrap_angle, yaw_agent_to_world
 from simeval.scene import HISTORY_HZ, Pose, Scene
@@ -150,6 +149,8 @@ def lane_colors(relative_yaw_rad: np.ndarray) -> np.ndarray:
 
 def agent_color(category: str) -> Color:
     """The devkit's unfaded box colour for a nuScenes category name (vehicle / human, animal / object)."""
+    from nuscenes.prediction.input_representation.agents import default_colors  # imported on use: ~2 s
+
     try:
         return default_colors(category)
     except ValueError:
@@ -261,6 +262,8 @@ def _agent_boxes(scene: Scene, frame: _Frame, config: RasterConfig) -> tuple[np.
     """Every agent's boxes as the devkit's `draw_agent_boxes` draws them: (B, 4, 2) integer corners (col, row)
     in its world-aligned canvas and B float colours, each track oldest first and faded, the target at
     `scene.target_index` (last when None)."""
+    from nuscenes.prediction.input_representation.agents import fade_color
+
     steps = config.history_steps
     t = scene.target
     tracks = [(agent_color(a.category), a.xy, a.yaw_rad, a.past_xy, a.past_yaw_rad, a.length_m, a.width_m)
