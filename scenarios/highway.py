@@ -232,6 +232,14 @@ def sample_lane(lane, index: tuple, s_from: float | None = None, s_to: float | N
         hi = min(float(lane.length), lo + step_m)
         lo = max(0.0, hi - step_m)
     s = np.append(np.arange(lo, hi, step_m), hi)
+    from highway_env.road.lane import StraightLane
+
+    if isinstance(lane, StraightLane):
+        # StraightLane / SineLane.position is numpy arithmetic on (s, lateral): one call for all samples
+        col = s[:, None]
+        half = np.array([lane.width_at(si) for si in s])[:, None] / 2.0
+        return LaneSample(index, s, hw_to_world_xy(lane.position(col, 0.0 * col)),
+                          hw_to_world_xy(lane.position(col, -half)), hw_to_world_xy(lane.position(col, half)))
     centre, left, right = [], [], []
     for si in s:
         half = lane.width_at(si) / 2.0
@@ -310,7 +318,8 @@ def _drivable(samples: list[LaneSample], pose: Pose) -> MapLayers:
         if not poly.is_valid:
             poly = shapely.make_valid(poly)
         if poly.intersects(window):
-            polys.append(poly)
+            # straight stretches collapse to a few vertices (2 cm tolerance), which makes the union cheap
+            polys.append(shapely.simplify(poly, 0.02))
     if not polys:
         return MapLayers()
     area = shapely.union_all(polys).intersection(window)
