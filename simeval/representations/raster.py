@@ -420,36 +420,52 @@ def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: Rast
     thickness = int(config.lane_thickness_px)
     starts, ends, colors = _lane_segments(scene, frame)
     corners, box_colors = _agent_boxes(scene, frame, config)
-    # where each layer's crisp drawing puts anything, on a canvas 3 px larger all round (a line just
-    # outside the raster still blurs into it), grown by 3 px: the only pixels the rotation can reach
+    # Pixels the rotation can make non-zero: for lanes, the crisp drawing on a canvas 3 px larger all
+    # round (a line just outside the raster still blurs into it) grown by 3 px; for boxes, each box's
+    # bounding rectangle in the raster grown by 3 px.
     margin = _REACH.shape[0] // 2
     shifted = frame.shifted(margin)
-    reach = []
-    for seg, boxes in (((starts, ends), corners[:0]), ((starts[:0], ends[:0]), corners)):
-        mask = np.zeros((shifted.rows, shifted.cols), np.uint8)
-        _draw_crisp_layers(mask, shifted, seg[0], seg[1], np.full((len(seg[0]), 3), 255), boxes,
-                           [(255, 255, 255)] * len(boxes), thickness)
-        grown = cv2.dilate(mask, _REACH)
-        grown[:margin], grown[-margin:], grown[:, :margin], grown[:, -margin:] = 0, 0, 0, 0
-        found = cv2.findNonZero(grown)  # (P, 1, 2) x, y; much faster than np.nonzero
-        found = np.zeros((0, 2), np.int64) if found is None else found[:, 0].astype(np.int64) - margin
-        reach.append((found[:, 1], found[:, 0]))
+    mask = np.zeros((shifted.rows, shifted.cols), np.uint8)
+    _draw_crisp_layers(mask, shifted, starts, ends, np.full((len(starts), 3), 255), corners[:0], [], thickness)
+    grown = cv2.dilate(mask, _REACH)
+    grown[:margin], grown[-margin:], grown[:, :margin], grown[:, -margin:] = 0, 0, 0, 0
+    lane_reach = _nonzero(grown, margin)
+    box_px = frame.to_image(corners.reshape(-1, 2) - frame.half).reshape(-1, 4, 2) / _ONE  # (B, 4, 2) x, y
+    lo = np.clip(np.floor(box_px.min(axis=1)).astype(int) - margin, 0, (frame.cols, frame.rows))
+    hi = np.clip(np.ceil(box_px.max(axis=1)).astype(int) + margin + 1, 0, (frame.cols, frame.rows))
+    mask = np.zeros((frame.rows, frame.cols), np.uint8)
+    for (x0, y0), (x1, y1) in zip(lo.tolist(), hi.tolist()):
+        mask[y0:y1, x0:x1] = 1
+    box_reach = _nonzero(mask, 0)
     lanes, agents = _canvases(side)
+    int_corners = corners.astype(np.int32)
     try:
         _draw_color_runs(lanes, starts, ends, colors, thickness)
-        for poly, color in zip(corners.astype(np.int32), box_colors):
+        for poly, color in zip(int_corners, box_colors):
             cv2.fillPoly(agents, [poly], color)
-        for canvas, (rows, cols) in zip((lanes, agents), reach):
+        for canvas, (rows, cols) in ((lanes, lane_reach), (agents, box_reach)):
             if len(rows):
                 values = warp.sample(canvas, rows, cols)  # (P, 3)
                 shown = _visible(values)  # the combinator's test, on these pixels only
                 image[rows[shown], cols[shown]] = values[shown]
     finally:  # hand the canvases back black, clearing only what was drawn
-        for canvas, pts in ((lanes, np.concatenate([starts, ends])), (agents, corners.reshape(-1, 2))):
-            if len(pts):
-                lo = np.clip(pts.min(axis=0).astype(int) - thickness - 2, 0, side)
-                hi = np.clip(pts.max(axis=0).astype(int) + thickness + 3, 0, side)
-                canvas[lo[1]:hi[1], lo[0]:hi[0]] = 0
+        if len(starts):
+            pts = np.concatenate([starts, ends])
+            a = np.clip(pts.min(axis=0).astype(int) - thickness - 2, 0, side)
+            b = np.clip(pts.max(axis=0).astype(int) + thickness + 3, 0, side)
+            lanes[a[1]:b[1], a[0]:b[0]] = 0
+        for (x0, y0), (x1, y1) in zip(np.clip(int_corners.min(axis=1), 0, side).tolist(),
+                                      np.clip(int_corners.max(axis=1) + 1, 0, side).tolist()):
+            agents[y0:y1, x0:x1] = 0
+
+
+def _nonzero(mask: np.ndarray, margin: int) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of the non-zero pixels of a uint8 mask, minus `margin` (cv2.findNonZero: ~4x np.nonzero)."""
+    found = cv2.findNonZero(mask)  # (P, 1, 2) x, y or None
+    if found is None:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    found = found[:, 0].astype(np.int64) - margin
+    return found[:, 1], found[:, 0]
 
 
 _CANVAS_CACHE = threading.local()
