@@ -23,7 +23,7 @@ import shapely
 from shapely.geometry import Polygon, box
 
 from simeval.errors import UserError
-from simeval.geometry import LANE_RESOLUTION_M, world_to_agent, wrap_angle, yaw_world_to_agent
+from simeval.geometry import LANE_RESOLUTION_M, polyline_lengths, world_to_agent, wrap_angle, yaw_world_to_agent
 from simeval.scene import HISTORY_HZ, Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent
 
 ENV_NAMES = ("highway-v0", "highway-fast-v0", "merge-v0", "roundabout-v0", "intersection-v0", "racetrack-v0")
@@ -223,31 +223,42 @@ class LaneSample:
         return f"{self.index[0]}->{self.index[1]}:{self.index[2]}"
 
 
+def _positions(lane, s: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+    """(N, 2) highway-env positions of (s, lateral) pairs on a lane."""
+    from highway_env.road.lane import StraightLane
+
+    if isinstance(lane, StraightLane):
+        # StraightLane / SineLane.position is numpy arithmetic on (s, lateral): one call for all samples
+        return np.asarray(lane.position(s[:, None], lateral[:, None]), dtype=np.float64)
+    return np.array([lane.position(si, li) for si, li in zip(s, lateral)], dtype=np.float64)
+
+
 def sample_lane(lane, index: tuple, s_from: float | None = None, s_to: float | None = None,
                 step_m: float = LANE_RESOLUTION_M) -> LaneSample:
-    """Sample a highway-env lane every `step_m` between s_from and s_to (default: the whole lane)."""
+    """Sample a highway-env lane every `step_m` of arc length between s_from and s_to (default: whole lane).
+
+    StraightLane and CircularLane are parametrized by arc length already; for the others (SineLane,
+    PolyLane, ...) the longitudinal coordinate is not arc length, so the centreline is traced densely
+    first and the samples are placed every `step_m` along it.
+    """
+    from highway_env.road.lane import CircularLane, StraightLane
+
     lo = 0.0 if s_from is None else max(0.0, s_from)
     hi = float(lane.length) if s_to is None else min(float(lane.length), s_to)
     if hi <= lo:
         hi = min(float(lane.length), lo + step_m)
         lo = max(0.0, hi - step_m)
-    s = np.append(np.arange(lo, hi, step_m), hi)
-    from highway_env.road.lane import StraightLane
-
-    if isinstance(lane, StraightLane):
-        # StraightLane / SineLane.position is numpy arithmetic on (s, lateral): one call for all samples
-        col = s[:, None]
-        half = np.array([lane.width_at(si) for si in s])[:, None] / 2.0
-        return LaneSample(index, s, hw_to_world_xy(lane.position(col, 0.0 * col)),
-                          hw_to_world_xy(lane.position(col, -half)), hw_to_world_xy(lane.position(col, half)))
-    centre, left, right = [], [], []
-    for si in s:
-        half = lane.width_at(si) / 2.0
-        centre.append(lane.position(si, 0.0))
-        # highway-env's lateral axis points right of travel: -half is the left border
-        left.append(lane.position(si, -half))
-        right.append(lane.position(si, half))
-    return LaneSample(index, s, hw_to_world_xy(centre), hw_to_world_xy(left), hw_to_world_xy(right))
+    if type(lane) in (StraightLane, CircularLane):
+        s = np.append(np.arange(lo, hi, step_m), hi)
+    else:
+        dense_s = np.append(np.arange(lo, hi, step_m / 8), hi)
+        arc = polyline_lengths(_positions(lane, dense_s, np.zeros_like(dense_s)))
+        stations = np.append(np.arange(0.0, arc[-1], step_m), arc[-1])
+        s = np.interp(stations, arc, dense_s)
+    half = np.array([lane.width_at(si) for si in s]) / 2.0
+    # highway-env's lateral axis points right of travel: -half is the left border
+    return LaneSample(index, s, hw_to_world_xy(_positions(lane, s, np.zeros_like(s))),
+                      hw_to_world_xy(_positions(lane, s, -half)), hw_to_world_xy(_positions(lane, s, half)))
 
 
 class _LaneCache:

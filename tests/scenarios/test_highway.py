@@ -130,3 +130,33 @@ def test_bad_names_are_user_errors():
         make_env("highway-v9")
     with pytest.raises(UserError, match="continuous or meta"):
         make_env("highway-v0", action="discrete")
+
+
+def _lanes():
+    from highway_env.road.lane import CircularLane, PolyLane, SineLane, StraightLane
+
+    return {
+        "straight": StraightLane([0, 0], [30.5, 10], width=3.5),
+        "sine": SineLane([0, 0], [40, 0], amplitude=2.0, pulsation=0.2, phase=0.0),
+        "circular": CircularLane([0, 0], 20.0, 0.0, np.pi / 2, clockwise=True),
+        "poly": PolyLane([[0, 0], [10, 2], [20, 6], [30, 12]], [[0, -2], [10, 0], [20, 4], [30, 10]],
+                         [[0, 2], [10, 4], [20, 8], [30, 14]]),
+    }
+
+
+@pytest.mark.parametrize("kind", ["straight", "sine", "circular", "poly"])
+def test_every_lane_type_is_sampled_every_metre_with_its_left_on_the_left(kind):
+    from scenarios.highway import hw_to_world_xy, sample_lane
+
+    lane = _lanes()[kind]
+    smp = sample_lane(lane, ("a", "b", 0))
+    assert smp.centre[0] == pytest.approx(hw_to_world_xy(lane.position(0.0, 0.0)))
+    assert smp.centre[-1] == pytest.approx(hw_to_world_xy(lane.position(lane.length, 0.0)))
+    steps = np.linalg.norm(np.diff(smp.centre, axis=0), axis=1)  # every 1 m of arc length (chords a hair shorter)
+    assert steps[:-1] == pytest.approx(1.0, abs=0.01) and steps[-1] <= 1.0 + 1e-6
+    direction = np.gradient(smp.centre, axis=0)
+    to_left = smp.left - smp.centre
+    cross = direction[:, 0] * to_left[:, 1] - direction[:, 1] * to_left[:, 0]
+    assert np.all(cross > 0)  # counter-clockwise from the direction of travel: the left in a right-handed world
+    widths = np.linalg.norm(smp.left - smp.right, axis=1)
+    assert widths == pytest.approx([lane.width_at(s) for s in smp.s_m], rel=1e-6)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import simeval.gym
+import simeval.gym  # noqa: F401  (registers the environments)
 from scenarios.highway import make_env
 from simeval.gym import SceneObservation
 from simeval.gym.wrappers import RASTER_SHAPE
