@@ -41,6 +41,7 @@ generated map's round numbers, a 1 px shift of an edge.
 """
 from __future__ import annotations
 
+import functools
 import threading
 from dataclasses import dataclass
 
@@ -158,6 +159,14 @@ def agent_color(category: str) -> Color:
                          "expected a nuScenes name containing 'vehicle', 'human', 'animal' or 'object'") from None
 
 
+@functools.lru_cache(maxsize=4096)
+def _faded(color: Color, step: int, steps: int) -> tuple[float, float, float]:
+    """The devkit's `fade_color` (cached: the same few colours and step counts recur in every raster)."""
+    from nuscenes.prediction.input_representation.agents import fade_color  # imported on use: ~2 s
+
+    return tuple(fade_color(color, step, steps))
+
+
 def _floor_color(color) -> Color:
     return tuple(int(np.floor(float(c) + 1e-6)) for c in color)
 
@@ -262,8 +271,6 @@ def _agent_boxes(scene: Scene, frame: _Frame, config: RasterConfig) -> tuple[np.
     """Every agent's boxes as the devkit's `draw_agent_boxes` draws them: (B, 4, 2) integer corners (col, row)
     in its world-aligned canvas and B float colours, each track oldest first and faded, the target at
     `scene.target_index` (last when None)."""
-    from nuscenes.prediction.input_representation.agents import fade_color
-
     steps = config.history_steps
     t = scene.target
     tracks = [(agent_color(a.category), a.xy, a.yaw_rad, a.past_xy, a.past_yaw_rad, a.length_m, a.width_m)
@@ -277,7 +284,7 @@ def _agent_boxes(scene: Scene, frame: _Frame, config: RasterConfig) -> tuple[np.
         xy += [past_xy[len(past_xy) - keep:], np.asarray(xy_now, dtype=np.float64)[None]]
         yaw += [past_yaw[len(past_yaw) - keep:], [yaw_now]]
         size += [(length_m / frame.res, width_m / frame.res)] * n
-        colors += [fade_color(base, i, n - 1) if n > 1 else base for i in range(n)]
+        colors += [_faded(base, i, n - 1) if n > 1 else base for i in range(n)]
     xy, size = np.concatenate(xy), np.array(size, dtype=np.float64)
     yaw_world = yaw_agent_to_world(np.concatenate(yaw), Pose(0.0, 0.0, frame.yaw))
     centers = frame.snapped_offsets(xy) + frame.half  # the devkit's convert_to_pixel_coords
