@@ -25,7 +25,7 @@ RECORD_EVERY = 5  # steps between recorded keyframes (2 Hz)
 # kind -> (category, (length, width, height) [m], desired speed factor range, IDM max accel [m/s^2], comfortable decel)
 VEHICLE_TYPES: dict[str, tuple[str, tuple[float, float, float], tuple[float, float], float, float]] = {
     "car": ("vehicle.car", (4.6, 1.9, 1.6), (0.85, 1.1), 1.6, 2.2),
-    "truck": ("vehicle.truck", (9.5, 2.6, 3.4), (0.75, 0.9), 1.0, 1.8),
+    "truck": ("vehicle.truck", (9.5, 2.6, 3.4), (0.7, 0.8), 1.0, 1.8),
     "bus": ("vehicle.bus.rigid", (12.0, 2.6, 3.2), (0.8, 0.9), 1.0, 1.6),
     "bicycle": ("vehicle.bicycle", (1.8, 0.7, 1.4), (0.3, 0.45), 1.0, 1.5),
 }

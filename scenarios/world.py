@@ -571,7 +571,7 @@ def build_world(token) -> World:
     # highway: several curve radii, 27 m/s limit, trucks; the on-ramp's acceleration lane ends (must merge)
     hw = build_road(w, Road("highway", (60.0, 150.0, 0.0),
                             [("S", 500.0), ("A", 700.0, deg(30)), ("S", 250.0), ("A", 350.0, deg(-60)), ("S", 150.0),
-                             ("A", 250.0, deg(30)), ("S", 250.0)], 3, 3, 30.0, median_m=3.0), token)
+                             ("A", 250.0, deg(30)), ("S", 250.0)], 3, 3, 33.0, median_m=3.0), token)
     acc = []
     acc_off = -(hw.median_m / 2 + 3 * LANE_WIDTH_M + LANE_WIDTH_M / 2)
     for j in (5, 6):
