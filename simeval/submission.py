@@ -11,7 +11,6 @@ import json
 from pathlib import Path
 from typing import Any, Sequence
 
-import numpy as np
 from nuscenes.eval.prediction.data_classes import Prediction as DevkitPrediction
 
 from simeval.geometry import agent_to_world
@@ -81,8 +80,3 @@ def load_submission(path: str | Path) -> list[dict[str, Any]]:
     validate_records(records)
     return records
 
-
-def records_to_arrays(records: Sequence[dict[str, Any]]) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Records -> per-record trajectories (K, 12, 2) [m] global frame and probabilities (K,)."""
-    return ([np.asarray(r["prediction"], dtype=np.float64) for r in records],
-            [np.asarray(r["probabilities"], dtype=np.float64) for r in records])
