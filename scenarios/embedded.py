@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
@@ -31,7 +32,8 @@ def default_dataroot(seed: int = DEFAULT_SEED, progress: bool = True) -> tuple[P
     tmp = Path(tempfile.mkdtemp(prefix=root.name + ".tmp-", dir=root.parent))
     try:
         if progress:
-            print(f"simeval: generating the embedded nuScenes-format dataset into {root} (once) ...", flush=True)
+            print(f"simeval: generating the embedded nuScenes-format dataset into {root} (once) ...", file=sys.stderr,
+                  flush=True)
         generate_dataset(tmp, seed=seed, workers=2)
         (tmp / _DONE_MARKER).write_text("ok\n")
         try:

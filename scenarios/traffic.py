@@ -106,7 +106,7 @@ class Traffic:
     """The simulation state; `step()` advances 0.1 s, `snapshot()` lists every agent's state."""
 
     def __init__(self, world: World, rng: np.random.Generator, parked_fraction: float = 0.45,
-                 peds_per_path: int = 1) -> None:
+                 peds_per_path: int = 2) -> None:
         self.world = world
         self.rng = rng
         self.t = 0.0
@@ -474,14 +474,17 @@ class Traffic:
     def _crossing_clear_of_cars(self, ci: int) -> bool:
         lanes = self.world.lanes
         for tok in self.world.crossings[ci].lanes:
-            s_in = next(c[0] for c in lanes[tok].crossings if c[2] == ci)
+            s_in, s_out = next((c[0], c[1]) for c in lanes[tok].crossings if c[2] == ci)
             for other in self.on_lane.get(tok, ()):
-                if other.s < s_in + 1.0 and (s_in - other.s) < 6.0 + other.v * 4.0:
-                    return False
+                front, rear = other.s + other.length / 2, other.s - other.length / 2
+                if rear < s_out + 0.5 and front > s_in - 0.5:
+                    return False  # a car stands on the crosswalk
+                if front <= s_in - 0.5 and s_in - front < 4.0 + other.v * 4.0:
+                    return False  # one arrives within ~4 s
             for up in lanes[tok].incoming:
                 for other in self.on_lane.get(up, ()):
-                    dist = lanes[up].length_m - other.s + s_in
-                    if dist < 6.0 + other.v * 4.0:
+                    dist = lanes[up].length_m - other.s - other.length / 2 + s_in
+                    if dist < 4.0 + other.v * 4.0:
                         return False
         return True
 

@@ -471,13 +471,17 @@ def _road_frame(world: World, lane_token: str, s: float) -> tuple[np.ndarray, np
 
 
 def add_crossing(world: World, road: Road, piece: int, t_m: float, width_m: float = 4.0,
-                 walk_m: float = 3.0) -> int:
-    """A ped crossing across a straight road at `t_m` [m] along reference piece `piece`, with its stop lines."""
+                 walk_m: float = 3.0, right_extra_m: float = 0.0, away: float = -1.0) -> int:
+    """A ped crossing across a straight road at `t_m` [m] along reference piece `piece`, with its stop lines.
+
+    right_extra_m: [m] room right of the forward lanes before the walkway (a parking strip).
+    away: +1 or -1, the direction along the road (relative to its reference direction) away from the junction,
+          where the pedestrians' walkway stretches lie."""
     pose, kind, k, length = road.pieces()[piece]
     x, y, h = advance(pose, kind, k, t_m)
     c, d, n = np.array([x, y]), np.array([math.cos(h), math.sin(h)]), np.array([-math.sin(h), math.cos(h)])
     half_left = road.median_m / 2 + road.n_backward * road.lane_width_m
-    half_right = road.median_m / 2 + road.n_forward * road.lane_width_m
+    half_right = road.median_m / 2 + road.n_forward * road.lane_width_m + right_extra_m
     left, right = c + n * half_left, c - n * half_right
     poly = np.array([right - d * width_m / 2, right + d * width_m / 2, left + d * width_m / 2, left - d * width_m / 2])
     world.crossings.append(Crossing(poly, right - n * walk_m / 2, left + n * walk_m / 2))
@@ -501,8 +505,8 @@ def add_crossing(world: World, road: Road, piece: int, t_m: float, width_m: floa
             nn = np.array([-math.sin(hh), math.cos(hh)]) * lane.width_m / 2
             world.stop_lines.append((np.array([p0 - nn, p1 - nn, p1 + nn, p0 + nn]), "PED_CROSSING", [idx]))
     # a walking route: along the walkway on one side, across, along the other side
-    a_far = world.crossings[idx].a - d * 25.0
-    b_far = world.crossings[idx].b - d * 25.0
+    a_far = world.crossings[idx].a + away * d * 25.0
+    b_far = world.crossings[idx].b + away * d * 25.0
     path = np.array([a_far, world.crossings[idx].a, world.crossings[idx].b, b_far])
     seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
     world.ped_paths.append(path)
@@ -642,10 +646,11 @@ def build_world(token) -> World:
                          (main_c, False), (north_t, False), (main_d, True), (ring_e, False), (ring_n, False),
                          (ring_s, False)):
         pieces = road.pieces()
+        extra = 2.5 if road in (main_a, main_b) else 0.0  # their parking strip lies between lanes and walkway
         if at_end:
-            add_crossing(w, road, len(pieces) - 1, pieces[-1][3] - 5.0)
+            add_crossing(w, road, len(pieces) - 1, pieces[-1][3] - 5.0, right_extra_m=extra, away=-1.0)
         else:
-            add_crossing(w, road, 0, 5.0)
+            add_crossing(w, road, 0, 5.0, right_extra_m=extra, away=1.0)
     add_parking(w, main_a, range(2, 8), token)
     add_parking(w, main_b, range(1, 7), token)
     for road in (main_a, main_b):
