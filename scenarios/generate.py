@@ -29,7 +29,7 @@ from shapely.ops import unary_union
 from scenarios.traffic import DT_S, RECORD_EVERY, AgentState, Traffic
 from scenarios.world import MAP_EXTENT_M, MAP_NAME, World, build_world
 
-GENERATOR_VERSION = "2"  # bump when the output changes for a given seed (keys the embedded cache)
+GENERATOR_VERSION = "3"  # bump when the output changes for a given seed (keys the embedded cache)
 VERSION = "v1.0-trainval"
 DEFAULT_SCENES = 40
 SCENE_SAMPLES = 40  # keyframes per scene (20 s at 2 Hz, as in nuScenes)
