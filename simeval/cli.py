@@ -92,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(the paper's 352 vs 804 tokens), Bézier fit error, speed distribution of the futures.")
     _dataset_options(s)
     s.add_argument("--split", help="challenge split to analyse (default val)")
-    s.add_argument("--limit", type=int, metavar="N", help="analyse only the first N tokens")
+    s.add_argument("--limit", type=int, metavar="N", help="analyse N tokens spread evenly over the split (default all)")
 
     p = sub.add_parser("show", help="draw one sample: raster, ground truth, top-5 predictions and the prompt",
                        description="Write one picture of a sample: the raster with the ground-truth future and the top-5 predicted "

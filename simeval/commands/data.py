@@ -100,8 +100,17 @@ def _stats(args) -> int:
                  [[c.split, str(c.scenes), str(c.samples), str(c.tokens)] for c in counts])
     if len(source) == 0:
         raise UserError(f"split {split!r} of {source.dataroot} has no prediction tokens; try another --split")
+    tokens = source.tokens
+    if args.limit is not None:
+        if args.limit < 1:
+            raise UserError(f"--limit must be at least 1, got {args.limit}")
+        # spread over the split: consecutive tokens come from one scene and would describe only that one
+        tokens = [tokens[i] for i in np.unique(np.linspace(0, len(tokens) - 1, min(args.limit, len(tokens))).astype(int))]
+    from tqdm import tqdm
+
     bez, disc, errors, speeds = [], [], [], []
-    for scene in source.scenes(limit=args.limit):
+    for tok in tqdm(tokens, desc=f"scenes {split}", unit="scene", leave=False):
+        scene = source.scene(tok)
         bez.append(bezier_prompt(scene))
         disc.append(discretized_prompt(scene))
         for lane in ((scene.current_lane,) if scene.current_lane is not None else ()) + scene.outgoing_lanes:
