@@ -395,6 +395,8 @@ def _write_png_stub(path: Path) -> None:
 
 @dataclass(frozen=True)
 class _LogJob:
+    """One simulation log: the scenes cut from it, its first keyframe time and its random seed."""
+
     name: str
     scenes: tuple[str, ...]
     base_us: int  # [us] timestamp of the log's first keyframe

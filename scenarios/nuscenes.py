@@ -120,6 +120,7 @@ class _MapIndex:
     discretized: dict[str, np.ndarray]
     tile_owner: dict[int, int]  # id(tile) -> index of the drivable polygon it was cut from
     tile_vertices: dict[int, set]  # owner index -> its own vertices (rounded), to tell them from tile seams
+    connector_tokens: frozenset = frozenset()  # lane_connector tokens of the map
 
     @classmethod
     def build(cls, nmap) -> "_MapIndex":
@@ -136,7 +137,8 @@ class _MapIndex:
         trees = {k: shapely.STRtree(v) for k, v in layer_polys.items()}
         tile_owner = {id(t): o for t, o in zip(tiles, owners)}
         tile_vertices = {k: _vertex_set(drivable[k]) for k in sorted(set(owners))}
-        return cls(nmap, lane_tokens, shapely.STRtree(polys), layer_polys, trees, {}, tile_owner, tile_vertices)
+        return cls(nmap, lane_tokens, shapely.STRtree(polys), layer_polys, trees, {}, tile_owner, tile_vertices,
+                   frozenset(r["token"] for r in nmap.lane_connector))
 
     def lanes_in_square(self, x: float, y: float, radius: float) -> list[str]:
         """Tokens of lanes / connectors whose polygon meets the square of half-side `radius`, in devkit order."""
@@ -408,7 +410,7 @@ class NuScenesSource:
     @staticmethod
     def _outgoing(index: _MapIndex, token: str, pose: Pose) -> list[Lane]:
         nmap = index.nmap
-        connectors = {r["token"] for r in nmap.lane_connector}
+        connectors = index.connector_tokens
         out = []
         for nxt in nmap.connectivity.get(token, {}).get("outgoing", []):
             pts = index.poses(nxt)
