@@ -51,6 +51,10 @@ def code_digest(module_name: str) -> str:
     return digest(*[f.read_bytes() for f in files])
 
 
+MIN_WRITE = 16  # values per call below which nothing is written to disk
+MAX_MEMO = 200_000  # values kept in memory per stage before the in-memory copy is dropped
+
+
 class FeatureCache:
     """Tensors by key for one encoder stage; `root=None` is `cache_dir()/features`."""
 
@@ -91,10 +95,17 @@ class FeatureCache:
         return out
 
     def put_many(self, keys: Sequence[str], values: Sequence[torch.Tensor]) -> None:
+        """Store values; fewer than MIN_WRITE stay in memory only (a driving policy predicting one scene per step
+        would otherwise leave a file per step behind)."""
         if not keys:
             return
-        self.folder.mkdir(parents=True, exist_ok=True)
         tensors = {k: v.detach().cpu().contiguous() for k, v in zip(keys, values)}
+        if len(tensors) < MIN_WRITE:
+            if len(self._memo) > MAX_MEMO:
+                self._memo.clear()
+            self._memo.update(tensors)
+            return
+        self.folder.mkdir(parents=True, exist_ok=True)
         name = f"part-{uuid.uuid4().hex}.safetensors"
         tmp = self.folder / f".{name}.tmp"
         save_file(tensors, str(tmp), metadata={"identity": self.identity[:1000]})
@@ -118,3 +129,14 @@ class FeatureCache:
 
     def clear_memo(self) -> None:
         self._memo.clear()
+
+
+_OPEN: dict[tuple[str, str], FeatureCache] = {}
+
+
+def feature_cache(identity: str, root: Path | None = None) -> FeatureCache:
+    """The process-wide FeatureCache of one stage (its index and values are loaded once per process)."""
+    cache = FeatureCache(identity, root)
+    key = (identity, str(cache.folder))
+    return _OPEN.setdefault(key, cache)
+

@@ -22,7 +22,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from predictors.base import Prediction, Predictor, register
-from predictors.cache import FeatureCache, code_digest, digest, scene_digest
+from predictors.cache import code_digest, digest, feature_cache, scene_digest
 from predictors.covernet import CoverNetHead, HeadConfig, covernet_loss
 from predictors.encoders import ImageEncoder, ImageEncoderConfig, TextEncoder, TextEncoderConfig, module_digest
 from simeval.errors import UserError
@@ -150,7 +150,7 @@ class CoverNetModel(nn.Module):
             if ident is None:
                 return self._joint_stage1(scenes, use_cache, cache_root)
             keys = [digest(ident, scene_digest(s), code_digest("simeval.representations")) for s in scenes]
-            return FeatureCache(ident, cache_root).fetch(keys, lambda idx: self._joint_stage1([scenes[i] for i in idx], use_cache, cache_root))
+            return feature_cache(ident, cache_root).fetch(keys, lambda idx: self._joint_stage1([scenes[i] for i in idx], use_cache, cache_root))
         return _text_stage1(self.text, [_prompt_fn(self.config.text.prompt)(s) for s in scenes], use_cache, cache_root)
 
     def _joint_stage1(self, scenes: Sequence[Scene], use_cache: bool, cache_root: Path | None) -> list[torch.Tensor]:
@@ -198,7 +198,7 @@ def _image_stage1(encoder: ImageEncoder, scenes: Sequence[Scene], use_cache: boo
     if ident is None:
         return encoder.stage1([rasterize(s) for s in scenes])
     keys = [digest(ident, scene_digest(s), code_digest("simeval.representations")) for s in scenes]
-    return FeatureCache(ident, cache_root).fetch(keys, lambda idx: encoder.stage1([rasterize(scenes[i]) for i in idx]))
+    return feature_cache(ident, cache_root).fetch(keys, lambda idx: encoder.stage1([rasterize(scenes[i]) for i in idx]))
 
 
 def _text_stage1(encoder: TextEncoder, prompts: Sequence[str], use_cache: bool, cache_root: Path | None) -> list[torch.Tensor]:
@@ -206,7 +206,7 @@ def _text_stage1(encoder: TextEncoder, prompts: Sequence[str], use_cache: bool, 
     if ident is None:
         return encoder.stage1(prompts)
     keys = [digest(ident, p) for p in prompts]
-    return FeatureCache(ident, cache_root).fetch(keys, lambda idx: encoder.stage1([prompts[i] for i in idx]))
+    return feature_cache(ident, cache_root).fetch(keys, lambda idx: encoder.stage1([prompts[i] for i in idx]))
 
 
 def state_tensor(scenes: Sequence[Scene]) -> torch.Tensor:

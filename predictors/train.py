@@ -72,15 +72,15 @@ PROFILES: dict[str, Profile] = {
     # 2-core CPU, ~6 minutes for image + text + joint on the embedded data (see the README for the cost)
     "default": Profile(
         name="default",
-        image=ImageEncoderConfig(model="efficientnet-lite0", image_size=128, frozen_blocks=11),
+        image=ImageEncoderConfig(model="efficientnet-lite0", image_size=128, frozen_blocks=15),
         text=TextEncoderConfig(model="all-MiniLM-L6-v2", max_length=512, frozen=True),
         head=HeadConfig(hidden=(512,), dropout=0.1),
         blend_dim=512,
         train={
-            "image": TrainConfig(epochs=8, batch_size=64, lr=1e-3, max_train=2000),
-            "text": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=1200),
-            "text-discrete": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=1200),
-            "joint": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=1200),
+            "image": TrainConfig(epochs=8, batch_size=64, lr=1e-3, max_train=2000, max_val=500),
+            "text": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=1000, max_val=500),
+            "text-discrete": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=1000, max_val=500),
+            "joint": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=1000, max_val=500),
         },
     ),
     # the paper's encoders, fully fine-tuned on the whole split; meant for a GPU
@@ -313,10 +313,14 @@ def _model_config(kind: str, profile: Profile, tset: TrajectorySet, fingerprint:
 
 
 def default_folder(kind: str, profile: str, tset_sha: str, fingerprint: str, overrides: dict[str, Any] | None = None) -> Path:
-    """cache_dir()/checkpoints/<model>-<profile>-<set hash>-<data fingerprint>[-<overrides hash>]."""
+    """cache_dir()/checkpoints/<model>-<profile><settings hash>-<set hash>-<data fingerprint>[-<overrides hash>].
+
+    The settings hash covers the profile's contents, so changing a profile never reuses an old checkpoint.
+    """
     from simeval.paths import cache_dir
 
-    name = f"{kind}-{profile}-{tset_sha}-{hashlib.sha256(str(fingerprint).encode()).hexdigest()[:12]}"
+    settings = hashlib.sha256(json.dumps(asdict(get_profile(profile)), sort_keys=True, default=str).encode()).hexdigest()[:6]
+    name = f"{kind}-{profile}{settings}-{tset_sha}-{hashlib.sha256(str(fingerprint).encode()).hexdigest()[:12]}"
     if overrides:
         name += "-" + hashlib.sha256(json.dumps(overrides, sort_keys=True).encode()).hexdigest()[:8]
     return cache_dir() / "checkpoints" / name

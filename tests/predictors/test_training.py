@@ -151,10 +151,10 @@ def test_joint_trains_on_cached_frozen_embeddings(home, small_dataroot, monkeypa
     def must_not_run(*a, **k):
         raise AssertionError("joint training re-ran a frozen encoder stage instead of using the cache")
 
-    monkeypatch.setattr(TextEncoder, "encode_ids", must_not_run)
-    monkeypatch.setattr(ImageEncoder, "_frozen_part", must_not_run)
-    joint = T.ensure_trained("joint", dataroot=small_dataroot, version=VERSION, progress=False)
-    monkeypatch.undo()
+    with monkeypatch.context() as m:  # only the encoder patches; the tiny profile stays
+        m.setattr(TextEncoder, "encode_ids", must_not_run)
+        m.setattr(ImageEncoder, "_frozen_part", must_not_run)
+        joint = T.ensure_trained("joint", dataroot=small_dataroot, version=VERSION, progress=False)
     cfg = predictors.models.read_config(joint)
     assert cfg["model"] == "joint" and set(cfg["parts"]) == {"image", "text"}
     assert cfg["image"] == predictors.models.read_config(image)["image"]
