@@ -319,11 +319,24 @@ def default_folder(kind: str, profile: str, tset_sha: str, fingerprint: str, ove
     """
     from simeval.paths import cache_dir
 
-    settings = hashlib.sha256(json.dumps(asdict(get_profile(profile)), sort_keys=True, default=str).encode()).hexdigest()[:6]
+    settings = _settings_digest(kind, get_profile(profile))
     name = f"{kind}-{profile}{settings}-{tset_sha}-{hashlib.sha256(str(fingerprint).encode()).hexdigest()[:12]}"
     if overrides:
         name += "-" + hashlib.sha256(json.dumps(overrides, sort_keys=True).encode()).hexdigest()[:8]
     return cache_dir() / "checkpoints" / name
+
+
+def _settings_digest(kind: str, profile: Profile) -> str:
+    """Hash of the profile settings that shape a `kind` model (joint: its parts' too), 6 hex digits."""
+    parts = ("image", "text", "joint") if kind == "joint" else (kind,)
+    relevant = {"head": asdict(profile.head), "train": {p: asdict(profile.train[p]) for p in parts if p in profile.train}}
+    if kind in ("image", "joint"):
+        relevant["image"] = asdict(profile.image)
+    if kind != "image":
+        relevant["text"] = asdict(profile.text)
+    if kind == "joint":
+        relevant["blend_dim"] = profile.blend_dim
+    return hashlib.sha256(json.dumps(relevant, sort_keys=True, default=str).encode()).hexdigest()[:6]
 
 
 def _finished(folder: Path) -> bool:
@@ -374,10 +387,10 @@ def train(model: str, dataroot=None, version=None, profile: str = "default", mod
     elif resume and out is not None:
         raise UserError(f"--resume: {folder} holds no interrupted training run (no train_state.json)")
 
-    t_start = time.perf_counter()
-    if model == "joint":
+    if model == "joint":  # its image and text parts first (trained when missing): not counted in its own time
         mdl, cfg = _joint_model(cfg, tset, dataroot, version, profile, device, progress, seed, trajectory_set)
-    else:
+    t_start = time.perf_counter()
+    if model != "joint":
         mdl = CoverNetModel(cfg, tset.trajectories)
     mdl.to(device)
     n_total = len(train_src.tokens)

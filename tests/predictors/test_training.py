@@ -191,3 +191,14 @@ def test_cli_train(home, small_dataroot, tmp_path, capsys, tiny_profile):
     assert main(args + ["--resume"]) == 0  # finished: nothing to do
     assert main(["train", "--model", "text", "--resume"]) == 2
     assert "--resume needs --out" in capsys.readouterr().err
+
+
+def test_checkpoint_folder_depends_on_the_settings_of_that_model_only(monkeypatch):
+    prof = T.PROFILES["default"]
+    before = {k: T.default_folder(k, "default", "s", "f") for k in ("image", "text", "joint")}
+    monkeypatch.setitem(T.PROFILES, "default", replace(prof, train={**prof.train, "joint": replace(prof.train["joint"], epochs=99)}))
+    after = {k: T.default_folder(k, "default", "s", "f") for k in ("image", "text", "joint")}
+    assert after["image"] == before["image"] and after["text"] == before["text"] and after["joint"] != before["joint"]
+    monkeypatch.setitem(T.PROFILES, "default", replace(prof, image=replace(prof.image, image_size=96)))
+    changed = {k: T.default_folder(k, "default", "s", "f") for k in ("image", "text", "joint")}
+    assert changed["image"] != before["image"] and changed["joint"] != before["joint"] and changed["text"] == before["text"]
