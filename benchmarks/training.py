@@ -68,7 +68,7 @@ def main() -> int:
         rows.append((model, "default", time.perf_counter() - t0, read_config(folder), folder))
     total = time.perf_counter() - t_all
     if args.variants:
-        for model, kw in (("image", {"max_train": 4000}), ("text", {"max_train": 2000})):
+        for model, kw in (("image", {"max_train": 4000}), ("text", {"max_train": 4000})):
             t0 = time.perf_counter()
             folder = T.train(model, dataroot=args.dataroot, version=args.version, out=home / f"variant-{model}", **kw)
             rows.append((model, f"max_train={kw['max_train'] or 'all'}", time.perf_counter() - t0, read_config(folder), folder))

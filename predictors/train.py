@@ -78,9 +78,9 @@ PROFILES: dict[str, Profile] = {
         blend_dim=512,
         train={
             "image": TrainConfig(epochs=8, batch_size=64, lr=1e-3, max_train=2000, max_val=500),
-            "text": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=1000, max_val=500),
-            "text-discrete": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=1000, max_val=500),
-            "joint": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=1000, max_val=500),
+            "text": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=2000, max_val=500),
+            "text-discrete": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=2000, max_val=500),
+            "joint": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=2000, max_val=500),
         },
     ),
     # the paper's encoders, fully fine-tuned on the whole split; meant for a GPU
