@@ -66,6 +66,7 @@ class Profile:
     head: HeadConfig
     blend_dim: int  # joint: width of the dense layer blending the frozen embeddings
     train: dict[str, TrainConfig] = field(default_factory=dict)  # per model kind
+    blend_dropout: float = 0.0  # joint: dropout on the frozen embeddings it blends (they fit its training samples)
 
 
 PROFILES: dict[str, Profile] = {
@@ -80,7 +81,7 @@ PROFILES: dict[str, Profile] = {
             "image": TrainConfig(epochs=8, batch_size=64, lr=1e-3, max_train=2000, max_val=500),
             "text": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=2000, max_val=500),
             "text-discrete": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=2000, max_val=500),
-            "joint": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=2000, max_val=500),
+            "joint": TrainConfig(epochs=30, batch_size=64, lr=1e-4, max_train=2000, max_val=500),
         },
     ),
     # the paper's encoders, fully fine-tuned on the whole split; meant for a GPU
@@ -309,6 +310,7 @@ def _model_config(kind: str, profile: Profile, tset: TrajectorySet, fingerprint:
                        image=image if kind in ("image", "joint") else None,
                        text=text if kind != "image" else None,
                        head=profile.head, blend_dim=profile.blend_dim if kind == "joint" else 0,
+                       blend_dropout=profile.blend_dropout if kind == "joint" else 0.0,
                        profile=profile.name, data_fingerprint=fingerprint)
 
 
@@ -336,6 +338,7 @@ def _settings_digest(kind: str, profile: Profile) -> str:
         relevant["text"] = asdict(profile.text)
     if kind == "joint":
         relevant["blend_dim"] = profile.blend_dim
+        relevant["blend_dropout"] = profile.blend_dropout
     return hashlib.sha256(json.dumps(relevant, sort_keys=True, default=str).encode()).hexdigest()[:6]
 
 
