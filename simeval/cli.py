@@ -3,12 +3,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from simeval.errors import UserError
 
 MODELS = ["cv", "oracle", "image", "text", "text-discrete", "joint"]
 TRAINABLE = ["image", "text", "text-discrete", "joint"]
+DEFAULT_WORKERS = max(1, min(4, os.cpu_count() or 1))  # simeval highway: parallel episode processes
 HIGHWAY_ENVS = ["highway-v0", "highway-fast-v0", "merge-v0", "roundabout-v0", "intersection-v0", "racetrack-v0"]
 
 
@@ -51,7 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--action", default="continuous", choices=["continuous", "meta"], help="action space the policy drives through (default continuous)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the first episode; episode i uses S + i (default 0)")
     p.add_argument("--video", metavar="DIR", help="write one mp4 per episode into DIR")
-    p.add_argument("--workers", type=int, default=1, metavar="N", help="episodes run in N parallel processes (same results as serial)")
+    p.add_argument("--workers", type=int, default=DEFAULT_WORKERS, metavar="N",
+                   help=f"episodes run in N parallel processes, same results as serial (default {DEFAULT_WORKERS}: the CPU cores, at most 4)")
     p.add_argument("--out", metavar="DIR", help="output folder for episodes.jsonl and the summary (default runs/<timestamp>)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out, skipping finished episodes")
 

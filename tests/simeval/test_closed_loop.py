@@ -58,7 +58,7 @@ def test_idm_collides_less_often_than_a_policy_that_never_brakes(tmp_path):
 
 def test_same_seed_gives_identical_episodes_jsonl(tmp_path):
     for run in ("a", "b"):
-        assert main(["highway", "--episodes", "1", "--model", "cv", "--seed", "5", "--out", str(tmp_path / run)]) == 0
+        assert main(["highway", "--episodes", "1", "--workers", "1", "--model", "cv", "--seed", "5", "--out", str(tmp_path / run)]) == 0
     a = (tmp_path / "a" / "episodes.jsonl").read_bytes()
     assert a == (tmp_path / "b" / "episodes.jsonl").read_bytes()
     assert [(r["policy"], r["seed"]) for r in read_episodes(tmp_path / "a" / "episodes.jsonl")] == \
@@ -67,14 +67,14 @@ def test_same_seed_gives_identical_episodes_jsonl(tmp_path):
 
 def test_resume_after_an_interrupted_run_gives_the_same_summary(tmp_path, capsys):
     full, cut = tmp_path / "full", tmp_path / "cut"
-    assert main(["highway", "--episodes", "1", "--model", "cv", "--out", str(full)]) == 0
+    assert main(["highway", "--episodes", "1", "--workers", "1", "--model", "cv", "--out", str(full)]) == 0
     full_table = capsys.readouterr().out.splitlines()[:5]
-    assert main(["highway", "--episodes", "1", "--model", "cv", "--out", str(cut)]) == 0
+    assert main(["highway", "--episodes", "1", "--workers", "1", "--model", "cv", "--out", str(cut)]) == 0
     capsys.readouterr()
     # interrupt it: keep the first episode (cv) and half of the second line (idm), as a kill during a write leaves it
     lines = (cut / "episodes.jsonl").read_text().splitlines(keepends=True)
     (cut / "episodes.jsonl").write_text(lines[0] + lines[1][: len(lines[1]) // 2])
-    assert main(["highway", "--episodes", "1", "--model", "cv", "--out", str(cut), "--resume"]) == 0
+    assert main(["highway", "--episodes", "1", "--workers", "1", "--model", "cv", "--out", str(cut), "--resume"]) == 0
     assert capsys.readouterr().out.splitlines()[:5] == full_table
     assert (cut / "episodes.jsonl").read_bytes() == (full / "episodes.jsonl").read_bytes()
     assert json.loads((cut / "summary.json").read_text())["summaries"] == \
@@ -82,8 +82,8 @@ def test_resume_after_an_interrupted_run_gives_the_same_summary(tmp_path, capsys
 
 
 def test_resume_refuses_a_different_run(tmp_path):
-    assert main(["highway", "--episodes", "1", "--model", "cv", "--out", str(tmp_path)]) == 0
-    assert main(["highway", "--episodes", "1", "--model", "cv", "--env", "merge-v0", "--out", str(tmp_path), "--resume"]) == 2
+    assert main(["highway", "--episodes", "1", "--workers", "1", "--model", "cv", "--out", str(tmp_path)]) == 0
+    assert main(["highway", "--episodes", "1", "--workers", "1", "--model", "cv", "--env", "merge-v0", "--out", str(tmp_path), "--resume"]) == 2
 
 
 def test_workers_give_the_same_rows_as_serial(tmp_path):
