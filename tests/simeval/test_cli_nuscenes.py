@@ -233,7 +233,7 @@ def text_checkpoint(folder, trajectories):
     tset = TrajectorySet(trajectories)
     cfg = ModelConfig(model="text", num_modes=len(tset), trajectory_set_sha=tset.sha,
                       text=TextEncoderConfig(frozen=True, max_length=128), head=HeadConfig(hidden=(16,)))
-    torch = pytest.importorskip("torch")
+    import torch
     torch.manual_seed(0)
     return save_checkpoint(folder, CoverNetModel(cfg, tset.trajectories))
 
