@@ -363,8 +363,9 @@ class SceneTracker:
     then `scene(vehicle)` for the ego (default) or any other vehicle of the road.
     """
 
-    def __init__(self, env) -> None:
+    def __init__(self, env, backfill: bool = True) -> None:
         self.env = env
+        self.backfill = backfill
         self.history = History()
         self._lanes = _LaneCache()
         self._tokens: dict[object, int] = {}
@@ -379,12 +380,21 @@ class SceneTracker:
     def observe(self) -> None:
         u = self.env.unwrapped
         t = sim_time_s(u)
-        if self._last_t is not None and t < self._last_t - 1e-9 or u.steps == 0:
-            self.history.clear()  # a reset
+        reset = self._last_t is not None and t < self._last_t - 1e-9 or u.steps == 0
+        if reset:
+            self.history.clear()
             self._tokens.clear()
         self._last_t = t
         for obj in list(u.road.vehicles) + list(u.road.objects):
-            self.history.record(t, self.token_of(obj), hw_to_world_xy(obj.position), float(hw_to_world_yaw(obj.heading)))
+            key, xy, yaw = self.token_of(obj), hw_to_world_xy(obj.position), float(hw_to_world_yaw(obj.heading))
+            if reset and self.backfill and key not in self.history._tracks:
+                # highway-env spawns vehicles already moving but without a past: assume they drove the last
+                # HISTORY_S at their current speed and heading (constant velocity), so the first policy steps
+                # see a full 2 s history instead of a vehicle that seems to have just appeared
+                back = HISTORY_S + 0.5
+                speed = float(getattr(obj, "speed", 0.0))
+                self.history.record(t - back, key, xy - back * speed * np.array([np.cos(yaw), np.sin(yaw)]), yaw)
+            self.history.record(t, key, xy, yaw)
 
     def scene(self, vehicle=None) -> Scene:
         u = self.env.unwrapped

@@ -23,7 +23,7 @@ def _drivable(scene):
 def test_scene_of_every_environment(name):
     env = make_env(name)
     env.reset(seed=1)
-    tracker = SceneTracker(env)
+    tracker = SceneTracker(env, backfill=False)
     tracker.observe()
     for _ in range(3):
         env.step(np.zeros(2, dtype=np.float32))
@@ -160,3 +160,21 @@ def test_every_lane_type_is_sampled_every_metre_with_its_left_on_the_left(kind):
     assert np.all(cross > 0)  # counter-clockwise from the direction of travel: the left in a right-handed world
     widths = np.linalg.norm(smp.left - smp.right, axis=1)
     assert widths == pytest.approx([lane.width_at(s) for s in smp.s_m], rel=1e-6)
+
+
+def test_vehicles_spawned_moving_get_a_constant_velocity_past():
+    env = make_env("highway-fast-v0", action="continuous")
+    env.reset(seed=2)
+    tracker = SceneTracker(env)
+    tracker.observe()
+    scene = tracker.scene()
+    v = env.unwrapped.vehicle.speed
+    past = scene.target.past_xy
+    assert len(past) == 4  # a full 2 s at 2 Hz right after the reset
+    expected_y = -v * np.array([2.0, 1.5, 1.0, 0.5])  # straight behind (+y is the heading), at the current speed
+    np.testing.assert_allclose(past[:, 1], expected_y, atol=1e-6)
+    np.testing.assert_allclose(past[:, 0], 0.0, atol=1e-6)
+    assert all(len(a.past_xy) == 4 for a in scene.agents)
+    env.step(np.zeros(2, dtype=np.float32))
+    tracker.observe()
+    assert len(tracker.scene().target.past_xy) == 4  # the real record takes over from there
