@@ -71,7 +71,7 @@ def main() -> int:
         for model, kw in (("image", {"max_train": 4000}), ("text", {"max_train": 4000})):
             t0 = time.perf_counter()
             folder = T.train(model, dataroot=args.dataroot, version=args.version, out=home / f"variant-{model}", **kw)
-            rows.append((model, f"max_train={kw['max_train'] or 'all'}", time.perf_counter() - t0, read_config(folder), folder))
+            rows.append((model, f"max_train={kw['max_train']}", time.perf_counter() - t0, read_config(folder), folder))
     load1 = os.getloadavg()[0]
 
     print(f"\ndefault profile, image + text + joint: {total:.0f} s wall (load average {load0:.1f} at start, {load1:.1f} at end; "

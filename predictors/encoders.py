@@ -205,8 +205,9 @@ class TextEncoder(nn.Module):
         order = sorted(range(len(ids)), key=lambda i: len(ids[i]))  # similar lengths together: less padding
         out: list[torch.Tensor | None] = [None] * len(ids)
         with torch.inference_mode():
-            for s in range(0, len(order), 8):  # small batches were fastest on 2 CPU cores
-                chunk = order[s:s + 8]
+            batch = 8  # small batches were fastest on 2 CPU cores
+            for s in range(0, len(order), batch):
+                chunk = order[s:s + batch]
                 emb = self.encode_ids([ids[i] for i in chunk]).float().cpu()
                 for j, i in enumerate(chunk):
                     out[i] = emb[j].clone()

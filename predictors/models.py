@@ -45,7 +45,6 @@ class ModelConfig:
     text: TextEncoderConfig | None = None  # text, text-discrete and joint models
     head: HeadConfig = field(default_factory=HeadConfig)
     blend_dim: int = 0  # joint: width of the dense layer that blends the two frozen embeddings
-    blend_dropout: float = 0.0  # joint: dropout on the concatenated frozen embeddings while training
     profile: str = "default"  # training profile the checkpoint came from
     data_fingerprint: str = ""  # fingerprint of the training data (scenarios.nuscenes.NuScenesSource.fingerprint)
     parts: dict[str, str] = field(default_factory=dict)  # joint: {"image": digest, "text": digest} of its sub-models
@@ -101,7 +100,6 @@ class CoverNetModel(nn.Module):
             self.image.requires_grad_(False)
             self.text.requires_grad_(False)
             self.blend = nn.Sequential(nn.Linear(self.image.dim + self.text.dim, config.blend_dim), nn.ReLU())
-            self.blend_dropout = nn.Dropout(config.blend_dropout)
             embed_dim = config.blend_dim
         else:
             self.blend = None
@@ -175,7 +173,7 @@ class CoverNetModel(nn.Module):
         if kind == "image":
             return self.image.stage2(features)
         if kind == "joint":
-            return self.blend(self.blend_dropout(torch.stack(list(features)).to(self.trajectory_set.device).float()))
+            return self.blend(torch.stack(list(features)).to(self.trajectory_set.device).float())
         return self.text.stage2(features)
 
     def forward(self, features: Sequence[torch.Tensor], state: torch.Tensor,

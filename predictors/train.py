@@ -66,7 +66,6 @@ class Profile:
     head: HeadConfig
     blend_dim: int  # joint: width of the dense layer blending the frozen embeddings
     train: dict[str, TrainConfig] = field(default_factory=dict)  # per model kind
-    blend_dropout: float = 0.0  # joint: dropout on the frozen embeddings it blends (they fit its training samples)
 
 
 PROFILES: dict[str, Profile] = {
@@ -310,14 +309,14 @@ def _model_config(kind: str, profile: Profile, tset: TrajectorySet, fingerprint:
                        image=image if kind in ("image", "joint") else None,
                        text=text if kind != "image" else None,
                        head=profile.head, blend_dim=profile.blend_dim if kind == "joint" else 0,
-                       blend_dropout=profile.blend_dropout if kind == "joint" else 0.0,
                        profile=profile.name, data_fingerprint=fingerprint)
 
 
 def default_folder(kind: str, profile: str, tset_sha: str, fingerprint: str, overrides: dict[str, Any] | None = None) -> Path:
     """cache_dir()/checkpoints/<model>-<profile><settings hash>-<set hash>-<data fingerprint>[-<overrides hash>].
 
-    The settings hash covers the profile's contents, so changing a profile never reuses an old checkpoint.
+    The settings hash covers the profile settings that shape this model (`_settings_digest`), so changing them
+    never reuses an old checkpoint, and changing another model's settings does not retrain this one.
     """
     from simeval.paths import cache_dir
 
@@ -338,7 +337,6 @@ def _settings_digest(kind: str, profile: Profile) -> str:
         relevant["text"] = asdict(profile.text)
     if kind == "joint":
         relevant["blend_dim"] = profile.blend_dim
-        relevant["blend_dropout"] = profile.blend_dropout
     return hashlib.sha256(json.dumps(relevant, sort_keys=True, default=str).encode()).hexdigest()[:6]
 
 
@@ -390,10 +388,11 @@ def train(model: str, dataroot=None, version=None, profile: str = "default", mod
     elif resume and out is not None:
         raise UserError(f"--resume: {folder} holds no interrupted training run (no train_state.json)")
 
-    if model == "joint":  # its image and text parts first (trained when missing): not counted in its own time
-        mdl, cfg = _joint_model(cfg, tset, dataroot, version, profile, device, progress, seed, trajectory_set)
     t_start = time.perf_counter()
-    if model != "joint":
+    if model == "joint":
+        mdl, cfg = _joint_model(cfg, tset, dataroot, version, profile, device, progress, seed, trajectory_set)
+        t_start = time.perf_counter()  # training its image and text parts (when missing) is not its own time
+    else:
         mdl = CoverNetModel(cfg, tset.trajectories)
     mdl.to(device)
     n_total = len(train_src.tokens)

@@ -387,7 +387,7 @@ class SceneTracker:
         self._last_t = t
         for obj in list(u.road.vehicles) + list(u.road.objects):
             key, xy, yaw = self.token_of(obj), hw_to_world_xy(obj.position), float(hw_to_world_yaw(obj.heading))
-            if reset and self.backfill and key not in self.history._tracks:
+            if reset and self.backfill:
                 # highway-env spawns vehicles already moving but without a past: assume they drove the last
                 # HISTORY_S at their current speed and heading (constant velocity), so the first policy steps
                 # see a full 2 s history instead of a vehicle that seems to have just appeared
