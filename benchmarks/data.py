@@ -35,7 +35,7 @@ def main() -> None:
 
     from nuscenes.eval.prediction.splits import get_prediction_challenge_split
 
-    from scenarios.generate import DEFAULT_SCENES, dataset_digest, generate_dataset
+    from scenarios.embedded.generate import DEFAULT_SCENES, dataset_digest, generate_dataset
     from scenarios.nuscenes import NuScenesSource
 
     with tempfile.TemporaryDirectory(prefix="simeval-bench-") as tmp:

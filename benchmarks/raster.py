@@ -37,7 +37,7 @@ def main() -> None:
     tmp = None
     dataroot = args.dataroot
     if dataroot is None:
-        from scenarios.generate import generate_dataset
+        from scenarios.embedded.generate import generate_dataset
         tmp = tempfile.TemporaryDirectory()
         dataroot = generate_dataset(Path(tmp.name) / "dataroot", scenes=8, seed=0)
     source = NuScenesSource(dataroot, args.version, split=args.split)

@@ -21,16 +21,15 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from predictors.base import Prediction, Predictor, register
 from predictors.cache import code_digest, digest, feature_cache, scene_digest
 from predictors.covernet import CoverNetHead, HeadConfig, covernet_loss
+from predictors.kinds import KINDS, PROMPT_OF_KIND
 from predictors.encoders import ImageEncoder, ImageEncoderConfig, TextEncoder, TextEncoderConfig, module_digest
 from simeval.errors import UserError
+from simeval.predictor import Prediction, Predictor
 from simeval.scene import Scene
 
 FORMAT = "simeval-covernet-1"
-KINDS = ("image", "text", "text-discrete", "joint")
-PROMPT_OF_KIND = {"text": "bezier", "text-discrete": "discretized"}
 
 
 @dataclass(frozen=True)
@@ -331,6 +330,9 @@ class CoverNetPredictor(Predictor):
         self.use_cache = use_cache
         self.checkpoint = checkpoint
         self.trajectory_set = model.trajectory_set.cpu().numpy().astype(np.float64)
+        self.uses_image = config["model"] in ("image", "joint")
+        self.uses_text = config["model"] != "image"
+        self.prompt = (config.get("text") or {}).get("prompt")  # "bezier", "discretized" or None
 
     def predict(self, scenes: Sequence[Scene]) -> list[Prediction]:
         scenes = list(scenes)
@@ -357,18 +359,3 @@ def load_checkpoint(path: str | Path, device: str = "cpu", batch_size: int = 64,
     """A checkpoint folder -> CoverNetPredictor; `expect` (model=, trajectory_set_sha=, prompt=, ...) must match."""
     model, cfg = load_model(path, device, **expect)
     return CoverNetPredictor(model, cfg, device, batch_size, use_cache, Path(path))
-
-
-def _trained(kind: str):
-    def factory(dataroot=None, version=None, modes: int = 64, profile: str = "default", device: str = "cpu", **kw) -> CoverNetPredictor:
-        from predictors.train import ensure_trained
-
-        folder = ensure_trained(kind, dataroot=dataroot, version=version, modes=modes, profile=profile, device=device)
-        return load_checkpoint(folder, device=device, model=kind, **kw)
-
-    factory.__doc__ = f"The cached default {kind!r} checkpoint (trained first when missing)."
-    return factory
-
-
-for _kind in KINDS:
-    register(_kind)(_trained(_kind))

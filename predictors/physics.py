@@ -15,7 +15,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from predictors.base import Prediction, Predictor, register
+from simeval.predictor import Prediction, Predictor
 from simeval.errors import UserError
 from simeval.scene import FUTURE_STEPS, HISTORY_HZ, Scene
 
@@ -94,7 +94,6 @@ class _Physics(Predictor):
         return [Prediction(type(self).path(s)[None], np.ones(1)) for s in scenes]
 
 
-@register("cv")
 class ConstantVelocityHeading(_Physics):
     """Constant velocity and heading (the paper's 'Constant velocity & yaw' row)."""
 
@@ -105,11 +104,11 @@ class ConstantVelocityHeading(_Physics):
         return constant_velocity_heading(scene.target.speed_mps)[:FUTURE_STEPS]
 
 
-@register("oracle")
 class PhysicsOracle(_Physics):
     """Best of the four kinematic models against the ground truth (needs `scene.future_xy`)."""
 
     name = "oracle"
+    uses_future = True
 
     @staticmethod
     def path(scene: Scene) -> np.ndarray:

@@ -6,8 +6,9 @@ the val split after every epoch and keeps the best model by validation loss
 epoch it also writes the last state (weights, AdamW moments, RNG) so an
 interrupted run continues with `resume=True` and ends exactly where an
 uninterrupted one would: batches are shuffled with a generator seeded by
-(seed, epoch). `ensure_trained(...)` returns the cached default checkpoint of a
-model, training it (and, for joint, its image and text parts) when missing.
+(seed, epoch). Scenes come through the `simeval.source.SceneSource` interface;
+this package never opens a dataset itself (the shell's `simeval.app.zoo` does, and
+trains a missing default checkpoint on first use).
 
 Profiles. `paper` follows the paper: BEiT-B and DistilBERT fully fine-tuned on
 the whole training split (GPU). `default` is sized for the README's first
@@ -35,13 +36,15 @@ from safetensors.torch import load_file, save_file
 
 from predictors.covernet import HeadConfig
 from predictors.encoders import ImageEncoderConfig, TextEncoderConfig
+from predictors.kinds import KINDS as TRAINABLE
+from predictors.kinds import PROFILE_NAMES
 from predictors.models import (PROMPT_OF_KIND, CoverNetModel, ModelConfig, load_model, read_config, save_checkpoint,
                                state_tensor)
-from predictors.trajectory_sets import EPSILON_TO_MODES, TrajectorySet, load_official, trajectory_set_for
+from predictors.trajectory_sets import TrajectorySet, load_official, trajectory_set_for
 from simeval.errors import UserError
 from simeval.scene import Scene
+from simeval.source import SceneSource
 
-TRAINABLE = ("image", "text", "text-discrete", "joint")
 
 
 @dataclass(frozen=True)
@@ -100,6 +103,9 @@ PROFILES: dict[str, Profile] = {
 }
 
 
+assert tuple(PROFILES) == PROFILE_NAMES, "predictors.kinds.PROFILE_NAMES lists the profiles for the CLI"
+
+
 def get_profile(name: str) -> Profile:
     if name not in PROFILES:
         raise UserError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}")
@@ -108,18 +114,7 @@ def get_profile(name: str) -> Profile:
 
 # --- data -----------------------------------------------------------------------------------------
 
-_SOURCES: dict[tuple, Any] = {}
 _SCENES: dict[tuple[str, str], Scene] = {}
-
-
-def open_source(dataroot=None, version=None, split: str = "train"):
-    """scenarios.nuscenes.NuScenesSource for a split, shared within the process."""
-    key = (str(dataroot) if dataroot else None, version, split)
-    if key not in _SOURCES:
-        from scenarios.nuscenes import NuScenesSource
-
-        _SOURCES[key] = NuScenesSource(dataroot=dataroot, version=version, split=split)
-    return _SOURCES[key]
 
 
 def _scenes(source, tokens: Sequence[str]) -> list[Scene]:
@@ -340,22 +335,26 @@ def _settings_digest(kind: str, profile: Profile) -> str:
     return hashlib.sha256(json.dumps(relevant, sort_keys=True, default=str).encode()).hexdigest()[:6]
 
 
-def _finished(folder: Path) -> bool:
+def is_finished(folder: Path) -> bool:
+    """True when `folder` holds a finished training run (its best checkpoint and a finished train_state.json)."""
     state = folder / "train_state.json"
     return (folder / "config.json").is_file() and state.is_file() and json.loads(state.read_text()).get("finished", False)
 
 
-def train(model: str, dataroot=None, version=None, profile: str = "default", modes: int | None = None,
-          epsilon: float | None = None, epochs: int | None = None, batch_size: int | None = None, device: str = "cpu",
-          out: str | Path | None = None, resume: bool = False, seed: int = 0, image_model: str | None = None,
-          text_model: str | None = None, max_train: int | None = None, max_val: int | None = None,
-          trajectory_set: str | Path | None = None, progress: bool = True) -> Path:
-    """Train `model` and return its checkpoint folder (the best epoch by validation loss).
+def train(model: str, train_source: SceneSource, val_source: SceneSource, profile: str = "default",
+          modes: int | None = None, epsilon: float | None = None, epochs: int | None = None,
+          batch_size: int | None = None, device: str = "cpu", out: str | Path | None = None, resume: bool = False,
+          seed: int = 0, image_model: str | None = None, text_model: str | None = None, max_train: int | None = None,
+          max_val: int | None = None, trajectory_set: str | Path | None = None,
+          parts: dict[str, Path] | None = None, progress: bool = True) -> Path:
+    """Train `model` on `train_source`, select on `val_source`; returns its checkpoint folder (the best epoch).
 
+    The sources are any `simeval.source.SceneSource` (tokens, scene(token), fingerprint).
     The trajectory set is the greedy cover of the training futures for --modes / --epsilon (default 64 / 8 m),
     or an official nuScenes pickle given as `trajectory_set` (read with the restricted unpickler).
-    `joint` first makes sure its image and text parts are trained (same data, set and profile).
-    Without `out` the checkpoint goes to the default cache folder (`default_folder`).
+    `joint` needs `parts`: the checkpoint folders of its trained image and text models (same data, set and
+    profile), whose encoders it freezes. Without `out` the checkpoint goes to the default cache folder
+    (`default_folder`).
     """
     if model not in TRAINABLE:
         raise UserError(f"cannot train {model!r}; trainable models: {', '.join(TRAINABLE)}")
@@ -368,12 +367,13 @@ def train(model: str, dataroot=None, version=None, profile: str = "default", mod
     tcfg = replace(tcfg, **overrides)
     if tcfg.epochs < 1 or tcfg.batch_size < 1:
         raise UserError(f"--epochs and --batch-size must be positive, got {tcfg.epochs} and {tcfg.batch_size}")
+    if model == "joint" and not parts:
+        raise UserError("training joint needs the checkpoint folders of its trained image and text parts")
     torch.manual_seed(seed)
-    train_src = open_source(dataroot, version, "train")
-    val_src = open_source(dataroot, version, "val")
+    train_src, val_src = train_source, val_source
     tset = _trajectory_set(train_src, modes, epsilon, trajectory_set)
     cfg = _model_config(model, prof, tset, train_src.fingerprint, image_model, text_model)
-    key = _key_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, **overrides)
+    key = folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, **overrides)
     folder = Path(out) if out is not None else default_folder(model, profile, tset.sha, train_src.fingerprint, key)
     folder.mkdir(parents=True, exist_ok=True)
     if (folder / "train_state.json").is_file():
@@ -390,8 +390,7 @@ def train(model: str, dataroot=None, version=None, profile: str = "default", mod
 
     t_start = time.perf_counter()
     if model == "joint":
-        mdl, cfg = _joint_model(cfg, tset, dataroot, version, profile, device, progress, seed, trajectory_set)
-        t_start = time.perf_counter()  # training its image and text parts (when missing) is not its own time
+        mdl, cfg = _joint_model(cfg, tset, parts)
     else:
         mdl = CoverNetModel(cfg, tset.trajectories)
     mdl.to(device)
@@ -407,7 +406,8 @@ def train(model: str, dataroot=None, version=None, profile: str = "default", mod
     va = collect(mdl, val_src, va_tokens, f"{model}: features of the validation samples", progress)
     feature_seconds = time.perf_counter() - t0
     extra = {"data": {"train_samples": len(tr.tokens), "val_samples": len(va.tokens), "train_split_size": n_total,
-                      "dataroot": str(dataroot) if dataroot else "embedded", "version": version},
+                      "dataroot": str(getattr(train_src, "dataroot", "")), "version": getattr(train_src, "version", None),
+                      "train_split": getattr(train_src, "split", None), "selection_split": getattr(val_src, "split", None)},
              "train_config": asdict(tcfg), "seed": seed, "trajectory_set": {"sha": tset.sha, "size": len(tset),
                                                                             "epsilon_m": tset.epsilon_m, "source": tset.source}}
     record = fit(mdl, tr, va, tcfg, folder, seed=seed, resume=resume, extra=extra, progress=progress, device=device)
@@ -449,27 +449,15 @@ def _trajectory_set(source, modes: int | None, epsilon: float | None, path: str 
     return trajectory_set_for(source, modes=modes, epsilon=epsilon)
 
 
-def _joint_model(cfg: ModelConfig, tset: TrajectorySet, dataroot, version, profile: str, device: str, progress: bool,
-                 seed: int, trajectory_set: str | Path | None = None) -> tuple[CoverNetModel, ModelConfig]:
-    """The joint model built on its trained image and text parts (trained first when missing), encoders frozen."""
-    parts = {}
-    for part in ("image", "text"):
-        folder = ensure_trained(part, dataroot=dataroot, version=version,
-                                modes=None if trajectory_set is not None else EPSILON_TO_MODES[tset.epsilon_m],
-                                trajectory_set=trajectory_set, profile=profile, device=device, progress=progress, seed=seed,
-                                **({"image_model": cfg.image.model} if part == "image" else {"text_model": cfg.text.model}))
-        parts[part] = folder
-    part_models = {}
-    for part, folder in parts.items():
-        m, pcfg = load_model(folder, device="cpu", model=part, trajectory_set_sha=tset.sha)
-        part_models[part] = (m, pcfg)
-    img_cfg = part_models["image"][0].config.image
-    txt_cfg = part_models["text"][0].config.text
-    cfg = replace(cfg, image=img_cfg, text=txt_cfg,
+def _joint_model(cfg: ModelConfig, tset: TrajectorySet, parts: dict[str, Path]) -> tuple[CoverNetModel, ModelConfig]:
+    """The joint model built on its trained image and text parts (checkpoint folders), encoders frozen."""
+    part_models = {part: load_model(parts[part], device="cpu", model=part, trajectory_set_sha=tset.sha)[0]
+                   for part in ("image", "text")}
+    cfg = replace(cfg, image=part_models["image"].config.image, text=part_models["text"].config.text,
                   parts={p: f"{Path(f).name}@{_weights_digest(f)}" for p, f in parts.items()})
     model = CoverNetModel(cfg, tset.trajectories)
-    model.image.load_state_dict(part_models["image"][0].image.state_dict())
-    model.text.load_state_dict(part_models["text"][0].text.state_dict())
+    model.image.load_state_dict(part_models["image"].image.state_dict())
+    model.text.load_state_dict(part_models["text"].text.state_dict())
     model.image.requires_grad_(False)
     model.text.requires_grad_(False)
     return model, cfg
@@ -480,7 +468,7 @@ def _weights_digest(folder: Path) -> str:
     return h.hexdigest()[:16]
 
 
-def _key_overrides(profile: Profile, seed: int = 0, image_model: str | None = None, text_model: str | None = None,
+def folder_overrides(profile: Profile, seed: int = 0, image_model: str | None = None, text_model: str | None = None,
                    **settings: Any) -> dict[str, Any]:
     """The settings that differ from the profile's defaults: they become part of the default folder's name."""
     out = {k: v for k, v in settings.items() if v is not None}
@@ -491,26 +479,3 @@ def _key_overrides(profile: Profile, seed: int = 0, image_model: str | None = No
     if text_model and text_model != profile.text.model:
         out["text_model"] = text_model
     return out
-
-
-def ensure_trained(model: str, dataroot=None, version=None, modes: int | None = 64, profile: str = "default", device: str = "cpu",
-                   progress: bool = True, seed: int = 0, image_model: str | None = None, text_model: str | None = None,
-                   trajectory_set: str | Path | None = None) -> Path:
-    """The cached default checkpoint folder of `model`; trained first (one line, then tqdm progress) when missing.
-
-    Cached under `cache_dir()/checkpoints`, keyed by model, profile, trajectory-set hash and data fingerprint.
-    """
-    if model not in TRAINABLE:
-        raise UserError(f"{model!r} is not a trained model; trained models: {', '.join(TRAINABLE)}")
-    prof = get_profile(profile)
-    src = open_source(dataroot, version, "train")
-    tset = _trajectory_set(src, modes if trajectory_set is None else None, None, trajectory_set)
-    folder = default_folder(model, profile, tset.sha, src.fingerprint,
-                            _key_overrides(prof, seed=seed, image_model=image_model, text_model=text_model))
-    if _finished(folder):
-        return folder
-    print(f"simeval: no trained {model!r} checkpoint for these data yet; training it now ({profile} profile, "
-          f"{len(tset)} trajectories) into {folder}", flush=True)
-    return train(model, dataroot=dataroot, version=version, profile=profile, modes=modes if trajectory_set is None else None,
-                 device=device, seed=seed, image_model=image_model, text_model=text_model, trajectory_set=trajectory_set,
-                 progress=progress)

@@ -22,6 +22,7 @@ import numpy as np
 
 from simeval.errors import UserError
 from simeval.scene import FUTURE_STEPS
+from simeval.source import SceneSource
 
 MODES_TO_EPSILON = {64: 8.0, 415: 4.0, 2206: 2.0}  # official set size -> its tolerance [m]
 EPSILON_TO_MODES = {v: k for k, v in MODES_TO_EPSILON.items()}
@@ -217,28 +218,17 @@ def resolve_epsilon(modes: int | None = None, epsilon: float | None = None) -> f
     return MODES_TO_EPSILON[int(modes)]
 
 
-def training_futures(source) -> np.ndarray:
-    """(N, 12, 2) [m] agent-frame futures of every token of `source` (a scenarios.nuscenes.NuScenesSource).
-
-    Read through the devkit's PredictHelper when the source has one (no map work), else
-    from its scenes; tokens with a future shorter than 6 s are skipped.
-    """
-    out = []
-    helper = getattr(source, "helper", None)
-    for token in source.tokens:
-        if helper is not None:
-            instance, sample = token.split("_")
-            fut = helper.get_future_for_agent(instance, sample, seconds=FUTURE_STEPS / 2.0, in_agent_frame=True)
-        else:  # a source without the devkit: read the futures from its scenes
-            fut = source.scene(token).future_xy
-        if fut is not None and len(fut) == FUTURE_STEPS:
-            out.append(fut)
+def training_futures(source: SceneSource) -> np.ndarray:
+    """(N, 12, 2) [m] agent-frame futures of every token of `source`; tokens with less than 6 s are skipped."""
+    out = [fut for fut in (source.future_xy(token) for token in source.tokens)
+           if fut is not None and len(fut) == FUTURE_STEPS]
     if not out:
-        raise UserError(f"no token of {source!r} has a full 6 s future; cannot build a trajectory set")
+        raise UserError(f"no token of split {getattr(source, 'split', '?')!r} has a full 6 s future; "
+                        "cannot build a trajectory set")
     return np.asarray(out, dtype=np.float32)
 
 
-def trajectory_set_for(source, modes: int | None = None, epsilon: float | None = None, cache: Path | None = None) -> TrajectorySet:
+def trajectory_set_for(source: SceneSource, modes: int | None = None, epsilon: float | None = None, cache: Path | None = None) -> TrajectorySet:
     """The greedy-cover set of `source`'s futures (its training split) for --modes / --epsilon, cached.
 
     Cached under `cache_dir()/trajectory_sets`, keyed by the source fingerprint, split, epsilon and

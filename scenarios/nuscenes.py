@@ -28,26 +28,21 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import numpy as np
 import shapely
 from shapely.geometry import MultiPolygon, Polygon, box
 
+from scenarios.embedded import default_dataroot
+from scenarios.nuscenes_format import LOCATIONS, SPLITS, TABLES
 from simeval.errors import UserError
-from simeval.geometry import world_to_agent, yaw_world_to_agent
-from simeval.scene import FUTURE_STEPS, Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent
+from simeval.geometry import world_to_agent, wrap_angle, yaw_world_to_agent
+from simeval.representations import DEFAULT_CONFIG
+from simeval.scene import FUTURE_S, FUTURE_STEPS, HISTORY_S, Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent
 
-SPLITS = ("mini_train", "mini_val", "train", "train_val", "val")
-TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
-          "scene", "sample", "sample_data", "sample_annotation", "map")
-LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
 LANE_QUERY_RADIUS_M = 50.0  # [m] StaticLayerRasterizer's get_lanes_in_radius radius
 LANE_DISCRETIZATION_M = 1.0  # [m] StaticLayerRasterizer's discretization
-PAST_SECONDS = 2.0  # [s] AgentBoxesWithFadedHistory's default history
-FUTURE_SECONDS = 6.0  # [s]
-WINDOW_M = (40.0, 10.0, 25.0, 25.0)  # [m] raster window ahead, behind, left, right
-WINDOW_MARGIN_M = 5.0  # [m] polygons are clipped this far outside the window
 CURRENT_LANE_RADIUS_M = 5.0  # [m]
 TILE_M = 50.0  # [m] drivable-area tile size of the spatial index
 
@@ -109,8 +104,13 @@ def _find_bad_json(dataroot: Path, version: str) -> UserError | None:
 
 
 @dataclass
-class _MapIndex:
-    """Per-map spatial indexes built once: lane polygons, map-layer polygons, discretized lanes (lazily)."""
+class MapIndex:
+    """The map queries of a nuScenes map, on spatial indexes built once per map.
+
+    The one interface to the map that both `NuScenesSource.scene` and the replay environment
+    (simeval/NuScenesReplay-v0) use, through `scene_at`: `nearby_tokens(pose)`, `lane(token, pose)`,
+    `current_lane(pose)`, `outgoing_lanes(token, pose)`, `map_layers(pose)`.
+    """
 
     nmap: object
     lane_tokens: list[str]
@@ -123,7 +123,7 @@ class _MapIndex:
     connector_tokens: frozenset = frozenset()  # lane_connector tokens of the map
 
     @classmethod
-    def build(cls, nmap) -> "_MapIndex":
+    def build(cls, nmap) -> "MapIndex":
         lane_tokens = [r["token"] for r in nmap.lane] + [r["token"] for r in nmap.lane_connector]
         polys = [nmap.extract_polygon(r["polygon_token"]) for r in nmap.lane + nmap.lane_connector]
         layer_polys: dict[str, list[Polygon]] = {}
@@ -175,6 +175,94 @@ class _MapIndex:
     def polygons(self, layer: str, window: Polygon) -> list[Polygon]:
         idx = self.layer_trees[layer].query(window, predicate="intersects")
         return [self.layer_polys[layer][i] for i in sorted(idx.tolist())]
+
+    def nearby_tokens(self, pose: Pose) -> list[str]:
+        """Tokens of the lanes and connectors the devkit's StaticLayerRasterizer draws around `pose`, in its order."""
+        return self.lanes_in_square(pose.x_m, pose.y_m, LANE_QUERY_RADIUS_M)
+
+    def lane(self, token: str, pose: Pose) -> Lane:
+        """Lane `token` discretized every 1 m by the devkit, in the agent frame of `pose`, with its headings."""
+        pts = self.poses(token)
+        return Lane(token, world_to_agent(pts[:, :2], pose), yaw_rad=yaw_world_to_agent(pts[:, 2], pose))
+
+    def current_lane(self, pose: Pose, candidates: Sequence[str] | None = None) -> str | None:
+        """Token of the closest lane / connector (within CURRENT_LANE_RADIUS_M) whose direction at the closest
+        point is within 90 degrees of the pose's heading; None when there is none. `candidates`: the tokens
+        to consider (default: those of `nearby_tokens(pose)`)."""
+        x, y, yaw = pose.x_m, pose.y_m, pose.yaw_rad
+        candidates = self.nearby_tokens(pose) if candidates is None else candidates
+        best, best_d = None, CURRENT_LANE_RADIUS_M
+        p = np.array([x, y])
+        for tok in candidates:
+            pts = self.poses(tok)
+            if len(pts) < 2:
+                continue
+            a, b = pts[:-1, :2], pts[1:, :2]
+            ab = b - a
+            t = np.clip(((p - a) * ab).sum(1) / np.maximum((ab**2).sum(1), 1e-12), 0.0, 1.0)
+            d = np.linalg.norm(a + t[:, None] * ab - p, axis=1)
+            i = int(np.argmin(d))
+            heading = math.atan2(ab[i, 1], ab[i, 0]) if (ab[i] ** 2).sum() > 1e-12 else pts[i, 2]
+            if abs(float(wrap_angle(heading - yaw))) > math.pi / 2:
+                continue
+            if d[i] < best_d:
+                best, best_d = tok, float(d[i])
+        return best
+
+    def outgoing_lanes(self, token: str, pose: Pose) -> list[Lane]:
+        """Lanes a vehicle on lane `token` can continue on (agent frame of `pose`): the map's outgoing lanes,
+        a lane connector joined with the lane(s) after it."""
+        nmap = self.nmap
+        connectors = self.connector_tokens
+        out = []
+        for nxt in nmap.connectivity.get(token, {}).get("outgoing", []):
+            pts = self.poses(nxt)
+            if len(pts) < 2:
+                continue
+            after = nmap.connectivity.get(nxt, {}).get("outgoing", []) if nxt in connectors else []
+            if not after:
+                out.append(Lane(nxt, world_to_agent(pts[:, :2], pose)))
+            for lane in after:
+                more = self.poses(lane)
+                joined = np.concatenate([pts[:, :2], more[:, :2]]) if len(more) else pts[:, :2]
+                out.append(Lane(f"{nxt}+{lane}", world_to_agent(joined, pose)))
+        return out
+
+    def map_layers(self, pose: Pose) -> MapLayers:
+        """Map polygons clipped exactly as StaticLayerRasterizer clips them: by its rotated 80 m patch.
+
+        Using the devkit's own clip polygon (`NuScenesMapExplorer.get_patch_coord`) gives the same vertices
+        where edges leave the patch, so edges that run on into the raster are drawn between the same ends.
+        The drivable area's 50 m index tiles of one polygon are merged back and their seams (collinear
+        vertices) removed, which leaves the polygon's own vertices only.
+        """
+        from nuscenes.map_expansion.map_api import NuScenesMapExplorer
+        from nuscenes.prediction.helper import angle_of_rotation
+        from nuscenes.prediction.input_representation.static_layers import correct_yaw
+
+        side = DEFAULT_CONFIG.patch_side_m
+        angle_deg = angle_of_rotation(correct_yaw(pose.yaw_rad)) * 180 / np.pi
+        patch = NuScenesMapExplorer.get_patch_coord((pose.x_m, pose.y_m, side, side), angle_deg)
+        out: dict[str, list[np.ndarray]] = {"drivable_area": [], "ped_crossing": [], "walkway": [], "stop_line": []}
+        holes: list[np.ndarray] = []
+        for layer in out:
+            polys = self.polygons(layer, patch)
+            if layer == "drivable_area":
+                polys = self.merged_tiles(polys, patch)
+            else:
+                polys = [piece for p in polys for piece in _polys(p.intersection(patch))]
+            for piece in polys:
+                ring = world_to_agent(np.asarray(piece.exterior.coords)[:-1], pose)
+                if len(ring) >= 3:
+                    out[layer].append(ring)
+                if layer == "drivable_area":
+                    for interior in piece.interiors:
+                        h = world_to_agent(np.asarray(interior.coords)[:-1], pose)
+                        if len(h) >= 3:
+                            holes.append(h)
+        return MapLayers(drivable_area=tuple(out["drivable_area"]), ped_crossings=tuple(out["ped_crossing"]),
+                         walkways=tuple(out["walkway"]), stop_lines=tuple(out["stop_line"]),
+                         drivable_holes=tuple(holes))
 
 
 def _tile(polys: list[Polygon]) -> tuple[list[Polygon], list[int]]:
@@ -237,7 +325,7 @@ def _polys(geom) -> list[Polygon]:
     return [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon) and not g.is_empty]
 
 
-def _yaw(rotation) -> float:
+def quaternion_yaw_rad(rotation) -> float:
     """Heading [rad] of a nuScenes [w, x, y, z] rotation (the devkit's quaternion_yaw)."""
     from nuscenes.eval.common.utils import quaternion_yaw
     from pyquaternion import Quaternion
@@ -257,8 +345,6 @@ class NuScenesSource:
 
     def __init__(self, dataroot: str | Path | None = None, version: str | None = None, split: str = "val") -> None:
         if dataroot is None:
-            from scenarios.embedded import default_dataroot
-
             dataroot, default_version = default_dataroot()
             version = version or default_version
         self.dataroot = Path(dataroot)
@@ -281,7 +367,7 @@ class NuScenesSource:
                             f"{type(exc).__name__}: {exc}") from exc
         self.helper = PredictHelper(self.nusc)
         self._maps: dict[str, object] = {}
-        self._index: dict[str, _MapIndex] = {}
+        self._index: dict[str, MapIndex] = {}
         self._fingerprint: str | None = None
         self._yaws: dict[str, float] = {}
 
@@ -307,9 +393,9 @@ class NuScenesSource:
                 raise UserError(f"corrupt or truncated JSON file {path}: {exc}; re-download the map expansion") from exc
         return self._maps[location]
 
-    def map_index(self, location: str) -> _MapIndex:
+    def map_index(self, location: str) -> MapIndex:
         if location not in self._index:
-            self._index[location] = _MapIndex.build(self._map(location))
+            self._index[location] = MapIndex.build(self._map(location))
         return self._index[location]
 
     @property
@@ -332,10 +418,16 @@ class NuScenesSource:
         """The devkit's quaternion_yaw of an annotation, memoised (every sample's agents recur in many scenes)."""
         yaw = self._yaws.get(ann["token"])
         if yaw is None:
-            yaw = self._yaws[ann["token"]] = _yaw(ann["rotation"])
+            yaw = self._yaws[ann["token"]] = quaternion_yaw_rad(ann["rotation"])
         return yaw
 
     # ------------------------------------------------------------------ scenes
+    def future_xy(self, token: str) -> np.ndarray | None:
+        """(12, 2) [m] agent-frame future of a token from the devkit's helper (no map work); None when shorter."""
+        instance, sample = token.split("_")
+        future = self.helper.get_future_for_agent(instance, sample, FUTURE_S, in_agent_frame=True)
+        return np.asarray(future, dtype=np.float64).reshape(-1, 2) if len(future) == FUTURE_STEPS else None
+
     def scenes(self, limit: int | None = None, progress: bool = True) -> Iterator[Scene]:
         """Scenes of the split in token order (the first `limit`), with a tqdm progress bar."""
         from tqdm import tqdm
@@ -354,7 +446,7 @@ class NuScenesSource:
         helper = self.helper
         x, y = ann["translation"][:2]
         pose = Pose(x, y, self._ann_yaw(ann))
-        past = helper.get_past_for_agent(instance, sample, PAST_SECONDS, in_agent_frame=False, just_xy=False)[::-1]
+        past = helper.get_past_for_agent(instance, sample, HISTORY_S, in_agent_frame=False, just_xy=False)[::-1]
         past_xy = world_to_agent(np.array([r["translation"][:2] for r in past]).reshape(-1, 2), pose)
         past_yaw = yaw_world_to_agent(np.array([self._ann_yaw(r) for r in past]), pose).reshape(-1)
         target = TargetAgent(
@@ -363,67 +455,15 @@ class NuScenesSource:
             accel_mps2=_finite_or_zero(helper.get_acceleration_for_agent(instance, sample)),
             yaw_rate_radps=_finite_or_zero(helper.get_heading_change_rate_for_agent(instance, sample)),
             length_m=ann["size"][1], width_m=ann["size"][0], past_xy=past_xy, past_yaw_rad=past_yaw)
-        future = helper.get_future_for_agent(instance, sample, FUTURE_SECONDS, in_agent_frame=True)
+        future = helper.get_future_for_agent(instance, sample, FUTURE_S, in_agent_frame=True)
         future_xy = np.asarray(future, dtype=np.float64).reshape(-1, 2) if len(future) == FUTURE_STEPS else None
 
-        location = helper.get_map_name_from_sample_token(sample)
-        index = self.map_index(location)
-        nearby_tokens = index.lanes_in_square(x, y, LANE_QUERY_RADIUS_M)
-        nearby = []
-        for tok in nearby_tokens:
-            pts = index.poses(tok)
-            if len(pts) >= 2:
-                nearby.append(Lane(tok, world_to_agent(pts[:, :2], pose), yaw_rad=yaw_world_to_agent(pts[:, 2], pose)))
-        current_tok = self._current_lane(index, nearby_tokens, x, y, pose.yaw_rad)
-        current = outgoing = None
-        if current_tok is not None:
-            current = Lane(current_tok, world_to_agent(index.poses(current_tok)[:, :2], pose))
-            outgoing = tuple(self._outgoing(index, current_tok, pose))
         agents = tuple(self._agents(sample, instance, pose))
         # the devkit raster draws boxes in the sample's annotation order: keep the target's place in it
         order = [a["instance_token"] for a in helper.get_annotations_for_sample(sample)]
-        return Scene(target=target, pose=pose, current_lane=current, outgoing_lanes=outgoing or (),
-                     nearby_lanes=tuple(nearby), agents=agents, map=self._map_layers(index, pose),
-                     future_xy=future_xy, instance_token=instance, sample_token=sample,
-                     target_index=order.index(instance))
-
-    @staticmethod
-    def _current_lane(index: _MapIndex, candidates: list[str], x: float, y: float, yaw: float) -> str | None:
-        best, best_d = None, CURRENT_LANE_RADIUS_M
-        p = np.array([x, y])
-        for tok in candidates:
-            pts = index.poses(tok)
-            if len(pts) < 2:
-                continue
-            a, b = pts[:-1, :2], pts[1:, :2]
-            ab = b - a
-            t = np.clip(((p - a) * ab).sum(1) / np.maximum((ab**2).sum(1), 1e-12), 0.0, 1.0)
-            d = np.linalg.norm(a + t[:, None] * ab - p, axis=1)
-            i = int(np.argmin(d))
-            heading = math.atan2(ab[i, 1], ab[i, 0]) if (ab[i] ** 2).sum() > 1e-12 else pts[i, 2]
-            if abs(math.atan2(math.sin(heading - yaw), math.cos(heading - yaw))) > math.pi / 2:
-                continue
-            if d[i] < best_d:
-                best, best_d = tok, float(d[i])
-        return best
-
-    @staticmethod
-    def _outgoing(index: _MapIndex, token: str, pose: Pose) -> list[Lane]:
-        nmap = index.nmap
-        connectors = index.connector_tokens
-        out = []
-        for nxt in nmap.connectivity.get(token, {}).get("outgoing", []):
-            pts = index.poses(nxt)
-            if len(pts) < 2:
-                continue
-            after = nmap.connectivity.get(nxt, {}).get("outgoing", []) if nxt in connectors else []
-            if not after:
-                out.append(Lane(nxt, world_to_agent(pts[:, :2], pose)))
-            for lane in after:
-                more = index.poses(lane)
-                joined = np.concatenate([pts[:, :2], more[:, :2]]) if len(more) else pts[:, :2]
-                out.append(Lane(f"{nxt}+{lane}", world_to_agent(joined, pose)))
-        return out
+        index = self.map_index(helper.get_map_name_from_sample_token(sample))
+        return scene_at(index, pose, target, agents, future_xy=future_xy, instance_token=instance,
+                        sample_token=sample, target_index=order.index(instance))
 
     def _agents(self, sample: str, target_instance: str, pose: Pose) -> Iterator[OtherAgent]:
         helper = self.helper
@@ -431,7 +471,7 @@ class NuScenesSource:
             inst = ann["instance_token"]
             if inst == target_instance:
                 continue
-            past = helper.get_past_for_agent(inst, sample, PAST_SECONDS, in_agent_frame=False, just_xy=False)[::-1]
+            past = helper.get_past_for_agent(inst, sample, HISTORY_S, in_agent_frame=False, just_xy=False)[::-1]
             xy = world_to_agent(np.array(ann["translation"][:2]), pose)
             past_xy = world_to_agent(np.array([r["translation"][:2] for r in past]).reshape(-1, 2), pose)
             past_yaw = yaw_world_to_agent(np.array([self._ann_yaw(r) for r in past]), pose).reshape(-1)
@@ -444,39 +484,90 @@ class NuScenesSource:
                              length_m=ann["size"][1], width_m=ann["size"][0], past_xy=past_xy, past_yaw_rad=past_yaw,
                              speed_mps=speed, token=inst)
 
-    @staticmethod
-    def _map_layers(index: _MapIndex, pose: Pose) -> MapLayers:
-        """Map polygons clipped exactly as StaticLayerRasterizer clips them: by its rotated 80 m patch.
 
-        Using the devkit's own clip polygon (`NuScenesMapExplorer.get_patch_coord`) gives the same vertices
-        where edges leave the patch, so edges that run on into the raster are drawn between the same ends.
-        The drivable area's 50 m index tiles of one polygon are merged back and their seams (collinear
-        vertices) removed, which leaves the polygon's own vertices only.
-        """
-        from nuscenes.map_expansion.map_api import NuScenesMapExplorer
-        from nuscenes.prediction.helper import angle_of_rotation
-        from nuscenes.prediction.input_representation.static_layers import correct_yaw
+def scene_at(index: MapIndex, pose: Pose, target: TargetAgent, agents: Sequence[OtherAgent],
+             future_xy: np.ndarray | None = None, instance_token: str = "", sample_token: str = "",
+             target_index: int | None = None) -> Scene:
+    """The Scene of a target at `pose` on a nuScenes map: its lanes and map layers from `index`.
 
-        side = 2 * max(WINDOW_M)
-        angle_deg = angle_of_rotation(correct_yaw(pose.yaw_rad)) * 180 / np.pi
-        patch = NuScenesMapExplorer.get_patch_coord((pose.x_m, pose.y_m, side, side), angle_deg)
-        out: dict[str, list[np.ndarray]] = {"drivable_area": [], "ped_crossing": [], "walkway": [], "stop_line": []}
-        holes: list[np.ndarray] = []
-        for layer in out:
-            polys = index.polygons(layer, patch)
-            if layer == "drivable_area":
-                polys = index.merged_tiles(polys, patch)
-            else:
-                polys = [piece for p in polys for piece in _polys(p.intersection(patch))]
-            for piece in polys:
-                ring = world_to_agent(np.asarray(piece.exterior.coords)[:-1], pose)
-                if len(ring) >= 3:
-                    out[layer].append(ring)
-                if layer == "drivable_area":
-                    for interior in piece.interiors:
-                        h = world_to_agent(np.asarray(interior.coords)[:-1], pose)
-                        if len(h) >= 3:
-                            holes.append(h)
-        return MapLayers(drivable_area=tuple(out["drivable_area"]), ped_crossings=tuple(out["ped_crossing"]),
-                         walkways=tuple(out["walkway"]), stop_lines=tuple(out["stop_line"]),
-                         drivable_holes=tuple(holes))
+    The one Scene builder of nuScenes data: `NuScenesSource.scene` calls it with the logged state, the replay
+    environment with the simulated one, so both draw the same raster for the same agent, time and pose.
+    """
+    nearby_tokens = index.nearby_tokens(pose)
+    nearby = tuple(index.lane(tok, pose) for tok in nearby_tokens if len(index.poses(tok)) >= 2)
+    current_tok = index.current_lane(pose, nearby_tokens)
+    current, outgoing = None, ()
+    if current_tok is not None:
+        current = Lane(current_tok, world_to_agent(index.poses(current_tok)[:, :2], pose))
+        outgoing = tuple(index.outgoing_lanes(current_tok, pose))
+    return Scene(target=target, pose=pose, current_lane=current, outgoing_lanes=outgoing, nearby_lanes=nearby,
+                 agents=tuple(agents), map=index.map_layers(pose), future_xy=future_xy,
+                 instance_token=instance_token, sample_token=sample_token, target_index=target_index)
+
+
+# ---------------------------------------------------------------------- opening a split for a command
+
+
+def detect_version(dataroot: str | Path | None) -> str | None:
+    """The nuScenes version folder found in `dataroot` (trainval preferred), None when there is none."""
+    if dataroot is None:
+        return None
+    for v in ("v1.0-trainval", "v1.0-mini"):
+        if (Path(dataroot) / v).is_dir():
+            return v
+    return None
+
+
+def default_split(split: str | None, dataroot: str | Path | None, version: str | None) -> str:
+    """`split`, else mini_val on a v1.0-mini dataroot, else val."""
+    if split:
+        return split
+    version = version or detect_version(dataroot)
+    return "mini_val" if version and "mini" in version else "val"
+
+
+def open_split(dataroot: str | Path | None, version: str | None, split: str) -> NuScenesSource:
+    """NuScenesSource of a split, with every way it can be wrong turned into a one-line UserError.
+
+    Beyond the constructor's checks: the split must hold tokens, and every token's sample must be in the tables.
+    """
+    if dataroot is not None and not Path(dataroot).is_dir():
+        raise UserError(f"--dataroot {dataroot}: no such folder; give the nuScenes root that holds v1.0-*/ and maps/")
+    where = dataroot or "the embedded dataset"
+    try:
+        source = NuScenesSource(dataroot=dataroot, version=version, split=split)
+    except UserError:
+        raise
+    except (ValueError, KeyError, FileNotFoundError, AssertionError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise UserError(f"cannot open split {split!r} of {where}: {first}") from exc
+    if len(source.tokens) == 0:
+        others = _splits_with_tokens(source)
+        hint = f"splits with tokens there: {', '.join(others)}" if others else "its prediction_scenes.json lists no tokens at all"
+        raise UserError(f"split {split!r} of {where} is empty ({hint}); choose one with --split")
+    missing = [t for t in source.tokens if not _sample_exists(source, t)]
+    if missing:
+        raise UserError(f"split {split!r} lists {len(missing)} sample(s) that {where} ({source.version}) does not "
+                        f"have, e.g. {missing[0]}; choose the matching --version or --split")
+    return source
+
+
+def _sample_exists(source: NuScenesSource, token: str) -> bool:
+    try:
+        source.nusc.get("sample", token.split("_", 1)[1])
+        return True
+    except (KeyError, IndexError):
+        return False
+
+
+def _splits_with_tokens(source: NuScenesSource) -> list[str]:
+    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+
+    found = []
+    for s in SPLITS:
+        try:
+            if get_prediction_challenge_split(s, dataroot=str(source.dataroot)):
+                found.append(s)
+        except (OSError, ValueError, KeyError):
+            pass
+    return found

@@ -1,4 +1,4 @@
-"""Closed-loop evaluation: episode runner, per-episode metrics, summaries and the nuScenes-replay table.
+"""Closed-loop metrics: per-episode metrics from the Scenes an episode passes through, and their summaries.
 
 Metrics follow nuPlan's names where they match:
 - `collision` / `at_fault_collision` (nuPlan `no_ego_at_fault_collisions`): the ego is not at fault when it
@@ -16,34 +16,23 @@ Summary: the collision rate with its 95 % Wilson interval, the means of the rest
 """
 from __future__ import annotations
 
-import json
 import math
-import os
-from dataclasses import asdict, dataclass
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
 import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
-from simeval.errors import UserError
-from simeval.scene import Scene
+from simeval.geometry import agent_to_world, box_corners, box_polygon
+from simeval.report import format_table
+from simeval.scene import Pose, Scene
 
 OFFROAD_TOLERANCE_M = 0.3  # [m] nuPlan drivable_area_compliance max_violation_threshold
 STOPPED_MPS = 0.1  # [m/s] below this the ego is stopped and cannot be at fault
 
 
 # ---------------------------------------------------------------- geometry of boxes
-
-
-def box_polygon(xy, yaw_rad: float, length_m: float, width_m: float) -> Polygon:
-    """The oriented box of an agent: centre xy [m], heading yaw [rad] (length along the heading)."""
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    half_l, half_w = length_m / 2.0, width_m / 2.0
-    corners = np.array([[half_l, half_w], [-half_l, half_w], [-half_l, -half_w], [half_l, -half_w]])
-    rot = np.array([[c, -s], [s, c]])
-    return Polygon(corners @ rot.T + np.asarray(xy, dtype=np.float64))
 
 
 def ego_box(scene: Scene) -> Polygon:
@@ -79,7 +68,7 @@ def is_offroad(scene: Scene, tolerance_m: float = OFFROAD_TOLERANCE_M) -> bool:
     area = drivable_geometry(scene)
     if area is None or area.is_empty:
         return True
-    corners = shapely.points(np.asarray(ego_box(scene).exterior.coords)[:4])
+    corners = shapely.points(box_corners((0.0, 0.0), math.pi / 2, scene.target.length_m, scene.target.width_m))
     return bool(np.any(shapely.distance(corners, area) > tolerance_m))
 
 
@@ -119,16 +108,12 @@ def _lane_direction_world(scene: Scene) -> np.ndarray:
     if lane is None:
         return heading
     pts = lane.points
-    i = int(np.argmin((pts**2).sum(1)))
-    j = min(i + 1, len(pts) - 1)
-    i = j - 1
-    d = pts[j] - pts[i]
+    j = min(int(np.argmin((pts**2).sum(1))) + 1, len(pts) - 1)
+    d = pts[j] - pts[j - 1]  # agent frame
     n = float(np.hypot(*d))
     if n < 1e-9:
         return heading
-    # agent frame -> world: rotate by yaw - pi/2
-    ang = math.atan2(d[1], d[0]) + yaw - math.pi / 2
-    return np.array([math.cos(ang), math.sin(ang)])
+    return agent_to_world(d / n, Pose(0.0, 0.0, yaw))  # a direction: rotate only
 
 
 # ---------------------------------------------------------------- per-episode metrics
@@ -278,285 +263,11 @@ def summary_row(name: str, s: dict[str, Any], with_log: bool = False) -> list[An
 
 def summary_table(summaries: dict[str, dict[str, Any]], title: str | None = None, with_log: bool = False) -> str:
     """The closed-loop table: one row per policy."""
-    from simeval.report import format_table
-
     headers = SUMMARY_HEADERS + (["To log [m]"] if with_log else [])
     return format_table(headers, [summary_row(k, v, with_log) for k, v in summaries.items()], title=title)
-
-
-# ---------------------------------------------------------------- highway episodes
-
-
-@dataclass(frozen=True)
-class EpisodeSpec:
-    """One highway-env episode to run.
-
-    policy: "idm", or a predictor name ("cv", "joint", ...); env: highway-env id; seed: reset seed;
-    action: "continuous" or "meta"; video_dir: where to write <policy>_<seed>.mp4 (None: no video);
-    checkpoint: trained checkpoint folder for the predictor (None: its default).
-    """
-
-    policy: str
-    env: str = "highway-fast-v0"
-    seed: int = 0
-    action: str = "continuous"
-    video_dir: str | None = None
-    checkpoint: str | None = None
-    max_steps: int | None = None
-
-    @property
-    def key(self) -> tuple:
-        return (self.policy, self.env, self.action, self.seed)
-
-
-_PREDICTORS: dict[tuple, Any] = {}
-
-
-def load_predictor(name: str, checkpoint: str | None = None):
-    """A predictor by registry name, built once per process.
-
-    Trained models ("image", "text", "text-discrete", "joint") load `checkpoint`, else their cached default
-    checkpoint (trained on the embedded data first when missing, as `simeval nuscenes` does).
-    """
-    key = (name, checkpoint)
-    if key not in _PREDICTORS:
-        import predictors
-        from predictors.train import TRAINABLE
-
-        if checkpoint is not None:
-            if not Path(checkpoint).is_dir():
-                raise UserError(f"--checkpoint {checkpoint}: no such checkpoint folder")
-            _PREDICTORS[key] = predictors.load(checkpoint, model=name)
-        elif name in TRAINABLE:
-            from predictors.train import ensure_trained
-
-            _PREDICTORS[key] = predictors.load(ensure_trained(name), model=name)
-        else:
-            _PREDICTORS[key] = predictors.load(name)
-    return _PREDICTORS[key]
-
-
-def make_policy(spec: EpisodeSpec, env):
-    """The policy of a spec: None for idm (the ego is handed to highway-env's IDM), else a PredictorPolicy."""
-    if spec.policy == "idm":
-        return None
-    from predictors.policy import PredictorPolicy
-
-    meta = dict(env.unwrapped.action_type.actions_indexes) if spec.action == "meta" else None
-    return PredictorPolicy(load_predictor(spec.policy, spec.checkpoint), meta_actions=meta)
-
-
-def run_highway_episode(spec: EpisodeSpec) -> dict[str, Any]:
-    """Run one highway-env episode; returns a JSON-ready row (spec fields + EpisodeMetrics, or `error`).
-
-    Deterministic for a spec: the same spec gives the same row.
-    """
-    row: dict[str, Any] = {"policy": spec.policy, "env": spec.env, "action": spec.action, "seed": spec.seed}
-    try:
-        row.update(asdict(_highway_episode(spec)))
-        row["error"] = None
-    except Exception as exc:  # an episode that raises is recorded and the run goes on
-        row["error"] = f"{type(exc).__name__}: {exc}"
-    return row
-
-
-def _highway_episode(spec: EpisodeSpec) -> EpisodeMetrics:
-    from scenarios.highway import ego_to_idm, make_env
-
-    env = make_env(spec.env, action=spec.action, render_mode="rgb_array" if spec.video_dir else None)
-    try:
-        env.reset(seed=spec.seed)
-        policy = make_policy(spec, env)
-        if policy is None:
-            ego_to_idm(env)
-        frames: list[np.ndarray] | None = [] if spec.video_dir else None
-        metrics = drive_highway(env, policy, max_steps=spec.max_steps, frames=frames)
-        if frames:
-            write_video(Path(spec.video_dir) / f"{spec.policy}_{spec.env}_{spec.seed}.mp4", frames, fps=env.unwrapped.config["policy_frequency"])
-        return metrics
-    finally:
-        env.close()
-
-
-def drive_highway(env, policy, max_steps: int | None = None, frames: list | None = None) -> EpisodeMetrics:
-    """Drive a reset highway-env environment until it terminates or truncates; returns the episode's metrics.
-
-    policy: anything with reset() and act(scene) -> action (a PredictorPolicy), or None to send a neutral
-    action (for an ego already handed to IDM with `scenarios.highway.ego_to_idm`).
-    frames: a list to append the env's rgb_array frames to (the env must render rgb_array), or None.
-    """
-    from scenarios.highway import SceneTracker
-
-    u = env.unwrapped
-    if policy is not None:
-        policy.reset()
-    neutral = np.zeros(env.action_space.shape, dtype=np.float32) if env.action_space.shape else 1
-    tracker = SceneTracker(env)
-    tracker.observe()
-    scene = tracker.scene()
-    metrics = MetricsAccumulator(dt_s=1.0 / u.config["policy_frequency"])
-    metrics.start(scene)
-    if frames is not None:
-        frames.append(_frame(env))
-    for _ in range(max_steps or 10**6):
-        action = neutral if policy is None else policy.act(scene)
-        _, _, terminated, truncated, _ = env.step(action)
-        tracker.observe()
-        scene = tracker.scene()
-        metrics.update(scene, collided=bool(u.vehicle.crashed))
-        if frames is not None:
-            frames.append(_frame(env))
-        if terminated or truncated:
-            break
-    return metrics.result()
-
-
-def _frame(env) -> np.ndarray:
-    frame = env.render()
-    env.unwrapped.enable_auto_render = False  # else every later simulation substep renders too
-    return frame
-
-
-def write_video(path: Path, frames: Sequence[np.ndarray], fps: float) -> Path:
-    """Write RGB frames (H, W, 3) uint8 as an mp4 (OpenCV, mp4v)."""
-    import cv2
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not frames:
-        raise ValueError(f"write_video: no frames for {path}")
-    h, w = frames[0].shape[:2]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
-    try:
-        for f in frames:
-            writer.write(cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2BGR))
-    finally:
-        writer.release()
-    return path
-
-
-# ---------------------------------------------------------------- runs: episodes.jsonl, resume, workers
-
-
-def read_episodes(path: Path) -> list[dict[str, Any]]:
-    """Rows of an episodes.jsonl; a torn last line (interrupted write) is ignored."""
-    rows = []
-    if not path.exists():
-        return rows
-    for line in path.read_text().splitlines():
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return rows
-
-
-def _worker_init() -> None:
-    import torch
-
-    torch.set_num_threads(1)
-
-
-def run_episodes(specs: Sequence[EpisodeSpec], out_path: Path, workers: int = 1, resume: bool = False,
-                 progress: bool = True) -> list[dict[str, Any]]:
-    """Run specs, appending each finished row to `out_path` (JSON lines) at once, in spec order.
-
-    resume=True skips specs whose row is already in the file (torn last line dropped first).
-    workers > 1 runs episodes in worker processes (forkserver); rows are written in spec order, so the file is the
-    same as a serial run's. Returns every row of the file that matches a spec.
-    """
-    from tqdm import tqdm
-
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    done_rows = read_episodes(out_path) if resume else []
-    if not resume and out_path.exists():
-        out_path.unlink()
-    # rewrite cleanly so a torn last line cannot corrupt what follows
-    with open(out_path, "w") as fh:
-        for r in done_rows:
-            fh.write(json.dumps(r) + "\n")
-    done = {(r["policy"], r["env"], r["action"], r["seed"]) for r in done_rows}
-    todo = [s for s in specs if s.key not in done]
-    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc="episodes", unit="ep", disable=not progress)
-
-    def write(row: dict[str, Any]) -> None:
-        with open(out_path, "a") as fh:
-            fh.write(json.dumps(row) + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        bar.update(1)
-        bar.set_postfix_str(f"{row['policy']} seed {row['seed']}" + (" ERROR" if row.get("error") else ""))
-
-    try:
-        if workers <= 1 or len(todo) <= 1:
-            for spec in todo:
-                write(run_highway_episode(spec))
-        else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
-
-            # forkserver: the workers fork from one clean process that imported the harness once (a plain fork
-            # of a parent whose torch thread pool is running can deadlock; spawn re-imports everything per worker)
-            ctx = mp.get_context("forkserver")
-            ctx.set_forkserver_preload(["simeval.closed_loop", "scenarios.highway", "highway_env", "torch"])
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
-                for row in pool.map(run_highway_episode, todo):
-                    write(row)
-    finally:
-        bar.close()
-    wanted = {s.key for s in specs}
-    return [r for r in read_episodes(out_path) if (r["policy"], r["env"], r["action"], r["seed"]) in wanted]
 
 
 def summarize_by_policy(rows: Iterable[dict[str, Any]], order: Sequence[str]) -> dict[str, dict[str, Any]]:
     """summarize() per policy, in `order`, rows sorted by seed so the result does not depend on file order."""
     rows = sorted(rows, key=lambda r: (r["policy"], r["seed"]))
     return {p: summarize(r for r in rows if r["policy"] == p) for p in order}
-
-
-# ---------------------------------------------------------------- nuScenes replay
-
-
-def replay_table(predictor, source, limit: int | None = None, progress: bool = True) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Closed-loop nuScenes replay of `predictor` over the scenes of `source` (a scenarios.nuscenes.NuScenesSource).
-
-    One episode per nuScenes scene of the source's split (the first prediction token of each scene gives
-    the ego agent and start time; at most `limit` episodes): the ego follows the predictor through
-    PredictorPolicy in simeval/NuScenesReplay-v0, every other agent replays its log. Returns
-    (rows, summary): one dict per episode (scene token, instance token, EpisodeMetrics fields with
-    `distance_to_log_m`, `error`) and `summarize(rows)`. `summary_table({name: summary}, with_log=True)`
-    prints it.
-    """
-    from tqdm import tqdm
-
-    from predictors.policy import PredictorPolicy
-    from simeval.gym.replay import NuScenesReplay, replay_starts
-
-    starts = replay_starts(source)
-    if limit is not None:
-        starts = starts[:limit]
-    rows = []
-    for token in tqdm(starts, desc="replay", unit="ep", disable=not progress):
-        row: dict[str, Any] = {"token": token}
-        try:
-            env = NuScenesReplay(source=source, token=token)
-            policy = PredictorPolicy(predictor)
-            row.update(asdict(run_replay_episode(env, policy)))
-            row["error"] = None
-        except Exception as exc:
-            row["error"] = f"{type(exc).__name__}: {exc}"
-        rows.append(row)
-    return rows, summarize(rows)
-
-
-def run_replay_episode(env, policy) -> EpisodeMetrics:
-    """Drive one NuScenesReplay episode with a PredictorPolicy-like policy (act(scene) -> action)."""
-    env.reset(seed=0)
-    policy.reset()
-    metrics = MetricsAccumulator(dt_s=env.policy_dt_s)
-    metrics.start(env.scene)
-    while True:
-        _, _, terminated, truncated, info = env.step(policy.act(env.scene))
-        metrics.update(env.scene, collided=bool(info["collision"]), log_distance_m=info["distance_to_logged_ego_m"])
-        if terminated or truncated:
-            break
-    return metrics.result()

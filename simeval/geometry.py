@@ -1,12 +1,15 @@
-"""Geometry used everywhere: world <-> agent frame, polyline resampling and cubic Bézier lanes.
+"""Geometry used everywhere: world <-> agent frame, polyline resampling, cubic Bézier lanes, oriented boxes.
 
 The agent frame has the agent's heading along +y and its left along -x (the
 nuscenes-devkit convention of `convert_global_coords_to_local`). These are the
-only frame transforms in simeval; every other module calls them.
+only world <-> agent transforms in simeval; every other module calls them. A source
+whose world is not right-handed turns it into one first (`scenarios.highway` flips
+highway-env's y-down screen axis) and then calls these.
 """
 from __future__ import annotations
 
 import numpy as np
+from shapely.geometry import Polygon
 
 from simeval.scene import Pose
 
@@ -180,3 +183,15 @@ def bezier_fit_error(points, ctrl, n: int = 1000) -> tuple[float, float]:
     proj = seg_a[None] + tt[..., None] * ab[None]
     d = np.minimum(d, np.sqrt(((q[:, None, :] - proj) ** 2).sum(-1)).min(axis=1))
     return float(d.max()), float(d.mean())
+
+
+def box_corners(xy, yaw_rad: float, length_m: float, width_m: float) -> np.ndarray:
+    """(4, 2) [m] corners of an oriented box: centre xy [m], heading yaw [rad] (length along the heading)."""
+    half_l, half_w = length_m / 2.0, width_m / 2.0
+    corners = np.array([[half_l, half_w], [-half_l, half_w], [-half_l, -half_w], [half_l, -half_w]])
+    return corners @ _rotation(yaw_rad).T + np.asarray(xy, dtype=np.float64)
+
+
+def box_polygon(xy, yaw_rad: float, length_m: float, width_m: float) -> Polygon:
+    """The oriented box of an agent as a shapely Polygon (see `box_corners`)."""
+    return Polygon(box_corners(xy, yaw_rad, length_m, width_m))

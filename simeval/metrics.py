@@ -246,7 +246,7 @@ def stack_top_modes(trajectories: Sequence[np.ndarray], probabilities: Sequence[
 
 def evaluate(scenes: Sequence, predictions: Sequence, ks: Sequence[int] = K_TO_REPORT,
              tolerance_m: float = MISS_TOLERANCE_M, max_modes: int = MAX_MODES) -> OpenLoopMetrics:
-    """Open-loop metrics of `predictions` (predictors.base.Prediction, agent frame) against the scenes' futures.
+    """Open-loop metrics of `predictions` (simeval.predictor.Prediction, agent frame) against the scenes' futures.
 
     Each prediction is first cut to its `max_modes` most probable modes (what a devkit submission
     holds), so the numbers equal `compute_metrics` on the submission written from the same predictions.

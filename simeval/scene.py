@@ -13,7 +13,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 HISTORY_HZ = 2.0  # [Hz] sampling rate of past and future positions (nuScenes keyframes)
-FUTURE_STEPS = 12  # 6 s at 2 Hz
+HISTORY_S = 2.0  # [s] past kept in a Scene (the devkit's AgentBoxesWithFadedHistory default: 4 points at 2 Hz)
+FUTURE_S = 6.0  # [s] predicted future (the nuScenes prediction challenge)
+FUTURE_STEPS = int(FUTURE_S * HISTORY_HZ)  # 12
 
 
 def _as_array(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:

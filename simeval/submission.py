@@ -18,7 +18,7 @@ from simeval.metrics import MAX_MODES, top_modes
 
 
 def submission_record(scene, prediction, max_modes: int = MAX_MODES) -> dict[str, Any]:
-    """One devkit record for `prediction` (predictors.base.Prediction, agent frame) of `scene`.
+    """One devkit record for `prediction` (simeval.predictor.Prediction, agent frame) of `scene`.
 
     The modes are cut to the `max_modes` most probable and moved to the global frame with `scene.pose`.
     """

@@ -16,6 +16,6 @@ SMALL_DATAROOT_SCENES = 10  # a few seconds to generate; >= 50 val tokens and so
 @pytest.fixture(scope="session")
 def small_dataroot(tmp_path_factory):
     """Path of a small generated nuScenes-format dataroot (version v1.0-trainval), shared by the session."""
-    from scenarios.generate import generate_dataset
+    from scenarios.embedded.generate import generate_dataset
 
     return generate_dataset(tmp_path_factory.mktemp("nuscenes") / "dataroot", scenes=SMALL_DATAROOT_SCENES, seed=0)

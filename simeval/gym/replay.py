@@ -19,22 +19,15 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from simeval.closed_loop import box_polygon, is_offroad
-from simeval.geometry import world_to_agent, wrap_angle, yaw_world_to_agent
+from scenarios.nuscenes import NuScenesSource, quaternion_yaw_rad, scene_at
+from simeval.closed_loop import is_offroad
+from simeval.dynamics import action_to_controls, bicycle_step, yaw_rate_radps
+from simeval.geometry import box_polygon, world_to_agent, wrap_angle, yaw_world_to_agent
 from simeval.gym.wrappers import scene_observation, scene_observation_space
-from simeval.scene import FUTURE_STEPS, HISTORY_HZ, Lane, OtherAgent, Pose, Scene, TargetAgent
+from simeval.scene import FUTURE_STEPS, HISTORY_HZ, HISTORY_S, OtherAgent, Pose, Scene, TargetAgent
 
 SIM_DT_S = 0.1  # [s] simulation step
 POLICY_DT_S = 0.5  # [s] policy step (nuScenes keyframes are 2 Hz)
-ACCELERATION_RANGE_MPS2 = 5.0  # [m/s^2] as highway-env's ContinuousAction
-STEERING_RANGE_RAD = math.pi / 4  # [rad] as highway-env's ContinuousAction
-HISTORY_S = 2.0  # [s]
-
-
-def _yaw(rotation) -> float:
-    from pyquaternion import Quaternion
-
-    return float(Quaternion(rotation).yaw_pitch_roll[0])
 
 
 @dataclass(frozen=True)
@@ -93,17 +86,6 @@ def replay_starts(source) -> list[str]:
     return [key[-1] for key in sorted(best.values(), key=lambda k: (k[-2], k[-1]))]
 
 
-def bicycle_step(x: float, y: float, yaw: float, speed: float, accel: float, steering_left: float,
-                 length_m: float, dt: float) -> tuple[float, float, float, float]:
-    """highway-env's kinematic bicycle (Vehicle.step) in a right-handed frame; speed stays >= 0."""
-    beta = math.atan(0.5 * math.tan(steering_left))
-    x += speed * math.cos(yaw + beta) * dt
-    y += speed * math.sin(yaw + beta) * dt
-    yaw += speed * math.sin(beta) / (length_m / 2) * dt
-    speed = max(0.0, speed + accel * dt)
-    return x, y, yaw, speed
-
-
 class NuScenesReplay(gym.Env):
     """Closed-loop replay of a nuScenes-format log (see the module docstring).
 
@@ -117,8 +99,6 @@ class NuScenesReplay(gym.Env):
     def __init__(self, source=None, token: str | None = None, dataroot=None, version: str | None = None,
                  split: str = "val", render_mode: str | None = None) -> None:
         if source is None:
-            from scenarios.nuscenes import NuScenesSource
-
             source = NuScenesSource(dataroot=dataroot, version=version, split=split)
         self.source = source
         self.fixed_token = token
@@ -165,11 +145,16 @@ class NuScenesReplay(gym.Env):
             if not rec["next"]:
                 break
             rec = nusc.get("sample", rec["next"])
+        # agents in the start sample's annotation order (the order the devkit raster draws them), then the rest
+        start_order = [a["instance_token"] for a in helper.get_annotations_for_sample(sample)]
+        order = start_order + [inst for inst in tracks if inst not in set(start_order)]
+        self.target_index = start_order.index(instance)
         self.tracks: dict[str, Track] = {}
-        for inst, items in tracks.items():
+        for inst in order:
+            items = tracks[inst]
             t = np.array([i[0] for i in items])
             xy = np.array([i[1]["translation"][:2] for i in items], dtype=np.float64)
-            yaw = np.unwrap(np.array([_yaw(i[1]["rotation"]) for i in items]))
+            yaw = np.unwrap(np.array([quaternion_yaw_rad(i[1]["rotation"]) for i in items]))
             first = items[0][1]
             self.tracks[inst] = Track(inst, first["category_name"], t, xy, yaw, float(first["size"][1]), float(first["size"][0]))
         ego = self.tracks.pop(instance)
@@ -181,7 +166,7 @@ class NuScenesReplay(gym.Env):
             raise ValueError(f"NuScenesReplay: token {token!r} has no logged future to replay")
         # the ego's state at the start, from the devkit's helper (NaN -> 0, as the source does)
         speed = helper.get_velocity_for_agent(instance, sample)
-        self.state = [float(ann["translation"][0]), float(ann["translation"][1]), _yaw(ann["rotation"]),
+        self.state = [float(ann["translation"][0]), float(ann["translation"][1]), quaternion_yaw_rad(ann["rotation"]),
                       float(speed) if np.isfinite(speed) else 0.0]
         self.ego_category = ann["category_name"]
         self.ego_length, self.ego_width = float(ann["size"][1]), float(ann["size"][0])
@@ -195,15 +180,12 @@ class NuScenesReplay(gym.Env):
 
     # ---------------------------------------------------------------- dynamics
     def step(self, action):
-        action = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
-        accel = float(action[0]) * ACCELERATION_RANGE_MPS2
-        steering_left = -float(action[1]) * STEERING_RANGE_RAD  # highway-env convention: positive turns right
+        accel, steering_left = action_to_controls(action)
         collision = False
         x0, y0 = self.state[0], self.state[1]
         for _ in range(int(round(POLICY_DT_S / SIM_DT_S))):
             x, y, yaw, v = self.state
-            beta = math.atan(0.5 * math.tan(steering_left))
-            self.last_yaw_rate = v * math.sin(beta) / (self.ego_length / 2)
+            self.last_yaw_rate = yaw_rate_radps(v, steering_left, self.ego_length)
             self.state = list(bicycle_step(x, y, yaw, v, accel, steering_left, self.ego_length, SIM_DT_S))
             self.t = round(self.t + SIM_DT_S, 9)
             if self._collides():
@@ -251,35 +233,26 @@ class NuScenesReplay(gym.Env):
         return world_to_agent(xy, pose), np.atleast_1d(yaw_world_to_agent(yaw, pose))
 
     def _make_scene(self) -> Scene:
-        from scenarios.nuscenes import LANE_QUERY_RADIUS_M, NuScenesSource
-
         x, y, yaw, v = self.state
         pose = Pose(x, y, float(wrap_angle(yaw)))
         past_xy, past_yaw = self._past(self.history, pose)
         target = TargetAgent(self.ego_category, v, self.last_accel, self.last_yaw_rate, self.ego_length,
                              self.ego_width, past_xy=past_xy, past_yaw_rad=past_yaw)
-        index = self.index
-        nearby_tokens = index.lanes_in_square(x, y, LANE_QUERY_RADIUS_M)
-        nearby = [Lane(tok, world_to_agent(index.poses(tok)[:, :2], pose)) for tok in nearby_tokens if len(index.poses(tok)) >= 2]
-        current_tok = NuScenesSource._current_lane(index, nearby_tokens, x, y, pose.yaw_rad)
-        current, outgoing = None, ()
-        if current_tok is not None:
-            current = Lane(current_tok, world_to_agent(index.poses(current_tok)[:, :2], pose))
-            outgoing = tuple(NuScenesSource._outgoing(index, current_tok, pose))
         agents = []
-        for tr in self.tracks.values():
+        target_index = 0  # the target's place among the agents present now (the devkit's drawing order)
+        for k, tr in enumerate(self.tracks.values()):
             at = tr.at(self.t)
             if at is None:
                 continue
+            target_index += k < self.target_index
             keys = [(float(t), float(p[0]), float(p[1]), float(w)) for t, p, w in zip(tr.t_s, tr.xy, tr.yaw) if t < self.t - 1e-6]
             keys.append((self.t, float(at[0][0]), float(at[0][1]), at[1]))
             p_xy, p_yaw = self._past(keys, pose)
             agents.append(OtherAgent(tr.category, world_to_agent(at[0], pose), float(yaw_world_to_agent(at[1], pose)),
                                      tr.length_m, tr.width_m, past_xy=p_xy, past_yaw_rad=p_yaw,
                                      speed_mps=tr.speed_at(self.t), token=tr.instance))
-        return Scene(target=target, pose=pose, current_lane=current, outgoing_lanes=outgoing, nearby_lanes=tuple(nearby),
-                     agents=tuple(agents), map=NuScenesSource._map_layers(index, pose), future_xy=self._logged_future(pose),
-                     instance_token=self.instance, sample_token=self.start_sample)
+        return scene_at(self.index, pose, target, agents, future_xy=self._logged_future(pose),
+                        instance_token=self.instance, sample_token=self.start_sample, target_index=target_index)
 
     def _logged_future(self, pose: Pose) -> np.ndarray:
         """(12, 2) the logged ego's next 6 s in the simulated ego's frame (what an oracle would follow).

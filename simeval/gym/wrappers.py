@@ -8,9 +8,10 @@ import numpy as np
 from gymnasium import spaces
 
 from scenarios.highway import SceneTracker, make_env
+from simeval.representations import DEFAULT_CONFIG, bezier_prompt, rasterize
 from simeval.scene import Scene
 
-RASTER_SHAPE = (500, 500, 3)  # (H, W, RGB) uint8: the paper's 0.1 m/px raster
+RASTER_SHAPE = DEFAULT_CONFIG.shape  # (H, W, RGB) uint8: the paper's 0.1 m/px raster, (500, 500, 3)
 PROMPT_MAX_CHARS = 32768  # far above the longest Bézier prompt of a highway-env scene
 PROMPT_CHARSET = string.printable + "²°"  # the template prints [m/s²]
 STATE_BOUND = 1000.0  # |speed| [m/s], |acceleration| [m/s^2], |yaw rate| [rad/s] far above anything a vehicle does
@@ -28,8 +29,6 @@ def scene_observation_space() -> spaces.Dict:
 
 def scene_observation(scene: Scene) -> dict:
     """The observation of a Scene: {"raster": (500, 500, 3) uint8, "prompt": str, "state": (3,) float32}."""
-    from simeval.representations import bezier_prompt, rasterize
-
     prompt = bezier_prompt(scene)
     if len(prompt) > PROMPT_MAX_CHARS:
         raise ValueError(f"scene_observation: the prompt has {len(prompt)} characters, more than the "

@@ -111,6 +111,11 @@ class RasterConfig:
         return (int((self.meters_ahead + self.meters_behind) / res), int((self.meters_left + self.meters_right) / res), 3)
 
     @property
+    def patch_side_m(self) -> float:
+        """[m] side of the square map patch the devkit's StaticLayerRasterizer draws: 2 x the largest extent."""
+        return 2 * max(self.meters_ahead, self.meters_behind, self.meters_left, self.meters_right)
+
+    @property
     def agent_pixel(self) -> tuple[int, int]:
         """(row, column) of the target's centre."""
         return int(self.meters_ahead / self.resolution_m_per_px), int(self.meters_left / self.resolution_m_per_px)
@@ -180,7 +185,7 @@ class _Frame:
         self.rows, self.cols = config.shape[:2]
         self.agent_row, self.agent_col = config.agent_pixel
         # devkit canvas: side 2 * max extent, the agent at its centre
-        self.half = int(2 * max(config.meters_ahead, config.meters_behind, config.meters_left, config.meters_right) / res) / 2
+        self.half = int(config.patch_side_m / res) / 2
         self.yaw = pose.yaw_rad
         self.world_rot = Pose(0.0, 0.0, pose.yaw_rad)  # agent frame -> world offsets from the target
         self.angle_deg = (np.pi / 2 + np.sign(-self.yaw) * np.abs(self.yaw)) * 180 / np.pi  # devkit angle_of_rotation

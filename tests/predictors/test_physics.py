@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from nuscenes.prediction.models import physics as devkit
 
-import predictors
+from simeval.predictor import make
 from predictors.physics import kinematic_paths, physics_oracle
 from simeval.errors import UserError
 from simeval.geometry import world_to_agent
@@ -46,8 +46,8 @@ def test_predictors_equal_devkit_on_generated_data(val_source):
     scenes = [val_source.scene(t) for t in tokens]
     cv_dev = devkit.ConstantVelocityHeading(6, val_source.helper)
     oracle_dev = devkit.PhysicsOracle(6, val_source.helper)
-    cv = predictors.load("cv").predict(scenes)
-    oracle = predictors.load("oracle").predict(scenes)
+    cv = make("cv").predict(scenes)
+    oracle = make("oracle").predict(scenes)
     chosen = set()
     for tok, scene, p_cv, p_or in zip(tokens, scenes, cv, oracle):
         for ours, dev in ((p_cv, cv_dev(tok)), (p_or, oracle_dev(tok))):

@@ -9,11 +9,12 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-import predictors
+import predictors.models
 import predictors.train as T
+from simeval.app import zoo
 from predictors.encoders import ImageEncoder, TextEncoder
 from predictors.models import CoverNetModel, ModelConfig, load_checkpoint, save_checkpoint
-from simeval.cli import main
+from simeval.app.cli import main
 from simeval.errors import UserError
 
 VERSION = "v1.0-trainval"
@@ -58,14 +59,14 @@ def full_image_run(home, small_dataroot, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def val_scenes(small_dataroot):
-    src = T.open_source(small_dataroot, VERSION, "val")
+    src = zoo.open_source(small_dataroot, VERSION, "val")
     return [src.scene(t) for t in src.tokens[:10]]
 
 
 def _train(small_dataroot, out, **kw):
-    args = dict(dataroot=small_dataroot, version=VERSION, out=out, progress=False)
+    args = dict(out=out, progress=False)
     args.update(kw)
-    return T.train(**args)
+    return zoo.train_model(dataroot=small_dataroot, version=VERSION, **args)
 
 
 def test_tiny_image_training_lowers_the_loss_and_reloads_identically(full_image_run, val_scenes):
@@ -82,7 +83,7 @@ def test_tiny_image_training_lowers_the_loss_and_reloads_identically(full_image_
     assert preds[0].trajectories.shape == (p.config["num_modes"], 12, 2)
     assert all(abs(x.probabilities.sum() - 1) < 1e-9 for x in preds)
     # fresh process-equivalent: no feature cache, weights read again
-    again = predictors.load(str(folder), use_cache=False).predict(val_scenes)
+    again = load_checkpoint(folder, use_cache=False).predict(val_scenes)
     for a, b in zip(preds, again):
         np.testing.assert_allclose(a.probabilities, b.probabilities, atol=1e-6)
     assert p.num_parameters() > 4e6
@@ -145,8 +146,8 @@ def test_resume_after_an_interruption_ends_like_an_uninterrupted_run(home, small
 
 
 def test_joint_trains_on_cached_frozen_embeddings(home, small_dataroot, monkeypatch, tiny_profile, val_scenes):
-    image = T.ensure_trained("image", dataroot=small_dataroot, version=VERSION, progress=False)
-    text = T.ensure_trained("text", dataroot=small_dataroot, version=VERSION, progress=False)
+    image = zoo.ensure_trained("image", dataroot=small_dataroot, version=VERSION, progress=False)
+    text = zoo.ensure_trained("text", dataroot=small_dataroot, version=VERSION, progress=False)
 
     def must_not_run(*a, **k):
         raise AssertionError("joint training re-ran a frozen encoder stage instead of using the cache")
@@ -154,12 +155,12 @@ def test_joint_trains_on_cached_frozen_embeddings(home, small_dataroot, monkeypa
     with monkeypatch.context() as m:  # only the encoder patches; the tiny profile stays
         m.setattr(TextEncoder, "encode_ids", must_not_run)
         m.setattr(ImageEncoder, "_frozen_part", must_not_run)
-        joint = T.ensure_trained("joint", dataroot=small_dataroot, version=VERSION, progress=False)
+        joint = zoo.ensure_trained("joint", dataroot=small_dataroot, version=VERSION, progress=False)
     cfg = predictors.models.read_config(joint)
     assert cfg["model"] == "joint" and set(cfg["parts"]) == {"image", "text"}
     assert cfg["image"] == predictors.models.read_config(image)["image"]
-    assert T.ensure_trained("joint", dataroot=small_dataroot, version=VERSION, progress=False) == joint  # cached
-    p = predictors.load(str(joint))
+    assert zoo.ensure_trained("joint", dataroot=small_dataroot, version=VERSION, progress=False) == joint  # cached
+    p = load_checkpoint(joint)
     trainable = {n for n, prm in p.model.named_parameters() if prm.requires_grad}
     assert trainable and all(n.startswith(("blend.", "head.")) for n in trainable)
     preds = p.predict(val_scenes[:3])
@@ -167,7 +168,7 @@ def test_joint_trains_on_cached_frozen_embeddings(home, small_dataroot, monkeypa
 
 
 def test_checkpoint_mismatches_are_named(home, small_dataroot, tiny_profile):
-    text = T.ensure_trained("text", dataroot=small_dataroot, version=VERSION, progress=False)
+    text = zoo.ensure_trained("text", dataroot=small_dataroot, version=VERSION, progress=False)
     with pytest.raises(UserError, match="trajectory set"):
         load_checkpoint(text, trajectory_set_sha="0123456789abcdef")
     with pytest.raises(UserError, match="'text' model, not 'image'"):
@@ -177,7 +178,7 @@ def test_checkpoint_mismatches_are_named(home, small_dataroot, tiny_profile):
     with pytest.raises(UserError, match="text encoder"):
         load_checkpoint(text, text_model="distilbert-base-uncased")
     with pytest.raises(UserError, match="cv, image, joint, oracle, text, text-discrete"):
-        predictors.load("resnet")
+        zoo.load_predictor("resnet")
 
 
 def test_cli_train(home, small_dataroot, tmp_path, capsys, tiny_profile):

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from scenarios.generate import dataset_digest, generate_dataset, plan_scenes
-from scenarios.world import MAP_NAME, dubins_arcline
+from scenarios.embedded.generate import dataset_digest, generate_dataset, plan_scenes
+from scenarios.embedded.world import MAP_NAME, dubins_arcline
 
 VERSION = "v1.0-trainval"
 

@@ -146,7 +146,7 @@ def _lanes():
 
 @pytest.mark.parametrize("kind", ["straight", "sine", "circular", "poly"])
 def test_every_lane_type_is_sampled_every_metre_with_its_left_on_the_left(kind):
-    from scenarios.highway import hw_to_world_xy, sample_lane
+    from scenarios.highway.scene import hw_to_world_xy, sample_lane
 
     lane = _lanes()[kind]
     smp = sample_lane(lane, ("a", "b", 0))

@@ -216,7 +216,7 @@ def test_corrupt_split_file_names_the_file(small_dataroot, tmp_path):
 
 
 def test_unknown_split_lists_the_valid_ones(small_dataroot):
-    with pytest.raises(UserError, match="unknown split 'test': valid splits are mini_train, mini_val, train, train_val, val"):
+    with pytest.raises(UserError, match="unknown split 'test': valid splits are train, train_val, val, mini_train, mini_val"):
         NuScenesSource(small_dataroot, split="test")
 
 
@@ -226,7 +226,7 @@ def test_unknown_token(source):
 
 
 def test_cli_data_stats_and_generate(small_dataroot, tmp_path, capsys):
-    from simeval.cli import main
+    from simeval.app.cli import main
 
     assert main(["data", "stats", "--dataroot", str(small_dataroot), "--split", "val", "--limit", "20"]) == 0
     out = capsys.readouterr().out
@@ -235,4 +235,4 @@ def test_cli_data_stats_and_generate(small_dataroot, tmp_path, capsys):
     assert main(["data", "generate", "--out", str(tmp_path / "x"), "--scenes", "2"]) == 2
     assert "at least 3" in capsys.readouterr().err
     assert main(["data", "stats", "--dataroot", str(tmp_path / "missing")]) == 2
-    assert "dataroot not found" in capsys.readouterr().err
+    assert "no such folder" in capsys.readouterr().err

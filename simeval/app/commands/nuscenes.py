@@ -14,18 +14,15 @@ from typing import Any, Sequence
 
 from tqdm import tqdm
 
-from simeval.cli import MODELS as ALL_MODELS  # --model all: every name, in Table I order
-from simeval.cli import TRAINABLE
+from scenarios.nuscenes import default_split
+from simeval.app.episodes import replay_table
+from simeval.app.zoo import load_predictor, open_source
+from simeval.closed_loop import summary_table
 from simeval.errors import UserError
+from simeval.predictor import names as predictor_names
 from simeval.metrics import K_TO_REPORT, MAX_MODES, MISS_TOLERANCE_M, evaluate
 from simeval.report import ModelResult, table_i, write_metrics_csv, write_metrics_json
 from simeval.submission import SubmissionWriter, submission_record
-
-DEFAULT_MODES = 64
-# which inputs each built-in predictor reads (Table I's Image / Text check marks); a predictor may
-# override with `uses_image` / `uses_text` attributes
-_INPUTS = {"cv": (False, False), "oracle": (False, False), "image": (True, False), "text": (False, True),
-           "text-discrete": (False, True), "joint": (True, True)}
 
 
 def say(msg: str) -> None:
@@ -33,107 +30,9 @@ def say(msg: str) -> None:
     print(f"[simeval] {msg}", file=sys.stderr, flush=True)
 
 
-def detect_version(dataroot: str | None) -> str | None:
-    """The nuScenes version folder found in `dataroot` (trainval preferred), None when there is none."""
-    if dataroot is None:
-        return None
-    for v in ("v1.0-trainval", "v1.0-mini"):
-        if (Path(dataroot) / v).is_dir():
-            return v
-    return None
-
-
-def default_split(split: str | None, dataroot: str | None, version: str | None) -> str:
-    """--split, else mini_val on a v1.0-mini dataroot, else val."""
-    if split:
-        return split
-    version = version or detect_version(dataroot)
-    return "mini_val" if version and "mini" in version else "val"
-
-
-def open_source(dataroot: str | None, version: str | None, split: str):
-    """NuScenesSource for the split, with every way it can be wrong turned into a one-line UserError."""
-    from scenarios.nuscenes import NuScenesSource
-
-    if dataroot is not None and not Path(dataroot).is_dir():
-        raise UserError(f"--dataroot {dataroot}: no such folder; give the nuScenes root that holds v1.0-*/ and maps/")
-    where = dataroot or "the embedded dataset"
-    if dataroot is None:
-        say("opening the embedded nuScenes-format dataset (generated on first use)")
-    try:
-        source = NuScenesSource(dataroot=dataroot, version=version, split=split)
-    except UserError:
-        raise
-    except (ValueError, KeyError, FileNotFoundError, AssertionError) as exc:
-        raise UserError(f"cannot open split {split!r} of {where}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from exc
-    if len(source.tokens) == 0:
-        others = _splits_with_tokens(source)
-        hint = f"splits with tokens there: {', '.join(others)}" if others else "its prediction_scenes.json lists no tokens at all"
-        raise UserError(f"split {split!r} of {where} is empty ({hint}); choose one with --split")
-    missing = [t for t in source.tokens if not _sample_exists(source, t)]
-    if missing:
-        raise UserError(f"split {split!r} lists {len(missing)} sample(s) that {where} "
-                        f"({getattr(source.nusc, 'version', '?')}) does not have, e.g. {missing[0]}; "
-                        "choose the matching --version or --split")
-    return source
-
-
-def _sample_exists(source, token: str) -> bool:
-    try:
-        source.nusc.get("sample", token.split("_", 1)[1])
-        return True
-    except (KeyError, IndexError):
-        return False
-
-
-def _splits_with_tokens(source) -> list[str]:
-    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
-
-    found = []
-    for s in ("mini_train", "mini_val", "train", "train_val", "val"):
-        try:
-            if get_prediction_challenge_split(s, dataroot=source.nusc.dataroot):
-                found.append(s)
-        except (OSError, ValueError, KeyError):
-            pass
-    return found
-
-
 def trajectory_set_size(predictor) -> int | None:
     ts = getattr(predictor, "trajectory_set", None)
     return None if ts is None else int(len(ts))
-
-
-def expected_trajectory_set_sha(dataroot: str | None, version: str | None, modes: int) -> str:
-    """Hash of the trajectory set --modes selects for this data (greedy cover of its training futures)."""
-    from predictors.train import open_source as training_source
-    from predictors.trajectory_sets import trajectory_set_for
-
-    return trajectory_set_for(training_source(dataroot, version, "train"), modes=modes).sha
-
-
-def load_predictor(name: str, checkpoint: str | None, modes: int | None, dataroot: str | None,
-                   version: str | None, device: str, batch_size: int = 64):
-    """(predictor, checkpoint folder or "") for a registry name, training the cached default when missing.
-
-    A --checkpoint must hold a `name` model trained for the trajectory set that --modes (default 64,
-    i.e. epsilon 8 m) selects on this data; anything else is a UserError saying which part differs.
-    """
-    import predictors
-
-    if checkpoint is not None:
-        if not Path(checkpoint).is_dir():
-            raise UserError(f"--checkpoint {checkpoint}: no such checkpoint folder")
-        sha = expected_trajectory_set_sha(dataroot, version, modes or DEFAULT_MODES)
-        predictor = predictors.load(checkpoint, device=device, batch_size=batch_size, model=name, trajectory_set_sha=sha)
-        return predictor, str(checkpoint)
-    if name in TRAINABLE:
-        from predictors.train import ensure_trained
-
-        folder = ensure_trained(name, dataroot=dataroot, version=version, modes=modes or DEFAULT_MODES,
-                                profile="default", device=device)
-        return predictors.load(folder, device=device, batch_size=batch_size, model=name), str(folder)
-    return predictors.load(name), ""
 
 
 def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int, checkpoint: str,
@@ -160,10 +59,9 @@ def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int
     metrics = evaluate(scenes, predictions, K_TO_REPORT, MISS_TOLERANCE_M, MAX_MODES)
     if offroad_metric is not None:
         metrics = _with_offroad(metrics, records, offroad_metric, name)
-    image, text = _INPUTS.get(name, (False, False))
     modes = trajectory_set_size(predictor) or max(len(p.probabilities) for p in predictions)
-    return ModelResult(method=name, image=bool(getattr(predictor, "uses_image", image)),
-                       text=bool(getattr(predictor, "uses_text", text)), modes=int(modes),
+    return ModelResult(method=name, image=bool(getattr(predictor, "uses_image", False)),
+                       text=bool(getattr(predictor, "uses_text", False)), modes=int(modes),
                        params=int(predictor.num_parameters()), metrics=metrics.summary(), samples=len(scenes),
                        seconds=time.perf_counter() - t0, checkpoint=checkpoint, submission=sub_name,
                        devkit=metrics.devkit_results())
@@ -208,12 +106,6 @@ def closed_loop_tables(loaded: list[tuple[str, Any]], source, limit: int | None,
     """The closed-loop nuScenes-replay table after the open-loop one (simeval.closed_loop); episodes in replay.json."""
     import json
 
-    try:
-        from simeval.closed_loop import replay_table, summary_table
-    except ImportError:
-        say("closed-loop nuScenes replay: not in this version of simeval (simeval.closed_loop); "
-            "pass --open-loop-only to skip this note")
-        return
     summaries, episodes = {}, {}
     for name, predictor in loaded:
         say(f"closed-loop nuScenes replay of {name}" + (f" (first {limit} scenes)" if limit else ""))
@@ -231,10 +123,7 @@ def run(args) -> int:
         raise UserError(f"--batch-size {args.batch_size}: must be positive")
     if args.model == "all" and args.checkpoint:
         raise UserError("--checkpoint is for one model; with --model all every model uses its cached default checkpoint")
-    if args.checkpoint and args.model not in TRAINABLE:
-        raise UserError(f"--checkpoint: {args.model} is a baseline without a checkpoint; use it with "
-                        f"{', '.join(sorted(TRAINABLE))}")
-    names = ALL_MODELS if args.model == "all" else [args.model]
+    names = predictor_names() if args.model == "all" else [args.model]
     split = default_split(args.split, args.dataroot, args.version)
     source = open_source(args.dataroot, args.version, split)
     tokens = list(source.tokens)[: args.limit] if args.limit else list(source.tokens)
@@ -244,9 +133,12 @@ def run(args) -> int:
     # load (and train when missing) every predictor before the long prediction loop
     loaded = []
     for name in names:
-        predictor, ckpt = load_predictor(name, args.checkpoint, args.modes, args.dataroot, args.version, args.device,
-                                         args.batch_size)
-        loaded.append((name, predictor, ckpt))
+        predictor = load_predictor(name, args.checkpoint, dataroot=args.dataroot, version=args.version,
+                                   modes=args.modes, device=args.device, batch_size=args.batch_size)
+        loaded.append((name, predictor, str(getattr(predictor, "checkpoint", None) or "")))
+    # Table I's order: the physics baselines, then image, text and joint models (stable within a group)
+    loaded.sort(key=lambda item: (getattr(item[1], "uses_image", False) + getattr(item[1], "uses_text", False),
+                                  getattr(item[1], "uses_text", False)))
 
     scenes = [source.scene(t) for t in tqdm(tokens, desc="building scenes", unit="sample", file=sys.stderr, leave=False)]
     no_future = [s.token for s in scenes if s.future_xy is None]

@@ -1,14 +1,14 @@
-"""PredictorPolicy: pure pursuit and PID against highway-env's own kinematic vehicle, lane following in real envs."""
+"""PredictorPolicy: pure pursuit and PI speed control against highway-env's own kinematic vehicle, lane following in real envs."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from predictors.base import Prediction, Predictor, create
-from predictors.policy import (PID, PredictorPolicy, TrackingController, meta_action, pure_pursuit_steering,
+from simeval.predictor import Prediction, Predictor, make as create
+from simeval.app.policy import (SpeedPI, PredictorPolicy, TrackingController, meta_action, pure_pursuit_steering,
                                trajectory_speed_mps)
 from scenarios.highway import SceneTracker, make_env
-from simeval.closed_loop import drive_highway
+from simeval.app.episodes import drive_highway
 from simeval.geometry import resample_polyline
 from simeval.scene import FUTURE_STEPS, Scene
 
@@ -44,7 +44,7 @@ def _arc(radius_m: float, speed_mps: float, left: bool) -> np.ndarray:
 
 def test_straight_trajectory_needs_no_steering():
     traj = np.stack([np.zeros(12), np.arange(1, 13) * 10.0], axis=1)
-    assert pure_pursuit_steering(traj, 20.0) == 0.0
+    assert pure_pursuit_steering(traj, 20.0, 5.0) == 0.0
     assert trajectory_speed_mps(traj) == pytest.approx(20.0)
 
 
@@ -54,7 +54,7 @@ def test_pure_pursuit_arc_gives_the_arc_yaw_rate_in_highway_env(left):
     from highway_env.vehicle.kinematics import Vehicle
 
     radius, speed = 60.0, 15.0
-    delta_left = pure_pursuit_steering(_arc(radius, speed, left), speed)
+    delta_left = pure_pursuit_steering(_arc(radius, speed, left), speed, 5.0)
     assert (delta_left > 0) == left
     v = Vehicle(None, [0.0, 0.0], heading=0.0, speed=speed)
     v.act({"acceleration": 0.0, "steering": -delta_left})  # highway-env steers clockwise-positive
@@ -65,11 +65,11 @@ def test_pure_pursuit_arc_gives_the_arc_yaw_rate_in_highway_env(left):
 
 
 def test_pid_brings_speed_to_target():
-    pid, speed = PID(), 10.0
+    pid, speed = SpeedPI(), 10.0
     for _ in range(40):
         speed += pid.step(20.0 - speed) * pid.dt_s
     assert speed == pytest.approx(20.0, abs=0.3)
-    assert PID().step(100.0) == PID().limit  # clipped to the acceleration range
+    assert SpeedPI().step(100.0) == SpeedPI().limit  # clipped to the acceleration range
 
 
 @pytest.mark.parametrize("traj_x, speed, expected", [(-3.5, 20.0, "LANE_LEFT"), (3.5, 20.0, "LANE_RIGHT"),
@@ -108,7 +108,7 @@ def test_policy_actions_are_in_the_continuous_action_space():
 def test_tracking_controller_reset_clears_the_integral():
     c = TrackingController()
     traj = np.stack([np.zeros(12), np.arange(1, 13) * 10.0], axis=1)
-    first = c.control(traj, 10.0)
-    c.control(traj, 10.0)
+    first = c.control(traj, 10.0, 5.0)
+    c.control(traj, 10.0, 5.0)
     c.reset()
-    assert c.control(traj, 10.0) == first
+    assert c.control(traj, 10.0, 5.0) == first

@@ -7,7 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
+from scenarios.nuscenes import default_split
+from simeval.app.commands.nuscenes import say
+from simeval.app.zoo import load_predictor, open_source
 from simeval.errors import UserError
+from simeval.representations import DEFAULT_CONFIG, bezier_prompt, discretized_prompt, rasterize
 
 FIGURE_SIZE_IN = (16.0, 8.0)  # [inch] raster panel left, prompt panel right
 FIGURE_DPI = 100  # -> a 1600 x 800 px PNG
@@ -19,8 +23,6 @@ _TRUTH_COLOUR = "#000000"
 
 def raster_extent(config=None) -> tuple[float, float, float, float]:
     """(x_min, x_max, y_min, y_max) [m] agent frame that `simeval.representations.rasterize` covers (left = -x)."""
-    from simeval.representations import DEFAULT_CONFIG
-
     c = config or DEFAULT_CONFIG
     return (-c.meters_left, c.meters_right, -c.meters_behind, c.meters_ahead)
 
@@ -29,7 +31,7 @@ def render_sample(raster: np.ndarray, scene, prediction, prompt: str, path: str 
                   top: int = TOP_MODES) -> Path:
     """Write a PNG (FIGURE_SIZE_IN at FIGURE_DPI): raster with ground truth and the `top` most probable modes, prompt text.
 
-    raster: (H, W, 3) uint8, agent heading up; scene: its Scene (agent frame); prediction: predictors.base.Prediction.
+    raster: (H, W, 3) uint8, agent heading up; scene: its Scene (agent frame); prediction: simeval.predictor.Prediction.
     """
     import matplotlib
 
@@ -95,18 +97,16 @@ def pick_token(tokens: list[str], index: int | None, token: str | None) -> str:
 
 
 def run(args) -> int:
-    from simeval.commands.nuscenes import default_split, load_predictor, open_source, say
-    from simeval.representations import bezier_prompt, discretized_prompt, rasterize
-
     if not str(args.out).lower().endswith(".png"):
         raise UserError(f"--out {args.out}: the picture is written as PNG; give a FILE.png")
     split = default_split(args.split, args.dataroot, args.version)
     source = open_source(args.dataroot, args.version, split)
     token = pick_token(list(source.tokens), args.index, args.token)
     scene = source.scene(token)
-    predictor, _ = load_predictor(args.model, args.checkpoint, None, args.dataroot, args.version, "cpu")
+    predictor = load_predictor(args.model, args.checkpoint, dataroot=args.dataroot, version=args.version,
+                               device=args.device)
     prediction = predictor.predict([scene])[0]
-    prompt = discretized_prompt(scene) if args.model == "text-discrete" else bezier_prompt(scene)
+    prompt = discretized_prompt(scene) if getattr(predictor, "prompt", None) == "discretized" else bezier_prompt(scene)
     raster = rasterize(scene)
     path = render_sample(raster, scene, prediction, prompt, args.out,
                          title=f"{args.model} on {split} {token} ({scene.target.category}, {scene.target.speed_mps:.1f} m/s)")

@@ -5,8 +5,8 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from predictors.base import Prediction
-from simeval.commands.show import FIGURE_DPI, FIGURE_SIZE_IN, pick_token, render_sample
+from simeval.predictor import Prediction
+from simeval.app.commands.show import FIGURE_DPI, FIGURE_SIZE_IN, pick_token, render_sample
 from simeval.errors import UserError
 from simeval.scene import Pose, Scene, TargetAgent
 
@@ -38,7 +38,7 @@ def test_pick_token_errors():
 
 
 def test_show_command_on_generated_data(small_dataroot, tmp_path, capsys):
-    from simeval.cli import main
+    from simeval.app.cli import main
 
     out = tmp_path / "pic.png"
     rc = main(["show", "--model", "cv", "--dataroot", str(small_dataroot), "--index", "3", "--out", str(out)])
@@ -50,7 +50,7 @@ def test_show_command_on_generated_data(small_dataroot, tmp_path, capsys):
                                            (["--token", "abc_def"], "--token abc_def"),
                                            (["--out", "pic.jpg"], "PNG")])
 def test_show_bad_input_exit_2(small_dataroot, tmp_path, capsys, argv, message):
-    from simeval.cli import main
+    from simeval.app.cli import main
 
     rc = main(["show", "--model", "cv", "--dataroot", str(small_dataroot), *argv])
     assert rc == 2 and message in capsys.readouterr().err.strip().splitlines()[-1]

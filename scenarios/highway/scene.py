@@ -17,27 +17,23 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import gymnasium as gym
 import numpy as np
 import shapely
 from shapely.geometry import Polygon, box
 
-from simeval.errors import UserError
+from scenarios.highway.envs import sim_time_s
+from simeval import dynamics
 from simeval.geometry import LANE_RESOLUTION_M, polyline_lengths, world_to_agent, wrap_angle, yaw_world_to_agent
-from simeval.scene import HISTORY_HZ, Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent
+from simeval.representations import DEFAULT_CONFIG
+from simeval.scene import HISTORY_HZ, HISTORY_S, Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent
 
-ENV_NAMES = ("highway-v0", "highway-fast-v0", "merge-v0", "roundabout-v0", "intersection-v0", "racetrack-v0")
-SIMULATION_HZ = 10  # [Hz] a multiple of POLICY_HZ, so a policy step is exactly 0.5 s of simulation
-POLICY_HZ = 2  # [Hz] one decision per 2 Hz history/prediction step
-HISTORY_S = 2.0  # [s] past kept in a Scene (4 points at 2 Hz)
-# Scene window [m] in the agent frame: the raster's 25 m left/right, 40 m ahead, 10 m behind, plus a margin
-WINDOW_HALF_WIDTH_M = 30.0
-WINDOW_AHEAD_M = 45.0
-WINDOW_BEHIND_M = 15.0
+# Scene window [m] in the agent frame: the raster's extent plus a margin, so boxes and lanes at its edge are kept
+WINDOW_MARGIN_M = 5.0
+WINDOW_HALF_WIDTH_M = max(DEFAULT_CONFIG.meters_left, DEFAULT_CONFIG.meters_right) + WINDOW_MARGIN_M  # 30 m
+WINDOW_AHEAD_M = DEFAULT_CONFIG.meters_ahead + WINDOW_MARGIN_M  # 45 m
+WINDOW_BEHIND_M = DEFAULT_CONFIG.meters_behind + WINDOW_MARGIN_M  # 15 m
 OUTGOING_LOOKAHEAD_M = 40.0  # [m] how far ahead a lane end must be for its successors to count as outgoing
 LONG_LANE_M = 500.0  # [m] lanes longer than this are sampled only around the vehicle
-# merge-v0 and roundabout-v0 reward lane changes with `action in [0, 2]`, which raises on a ContinuousAction array
-_DISCRETE_REWARD_ENVS = ("merge-v0", "roundabout-v0")
 
 
 # ---------------------------------------------------------------- frames
@@ -62,98 +58,11 @@ def vehicle_pose(vehicle) -> Pose:
 
 
 def yaw_rate_radps(vehicle) -> float:
-    """[rad/s] counter-clockwise yaw rate of a highway-env kinematic vehicle from its current steering.
-
-    highway-env's bicycle model turns by speed * sin(beta) / (length / 2), beta = atan(tan(steering) / 2).
-    """
+    """[rad/s] counter-clockwise yaw rate of a highway-env kinematic vehicle from its current steering
+    (the bicycle of `simeval.dynamics`, which is highway-env's)."""
     action = getattr(vehicle, "action", None) or {}
-    steering = float(action.get("steering", 0.0))
-    beta = np.arctan(0.5 * np.tan(steering))
-    return float(-vehicle.speed * np.sin(beta) / (vehicle.LENGTH / 2))
-
-
-# ---------------------------------------------------------------- environments
-
-
-def make_env(name: str = "highway-fast-v0", action: str = "continuous", render_mode: str | None = None,
-             config: dict | None = None) -> gym.Env:
-    """A highway-env environment with simeval's settings, unwrapped (no gymnasium wrappers).
-
-    action: "continuous" ([acceleration, steering] in [-1, 1], both axes on) or "meta" (DiscreteMetaAction).
-    Settings: 10 Hz simulation, 2 Hz policy (0.5 s steps); highway-env's own observation is replaced by a
-    free one (the `time` attribute): simeval observes through SceneTracker / SceneObservation, and the
-    Kinematics table (pandas) was ~30 % of a highway-fast step. Everything else is the environment's own
-    default (highway-fast-v0 keeps its 3 lanes, 20 vehicles, 30 s and ego-only collision checks).
-    merge-v0 and roundabout-v0 get their lane-change reward term disabled under continuous actions,
-    where it cannot be evaluated. `config` entries override all of this.
-    """
-    import highway_env  # noqa: F401  (registers the environments)
-
-    if name not in ENV_NAMES:
-        raise UserError(f"unknown highway-env environment {name!r}; choose one of {', '.join(ENV_NAMES)}")
-    if action not in ("continuous", "meta"):
-        raise UserError(f"unknown action space {action!r}; choose continuous or meta")
-    restore_vehicle_defaults()
-    cls = gym.envs.registration.load_env_creator(gym.spec(name).entry_point)
-    if action == "continuous" and name in _DISCRETE_REWARD_ENVS:
-        cls = _continuous_reward_safe(cls)
-    base_action = cls.default_config()["action"]
-    if action == "continuous":
-        action_cfg = {"type": "ContinuousAction", "longitudinal": True, "lateral": True}
-    elif base_action.get("type") == "DiscreteMetaAction":
-        action_cfg = dict(base_action)
-    else:
-        action_cfg = {"type": "DiscreteMetaAction"}
-    cfg = {"action": action_cfg, "simulation_frequency": SIMULATION_HZ, "policy_frequency": POLICY_HZ,
-           "observation": {"type": "AttributesObservation", "attributes": ["time"]}}
-    cfg.update(config or {})
-    return cls(config=cfg, render_mode=render_mode)
-
-
-_VEHICLE_DEFAULTS: dict[type, dict[str, object]] = {}
-
-
-def restore_vehicle_defaults() -> None:
-    """Undo highway-env's class-level tuning between environments.
-
-    intersection-v0 sets IDMVehicle.DISTANCE_WANTED / COMFORT_ACC_MAX / COMFORT_ACC_MIN on the *class*,
-    so every later environment in the same process drove differently (and a worker process, which had
-    not run an intersection, differed from a serial run). The first call records the pristine values.
-    """
-    from highway_env.vehicle import behavior, controller, kinematics
-
-    classes = [c for mod in (behavior, controller, kinematics) for c in vars(mod).values()
-               if isinstance(c, type) and issubclass(c, kinematics.Vehicle)]
-    if not _VEHICLE_DEFAULTS:
-        for c in classes:
-            _VEHICLE_DEFAULTS[c] = {k: v for k, v in vars(c).items() if k.isupper()}
-    for c, attrs in _VEHICLE_DEFAULTS.items():
-        for k, v in attrs.items():
-            setattr(c, k, v)
-        for k in [k for k in vars(c) if k.isupper() and k not in attrs]:
-            delattr(c, k)
-
-
-_SAFE_CLASSES: dict[type, type] = {}
-
-
-def _continuous_reward_safe(cls: type) -> type:
-    """Subclass whose reward sees no action: their `action in [0, 2]` is then simply False."""
-    if cls not in _SAFE_CLASSES:
-        def _rewards(self, action):
-            return cls._rewards(self, None if isinstance(action, np.ndarray) else action)
-
-        _SAFE_CLASSES[cls] = type(f"Continuous{cls.__name__}", (cls,), {"_rewards": _rewards, "__module__": __name__})
-    return _SAFE_CLASSES[cls]
-
-
-def sim_time_s(env) -> float:
-    """[s] simulated time of a highway-env environment (its `time` counts policy steps only)."""
-    u = env.unwrapped
-    return u.steps / float(u.config["simulation_frequency"])
-
-
-restore_vehicle_defaults()  # records the pristine class attributes on import
+    steering_clockwise = float(action.get("steering", 0.0))  # highway-env's own screen convention
+    return dynamics.yaw_rate_radps(float(vehicle.speed), -steering_clockwise, float(vehicle.LENGTH))
 
 
 # ---------------------------------------------------------------- history
@@ -463,26 +372,3 @@ def _current_and_outgoing(network, vehicle, pose: Pose) -> tuple[Lane | None, li
             if len(smp.centre) >= 2:
                 outgoing.append(Lane(smp.token, world_to_agent(smp.centre, pose)))
     return current, outgoing
-
-
-def ego_to_idm(env) -> None:
-    """Hand the ego over to highway-env's IDM (longitudinal) + MOBIL (lane change) driver, in place.
-
-    The new IDMVehicle keeps the ego's state, takes its current speed as target speed and, where the
-    environment has a destination (intersection-v0), plans its route there. Actions given to `step`
-    are then ignored: IDMVehicle.act decides on its own.
-    """
-    from highway_env.vehicle.behavior import IDMVehicle
-
-    u = env.unwrapped
-    old = u.vehicle
-    new = IDMVehicle(u.road, old.position.copy(), heading=old.heading, speed=old.speed,
-                     target_lane_index=old.lane_index, target_speed=max(float(old.speed), 1.0),
-                     route=list(getattr(old, "route", None) or []) or None)
-    destination = u.config.get("destination")
-    if destination and not new.route:
-        new.plan_route_to(destination)
-    if hasattr(old, "color"):
-        new.color = old.color
-    u.road.vehicles[u.road.vehicles.index(old)] = new
-    u.controlled_vehicles = [new if v is old else v for v in u.controlled_vehicles]

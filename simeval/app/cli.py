@@ -1,17 +1,25 @@
-"""The `simeval` command line: argument parsing and dispatch to `simeval.commands.<name>.run`."""
+"""The `simeval` command line: argument parsing and dispatch to `simeval.app.commands.<name>.run`."""
 from __future__ import annotations
 
 import argparse
-import importlib
 import os
 import sys
 
+from predictors.kinds import KINDS as TRAINABLE
+from predictors.kinds import PROFILE_NAMES
+from predictors.trajectory_sets import EPSILON_TO_MODES
+from scenarios.highway.envs import ACTION_SPACES, ENV_NAMES
+from scenarios.nuscenes_format import SPLITS
 from simeval.errors import UserError
+from simeval.predictor import names as predictor_names
 
-MODELS = ["cv", "oracle", "image", "text", "text-discrete", "joint"]
-TRAINABLE = ["image", "text", "text-discrete", "joint"]
-DEFAULT_WORKERS = max(1, min(4, os.cpu_count() or 1))  # simeval highway: parallel episode processes
-HIGHWAY_ENVS = ["highway-v0", "highway-fast-v0", "merge-v0", "roundabout-v0", "intersection-v0", "racetrack-v0"]
+DEFAULT_WORKERS = max(1, min(4, os.cpu_count() or 1))  # parallel processes: the CPU cores, at most 4
+MODE_CHOICES = sorted(EPSILON_TO_MODES.values())  # 64, 415, 2206: the official set sizes
+
+
+def _model_help(extra: str = "") -> str:
+    return (f"predictor: {', '.join(predictor_names())}{extra}, a checkpoint folder, or an import path "
+            "package.module:factory of your own predictor")
 
 
 def _dataset_options(p: argparse.ArgumentParser) -> None:
@@ -31,10 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("nuscenes", help="open-loop nuScenes metrics (the paper's Table I) and the closed-loop replay table",
                        description="Predict every sample of a nuScenes prediction-challenge split and print minADE_k, minFDE_k and "
                        "MissRate_k (k = 1, 5, 10) in the layout of the paper's Table I, then the closed-loop nuScenes-replay table.")
-    p.add_argument("--model", required=True, choices=MODELS + ["all"], help="predictor to evaluate; 'all' runs every baseline and model")
+    p.add_argument("--model", required=True, metavar="MODEL", help=_model_help(", or all (every registered one)"))
     _dataset_options(p)
-    p.add_argument("--split", help="challenge split: val (default), train, train_val, mini_train, mini_val (default on v1.0-mini)")
-    p.add_argument("--modes", type=int, choices=[64, 415, 2206], help="trajectory-set size, i.e. epsilon 8, 4 or 2 m (default 64)")
+    p.add_argument("--split", choices=SPLITS, help="challenge split (default val; mini_val on v1.0-mini)")
+    p.add_argument("--modes", type=int, choices=MODE_CHOICES, help="trajectory-set size, i.e. epsilon 8, 4 or 2 m (default 64)")
     p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder to evaluate instead of the cached default")
     p.add_argument("--out", metavar="DIR", help="output folder for metrics.json, metrics.csv and the submission (default runs/<timestamp>)")
     p.add_argument("--limit", type=int, metavar="N", help="evaluate only the first N tokens of the split")
@@ -47,10 +55,10 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Drive a predictor as a policy in highway-env and report collisions, off-road driving, "
                        "progress, speed and time to collision per episode, beside the idm and cv baselines on the same seeds.")
     p.add_argument("--episodes", type=int, default=50, metavar="N", help="episodes per policy (default 50)")
-    p.add_argument("--env", default="highway-fast-v0", choices=HIGHWAY_ENVS, help="highway-env environment (default highway-fast-v0)")
-    p.add_argument("--model", default="joint", choices=MODELS + ["idm"], help="predictor driven as the policy (default joint)")
+    p.add_argument("--env", default="highway-fast-v0", choices=ENV_NAMES, help="highway-env environment (default highway-fast-v0)")
+    p.add_argument("--model", default="joint", metavar="MODEL", help=_model_help(", idm") + "; driven as the policy (default joint)")
     p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder instead of the cached default")
-    p.add_argument("--action", default="continuous", choices=["continuous", "meta"], help="action space the policy drives through (default continuous)")
+    p.add_argument("--action", default="continuous", choices=ACTION_SPACES, help="action space the policy drives through (default continuous)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the first episode; episode i uses S + i (default 0)")
     p.add_argument("--video", metavar="DIR", help="write one mp4 per episode into DIR")
     p.add_argument("--workers", type=int, default=DEFAULT_WORKERS, metavar="N",
@@ -63,10 +71,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "by validation loss is kept as safetensors plus a JSON config.")
     p.add_argument("--model", required=True, choices=TRAINABLE, help="model to train")
     _dataset_options(p)
-    p.add_argument("--profile", default="default", choices=["default", "paper"], help="default: sized for a 2-core CPU; paper: the paper's settings (GPU)")
+    p.add_argument("--profile", default="default", choices=PROFILE_NAMES, help="default: sized for a 2-core CPU; paper: the paper's settings (GPU)")
     eps = p.add_mutually_exclusive_group()
-    eps.add_argument("--modes", type=int, choices=[64, 415, 2206], help="the official set sizes, i.e. epsilon 8, 4 or 2 m of a greedy cover of the training futures (default 64)")
-    eps.add_argument("--epsilon", type=float, choices=[8.0, 4.0, 2.0], help="greedy set-cover tolerance [m] for a set built from the training futures")
+    eps.add_argument("--modes", type=int, choices=MODE_CHOICES, help="the official set sizes, i.e. epsilon 8, 4 or 2 m of a greedy cover of the training futures (default 64)")
+    eps.add_argument("--epsilon", type=float, choices=sorted(EPSILON_TO_MODES, reverse=True), help="greedy set-cover tolerance [m] for a set built from the training futures")
     eps.add_argument("--trajectory-set", metavar="FILE.pkl", help="an official nuScenes set (epsilon_8.pkl, ...), read with a restricted unpickler")
     p.add_argument("--image-encoder", metavar="NAME", help="image encoder: efficientnet-lite0, microsoft/resnet-50, microsoft/resnet-152, "
                    "microsoft/beit-base-patch16-224-pt22k-ft22k or a local folder (default from the profile)")
@@ -90,25 +98,43 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", required=True, metavar="DIR", help="dataroot to write")
     g.add_argument("--scenes", type=int, metavar="N", help="number of scenes (default: the embedded default's size)")
     g.add_argument("--seed", type=int, default=0, metavar="S", help="random seed; the same seed writes byte-identical files (default 0)")
+    g.add_argument("--workers", type=int, default=DEFAULT_WORKERS, metavar="N",
+                   help=f"simulate logs in N processes, same bytes as serial (default {DEFAULT_WORKERS}: the CPU cores, at most 4)")
     s = dsub.add_parser("stats", help="scenes and samples per split, prompt token lengths, Bézier fit error",
                         description="Dataset statistics: scenes and samples per split, Bézier vs discretized prompt token lengths "
                         "(the paper's 352 vs 804 tokens), Bézier fit error, speed distribution of the futures.")
     _dataset_options(s)
-    s.add_argument("--split", help="challenge split to analyse (default val)")
+    s.add_argument("--split", choices=SPLITS, help="challenge split to analyse (default val; mini_val on v1.0-mini)")
     s.add_argument("--limit", type=int, metavar="N", help="analyse N tokens spread evenly over the split (default all)")
 
     p = sub.add_parser("show", help="draw one sample: raster, ground truth, top-5 predictions and the prompt",
                        description="Write one picture of a sample: the raster with the ground-truth future and the top-5 predicted "
                        "trajectories (probabilities in the legend), and the prompt text beside it.")
-    p.add_argument("--model", default="cv", choices=MODELS, help="predictor whose trajectories are drawn (default cv)")
+    p.add_argument("--model", default="cv", metavar="MODEL", help=_model_help() + "; its trajectories are drawn (default cv)")
     _dataset_options(p)
-    p.add_argument("--split", help="challenge split (default val)")
+    p.add_argument("--split", choices=SPLITS, help="challenge split (default val; mini_val on v1.0-mini)")
     which = p.add_mutually_exclusive_group()
     which.add_argument("--index", type=int, default=0, metavar="I", help="index of the sample in the split (default 0)")
     which.add_argument("--token", metavar="INSTANCE_SAMPLE", help="prediction token instance_sample")
     p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder")
     p.add_argument("--out", default="show.png", metavar="FILE.png", help="picture to write (default show.png)")
+    p.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default cpu)")
     return parser
+
+
+def _command(name: str):
+    """The `run` of a subcommand, imported only when it runs (they pull in torch and the devkit; --help need not)."""
+    if name == "nuscenes":
+        from simeval.app.commands import nuscenes as command
+    elif name == "highway":
+        from simeval.app.commands import highway as command
+    elif name == "train":
+        from simeval.app.commands import train as command
+    elif name == "data":
+        from simeval.app.commands import data as command
+    else:
+        from simeval.app.commands import show as command
+    return command.run
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -118,13 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        module = importlib.import_module(f"simeval.commands.{args.command.replace('-', '_')}")
-        run = getattr(module, "run")
-    except (ModuleNotFoundError, AttributeError):
-        print(f"simeval {args.command}: not built yet in this version of simeval", file=sys.stderr)
-        return 2
-    try:
-        return int(run(args) or 0)
+        return int(_command(args.command)(args) or 0)
     except UserError as exc:
         print(f"simeval {args.command}: error: {exc}", file=sys.stderr)
         return 2

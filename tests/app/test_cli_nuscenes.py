@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from nuscenes.eval.prediction.data_classes import Prediction as DevkitPrediction
 
-from predictors.base import Prediction
+from simeval.predictor import Prediction
 from simeval.geometry import agent_to_world
 from simeval.report import TABLE_I_COLUMNS, ModelResult, format_table, read_metrics_json, table_i, write_metrics_csv, write_metrics_json
 from simeval.scene import Pose, Scene, TargetAgent
@@ -146,7 +146,7 @@ def val_source(small_dataroot):
 
 
 def test_end_to_end_parity_with_devkit_compute_metrics(val_source, tmp_path):
-    from simeval.commands.nuscenes import run_model
+    from simeval.app.commands.nuscenes import run_model
 
     scenes = [val_source.scene(t) for t in val_source.tokens[:40]]
     result = run_model("jitter", JitterPredictor(), scenes, tmp_path, batch_size=16, checkpoint="")
@@ -156,7 +156,7 @@ def test_end_to_end_parity_with_devkit_compute_metrics(val_source, tmp_path):
 
 
 def test_cli_limit_writes_table_metrics_and_submission(small_dataroot, tmp_path, capsys):
-    from simeval.cli import main
+    from simeval.app.cli import main
 
     out = tmp_path / "run"
     rc = main(["nuscenes", "--model", "cv", "--dataroot", str(small_dataroot), "--version", "v1.0-trainval",
@@ -207,7 +207,7 @@ def dataroot_without_val(small_dataroot, tmp_path_factory):
     (["--model", "joint", "--checkpoint", ".", "--split", "mini_train"], "not a simeval checkpoint"),
 ])
 def test_bad_input_is_one_line_and_exit_2(dataroot_without_val, tmp_path, capsys, argv, message):
-    from simeval.cli import main
+    from simeval.app.cli import main
 
     rc = main(["nuscenes", "--model", "cv", "--dataroot", str(dataroot_without_val), "--out", str(tmp_path / "o"),
                "--open-loop-only", *argv])
@@ -217,7 +217,7 @@ def test_bad_input_is_one_line_and_exit_2(dataroot_without_val, tmp_path, capsys
 
 
 def test_missing_dataroot_is_a_user_error(tmp_path, capsys):
-    from simeval.cli import main
+    from simeval.app.cli import main
 
     rc = main(["nuscenes", "--model", "cv", "--dataroot", str(tmp_path / "nope"), "--open-loop-only"])
     assert rc == 2 and "no such folder" in capsys.readouterr().err
@@ -239,7 +239,7 @@ def text_checkpoint(folder, trajectories):
 
 
 def test_checkpoint_for_another_trajectory_set_is_refused(small_dataroot, tmp_path, capsys):
-    from simeval.cli import main
+    from simeval.app.cli import main
 
     other = np.cumsum(np.random.default_rng(0).normal(size=(5, 12, 2)), axis=1)
     ckpt = text_checkpoint(tmp_path / "ckpt", other)
@@ -250,9 +250,9 @@ def test_checkpoint_for_another_trajectory_set_is_refused(small_dataroot, tmp_pa
 
 
 def test_checkpoint_on_this_data_evaluates_multimode_with_devkit_parity(small_dataroot, val_source, tmp_path, capsys):
-    from predictors.train import open_source as training_source
+    from simeval.app.zoo import open_source as training_source
     from predictors.trajectory_sets import trajectory_set_for
-    from simeval.cli import main
+    from simeval.app.cli import main
 
     tset = trajectory_set_for(training_source(str(small_dataroot), "v1.0-trainval", "train"), modes=64)
     ckpt = text_checkpoint(tmp_path / "ckpt", tset.trajectories)

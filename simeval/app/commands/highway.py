@@ -8,7 +8,10 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
-from simeval.closed_loop import EpisodeSpec, run_episodes, summarize_by_policy, summary_table
+from simeval.app.episodes import EpisodeSpec
+from simeval.app.runs import run_episodes
+from simeval.app.zoo import load_predictor
+from simeval.closed_loop import summarize_by_policy, summary_table
 from simeval.errors import UserError
 
 BASELINES = ("idm", "cv")
@@ -41,9 +44,6 @@ def _check_resume(out: Path, settings: dict) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise UserError(f"--episodes must be at least 1, got {args.episodes}")
-    if args.model == "oracle":
-        raise UserError("--model oracle needs the ground-truth future, which highway-env does not have; "
-                        "use it with `simeval nuscenes`, or pick cv, idm or a trained model")
     if args.workers < 1:
         raise UserError(f"--workers must be at least 1, got {args.workers}")
     out = Path(args.out) if args.out else Path("runs") / datetime.now(timezone.utc).strftime("highway-%Y%m%d-%H%M%S")
@@ -61,11 +61,12 @@ def run(args: argparse.Namespace) -> int:
     specs = [EpisodeSpec(policy=p, env=args.env, seed=args.seed + i, action=args.action, video_dir=args.video,
                          checkpoint=args.checkpoint if p == args.model else None)
              for p in policies for i in range(args.episodes)]
-    if args.model not in BASELINES:
-        # fail fast on a model that cannot be loaded, before any episode runs
-        from simeval.closed_loop import load_predictor
-
-        load_predictor(args.model, args.checkpoint)
+    if args.model != "idm":
+        # fail fast on a model that cannot be loaded or cannot drive, before any episode runs
+        predictor = load_predictor(args.model, args.checkpoint)
+        if getattr(predictor, "uses_future", False):
+            raise UserError(f"--model {args.model} needs the ground-truth future, which highway-env does not have; "
+                            "use it with `simeval nuscenes`, or pick cv, idm or a trained model")
     start = time.perf_counter()
     rows = run_episodes(specs, out / EPISODES_FILE, workers=args.workers, resume=args.resume)
     elapsed = time.perf_counter() - start

@@ -1,7 +1,7 @@
 """Write a dataset in the genuine nuScenes format from simulated traffic on the embedded world.
 
-`generate_dataset(out, scenes, seed)` simulates IDM/MOBIL traffic (scenarios.traffic) on the embedded road
-network (scenarios.world), cuts 20 s scenes around ego vehicles in different parts of the map, and writes:
+`generate_dataset(out, scenes, seed)` simulates IDM/MOBIL traffic (scenarios.embedded.traffic) on the embedded road
+network (scenarios.embedded.world), cuts 20 s scenes around ego vehicles in different parts of the map, and writes:
 
     out/v1.0-trainval/{category,attribute,visibility,instance,sensor,calibrated_sensor,ego_pose,log,scene,
                        sample,sample_data,sample_annotation,map}.json
@@ -26,8 +26,9 @@ import numpy as np
 from shapely.geometry import MultiPolygon, Polygon
 from shapely.ops import unary_union
 
-from scenarios.traffic import DT_S, RECORD_EVERY, AgentState, Traffic
-from scenarios.world import MAP_EXTENT_M, MAP_NAME, World, build_world
+from scenarios.nuscenes_format import LOCATIONS, TABLES
+from scenarios.embedded.traffic import DT_S, RECORD_EVERY, AgentState, Traffic
+from scenarios.embedded.world import MAP_EXTENT_M, MAP_NAME, World, build_world
 
 GENERATOR_VERSION = "3"  # bump when the output changes for a given seed (keys the embedded cache)
 VERSION = "v1.0-trainval"
@@ -38,14 +39,10 @@ EGOS_PER_WINDOW = 8  # scenes cut from one 20 s stretch of simulation, around eg
 EGO_SPACING_M = 220.0  # [m] minimum distance between the egos of one window
 WARMUP_S = 20.0  # [s] simulated after pre-populating the roads, so queues and gaps settle
 FUTURE_SAMPLES = 12  # 6 s at 2 Hz
-ALL_LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
 SEMANTIC_PRIOR = "maps/36092f0b03a857c6a3403e25b4b7aab3.png"  # boston-seaport's prior file name in nuScenes
 MINI_TRAIN_IN_TRAIN = ["scene-0655", "scene-0757", "scene-1077", "scene-1094", "scene-1100"]
 MINI_TRAIN_IN_TRAIN_VAL = ["scene-0061"]
 MINI_IN_VAL = ["scene-0553", "scene-0796", "scene-0103", "scene-0916"]
-TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
-          "scene", "sample", "sample_data", "sample_annotation", "map")
-
 
 def _token(*parts) -> str:
     """A 32-hex token from a name (no underscores: prediction tokens are instance_sample)."""
@@ -462,7 +459,7 @@ def generate_dataset(out: Path, scenes: int | None = None, seed: int = 0, worker
     for name in TABLES:
         _dump(version_dir / f"{name}.json", tables.t[name])
     _write_png_stub(out / SEMANTIC_PRIOR)
-    for loc in ALL_LOCATIONS:
+    for loc in LOCATIONS:
         _dump(out / "maps" / "expansion" / f"{loc}.json", build_map_expansion(world) if loc == MAP_NAME else _empty_map())
     _dump(out / "maps" / "prediction" / "prediction_scenes.json", dict(sorted(tables.prediction.items())))
     return out

@@ -6,13 +6,13 @@ import json
 import numpy as np
 import pytest
 
-from predictors.base import create
-from predictors.policy import PredictorPolicy
+from simeval.predictor import make as create
+from simeval.app.policy import PredictorPolicy
 from scenarios.highway import make_env
-from simeval.cli import main
-from simeval.closed_loop import (EpisodeSpec, at_fault, drive_highway, is_offroad, read_episodes, run_episodes,
-                                 run_highway_episode, summarize, summarize_by_policy, time_to_collision_s,
-                                 wilson_interval)
+from simeval.app.cli import main
+from simeval.app.episodes import EpisodeSpec, drive_highway, replay_table, run_highway_episode
+from simeval.app.runs import read_episodes, run_episodes
+from simeval.closed_loop import at_fault, is_offroad, summarize, summarize_by_policy, time_to_collision_s, wilson_interval
 from simeval.scene import MapLayers, OtherAgent, Pose, Scene, TargetAgent
 
 
@@ -157,14 +157,13 @@ class LogFollower:
     name = "log"
 
     def predict(self, scenes):
-        from predictors.base import Prediction
+        from simeval.predictor import Prediction
 
         return [Prediction(s.future_xy[None], np.ones(1)) for s in scenes]
 
 
 def test_replay_table_with_a_log_following_policy_stays_on_the_log(small_dataroot):
     from scenarios.nuscenes import NuScenesSource
-    from simeval.closed_loop import replay_table
     from simeval.gym.replay import replay_starts
 
     source = NuScenesSource(dataroot=small_dataroot, version="v1.0-trainval", split="val")

@@ -5,17 +5,16 @@ import argparse
 import json
 from pathlib import Path
 
+from simeval.app.zoo import train_model
 from simeval.errors import UserError
 
 
 def run(args: argparse.Namespace) -> int:
-    from predictors.train import train
-
     if args.version and not args.dataroot:
         raise UserError("--version needs --dataroot (the embedded dataset has a single version)")
     if args.resume and not args.out:
         raise UserError("--resume needs --out: the folder of the interrupted run")
-    folder = train(args.model, dataroot=args.dataroot, version=args.version, profile=args.profile, modes=args.modes,
+    folder = train_model(args.model, dataroot=args.dataroot, version=args.version, profile=args.profile, modes=args.modes,
                    epsilon=args.epsilon, trajectory_set=args.trajectory_set, epochs=args.epochs,
                    batch_size=args.batch_size, device=args.device, out=args.out, resume=args.resume, seed=args.seed,
                    image_model=args.image_encoder, text_model=args.text_encoder, max_train=args.max_train,

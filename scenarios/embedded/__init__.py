@@ -7,7 +7,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from scenarios.generate import GENERATOR_VERSION, VERSION, generate_dataset
+from scenarios.embedded.generate import GENERATOR_VERSION, VERSION, generate_dataset
 from simeval.paths import cache_dir
 
 DEFAULT_SEED = 0

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from scenarios.world import CURVE_DECEL_MPS2, World
+from scenarios.embedded.world import CURVE_DECEL_MPS2, World
 
 DT_S = 0.1  # [s] integration step (10 Hz)
 RECORD_EVERY = 5  # steps between recorded keyframes (2 Hz)

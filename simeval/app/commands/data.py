@@ -7,7 +7,17 @@ from pathlib import Path
 
 import numpy as np
 
+from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+from tqdm import tqdm
+
+from scenarios.embedded.generate import DEFAULT_SCENES, VERSION, generate_dataset
+from scenarios.nuscenes import SPLITS, default_split, open_split
 from simeval.errors import UserError
+from simeval.geometry import bezier_fit_error, fit_cubic_bezier
+from simeval.report import format_table
+from simeval.representations import bezier_prompt, discretized_prompt, prompt_stats
+from simeval.scene import FUTURE_S
+from simeval.textmodel import minilm_path
 
 SPEED_BINS_MPS = (0.0, 0.5, 2.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0, np.inf)  # [m/s] future mean-speed histogram
 DISTILBERT = "distilbert-base-uncased"
@@ -25,21 +35,18 @@ def run(args) -> int:
 # --------------------------------------------------------------------------- generate
 
 def _generate(args) -> int:
-    from scenarios.generate import DEFAULT_SCENES, VERSION, generate_dataset
-    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
-
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} is a file; give a folder to write the dataroot into")
     if args.scenes is not None and args.scenes < 3:
         raise UserError(f"--scenes must be at least 3 (one per challenge split: train, train_val, val), got {args.scenes}")
     start = time.perf_counter()
-    generate_dataset(out, scenes=args.scenes, seed=args.seed, workers=2)
+    generate_dataset(out, scenes=args.scenes, seed=args.seed, workers=args.workers)
     took = time.perf_counter() - start
     print(f"wrote {args.scenes or DEFAULT_SCENES} scenes ({VERSION}, seed {args.seed}) to {out} in {took:.1f} s")
     rows = [(split, len(get_prediction_challenge_split(split, str(out))))
-            for split in ("train", "train_val", "val", "mini_train", "mini_val")]
-    _print_table(["split", "prediction tokens"], [[s, str(n)] for s, n in rows])
+            for split in SPLITS]
+    print(format_table(["split", "prediction tokens"], [[s, str(n)] for s, n in rows]))
     return 0
 
 
@@ -57,11 +64,9 @@ class SplitCount:
 
 def split_counts(source) -> list[SplitCount]:
     """Per challenge split: the scenes that hold its tokens, their keyframes, and the tokens."""
-    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
-
     nusc = source.nusc
     out = []
-    for split in ("train", "train_val", "val", "mini_train", "mini_val"):
+    for split in SPLITS:
         tokens = get_prediction_challenge_split(split, str(source.dataroot))
         scenes = {nusc.get("sample", t.split("_")[1])["scene_token"] for t in tokens}
         samples = sum(nusc.get("scene", s)["nbr_samples"] for s in scenes)
@@ -72,8 +77,6 @@ def split_counts(source) -> list[SplitCount]:
 def _tokenizers() -> list[tuple[str, object]]:
     """The default tokenizer (all-MiniLM-L6-v2, shipped offline) and DistilBERT's when it is in the local cache."""
     from transformers import AutoTokenizer
-
-    from simeval.textmodel import minilm_path
 
     out = []
     try:
@@ -88,16 +91,12 @@ def _tokenizers() -> list[tuple[str, object]]:
 
 
 def _stats(args) -> int:
-    from scenarios.nuscenes import NuScenesSource
-    from simeval.geometry import bezier_fit_error, fit_cubic_bezier
-    from simeval.representations import bezier_prompt, discretized_prompt, prompt_stats
-
-    split = args.split or ("mini_val" if args.version == "v1.0-mini" else "val")
-    source = NuScenesSource(dataroot=args.dataroot, version=args.version, split=split)
+    split = default_split(args.split, args.dataroot, args.version)
+    source = open_split(args.dataroot, args.version, split)
     print(f"dataset: {source.dataroot} ({source.version}), split {split}: {len(source)} prediction tokens")
     counts = split_counts(source)
-    _print_table(["split", "scenes", "samples", "prediction tokens"],
-                 [[c.split, str(c.scenes), str(c.samples), str(c.tokens)] for c in counts])
+    print(format_table(["split", "scenes", "samples", "prediction tokens"],
+                 [[c.split, str(c.scenes), str(c.samples), str(c.tokens)] for c in counts]))
     if len(source) == 0:
         raise UserError(f"split {split!r} of {source.dataroot} has no prediction tokens; try another --split")
     tokens = source.tokens
@@ -106,8 +105,6 @@ def _stats(args) -> int:
             raise UserError(f"--limit must be at least 1, got {args.limit}")
         # spread over the split: consecutive tokens come from one scene and would describe only that one
         tokens = [tokens[i] for i in np.unique(np.linspace(0, len(tokens) - 1, min(args.limit, len(tokens))).astype(int))]
-    from tqdm import tqdm
-
     bez, disc, errors, speeds = [], [], [], []
     for tok in tqdm(tokens, desc=f"scenes {split}", unit="scene", leave=False):
         scene = source.scene(tok)
@@ -117,7 +114,7 @@ def _stats(args) -> int:
             errors.append(bezier_fit_error(lane.points, fit_cubic_bezier(lane.points)))
         if scene.future_xy is not None:
             path = np.vstack([[0.0, 0.0], scene.future_xy])
-            speeds.append(float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum() / 6.0))
+            speeds.append(float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum() / FUTURE_S))
     print(f"\nprompt lengths over {len(bez)} scenes (tokens incl. [CLS]/[SEP]; truncated = longer than 512):")
     rows = []
     for name, tok in _tokenizers():
@@ -125,7 +122,7 @@ def _stats(args) -> int:
             st = prompt_stats(prompts, tok, max_length=512)
             rows.append([name, kind, f"{st.mean_tokens:.0f}", f"{st.median_tokens:.0f}", str(st.max_tokens),
                          f"{100 * st.truncated_fraction:.1f} %"])
-    _print_table(["tokenizer", "prompt", "mean", "median", "max", "truncated"], rows)
+    print(format_table(["tokenizer", "prompt", "mean", "median", "max", "truncated"], rows))
     if errors:
         err = np.array(errors)  # (N, 2) max, mean per lane [m]
         print(f"\nBezier fit error over {len(err)} lanes (current + outgoing): mean {err[:, 1].mean():.3f} m, "
@@ -136,14 +133,6 @@ def _stats(args) -> int:
         print(f"\nmean speed of the 6 s futures [m/s] over {len(v)} scenes: median {np.median(v):.1f}, "
               f"90th percentile {np.percentile(v, 90):.1f}, max {v.max():.1f}")
         labels = [f"{lo:g}-{hi:g}" if np.isfinite(hi) else f">{lo:g}" for lo, hi in zip(SPEED_BINS_MPS[:-1], SPEED_BINS_MPS[1:])]
-        _print_table(["speed [m/s]", "scenes", "share"],
-                     [[lab, str(n), f"{100 * n / len(v):.1f} %"] for lab, n in zip(labels, hist)])
+        print(format_table(["speed [m/s]", "scenes", "share"],
+                     [[lab, str(n), f"{100 * n / len(v):.1f} %"] for lab, n in zip(labels, hist)]))
     return 0
-
-
-def _print_table(header: list[str], rows: list[list[str]]) -> None:
-    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
-    print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
-    print("  ".join("-" * w for w in widths))
-    for r in rows:
-        print("  ".join(c.ljust(w) for c, w in zip(r, widths)))

@@ -1,0 +1,6 @@
+"""The trainable CoverNet model kinds and the prompt each reads (torch-free, so the CLI can list them quickly)."""
+from __future__ import annotations
+
+KINDS = ("image", "text", "text-discrete", "joint")  # the models `simeval train` trains
+PROMPT_OF_KIND = {"text": "bezier", "text-discrete": "discretized"}  # joint reads Bézier prompts too
+PROFILE_NAMES = ("default", "paper")  # predictors.train.PROFILES, in this order

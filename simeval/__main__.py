@@ -1,0 +1,8 @@
+"""`python -m simeval` is the `simeval` command (so `accelerate launch -m simeval train` works)."""
+from __future__ import annotations
+
+import sys
+
+from simeval.app.cli import main
+
+sys.exit(main())

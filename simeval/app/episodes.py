@@ -1,0 +1,177 @@
+"""Closed-loop episodes: drive a policy through one highway-env or nuScenes-replay episode and score it.
+
+One episode is described by an `EpisodeSpec` (highway-env) or a replay token; the result is a JSON-ready row
+of `simeval.closed_loop.EpisodeMetrics` fields (or an `error`). `write_video` keeps the frames as mp4.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from scenarios.highway import SceneTracker, ego_to_idm, make_env
+from simeval.app.policy import PredictorPolicy
+from simeval.app.zoo import load_predictor
+from simeval.closed_loop import EpisodeMetrics, MetricsAccumulator, summarize
+from simeval.gym.replay import NuScenesReplay, replay_starts
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """One highway-env episode to run.
+
+    policy: "idm", or a predictor name ("cv", "joint", ...); env: highway-env id; seed: reset seed;
+    action: "continuous" or "meta"; video_dir: where to write <policy>_<seed>.mp4 (None: no video);
+    checkpoint: trained checkpoint folder for the predictor (None: its default).
+    """
+
+    policy: str
+    env: str = "highway-fast-v0"
+    seed: int = 0
+    action: str = "continuous"
+    video_dir: str | None = None
+    checkpoint: str | None = None
+    max_steps: int | None = None
+
+    @property
+    def key(self) -> tuple:
+        return (self.policy, self.env, self.action, self.seed)
+
+
+def make_policy(spec: EpisodeSpec, env):
+    """The policy of a spec: None for idm (the ego is handed to highway-env's IDM), else a PredictorPolicy."""
+    if spec.policy == "idm":
+        return None
+    meta = dict(env.unwrapped.action_type.actions_indexes) if spec.action == "meta" else None
+    return PredictorPolicy(load_predictor(spec.policy, spec.checkpoint), meta_actions=meta)
+
+
+def run_highway_episode(spec: EpisodeSpec) -> dict[str, Any]:
+    """Run one highway-env episode; returns a JSON-ready row (spec fields + EpisodeMetrics, or `error`).
+
+    Deterministic for a spec: the same spec gives the same row.
+    """
+    row: dict[str, Any] = {"policy": spec.policy, "env": spec.env, "action": spec.action, "seed": spec.seed}
+    try:
+        row.update(asdict(_highway_episode(spec)))
+        row["error"] = None
+    except Exception as exc:  # an episode that raises is recorded and the run goes on
+        row["error"] = f"{type(exc).__name__}: {exc}"
+    return row
+
+
+def _highway_episode(spec: EpisodeSpec) -> EpisodeMetrics:
+    env = make_env(spec.env, action=spec.action, render_mode="rgb_array" if spec.video_dir else None)
+    try:
+        env.reset(seed=spec.seed)
+        policy = make_policy(spec, env)
+        if policy is None:
+            ego_to_idm(env)
+        frames: list[np.ndarray] | None = [] if spec.video_dir else None
+        metrics = drive_highway(env, policy, max_steps=spec.max_steps, frames=frames)
+        if frames:
+            write_video(Path(spec.video_dir) / f"{spec.policy}_{spec.env}_{spec.seed}.mp4", frames, fps=env.unwrapped.config["policy_frequency"])
+        return metrics
+    finally:
+        env.close()
+
+
+def drive_highway(env, policy, max_steps: int | None = None, frames: list | None = None) -> EpisodeMetrics:
+    """Drive a reset highway-env environment until it terminates or truncates; returns the episode's metrics.
+
+    policy: anything with reset() and act(scene) -> action (a PredictorPolicy), or None to send a neutral
+    action (for an ego already handed to IDM with `scenarios.highway.ego_to_idm`).
+    frames: a list to append the env's rgb_array frames to (the env must render rgb_array), or None.
+    """
+    u = env.unwrapped
+    if policy is not None:
+        policy.reset()
+    neutral = np.zeros(env.action_space.shape, dtype=np.float32) if env.action_space.shape else 1
+    tracker = SceneTracker(env)
+    tracker.observe()
+    scene = tracker.scene()
+    metrics = MetricsAccumulator(dt_s=1.0 / u.config["policy_frequency"])
+    metrics.start(scene)
+    if frames is not None:
+        frames.append(_frame(env))
+    for _ in range(max_steps or 10**6):
+        action = neutral if policy is None else policy.act(scene)
+        _, _, terminated, truncated, _ = env.step(action)
+        tracker.observe()
+        scene = tracker.scene()
+        metrics.update(scene, collided=bool(u.vehicle.crashed))
+        if frames is not None:
+            frames.append(_frame(env))
+        if terminated or truncated:
+            break
+    return metrics.result()
+
+
+def _frame(env) -> np.ndarray:
+    frame = env.render()
+    env.unwrapped.enable_auto_render = False  # else every later simulation substep renders too
+    return frame
+
+
+def write_video(path: Path, frames: Sequence[np.ndarray], fps: float) -> Path:
+    """Write RGB frames (H, W, 3) uint8 as an mp4 (OpenCV, mp4v)."""
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not frames:
+        raise ValueError(f"write_video: no frames for {path}")
+    h, w = frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+    try:
+        for f in frames:
+            writer.write(cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2BGR))
+    finally:
+        writer.release()
+    return path
+
+
+# ---------------------------------------------------------------- nuScenes replay
+
+
+def replay_table(predictor, source, limit: int | None = None, progress: bool = True) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Closed-loop nuScenes replay of `predictor` over the scenes of `source` (a scenarios.nuscenes.NuScenesSource).
+
+    One episode per nuScenes scene of the source's split (the first prediction token of each scene gives
+    the ego agent and start time; at most `limit` episodes): the ego follows the predictor through
+    PredictorPolicy in simeval/NuScenesReplay-v0, every other agent replays its log. Returns
+    (rows, summary): one dict per episode (scene token, instance token, EpisodeMetrics fields with
+    `distance_to_log_m`, `error`) and `summarize(rows)`. `summary_table({name: summary}, with_log=True)`
+    prints it.
+    """
+    starts = replay_starts(source)
+    if limit is not None:
+        starts = starts[:limit]
+    rows = []
+    for token in tqdm(starts, desc="replay", unit="ep", disable=not progress):
+        row: dict[str, Any] = {"token": token}
+        try:
+            env = NuScenesReplay(source=source, token=token)
+            policy = PredictorPolicy(predictor)
+            row.update(asdict(run_replay_episode(env, policy)))
+            row["error"] = None
+        except Exception as exc:
+            row["error"] = f"{type(exc).__name__}: {exc}"
+        rows.append(row)
+    return rows, summarize(rows)
+
+
+def run_replay_episode(env, policy) -> EpisodeMetrics:
+    """Drive one NuScenesReplay episode with a PredictorPolicy-like policy (act(scene) -> action)."""
+    env.reset(seed=0)
+    policy.reset()
+    metrics = MetricsAccumulator(dt_s=env.policy_dt_s)
+    metrics.start(env.scene)
+    while True:
+        _, _, terminated, truncated, info = env.step(policy.act(env.scene))
+        metrics.update(env.scene, collided=bool(info["collision"]), log_distance_m=info["distance_to_logged_ego_m"])
+        if terminated or truncated:
+            break
+    return metrics.result()

@@ -1,0 +1,144 @@
+"""The model zoo: a predictor by name, import path or checkpoint folder, trained first when it is missing.
+
+This is the one place that opens datasets for training and turns "the default `joint`" into a checkpoint:
+`load_predictor` is what every command calls; `ensure_trained` returns the cached default checkpoint of a
+trainable model (training it, and for joint its image and text parts, on first use); `train_model` is
+`simeval train`. The built-in trained predictors are the factories `image`, `text`, `text_discrete` and
+`joint` below, registered as entry points of `simeval.predictors` in pyproject.toml.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from predictors.kinds import KINDS as TRAINABLE
+from predictors.models import CoverNetPredictor, load_checkpoint
+from predictors.train import default_folder, folder_overrides, get_profile, is_finished, train
+from predictors.trajectory_sets import EPSILON_TO_MODES, load_official, trajectory_set_for
+from scenarios.nuscenes import NuScenesSource, open_split
+from simeval.errors import UserError
+from simeval.predictor import Predictor, accepts, is_import_path, make, names, resolve
+
+DEFAULT_MODES = 64  # epsilon 8 m, the paper's smallest set
+
+_SOURCES: dict[tuple, NuScenesSource] = {}
+_LOADED: dict[tuple, Predictor] = {}
+
+
+def open_source(dataroot: str | None = None, version: str | None = None, split: str = "val") -> NuScenesSource:
+    """The NuScenesSource of a split (the embedded dataset without `dataroot`), opened once per process."""
+    key = (str(dataroot) if dataroot else None, version, split)
+    if key not in _SOURCES:
+        _SOURCES[key] = open_split(dataroot, version, split)
+    return _SOURCES[key]
+
+
+def ensure_trained(model: str, dataroot: str | None = None, version: str | None = None, modes: int | None = DEFAULT_MODES,
+                   profile: str = "default", device: str = "cpu", progress: bool = True, seed: int = 0,
+                   image_model: str | None = None, text_model: str | None = None,
+                   trajectory_set: str | Path | None = None) -> Path:
+    """The cached default checkpoint folder of `model`; trained first (one line, then progress) when missing.
+
+    Cached under `cache_dir()/checkpoints`, keyed by model, profile settings, trajectory-set hash and data.
+    """
+    if model not in TRAINABLE:
+        raise UserError(f"{model!r} is not a trained model; trained models: {', '.join(TRAINABLE)}")
+    prof = get_profile(profile)
+    src = open_source(dataroot, version, "train")
+    tset = load_official(trajectory_set) if trajectory_set is not None else trajectory_set_for(src, modes=modes)
+    folder = default_folder(model, profile, tset.sha, src.fingerprint,
+                            folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model))
+    if is_finished(folder):
+        return folder
+    print(f"simeval: no trained {model!r} checkpoint for these data yet; training it now ({profile} profile, "
+          f"{len(tset)} trajectories) into {folder}", flush=True)
+    return train_model(model, dataroot=dataroot, version=version, profile=profile,
+                       modes=modes if trajectory_set is None else None, device=device, seed=seed,
+                       image_model=image_model, text_model=text_model, trajectory_set=trajectory_set,
+                       progress=progress)
+
+
+def train_model(model: str, dataroot: str | None = None, version: str | None = None, **options: Any) -> Path:
+    """`predictors.train.train` on the train / val splits of a dataroot; joint's parts are trained first if missing.
+
+    `options` are those of `predictors.train.train` (profile, modes, epsilon, trajectory_set, epochs, ...).
+    """
+    parts = None
+    if model == "joint":
+        part_options = {k: options.get(k) for k in ("profile", "device", "progress", "seed", "trajectory_set")
+                        if options.get(k) is not None}
+        if options.get("trajectory_set") is None:
+            part_options["modes"] = _modes_of(options)
+        parts = {"image": ensure_trained("image", dataroot, version, image_model=options.get("image_model"), **part_options),
+                 "text": ensure_trained("text", dataroot, version, text_model=options.get("text_model"), **part_options)}
+    return train(model, open_source(dataroot, version, "train"), open_source(dataroot, version, "val"), parts=parts,
+                 **options)
+
+
+def _modes_of(options: dict[str, Any]) -> int:
+    """The --modes a joint model's parts are trained for: --modes, or the size --epsilon names."""
+    if options.get("modes") is not None:
+        return int(options["modes"])
+    if options.get("epsilon") is not None:
+        return EPSILON_TO_MODES[float(options["epsilon"])]
+    return DEFAULT_MODES
+
+
+def expected_trajectory_set_sha(dataroot: str | None, version: str | None, modes: int | None) -> str:
+    """Hash of the trajectory set --modes selects for these data (greedy cover of their training futures)."""
+    return trajectory_set_for(open_source(dataroot, version, "train"), modes=modes or DEFAULT_MODES).sha
+
+
+def load_predictor(model: str, checkpoint: str | None = None, dataroot: str | None = None, version: str | None = None,
+                   modes: int | None = None, device: str = "cpu", batch_size: int = 64) -> Predictor:
+    """The predictor `model` names, built once per process.
+
+    model: a registered name (`simeval.predictor.names()`), an import path `package.module:factory`, or a
+    checkpoint folder. A trainable name without `checkpoint` loads its cached default checkpoint (trained first
+    when missing); with `checkpoint` that folder, which must hold a `model` model trained for the trajectory
+    set --modes selects (UserError naming the part that differs). Other factories receive `checkpoint`,
+    `dataroot`, `version`, `modes`, `device`, `batch_size` as keyword arguments they may ignore; one that does
+    not take `checkpoint` refuses it.
+    """
+    key = (model, checkpoint, dataroot, version, modes, device, batch_size)
+    if key not in _LOADED:
+        _LOADED[key] = _load(model, checkpoint, dataroot, version, modes, device, batch_size)
+    return _LOADED[key]
+
+
+def _load(model: str, checkpoint: str | None, dataroot: str | None, version: str | None, modes: int | None,
+          device: str, batch_size: int) -> Predictor:
+    if checkpoint is not None and not Path(checkpoint).is_dir():
+        raise UserError(f"--checkpoint {checkpoint}: no such checkpoint folder")
+    if model not in names() and not is_import_path(model):
+        if Path(model).expanduser().is_dir():
+            return load_checkpoint(Path(model).expanduser(), device=device, batch_size=batch_size)
+        resolve(model)  # raises the unknown-name error
+    if model in TRAINABLE:
+        if checkpoint is not None:
+            sha = expected_trajectory_set_sha(dataroot, version, modes)
+            return load_checkpoint(checkpoint, device=device, batch_size=batch_size, model=model, trajectory_set_sha=sha)
+        return make(model, dataroot=dataroot, version=version, modes=modes, device=device, batch_size=batch_size)
+    if checkpoint is not None and not accepts(resolve(model), "checkpoint"):
+        raise UserError(f"--checkpoint: predictor {model!r} takes no checkpoint (it is not trained); "
+                        f"leave --checkpoint out, or use it with {', '.join(TRAINABLE)}")
+    return make(model, checkpoint=checkpoint, dataroot=dataroot, version=version, modes=modes, device=device,
+                batch_size=batch_size)
+
+
+def _trained(kind: str):
+    def factory(dataroot: str | None = None, version: str | None = None, modes: int | None = None,
+                device: str = "cpu", batch_size: int = 64) -> CoverNetPredictor:
+        folder = ensure_trained(kind, dataroot=dataroot, version=version, modes=modes or DEFAULT_MODES, device=device)
+        return load_checkpoint(folder, device=device, batch_size=batch_size, model=kind)
+
+    factory.__name__ = kind.replace("-", "_")
+    factory.__doc__ = f"The cached default {kind!r} checkpoint of the data (trained first when missing)."
+    return factory
+
+
+# the entry points of the built-in trained predictors (pyproject.toml, group simeval.predictors)
+image = _trained("image")
+text = _trained("text")
+text_discrete = _trained("text-discrete")
+joint = _trained("joint")
