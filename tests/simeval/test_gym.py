@@ -96,3 +96,25 @@ def test_replay_detects_collisions_and_offroad(small_dataroot):
     env.state = [env.state[0] + 5000.0, env.state[1], env.state[2], 0.0]  # far from any road
     *_, info = env.step(np.zeros(2, dtype=np.float32))
     assert info["offroad"] and not info["collision"]
+
+
+def test_replay_scene_is_the_sources_scene_at_the_same_agent_time_and_pose(small_dataroot):
+    """Both build Scenes through scenarios.nuscenes.scene_at: at reset the replay raster is the source's raster."""
+    from scenarios.nuscenes import NuScenesSource
+    from simeval.gym.replay import NuScenesReplay, replay_starts
+    from simeval.representations import rasterize
+
+    source = NuScenesSource(dataroot=small_dataroot, version="v1.0-trainval", split="val")
+    for token in replay_starts(source)[:3]:
+        env = NuScenesReplay(source=source, token=token)
+        env.reset(seed=0)
+        logged = source.scene(token)
+        p, q = env.scene.pose, logged.pose
+        assert (p.x_m, p.y_m, p.yaw_rad) == pytest.approx((q.x_m, q.y_m, q.yaw_rad), abs=1e-12)
+        assert [lane.token for lane in env.scene.nearby_lanes] == [lane.token for lane in logged.nearby_lanes]
+        for ours, theirs in zip(env.scene.nearby_lanes, logged.nearby_lanes):
+            assert ours.yaw_rad is not None  # lanes keep their headings: the raster colours lanes by heading
+            np.testing.assert_allclose(ours.yaw_rad, theirs.yaw_rad)
+        assert [a.token for a in env.scene.agents] == [a.token for a in logged.agents]
+        assert env.scene.target_index == logged.target_index
+        np.testing.assert_array_equal(rasterize(env.scene), rasterize(logged))

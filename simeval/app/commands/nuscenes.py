@@ -6,6 +6,7 @@ Table I layout and write metrics.json / metrics.csv beside the submissions in --
 """
 from __future__ import annotations
 
+import re
 import sys
 import time
 from datetime import datetime
@@ -39,7 +40,7 @@ def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int
               offroad_metric=None) -> ModelResult:
     """Predict all scenes, stream the submission, compute the metrics; returns the Table I row."""
     t0 = time.perf_counter()
-    sub_name = f"submission_{name}.json"
+    sub_name = f"submission_{re.sub(r'[^A-Za-z0-9_.-]+', '-', name)}.json"  # an import path has ':' in it
     predictions = []
     records = []
     with SubmissionWriter(out / sub_name) as writer, tqdm(total=len(scenes), desc=f"predicting {name}", unit="sample",
