@@ -27,7 +27,7 @@ def per_step_costs(env_name: str, steps: int, model: str | None) -> dict[str, fl
     tracker = SceneTracker(env)
     predictor = None
     if model:
-        from simeval.closed_loop import load_predictor
+        from simeval.app.zoo import load_predictor
 
         predictor = load_predictor(model)
     t = {"env_step": 0.0, "scene": 0.0, "raster": 0.0, "prompt": 0.0, "predict": 0.0}
@@ -57,7 +57,8 @@ def per_step_costs(env_name: str, steps: int, model: str | None) -> dict[str, fl
 
 
 def episodes_per_minute(env_name: str, episodes: int, workers: int, policy: str) -> float:
-    from simeval.closed_loop import EpisodeSpec, run_episodes
+    from simeval.app.episodes import EpisodeSpec
+    from simeval.app.runs import run_episodes
 
     specs = [EpisodeSpec(policy, env=env_name, seed=s) for s in range(episodes)]
     with tempfile.TemporaryDirectory() as tmp:

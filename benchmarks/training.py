@@ -21,13 +21,14 @@ from pathlib import Path
 
 
 def _metrics(folder: Path, dataroot, version) -> dict[str, float]:
-    import predictors
     from predictors import train as T
+    from predictors.models import load_checkpoint
+    from simeval.app.zoo import open_source
     from simeval.metrics import evaluate
 
-    p = predictors.load(str(folder))
+    p = load_checkpoint(folder)
     cfg = p.config
-    src = T.open_source(dataroot, version, "val")
+    src = open_source(dataroot, version, "val")
     tokens = T.subset(src.tokens, cfg["train_config"]["max_val"], cfg["seed"])
     scenes = T._scenes(src, tokens)
     m = evaluate(scenes, p.predict(scenes))
@@ -56,21 +57,21 @@ def main() -> int:
         (home / "data").symlink_to(data, target_is_directory=True)
     os.environ["SIMEVAL_HOME"] = str(home)
 
-    from predictors import train as T
     from predictors.models import read_config
+    from simeval.app.zoo import ensure_trained, train_model
 
     rows = []
     load0 = os.getloadavg()[0]
     t_all = time.perf_counter()
     for model in ("image", "text", "joint"):
         t0 = time.perf_counter()
-        folder = T.ensure_trained(model, dataroot=args.dataroot, version=args.version)
+        folder = ensure_trained(model, dataroot=args.dataroot, version=args.version)
         rows.append((model, "default", time.perf_counter() - t0, read_config(folder), folder))
     total = time.perf_counter() - t_all
     if args.variants:
         for model, kw in (("image", {"max_train": 4000}), ("text", {"max_train": 4000})):
             t0 = time.perf_counter()
-            folder = T.train(model, dataroot=args.dataroot, version=args.version, out=home / f"variant-{model}", **kw)
+            folder = train_model(model, dataroot=args.dataroot, version=args.version, out=home / f"variant-{model}", **kw)
             rows.append((model, f"max_train={kw['max_train']}", time.perf_counter() - t0, read_config(folder), folder))
     load1 = os.getloadavg()[0]
 

@@ -10,7 +10,6 @@ as safetensors shards (no pickle) under `cache_dir()/features/<stage>/`.
 from __future__ import annotations
 
 import hashlib
-import os
 import pickle
 import uuid
 from functools import lru_cache
@@ -22,6 +21,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from simeval.scene import Scene
+from simeval.storage import replacing
 
 
 def digest(*parts: str | bytes) -> str:
@@ -107,9 +107,8 @@ class FeatureCache:
             return
         self.folder.mkdir(parents=True, exist_ok=True)
         name = f"part-{uuid.uuid4().hex}.safetensors"
-        tmp = self.folder / f".{name}.tmp"
-        save_file(tensors, str(tmp), metadata={"identity": self.identity[:1000]})
-        os.replace(tmp, self.folder / name)
+        with replacing(self.folder / name) as tmp:
+            save_file(tensors, str(tmp), metadata={"identity": self.identity[:1000]})
         index = self._load_index()
         for k, v in tensors.items():
             index[k] = self.folder / name

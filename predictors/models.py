@@ -27,6 +27,7 @@ from predictors.kinds import KINDS, PROMPT_OF_KIND
 from predictors.encoders import ImageEncoder, ImageEncoderConfig, TextEncoder, TextEncoderConfig, module_digest
 from simeval.errors import UserError
 from simeval.predictor import Prediction, Predictor
+from simeval.storage import replacing, write_atomic
 from simeval.scene import Scene
 
 FORMAT = "simeval-covernet-1"
@@ -82,8 +83,8 @@ class ModelConfig:
 class CoverNetModel(nn.Module):
     """Encoder(s) + CoverNet head. `forward(features, state, targets=None) -> (logits (B, K), loss or None)`.
 
-    `features` is a list of per-sample stage-1 tensors (see predictors.encoders); for
-    `joint` the stage-1 tensor is the concatenation of the frozen image and text embeddings.
+    `features` is a list of per-sample frozen-part tensors (see predictors.encoders); for
+    `joint` the frozen-part tensor is the concatenation of the frozen image and text embeddings.
     """
 
     def __init__(self, config: ModelConfig, trajectory_set: np.ndarray) -> None:
@@ -128,10 +129,10 @@ class CoverNetModel(nn.Module):
             self.text.eval()
         return self
 
-    # -- stage 1: scenes -> per-sample tensors, cached when frozen -----------------------------
+    # -- frozen part: scenes -> per-sample tensors, cached when frozen -----------------------------
 
-    def stage1_identity(self) -> str | None:
-        """Identity of this model's stage 1 for the feature cache (None when stage 1 is not worth caching)."""
+    def frozen_identity(self) -> str | None:
+        """Identity of this model's the frozen part for the feature cache (None when the frozen part is not worth caching)."""
         if self.config.model == "joint":
             if self._identity is None:
                 self._identity = f"joint|{module_digest(self.image)}|{module_digest(self.text)}|{self.config.text.prompt}"
@@ -139,45 +140,45 @@ class CoverNetModel(nn.Module):
         enc = self.image if self.config.model == "image" else self.text
         return enc.cache_identity
 
-    def stage1(self, scenes: Sequence[Scene], use_cache: bool = True, cache_root: Path | None = None) -> list[torch.Tensor]:
-        """Per-sample stage-1 tensors for `scenes` (raster / prompt built here)."""
+    def frozen_features(self, scenes: Sequence[Scene], use_cache: bool = True, cache_root: Path | None = None) -> list[torch.Tensor]:
+        """Per-sample frozen-part tensors for `scenes` (raster / prompt built here)."""
         kind = self.config.model
-        ident = self.stage1_identity() if use_cache else None
+        ident = self.frozen_identity() if use_cache else None
         if kind == "image":  # the image encoder caches its own frozen layers
-            return _image_stage1(self.image, scenes, use_cache, cache_root)
+            return _image_frozen_features(self.image, scenes, use_cache, cache_root)
         if kind == "joint":
             if ident is None:
-                return self._joint_stage1(scenes, use_cache, cache_root)
+                return self._joint_frozen_features(scenes, use_cache, cache_root)
             keys = [digest(ident, scene_digest(s), code_digest("simeval.representations")) for s in scenes]
-            return feature_cache(ident, cache_root).fetch(keys, lambda idx: self._joint_stage1([scenes[i] for i in idx], use_cache, cache_root))
-        return _text_stage1(self.text, [_prompt_fn(self.config.text.prompt)(s) for s in scenes], use_cache, cache_root)
+            return feature_cache(ident, cache_root).fetch(keys, lambda idx: self._joint_frozen_features([scenes[i] for i in idx], use_cache, cache_root))
+        return _text_frozen_features(self.text, [_prompt_fn(self.config.text.prompt)(s) for s in scenes], use_cache, cache_root)
 
-    def _joint_stage1(self, scenes: Sequence[Scene], use_cache: bool, cache_root: Path | None) -> list[torch.Tensor]:
-        img_feats = _image_stage1(self.image, scenes, use_cache, cache_root)
+    def _joint_frozen_features(self, scenes: Sequence[Scene], use_cache: bool, cache_root: Path | None) -> list[torch.Tensor]:
+        img_feats = _image_frozen_features(self.image, scenes, use_cache, cache_root)
         prompt_fn = _prompt_fn(self.config.text.prompt)
-        txt_feats = _text_stage1(self.text, [prompt_fn(s) for s in scenes], use_cache, cache_root)
+        txt_feats = _text_frozen_features(self.text, [prompt_fn(s) for s in scenes], use_cache, cache_root)
         out = []
         with torch.inference_mode():
             for s in range(0, len(scenes), 64):
-                e_img = self.image.stage2(img_feats[s:s + 64]).float().cpu()
-                e_txt = self.text.stage2(txt_feats[s:s + 64]).float().cpu()
+                e_img = self.image.embed_features(img_feats[s:s + 64]).float().cpu()
+                e_txt = self.text.embed_features(txt_feats[s:s + 64]).float().cpu()
                 out.extend(torch.cat([e_img, e_txt], dim=1).clone())
         return out
 
-    # -- stage 2 + head --------------------------------------------------------------------------
+    # -- trainable part + head --------------------------------------------------------------------------
 
     def embed(self, features: Sequence[torch.Tensor]) -> torch.Tensor:
-        """list of stage-1 tensors -> (B, D) embedding fed to the head."""
+        """list of frozen-part tensors -> (B, D) embedding fed to the head."""
         kind = self.config.model
         if kind == "image":
-            return self.image.stage2(features)
+            return self.image.embed_features(features)
         if kind == "joint":
             return self.blend(torch.stack(list(features)).to(self.trajectory_set.device).float())
-        return self.text.stage2(features)
+        return self.text.embed_features(features)
 
     def forward(self, features: Sequence[torch.Tensor], state: torch.Tensor,
                 targets: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """features: B stage-1 tensors; state (B, 3); targets (B, 12, 2) [m] -> logits (B, K), loss."""
+        """features: B frozen-part tensors; state (B, 3); targets (B, 12, 2) [m] -> logits (B, K), loss."""
         emb = self.embed(features)  # (B, D)
         logits = self.head(emb.float(), state.to(emb.device).float())  # (B, K)
         loss = None if targets is None else covernet_loss(logits, targets.to(logits.device).float(), self.trajectory_set)
@@ -190,22 +191,22 @@ def _prompt_fn(prompt: str) -> Callable[[Scene], str]:
     return representations.bezier_prompt if prompt == "bezier" else representations.discretized_prompt
 
 
-def _image_stage1(encoder: ImageEncoder, scenes: Sequence[Scene], use_cache: bool, cache_root: Path | None) -> list[torch.Tensor]:
+def _image_frozen_features(encoder: ImageEncoder, scenes: Sequence[Scene], use_cache: bool, cache_root: Path | None) -> list[torch.Tensor]:
     from simeval.representations import rasterize
 
     ident = encoder.cache_identity if use_cache else None
     if ident is None:
-        return encoder.stage1([rasterize(s) for s in scenes])
+        return encoder.frozen_features([rasterize(s) for s in scenes])
     keys = [digest(ident, scene_digest(s), code_digest("simeval.representations")) for s in scenes]
-    return feature_cache(ident, cache_root).fetch(keys, lambda idx: encoder.stage1([rasterize(scenes[i]) for i in idx]))
+    return feature_cache(ident, cache_root).fetch(keys, lambda idx: encoder.frozen_features([rasterize(scenes[i]) for i in idx]))
 
 
-def _text_stage1(encoder: TextEncoder, prompts: Sequence[str], use_cache: bool, cache_root: Path | None) -> list[torch.Tensor]:
+def _text_frozen_features(encoder: TextEncoder, prompts: Sequence[str], use_cache: bool, cache_root: Path | None) -> list[torch.Tensor]:
     ident = encoder.cache_identity if use_cache else None
     if ident is None:
-        return encoder.stage1(prompts)
+        return encoder.frozen_features(prompts)
     keys = [digest(ident, p) for p in prompts]
-    return feature_cache(ident, cache_root).fetch(keys, lambda idx: encoder.stage1([prompts[i] for i in idx]))
+    return feature_cache(ident, cache_root).fetch(keys, lambda idx: encoder.frozen_features([prompts[i] for i in idx]))
 
 
 def state_tensor(scenes: Sequence[Scene]) -> torch.Tensor:
@@ -222,14 +223,11 @@ def save_checkpoint(folder: str | Path, model: CoverNetModel, extra: dict[str, A
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.trained_state_dict().items()}
-    tmp = folder / f".{weights_name}.tmp"
-    save_file(tensors, str(tmp), metadata={"format": FORMAT})
-    tmp.replace(folder / weights_name)
+    with replacing(folder / weights_name) as tmp:
+        save_file(tensors, str(tmp), metadata={"format": FORMAT})
     if weights_name == "model.safetensors":
         cfg = {"format": FORMAT, **model.config.to_json(), "pretrained": _pretrained_record(model), **(extra or {})}
-        tmp = folder / ".config.json.tmp"
-        tmp.write_text(json.dumps(cfg, indent=2, sort_keys=True))
-        tmp.replace(folder / "config.json")
+        write_atomic(folder / "config.json", json.dumps(cfg, indent=2, sort_keys=True))
     return folder
 
 
@@ -346,7 +344,7 @@ class CoverNetPredictor(Predictor):
     def probabilities(self, scenes: Sequence[Scene]) -> np.ndarray:
         """(B, K) softmax over the trajectory set."""
         with torch.inference_mode():
-            feats = self.model.stage1(scenes, use_cache=self.use_cache)
+            feats = self.model.frozen_features(scenes, use_cache=self.use_cache)
             logits, _ = self.model(feats, state_tensor(scenes))
             p = torch.softmax(logits.double(), dim=-1).cpu().numpy()
         return p / p.sum(1, keepdims=True)

@@ -22,7 +22,6 @@ README for the measured time and accuracy cost.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import time
@@ -44,6 +43,7 @@ from predictors.trajectory_sets import TrajectorySet, load_official, trajectory_
 from simeval.errors import UserError
 from simeval.scene import Scene
 from simeval.source import SceneSource
+from simeval.storage import file_sha256_hex, replacing, sha256_hex, write_json_atomic
 
 
 
@@ -151,7 +151,7 @@ class Samples:
 
 
 def collect(model: CoverNetModel, source, tokens: Sequence[str], desc: str, progress: bool = True, chunk: int = 128) -> Samples:
-    """Build scenes and stage-1 features (cached when frozen) for `tokens`, with a progress bar."""
+    """Build scenes and frozen-part features (cached when frozen) for `tokens`, with a progress bar."""
     from tqdm.auto import tqdm
 
     feats: list[torch.Tensor] = []
@@ -160,7 +160,7 @@ def collect(model: CoverNetModel, source, tokens: Sequence[str], desc: str, prog
     for s in range(0, len(tokens), chunk):
         scenes = [sc for sc in _scenes(source, tokens[s:s + chunk]) if sc.future_xy is not None]
         if scenes:
-            feats.extend(model.stage1(scenes))
+            feats.extend(model.frozen_features(scenes))
             states.append(state_tensor(scenes))
             futures.append(torch.from_numpy(np.stack([sc.future_xy for sc in scenes]).astype(np.float32)))
             kept.extend(sc.token for sc in scenes)
@@ -267,8 +267,8 @@ def fit(model: CoverNetModel, train: Samples, val: Samples, tcfg: TrainConfig, o
         save_checkpoint(out, model, weights_name="last.safetensors")
         tensors = {f"opt.{k}": v for k, v in opt_tensors.items()}
         tensors["rng"] = torch.get_rng_state()
-        save_file(tensors, str(out / ".last_optimizer.tmp"))
-        (out / ".last_optimizer.tmp").replace(out / "last_optimizer.safetensors")
+        with replacing(out / "last_optimizer.safetensors") as tmp:
+            save_file(tensors, str(tmp))
         record["optimizer"], record["scheduler"] = opt_meta, sched.state_dict()
         _write_json(state_path, record)
     record["finished"] = True
@@ -285,9 +285,7 @@ def _public(record: dict[str, Any]) -> dict[str, Any]:
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str))
-    tmp.replace(path)
+    write_json_atomic(path, obj, indent=2, sort_keys=True, default=str)
 
 
 # --- putting it together --------------------------------------------------------------------------
@@ -316,9 +314,9 @@ def default_folder(kind: str, profile: str, tset_sha: str, fingerprint: str, ove
     from simeval.paths import cache_dir
 
     settings = _settings_digest(kind, get_profile(profile))
-    name = f"{kind}-{profile}{settings}-{tset_sha}-{hashlib.sha256(str(fingerprint).encode()).hexdigest()[:12]}"
+    name = f"{kind}-{profile}{settings}-{tset_sha}-{sha256_hex(str(fingerprint), length=12)}"
     if overrides:
-        name += "-" + hashlib.sha256(json.dumps(overrides, sort_keys=True).encode()).hexdigest()[:8]
+        name += "-" + sha256_hex(json.dumps(overrides, sort_keys=True), length=8)
     return cache_dir() / "checkpoints" / name
 
 
@@ -332,7 +330,7 @@ def _settings_digest(kind: str, profile: Profile) -> str:
         relevant["text"] = asdict(profile.text)
     if kind == "joint":
         relevant["blend_dim"] = profile.blend_dim
-    return hashlib.sha256(json.dumps(relevant, sort_keys=True, default=str).encode()).hexdigest()[:6]
+    return sha256_hex(json.dumps(relevant, sort_keys=True, default=str), length=6)
 
 
 def is_finished(folder: Path) -> bool:
@@ -464,8 +462,7 @@ def _joint_model(cfg: ModelConfig, tset: TrajectorySet, parts: dict[str, Path]) 
 
 
 def _weights_digest(folder: Path) -> str:
-    h = hashlib.sha256((Path(folder) / "model.safetensors").read_bytes())
-    return h.hexdigest()[:16]
+    return file_sha256_hex(Path(folder) / "model.safetensors")
 
 
 def folder_overrides(profile: Profile, seed: int = 0, image_model: str | None = None, text_model: str | None = None,

@@ -12,7 +12,6 @@ code.
 """
 from __future__ import annotations
 
-import hashlib
 import io
 import pickle
 from dataclasses import dataclass
@@ -23,6 +22,7 @@ import numpy as np
 from simeval.errors import UserError
 from simeval.scene import FUTURE_STEPS
 from simeval.source import SceneSource
+from simeval.storage import replacing, sha256_hex
 
 MODES_TO_EPSILON = {64: 8.0, 415: 4.0, 2206: 2.0}  # official set size -> its tolerance [m]
 EPSILON_TO_MODES = {v: k for k, v in MODES_TO_EPSILON.items()}
@@ -58,7 +58,7 @@ class TrajectorySet:
     @property
     def sha(self) -> str:
         """Content hash (sha256 of the float32 trajectories, first 16 hex digits): checkpoints record it."""
-        return hashlib.sha256(self.trajectories.tobytes()).hexdigest()[:16]
+        return sha256_hex(self.trajectories.tobytes())
 
 
 def max_pointwise_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -240,13 +240,12 @@ def trajectory_set_for(source: SceneSource, modes: int | None = None, epsilon: f
     folder = Path(cache) if cache is not None else cache_dir() / "trajectory_sets"
     folder.mkdir(parents=True, exist_ok=True)
     split = getattr(source, "split", "train")
-    key = hashlib.sha256(f"{source.fingerprint}|{split}|{eps}|{COVER_VERSION}".encode()).hexdigest()[:16]
+    key = sha256_hex(f"{source.fingerprint}|{split}|{eps}|{COVER_VERSION}")
     path = folder / f"eps{eps:g}_{key}.npy"
     label = f"greedy cover (eps {eps:g} m) of the {split} futures of {source.fingerprint}"
     if path.is_file():
         return TrajectorySet(np.load(path, allow_pickle=False), eps, label)
     tset = build_cover_set(training_futures(source), eps, label)
-    tmp = path.with_suffix(".tmp.npy")
-    np.save(tmp, tset.trajectories, allow_pickle=False)
-    tmp.replace(path)
+    with replacing(path) as tmp, open(tmp, "wb") as fh:
+        np.save(fh, tset.trajectories, allow_pickle=False)
     return tset

@@ -23,7 +23,6 @@
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 from dataclasses import dataclass
@@ -32,11 +31,12 @@ from typing import Iterator, Sequence
 
 import numpy as np
 import shapely
-from shapely.geometry import MultiPolygon, Polygon, box
+from shapely.geometry import Polygon, box
 
 from scenarios.embedded import default_dataroot
 from scenarios.nuscenes_format import LOCATIONS, SPLITS, TABLES
 from simeval.errors import UserError
+from simeval.storage import sha256_hex
 from simeval.geometry import world_to_agent, wrap_angle, yaw_world_to_agent
 from simeval.representations import DEFAULT_CONFIG
 from simeval.scene import FUTURE_S, FUTURE_STEPS, HISTORY_S, Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent
@@ -402,16 +402,10 @@ class NuScenesSource:
     def fingerprint(self) -> str:
         """A short hash of the data identity (version, split, table and map file sizes, split file bytes)."""
         if self._fingerprint is None:
-            h = hashlib.sha256()
-            h.update(f"{self.version}/{self.split}".encode())
-            for name in TABLES:
-                p = self.dataroot / self.version / f"{name}.json"
-                h.update(f"{name}:{p.stat().st_size}".encode())
-            for loc in LOCATIONS:
-                p = self.dataroot / "maps" / "expansion" / f"{loc}.json"
-                h.update(f"{loc}:{p.stat().st_size}".encode())
-            h.update((self.dataroot / "maps" / "prediction" / "prediction_scenes.json").read_bytes())
-            self._fingerprint = h.hexdigest()[:16]
+            sizes = [f"{name}:{(self.dataroot / self.version / f'{name}.json').stat().st_size}" for name in TABLES]
+            sizes += [f"{loc}:{(self.dataroot / 'maps' / 'expansion' / f'{loc}.json').stat().st_size}" for loc in LOCATIONS]
+            splits = (self.dataroot / "maps" / "prediction" / "prediction_scenes.json").read_bytes()
+            self._fingerprint = sha256_hex(f"{self.version}/{self.split}", *sizes, splits)
         return self._fingerprint
 
     def _ann_yaw(self, ann: dict) -> float:

@@ -12,6 +12,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+from simeval.storage import replacing, write_json_atomic
+
 TABLE_I_COLUMNS = ["Method", "Image", "Text", "#Modes", "minADE_1", "minADE_5", "minADE_10",
                    "MissRate_1", "MissRate_5", "MissRate_10", "minFDE_1", "Params"]
 # Table I column -> key of OpenLoopMetrics.summary() (the devkit's flatten_metrics names)
@@ -122,7 +124,7 @@ def csv_row(r: ModelResult) -> dict[str, Any]:
 def write_metrics_csv(path: str | Path, results: Sequence[ModelResult]) -> Path:
     """One row per model with the Table I columns plus minFDE_5/10, OffRoadRate, samples and seconds."""
     path = Path(path)
-    with path.open("w", newline="") as f:
+    with replacing(path) as tmp, tmp.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
         w.writeheader()
         for r in results:
@@ -132,10 +134,8 @@ def write_metrics_csv(path: str | Path, results: Sequence[ModelResult]) -> Path:
 
 def write_metrics_json(path: str | Path, results: Sequence[ModelResult], meta: dict[str, Any]) -> Path:
     """{"meta": run settings, "models": [ModelResult as dict, ...]}."""
-    path = Path(path)
     payload = {"meta": meta, "models": [asdict(r) for r in results]}
-    path.write_text(json.dumps(payload, indent=2) + "\n")
-    return path
+    return write_json_atomic(path, payload, indent=2)
 
 
 def read_metrics_json(path: str | Path) -> tuple[dict[str, Any], list[ModelResult]]:

@@ -19,11 +19,12 @@ def embedded_root(seed: int = DEFAULT_SEED) -> Path:
     return cache_dir() / "data" / f"embedded-v{GENERATOR_VERSION}-seed{seed}"
 
 
-def default_dataroot(seed: int = DEFAULT_SEED, progress: bool = True) -> tuple[Path, str]:
+def default_dataroot(seed: int = DEFAULT_SEED, progress: bool = True, workers: int | None = None) -> tuple[Path, str]:
     """(dataroot, version) of the embedded dataset, generating it on first use.
 
     Generation writes into a temporary folder beside the target and renames it when complete, so an
     interrupted run leaves nothing half-written behind and a concurrent run simply wins or loses the rename.
+    workers: processes generating it (None: the CPU cores, at most 4; the same bytes for any count).
     """
     root = embedded_root(seed)
     if (root / _DONE_MARKER).exists():
@@ -34,7 +35,7 @@ def default_dataroot(seed: int = DEFAULT_SEED, progress: bool = True) -> tuple[P
         if progress:
             print(f"simeval: generating the embedded nuScenes-format dataset into {root} (once) ...", file=sys.stderr,
                   flush=True)
-        generate_dataset(tmp, seed=seed, workers=2)
+        generate_dataset(tmp, seed=seed, workers=workers)
         (tmp / _DONE_MARKER).write_text("ok\n")
         try:
             os.replace(tmp, root)

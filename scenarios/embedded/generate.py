@@ -1,7 +1,7 @@
 """Write a dataset in the genuine nuScenes format from simulated traffic on the embedded world.
 
 `generate_dataset(out, scenes, seed)` simulates IDM/MOBIL traffic (scenarios.embedded.traffic) on the embedded road
-network (scenarios.embedded.world), cuts 20 s scenes around ego vehicles in different parts of the map, and writes:
+network (scenarios.embedded.layout), cuts 20 s scenes around ego vehicles in different parts of the map, and writes:
 
     out/v1.0-trainval/{category,attribute,visibility,instance,sensor,calibrated_sensor,ego_pose,log,scene,
                        sample,sample_data,sample_annotation,map}.json
@@ -18,17 +18,18 @@ import hashlib
 import json
 import math
 import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from shapely.geometry import MultiPolygon, Polygon
+from shapely.geometry import Polygon
 from shapely.ops import unary_union
 
-from scenarios.nuscenes_format import LOCATIONS, TABLES
+from scenarios.embedded.layout import MAP_EXTENT_M, MAP_NAME, build_world
+from scenarios.embedded.network import World
 from scenarios.embedded.traffic import DT_S, RECORD_EVERY, AgentState, Traffic
-from scenarios.embedded.world import MAP_EXTENT_M, MAP_NAME, World, build_world
+from scenarios.nuscenes_format import LOCATIONS, TABLES
+from simeval.scene import FUTURE_STEPS
 
 GENERATOR_VERSION = "3"  # bump when the output changes for a given seed (keys the embedded cache)
 VERSION = "v1.0-trainval"
@@ -38,11 +39,18 @@ ANNOTATION_RADIUS_M = 70.0  # [m] agents this close to the ego vehicle are annot
 EGOS_PER_WINDOW = 8  # scenes cut from one 20 s stretch of simulation, around egos far apart
 EGO_SPACING_M = 220.0  # [m] minimum distance between the egos of one window
 WARMUP_S = 20.0  # [s] simulated after pre-populating the roads, so queues and gaps settle
-FUTURE_SAMPLES = 12  # 6 s at 2 Hz
 SEMANTIC_PRIOR = "maps/36092f0b03a857c6a3403e25b4b7aab3.png"  # boston-seaport's prior file name in nuScenes
 MINI_TRAIN_IN_TRAIN = ["scene-0655", "scene-0757", "scene-1077", "scene-1094", "scene-1100"]
 MINI_TRAIN_IN_TRAIN_VAL = ["scene-0061"]
-MINI_IN_VAL = ["scene-0553", "scene-0796", "scene-0103", "scene-0916"]
+# the mini_val scenes, first among the val names
+MINI_VAL_FIRST = ["scene-0103", "scene-0916", "scene-0553", "scene-0796"]
+MAX_WORKERS = 4
+
+
+def default_workers() -> int:
+    """The default number of worker processes: the CPU cores, at most MAX_WORKERS."""
+    return max(1, min(MAX_WORKERS, os.cpu_count() or 1))
+
 
 def _token(*parts) -> str:
     """A 32-hex token from a name (no underscores: prediction tokens are instance_sample)."""
@@ -57,7 +65,7 @@ def _r(x: float, nd: int = 4) -> float:
 
 @dataclass(frozen=True)
 class ScenePlan:
-    """Which official scene names go to which split, and how many scenes each simulation log provides."""
+    """Which official scene names go to which challenge split."""
 
     train: tuple[str, ...]
     train_val: tuple[str, ...]
@@ -79,10 +87,9 @@ def plan_scenes(n: int) -> ScenePlan:
         names = first[:k] + [s for s in pool if s not in first][: max(0, k - len(first))]
         return tuple(names[:k])
 
-    mini_val_first = ["scene-0103", "scene-0916", "scene-0553", "scene-0796"]
     return ScenePlan(train=take(MINI_TRAIN_IN_TRAIN, official["train"][200:], n_train),
                      train_val=take(MINI_TRAIN_IN_TRAIN_VAL, official["train"][:200], n_tv),
-                     val=take(mini_val_first, official["val"], n_val))
+                     val=take(MINI_VAL_FIRST, official["val"], n_val))
 
 
 # --------------------------------------------------------------------------- simulation
@@ -139,9 +146,9 @@ def _simulate_log(world: World, seed: int, scenes: int) -> tuple[list[dict[int, 
     frames: list[dict[int, AgentState]] = []
     area_of: dict[int, str] = {}
     slots: list[tuple[int, int]] = []
-    w = 0
+    window = 0
     while len(slots) < scenes:
-        if w >= 4 * scenes + 4:
+        if window >= 4 * scenes + 4:
             raise RuntimeError(f"the simulation found only {len(slots)} ego vehicles for {scenes} scenes")
         for _ in range(SCENE_SAMPLES):
             frames.append({a.aid: a for a in traffic.snapshot()})
@@ -149,8 +156,8 @@ def _simulate_log(world: World, seed: int, scenes: int) -> tuple[list[dict[int, 
                 area_of.setdefault(veh.vid, AREAS.get(world.lanes[veh.lane].road, "other"))
             for _ in range(RECORD_EVERY):
                 traffic.step()
-        slots += [(w, ego) for ego in _choose_egos(frames[w * SCENE_SAMPLES:], area_of)]
-        w += 1
+        slots += [(window, ego) for ego in _choose_egos(frames[window * SCENE_SAMPLES:], area_of)]
+        window += 1
     return frames, slots[:scenes]
 
 
@@ -238,8 +245,8 @@ def _write_scene(tables: _Tables, seed: int, log_token: str, name: str, frames: 
             tables.t["sample_annotation"].append({
                 "token": anns[i], "sample_token": samples[k], "instance_token": inst,
                 "visibility_token": "4", "attribute_tokens": [_attribute_token(a)],
-                "translation": [_r(a.x_m), _r(a.y_m), _r(a.size[2] / 2)],
-                "size": [_r(a.size[0], 3), _r(a.size[1], 3), _r(a.size[2], 3)],
+                "translation": [_r(a.x_m), _r(a.y_m), _r(a.size_m[2] / 2)],
+                "size": [_r(a.size_m[0], 3), _r(a.size_m[1], 3), _r(a.size_m[2], 3)],
                 "rotation": _yaw_quaternion(a.yaw_rad),
                 "prev": anns[i - 1] if i else "", "next": anns[i + 1] if i + 1 < len(ks) else "",
                 "num_lidar_pts": 10, "num_radar_pts": 1})
@@ -247,7 +254,7 @@ def _write_scene(tables: _Tables, seed: int, log_token: str, name: str, frames: 
             continue
         # prediction tokens: every keyframe with a full 6 s future
         for i, k in enumerate(ks):
-            if i + FUTURE_SAMPLES < len(ks):
+            if i + FUTURE_STEPS < len(ks):
                 preds.append(f"{inst}_{samples[k]}")
     tables.prediction[name] = preds
 
@@ -386,7 +393,7 @@ def _write_png_stub(path: Path) -> None:
     import cv2
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    ok, buf = cv2.imencode(".png", np.zeros((4, 4), np.uint8))
+    _, buf = cv2.imencode(".png", np.zeros((4, 4), np.uint8))
     path.write_bytes(buf.tobytes())
 
 
@@ -409,8 +416,8 @@ def _run_log(job: _LogJob) -> _Tables:
     tables.t["log"].append({"token": log_token, "logfile": f"simeval-{job.name}-seed{job.seed}", "vehicle": "sim",
                             "date_captured": "2018-08-01", "location": MAP_NAME})
     frames, slots = _simulate_log(world, job.sim_seed, len(job.scenes))
-    for name, (w, ego) in zip(job.scenes, slots):
-        _write_scene(tables, job.seed, log_token, name, frames, w * SCENE_SAMPLES, ego, job.base_us)
+    for name, (window, ego) in zip(job.scenes, slots):
+        _write_scene(tables, job.seed, log_token, name, frames, window * SCENE_SAMPLES, ego, job.base_us)
     return tables
 
 
@@ -418,14 +425,15 @@ def _map_token(name: str) -> str:
     return _token("map", "lane", name)
 
 
-def generate_dataset(out: Path, scenes: int | None = None, seed: int = 0, workers: int = 1) -> Path:
+def generate_dataset(out: Path, scenes: int | None = None, seed: int = 0, workers: int | None = None) -> Path:
     """Simulate and write a nuScenes-format dataroot with `scenes` scenes (default DEFAULT_SCENES); returns `out`.
 
     The version folder is `v1.0-trainval`. Existing files in `out` are overwritten. The train (+ train_val) and
-    val scenes come from two independent simulation logs; `workers=2` runs them in parallel processes
-    (same bytes as serial).
+    val scenes come from two independent simulation logs; `workers` > 1 runs them in parallel processes
+    (default `default_workers()`; the same bytes for any worker count).
     """
     out = Path(out)
+    workers = default_workers() if workers is None else workers
     n = DEFAULT_SCENES if scenes is None else int(scenes)
     plan = plan_scenes(n)
     jobs = [_LogJob("train", plan.train + plan.train_val, 1_533_151_603_547_590, seed, seed * 1000 + 0),

@@ -46,7 +46,6 @@ def build_world(token) -> World:
         pose, kind, k, length = hw.pieces()[j]
         arc = offset_arcline(pose, kind, k, length, acc_off)
         lane = world.add_lane(LaneGeom(token(f"highway/acc/{j}"), "lane", [arc], LANE_WIDTH_M, 27.0, road="highway",
-                                       offset_left_m=acc_off,
                                        left_boundary=offset_points(pose, kind, k, length, acc_off + LANE_WIDTH_M / 2),
                                        right_boundary=offset_points(pose, kind, k, length, acc_off - LANE_WIDTH_M / 2)))
         lane.left = hw.forward[2][j]

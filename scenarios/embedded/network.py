@@ -49,13 +49,11 @@ class LaneGeom:
     arclines: list[dict]
     width_m: float
     speed_limit_mps: float
-    road: str
-    offset_left_m: float = 0.0  # [m] signed lateral offset of this lane from its road's reference line
+    road: str  # the road it belongs to (a junction or roundabout name for connectors and ring lanes)
     left: str | None = None
     right: str | None = None
     outgoing: list[str] = field(default_factory=list)
     incoming: list[str] = field(default_factory=list)
-    junction: str | None = None
     stop: str = "none"
     stop_s: float = 0.0
     crossings: list[tuple[float, float, int]] = field(default_factory=list)
@@ -161,7 +159,7 @@ class World:
         p1 = tuple(lb.poses[0])
         arc = dubins_arcline(p0, p1, radius_m)
         conn = self.add_lane(LaneGeom(token, "connector", [arc], min(la.width_m, lb.width_m), speed_mps,
-                                      road=junction, junction=junction))
+                                      road=junction))
         self.connect(a, token)
         self.connect(token, b)
         return conn
@@ -229,7 +227,7 @@ def build_road(world: World, road: Road, token) -> Road:
                 rb = offset_points(pose, kind, k, length, off - lane_width_m / 2)
                 tok = token(f"{road.name}/{direction}{i}/{j}")
                 world.add_lane(LaneGeom(tok, "lane", [arc], lane_width_m, road.speed_mps, road=road.name,
-                                        offset_left_m=off, left_boundary=lb, right_boundary=rb))
+                                        left_boundary=lb, right_boundary=rb))
                 store[i].append(tok)
                 tokens_all.append(tok)
                 if j > 0:
@@ -392,26 +390,21 @@ def add_crossing(world: World, road: Road, piece: int, t_m: float, width_m: floa
     return idx
 
 
-def add_walkways(world: World, road: Road, width_m: float = 3.0, gap_m: float = 0.0, right_extra_m: float = 0.0,
-                 skip_start_m: float = 0.0, skip_end_m: float = 0.0) -> None:
-    """Walkway strips along both sides of a road (polygons following its reference line)."""
-    half_left = road.median_m / 2 + road.n_backward * road.lane_width_m + gap_m
-    half_right = road.median_m / 2 + road.n_forward * road.lane_width_m + gap_m + right_extra_m
+def add_walkways(world: World, road: Road, width_m: float = 3.0, right_extra_m: float = 0.0) -> None:
+    """Walkway strips along both sides of a road (polygons following its reference line).
+
+    right_extra_m: [m] room right of the forward lanes before the walkway (a parking strip)."""
+    half_left = road.median_m / 2 + road.n_backward * road.lane_width_m
+    half_right = road.median_m / 2 + road.n_forward * road.lane_width_m + right_extra_m
     pieces = road.pieces()
-    total = sum(p[3] for p in pieces)
     for off_in, off_out in ((half_left, half_left + width_m), (-half_right, -half_right - width_m)):
         inner, outer = [], []
-        travelled = 0.0
         for pose, kind, k, length in pieces:
             for t in np.linspace(0.0, length, max(2, int(length // 5) + 1)):
-                st = travelled + t
-                if st < skip_start_m or st > total - skip_end_m:
-                    continue
                 x, y, h = advance(pose, kind, k, float(t))
                 n = np.array([-math.sin(h), math.cos(h)])
                 inner.append(np.array([x, y]) + n * off_in)
                 outer.append(np.array([x, y]) + n * off_out)
-            travelled += length
         if len(inner) >= 2:
             world.walkways.append(np.concatenate([np.array(inner), np.array(outer)[::-1]]))
 

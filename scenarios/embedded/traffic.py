@@ -17,73 +17,114 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from scenarios.embedded.world import CURVE_DECEL_MPS2, World
+from scenarios.embedded.network import LaneGeom, World
 
 DT_S = 0.1  # [s] integration step (10 Hz)
 RECORD_EVERY = 5  # steps between recorded keyframes (2 Hz)
 
-# kind -> (category, (length, width, height) [m], desired speed factor range, IDM max accel [m/s^2], comfortable decel)
-VEHICLE_TYPES: dict[str, tuple[str, tuple[float, float, float], tuple[float, float], float, float]] = {
-    "car": ("vehicle.car", (4.6, 1.9, 1.6), (0.85, 1.1), 1.6, 2.2),
-    "truck": ("vehicle.truck", (9.5, 2.6, 3.4), (0.7, 0.8), 1.0, 1.8),
-    "bus": ("vehicle.bus.rigid", (12.0, 2.6, 3.2), (0.8, 0.9), 1.0, 1.6),
-    "bicycle": ("vehicle.bicycle", (1.8, 0.7, 1.4), (0.3, 0.45), 1.0, 1.5),
+
+@dataclass(frozen=True)
+class VehicleType:
+    """A kind of simulated vehicle: its nuScenes category, size and driving parameters."""
+
+    category: str
+    length_m: float
+    width_m: float
+    height_m: float
+    speed_factor_range: tuple[float, float]  # desired speed / speed limit, drawn uniformly per vehicle
+    max_accel_mps2: float  # IDM maximum acceleration a
+    comfort_decel_mps2: float  # IDM comfortable deceleration b
+
+
+VEHICLE_TYPES: dict[str, VehicleType] = {
+    "car": VehicleType("vehicle.car", 4.6, 1.9, 1.6, (0.85, 1.1), 1.6, 2.2),
+    "truck": VehicleType("vehicle.truck", 9.5, 2.6, 3.4, (0.7, 0.8), 1.0, 1.8),
+    "bus": VehicleType("vehicle.bus.rigid", 12.0, 2.6, 3.2, (0.8, 0.9), 1.0, 1.6),
+    "bicycle": VehicleType("vehicle.bicycle", 1.8, 0.7, 1.4, (0.3, 0.45), 1.0, 1.5),
 }
-PEDESTRIAN = ("human.pedestrian.adult", (0.7, 0.7, 1.75))
+PEDESTRIAN_CATEGORY = "human.pedestrian.adult"
+PEDESTRIAN_SIZE_M = (0.7, 0.7, 1.75)  # [m] (width, length, height)
 MIN_GAP_M = 2.0  # [m] IDM jam distance s0
 HEADWAY_S = 1.3  # [s] IDM time headway T
 LANE_CHANGE_S = 3.5  # [s] duration of a lane change
 POLITENESS = 0.3  # MOBIL p
-LC_THRESHOLD = 0.25  # [m/s^2] MOBIL switching threshold
-SAFE_DECEL = 4.0  # [m/s^2] MOBIL safety limit for the new follower
+LC_THRESHOLD_MPS2 = 0.25  # [m/s^2] MOBIL switching threshold
+SAFE_DECEL_MPS2 = 4.0  # [m/s^2] MOBIL safety limit for the new follower
 MERGE_LOOKAHEAD_M = 30.0  # [m] vehicles this close to a merge point take turns with the other incoming lanes
+LATERAL_ACCEL_MPS2 = 2.5  # [m/s^2] lateral acceleration drivers accept in a curve
+CURVE_DECEL_MPS2 = 1.5  # [m/s^2] braking drivers use to slow down before a curve
+CURVE_BIN_M = 5.0  # [m] bin length of the curve speed profile
+
+
+def curve_speed2_profile(lane: LaneGeom) -> list[float]:
+    """[m^2/s^2] per CURVE_BIN_M bin along a lane: the squared speed from which every curve later on the lane
+    can be taken (LATERAL_ACCEL_MPS2 in the curve, braking at CURVE_DECEL_MPS2 before it)."""
+    poses, s = lane.poses, lane.s
+    dyaw = np.abs(np.angle(np.exp(1j * np.diff(poses[:, 2]))))
+    curv = np.concatenate([dyaw / np.maximum(np.diff(s), 1e-6), [0.0]])
+    curv = np.maximum(curv, np.concatenate([[0.0], curv[:-1]]))
+    v_curve = np.minimum(lane.speed_limit_mps, np.sqrt(LATERAL_ACCEL_MPS2 / np.maximum(curv, 1e-6)))
+    # a coarse profile for anticipating curves: the lowest limit in each bin
+    edges = np.arange(0.0, lane.length_m + CURVE_BIN_M, CURVE_BIN_M)
+    bins = np.clip(np.searchsorted(edges, s, side="right") - 1, 0, len(edges) - 1)
+    v_bin = np.full(len(edges), float(lane.speed_limit_mps))
+    np.minimum.at(v_bin, bins, v_curve)
+    # anticipated limit: braking at CURVE_DECEL_MPS2 from any later bin's limit (backward pass)
+    v2 = v_bin**2
+    for i in range(len(v2) - 2, -1, -1):
+        v2[i] = min(v2[i], v2[i + 1] + 2 * CURVE_DECEL_MPS2 * CURVE_BIN_M)
+    return v2.tolist()
 
 
 @dataclass
 class Vehicle:
-    """A simulated vehicle on a lane: arc length s [m] along it, speed v [m/s], lateral offset during a lane change."""
+    """A simulated vehicle on a lane: arc length s_m along it, its speed, lateral offset during a lane change."""
 
     vid: int
-    kind: str
+    kind: str  # key of VEHICLE_TYPES
     lane: str
-    s: float
-    v: float
-    v_factor: float
+    s_m: float  # [m] arc length of the vehicle's centre along its lane
+    speed_mps: float
+    speed_factor: float  # desired speed / speed limit
     route: list[str] = field(default_factory=list)
-    a: float = 0.0
-    lc_d0: float = 0.0  # [m] lateral offset at the start of the current lane change
-    lc_t: float = LANE_CHANGE_S  # [s] time since the lane change began
-    lc_cooldown: float = 0.0  # [s]
+    accel_mps2: float = 0.0
+    lc_offset0_m: float = 0.0  # [m] lateral offset at the start of the current lane change
+    lc_elapsed_s: float = LANE_CHANGE_S  # [s] time since the lane change began
+    lc_cooldown_s: float = 0.0  # [s] time left before another lane change may start
     granted: str | None = None  # connector this vehicle may enter
     stopped_at_line: bool = False
     pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
     lc_from: str | None = None  # lane left by the current lane change (still partly occupied)
-    lc_ds: float = 0.0  # [m] arc length on lc_from minus arc length on the new lane, at the change
+    lc_ds_m: float = 0.0  # [m] arc length on lc_from minus arc length on the new lane, at the change
     wobble_m: float = 0.0  # [m] amplitude of the lane-keeping weave (nobody drives exactly on the centreline)
     wobble_radps: float = 1.0  # [rad/s] its angular frequency
     wobble_phase: float = 0.0  # [rad]
 
     @property
-    def length(self) -> float:
-        return VEHICLE_TYPES[self.kind][1][0]
+    def type(self) -> VehicleType:
+        return VEHICLE_TYPES[self.kind]
+
+    @property
+    def length_m(self) -> float:
+        return VEHICLE_TYPES[self.kind].length_m
 
 
 @dataclass
 class Pedestrian:
-    """A pedestrian walking a route (index into World.ped_paths) forth and back at `speed` [m/s]."""
+    """A pedestrian walking a route (index into World.ped_paths) forth and back at `speed_mps`."""
 
     pid: int
     path: int
-    s: float
-    direction: int
-    speed: float
-    pause: float = 0.0
+    s_m: float  # [m] distance along the route
+    direction: int  # +1 along the route, -1 back
+    speed_mps: float
+    pause_s: float = 0.0  # [s] time left standing at a route end
     pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
 class AgentState:
-    """One agent at one keyframe. x_m, y_m [m], yaw_rad [rad] world frame; speed [m/s]; size (w, l, h) [m]."""
+    """One agent at one keyframe. x_m, y_m [m], yaw_rad [rad] world frame; speed [m/s]; size_m (w, l, h) [m]."""
 
     aid: int
     category: str
@@ -91,37 +132,42 @@ class AgentState:
     y_m: float
     yaw_rad: float
     speed_mps: float
-    size: tuple[float, float, float]
+    size_m: tuple[float, float, float]
     parked: bool = False
 
 
-def _idm(v: float, v0: float, gap: float, dv: float, a_max: float, b: float) -> float:
-    """IDM acceleration [m/s^2] for speed v, desired speed v0, gap [m] to a leader approaching at dv = v - v_lead."""
-    v0 = max(v0, 0.1)
-    s_star = MIN_GAP_M + max(0.0, v * HEADWAY_S + v * dv / (2 * math.sqrt(a_max * b)))
-    return a_max * (1 - (v / v0) ** 4 - (s_star / max(gap, 0.1)) ** 2)
+def _idm(speed_mps: float, desired_mps: float, gap_m: float, closing_mps: float, max_accel_mps2: float,
+         comfort_decel_mps2: float) -> float:
+    """IDM acceleration [m/s^2] at a speed, with a desired speed, a gap to a leader approaching at closing_mps
+    (own speed minus the leader's)."""
+    desired_mps = max(desired_mps, 0.1)
+    s_star = MIN_GAP_M + max(0.0, speed_mps * HEADWAY_S
+                             + speed_mps * closing_mps / (2 * math.sqrt(max_accel_mps2 * comfort_decel_mps2)))
+    return max_accel_mps2 * (1 - (speed_mps / desired_mps) ** 4 - (s_star / max(gap_m, 0.1)) ** 2)
 
 
 class Traffic:
-    """The simulation state; `step()` advances 0.1 s, `snapshot()` lists every agent's state."""
+    """The simulation state; `step()` advances DT_S, `snapshot()` lists every agent's state."""
 
     def __init__(self, world: World, rng: np.random.Generator, parked_fraction: float = 0.45,
                  peds_per_path: int = 2) -> None:
         self.world = world
         self.rng = rng
-        self.t = 0.0
+        self.time_s = 0.0
         self.vehicles: dict[int, Vehicle] = {}
         self.next_id = 1
         self.on_lane: dict[str, list[Vehicle]] = {}
         self.reserved: dict[str, int] = {}  # connector -> vehicles granted to it, not yet on it
-        self.next_spawn = [float(rng.exponential(1.0 / sp.rate_per_s)) for sp in world.spawns]
+        # lane -> curve speed profile (curve_speed2_profile), computed once per world
+        self.curve_speed2 = {tok: curve_speed2_profile(lane) for tok, lane in world.lanes.items()}
+        self.next_spawn_s = [float(rng.exponential(1.0 / sp.rate_per_s)) for sp in world.spawns]
         self.parked: list[AgentState] = []
+        car = VEHICLE_TYPES["car"]
         for x, y, h in world.parking_slots:
             if rng.random() < parked_fraction:
-                cat, size, *_ = VEHICLE_TYPES["car"]
                 dx, dy, dh = rng.normal(0.0, 0.15), rng.normal(0.0, 0.15), rng.normal(0.0, 0.03)  # parked imperfectly
-                self.parked.append(AgentState(self._new_id(), cat, x + dx, y + dy, h + dh, 0.0,
-                                              (size[1], size[0], size[2]), True))
+                self.parked.append(AgentState(self._new_id(), car.category, x + dx, y + dy, h + dh, 0.0,
+                                              (car.width_m, car.length_m, car.height_m), True))
         self.peds: list[Pedestrian] = []
         for k, path in enumerate(world.ped_paths):
             total = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
@@ -147,19 +193,24 @@ class Traffic:
                 continue
             rate, mix = road_rate[lane.road]
             kinds, weights = zip(*mix)
-            s = float(rng.uniform(3.0, 20.0))
-            while s < lane.length_m - 8.0:
+            s_m = float(rng.uniform(3.0, 20.0))
+            while s_m < lane.length_m - 8.0:
                 kind = kinds[int(rng.choice(len(kinds), p=np.array(weights) / sum(weights)))]
-                params = VEHICLE_TYPES[kind]
-                v_factor = float(rng.uniform(*params[2]))
-                v = min(v_factor * lane.speed_limit_mps, math.sqrt(lane.anticipated_speed2(s)))
-                self._new_vehicle(kind, tok, s, v, v_factor)
-                s += max(params[1][0] + MIN_GAP_M + v * HEADWAY_S, float(rng.exponential(v / rate)))
+                vtype = VEHICLE_TYPES[kind]
+                speed_factor = float(rng.uniform(*vtype.speed_factor_range))
+                speed = min(speed_factor * lane.speed_limit_mps, math.sqrt(self._anticipated_speed2(tok, s_m)))
+                self._new_vehicle(kind, tok, s_m, speed, speed_factor)
+                s_m += max(vtype.length_m + MIN_GAP_M + speed * HEADWAY_S, float(rng.exponential(speed / rate)))
         self._index()
 
     def _new_id(self) -> int:
         self.next_id += 1
         return self.next_id - 1
+
+    def _anticipated_speed2(self, lane: str, s_m: float) -> float:
+        """[m^2/s^2] the squared speed at arc length s_m from which every curve ahead on `lane` can be taken."""
+        profile = self.curve_speed2[lane]
+        return profile[min(max(int(s_m / CURVE_BIN_M), 0), len(profile) - 1)]
 
     # ------------------------------------------------------------------ bookkeeping
     def _index(self) -> None:
@@ -167,14 +218,14 @@ class Traffic:
         self.ghosts: dict[str, list[Vehicle]] = {}  # lane -> vehicles still half in it while changing out
         for veh in self.vehicles.values():
             self.on_lane.setdefault(veh.lane, []).append(veh)
-            if veh.lc_from is not None and veh.lc_t < 0.6 * LANE_CHANGE_S:
+            if veh.lc_from is not None and veh.lc_elapsed_s < 0.6 * LANE_CHANGE_S:
                 self.ghosts.setdefault(veh.lc_from, []).append(veh)
         for lst in self.on_lane.values():
-            lst.sort(key=lambda v: v.s)
+            lst.sort(key=lambda v: v.s_m)
 
     def _extend_route(self, veh: Vehicle, horizon_m: float = 160.0) -> None:
         lanes = self.world.lanes
-        ahead = lanes[veh.lane].length_m - veh.s
+        ahead = lanes[veh.lane].length_m - veh.s_m
         last = veh.lane
         for tok in veh.route:
             ahead += lanes[tok].length_m
@@ -189,28 +240,28 @@ class Traffic:
             last = nxt
 
     # ------------------------------------------------------------------ perception
-    def _leader(self, veh: Vehicle, lane: str, s: float, route: list[str], horizon: float,
+    def _leader(self, veh: Vehicle, lane: str, s_m: float, route: list[str], horizon_m: float,
                 ignore: int | None = None) -> tuple[float, float]:
-        """(gap [m], leader speed [m/s]) ahead of arc length s on `lane` then `route`; (inf, 0) when free."""
+        """(gap [m], leader speed [m/s]) ahead of arc length s_m on `lane` then `route`; (inf, 0) when free."""
         lanes = self.world.lanes
-        offset = -s  # arc length from us to the start of the lane being searched
+        offset = -s_m  # arc length from us to the start of the lane being searched
         tokens = [lane] + route
         best_gap, best_v = math.inf, 0.0
         for n, tok in enumerate(tokens):
             for other in self.ghosts.get(tok, ()):
-                ghost_s = other.s + other.lc_ds
-                if other.vid in (veh.vid, ignore) or (n == 0 and ghost_s <= s):
+                ghost_s = other.s_m + other.lc_ds_m
+                if other.vid in (veh.vid, ignore) or (n == 0 and ghost_s <= s_m):
                     continue
-                gap = offset + ghost_s - (other.length + veh.length) / 2
+                gap = offset + ghost_s - (other.length_m + veh.length_m) / 2
                 if gap < best_gap:
-                    best_gap, best_v = gap, other.v
+                    best_gap, best_v = gap, other.speed_mps
             for other in self.on_lane.get(tok, ()):
                 if other.vid in (veh.vid, ignore):
                     continue
-                if n == 0 and other.s <= s:
+                if n == 0 and other.s_m <= s_m:
                     continue
-                gap = offset + other.s - (other.length + veh.length) / 2
-                return (gap, other.v) if gap < best_gap else (best_gap, best_v)
+                gap = offset + other.s_m - (other.length_m + veh.length_m) / 2
+                return (gap, other.speed_mps) if gap < best_gap else (best_gap, best_v)
             offset += lanes[tok].length_m
             if n + 1 < len(tokens):
                 # a merge: whoever is closer to the merge point goes first (zipper), the other follows it
@@ -219,16 +270,16 @@ class Traffic:
                     for other_lane in nxt.incoming:
                         if other_lane == tok:
                             continue
-                        ol = lanes[other_lane].length_m
+                        other_length = lanes[other_lane].length_m
                         for other in self.on_lane.get(other_lane, ()):
-                            d_other = ol - other.s
+                            d_other = other_length - other.s_m
                             if other.vid in (veh.vid, ignore) or d_other > MERGE_LOOKAHEAD_M:
                                 continue
                             if (d_other, other.vid) < (offset, veh.vid):
-                                gap = offset - d_other - (other.length + veh.length) / 2
+                                gap = offset - d_other - (other.length_m + veh.length_m) / 2
                                 if gap < best_gap:
-                                    best_gap, best_v = gap, other.v
-            if offset > horizon:
+                                    best_gap, best_v = gap, other.speed_mps
+            if offset > horizon_m:
                 break
         return best_gap, best_v
 
@@ -238,17 +289,17 @@ class Traffic:
             if self.reserved.get(tok) and not moving_only:
                 return False
             for other in self.on_lane.get(tok, ()):
-                if other.vid != me and s0 <= other.s <= s1 and (not moving_only or other.v > 2.0):
+                if other.vid != me and s0 <= other.s_m <= s1 and (not moving_only or other.speed_mps > 2.0):
                     return False
         return True
 
-    def _obstacles(self, veh: Vehicle, horizon: float) -> tuple[float, float]:
+    def _obstacles(self, veh: Vehicle, horizon_m: float) -> tuple[float, float]:
         """Distance [m] to the nearest place ahead where veh must stop, and the curve-limited desired speed."""
         lanes = self.world.lanes
-        v_des = veh.v_factor * lanes[veh.lane].speed_limit_mps
-        factor = min(1.0, veh.v_factor)
+        v_des = veh.speed_factor * lanes[veh.lane].speed_limit_mps
+        factor = min(1.0, veh.speed_factor)
         stop = math.inf
-        offset = -veh.s
+        offset = -veh.s_m
         tokens = [veh.lane] + veh.route
         last = len(tokens) - 1
         busy = self.crossing_busy
@@ -256,14 +307,14 @@ class Traffic:
             lane = lanes[tok]
             # curve speed: what still allows every curve ahead with comfortable braking
             if n == 0:
-                v2 = lane.anticipated_speed2(veh.s)
+                v2 = self._anticipated_speed2(tok, veh.s_m)
             else:
-                v2 = lane.anticip2[0] + 2 * CURVE_DECEL_MPS2 * (offset - 2.0 if offset > 2.0 else 0.0)
+                v2 = self.curve_speed2[tok][0] + 2 * CURVE_DECEL_MPS2 * (offset - 2.0 if offset > 2.0 else 0.0)
             v_lim = math.sqrt(v2) * factor
             if v_lim < v_des:
                 v_des = v_lim
             for s_in, _s_out, ci in lane.crossings:
-                if busy[ci] and offset + s_in - veh.length / 2 > 0.5 and offset + s_in - 1.5 < stop:
+                if busy[ci] and offset + s_in - veh.length_m / 2 > 0.5 and offset + s_in - 1.5 < stop:
                     stop = offset + s_in - 1.5
             if lane.stop != "none":
                 if n == last:
@@ -274,50 +325,50 @@ class Traffic:
                     if lanes[nxt].kind == "connector" and veh.granted != nxt and offset + lane.stop_s < stop:
                         stop = offset + lane.stop_s
             offset += lane.length_m
-            if offset > horizon:
+            if offset > horizon_m:
                 break
-        return stop - veh.length / 2, v_des
+        return stop - veh.length_m / 2, v_des
 
     # ------------------------------------------------------------------ one step
     def step(self) -> None:
-        world, lanes, rng = self.world, self.world.lanes, self.rng
+        lanes = self.world.lanes
         self._update_pedestrians()
         for veh in self.vehicles.values():
             self._extend_route(veh)
-            params = VEHICLE_TYPES[veh.kind]
-            a_max, b = params[3], params[4]
-            horizon = max(60.0, veh.v * 5 + 30)
-            gap, v_lead = self._leader(veh, veh.lane, veh.s, veh.route, horizon)
+            vtype = veh.type
+            a_max, b = vtype.max_accel_mps2, vtype.comfort_decel_mps2
+            horizon = max(60.0, veh.speed_mps * 5 + 30)
+            gap, v_lead = self._leader(veh, veh.lane, veh.s_m, veh.route, horizon)
             stop, v_des = self._obstacles(veh, horizon)
-            acc = _idm(veh.v, v_des, gap, veh.v - v_lead, a_max, b)
+            acc = _idm(veh.speed_mps, v_des, gap, veh.speed_mps - v_lead, a_max, b)
             if stop < math.inf:
-                acc = min(acc, _idm(veh.v, v_des, stop + MIN_GAP_M - 0.5, veh.v, a_max, b))
-            veh.a = max(acc, -8.0)
+                acc = min(acc, _idm(veh.speed_mps, v_des, stop + MIN_GAP_M - 0.5, veh.speed_mps, a_max, b))
+            veh.accel_mps2 = max(acc, -8.0)
             # junction entry: ask for the movement once close to the stop position
             cur = lanes[veh.lane]
             nxt = veh.route[0] if veh.route else None
             if nxt and lanes[nxt].kind == "connector" and cur.stop != "none" and veh.granted != nxt:
-                to_line = cur.stop_s - veh.s - veh.length / 2
-                if cur.stop == "stop" and to_line < 4.0 and veh.v < 0.5:
+                to_line = cur.stop_s - veh.s_m - veh.length_m / 2
+                if cur.stop == "stop" and to_line < 4.0 and veh.speed_mps < 0.5:
                     veh.stopped_at_line = True
-                ask = to_line < max(6.0, veh.v**2 / (2 * b) + 4.0)
+                ask = to_line < max(6.0, veh.speed_mps**2 / (2 * b) + 4.0)
                 if ask and (cur.stop != "stop" or veh.stopped_at_line) and self._zones_free(nxt, veh.vid):
                     veh.granted = nxt
                     self.reserved[nxt] = self.reserved.get(nxt, 0) + 1
         # MOBIL lane changes, staggered over vehicles (each considers once per second)
-        tick = int(round(self.t / DT_S))
+        tick = int(round(self.time_s / DT_S))
         for veh in list(self.vehicles.values()):
             if (veh.vid + tick) % 10 == 0:
                 self._consider_lane_change(veh)
         # integrate
         gone = []
         for veh in self.vehicles.values():
-            veh.v = max(0.0, veh.v + veh.a * DT_S)
-            veh.s += veh.v * DT_S
-            veh.lc_t += DT_S
-            veh.lc_cooldown -= DT_S
-            while veh.s > lanes[veh.lane].length_m:
-                veh.s -= lanes[veh.lane].length_m
+            veh.speed_mps = max(0.0, veh.speed_mps + veh.accel_mps2 * DT_S)
+            veh.s_m += veh.speed_mps * DT_S
+            veh.lc_elapsed_s += DT_S
+            veh.lc_cooldown_s -= DT_S
+            while veh.s_m > lanes[veh.lane].length_m:
+                veh.s_m -= lanes[veh.lane].length_m
                 if lanes[veh.lane].kind == "connector" and veh.granted == veh.lane:
                     veh.granted = None
                 if not veh.route:
@@ -336,50 +387,51 @@ class Traffic:
                 self.reserved[veh.granted] -= 1
         self._index()
         self._spawn()
-        self.t += DT_S
+        self.time_s += DT_S
 
-    def _new_vehicle(self, kind: str, lane: str, s: float, v: float, v_factor: float) -> Vehicle:
+    def _new_vehicle(self, kind: str, lane: str, s_m: float, speed_mps: float, speed_factor: float) -> Vehicle:
         rng = self.rng
-        veh = Vehicle(self._new_id(), kind, lane, s, v, v_factor, wobble_m=float(rng.uniform(0.05, 0.3)),
-                      wobble_radps=2 * math.pi / float(rng.uniform(5.0, 12.0)), wobble_phase=float(rng.uniform(0, 2 * math.pi)))
+        veh = Vehicle(self._new_id(), kind, lane, s_m, speed_mps, speed_factor, wobble_m=float(rng.uniform(0.05, 0.3)),
+                      wobble_radps=2 * math.pi / float(rng.uniform(5.0, 12.0)),
+                      wobble_phase=float(rng.uniform(0, 2 * math.pi)))
         veh.pose = self._vehicle_pose(veh)
         self.vehicles[veh.vid] = veh
         return veh
 
     def _vehicle_pose(self, veh: Vehicle) -> tuple[float, float, float]:
-        x, y, h = self.world.lanes[veh.lane].pose_at(veh.s)
-        amp = veh.wobble_m * min(1.0, veh.v / 5.0)  # a stopped car does not weave
+        x, y, h = self.world.lanes[veh.lane].pose_at(veh.s_m)
+        amp = veh.wobble_m * min(1.0, veh.speed_mps / 5.0)  # a stopped car does not weave
         if amp > 0:
-            arg = veh.wobble_radps * self.t + veh.wobble_phase
+            arg = veh.wobble_radps * self.time_s + veh.wobble_phase
             d = amp * math.sin(arg)
             x, y = x - d * math.sin(h), y + d * math.cos(h)
-            h = h + math.atan2(amp * veh.wobble_radps * math.cos(arg), max(veh.v, 1.0))
-        if veh.lc_t < LANE_CHANGE_S:
-            f = veh.lc_t / LANE_CHANGE_S
-            d = veh.lc_d0 * 0.5 * (1 + math.cos(math.pi * f))
-            dd = -veh.lc_d0 * 0.5 * math.pi / LANE_CHANGE_S * math.sin(math.pi * f)  # [m/s]
+            h = h + math.atan2(amp * veh.wobble_radps * math.cos(arg), max(veh.speed_mps, 1.0))
+        if veh.lc_elapsed_s < LANE_CHANGE_S:
+            f = veh.lc_elapsed_s / LANE_CHANGE_S
+            d = veh.lc_offset0_m * 0.5 * (1 + math.cos(math.pi * f))
+            dd = -veh.lc_offset0_m * 0.5 * math.pi / LANE_CHANGE_S * math.sin(math.pi * f)  # [m/s]
             x, y = x - d * math.sin(h), y + d * math.cos(h)
-            h = h + math.atan2(dd, max(veh.v, 1.0))
+            h = h + math.atan2(dd, max(veh.speed_mps, 1.0))
         return (x, y, h)
 
     def _consider_lane_change(self, veh: Vehicle) -> None:
         lanes = self.world.lanes
         cur = lanes[veh.lane]
-        if veh.kind == "bicycle" or veh.lc_t < LANE_CHANGE_S or veh.lc_cooldown > 0 or cur.kind != "lane":
+        if veh.kind == "bicycle" or veh.lc_elapsed_s < LANE_CHANGE_S or veh.lc_cooldown_s > 0 or cur.kind != "lane":
             return
         ends = cur.stop == "end" or (veh.route and lanes[veh.route[-1]].stop == "end" and not lanes[veh.route[-1]].outgoing)
-        remaining = cur.length_m - veh.s + sum(lanes[t].length_m for t in veh.route[:1])
-        if not ends and (veh.route and lanes[veh.route[0]].kind == "connector") and cur.length_m - veh.s < 40:
+        remaining = cur.length_m - veh.s_m + sum(lanes[t].length_m for t in veh.route[:1])
+        if not ends and (veh.route and lanes[veh.route[0]].kind == "connector") and cur.length_m - veh.s_m < 40:
             return
-        params = VEHICLE_TYPES[veh.kind]
-        a_max, b = params[3], params[4]
+        vtype = veh.type
+        a_max, b = vtype.max_accel_mps2, vtype.comfort_decel_mps2
         _, v_des = self._obstacles(veh, 60.0)
-        gap, v_lead = self._leader(veh, veh.lane, veh.s, veh.route, 120.0)
-        a_cur = _idm(veh.v, v_des, gap, veh.v - v_lead, a_max, b)
+        gap, v_lead = self._leader(veh, veh.lane, veh.s_m, veh.route, 120.0)
+        a_cur = _idm(veh.speed_mps, v_des, gap, veh.speed_mps - v_lead, a_max, b)
         if ends:
             stop, _ = self._obstacles(veh, 200.0)
             if stop < math.inf:
-                a_cur = min(a_cur, _idm(veh.v, v_des, stop + 1.5, veh.v, a_max, b))
+                a_cur = min(a_cur, _idm(veh.speed_mps, v_des, stop + 1.5, veh.speed_mps, a_max, b))
         best = None
         for side, target in (("left", cur.left), ("right", cur.right)):
             if target is None:
@@ -396,75 +448,77 @@ class Traffic:
                 lead_gap, lead_v = self._leader(veh, target, s_new, rest, 120.0)
             follower = None
             for other in self.on_lane.get(target, ()):
-                if other.s <= s_new:
+                if other.s_m <= s_new:
                     follower = other
             if lead_gap < 1.0:
                 continue
-            a_new = _idm(veh.v, v_des, lead_gap, veh.v - lead_v, a_max, b)
+            a_new = _idm(veh.speed_mps, v_des, lead_gap, veh.speed_mps - lead_v, a_max, b)
             if tl.stop == "end" and not tl.outgoing:
                 continue
             gain_f = 0.0
             if follower is not None:
-                fp = VEHICLE_TYPES[follower.kind]
-                f_gap = s_new - follower.s - (veh.length + follower.length) / 2
+                ftype = follower.type
+                f_gap = s_new - follower.s_m - (veh.length_m + follower.length_m) / 2
                 if f_gap < 1.0:
                     continue
-                fv_des = follower.v_factor * tl.speed_limit_mps
-                f_old_gap, f_old_v = self._leader(follower, target, follower.s, [], 120.0, ignore=veh.vid)
-                a_f_old = _idm(follower.v, fv_des, f_old_gap, follower.v - f_old_v, fp[3], fp[4])
-                a_f_new = _idm(follower.v, fv_des, f_gap, follower.v - veh.v, fp[3], fp[4])
-                if a_f_new < -SAFE_DECEL:
+                fv_des = follower.speed_factor * tl.speed_limit_mps
+                f_old_gap, f_old_v = self._leader(follower, target, follower.s_m, [], 120.0, ignore=veh.vid)
+                a_f_old = _idm(follower.speed_mps, fv_des, f_old_gap, follower.speed_mps - f_old_v,
+                               ftype.max_accel_mps2, ftype.comfort_decel_mps2)
+                a_f_new = _idm(follower.speed_mps, fv_des, f_gap, follower.speed_mps - veh.speed_mps,
+                               ftype.max_accel_mps2, ftype.comfort_decel_mps2)
+                if a_f_new < -SAFE_DECEL_MPS2:
                     continue
                 gain_f = a_f_new - a_f_old
             incentive = a_new - a_cur + POLITENESS * gain_f + (0.1 if side == "right" else 0.0)
             if ends:
                 incentive += 1.0 + 3.0 * max(0.0, 1.0 - remaining / 150.0)
-            if incentive > LC_THRESHOLD and (best is None or incentive > best[0]):
+            if incentive > LC_THRESHOLD_MPS2 and (best is None or incentive > best[0]):
                 best = (incentive, target, s_new)
         if best is None:
             return
         _, target, s_new = best
         tl = lanes[target]
         x, y, h = tl.pose_at(s_new)
-        d0 = -(veh.pose[0] - x) * math.sin(h) + (veh.pose[1] - y) * math.cos(h)
+        offset0 = -(veh.pose[0] - x) * math.sin(h) + (veh.pose[1] - y) * math.cos(h)
         if veh.granted and self.reserved.get(veh.granted):
             self.reserved[veh.granted] -= 1
         veh.granted = None
         old_list = self.on_lane.get(veh.lane, [])
         if veh in old_list:
             old_list.remove(veh)
-        veh.lc_from, veh.lc_ds = veh.lane, veh.s - s_new
+        veh.lc_from, veh.lc_ds_m = veh.lane, veh.s_m - s_new
         self.ghosts.setdefault(veh.lane, []).append(veh)
-        veh.lane, veh.s, veh.route = target, s_new, []
-        veh.lc_d0, veh.lc_t, veh.lc_cooldown = d0, 0.0, LANE_CHANGE_S + 3.0
+        veh.lane, veh.s_m, veh.route = target, s_new, []
+        veh.lc_offset0_m, veh.lc_elapsed_s, veh.lc_cooldown_s = offset0, 0.0, LANE_CHANGE_S + 3.0
         new_list = self.on_lane.setdefault(target, [])
-        new_list.insert(bisect.bisect_left([v.s for v in new_list], s_new), veh)
+        new_list.insert(bisect.bisect_left([v.s_m for v in new_list], s_new), veh)
 
     def _spawn(self) -> None:
         lanes = self.world.lanes
         for k, sp in enumerate(self.world.spawns):
-            if self.t < self.next_spawn[k]:
+            if self.time_s < self.next_spawn_s[k]:
                 continue
-            self.next_spawn[k] = self.t + float(self.rng.exponential(1.0 / sp.rate_per_s))
+            self.next_spawn_s[k] = self.time_s + float(self.rng.exponential(1.0 / sp.rate_per_s))
             kinds, weights = zip(*sp.mix)
             kind = kinds[int(self.rng.choice(len(kinds), p=np.array(weights) / sum(weights)))]
-            params = VEHICLE_TYPES[kind]
+            vtype = VEHICLE_TYPES[kind]
             first = self.on_lane.get(sp.lane, [])
             lane = lanes[sp.lane]
-            v_factor = float(self.rng.uniform(*params[2]))
-            v = v_factor * lane.speed_limit_mps * float(self.rng.uniform(0.7, 1.0))
+            speed_factor = float(self.rng.uniform(*vtype.speed_factor_range))
+            speed = speed_factor * lane.speed_limit_mps * float(self.rng.uniform(0.7, 1.0))
             if first:
-                gap = first[0].s - first[0].length / 2 - params[1][0] / 2
-                if gap < 8.0 + v * 1.0:
+                gap = first[0].s_m - first[0].length_m / 2 - vtype.length_m / 2
+                if gap < 8.0 + speed * 1.0:
                     continue  # no room: this arrival is skipped
-                v = min(v, first[0].v + 2.0)
-            veh = self._new_vehicle(kind, sp.lane, params[1][0] / 2, v, v_factor)
+                speed = min(speed, first[0].speed_mps + 2.0)
+            veh = self._new_vehicle(kind, sp.lane, vtype.length_m / 2, speed, speed_factor)
             self.on_lane.setdefault(sp.lane, []).insert(0, veh)
 
     # ------------------------------------------------------------------ pedestrians
-    def _ped_xy(self, ped: Pedestrian) -> tuple[float, float, float]:
+    def _ped_pose(self, ped: Pedestrian) -> tuple[float, float, float]:
         path, cum = self.world.ped_paths[ped.path], self._path_cum[ped.path]
-        s = min(max(ped.s, 0.0), cum[-1])
+        s = min(max(ped.s_m, 0.0), cum[-1])
         i = min(int(np.searchsorted(cum, s, side="right")) - 1, len(cum) - 2)
         f = (s - cum[i]) / max(cum[i + 1] - cum[i], 1e-9)
         p = path[i] + f * (path[i + 1] - path[i])
@@ -476,15 +530,15 @@ class Traffic:
         for tok in self.world.crossings[ci].lanes:
             s_in, s_out = next((c[0], c[1]) for c in lanes[tok].crossings if c[2] == ci)
             for other in self.on_lane.get(tok, ()):
-                front, rear = other.s + other.length / 2, other.s - other.length / 2
+                front, rear = other.s_m + other.length_m / 2, other.s_m - other.length_m / 2
                 if rear < s_out + 0.5 and front > s_in - 0.5:
                     return False  # a car stands on the crosswalk
-                if front <= s_in - 0.5 and s_in - front < 4.0 + other.v * 4.0:
+                if front <= s_in - 0.5 and s_in - front < 4.0 + other.speed_mps * 4.0:
                     return False  # one arrives within ~4 s
             for up in lanes[tok].incoming:
                 for other in self.on_lane.get(up, ()):
-                    dist = lanes[up].length_m - other.s - other.length / 2 + s_in
-                    if dist < 4.0 + other.v * 4.0:
+                    dist = lanes[up].length_m - other.s_m - other.length_m / 2 + s_in
+                    if dist < 4.0 + other.speed_mps * 4.0:
                         return False
         return True
 
@@ -493,21 +547,21 @@ class Traffic:
         for ped in self.peds:
             ci, s_in, s_out = self.world.ped_path_crossing[ped.path]
             total = self._path_cum[ped.path][-1]
-            if ped.pause > 0:
-                ped.pause -= DT_S
+            if ped.pause_s > 0:
+                ped.pause_s -= DT_S
             else:
-                new_s = ped.s + ped.direction * ped.speed * DT_S
-                entering = (ped.direction > 0 and ped.s <= s_in < new_s) or (ped.direction < 0 and ped.s >= s_out > new_s)
+                new_s = ped.s_m + ped.direction * ped.speed_mps * DT_S
+                entering = (ped.direction > 0 and ped.s_m <= s_in < new_s) or (ped.direction < 0 and ped.s_m >= s_out > new_s)
                 if entering and not self._crossing_clear_of_cars(ci):
-                    new_s = ped.s  # wait at the curb
-                ped.s = new_s
-                if ped.s <= 0 or ped.s >= total:
-                    ped.s = min(max(ped.s, 0.0), total)
+                    new_s = ped.s_m  # wait at the curb
+                ped.s_m = new_s
+                if ped.s_m <= 0 or ped.s_m >= total:
+                    ped.s_m = min(max(ped.s_m, 0.0), total)
                     ped.direction *= -1
-                    ped.pause = float(self.rng.uniform(0.0, 6.0))
-            if s_in < ped.s < s_out:  # on the crossing (one waiting at the curb does not block it)
+                    ped.pause_s = float(self.rng.uniform(0.0, 6.0))
+            if s_in < ped.s_m < s_out:  # on the crossing (one waiting at the curb does not block it)
                 busy[ci] = True
-            ped.pose = self._ped_xy(ped)
+            ped.pose = self._ped_pose(ped)
         self.crossing_busy = busy
 
     # ------------------------------------------------------------------ output
@@ -515,11 +569,12 @@ class Traffic:
         """Every agent now: moving vehicles, parked cars and pedestrians."""
         out = list(self.parked)
         for veh in self.vehicles.values():
-            cat, (length, width, height), *_ = VEHICLE_TYPES[veh.kind]
+            vtype = veh.type
             x, y, h = veh.pose
-            out.append(AgentState(veh.vid, cat, x, y, h, veh.v, (width, length, height)))
+            out.append(AgentState(veh.vid, vtype.category, x, y, h, veh.speed_mps,
+                                  (vtype.width_m, vtype.length_m, vtype.height_m)))
         for ped in self.peds:
             x, y, h = ped.pose
-            cat, (length, width, height) = PEDESTRIAN
-            out.append(AgentState(ped.pid, cat, x, y, h, ped.speed if ped.pause <= 0 else 0.0, (width, length, height)))
+            out.append(AgentState(ped.pid, PEDESTRIAN_CATEGORY, x, y, h, ped.speed_mps if ped.pause_s <= 0 else 0.0,
+                                  PEDESTRIAN_SIZE_M))
         return out

@@ -3,7 +3,12 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
+import tempfile
+import traceback
+from datetime import datetime
+from pathlib import Path
 
 from predictors.kinds import KINDS as TRAINABLE
 from predictors.kinds import PROFILE_NAMES
@@ -11,6 +16,7 @@ from predictors.trajectory_sets import EPSILON_TO_MODES
 from scenarios.highway.envs import ACTION_SPACES, ENV_NAMES
 from scenarios.nuscenes_format import SPLITS
 from simeval.errors import UserError
+from simeval.paths import cache_dir
 from simeval.predictor import names as predictor_names
 
 DEFAULT_WORKERS = max(1, min(4, os.cpu_count() or 1))  # parallel processes: the CPU cores, at most 4
@@ -34,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Evaluate trajectory predictors (image, text and joint CoverNet models, physics baselines) "
         "open loop on nuScenes and closed loop as driving policies in highway-env and nuScenes log replay.",
     )
+    parser.add_argument("--debug", action="store_true", help="print the traceback of an unexpected error (it goes to a log file otherwise)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     p = sub.add_parser("nuscenes", help="open-loop nuScenes metrics (the paper's Table I) and the closed-loop replay table",
@@ -50,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default cpu)")
     p.add_argument("--offroad", action="store_true", help="also compute the devkit's OffRoadRate (slow: rasterizes whole maps)")
     p.add_argument("--open-loop-only", action="store_true", help="skip the closed-loop nuScenes-replay table")
+    p.add_argument("--overwrite", action="store_true", help="replace the results an earlier run left in --out")
 
     p = sub.add_parser("highway", help="closed-loop episodes in highway-env: collisions, off-road, progress",
                        description="Drive a predictor as a policy in highway-env and report collisions, off-road driving, "
@@ -65,6 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"episodes run in N parallel processes, same results as serial (default {DEFAULT_WORKERS}: the CPU cores, at most 4)")
     p.add_argument("--out", metavar="DIR", help="output folder for episodes.jsonl and the summary (default runs/<timestamp>)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out, skipping finished episodes")
+    p.add_argument("--overwrite", action="store_true", help="replace the results an earlier run left in --out")
+    p.add_argument("--retry-errors", action="store_true", help="with --resume: run again the episodes that recorded an error")
 
     p = sub.add_parser("train", help="train an image, text, text-discrete or joint predictor",
                        description="Train a CoverNet-style predictor on a nuScenes(-format) training split; the best model "
@@ -95,7 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     g = dsub.add_parser("generate", help="write a dataset in the genuine nuScenes format",
                         description="Simulate traffic (IDM + MOBIL) on a generated road network and write it as nuScenes tables, "
                         "map expansion and prediction splits, loadable by the unmodified nuscenes-devkit.")
-    g.add_argument("--out", required=True, metavar="DIR", help="dataroot to write")
+    g.add_argument("--out", required=True, metavar="DIR", help="dataroot to write (an empty or new folder)")
+    g.add_argument("--overwrite", action="store_true", help="write into a non-empty folder, replacing the files generated there")
     g.add_argument("--scenes", type=int, metavar="N", help="number of scenes (default: the embedded default's size)")
     g.add_argument("--seed", type=int, default=0, metavar="S", help="random seed; the same seed writes byte-identical files (default 0)")
     g.add_argument("--workers", type=int, default=DEFAULT_WORKERS, metavar="N",
@@ -137,20 +148,83 @@ def _command(name: str):
     return command.run
 
 
+POSITIVE = ("limit", "batch_size", "episodes", "workers", "max_train", "max_val", "epochs", "scenes")
+
+
+def validate(args: argparse.Namespace) -> None:
+    """Checks of the options that do not need the data, before any work (UserError -> one line, exit 2)."""
+    for name in POSITIVE:
+        value = getattr(args, name, None)
+        if value is not None and value < 1:
+            raise UserError(f"--{name.replace('_', '-')} {value}: must be at least 1")
+    if getattr(args, "seed", None) is not None and args.seed < 0:
+        raise UserError(f"--seed {args.seed}: must be 0 or more (environment and dataset seeds are non-negative)")
+    device = getattr(args, "device", None)
+    if device is not None:
+        check_device(device)
+
+
+def check_device(device: str) -> None:
+    """UserError unless `device` is cpu, or cuda[:N] with that CUDA device present."""
+    kind, _, index = device.partition(":")
+    if kind == "cpu" and not index:
+        return
+    if kind != "cuda" or (index and not index.isdigit()):
+        raise UserError(f"--device {device}: expected cpu, cuda or cuda:N")
+    import torch
+
+    if not torch.cuda.is_available():
+        raise UserError(f"--device {device}: no CUDA device is available here (use --device cpu)")
+    if index and int(index) >= torch.cuda.device_count():
+        raise UserError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+
+
+def _sigterm(signum, frame) -> None:
+    raise KeyboardInterrupt  # SIGTERM ends a run as Ctrl-C does: workers stopped, exit 130
+
+
+def _log_traceback(command: str) -> Path | None:
+    """Write the current exception's traceback to a log file under the cache folder (a temp folder if that fails)."""
+    text = traceback.format_exc()
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    for folder in (lambda: cache_dir() / "logs", lambda: Path(tempfile.gettempdir()) / "simeval-logs"):
+        try:
+            path = folder() / f"{command}-{stamp}-{os.getpid()}.log"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(text)
+            return path
+        except OSError:
+            continue
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 2
+    previous = signal.signal(signal.SIGTERM, _sigterm)
     try:
+        validate(args)
         return int(_command(args.command)(args) or 0)
     except UserError as exc:
         print(f"simeval {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"simeval {args.command}: interrupted; results written so far are kept", file=sys.stderr)
+        print(f"simeval {args.command}: interrupted; results written so far are kept (rerun with --resume where "
+              "the command has it)", file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001 -- a traceback on the terminal is never the interface
+        if args.debug:
+            raise
+        log = _log_traceback(args.command)
+        where = f"the traceback is in {log}" if log else "no log could be written"
+        print(f"simeval {args.command}: unexpected error: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+              f" ({where}; --debug prints it)", file=sys.stderr)
+        return 1
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -3,23 +3,39 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from pathlib import Path
 from typing import Any, Sequence
 
 from simeval.app.episodes import EpisodeSpec, run_highway_episode
+from simeval.storage import write_atomic
 
 
 
-def read_episodes(path: Path) -> list[dict[str, Any]]:
-    """Rows of an episodes.jsonl; a torn last line (interrupted write) is ignored."""
-    rows = []
+ROW_KEYS = ("policy", "env", "action", "seed")  # what identifies an episode row
+
+
+def read_episodes(path: Path, warn: bool = False) -> list[dict[str, Any]]:
+    """Rows of an episodes.jsonl; damaged lines (a torn last line from an interrupted write, or anything that is
+    not a JSON object with the episode keys) are skipped, and with `warn` reported on stderr by line number."""
+    rows: list[dict[str, Any]] = []
     if not path.exists():
         return rows
-    for line in path.read_text().splitlines():
+    damaged: list[int] = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
         try:
-            rows.append(json.loads(line))
+            row = json.loads(line)
         except json.JSONDecodeError:
+            damaged.append(number)
             continue
+        if not isinstance(row, dict) or not all(k in row for k in ROW_KEYS):
+            damaged.append(number)
+            continue
+        rows.append(row)
+    if damaged and warn:
+        shown = ", ".join(map(str, damaged[:10])) + (", ..." if len(damaged) > 10 else "")
+        print(f"simeval: {path}: skipped {len(damaged)} damaged line(s) (line {shown}); "
+              "their episodes run again", file=sys.stderr)
     return rows
 
 
@@ -30,24 +46,23 @@ def _worker_init() -> None:
 
 
 def run_episodes(specs: Sequence[EpisodeSpec], out_path: Path, workers: int = 1, resume: bool = False,
-                 progress: bool = True) -> list[dict[str, Any]]:
+                 progress: bool = True, retry_errors: bool = False) -> list[dict[str, Any]]:
     """Run specs, appending each finished row to `out_path` (JSON lines) at once, in spec order.
 
-    resume=True skips specs whose row is already in the file (torn last line dropped first).
+    resume=True skips specs whose row is already in the file (damaged lines dropped and reported first);
+    retry_errors=True also runs again the specs whose row recorded an error.
     workers > 1 runs episodes in worker processes (forkserver); rows are written in spec order, so the file is the
     same as a serial run's. Returns every row of the file that matches a spec.
     """
     from tqdm import tqdm
 
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    done_rows = read_episodes(out_path) if resume else []
-    if not resume and out_path.exists():
-        out_path.unlink()
-    # rewrite cleanly so a torn last line cannot corrupt what follows
-    with open(out_path, "w") as fh:
-        for r in done_rows:
-            fh.write(json.dumps(r) + "\n")
-    done = {(r["policy"], r["env"], r["action"], r["seed"]) for r in done_rows}
+    done_rows = read_episodes(out_path, warn=True) if resume else []
+    if retry_errors:
+        done_rows = [r for r in done_rows if not r.get("error")]
+    # rewritten atomically, so a damaged line cannot corrupt what follows and a crash here loses nothing
+    write_atomic(out_path, "".join(json.dumps(r) + "\n" for r in done_rows))
+    done = {tuple(r[k] for k in ROW_KEYS) for r in done_rows}
     todo = [s for s in specs if s.key not in done]
     bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc="episodes", unit="ep", disable=not progress)
 
@@ -77,6 +92,6 @@ def run_episodes(specs: Sequence[EpisodeSpec], out_path: Path, workers: int = 1,
     finally:
         bar.close()
     wanted = {s.key for s in specs}
-    return [r for r in read_episodes(out_path) if (r["policy"], r["env"], r["action"], r["seed"]) in wanted]
+    return [r for r in read_episodes(out_path) if tuple(r[k] for k in ROW_KEYS) in wanted]
 
 

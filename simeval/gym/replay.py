@@ -21,7 +21,7 @@ from gymnasium import spaces
 
 from scenarios.nuscenes import NuScenesSource, quaternion_yaw_rad, scene_at
 from simeval.closed_loop import is_offroad
-from simeval.dynamics import action_to_controls, bicycle_step, yaw_rate_radps
+from simeval.dynamics import action_to_controls, checked_action, bicycle_step, yaw_rate_radps
 from simeval.geometry import box_polygon, world_to_agent, wrap_angle, yaw_world_to_agent
 from simeval.gym.wrappers import scene_observation, scene_observation_space
 from simeval.scene import FUTURE_STEPS, HISTORY_HZ, HISTORY_S, OtherAgent, Pose, Scene, TargetAgent
@@ -92,6 +92,12 @@ class NuScenesReplay(gym.Env):
     source: a scenarios.nuscenes.NuScenesSource (default: the embedded dataset's `split`).
     token:  the prediction token `instance_sample` whose agent is the ego; None picks one of
             `replay_starts(source)` with the reset seed (or `options={"token": ...}` at reset).
+
+    Reward, for reinforcement-learning users (simeval's own scores ignore it and use
+    `simeval.closed_loop`): progress along the ego's heading in the step / 10 m, -1 for a collision,
+    -0.1 while off the drivable area. info: collision, offroad, time_s, token, distance_to_logged_ego_m.
+    Actions are highway-env's ContinuousAction, float32 (2,) in [-1, 1]; anything else raises ValueError
+    before the state changes.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 1 / POLICY_DT_S}
@@ -180,7 +186,7 @@ class NuScenesReplay(gym.Env):
 
     # ---------------------------------------------------------------- dynamics
     def step(self, action):
-        accel, steering_left = action_to_controls(action)
+        accel, steering_left = action_to_controls(checked_action(action, self.action_space))
         collision = False
         x0, y0 = self.state[0], self.state[1]
         for _ in range(int(round(POLICY_DT_S / SIM_DT_S))):

@@ -8,6 +8,7 @@ import numpy as np
 from gymnasium import spaces
 
 from scenarios.highway import SceneTracker, make_env
+from simeval.dynamics import checked_action
 from simeval.representations import DEFAULT_CONFIG, bezier_prompt, rasterize
 from simeval.scene import Scene
 
@@ -55,7 +56,22 @@ class SceneObservation(gym.ObservationWrapper):
         return scene_observation(self.scene)
 
 
+class CheckedAction(gym.ActionWrapper):
+    """Refuses actions outside the action space's shape, None and NaN / inf with a ValueError, before the env steps.
+
+    highway-env itself would clip a NaN into the state (which then never recovers) or broadcast a wrong shape.
+    """
+
+    def action(self, action):
+        space = self.action_space
+        if isinstance(space, spaces.Box):
+            return checked_action(action, space).astype(space.dtype)
+        if action is None or not space.contains(np.int64(action) if np.ndim(action) == 0 else action):
+            raise ValueError(f"action {action!r} is not in {space}")
+        return action
+
+
 def make_highway(env: str = "highway-fast-v0", render_mode: str | None = None, config: dict | None = None,
                  action: str = "continuous") -> SceneObservation:
-    """Entry point of `simeval/Highway-v0`: a highway-env environment (continuous actions) with SceneObservation."""
-    return SceneObservation(make_env(env, action=action, render_mode=render_mode, config=config))
+    """Entry point of `simeval/Highway-v0`: a highway-env environment with checked actions and SceneObservation."""
+    return SceneObservation(CheckedAction(make_env(env, action=action, render_mode=render_mode, config=config)))

@@ -16,20 +16,6 @@ from simeval.scene import Pose, Scene, TargetAgent
 from simeval.submission import SubmissionWriter, load_submission, submission_record, validate_records
 
 
-@pytest.fixture(autouse=True, scope="module")
-def isolated_cache(tmp_path_factory):
-    """Trajectory sets and feature caches these tests build go to a temporary SIMEVAL_HOME, not the user's."""
-    import os
-
-    old = os.environ.get("SIMEVAL_HOME")
-    os.environ["SIMEVAL_HOME"] = str(tmp_path_factory.mktemp("simeval_home"))
-    yield
-    if old is None:
-        os.environ.pop("SIMEVAL_HOME", None)
-    else:
-        os.environ["SIMEVAL_HOME"] = old
-
-
 def toy_scene(yaw=0.6):
     future = np.stack([np.linspace(0.2, 1.0, 12), np.arange(1, 13) * 1.5], axis=1)
     return Scene(target=TargetAgent("vehicle.car", 3.0, 0.0, 0.0, 4.5, 1.9), pose=Pose(400.0, 900.0, yaw),
@@ -138,13 +124,6 @@ class JitterPredictor:
         return 0
 
 
-@pytest.fixture(scope="module")
-def val_source(small_dataroot):
-    from scenarios.nuscenes import NuScenesSource
-
-    return NuScenesSource(dataroot=str(small_dataroot), version="v1.0-trainval", split="val")
-
-
 def test_end_to_end_parity_with_devkit_compute_metrics(val_source, tmp_path):
     from simeval.app.commands.nuscenes import run_model
 
@@ -155,7 +134,7 @@ def test_end_to_end_parity_with_devkit_compute_metrics(val_source, tmp_path):
     assert_equals_devkit(records, val_source.helper, result.devkit)
 
 
-def test_cli_limit_writes_table_metrics_and_submission(small_dataroot, tmp_path, capsys):
+def test_cli_limit_writes_table_metrics_and_submission(small_dataroot, val_source, tmp_path, capsys):
     from simeval.app.cli import main
 
     out = tmp_path / "run"
@@ -171,11 +150,7 @@ def test_cli_limit_writes_table_metrics_and_submission(small_dataroot, tmp_path,
         DevkitPrediction.deserialize(rec)  # Prediction.is_valid
     meta, results = read_metrics_json(out / "metrics.json")
     assert meta["tokens"] == 25 and meta["split"] == "val" and results[0].samples == 25
-    from nuscenes import NuScenes
-    from nuscenes.prediction import PredictHelper
-
-    helper = PredictHelper(NuScenes("v1.0-trainval", dataroot=str(small_dataroot), verbose=False))
-    assert_equals_devkit(records, helper, results[0].devkit)
+    assert_equals_devkit(records, val_source.helper, results[0].devkit)
     with open(out / "metrics.csv") as f:
         row = next(csv.DictReader(f))
     assert float(row["minADE_1"]) == pytest.approx(results[0].metrics["MinADEK_1"])
@@ -249,12 +224,12 @@ def test_checkpoint_for_another_trajectory_set_is_refused(small_dataroot, tmp_pa
     assert rc == 2 and "trajectory set" in err[-1] and "5 modes" in err[-1]
 
 
-def test_checkpoint_on_this_data_evaluates_multimode_with_devkit_parity(small_dataroot, val_source, tmp_path, capsys):
-    from simeval.app.zoo import open_source as training_source
+def test_checkpoint_on_this_data_evaluates_multimode_with_devkit_parity(small_dataroot, val_source, train_source, tmp_path,
+                                                                       capsys):
     from predictors.trajectory_sets import trajectory_set_for
     from simeval.app.cli import main
 
-    tset = trajectory_set_for(training_source(str(small_dataroot), "v1.0-trainval", "train"), modes=64)
+    tset = trajectory_set_for(train_source, modes=64)  # the set the command finds for this dataroot's train split
     ckpt = text_checkpoint(tmp_path / "ckpt", tset.trajectories)
     out = tmp_path / "run"
     rc = main(["nuscenes", "--model", "text", "--checkpoint", str(ckpt), "--dataroot", str(small_dataroot),

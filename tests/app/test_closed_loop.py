@@ -104,7 +104,11 @@ def test_an_episode_that_raises_is_recorded_and_the_run_goes_on(tmp_path):
 @pytest.mark.parametrize("env_name", ["merge-v0", "roundabout-v0", "intersection-v0", "racetrack-v0"])
 def test_every_environment_runs_with_continuous_actions(env_name):
     row = run_highway_episode(EpisodeSpec("cv", env=env_name, max_steps=3))
-    assert row["error"] is None and row["steps"] >= 1
+    assert row["error"] is None and not row["collision"]
+    # no crash in 1.5 s: the episode runs exactly max_steps policy steps at the env's policy frequency
+    frequency = make_env(env_name).unwrapped.config["policy_frequency"]
+    assert row["steps"] == 3 and row["length_s"] == pytest.approx(3 / frequency)
+    assert row["progress_m"] > 0.0
 
 
 def test_meta_actions_drive_too():
@@ -162,19 +166,33 @@ class LogFollower:
         return [Prediction(s.future_xy[None], np.ones(1)) for s in scenes]
 
 
-def test_replay_table_with_a_log_following_policy_stays_on_the_log(small_dataroot):
-    from scenarios.nuscenes import NuScenesSource
+def _remaining_keyframes(source, token: str) -> int:
+    """How many later keyframes the agent of `token` has in its log: the policy steps a replay episode lasts."""
+    ann = source.helper.get_sample_annotation(*token.split("_"))
+    n = 0
+    while ann["next"]:
+        ann = source.nusc.get("sample_annotation", ann["next"])
+        n += 1
+    return n
+
+
+def test_replay_table_with_a_log_following_policy_stays_on_the_log(val_source):
     from simeval.gym.replay import replay_starts
 
-    source = NuScenesSource(dataroot=small_dataroot, version="v1.0-trainval", split="val")
+    source = val_source
     rows, summary = replay_table(LogFollower(), source, progress=False)
     assert len(rows) == len(replay_starts(source)) == len({source.nusc.get("sample", t.split("_")[1])["scene_token"]
                                                             for t in source.tokens})
     assert all(r["error"] is None for r in rows), rows
     assert summary["collision_rate"] == 0.0 and summary["drivable_area_compliance"] == 1.0
+    # no crash: every episode lasts the ego's remaining log, one policy step per 0.5 s keyframe
+    assert [r["steps"] for r in rows] == [_remaining_keyframes(source, r["token"]) for r in rows]
     assert summary["distance_to_log_m"] < 1.0  # pure pursuit + bicycle track the log within a metre
     cv_rows, cv_summary = replay_table(create("cv"), source, limit=1, progress=False)
-    assert len(cv_rows) == 1 and cv_summary["distance_to_log_m"] >= 0.0
+    assert len(cv_rows) == 1 and cv_rows[0]["token"] == rows[0]["token"] and cv_rows[0]["error"] is None
+    # the same start, driven without looking at the log: constant velocity drifts off it (~33 m on average here
+    # against ~0.3 m for the log follower)
+    assert cv_rows[0]["distance_to_log_m"] > 10 * max(rows[0]["distance_to_log_m"], 0.1)
 
 
 def test_an_intersection_episode_does_not_change_later_episodes():

@@ -38,10 +38,10 @@ def test_efficientnet_lite0_weights_are_imagenet_pretrained():
 def test_image_encoder_frozen_stage_is_cached_shape_and_trained_part_gets_gradients():
     enc = ImageEncoder(ImageEncoderConfig(image_size=64, frozen_blocks=12))
     rasters = [np.random.default_rng(i).integers(0, 255, (500, 500, 3), dtype=np.uint8) for i in range(3)]
-    feats = enc.stage1(rasters)
+    feats = enc.frozen_features(rasters)
     assert feats[0].dtype == torch.float16 and feats[0].shape == (192, 2, 2)
     enc.train()
-    emb = enc.stage2(feats)
+    emb = enc.embed_features(feats)
     assert emb.shape == (3, lite.FEATURE_DIM)
     emb.sum().backward()
     assert enc.net._blocks[0]._depthwise_conv.weight.grad is None  # frozen
@@ -63,8 +63,8 @@ def minilm():
 
 def test_text_cls_embedding_with_dynamic_padding(minilm):
     prompts = ["Current Speed: 3.20[m/s]", "Category: vehicle.car\nCurrent Speed: 12.00[m/s]\n" * 8]
-    alone = minilm.stage1(prompts[:1])[0]
-    batched = minilm.stage1(prompts)
+    alone = minilm.frozen_features(prompts[:1])[0]
+    batched = minilm.frozen_features(prompts)
     assert alone.shape == (384,)
     torch.testing.assert_close(batched[0], alone, atol=1e-4, rtol=1e-4)  # padding does not change the CLS vector
     ids = minilm.tokenize(prompts)
@@ -101,5 +101,5 @@ def test_transformers_image_models_from_a_local_folder(tmp_path, kind):
     model.save_pretrained(tmp_path / kind)
     enc = ImageEncoder(ImageEncoderConfig(model=str(tmp_path / kind), image_size=32, frozen_blocks=0))
     rasters = [np.full((500, 500, 3), 100 + i, np.uint8) for i in range(2)]
-    emb = enc.stage2(enc.stage1(rasters))
+    emb = enc.embed_features(enc.frozen_features(rasters))
     assert emb.shape == (2, dim) == (2, enc.dim)

@@ -34,13 +34,6 @@ def test_oracle_needs_the_future():
         physics_oracle(_scene(5.0, 0.0, 0.0))
 
 
-@pytest.fixture(scope="module")
-def val_source(small_dataroot):
-    from scenarios.nuscenes import NuScenesSource
-
-    return NuScenesSource(small_dataroot, "v1.0-trainval", split="val")
-
-
 def test_predictors_equal_devkit_on_generated_data(val_source):
     tokens = val_source.tokens[:60]
     scenes = [val_source.scene(t) for t in tokens]

@@ -1,7 +1,6 @@
 """Training on generated nuScenes-format data: the loss goes down, checkpoints round-trip, resume is exact, joint reuses caches."""
 from __future__ import annotations
 
-import os
 from dataclasses import replace
 
 import numpy as np
@@ -24,18 +23,6 @@ TINY = {"image": T.TrainConfig(epochs=3, batch_size=16, lr=3e-3, max_train=48, m
         "joint": T.TrainConfig(epochs=3, batch_size=16, lr=3e-3, max_train=16, max_val=8)}
 
 
-@pytest.fixture(scope="module")
-def home(tmp_path_factory):
-    old = os.environ.get("SIMEVAL_HOME")
-    path = tmp_path_factory.mktemp("simeval_home")
-    os.environ["SIMEVAL_HOME"] = str(path)
-    yield path
-    if old is None:
-        os.environ.pop("SIMEVAL_HOME", None)
-    else:
-        os.environ["SIMEVAL_HOME"] = old
-
-
 def _tiny() -> T.Profile:
     prof = T.PROFILES["default"]
     return replace(prof, image=replace(prof.image, image_size=64, frozen_blocks=14), train=TINY)
@@ -47,7 +34,7 @@ def tiny_profile(monkeypatch):
 
 
 @pytest.fixture(scope="module")
-def full_image_run(home, small_dataroot, tmp_path_factory):
+def full_image_run(small_dataroot, tmp_path_factory):
     """A tiny image training run, uninterrupted."""
     saved = T.PROFILES["default"]
     T.PROFILES["default"] = _tiny()
@@ -58,9 +45,8 @@ def full_image_run(home, small_dataroot, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def val_scenes(small_dataroot):
-    src = zoo.open_source(small_dataroot, VERSION, "val")
-    return [src.scene(t) for t in src.tokens[:10]]
+def val_scenes(val_source):
+    return [val_source.scene(t) for t in val_source.tokens[:10]]
 
 
 def _train(small_dataroot, out, **kw):
@@ -89,7 +75,7 @@ def test_tiny_image_training_lowers_the_loss_and_reloads_identically(full_image_
     assert p.num_parameters() > 4e6
 
 
-def test_save_load_gives_identical_predictions(home, tmp_path, val_scenes):
+def test_save_load_gives_identical_predictions(tmp_path, val_scenes):
     rng = np.random.default_rng(0)
     tset = np.cumsum(rng.normal(0, 1, (20, 12, 2)), axis=1)
     from predictors.encoders import ImageEncoderConfig
@@ -115,7 +101,7 @@ def test_save_load_gives_identical_predictions(home, tmp_path, val_scenes):
     assert "image.net._blocks.15._project_conv.weight" in stored
 
 
-def test_resume_after_an_interruption_ends_like_an_uninterrupted_run(home, small_dataroot, tmp_path, monkeypatch, tiny_profile,
+def test_resume_after_an_interruption_ends_like_an_uninterrupted_run(small_dataroot, tmp_path, monkeypatch, tiny_profile,
                                                                     full_image_run):
     full = full_image_run
     calls = {"n": 0}
@@ -145,7 +131,7 @@ def test_resume_after_an_interruption_ends_like_an_uninterrupted_run(home, small
     assert [h["val_loss"] for h in ha] == [h["val_loss"] for h in hb]
 
 
-def test_joint_trains_on_cached_frozen_embeddings(home, small_dataroot, monkeypatch, tiny_profile, val_scenes):
+def test_joint_trains_on_cached_frozen_embeddings(small_dataroot, monkeypatch, tiny_profile, val_scenes):
     image = zoo.ensure_trained("image", dataroot=small_dataroot, version=VERSION, progress=False)
     text = zoo.ensure_trained("text", dataroot=small_dataroot, version=VERSION, progress=False)
 
@@ -167,7 +153,7 @@ def test_joint_trains_on_cached_frozen_embeddings(home, small_dataroot, monkeypa
     assert preds[0].trajectories.shape[1:] == (12, 2)
 
 
-def test_checkpoint_mismatches_are_named(home, small_dataroot, tiny_profile):
+def test_checkpoint_mismatches_are_named(small_dataroot, tiny_profile):
     text = zoo.ensure_trained("text", dataroot=small_dataroot, version=VERSION, progress=False)
     with pytest.raises(UserError, match="trajectory set"):
         load_checkpoint(text, trajectory_set_sha="0123456789abcdef")
@@ -181,7 +167,7 @@ def test_checkpoint_mismatches_are_named(home, small_dataroot, tiny_profile):
         zoo.load_predictor("resnet")
 
 
-def test_cli_train(home, small_dataroot, tmp_path, capsys, tiny_profile):
+def test_cli_train(small_dataroot, tmp_path, capsys, tiny_profile):
     args = ["train", "--model", "text-discrete", "--dataroot", str(small_dataroot), "--version", VERSION,
             "--epochs", "1", "--out", str(tmp_path / "td")]
     assert main(args) == 0

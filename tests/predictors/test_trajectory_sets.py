@@ -56,10 +56,8 @@ def test_set_hash_depends_on_content():
     assert TrajectorySet(fut2).sha != a.sha
 
 
-def test_set_from_generated_data_is_cached(small_dataroot, tmp_path):
-    from scenarios.nuscenes import NuScenesSource
-
-    src = NuScenesSource(small_dataroot, "v1.0-trainval", split="train")
+def test_set_from_generated_data_is_cached(train_source, tmp_path):
+    src = train_source
     first = trajectory_set_for(src, modes=64, cache=tmp_path)
     files = list(tmp_path.glob("*.npy"))
     assert len(files) == 1

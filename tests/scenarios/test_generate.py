@@ -8,8 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from scenarios.embedded.generate import dataset_digest, generate_dataset, plan_scenes
-from scenarios.embedded.world import MAP_NAME, dubins_arcline
+from scenarios.embedded.arcs import dubins_arcline
+from scenarios.embedded.generate import dataset_digest, default_workers, generate_dataset, plan_scenes
+from scenarios.embedded.layout import MAP_NAME
 
 VERSION = "v1.0-trainval"
 
@@ -206,10 +207,12 @@ def test_physics_baselines_run(small_dataroot, helper):
 
 
 def test_same_seed_same_bytes_parallel_or_not(tmp_path, small_dataroot):
-    # the session fixture was written serially (workers=1); the two logs in two processes give the same bytes
+    # the session fixture was written with the default worker count; serial (or, on one core, the two logs in two
+    # processes) gives the same bytes
     from conftest import SMALL_DATAROOT_SCENES
 
-    again = generate_dataset(tmp_path / "again", scenes=SMALL_DATAROOT_SCENES, seed=0, workers=2)
+    workers = 1 if default_workers() > 1 else 2
+    again = generate_dataset(tmp_path / "again", scenes=SMALL_DATAROOT_SCENES, seed=0, workers=workers)
     assert dataset_digest(again) == dataset_digest(small_dataroot)
 
 

@@ -15,38 +15,34 @@ VERSION = "v1.0-trainval"
 
 
 @pytest.fixture(scope="module")
-def source(small_dataroot):
-    return NuScenesSource(small_dataroot, version=VERSION, split="val")
-
-
-@pytest.fixture(scope="module")
-def tokens(source):
-    return source.tokens[:: max(1, len(source.tokens) // 40)][:40]
+def tokens(val_source):
+    return val_source.tokens[:: max(1, len(val_source.tokens) // 40)][:40]
 
 
 def _q(ann):
     return ann["translation"], ann["rotation"]
 
 
-def test_tokens_and_scenes(source, tokens):
+def test_tokens_and_scenes(val_source, train_source, tokens):
     from nuscenes.eval.prediction.splits import get_prediction_challenge_split
 
-    assert source.tokens == get_prediction_challenge_split("val", str(source.dataroot))
-    assert len(source) == len(source.tokens) >= 50
-    scenes = list(source.scenes(limit=3, progress=False))
-    assert [s.token for s in scenes] == source.tokens[:3]
-    assert set(source.maps) == {"boston-seaport"}
-    assert len(source.fingerprint) == 16 and source.fingerprint == NuScenesSource(source.dataroot, split="val").fingerprint
-    assert source.fingerprint != NuScenesSource(source.dataroot, split="train").fingerprint
+    assert val_source.tokens == get_prediction_challenge_split("val", str(val_source.dataroot))
+    assert len(val_source) == len(val_source.tokens) >= 50
+    scenes = list(val_source.scenes(limit=3, progress=False))
+    assert [s.token for s in scenes] == val_source.tokens[:3]
+    assert set(val_source.maps) == {"boston-seaport"}
+    assert len(val_source.fingerprint) == 16
+    assert val_source.fingerprint == NuScenesSource(val_source.dataroot, split="val").fingerprint  # a new instance
+    assert val_source.fingerprint != train_source.fingerprint
 
 
-def test_future_past_and_state_match_the_devkit(source, tokens):
+def test_future_past_and_state_match_the_devkit(val_source, tokens):
     from nuscenes.prediction.helper import convert_global_coords_to_local
 
-    helper = source.helper
+    helper = val_source.helper
     for tok in tokens:
         inst, samp = tok.split("_")
-        scene = source.scene(tok)
+        scene = val_source.scene(tok)
         assert (scene.instance_token, scene.sample_token) == (inst, samp)
         ann = helper.get_sample_annotation(inst, samp)
         np.testing.assert_allclose(scene.future_xy, helper.get_future_for_agent(inst, samp, 6, in_agent_frame=True), atol=1e-9)
@@ -61,29 +57,29 @@ def test_future_past_and_state_match_the_devkit(source, tokens):
         assert (scene.pose.x_m, scene.pose.y_m) == tuple(ann["translation"][:2])
         assert (scene.target.width_m, scene.target.length_m) == tuple(ann["size"][:2])
         if scene.current_lane is not None:
-            world = np.array(source.map_index("boston-seaport").poses(scene.current_lane.token))[:, :2]
+            world = np.array(val_source.map_index("boston-seaport").poses(scene.current_lane.token))[:, :2]
             np.testing.assert_allclose(scene.current_lane.points, convert_global_coords_to_local(world, *_q(ann)), atol=1e-9)
 
 
-def test_agent_without_history_is_handled_like_the_devkit(source):
+def test_agent_without_history_is_handled_like_the_devkit(val_source):
     """An agent seen for the first time: the devkit's rates are NaN and its physics models use 0; no past boxes."""
-    helper = source.helper
-    new = [t for t in source.tokens if helper.get_sample_annotation(*t.split("_"))["prev"] == ""]
+    helper = val_source.helper
+    new = [t for t in val_source.tokens if helper.get_sample_annotation(*t.split("_"))["prev"] == ""]
     assert new, "the small dataset has no prediction token of a newly appeared agent"
-    scene = source.scene(new[0])
+    scene = val_source.scene(new[0])
     assert np.isnan(helper.get_velocity_for_agent(*new[0].split("_")))
     assert scene.target.speed_mps == scene.target.accel_mps2 == scene.target.yaw_rate_radps == 0.0
     assert scene.target.past_xy.shape == (0, 2)
 
 
-def test_nearby_lanes_are_the_devkit_raster_lanes(source, tokens):
+def test_nearby_lanes_are_the_devkit_raster_lanes(val_source, tokens):
     from nuscenes.prediction.helper import convert_global_coords_to_local
     from nuscenes.prediction.input_representation.static_layers import get_lanes_in_radius
 
-    nmap = source.maps["boston-seaport"]
+    nmap = val_source.maps["boston-seaport"]
     for tok in tokens[:15]:
-        scene = source.scene(tok)
-        ann = source.helper.get_sample_annotation(*tok.split("_"))
+        scene = val_source.scene(tok)
+        ann = val_source.helper.get_sample_annotation(*tok.split("_"))
         x, y = ann["translation"][:2]
         theirs = get_lanes_in_radius(x, y, LANE_QUERY_RADIUS_M, 1, nmap)
         assert [lane.token for lane in scene.nearby_lanes] == list(theirs)  # same lanes, same drawing order
@@ -92,12 +88,12 @@ def test_nearby_lanes_are_the_devkit_raster_lanes(source, tokens):
             np.testing.assert_allclose(lane.points, convert_global_coords_to_local(pts, *_q(ann)), atol=1e-9)
 
 
-def test_current_and_outgoing_lanes(source, tokens):
-    nmap = source.maps["boston-seaport"]
+def test_current_and_outgoing_lanes(val_source, tokens):
+    nmap = val_source.maps["boston-seaport"]
     connectors = {r["token"] for r in nmap.lane_connector}
     with_lane = 0
     for tok in tokens:
-        scene = source.scene(tok)
+        scene = val_source.scene(tok)
         if scene.current_lane is None:
             continue
         with_lane += 1
@@ -117,11 +113,11 @@ def test_current_and_outgoing_lanes(source, tokens):
     assert with_lane >= 0.9 * len(tokens)
 
 
-def test_agents_are_what_the_devkit_draws(source, tokens):
-    helper = source.helper
+def test_agents_are_what_the_devkit_draws(val_source, tokens):
+    helper = val_source.helper
     for tok in tokens[:15]:
         inst, samp = tok.split("_")
-        scene = source.scene(tok)
+        scene = val_source.scene(tok)
         anns = helper.get_annotations_for_sample(samp)
         assert [a.token for a in scene.agents] == [a["instance_token"] for a in anns if a["instance_token"] != inst]
         assert [a["instance_token"] for a in anns][scene.target_index] == inst
@@ -130,7 +126,7 @@ def test_agents_are_what_the_devkit_draws(source, tokens):
             assert len(agent.past_xy) == len(past[agent.token])
 
 
-def test_map_polygons_are_the_devkit_patch_polygons(source, tokens):
+def test_map_polygons_are_the_devkit_patch_polygons(val_source, tokens):
     """Drivable area, crossings and walkways equal the devkit's clipped patch polygons (by area and position)."""
     from nuscenes.prediction.helper import angle_of_rotation
     from nuscenes.prediction.input_representation.static_layers import correct_yaw
@@ -140,9 +136,9 @@ def test_map_polygons_are_the_devkit_patch_polygons(source, tokens):
 
     from simeval.geometry import agent_to_world
 
-    explorer = source.maps["boston-seaport"].explorer
+    explorer = val_source.maps["boston-seaport"].explorer
     for tok in tokens[:10]:
-        scene = source.scene(tok)
+        scene = val_source.scene(tok)
         angle = angle_of_rotation(correct_yaw(scene.pose.yaw_rad)) * 180 / np.pi
         patch = (scene.pose.x_m, scene.pose.y_m, 80.0, 80.0)
         for layer, rings in (("drivable_area", scene.map.drivable_area), ("ped_crossing", scene.map.ped_crossings),
@@ -158,12 +154,33 @@ def test_map_polygons_are_the_devkit_patch_polygons(source, tokens):
             assert ours.symmetric_difference(theirs).area < 1e-6, layer
 
 
-def test_scene_building_speed(source, tokens):
-    # not timed (benchmarks/ does that); only the cached per-map index is reused
-    source.scene(tokens[0])
+def test_map_index_is_built_once_and_each_lane_is_discretized_once(small_dataroot, tokens, monkeypatch):
+    """What makes scene building cheap (timed in benchmarks/, not here): one MapIndex per map, built on first use,
+    and each lane discretized by the devkit once per source, however many scenes it appears in."""
+    import nuscenes.map_expansion.arcline_path_utils as arcline
+    from scenarios.nuscenes import MapIndex
+
+    builds, discretized = [], []
+    real_build, real_discretize = MapIndex.build.__func__, arcline.discretize_lane
+    monkeypatch.setattr(MapIndex, "build", classmethod(lambda cls, m: builds.append(m) or real_build(cls, m)))
+    monkeypatch.setattr(arcline, "discretize_lane", lambda *a, **k: discretized.append(a) or real_discretize(*a, **k))
+    # a new source, not the session's val_source: the caches under test must start empty
+    source = NuScenesSource(small_dataroot, version=VERSION, split="val")
+    first = source.scene(tokens[0])
     index = source.map_index("boston-seaport")
-    source.scene(tokens[1])
-    assert source.map_index("boston-seaport") is index and len(index.discretized) > 0
+    assert len(builds) == 1 and first.nearby_lanes and len(discretized) == len(index.discretized) > 0
+    calls = len(discretized)
+    again = source.scene(tokens[0])  # every lane of this scene is cached now: the devkit is not asked again
+    assert len(discretized) == calls
+    assert [lane.token for lane in again.nearby_lanes] == [lane.token for lane in first.nearby_lanes]
+    for a, b in zip(again.nearby_lanes, first.nearby_lanes):
+        np.testing.assert_array_equal(a.points, b.points)
+    needed = set()
+    for tok in tokens[1:]:
+        needed |= {lane.token for lane in source.scene(tok).nearby_lanes}
+    assert len(discretized) > calls  # the other scenes needed lanes the first did not ...
+    assert len(discretized) == len(index.discretized) and needed <= set(index.discretized)  # ... each discretized once
+    assert len(builds) == 1 and source.map_index("boston-seaport") is index
 
 
 # --------------------------------------------------------------------------- bad input
@@ -220,9 +237,9 @@ def test_unknown_split_lists_the_valid_ones(small_dataroot):
         NuScenesSource(small_dataroot, split="test")
 
 
-def test_unknown_token(source):
+def test_unknown_token(val_source):
     with pytest.raises(UserError, match="unknown prediction token"):
-        source.scene("nope_nope")
+        val_source.scene("nope_nope")
 
 
 def test_cli_data_stats_and_generate(small_dataroot, tmp_path, capsys):

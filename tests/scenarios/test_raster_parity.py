@@ -14,17 +14,16 @@ TOKENS = 50
 
 
 @pytest.fixture(scope="module")
-def rasters(small_dataroot):
+def rasters(val_source):
     """(devkit, crisp, default) rasters of TOKENS val tokens spread over the split."""
     from nuscenes.prediction.input_representation.agents import AgentBoxesWithFadedHistory
     from nuscenes.prediction.input_representation.combinators import Rasterizer
     from nuscenes.prediction.input_representation.interface import InputRepresentation
     from nuscenes.prediction.input_representation.static_layers import StaticLayerRasterizer
 
-    from scenarios.nuscenes import NuScenesSource
     from simeval.representations import RasterConfig, rasterize
 
-    source = NuScenesSource(small_dataroot, split="val")
+    source = val_source
     assert len(source.tokens) >= TOKENS, f"the small dataset has only {len(source.tokens)} val tokens"
     tokens = source.tokens[:: len(source.tokens) // TOKENS][:TOKENS]
     devkit = InputRepresentation(StaticLayerRasterizer(source.helper),

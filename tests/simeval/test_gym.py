@@ -118,3 +118,26 @@ def test_replay_scene_is_the_sources_scene_at_the_same_agent_time_and_pose(small
         assert [a.token for a in env.scene.agents] == [a.token for a in logged.agents]
         assert env.scene.target_index == logged.target_index
         np.testing.assert_array_equal(rasterize(env.scene), rasterize(logged))
+
+
+@pytest.mark.parametrize("bad", [None, np.zeros(3, dtype=np.float32), np.array([np.nan, 0.0], dtype=np.float32),
+                                 np.array([0.0, np.inf], dtype=np.float32), "left"])
+def test_envs_refuse_bad_actions_and_keep_their_state(bad, small_dataroot):
+    from scenarios.nuscenes import NuScenesSource
+    from simeval.gym.replay import NuScenesReplay
+
+    highway = gym.make("simeval/Highway-v0")
+    highway.reset(seed=0)
+    before = highway.unwrapped.vehicle.position.copy()
+    with pytest.raises(ValueError, match="action"):
+        highway.step(bad)
+    np.testing.assert_array_equal(highway.unwrapped.vehicle.position, before)
+
+    replay = NuScenesReplay(source=NuScenesSource(dataroot=small_dataroot, version="v1.0-trainval", split="val"))
+    replay.reset(seed=0)
+    state, t = list(replay.state), replay.t
+    with pytest.raises(ValueError, match="action"):
+        replay.step(bad)
+    assert replay.state == state and replay.t == t
+    replay.step(np.zeros(2, dtype=np.float32))  # and it still steps
+    assert np.all(np.isfinite(replay.state))

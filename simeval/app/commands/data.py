@@ -12,6 +12,7 @@ from tqdm import tqdm
 
 from scenarios.embedded.generate import DEFAULT_SCENES, VERSION, generate_dataset
 from scenarios.nuscenes import SPLITS, default_split, open_split
+from simeval.app.outputs import writable_folder
 from simeval.errors import UserError
 from simeval.geometry import bezier_fit_error, fit_cubic_bezier
 from simeval.report import format_table
@@ -40,6 +41,10 @@ def _generate(args) -> int:
         raise UserError(f"--out {out} is a file; give a folder to write the dataroot into")
     if args.scenes is not None and args.scenes < 3:
         raise UserError(f"--scenes must be at least 3 (one per challenge split: train, train_val, val), got {args.scenes}")
+    if out.is_dir() and any(out.iterdir()) and not args.overwrite:
+        raise UserError(f"--out {out} is not empty (a dataroot there would be overwritten); pass --overwrite to "
+                        "replace the files this command writes, or give an empty or new folder")
+    writable_folder(out, "--out")
     start = time.perf_counter()
     generate_dataset(out, scenes=args.scenes, seed=args.seed, workers=args.workers)
     took = time.perf_counter() - start

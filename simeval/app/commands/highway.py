@@ -4,19 +4,22 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import sys
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
 from simeval.app.episodes import EpisodeSpec
 from simeval.app.runs import run_episodes
 from simeval.app.zoo import load_predictor
 from simeval.closed_loop import summarize_by_policy, summary_table
+from simeval.app.outputs import prepare_out, writable_folder
 from simeval.errors import UserError
+from simeval.storage import replacing, write_json_atomic
 
 BASELINES = ("idm", "cv")
 RUN_FILE = "run.json"
 EPISODES_FILE = "episodes.jsonl"
+RESULTS = (EPISODES_FILE, RUN_FILE, "summary.json", "summary.csv")  # what a run writes into --out
 
 
 def policies_for(model: str) -> list[str]:
@@ -46,16 +49,16 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--episodes must be at least 1, got {args.episodes}")
     if args.workers < 1:
         raise UserError(f"--workers must be at least 1, got {args.workers}")
-    out = Path(args.out) if args.out else Path("runs") / datetime.now(timezone.utc).strftime("highway-%Y%m%d-%H%M%S")
+    if args.seed < 0:
+        raise UserError(f"--seed must be 0 or more (highway-env seeds are non-negative), got {args.seed}")
+    if args.resume and not args.out:
+        raise UserError("--resume needs --out DIR, the folder of the run to continue")
     settings = _run_settings(args)
+    out = prepare_out(args.out, "highway-", RESULTS, resume=args.resume, overwrite=args.overwrite)
     if args.resume:
-        if not args.out:
-            raise UserError("--resume needs --out DIR, the folder of the run to continue")
         _check_resume(out, settings)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / RUN_FILE).write_text(json.dumps(settings, indent=2) + "\n")
     if args.video:
-        Path(args.video).mkdir(parents=True, exist_ok=True)
+        writable_folder(Path(args.video), "--video")
 
     policies = settings["policies"]
     specs = [EpisodeSpec(policy=p, env=args.env, seed=args.seed + i, action=args.action, video_dir=args.video,
@@ -67,8 +70,13 @@ def run(args: argparse.Namespace) -> int:
         if getattr(predictor, "uses_future", False):
             raise UserError(f"--model {args.model} needs the ground-truth future, which highway-env does not have; "
                             "use it with `simeval nuscenes`, or pick cv, idm or a trained model")
+    if args.overwrite:
+        for name in RESULTS:
+            (out / name).unlink(missing_ok=True)  # the user asked to replace the earlier run
+    write_json_atomic(out / RUN_FILE, settings, indent=2)
     start = time.perf_counter()
-    rows = run_episodes(specs, out / EPISODES_FILE, workers=args.workers, resume=args.resume)
+    rows = run_episodes(specs, out / EPISODES_FILE, workers=args.workers, resume=args.resume,
+                        retry_errors=args.retry_errors)
     elapsed = time.perf_counter() - start
 
     summaries = summarize_by_policy(rows, policies)
@@ -78,9 +86,9 @@ def run(args: argparse.Namespace) -> int:
     if errors:
         print(f"{len(errors)} episode(s) raised; their errors are in {out / EPISODES_FILE}, e.g. "
               f"{errors[0]['policy']} seed {errors[0]['seed']}: {errors[0]['error']}")
-    (out / "summary.json").write_text(json.dumps({"settings": settings, "summaries": summaries,
-                                                  "wall_s": round(elapsed, 1)}, indent=2) + "\n")
-    with open(out / "summary.csv", "w", newline="") as fh:
+    write_json_atomic(out / "summary.json", {"settings": settings, "summaries": summaries, "wall_s": round(elapsed, 1)},
+                      indent=2)
+    with replacing(out / "summary.csv") as tmp, open(tmp, "w", newline="") as fh:
         keys = ["policy"] + list(next(iter(summaries.values())).keys())
         w = csv.DictWriter(fh, fieldnames=keys)
         w.writeheader()
@@ -88,4 +96,7 @@ def run(args: argparse.Namespace) -> int:
             w.writerow({"policy": p, **{k: (json.dumps(v) if isinstance(v, list) else v) for k, v in s.items()}})
     print(f"wrote {out / EPISODES_FILE}, {out / 'summary.json'}, {out / 'summary.csv'}"
           + (f" and videos in {args.video}" if args.video else "") + f" ({elapsed:.0f} s)")
+    if errors:
+        print(f"simeval highway: {len(errors)} of {len(rows)} episodes failed (exit 1)", file=sys.stderr)
+        return 1
     return 0

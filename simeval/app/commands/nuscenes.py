@@ -6,6 +6,7 @@ Table I layout and write metrics.json / metrics.csv beside the submissions in --
 """
 from __future__ import annotations
 
+import os
 import re
 import sys
 import time
@@ -17,10 +18,14 @@ from tqdm import tqdm
 
 from scenarios.nuscenes import default_split
 from simeval.app.episodes import replay_table
+from simeval.app.outputs import prepare_out
 from simeval.app.zoo import load_predictor, open_source
 from simeval.closed_loop import summary_table
 from simeval.errors import UserError
 from simeval.predictor import names as predictor_names
+from simeval.storage import write_json_atomic
+
+RESULTS = ("metrics.json", "metrics.csv", "submission_*.json", "replay.json")  # what a run writes into --out
 from simeval.metrics import K_TO_REPORT, MAX_MODES, MISS_TOLERANCE_M, evaluate
 from simeval.report import ModelResult, table_i, write_metrics_csv, write_metrics_json
 from simeval.submission import SubmissionWriter, submission_record
@@ -43,7 +48,8 @@ def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int
     sub_name = f"submission_{re.sub(r'[^A-Za-z0-9_.-]+', '-', name)}.json"  # an import path has ':' in it
     predictions = []
     records = []
-    with SubmissionWriter(out / sub_name) as writer, tqdm(total=len(scenes), desc=f"predicting {name}", unit="sample",
+    partial = out / f".{sub_name}.partial"  # a valid JSON list of what was predicted, if the run stops early
+    with SubmissionWriter(partial) as writer, tqdm(total=len(scenes), desc=f"predicting {name}", unit="sample",
                                                         file=sys.stderr, leave=False) as bar:
         for start in range(0, len(scenes), batch_size):
             batch = scenes[start:start + batch_size]
@@ -57,6 +63,7 @@ def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int
                     records.append(rec)
             predictions.extend(preds)
             bar.update(len(batch))
+    os.replace(partial, out / sub_name)  # complete: only now does it replace an earlier run's submission
     metrics = evaluate(scenes, predictions, K_TO_REPORT, MISS_TOLERANCE_M, MAX_MODES)
     if offroad_metric is not None:
         metrics = _with_offroad(metrics, records, offroad_metric, name)
@@ -87,31 +94,13 @@ def _with_offroad(metrics, records, metric, name):
     return dataclasses.replace(metrics, offroad=values)
 
 
-def output_folder(out: str | None) -> Path:
-    if out:
-        path = Path(out)
-    else:
-        stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-        path = Path("runs") / stamp
-        i = 1
-        while path.exists():
-            path = Path("runs") / f"{stamp}-{i}"
-            i += 1
-    if path.exists() and not path.is_dir():
-        raise UserError(f"--out {path}: exists and is not a folder")
-    path.mkdir(parents=True, exist_ok=True)
-    return path
-
-
 def closed_loop_tables(loaded: list[tuple[str, Any]], source, limit: int | None, out: Path) -> None:
     """The closed-loop nuScenes-replay table after the open-loop one (simeval.closed_loop); episodes in replay.json."""
-    import json
-
     summaries, episodes = {}, {}
     for name, predictor in loaded:
         say(f"closed-loop nuScenes replay of {name}" + (f" (first {limit} scenes)" if limit else ""))
         episodes[name], summaries[name] = replay_table(predictor, source, limit=limit)
-    (out / "replay.json").write_text(json.dumps({"summaries": summaries, "episodes": episodes}, indent=1, default=str) + "\n")
+    write_json_atomic(out / "replay.json", {"summaries": summaries, "episodes": episodes}, indent=1, default=str)
     print()
     print(summary_table(summaries, title="Closed loop, nuScenes log replay", with_log=True))
     print(f"\nwritten: {out / 'replay.json'}")
@@ -128,7 +117,7 @@ def run(args) -> int:
     split = default_split(args.split, args.dataroot, args.version)
     source = open_source(args.dataroot, args.version, split)
     tokens = list(source.tokens)[: args.limit] if args.limit else list(source.tokens)
-    out = output_folder(args.out)
+    out = prepare_out(args.out, "", RESULTS, overwrite=args.overwrite)
     say(f"split {split}: {len(tokens)} of {len(source.tokens)} tokens; output in {out}")
 
     # load (and train when missing) every predictor before the long prediction loop
