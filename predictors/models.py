@@ -18,6 +18,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
@@ -240,18 +241,31 @@ def _pretrained_record(model: CoverNetModel) -> dict[str, str]:
     return out
 
 
+REQUIRED_CONFIG_KEYS = ("model", "num_modes", "trajectory_set_sha")
+
+
+def damaged(folder: Path, what: str) -> UserError:
+    """The one message of a checkpoint that cannot be read."""
+    return UserError(f"checkpoint {folder} is damaged: {what}; retrain it (simeval train) or re-download it")
+
+
 def read_config(folder: str | Path) -> dict[str, Any]:
-    """The config.json of a checkpoint folder (UserError when the folder is not a checkpoint)."""
+    """The config.json of a checkpoint folder (UserError when the folder is not a checkpoint or is damaged)."""
     folder = Path(folder)
     path = folder / "config.json"
     if not path.is_file() or not (folder / "model.safetensors").is_file():
         raise UserError(f"{folder}: not a simeval checkpoint (expected config.json and model.safetensors in it)")
     try:
         cfg = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise UserError(f"{path}: unreadable checkpoint config ({exc})") from exc
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise damaged(folder, f"config.json is unreadable ({exc})") from exc
+    if not isinstance(cfg, dict):
+        raise damaged(folder, f"config.json holds a {type(cfg).__name__}, not an object")
     if cfg.get("format") != FORMAT:
         raise UserError(f"{path}: unknown checkpoint format {cfg.get('format')!r} (expected {FORMAT})")
+    missing = [k for k in REQUIRED_CONFIG_KEYS if k not in cfg]
+    if missing:
+        raise damaged(folder, f"config.json lacks {', '.join(missing)}")
     return cfg
 
 
@@ -299,12 +313,21 @@ def load_model(folder: str | Path, device: str = "cpu", **expect) -> tuple[Cover
     folder = Path(folder)
     cfg = read_config(folder)
     check_expectations(cfg, str(folder), **expect)
-    weights = load_file(str(folder / "model.safetensors"))
-    model = build_model(cfg, weights, str(folder))
+    try:
+        weights = load_file(str(folder / "model.safetensors"))
+    except (SafetensorError, OSError) as exc:  # a truncated, empty or foreign file
+        raise damaged(folder, f"model.safetensors is unreadable ({exc})") from exc
+    bad = [k for k, v in weights.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise damaged(folder, f"model.safetensors holds NaN or inf in {', '.join(bad[:3])}")
+    try:
+        model = build_model(cfg, weights, str(folder))
+    except (TypeError, ValueError, KeyError) as exc:
+        raise damaged(folder, f"its config does not describe a model ({type(exc).__name__}: {exc})") from exc
     from predictors.trajectory_sets import TrajectorySet
 
     if TrajectorySet(model.trajectory_set.numpy()).sha != cfg["trajectory_set_sha"]:
-        raise UserError(f"{folder}: the stored trajectory set does not match the hash in its config (corrupted checkpoint)")
+        raise damaged(folder, "the stored trajectory set does not match the hash in its config")
     return model.to(device).eval(), cfg
 
 

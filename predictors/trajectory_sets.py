@@ -140,10 +140,16 @@ class _SafeUnpickler(pickle.Unpickler):
     _RECONSTRUCT = {("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct")}
     _DTYPE = {("numpy", "dtype")}
     _NDARRAY = {("numpy", "ndarray")}
+    _FROMBUFFER = {("numpy.core.numeric", "_frombuffer"), ("numpy._core.numeric", "_frombuffer")}  # protocol 5
+    _CODECS = {("_codecs", "encode")}  # protocols 0-2 store an array's bytes as a latin-1 str
 
     def find_class(self, module: str, name: str):
         if (module, name) in self._RECONSTRUCT:
             return _checked_reconstruct
+        if (module, name) in self._FROMBUFFER:
+            return _checked_frombuffer
+        if (module, name) in self._CODECS:
+            return _latin1_bytes
         if (module, name) in self._DTYPE:
             return _checked_dtype
         if (module, name) in self._NDARRAY:
@@ -158,6 +164,16 @@ def _checked_reconstruct(subtype, shape, dtype):
     if subtype is not np.ndarray:
         raise RefusedPickle(f"refusing to build an array of type {subtype!r}")
     return _reconstruct(np.ndarray, shape, _checked_dtype(dtype))
+
+
+def _checked_frombuffer(buffer, dtype, shape, order):
+    return np.frombuffer(bytes(buffer), dtype=_checked_dtype(dtype)).reshape(shape, order=order).copy()
+
+
+def _latin1_bytes(text, encoding="latin1"):
+    if not isinstance(text, str) or encoding not in ("latin1", "latin-1"):
+        raise RefusedPickle(f"refusing _codecs.encode({type(text).__name__}, {encoding!r})")
+    return text.encode("latin1")
 
 
 def _checked_dtype(spec, align=False, copy=False):

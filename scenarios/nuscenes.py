@@ -34,7 +34,7 @@ import shapely
 from shapely.geometry import Polygon, box
 
 from scenarios.embedded import default_dataroot
-from scenarios.nuscenes_format import LOCATIONS, SPLITS, TABLES
+from scenarios.nuscenes_format import LOCATIONS, SPLITS, TABLES, VERSIONS
 from simeval.errors import UserError
 from simeval.storage import sha256_hex
 from simeval.geometry import world_to_agent, wrap_angle, yaw_world_to_agent
@@ -66,6 +66,10 @@ def check_dataroot(dataroot: Path, version: str | None) -> str:
             raise UserError(f"no version folder (v1.0-mini or v1.0-trainval) in {dataroot}: download "
                             + DOWNLOADS["version"].format(version="v1.0-mini"))
         version = "v1.0-trainval" if "v1.0-trainval" in found else found[0]
+    if version not in VERSIONS:
+        found = sorted(p.name for p in dataroot.iterdir() if p.is_dir() and p.name.startswith("v1.0-"))
+        raise UserError(f"unknown nuScenes version {version!r}: the versions are {', '.join(VERSIONS)}"
+                        + (f" ({', '.join(found)} in {dataroot})" if found else ""))
     table_root = dataroot / version
     if not table_root.is_dir():
         raise UserError(f"version folder not found: {table_root}: download " + DOWNLOADS["version"].format(version=version))
@@ -90,6 +94,17 @@ def _json_error(path: Path) -> UserError | None:
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         return UserError(f"corrupt or truncated JSON file {path}: {exc}; re-download or regenerate it")
     return None
+
+
+def _check_split_file(path: Path) -> None:
+    """prediction_scenes.json must map split names to lists of scene names (the devkit assumes it)."""
+    err = _json_error(path)
+    if err is not None:
+        raise err
+    splits = json.loads(path.read_text())
+    if not isinstance(splits, dict) or not all(isinstance(v, list) for v in splits.values()):
+        raise UserError(f"{path}: expected an object of split name -> list of scene names, got "
+                        f"{type(splits).__name__}; re-download the map expansion or regenerate the dataset")
 
 
 def _find_bad_json(dataroot: Path, version: str) -> UserError | None:
@@ -356,10 +371,11 @@ class NuScenesSource:
         from nuscenes.eval.prediction.splits import get_prediction_challenge_split
         from nuscenes.prediction import PredictHelper
 
+        _check_split_file(self.dataroot / "maps" / "prediction" / "prediction_scenes.json")
         try:
             self.nusc = NuScenes(self.version, str(self.dataroot), verbose=False)
             self.tokens: list[str] = list(get_prediction_challenge_split(split, str(self.dataroot)))
-        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, AssertionError, TypeError, IndexError) as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, AssertionError, TypeError, IndexError, AttributeError) as exc:
             err = _find_bad_json(self.dataroot, self.version)
             if err is not None:
                 raise err from exc
@@ -431,12 +447,20 @@ class NuScenesSource:
             yield self.scene(tok)
 
     def scene(self, token: str) -> Scene:
-        """The Scene of one prediction token `instance_sample`."""
+        """The Scene of one prediction token `instance_sample` (UserError for an unknown token or a malformed record)."""
         try:
             instance, sample = token.split("_")
             ann = self.helper.get_sample_annotation(instance, sample)
         except (ValueError, KeyError) as exc:
             raise UserError(f"unknown prediction token {token!r}: expected instance_sample of this dataset") from exc
+        try:
+            return self._scene(instance, sample, ann)
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            what = f"missing field {exc}" if isinstance(exc, KeyError) else f"{type(exc).__name__}: {exc}"
+            raise UserError(f"cannot build the scene of {token} from {self.dataroot / self.version}: a record is "
+                            f"malformed ({what}); re-download or regenerate the tables") from exc
+
+    def _scene(self, instance: str, sample: str, ann: dict) -> Scene:
         helper = self.helper
         x, y = ann["translation"][:2]
         pose = Pose(x, y, self._ann_yaw(ann))

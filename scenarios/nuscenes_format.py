@@ -5,6 +5,7 @@ import them from here.
 """
 from __future__ import annotations
 
+VERSIONS = ("v1.0-mini", "v1.0-trainval", "v1.0-test")  # the metadata folders nuScenes ships
 SPLITS = ("train", "train_val", "val", "mini_train", "mini_val")  # the devkit's prediction-challenge splits
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
           "scene", "sample", "sample_data", "sample_annotation", "map")

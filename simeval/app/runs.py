@@ -39,6 +39,24 @@ def read_episodes(path: Path, warn: bool = False) -> list[dict[str, Any]]:
     return rows
 
 
+def _stop_workers(pool) -> None:
+    """Terminate a process pool's workers now, then the forkserver and resource tracker they came from.
+
+    ProcessPoolExecutor.shutdown would wait for the running episodes; an interrupted run must end at once and
+    leave no child process. The forkserver and resource tracker would outlive the workers otherwise.
+    """
+    from multiprocessing import forkserver, resource_tracker
+
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.terminate()
+    for process in processes:
+        process.join(timeout=5)
+    forkserver._forkserver._stop()
+    resource_tracker._resource_tracker._stop()
+
+
 def _worker_init() -> None:
     import torch
 
@@ -85,10 +103,15 @@ def run_episodes(specs: Sequence[EpisodeSpec], out_path: Path, workers: int = 1,
             # forkserver: the workers fork from one clean process that imported the harness once (a plain fork
             # of a parent whose torch thread pool is running can deadlock; spawn re-imports everything per worker)
             ctx = mp.get_context("forkserver")
-            ctx.set_forkserver_preload(["simeval.closed_loop", "scenarios.highway", "highway_env", "torch"])
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
+            ctx.set_forkserver_preload(["simeval.app.episodes", "scenarios.highway", "highway_env", "torch"])
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
+            try:
                 for row in pool.map(run_highway_episode, todo):
                     write(row)
+            except BaseException:  # interrupted (SIGINT / SIGTERM) or failed: leave no process behind
+                _stop_workers(pool)
+                raise
+            pool.shutdown()
     finally:
         bar.close()
     wanted = {s.key for s in specs}

@@ -90,11 +90,13 @@ class RasterConfig:
     devkit_resampling: bool = True
 
     def __post_init__(self) -> None:
-        if not self.resolution_m_per_px > 0:
+        if not (isinstance(self.resolution_m_per_px, (int, float, np.integer, np.floating))
+                and np.isfinite(self.resolution_m_per_px) and self.resolution_m_per_px > 0):
             raise ValueError(f"RasterConfig.resolution_m_per_px: expected a positive number, got {self.resolution_m_per_px!r}")
         for name in ("meters_ahead", "meters_behind", "meters_left", "meters_right", "seconds_of_history"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"RasterConfig.{name}: expected a number >= 0, got {getattr(self, name)!r}")
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float, np.integer, np.floating)) and np.isfinite(value) and value >= 0):
+                raise ValueError(f"RasterConfig.{name}: expected a finite number >= 0, got {value!r}")
         if self.meters_ahead + self.meters_behind <= 0 or self.meters_left + self.meters_right <= 0:
             raise ValueError(f"RasterConfig: the raster would be empty ({self.shape})")
         if int(self.lane_thickness_px) < 1:

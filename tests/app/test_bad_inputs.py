@@ -93,3 +93,142 @@ def test_highway_exits_1_when_episodes_fail_and_resume_reports_damaged_lines(tmp
     err = capsys.readouterr().err
     assert "skipped 2 damaged line(s) (line 2, 3)" in err
     assert len((out / "episodes.jsonl").read_text().splitlines()) == len(rows)
+
+
+def _processes_with(marker: str) -> list[int]:
+    """pids of the live processes whose environment holds `marker` (children inherit it)."""
+    import os
+
+    found = []
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            with open(f"/proc/{pid}/environ", "rb") as fh:
+                if marker.encode() in fh.read():
+                    with open(f"/proc/{pid}/stat") as st:
+                        if st.read().split(") ")[1][0] != "Z":  # not a zombie
+                            found.append(int(pid))
+        except OSError:
+            continue
+    return found
+
+
+def test_sigterm_stops_the_run_with_130_and_leaves_no_process(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    import uuid
+
+    marker = f"SIMEVAL_TEST_MARKER={uuid.uuid4().hex}"
+    env = dict(os.environ, **dict([marker.split("=")]))
+    out = tmp_path / "hw"
+    proc = subprocess.Popen([sys.executable, "-m", "simeval", "highway", "--model", "cv", "--episodes", "20",
+                             "--workers", "2", "--out", str(out)], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not ((out / "episodes.jsonl").exists()
+                                               and (out / "episodes.jsonl").read_text().count("\n") >= 1):
+        time.sleep(0.2)  # wait until the workers are really running episodes
+    assert len(_processes_with(marker)) >= 3  # the parent, the forkserver, its workers
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err.strip().splitlines()[-1] and "Traceback" not in err
+    time.sleep(0.5)
+    assert _processes_with(marker) == []
+    rows = (out / "episodes.jsonl").read_text().splitlines()
+    assert rows and all(r.startswith("{") for r in rows)  # what was finished is kept, whole
+
+
+def _text_checkpoint(folder):
+    import numpy as np
+    import torch
+
+    from predictors.covernet import HeadConfig
+    from predictors.encoders import TextEncoderConfig
+    from predictors.models import CoverNetModel, ModelConfig, save_checkpoint
+    from predictors.trajectory_sets import TrajectorySet
+
+    tset = TrajectorySet(np.cumsum(np.random.default_rng(0).normal(size=(5, 12, 2)), axis=1))
+    cfg = ModelConfig(model="text", num_modes=len(tset), trajectory_set_sha=tset.sha,
+                      text=TextEncoderConfig(frozen=True, max_length=64), head=HeadConfig(hidden=(8,)))
+    torch.manual_seed(0)
+    return save_checkpoint(folder, CoverNetModel(cfg, tset.trajectories))
+
+
+def _nan_weights(folder):
+    from safetensors.torch import load_file, save_file
+
+    weights = load_file(str(folder / "model.safetensors"))
+    name = next(k for k, v in weights.items() if v.is_floating_point() and k != "trajectory_set")
+    weights[name][...] = float("nan")
+    save_file(weights, str(folder / "model.safetensors"), metadata={"format": "simeval-covernet-1"})
+
+
+@pytest.mark.parametrize("damage, words", [
+    (lambda f: (f / "model.safetensors").write_bytes(b""), "model.safetensors is unreadable"),
+    (lambda f: (f / "model.safetensors").write_bytes((f / "model.safetensors").read_bytes()[:100]), "unreadable"),
+    (lambda f: (f / "config.json").write_text("[]"), "config.json holds a list"),
+    (lambda f: (f / "config.json").write_text('{"format": "simeval-covernet-1"}'), "config.json lacks model"),
+    (_nan_weights, "NaN or inf"),
+])
+def test_a_damaged_checkpoint_is_named(damage, words, tmp_path, small_dataroot, capsys):
+    folder = _text_checkpoint(tmp_path / "ckpt")
+    damage(folder)
+    rc = main(["show", "--model", str(folder), "--dataroot", str(small_dataroot), "--out", str(tmp_path / "s.png")])
+    assert rc == 2
+    _one_line_error(capsys, f"checkpoint {folder} is damaged", words, "retrain")
+
+
+@pytest.mark.parametrize("name, damage, words", [
+    ("no_rotation", lambda t: [a.pop("rotation") for a in t["sample_annotation"]], ("missing field 'rotation'",)),
+    ("nan_translation", lambda t: [a["translation"].__setitem__(0, float("nan")) for a in t["sample_annotation"]],
+     ("malformed", "finite")),
+])
+def test_malformed_tables_are_named(name, damage, words, small_dataroot, tmp_path, capsys):
+    import json
+    import shutil
+
+    root = tmp_path / name
+    shutil.copytree(small_dataroot, root)
+    path = root / "v1.0-trainval" / "sample_annotation.json"
+    tables = {"sample_annotation": json.loads(path.read_text())}
+    damage(tables)
+    path.write_text(json.dumps(tables["sample_annotation"]))
+    assert main(["nuscenes", "--model", "cv", "--dataroot", str(root), "--limit", "2", "--open-loop-only",
+                 "--out", str(tmp_path / "o")]) == 2
+    _one_line_error(capsys, *words)
+
+
+def test_split_file_as_a_list_and_unknown_versions_are_named(small_dataroot, tmp_path, capsys):
+    import shutil
+
+    root = tmp_path / "nusc"
+    shutil.copytree(small_dataroot, root)
+    (root / "maps" / "prediction" / "prediction_scenes.json").write_text("[]")
+    assert main(["data", "stats", "--dataroot", str(root)]) == 2
+    _one_line_error(capsys, "prediction_scenes.json", "got list")
+    assert main(["data", "stats", "--dataroot", str(small_dataroot), "--version", "v1.0-foo"]) == 2
+    _one_line_error(capsys, "unknown nuScenes version 'v1.0-foo'", "v1.0-mini, v1.0-trainval")
+
+
+def test_an_unwritable_simeval_home_is_one_line(tmp_path, monkeypatch, capsys):
+    (tmp_path / "file").write_text("")
+    monkeypatch.setenv("SIMEVAL_HOME", str(tmp_path / "file" / "home"))
+    assert main(["nuscenes", "--model", "cv", "--limit", "2"]) == 2
+    _one_line_error(capsys, "SIMEVAL_HOME", "writable folder")
+
+
+@pytest.mark.parametrize("protocol", range(6))
+def test_official_trajectory_sets_load_with_every_pickle_protocol(protocol, tmp_path):
+    import pickle
+
+    import numpy as np
+
+    from predictors.trajectory_sets import load_official
+
+    sets = [np.random.default_rng(protocol).normal(size=(12, 2)) for _ in range(4)]
+    path = tmp_path / "epsilon_8.pkl"
+    path.write_bytes(pickle.dumps(sets, protocol=protocol))
+    np.testing.assert_array_equal(load_official(path).trajectories, np.stack(sets).astype(np.float32))

@@ -9,8 +9,10 @@ import numpy as np
 
 from scenarios.nuscenes import default_split
 from simeval.app.commands.nuscenes import say
+from simeval.app.outputs import writable_folder
 from simeval.app.zoo import load_predictor, open_source
 from simeval.errors import UserError
+from simeval.storage import replacing
 from simeval.representations import DEFAULT_CONFIG, bezier_prompt, discretized_prompt, rasterize
 
 FIGURE_SIZE_IN = (16.0, 8.0)  # [inch] raster panel left, prompt panel right
@@ -77,7 +79,8 @@ def _render(plt, pe, raster, scene, ranked, prompt: str, path: Path, title: str,
                     transform=ax_txt.transAxes)
         fig.subplots_adjust(left=0.05, right=0.99, top=0.95, bottom=0.07, wspace=0.05)
         path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=FIGURE_DPI)
+        with replacing(path) as tmp:
+            fig.savefig(tmp, dpi=FIGURE_DPI, format="png")
     finally:
         plt.close(fig)
     return path
@@ -99,6 +102,9 @@ def pick_token(tokens: list[str], index: int | None, token: str | None) -> str:
 def run(args) -> int:
     if not str(args.out).lower().endswith(".png"):
         raise UserError(f"--out {args.out}: the picture is written as PNG; give a FILE.png")
+    if Path(args.out).is_dir():
+        raise UserError(f"--out {args.out}: is a folder; give a FILE.png")
+    writable_folder(Path(args.out).absolute().parent, "--out's folder")
     split = default_split(args.split, args.dataroot, args.version)
     source = open_source(args.dataroot, args.version, split)
     token = pick_token(list(source.tokens), args.index, args.token)

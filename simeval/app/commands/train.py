@@ -5,6 +5,7 @@ import argparse
 import json
 from pathlib import Path
 
+from simeval.app.outputs import writable_folder
 from simeval.app.zoo import train_model
 from simeval.errors import UserError
 
@@ -14,6 +15,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--version needs --dataroot (the embedded dataset has a single version)")
     if args.resume and not args.out:
         raise UserError("--resume needs --out: the folder of the interrupted run")
+    if args.out:
+        writable_folder(Path(args.out), "--out")
     folder = train_model(args.model, dataroot=args.dataroot, version=args.version, profile=args.profile, modes=args.modes,
                    epsilon=args.epsilon, trajectory_set=args.trajectory_set, epochs=args.epochs,
                    batch_size=args.batch_size, device=args.device, out=args.out, resume=args.resume, seed=args.seed,
