@@ -129,7 +129,8 @@ def test_end_to_end_parity_with_devkit_compute_metrics(val_source, tmp_path):
 
     scenes = [val_source.scene(t) for t in val_source.tokens[:40]]
     result = run_model("jitter", JitterPredictor(), scenes, tmp_path, batch_size=16, checkpoint="")
-    records = load_submission(tmp_path / result.submission)  # every record passes the devkit's is_valid
+    # run_model stages the submission; the command renames it into place once every model is done
+    records = load_submission(tmp_path / f".{result.submission}.partial")  # every record passes the devkit's is_valid
     assert len(records) == 40 and max(len(r["probabilities"]) for r in records) == 25
     assert_equals_devkit(records, val_source.helper, result.devkit)
 

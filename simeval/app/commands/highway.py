@@ -19,7 +19,8 @@ from simeval.storage import replacing, write_json_atomic
 BASELINES = ("idm", "cv")
 RUN_FILE = "run.json"
 EPISODES_FILE = "episodes.jsonl"
-RESULTS = (EPISODES_FILE, RUN_FILE, "summary.json", "summary.csv")  # what a run writes into --out
+SUMMARIES = ("summary.json", "summary.csv")
+RESULTS = (EPISODES_FILE, RUN_FILE) + SUMMARIES  # what a run writes into --out
 
 
 def policies_for(model: str) -> list[str]:
@@ -73,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
     if args.overwrite:
         for name in RESULTS:
             (out / name).unlink(missing_ok=True)  # the user asked to replace the earlier run
+    for name in SUMMARIES:
+        (out / name).unlink(missing_ok=True)  # rewritten with the rows they summarise, at the end
     write_json_atomic(out / RUN_FILE, settings, indent=2)
     start = time.perf_counter()
     rows = run_episodes(specs, out / EPISODES_FILE, workers=args.workers, resume=args.resume,

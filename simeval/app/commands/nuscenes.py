@@ -63,7 +63,6 @@ def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int
                     records.append(rec)
             predictions.extend(preds)
             bar.update(len(batch))
-    os.replace(partial, out / sub_name)  # complete: only now does it replace an earlier run's submission
     metrics = evaluate(scenes, predictions, K_TO_REPORT, MISS_TOLERANCE_M, MAX_MODES)
     if offroad_metric is not None:
         metrics = _with_offroad(metrics, records, offroad_metric, name)
@@ -147,8 +146,12 @@ def run(args) -> int:
             "fingerprint": getattr(source, "fingerprint", ""), "config": "predict_2020_icra.json",
             "k": list(K_TO_REPORT), "miss_tolerance_m": MISS_TOLERANCE_M, "max_modes": MAX_MODES,
             "created": datetime.now().isoformat(timespec="seconds")}
-    write_metrics_json(out / "metrics.json", results, meta)
+    # every model is done: only now do the new results replace an earlier run's, all together
+    for r in results:
+        os.replace(out / f".{r.submission}.partial", out / r.submission)
+    (out / "replay.json").unlink(missing_ok=True)  # an earlier run's replay would not match these models
     write_metrics_csv(out / "metrics.csv", results)
+    write_metrics_json(out / "metrics.json", results, meta)
     print(table_i(results, title=f"Open loop, nuScenes {meta['version']} {split} ({len(tokens)} samples)"))
     print(f"\nwritten: {out / 'metrics.json'}, {out / 'metrics.csv'}, " + ", ".join(str(out / r.submission) for r in results))
     if not args.open_loop_only:
