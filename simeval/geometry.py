@@ -56,13 +56,17 @@ def polyline_lengths(points: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(seg)])
 
 
+def _check_step(where: str, step_m) -> None:
+    if not (isinstance(step_m, (int, float, np.integer, np.floating)) and np.isfinite(step_m) and step_m > 0):
+        raise ValueError(f"{where}: step_m must be a positive number of metres, got {step_m!r}")
+
+
 def resample_polyline(points, step_m: float = LANE_RESOLUTION_M) -> np.ndarray:
     """Points every `step_m` [m] of arc length along a polyline, first and last point kept.
 
     (N, 2) -> (M, 2) with M = ceil(length / step) + 1 (the last interval may be shorter).
     """
-    if not (np.isfinite(step_m) and step_m > 0):
-        raise ValueError(f"resample_polyline: step_m must be a positive number of metres, got {step_m!r}")
+    _check_step("resample_polyline", step_m)
     points = np.asarray(points, dtype=np.float64)
     s = polyline_lengths(points)
     keep = np.concatenate([[True], np.diff(s) > 1e-12])  # drop repeated points
@@ -113,8 +117,7 @@ def fit_cubic_bezier(points, step_m: float = LANE_RESOLUTION_M, refine: bool = F
         raise ValueError(f"fit_cubic_bezier: a lane needs at least 2 points, got {len(pts)}")
     if not np.all(np.isfinite(pts)):
         raise ValueError("fit_cubic_bezier: points contain NaN or inf")
-    if not (np.isfinite(step_m) and step_m > 0):
-        raise ValueError(f"fit_cubic_bezier: step_m must be a positive number of metres, got {step_m!r}")
+    _check_step("fit_cubic_bezier", step_m)
     p0, p3 = pts[0], pts[-1]
     thirds = np.stack([p0, p0 + (p3 - p0) / 3, p0 + 2 * (p3 - p0) / 3, p3])
     if len(pts) == 2:

@@ -17,6 +17,7 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 # a SIMEVAL_HOME of the calling shell). Removed again when the session ends.
 SESSION_HOME = tempfile.mkdtemp(prefix="simeval-test-home-")
 os.environ["SIMEVAL_HOME"] = SESSION_HOME
+os.environ.setdefault("HYPOTHESIS_STORAGE_DIRECTORY", os.path.join(SESSION_HOME, "hypothesis"))  # not ./.hypothesis
 
 VERSION = "v1.0-trainval"
 SMALL_DATAROOT_SCENES = 10  # a few seconds to generate; >= 50 val tokens and some train tokens

@@ -138,19 +138,33 @@ def test_joint_trains_on_cached_frozen_embeddings(small_dataroot, monkeypatch, t
     def must_not_run(*a, **k):
         raise AssertionError("joint training re-ran a frozen encoder stage instead of using the cache")
 
+    trained = []
+    real_train = zoo.train
+
+    def recording_train(model, *a, **k):
+        trained.append(model)
+        return real_train(model, *a, **k)
+
     with monkeypatch.context() as m:  # only the encoder patches; the tiny profile stays
         m.setattr(TextEncoder, "encode_ids", must_not_run)
         m.setattr(ImageEncoder, "_frozen_part", must_not_run)
+        m.setattr(zoo, "train", recording_train)
         joint = zoo.ensure_trained("joint", dataroot=small_dataroot, version=VERSION, progress=False)
+        # joint really trained here from the cached parts (a joint checkpoint already in the session's cache would
+        # make this test vacuous: say so)
+        assert trained == ["joint"], f"expected to train joint alone, trained {trained}"
+        assert zoo.ensure_trained("joint", dataroot=small_dataroot, version=VERSION, progress=False) == joint  # cached
+        assert trained == ["joint"]
     cfg = predictors.models.read_config(joint)
     assert cfg["model"] == "joint" and set(cfg["parts"]) == {"image", "text"}
     assert cfg["image"] == predictors.models.read_config(image)["image"]
-    assert zoo.ensure_trained("joint", dataroot=small_dataroot, version=VERSION, progress=False) == joint  # cached
+    assert cfg["text"] == predictors.models.read_config(text)["text"]
     p = load_checkpoint(joint)
     trainable = {n for n, prm in p.model.named_parameters() if prm.requires_grad}
     assert trainable and all(n.startswith(("blend.", "head.")) for n in trainable)
     preds = p.predict(val_scenes[:3])
-    assert preds[0].trajectories.shape[1:] == (12, 2)
+    assert [x.trajectories.shape for x in preds] == [(cfg["num_modes"], 12, 2)] * 3
+    assert all(abs(x.probabilities.sum() - 1) < 1e-9 for x in preds)
 
 
 def test_checkpoint_mismatches_are_named(small_dataroot, tiny_profile):

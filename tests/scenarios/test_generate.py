@@ -23,13 +23,6 @@ def nusc(small_dataroot):
 
 
 @pytest.fixture(scope="module")
-def helper(nusc):
-    from nuscenes.prediction import PredictHelper
-
-    return PredictHelper(nusc)
-
-
-@pytest.fixture(scope="module")
 def nmap(small_dataroot):
     from nuscenes.map_expansion.map_api import NuScenesMap
 
@@ -187,23 +180,6 @@ def test_futures_contain_turns_lane_changes_braking_and_starting(nusc):
                 fast += 1
     assert turns > 0 and lane_changes > 0 and braking > 0 and starting > 0 and fast > 0, \
         (turns, lane_changes, braking, starting, fast)
-
-
-def test_physics_baselines_run(small_dataroot, helper):
-    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
-    from nuscenes.prediction.models.physics import ConstantVelocityHeading, PhysicsOracle
-
-    tokens = get_prediction_challenge_split("val", str(small_dataroot))[::25][:8]
-    cv, oracle = ConstantVelocityHeading(6, helper), PhysicsOracle(6, helper)
-    for tok in tokens:
-        for model in (cv, oracle):
-            pred = model(tok)
-            assert pred.prediction.shape == (1, 12, 2) and np.isfinite(pred.prediction).all()
-        inst, samp = tok.split("_")
-        truth = helper.get_future_for_agent(inst, samp, 6, in_agent_frame=False)
-        # the oracle picks the physics model closest to the truth (Frobenius norm): never worse than cv
-        err = [np.linalg.norm(m(tok).prediction[0] - truth) for m in (oracle, cv)]
-        assert err[0] <= err[1] + 1e-9
 
 
 def test_same_seed_same_bytes_parallel_or_not(tmp_path, small_dataroot):

@@ -1,8 +1,6 @@
 """NuScenesSource against the devkit on a generated dataroot: futures, state, lanes, agents, polygons, errors."""
 from __future__ import annotations
 
-import json
-import math
 import shutil
 
 import numpy as np

@@ -4,14 +4,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scenarios import NuScenesSource
 from simeval.checks import CheckError, check_predictor, check_source
 from simeval.predictor import Prediction, Predictor, make
 
 
 @pytest.fixture(scope="module")
-def source(small_dataroot):
-    return NuScenesSource(dataroot=small_dataroot, version="v1.0-trainval", split="val")
+def source(val_source):
+    return val_source
 
 
 @pytest.fixture(scope="module")

@@ -10,6 +10,7 @@ from simeval.geometry import (
     fit_cubic_bezier,
     resample_polyline,
     world_to_agent,
+    wrap_angle,
     yaw_agent_to_world,
     yaw_world_to_agent,
 )
@@ -22,7 +23,8 @@ def test_frame_round_trip(yaw):
     pts = np.random.default_rng(0).uniform(-50, 50, size=(20, 2))
     np.testing.assert_allclose(agent_to_world(world_to_agent(pts, pose), pose), pts, atol=1e-9)
     yaws = np.linspace(-3, 3, 7)
-    np.testing.assert_allclose(np.cos(yaw_agent_to_world(yaw_world_to_agent(yaws, pose), pose)), np.cos(yaws), atol=1e-12)
+    back = yaw_agent_to_world(yaw_world_to_agent(yaws, pose), pose)
+    np.testing.assert_allclose(wrap_angle(back - yaws), 0.0, atol=1e-12)  # the same heading (cos alone misses a sign)
 
 
 def test_agent_frame_convention():
@@ -34,7 +36,7 @@ def test_agent_frame_convention():
 
 
 def test_matches_devkit_local_frame():
-    from nuscenes.prediction.helper import convert_global_coords_to_local, quaternion_yaw  # noqa: F401
+    from nuscenes.prediction.helper import convert_global_coords_to_local
     from pyquaternion import Quaternion
 
     yaw = 0.9

@@ -44,10 +44,9 @@ def test_scene_observation_wraps_any_highway_env(name):
     assert env.scene is not None and env.scene.target.speed_mps == pytest.approx(env.unwrapped.vehicle.speed)
 
 
-def test_nuscenes_replay_passes_check_env(small_dataroot):
-    from scenarios.nuscenes import NuScenesSource
+def test_nuscenes_replay_passes_check_env(val_source):
 
-    source = NuScenesSource(dataroot=small_dataroot, version="v1.0-trainval", split="val")
+    source = val_source
     env = gym.make("simeval/NuScenesReplay-v0", source=source)
     _check(env)
     obs, info = env.reset(seed=0)
@@ -57,16 +56,18 @@ def test_nuscenes_replay_passes_check_env(small_dataroot):
         obs, reward, terminated, truncated, info = env.step(np.zeros(2, dtype=np.float32))
         steps += 1
     u = env.unwrapped
-    assert steps == u.max_steps or info["collision"]  # the episode lasts the remaining log (or ends in a crash)
+    if info["collision"]:
+        assert terminated and steps <= u.max_steps  # a crash ends the episode early
+    else:
+        assert truncated and steps == u.max_steps  # else it lasts the ego's remaining log
     assert "offroad" in info and info["time_s"] == pytest.approx(0.5 * steps)
 
 
-def test_replay_agents_follow_their_log(small_dataroot):
-    from scenarios.nuscenes import NuScenesSource
+def test_replay_agents_follow_their_log(val_source):
     from simeval.geometry import agent_to_world
     from simeval.gym.replay import NuScenesReplay
 
-    source = NuScenesSource(dataroot=small_dataroot, version="v1.0-trainval", split="val")
+    source = val_source
     env = NuScenesReplay(source=source)
     env.reset(seed=0)
     start = source.nusc.get("sample", env.start_sample)
@@ -80,11 +81,10 @@ def test_replay_agents_follow_their_log(small_dataroot):
         assert agent_to_world(agent.xy, env.scene.pose) == pytest.approx(logged[agent.token], abs=1e-6)
 
 
-def test_replay_detects_collisions_and_offroad(small_dataroot):
-    from scenarios.nuscenes import NuScenesSource
+def test_replay_detects_collisions_and_offroad(val_source):
     from simeval.gym.replay import NuScenesReplay
 
-    source = NuScenesSource(dataroot=small_dataroot, version="v1.0-trainval", split="val")
+    source = val_source
     env = NuScenesReplay(source=source)
     env.reset(seed=0)
     other = next(iter(env.tracks.values()))
@@ -98,13 +98,12 @@ def test_replay_detects_collisions_and_offroad(small_dataroot):
     assert info["offroad"] and not info["collision"]
 
 
-def test_replay_scene_is_the_sources_scene_at_the_same_agent_time_and_pose(small_dataroot):
+def test_replay_scene_is_the_sources_scene_at_the_same_agent_time_and_pose(val_source):
     """Both build Scenes through scenarios.nuscenes.scene_at: at reset the replay raster is the source's raster."""
-    from scenarios.nuscenes import NuScenesSource
     from simeval.gym.replay import NuScenesReplay, replay_starts
     from simeval.representations import rasterize
 
-    source = NuScenesSource(dataroot=small_dataroot, version="v1.0-trainval", split="val")
+    source = val_source
     for token in replay_starts(source)[:3]:
         env = NuScenesReplay(source=source, token=token)
         env.reset(seed=0)
@@ -122,8 +121,7 @@ def test_replay_scene_is_the_sources_scene_at_the_same_agent_time_and_pose(small
 
 @pytest.mark.parametrize("bad", [None, np.zeros(3, dtype=np.float32), np.array([np.nan, 0.0], dtype=np.float32),
                                  np.array([0.0, np.inf], dtype=np.float32), "left"])
-def test_envs_refuse_bad_actions_and_keep_their_state(bad, small_dataroot):
-    from scenarios.nuscenes import NuScenesSource
+def test_envs_refuse_bad_actions_and_keep_their_state(bad, val_source):
     from simeval.gym.replay import NuScenesReplay
 
     highway = gym.make("simeval/Highway-v0")
@@ -133,7 +131,7 @@ def test_envs_refuse_bad_actions_and_keep_their_state(bad, small_dataroot):
         highway.step(bad)
     np.testing.assert_array_equal(highway.unwrapped.vehicle.position, before)
 
-    replay = NuScenesReplay(source=NuScenesSource(dataroot=small_dataroot, version="v1.0-trainval", split="val"))
+    replay = NuScenesReplay(source=val_source)
     replay.reset(seed=0)
     state, t = list(replay.state), replay.t
     with pytest.raises(ValueError, match="action"):

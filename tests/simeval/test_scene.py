@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -16,7 +18,7 @@ def _target(**kw):
 def test_valid_scene_is_frozen_and_read_only():
     scene = Scene(target=_target(), pose=Pose(1, 2, 0.3), current_lane=Lane("a", [[0, -10], [0, 10]]),
                   future_xy=np.zeros((12, 2)))
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         scene.target = _target()  # type: ignore[misc]
     with pytest.raises(ValueError):
         scene.future_xy[0, 0] = 1.0
