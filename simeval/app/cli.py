@@ -34,8 +34,15 @@ def _dataset_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--version", metavar="V", help="nuScenes version folder: v1.0-mini or v1.0-trainval (default: the one found in --dataroot)")
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse whose usage errors are one line (with where to look), exit 2, like every other bad input."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="simeval",
         description="Evaluate trajectory predictors (image, text and joint CoverNet models, physics baselines) "
         "open loop on nuScenes and closed loop as driving policies in highway-env and nuScenes log replay.",

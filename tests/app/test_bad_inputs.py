@@ -232,3 +232,14 @@ def test_official_trajectory_sets_load_with_every_pickle_protocol(protocol, tmp_
     path = tmp_path / "epsilon_8.pkl"
     path.write_bytes(pickle.dumps(sets, protocol=protocol))
     np.testing.assert_array_equal(load_official(path).trajectories, np.stack(sets).astype(np.float32))
+
+
+@pytest.mark.parametrize("argv, words", [(["nuscenes", "--model", "cv", "--split", "foo"], ("--split", "'foo'")),
+                                         (["highway", "--env", "nope"], ("--env", "'nope'")),
+                                         (["train"], ("--model",))])
+def test_usage_errors_are_one_line_too(argv, words, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and all(w in err[0] for w in words) and "--help" in err[0]
