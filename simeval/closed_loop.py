@@ -24,11 +24,15 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
-from simeval.geometry import agent_to_world, box_corners, box_polygon
+from simeval.geometry import agent_to_world, box_corners, box_polygon, drivable_geometry
+from simeval.nuplan import DRIVABLE_AREA_MAX_VIOLATION_M, METRIC_WEIGHTS, MULTIPLIER_METRICS, episode_trace, score_episode
 from simeval.report import format_table
 from simeval.scene import Pose, Scene
 
-OFFROAD_TOLERANCE_M = 0.3  # [m] nuPlan drivable_area_compliance max_violation_threshold
+# nuPlan's metrics as EpisodeMetrics fields (drivable_area_compliance is simeval's own field of the same rule)
+NUPLAN_FIELDS = tuple(m for m in MULTIPLIER_METRICS + tuple(METRIC_WEIGHTS) if m != "drivable_area_compliance")
+NUPLAN_MULTIPLIER_FIELDS = tuple(m for m in MULTIPLIER_METRICS if m != "drivable_area_compliance")
+OFFROAD_TOLERANCE_M = DRIVABLE_AREA_MAX_VIOLATION_M  # [m] nuPlan drivable_area_compliance max_violation_threshold
 STOPPED_MPS = 0.1  # [m/s] below this the ego is stopped and cannot be at fault
 
 
@@ -53,19 +57,9 @@ def colliding_agents(scene: Scene, margin_m: float = 0.0) -> list[int]:
     return [i for i, b in enumerate(agent_boxes(scene)) if ego.intersects(b)]
 
 
-def drivable_geometry(scene: Scene):
-    """The scene's drivable area as one shapely geometry (holes cut out), or None when the map has none."""
-    if not scene.map.drivable_area:
-        return None
-    area = shapely.union_all([shapely.make_valid(Polygon(p)) for p in scene.map.drivable_area])
-    if scene.map.drivable_holes:
-        area = area.difference(shapely.union_all([shapely.make_valid(Polygon(h)) for h in scene.map.drivable_holes]))
-    return area
-
-
 def is_offroad(scene: Scene, tolerance_m: float = OFFROAD_TOLERANCE_M) -> bool:
     """True when a corner of the ego box lies more than `tolerance_m` outside the drivable area."""
-    area = drivable_geometry(scene)
+    area = drivable_geometry(scene.map)
     if area is None or area.is_empty:
         return True
     corners = shapely.points(box_corners((0.0, 0.0), math.pi / 2, scene.target.length_m, scene.target.width_m))
@@ -132,6 +126,11 @@ class EpisodeMetrics:
     time_to_first_collision_s: [s] from the start to the first collision (None: no collision).
     length_s:                  [s] simulated duration; steps: policy steps.
     distance_to_log_m:         [m] mean distance to the logged ego at the same time (nuScenes replay; None elsewhere).
+    distance_m:                [m] path length driven by the ego (for rates per 1000 km).
+    score:                     nuPlan's closed-loop score of the episode in [0, 1] (simeval.nuplan; None without frames).
+    no_ego_at_fault_collisions, driving_direction_compliance, ego_is_making_progress: nuPlan's multipliers;
+    ego_progress_along_expert_route, time_to_collision_within_bound, speed_limit_compliance, ego_is_comfortable:
+                               its weighted metrics (None where undefined: progress without an expert).
     """
 
     collision: bool
@@ -144,6 +143,15 @@ class EpisodeMetrics:
     length_s: float
     steps: int
     distance_to_log_m: float | None = None
+    distance_m: float = 0.0
+    score: float | None = None
+    no_ego_at_fault_collisions: float | None = None
+    driving_direction_compliance: float | None = None
+    ego_is_making_progress: float | None = None
+    ego_progress_along_expert_route: float | None = None
+    time_to_collision_within_bound: float | None = None
+    speed_limit_compliance: float | None = None
+    ego_is_comfortable: float | None = None
 
 
 class MetricsAccumulator:
@@ -161,9 +169,12 @@ class MetricsAccumulator:
         self.speeds: list[float] = []
         self.min_ttc = math.inf
         self.log_distances: list[float] = []
+        self.distance_m = 0.0
+        self.scenes: list[Scene] = []  # every frame, for nuPlan's metrics (simeval.nuplan)
 
     def start(self, scene: Scene) -> None:
         """The scene at reset (t = 0): the origin of progress."""
+        self.scenes.append(scene)
         self._prev_xy = np.array([scene.pose.x_m, scene.pose.y_m])
         self.offroad |= is_offroad(scene)
         self.min_ttc = min(self.min_ttc, time_to_collision_s(scene))
@@ -172,9 +183,11 @@ class MetricsAccumulator:
         """The scene after one policy step; `collided` is the simulator's verdict for that step,
         `log_distance_m` [m] the distance to the logged ego at that time (replay only)."""
         self.steps += 1
+        self.scenes.append(scene)
         xy = np.array([scene.pose.x_m, scene.pose.y_m])
         if self._prev_xy is not None:
             self.progress_m += float((xy - self._prev_xy) @ _lane_direction_world(scene))
+            self.distance_m += float(np.hypot(*(xy - self._prev_xy)))
         self._prev_xy = xy
         self.speeds.append(float(scene.target.speed_mps))
         self.offroad |= is_offroad(scene)
@@ -183,7 +196,7 @@ class MetricsAccumulator:
             self.log_distances.append(float(log_distance_m))
         if collided and not self.collision:
             self.collision = True
-            self.first_collision_s = self.steps * self.dt_s
+            self.first_collision_s = round(self.steps * self.dt_s, 6)
             hits = colliding_agents(scene, margin_m=0.5)
             if not hits and scene.agents:
                 # the simulator may already have pushed the boxes apart: take the nearest agent within 2 m
@@ -191,8 +204,14 @@ class MetricsAccumulator:
                 hits = [int(np.argmin(d))] if min(d) < 2.0 else []
             self.at_fault = at_fault(scene, hits[0] if hits else None)
 
-    def result(self) -> EpisodeMetrics:
-        return EpisodeMetrics(
+    def result(self, expert_xy_m=None, speed_limit_mps=None) -> EpisodeMetrics:
+        """The episode's metrics; nuPlan's score from the Scenes seen (expert_xy_m: (M, 2) [m] world path of the
+        expert for the progress metrics, None drops them; speed_limit_mps: (T,) per-frame limits or None)."""
+        cls = score_episode(episode_trace(self.scenes, self.dt_s), expert_xy_m, speed_limit_mps) if len(self.scenes) >= 2 else None
+        nuplan = {m.name: (None if m.score is None else round(float(m.score), 6)) for m in (cls.metrics if cls else ())
+                  if m is not None and m.name in NUPLAN_FIELDS}
+        return EpisodeMetrics(**nuplan, score=None if cls is None else round(float(cls.score), 6),
+                              distance_m=round(self.distance_m, 6),
             collision=self.collision, at_fault_collision=self.at_fault if self.collision else None,
             drivable_area_compliance=not self.offroad, progress_m=round(self.progress_m, 6),
             mean_speed_mps=round(float(np.mean(self.speeds)), 6) if self.speeds else 0.0,
@@ -243,19 +262,48 @@ def summarize(rows: Iterable[dict]) -> dict[str, Any]:
     for key in SUMMARY_MEANS:
         vals = [float(r[key]) for r in ok if r.get(key) is not None]
         out[key] = float(np.mean(vals)) if vals else float("nan")
+    scores = [float(r["score"]) for r in ok if r.get("score") is not None]
+    out["score"] = float(np.mean(scores)) if scores else float("nan")
+    out["score_ci95"] = list(bootstrap_interval(scores))
+    km = sum(float(r.get("distance_m") or 0.0) for r in ok) / 1000.0
+    at_fault = sum(bool(r["at_fault_collision"]) for r in ok if r["collision"])
+    out["distance_km"] = km
+    out["collisions_per_1000km"] = 1000.0 * hits / km if km > 0 else float("nan")
+    out["at_fault_collisions_per_1000km"] = 1000.0 * at_fault / km if km > 0 else float("nan")
+    for key in NUPLAN_MULTIPLIER_FIELDS:  # the share of episodes where a multiplier cut the score
+        vals = [float(r[key]) for r in ok if r.get(key) is not None]
+        out[f"{key}_failed"] = float(np.mean([v < 1.0 for v in vals])) if vals else float("nan")
     return out
 
 
-SUMMARY_HEADERS = ["Policy", "Episodes", "Collision", "95% CI", "At fault", "In drivable", "Progress [m]",
-                   "Speed [m/s]", "Min TTC [s]", "Length [s]"]
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 0  # a fixed seed: the same rows always give the same interval
+
+
+def bootstrap_interval(values: Sequence[float], level: float = 0.95) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean (seeded); (nan, nan) without values."""
+    if not values:
+        return float("nan"), float("nan")
+    x = np.asarray(values, dtype=np.float64)
+    idx = np.random.default_rng(BOOTSTRAP_SEED).integers(0, len(x), size=(BOOTSTRAP_RESAMPLES, len(x)))
+    means = x[idx].mean(axis=1)
+    lo, hi = np.percentile(means, [50 * (1 - level), 50 * (1 + level)])
+    return float(lo), float(hi)
+
+
+SUMMARY_HEADERS = ["Policy", "Episodes", "Score", "95% CI", "Collision", "95% CI", "At fault", "Coll/1000km",
+                   "In drivable", "Progress [m]", "Speed [m/s]", "Min TTC [s]", "Length [s]"]
 
 
 def summary_row(name: str, s: dict[str, Any], with_log: bool = False) -> list[Any]:
     """One row of the closed-loop table for `format_table` (rates in %)."""
     lo, hi = s["collision_ci95"]
+    slo, shi = s.get("score_ci95", (float("nan"), float("nan")))
+    score_ci = "N/A" if math.isnan(slo) else f"{slo:.2f}-{shi:.2f}"
     row = [name, f"{s['episodes']}" + (f" (+{s['errors']} err)" if s["errors"] else ""),
+           s.get("score", float("nan")), score_ci,
            100 * s["collision_rate"], f"{100 * lo:.0f}-{100 * hi:.0f}%", 100 * s["at_fault_rate"],
-           100 * s["drivable_area_compliance"], s["progress_m"], s["mean_speed_mps"], s["min_ttc_s"], s["length_s"]]
+           s.get("collisions_per_1000km", float("nan")), 100 * s["drivable_area_compliance"], s["progress_m"], s["mean_speed_mps"], s["min_ttc_s"], s["length_s"]]
     if with_log:
         row.append(s["distance_to_log_m"])
     return row

@@ -9,9 +9,10 @@ highway-env's y-down screen axis) and then calls these.
 from __future__ import annotations
 
 import numpy as np
+import shapely
 from shapely.geometry import Polygon
 
-from simeval.scene import Pose
+from simeval.scene import MapLayers, Pose
 
 LANE_RESOLUTION_M = 1.0  # [m] the paper's lane discretization
 
@@ -202,3 +203,14 @@ def box_corners(xy, yaw_rad: float, length_m: float, width_m: float) -> np.ndarr
 def box_polygon(xy, yaw_rad: float, length_m: float, width_m: float) -> Polygon:
     """The oriented box of an agent as a shapely Polygon (see `box_corners`)."""
     return Polygon(box_corners(xy, yaw_rad, length_m, width_m))
+
+
+def drivable_geometry(layers: MapLayers):
+    """The drivable area of a Scene's map layers as one shapely geometry (holes cut out), agent frame;
+    None when there is none."""
+    if not layers.drivable_area:
+        return None
+    area = shapely.union_all([shapely.make_valid(Polygon(p)) for p in layers.drivable_area])
+    if layers.drivable_holes:
+        area = area.difference(shapely.union_all([shapely.make_valid(Polygon(h)) for h in layers.drivable_holes]))
+    return None if area.is_empty else area

@@ -1,6 +1,6 @@
 """highway-env environments with simeval's settings: the registry of env names, rates, and the fixes they need.
 
-`make_env` builds any highway-env environment at 10 Hz simulation / 2 Hz policy with its own observation
+`make_env` builds any highway-env environment at 10 Hz simulation and policy with its own observation
 switched off (simeval observes through `scenarios.highway.SceneTracker`); merge-v0 and roundabout-v0 get a
 reward that does not break under continuous actions; intersection-v0's class-level IDM retuning is undone
 per environment; `ego_to_idm` hands the ego to highway-env's IDM/MOBIL driver (the `idm` baseline).
@@ -13,8 +13,9 @@ import numpy as np
 from simeval.errors import UserError
 
 ENV_NAMES = ("highway-v0", "highway-fast-v0", "merge-v0", "roundabout-v0", "intersection-v0", "racetrack-v0")
-SIMULATION_HZ = 10  # [Hz] a multiple of POLICY_HZ, so a policy step is exactly 0.5 s of simulation
-POLICY_HZ = 2  # [Hz] one decision per 2 Hz history/prediction step
+SIMULATION_HZ = 10  # [Hz] a multiple of POLICY_HZ
+POLICY_HZ = 10  # [Hz] = SIMULATION_HZ: one env.step is one 0.1 s simulation step (the tracker's rate; predictors
+# replan at a divisor of it, simeval.app.policy.PredictorPolicy replan_hz)
 ACTION_SPACES = ("continuous", "meta")  # ContinuousAction [acceleration, steering]; DiscreteMetaAction
 # merge-v0 and roundabout-v0 reward lane changes with `action in [0, 2]`, which raises on a ContinuousAction array
 _DISCRETE_REWARD_ENVS = ("merge-v0", "roundabout-v0")
@@ -25,7 +26,7 @@ def make_env(name: str = "highway-fast-v0", action: str = "continuous", render_m
     """A highway-env environment with simeval's settings, unwrapped (no gymnasium wrappers).
 
     action: "continuous" ([acceleration, steering] in [-1, 1], both axes on) or "meta" (DiscreteMetaAction).
-    Settings: 10 Hz simulation, 2 Hz policy (0.5 s steps); highway-env's own observation is replaced by a
+    Settings: 10 Hz simulation and policy (0.1 s steps); highway-env's own observation is replaced by a
     free one (the `time` attribute): simeval observes through SceneTracker / SceneObservation, and the
     Kinematics table (pandas) was ~30 % of a highway-fast step. Everything else is the environment's own
     default (highway-fast-v0 keeps its 3 lanes, 20 vehicles, 30 s and ego-only collision checks).

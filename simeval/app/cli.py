@@ -15,6 +15,7 @@ from predictors.kinds import PROFILE_NAMES
 from predictors.trajectory_sets import EPSILON_TO_MODES
 from scenarios.highway.envs import ACTION_SPACES, ENV_NAMES
 from scenarios.nuscenes_format import SPLITS
+from simeval.app.policy import SELECT_STRATEGIES
 from simeval.errors import UserError
 from simeval.paths import cache_dir
 from simeval.predictor import names as predictor_names
@@ -82,6 +83,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out, skipping finished episodes")
     p.add_argument("--overwrite", action="store_true", help="replace the results an earlier run left in --out")
     p.add_argument("--retry-errors", action="store_true", help="with --resume: run again the episodes that recorded an error")
+    p.add_argument("--select", nargs="+", default=["argmax"], choices=SELECT_STRATEGIES, metavar="STRATEGY",
+                   help="how the model's mode is chosen at each replanning step, one table row each: argmax (default), "
+                   "hysteresis (keep the current mode unless another is more probable by --margin), expected "
+                   "(probability-weighted mean of the --top-k modes), safe (the --top-k modes re-ranked by collision, "
+                   "drivable area and TTC along their plans)")
+    p.add_argument("--replan-hz", type=float, default=2.0, metavar="HZ",
+                   help="replanning rate of the model; the plan is tracked at every 0.1 s step (default 2; must divide 10)")
+    p.add_argument("--margin", type=float, default=0.1, metavar="P", help="hysteresis margin in probability (default 0.1)")
+    p.add_argument("--top-k", type=int, default=5, metavar="K", help="modes averaged by expected / re-ranked by safe (default 5)")
 
     p = sub.add_parser("train", help="train an image, text, text-discrete or joint predictor",
                        description="Train a CoverNet-style predictor on a nuScenes(-format) training split; the best model "
@@ -155,7 +165,7 @@ def _command(name: str):
     return command.run
 
 
-POSITIVE = ("limit", "batch_size", "episodes", "workers", "max_train", "max_val", "epochs", "scenes")
+POSITIVE = ("limit", "batch_size", "episodes", "workers", "max_train", "max_val", "epochs", "scenes", "top_k")
 
 
 def validate(args: argparse.Namespace) -> None:

@@ -24,8 +24,11 @@ class EpisodeSpec:
     """One highway-env episode to run.
 
     policy: "idm", or a predictor name ("cv", "joint", ...); env: highway-env id; seed: reset seed;
-    action: "continuous" or "meta"; video_dir: where to write <policy>_<seed>.mp4 (None: no video);
-    checkpoint: trained checkpoint folder for the predictor (None: its default).
+    action: "continuous" or "meta"; video_dir: where to write <label>_<env>_<seed>.mp4 (None: no video);
+    checkpoint: trained checkpoint folder for the predictor (None: its default); max_steps: at most this many
+    0.1 s steps (None: until the environment ends the episode); select: how the predictor's mode is chosen
+    (simeval.app.policy.SELECT_STRATEGIES; ignored by idm); replan_hz: [Hz] the predictor's replanning rate;
+    margin: the hysteresis margin; top_k: the modes `expected` averages and `safe` re-ranks.
     """
 
     policy: str
@@ -35,35 +38,70 @@ class EpisodeSpec:
     video_dir: str | None = None
     checkpoint: str | None = None
     max_steps: int | None = None
+    select: str = "argmax"
+    replan_hz: float = 2.0
+    margin: float = 0.1
+    top_k: int = 5
+
+    @property
+    def row_select(self) -> str | None:
+        """The `select` an episode row records: None for idm, which drives without the predictor."""
+        return None if self.policy == "idm" else self.select
 
     @property
     def key(self) -> tuple:
-        return (self.policy, self.env, self.action, self.seed)
+        return (self.policy, self.env, self.action, self.seed, self.row_select)
+
+    @property
+    def label(self) -> str:
+        """The policy's name in tables: the predictor, with the strategy when it is not argmax (`joint[safe]`)."""
+        return row_label(self.policy, self.row_select)
+
+
+def row_label(policy: str, select: str | None) -> str:
+    """`policy` for idm and argmax rows, `policy[select]` otherwise."""
+    return policy if select in (None, "argmax") else f"{policy}[{select}]"
+
+
+def row_key(row: dict[str, Any]) -> tuple:
+    """The key of an episode row, as EpisodeSpec.key (rows written before `select` existed are argmax rows)."""
+    select = row.get("select", None if row["policy"] == "idm" else "argmax")
+    return (row["policy"], row["env"], row["action"], row["seed"], select)
 
 
 def make_policy(spec: EpisodeSpec, env):
-    """The policy of a spec: None for idm (the ego is handed to highway-env's IDM), else a PredictorPolicy."""
+    """The policy of a spec: None for idm (the ego is handed to highway-env's IDM), else a PredictorPolicy
+    stepping at the environment's policy frequency."""
     if spec.policy == "idm":
         return None
-    meta = dict(env.unwrapped.action_type.actions_indexes) if spec.action == "meta" else None
-    return PredictorPolicy(load_predictor(spec.policy, spec.checkpoint), meta_actions=meta)
+    u = env.unwrapped
+    meta = dict(u.action_type.actions_indexes) if spec.action == "meta" else None
+    return PredictorPolicy(load_predictor(spec.policy, spec.checkpoint), meta_actions=meta, select=spec.select,
+                           replan_hz=spec.replan_hz, dt_s=1.0 / u.config["policy_frequency"], margin=spec.margin,
+                           top_k=spec.top_k)
 
 
 def run_highway_episode(spec: EpisodeSpec) -> dict[str, Any]:
     """Run one highway-env episode; returns a JSON-ready row (spec fields + EpisodeMetrics, or `error`).
 
-    Deterministic for a spec: the same spec gives the same row.
+    Rows of the `safe` strategy also hold `override_share`: the share of replanning steps where it did not take
+    the arg-max mode. Deterministic for a spec: the same spec gives the same row.
     """
-    row: dict[str, Any] = {"policy": spec.policy, "env": spec.env, "action": spec.action, "seed": spec.seed}
+    row: dict[str, Any] = {"policy": spec.policy, "env": spec.env, "action": spec.action, "seed": spec.seed,
+                           "select": spec.row_select}
     try:
-        row.update(asdict(_highway_episode(spec)))
+        metrics, policy = _highway_episode(spec)
+        row.update(asdict(metrics))
+        if spec.row_select == "safe":
+            share = policy.override_share if policy is not None else None
+            row["override_share"] = None if share is None else round(share, 6)
         row["error"] = None
     except Exception as exc:  # an episode that raises is recorded and the run goes on
         row["error"] = f"{type(exc).__name__}: {exc}"
     return row
 
 
-def _highway_episode(spec: EpisodeSpec) -> EpisodeMetrics:
+def _highway_episode(spec: EpisodeSpec):
     env = make_env(spec.env, action=spec.action, render_mode="rgb_array" if spec.video_dir else None)
     try:
         env.reset(seed=spec.seed)
@@ -73,8 +111,10 @@ def _highway_episode(spec: EpisodeSpec) -> EpisodeMetrics:
         frames: list[np.ndarray] | None = [] if spec.video_dir else None
         metrics = drive_highway(env, policy, max_steps=spec.max_steps, frames=frames)
         if frames:
-            write_video(Path(spec.video_dir) / f"{spec.policy}_{spec.env}_{spec.seed}.mp4", frames, fps=env.unwrapped.config["policy_frequency"])
-        return metrics
+            name = spec.label.replace("[", "-").replace("]", "")
+            write_video(Path(spec.video_dir) / f"{name}_{spec.env}_{spec.seed}.mp4", frames,
+                        fps=env.unwrapped.config["policy_frequency"])
+        return metrics, policy
     finally:
         env.close()
 
@@ -141,7 +181,7 @@ def replay_table(predictor, source, limit: int | None = None, progress: bool = T
 
     One episode per nuScenes scene of the source's split (the first prediction token of each scene gives
     the ego agent and start time; at most `limit` episodes): the ego follows the predictor through
-    PredictorPolicy in simeval/NuScenesReplay-v0, every other agent replays its log. Returns
+    PredictorPolicy (arg-max mode, replanned at 2 Hz, tracked at 10 Hz) in simeval/NuScenesReplay-v0, every other agent replays its log. Returns
     (rows, summary): one dict per episode (scene token, instance token, EpisodeMetrics fields with
     `distance_to_log_m`, `error`) and `summarize(rows)`. `summary_table({name: summary}, with_log=True)`
     prints it.
@@ -154,7 +194,7 @@ def replay_table(predictor, source, limit: int | None = None, progress: bool = T
         row: dict[str, Any] = {"token": token}
         try:
             env = NuScenesReplay(source=source, token=token)
-            policy = PredictorPolicy(predictor)
+            policy = PredictorPolicy(predictor, dt_s=env.policy_dt_s)
             row.update(asdict(run_replay_episode(env, policy)))
             row["error"] = None
         except Exception as exc:
@@ -164,13 +204,18 @@ def replay_table(predictor, source, limit: int | None = None, progress: bool = T
 
 
 def run_replay_episode(env, policy) -> EpisodeMetrics:
-    """Drive one NuScenesReplay episode with a PredictorPolicy-like policy (act(scene) -> action)."""
+    """Drive one NuScenesReplay episode with a PredictorPolicy-like policy (act(scene) -> action), one action per
+    0.1 s step; the policy reads `env.scene`, so the observation (raster, prompt) is not built (`env.advance`)."""
     env.reset(seed=0)
     policy.reset()
     metrics = MetricsAccumulator(dt_s=env.policy_dt_s)
     metrics.start(env.scene)
+    step = getattr(env, "advance", None)
     while True:
-        _, _, terminated, truncated, info = env.step(policy.act(env.scene))
+        if step is not None:
+            _, terminated, truncated, info = step(policy.act(env.scene))
+        else:
+            _, _, terminated, truncated, info = env.step(policy.act(env.scene))
         metrics.update(env.scene, collided=bool(info["collision"]), log_distance_m=info["distance_to_logged_ego_m"])
         if terminated or truncated:
             break

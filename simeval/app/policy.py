@@ -1,55 +1,41 @@
-"""Any predictor as a driving policy: follow its most probable trajectory with pure pursuit and a speed PI controller.
+"""Any predictor as a driving policy: a plan from its predicted modes, tracked at every 0.1 s step by an LQR.
 
-At each policy step `PredictorPolicy.act(scene)` predicts, takes the most
-probable mode (agent frame, 0.5 s .. 6 s at 2 Hz) and turns it into highway-env
-actions: ContinuousAction ([acceleration, steering] scaled to [-1, 1]) or, with
-`meta_actions`, a DiscreteMetaAction index (lane left / right, faster / slower).
-Steering is pure pursuit on the trajectory, speed a PI controller on the trajectory's
-speed one step ahead. The geometry is plain functions; the classes only hold
-gains and the PI state.
+`PredictorPolicy.act(scene)` is called at every environment step (10 Hz). At each replanning step (every
+1 / replan_hz s, default 2 Hz) it predicts, selects one trajectory (`select`: the arg-max mode, a mode kept with
+hysteresis, the probability-weighted mean of the top modes, or the cheapest of the top modes by a safety cost
+along its plan) and turns it into a world-frame `simeval.tracking.Plan` through the current pose. At every step
+the plan is tracked by `simeval.tracking.track` (LQR on lateral and heading error, speed tracking), which gives
+highway-env ContinuousAction [acceleration, steering] in [-1, 1]. With `meta_actions` the policy returns a
+DiscreteMetaAction index instead: the meta action of the selected trajectory at replanning steps, IDLE between.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
 
 import numpy as np
+import shapely
 
-from simeval.dynamics import ACCELERATION_RANGE_MPS2, STEERING_RANGE_RAD, controls_to_action, steering_for_curvature
-from simeval.geometry import polyline_lengths
-from simeval.predictor import Predictor
-from simeval.scene import HISTORY_HZ, Scene
+from simeval.closed_loop import OFFROAD_TOLERANCE_M
+from simeval.dynamics import action_to_controls, controls_to_action, slip_angle_rad, steering_for_curvature
+from simeval.geometry import drivable_geometry, world_to_agent
+from simeval.predictor import Prediction, Predictor
+from simeval.representations import DEFAULT_CONFIG
+from simeval.scene import HISTORY_HZ, Pose, Scene
+from simeval.tracking import CONTROL_DT_S, Plan, TrackerGains, plan_array, plan_from_trajectory, prediction_times_s, track
 
 META_ACTIONS = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
+SELECT_STRATEGIES = ("argmax", "hysteresis", "expected", "safe")
+HYSTERESIS_MARGIN = 0.1  # a new mode must beat the current mode's probability by this much to replace it
+MODE_MATCH_M = 4.0  # [m] mean distance beyond which no predicted mode continues the current plan (it is gone)
+TOP_K = 5  # modes averaged by `expected` and re-ranked by `safe`
+AGENT_FRAME = Pose(0.0, 0.0, math.pi / 2)  # the agent frame as a world pose: plans built with it stay in it
 
-
-def lookahead_point(trajectory: np.ndarray, distance_m: float) -> np.ndarray | None:
-    """(2,) point at arc length `distance_m` along origin -> trajectory (agent frame); the end if shorter.
-
-    None when the trajectory barely moves (< 0.5 m): there is nothing to steer towards.
-    """
-    path = np.concatenate([np.zeros((1, 2)), np.asarray(trajectory, dtype=np.float64)])
-    s = polyline_lengths(path)
-    if s[-1] < 0.5:
-        return None
-    d = min(distance_m, s[-1])
-    return np.array([np.interp(d, s, path[:, 0]), np.interp(d, s, path[:, 1])])
-
-
-def pure_pursuit_steering(trajectory: np.ndarray, speed_mps: float, length_m: float,
-                          lookahead_s: float = 1.0, min_lookahead_m: float = 5.0,
-                          max_steering_rad: float = STEERING_RANGE_RAD) -> float:
-    """[rad] front-wheel angle, counter-clockwise (left) positive, that arcs onto the lookahead point.
-
-    trajectory: (T, 2) [m] agent frame (heading +y, left -x); length_m: the vehicle's length, on which
-    the bicycle of `simeval.dynamics` pivots. Curvature of the arc through the lookahead point (x, y) at
-    distance d: k = 2 * (-x) / d^2, turned into a steering angle by `steering_for_curvature`.
-    """
-    target = lookahead_point(trajectory, max(min_lookahead_m, lookahead_s * abs(speed_mps)))
-    if target is None:
-        return 0.0
-    d2 = float(target @ target)
-    curvature = 2.0 * (-target[0]) / d2  # [1/m], left positive
-    return steering_for_curvature(curvature, length_m, max_steering_rad)
+# `safe`: integer costs along a plan, so a mode's probability decides among equally safe modes
+SAFE_DT_S = 0.1  # [s] time step of the collision / TTC checks along the plan (at 25 m/s: 2.5 m, half a car)
+COST_COLLISION = 4  # the plan's box overlaps another agent projected at constant velocity
+COST_OFFROAD = 2  # a corner of the plan's box leaves the drivable area by more than nuPlan's 0.3 m
+COST_TTC = 1  # time to collision along the plan below nuPlan's least_min_ttc
+TTC_BOUND_S = 0.95  # [s] nuPlan time_to_collision_within_bound least_min_ttc
 
 
 def trajectory_speed_mps(trajectory: np.ndarray, hz: float = HISTORY_HZ) -> float:
@@ -58,50 +44,6 @@ def trajectory_speed_mps(trajectory: np.ndarray, hz: float = HISTORY_HZ) -> floa
     if len(traj) < 2:
         return float(np.linalg.norm(traj[0]) * hz) if len(traj) else 0.0
     return float(np.linalg.norm(traj[1] - traj[0]) * hz)
-
-
-@dataclass
-class SpeedPI:
-    """Discrete PI controller on an error signal; output clipped to +-limit.
-
-    kp [1/s], ki [1/s^2]: gains for a speed error [m/s] -> acceleration [m/s^2].
-    dt_s: [s] controller period (the policy step).
-    """
-
-    kp: float = 1.2
-    ki: float = 0.05
-    dt_s: float = 0.5
-    limit: float = ACCELERATION_RANGE_MPS2
-    _integral: float = field(default=0.0, repr=False)
-
-    def reset(self) -> None:
-        self._integral = 0.0
-
-    def step(self, error: float) -> float:
-        self._integral = float(np.clip(self._integral + error * self.dt_s, -self.limit, self.limit))
-        return float(np.clip(self.kp * error + self.ki * self._integral, -self.limit, self.limit))
-
-
-@dataclass
-class TrackingController:
-    """Pure pursuit for steering, a PI controller for speed.
-
-    lookahead_s: [s] lookahead distance = speed * lookahead_s, at least min_lookahead_m [m].
-    """
-
-    lookahead_s: float = 1.0
-    min_lookahead_m: float = 5.0
-    speed_pi: SpeedPI = field(default_factory=SpeedPI)
-
-    def reset(self) -> None:
-        self.speed_pi.reset()
-
-    def control(self, trajectory: np.ndarray, speed_mps: float, length_m: float) -> tuple[float, float]:
-        """(acceleration [m/s^2], steering [rad], left positive) to follow `trajectory` (12, 2) agent frame
-        with a vehicle `length_m` long."""
-        steering = pure_pursuit_steering(trajectory, speed_mps, length_m, self.lookahead_s, self.min_lookahead_m)
-        accel = self.speed_pi.step(trajectory_speed_mps(trajectory) - speed_mps)
-        return accel, steering
 
 
 def meta_action(trajectory: np.ndarray, speed_mps: float, lane_change_m: float = 2.0, speed_band_mps: float = 1.0) -> str:
@@ -117,38 +59,221 @@ def meta_action(trajectory: np.ndarray, speed_mps: float, lane_change_m: float =
     return "FASTER" if dv > speed_band_mps else "SLOWER" if dv < -speed_band_mps else "IDLE"
 
 
-class PredictorPolicy:
-    """Drives by following a predictor's most probable trajectory.
+# ---------------------------------------------------------------- mode selection
 
-    predictor:    any Predictor; called with one Scene per policy step.
-    controller:   the tracking controller (default: pure pursuit + PI).
+
+def top_k(prediction: Prediction, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the k most probable modes (most probable first, the first of equals first) and their probabilities."""
+    order = np.argsort(-prediction.probabilities, kind="stable")[:max(1, k)]
+    return order, prediction.probabilities[order]
+
+
+def expected_trajectory(prediction: Prediction, k: int = TOP_K) -> np.ndarray:
+    """(12, 2) the probability-weighted mean of the k most probable modes (weights renormalised over them)."""
+    idx, p = top_k(prediction, k)
+    w = p / p.sum() if p.sum() > 0 else np.full(len(p), 1.0 / len(p))
+    return np.tensordot(w, prediction.trajectories[idx], axes=1)
+
+
+def hysteresis_mode(prediction: Prediction, current: np.ndarray | None, margin: float = HYSTERESIS_MARGIN) -> int:
+    """The mode to follow: the one continuing `current` ((12, 2), the current plan at the new prediction's times,
+    in the new agent frame) unless the arg-max mode's probability beats it by more than `margin`.
+
+    The current mode is the predicted mode closest to `current` (mean distance), if within MODE_MATCH_M.
+    """
+    best = int(np.argmax(prediction.probabilities))
+    if current is None:
+        return best
+    d = np.linalg.norm(prediction.trajectories - current[None], axis=2).mean(axis=1)
+    match = int(np.argmin(d))
+    if d[match] > MODE_MATCH_M:
+        return best
+    p = prediction.probabilities
+    return best if p[best] > p[match] + margin else match
+
+
+def box_corners_array(xy: np.ndarray, yaw, length_m, width_m) -> np.ndarray:
+    """(..., 4, 2) corners of oriented boxes: centres xy (..., 2), headings and sizes broadcast to (...)."""
+    shape = xy.shape[:-1]
+    yaw = np.broadcast_to(yaw, shape)
+    lx = np.broadcast_to(np.asarray(length_m, dtype=np.float64) / 2, shape)[..., None] * np.array([1.0, -1.0, -1.0, 1.0])
+    ly = np.broadcast_to(np.asarray(width_m, dtype=np.float64) / 2, shape)[..., None] * np.array([1.0, 1.0, -1.0, -1.0])
+    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
+    return np.stack([xy[..., 0, None] + lx * c - ly * s, xy[..., 1, None] + lx * s + ly * c], axis=-1)
+
+
+def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Separating-axis test of oriented boxes: corners a, b (..., 4, 2) (broadcast) -> (...) bool."""
+    overlap = np.ones(np.broadcast_shapes(a.shape[:-2], b.shape[:-2]), dtype=bool)
+    for box in (a, b):
+        for e in (box[..., 1, :] - box[..., 0, :], box[..., 2, :] - box[..., 1, :]):
+            axis = np.stack([-e[..., 1], e[..., 0]], axis=-1)[..., None, :]
+            pa, pb = (a * axis).sum(-1), (b * axis).sum(-1)
+            overlap &= (pa.max(-1) >= pb.min(-1)) & (pb.max(-1) >= pa.min(-1))
+    return overlap
+
+
+def plan_cost(scene: Scene, trajectory: np.ndarray, drivable=None, horizon_s: float = 6.0) -> int:
+    """Safety cost of following `trajectory` (12, 2) [m] agent frame: COST_COLLISION if the plan's box overlaps
+    another agent moved at constant velocity, + COST_OFFROAD if a box corner leaves the drivable area by more than
+    0.3 m (checked where the scene's map reaches: the raster extent), + COST_TTC if the time to collision with an
+    agent ahead drops below TTC_BOUND_S along the plan. `drivable`: the scene's drivable geometry (computed if None).
+    """
+    tgt = scene.target
+    plan = plan_from_trajectory(trajectory, AGENT_FRAME, tgt.speed_mps)
+    times = np.arange(1, int(round(horizon_s / SAFE_DT_S)) + 1) * SAFE_DT_S
+    st = plan_array(plan, times)  # (T, 5) x, y, yaw, speed, curvature in the agent frame
+    ego = box_corners_array(st[:, :2], st[:, 2], tgt.length_m, tgt.width_m)  # (T, 4, 2)
+    cost = 0
+    if scene.agents:
+        a_xy = np.array([a.xy for a in scene.agents], dtype=np.float64)  # (A, 2)
+        a_yaw = np.array([a.yaw_rad for a in scene.agents])
+        a_v = np.array([a.speed_mps for a in scene.agents])
+        a_l = np.array([a.length_m for a in scene.agents])
+        a_w = np.array([a.width_m for a in scene.agents])
+        heading = np.stack([np.cos(a_yaw), np.sin(a_yaw)], axis=1)
+        pos = a_xy[None] + times[:, None, None] * (a_v[:, None] * heading)[None]  # (T, A, 2)
+        boxes = box_corners_array(pos, a_yaw, a_l, a_w)  # (T, A, 4, 2)
+        if boxes_overlap(ego[:, None], boxes).any():
+            cost += COST_COLLISION
+        # TTC as simeval.closed_loop.time_to_collision_s, from each pose of the plan
+        rel = pos - st[:, None, :2]
+        c, s = np.cos(st[:, 2])[:, None], np.sin(st[:, 2])[:, None]
+        forward = rel[..., 0] * c + rel[..., 1] * s
+        lateral = -rel[..., 0] * s + rel[..., 1] * c
+        ahead = (forward > 0) & (np.abs(lateral) <= (tgt.width_m + a_w[None]) / 2)
+        gap = forward - tgt.length_m / 2 - a_l[None] / 2
+        closing = st[:, 3, None] - a_v[None] * np.cos(a_yaw[None] - st[:, 2, None])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ttc = np.where(gap <= 0, 0.0, np.where(closing > 1e-6, gap / closing, np.inf))
+        if np.any(ahead & (ttc < TTC_BOUND_S)):
+            cost += COST_TTC
+    area = drivable_geometry(scene.map) if drivable is None else drivable
+    if area is not None and not area.is_empty:
+        cfg = DEFAULT_CONFIG
+        keyframes = ego[np.round(prediction_times_s() / SAFE_DT_S).astype(int) - 1]  # (12, 4, 2) at 0.5 s .. 6 s
+        inside = ((keyframes[..., 0] >= -cfg.meters_left) & (keyframes[..., 0] <= cfg.meters_right)
+                  & (keyframes[..., 1] >= -cfg.meters_behind) & (keyframes[..., 1] <= cfg.meters_ahead)).all(axis=1)
+        if inside.any():
+            corners = shapely.points(keyframes[inside].reshape(-1, 2))
+            if np.any(shapely.distance(corners, area) > OFFROAD_TOLERANCE_M):
+                cost += COST_OFFROAD
+    return cost
+
+
+def safe_mode(scene: Scene, prediction: Prediction, k: int = TOP_K) -> int:
+    """The cheapest of the k most probable modes by `plan_cost` (ties: the more probable)."""
+    idx, _ = top_k(prediction, k)
+    drivable = drivable_geometry(scene.map)
+    costs = [plan_cost(scene, prediction.trajectories[i], drivable) for i in idx]
+    return int(idx[int(np.argmin(costs))])  # argmin takes the first minimum: the most probable of the cheapest
+
+
+# ---------------------------------------------------------------- the policy
+
+
+class PredictorPolicy:
+    """Drives by tracking a plan made from a predictor's modes (see the module docstring).
+
+    predictor:    any Predictor; called with one Scene per replanning step.
+    gains:        the tracker's weights and limits (simeval.tracking.TrackerGains).
     meta_actions: DiscreteMetaAction name -> index of the environment (its `action_type.actions_indexes`);
                   given, `act` returns that index instead of a continuous action.
+    replan_hz:    [Hz] replanning rate; 1 / (replan_hz * dt_s) must be a whole number of steps.
+    dt_s:         [s] the environment's step (one `act` per step).
+    select:       one of SELECT_STRATEGIES; margin: hysteresis margin; top_k: modes for expected / safe.
+    After an episode: `replans` replanning steps, `overrides` of them where `safe` did not take the arg-max mode.
     """
 
-    def __init__(self, predictor: Predictor, controller: TrackingController | None = None,
-                 meta_actions: dict[str, int] | None = None) -> None:
+    def __init__(self, predictor: Predictor, gains: TrackerGains | None = None,
+                 meta_actions: dict[str, int] | None = None, replan_hz: float = 2.0, dt_s: float = CONTROL_DT_S,
+                 select: str = "argmax", margin: float = HYSTERESIS_MARGIN, top_k: int = TOP_K) -> None:
+        if select not in SELECT_STRATEGIES:
+            raise ValueError(f"PredictorPolicy: unknown select {select!r}; choose one of {', '.join(SELECT_STRATEGIES)}")
+        every = 1.0 / (replan_hz * dt_s) if replan_hz > 0 and dt_s > 0 else 0.0
+        if every < 1 - 1e-9 or abs(every - round(every)) > 1e-6:
+            raise ValueError(f"PredictorPolicy: replan_hz {replan_hz} must divide the step rate {1 / dt_s:g} Hz")
         self.predictor = predictor
-        self.controller = controller or TrackingController()
+        self.gains = gains or TrackerGains()
         self.meta_actions = meta_actions
+        self.replan_hz, self.dt_s, self.replan_every = replan_hz, dt_s, int(round(every))
+        self.select, self.margin, self.top_k = select, margin, top_k
+        self.reset()
 
     @property
     def name(self) -> str:
         return self.predictor.name
 
     def reset(self) -> None:
-        self.controller.reset()
+        self.plan: Plan | None = None
+        self.steps = 0
+        self._plan_step = 0
+        self.steering_rad: float | None = None
+        self._meta_index: int | None = None
+        self.replans = 0
+        self.overrides = 0
+
+    @property
+    def override_share(self) -> float | None:
+        """Share of the replanning steps where the selection did not take the arg-max mode (None before any)."""
+        return self.overrides / self.replans if self.replans else None
 
     def trajectory(self, scene: Scene) -> np.ndarray:
-        """(12, 2) [m] agent frame: the predictor's most probable trajectory for `scene`."""
-        return self.predictor.predict([scene])[0].most_probable()
+        """(12, 2) [m] agent frame: the trajectory `select` picks from the predictor's modes for `scene`."""
+        return self._choose(scene)[0]
+
+    def _choose(self, scene: Scene) -> tuple[np.ndarray, bool]:
+        """(the selected trajectory, whether it is not the arg-max mode)."""
+        prediction = self.predictor.predict([scene])[0]
+        best = int(np.argmax(prediction.probabilities))
+        if self.select == "expected":
+            return expected_trajectory(prediction, self.top_k), False
+        if self.select == "hysteresis":
+            chosen = hysteresis_mode(prediction, self._continuation(scene), self.margin)
+        elif self.select == "safe":
+            chosen = safe_mode(scene, prediction, self.top_k)
+        else:
+            chosen = best
+        return prediction.trajectories[chosen], chosen != best
+
+    def _continuation(self, scene: Scene) -> np.ndarray | None:
+        """(12, 2) the current plan at the next prediction's times, in the agent frame of `scene` (None: no plan)."""
+        if self.plan is None:
+            return None
+        t = (self.steps - self._plan_step) * self.dt_s + prediction_times_s()
+        return world_to_agent(plan_array(self.plan, t)[:, :2], scene.pose)
+
+    @staticmethod
+    def _initial_steering(scene: Scene) -> float:
+        """[rad] the front-wheel angle the vehicle has at the start, from its yaw rate (0 when nearly stopped)."""
+        speed = float(scene.target.speed_mps)
+        return steering_for_curvature(scene.target.yaw_rate_radps / speed, scene.target.length_m) if speed > 0.5 else 0.0
 
     def act(self, scene: Scene):
-        """The action for highway-env: float32 (2,) [acceleration, steering] in [-1, 1], or a meta index."""
-        traj = self.trajectory(scene)
-        speed = scene.target.speed_mps
+        """The action for this step: float32 (2,) [acceleration, steering] in [-1, 1], or a meta index."""
+        speed = float(scene.target.speed_mps)
+        replan = self.plan is None or (self.steps - self._plan_step) >= self.replan_every
+        if replan:
+            traj, overridden = self._choose(scene)
+            self.replans += 1
+            self.overrides += overridden
+            steering = self.steering_rad if self.steering_rad is not None else self._initial_steering(scene)
+            course = scene.pose.yaw_rad + slip_angle_rad(steering)  # where the car moves now
+            self.plan = plan_from_trajectory(traj, scene.pose, speed, course_rad=course)
+            self._plan_step = self.steps
+            if self.meta_actions is not None:
+                name = meta_action(traj, speed)
+                self._meta_index = int(self.meta_actions.get(name, self.meta_actions.get("IDLE", 0)))
+        t = (self.steps - self._plan_step) * self.dt_s
+        self.steps += 1
         if self.meta_actions is not None:
-            name = meta_action(traj, speed)
-            return int(self.meta_actions.get(name, self.meta_actions.get("IDLE", 0)))
-        accel, steering_left = self.controller.control(traj, speed, scene.target.length_m)
-        return controls_to_action(accel, steering_left)
+            return self._meta_index if replan else int(self.meta_actions.get("IDLE", 0))
+        length = float(scene.target.length_m)
+        if self.steering_rad is None:
+            self.steering_rad = self._initial_steering(scene)
+        pose = scene.pose
+        accel, steering = track(self.plan, t, pose.x_m, pose.y_m, pose.yaw_rad, speed, self.steering_rad, length,
+                                self.dt_s, self.gains)
+        action = controls_to_action(accel, steering)
+        self.steering_rad = action_to_controls(action)[1]  # what the simulator applies (float32)
+        return action

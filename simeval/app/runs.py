@@ -7,12 +7,11 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from simeval.app.episodes import EpisodeSpec, run_highway_episode
+from simeval.app.episodes import EpisodeSpec, row_key, row_label, run_highway_episode
 from simeval.storage import write_atomic
 
 
-
-ROW_KEYS = ("policy", "env", "action", "seed")  # what identifies an episode row
+ROW_KEYS = ("policy", "env", "action", "seed")  # what every episode row holds; with `select`, its key (row_key)
 
 
 def read_episodes(path: Path, warn: bool = False) -> list[dict[str, Any]]:
@@ -80,7 +79,7 @@ def run_episodes(specs: Sequence[EpisodeSpec], out_path: Path, workers: int = 1,
         done_rows = [r for r in done_rows if not r.get("error")]
     # rewritten atomically, so a damaged line cannot corrupt what follows and a crash here loses nothing
     write_atomic(out_path, "".join(json.dumps(r) + "\n" for r in done_rows))
-    done = {tuple(r[k] for k in ROW_KEYS) for r in done_rows}
+    done = {row_key(r) for r in done_rows}
     todo = [s for s in specs if s.key not in done]
     bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc="episodes", unit="ep", disable=not progress)
 
@@ -90,7 +89,7 @@ def run_episodes(specs: Sequence[EpisodeSpec], out_path: Path, workers: int = 1,
             fh.flush()
             os.fsync(fh.fileno())
         bar.update(1)
-        bar.set_postfix_str(f"{row['policy']} seed {row['seed']}" + (" ERROR" if row.get("error") else ""))
+        bar.set_postfix_str(f"{row_label(row['policy'], row.get('select'))} seed {row['seed']}" + (" ERROR" if row.get("error") else ""))
 
     try:
         if workers <= 1 or len(todo) <= 1:
@@ -115,6 +114,6 @@ def run_episodes(specs: Sequence[EpisodeSpec], out_path: Path, workers: int = 1,
     finally:
         bar.close()
     wanted = {s.key for s in specs}
-    return [r for r in read_episodes(out_path) if tuple(r[k] for k in ROW_KEYS) in wanted]
+    return [r for r in read_episodes(out_path) if row_key(r) in wanted]
 
 

@@ -4,9 +4,9 @@ The ego is the agent of a prediction token `instance_sample`; from that keyframe
 policy through a kinematic bicycle (the same model and action convention as highway-env's ContinuousAction:
 [acceleration, steering] in [-1, 1] -> +-5 m/s^2, +-pi/4 rad, steering positive = clockwise, so one policy
 drives both). Every other annotated agent replays its log, non-reactive, interpolated linearly between
-keyframes. The simulation steps 0.1 s, the policy 0.5 s; the episode lasts the ego's remaining log (and
-ends at a collision). Collisions are oriented-box overlaps in shapely at every 0.1 s substep; off-road is
-the ego box against the map's drivable area. Observations are SceneObservation's
+keyframes. The simulation and the policy step 0.1 s (10 Hz, as highway-env's and nuPlan's); the episode lasts
+the ego's remaining log (and ends at a collision). Collisions are oriented-box overlaps in shapely at every
+step; off-road is the ego box against the map's drivable area. Observations are SceneObservation's
 {raster, prompt, state}; the Scene at the simulated pose is built from the devkit map through
 `scenarios.nuscenes.NuScenesSource`'s map index, exactly as the source builds its own scenes.
 """
@@ -27,7 +27,7 @@ from simeval.gym.wrappers import scene_observation, scene_observation_space
 from simeval.scene import FUTURE_STEPS, HISTORY_HZ, HISTORY_S, OtherAgent, Pose, Scene, TargetAgent
 
 SIM_DT_S = 0.1  # [s] simulation step
-POLICY_DT_S = 0.5  # [s] policy step (nuScenes keyframes are 2 Hz)
+POLICY_DT_S = 0.1  # [s] policy step: one action per simulation step (the logged agents are interpolated at any t)
 
 
 @dataclass(frozen=True)
@@ -97,7 +97,8 @@ class NuScenesReplay(gym.Env):
     `simeval.closed_loop`): progress along the ego's heading in the step / 10 m, -1 for a collision,
     -0.1 while off the drivable area. info: collision, offroad, time_s, token, distance_to_logged_ego_m.
     Actions are highway-env's ContinuousAction, float32 (2,) in [-1, 1]; anything else raises ValueError
-    before the state changes.
+    before the state changes. `advance(action)` is `step` without building the observation (raster and
+    prompt), for harnesses that read `env.scene`.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 1 / POLICY_DT_S}
@@ -186,6 +187,12 @@ class NuScenesReplay(gym.Env):
 
     # ---------------------------------------------------------------- dynamics
     def step(self, action):
+        reward, terminated, truncated, info = self.advance(action)
+        return scene_observation(self.scene), reward, terminated, truncated, info
+
+    def advance(self, action) -> tuple[float, bool, bool, dict]:
+        """One step of the episode without the observation: (reward, terminated, truncated, info); the Scene at
+        the new state is `self.scene`."""
         accel, steering_left = action_to_controls(checked_action(action, self.action_space))
         collision = False
         x0, y0 = self.state[0], self.state[1]
@@ -207,7 +214,7 @@ class NuScenesReplay(gym.Env):
         reward = progress / 10.0 - (1.0 if collision else 0.0) - (0.1 if offroad else 0.0)
         terminated = collision
         truncated = not terminated and self.steps >= self.max_steps
-        return scene_observation(self.scene), reward, terminated, truncated, self._info(collision, offroad)
+        return reward, terminated, truncated, self._info(collision, offroad)
 
     def _ego_box(self):
         x, y, yaw, _ = self.state

@@ -39,9 +39,10 @@ def test_drive_into_a_stopped_vehicle_collides_and_is_counted():
     metrics = drive_highway(env, PredictorPolicy(create("cv")))
     assert metrics.collision and ego.crashed
     assert metrics.at_fault_collision is True  # it drove into the back of a stopped car
-    # 60 m gap minus the two half lengths at 25 m/s: the crash happens in the step ending at 2.5 s
-    assert metrics.time_to_first_collision_s == pytest.approx(2.5)
-    assert metrics.min_ttc_s < 0.5  # the step before the crash
+    # 60 m between centres minus the two half lengths at 25 m/s: the boxes touch after 2.2 s, in the 0.1 s step
+    # ending at 2.2 s
+    assert metrics.time_to_first_collision_s == pytest.approx(2.2)
+    assert metrics.min_ttc_s < 0.1 + 1e-9  # the step before the crash
     assert metrics.drivable_area_compliance
     assert summarize([dict(vars(metrics), error=None)])["collision_rate"] == 1.0
 
@@ -87,7 +88,7 @@ def test_resume_refuses_a_different_run(tmp_path):
 
 
 def test_workers_give_the_same_rows_as_serial(tmp_path):
-    specs = [EpisodeSpec("cv", seed=s, max_steps=8) for s in (0, 1)]
+    specs = [EpisodeSpec("cv", seed=s, max_steps=40) for s in (0, 1)]
     serial = run_episodes(specs, tmp_path / "serial.jsonl", progress=False)
     parallel = run_episodes(specs, tmp_path / "parallel.jsonl", workers=2, progress=False)
     assert serial == parallel
@@ -105,15 +106,15 @@ def test_an_episode_that_raises_is_recorded_and_the_run_goes_on(tmp_path):
 def test_every_environment_runs_with_continuous_actions(env_name):
     row = run_highway_episode(EpisodeSpec("cv", env=env_name, max_steps=3))
     assert row["error"] is None and not row["collision"]
-    # no crash in 1.5 s: the episode runs exactly max_steps policy steps at the env's policy frequency
+    # no crash in 0.3 s: the episode runs exactly max_steps policy steps at the env's policy frequency (10 Hz)
     frequency = make_env(env_name).unwrapped.config["policy_frequency"]
-    assert row["steps"] == 3 and row["length_s"] == pytest.approx(3 / frequency)
+    assert frequency == 10 and row["steps"] == 3 and row["length_s"] == pytest.approx(0.3)
     assert row["progress_m"] > 0.0
 
 
 def test_meta_actions_drive_too():
-    row = run_highway_episode(EpisodeSpec("cv", action="meta", max_steps=4))
-    assert row["error"] is None and row["steps"] == 4
+    row = run_highway_episode(EpisodeSpec("cv", action="meta", max_steps=20))  # 2 s: 4 meta decisions at 2 Hz
+    assert row["error"] is None and row["steps"] == 20 and row["progress_m"] > 0.0
 
 
 def test_video_writes_one_mp4_per_episode(tmp_path):
@@ -167,7 +168,7 @@ class LogFollower:
 
 
 def _remaining_keyframes(source, token: str) -> int:
-    """How many later keyframes the agent of `token` has in its log: the policy steps a replay episode lasts."""
+    """How many later keyframes the agent of `token` has in its log (a replay episode lasts 5 steps per keyframe)."""
     ann = source.helper.get_sample_annotation(*token.split("_"))
     n = 0
     while ann["next"]:
@@ -185,9 +186,9 @@ def test_replay_table_with_a_log_following_policy_stays_on_the_log(val_source):
                                                             for t in source.tokens})
     assert all(r["error"] is None for r in rows), rows
     assert summary["collision_rate"] == 0.0 and summary["drivable_area_compliance"] == 1.0
-    # no crash: every episode lasts the ego's remaining log, one policy step per 0.5 s keyframe
-    assert [r["steps"] for r in rows] == [_remaining_keyframes(source, r["token"]) for r in rows]
-    assert summary["distance_to_log_m"] < 1.0  # pure pursuit + bicycle track the log within a metre
+    # no crash: every episode lasts the ego's remaining log, five 0.1 s policy steps per 0.5 s keyframe
+    assert [r["steps"] for r in rows] == [5 * _remaining_keyframes(source, r["token"]) for r in rows]
+    assert summary["distance_to_log_m"] < 1.0  # the plan + LQR tracker on the bicycle track the log within a metre
     cv_rows, cv_summary = replay_table(create("cv"), source, limit=1, progress=False)
     assert len(cv_rows) == 1 and cv_rows[0]["token"] == rows[0]["token"] and cv_rows[0]["error"] is None
     # the same start, driven without looking at the log: constant velocity drifts off it (~33 m on average here
@@ -197,7 +198,78 @@ def test_replay_table_with_a_log_following_policy_stays_on_the_log(val_source):
 
 def test_an_intersection_episode_does_not_change_later_episodes():
     """intersection-v0 retunes IDMVehicle on the class; make_env restores the defaults for every env."""
-    spec = EpisodeSpec("idm", seed=3, max_steps=20)  # without the fix: 222.99 m of progress, then 224.26 m
+    spec = EpisodeSpec("idm", seed=3, max_steps=100)  # 10 s; without the fix: 222.99 m of progress, then 224.26 m
     before = run_highway_episode(spec)
     run_highway_episode(EpisodeSpec("cv", env="intersection-v0", max_steps=1))
     assert run_highway_episode(spec) == before
+
+
+class LaneChoices:
+    """Test predictor with three modes at the current speed: straight on (0.5), a 3 s lane change to the left (0.3)
+    and one to the right (0.2)."""
+
+    name = "lane-choices"
+
+    def predict(self, scenes):
+        from simeval.predictor import Prediction
+
+        t = np.arange(1, 13) * 0.5
+        w = np.minimum(t / 3.0, 1.0)
+        shift = 4.0 * (3 * w**2 - 2 * w**3)
+        out = []
+        for s in scenes:
+            y = s.target.speed_mps * t
+            modes = np.stack([np.stack([np.zeros(12), y], 1), np.stack([-shift, y], 1), np.stack([shift, y], 1)])
+            out.append(Prediction(modes, np.array([0.5, 0.3, 0.2])))
+        return out
+
+
+def _stopped_car_ahead(seed=0, gap_m=80.0):
+    from highway_env.vehicle.kinematics import Vehicle
+
+    env = make_env("highway-fast-v0")
+    env.reset(seed=seed)
+    u = env.unwrapped
+    lane = u.vehicle.lane
+    s_ego = lane.local_coordinates(u.vehicle.position)[0]
+    stopped = Vehicle(u.road, lane.position(s_ego + gap_m, 0.0), heading=lane.heading_at(s_ego + gap_m), speed=0.0)
+    u.road.vehicles = [u.vehicle, stopped]
+    return env
+
+
+def test_safe_selection_steers_around_a_stopped_car_that_argmax_hits():
+    argmax = PredictorPolicy(LaneChoices())
+    assert drive_highway(_stopped_car_ahead(), argmax, max_steps=100).collision  # straight on into it
+    safe = PredictorPolicy(LaneChoices(), select="safe")
+    metrics = drive_highway(_stopped_car_ahead(), safe, max_steps=100)
+    assert not metrics.collision and metrics.drivable_area_compliance
+    assert 0.0 < safe.override_share < 1.0  # it changed lanes, then went straight on again
+    assert safe.replans == 20  # 10 s at 2 Hz
+
+
+@pytest.mark.parametrize("select", ["hysteresis", "expected", "safe"])
+def test_every_selection_strategy_drives_an_episode(select):
+    env = make_env("highway-fast-v0")
+    env.reset(seed=1)
+    policy = PredictorPolicy(LaneChoices(), select=select)
+    metrics = drive_highway(env, policy, max_steps=60)
+    assert metrics.steps == 60 or metrics.collision
+    assert metrics.progress_m > 50.0 and policy.replans == -(-metrics.steps // 5)
+
+
+def test_several_strategies_give_one_row_each(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["highway", "--episodes", "1", "--workers", "1", "--model", "cv", "--select", "argmax", "safe",
+                 "--out", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert "cv[safe]" in table and "took another mode than the arg-max" in table
+    rows = read_episodes(out / "episodes.jsonl")
+    assert [(r["policy"], r["select"]) for r in rows] == [("cv", "argmax"), ("cv", "safe"), ("idm", None)]
+    assert rows[1]["override_share"] == 0.0  # cv has a single mode: nothing to override
+    summary = json.loads((out / "summary.json").read_text())["summaries"]
+    assert list(summary) == ["cv", "cv[safe]", "idm"] and summary["cv[safe]"]["override_share"] == 0.0
+    # resuming with the same strategies runs nothing again; the keys of the rows keep them apart
+    assert main(["highway", "--episodes", "1", "--workers", "1", "--model", "cv", "--select", "argmax", "safe",
+                 "--out", str(out), "--resume"]) == 0
+    assert len(read_episodes(out / "episodes.jsonl")) == 3
+    assert main(["highway", "--episodes", "1", "--model", "cv", "--replan-hz", "3", "--out", str(tmp_path / "x")]) == 2

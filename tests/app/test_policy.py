@@ -1,22 +1,31 @@
-"""PredictorPolicy: pure pursuit and PI speed control against highway-env's own kinematic vehicle, lane following in real envs."""
+"""PredictorPolicy: plan + LQR tracker against highway-env's own kinematic vehicle, lane following and lane changes
+in real envs at 10 Hz, and the mode selection strategies (argmax, hysteresis, expected, safe)."""
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
 
 from simeval.predictor import Prediction, Predictor, make as create
-from simeval.app.policy import (SpeedPI, PredictorPolicy, TrackingController, meta_action, pure_pursuit_steering,
-                               trajectory_speed_mps)
+from simeval.app.policy import (PredictorPolicy, expected_trajectory, hysteresis_mode, meta_action, plan_cost,
+                               safe_mode, trajectory_speed_mps)
 from scenarios.highway import SceneTracker, make_env
+from scenarios.highway.scene import hw_to_world_yaw
 from simeval.app.episodes import drive_highway
-from simeval.geometry import resample_polyline
-from simeval.scene import FUTURE_STEPS, Scene
+from simeval.geometry import polyline_lengths, resample_polyline
+from simeval.scene import FUTURE_STEPS, MapLayers, OtherAgent, Pose, Scene, TargetAgent
+from simeval.tracking import plan_from_trajectory, track
+
+T12 = np.arange(1, FUTURE_STEPS + 1) * 0.5
 
 
 class LaneFollower(Predictor):
-    """Test predictor: the current lane (then its first outgoing lane) at the current speed."""
+    """Test predictor: along the current lane (then its first outgoing lane) at the current speed, from the ego's
+    offset to the lane centre back onto the centre within `settle_s` (a future a car can drive)."""
 
     name = "lane-follower"
+    settle_s = 2.0
 
     def predict(self, scenes):
         out = []
@@ -24,71 +33,145 @@ class LaneFollower(Predictor):
             lane = s.current_lane.points
             if s.outgoing_lanes:
                 lane = np.concatenate([lane, s.outgoing_lanes[0].points])
-            ahead = lane[np.argmin((lane**2).sum(1)):]
-            if len(ahead) >= 2:  # continue straight past the lane end so the speed stays the current one
-                d = (ahead[-1] - ahead[-2]) / max(np.linalg.norm(ahead[-1] - ahead[-2]), 1e-9)
-                ahead = np.concatenate([ahead, ahead[-1] + np.outer(np.arange(1, 80), d)])
-            pts = resample_polyline(np.concatenate([[[0.0, 0.0]], ahead]), 0.25)
-            step = max(s.target.speed_mps, 1.0) * 0.5
-            idx = np.minimum(np.round(np.arange(1, FUTURE_STEPS + 1) * step / 0.25).astype(int), len(pts) - 1)
-            out.append(Prediction(pts[idx][None], np.ones(1)))
+            pts = resample_polyline(lane, 0.25)
+            d = (pts[-1] - pts[-2]) / max(np.linalg.norm(pts[-1] - pts[-2]), 1e-9)
+            pts = np.concatenate([pts, pts[-1] + np.outer(np.arange(1, 800) * 0.25, d)])  # straight on past its end
+            i = int(np.clip(np.argmin((pts**2).sum(1)), 0, len(pts) - 2))
+            tangent = (pts[i + 1] - pts[i]) / max(np.linalg.norm(pts[i + 1] - pts[i]), 1e-9)
+            left = np.array([-tangent[1], tangent[0]])
+            offset = float((-pts[i]) @ left)  # [m] the ego's distance left of the centre line
+            arc = polyline_lengths(pts)
+            stations = arc[i] + max(s.target.speed_mps, 1.0) * T12
+            centre = np.stack([np.interp(stations, arc, pts[:, 0]), np.interp(stations, arc, pts[:, 1])], axis=1)
+            ahead = np.stack([np.interp(stations + 0.5, arc, pts[:, 0]), np.interp(stations + 0.5, arc, pts[:, 1])], axis=1)
+            normal = (ahead - centre) @ np.array([[0.0, 1.0], [-1.0, 0.0]])  # tangent rotated left
+            normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
+            u = np.clip(T12 / self.settle_s, 0.0, 1.0)
+            fade = 1.0 - (3 * u**2 - 2 * u**3)  # the offset fades out smoothly
+            out.append(Prediction((centre + normal * (offset * fade)[:, None])[None], np.ones(1)))
         return out
+
+
+class LeftLaneChange(Predictor):
+    """Test predictor: always a smooth 4 m move to the left (one highway-env lane) by 6 s, at the current speed."""
+
+    name = "left-lane-change"
+
+    def predict(self, scenes):
+        u = T12 / 6.0
+        return [Prediction(np.stack([-4.0 * (3 * u**2 - 2 * u**3), s.target.speed_mps * T12], axis=1)[None], np.ones(1))
+                for s in scenes]
 
 
 def _arc(radius_m: float, speed_mps: float, left: bool) -> np.ndarray:
     """(12, 2) agent-frame points on a circle of `radius_m` tangent to +y at the origin."""
-    theta = speed_mps * np.arange(1, 13) * 0.5 / radius_m
+    theta = speed_mps * T12 / radius_m
     x = radius_m * (1 - np.cos(theta))
     return np.stack([-x if left else x, radius_m * np.sin(theta)], axis=1)
 
 
-def test_straight_trajectory_needs_no_steering():
-    traj = np.stack([np.zeros(12), np.arange(1, 13) * 10.0], axis=1)
-    assert pure_pursuit_steering(traj, 20.0, 5.0) == 0.0
+def _alone(env_name: str, seed: int):
+    env = make_env(env_name)
+    env.reset(seed=seed)
+    env.unwrapped.road.vehicles = [env.unwrapped.vehicle]  # alone on the road: only the tracking matters
+    return env
+
+
+class _Recorder:
+    """Wraps a policy; records the ego's lateral offset [m] and heading error [rad] to its lane before each step."""
+
+    def __init__(self, policy, env):
+        self.policy, self.env, self.offsets, self.heading_errors, self.lanes = policy, env, [], [], []
+
+    def reset(self):
+        self.policy.reset()
+
+    def act(self, scene):
+        v = self.env.unwrapped.vehicle
+        s, lat = v.lane.local_coordinates(v.position)
+        self.offsets.append(float(lat))
+        self.heading_errors.append(float(math.remainder(v.heading - v.lane.heading_at(s), 2 * math.pi)))
+        self.lanes.append(v.lane_index)
+        return self.policy.act(scene)
+
+
+def test_straight_trajectory_needs_no_steering_nor_throttle():
+    traj = np.stack([np.zeros(12), T12 * 20.0], axis=1)
+    plan = plan_from_trajectory(traj, Pose(3.0, 4.0, 0.3), 20.0)
+    accel, steering = track(plan, 0.0, 3.0, 4.0, 0.3, 20.0, 0.0, 5.0)
+    assert accel == pytest.approx(0.0, abs=1e-9) and steering == pytest.approx(0.0, abs=1e-9)
     assert trajectory_speed_mps(traj) == pytest.approx(20.0)
 
 
 @pytest.mark.parametrize("left", [True, False])
-def test_pure_pursuit_arc_gives_the_arc_yaw_rate_in_highway_env(left):
-    """The steering for an arc of radius R makes highway-env's bicycle turn at v / R, in the arc's direction."""
+def test_tracked_arc_gives_the_arc_yaw_rate_in_highway_env(left):
+    """Tracking an arc of radius R with highway-env's own Vehicle at 10 Hz: it turns at v / R, in the arc's direction."""
     from highway_env.vehicle.kinematics import Vehicle
 
     radius, speed = 60.0, 15.0
-    delta_left = pure_pursuit_steering(_arc(radius, speed, left), speed, 5.0)
-    assert (delta_left > 0) == left
     v = Vehicle(None, [0.0, 0.0], heading=0.0, speed=speed)
-    v.act({"acceleration": 0.0, "steering": -delta_left})  # highway-env steers clockwise-positive
-    dt = 0.01
-    v.step(dt)
-    yaw_rate_ccw = -v.heading / dt
-    assert yaw_rate_ccw == pytest.approx((1 if left else -1) * speed / radius, rel=0.02)
-
-
-def test_pid_brings_speed_to_target():
-    pid, speed = SpeedPI(), 10.0
-    for _ in range(40):
-        speed += pid.step(20.0 - speed) * pid.dt_s
-    assert speed == pytest.approx(20.0, abs=0.3)
-    assert SpeedPI().step(100.0) == SpeedPI().limit  # clipped to the acceleration range
+    plan = plan_from_trajectory(_arc(radius, speed, left), Pose(0.0, 0.0, 0.0), speed)  # world = highway-env x, -y
+    steering = 0.0
+    for k in range(30):
+        x, y, yaw = float(v.position[0]), -float(v.position[1]), float(hw_to_world_yaw(v.heading))
+        accel, steering = track(plan, 0.1 * k, x, y, yaw, float(v.speed), steering, float(v.LENGTH))
+        v.act({"acceleration": accel, "steering": -steering})  # highway-env steers clockwise-positive
+        before = v.heading
+        v.step(0.1)
+    yaw_rate_ccw = -(v.heading - before) / 0.1
+    assert (steering > 0) == left
+    assert yaw_rate_ccw == pytest.approx((1 if left else -1) * speed / radius, rel=0.03)
 
 
 @pytest.mark.parametrize("traj_x, speed, expected", [(-3.5, 20.0, "LANE_LEFT"), (3.5, 20.0, "LANE_RIGHT"),
                                                       (0.0, 15.0, "FASTER"), (0.0, 25.0, "SLOWER"), (0.0, 20.0, "IDLE")])
 def test_meta_action_mapping(traj_x, speed, expected):
-    t = np.arange(1, 13) * 0.5
-    traj = np.stack([traj_x * np.minimum(t / 3.0, 1.0), 20.0 * t], axis=1)
+    traj = np.stack([traj_x * np.minimum(T12 / 3.0, 1.0), 20.0 * T12], axis=1)
     assert meta_action(traj, speed) == expected
 
 
 @pytest.mark.parametrize("env_name", ["racetrack-v0", "roundabout-v0"])
 def test_lane_following_policy_stays_on_curved_roads(env_name):
-    """End to end: the Scene frame, pure pursuit and highway-env's steering sign agree, on curved lanes."""
-    env = make_env(env_name)
-    env.reset(seed=3)
-    env.unwrapped.road.vehicles = [env.unwrapped.vehicle]  # alone on the road: only steering matters
-    metrics = drive_highway(env, PredictorPolicy(LaneFollower()), max_steps=30)
+    """End to end: the Scene frame, the plan, the tracker and highway-env's steering sign agree, on curved lanes."""
+    env = _alone(env_name, 3)
+    metrics = drive_highway(env, PredictorPolicy(LaneFollower()), max_steps=150)  # 15 s at 10 Hz
     assert metrics.drivable_area_compliance
     assert metrics.progress_m > 50.0
+
+
+def test_lane_follower_keeps_the_lane_centre_for_20_s_on_the_highway():
+    env = _alone("highway-fast-v0", 0)
+    ego = env.unwrapped.vehicle
+    s, _ = ego.lane.local_coordinates(ego.position)
+    ego.position = ego.lane.position(s, 1.0)  # start 1 m off the centre, 0.05 rad off the lane heading
+    ego.heading = ego.lane.heading_at(s) + 0.05
+    rec = _Recorder(PredictorPolicy(LaneFollower()), env)
+    metrics = drive_highway(env, rec, max_steps=200)
+    assert metrics.steps == 200 and not metrics.collision
+    assert metrics.drivable_area_compliance
+    # the predictor brings the offset back over 2 s from each replan; settled after 5 s, centred in the last 5 s
+    assert np.max(np.abs(rec.offsets[50:])) < 0.5
+    assert np.max(np.abs(rec.offsets[-50:])) < 0.1
+
+
+def test_a_lane_change_plan_ends_in_the_target_lane():
+    env = _alone("highway-fast-v0", 0)
+    u = env.unwrapped
+    ego = u.vehicle
+    start = ego.lane_index[:2] + (1,)  # the middle lane, so there is a lane to the left
+    lane = u.road.network.get_lane(start)
+    s, _ = lane.local_coordinates(ego.position)
+    ego.position, ego.heading = lane.position(s, 0.0), lane.heading_at(s)
+    ego.on_state_update()
+    # one plan, made at the start and tracked for 8 s (replanning would move the target lane each time)
+    rec = _Recorder(PredictorPolicy(LeftLaneChange(), replan_hz=1 / 8), env)
+    metrics = drive_highway(env, rec, max_steps=81)
+    assert metrics.drivable_area_compliance and not metrics.collision
+    assert rec.lanes[0][2] == 1 and rec.lanes[-1][2] == 0  # moved one lane to the left
+    assert abs(rec.offsets[-1]) < 0.3  # inside the target lane, near its centre
+    assert np.max(np.abs(rec.heading_errors[-10:])) < 0.05
+    # highway-env's lateral coordinate points right: no overshoot past the target lane's centre to the left
+    assert min(o for o, ln in zip(rec.offsets, rec.lanes) if ln[2] == 0) > -0.3
 
 
 def test_policy_actions_are_in_the_continuous_action_space():
@@ -105,10 +188,105 @@ def test_policy_actions_are_in_the_continuous_action_space():
     assert meta.act(scene) == 1
 
 
-def test_tracking_controller_reset_clears_the_integral():
-    c = TrackingController()
-    traj = np.stack([np.zeros(12), np.arange(1, 13) * 10.0], axis=1)
-    first = c.control(traj, 10.0, 5.0)
-    c.control(traj, 10.0, 5.0)
-    c.reset()
-    assert c.control(traj, 10.0, 5.0) == first
+def test_meta_actions_are_decided_at_replanning_steps_and_idle_between():
+    class Faster(Predictor):
+        name = "faster"
+
+        def predict(self, scenes):
+            return [Prediction(np.stack([np.zeros(12), (s.target.speed_mps + 5.0) * T12], 1)[None], np.ones(1))
+                    for s in scenes]
+
+    env = make_env("highway-fast-v0", action="meta")
+    env.reset(seed=0)
+    tracker = SceneTracker(env)
+    tracker.observe()
+    scene = tracker.scene()
+    policy = PredictorPolicy(Faster(), meta_actions={"IDLE": 1, "FASTER": 3})
+    assert [policy.act(scene) for _ in range(10)] == [3, 1, 1, 1, 1, 3, 1, 1, 1, 1]
+
+
+def test_policy_replans_at_its_rate_and_reset_starts_over():
+    class Counting(Predictor):
+        name = "counting"
+        calls = 0
+
+        def predict(self, scenes):
+            Counting.calls += 1
+            return create("cv").predict(scenes)
+
+    env = make_env("highway-fast-v0")
+    env.reset(seed=0)
+    tracker = SceneTracker(env)
+    tracker.observe()
+    scene = tracker.scene()
+    policy = PredictorPolicy(Counting(), replan_hz=2.0)
+    first = [policy.act(scene) for _ in range(10)]  # 1 s at 10 Hz: replans at steps 0 and 5
+    assert Counting.calls == 2 and policy.replans == 2
+    policy.reset()
+    assert policy.plan is None and policy.replans == 0
+    assert np.array_equal(policy.act(scene), first[0])
+    with pytest.raises(ValueError, match="replan_hz"):
+        PredictorPolicy(Counting(), replan_hz=3.0)  # 10 / 3 is not a whole number of steps
+    with pytest.raises(ValueError, match="select"):
+        PredictorPolicy(Counting(), select="best")
+
+
+# ---------------------------------------------------------------- mode selection
+
+
+def _two_lane_scene(agents=(), speed=20.0):
+    """Ego at 20 m/s in the right lane of a straight two-lane road (lanes 4 m wide; the left lane at x = -4)."""
+    road = np.array([(-6.0, -20.0), (2.0, -20.0), (2.0, 200.0), (-6.0, 200.0)])
+    return Scene(target=TargetAgent("vehicle.car", speed, 0.0, 0.0, 5.0, 2.0), pose=Pose(0.0, 0.0, math.pi / 2),
+                 agents=tuple(agents), map=MapLayers(drivable_area=(road,)))
+
+
+def _modes(speed=20.0):
+    """(straight on at `speed`, a 3 s lane change to the left at `speed`)."""
+    w = np.minimum(T12 / 3.0, 1.0)
+    straight = np.stack([np.zeros(12), speed * T12], axis=1)
+    left = np.stack([-4.0 * (3 * w**2 - 2 * w**3), speed * T12], axis=1)
+    return straight, left
+
+
+def test_safe_overrides_an_argmax_mode_that_drives_into_a_stopped_car():
+    straight, left = _modes()
+    stopped = OtherAgent("vehicle.car", (0.0, 60.0), math.pi / 2, 5.0, 2.0, speed_mps=0.0, token="stopped")
+    scene = _two_lane_scene([stopped])
+    prediction = Prediction(np.stack([straight, left]), np.array([0.7, 0.3]))
+    assert plan_cost(scene, straight) > plan_cost(scene, left) == 0
+    assert safe_mode(scene, prediction) == 1
+
+    class Fixed(Predictor):
+        name = "fixed"
+
+        def predict(self, scenes):
+            return [prediction for _ in scenes]
+
+    argmax, safe = PredictorPolicy(Fixed()), PredictorPolicy(Fixed(), select="safe")
+    argmax.act(scene), safe.act(scene)
+    assert argmax.overrides == 0 and safe.overrides == 1 and safe.override_share == 1.0
+    assert np.allclose(safe.trajectory(_two_lane_scene([stopped])), left)
+    # without the stopped car both modes are safe: the more probable one wins
+    assert safe_mode(_two_lane_scene(), prediction) == 0
+    # a mode that leaves the road costs too
+    off = np.stack([4.0 * np.minimum(T12 / 3.0, 1.0), 20.0 * T12], axis=1)
+    assert plan_cost(_two_lane_scene(), off) > 0
+
+
+def test_hysteresis_keeps_the_current_mode_until_another_beats_it_by_the_margin():
+    straight, left = _modes()
+    both = np.stack([straight, left])
+    assert hysteresis_mode(Prediction(both, np.array([0.45, 0.55])), None) == 1  # no plan yet: the arg-max
+    assert hysteresis_mode(Prediction(both, np.array([0.45, 0.55])), straight) == 0  # 0.55 < 0.45 + 0.1: keep
+    assert hysteresis_mode(Prediction(both, np.array([0.35, 0.65])), straight) == 1  # beaten by the margin
+    far = straight + np.array([10.0, 0.0])
+    assert hysteresis_mode(Prediction(both, np.array([0.45, 0.55])), far) == 1  # no mode continues it
+
+
+def test_expected_is_the_weighted_mean_of_the_top_k_modes():
+    straight, left = _modes()
+    third = straight + np.array([3.0, 0.0])
+    prediction = Prediction(np.stack([straight, left, third]), np.array([0.5, 0.3, 0.2]))
+    np.testing.assert_allclose(expected_trajectory(prediction, k=2), (0.5 * straight + 0.3 * left) / 0.8)
+    np.testing.assert_allclose(expected_trajectory(prediction, k=1), straight)

@@ -25,7 +25,7 @@ def test_scene_of_every_environment(name):
     env.reset(seed=1)
     tracker = SceneTracker(env, backfill=False)
     tracker.observe()
-    for _ in range(3):
+    for _ in range(15):  # 1.5 s of 0.1 s steps
         env.step(np.zeros(2, dtype=np.float32))
         tracker.observe()
     ego = env.unwrapped.vehicle
@@ -74,9 +74,12 @@ def test_left_lane_change_is_on_the_left_of_raster_and_prompt():
 
     env.step(u.action_type.actions_indexes["LANE_LEFT"])
     tracker.observe()
+    for _ in range(4):  # 0.5 s into the lane change
+        env.step(u.action_type.actions_indexes["IDLE"])
+        tracker.observe()
     mid = tracker.scene()
     assert mid.pose.yaw_rad > 0  # veering left turns counter-clockwise in the right-handed world
-    for _ in range(3):
+    for _ in range(15):  # 2 s after the decision
         env.step(u.action_type.actions_indexes["IDLE"])
         tracker.observe()
     after = tracker.scene()

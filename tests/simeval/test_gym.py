@@ -60,7 +60,8 @@ def test_nuscenes_replay_passes_check_env(val_source):
         assert terminated and steps <= u.max_steps  # a crash ends the episode early
     else:
         assert truncated and steps == u.max_steps  # else it lasts the ego's remaining log
-    assert "offroad" in info and info["time_s"] == pytest.approx(0.5 * steps)
+    assert "offroad" in info and info["time_s"] == pytest.approx(0.1 * steps)  # 10 Hz steps
+    assert u.metadata["render_fps"] == pytest.approx(10.0)
 
 
 def test_replay_agents_follow_their_log(val_source):
@@ -73,8 +74,9 @@ def test_replay_agents_follow_their_log(val_source):
     start = source.nusc.get("sample", env.start_sample)
     nxt = source.nusc.get("sample", start["next"])
     dt = 1e-6 * (nxt["timestamp"] - start["timestamp"])
-    assert dt == pytest.approx(0.5, abs=1e-3)  # so policy step 1 is the next keyframe
-    env.step(np.array([1.0, 0.5], dtype=np.float32))  # whatever the ego does, the others replay
+    assert dt == pytest.approx(0.5, abs=1e-3)  # so policy step 5 (0.1 s each) is the next keyframe
+    for _ in range(5):
+        env.step(np.array([1.0, 0.5], dtype=np.float32))  # whatever the ego does, the others replay
     logged = {a["instance_token"]: a["translation"][:2] for a in source.helper.get_annotations_for_sample(nxt["token"])}
     assert env.scene.agents
     for agent in env.scene.agents:
@@ -117,6 +119,19 @@ def test_replay_scene_is_the_sources_scene_at_the_same_agent_time_and_pose(val_s
         assert [a.token for a in env.scene.agents] == [a.token for a in logged.agents]
         assert env.scene.target_index == logged.target_index
         np.testing.assert_array_equal(rasterize(env.scene), rasterize(logged))
+
+
+def test_replay_advance_is_step_without_the_observation(val_source):
+    from simeval.gym.replay import NuScenesReplay
+
+    a, b = NuScenesReplay(source=val_source), NuScenesReplay(source=val_source)
+    a.reset(seed=0), b.reset(seed=0)
+    action = np.array([0.3, -0.2], dtype=np.float32)
+    for _ in range(3):
+        _, reward, terminated, truncated, info = a.step(action)
+        assert b.advance(action) == (reward, terminated, truncated, info)
+    assert a.state == b.state and a.t == b.t == pytest.approx(0.3)
+    np.testing.assert_array_equal(a.scene.target.past_xy, b.scene.target.past_xy)
 
 
 @pytest.mark.parametrize("bad", [None, np.zeros(3, dtype=np.float32), np.array([np.nan, 0.0], dtype=np.float32),

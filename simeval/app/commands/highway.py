@@ -1,4 +1,8 @@
-"""`simeval highway`: drive a predictor closed loop in highway-env beside the idm and cv baselines, same seeds."""
+"""`simeval highway`: drive a predictor closed loop in highway-env beside the idm and cv baselines, same seeds.
+
+The predictor runs once per `--select` strategy (rows `joint`, `joint[safe]`, ...), replanning at `--replan-hz`
+and tracked at 10 Hz; the baselines run once.
+"""
 from __future__ import annotations
 
 import argparse
@@ -8,10 +12,11 @@ import sys
 import time
 from pathlib import Path
 
-from simeval.app.episodes import EpisodeSpec
+from scenarios.highway.envs import POLICY_HZ
+from simeval.app.episodes import EpisodeSpec, row_label
 from simeval.app.runs import run_episodes
 from simeval.app.zoo import load_predictor
-from simeval.closed_loop import summarize_by_policy, summary_table
+from simeval.closed_loop import summarize, summary_table
 from simeval.app.outputs import prepare_out, writable_folder
 from simeval.errors import UserError
 from simeval.storage import replacing, write_json_atomic
@@ -28,9 +33,40 @@ def policies_for(model: str) -> list[str]:
     return [model] + [b for b in BASELINES if b != model]
 
 
+def selects_of(args: argparse.Namespace) -> list[str]:
+    """The --select strategies, in the order given, each once."""
+    return list(dict.fromkeys(getattr(args, "select", None) or ["argmax"]))
+
+
+def specs_for(args: argparse.Namespace) -> list[EpisodeSpec]:
+    """The episodes of a run: the model once per strategy, then each baseline once (argmax), seed by seed."""
+    specs = []
+    for p in policies_for(args.model):
+        for select in (selects_of(args) if p == args.model and p != "idm" else ["argmax"]):
+            specs += [EpisodeSpec(policy=p, env=args.env, seed=args.seed + i, action=args.action, video_dir=args.video,
+                                  checkpoint=args.checkpoint if p == args.model else None, select=select,
+                                  replan_hz=args.replan_hz, margin=args.margin, top_k=args.top_k)
+                      for i in range(args.episodes)]
+    return specs
+
+
 def _run_settings(args: argparse.Namespace) -> dict:
     return {"env": args.env, "action": args.action, "seed": args.seed, "episodes": args.episodes,
-            "policies": policies_for(args.model), "checkpoint": args.checkpoint}
+            "policies": policies_for(args.model), "checkpoint": args.checkpoint, "select": selects_of(args),
+            "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k}
+
+
+def summaries_by_label(rows: list[dict], labels: list[str]) -> dict[str, dict]:
+    """summarize() per table row label (`joint`, `joint[safe]`, `idm`, ...), rows sorted by seed; `safe` rows
+    add `override_share`, the mean share of replanning steps where it did not take the arg-max mode."""
+    out = {}
+    for label in labels:
+        mine = sorted((r for r in rows if row_label(r["policy"], r.get("select")) == label), key=lambda r: r["seed"])
+        out[label] = summarize(mine)
+        shares = [r["override_share"] for r in mine if not r.get("error") and r.get("override_share") is not None]
+        if any("override_share" in r for r in mine):
+            out[label]["override_share"] = sum(shares) / len(shares) if shares else float("nan")
+    return out
 
 
 def _check_resume(out: Path, settings: dict) -> None:
@@ -39,7 +75,7 @@ def _check_resume(out: Path, settings: dict) -> None:
         raise UserError(f"--resume: no {EPISODES_FILE} in {out}; start the run without --resume")
     if run_file.exists():
         old = json.loads(run_file.read_text())
-        for key in ("env", "action", "seed", "checkpoint"):
+        for key in ("env", "action", "seed", "checkpoint", "replan_hz", "margin", "top_k"):
             if old.get(key) != settings.get(key):
                 raise UserError(f"--resume: {out} was run with {key}={old.get(key)!r}, not {settings.get(key)!r}; "
                                 f"pass the same options or a new --out")
@@ -54,6 +90,14 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--seed must be 0 or more (highway-env seeds are non-negative), got {args.seed}")
     if args.resume and not args.out:
         raise UserError("--resume needs --out DIR, the folder of the run to continue")
+    steps = POLICY_HZ / args.replan_hz if args.replan_hz > 0 else 0.0
+    if steps < 1 - 1e-9 or abs(steps - round(steps)) > 1e-9:
+        raise UserError(f"--replan-hz {args.replan_hz:g}: must divide the {POLICY_HZ} Hz step rate into whole steps "
+                        "(e.g. 10, 5, 2 or 1)")
+    if not 0.0 <= args.margin <= 1.0:
+        raise UserError(f"--margin {args.margin:g}: must be a probability between 0 and 1")
+    if args.top_k < 1:
+        raise UserError(f"--top-k {args.top_k}: must be at least 1")
     settings = _run_settings(args)
     out = prepare_out(args.out, "highway-", RESULTS, resume=args.resume, overwrite=args.overwrite)
     if args.resume:
@@ -61,10 +105,8 @@ def run(args: argparse.Namespace) -> int:
     if args.video:
         writable_folder(Path(args.video), "--video")
 
-    policies = settings["policies"]
-    specs = [EpisodeSpec(policy=p, env=args.env, seed=args.seed + i, action=args.action, video_dir=args.video,
-                         checkpoint=args.checkpoint if p == args.model else None)
-             for p in policies for i in range(args.episodes)]
+    specs = specs_for(args)
+    labels = list(dict.fromkeys(s.label for s in specs))
     if args.model != "idm":
         # fail fast on a model that cannot be loaded or cannot drive, before any episode runs
         predictor = load_predictor(args.model, args.checkpoint)
@@ -82,9 +124,13 @@ def run(args: argparse.Namespace) -> int:
                         retry_errors=args.retry_errors)
     elapsed = time.perf_counter() - start
 
-    summaries = summarize_by_policy(rows, policies)
-    title = f"Closed loop, {args.env}, {args.episodes} episodes per policy, seeds {args.seed}..{args.seed + args.episodes - 1}, {args.action} actions"
+    summaries = summaries_by_label(rows, labels)
+    title = (f"Closed loop, {args.env}, {args.episodes} episodes per policy, seeds {args.seed}..{args.seed + args.episodes - 1}, "
+             f"{args.action} actions, replanning at {args.replan_hz:g} Hz, tracked at {POLICY_HZ} Hz")
     print(summary_table(summaries, title=title))
+    for label, s in summaries.items():
+        if "override_share" in s:
+            print(f"{label}: took another mode than the arg-max at {100 * s['override_share']:.1f} % of the replanning steps")
     errors = [r for r in rows if r.get("error")]
     if errors:
         print(f"{len(errors)} episode(s) raised; their errors are in {out / EPISODES_FILE}, e.g. "
@@ -92,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
     write_json_atomic(out / "summary.json", {"settings": settings, "summaries": summaries, "wall_s": round(elapsed, 1)},
                       indent=2)
     with replacing(out / "summary.csv") as tmp, open(tmp, "w", newline="") as fh:
-        keys = ["policy"] + list(next(iter(summaries.values())).keys())
+        keys = ["policy"] + list(dict.fromkeys(k for s in summaries.values() for k in s))
         w = csv.DictWriter(fh, fieldnames=keys)
         w.writeheader()
         for p, s in summaries.items():

@@ -1,0 +1,281 @@
+"""Plans and their tracker: a predicted trajectory as a smooth world-frame plan, followed by an LQR at 10 Hz.
+
+A predictor's trajectory (agent frame, 12 points at 0.5 .. 6 s) becomes a `Plan`: a C2 cubic spline in time
+through the current position (t = 0, with the current velocity as its slope, so the plan starts at the current
+pose, direction of travel and speed) and the 12 points, in the world frame. `plan_state` gives its position, heading, speed
+and curvature at any t (past its end the plan goes on straight at its last speed).
+
+`track` is one control step on a plan, after nuPlan's LQR tracker (`lqr.py`, see /work/shared/NUPLAN_METRICS.md
+section 4), on the kinematic bicycle of `simeval.dynamics` (highway-env's, pivoting on half the vehicle length,
+explicit Euler at dt):
+
+- lateral: state x = [lateral error e [m], heading error psi [rad]] against the plan at the current time, input
+  the lateral acceleration a = v^2 (kappa - kappa_ref) [m/s^2] added to the plan's curvature as feedforward.
+  The bicycle's centre moves along yaw + beta (beta ~ kappa L / 2), so the heading reference is the plan's
+  course minus its slip angle (plus half a step's course change: an Euler step moves along the chord) and one
+  Euler step is e' = e + v dt (psi + L/2 (kappa - kappa_ref)), psi' = psi + v dt (kappa - kappa_ref). Gains from
+  the discrete-time Riccati equation (scipy), cached per speed. A plan curving tighter than the car can at full
+  steering is aimed at with the tightest curvature it can drive.
+- longitudinal: a = -(10/11) (v - v_ref(t + 1 s)), nuPlan's one-step LQR with q 10, r 1; stopping mode (nuPlan's)
+  when both the speed and the reference speed are at most 0.2 m/s: a = -0.5 (v - v_ref), steering held.
+- limits (nuPlan's LQR clips nothing; the simulators here do): acceleration +-5 m/s^2 (highway-env's action
+  range), never a deceleration that would reverse within the step, steering +-pi/4 and its rate
+  `MAX_STEERING_RATE_RADPS`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from functools import lru_cache
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.linalg import solve_discrete_are
+
+from simeval.dynamics import ACCELERATION_RANGE_MPS2, MAX_SIN_SLIP, STEERING_RANGE_RAD, steering_for_curvature
+from simeval.geometry import agent_to_world
+from simeval.scene import FUTURE_STEPS, HISTORY_HZ, Pose
+
+CONTROL_DT_S = 0.1  # [s] the tracker's step: both environments step at 10 Hz (nuPlan's discretization_time)
+# [rad/s] front-wheel angle rate limit: NHTSA's fishhook rollover manoeuvre turns the hand wheel at 720 deg/s, which
+# over a typical 16:1 steering ratio is 0.79 rad/s at the road wheels, about the fastest a driver or steering robot
+# steers. highway-env's sharpest corner, the roundabout entry meeting the ring at ~0.9 rad, needs >= 0.7 rad/s at its
+# 8 m/s (0.5 rad/s runs wide and off the road there); a 1 m correction on the highway needs only ~0.05 rad/s.
+MAX_STEERING_RATE_RADPS = 0.8
+PLAN_TABLE_DT_S = 0.05  # [s] resolution of a plan's heading / speed / curvature tables
+HEADING_MIN_SPEED_MPS = 0.2  # [m/s] below this the spline's direction is noise: the plan keeps its last heading
+CURVATURE_MIN_SPEED_MPS = 0.5  # [m/s] below this the plan's curvature is taken as 0
+MAX_PLAN_CURVATURE_PER_M = 1.0  # [1/m] curvature clip (a 1 m radius: beyond any car's turning circle)
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """A world-frame plan: a cubic spline in time through the current position and the predicted points.
+
+    t_s:   (N,) [s] knot times since the plan's start, 0 first, increasing.
+    xy:    (N, 2) [m] world-frame knots, the current position first.
+    table_t_s, table_yaw_rad, table_speed_mps, table_curvature_per_m: (M,) the heading [rad] (unwrapped),
+           speed along the heading [m/s] (>= 0) and signed curvature [1/m] (left positive) every
+           PLAN_TABLE_DT_S from 0 to the last knot, which `plan_state` interpolates.
+    spline: the scipy CubicSpline x(t), y(t): clamped to the start velocity at t = 0, not-a-knot at the end (so
+            it goes on with the trend of the last points).
+    """
+
+    t_s: np.ndarray
+    xy: np.ndarray
+    table_t_s: np.ndarray
+    table_yaw_rad: np.ndarray
+    table_speed_mps: np.ndarray
+    table_curvature_per_m: np.ndarray
+    spline: CubicSpline
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_s[-1])
+
+
+@dataclass(frozen=True)
+class PlanState:
+    """The plan at one time: position [m], heading [rad], speed [m/s], curvature [1/m] (left positive)."""
+
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    speed_mps: float
+    curvature_per_m: float
+
+
+def make_plan(t_s, xy, yaw_rad: float, speed_mps: float) -> Plan:
+    """The plan through `xy` (N, 2) [m] at times `t_s` (N,) [s] (t_s[0] = 0: the current position), leaving
+    the first point at heading `yaw_rad` [rad] and speed `speed_mps` [m/s].
+
+    The heading of the plan is the direction of the spline's velocity; where the spline is slower than
+    HEADING_MIN_SPEED_MPS or turns back on itself (a stop that overshoots), the heading is held and the speed
+    along it is 0, so a plan never asks to reverse.
+    """
+    t = np.asarray(t_s, dtype=np.float64)
+    pts = np.asarray(xy, dtype=np.float64)
+    if t.ndim != 1 or pts.shape != (len(t), 2) or len(t) < 2:
+        raise ValueError(f"make_plan: expected t_s (N,) and xy (N, 2) with N >= 2, got {t.shape} and {pts.shape}")
+    if abs(t[0]) > 1e-9 or np.any(np.diff(t) <= 0) or not (np.all(np.isfinite(t)) and np.all(np.isfinite(pts))):
+        raise ValueError("make_plan: t_s must start at 0 and increase, and all values must be finite")
+    v0 = max(0.0, float(speed_mps)) * np.array([math.cos(yaw_rad), math.sin(yaw_rad)])
+    spline = CubicSpline(t, pts, axis=0, bc_type=((1, v0), "not-a-knot"))
+    n = int(round(t[-1] / PLAN_TABLE_DT_S))
+    tt = np.append(np.arange(n) * PLAN_TABLE_DT_S, t[-1]) if n >= 1 else np.array([0.0, t[-1]])
+    vel, acc = spline(tt, 1), spline(tt, 2)
+    norm = np.hypot(vel[:, 0], vel[:, 1])
+    raw = np.arctan2(vel[:, 1], vel[:, 0])
+    yaw = np.empty(len(tt))
+    prev = float(yaw_rad)
+    for i in range(len(tt)):
+        d = math.remainder(raw[i] - prev, 2 * math.pi)
+        if norm[i] >= HEADING_MIN_SPEED_MPS and abs(d) < math.pi / 2:
+            prev = prev + d
+        yaw[i] = prev
+    speed = np.maximum(0.0, vel[:, 0] * np.cos(yaw) + vel[:, 1] * np.sin(yaw))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        curvature = (vel[:, 0] * acc[:, 1] - vel[:, 1] * acc[:, 0]) / norm**3
+    curvature = np.where(speed >= CURVATURE_MIN_SPEED_MPS, curvature, 0.0)
+    curvature = np.clip(np.nan_to_num(curvature), -MAX_PLAN_CURVATURE_PER_M, MAX_PLAN_CURVATURE_PER_M)
+    for arr in (t, pts, tt, yaw, speed, curvature):
+        arr.setflags(write=False)
+    return Plan(t, pts, tt, yaw, speed, curvature, spline)
+
+
+def prediction_times_s(n: int = FUTURE_STEPS, hz: float = HISTORY_HZ) -> np.ndarray:
+    """(n,) [s] the times of a predicted trajectory's points: 0.5 s .. 6 s."""
+    return np.arange(1, n + 1) / hz
+
+
+def plan_from_trajectory(trajectory, pose: Pose, speed_mps: float, hz: float = HISTORY_HZ,
+                         course_rad: float | None = None) -> Plan:
+    """The world-frame plan of an agent-frame trajectory (T, 2) [m] at 1/hz .. T/hz s, from `pose` at `speed_mps`.
+
+    course_rad: [rad] the world direction the vehicle moves in now (default the pose's heading; a bicycle with
+    its wheels turned moves at its slip angle to it). Pass Pose(0, 0, pi / 2) for a plan in the agent frame itself.
+    """
+    traj = np.asarray(trajectory, dtype=np.float64).reshape(-1, 2)
+    world = agent_to_world(traj, pose)
+    t = np.concatenate([[0.0], prediction_times_s(len(traj), hz)])
+    return make_plan(t, np.concatenate([[[pose.x_m, pose.y_m]], world]),
+                     pose.yaw_rad if course_rad is None else course_rad, speed_mps)
+
+
+def plan_array(plan: Plan, times_s) -> np.ndarray:
+    """(T, 5) [x [m], y [m], yaw [rad], speed [m/s], curvature [1/m]] of the plan at each of `times_s` [s] since
+    its start (clamped at 0; past the end the plan goes on straight at its last heading and speed)."""
+    t = np.maximum(0.0, np.atleast_1d(np.asarray(times_s, dtype=np.float64)))
+    out = np.empty((len(t), 5))
+    end = plan.duration_s
+    inside = t <= end
+    if inside.any():
+        ti = t[inside]
+        out[inside, :2] = plan.spline(ti)
+        out[inside, 2] = np.interp(ti, plan.table_t_s, plan.table_yaw_rad)
+        out[inside, 3] = np.interp(ti, plan.table_t_s, plan.table_speed_mps)
+        out[inside, 4] = np.interp(ti, plan.table_t_s, plan.table_curvature_per_m)
+    if not inside.all():
+        yaw, speed = float(plan.table_yaw_rad[-1]), float(plan.table_speed_mps[-1])
+        dt = t[~inside] - end
+        out[~inside, 0] = plan.xy[-1, 0] + speed * dt * math.cos(yaw)
+        out[~inside, 1] = plan.xy[-1, 1] + speed * dt * math.sin(yaw)
+        out[~inside, 2], out[~inside, 3], out[~inside, 4] = yaw, speed, 0.0
+    return out
+
+
+def plan_state(plan: Plan, t_s: float) -> PlanState:
+    """The plan at time `t_s` [s] since its start (see `plan_array`)."""
+    return PlanState(*map(float, plan_array(plan, t_s)[0]))
+
+
+# ---------------------------------------------------------------- the tracker
+
+
+@dataclass(frozen=True)
+class TrackerGains:
+    """Weights and limits of `track` (see the module docstring).
+
+    q_lateral:        weights of [lateral error [m], heading error [rad]]: nuPlan's q_lateral [1, 10].
+    r_lateral:        [(m/s^2)^-2] weight of the lateral-acceleration input. nuPlan weighs the steering *rate*
+                      (r 1) of a 3-state model; here the input is v^2 (kappa - kappa_ref), so one weight gives
+                      the same time response at every speed (a curvature weight is ~v^4 times stiffer at speed).
+                      0.2: 1 m of lateral error costs as much as 2.2 m/s^2 of lateral acceleration; a 1 m offset
+                      with a 0.1 rad heading error settles below 0.1 m in 1.0-2.6 s at 5-25 m/s (overshoot < 0.3 m),
+                      where nuPlan's r 1 on curvature would ask for 40 m/s^2 at 15 m/s.
+    speed_gain_per_s: nuPlan's longitudinal law a = -gain (v - v_ref), gain = q / (q + r) = 10 / 11.
+    lookahead_s:      [s] the reference speed is the plan's at t + lookahead (nuPlan's 10 steps of 0.1 s).
+    stopping_speed_mps, stopping_gain_per_s: nuPlan's stopping mode (0.2 m/s, 0.5).
+    max_accel_mps2:   [m/s^2] |acceleration| limit (highway-env's ContinuousAction range).
+    max_steering_rad, max_steering_rate_radps: front-wheel angle and its rate limit.
+    min_model_speed_mps: [m/s] the lateral model's speed floor (at 0 the heading cannot be steered).
+    """
+
+    q_lateral: tuple[float, float] = (1.0, 10.0)
+    r_lateral: float = 0.2
+    speed_gain_per_s: float = 10.0 / 11.0
+    lookahead_s: float = 1.0
+    stopping_speed_mps: float = 0.2
+    stopping_gain_per_s: float = 0.5
+    max_accel_mps2: float = ACCELERATION_RANGE_MPS2
+    max_steering_rad: float = STEERING_RANGE_RAD
+    max_steering_rate_radps: float = MAX_STEERING_RATE_RADPS
+    min_model_speed_mps: float = 1.0
+
+
+@lru_cache(maxsize=4096)
+def _lqr_gain_cached(speed_mps: float, length_m: float, dt_s: float, q: tuple[float, float], r: float) -> tuple[float, float]:
+    v = speed_mps
+    a = np.array([[1.0, v * dt_s], [0.0, 1.0]])
+    # input: lateral acceleration u = v^2 (kappa - kappa_ref); kappa - kappa_ref = u / v^2
+    b = np.array([[dt_s * length_m / (2.0 * v)], [dt_s / v]])
+    qm, rm = np.diag(q), np.array([[r]])
+    p = solve_discrete_are(a, b, qm, rm)
+    k = np.linalg.solve(rm + b.T @ p @ b, b.T @ p @ a)
+    return float(k[0, 0]), float(k[0, 1])
+
+
+def lqr_gain(speed_mps: float, length_m: float, dt_s: float = CONTROL_DT_S,
+             gains: TrackerGains = TrackerGains()) -> tuple[float, float]:
+    """(k_lateral [1/s^2], k_heading [m/s^2/rad]): the lateral acceleration command is -(k_lat e + k_head psi).
+
+    The infinite-horizon discrete LQR of the module docstring's error model at `speed_mps` (floored at
+    gains.min_model_speed_mps, rounded to 0.05 m/s for the cache).
+    """
+    v = max(gains.min_model_speed_mps, round(float(speed_mps) * 20.0) / 20.0)
+    return _lqr_gain_cached(v, float(length_m), float(dt_s), tuple(map(float, gains.q_lateral)), float(gains.r_lateral))
+
+
+def max_curvature_per_m(length_m: float, max_steering_rad: float = STEERING_RANGE_RAD) -> float:
+    """[1/m] the tightest curvature the bicycle drives at its steering limit: sin(beta_max) / (L / 2)."""
+    return math.sin(math.atan(0.5 * math.tan(max_steering_rad))) / (length_m / 2.0)
+
+
+def slip_for_curvature(curvature_per_m: float, length_m: float) -> float:
+    """[rad] the bicycle's slip angle on a path of `curvature_per_m` (sin beta = kappa L / 2)."""
+    return math.asin(float(np.clip(curvature_per_m * length_m / 2.0, -MAX_SIN_SLIP, MAX_SIN_SLIP)))
+
+
+def tracking_errors(ref: PlanState, x_m: float, y_m: float, yaw_rad: float, length_m: float,
+                    step_m: float = 0.0) -> tuple[float, float]:
+    """(lateral error [m], left of the plan positive; heading error [rad]) of a pose against a plan state.
+
+    The heading error is against the body heading that drives along the plan: its course minus the slip angle,
+    turned by half the course change over the next `step_m` [m] of travel (an Euler step moves along the chord,
+    not the tangent: without it a curve is tracked with a steady offset to its outside, 0.17 m on R 50 m at 15 m/s).
+    """
+    dx, dy = x_m - ref.x_m, y_m - ref.y_m
+    lateral = -dx * math.sin(ref.yaw_rad) + dy * math.cos(ref.yaw_rad)
+    body_ref = ref.yaw_rad + 0.5 * ref.curvature_per_m * step_m - slip_for_curvature(ref.curvature_per_m, length_m)
+    return lateral, math.remainder(yaw_rad - body_ref, 2 * math.pi)
+
+
+def track(plan: Plan, t_s: float, x_m: float, y_m: float, yaw_rad: float, speed_mps: float, steering_rad: float,
+          length_m: float, dt_s: float = CONTROL_DT_S, gains: TrackerGains = TrackerGains()) -> tuple[float, float]:
+    """One tracker step: (acceleration [m/s^2], front-wheel angle [rad], left positive) for the next `dt_s`.
+
+    t_s: [s] the time since the plan's start; (x, y, yaw, speed): the ego's world state; steering_rad: the
+    front-wheel angle applied in the last step (for the rate limit); length_m: the bicycle's length.
+    """
+    ref = plan_state(plan, t_s)
+    k_max = max_curvature_per_m(length_m, gains.max_steering_rad)
+    if abs(ref.curvature_per_m) > k_max:  # the plan turns tighter than the car can: aim at what it can
+        ref = replace(ref, curvature_per_m=math.copysign(k_max, ref.curvature_per_m))
+    v_ref = plan_state(plan, t_s + gains.lookahead_s).speed_mps
+    v = max(0.0, float(speed_mps))
+    max_delta = gains.max_steering_rate_radps * dt_s
+    if v <= gains.stopping_speed_mps and v_ref <= gains.stopping_speed_mps:
+        accel = -gains.stopping_gain_per_s * (v - v_ref)
+        steering = float(steering_rad)  # steering rate 0
+    else:
+        accel = -gains.speed_gain_per_s * (v - v_ref)
+        lateral, heading = tracking_errors(ref, x_m, y_m, yaw_rad, length_m, step_m=v * dt_s)
+        k_lat, k_head = lqr_gain(v, length_m, dt_s, gains)
+        v_model = max(gains.min_model_speed_mps, v)
+        curvature = ref.curvature_per_m - (k_lat * lateral + k_head * heading) / v_model**2
+        steering = steering_for_curvature(curvature, length_m, gains.max_steering_rad)
+        steering = float(np.clip(steering, steering_rad - max_delta, steering_rad + max_delta))
+    accel = float(np.clip(accel, -gains.max_accel_mps2, gains.max_accel_mps2))
+    accel = max(accel, -v / dt_s)  # never reverse within the step
+    steering = float(np.clip(steering, -gains.max_steering_rad, gains.max_steering_rad))
+    return accel, steering
