@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+REPLAN_HZ = 2.0  # simeval highway's default --replan-hz
+
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 
@@ -72,6 +74,8 @@ def episodes_per_minute(env_name: str, episodes: int, workers: int, policy: str)
 
 
 def main() -> None:
+    from scenarios.highway import POLICY_HZ
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="highway-fast-v0")
     p.add_argument("--steps", type=int, default=60, help="policy steps timed for the per-step costs")
@@ -81,13 +85,16 @@ def main() -> None:
     args = p.parse_args()
 
     c = per_step_costs(args.env, args.steps, args.model)
-    harness = c["scene"] + c["raster"] + c["prompt"]
-    print(f"{args.env}: per policy step (0.5 s simulated, 5 substeps at 10 Hz), mean of {args.steps} steps")
+    # Scenes are built every 0.1 s step (the metrics need them); raster + prompt only at replanning steps
+    replans_per_step = REPLAN_HZ / POLICY_HZ
+    harness = c["scene"] + replans_per_step * (c["raster"] + c["prompt"])
+    print(f"{args.env}: per policy step (0.1 s simulated, one substep at 10 Hz), mean of {args.steps} steps")
     print(f"  highway-env step          {1e3 * c['env_step']:8.2f} ms")
     print(f"  Scene                     {1e3 * c['scene']:8.2f} ms")
     print(f"  raster                    {1e3 * c['raster']:8.2f} ms")
     print(f"  prompt                    {1e3 * c['prompt']:8.2f} ms")
-    print(f"  harness (Scene+raster+prompt) / highway-env step = {harness / c['env_step']:.2f}")
+    print(f"  harness (Scene + raster and prompt at {REPLAN_HZ:g} of {POLICY_HZ} Hz) / highway-env step = "
+          f"{harness / c['env_step']:.2f}")
     print(f"  {args.model} predict             {1e3 * c['predict']:8.2f} ms")
     for w in sorted({1, args.workers}):
         epm = episodes_per_minute(args.env, args.episodes, w, args.model)
