@@ -193,11 +193,27 @@ def bezier_fit_error(points, ctrl, n: int = 1000) -> tuple[float, float]:
     return float(d.max()), float(d.mean())
 
 
-def box_corners(xy, yaw_rad: float, length_m: float, width_m: float) -> np.ndarray:
-    """(4, 2) [m] corners of an oriented box: centre xy [m], heading yaw [rad] (length along the heading)."""
-    half_l, half_w = length_m / 2.0, width_m / 2.0
-    corners = np.array([[half_l, half_w], [-half_l, half_w], [-half_l, -half_w], [half_l, -half_w]])
-    return corners @ _rotation(yaw_rad).T + np.asarray(xy, dtype=np.float64)
+def box_corners(xy, yaw_rad, length_m, width_m) -> np.ndarray:
+    """(..., 4, 2) [m] corners of oriented boxes (front-left, rear-left, rear-right, front-right): centres
+    xy (..., 2) [m], headings yaw [rad] (length along the heading) and sizes broadcast to (...)."""
+    xy = np.asarray(xy, dtype=np.float64)
+    shape = xy.shape[:-1]
+    yaw = np.broadcast_to(np.asarray(yaw_rad, dtype=np.float64), shape)
+    lx = np.broadcast_to(np.asarray(length_m, dtype=np.float64) / 2, shape)[..., None] * np.array([1.0, -1.0, -1.0, 1.0])
+    ly = np.broadcast_to(np.asarray(width_m, dtype=np.float64) / 2, shape)[..., None] * np.array([1.0, 1.0, -1.0, -1.0])
+    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
+    return np.stack([xy[..., 0, None] + lx * c - ly * s, xy[..., 1, None] + lx * s + ly * c], axis=-1)
+
+
+def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Separating-axis test of oriented boxes: corners a, b (..., 4, 2) (broadcast) -> (...) bool."""
+    overlap = np.ones(np.broadcast_shapes(a.shape[:-2], b.shape[:-2]), dtype=bool)
+    for box in (a, b):
+        for e in (box[..., 1, :] - box[..., 0, :], box[..., 2, :] - box[..., 1, :]):
+            axis = np.stack([-e[..., 1], e[..., 0]], axis=-1)[..., None, :]
+            pa, pb = (a * axis).sum(-1), (b * axis).sum(-1)
+            overlap &= (pa.max(-1) >= pb.min(-1)) & (pb.max(-1) >= pa.min(-1))
+    return overlap
 
 
 def box_polygon(xy, yaw_rad: float, length_m: float, width_m: float) -> Polygon:

@@ -16,8 +16,9 @@ import numpy as np
 import shapely
 
 from simeval.closed_loop import OFFROAD_TOLERANCE_M
+from simeval.nuplan import TTC_LEAST_MIN_S
 from simeval.dynamics import action_to_controls, controls_to_action, slip_angle_rad, steering_for_curvature
-from simeval.geometry import drivable_geometry, world_to_agent
+from simeval.geometry import box_corners, boxes_overlap, drivable_geometry, world_to_agent
 from simeval.predictor import Prediction, Predictor
 from simeval.representations import DEFAULT_CONFIG
 from simeval.scene import HISTORY_HZ, Pose, Scene
@@ -35,7 +36,6 @@ SAFE_DT_S = 0.1  # [s] time step of the collision / TTC checks along the plan (a
 COST_COLLISION = 4  # the plan's box overlaps another agent projected at constant velocity
 COST_OFFROAD = 2  # a corner of the plan's box leaves the drivable area by more than nuPlan's 0.3 m
 COST_TTC = 1  # time to collision along the plan below nuPlan's least_min_ttc
-TTC_BOUND_S = 0.95  # [s] nuPlan time_to_collision_within_bound least_min_ttc
 
 
 def trajectory_speed_mps(trajectory: np.ndarray, hz: float = HISTORY_HZ) -> float:
@@ -92,38 +92,17 @@ def hysteresis_mode(prediction: Prediction, current: np.ndarray | None, margin: 
     return best if p[best] > p[match] + margin else match
 
 
-def box_corners_array(xy: np.ndarray, yaw, length_m, width_m) -> np.ndarray:
-    """(..., 4, 2) corners of oriented boxes: centres xy (..., 2), headings and sizes broadcast to (...)."""
-    shape = xy.shape[:-1]
-    yaw = np.broadcast_to(yaw, shape)
-    lx = np.broadcast_to(np.asarray(length_m, dtype=np.float64) / 2, shape)[..., None] * np.array([1.0, -1.0, -1.0, 1.0])
-    ly = np.broadcast_to(np.asarray(width_m, dtype=np.float64) / 2, shape)[..., None] * np.array([1.0, 1.0, -1.0, -1.0])
-    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
-    return np.stack([xy[..., 0, None] + lx * c - ly * s, xy[..., 1, None] + lx * s + ly * c], axis=-1)
-
-
-def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Separating-axis test of oriented boxes: corners a, b (..., 4, 2) (broadcast) -> (...) bool."""
-    overlap = np.ones(np.broadcast_shapes(a.shape[:-2], b.shape[:-2]), dtype=bool)
-    for box in (a, b):
-        for e in (box[..., 1, :] - box[..., 0, :], box[..., 2, :] - box[..., 1, :]):
-            axis = np.stack([-e[..., 1], e[..., 0]], axis=-1)[..., None, :]
-            pa, pb = (a * axis).sum(-1), (b * axis).sum(-1)
-            overlap &= (pa.max(-1) >= pb.min(-1)) & (pb.max(-1) >= pa.min(-1))
-    return overlap
-
-
 def plan_cost(scene: Scene, trajectory: np.ndarray, drivable=None, horizon_s: float = 6.0) -> int:
     """Safety cost of following `trajectory` (12, 2) [m] agent frame: COST_COLLISION if the plan's box overlaps
     another agent moved at constant velocity, + COST_OFFROAD if a box corner leaves the drivable area by more than
     0.3 m (checked where the scene's map reaches: the raster extent), + COST_TTC if the time to collision with an
-    agent ahead drops below TTC_BOUND_S along the plan. `drivable`: the scene's drivable geometry (computed if None).
+    agent ahead drops below TTC_LEAST_MIN_S along the plan. `drivable`: the scene's drivable geometry (computed if None).
     """
     tgt = scene.target
     plan = plan_from_trajectory(trajectory, AGENT_FRAME, tgt.speed_mps)
     times = np.arange(1, int(round(horizon_s / SAFE_DT_S)) + 1) * SAFE_DT_S
     st = plan_array(plan, times)  # (T, 5) x, y, yaw, speed, curvature in the agent frame
-    ego = box_corners_array(st[:, :2], st[:, 2], tgt.length_m, tgt.width_m)  # (T, 4, 2)
+    ego = box_corners(st[:, :2], st[:, 2], tgt.length_m, tgt.width_m)  # (T, 4, 2)
     cost = 0
     if scene.agents:
         a_xy = np.array([a.xy for a in scene.agents], dtype=np.float64)  # (A, 2)
@@ -133,7 +112,7 @@ def plan_cost(scene: Scene, trajectory: np.ndarray, drivable=None, horizon_s: fl
         a_w = np.array([a.width_m for a in scene.agents])
         heading = np.stack([np.cos(a_yaw), np.sin(a_yaw)], axis=1)
         pos = a_xy[None] + times[:, None, None] * (a_v[:, None] * heading)[None]  # (T, A, 2)
-        boxes = box_corners_array(pos, a_yaw, a_l, a_w)  # (T, A, 4, 2)
+        boxes = box_corners(pos, a_yaw, a_l, a_w)  # (T, A, 4, 2)
         if boxes_overlap(ego[:, None], boxes).any():
             cost += COST_COLLISION
         # TTC as simeval.closed_loop.time_to_collision_s, from each pose of the plan
@@ -146,7 +125,7 @@ def plan_cost(scene: Scene, trajectory: np.ndarray, drivable=None, horizon_s: fl
         closing = st[:, 3, None] - a_v[None] * np.cos(a_yaw[None] - st[:, 2, None])
         with np.errstate(divide="ignore", invalid="ignore"):
             ttc = np.where(gap <= 0, 0.0, np.where(closing > 1e-6, gap / closing, np.inf))
-        if np.any(ahead & (ttc < TTC_BOUND_S)):
+        if np.any(ahead & (ttc < TTC_LEAST_MIN_S)):
             cost += COST_TTC
     area = drivable_geometry(scene.map) if drivable is None else drivable
     if area is not None and not area.is_empty:
