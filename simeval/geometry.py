@@ -15,6 +15,7 @@ from shapely.geometry import Polygon
 from simeval.scene import MapLayers, Pose
 
 LANE_RESOLUTION_M = 1.0  # [m] the paper's lane discretization
+MAX_RESAMPLED_POINTS = 1_000_000  # a resampled polyline longer than this is a wrong step_m, not a lane
 
 
 def _rotation(theta: float) -> np.ndarray:
@@ -75,6 +76,9 @@ def resample_polyline(points, step_m: float = LANE_RESOLUTION_M) -> np.ndarray:
     total = s[-1]
     if total <= 0:
         return points[:1].copy()
+    if total / step_m > MAX_RESAMPLED_POINTS:
+        raise ValueError(f"resample_polyline: a {total:.1f} m polyline every {step_m!r} m would need more than "
+                         f"{MAX_RESAMPLED_POINTS} points; use a larger step_m")
     n = int(np.ceil(total / step_m - 1e-9))
     stations = np.minimum(np.arange(n + 1) * step_m, total)
     return np.stack([np.interp(stations, s, points[:, 0]), np.interp(stations, s, points[:, 1])], axis=1)

@@ -73,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=50, metavar="N", help="episodes per policy (default 50)")
     p.add_argument("--env", default="highway-fast-v0", choices=ENV_NAMES, help="highway-env environment (default highway-fast-v0)")
     p.add_argument("--model", default="joint", metavar="MODEL", help=_model_help(", idm") + "; driven as the policy (default joint)")
+    p.add_argument("--baselines", nargs="*", default=["idm", "cv"], metavar="NAME",
+                   help="baselines driven on the same seeds (default idm cv; lane-cv and lane-idm follow the lane "
+                        "centreline through the same tracker as the model: the harness without a learned predictor)")
     p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder instead of the cached default")
     p.add_argument("--action", default="continuous", choices=ACTION_SPACES, help="action space the policy drives through (default continuous)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the first episode; episode i uses S + i (default 0)")

@@ -7,49 +7,17 @@ import math
 import numpy as np
 import pytest
 
+from predictors.lane import LaneConstantVelocity
 from simeval.predictor import Prediction, Predictor, make as create
 from simeval.app.policy import (PredictorPolicy, expected_trajectory, hysteresis_mode, meta_action, plan_cost,
                                safe_mode, trajectory_speed_mps)
 from scenarios.highway import SceneTracker, make_env
 from scenarios.highway.scene import hw_to_world_yaw
 from simeval.app.episodes import drive_highway
-from simeval.geometry import polyline_lengths, resample_polyline
 from simeval.scene import FUTURE_STEPS, MapLayers, OtherAgent, Pose, Scene, TargetAgent
 from simeval.tracking import plan_from_trajectory, track
 
 T12 = np.arange(1, FUTURE_STEPS + 1) * 0.5
-
-
-class LaneFollower(Predictor):
-    """Test predictor: along the current lane (then its first outgoing lane) at the current speed, from the ego's
-    offset to the lane centre back onto the centre within `settle_s` (a future a car can drive)."""
-
-    name = "lane-follower"
-    settle_s = 2.0
-
-    def predict(self, scenes):
-        out = []
-        for s in scenes:
-            lane = s.current_lane.points
-            if s.outgoing_lanes:
-                lane = np.concatenate([lane, s.outgoing_lanes[0].points])
-            pts = resample_polyline(lane, 0.25)
-            d = (pts[-1] - pts[-2]) / max(np.linalg.norm(pts[-1] - pts[-2]), 1e-9)
-            pts = np.concatenate([pts, pts[-1] + np.outer(np.arange(1, 800) * 0.25, d)])  # straight on past its end
-            i = int(np.clip(np.argmin((pts**2).sum(1)), 0, len(pts) - 2))
-            tangent = (pts[i + 1] - pts[i]) / max(np.linalg.norm(pts[i + 1] - pts[i]), 1e-9)
-            left = np.array([-tangent[1], tangent[0]])
-            offset = float((-pts[i]) @ left)  # [m] the ego's distance left of the centre line
-            arc = polyline_lengths(pts)
-            stations = arc[i] + max(s.target.speed_mps, 1.0) * T12
-            centre = np.stack([np.interp(stations, arc, pts[:, 0]), np.interp(stations, arc, pts[:, 1])], axis=1)
-            ahead = np.stack([np.interp(stations + 0.5, arc, pts[:, 0]), np.interp(stations + 0.5, arc, pts[:, 1])], axis=1)
-            normal = (ahead - centre) @ np.array([[0.0, 1.0], [-1.0, 0.0]])  # tangent rotated left
-            normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
-            u = np.clip(T12 / self.settle_s, 0.0, 1.0)
-            fade = 1.0 - (3 * u**2 - 2 * u**3)  # the offset fades out smoothly
-            out.append(Prediction((centre + normal * (offset * fade)[:, None])[None], np.ones(1)))
-        return out
 
 
 class LeftLaneChange(Predictor):
@@ -134,7 +102,7 @@ def test_meta_action_mapping(traj_x, speed, expected):
 def test_lane_following_policy_stays_on_curved_roads(env_name):
     """End to end: the Scene frame, the plan, the tracker and highway-env's steering sign agree, on curved lanes."""
     env = _alone(env_name, 3)
-    metrics = drive_highway(env, PredictorPolicy(LaneFollower()), max_steps=150)  # 15 s at 10 Hz
+    metrics = drive_highway(env, PredictorPolicy(LaneConstantVelocity()), max_steps=150)  # 15 s at 10 Hz
     assert metrics.drivable_area_compliance
     assert metrics.progress_m > 50.0
 
@@ -145,7 +113,7 @@ def test_lane_follower_keeps_the_lane_centre_for_20_s_on_the_highway():
     s, _ = ego.lane.local_coordinates(ego.position)
     ego.position = ego.lane.position(s, 1.0)  # start 1 m off the centre, 0.05 rad off the lane heading
     ego.heading = ego.lane.heading_at(s) + 0.05
-    rec = _Recorder(PredictorPolicy(LaneFollower()), env)
+    rec = _Recorder(PredictorPolicy(LaneConstantVelocity()), env)
     metrics = drive_highway(env, rec, max_steps=200)
     assert metrics.steps == 200 and not metrics.collision
     assert metrics.drivable_area_compliance

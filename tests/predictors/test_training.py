@@ -177,7 +177,7 @@ def test_checkpoint_mismatches_are_named(small_dataroot, tiny_profile):
         load_checkpoint(text, prompt="discretized")
     with pytest.raises(UserError, match="text encoder"):
         load_checkpoint(text, text_model="distilbert-base-uncased")
-    with pytest.raises(UserError, match="cv, image, joint, oracle, text, text-discrete"):
+    with pytest.raises(UserError, match="cv, image, joint, lane-cv, lane-idm, oracle, text, text-discrete"):
         zoo.load_predictor("resnet")
 
 

@@ -1,6 +1,8 @@
 """Fuzzing the core's constructors and functions: valid output or a ValueError, never any other exception."""
 from __future__ import annotations
 
+import os
+
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -10,7 +12,9 @@ from simeval.predictor import Prediction
 from simeval.representations import RasterConfig, bezier_prompt, discretized_prompt, rasterize
 from simeval.scene import Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent
 
-FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# derandomized: the same examples every run, so CI never fails by chance (explore with HYPOTHESIS_FUZZ_EXAMPLES)
+FUZZ = settings(max_examples=int(os.environ.get("HYPOTHESIS_FUZZ_EXAMPLES", 60)), deadline=None, derandomize="HYPOTHESIS_FUZZ_EXAMPLES" not in os.environ,
+                suppress_health_check=[HealthCheck.too_slow])
 numbers = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64),
                     st.floats(min_value=-200, max_value=200), st.integers(-5, 5), st.none(), st.text(max_size=3))
 coords = st.floats(min_value=-150, max_value=150, allow_nan=False)
@@ -65,7 +69,7 @@ def test_prediction(traj, prob, k):
 lanes = st.lists(arrays(min_rows=2, max_rows=8, weird=False), max_size=3)
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(current=st.one_of(st.none(), arrays(min_rows=2, max_rows=10, weird=False)), outgoing=lanes, nearby=lanes,
        agents=st.lists(st.tuples(coords, coords, st.floats(-7, 7), st.floats(0.3, 20), st.floats(0.3, 4)), max_size=4),
        drivable=st.lists(arrays(min_rows=3, max_rows=6, weird=False), max_size=2), yaw=st.floats(-7, 7))
@@ -85,3 +89,10 @@ def test_prompts_and_raster_of_any_valid_scene(current, outgoing, nearby, agents
         assert isinstance(prompt, str) and "Prediction Vehicle" in prompt
     raster = rasterize(scene)
     assert raster.dtype == np.uint8 and raster.shape == RasterConfig().shape
+
+
+def test_a_tiny_step_is_a_value_error_not_a_memory_error():
+    import pytest
+
+    with pytest.raises(ValueError, match="larger step_m"):
+        fit_cubic_bezier(np.array([[0.0, 0.0], [100.0, 0.0], [150.0, 3.0]]), step_m=1e-6)

@@ -11,8 +11,8 @@ from simeval.geometry import (agent_to_world, bezier_fit_error, bezier_points, f
 from simeval.scene import Pose
 
 # database=None: no .hypothesis/ folder in the working tree
-FAST = settings(max_examples=60, deadline=None, database=None)
-SLOW = settings(max_examples=25, deadline=None, database=None)  # the Levenberg-Marquardt fits
+FAST = settings(max_examples=60, deadline=None, database=None, derandomize=True)  # fixed examples: CI never fails by chance
+SLOW = settings(max_examples=25, deadline=None, database=None, derandomize=True)  # the Levenberg-Marquardt fits
 
 # world coordinates up to 1e6 m (UTM-sized), headings over ten turns either way
 coords = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)

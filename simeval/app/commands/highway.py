@@ -21,16 +21,16 @@ from simeval.app.outputs import prepare_out, writable_folder
 from simeval.errors import UserError
 from simeval.storage import replacing, write_json_atomic
 
-BASELINES = ("idm", "cv")
+BASELINES = ("idm", "cv")  # the default --baselines; lane-cv and lane-idm separate the tracker from the predictor
 RUN_FILE = "run.json"
 EPISODES_FILE = "episodes.jsonl"
 SUMMARIES = ("summary.json", "summary.csv")
 RESULTS = (EPISODES_FILE, RUN_FILE) + SUMMARIES  # what a run writes into --out
 
 
-def policies_for(model: str) -> list[str]:
+def policies_for(model: str, baselines: tuple[str, ...] | list[str] = BASELINES) -> list[str]:
     """The model first, then the baselines it is not itself."""
-    return [model] + [b for b in BASELINES if b != model]
+    return [model] + [b for b in dict.fromkeys(baselines) if b != model]
 
 
 def selects_of(args: argparse.Namespace) -> list[str]:
@@ -41,7 +41,7 @@ def selects_of(args: argparse.Namespace) -> list[str]:
 def specs_for(args: argparse.Namespace) -> list[EpisodeSpec]:
     """The episodes of a run: the model once per strategy, then each baseline once (argmax), seed by seed."""
     specs = []
-    for p in policies_for(args.model):
+    for p in policies_for(args.model, args.baselines):
         for select in (selects_of(args) if p == args.model and p != "idm" else ["argmax"]):
             specs += [EpisodeSpec(policy=p, env=args.env, seed=args.seed + i, action=args.action, video_dir=args.video,
                                   checkpoint=args.checkpoint if p == args.model else None, select=select,
@@ -52,7 +52,7 @@ def specs_for(args: argparse.Namespace) -> list[EpisodeSpec]:
 
 def _run_settings(args: argparse.Namespace) -> dict:
     return {"env": args.env, "action": args.action, "seed": args.seed, "episodes": args.episodes,
-            "policies": policies_for(args.model), "checkpoint": args.checkpoint, "select": selects_of(args),
+            "policies": policies_for(args.model, args.baselines), "checkpoint": args.checkpoint, "select": selects_of(args),
             "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k}
 
 
@@ -107,12 +107,15 @@ def run(args: argparse.Namespace) -> int:
 
     specs = specs_for(args)
     labels = list(dict.fromkeys(s.label for s in specs))
-    if args.model != "idm":
-        # fail fast on a model that cannot be loaded or cannot drive, before any episode runs
-        predictor = load_predictor(args.model, args.checkpoint)
+    # fail fast on a policy that cannot be loaded or cannot drive, before any episode runs
+    for name in policies_for(args.model, args.baselines):
+        if name == "idm":
+            continue
+        option = "--model" if name == args.model else "--baselines"
+        predictor = load_predictor(name, args.checkpoint if name == args.model else None)
         if getattr(predictor, "uses_future", False):
-            raise UserError(f"--model {args.model} needs the ground-truth future, which highway-env does not have; "
-                            "use it with `simeval nuscenes`, or pick cv, idm or a trained model")
+            raise UserError(f"{option} {name} needs the ground-truth future, which highway-env does not have; "
+                            "use it with `simeval nuscenes`, or pick cv, idm, lane-cv, lane-idm or a trained model")
     if args.overwrite:
         for name in RESULTS:
             (out / name).unlink(missing_ok=True)  # the user asked to replace the earlier run
