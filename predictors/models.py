@@ -354,6 +354,8 @@ class CoverNetPredictor(Predictor):
         self.uses_image = config["model"] in ("image", "joint")
         self.uses_text = config["model"] != "image"
         self.prompt = (config.get("text") or {}).get("prompt")  # "bezier", "discretized" or None
+        speeds = (config.get("data") or {}).get("future_speed_mps_p1_p99")
+        self.training_speed_range_mps = tuple(speeds) if speeds else None
 
     def predict(self, scenes: Sequence[Scene]) -> list[Prediction]:
         scenes = list(scenes)

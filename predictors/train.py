@@ -41,7 +41,7 @@ from predictors.models import (PROMPT_OF_KIND, CoverNetModel, ModelConfig, load_
                                state_tensor)
 from predictors.trajectory_sets import TrajectorySet, load_official, trajectory_set_for
 from simeval.errors import UserError
-from simeval.scene import Scene
+from simeval.scene import HISTORY_HZ, Scene
 from simeval.source import SceneSource
 from simeval.storage import file_sha256_hex, replacing, sha256_hex, write_json_atomic
 
@@ -280,6 +280,14 @@ def fit(model: CoverNetModel, train: Samples, val: Samples, tcfg: TrainConfig, o
     return _public(record)
 
 
+def future_speed_range_mps(futures: np.ndarray) -> list[float]:
+    """[1st, 99th] percentile [m/s] of the step speeds of (N, 12, 2) agent-frame futures (from the origin at 2 Hz):
+    the speeds a model has seen; closed loop reports the share of steps outside them (ood_speed_share)."""
+    paths = np.concatenate([np.zeros((len(futures), 1, 2)), np.asarray(futures, dtype=np.float64)], axis=1)
+    speeds = np.linalg.norm(np.diff(paths, axis=1), axis=2).ravel() * HISTORY_HZ
+    return [round(float(v), 3) for v in np.percentile(speeds, [1, 99])]
+
+
 def _public(record: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in record.items() if k not in ("optimizer", "scheduler")}
 
@@ -405,7 +413,8 @@ def train(model: str, train_source: SceneSource, val_source: SceneSource, profil
     feature_seconds = time.perf_counter() - t0
     extra = {"data": {"train_samples": len(tr.tokens), "val_samples": len(va.tokens), "train_split_size": n_total,
                       "dataroot": str(getattr(train_src, "dataroot", "")), "version": getattr(train_src, "version", None),
-                      "train_split": getattr(train_src, "split", None), "selection_split": getattr(val_src, "split", None)},
+                      "train_split": getattr(train_src, "split", None), "selection_split": getattr(val_src, "split", None),
+                      "future_speed_mps_p1_p99": future_speed_range_mps(tr.future.numpy())},
              "train_config": asdict(tcfg), "seed": seed, "trajectory_set": {"sha": tset.sha, "size": len(tset),
                                                                             "epsilon_m": tset.epsilon_m, "source": tset.source}}
     record = fit(mdl, tr, va, tcfg, folder, seed=seed, resume=resume, extra=extra, progress=progress, device=device)

@@ -131,6 +131,8 @@ class EpisodeMetrics:
     no_ego_at_fault_collisions, driving_direction_compliance, ego_is_making_progress: nuPlan's multipliers;
     ego_progress_along_expert_route, time_to_collision_within_bound, speed_limit_compliance, ego_is_comfortable:
                                its weighted metrics (None where undefined: progress without an expert).
+    ood_speed_share:           share of steps whose speed lies outside the predictor's training speeds (1st-99th
+                               percentile, from its checkpoint; None when unknown).
     """
 
     collision: bool
@@ -152,13 +154,15 @@ class EpisodeMetrics:
     time_to_collision_within_bound: float | None = None
     speed_limit_compliance: float | None = None
     ego_is_comfortable: float | None = None
+    ood_speed_share: float | None = None
 
 
 class MetricsAccumulator:
     """Collects one episode's metrics from the Scene seen after each step."""
 
-    def __init__(self, dt_s: float) -> None:
+    def __init__(self, dt_s: float, speed_range_mps: tuple[float, float] | None = None) -> None:
         self.dt_s = dt_s
+        self.speed_range_mps = speed_range_mps  # the predictor's training speeds (ood_speed_share), None: unknown
         self._prev_xy: np.ndarray | None = None
         self.steps = 0
         self.collision = False
@@ -210,7 +214,11 @@ class MetricsAccumulator:
         cls = score_episode(episode_trace(self.scenes, self.dt_s), expert_xy_m, speed_limit_mps) if len(self.scenes) >= 2 else None
         nuplan = {m.name: (None if m.score is None else round(float(m.score), 6)) for m in (cls.metrics if cls else ())
                   if m is not None and m.name in NUPLAN_FIELDS}
-        return EpisodeMetrics(**nuplan, score=None if cls is None else round(float(cls.score), 6),
+        ood = None
+        if self.speed_range_mps is not None and self.speeds:
+            lo, hi = self.speed_range_mps
+            ood = round(float(np.mean([not (lo <= v <= hi) for v in self.speeds])), 6)
+        return EpisodeMetrics(**nuplan, score=None if cls is None else round(float(cls.score), 6), ood_speed_share=ood,
                               distance_m=round(self.distance_m, 6),
             collision=self.collision, at_fault_collision=self.at_fault if self.collision else None,
             drivable_area_compliance=not self.offroad, progress_m=round(self.progress_m, 6),
@@ -236,7 +244,7 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-SUMMARY_MEANS = ("drivable_area_compliance", "progress_m", "mean_speed_mps", "min_ttc_s",
+SUMMARY_MEANS = ("ood_speed_share", "drivable_area_compliance", "progress_m", "mean_speed_mps", "min_ttc_s",
                  "time_to_first_collision_s", "length_s", "distance_to_log_m")
 
 

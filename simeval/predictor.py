@@ -73,12 +73,15 @@ class Predictor(ABC):
     name:        how reports call it (its registry name for the built-ins).
     uses_image / uses_text: which representations it reads (Table I's Image / Text marks).
     uses_future: it reads the ground-truth future (the physics oracle): open loop only.
+    training_speed_range_mps: (low, high) [m/s] the 1st-99th percentile of the speeds it was trained on, or None
+                 (closed loop reports the share of steps the ego drove outside it: a domain shift made visible).
     """
 
     name: str = ""
     uses_image: bool = False
     uses_text: bool = False
     uses_future: bool = False
+    training_speed_range_mps: tuple[float, float] | None = None
 
     @abstractmethod
     def predict(self, scenes: Sequence[Scene]) -> list[Prediction]:

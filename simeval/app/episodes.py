@@ -133,8 +133,9 @@ def drive_highway(env, policy, max_steps: int | None = None, frames: list | None
     tracker = SceneTracker(env)
     tracker.observe()
     scene = tracker.scene()
-    metrics = MetricsAccumulator(dt_s=1.0 / u.config["policy_frequency"])
+    metrics = MetricsAccumulator(dt_s=1.0 / u.config["policy_frequency"], speed_range_mps=_speed_range(policy))
     metrics.start(scene)
+    speed_limits = [lane_speed_limit_mps(u.vehicle)]  # per frame, for nuPlan's speed_limit_compliance
     if frames is not None:
         frames.append(_frame(env))
     for _ in range(max_steps or 10**6):
@@ -143,11 +144,23 @@ def drive_highway(env, policy, max_steps: int | None = None, frames: list | None
         tracker.observe()
         scene = tracker.scene()
         metrics.update(scene, collided=bool(u.vehicle.crashed))
+        speed_limits.append(lane_speed_limit_mps(u.vehicle))
         if frames is not None:
             frames.append(_frame(env))
         if terminated or truncated:
             break
-    return metrics.result()
+    return metrics.result(speed_limit_mps=np.array(speed_limits))
+
+
+def _speed_range(policy) -> tuple[float, float] | None:
+    """The training speed range of the predictor a policy drives with (None: idm, or unknown)."""
+    return getattr(getattr(policy, "predictor", None), "training_speed_range_mps", None)
+
+
+def lane_speed_limit_mps(vehicle) -> float:
+    """[m/s] the speed limit of a highway-env vehicle's lane (NaN: none)."""
+    limit = getattr(getattr(vehicle, "lane", None), "speed_limit", None)
+    return float(limit) if limit is not None else float("nan")
 
 
 def _frame(env) -> np.ndarray:
@@ -208,7 +221,7 @@ def run_replay_episode(env, policy) -> EpisodeMetrics:
     0.1 s step; the policy reads `env.scene`, so the observation (raster, prompt) is not built (`env.advance`)."""
     env.reset(seed=0)
     policy.reset()
-    metrics = MetricsAccumulator(dt_s=env.policy_dt_s)
+    metrics = MetricsAccumulator(dt_s=env.policy_dt_s, speed_range_mps=_speed_range(policy))
     metrics.start(env.scene)
     step = getattr(env, "advance", None)
     while True:
@@ -219,4 +232,5 @@ def run_replay_episode(env, policy) -> EpisodeMetrics:
         metrics.update(env.scene, collided=bool(info["collision"]), log_distance_m=info["distance_to_logged_ego_m"])
         if terminated or truncated:
             break
-    return metrics.result()
+    # the expert of nuPlan's progress metrics: the logged ego over the episode (which lasts its remaining log)
+    return metrics.result(expert_xy_m=env.logged_path_world)

@@ -273,3 +273,36 @@ def test_several_strategies_give_one_row_each(tmp_path, capsys):
                  "--out", str(out), "--resume"]) == 0
     assert len(read_episodes(out / "episodes.jsonl")) == 3
     assert main(["highway", "--episodes", "1", "--model", "cv", "--replan-hz", "3", "--out", str(tmp_path / "x")]) == 2
+
+
+class StandStill:
+    """Test predictor: stay where you are."""
+
+    name = "still"
+
+    def predict(self, scenes):
+        from simeval.predictor import Prediction
+
+        return [Prediction(np.zeros((1, 12, 2)), np.ones(1)) for _ in scenes]
+
+
+def test_replay_scores_progress_against_the_logged_ego(val_source):
+    rows, _ = replay_table(LogFollower(), val_source, limit=1, progress=False)
+    log = rows[0]
+    assert log["error"] is None and log["ego_progress_along_expert_route"] > 0.9 and log["ego_is_making_progress"] == 1.0
+    still_rows, _ = replay_table(StandStill(), val_source, limit=1, progress=False)
+    still = still_rows[0]
+    assert still["error"] is None
+    # the logged ego drives on (replay starts are agents that move >= 10 m in 6 s): standing still is no progress
+    assert still["ego_is_making_progress"] == 0.0 and still["score"] == 0.0
+
+
+def test_ood_speed_share_counts_the_steps_outside_the_training_speeds():
+    from simeval.closed_loop import MetricsAccumulator
+
+    acc = MetricsAccumulator(dt_s=0.1, speed_range_mps=(5.0, 15.0))
+    acc.start(_scene(speed=10.0))
+    for speed in (10.0, 20.0, 12.0, 30.0):  # two of the four steps are faster than anything seen in training
+        acc.update(_scene(speed=speed), collided=False)
+    assert acc.result().ood_speed_share == 0.5
+    assert MetricsAccumulator(dt_s=0.1).result().ood_speed_share is None  # unknown range: not reported

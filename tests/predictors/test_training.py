@@ -64,6 +64,9 @@ def test_tiny_image_training_lowers_the_loss_and_reloads_identically(full_image_
     # the config names what the checkpoint depends on
     for key in ("trajectory_set_sha", "profile", "data_fingerprint", "image", "pretrained"):
         assert p.config[key]
+    lo, hi = p.config["data"]["future_speed_mps_p1_p99"]  # the speeds it has seen, for ood_speed_share
+    assert 0.0 <= lo < hi < 40.0 and p.training_speed_range_mps == (lo, hi)
+    assert p.config["data"]["train_split"] == "train" and p.config["data"]["selection_split"] == "val"
     preds = p.predict(val_scenes)
     assert len(preds) == len(val_scenes)
     assert preds[0].trajectories.shape == (p.config["num_modes"], 12, 2)
