@@ -323,7 +323,21 @@ def summary_table(summaries: dict[str, dict[str, Any]], title: str | None = None
     return format_table(headers, [summary_row(k, v, with_log) for k, v in summaries.items()], title=title)
 
 
-def summarize_by_policy(rows: Iterable[dict[str, Any]], order: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """summarize() per policy, in `order`, rows sorted by seed so the result does not depend on file order."""
-    rows = sorted(rows, key=lambda r: (r["policy"], r["seed"]))
-    return {p: summarize(r for r in rows if r["policy"] == p) for p in order}
+def row_label(policy: str, select: str | None) -> str:
+    """A row's name in tables: `policy` for idm and argmax rows, `policy[select]` otherwise (`joint[safe]`)."""
+    return policy if select in (None, "argmax") else f"{policy}[{select}]"
+
+
+def summarize_by_label(rows: Iterable[dict[str, Any]], labels: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """summarize() per table row label (`row_label`), in `labels` order, rows sorted by seed so the result does
+    not depend on file order; `safe` rows add `override_share`, the mean share of replanning steps where it did
+    not take the arg-max mode."""
+    rows = list(rows)
+    out = {}
+    for label in labels:
+        mine = sorted((r for r in rows if row_label(r["policy"], r.get("select")) == label), key=lambda r: r["seed"])
+        out[label] = summarize(mine)
+        shares = [r["override_share"] for r in mine if not r.get("error") and r.get("override_share") is not None]
+        if any("override_share" in r for r in mine):
+            out[label]["override_share"] = sum(shares) / len(shares) if shares else float("nan")
+    return out

@@ -15,7 +15,7 @@ from tqdm import tqdm
 from scenarios.highway import SceneTracker, ego_to_idm, make_env
 from simeval.app.policy import PredictorPolicy
 from simeval.app.zoo import load_predictor
-from simeval.closed_loop import EpisodeMetrics, MetricsAccumulator, summarize
+from simeval.closed_loop import EpisodeMetrics, MetricsAccumulator, row_label, summarize
 from simeval.gym.replay import NuScenesReplay, replay_starts
 
 
@@ -56,11 +56,6 @@ class EpisodeSpec:
     def label(self) -> str:
         """The policy's name in tables: the predictor, with the strategy when it is not argmax (`joint[safe]`)."""
         return row_label(self.policy, self.row_select)
-
-
-def row_label(policy: str, select: str | None) -> str:
-    """`policy` for idm and argmax rows, `policy[select]` otherwise."""
-    return policy if select in (None, "argmax") else f"{policy}[{select}]"
 
 
 def row_key(row: dict[str, Any]) -> tuple:

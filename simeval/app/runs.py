@@ -7,7 +7,8 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from simeval.app.episodes import EpisodeSpec, row_key, row_label, run_highway_episode
+from simeval.app.episodes import EpisodeSpec, row_key, run_highway_episode
+from simeval.closed_loop import row_label
 from simeval.storage import write_atomic
 
 

@@ -12,7 +12,7 @@ from scenarios.highway import make_env
 from simeval.app.cli import main
 from simeval.app.episodes import EpisodeSpec, drive_highway, replay_table, run_highway_episode
 from simeval.app.runs import read_episodes, run_episodes
-from simeval.closed_loop import at_fault, is_offroad, summarize, summarize_by_policy, time_to_collision_s, wilson_interval
+from simeval.closed_loop import at_fault, is_offroad, summarize, summarize_by_label, time_to_collision_s, wilson_interval
 from simeval.scene import MapLayers, OtherAgent, Pose, Scene, TargetAgent
 
 
@@ -51,7 +51,7 @@ def test_idm_collides_less_often_than_a_policy_that_never_brakes(tmp_path):
     seeds = range(3)
     specs = [EpisodeSpec(p, seed=s) for p in ("idm", "cv") for s in seeds]
     rows = run_episodes(specs, tmp_path / "episodes.jsonl", progress=False)
-    summary = summarize_by_policy(rows, ["idm", "cv"])
+    summary = summarize_by_label(rows, ["idm", "cv"])
     assert summary["idm"]["errors"] == summary["cv"]["errors"] == 0
     assert summary["idm"]["collision_rate"] < summary["cv"]["collision_rate"]
     assert summary["idm"]["episodes"] == summary["cv"]["episodes"] == 3

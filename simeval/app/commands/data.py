@@ -105,9 +105,7 @@ def _stats(args) -> int:
     if len(source) == 0:
         raise UserError(f"split {split!r} of {source.dataroot} has no prediction tokens; try another --split")
     tokens = source.tokens
-    if args.limit is not None:
-        if args.limit < 1:
-            raise UserError(f"--limit must be at least 1, got {args.limit}")
+    if args.limit is not None:  # (>= 1: simeval.app.cli.validate)
         # spread over the split: consecutive tokens come from one scene and would describe only that one
         tokens = [tokens[i] for i in np.unique(np.linspace(0, len(tokens) - 1, min(args.limit, len(tokens))).astype(int))]
     bez, disc, errors, speeds = [], [], [], []

@@ -13,10 +13,10 @@ import time
 from pathlib import Path
 
 from scenarios.highway.envs import POLICY_HZ
-from simeval.app.episodes import EpisodeSpec, row_label
+from simeval.app.episodes import EpisodeSpec
 from simeval.app.runs import run_episodes
 from simeval.app.zoo import load_predictor
-from simeval.closed_loop import summarize, summary_table
+from simeval.closed_loop import summarize_by_label, summary_table
 from simeval.app.outputs import prepare_out, writable_folder
 from simeval.errors import UserError
 from simeval.storage import replacing, write_json_atomic
@@ -56,19 +56,6 @@ def _run_settings(args: argparse.Namespace) -> dict:
             "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k}
 
 
-def summaries_by_label(rows: list[dict], labels: list[str]) -> dict[str, dict]:
-    """summarize() per table row label (`joint`, `joint[safe]`, `idm`, ...), rows sorted by seed; `safe` rows
-    add `override_share`, the mean share of replanning steps where it did not take the arg-max mode."""
-    out = {}
-    for label in labels:
-        mine = sorted((r for r in rows if row_label(r["policy"], r.get("select")) == label), key=lambda r: r["seed"])
-        out[label] = summarize(mine)
-        shares = [r["override_share"] for r in mine if not r.get("error") and r.get("override_share") is not None]
-        if any("override_share" in r for r in mine):
-            out[label]["override_share"] = sum(shares) / len(shares) if shares else float("nan")
-    return out
-
-
 def _check_resume(out: Path, settings: dict) -> None:
     run_file = out / RUN_FILE
     if not (out / EPISODES_FILE).exists():
@@ -82,12 +69,7 @@ def _check_resume(out: Path, settings: dict) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.episodes < 1:
-        raise UserError(f"--episodes must be at least 1, got {args.episodes}")
-    if args.workers < 1:
-        raise UserError(f"--workers must be at least 1, got {args.workers}")
-    if args.seed < 0:
-        raise UserError(f"--seed must be 0 or more (highway-env seeds are non-negative), got {args.seed}")
+    # counts, seed and device are checked by simeval.app.cli.validate before any command runs
     if args.resume and not args.out:
         raise UserError("--resume needs --out DIR, the folder of the run to continue")
     steps = POLICY_HZ / args.replan_hz if args.replan_hz > 0 else 0.0
@@ -127,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
                         retry_errors=args.retry_errors)
     elapsed = time.perf_counter() - start
 
-    summaries = summaries_by_label(rows, labels)
+    summaries = summarize_by_label(rows, labels)
     title = (f"Closed loop, {args.env}, {args.episodes} episodes per policy, seeds {args.seed}..{args.seed + args.episodes - 1}, "
              f"{args.action} actions, replanning at {args.replan_hz:g} Hz, tracked at {POLICY_HZ} Hz")
     print(summary_table(summaries, title=title))

@@ -106,10 +106,7 @@ def closed_loop_tables(loaded: list[tuple[str, Any]], source, limit: int | None,
 
 
 def run(args) -> int:
-    if args.limit is not None and args.limit <= 0:
-        raise UserError(f"--limit {args.limit}: must be a positive number of tokens (or leave it out for the whole split)")
-    if args.batch_size is not None and args.batch_size <= 0:
-        raise UserError(f"--batch-size {args.batch_size}: must be positive")
+    # counts and the device are checked by simeval.app.cli.validate before any command runs
     if args.model == "all" and args.checkpoint:
         raise UserError("--checkpoint is for one model; with --model all every model uses its cached default checkpoint")
     names = predictor_names() if args.model == "all" else [args.model]
