@@ -151,6 +151,15 @@ def safe_mode(scene: Scene, prediction: Prediction, k: int = TOP_K) -> int:
 # ---------------------------------------------------------------- the policy
 
 
+def replan_every(replan_hz: float, dt_s: float) -> int:
+    """Steps of `dt_s` between replans at `replan_hz`; ValueError unless that is a whole number >= 1."""
+    every = 1.0 / (replan_hz * dt_s) if replan_hz > 0 and dt_s > 0 else 0.0
+    if every < 1 - 1e-9 or abs(every - round(every)) > 1e-6:
+        raise ValueError(f"replan_hz {replan_hz:g} must divide the {1 / dt_s:g} Hz step rate into whole steps "
+                         "(e.g. 10, 5, 2 or 1)")
+    return int(round(every))
+
+
 class PredictorPolicy:
     """Drives by tracking a plan made from a predictor's modes (see the module docstring).
 
@@ -169,13 +178,11 @@ class PredictorPolicy:
                  select: str = "argmax", margin: float = HYSTERESIS_MARGIN, top_k: int = TOP_K) -> None:
         if select not in SELECT_STRATEGIES:
             raise ValueError(f"PredictorPolicy: unknown select {select!r}; choose one of {', '.join(SELECT_STRATEGIES)}")
-        every = 1.0 / (replan_hz * dt_s) if replan_hz > 0 and dt_s > 0 else 0.0
-        if every < 1 - 1e-9 or abs(every - round(every)) > 1e-6:
-            raise ValueError(f"PredictorPolicy: replan_hz {replan_hz} must divide the step rate {1 / dt_s:g} Hz")
+        every = replan_every(replan_hz, dt_s)
         self.predictor = predictor
         self.gains = gains or TrackerGains()
         self.meta_actions = meta_actions
-        self.replan_hz, self.dt_s, self.replan_every = replan_hz, dt_s, int(round(every))
+        self.replan_hz, self.dt_s, self.replan_every = replan_hz, dt_s, every
         self.select, self.margin, self.top_k = select, margin, top_k
         self.reset()
 

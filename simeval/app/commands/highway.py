@@ -18,6 +18,7 @@ from simeval.app.runs import run_episodes
 from simeval.app.zoo import load_predictor
 from simeval.closed_loop import summarize_by_label, summary_table
 from simeval.app.outputs import prepare_out, writable_folder
+from simeval.app.policy import replan_every
 from simeval.errors import UserError
 from simeval.storage import replacing, write_json_atomic
 
@@ -72,10 +73,10 @@ def run(args: argparse.Namespace) -> int:
     # counts, seed and device are checked by simeval.app.cli.validate before any command runs
     if args.resume and not args.out:
         raise UserError("--resume needs --out DIR, the folder of the run to continue")
-    steps = POLICY_HZ / args.replan_hz if args.replan_hz > 0 else 0.0
-    if steps < 1 - 1e-9 or abs(steps - round(steps)) > 1e-9:
-        raise UserError(f"--replan-hz {args.replan_hz:g}: must divide the {POLICY_HZ} Hz step rate into whole steps "
-                        "(e.g. 10, 5, 2 or 1)")
+    try:
+        replan_every(args.replan_hz, 1.0 / POLICY_HZ)
+    except ValueError as exc:
+        raise UserError(f"--replan-hz {args.replan_hz:g}: {exc}") from exc
     if not 0.0 <= args.margin <= 1.0:
         raise UserError(f"--margin {args.margin:g}: must be a probability between 0 and 1")
     if args.top_k < 1:
