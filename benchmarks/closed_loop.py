@@ -1,11 +1,17 @@
-"""Closed-loop harness cost: Scene + raster + prompt per policy step as a ratio of highway-env's own step time,
-the predictor's time per step, and episodes per minute for 1 and N worker processes.
+"""Closed-loop harness cost per 0.1 s policy step as a ratio of highway-env's own step time, the predictor's share,
+and episodes per minute for 1 and N worker processes.
 
-    python benchmarks/closed_loop.py [--env highway-fast-v0] [--steps 60] [--episodes 6] [--workers 2] [--model cv]
+What `simeval highway` does per step (simeval.app.episodes.drive_highway): record the state (SceneTracker.observe)
+and build the light metrics frame (SceneTracker.frame) at every step; the full Scene only at replanning steps,
+where a model that reads them (predictor.uses_image / uses_text) also builds its raster and prompt; nuPlan's score
+once per episode. The raster and prompt are timed at every replan here, as for a model that uses both.
+
+    python benchmarks/closed_loop.py [--env highway-fast-v0] [--steps 300] [--episodes 6] [--workers 2] [--model cv]
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import tempfile
 import time
@@ -13,48 +19,67 @@ from pathlib import Path
 
 import numpy as np
 
-REPLAN_HZ = 2.0  # simeval highway's default --replan-hz
-
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
+PARTS = ("env_step", "observe", "frame", "metrics", "scene", "raster", "prompt", "predict", "score")
 
-def per_step_costs(env_name: str, steps: int, model: str | None) -> dict[str, float]:
-    """Mean seconds per policy step of: env.step, Scene, raster, prompt (and the model's predict)."""
+
+def per_step_costs(env_name: str, steps: int, model: str | None, replan_every: int) -> dict[str, float]:
+    """Mean seconds per policy step of each part of PARTS: those at replanning steps (scene, raster, prompt,
+    predict) and once per episode (score) spread over all steps, as a run pays them."""
     from scenarios.highway import SceneTracker, ego_to_idm, make_env
+    from simeval.closed_loop import MetricsAccumulator
     from simeval.representations import bezier_prompt, rasterize
 
     env = make_env(env_name)
-    env.reset(seed=0)
-    ego_to_idm(env)  # IDM drives so the episode lasts; the harness cost does not depend on who drives
-    tracker = SceneTracker(env)
     predictor = None
     if model:
         from simeval.app.zoo import load_predictor
 
         predictor = load_predictor(model)
-    t = {"env_step": 0.0, "scene": 0.0, "raster": 0.0, "prompt": 0.0, "predict": 0.0}
-    n = 0
+    t = dict.fromkeys(PARTS, 0.0)
     action = np.zeros(2, dtype=np.float32)
-    for _ in range(steps):
-        t0 = time.perf_counter()
-        _, _, term, trunc, _ = env.step(action)
-        t1 = time.perf_counter()
+    n, episode = 0, 0
+    while n < steps:
+        env.reset(seed=episode)
+        ego_to_idm(env)  # IDM drives so the episode lasts; the harness cost does not depend on who drives
+        tracker = SceneTracker(env)
         tracker.observe()
-        scene = tracker.scene()
-        t2 = time.perf_counter()
-        rasterize(scene)
-        t3 = time.perf_counter()
-        bezier_prompt(scene)
-        t4 = time.perf_counter()
-        if predictor is not None:
-            predictor.predict([scene])
-        t5 = time.perf_counter()
-        for k, dt in zip(t, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
-            t[k] += dt
-        n += 1
-        if term or trunc:
-            env.reset(seed=n)
-            ego_to_idm(env)
+        metrics = MetricsAccumulator(dt_s=0.1)
+        metrics.start(tracker.frame())
+        for k in range(steps - n):
+            marks = [time.perf_counter()]
+            if k % replan_every == 0:  # what the policy reads before this step's action
+                scene = tracker.scene()
+                marks.append(time.perf_counter())
+                rasterize(scene)
+                marks.append(time.perf_counter())
+                bezier_prompt(scene)
+                marks.append(time.perf_counter())
+                if predictor is not None:
+                    predictor.predict([scene])
+                marks.append(time.perf_counter())
+                for part, a, b in zip(("scene", "raster", "prompt", "predict"), marks, marks[1:]):
+                    t[part] += b - a
+            t0 = time.perf_counter()
+            _, _, term, trunc, _ = env.step(action)
+            t1 = time.perf_counter()
+            tracker.observe()
+            t2 = time.perf_counter()
+            frame = tracker.frame()
+            t3 = time.perf_counter()
+            metrics.update(frame, collided=bool(env.unwrapped.vehicle.crashed))
+            t4 = time.perf_counter()
+            for part, dt in zip(("env_step", "observe", "frame", "metrics"), (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+                t[part] += dt
+            n += 1
+            if term or trunc:
+                break
+        t0 = time.perf_counter()
+        metrics.result()
+        t["score"] += time.perf_counter() - t0
+        episode += 1
+    env.close()
     return {k: v / n for k, v in t.items()}
 
 
@@ -75,28 +100,38 @@ def episodes_per_minute(env_name: str, episodes: int, workers: int, policy: str)
 
 def main() -> None:
     from scenarios.highway import POLICY_HZ
+    from simeval.app.episodes import EpisodeSpec
+    from simeval.app.policy import replan_every
 
+    default_replan_hz = next(f.default for f in dataclasses.fields(EpisodeSpec) if f.name == "replan_hz")
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="highway-fast-v0")
-    p.add_argument("--steps", type=int, default=60, help="policy steps timed for the per-step costs")
-    p.add_argument("--episodes", type=int, default=6, help="episodes per episodes/minute measurement")
+    p.add_argument("--steps", type=int, default=300, help="policy steps timed for the per-step costs")
+    p.add_argument("--replan-hz", type=float, default=default_replan_hz, help="simeval highway's --replan-hz")
+    p.add_argument("--episodes", type=int, default=6, help="episodes per episodes/minute measurement (0: none)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--model", default="cv", help="predictor driven in the episodes/minute runs (and timed per step)")
     args = p.parse_args()
 
-    c = per_step_costs(args.env, args.steps, args.model)
-    # Scenes are built every 0.1 s step (the metrics need them); raster + prompt only at replanning steps
-    replans_per_step = REPLAN_HZ / POLICY_HZ
-    harness = c["scene"] + replans_per_step * (c["raster"] + c["prompt"])
-    print(f"{args.env}: per policy step (0.1 s simulated, one substep at 10 Hz), mean of {args.steps} steps")
-    print(f"  highway-env step          {1e3 * c['env_step']:8.2f} ms")
-    print(f"  Scene                     {1e3 * c['scene']:8.2f} ms")
-    print(f"  raster                    {1e3 * c['raster']:8.2f} ms")
-    print(f"  prompt                    {1e3 * c['prompt']:8.2f} ms")
-    print(f"  harness (Scene + raster and prompt at {REPLAN_HZ:g} of {POLICY_HZ} Hz) / highway-env step = "
-          f"{harness / c['env_step']:.2f}")
-    print(f"  {args.model} predict             {1e3 * c['predict']:8.2f} ms")
-    for w in sorted({1, args.workers}):
+    every = replan_every(args.replan_hz, 1.0 / POLICY_HZ)
+    c = per_step_costs(args.env, args.steps, args.model, every)
+    env_step = c["env_step"]
+    plain = c["observe"] + c["frame"] + c["metrics"] + c["scene"] + c["score"]  # a model without raster / prompt
+    harness = plain + c["raster"] + c["prompt"]  # a model that uses both
+    print(f"{args.env}: per policy step (0.1 s simulated, one substep at {POLICY_HZ} Hz), mean of {args.steps} steps, "
+          f"replanning every {every} steps ({args.replan_hz:g} Hz); [ms]")
+    rows = [("highway-env step", env_step), ("observe (history)", c["observe"]), ("light frame", c["frame"]),
+            ("metrics update", c["metrics"]), ("nuPlan score (per episode)", c["score"]),
+            ("Scene at replans", c["scene"]), ("raster at replans", c["raster"]), ("prompt at replans", c["prompt"]),
+            (f"{args.model} predict at replans", c["predict"])]
+    for label, sec in rows:
+        print(f"  {label:30s} {1e3 * sec:8.3f}")
+    print(f"  harness / highway-env step, model without raster or prompt: {plain / env_step:.3f}")
+    print(f"  harness / highway-env step, model using raster and prompt:  {harness / env_step:.3f}")
+    total = env_step + harness + c["predict"]
+    print(f"  {args.model} predict / highway-env step: {c['predict'] / env_step:.3f} "
+          f"({100 * c['predict'] / total:.1f} % of the step's wall time)")
+    for w in sorted({1, args.workers}) if args.episodes else ():
         epm = episodes_per_minute(args.env, args.episodes, w, args.model)
         print(f"  episodes/minute ({args.model}, {w} worker{'s' if w > 1 else ''}): {epm:.1f}")
 

@@ -4,7 +4,7 @@ speed control behind the vehicle ahead (`lane-idm`), from a Scene alone.
 They separate the tracker from the predictor in closed loop: driven through the same plan + tracker as the
 learned models, their scores say what the harness gives a predictor that is right about the road. `lane-idm`
 is the rule-based anchor of the field (nuPlan's 2023 winner PDM-Closed is lane-centreline following with IDM
-plus scoring); its IDM constants are nuPlan's IDM agents' (`idm_agents_observation.yaml`), except the desired
+plus scoring); its IDM is `simeval.idm` (nuPlan's IDM agents' constants), except the desired
 speed, which is the agent's current speed (no speed limits in a Scene; nuPlan uses the lane's limit or
 10 m/s). A path is the current lane from the point closest to the agent, continued by its first outgoing lane,
 then straight on; the prediction leaves the agent's lateral offset and fades onto the centreline within
@@ -19,6 +19,7 @@ import numpy as np
 
 from predictors.physics import constant_velocity_heading
 from simeval.geometry import polyline_lengths, resample_polyline
+from simeval.idm import IDM_DT_S, idm_acceleration_mps2
 from simeval.predictor import Prediction, Predictor
 from simeval.scene import FUTURE_S, FUTURE_STEPS, HISTORY_HZ, Scene
 
@@ -26,12 +27,6 @@ PATH_STEP_M = 0.25  # [m] resolution of the lane path
 SETTLE_S = 2.0  # [s] the lateral offset to the centreline fades out within this time (a future a car can drive)
 MIN_SPEED_MPS = 1.0  # [m/s] a standing agent's lane baselines still move off (else the plan is a point)
 LANE_HALF_WIDTH_M = 1.75  # [m] an agent within this of the path is in the lane (half nuScenes' typical 3.5 m)
-IDM_MIN_GAP_M = 1.0  # [m] nuPlan IDM agents: min_gap_to_lead_agent
-IDM_HEADWAY_S = 1.5  # [s] headway_time
-IDM_ACCEL_MAX_MPS2 = 1.0  # [m/s^2] accel_max
-IDM_DECEL_MAX_MPS2 = 2.0  # [m/s^2] decel_max
-IDM_EXPONENT = 4.0  # delta
-IDM_DT_S = 0.1  # [s] integration step (nuPlan's simulation step)
 STRAIGHT_ON_M = 400.0  # [m] the path goes on straight this far past the lane's end
 
 
@@ -95,12 +90,7 @@ def idm_stations(speed_mps: float, desired_mps: float, lead: tuple[float, float]
     targets = np.arange(1, FUTURE_STEPS + 1) / HISTORY_HZ
     for target in targets:
         while t < target - 1e-9:
-            free = 1.0 - (v / max(desired_mps, 1e-3)) ** IDM_EXPONENT
-            interaction = 0.0
-            if np.isfinite(gap):
-                s_star = IDM_MIN_GAP_M + v * IDM_HEADWAY_S + v * (v - v_lead) / (2 * np.sqrt(IDM_ACCEL_MAX_MPS2 * IDM_DECEL_MAX_MPS2))
-                interaction = (max(s_star, 0.0) / max(gap, IDM_MIN_GAP_M)) ** 2
-            accel = float(np.clip(IDM_ACCEL_MAX_MPS2 * (free - interaction), -IDM_DECEL_MAX_MPS2, IDM_ACCEL_MAX_MPS2))
+            accel = idm_acceleration_mps2(v, desired_mps, gap, v_lead)
             v_next = max(0.0, v + accel * IDM_DT_S)
             ds = 0.5 * (v + v_next) * IDM_DT_S
             s += ds

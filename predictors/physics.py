@@ -113,3 +113,22 @@ class PhysicsOracle(_Physics):
     @staticmethod
     def path(scene: Scene) -> np.ndarray:
         return physics_oracle(scene)
+
+
+def logged_future(scene: Scene) -> np.ndarray:
+    """(12, 2) [m] agent frame: the scene's ground-truth future (in nuScenes replay: the logged ego's next 6 s)."""
+    if scene.future_xy is None:
+        raise UserError(f"the log baseline needs the logged future, and scene {scene.token or '(no token)'} has none")
+    return np.asarray(scene.future_xy)
+
+
+class LoggedFuture(_Physics):
+    """`log`: the logged future itself. Through the closed-loop tracker in replay it is the expert the others are
+    scored against, and its distance to the log is the tracker's error; open loop it scores zero error."""
+
+    name = "log"
+    uses_future = True
+
+    @staticmethod
+    def path(scene: Scene) -> np.ndarray:
+        return logged_future(scene)

@@ -1,8 +1,10 @@
 """Training of the CoverNet image / text / joint predictors: profiles, the loop, checkpoints, resume, the default cache.
 
-`train(...)` fits one model on a nuScenes(-format) train split, validates on
-the val split after every epoch and keeps the best model by validation loss
-(as the paper does) as a checkpoint folder (predictors.models). After each
+`train(...)` fits one model on a training split, computes the loss on a
+selection split after every epoch and keeps the best model by that validation
+loss (as the paper does) as a checkpoint folder (predictors.models). The
+selection split is never the reported one (scenarios.nuscenes.VersionSplits:
+train / train_val / val on v1.0-trainval). After each
 epoch it also writes the last state (weights, AdamW moments, RNG) so an
 interrupted run continues with `resume=True` and ends exactly where an
 uninterrupted one would: batches are shuffled with a generator seeded by
@@ -56,7 +58,7 @@ class TrainConfig:
     lr: float = 1e-3  # AdamW learning rate
     weight_decay: float = 1e-4  # AdamW weight decay
     max_train: int | None = None  # training samples used, a seeded subset (None = the whole split)
-    max_val: int | None = None  # validation samples used (None = the whole split)
+    max_val: int | None = None  # selection (validation) samples used, a seeded subset (None = the whole split)
 
 
 @dataclass(frozen=True)
@@ -347,15 +349,22 @@ def is_finished(folder: Path) -> bool:
     return (folder / "config.json").is_file() and state.is_file() and json.loads(state.read_text()).get("finished", False)
 
 
-def train(model: str, train_source: SceneSource, val_source: SceneSource, profile: str = "default",
+def data_fingerprint(train_source: SceneSource, selection_source: SceneSource) -> str:
+    """The identity of the data a checkpoint is made from: its training and its selection split."""
+    return sha256_hex(train_source.fingerprint, selection_source.fingerprint, length=16)
+
+
+def train(model: str, train_source: SceneSource, selection_source: SceneSource, profile: str = "default",
           modes: int | None = None, epsilon: float | None = None, epochs: int | None = None,
           batch_size: int | None = None, device: str = "cpu", out: str | Path | None = None, resume: bool = False,
           seed: int = 0, image_model: str | None = None, text_model: str | None = None, max_train: int | None = None,
           max_val: int | None = None, trajectory_set: str | Path | None = None,
           parts: dict[str, Path] | None = None, progress: bool = True) -> Path:
-    """Train `model` on `train_source`, select on `val_source`; returns its checkpoint folder (the best epoch).
+    """Train `model` on `train_source`, keep the epoch of least loss on `selection_source`; returns the checkpoint
+    folder (that epoch).
 
-    The sources are any `simeval.source.SceneSource` (tokens, scene(token), fingerprint).
+    The sources are any `simeval.source.SceneSource` (tokens, scene(token), fingerprint), with disjoint scenes;
+    the split results are reported on must be a third one.
     The trajectory set is the greedy cover of the training futures for --modes / --epsilon (default 64 / 8 m),
     or an official nuScenes pickle given as `trajectory_set` (read with the restricted unpickler).
     `joint` needs `parts`: the checkpoint folders of its trained image and text models (same data, set and
@@ -376,11 +385,12 @@ def train(model: str, train_source: SceneSource, val_source: SceneSource, profil
     if model == "joint" and not parts:
         raise UserError("training joint needs the checkpoint folders of its trained image and text parts")
     torch.manual_seed(seed)
-    train_src, val_src = train_source, val_source
+    train_src, selection_src = train_source, selection_source
     tset = _trajectory_set(train_src, modes, epsilon, trajectory_set)
-    cfg = _model_config(model, prof, tset, train_src.fingerprint, image_model, text_model)
+    fingerprint = data_fingerprint(train_src, selection_src)
+    cfg = _model_config(model, prof, tset, fingerprint, image_model, text_model)
     key = folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, **overrides)
-    folder = Path(out) if out is not None else default_folder(model, profile, tset.sha, train_src.fingerprint, key)
+    folder = Path(out) if out is not None else default_folder(model, profile, tset.sha, fingerprint, key)
     folder.mkdir(parents=True, exist_ok=True)
     if (folder / "train_state.json").is_file():
         state = json.loads((folder / "train_state.json").read_text())
@@ -402,18 +412,19 @@ def train(model: str, train_source: SceneSource, val_source: SceneSource, profil
     mdl.to(device)
     n_total = len(train_src.tokens)
     tr_tokens = subset(train_src.tokens, tcfg.max_train, seed)
-    va_tokens = subset(val_src.tokens, tcfg.max_val, seed)
+    va_tokens = subset(selection_src.tokens, tcfg.max_val, seed)
     if progress:
-        print(f"simeval train: {model} ({profile} profile) on {len(tr_tokens)} of {n_total} training samples, "
-              f"{len(va_tokens)} validation samples, {len(tset)} trajectories ({tset.source}) -> {folder}", flush=True)
+        print(f"simeval train: {model} ({profile} profile) on {len(tr_tokens)} of {n_total} training samples "
+              f"({train_src.split}), {len(va_tokens)} selection samples ({selection_src.split}), {len(tset)} trajectories "
+              f"({tset.source}) -> {folder}", flush=True)
     _write_json(folder / "train_request.json", {"model": cfg.to_json(), "train": asdict(tcfg), "seed": seed})
     t0 = time.perf_counter()
     tr = collect(mdl, train_src, tr_tokens, f"{model}: features of the training samples", progress)
-    va = collect(mdl, val_src, va_tokens, f"{model}: features of the validation samples", progress)
+    va = collect(mdl, selection_src, va_tokens, f"{model}: features of the selection samples", progress)
     feature_seconds = time.perf_counter() - t0
     extra = {"data": {"train_samples": len(tr.tokens), "val_samples": len(va.tokens), "train_split_size": n_total,
                       "dataroot": str(getattr(train_src, "dataroot", "")), "version": getattr(train_src, "version", None),
-                      "train_split": getattr(train_src, "split", None), "selection_split": getattr(val_src, "split", None),
+                      "train_split": train_src.split, "selection_split": selection_src.split,
                       "future_speed_mps_p1_p99": future_speed_range_mps(tr.future.numpy())},
              "train_config": asdict(tcfg), "seed": seed, "trajectory_set": {"sha": tset.sha, "size": len(tset),
                                                                             "epsilon_m": tset.epsilon_m, "source": tset.source}}

@@ -23,6 +23,7 @@
 """
 from __future__ import annotations
 
+import copy
 import json
 import math
 from dataclasses import dataclass
@@ -226,7 +227,8 @@ class MapIndex:
 
     def outgoing_lanes(self, token: str, pose: Pose) -> list[Lane]:
         """Lanes a vehicle on lane `token` can continue on (agent frame of `pose`): the map's outgoing lanes,
-        a lane connector joined with the lane(s) after it."""
+        a lane connector joined with the lane(s) after it. A joined lane keeps where the lane after the connector
+        begins (`Lane.piece_starts`): the prompts fit each map lane by its own cubic, as the paper does."""
         nmap = self.nmap
         connectors = self.connector_tokens
         out = []
@@ -239,8 +241,11 @@ class MapIndex:
                 out.append(Lane(nxt, world_to_agent(pts[:, :2], pose)))
             for lane in after:
                 more = self.poses(lane)
-                joined = np.concatenate([pts[:, :2], more[:, :2]]) if len(more) else pts[:, :2]
-                out.append(Lane(f"{nxt}+{lane}", world_to_agent(joined, pose)))
+                if len(more) >= 2:
+                    joined, starts = np.concatenate([pts[:, :2], more[:, :2]]), (len(pts),)
+                else:  # a lane after without a direction: the connector alone
+                    joined, starts = pts[:, :2], ()
+                out.append(Lane(f"{nxt}+{lane}", world_to_agent(joined, pose), piece_starts=starts))
         return out
 
     def map_layers(self, pose: Pose) -> MapLayers:
@@ -536,19 +541,56 @@ def detect_version(dataroot: str | Path | None) -> str | None:
     return None
 
 
-def default_split(split: str | None, dataroot: str | Path | None, version: str | None) -> str:
-    """`split`, else mini_val on a v1.0-mini dataroot, else val."""
-    if split:
-        return split
+@dataclass(frozen=True)
+class VersionSplits:
+    """The splits of one nuScenes version a model is trained on, picks its best epoch on, and is reported on.
+
+    Three disjoint sets of scenes, so that the reported split never chose anything. v1.0-trainval has them in
+    the devkit (train, train_val, val); v1.0-mini has only mini_train and mini_val, so a seeded share of
+    mini_train's scenes is held out for selection (`HELD_OUT_SPLITS`).
+    """
+
+    train: str
+    selection: str
+    evaluation: str
+
+
+HELD_OUT_SHARE = 0.25  # share of a split's scenes held out to select the best epoch (2 of mini_train's 8)
+HELD_OUT_SEED = 0  # seed of the scenes held out
+# split name -> (the challenge split it is cut from, whether it is the held-out part)
+HELD_OUT_SPLITS = {"mini_train_fit": ("mini_train", False), "mini_train_heldout": ("mini_train", True)}
+TRAINVAL_SPLITS = VersionSplits(train="train", selection="train_val", evaluation="val")
+MINI_SPLITS = VersionSplits(train="mini_train_fit", selection="mini_train_heldout", evaluation="mini_val")
+
+
+def version_splits(dataroot: str | Path | None, version: str | None) -> VersionSplits:
+    """The splits of `version` (else of the version found in `dataroot`; the embedded dataset's without one)."""
     version = version or detect_version(dataroot)
-    return "mini_val" if version and "mini" in version else "val"
+    return MINI_SPLITS if version == "v1.0-mini" else TRAINVAL_SPLITS
+
+
+def default_split(split: str | None, dataroot: str | Path | None, version: str | None) -> str:
+    """`split`, else the split results are reported on: mini_val on a v1.0-mini dataroot, else val."""
+    return split or version_splits(dataroot, version).evaluation
+
+
+def held_out_scenes(split: str) -> list[str]:
+    """The official scene names of `split` held out for selection: a seeded HELD_OUT_SHARE of them, at least one."""
+    from nuscenes.utils.splits import create_splits_scenes
+
+    names = sorted(create_splits_scenes()[split])
+    perm = np.random.default_rng(HELD_OUT_SEED).permutation(len(names))
+    return sorted(names[i] for i in perm[:max(1, round(HELD_OUT_SHARE * len(names)))])
 
 
 def open_split(dataroot: str | Path | None, version: str | None, split: str) -> NuScenesSource:
     """NuScenesSource of a split, with every way it can be wrong turned into a one-line UserError.
 
     Beyond the constructor's checks: the split must hold tokens, and every token's sample must be in the tables.
+    `split` may also name a part of a challenge split (`HELD_OUT_SPLITS`).
     """
+    if split in HELD_OUT_SPLITS:
+        return _held_out_part(open_split(dataroot, version, HELD_OUT_SPLITS[split][0]), split)
     if dataroot is not None and not Path(dataroot).is_dir():
         raise UserError(f"--dataroot {dataroot}: no such folder; give the nuScenes root that holds v1.0-*/ and maps/")
     where = dataroot or "the embedded dataset"
@@ -560,14 +602,37 @@ def open_split(dataroot: str | Path | None, version: str | None, split: str) -> 
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise UserError(f"cannot open split {split!r} of {where}: {first}") from exc
     if len(source.tokens) == 0:
-        others = _splits_with_tokens(source)
-        hint = f"splits with tokens there: {', '.join(others)}" if others else "its prediction_scenes.json lists no tokens at all"
+        others = _splits_with_samples(source)
+        hint = f"splits with samples there: {', '.join(others)}" if others else "its prediction_scenes.json lists no tokens at all"
         raise UserError(f"split {split!r} of {where} is empty ({hint}); choose one with --split")
     missing = [t for t in source.tokens if not _sample_exists(source, t)]
     if missing:
-        raise UserError(f"split {split!r} lists {len(missing)} sample(s) that {where} ({source.version}) does not "
-                        f"have, e.g. {missing[0]}; choose the matching --version or --split")
+        others = _splits_with_samples(source)
+        hint = f"splits with samples there: {', '.join(others)}" if others else "no split has its samples there"
+        raise UserError(f"split {split!r} is not in the {source.version} tables of {where}: {len(missing)} of its "
+                        f"{len(source.tokens)} tokens name samples they lack, e.g. {missing[0]} ({hint}); choose the "
+                        "matching --version or --split")
     return source
+
+
+def _held_out_part(source: NuScenesSource, split: str) -> NuScenesSource:
+    """The part `split` of an opened challenge split: the tokens of its held-out scenes or of the others.
+
+    It shares the tables, helper and map indexes of `source`; its fingerprint covers the scenes held out.
+    """
+    held = set(held_out_scenes(source.split))
+    want_held = HELD_OUT_SPLITS[split][1]
+    nusc = source.nusc
+    part = copy.copy(source)
+    part.split = split
+    part.tokens = [t for t in source.tokens
+                   if (nusc.get("scene", nusc.get("sample", t.split("_")[1])["scene_token"])["name"] in held) == want_held]
+    part._fingerprint = sha256_hex(source.fingerprint, split, *sorted(held))
+    if not part.tokens:
+        raise UserError(f"split {split!r} of {source.dataroot} is empty: none of the {len(source.tokens)} tokens of "
+                        f"{source.split!r} lies in {'its held-out scenes' if want_held else 'the scenes not held out'} "
+                        f"({', '.join(sorted(held))})")
+    return part
 
 
 def _sample_exists(source: NuScenesSource, token: str) -> bool:
@@ -578,14 +643,16 @@ def _sample_exists(source: NuScenesSource, token: str) -> bool:
         return False
 
 
-def _splits_with_tokens(source: NuScenesSource) -> list[str]:
+def _splits_with_samples(source: NuScenesSource) -> list[str]:
+    """The challenge splits that list tokens, all of whose samples the tables hold."""
     from nuscenes.eval.prediction.splits import get_prediction_challenge_split
 
     found = []
     for s in SPLITS:
         try:
-            if get_prediction_challenge_split(s, dataroot=str(source.dataroot)):
-                found.append(s)
+            tokens = get_prediction_challenge_split(s, dataroot=str(source.dataroot))
         except (OSError, ValueError, KeyError):
-            pass
+            continue
+        if tokens and all(_sample_exists(source, t) for t in tokens):
+            found.append(s)
     return found

@@ -10,3 +10,11 @@ SPLITS = ("train", "train_val", "val", "mini_train", "mini_val")  # the devkit's
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
           "scene", "sample", "sample_data", "sample_annotation", "map")
 LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
+
+# The data-collection car, a Renault Zoe, is never annotated: its pose is the `ego_pose` of each keyframe's
+# LIDAR_TOP sample_data, which nuScenes gives at the midpoint of the rear axle (the ego vehicle frame's origin),
+# so its box centre lies DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M ahead of that pose along its heading.
+DATA_COLLECTION_CAR_LENGTH_M = 4.084  # [m] Renault Zoe (2013-2019) length
+DATA_COLLECTION_CAR_WIDTH_M = 1.730  # [m] Renault Zoe width without mirrors
+DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M = 1.385  # [m] half the length minus the 0.657 m rear overhang
+EGO_CHANNEL = "LIDAR_TOP"  # the keyframe channel whose sample_data carries the ego pose

@@ -1,15 +1,24 @@
-"""Closed-loop metrics: per-episode metrics from the Scenes an episode passes through, and their summaries.
+"""Closed-loop metrics: per-episode metrics from the states an episode passes through, and their summaries.
 
-Metrics follow nuPlan's names where they match:
-- `collision` / `at_fault_collision` (nuPlan `no_ego_at_fault_collisions`): the ego is not at fault when it
-  was stopped, or when the other vehicle hit it from behind; None when the other party cannot be found.
+An episode is scored from one `simeval.nuplan.TraceFrame` per step (the reset state first): a simulator gives
+them directly (`scenarios.highway.SceneTracker.frame`, cheap at every 0.1 s step) or `MetricsAccumulator` makes
+them from Scenes (`simeval.nuplan.scene_frame`). Metrics follow nuPlan's names where they match:
+- `score` and nuPlan's metrics (`no_ego_at_fault_collisions`, `time_to_collision_within_bound`, ...): nuPlan's
+  closed-loop score of the episode, `simeval.nuplan.score_episode`.
+- `collision`: the simulator reported one (the time of the first: `time_to_first_collision_s`).
+  `at_fault_collision`: one of the ego's collisions is at fault by nuPlan's classification
+  (`simeval.nuplan.ego_collisions`: the first box overlap per track; at fault when ACTIVE_FRONT, STOPPED_TRACK,
+  or ACTIVE_LATERAL while not within one lane; never when the ego is stopped or hit from behind, ACTIVE_REAR).
+  None without a collision, and when the simulator reported one that no frame's boxes show (undecided).
 - `drivable_area_compliance`: every corner of the ego box stayed within 0.3 m of the drivable area
   (nuPlan's max_violation_threshold), at every step.
 - `progress_m` (nuPlan `ego_progress_along_expert_route`, without an expert): distance driven along the
-  current lane's direction [m].
-- `mean_speed_mps`, `min_ttc_s` (nuPlan `time_to_collision_within_bound`, unbounded here: the smallest
-  gap / closing speed to a vehicle ahead whose box overlaps the ego's lateral extent, constant velocities;
-  None when nothing ahead was ever closing in), `time_to_first_collision_s`, `length_s`, `steps`.
+  current lane's direction [m] (the ego's heading where it has no current lane).
+- `min_ttc_s`: the smallest of nuPlan's per-frame time to collision (`simeval.nuplan.time_to_collision_per_frame`:
+  constant-velocity boxes, tracks ahead or, off a single lane, beside; 0 at an at-fault collision); None when no
+  frame has one within its 2.9 s horizon.
+- `mean_speed_mps`, `length_s`, `steps`, `distance_m`; `ood_speed_share`, the share of steps outside the
+  predictor's training speeds.
 - replay only: `distance_to_log_m`, the mean distance from the ego to where the logged ego was at the same
   time [m] (a distance to the path alone would not see an ego that lags behind or stands still).
 Summary: the collision rate with its 95 % Wilson interval, the means of the rest.
@@ -21,93 +30,21 @@ from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
 import numpy as np
-import shapely
-from shapely.geometry import Polygon
 
-from simeval.geometry import agent_to_world, box_corners, box_polygon, drivable_geometry
-from simeval.nuplan import DRIVABLE_AREA_MAX_VIOLATION_M, METRIC_WEIGHTS, MULTIPLIER_METRICS, episode_trace, score_episode
+from simeval.nuplan import (DRIVABLE_AREA_MAX_VIOLATION_M, METRIC_WEIGHTS, MULTIPLIER_METRICS, TraceFrame,
+                            scene_corner_drivable_distances_m, scene_frame, score_episode, trace_from_frames)
 from simeval.report import format_table
-from simeval.scene import Pose, Scene
+from simeval.scene import Scene
 
 # nuPlan's metrics as EpisodeMetrics fields (drivable_area_compliance is simeval's own field of the same rule)
 NUPLAN_FIELDS = tuple(m for m in MULTIPLIER_METRICS + tuple(METRIC_WEIGHTS) if m != "drivable_area_compliance")
 NUPLAN_MULTIPLIER_FIELDS = tuple(m for m in MULTIPLIER_METRICS if m != "drivable_area_compliance")
 OFFROAD_TOLERANCE_M = DRIVABLE_AREA_MAX_VIOLATION_M  # [m] nuPlan drivable_area_compliance max_violation_threshold
-STOPPED_MPS = 0.1  # [m/s] below this the ego is stopped and cannot be at fault
-
-
-# ---------------------------------------------------------------- geometry of boxes
-
-
-def ego_box(scene: Scene) -> Polygon:
-    """The target's box in its own agent frame (centre at the origin, heading +y)."""
-    return box_polygon((0.0, 0.0), math.pi / 2, scene.target.length_m, scene.target.width_m)
-
-
-def agent_boxes(scene: Scene) -> list[Polygon]:
-    """Boxes of the scene's other agents, agent frame, in `scene.agents` order."""
-    return [box_polygon(a.xy, a.yaw_rad, a.length_m, a.width_m) for a in scene.agents]
-
-
-def colliding_agents(scene: Scene, margin_m: float = 0.0) -> list[int]:
-    """Indices of the agents whose box overlaps the ego box (grown by `margin_m`)."""
-    ego = ego_box(scene)
-    if margin_m:
-        ego = ego.buffer(margin_m, join_style="mitre")
-    return [i for i, b in enumerate(agent_boxes(scene)) if ego.intersects(b)]
 
 
 def is_offroad(scene: Scene, tolerance_m: float = OFFROAD_TOLERANCE_M) -> bool:
-    """True when a corner of the ego box lies more than `tolerance_m` outside the drivable area."""
-    area = drivable_geometry(scene.map)
-    if area is None or area.is_empty:
-        return True
-    corners = shapely.points(box_corners((0.0, 0.0), math.pi / 2, scene.target.length_m, scene.target.width_m))
-    return bool(np.any(shapely.distance(corners, area) > tolerance_m))
-
-
-def time_to_collision_s(scene: Scene) -> float:
-    """[s] smallest gap / closing speed to an agent ahead in the ego's lateral extent (inf when none)."""
-    best = math.inf
-    v_ego, half_w, half_l = scene.target.speed_mps, scene.target.width_m / 2, scene.target.length_m / 2
-    for a in scene.agents:
-        x, y = a.xy
-        if y <= 0 or abs(x) > half_w + a.width_m / 2:
-            continue
-        gap = y - half_l - a.length_m / 2
-        closing = v_ego - a.speed_mps * math.sin(a.yaw_rad)  # the other's speed along +y
-        if gap <= 0:
-            return 0.0
-        if closing > 1e-6:
-            best = min(best, gap / closing)
-    return best
-
-
-def at_fault(scene: Scene, other: int | None) -> bool | None:
-    """nuPlan's at-fault rule on the collision step: not at fault when stopped or hit from behind."""
-    if other is None:
-        return None
-    if abs(scene.target.speed_mps) < STOPPED_MPS:
-        return False
-    a = scene.agents[other]
-    behind = a.xy[1] < -scene.target.length_m / 2 + 0.5 and abs(a.xy[0]) < (scene.target.width_m + a.width_m) / 2
-    return not behind
-
-
-def _lane_direction_world(scene: Scene) -> np.ndarray:
-    """(2,) unit direction of the current lane at the ego, world frame (the ego heading without a lane)."""
-    yaw = scene.pose.yaw_rad
-    heading = np.array([math.cos(yaw), math.sin(yaw)])
-    lane = scene.current_lane
-    if lane is None:
-        return heading
-    pts = lane.points
-    j = min(int(np.argmin((pts**2).sum(1))) + 1, len(pts) - 1)
-    d = pts[j] - pts[j - 1]  # agent frame
-    n = float(np.hypot(*d))
-    if n < 1e-9:
-        return heading
-    return agent_to_world(d / n, Pose(0.0, 0.0, yaw))  # a direction: rotate only
+    """True when a corner of the ego box lies more than `tolerance_m` outside the drivable area (or there is none)."""
+    return bool(np.any(scene_corner_drivable_distances_m(scene) > tolerance_m))
 
 
 # ---------------------------------------------------------------- per-episode metrics
@@ -117,17 +54,18 @@ def _lane_direction_world(scene: Scene) -> np.ndarray:
 class EpisodeMetrics:
     """Closed-loop metrics of one episode (see the module docstring for the definitions).
 
-    collision:                 the ego collided.
-    at_fault_collision:        the ego was at fault in its first collision (None: no collision or undecided).
+    collision:                 the simulator reported a collision of the ego.
+    at_fault_collision:        one of the ego's collisions is at fault by nuPlan's rule (None: no collision, or one
+                               that no frame's boxes show).
     drivable_area_compliance:  the ego box stayed in the drivable area at every step.
     progress_m:                [m] driven along the current lane's direction.
     mean_speed_mps:            [m/s] over the episode's steps.
-    min_ttc_s:                 [s] smallest time to collision (None: never closing in on anything).
+    min_ttc_s:                 [s] smallest nuPlan time to collision over the frames (None: none within 2.9 s).
     time_to_first_collision_s: [s] from the start to the first collision (None: no collision).
     length_s:                  [s] simulated duration; steps: policy steps.
     distance_to_log_m:         [m] mean distance to the logged ego at the same time (nuScenes replay; None elsewhere).
     distance_m:                [m] path length driven by the ego (for rates per 1000 km).
-    score:                     nuPlan's closed-loop score of the episode in [0, 1] (simeval.nuplan; None without frames).
+    score:                     nuPlan's closed-loop score of the episode in [0, 1] (simeval.nuplan; None without steps).
     no_ego_at_fault_collisions, driving_direction_compliance, ego_is_making_progress: nuPlan's multipliers;
     ego_progress_along_expert_route, time_to_collision_within_bound, speed_limit_compliance, ego_is_comfortable:
                                its weighted metrics (None where undefined: progress without an expert).
@@ -158,72 +96,70 @@ class EpisodeMetrics:
 
 
 class MetricsAccumulator:
-    """Collects one episode's metrics from the Scene seen after each step."""
+    """Collects one episode's metrics from the state after each step: a `simeval.nuplan.TraceFrame`, or a Scene
+    (turned into its frame by `simeval.nuplan.scene_frame`: frames are the one input of the metrics)."""
 
     def __init__(self, dt_s: float, speed_range_mps: tuple[float, float] | None = None) -> None:
         self.dt_s = dt_s
         self.speed_range_mps = speed_range_mps  # the predictor's training speeds (ood_speed_share), None: unknown
-        self._prev_xy: np.ndarray | None = None
         self.steps = 0
         self.collision = False
-        self.at_fault: bool | None = None
         self.first_collision_s: float | None = None
         self.offroad = False
         self.progress_m = 0.0
         self.speeds: list[float] = []
-        self.min_ttc = math.inf
         self.log_distances: list[float] = []
         self.distance_m = 0.0
-        self.scenes: list[Scene] = []  # every frame, for nuPlan's metrics (simeval.nuplan)
+        self.frames: list[TraceFrame] = []  # every frame, for nuPlan's metrics (simeval.nuplan)
 
-    def start(self, scene: Scene) -> None:
-        """The scene at reset (t = 0): the origin of progress."""
-        self.scenes.append(scene)
-        self._prev_xy = np.array([scene.pose.x_m, scene.pose.y_m])
-        self.offroad |= is_offroad(scene)
-        self.min_ttc = min(self.min_ttc, time_to_collision_s(scene))
+    def _add(self, state: Scene | TraceFrame) -> TraceFrame:
+        frame = state if isinstance(state, TraceFrame) else scene_frame(state)
+        if self.frames:
+            step = frame.ego_xy_m - self.frames[-1].ego_xy_m
+            heading = frame.ego_yaw_rad if frame.current_lane_heading_rad is None else frame.current_lane_heading_rad
+            self.progress_m += float(step @ (math.cos(heading), math.sin(heading)))
+            self.distance_m += float(np.hypot(*step))
+        self.offroad |= bool(np.any(frame.ego_corner_drivable_distance_m > OFFROAD_TOLERANCE_M))
+        self.frames.append(frame)
+        return frame
 
-    def update(self, scene: Scene, collided: bool, log_distance_m: float | None = None) -> None:
-        """The scene after one policy step; `collided` is the simulator's verdict for that step,
+    def start(self, state: Scene | TraceFrame) -> None:
+        """The state at reset (t = 0): the origin of progress."""
+        self._add(state)
+
+    def update(self, state: Scene | TraceFrame, collided: bool, log_distance_m: float | None = None) -> None:
+        """The state after one policy step; `collided` is the simulator's verdict for that step,
         `log_distance_m` [m] the distance to the logged ego at that time (replay only)."""
         self.steps += 1
-        self.scenes.append(scene)
-        xy = np.array([scene.pose.x_m, scene.pose.y_m])
-        if self._prev_xy is not None:
-            self.progress_m += float((xy - self._prev_xy) @ _lane_direction_world(scene))
-            self.distance_m += float(np.hypot(*(xy - self._prev_xy)))
-        self._prev_xy = xy
-        self.speeds.append(float(scene.target.speed_mps))
-        self.offroad |= is_offroad(scene)
-        self.min_ttc = min(self.min_ttc, time_to_collision_s(scene))
+        frame = self._add(state)
+        self.speeds.append(frame.ego_speed_mps)
         if log_distance_m is not None:
             self.log_distances.append(float(log_distance_m))
         if collided and not self.collision:
             self.collision = True
             self.first_collision_s = round(self.steps * self.dt_s, 6)
-            hits = colliding_agents(scene, margin_m=0.5)
-            if not hits and scene.agents:
-                # the simulator may already have pushed the boxes apart: take the nearest agent within 2 m
-                d = [ego_box(scene).distance(b) for b in agent_boxes(scene)]
-                hits = [int(np.argmin(d))] if min(d) < 2.0 else []
-            self.at_fault = at_fault(scene, hits[0] if hits else None)
 
     def result(self, expert_xy_m=None, speed_limit_mps=None) -> EpisodeMetrics:
-        """The episode's metrics; nuPlan's score from the Scenes seen (expert_xy_m: (M, 2) [m] world path of the
+        """The episode's metrics; nuPlan's score from the frames seen (expert_xy_m: (M, 2) [m] world path of the
         expert for the progress metrics, None drops them; speed_limit_mps: (T,) per-frame limits or None)."""
-        cls = score_episode(episode_trace(self.scenes, self.dt_s), expert_xy_m, speed_limit_mps) if len(self.scenes) >= 2 else None
+        cls = None
+        if len(self.frames) >= 2:
+            cls = score_episode(trace_from_frames(self.frames, self.dt_s), expert_xy_m, speed_limit_mps)
         nuplan = {m.name: (None if m.score is None else round(float(m.score), 6)) for m in (cls.metrics if cls else ())
                   if m is not None and m.name in NUPLAN_FIELDS}
+        collisions = cls.metric("no_ego_at_fault_collisions").collisions if cls else ()
+        min_ttc = cls.metric("time_to_collision_within_bound").value if cls else math.inf
         ood = None
         if self.speed_range_mps is not None and self.speeds:
             lo, hi = self.speed_range_mps
             ood = round(float(np.mean([not (lo <= v <= hi) for v in self.speeds])), 6)
         return EpisodeMetrics(**nuplan, score=None if cls is None else round(float(cls.score), 6), ood_speed_share=ood,
                               distance_m=round(self.distance_m, 6),
-            collision=self.collision, at_fault_collision=self.at_fault if self.collision else None,
+            collision=self.collision,
+            at_fault_collision=any(c.at_fault for c in collisions) if self.collision and collisions else None,
             drivable_area_compliance=not self.offroad, progress_m=round(self.progress_m, 6),
             mean_speed_mps=round(float(np.mean(self.speeds)), 6) if self.speeds else 0.0,
-            min_ttc_s=None if math.isinf(self.min_ttc) else round(self.min_ttc, 6),
+            min_ttc_s=None if math.isinf(min_ttc) else round(float(min_ttc), 6),
             time_to_first_collision_s=self.first_collision_s, length_s=round(self.steps * self.dt_s, 6),
             steps=self.steps,
             distance_to_log_m=round(float(np.mean(self.log_distances)), 6) if self.log_distances else None,
@@ -245,7 +181,7 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
 
 
 SUMMARY_MEANS = ("ood_speed_share", "drivable_area_compliance", "progress_m", "mean_speed_mps", "min_ttc_s",
-                 "time_to_first_collision_s", "length_s", "distance_to_log_m")
+                 "time_to_first_collision_s", "length_s", "distance_to_log_m") + tuple(METRIC_WEIGHTS)
 
 
 def summarize(rows: Iterable[dict]) -> dict[str, Any]:
@@ -300,18 +236,21 @@ def bootstrap_interval(values: Sequence[float], level: float = 0.95) -> tuple[fl
 
 
 SUMMARY_HEADERS = ["Policy", "Episodes", "Score", "95% CI", "Collision", "95% CI", "At fault", "Coll/1000km",
-                   "In drivable", "Progress [m]", "Speed [m/s]", "Min TTC [s]", "Length [s]"]
+                   "In drivable", "Progress", "TTC ok", "Comfort", "Speed [m/s]", "Length [s]"]
 
 
 def summary_row(name: str, s: dict[str, Any], with_log: bool = False) -> list[Any]:
-    """One row of the closed-loop table for `format_table` (rates in %)."""
+    """One row of the closed-loop table for `format_table` (rates in %; Progress: nuPlan's progress ratio to the
+    expert; TTC ok / Comfort: the share of episodes nuPlan's TTC-within-bound / comfort metric passed)."""
     lo, hi = s["collision_ci95"]
     slo, shi = s.get("score_ci95", (float("nan"), float("nan")))
     score_ci = "N/A" if math.isnan(slo) else f"{slo:.2f}-{shi:.2f}"
     row = [name, f"{s['episodes']}" + (f" (+{s['errors']} err)" if s["errors"] else ""),
            s.get("score", float("nan")), score_ci,
            100 * s["collision_rate"], f"{100 * lo:.0f}-{100 * hi:.0f}%", 100 * s["at_fault_rate"],
-           s.get("collisions_per_1000km", float("nan")), 100 * s["drivable_area_compliance"], s["progress_m"], s["mean_speed_mps"], s["min_ttc_s"], s["length_s"]]
+           s.get("collisions_per_1000km", float("nan")), 100 * s["drivable_area_compliance"],
+           s.get("ego_progress_along_expert_route", float("nan")), 100 * s.get("time_to_collision_within_bound", float("nan")),
+           100 * s.get("ego_is_comfortable", float("nan")), s["mean_speed_mps"], s["length_s"]]
     if with_log:
         row.append(s["distance_to_log_m"])
     return row
@@ -329,13 +268,14 @@ def row_label(policy: str, select: str | None) -> str:
 
 
 def summarize_by_label(rows: Iterable[dict[str, Any]], labels: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """summarize() per table row label (`row_label`), in `labels` order, rows sorted by seed so the result does
-    not depend on file order; `safe` rows add `override_share`, the mean share of replanning steps where it did
+    """summarize() per table row label (`row_label`), in `labels` order, rows sorted by seed (and replay token) so
+    the result does not depend on file order; `safe` rows add `override_share`, the mean share of replanning steps where it did
     not take the arg-max mode."""
     rows = list(rows)
     out = {}
     for label in labels:
-        mine = sorted((r for r in rows if row_label(r["policy"], r.get("select")) == label), key=lambda r: r["seed"])
+        mine = sorted((r for r in rows if row_label(r["policy"], r.get("select")) == label),
+                      key=lambda r: (r["seed"], r.get("token") or ""))
         out[label] = summarize(mine)
         shares = [r["override_share"] for r in mine if not r.get("error") and r.get("override_share") is not None]
         if any("override_share" in r for r in mine):

@@ -90,12 +90,26 @@ def _bernstein(t: np.ndarray) -> np.ndarray:
     return np.stack([u**3, 3 * u**2 * t, 3 * u * t**2, t**3], axis=-1)
 
 
+def _derivatives(ctrl: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First and second derivatives (N, 2) of the cubic Bézier `ctrl` (4, 2) at parameters t (N,)."""
+    u = 1.0 - t
+    legs = np.diff(ctrl, axis=0)  # (3, 2)
+    first = 3 * (np.outer(u**2, legs[0]) + np.outer(2 * u * t, legs[1]) + np.outer(t**2, legs[2]))
+    second = 6 * (np.outer(u, legs[1] - legs[0]) + np.outer(t, legs[2] - legs[1]))
+    return first, second
+
+
 def bezier_points(ctrl, n: int = 50) -> np.ndarray:
     """(n, 2) points of the cubic Bézier with control points `ctrl` (4, 2) at n uniform parameters in [0, 1]."""
     ctrl = np.asarray(ctrl, dtype=np.float64)
     if ctrl.shape != (4, 2):
         raise ValueError(f"bezier_points: expected control points of shape (4, 2), got {ctrl.shape}")
     return _bernstein(np.linspace(0.0, 1.0, n)) @ ctrl
+
+
+REFINE_SPEED_RATIOS = (0.25, 4.0)  # end-to-start speed ratios of the refinement's extra starts (see fit_cubic_bezier)
+REFINE_PROBE_ITER = 3  # Levenberg-Marquardt steps an extra start gets to beat the fit so far before it is dropped
+REFINE_STEP_TOL = 1e-10  # the refinement stops at a control-point step below this fraction of the lane length
 
 
 def fit_cubic_bezier(points, step_m: float = LANE_RESOLUTION_M, refine: bool = False, max_iter: int = 50) -> np.ndarray:
@@ -109,11 +123,19 @@ def fit_cubic_bezier(points, step_m: float = LANE_RESOLUTION_M, refine: bool = F
     A lane too short to constrain them (2 points, or under ~2 m) gets the inner
     points at thirds of the chord: the straight segment, which is exact there.
 
-    refine=True goes on from that closed-form fit and optimises the parameters
-    t_i together with the inner control points (Levenberg-Marquardt on the
-    squared distances, endpoints fixed). Chord length is not the parameter a
-    Bézier is traced with, so only the refined fit recovers a curve sampled
-    from a Bézier exactly; it costs ~10x the closed form (see benchmarks/).
+    refine=True goes on from that closed-form fit and minimises the squared
+    distances of the points to the curve: Levenberg-Marquardt over the inner
+    control points and the parameters t_i (endpoints fixed), each t_i moved back
+    onto the closest point of the curve after every step, at most `max_iter`
+    steps from a start. Chord length is not the parameter a Bézier is traced with, so only
+    the refined fit recovers a curve sampled from a Bézier exactly. Cubics whose
+    control points lie metres apart can run within millimetres of each other
+    (shared ends, end tangents and end curvatures), so the distances have
+    distant local minima; when the Bézier traces the lane at an uneven speed, the
+    chord-length start lies in the wrong one. Two more starts, parametrised as a
+    curve whose speed grows 4x or falls 4x from end to end (REFINE_SPEED_RATIOS),
+    get REFINE_PROBE_ITER steps each and are followed on when they beat the fit
+    so far. It costs ~20x the closed form (see benchmarks/).
     """
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2:
@@ -128,58 +150,118 @@ def fit_cubic_bezier(points, step_m: float = LANE_RESOLUTION_M, refine: bool = F
     if len(pts) == 2:
         return thirds
     q = resample_polyline(pts, step_m)
+    q[0], q[-1] = p0, p3  # the control points take the ends from q: exactly the lane's, not interpolated
     s = polyline_lengths(q)
     if len(q) < 4 or s[-1] <= 0:
         return thirds
-    t = s / s[-1]
+    chord = s / s[-1]
+    ctrl = _inner_least_squares(q, chord)
+    if ctrl is None:
+        return thirds
+    return _refine_bezier(q, chord, ctrl, s[-1], max_iter) if refine else ctrl
+
+
+def _inner_least_squares(q: np.ndarray, t: np.ndarray) -> np.ndarray | None:
+    """(4, 2) control points with the ends of q (N, 2) and the inner two fitting B(t_i) ~ q_i; None when the
+    parameters t (N,) do not constrain them."""
     basis = _bernstein(t)  # (N, 4)
     a = basis[:, 1:3]  # (N, 2)
-    rhs = q - np.outer(basis[:, 0], p0) - np.outer(basis[:, 3], p3)  # (N, 2)
+    rhs = q - np.outer(basis[:, 0], q[0]) - np.outer(basis[:, 3], q[-1])  # (N, 2)
     ata = a.T @ a
     if np.linalg.cond(ata) > 1e12:
-        return thirds
+        return None
     inner = np.linalg.solve(ata, a.T @ rhs)  # (2, 2)
-    ctrl = np.stack([p0, inner[0], inner[1], p3])
-    return _refine_bezier(q, t, ctrl, max_iter) if refine else ctrl
+    return np.stack([q[0], inner[0], inner[1], q[-1]])
 
 
-def _refine_bezier(q: np.ndarray, t: np.ndarray, ctrl: np.ndarray, max_iter: int) -> np.ndarray:
-    """Levenberg-Marquardt over (P1, P2, t_1..t_{N-2}); the t block is diagonal, eliminated by Schur complement."""
+def _speed_ratio_parameters(chord: np.ndarray, ratio: float) -> np.ndarray:
+    """The parameters t at the chord-length fractions `chord` of a curve whose speed changes linearly in t to
+    `ratio` times its start speed: the inverse of s(t) = (t + (ratio - 1) t^2 / 2) / ((ratio + 1) / 2)."""
+    a = (ratio - 1) / 2
+    return 2 * chord * (1 + a) / (1 + np.sqrt(1 + 4 * a * (1 + a) * chord))
+
+
+def _closest_parameters(q: np.ndarray, ctrl: np.ndarray, t: np.ndarray, newton_steps: int = 2) -> np.ndarray:
+    """(N,) parameters of the points of the Bézier `ctrl` closest to q (N, 2), by Newton steps from t; the
+    first and last stay 0 and 1."""
+    for _ in range(newton_steps):
+        r = _bernstein(t) @ ctrl - q  # (N, 2)
+        first, second = _derivatives(ctrl, t)
+        slope = (first * r).sum(1)
+        speed2 = (first * first).sum(1)
+        curv = speed2 + (second * r).sum(1)
+        # where the distance is not convex in t, a Gauss-Newton step (speed^2) still goes downhill
+        t = np.clip(t - slope / (np.where(curv > 0, curv, speed2) + 1e-300), 0.0, 1.0)
+        t[0], t[-1] = 0.0, 1.0
+    return t
+
+
+def _refine_bezier(q: np.ndarray, chord: np.ndarray, ctrl: np.ndarray, length_m: float, max_iter: int) -> np.ndarray:
+    """The refined fit of `fit_cubic_bezier`: from the chord-length fit `ctrl`, then the probes of the other starts."""
+    best, _, best_cost = _levenberg_marquardt(q, _closest_parameters(q, ctrl, chord), ctrl, length_m, max_iter)
+    if best_cost <= len(q) * (REFINE_STEP_TOL * length_m) ** 2:
+        return best  # exact up to rounding (a straight lane): another start would only pick by rounding
+    for ratio in REFINE_SPEED_RATIOS:
+        t = _speed_ratio_parameters(chord, ratio)
+        start = _inner_least_squares(q, t)
+        if start is None:
+            continue
+        probe, t, cost = _levenberg_marquardt(q, _closest_parameters(q, start, t), start, length_m,
+                                              min(REFINE_PROBE_ITER, max_iter))
+        if cost < best_cost:
+            best, _, best_cost = _levenberg_marquardt(q, t, probe, length_m, max_iter)
+    return best
+
+
+def _levenberg_marquardt(q: np.ndarray, t: np.ndarray, ctrl: np.ndarray, length_m: float, max_iter: int
+                         ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Minimise sum |B(t_i) - q_i|^2 over (P1, P2, t_1..t_{N-2}) from `ctrl`, `t`; returns the control points
+    (4, 2), the parameters (N,) and the cost [m^2].
+
+    The t block of the normal equations is diagonal and is eliminated by Schur complement; after each step the
+    t_i move to the closest points of the new curve. The damping follows Nielsen's rule (it shrinks by how
+    well the linear model predicted the decrease): a plain x10 / x0.1 rule alternates between rejected
+    Gauss-Newton steps and steps too short along the long, curved valleys of this cost.
+    """
 
     def cost(c: np.ndarray, tt: np.ndarray) -> float:
         return float(((_bernstein(tt) @ c - q) ** 2).sum())
 
-    best, lam = cost(ctrl, t), 1e-6
+    best, lam, grow = cost(ctrl, t), 1e-6, 2.0
     for _ in range(max_iter):
-        basis, u = _bernstein(t), 1.0 - t
+        basis = _bernstein(t)  # (N, 4)
+        inner = basis[:, 1:3]  # (N, 2) the basis of P1 and P2
         r = basis @ ctrl - q  # (N, 2)
-        d1 = 3 * (np.outer(u**2, ctrl[1] - ctrl[0]) + np.outer(2 * u * t, ctrl[2] - ctrl[1]) + np.outer(t**2, ctrl[3] - ctrl[2]))
+        d1 = _derivatives(ctrl, t)[0]  # (N, 2)
         d1[0] = d1[-1] = 0.0  # the endpoints keep t = 0 and t = 1
-        jp = np.zeros((len(q), 2, 4))  # d r_i / d (P1x, P1y, P2x, P2y)
-        jp[:, 0, 0] = jp[:, 1, 1] = basis[:, 1]
-        jp[:, 0, 2] = jp[:, 1, 3] = basis[:, 2]
-        h_pp = np.einsum("nai,naj->ij", jp, jp)  # (4, 4)
-        h_pt = np.einsum("nai,na->ni", jp, d1)  # (N, 4)
-        h_tt = (d1 * d1).sum(1) * (1 + lam) + 1e-12  # (N,)
-        g_p, g_t = np.einsum("nai,na->i", jp, r), (d1 * r).sum(1)
-        schur = h_pp * (1 + lam * np.eye(4)) - np.einsum("ni,nj->ij", h_pt / h_tt[:, None], h_pt)
-        d_p = -np.linalg.solve(schur, g_p - (h_pt * (g_t / h_tt)[:, None]).sum(0))
+        # the parameters are (P1x, P1y, P2x, P2y): d r_i / d P_k = inner[i, k] for each coordinate alone
+        h_pp = np.kron(inner.T @ inner, np.eye(2))  # (4, 4)
+        h_pt = (inner[:, :, None] * d1[:, None, :]).reshape(-1, 4)  # (N, 4)
+        h_tt0 = (d1 * d1).sum(1)  # (N,)
+        h_tt = h_tt0 * (1 + lam) + 1e-12
+        g_p, g_t = (inner.T @ r).reshape(4), (d1 * r).sum(1)
+        schur = h_pp * (1 + lam * np.eye(4)) - (h_pt / h_tt[:, None]).T @ h_pt
+        d_p = -np.linalg.solve(schur, g_p - (g_t / h_tt) @ h_pt)
+        if np.abs(d_p).max() <= REFINE_STEP_TOL * length_m:
+            break
         d_t = -(g_t + h_pt @ d_p) / h_tt
         cand = ctrl.copy()
-        cand[1] += d_p[:2]
-        cand[2] += d_p[2:]
-        cand_t = np.clip(t + d_t, 0.0, 1.0)
+        cand[1:3] += d_p.reshape(2, 2)
+        cand_t = _closest_parameters(q, cand, np.clip(t + d_t, 0.0, 1.0))
         c = cost(cand, cand_t)
+        # the decrease the damped linear model predicts: (d . (lam D d) - g . d) / 2
+        predicted = 0.5 * (lam * (np.diag(h_pp) @ d_p**2 + h_tt0 @ d_t**2) - g_p @ d_p - g_t @ d_t)
         if c < best:
-            converged = best - c < 1e-12 * max(best, 1e-30) or c < 1e-20
-            ctrl, t, best, lam = cand, cand_t, c, lam * 0.1
-            if converged:
-                break
+            gain = (best - c) / max(predicted, 1e-300)
+            ctrl, t, best = cand, cand_t, c
+            lam *= max(1 / 3, 1 - (2 * gain - 1) ** 3)
+            grow = 2.0
         else:
-            lam *= 10.0
+            lam *= grow
+            grow *= 2.0
             if lam > 1e8:
                 break
-    return ctrl
+    return ctrl, t, best
 
 
 def bezier_fit_error(points, ctrl, n: int = 1000) -> tuple[float, float]:

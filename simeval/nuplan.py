@@ -5,7 +5,9 @@ The definitions and constants are nuPlan's as its code computes them (nuplan-dev
 SM = `nuplan/planning/script/config/common/simulation_metric/`, AG = `.../simulation/metric_aggregator/`,
 EM = `nuplan/planning/metrics/evaluation_metrics/common/`).
 
-Use: `trace = episode_trace(scenes, dt_s)` (one `simeval.scene.Scene` per frame, the reset scene first), then
+Use: `trace = episode_trace(scenes, dt_s)` (one `simeval.scene.Scene` per frame, the reset scene first), or
+`trace_from_frames(frames, dt_s)` from one `TraceFrame` per frame (what a simulator can give cheaply without
+building Scenes; `episode_trace` is `scene_frame` on each Scene, then `trace_from_frames`), then
 `score_episode(trace, expert_xy_m)` or the metric functions one by one, and `closed_loop_score(results)`:
 
     S = prod(multipliers) * (5 progress + 5 ttc + 4 speed + 2 comfort) / 16
@@ -66,10 +68,10 @@ from typing import Iterable, Sequence
 import numpy as np
 import shapely
 from scipy.signal import savgol_filter
-from shapely.geometry import LineString, Point, Polygon
+from shapely.geometry import LineString, Point
 from shapely.ops import substring
 
-from simeval.geometry import agent_to_world, box_corners, box_polygon, drivable_geometry, yaw_agent_to_world
+from simeval.geometry import agent_to_world, box_corners, drivable_geometry, yaw_agent_to_world
 from simeval.scene import Lane, Scene
 
 # ---------------------------------------------------------------- constants (nuPlan's configs)
@@ -184,19 +186,6 @@ class TrackBoxes:
     def __len__(self) -> int:
         return len(self.tokens)
 
-    @property
-    def corners_m(self) -> np.ndarray:
-        """(K, 4, 2) [m] box corners, front-left, rear-left, rear-right, front-right."""
-        if not len(self):
-            return np.zeros((0, 4, 2))
-        return np.stack([box_corners(xy, w, ln, wd) for xy, w, ln, wd in
-                         zip(self.xy_m, self.yaw_rad, self.length_m, self.width_m)])
-
-    @property
-    def polygons(self) -> np.ndarray:
-        """(K,) shapely Polygons of the boxes."""
-        return shapely.polygons(self.corners_m) if len(self) else np.empty(0, dtype=object)
-
 
 @dataclass(frozen=True)
 class EpisodeTrace:
@@ -278,12 +267,119 @@ class EpisodeTrace:
         """(T, 4) bool: the corner is at least DRIVABLE_AREA_MAX_VIOLATION_M outside the drivable area."""
         return self.ego_corner_drivable_distance_m >= DRIVABLE_AREA_MAX_VIOLATION_M
 
-    def ego_polygon(self, i: int) -> Polygon:
-        """The ego box at frame i (world frame)."""
-        return box_polygon(self.ego_xy_m[i], float(self.ego_yaw_rad[i]), self.ego_length_m, self.ego_width_m)
+
+# ---------------------------------------------------------------- frames -> EpisodeTrace
 
 
-# ---------------------------------------------------------------- Scenes -> EpisodeTrace
+@dataclass(frozen=True)
+class TraceFrame:
+    """One frame of an episode in the world frame: the ego's state and what nuPlan's metrics read around it.
+
+    `scene_frame` builds it from a Scene; a simulator can build it straight from its own state, without a Scene
+    (`scenarios.highway.SceneTracker.frame`). `trace_from_frames` stacks frames into an EpisodeTrace, whose
+    docstring defines each quantity.
+
+    ego_length_m, ego_width_m: [m] the ego box.
+    ego_xy_m:            (2,) [m] ego box centre.
+    ego_yaw_rad:         [rad] ego heading, counter-clockwise from world +x.
+    ego_speed_mps:       [m/s] signed speed of the centre along the heading.
+    ego_accel_mps2:      [m/s^2] longitudinal acceleration of the centre.
+    ego_yaw_rate_radps:  [rad/s] yaw rate, counter-clockwise positive.
+    tracks:              the other road users.
+    ego_corner_drivable_distance_m: (4,) [m] distance of each ego box corner (front-left, rear-left, rear-right,
+                         front-right) to the drivable area: 0 inside, inf when the map has none.
+    ego_within_one_lane: the ego box lies in one lane or in a lane and its successor (deviation 2).
+    ego_lane_token:      the lane containing the ego centre, None when off every lane.
+    ego_lane_xy_m:       (N, 2) [m] that lane's centreline in driving order, None when off every lane.
+    current_lane_heading_rad: [rad] heading of the source's current lane (a Scene's `current_lane`) at its point
+                         nearest the ego (`lane_heading_rad`), None without one: not a nuPlan input, the direction
+                         simeval's own progress metric (simeval.closed_loop) is measured along.
+    """
+
+    ego_length_m: float
+    ego_width_m: float
+    ego_xy_m: np.ndarray
+    ego_yaw_rad: float
+    ego_speed_mps: float
+    ego_accel_mps2: float
+    ego_yaw_rate_radps: float
+    tracks: TrackBoxes
+    ego_corner_drivable_distance_m: np.ndarray
+    ego_within_one_lane: bool
+    ego_lane_token: str | None
+    ego_lane_xy_m: np.ndarray | None
+    current_lane_heading_rad: float | None
+
+    def __post_init__(self) -> None:
+        for name in ("ego_length_m", "ego_width_m"):
+            v = float(getattr(self, name))
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"TraceFrame.{name}: expected a positive number, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, v)
+        for name in ("ego_yaw_rad", "ego_speed_mps", "ego_accel_mps2", "ego_yaw_rate_radps"):
+            v = float(getattr(self, name))
+            if not np.isfinite(v):
+                raise ValueError(f"TraceFrame.{name}: expected a finite number, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, v)
+        object.__setattr__(self, "ego_xy_m", _array("TraceFrame.ego_xy_m", self.ego_xy_m, (2,)))
+        dist = _array("TraceFrame.ego_corner_drivable_distance_m", self.ego_corner_drivable_distance_m, (4,),
+                      finite=False)
+        if np.any(np.isnan(dist)) or np.any(dist < 0):
+            raise ValueError(f"TraceFrame.ego_corner_drivable_distance_m: expected distances >= 0 (inf allowed), "
+                             f"got {dist.tolist()!r}")
+        object.__setattr__(self, "ego_corner_drivable_distance_m", dist)
+        if not isinstance(self.tracks, TrackBoxes):
+            raise ValueError(f"TraceFrame.tracks: expected TrackBoxes, got {type(self.tracks).__name__}")
+        object.__setattr__(self, "ego_within_one_lane", bool(self.ego_within_one_lane))
+        if (self.ego_lane_token is None) != (self.ego_lane_xy_m is None):
+            raise ValueError(f"TraceFrame.ego_lane_xy_m: a lane token needs a centreline and None none, got token "
+                             f"{self.ego_lane_token!r}")
+        if self.ego_lane_token is not None:
+            object.__setattr__(self, "ego_lane_token", str(self.ego_lane_token))
+            object.__setattr__(self, "ego_lane_xy_m", _array("TraceFrame.ego_lane_xy_m", self.ego_lane_xy_m, (None, 2)))
+        if self.current_lane_heading_rad is not None:
+            object.__setattr__(self, "current_lane_heading_rad", float(self.current_lane_heading_rad))
+
+
+def trace_from_frames(frames: Sequence[TraceFrame], dt_s: float) -> EpisodeTrace:
+    """The EpisodeTrace of one TraceFrame per frame, dt_s [s] apart (the reset frame first); every frame must have
+    the same ego box."""
+    frames = list(frames)
+    if not frames:
+        raise ValueError("trace_from_frames: an episode needs at least one frame")
+    box = (frames[0].ego_length_m, frames[0].ego_width_m)
+    for i, f in enumerate(frames):
+        if (f.ego_length_m, f.ego_width_m) != box:
+            raise ValueError(f"trace_from_frames: frame {i} has an ego box of {f.ego_length_m} x {f.ego_width_m} m, "
+                             f"frame 0 one of {box[0]} x {box[1]} m")
+    return EpisodeTrace(
+        dt_s=dt_s, ego_length_m=box[0], ego_width_m=box[1], ego_xy_m=[f.ego_xy_m for f in frames],
+        ego_yaw_rad=[f.ego_yaw_rad for f in frames], ego_speed_mps=[f.ego_speed_mps for f in frames],
+        ego_accel_mps2=[f.ego_accel_mps2 for f in frames], ego_yaw_rate_radps=[f.ego_yaw_rate_radps for f in frames],
+        tracks=tuple(f.tracks for f in frames),
+        ego_corner_drivable_distance_m=[f.ego_corner_drivable_distance_m for f in frames],
+        ego_within_one_lane=[f.ego_within_one_lane for f in frames],
+        ego_lane_tokens=tuple(f.ego_lane_token for f in frames), ego_lane_xy_m=tuple(f.ego_lane_xy_m for f in frames))
+
+
+def lane_heading_rad(lane_xy: np.ndarray, xy) -> float | None:
+    """[rad] direction of a lane polyline (N >= 2, 2) at the point xy (2,), both in one frame: that of the segment
+    from the lane's point nearest xy to the next one (the last segment at the last point); None when that segment
+    has no length."""
+    pts = np.asarray(lane_xy, dtype=np.float64)
+    j = min(int(np.argmin(((pts - np.asarray(xy, dtype=np.float64)) ** 2).sum(1))) + 1, len(pts) - 1)
+    d = pts[j] - pts[j - 1]
+    return float(np.arctan2(d[1], d[0])) if float(np.hypot(*d)) >= 1e-9 else None
+
+
+def scene_corner_drivable_distances_m(scene: Scene) -> np.ndarray:
+    """(4,) [m] distance of each corner of the Scene's target box (front-left, rear-left, rear-right, front-right)
+    to its map's drivable area: 0 inside, inf when the map has none (deviation 3)."""
+    area = drivable_geometry(scene.map)
+    if area is None:
+        return np.full(4, np.inf)
+    corners = box_corners((0.0, 0.0), math.pi / 2, scene.target.length_m, scene.target.width_m)  # agent frame
+    return shapely.distance(shapely.points(corners), area)
 
 
 def _lane_candidates(scene: Scene) -> list[tuple[str, Lane]]:
@@ -328,48 +424,41 @@ def _track_tokens(scene: Scene) -> tuple[str, ...]:
     return tuple(a.token if a.token else f"_{k}" for k, a in enumerate(scene.agents))
 
 
-def episode_trace(scenes: Sequence[Scene], dt_s: float) -> EpisodeTrace:
-    """The world-frame trace of an episode from one Scene per frame (the ego = each Scene's target), dt_s [s] apart.
+def scene_frame(scene: Scene) -> TraceFrame:
+    """The TraceFrame of a Scene (the ego = its target): its agents in the world frame (velocity = speed x
+    heading, deviation 8), lanes and "within one lane" by deviations 1-2, drivable-area distances by deviation 3."""
+    pose, tgt, agents = scene.pose, scene.target, scene.agents
+    if agents:
+        a_xy = agent_to_world(np.array([a.xy for a in agents]), pose)
+        a_yaw = np.atleast_1d(yaw_agent_to_world(np.array([a.yaw_rad for a in agents]), pose))
+        a_speed = np.array([a.speed_mps for a in agents])
+        tracks = TrackBoxes(
+            tokens=_track_tokens(scene), categories=tuple(a.category for a in agents), xy_m=a_xy, yaw_rad=a_yaw,
+            length_m=[a.length_m for a in agents], width_m=[a.width_m for a in agents],
+            velocity_mps=a_speed[:, None] * np.stack([np.cos(a_yaw), np.sin(a_yaw)], axis=1))
+    else:
+        tracks = TrackBoxes()
+    dist = scene_corner_drivable_distances_m(scene)
+    corners = box_corners((0.0, 0.0), math.pi / 2, tgt.length_m, tgt.width_m)  # agent frame
+    within, lane = _frame_lanes(scene, corners, dist <= 0.0, has_drivable=bool(np.isfinite(dist).all()))
+    current = scene.current_lane
+    heading = None if current is None else lane_heading_rad(current.points, (0.0, 0.0))
+    return TraceFrame(
+        ego_length_m=tgt.length_m, ego_width_m=tgt.width_m, ego_xy_m=(pose.x_m, pose.y_m), ego_yaw_rad=pose.yaw_rad,
+        ego_speed_mps=tgt.speed_mps, ego_accel_mps2=tgt.accel_mps2, ego_yaw_rate_radps=tgt.yaw_rate_radps,
+        tracks=tracks, ego_corner_drivable_distance_m=dist, ego_within_one_lane=within,
+        ego_lane_token=None if lane is None else lane.token,
+        ego_lane_xy_m=None if lane is None else agent_to_world(lane.points, pose),
+        current_lane_heading_rad=None if heading is None else float(yaw_agent_to_world(heading, pose)))
 
-    The ego box size is the first scene's. Lanes and "within one lane" follow deviations 1-2 of the module
-    docstring, the drivable-area distances deviation 3.
-    """
+
+def episode_trace(scenes: Sequence[Scene], dt_s: float) -> EpisodeTrace:
+    """The world-frame trace of an episode from one Scene per frame (the ego = each Scene's target), dt_s [s] apart:
+    `trace_from_frames` of each Scene's `scene_frame`."""
     scenes = list(scenes)
     if not scenes:
         raise ValueError("episode_trace: an episode needs at least one Scene")
-    length, width = scenes[0].target.length_m, scenes[0].target.width_m
-    local_corners = box_corners((0.0, 0.0), math.pi / 2, length, width)  # FL, RL, RR, FR in the agent frame
-    xy, yaw, speed, accel, yaw_rate, tracks, dist, within, lane_tok, lane_xy = ([] for _ in range(10))
-    for scene in scenes:
-        pose = scene.pose
-        xy.append((pose.x_m, pose.y_m))
-        yaw.append(pose.yaw_rad)
-        speed.append(scene.target.speed_mps)
-        accel.append(scene.target.accel_mps2)
-        yaw_rate.append(scene.target.yaw_rate_radps)
-        agents = scene.agents
-        if agents:
-            a_xy = agent_to_world(np.array([a.xy for a in agents]), pose)
-            a_yaw = np.atleast_1d(yaw_agent_to_world(np.array([a.yaw_rad for a in agents]), pose))
-            a_speed = np.array([a.speed_mps for a in agents])
-            tracks.append(TrackBoxes(
-                tokens=_track_tokens(scene), categories=tuple(a.category for a in agents), xy_m=a_xy, yaw_rad=a_yaw,
-                length_m=[a.length_m for a in agents], width_m=[a.width_m for a in agents],
-                velocity_mps=a_speed[:, None] * np.stack([np.cos(a_yaw), np.sin(a_yaw)], axis=1)))
-        else:
-            tracks.append(TrackBoxes())
-        area = drivable_geometry(scene.map)
-        corners = local_corners
-        d = np.full(4, np.inf) if area is None else shapely.distance(shapely.points(corners), area)
-        dist.append(d)
-        inside, lane = _frame_lanes(scene, corners, d <= 0.0, area is not None)
-        within.append(inside)
-        lane_tok.append(None if lane is None else lane.token)
-        lane_xy.append(None if lane is None else agent_to_world(lane.points, pose))
-    return EpisodeTrace(dt_s=dt_s, ego_length_m=length, ego_width_m=width, ego_xy_m=xy, ego_yaw_rad=yaw,
-                        ego_speed_mps=speed, ego_accel_mps2=accel, ego_yaw_rate_radps=yaw_rate, tracks=tuple(tracks),
-                        ego_corner_drivable_distance_m=dist, ego_within_one_lane=within,
-                        ego_lane_tokens=tuple(lane_tok), ego_lane_xy_m=tuple(lane_xy))
+    return trace_from_frames([scene_frame(s) for s in scenes], dt_s)
 
 
 # ---------------------------------------------------------------- results
@@ -455,18 +544,53 @@ def _headings(yaw: np.ndarray) -> np.ndarray:
     return np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
 
 
-def _angles_to(ego_xy: np.ndarray, ego_yaw: float, xy: np.ndarray) -> np.ndarray:
-    """(K,) [rad] angle between the ego heading and the vector ego centre -> each point (0 at the centre)."""
+def _angles_to(ego_xy: np.ndarray, ego_yaw, xy: np.ndarray) -> np.ndarray:
+    """(K,) [rad] angle between the ego heading and the vector ego centre -> each point xy (K, 2) (0 at the
+    centre); ego_xy (2,) or (K, 2), ego_yaw () or (K,)."""
     rel = xy - ego_xy
     dist = np.linalg.norm(rel, axis=-1)
-    cos = np.where(dist > 0, rel @ _headings(np.array(ego_yaw)) / np.maximum(dist, 1e-12), 1.0)
+    cos = np.where(dist > 0, (rel * _headings(np.asarray(ego_yaw, dtype=np.float64))).sum(-1) / np.maximum(dist, 1e-12),
+                   1.0)
     return np.arccos(np.clip(cos, -1.0, 1.0))
 
 
-def _track_velocities(tracks: TrackBoxes) -> np.ndarray:
-    """(K, 2) velocities, static objects (group "object") at 0 as nuPlan treats them."""
-    static = np.array([collision_group(c) == "object" for c in tracks.categories], dtype=bool)
-    return np.where(static[:, None], 0.0, tracks.velocity_mps) if len(tracks) else np.zeros((0, 2))
+@dataclass(frozen=True)
+class _TrackRows:
+    """Every frame's tracks of a trace as one table, frame by frame (N rows: the tracks summed over the frames).
+
+    frame: (N,) index of the row's frame; tokens, categories, groups: (N,) each; xy_m (N, 2), yaw_rad (N,) world
+    frame; velocity_mps: (N, 2), static objects (group "object") at 0 as nuPlan treats them; corners_m: (N, 4, 2);
+    polygons: (N,) the boxes.
+    """
+
+    frame: np.ndarray
+    tokens: tuple[str, ...]
+    categories: tuple[str, ...]
+    groups: tuple[str, ...]
+    xy_m: np.ndarray
+    yaw_rad: np.ndarray
+    length_m: np.ndarray
+    width_m: np.ndarray
+    velocity_mps: np.ndarray
+    corners_m: np.ndarray
+    polygons: np.ndarray
+
+    @classmethod
+    def of(cls, trace: EpisodeTrace) -> _TrackRows:
+        frames = trace.tracks
+
+        def cat(name: str) -> np.ndarray:
+            return np.concatenate([getattr(f, name) for f in frames])
+
+        tokens = tuple(t for f in frames for t in f.tokens)
+        categories = tuple(c for f in frames for c in f.categories)
+        groups = tuple(collision_group(c) for c in categories)
+        xy, yaw, length, width = cat("xy_m"), cat("yaw_rad"), cat("length_m"), cat("width_m")
+        static = np.array([g == "object" for g in groups], dtype=bool).reshape(-1, 1)
+        corners = box_corners(xy, yaw, length, width)
+        return cls(np.repeat(np.arange(len(frames)), [len(f) for f in frames]), tokens, categories, groups, xy, yaw,
+                   length, width, np.where(static, 0.0, cat("velocity_mps")), corners,
+                   shapely.polygons(corners) if len(tokens) else np.empty(0, dtype=object))
 
 
 def _distinct_points(path_xy) -> np.ndarray:
@@ -521,38 +645,32 @@ def ego_collisions(trace: EpisodeTrace) -> tuple[Collision, ...]:
     box), ACTIVE_LATERAL; first match wins. At fault: ACTIVE_FRONT and STOPPED_TRACK, and ACTIVE_LATERAL when
     the ego is not within one lane or a corner is off the drivable area (>= 0.3 m out).
     """
+    rows = _TrackRows.of(trace)
+    if not len(rows.tokens):
+        return ()
+    ego_corners = box_corners(trace.ego_xy_m, trace.ego_yaw_rad, trace.ego_length_m, trace.ego_width_m)  # (T, 4, 2)
+    overlap = shapely.intersects(shapely.polygons(ego_corners)[rows.frame], rows.polygons)  # (N,)
+    far = trace.ego_corner_far_from_drivable.any(axis=1)
     seen: set[str] = set()
     out: list[Collision] = []
-    far = trace.ego_corner_far_from_drivable.any(axis=1)
-    for i, tracks in enumerate(trace.tracks):
-        if not len(tracks):
+    for r in np.flatnonzero(overlap):  # frame by frame: the first overlap of each token
+        tok, cat, group, i = rows.tokens[r], rows.categories[r], rows.groups[r], int(rows.frame[r])
+        if tok in seen:
             continue
-        ego = trace.ego_polygon(i)
-        hits = np.flatnonzero(shapely.intersects(ego, tracks.polygons))
-        hits = [k for k in hits if tracks.tokens[k] not in seen]
-        if not hits:
-            continue
-        corners = box_corners(trace.ego_xy_m[i], float(trace.ego_yaw_rad[i]), trace.ego_length_m, trace.ego_width_m)
-        front = LineString([corners[0], corners[3]])
-        velocities = _track_velocities(tracks)
-        angles = _angles_to(trace.ego_xy_m[i], float(trace.ego_yaw_rad[i]), tracks.xy_m)
-        for k in hits:
-            tok, cat = tracks.tokens[k], tracks.categories[k]
-            seen.add(tok)
-            group = collision_group(cat)
-            if abs(trace.ego_speed_mps[i]) <= STOPPED_SPEED_MPS:
-                kind = "STOPPED_EGO"
-            elif group == "object" or float(np.linalg.norm(velocities[k])) <= STOPPED_SPEED_MPS:
-                kind = "STOPPED_TRACK"
-            elif angles[k] > ACTIVE_REAR_ANGLE_RAD:
-                kind = "ACTIVE_REAR"
-            elif front.intersects(tracks.polygons[k]):
-                kind = "ACTIVE_FRONT"
-            else:
-                kind = "ACTIVE_LATERAL"
-            fault = kind in ("ACTIVE_FRONT", "STOPPED_TRACK") or (
-                kind == "ACTIVE_LATERAL" and (not trace.ego_within_one_lane[i] or bool(far[i])))
-            out.append(Collision(i, tok, cat, group, kind, bool(fault)))
+        seen.add(tok)
+        if abs(trace.ego_speed_mps[i]) <= STOPPED_SPEED_MPS:
+            kind = "STOPPED_EGO"
+        elif group == "object" or float(np.linalg.norm(rows.velocity_mps[r])) <= STOPPED_SPEED_MPS:
+            kind = "STOPPED_TRACK"
+        elif _angles_to(trace.ego_xy_m[i], trace.ego_yaw_rad[i], rows.xy_m[r:r + 1])[0] > ACTIVE_REAR_ANGLE_RAD:
+            kind = "ACTIVE_REAR"
+        elif LineString([ego_corners[i, 0], ego_corners[i, 3]]).intersects(rows.polygons[r]):  # the front edge
+            kind = "ACTIVE_FRONT"
+        else:
+            kind = "ACTIVE_LATERAL"
+        fault = kind in ("ACTIVE_FRONT", "STOPPED_TRACK") or (
+            kind == "ACTIVE_LATERAL" and (not trace.ego_within_one_lane[i] or bool(far[i])))
+        out.append(Collision(i, tok, cat, group, kind, bool(fault)))
     return tuple(out)
 
 
@@ -586,17 +704,16 @@ def lane_progress_increments(trace: EpisodeTrace) -> np.ndarray:
     the first frame, on the first frame in a new lane, off every lane, and when the projection is exactly 0.
     Both positions are projected onto the current frame's centreline (a source may crop lanes per frame)."""
     inc = np.zeros(len(trace))
-    for i in range(1, len(trace)):
-        tok = trace.ego_lane_tokens[i]
-        if tok is None or tok != trace.ego_lane_tokens[i - 1]:
-            continue
-        line = _polyline(trace.ego_lane_xy_m[i])
-        if line is None:
-            continue
-        s = line.project(Point(trace.ego_xy_m[i]))
-        if s == 0.0:
-            continue
-        inc[i] = s - line.project(Point(trace.ego_xy_m[i - 1]))
+    tokens = trace.ego_lane_tokens
+    lines = {i: _polyline(trace.ego_lane_xy_m[i]) for i in range(1, len(trace))
+             if tokens[i] is not None and tokens[i] == tokens[i - 1]}
+    frames = np.array([i for i, line in lines.items() if line is not None], dtype=int)
+    if not len(frames):
+        return inc
+    geoms = np.array([lines[i] for i in frames], dtype=object)
+    s = shapely.line_locate_point(geoms, shapely.points(trace.ego_xy_m[frames]))
+    s_prev = shapely.line_locate_point(geoms, shapely.points(trace.ego_xy_m[frames - 1]))
+    inc[frames] = np.where(s == 0.0, 0.0, s - s_prev)
     return inc
 
 
@@ -646,11 +763,12 @@ def ego_is_making_progress(trace: EpisodeTrace, expert_xy_m) -> MetricResult:
 # ---------------------------------------------------------------- weighted metrics
 
 
-def _elongated(xy: np.ndarray, yaw: float, length: float, width: float, speed: float) -> Polygon:
-    """The box stretched by the distance it travels in TTC_HORIZON_S, centred at half that displacement."""
-    travel = speed * TTC_HORIZON_S
-    centre = xy + 0.5 * travel * _headings(np.array(yaw))
-    return box_polygon(centre, yaw, length + abs(travel), width)
+def _elongated(xy: np.ndarray, yaw, length, width, speed) -> np.ndarray:
+    """(...,) Polygons: boxes xy (..., 2) stretched by the distance they travel in TTC_HORIZON_S at `speed`, centred
+    at half that displacement (yaw, length, width, speed broadcast to (...))."""
+    travel = np.asarray(speed, dtype=np.float64) * TTC_HORIZON_S
+    centre = xy + 0.5 * travel[..., None] * _headings(np.asarray(yaw, dtype=np.float64))
+    return shapely.polygons(box_corners(centre, yaw, length + np.abs(travel), width))
 
 
 def time_to_collision_per_frame(trace: EpisodeTrace, collisions: Sequence[Collision] | None = None) -> np.ndarray:
@@ -663,40 +781,32 @@ def time_to_collision_per_frame(trace: EpisodeTrace, collisions: Sequence[Collis
     """
     collisions = ego_collisions(trace) if collisions is None else tuple(collisions)
     first_hit = {c.token: c.frame for c in collisions}
-    fault_frames = {c.frame for c in collisions if c.at_fault}
-    times = np.arange(1, int(round(TTC_HORIZON_S / TTC_STEP_S))) * TTC_STEP_S  # 0.1 .. 2.9
+    fault_frames = np.zeros(len(trace), dtype=bool)
+    fault_frames[[c.frame for c in collisions if c.at_fault]] = True
+    out = np.where(fault_frames, 0.0, np.inf)
+    rows = _TrackRows.of(trace)
+    i = rows.frame  # (N,) each track row's frame, and the ego's state there
+    v, xy, yaw = trace.ego_speed_mps[i], trace.ego_xy_m[i], trace.ego_yaw_rad[i]
+    angles = _angles_to(xy, yaw, rows.xy_m)
+    live = np.array([first_hit.get(t, len(trace)) > f for t, f in zip(rows.tokens, i)], dtype=bool)
+    relevant = live & ~fault_frames[i] & (np.abs(v) > TTC_STOPPED_SPEED_MPS) & (
+        (angles < TTC_AHEAD_ANGLE_RAD) | (~trace.ego_within_one_lane[i] & (angles <= TTC_BEHIND_ANGLE_RAD)))
+    cand = np.flatnonzero(relevant)
     L, W = trace.ego_length_m, trace.ego_width_m
-    out = np.full(len(trace), np.inf)
-    for i, tracks in enumerate(trace.tracks):
-        if i in fault_frames:
-            out[i] = 0.0
-            continue
-        v = float(trace.ego_speed_mps[i])
-        if abs(v) <= TTC_STOPPED_SPEED_MPS or not len(tracks):
-            continue
-        xy, yaw = trace.ego_xy_m[i], float(trace.ego_yaw_rad[i])
-        angles = _angles_to(xy, yaw, tracks.xy_m)
-        live = np.array([first_hit.get(t, len(trace)) > i for t in tracks.tokens])
-        relevant = live & ((angles < TTC_AHEAD_ANGLE_RAD)
-                           | (~bool(trace.ego_within_one_lane[i]) & (angles <= TTC_BEHIND_ANGLE_RAD)))
-        if not relevant.any():
-            continue
-        velocities = _track_velocities(tracks)
-        ego_long = _elongated(xy, yaw, L, W, v)
-        keep = [k for k in np.flatnonzero(relevant)
-                if ego_long.intersects(_elongated(tracks.xy_m[k], float(tracks.yaw_rad[k]), float(tracks.length_m[k]),
-                                                  float(tracks.width_m[k]),
-                                                  float(velocities[k] @ _headings(tracks.yaw_rad[k]))))]
-        if not keep:
-            continue
-        heading = _headings(np.array(yaw))
-        corners = tracks.corners_m[keep]  # (K, 4, 2)
-        for t in times:
-            ego_t = box_polygon(xy + v * t * heading, yaw, L, W)
-            moved = shapely.polygons(corners + (velocities[keep] * t)[:, None, :])
-            if shapely.intersects(ego_t, moved).any():
-                out[i] = float(t)
-                break
+    speeds = (rows.velocity_mps[cand] * _headings(rows.yaw_rad[cand])).sum(axis=1)  # along each track's heading
+    near = shapely.intersects(_elongated(xy[cand], yaw[cand], L, W, v[cand]), _elongated(
+        rows.xy_m[cand], rows.yaw_rad[cand], rows.length_m[cand], rows.width_m[cand], speeds))
+    keep = cand[near]  # (M,)
+    if not len(keep):
+        return out
+    times = np.arange(1, int(round(TTC_HORIZON_S / TTC_STEP_S))) * TTC_STEP_S  # (S,) 0.1 .. 2.9
+    ego_xy_t = xy[keep][None] + (v[keep][None] * times[:, None])[..., None] * _headings(yaw[keep])[None]  # (S, M, 2)
+    ego_t = shapely.polygons(box_corners(ego_xy_t, yaw[keep][None], L, W))  # (S, M)
+    moved = shapely.polygons(rows.corners_m[keep][None]
+                             + (rows.velocity_mps[keep][None] * times[:, None, None])[:, :, None, :])  # (S, M)
+    hit = shapely.intersects(ego_t, moved)  # (S, M)
+    first = np.where(hit.any(axis=0), times[hit.argmax(axis=0)], np.inf)  # (M,) each track's first contact
+    np.minimum.at(out, i[keep], first)
     return out
 
 

@@ -72,7 +72,7 @@ class Predictor(ABC):
 
     name:        how reports call it (its registry name for the built-ins).
     uses_image / uses_text: which representations it reads (Table I's Image / Text marks).
-    uses_future: it reads the ground-truth future (the physics oracle): open loop only.
+    uses_future: it reads the ground-truth future (the physics oracle, the log): open loop and nuScenes replay only.
     training_speed_range_mps: (low, high) [m/s] the 1st-99th percentile of the speeds it was trained on, or None
                  (closed loop reports the share of steps the ego drove outside it: a domain shift made visible).
     """

@@ -121,11 +121,17 @@ class Lane:
     yaw_rad: (N,) [rad], agent frame, the lane heading at each point (the devkit's
             discretized lane poses, which the raster colours by), or None: the
             raster then uses the direction of each segment.
+    piece_starts: indices into points where each further map lane begins when
+            this lane joins several in driving order (an outgoing lane: a lane
+            connector and the lane after it), increasing, every piece at least
+            2 points; () for one map lane. The prompts describe each piece as a
+            lane of its own (`pieces`).
     """
 
     token: str
     points: np.ndarray
     yaw_rad: np.ndarray | None = None
+    piece_starts: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         pts = _as_array(f"Lane({self.token!r}).points", self.points, (None, 2))
@@ -134,6 +140,18 @@ class Lane:
         object.__setattr__(self, "points", pts)
         if self.yaw_rad is not None:
             object.__setattr__(self, "yaw_rad", _as_array(f"Lane({self.token!r}).yaw_rad", self.yaw_rad, (len(pts),)))
+        starts = self.piece_starts
+        indices = isinstance(starts, (tuple, list)) and all(isinstance(k, (int, np.integer)) for k in starts)
+        bounds = (0, *starts, len(pts)) if indices else ()
+        if not indices or any(b - a < 2 for a, b in zip(bounds, bounds[1:])):
+            raise ValueError(f"Lane({self.token!r}).piece_starts: expected increasing point indices leaving every "
+                             f"piece of the {len(pts)} points at least 2, got {starts!r}")
+        object.__setattr__(self, "piece_starts", tuple(int(k) for k in starts))
+
+    @property
+    def pieces(self) -> tuple[np.ndarray, ...]:
+        """The map lanes this lane joins, in driving order: (N_k >= 2, 2) [m] runs of `points` split at piece_starts."""
+        return tuple(np.split(self.points, self.piece_starts))
 
 
 @dataclass(frozen=True)

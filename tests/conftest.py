@@ -1,4 +1,5 @@
-"""Shared test settings: headless rendering, an isolated cache folder per session, one small dataset and its sources."""
+"""Shared test settings: headless rendering, an isolated cache folder per session, two small datasets (v1.0-trainval
+and v1.0-mini) and their sources, and the tiny training profile that keeps training tests fast."""
 from __future__ import annotations
 
 import os
@@ -21,6 +22,25 @@ os.environ.setdefault("HYPOTHESIS_STORAGE_DIRECTORY", os.path.join(SESSION_HOME,
 
 VERSION = "v1.0-trainval"
 SMALL_DATAROOT_SCENES = 10  # a few seconds to generate; >= 50 val tokens and some train tokens
+MINI_VERSION = "v1.0-mini"
+TINY_TRAINING = {  # per model kind: a few samples and epochs, enough to see the loss move
+    "image": {"epochs": 3, "batch_size": 16, "lr": 3e-3, "max_train": 48, "max_val": 24},
+    "text": {"epochs": 3, "batch_size": 16, "lr": 3e-3, "max_train": 16, "max_val": 8},
+    "text-discrete": {"epochs": 2, "batch_size": 16, "lr": 3e-3, "max_train": 8, "max_val": 8},
+    "joint": {"epochs": 3, "batch_size": 16, "lr": 3e-3, "max_train": 16, "max_val": 8},
+}
+
+
+def tiny_training_profile(**settings):
+    """The default training profile shrunk for tests: TINY_TRAINING (`settings` override it for every model kind),
+    64 px rasters, one trainable image block."""
+    from dataclasses import replace
+
+    import predictors.train as T
+
+    prof = T.PROFILES["default"]
+    return replace(prof, image=replace(prof.image, image_size=64, frozen_blocks=14),
+                   train={kind: T.TrainConfig(**{**tiny, **settings}) for kind, tiny in TINY_TRAINING.items()})
 
 
 def pytest_unconfigure(config):
@@ -49,3 +69,21 @@ def train_source(small_dataroot):
     import scenarios
 
     return scenarios.NuScenesSource(dataroot=small_dataroot, version=VERSION, split="train")
+
+
+@pytest.fixture(scope="session")
+def mini_dataroot(tmp_path_factory):
+    """Path of a small v1.0-mini dataroot written by `simeval data generate --version v1.0-mini`, shared by the
+    session: the ten official mini scenes in the tables, every generated scene (train / train_val / val ones too) in
+    prediction_scenes.json, as in the real download."""
+    import contextlib
+    import io
+
+    from scenarios.embedded.generate import least_scenes
+    from simeval.app.cli import main
+
+    root = tmp_path_factory.mktemp("nuscenes-mini") / "dataroot"
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(["data", "generate", "--out", str(root), "--version", MINI_VERSION,
+                     "--scenes", str(least_scenes(MINI_VERSION))]) == 0
+    return root

@@ -1,16 +1,32 @@
 """Write a dataset in the genuine nuScenes format from simulated traffic on the embedded world.
 
-`generate_dataset(out, scenes, seed)` simulates IDM/MOBIL traffic (scenarios.embedded.traffic) on the embedded road
-network (scenarios.embedded.layout), cuts 20 s scenes around ego vehicles in different parts of the map, and writes:
+`generate_dataset(out, scenes, seed, version=...)` simulates IDM/MOBIL traffic (scenarios.embedded.traffic) on the
+embedded road network (scenarios.embedded.layout), cuts 20 s scenes around ego vehicles in different parts of the
+map, and writes:
 
-    out/v1.0-trainval/{category,attribute,visibility,instance,sensor,calibrated_sensor,ego_pose,log,scene,
-                       sample,sample_data,sample_annotation,map}.json
+    out/<version>/{category,attribute,visibility,instance,sensor,calibrated_sensor,ego_pose,log,scene,
+                   sample,sample_data,sample_annotation,map}.json
     out/maps/<semantic prior>.png                          (a tiny stub: nothing here reads it)
     out/maps/expansion/{boston-seaport,singapore-*}.json  (map expansion v1.3; the three Singapore maps empty)
     out/maps/prediction/prediction_scenes.json             (train / train_val / val / mini_train / mini_val)
 
 Scene names come from the official nuScenes split lists so the devkit's `get_prediction_challenge_split`
 accepts them. Same seed -> byte-identical files.
+
+Versions, as nuScenes ships them: `v1.0-trainval` holds every scene in its tables. `v1.0-mini` simulates the same
+way but its tables hold only the ten official mini scenes (the devkit's mini_train + mini_val), while
+prediction_scenes.json lists every simulated scene, train / train_val / val ones included whose tokens the tables
+lack -- exactly like the real mini download, whose split file is the trainval one.
+
+The data-collection car. Each scene is cut around a simulated "ego" car that is not annotated, as the car that
+recorded a real scene is not. It is written as nuScenes writes its own car: per keyframe one `sample_data` record
+(channel LIDAR_TOP, `is_key_frame` true, of the log's one `calibrated_sensor` of the one `sensor`; no point cloud
+file is written) whose `ego_pose` (same token, as in nuScenes) holds the timestamp, the rotation [w, x, y, z] of
+the car's yaw and the translation [x, y, 0] of the midpoint of its rear axle (nuScenes' ego frame origin):
+`DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M` behind the simulated car's centre (scenarios.nuscenes_format). So
+`nusc.get('ego_pose', nusc.get('sample_data', sample['data']['LIDAR_TOP'])['ego_pose_token'])` is the
+data-collection car's pose at every keyframe, on generated and real data alike. The simulated car is larger than
+the Renault Zoe (4.6 x 1.9 m against 4.084 x 1.730 m), so the Zoe's box there overlaps nobody it did not.
 """
 from __future__ import annotations
 
@@ -28,11 +44,13 @@ from shapely.ops import unary_union
 from scenarios.embedded.layout import MAP_EXTENT_M, MAP_NAME, build_world
 from scenarios.embedded.network import World
 from scenarios.embedded.traffic import DT_S, RECORD_EVERY, AgentState, Traffic
-from scenarios.nuscenes_format import LOCATIONS, TABLES
+from scenarios.nuscenes_format import DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M, EGO_CHANNEL, LOCATIONS, TABLES
 from simeval.scene import FUTURE_STEPS
 
-GENERATOR_VERSION = "3"  # bump when the output changes for a given seed (keys the embedded cache)
-VERSION = "v1.0-trainval"
+GENERATOR_VERSION = "4"  # bump when the output changes for a given seed (keys the embedded cache)
+VERSION = "v1.0-trainval"  # the embedded default's version
+MINI_VERSION = "v1.0-mini"
+GENERATED_VERSIONS = (VERSION, MINI_VERSION)
 DEFAULT_SCENES = 40
 SCENE_SAMPLES = 40  # keyframes per scene (20 s at 2 Hz, as in nuScenes)
 ANNOTATION_RADIUS_M = 70.0  # [m] agents this close to the ego vehicle are annotated
@@ -40,10 +58,8 @@ EGOS_PER_WINDOW = 8  # scenes cut from one 20 s stretch of simulation, around eg
 EGO_SPACING_M = 220.0  # [m] minimum distance between the egos of one window
 WARMUP_S = 20.0  # [s] simulated after pre-populating the roads, so queues and gaps settle
 SEMANTIC_PRIOR = "maps/36092f0b03a857c6a3403e25b4b7aab3.png"  # boston-seaport's prior file name in nuScenes
-MINI_TRAIN_IN_TRAIN = ["scene-0655", "scene-0757", "scene-1077", "scene-1094", "scene-1100"]
-MINI_TRAIN_IN_TRAIN_VAL = ["scene-0061"]
-# the mini_val scenes, first among the val names
-MINI_VAL_FIRST = ["scene-0103", "scene-0916", "scene-0553", "scene-0796"]
+LIDAR_TRANSLATION_M = [0.943, 0.0, 1.841]  # [m] about where nuScenes' LIDAR_TOP sits on the Zoe (ego frame)
+LIDAR_ROTATION = [0.70710678, 0.0, 0.0, -0.70710678]  # [w, x, y, z] yawed -90 degrees, as nuScenes mounts it
 MAX_WORKERS = 4
 
 
@@ -72,24 +88,54 @@ class ScenePlan:
     val: tuple[str, ...]
 
 
-def plan_scenes(n: int) -> ScenePlan:
-    """Split n scenes ~70 / 10 / 20 % into challenge train / train_val / val, mini scene names first."""
+def _challenge_scenes() -> dict[str, list[str]]:
+    """Official scene names of the challenge splits train / train_val / val, as get_prediction_challenge_split cuts them."""
+    from nuscenes.eval.prediction.splits import NUM_IN_TRAIN_VAL
     from nuscenes.utils.splits import create_splits_scenes
 
-    if n < 3:
-        raise ValueError(f"scenes: need at least 3 (one per challenge split), got {n}")
     official = create_splits_scenes()
-    n_val = max(1, round(0.2 * n))
-    n_tv = max(1, round(0.1 * n))
-    n_train = n - n_val - n_tv
+    return {"train": official["train"][NUM_IN_TRAIN_VAL:], "train_val": official["train"][:NUM_IN_TRAIN_VAL],
+            "val": official["val"]}
 
-    def take(first: list[str], pool: list[str], k: int) -> tuple[str, ...]:
-        names = first[:k] + [s for s in pool if s not in first][: max(0, k - len(first))]
-        return tuple(names[:k])
 
-    return ScenePlan(train=take(MINI_TRAIN_IN_TRAIN, official["train"][200:], n_train),
-                     train_val=take(MINI_TRAIN_IN_TRAIN_VAL, official["train"][:200], n_tv),
-                     val=take(MINI_VAL_FIRST, official["val"], n_val))
+def mini_scenes() -> list[str]:
+    """The ten official v1.0-mini scene names, mini_val first (so even the smallest val split holds it)."""
+    from nuscenes.utils.splits import create_splits_scenes
+
+    official = create_splits_scenes()
+    return official["mini_val"] + official["mini_train"]
+
+
+def _least_per_split(version: str) -> dict[str, int]:
+    """The fewest scenes of each challenge split: one; v1.0-mini: its mini scenes there plus one the tables lack."""
+    if version not in GENERATED_VERSIONS:
+        raise ValueError(f"version: expected one of {', '.join(GENERATED_VERSIONS)}, got {version!r}")
+    if version == VERSION:
+        return {split: 1 for split in _challenge_scenes()}
+    mini = mini_scenes()
+    return {split: sum(name in names for name in mini) + 1 for split, names in _challenge_scenes().items()}
+
+
+def least_scenes(version: str = VERSION) -> int:
+    """The fewest scenes `generate_dataset` writes for `version`."""
+    return sum(_least_per_split(version).values())
+
+
+def plan_scenes(n: int, version: str = VERSION) -> ScenePlan:
+    """Split n scenes ~70 / 10 / 20 % into challenge train / train_val / val, the mini scene names first."""
+    least = _least_per_split(version)
+    if n < sum(least.values()):
+        why = "the ten mini scenes and one more per challenge split" if version == MINI_VERSION else "one per challenge split"
+        raise ValueError(f"{version} needs at least {sum(least.values())} scenes ({why}), got {n}")
+    challenge = _challenge_scenes()
+    counts = {"val": max(least["val"], round(0.2 * n)), "train_val": max(least["train_val"], round(0.1 * n))}
+    counts["train"] = n - counts["val"] - counts["train_val"]  # >= least["train"] for every n allowed above
+
+    def take(split: str) -> tuple[str, ...]:
+        first = [name for name in mini_scenes() if name in challenge[split]]
+        return tuple((first + [s for s in challenge[split] if s not in first])[:counts[split]])
+
+    return ScenePlan(train=take("train"), train_val=take("train_val"), val=take("val"))
 
 
 # --------------------------------------------------------------------------- simulation
@@ -167,6 +213,14 @@ def _yaw_quaternion(yaw: float) -> list[float]:
     return [_r(math.cos(yaw / 2), 8), 0.0, 0.0, _r(math.sin(yaw / 2), 8)]
 
 
+def _sensor_token() -> str:
+    return _token("sensor", EGO_CHANNEL)
+
+
+def _calibrated_sensor_token(seed: int, log_token: str) -> str:
+    return _token(seed, "calibrated_sensor", log_token)  # one calibration per log, as one car drove each
+
+
 class _Tables:
     """The 13 nuScenes tables being filled."""
 
@@ -182,6 +236,27 @@ class _Tables:
             self.t["category"].append({"token": tok, "name": name, "description": f"simulated {name}",
                                        "index": len(self.categories) - 1})
         return self.categories[name]
+
+    def keep_scenes(self, names: set[str]) -> None:
+        """Drop every record that belongs to a scene not in `names`, and the logs left without a scene;
+        the prediction split file keeps them all (as the real v1.0-mini's does)."""
+        t = self.t
+        t["scene"] = [r for r in t["scene"] if r["name"] in names]
+        logs = {r["log_token"] for r in t["scene"]}
+        scenes = {r["token"] for r in t["scene"]}
+        t["sample"] = [r for r in t["sample"] if r["scene_token"] in scenes]
+        samples = {r["token"] for r in t["sample"]}
+        t["sample_annotation"] = [r for r in t["sample_annotation"] if r["sample_token"] in samples]
+        instances = {r["instance_token"] for r in t["sample_annotation"]}
+        t["instance"] = [r for r in t["instance"] if r["token"] in instances]
+        t["sample_data"] = [r for r in t["sample_data"] if r["sample_token"] in samples]
+        poses = {r["ego_pose_token"] for r in t["sample_data"]}
+        t["ego_pose"] = [r for r in t["ego_pose"] if r["token"] in poses]
+        t["log"] = [r for r in t["log"] if r["token"] in logs]
+        calibrations = {r["calibrated_sensor_token"] for r in t["sample_data"]}
+        t["calibrated_sensor"] = [r for r in t["calibrated_sensor"] if r["token"] in calibrations]
+        for rec in t["map"]:
+            rec["log_tokens"] = [tok for tok in rec["log_tokens"] if tok in logs]
 
 
 ATTRIBUTES = ("vehicle.moving", "vehicle.stopped", "vehicle.parked", "cycle.with_rider",
@@ -203,13 +278,28 @@ def _attribute_token(a: AgentState) -> str:
 
 def _write_scene(tables: _Tables, seed: int, log_token: str, name: str, frames: list[dict[int, AgentState]],
                  start: int, ego: int, base_us: int) -> None:
-    """One scene: SCENE_SAMPLES keyframes from frames[start:], agents within ANNOTATION_RADIUS_M of the ego."""
+    """One scene: SCENE_SAMPLES keyframes from frames[start:], agents within ANNOTATION_RADIUS_M of the ego,
+    the ego itself as the data-collection car (sample_data + ego_pose, see the module docstring)."""
     scene_token = _token(seed, "scene", name)
     samples = [_token(seed, "sample", name, k) for k in range(SCENE_SAMPLES)]
+    keyframe_data = [_token(seed, "sample_data", name, EGO_CHANNEL, k) for k in range(SCENE_SAMPLES)]
     for k, tok in enumerate(samples):
-        tables.t["sample"].append({"token": tok, "timestamp": base_us + (start + k) * 500_000,
+        timestamp = base_us + (start + k) * 500_000
+        tables.t["sample"].append({"token": tok, "timestamp": timestamp,
                                    "prev": samples[k - 1] if k else "", "next": samples[k + 1] if k + 1 < SCENE_SAMPLES else "",
                                    "scene_token": scene_token})
+        car = frames[start + k][ego]
+        back = DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M  # from the simulated centre to the rear axle
+        tables.t["ego_pose"].append({"token": keyframe_data[k], "timestamp": timestamp,
+                                     "rotation": _yaw_quaternion(car.yaw_rad),
+                                     "translation": [_r(car.x_m - back * math.cos(car.yaw_rad)),
+                                                     _r(car.y_m - back * math.sin(car.yaw_rad)), 0.0]})
+        tables.t["sample_data"].append({
+            "token": keyframe_data[k], "sample_token": tok, "ego_pose_token": keyframe_data[k],
+            "calibrated_sensor_token": _calibrated_sensor_token(seed, log_token), "timestamp": timestamp,
+            "fileformat": "pcd", "is_key_frame": True, "height": 0, "width": 0,
+            "filename": f"samples/{EGO_CHANNEL}/{name}__{EGO_CHANNEL}__{timestamp}.pcd.bin",
+            "prev": keyframe_data[k - 1] if k else "", "next": keyframe_data[k + 1] if k + 1 < SCENE_SAMPLES else ""})
     tables.t["scene"].append({"token": scene_token, "log_token": log_token, "nbr_samples": SCENE_SAMPLES,
                               "first_sample_token": samples[0], "last_sample_token": samples[-1], "name": name,
                               "description": f"simulated traffic around vehicle {ego}"})
@@ -415,6 +505,9 @@ def _run_log(job: _LogJob) -> _Tables:
     log_token = _token(job.seed, "log", job.name)
     tables.t["log"].append({"token": log_token, "logfile": f"simeval-{job.name}-seed{job.seed}", "vehicle": "sim",
                             "date_captured": "2018-08-01", "location": MAP_NAME})
+    tables.t["calibrated_sensor"].append({"token": _calibrated_sensor_token(job.seed, log_token), "sensor_token": _sensor_token(),
+                                          "translation": LIDAR_TRANSLATION_M, "rotation": LIDAR_ROTATION,
+                                          "camera_intrinsic": []})
     frames, slots = _simulate_log(world, job.sim_seed, len(job.scenes))
     for name, (window, ego) in zip(job.scenes, slots):
         _write_scene(tables, job.seed, log_token, name, frames, window * SCENE_SAMPLES, ego, job.base_us)
@@ -425,17 +518,19 @@ def _map_token(name: str) -> str:
     return _token("map", "lane", name)
 
 
-def generate_dataset(out: Path, scenes: int | None = None, seed: int = 0, workers: int | None = None) -> Path:
+def generate_dataset(out: Path, scenes: int | None = None, seed: int = 0, workers: int | None = None,
+                     version: str = VERSION) -> Path:
     """Simulate and write a nuScenes-format dataroot with `scenes` scenes (default DEFAULT_SCENES); returns `out`.
 
-    The version folder is `v1.0-trainval`. Existing files in `out` are overwritten. The train (+ train_val) and
-    val scenes come from two independent simulation logs; `workers` > 1 runs them in parallel processes
-    (default `default_workers()`; the same bytes for any worker count).
+    version: `v1.0-trainval` (every scene in the tables) or `v1.0-mini` (the ten mini scenes in the tables, every
+    scene in the split file; at least `least_scenes(version)` scenes). Existing files in `out` are overwritten.
+    The train (+ train_val) and val scenes come from two independent simulation logs; `workers` > 1 runs them in
+    parallel processes (default `default_workers()`; the same bytes for any worker count).
     """
     out = Path(out)
     workers = default_workers() if workers is None else workers
     n = DEFAULT_SCENES if scenes is None else int(scenes)
-    plan = plan_scenes(n)
+    plan = plan_scenes(n, version)
     jobs = [_LogJob("train", plan.train + plan.train_val, 1_533_151_603_547_590, seed, seed * 1000 + 0),
             _LogJob("val", plan.val, 1_538_984_233_547_259, seed, seed * 1000 + 1)]
     if workers > 1:
@@ -450,6 +545,7 @@ def generate_dataset(out: Path, scenes: int | None = None, seed: int = 0, worker
     tables = _Tables()
     for name in ATTRIBUTES:
         tables.t["attribute"].append({"token": _token("attribute", name), "name": name, "description": name})
+    tables.t["sensor"].append({"token": _sensor_token(), "channel": EGO_CHANNEL, "modality": "lidar"})
     for vis, level in (("1", "v0-40"), ("2", "v40-60"), ("3", "v60-80"), ("4", "v80-100")):
         tables.t["visibility"].append({"token": vis, "level": level, "description": f"visibility of the instance is {level}"})
     for part in parts:
@@ -463,7 +559,9 @@ def generate_dataset(out: Path, scenes: int | None = None, seed: int = 0, worker
     tables.t["map"].append({"token": _token("map", "semantic_prior", MAP_NAME),
                             "log_tokens": [log["token"] for log in tables.t["log"]],
                             "category": "semantic_prior", "filename": SEMANTIC_PRIOR})
-    version_dir = out / VERSION
+    if version == MINI_VERSION:
+        tables.keep_scenes(set(mini_scenes()))
+    version_dir = out / version
     for name in TABLES:
         _dump(version_dir / f"{name}.json", tables.t[name])
     _write_png_stub(out / SEMANTIC_PRIOR)

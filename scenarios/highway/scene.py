@@ -12,6 +12,10 @@ Lanes (StraightLane, SineLane, CircularLane, PolyLane, ...) are sampled every
 1 m through their own `position(s, 0)`; the drivable area is the union of the
 lanes' footprints (centre +- width_at(s) / 2). The past positions come from a
 `History` recorded at each observation and resampled to 2 Hz.
+
+`SceneTracker.frame()` gives the ego's `simeval.nuplan.TraceFrame` (what the closed-loop metrics read at every
+0.1 s step) straight from the highway-env state, without building a Scene: the same numbers as
+`simeval.nuplan.scene_frame(tracker.scene())`, from world-frame lane geometry built once per road network.
 """
 from __future__ import annotations
 
@@ -23,7 +27,9 @@ from shapely.geometry import Polygon, box
 
 from scenarios.highway.envs import sim_time_s
 from simeval import dynamics
-from simeval.geometry import LANE_RESOLUTION_M, polyline_lengths, world_to_agent, wrap_angle, yaw_world_to_agent
+from simeval.geometry import (LANE_RESOLUTION_M, agent_to_world, box_corners, polyline_lengths, world_to_agent,
+                              wrap_angle, yaw_world_to_agent)
+from simeval.nuplan import LANE_HALF_WIDTH_M, TraceFrame, TrackBoxes, lane_heading_rad
 from simeval.representations import DEFAULT_CONFIG
 from simeval.scene import HISTORY_HZ, HISTORY_S, Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent
 
@@ -32,8 +38,10 @@ WINDOW_MARGIN_M = 5.0
 WINDOW_HALF_WIDTH_M = max(DEFAULT_CONFIG.meters_left, DEFAULT_CONFIG.meters_right) + WINDOW_MARGIN_M  # 30 m
 WINDOW_AHEAD_M = DEFAULT_CONFIG.meters_ahead + WINDOW_MARGIN_M  # 45 m
 WINDOW_BEHIND_M = DEFAULT_CONFIG.meters_behind + WINDOW_MARGIN_M  # 15 m
+AGENT_MARGIN_M = 10.0  # [m] other road users are kept this far beyond the window (their boxes reach into it)
 OUTGOING_LOOKAHEAD_M = 40.0  # [m] how far ahead a lane end must be for its successors to count as outgoing
 LONG_LANE_M = 500.0  # [m] lanes longer than this are sampled only around the vehicle
+FOOTPRINT_SIMPLIFY_M = 0.02  # [m] straight stretches of a lane footprint collapse to a few vertices: a cheap union
 
 
 # ---------------------------------------------------------------- frames
@@ -63,6 +71,11 @@ def yaw_rate_radps(vehicle) -> float:
     action = getattr(vehicle, "action", None) or {}
     steering_clockwise = float(action.get("steering", 0.0))  # highway-env's own screen convention
     return dynamics.yaw_rate_radps(float(vehicle.speed), -steering_clockwise, float(vehicle.LENGTH))
+
+
+def accel_mps2(vehicle) -> float:
+    """[m/s^2] longitudinal acceleration a highway-env vehicle applies now (its current action)."""
+    return float((getattr(vehicle, "action", None) or {}).get("acceleration", 0.0))
 
 
 # ---------------------------------------------------------------- history
@@ -129,7 +142,12 @@ class LaneSample:
 
     @property
     def token(self) -> str:
-        return f"{self.index[0]}->{self.index[1]}:{self.index[2]}"
+        return lane_token(self.index)
+
+
+def lane_token(index: tuple) -> str:
+    """simeval's token of a highway-env lane index (from_node, to_node, lane_id)."""
+    return f"{index[0]}->{index[1]}:{index[2]}"
 
 
 def _positions(lane, s: np.ndarray, lateral: np.ndarray) -> np.ndarray:
@@ -142,14 +160,9 @@ def _positions(lane, s: np.ndarray, lateral: np.ndarray) -> np.ndarray:
     return np.array([lane.position(si, li) for si, li in zip(s, lateral)], dtype=np.float64)
 
 
-def sample_lane(lane, index: tuple, s_from: float | None = None, s_to: float | None = None,
-                step_m: float = LANE_RESOLUTION_M) -> LaneSample:
-    """Sample a highway-env lane every `step_m` of arc length between s_from and s_to (default: whole lane).
-
-    StraightLane and CircularLane are parametrized by arc length already; for the others (SineLane,
-    PolyLane, ...) the longitudinal coordinate is not arc length, so the centreline is traced densely
-    first and the samples are placed every `step_m` along it.
-    """
+def _stations(lane, s_from: float | None, s_to: float | None, step_m: float) -> np.ndarray:
+    """(N >= 2,) highway-env longitudinal coordinates every `step_m` of arc length between s_from and s_to
+    (default: the whole lane), as `sample_lane` places its samples."""
     from highway_env.road.lane import CircularLane, StraightLane
 
     lo = 0.0 if s_from is None else max(0.0, s_from)
@@ -158,12 +171,29 @@ def sample_lane(lane, index: tuple, s_from: float | None = None, s_to: float | N
         hi = min(float(lane.length), lo + step_m)
         lo = max(0.0, hi - step_m)
     if type(lane) in (StraightLane, CircularLane):
-        s = np.append(np.arange(lo, hi, step_m), hi)
-    else:
-        dense_s = np.append(np.arange(lo, hi, step_m / 8), hi)
-        arc = polyline_lengths(_positions(lane, dense_s, np.zeros_like(dense_s)))
-        stations = np.append(np.arange(0.0, arc[-1], step_m), arc[-1])
-        s = np.interp(stations, arc, dense_s)
+        return np.append(np.arange(lo, hi, step_m), hi)
+    dense_s = np.append(np.arange(lo, hi, step_m / 8), hi)
+    arc = polyline_lengths(_positions(lane, dense_s, np.zeros_like(dense_s)))
+    stations = np.append(np.arange(0.0, arc[-1], step_m), arc[-1])
+    return np.interp(stations, arc, dense_s)
+
+
+def lane_centre(lane, s_from: float | None = None, s_to: float | None = None,
+                step_m: float = LANE_RESOLUTION_M) -> np.ndarray:
+    """(N, 2) [m] world frame: the centreline of `sample_lane(lane, ..., s_from, s_to, step_m)`, without its borders."""
+    s = _stations(lane, s_from, s_to, step_m)
+    return hw_to_world_xy(_positions(lane, s, np.zeros_like(s)))
+
+
+def sample_lane(lane, index: tuple, s_from: float | None = None, s_to: float | None = None,
+                step_m: float = LANE_RESOLUTION_M) -> LaneSample:
+    """Sample a highway-env lane every `step_m` of arc length between s_from and s_to (default: whole lane).
+
+    StraightLane and CircularLane are parametrized by arc length already; for the others (SineLane,
+    PolyLane, ...) the longitudinal coordinate is not arc length, so the centreline is traced densely
+    first and the samples are placed every `step_m` along it.
+    """
+    s = _stations(lane, s_from, s_to, step_m)
     half = np.array([lane.width_at(si) for si in s]) / 2.0
     # highway-env's lateral axis points right of travel: -half is the left border
     return LaneSample(index, s, hw_to_world_xy(_positions(lane, s, np.zeros_like(s))),
@@ -178,26 +208,31 @@ class _LaneCache:
         self._samples: dict[tuple, LaneSample] = {}
 
     def lanes(self, network, position_hw: np.ndarray) -> list[LaneSample]:
+        return [self.sample(network, (_from, _to, _id), lane, position_hw)
+                for _from, to_dict in network.graph.items() for _to, lanes in to_dict.items()
+                for _id, lane in enumerate(lanes)]
+
+    def sample(self, network, index: tuple, lane, position_hw: np.ndarray) -> LaneSample:
+        """The lane's sample: the whole lane (cached), or for a long lane the stretch around position_hw."""
         if network is not self._network:
             self._network, self._samples = network, {}
-        out = []
-        for _from, to_dict in network.graph.items():
-            for _to, lanes in to_dict.items():
-                for _id, lane in enumerate(lanes):
-                    idx = (_from, _to, _id)
-                    if lane.length > LONG_LANE_M:
-                        s0 = lane.local_coordinates(position_hw)[0]
-                        reach = WINDOW_AHEAD_M + WINDOW_HALF_WIDTH_M + 10.0
-                        out.append(sample_lane(lane, idx, s0 - reach, s0 + reach))
-                    else:
-                        if idx not in self._samples:
-                            self._samples[idx] = sample_lane(lane, idx)
-                        out.append(self._samples[idx])
-        return out
+        if lane.length > LONG_LANE_M:
+            s0 = lane.local_coordinates(position_hw)[0]
+            reach = WINDOW_AHEAD_M + WINDOW_HALF_WIDTH_M + 10.0
+            return sample_lane(lane, index, s0 - reach, s0 + reach)
+        if index not in self._samples:
+            self._samples[index] = sample_lane(lane, index)
+        return self._samples[index]
 
 
 def _inside_window(xy: np.ndarray) -> np.ndarray:
     return (np.abs(xy[:, 0]) <= WINDOW_HALF_WIDTH_M) & (xy[:, 1] <= WINDOW_AHEAD_M) & (xy[:, 1] >= -WINDOW_BEHIND_M)
+
+
+def _agent_near_window(xy: np.ndarray) -> np.ndarray:
+    """(...,) bool: agent-frame positions (..., 2) within AGENT_MARGIN_M of the Scene window."""
+    return ((np.abs(xy[..., 0]) <= WINDOW_HALF_WIDTH_M + AGENT_MARGIN_M)
+            & (-WINDOW_BEHIND_M - AGENT_MARGIN_M <= xy[..., 1]) & (xy[..., 1] <= WINDOW_AHEAD_M + AGENT_MARGIN_M))
 
 
 def _runs(mask: np.ndarray) -> list[slice]:
@@ -225,21 +260,22 @@ def _ring(coords) -> np.ndarray:
     return arr[:-1] if len(arr) > 1 and np.allclose(arr[0], arr[-1]) else arr
 
 
+def _footprint(left: np.ndarray, right: np.ndarray):
+    """A lane's footprint from its borders (N, 2) (any one frame) as a valid shapely geometry; None below 2 samples."""
+    ring = np.concatenate([left, right[::-1]])
+    if len(ring) < 4:
+        return None
+    poly = Polygon(ring)
+    return poly if poly.is_valid else shapely.make_valid(poly)
+
+
 def _drivable(samples: list[LaneSample], pose: Pose) -> MapLayers:
     window = box(-WINDOW_HALF_WIDTH_M, -WINDOW_BEHIND_M, WINDOW_HALF_WIDTH_M, WINDOW_AHEAD_M)
     polys = []
     for sample in samples:
-        left = world_to_agent(sample.left, pose)
-        right = world_to_agent(sample.right, pose)
-        ring = np.concatenate([left, right[::-1]])
-        if len(ring) < 4:
-            continue
-        poly = Polygon(ring)
-        if not poly.is_valid:
-            poly = shapely.make_valid(poly)
-        if poly.intersects(window):
-            # straight stretches collapse to a few vertices (2 cm tolerance), which makes the union cheap
-            polys.append(shapely.simplify(poly, 0.02))
+        poly = _footprint(world_to_agent(sample.left, pose), world_to_agent(sample.right, pose))
+        if poly is not None and poly.intersects(window):
+            polys.append(shapely.simplify(poly, FOOTPRINT_SIMPLIFY_M))
     if not polys:
         return MapLayers()
     area = shapely.union_all(polys).intersection(window)
@@ -269,7 +305,8 @@ class SceneTracker:
     """Follows one highway-env environment: records every object's state, builds Scenes for any vehicle.
 
     Call `observe()` once after each reset and step (it is cheap when called twice at the same time),
-    then `scene(vehicle)` for the ego (default) or any other vehicle of the road.
+    then `scene(vehicle)` for the ego (default) or any other vehicle of the road, or `frame(vehicle)` for its
+    light TraceFrame (what the closed-loop metrics need, without a Scene).
     """
 
     def __init__(self, env, backfill: bool = True) -> None:
@@ -277,6 +314,7 @@ class SceneTracker:
         self.backfill = backfill
         self.history = History()
         self._lanes = _LaneCache()
+        self._geometry: _RoadGeometry | None = None  # world-frame lanes of the current network, for `frame`
         self._tokens: dict[object, int] = {}
         self._last_t: float | None = None
 
@@ -307,10 +345,22 @@ class SceneTracker:
 
     def scene(self, vehicle=None) -> Scene:
         u = self.env.unwrapped
-        vehicle = vehicle if vehicle is not None else u.vehicle
-        if vehicle is None:
-            raise ValueError("SceneTracker.scene: the environment has no controlled vehicle; reset it first")
+        vehicle = self._vehicle(vehicle, "scene")
         return vehicle_scene(u.road, vehicle, self.history, sim_time_s(u), self.token_of, self._lanes)
+
+    def frame(self, vehicle=None) -> TraceFrame:
+        """The TraceFrame of the ego (default) or any vehicle now: `simeval.nuplan.scene_frame(self.scene(vehicle))`
+        without building the Scene (no history, raster window or map polygons), for the metrics at every step."""
+        road = self.env.unwrapped.road
+        vehicle = self._vehicle(vehicle, "frame")
+        self._geometry = _RoadGeometry.of(road.network, self._geometry)
+        return vehicle_frame(road, vehicle, self.token_of, self._geometry, self._lanes)
+
+    def _vehicle(self, vehicle, caller: str):
+        vehicle = vehicle if vehicle is not None else self.env.unwrapped.vehicle
+        if vehicle is None:
+            raise ValueError(f"SceneTracker.{caller}: the environment has no controlled vehicle; reset it first")
+        return vehicle
 
 
 def vehicle_scene(road, vehicle, history: History | None = None, now_s: float = 0.0, token_of=None,
@@ -323,9 +373,8 @@ def vehicle_scene(road, vehicle, history: History | None = None, now_s: float = 
     samples = (lane_cache or _LaneCache()).lanes(network, vehicle.position)
 
     past_w, past_yaw_w = history.past(token_of(vehicle), now_s)
-    accel = float((getattr(vehicle, "action", None) or {}).get("acceleration", 0.0))
     target = TargetAgent(
-        category=category_of(vehicle), speed_mps=float(vehicle.speed), accel_mps2=accel,
+        category=category_of(vehicle), speed_mps=float(vehicle.speed), accel_mps2=accel_mps2(vehicle),
         yaw_rate_radps=yaw_rate_radps(vehicle), length_m=float(vehicle.LENGTH), width_m=float(vehicle.WIDTH),
         past_xy=world_to_agent(past_w, pose).reshape(-1, 2), past_yaw_rad=np.atleast_1d(yaw_world_to_agent(past_yaw_w, pose)),
     )
@@ -338,7 +387,7 @@ def vehicle_scene(road, vehicle, history: History | None = None, now_s: float = 
         if obj is vehicle:
             continue
         xy = world_to_agent(hw_to_world_xy(obj.position), pose)
-        if not (abs(xy[0]) <= WINDOW_HALF_WIDTH_M + 10 and -WINDOW_BEHIND_M - 10 <= xy[1] <= WINDOW_AHEAD_M + 10):
+        if not _agent_near_window(xy):
             continue
         p_xy, p_yaw = history.past(token_of(obj), now_s)
         agents.append(OtherAgent(
@@ -351,24 +400,156 @@ def vehicle_scene(road, vehicle, history: History | None = None, now_s: float = 
                  nearby_lanes=tuple(nearby), agents=tuple(agents), map=_drivable(samples, pose))
 
 
-def _current_and_outgoing(network, vehicle, pose: Pose) -> tuple[Lane | None, list[Lane]]:
+def _successors(network, index: tuple, lane) -> list[tuple[tuple, object]]:
+    """(index, lane) of the lanes continuing `lane` (at `index`): those starting within max(1.5 m, half its width)
+    of its end."""
+    end = lane.position(lane.length, 0.0)
+    _from, _to, _ = index
+    return [((_to, nxt, k), cand) for nxt, lanes in network.graph.get(_to, {}).items() for k, cand in enumerate(lanes)
+            if np.linalg.norm(cand.position(0.0, 0.0) - end) <= max(1.5, lane.width_at(lane.length) / 2)]
+
+
+def _current_s(network, vehicle) -> tuple[tuple, object, float] | None:
+    """(lane index, lane, longitudinal coordinate [m] of the vehicle on it), None without a lane."""
     index = getattr(vehicle, "lane_index", None)
     if index is None:
-        return None, []
+        return None
     lane = network.get_lane(index)
-    s0 = lane.local_coordinates(vehicle.position)[0]
+    return index, lane, float(lane.local_coordinates(vehicle.position)[0])
+
+
+def _current_and_outgoing(network, vehicle, pose: Pose) -> tuple[Lane | None, list[Lane]]:
+    on_lane = _current_s(network, vehicle)
+    if on_lane is None:
+        return None, []
+    index, lane, s0 = on_lane
     cur = sample_lane(lane, index, s0 - WINDOW_BEHIND_M, s0 + WINDOW_AHEAD_M)
     current = Lane(cur.token, world_to_agent(cur.centre, pose)) if len(cur.centre) >= 2 else None
     outgoing: list[Lane] = []
     if lane.length - s0 > OUTGOING_LOOKAHEAD_M:
         return current, outgoing
-    end = lane.position(lane.length, 0.0)
-    _from, _to, _ = index
-    for nxt, lanes in network.graph.get(_to, {}).items():
-        for k, cand in enumerate(lanes):
-            if np.linalg.norm(cand.position(0.0, 0.0) - end) > max(1.5, lane.width_at(lane.length) / 2):
-                continue
-            smp = sample_lane(cand, (_to, nxt, k), 0.0, OUTGOING_LOOKAHEAD_M)
-            if len(smp.centre) >= 2:
-                outgoing.append(Lane(smp.token, world_to_agent(smp.centre, pose)))
+    for idx, cand in _successors(network, index, lane):
+        smp = sample_lane(cand, idx, 0.0, OUTGOING_LOOKAHEAD_M)
+        if len(smp.centre) >= 2:
+            outgoing.append(Lane(smp.token, world_to_agent(smp.centre, pose)))
     return current, outgoing
+
+
+# ---------------------------------------------------------------- light frames (no Scene)
+
+
+class _RoadGeometry:
+    """A road network's lanes as world-frame shapely geometry, built once per network (highway-env builds a new
+    one at each reset; its lanes do not move within an episode): each lane's centreline and simeval lane polygon
+    (the centreline buffered by LANE_HALF_WIDTH_M with flat ends, simeval.nuplan's deviation 1) and the drivable
+    area (the union of the lanes' simplified footprints, as a Scene's map). A StraightLane is sampled at its two ends
+    only: the same line as a Scene's 1 m samples, without a 10 km lane's 10 000 vertices in every distance query.
+    """
+
+    def __init__(self, network) -> None:
+        from highway_env.road.lane import StraightLane
+
+        self.network = network
+        self.indices = [(_from, _to, _id) for _from, to_dict in network.graph.items() for _to, lanes in to_dict.items()
+                        for _id in range(len(lanes))]
+        self.order = {idx: k for k, idx in enumerate(self.indices)}
+        samples = []
+        for idx in self.indices:
+            lane = network.get_lane(idx)
+            straight = type(lane) is StraightLane  # SineLane is a StraightLane subclass, and curved
+            samples.append(sample_lane(lane, idx, step_m=float(lane.length) if straight else LANE_RESOLUTION_M))
+        self.centrelines = np.array([shapely.LineString(smp.centre) for smp in samples], dtype=object)
+        self.polygons = shapely.buffer(self.centrelines, LANE_HALF_WIDTH_M, cap_style="flat")
+        shapely.prepare(self.polygons)
+        footprints = [f for f in (_footprint(smp.left, smp.right) for smp in samples) if f is not None]
+        area = shapely.union_all([shapely.simplify(f, FOOTPRINT_SIMPLIFY_M) for f in footprints]) if footprints else None
+        self.drivable = None if area is None or area.is_empty else area
+        if self.drivable is not None:
+            shapely.prepare(self.drivable)
+
+    @classmethod
+    def of(cls, network, cached: _RoadGeometry | None = None) -> _RoadGeometry:
+        """`cached` when it is this network's, else the network's geometry built anew."""
+        return cached if cached is not None and cached.network is network else cls(network)
+
+    def corner_distances_m(self, corners: np.ndarray) -> np.ndarray:
+        """(4,) [m] distance of each corner (4, 2) to the drivable area: 0 inside, inf without one."""
+        return np.full(4, np.inf) if self.drivable is None else shapely.distance(shapely.points(corners), self.drivable)
+
+    def ego_lanes(self, centre_xy: np.ndarray, corners: np.ndarray, corner_in_drivable: np.ndarray,
+                  current: tuple | None, successors: list[tuple]) -> tuple[bool, tuple | None]:
+        """(the ego box is within one lane, the index of the lane containing its centre or None), by
+        simeval.nuplan's rule for a Scene (deviations 1-2): all corners (that lie in the drivable area) in one lane,
+        or each in the current lane or in one of its `successors` (given only near the current lane's end); the
+        current lane contains the centre first, else the nearest centreline among the successors, then all lanes."""
+        if not self.indices:
+            return False, None
+        inside = shapely.intersects_xy(self.polygons[:, None], corners[None, :, 0], corners[None, :, 1])  # (M, 4)
+        inside &= corner_in_drivable[None]
+        within = bool(inside.all(axis=1).any())
+        if not within and current is not None:
+            cur = inside[self.order[current]]
+            within = any(bool((cur | inside[self.order[nxt]]).all()) for nxt in successors)
+        holds = shapely.intersects_xy(self.polygons, centre_xy[0], centre_xy[1])  # (M,)
+        if current is not None and holds[self.order[current]]:
+            return within, current
+        d = shapely.distance(self.centrelines, shapely.Point(centre_xy))  # (M,)
+        candidates = list(successors) + self.indices  # a Scene's candidate order: outgoing lanes, then nearby ones
+        held = [(float(d[self.order[idx]]), k, idx) for k, idx in enumerate(candidates) if holds[self.order[idx]]]
+        return within, (min(held)[2] if held else None)
+
+
+def _tracks(road, vehicle, pose: Pose, token_of) -> TrackBoxes:
+    """Every road user but `vehicle` a Scene seen from it would hold (near its window), world frame."""
+    objs = [obj for obj in list(road.vehicles) + list(road.objects) if obj is not vehicle]
+    if not objs:
+        return TrackBoxes()
+    xy = hw_to_world_xy(np.array([obj.position for obj in objs], dtype=np.float64))  # (K, 2)
+    near = np.flatnonzero(_agent_near_window(world_to_agent(xy, pose)))
+    objs = [objs[k] for k in near]
+    state = np.array([(obj.heading, obj.speed, obj.LENGTH, obj.WIDTH) for obj in objs], dtype=np.float64).reshape(-1, 4)
+    yaw, speed = np.atleast_1d(hw_to_world_yaw(state[:, 0])), state[:, 1]
+    return TrackBoxes(tokens=tuple(str(token_of(obj)) for obj in objs), categories=tuple(category_of(o) for o in objs),
+                      xy_m=xy[near], yaw_rad=yaw, length_m=state[:, 2], width_m=state[:, 3],
+                      velocity_mps=speed[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], axis=1))
+
+
+def vehicle_frame(road, vehicle, token_of=None, geometry: _RoadGeometry | None = None,
+                  lane_cache: _LaneCache | None = None) -> TraceFrame:
+    """The TraceFrame of `vehicle` on a highway-env `road`, without a Scene: equal (to float rounding) to
+    `simeval.nuplan.scene_frame(vehicle_scene(road, vehicle, ...))`. Its lane centreline is the one the Scene would
+    hold: the current lane's or a successor's stretch as `_current_and_outgoing` samples it, or for another lane its
+    piece inside the Scene window (from `lane_cache`'s sample, "#k"-suffixed tokens included)."""
+    token_of = token_of or (lambda obj: id(obj))
+    network = road.network
+    geometry = _RoadGeometry.of(network, geometry)
+    pose = vehicle_pose(vehicle)
+    xy = np.array([pose.x_m, pose.y_m])
+    length, width = float(vehicle.LENGTH), float(vehicle.WIDTH)
+    corners = box_corners(xy, pose.yaw_rad, length, width)  # (4, 2) front-left, rear-left, rear-right, front-right
+    dist = geometry.corner_distances_m(corners)
+    on_lane = _current_s(network, vehicle)
+    current, successors, current_xy = None, [], None
+    if on_lane is not None:
+        current, lane, s0 = on_lane
+        current_xy = lane_centre(lane, s0 - WINDOW_BEHIND_M, s0 + WINDOW_AHEAD_M)  # as the Scene's current lane
+        if lane.length - s0 <= OUTGOING_LOOKAHEAD_M:
+            successors = [idx for idx, _ in _successors(network, current, lane)]
+    within, centre_index = geometry.ego_lanes(xy, corners, dist <= 0.0, current, successors)
+    lane_tok, lane_xy = None, None
+    if centre_index is not None and centre_index == current:
+        lane_tok, lane_xy = lane_token(current), current_xy
+    elif centre_index in successors:
+        lane_tok = lane_token(centre_index)
+        lane_xy = lane_centre(network.get_lane(centre_index), 0.0, OUTGOING_LOOKAHEAD_M)  # as a Scene's outgoing lane
+    elif centre_index is not None:
+        sample = (lane_cache or _LaneCache()).sample(network, centre_index, network.get_lane(centre_index),
+                                                     vehicle.position)
+        piece = min(_window_lanes(sample, pose), key=lambda ln: shapely.LineString(ln.points).distance(shapely.Point(0, 0)))
+        lane_tok, lane_xy = piece.token, agent_to_world(piece.points, pose)
+    return TraceFrame(
+        ego_length_m=length, ego_width_m=width, ego_xy_m=xy, ego_yaw_rad=pose.yaw_rad,
+        ego_speed_mps=float(vehicle.speed), ego_accel_mps2=accel_mps2(vehicle),
+        ego_yaw_rate_radps=yaw_rate_radps(vehicle), tracks=_tracks(road, vehicle, pose, token_of),
+        ego_corner_drivable_distance_m=dist, ego_within_one_lane=within, ego_lane_token=lane_tok, ego_lane_xy_m=lane_xy,
+        current_lane_heading_rad=None if current_xy is None else lane_heading_rad(current_xy, xy))

@@ -13,10 +13,13 @@ from pathlib import Path
 from predictors.kinds import KINDS as TRAINABLE
 from predictors.kinds import PROFILE_NAMES
 from predictors.trajectory_sets import EPSILON_TO_MODES
+from scenarios.embedded.generate import GENERATED_VERSIONS, MINI_VERSION
+from scenarios.embedded.generate import VERSION as GENERATED_VERSION
 from scenarios.highway.envs import ACTION_SPACES, ENV_NAMES
 from scenarios.nuscenes_format import SPLITS
 from simeval.app.policy import SELECT_STRATEGIES
 from simeval.errors import UserError
+from simeval.gym.replay import AGENT_MODES, EPISODE_S, MOVING_M, START_SPACING_S, STARTS_PER_SCENE, TARGETS_PER_START
 from simeval.paths import cache_dir
 from simeval.predictor import names as predictor_names
 
@@ -33,6 +36,27 @@ def _dataset_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("dataset (default: the embedded nuScenes-format dataset, generated on first use)")
     g.add_argument("--dataroot", metavar="DIR", help="nuScenes root folder holding v1.0-*/ and maps/ (with the v1.3 map expansion)")
     g.add_argument("--version", metavar="V", help="nuScenes version folder: v1.0-mini or v1.0-trainval (default: the one found in --dataroot)")
+
+
+def _closed_loop_options(p: argparse.ArgumentParser) -> None:
+    """The options `simeval highway` and `simeval replay` share."""
+    p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder instead of the cached default")
+    p.add_argument("--select", nargs="+", default=["argmax"], choices=SELECT_STRATEGIES, metavar="STRATEGY",
+                   help="how the model's mode is chosen at each replanning step, one table row each: argmax (default), "
+                   "hysteresis (keep the current mode unless another is more probable by --margin), expected "
+                   "(probability-weighted mean of the --top-k modes), safe (the --top-k modes re-ranked by collision, "
+                   "drivable area and TTC along their plans)")
+    p.add_argument("--replan-hz", type=float, default=2.0, metavar="HZ",
+                   help="replanning rate of the model; the plan is tracked at every 0.1 s step (default 2; must divide 10)")
+    p.add_argument("--margin", type=float, default=0.1, metavar="P", help="hysteresis margin in probability (default 0.1)")
+    p.add_argument("--top-k", type=int, default=5, metavar="K", help="modes averaged by expected / re-ranked by safe (default 5)")
+    p.add_argument("--video", metavar="DIR", help="write one mp4 per episode into DIR")
+    p.add_argument("--workers", type=int, default=DEFAULT_WORKERS, metavar="N",
+                   help=f"episodes run in N parallel processes, same results as serial (default {DEFAULT_WORKERS}: the CPU cores, at most 4)")
+    p.add_argument("--out", metavar="DIR", help="output folder for episodes.jsonl, run.json and the summary (default runs/<timestamp>)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out, skipping finished episodes")
+    p.add_argument("--overwrite", action="store_true", help="replace the results an earlier run left in --out")
+    p.add_argument("--retry-errors", action="store_true", help="with --resume: run again the episodes that recorded an error")
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -67,38 +91,49 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--open-loop-only", action="store_true", help="skip the closed-loop nuScenes-replay table")
     p.add_argument("--overwrite", action="store_true", help="replace the results an earlier run left in --out")
 
-    p = sub.add_parser("highway", help="closed-loop episodes in highway-env: collisions, off-road, progress",
-                       description="Drive a predictor as a policy in highway-env and report collisions, off-road driving, "
-                       "progress, speed and time to collision per episode, beside the idm and cv baselines on the same seeds.")
-    p.add_argument("--episodes", type=int, default=50, metavar="N", help="episodes per policy (default 50)")
+    p = sub.add_parser("highway", help="closed-loop episodes in highway-env, scored with nuPlan's closed-loop score",
+                       description="Drive a predictor as a policy in highway-env beside baselines on the same seeds, and score "
+                       "every episode with nuPlan's closed-loop score (collisions, drivable area, driving direction, progress "
+                       "against highway-env's IDM driving the same seed, TTC, speed limit, comfort).")
     p.add_argument("--env", default="highway-fast-v0", choices=ENV_NAMES, help="highway-env environment (default highway-fast-v0)")
     p.add_argument("--model", default="joint", metavar="MODEL", help=_model_help(", idm") + "; driven as the policy (default joint)")
     p.add_argument("--baselines", nargs="*", default=["idm", "cv"], metavar="NAME",
                    help="baselines driven on the same seeds (default idm cv; lane-cv and lane-idm follow the lane "
                         "centreline through the same tracker as the model: the harness without a learned predictor)")
-    p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder instead of the cached default")
+    p.add_argument("--episodes", type=int, default=50, metavar="N", help="episodes per policy (default 50)")
     p.add_argument("--action", default="continuous", choices=ACTION_SPACES, help="action space the policy drives through (default continuous)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the first episode; episode i uses S + i (default 0)")
-    p.add_argument("--video", metavar="DIR", help="write one mp4 per episode into DIR")
-    p.add_argument("--workers", type=int, default=DEFAULT_WORKERS, metavar="N",
-                   help=f"episodes run in N parallel processes, same results as serial (default {DEFAULT_WORKERS}: the CPU cores, at most 4)")
-    p.add_argument("--out", metavar="DIR", help="output folder for episodes.jsonl and the summary (default runs/<timestamp>)")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out, skipping finished episodes")
-    p.add_argument("--overwrite", action="store_true", help="replace the results an earlier run left in --out")
-    p.add_argument("--retry-errors", action="store_true", help="with --resume: run again the episodes that recorded an error")
-    p.add_argument("--select", nargs="+", default=["argmax"], choices=SELECT_STRATEGIES, metavar="STRATEGY",
-                   help="how the model's mode is chosen at each replanning step, one table row each: argmax (default), "
-                   "hysteresis (keep the current mode unless another is more probable by --margin), expected "
-                   "(probability-weighted mean of the --top-k modes), safe (the --top-k modes re-ranked by collision, "
-                   "drivable area and TTC along their plans)")
-    p.add_argument("--replan-hz", type=float, default=2.0, metavar="HZ",
-                   help="replanning rate of the model; the plan is tracked at every 0.1 s step (default 2; must divide 10)")
-    p.add_argument("--margin", type=float, default=0.1, metavar="P", help="hysteresis margin in probability (default 0.1)")
-    p.add_argument("--top-k", type=int, default=5, metavar="K", help="modes averaged by expected / re-ranked by safe (default 5)")
+    _closed_loop_options(p)
+
+    p = sub.add_parser("replay", help="closed-loop nuScenes log replay, scored with nuPlan's closed-loop score",
+                       description="Drive a predictor as a policy in nuScenes log replay (simeval/NuScenesReplay-v0) beside "
+                       "baselines on the same episodes, and score every episode with nuPlan's closed-loop score against the "
+                       "logged ego. Episodes: per scene of the split, the target vehicles (a prediction token whose agent "
+                       f"drives at least {MOVING_M:g} m in its logged 6 s and has a velocity estimate) at {STARTS_PER_SCENE} "
+                       f"start times ({START_SPACING_S:g} s apart from the second keyframe), at most {TARGETS_PER_START} "
+                       "per start time, nearest to the data-collection car first; each lasts --horizon or the rest of its log. "
+                       "The data-collection car (ego_pose) is an obstacle like any logged agent; collisions are recorded "
+                       "and the episode goes on.")
+    p.add_argument("--model", default="joint", metavar="MODEL", help=_model_help() + "; driven as the policy (default joint)")
+    p.add_argument("--baselines", nargs="*", default=["log", "lane-idm", "cv"], metavar="NAME",
+                   help="baselines driven on the same episodes (default log lane-idm cv; log follows the logged ego "
+                        "through the same tracker: the expert, its distance to the log is the tracker's error)")
+    _dataset_options(p)
+    p.add_argument("--split", choices=SPLITS, help="challenge split (default val; mini_val on v1.0-mini)")
+    p.add_argument("--agents", default="log", choices=AGENT_MODES,
+                   help="the other road users: log (replay their log, nuPlan's CLS-NR) or idm (vehicles follow their logged "
+                        "paths with IDM behind whatever is ahead, nuPlan's CLS-R) (default log)")
+    p.add_argument("--episodes", type=int, metavar="N", help="run a seeded sample of N episodes of the set (default: all of them)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the --episodes sample (default 0)")
+    p.add_argument("--horizon", type=float, default=EPISODE_S, metavar="SECONDS",
+                   help=f"episode length, cut to the ego's remaining log (default {EPISODE_S:g})")
+    _closed_loop_options(p)
 
     p = sub.add_parser("train", help="train an image, text, text-discrete or joint predictor",
-                       description="Train a CoverNet-style predictor on a nuScenes(-format) training split; the best model "
-                       "by validation loss is kept as safetensors plus a JSON config.")
+                       description="Train a CoverNet-style predictor on a nuScenes(-format) training split (train; on "
+                       "v1.0-mini mini_train less a held-out share of its scenes) and keep the epoch of least loss on the "
+                       "selection split (train_val; on v1.0-mini that held-out share) as safetensors plus a JSON config; "
+                       "`simeval nuscenes` reports on a third split (val, mini_val).")
     p.add_argument("--model", required=True, choices=TRAINABLE, help="model to train")
     _dataset_options(p)
     p.add_argument("--profile", default="default", choices=PROFILE_NAMES, help="default: sized for a 2-core CPU; paper: the paper's settings (GPU)")
@@ -111,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--text-encoder", metavar="NAME", help="BERT-style text encoder: all-MiniLM-L6-v2 (offline), distilbert-base-uncased "
                    "or a local folder (default from the profile)")
     p.add_argument("--max-train", type=int, metavar="N", help="train on a seeded subset of N training samples (default from the profile)")
-    p.add_argument("--max-val", type=int, metavar="N", help="validate on a seeded subset of N validation samples (default from the profile)")
+    p.add_argument("--max-val", type=int, metavar="N", help="select the best epoch on a seeded subset of N samples of the selection split (default from the profile)")
     p.add_argument("--epochs", type=int, metavar="N", help="training epochs (default from the profile)")
     p.add_argument("--batch-size", type=int, metavar="B", help="batch size (default from the profile)")
     p.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default cpu)")
@@ -128,6 +163,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", required=True, metavar="DIR", help="dataroot to write (an empty or new folder)")
     g.add_argument("--overwrite", action="store_true", help="write into a non-empty folder, replacing the files generated there")
     g.add_argument("--scenes", type=int, metavar="N", help="number of scenes (default: the embedded default's size)")
+    g.add_argument("--version", default=GENERATED_VERSION, choices=GENERATED_VERSIONS,
+                   help=f"{GENERATED_VERSION}: every scene in the tables; {MINI_VERSION}: the ten official mini scenes in "
+                   "the tables and every scene in the split file, as in the real mini download "
+                   f"(default {GENERATED_VERSION})")
     g.add_argument("--seed", type=int, default=0, metavar="S", help="random seed; the same seed writes byte-identical files (default 0)")
     g.add_argument("--workers", type=int, default=DEFAULT_WORKERS, metavar="N",
                    help=f"simulate logs in N processes, same bytes as serial (default {DEFAULT_WORKERS}: the CPU cores, at most 4)")
@@ -159,6 +198,8 @@ def _command(name: str):
         from simeval.app.commands import nuscenes as command
     elif name == "highway":
         from simeval.app.commands import highway as command
+    elif name == "replay":
+        from simeval.app.commands import replay as command
     elif name == "train":
         from simeval.app.commands import train as command
     elif name == "data":

@@ -1,7 +1,8 @@
-"""Closed-loop episodes: drive a policy through one highway-env or nuScenes-replay episode and score it.
+"""Closed-loop highway-env episodes: drive a policy through one episode and score it.
 
-One episode is described by an `EpisodeSpec` (highway-env) or a replay token; the result is a JSON-ready row
-of `simeval.closed_loop.EpisodeMetrics` fields (or an `error`). `write_video` keeps the frames as mp4.
+One episode is described by an `EpisodeSpec`; `EpisodeSpec.run()` gives a JSON-ready row of
+`simeval.closed_loop.EpisodeMetrics` fields (or an `error`). `row_key` tells rows apart for every kind of
+episode (simeval.app.replay's too). `write_video` keeps the frames as mp4.
 """
 from __future__ import annotations
 
@@ -10,13 +11,11 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-from tqdm import tqdm
 
-from scenarios.highway import SceneTracker, ego_to_idm, make_env
-from simeval.app.policy import PredictorPolicy
+from scenarios.highway import SceneTracker, ego_to_idm, make_env, vehicle_pose, yaw_rate_radps
+from simeval.app.policy import EgoState, PredictorPolicy
 from simeval.app.zoo import load_predictor
-from simeval.closed_loop import EpisodeMetrics, MetricsAccumulator, row_label, summarize
-from simeval.gym.replay import NuScenesReplay, replay_starts
+from simeval.closed_loop import EpisodeMetrics, MetricsAccumulator, row_label
 
 
 @dataclass(frozen=True)
@@ -49,8 +48,13 @@ class EpisodeSpec:
         return None if self.policy == "idm" else self.select
 
     @property
-    def key(self) -> tuple:
-        return (self.policy, self.env, self.action, self.seed, self.row_select)
+    def header(self) -> dict[str, Any]:
+        """The fields of the episode's row that tell it apart from every other row."""
+        return {"policy": self.policy, "env": self.env, "action": self.action, "seed": self.seed,
+                "select": self.row_select}
+
+    def run(self) -> dict[str, Any]:
+        return run_highway_episode(self)
 
     @property
     def label(self) -> str:
@@ -58,10 +62,14 @@ class EpisodeSpec:
         return row_label(self.policy, self.row_select)
 
 
+KEY_FIELDS = ("policy", "env", "action", "seed", "select", "agents", "token")  # a row's identity (row_key)
+
+
 def row_key(row: dict[str, Any]) -> tuple:
-    """The key of an episode row, as EpisodeSpec.key (rows written before `select` existed are argmax rows)."""
+    """The identity of an episode row or of a spec's `header` (rows written before `select` existed are argmax
+    rows; fields a kind of episode does not have are None)."""
     select = row.get("select", None if row["policy"] == "idm" else "argmax")
-    return (row["policy"], row["env"], row["action"], row["seed"], select)
+    return tuple(select if k == "select" else row.get(k) for k in KEY_FIELDS)
 
 
 def make_policy(spec: EpisodeSpec, env):
@@ -82,8 +90,7 @@ def run_highway_episode(spec: EpisodeSpec) -> dict[str, Any]:
     Rows of the `safe` strategy also hold `override_share`: the share of replanning steps where it did not take
     the arg-max mode. Deterministic for a spec: the same spec gives the same row.
     """
-    row: dict[str, Any] = {"policy": spec.policy, "env": spec.env, "action": spec.action, "seed": spec.seed,
-                           "select": spec.row_select}
+    row: dict[str, Any] = dict(spec.header)
     try:
         metrics, policy = _highway_episode(spec)
         row.update(asdict(metrics))
@@ -96,6 +103,35 @@ def run_highway_episode(spec: EpisodeSpec) -> dict[str, Any]:
     return row
 
 
+_EXPERT_PATHS: dict[tuple[str, int, int | None], np.ndarray] = {}
+
+
+def highway_expert_path(env_name: str, seed: int, max_steps: int | None = None) -> np.ndarray:
+    """(T + 1, 2) [m] world frame: where the ego drives when highway-env's IDM / MOBIL drives it from the same seed,
+    at every 0.1 s step: the expert of nuPlan's progress metrics in highway-env (the log is it in replay).
+    Computed once per process and (env, seed, max_steps)."""
+    key = (env_name, seed, max_steps)
+    if key not in _EXPERT_PATHS:
+        env = make_env(env_name)
+        try:
+            env.reset(seed=seed)
+            ego_to_idm(env)
+            u = env.unwrapped
+            pose = vehicle_pose(u.vehicle)
+            path = [(pose.x_m, pose.y_m)]
+            neutral = np.zeros(env.action_space.shape, dtype=np.float32)
+            for _ in range(max_steps or 10**6):
+                _, _, terminated, truncated, _ = env.step(neutral)
+                pose = vehicle_pose(u.vehicle)
+                path.append((pose.x_m, pose.y_m))
+                if terminated or truncated:
+                    break
+        finally:
+            env.close()
+        _EXPERT_PATHS[key] = np.array(path)
+    return _EXPERT_PATHS[key]
+
+
 def _highway_episode(spec: EpisodeSpec):
     env = make_env(spec.env, action=spec.action, render_mode="rgb_array" if spec.video_dir else None)
     try:
@@ -104,7 +140,8 @@ def _highway_episode(spec: EpisodeSpec):
         if policy is None:
             ego_to_idm(env)
         frames: list[np.ndarray] | None = [] if spec.video_dir else None
-        metrics = drive_highway(env, policy, max_steps=spec.max_steps, frames=frames)
+        metrics = drive_highway(env, policy, max_steps=spec.max_steps, frames=frames,
+                                expert_xy_m=highway_expert_path(spec.env, spec.seed, spec.max_steps))
         if frames:
             name = spec.label.replace("[", "-").replace("]", "")
             write_video(Path(spec.video_dir) / f"{name}_{spec.env}_{spec.seed}.mp4", frames,
@@ -114,12 +151,17 @@ def _highway_episode(spec: EpisodeSpec):
         env.close()
 
 
-def drive_highway(env, policy, max_steps: int | None = None, frames: list | None = None) -> EpisodeMetrics:
+def drive_highway(env, policy, max_steps: int | None = None, frames: list | None = None,
+                  expert_xy_m: np.ndarray | None = None) -> EpisodeMetrics:
     """Drive a reset highway-env environment until it terminates or truncates; returns the episode's metrics.
 
     policy: anything with reset() and act(scene) -> action (a PredictorPolicy), or None to send a neutral
-    action (for an ego already handed to IDM with `scenarios.highway.ego_to_idm`).
+    action (for an ego already handed to IDM with `scenarios.highway.ego_to_idm`). A policy with a
+    `replans_next` property gets the full Scene only at the steps where it is True and an
+    `simeval.app.policy.EgoState` between; the metrics read the light `SceneTracker.frame()` at every step.
     frames: a list to append the env's rgb_array frames to (the env must render rgb_array), or None.
+    expert_xy_m: (M, 2) [m] world path of the expert for nuPlan's progress metrics (`highway_expert_path`), or
+    None to leave them out.
     """
     u = env.unwrapped
     if policy is not None:
@@ -127,24 +169,28 @@ def drive_highway(env, policy, max_steps: int | None = None, frames: list | None
     neutral = np.zeros(env.action_space.shape, dtype=np.float32) if env.action_space.shape else 1
     tracker = SceneTracker(env)
     tracker.observe()
-    scene = tracker.scene()
     metrics = MetricsAccumulator(dt_s=1.0 / u.config["policy_frequency"], speed_range_mps=_speed_range(policy))
-    metrics.start(scene)
+    metrics.start(tracker.frame())
     speed_limits = [lane_speed_limit_mps(u.vehicle)]  # per frame, for nuPlan's speed_limit_compliance
     if frames is not None:
         frames.append(_frame(env))
     for _ in range(max_steps or 10**6):
-        action = neutral if policy is None else policy.act(scene)
+        if policy is None:
+            action = neutral
+        elif getattr(policy, "replans_next", True):  # the costly Scene only where the policy replans
+            action = policy.act(tracker.scene())
+        else:
+            ego = u.vehicle
+            action = policy.act(EgoState(vehicle_pose(ego), float(ego.speed), yaw_rate_radps(ego), float(ego.LENGTH)))
         _, _, terminated, truncated, _ = env.step(action)
         tracker.observe()
-        scene = tracker.scene()
-        metrics.update(scene, collided=bool(u.vehicle.crashed))
+        metrics.update(tracker.frame(), collided=bool(u.vehicle.crashed))
         speed_limits.append(lane_speed_limit_mps(u.vehicle))
         if frames is not None:
             frames.append(_frame(env))
         if terminated or truncated:
             break
-    return metrics.result(speed_limit_mps=np.array(speed_limits))
+    return metrics.result(expert_xy_m=expert_xy_m, speed_limit_mps=np.array(speed_limits))
 
 
 def _speed_range(policy) -> tuple[float, float] | None:
@@ -179,53 +225,3 @@ def write_video(path: Path, frames: Sequence[np.ndarray], fps: float) -> Path:
     finally:
         writer.release()
     return path
-
-
-# ---------------------------------------------------------------- nuScenes replay
-
-
-def replay_table(predictor, source, limit: int | None = None, progress: bool = True) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Closed-loop nuScenes replay of `predictor` over the scenes of `source` (a scenarios.nuscenes.NuScenesSource).
-
-    One episode per nuScenes scene of the source's split (the first prediction token of each scene gives
-    the ego agent and start time; at most `limit` episodes): the ego follows the predictor through
-    PredictorPolicy (arg-max mode, replanned at 2 Hz, tracked at 10 Hz) in simeval/NuScenesReplay-v0, every other agent replays its log. Returns
-    (rows, summary): one dict per episode (scene token, instance token, EpisodeMetrics fields with
-    `distance_to_log_m`, `error`) and `summarize(rows)`. `summary_table({name: summary}, with_log=True)`
-    prints it.
-    """
-    starts = replay_starts(source)
-    if limit is not None:
-        starts = starts[:limit]
-    rows = []
-    for token in tqdm(starts, desc="replay", unit="ep", disable=not progress):
-        row: dict[str, Any] = {"token": token}
-        try:
-            env = NuScenesReplay(source=source, token=token)
-            policy = PredictorPolicy(predictor, dt_s=env.policy_dt_s)
-            row.update(asdict(run_replay_episode(env, policy)))
-            row["error"] = None
-        except Exception as exc:
-            row["error"] = f"{type(exc).__name__}: {exc}"
-        rows.append(row)
-    return rows, summarize(rows)
-
-
-def run_replay_episode(env, policy) -> EpisodeMetrics:
-    """Drive one NuScenesReplay episode with a PredictorPolicy-like policy (act(scene) -> action), one action per
-    0.1 s step; the policy reads `env.scene`, so the observation (raster, prompt) is not built (`env.advance`)."""
-    env.reset(seed=0)
-    policy.reset()
-    metrics = MetricsAccumulator(dt_s=env.policy_dt_s, speed_range_mps=_speed_range(policy))
-    metrics.start(env.scene)
-    step = getattr(env, "advance", None)
-    while True:
-        if step is not None:
-            _, terminated, truncated, info = step(policy.act(env.scene))
-        else:
-            _, _, terminated, truncated, info = env.step(policy.act(env.scene))
-        metrics.update(env.scene, collided=bool(info["collision"]), log_distance_m=info["distance_to_logged_ego_m"])
-        if terminated or truncated:
-            break
-    # the expert of nuPlan's progress metrics: the logged ego over the episode (which lasts its remaining log)
-    return metrics.result(expert_xy_m=env.logged_path_world)

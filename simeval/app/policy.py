@@ -1,16 +1,21 @@
 """Any predictor as a driving policy: a plan from its predicted modes, tracked at every 0.1 s step by an LQR.
 
-`PredictorPolicy.act(scene)` is called at every environment step (10 Hz). At each replanning step (every
-1 / replan_hz s, default 2 Hz) it predicts, selects one trajectory (`select`: the arg-max mode, a mode kept with
-hysteresis, the probability-weighted mean of the top modes, or the cheapest of the top modes by a safety cost
-along its plan) and turns it into a world-frame `simeval.tracking.Plan` through the current pose. At every step
-the plan is tracked by `simeval.tracking.track` (LQR on lateral and heading error, speed tracking), which gives
-highway-env ContinuousAction [acceleration, steering] in [-1, 1]. With `meta_actions` the policy returns a
-DiscreteMetaAction index instead: the meta action of the selected trajectory at replanning steps, IDLE between.
+`PredictorPolicy.act(state)` is called at every environment step (10 Hz). At each replanning step (every
+1 / replan_hz s, default 2 Hz) it predicts from a Scene, selects one trajectory (`select`: the arg-max mode, a
+mode kept with hysteresis, the probability-weighted mean of the top modes, or the cheapest of the top modes by a
+safety cost along its plan) and turns it into a world-frame `simeval.tracking.Plan` through the current pose. At
+every step the plan is tracked by `simeval.tracking.track` (LQR on lateral and heading error, speed tracking),
+which gives highway-env ContinuousAction [acceleration, steering] in [-1, 1]. With `meta_actions` the policy
+returns a DiscreteMetaAction index instead: the meta action of the selected trajectory at replanning steps, IDLE
+between.
+
+Between replans the tracker reads only the ego's pose, speed and length, so `act` then also takes an `EgoState`
+instead of a Scene: a harness asks `policy.replans_next` and builds the (costly) Scene only when it is True.
 """
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import shapely
@@ -115,7 +120,8 @@ def plan_cost(scene: Scene, trajectory: np.ndarray, drivable=None, horizon_s: fl
         boxes = box_corners(pos, a_yaw, a_l, a_w)  # (T, A, 4, 2)
         if boxes_overlap(ego[:, None], boxes).any():
             cost += COST_COLLISION
-        # TTC as simeval.closed_loop.time_to_collision_s, from each pose of the plan
+        # time to collision from each pose of the plan: gap / closing speed to an agent ahead within the ego's
+        # width (a 1-D estimate, cheap enough for every pose of every top-k mode)
         rel = pos - st[:, None, :2]
         c, s = np.cos(st[:, 2])[:, None], np.sin(st[:, 2])[:, None]
         forward = rel[..., 0] * c + rel[..., 1] * s
@@ -158,6 +164,38 @@ def replan_every(replan_hz: float, dt_s: float) -> int:
         raise ValueError(f"replan_hz {replan_hz:g} must divide the {1 / dt_s:g} Hz step rate into whole steps "
                          "(e.g. 10, 5, 2 or 1)")
     return int(round(every))
+
+
+@dataclass(frozen=True)
+class EgoState:
+    """What `PredictorPolicy.act` reads from the ego when it does not replan (a Scene holds it too: `of`).
+
+    pose:           the ego's centre and heading, world frame.
+    speed_mps:      [m/s] current speed.
+    yaw_rate_radps: [rad/s] current yaw rate, counter-clockwise positive (the initial steering angle).
+    length_m:       [m] the ego's length (the bicycle's wheelbase as highway-env models it).
+    """
+
+    pose: Pose
+    speed_mps: float
+    yaw_rate_radps: float
+    length_m: float
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.pose, Pose):
+            raise ValueError(f"EgoState.pose: expected a Pose, got {type(self.pose).__name__}")
+        for name in ("speed_mps", "yaw_rate_radps", "length_m"):
+            v = float(getattr(self, name))
+            if not math.isfinite(v) or (name == "length_m" and v <= 0):
+                raise ValueError(f"EgoState.{name}: expected a finite{' positive' if name == 'length_m' else ''} "
+                                 f"number, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, v)
+
+    @classmethod
+    def of(cls, scene: Scene) -> EgoState:
+        """The ego state of a Scene's target."""
+        tgt = scene.target
+        return cls(scene.pose, tgt.speed_mps, tgt.yaw_rate_radps, tgt.length_m)
 
 
 class PredictorPolicy:
@@ -230,36 +268,44 @@ class PredictorPolicy:
         return world_to_agent(plan_array(self.plan, t)[:, :2], scene.pose)
 
     @staticmethod
-    def _initial_steering(scene: Scene) -> float:
+    def _initial_steering(ego: EgoState) -> float:
         """[rad] the front-wheel angle the vehicle has at the start, from its yaw rate (0 when nearly stopped)."""
-        speed = float(scene.target.speed_mps)
-        return steering_for_curvature(scene.target.yaw_rate_radps / speed, scene.target.length_m) if speed > 0.5 else 0.0
+        return steering_for_curvature(ego.yaw_rate_radps / ego.speed_mps, ego.length_m) if ego.speed_mps > 0.5 else 0.0
 
-    def act(self, scene: Scene):
-        """The action for this step: float32 (2,) [acceleration, steering] in [-1, 1], or a meta index."""
-        speed = float(scene.target.speed_mps)
-        replan = self.plan is None or (self.steps - self._plan_step) >= self.replan_every
+    @property
+    def replans_next(self) -> bool:
+        """Whether the next `act` replans, and so needs a full Scene (after `reset`: True)."""
+        return self.plan is None or (self.steps - self._plan_step) >= self.replan_every
+
+    def act(self, state: Scene | EgoState):
+        """The action for this step: float32 (2,) [acceleration, steering] in [-1, 1], or a meta index.
+
+        state: the ego's Scene; where `replans_next` is False, its EgoState is enough (ValueError otherwise).
+        """
+        replan = self.replans_next
+        if replan and not isinstance(state, Scene):
+            raise ValueError(f"PredictorPolicy.act: this step replans and needs a Scene, got {type(state).__name__}")
+        ego = EgoState.of(state) if isinstance(state, Scene) else state
         if replan:
-            traj, overridden = self._choose(scene)
+            traj, overridden = self._choose(state)
             self.replans += 1
             self.overrides += overridden
-            steering = self.steering_rad if self.steering_rad is not None else self._initial_steering(scene)
-            course = scene.pose.yaw_rad + slip_angle_rad(steering)  # where the car moves now
-            self.plan = plan_from_trajectory(traj, scene.pose, speed, course_rad=course)
+            steering = self.steering_rad if self.steering_rad is not None else self._initial_steering(ego)
+            course = ego.pose.yaw_rad + slip_angle_rad(steering)  # where the car moves now
+            self.plan = plan_from_trajectory(traj, ego.pose, ego.speed_mps, course_rad=course)
             self._plan_step = self.steps
             if self.meta_actions is not None:
-                name = meta_action(traj, speed)
+                name = meta_action(traj, ego.speed_mps)
                 self._meta_index = int(self.meta_actions.get(name, self.meta_actions.get("IDLE", 0)))
         t = (self.steps - self._plan_step) * self.dt_s
         self.steps += 1
         if self.meta_actions is not None:
             return self._meta_index if replan else int(self.meta_actions.get("IDLE", 0))
-        length = float(scene.target.length_m)
         if self.steering_rad is None:
-            self.steering_rad = self._initial_steering(scene)
-        pose = scene.pose
-        accel, steering = track(self.plan, t, pose.x_m, pose.y_m, pose.yaw_rad, speed, self.steering_rad, length,
-                                self.dt_s, self.gains)
+            self.steering_rad = self._initial_steering(ego)
+        pose = ego.pose
+        accel, steering = track(self.plan, t, pose.x_m, pose.y_m, pose.yaw_rad, ego.speed_mps, self.steering_rad,
+                                ego.length_m, self.dt_s, self.gains)
         action = controls_to_action(accel, steering)
         self.steering_rad = action_to_controls(action)[1]  # what the simulator applies (float32)
         return action

@@ -1,15 +1,19 @@
 """Runs of many episodes: episodes.jsonl written as they finish, resume, worker processes."""
 from __future__ import annotations
 
+import csv
 import json
 import os
 import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from simeval.app.episodes import EpisodeSpec, row_key, run_highway_episode
-from simeval.closed_loop import row_label
-from simeval.storage import write_atomic
+from simeval.app.episodes import row_key
+from simeval.app.outputs import prepare_out, writable_folder
+from simeval.app.policy import replan_every
+from simeval.closed_loop import row_label, summarize_by_label, summary_table
+from simeval.errors import UserError
+from simeval.storage import replacing, write_atomic, write_json_atomic
 
 
 ROW_KEYS = ("policy", "env", "action", "seed")  # what every episode row holds; with `select`, its key (row_key)
@@ -63,9 +67,15 @@ def _worker_init() -> None:
     torch.set_num_threads(1)
 
 
-def run_episodes(specs: Sequence[EpisodeSpec], out_path: Path, workers: int = 1, resume: bool = False,
+def run_spec(spec) -> dict[str, Any]:
+    """Run one episode spec (anything with `run()` -> row: an EpisodeSpec or a ReplaySpec); module level so
+    worker processes can be handed it."""
+    return spec.run()
+
+
+def run_episodes(specs: Sequence, out_path: Path, workers: int = 1, resume: bool = False,
                  progress: bool = True, retry_errors: bool = False) -> list[dict[str, Any]]:
-    """Run specs, appending each finished row to `out_path` (JSON lines) at once, in spec order.
+    """Run episode specs (EpisodeSpec, ReplaySpec: `header` and `run()`), appending each finished row to `out_path` (JSON lines) at once, in spec order.
 
     resume=True skips specs whose row is already in the file (damaged lines dropped and reported first);
     retry_errors=True also runs again the specs whose row recorded an error.
@@ -81,7 +91,7 @@ def run_episodes(specs: Sequence[EpisodeSpec], out_path: Path, workers: int = 1,
     # rewritten atomically, so a damaged line cannot corrupt what follows and a crash here loses nothing
     write_atomic(out_path, "".join(json.dumps(r) + "\n" for r in done_rows))
     done = {row_key(r) for r in done_rows}
-    todo = [s for s in specs if s.key not in done]
+    todo = [s for s in specs if row_key(s.header) not in done]
     bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc="episodes", unit="ep", disable=not progress)
 
     def write(row: dict[str, Any]) -> None:
@@ -90,12 +100,13 @@ def run_episodes(specs: Sequence[EpisodeSpec], out_path: Path, workers: int = 1,
             fh.flush()
             os.fsync(fh.fileno())
         bar.update(1)
-        bar.set_postfix_str(f"{row_label(row['policy'], row.get('select'))} seed {row['seed']}" + (" ERROR" if row.get("error") else ""))
+        where = f"token {row['token'][:8]}" if row.get("token") else f"seed {row['seed']}"
+        bar.set_postfix_str(f"{row_label(row['policy'], row.get('select'))} {where}" + (" ERROR" if row.get("error") else ""))
 
     try:
         if workers <= 1 or len(todo) <= 1:
             for spec in todo:
-                write(run_highway_episode(spec))
+                write(run_spec(spec))
         else:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
@@ -103,10 +114,11 @@ def run_episodes(specs: Sequence[EpisodeSpec], out_path: Path, workers: int = 1,
             # forkserver: the workers fork from one clean process that imported the harness once (a plain fork
             # of a parent whose torch thread pool is running can deadlock; spawn re-imports everything per worker)
             ctx = mp.get_context("forkserver")
-            ctx.set_forkserver_preload(["simeval.app.episodes", "scenarios.highway", "highway_env", "torch"])
+            ctx.set_forkserver_preload(["simeval.app.episodes", "simeval.app.replay", "scenarios.highway", "highway_env",
+                                        "nuscenes", "torch"])
             pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
             try:
-                for row in pool.map(run_highway_episode, todo):
+                for row in pool.map(run_spec, todo):
                     write(row)
             except BaseException:  # interrupted (SIGINT / SIGTERM) or failed: leave no process behind
                 _stop_workers(pool)
@@ -114,7 +126,89 @@ def run_episodes(specs: Sequence[EpisodeSpec], out_path: Path, workers: int = 1,
             pool.shutdown()
     finally:
         bar.close()
-    wanted = {s.key for s in specs}
+    wanted = {row_key(s.header) for s in specs}
     return [r for r in read_episodes(out_path) if row_key(r) in wanted]
 
 
+
+
+# ---------------------------------------------------------------- a closed-loop run of `simeval highway` / `replay`
+
+RUN_FILE = "run.json"
+EPISODES_FILE = "episodes.jsonl"
+SUMMARIES = ("summary.json", "summary.csv")
+RESULTS = (EPISODES_FILE, RUN_FILE) + SUMMARIES  # what a closed-loop run writes into --out
+
+
+def check_closed_loop_options(args, step_s: float) -> None:
+    """The options `simeval highway` and `simeval replay` share, checked before any work (UserError otherwise);
+    step_s: [s] the simulator's step."""
+    if args.resume and not args.out:
+        raise UserError("--resume needs --out DIR, the folder of the run to continue")
+    try:
+        replan_every(args.replan_hz, step_s)
+    except ValueError as exc:
+        raise UserError(f"--replan-hz {args.replan_hz:g}: {exc}") from exc
+    if not 0.0 <= args.margin <= 1.0:
+        raise UserError(f"--margin {args.margin:g}: must be a probability between 0 and 1")
+    if args.top_k < 1:
+        raise UserError(f"--top-k {args.top_k}: must be at least 1")
+
+
+def open_run(args, prefix: str, settings: dict[str, Any], same: Sequence[str]) -> Path:
+    """The --out folder of a closed-loop run, ready for its episodes: refused when it holds another run's results
+    (unless --resume with the same `same` settings, or --overwrite); run.json written, stale summaries gone."""
+    out = prepare_out(args.out, prefix, RESULTS, resume=args.resume, overwrite=args.overwrite)
+    if args.resume:
+        if not (out / EPISODES_FILE).exists():
+            raise UserError(f"--resume: no {EPISODES_FILE} in {out}; start the run without --resume")
+        if (out / RUN_FILE).exists():
+            old = json.loads((out / RUN_FILE).read_text())
+            for key in same:
+                if old.get(key) != settings.get(key):
+                    raise UserError(f"--resume: {out} was run with {key}={old.get(key)!r}, not {settings.get(key)!r}; "
+                                    f"pass the same options or a new --out")
+    if args.video:
+        writable_folder(Path(args.video), "--video")
+    return out
+
+
+def start_run(args, out: Path, settings: dict[str, Any]) -> None:
+    """Clear what the run replaces (after every check passed) and write its run.json."""
+    if args.overwrite:
+        for name in RESULTS:
+            (out / name).unlink(missing_ok=True)  # the user asked to replace the earlier run
+    for name in SUMMARIES:
+        (out / name).unlink(missing_ok=True)  # rewritten with the rows they summarise, at the end
+    write_json_atomic(out / RUN_FILE, settings, indent=2)
+
+
+def report_run(command: str, rows: list[dict[str, Any]], labels: Sequence[str], out: Path, settings: dict[str, Any],
+               title: str, elapsed_s: float, video: str | None = None) -> int:
+    """Print the summary table of a closed-loop run and write summary.json / summary.csv; the exit code
+    (1 when episodes failed)."""
+    summaries = summarize_by_label(rows, labels)
+    with_log = any(r.get("distance_to_log_m") is not None for r in rows)
+    print(summary_table(summaries, title=title, with_log=with_log))
+    for label, s in summaries.items():
+        if "override_share" in s:
+            print(f"{label}: took another mode than the arg-max at {100 * s['override_share']:.1f} % of the replanning steps")
+    errors = [r for r in rows if r.get("error")]
+    if errors:
+        where = f"token {errors[0]['token']}" if errors[0].get("token") else f"seed {errors[0]['seed']}"
+        print(f"{len(errors)} episode(s) raised; their errors are in {out / EPISODES_FILE}, e.g. "
+              f"{errors[0]['policy']} {where}: {errors[0]['error']}")
+    write_json_atomic(out / "summary.json", {"settings": settings, "summaries": summaries, "wall_s": round(elapsed_s, 1)},
+                      indent=2)
+    with replacing(out / "summary.csv") as tmp, open(tmp, "w", newline="") as fh:
+        keys = ["policy"] + list(dict.fromkeys(k for s in summaries.values() for k in s))
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        for p, s in summaries.items():
+            w.writerow({"policy": p, **{k: (json.dumps(v) if isinstance(v, list) else v) for k, v in s.items()}})
+    print(f"wrote {out / EPISODES_FILE}, {out / 'summary.json'}, {out / 'summary.csv'}"
+          + (f" and videos in {video}" if video else "") + f" ({elapsed_s:.0f} s)")
+    if errors:
+        print(f"simeval {command}: {len(errors)} of {len(rows)} episodes failed (exit 1)", file=sys.stderr)
+        return 1
+    return 0

@@ -13,9 +13,9 @@ from typing import Any
 
 from predictors.kinds import KINDS as TRAINABLE
 from predictors.models import CoverNetPredictor, load_checkpoint
-from predictors.train import default_folder, folder_overrides, get_profile, is_finished, train
+from predictors.train import data_fingerprint, default_folder, folder_overrides, get_profile, is_finished, train
 from predictors.trajectory_sets import EPSILON_TO_MODES, load_official, trajectory_set_for
-from scenarios.nuscenes import NuScenesSource, open_split
+from scenarios.nuscenes import NuScenesSource, open_split, version_splits
 from simeval.errors import UserError
 from simeval.predictor import Predictor, accepts, is_import_path, make, names, resolve
 
@@ -25,12 +25,24 @@ _SOURCES: dict[tuple, NuScenesSource] = {}
 _LOADED: dict[tuple, Predictor] = {}
 
 
-def open_source(dataroot: str | None = None, version: str | None = None, split: str = "val") -> NuScenesSource:
-    """The NuScenesSource of a split (the embedded dataset without `dataroot`), opened once per process."""
+def open_source(dataroot: str | None = None, version: str | None = None, split: str | None = None) -> NuScenesSource:
+    """The NuScenesSource of a split (the embedded dataset without `dataroot`), opened once per process.
+
+    split: a challenge split or a part of one (scenarios.nuscenes.open_split); None: the one results are
+    reported on for this version (val, mini_val on v1.0-mini).
+    """
+    split = split or version_splits(dataroot, version).evaluation
     key = (str(dataroot) if dataroot else None, version, split)
     if key not in _SOURCES:
         _SOURCES[key] = open_split(dataroot, version, split)
     return _SOURCES[key]
+
+
+def training_sources(dataroot: str | None, version: str | None) -> tuple[NuScenesSource, NuScenesSource]:
+    """(train, selection) sources of a dataroot's version: train / train_val, or on v1.0-mini the two parts of
+    mini_train (`scenarios.nuscenes.VersionSplits`); results are reported on a third split."""
+    splits = version_splits(dataroot, version)
+    return open_source(dataroot, version, splits.train), open_source(dataroot, version, splits.selection)
 
 
 def ensure_trained(model: str, dataroot: str | None = None, version: str | None = None, modes: int | None = DEFAULT_MODES,
@@ -44,9 +56,9 @@ def ensure_trained(model: str, dataroot: str | None = None, version: str | None 
     if model not in TRAINABLE:
         raise UserError(f"{model!r} is not a trained model; trained models: {', '.join(TRAINABLE)}")
     prof = get_profile(profile)
-    src = open_source(dataroot, version, "train")
-    tset = load_official(trajectory_set) if trajectory_set is not None else trajectory_set_for(src, modes=modes)
-    folder = default_folder(model, profile, tset.sha, src.fingerprint,
+    train_src, selection_src = training_sources(dataroot, version)
+    tset = load_official(trajectory_set) if trajectory_set is not None else trajectory_set_for(train_src, modes=modes)
+    folder = default_folder(model, profile, tset.sha, data_fingerprint(train_src, selection_src),
                             folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model))
     if is_finished(folder):
         return folder
@@ -59,7 +71,8 @@ def ensure_trained(model: str, dataroot: str | None = None, version: str | None 
 
 
 def train_model(model: str, dataroot: str | None = None, version: str | None = None, **options: Any) -> Path:
-    """`predictors.train.train` on the train / val splits of a dataroot; joint's parts are trained first if missing.
+    """`predictors.train.train` on the training and selection splits of a dataroot (`training_sources`); joint's
+    parts are trained first if missing.
 
     `options` are those of `predictors.train.train` (profile, modes, epsilon, trajectory_set, epochs, ...).
     """
@@ -71,8 +84,7 @@ def train_model(model: str, dataroot: str | None = None, version: str | None = N
             part_options["modes"] = _modes_of(options)
         parts = {"image": ensure_trained("image", dataroot, version, image_model=options.get("image_model"), **part_options),
                  "text": ensure_trained("text", dataroot, version, text_model=options.get("text_model"), **part_options)}
-    return train(model, open_source(dataroot, version, "train"), open_source(dataroot, version, "val"), parts=parts,
-                 **options)
+    return train(model, *training_sources(dataroot, version), parts=parts, **options)
 
 
 def _modes_of(options: dict[str, Any]) -> int:
@@ -86,7 +98,7 @@ def _modes_of(options: dict[str, Any]) -> int:
 
 def expected_trajectory_set_sha(dataroot: str | None, version: str | None, modes: int | None) -> str:
     """Hash of the trajectory set --modes selects for these data (greedy cover of their training futures)."""
-    return trajectory_set_for(open_source(dataroot, version, "train"), modes=modes or DEFAULT_MODES).sha
+    return trajectory_set_for(training_sources(dataroot, version)[0], modes=modes or DEFAULT_MODES).sha
 
 
 def load_predictor(model: str, checkpoint: str | None = None, dataroot: str | None = None, version: str | None = None,
@@ -95,8 +107,8 @@ def load_predictor(model: str, checkpoint: str | None = None, dataroot: str | No
 
     model: a registered name (`simeval.predictor.names()`), an import path `package.module:factory`, or a
     checkpoint folder. A trainable name without `checkpoint` loads its cached default checkpoint (trained first
-    when missing); with `checkpoint` that folder, which must hold a `model` model trained for the trajectory
-    set --modes selects (UserError naming the part that differs). Other factories receive `checkpoint`,
+    when missing); with `checkpoint` that folder, which must hold a `model` model (trained, when `modes` is
+    given, for the trajectory set --modes selects: UserError naming the part that differs). Other factories receive `checkpoint`,
     `dataroot`, `version`, `modes`, `device`, `batch_size` as keyword arguments they may ignore; one that does
     not take `checkpoint` refuses it.
     """
@@ -116,8 +128,9 @@ def _load(model: str, checkpoint: str | None, dataroot: str | None, version: str
         resolve(model)  # raises the unknown-name error
     if model in TRAINABLE:
         if checkpoint is not None:
-            sha = expected_trajectory_set_sha(dataroot, version, modes)
-            return load_checkpoint(checkpoint, device=device, batch_size=batch_size, model=model, trajectory_set_sha=sha)
+            # --checkpoint alone uses the checkpoint's own trajectory set; with --modes the two must agree
+            expect = {} if modes is None else {"trajectory_set_sha": expected_trajectory_set_sha(dataroot, version, modes)}
+            return load_checkpoint(checkpoint, device=device, batch_size=batch_size, model=model, **expect)
         return make(model, dataroot=dataroot, version=version, modes=modes, device=device, batch_size=batch_size)
     if checkpoint is not None and not accepts(resolve(model), "checkpoint"):
         raise UserError(f"--checkpoint: predictor {model!r} takes no checkpoint (it is not trained); "

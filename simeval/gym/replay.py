@@ -3,12 +3,25 @@
 The ego is the agent of a prediction token `instance_sample`; from that keyframe on it is driven by the
 policy through a kinematic bicycle (the same model and action convention as highway-env's ContinuousAction:
 [acceleration, steering] in [-1, 1] -> +-5 m/s^2, +-pi/4 rad, steering positive = clockwise, so one policy
-drives both). Every other annotated agent replays its log, non-reactive, interpolated linearly between
-keyframes. The simulation and the policy step 0.1 s (10 Hz, as highway-env's and nuPlan's); the episode lasts
-the ego's remaining log (and ends at a collision). Collisions are oriented-box overlaps in shapely at every
-step; off-road is the ego box against the map's drivable area. Observations are SceneObservation's
-{raster, prompt, state}; the Scene at the simulated pose is built from the devkit map through
-`scenarios.nuscenes.NuScenesSource`'s map index, exactly as the source builds its own scenes.
+drives both). The simulation and the policy step 0.1 s (10 Hz, as highway-env's and nuPlan's); an episode
+lasts `horizon_s` (default EPISODE_S) or the ego's remaining log, whichever is shorter.
+
+The other road users:
+- every annotated agent, interpolated linearly between its keyframes (agents="log", nuPlan's CLS-NR), or
+  (agents="idm", nuPlan's CLS-R) every vehicle present at the start that moves in its log follows its own
+  logged path with IDM longitudinal control (`simeval.idm`, nuPlan's constants) behind whatever is ahead on
+  that path: the ego, the data-collection car or another agent. nuPlan's IDM agents ride the lane graph
+  instead; the logged path keeps each agent's intended route (a turn it made stays a turn). Where simeval
+  deviates: the desired speed is the agent's highest logged speed (nuPlan: 10 m/s or the lane's limit, which
+  nuScenes maps lack), the path continues straight on past its last keyframe, agents that appear later and
+  parked vehicles replay their log (nuPlan spawns nothing later);
+- the data-collection car, from `ego_pose` at each keyframe (the car no annotation covers) with the nuScenes
+  vehicle's size, a logged (or IDM) vehicle like any other; datasets without ego poses have none.
+
+Collisions are oriented-box overlaps at every step; the episode goes on after one (as in nuPlan, whose
+metrics classify each collision). Off-road is the ego box against the map's drivable area. Observations are
+SceneObservation's {raster, prompt, state}; the Scene at the simulated pose is built from the devkit map
+through `scenarios.nuscenes.NuScenesSource`'s map index, exactly as the source builds its own scenes.
 """
 from __future__ import annotations
 
@@ -20,14 +33,27 @@ import numpy as np
 from gymnasium import spaces
 
 from scenarios.nuscenes import NuScenesSource, quaternion_yaw_rad, scene_at
+from scenarios.nuscenes_format import (DATA_COLLECTION_CAR_LENGTH_M, DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M,
+                                       DATA_COLLECTION_CAR_WIDTH_M, EGO_CHANNEL)
 from simeval.closed_loop import is_offroad
 from simeval.dynamics import action_to_controls, checked_action, bicycle_step, yaw_rate_radps
-from simeval.geometry import box_polygon, world_to_agent, wrap_angle, yaw_world_to_agent
+from simeval.geometry import box_corners, boxes_overlap, polyline_lengths, world_to_agent, wrap_angle, yaw_world_to_agent
 from simeval.gym.wrappers import scene_observation, scene_observation_space
-from simeval.scene import FUTURE_STEPS, HISTORY_HZ, HISTORY_S, OtherAgent, Pose, Scene, TargetAgent
+from simeval.idm import idm_acceleration_mps2
+from simeval.scene import FUTURE_S, FUTURE_STEPS, HISTORY_HZ, HISTORY_S, OtherAgent, Pose, Scene, TargetAgent
 
 SIM_DT_S = 0.1  # [s] simulation step
 POLICY_DT_S = 0.1  # [s] policy step: one action per simulation step (the logged agents are interpolated at any t)
+EPISODE_S = 8.0  # [s] default episode length (nuPlan's scenarios last 15 s; a nuScenes scene is 20 s)
+AGENT_MODES = ("log", "idm")  # how the other road users move: replay their log, or IDM along their logged path
+DATA_COLLECTION_CAR = "data-collection-car"  # the token of the data-collection car's track
+MOVING_M = 10.0  # [m] a target must drive at least this far in its logged 6 s future (a parked car tests nothing)
+MOVING_MPS = 0.5  # [m/s] a vehicle whose logged speed never exceeds this is parked: it replays its log under idm
+START_SPACING_S = 4.0  # [s] between the start times of a scene's episodes
+STARTS_PER_SCENE = 4  # start times per scene: its second keyframe, then every START_SPACING_S
+TARGETS_PER_START = 4  # eligible targets per start time, nearest to the data-collection car first
+PATH_EXTENSION_M = 100.0  # [m] an IDM agent's path goes on straight past its last keyframe
+LEAD_LATERAL_MARGIN_M = 0.0  # [m] a body is ahead on a path when its centre is within the two half widths of it
 
 
 @dataclass(frozen=True)
@@ -59,31 +85,149 @@ class Track:
         dt = self.t_s[i + 1] - self.t_s[i]
         return float(np.linalg.norm(self.xy[i + 1] - self.xy[i]) / dt) if dt > 0 else 0.0
 
+    @property
+    def max_speed_mps(self) -> float:
+        """[m/s] the highest speed between two keyframes of the log."""
+        if len(self.t_s) < 2:
+            return 0.0
+        dt = np.maximum(np.diff(self.t_s), 1e-6)
+        return float(np.max(np.linalg.norm(np.diff(self.xy, axis=0), axis=1) / dt))
 
-MOVING_M = 10.0  # [m] an ego candidate must drive at least this far in its next 6 s
+    def keys_before(self, t: float) -> list[tuple[float, float, float, float]]:
+        """(t, x, y, yaw) of the keyframes before t: the past of a Scene."""
+        k = int(np.searchsorted(self.t_s, t - 1e-6))
+        return [(float(a), float(p[0]), float(p[1]), float(w)) for a, p, w in zip(self.t_s[:k], self.xy[:k], self.yaw[:k])]
 
 
-def replay_starts(source) -> list[str]:
-    """One prediction token per nuScenes scene of the source's split, in scene order.
+class IDMAgent:
+    """A logged vehicle driven along its logged path by IDM from the episode start (agents="idm").
 
-    Per scene: the earliest keyframe's agent that drives at least MOVING_M in its logged 6 s future (a
-    parked car makes no closed-loop test) and whose velocity the devkit can estimate (it has a previous
-    keyframe), ties broken by token; failing that the criteria are dropped in that order.
+    path: its position at the start, its later keyframes, then straight on for PATH_EXTENSION_M; it moves by
+    arc length `s` along it at speed `v` (forward Euler at the simulation step, v >= 0), towards its highest
+    logged speed, and leaves the scene when its log ends (as the logged agent does).
+    """
+
+    def __init__(self, track: Track) -> None:
+        self.track = track
+        xy0, yaw0 = track.at(0.0)
+        later = track.t_s > 1e-6
+        xy = np.concatenate([xy0[None], track.xy[later]])
+        yaw = np.concatenate([[yaw0], track.yaw[later]])
+        s = polyline_lengths(xy)
+        keep = np.concatenate([[True], np.diff(s) > 1e-3])  # a car standing still adds no path
+        xy, yaw, s = xy[keep], yaw[keep], s[keep]
+        end_yaw = float(yaw[-1])
+        xy = np.concatenate([xy, xy[-1:] + PATH_EXTENSION_M * np.array([[math.cos(end_yaw), math.sin(end_yaw)]])])
+        self.path_xy, self.path_yaw, self.path_s = xy, np.concatenate([yaw, [end_yaw]]), np.concatenate([s, [s[-1] + PATH_EXTENSION_M]])
+        self.s, self.v = 0.0, track.speed_at(0.0)
+        self.desired_mps = track.max_speed_mps
+        self.history: list[tuple[float, float, float, float]] = track.keys_before(0.0)
+        self.history.append((0.0, float(xy0[0]), float(xy0[1]), float(yaw0)))
+
+    def pose(self) -> tuple[np.ndarray, float]:
+        """(xy, yaw) at the current arc length."""
+        return (np.array([np.interp(self.s, self.path_s, self.path_xy[:, 0]), np.interp(self.s, self.path_s, self.path_xy[:, 1])]),
+                float(np.interp(self.s, self.path_s, self.path_yaw)))
+
+    def leader(self, xy: np.ndarray, yaw: np.ndarray, speed: np.ndarray, length: np.ndarray, width: np.ndarray
+               ) -> tuple[float, float]:
+        """(gap [m] bumper to bumper, speed along the path [m/s]) of the nearest body ahead on the remaining path
+        (inf, 0 when none): a body is on it when its centre lies within the two half widths of the centreline."""
+        if not len(xy):
+            return math.inf, 0.0
+        a, b = self.path_xy[:-1], self.path_xy[1:]
+        d = b - a
+        seg_len2 = np.maximum((d**2).sum(1), 1e-12)
+        u = np.clip((((xy[:, None, :] - a[None]) * d[None]).sum(-1)) / seg_len2, 0.0, 1.0)  # (B, S)
+        foot = a[None] + u[..., None] * d[None]
+        dist = np.linalg.norm(xy[:, None, :] - foot, axis=-1)
+        j = np.argmin(dist, axis=1)
+        rows = np.arange(len(xy))
+        station = self.path_s[j] + u[rows, j] * np.sqrt(seg_len2[j])
+        ahead = (station > self.s) & (dist[rows, j] <= (width + self.track.width_m) / 2 + LEAD_LATERAL_MARGIN_M)
+        if not ahead.any():
+            return math.inf, 0.0
+        k = int(np.argmin(np.where(ahead, station, np.inf)))
+        gap = float(station[k] - self.s - (length[k] + self.track.length_m) / 2)
+        path_yaw = float(np.arctan2(d[j[k], 1], d[j[k], 0]))
+        return max(gap, 0.0), float(speed[k] * math.cos(yaw[k] - path_yaw))
+
+    def step(self, dt_s: float, gap_m: float, lead_speed_mps: float) -> None:
+        accel = idm_acceleration_mps2(self.v, self.desired_mps, gap_m, lead_speed_mps)
+        self.v = max(0.0, self.v + accel * dt_s)
+        self.s = min(self.s + self.v * dt_s, float(self.path_s[-1]))
+
+
+def _scene_samples(nusc, scene_token: str) -> list[dict]:
+    rec = nusc.get("sample", nusc.get("scene", scene_token)["first_sample_token"])
+    samples = [rec]
+    while rec["next"]:
+        rec = nusc.get("sample", rec["next"])
+        samples.append(rec)
+    return samples
+
+
+def data_collection_car_xy(nusc, sample: dict) -> np.ndarray | None:
+    """(2,) [m] the data-collection car's position at a keyframe (its LIDAR_TOP ego pose), None without one."""
+    pose = data_collection_car_pose(nusc, sample)
+    return None if pose is None else pose[0]
+
+
+def data_collection_car_pose(nusc, sample: dict) -> tuple[np.ndarray, float] | None:
+    """(box centre xy [m], yaw [rad]) of the data-collection car at a keyframe, None when the dataset has no ego
+    pose. nuScenes' ego pose is the middle of the rear axle: the box centre lies ahead of it along the heading."""
+    token = sample.get("data", {}).get(EGO_CHANNEL)
+    if not token:
+        return None
+    try:
+        pose = nusc.get("ego_pose", nusc.get("sample_data", token)["ego_pose_token"])
+    except KeyError:
+        return None
+    yaw = quaternion_yaw_rad(pose["rotation"])
+    centre = np.asarray(pose["translation"][:2], dtype=np.float64) + \
+        DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M * np.array([math.cos(yaw), math.sin(yaw)])
+    return centre, yaw
+
+
+def replay_starts(source, limit: int | None = None) -> list[str]:
+    """The default episode set of a split: prediction tokens `instance_sample`, each an ego agent and start time.
+
+    Per nuScenes scene of the split, STARTS_PER_SCENE start times (its second keyframe, then every
+    START_SPACING_S; the first has no previous keyframe for a velocity); at each, up to TARGETS_PER_START
+    eligible targets, nearest to the data-collection car first (by token without ego poses). Eligible: a
+    prediction token of the split (a vehicle, not parked, with 6 s of logged future) whose agent drives at
+    least MOVING_M in that future and whose velocity the devkit can estimate. Ordered so that any prefix
+    spreads over the scenes: round-robin over the scenes, each scene's episodes ordered by (rank at its start
+    time, start time), i.e. the nearest targets of all its start times first; `limit` keeps the first `limit`.
     """
     nusc, helper = source.nusc, source.helper
-    best: dict[str, tuple] = {}
+    by_sample: dict[str, list[str]] = {}
     for tok in source.tokens:
-        instance, sample = tok.split("_")
-        rec = nusc.get("sample", sample)
-        future = np.asarray(helper.get_future_for_agent(instance, sample, 6.0, in_agent_frame=False)).reshape(-1, 2)
-        ann = helper.get_sample_annotation(instance, sample)
-        path = np.concatenate([np.asarray(ann["translation"][:2])[None], future]) if len(future) else np.zeros((1, 2))
-        moving = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()) >= MOVING_M
-        has_velocity = bool(np.isfinite(helper.get_velocity_for_agent(instance, sample)))
-        key = (not moving, not has_velocity, rec["timestamp"], tok)
-        if rec["scene_token"] not in best or key < best[rec["scene_token"]]:
-            best[rec["scene_token"]] = key
-    return [key[-1] for key in sorted(best.values(), key=lambda k: (k[-2], k[-1]))]
+        by_sample.setdefault(tok.split("_")[1], []).append(tok)
+    scenes = sorted({nusc.get("sample", s)["scene_token"] for s in by_sample},
+                    key=lambda sc: nusc.get("sample", nusc.get("scene", sc)["first_sample_token"])["timestamp"])
+    ranked: list[tuple[int, int, str]] = []  # (place in its scene, scene number, token)
+    every = max(1, int(round(START_SPACING_S * HISTORY_HZ)))
+    for scene_no, scene_token in enumerate(scenes):
+        samples = _scene_samples(nusc, scene_token)
+        mine: list[tuple[int, int, str]] = []  # (rank at its start time, start number, token)
+        for start_no, sample in enumerate(samples[1::every][:STARTS_PER_SCENE]):
+            car = data_collection_car_xy(nusc, sample)
+            eligible = []
+            for tok in by_sample.get(sample["token"], []):
+                instance = tok.split("_")[0]
+                ann = helper.get_sample_annotation(instance, sample["token"])
+                future = np.asarray(helper.get_future_for_agent(instance, sample["token"], FUTURE_S, in_agent_frame=False)).reshape(-1, 2)
+                path = np.concatenate([np.asarray(ann["translation"][:2])[None], future])
+                if polyline_lengths(path)[-1] < MOVING_M or not np.isfinite(helper.get_velocity_for_agent(instance, sample["token"])):
+                    continue
+                near = 0.0 if car is None else float(np.hypot(*(np.asarray(ann["translation"][:2]) - car)))
+                eligible.append((near, tok))
+            for rank, (_, tok) in enumerate(sorted(eligible)[:TARGETS_PER_START]):
+                mine.append((rank, start_no, tok))
+        ranked += [(place, scene_no, tok) for place, (*_, tok) in enumerate(sorted(mine))]
+    tokens = [r[-1] for r in sorted(ranked)]
+    return tokens[:limit] if limit is not None else tokens
 
 
 class NuScenesReplay(gym.Env):
@@ -92,31 +236,48 @@ class NuScenesReplay(gym.Env):
     source: a scenarios.nuscenes.NuScenesSource (default: the embedded dataset's `split`).
     token:  the prediction token `instance_sample` whose agent is the ego; None picks one of
             `replay_starts(source)` with the reset seed (or `options={"token": ...}` at reset).
+    agents: "log" (the others replay their log) or "idm" (vehicles follow their logged paths with IDM).
+    horizon_s: [s] the episode length (None: the ego's whole remaining log); data_collection_car: include the
+            car of `ego_pose` (False: only annotated agents, as the open-loop Scenes have).
 
     Reward, for reinforcement-learning users (simeval's own scores ignore it and use
-    `simeval.closed_loop`): progress along the ego's heading in the step / 10 m, -1 for a collision,
-    -0.1 while off the drivable area. info: collision, offroad, time_s, token, distance_to_logged_ego_m.
-    Actions are highway-env's ContinuousAction, float32 (2,) in [-1, 1]; anything else raises ValueError
-    before the state changes. `advance(action)` is `step` without building the observation (raster and
-    prompt), for harnesses that read `env.scene`.
+    `simeval.closed_loop`): progress along the ego's heading in the step / 10 m, -1 for each step in
+    collision, -0.1 while off the drivable area. Episodes are truncated at the horizon, never terminated.
+    info: collision (the ego box overlaps another now), colliding (their tokens), offroad, time_s, token,
+    distance_to_logged_ego_m. Actions are highway-env's ContinuousAction, float32 (2,) in [-1, 1]; anything
+    else raises ValueError before the state changes. `advance(action)` is `step` without building the
+    observation (raster and prompt), for harnesses that read `env.scene`.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 1 / POLICY_DT_S}
 
     def __init__(self, source=None, token: str | None = None, dataroot=None, version: str | None = None,
-                 split: str = "val", render_mode: str | None = None) -> None:
+                 split: str = "val", render_mode: str | None = None, agents: str = "log",
+                 horizon_s: float | None = EPISODE_S, data_collection_car: bool = True) -> None:
+        if agents not in AGENT_MODES:
+            raise ValueError(f"NuScenesReplay: agents must be one of {', '.join(AGENT_MODES)}, not {agents!r}")
+        if horizon_s is not None and not (np.isfinite(horizon_s) and horizon_s >= POLICY_DT_S):
+            raise ValueError(f"NuScenesReplay: horizon_s must be at least {POLICY_DT_S} s, not {horizon_s!r}")
         if source is None:
             source = NuScenesSource(dataroot=dataroot, version=version, split=split)
         self.source = source
         self.fixed_token = token
         self.render_mode = render_mode
-        self.starts = replay_starts(source)
-        if not self.starts:
-            raise ValueError(f"NuScenesReplay: the {source.split} split of {source.dataroot} has no prediction token")
+        self.agents, self.horizon_s, self.with_data_collection_car = agents, horizon_s, data_collection_car
+        self._starts: list[str] | None = None
         self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
         self.observation_space = scene_observation_space()
         self.policy_dt_s = POLICY_DT_S
         self.scene: Scene | None = None
+        if token is None and not self.starts:
+            raise ValueError(f"NuScenesReplay: the {source.split} split of {source.dataroot} has no eligible episode")
+
+    @property
+    def starts(self) -> list[str]:
+        """The default episode set (`replay_starts`), computed on first use."""
+        if self._starts is None:
+            self._starts = replay_starts(self.source)
+        return self._starts
 
     # ---------------------------------------------------------------- episode set-up
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -127,7 +288,7 @@ class NuScenesReplay(gym.Env):
         self.token = token
         self._load(token)
         self.scene = self._make_scene()
-        return scene_observation(self.scene), self._info(False, False)
+        return scene_observation(self.scene), self._info([], is_offroad(self.scene))
 
     def _load(self, token: str) -> None:
         nusc, helper = self.source.nusc, self.source.helper
@@ -142,35 +303,52 @@ class NuScenesReplay(gym.Env):
         self.location = helper.get_map_name_from_sample_token(sample)
         self.index = self.source.map_index(self.location)
         # every keyframe of the scene, with their annotations, from 2 s before the start
-        tracks: dict[str, list] = {}
-        rec = nusc.get("sample", nusc.get("scene", start_rec["scene_token"])["first_sample_token"])
-        while True:
+        keyed: dict[str, list] = {}
+        car: list[tuple[float, np.ndarray, float]] = []
+        for rec in _scene_samples(nusc, start_rec["scene_token"]):
             t = 1e-6 * (rec["timestamp"] - t0)
-            if t >= -HISTORY_S - 0.2:
-                for a in helper.get_annotations_for_sample(rec["token"]):
-                    tracks.setdefault(a["instance_token"], []).append((t, a))
-            if not rec["next"]:
-                break
-            rec = nusc.get("sample", rec["next"])
-        # agents in the start sample's annotation order (the order the devkit raster draws them), then the rest
+            if t < -HISTORY_S - 0.2:
+                continue
+            for a in helper.get_annotations_for_sample(rec["token"]):
+                keyed.setdefault(a["instance_token"], []).append((t, a))
+            pose = data_collection_car_pose(nusc, rec) if self.with_data_collection_car else None
+            if pose is not None:
+                car.append((t, pose[0], pose[1]))
+        # agents in the start sample's annotation order (the order the devkit raster draws them), then the rest,
+        # then the data-collection car
         start_order = [a["instance_token"] for a in helper.get_annotations_for_sample(sample)]
-        order = start_order + [inst for inst in tracks if inst not in set(start_order)]
+        order = start_order + [inst for inst in keyed if inst not in set(start_order)]
         self.target_index = start_order.index(instance)
-        self.tracks: dict[str, Track] = {}
+        tracks: dict[str, Track] = {}
         for inst in order:
-            items = tracks[inst]
-            t = np.array([i[0] for i in items])
-            xy = np.array([i[1]["translation"][:2] for i in items], dtype=np.float64)
-            yaw = np.unwrap(np.array([quaternion_yaw_rad(i[1]["rotation"]) for i in items]))
+            items = keyed[inst]
             first = items[0][1]
-            self.tracks[inst] = Track(inst, first["category_name"], t, xy, yaw, float(first["size"][1]), float(first["size"][0]))
-        ego = self.tracks.pop(instance)
+            tracks[inst] = Track(inst, first["category_name"], np.array([i[0] for i in items]),
+                                 np.array([i[1]["translation"][:2] for i in items], dtype=np.float64),
+                                 np.unwrap(np.array([quaternion_yaw_rad(i[1]["rotation"]) for i in items])),
+                                 float(first["size"][1]), float(first["size"][0]))
+        if car:
+            tracks[DATA_COLLECTION_CAR] = Track(DATA_COLLECTION_CAR, "vehicle.car", np.array([c[0] for c in car]),
+                                                np.array([c[1] for c in car]), np.unwrap(np.array([c[2] for c in car])),
+                                                DATA_COLLECTION_CAR_LENGTH_M, DATA_COLLECTION_CAR_WIDTH_M)
+        ego = tracks.pop(instance)
+        self.tracks = tracks
         self.ego_track = ego
-        future = ego.t_s >= -1e-6
-        self.logged_path_world = ego.xy[future]
-        self.max_steps = int(math.floor(ego.t_s[-1] / POLICY_DT_S + 1e-6))
+        log_end = float(ego.t_s[-1])
+        end = log_end if self.horizon_s is None else min(log_end, self.horizon_s)
+        self.max_steps = int(math.floor(end / POLICY_DT_S + 1e-6))
         if self.max_steps < 1:
             raise ValueError(f"NuScenesReplay: token {token!r} has no logged future to replay")
+        # the expert of nuPlan's progress metrics: the logged ego over the episode's time
+        times = np.arange(0, self.max_steps + 1) * POLICY_DT_S
+        self.logged_path_world = np.stack([np.interp(times, ego.t_s, ego.xy[:, 0]), np.interp(times, ego.t_s, ego.xy[:, 1])], axis=1)
+        # reactive agents: the vehicles present at the start that move in their log (nuPlan spawns IDM agents at
+        # iteration 0 only; the others, pedestrians and parked cars replay their log)
+        self.idm: dict[str, IDMAgent] = {}
+        if self.agents == "idm":
+            for tok, tr in tracks.items():
+                if tr.category.startswith("vehicle") and tr.at(0.0) is not None and tr.max_speed_mps > MOVING_MPS:
+                    self.idm[tok] = IDMAgent(tr)
         # the ego's state at the start, from the devkit's helper (NaN -> 0, as the source does)
         speed = helper.get_velocity_for_agent(instance, sample)
         self.state = [float(ann["translation"][0]), float(ann["translation"][1]), quaternion_yaw_rad(ann["rotation"]),
@@ -181,9 +359,46 @@ class NuScenesReplay(gym.Env):
         self.steps = 0
         self.last_accel = 0.0
         self.last_yaw_rate = 0.0
-        past = ego.t_s < -1e-6  # the logged past seeds the ego's history
-        self.history = [(float(t), float(p[0]), float(p[1]), float(w)) for t, p, w in zip(ego.t_s[past], ego.xy[past], ego.yaw[past])]
+        self.history = ego.keys_before(0.0)  # the logged past seeds the ego's history
         self.history.append((0.0, self.state[0], self.state[1], self.state[2]))
+
+    # ---------------------------------------------------------------- the others
+    def _bodies(self) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The road users present now: (tokens, xy (B, 2), yaw (B,), speed (B,), length (B,), width (B,))."""
+        tokens, xy, yaw, speed, length, width = [], [], [], [], [], []
+        for tok, tr in self.tracks.items():
+            if tok in self.idm:
+                if self.t > tr.t_s[-1] + 1e-6:
+                    continue
+                p, w = self.idm[tok].pose()
+                v = self.idm[tok].v
+            else:
+                at = tr.at(self.t)
+                if at is None:
+                    continue
+                (p, w), v = at, tr.speed_at(self.t)
+            tokens.append(tok), xy.append(p), yaw.append(w), speed.append(v), length.append(tr.length_m), width.append(tr.width_m)
+        return (tokens, np.array(xy).reshape(-1, 2), np.array(yaw), np.array(speed), np.array(length), np.array(width))
+
+    def _step_idm_agents(self) -> None:
+        """One step of every IDM agent, all against the states at the start of the step (ego included)."""
+        if not self.idm:
+            return
+        tokens, xy, yaw, speed, length, width = self._bodies()
+        x, y, ego_yaw, v = self.state
+        xy = np.concatenate([xy, [[x, y]]])
+        yaw, speed = np.concatenate([yaw, [ego_yaw]]), np.concatenate([speed, [v]])
+        length, width = np.concatenate([length, [self.ego_length]]), np.concatenate([width, [self.ego_width]])
+        leads = {}
+        for k, tok in enumerate(tokens):
+            if tok in self.idm:
+                others = np.arange(len(xy)) != k
+                leads[tok] = self.idm[tok].leader(xy[others], yaw[others], speed[others], length[others], width[others])
+        for tok, (gap, lead_speed) in leads.items():
+            agent = self.idm[tok]
+            agent.step(SIM_DT_S, gap, lead_speed)
+            p, w = agent.pose()
+            agent.history.append((round(self.t + SIM_DT_S, 9), float(p[0]), float(p[1]), w))
 
     # ---------------------------------------------------------------- dynamics
     def step(self, action):
@@ -194,16 +409,14 @@ class NuScenesReplay(gym.Env):
         """One step of the episode without the observation: (reward, terminated, truncated, info); the Scene at
         the new state is `self.scene`."""
         accel, steering_left = action_to_controls(checked_action(action, self.action_space))
-        collision = False
         x0, y0 = self.state[0], self.state[1]
         for _ in range(int(round(POLICY_DT_S / SIM_DT_S))):
             x, y, yaw, v = self.state
+            self._step_idm_agents()
             self.last_yaw_rate = yaw_rate_radps(v, steering_left, self.ego_length)
             self.state = list(bicycle_step(x, y, yaw, v, accel, steering_left, self.ego_length, SIM_DT_S))
             self.t = round(self.t + SIM_DT_S, 9)
-            if self._collides():
-                collision = True
-                break
+        colliding = self._colliding()
         self.last_accel = accel
         self.steps += 1
         self.history.append((self.t, self.state[0], self.state[1], self.state[2]))
@@ -211,28 +424,25 @@ class NuScenesReplay(gym.Env):
         offroad = is_offroad(self.scene)
         heading = np.array([math.cos(self.state[2]), math.sin(self.state[2])])
         progress = float(np.dot([self.state[0] - x0, self.state[1] - y0], heading))
-        reward = progress / 10.0 - (1.0 if collision else 0.0) - (0.1 if offroad else 0.0)
-        terminated = collision
-        truncated = not terminated and self.steps >= self.max_steps
-        return reward, terminated, truncated, self._info(collision, offroad)
+        reward = progress / 10.0 - (1.0 if colliding else 0.0) - (0.1 if offroad else 0.0)
+        truncated = self.steps >= self.max_steps
+        return reward, False, truncated, self._info(colliding, offroad)
 
-    def _ego_box(self):
-        x, y, yaw, _ = self.state
-        return box_polygon((x, y), yaw, self.ego_length, self.ego_width)
+    def _colliding(self) -> list[str]:
+        """Tokens of the road users whose box overlaps the ego's now."""
+        tokens, xy, yaw, _, length, width = self._bodies()
+        if not tokens:
+            return []
+        x, y, ego_yaw, _ = self.state
+        ego = box_corners((x, y), ego_yaw, self.ego_length, self.ego_width)
+        hit = boxes_overlap(ego[None], box_corners(xy, yaw, length, width))
+        return [tok for tok, h in zip(tokens, hit) if h]
 
-    def _collides(self) -> bool:
-        ego = self._ego_box()
-        for tr in self.tracks.values():
-            at = tr.at(self.t)
-            if at is not None and ego.intersects(box_polygon(at[0], at[1], tr.length_m, tr.width_m)):
-                return True
-        return False
-
-    def _info(self, collision: bool, offroad: bool) -> dict:
+    def _info(self, colliding: list[str], offroad: bool) -> dict:
         logged = self.ego_track.at(min(self.t, float(self.ego_track.t_s[-1])))
         dist = float(np.linalg.norm(np.array(self.state[:2]) - logged[0])) if logged else float("nan")
-        return {"collision": collision, "offroad": offroad, "time_s": self.t, "token": self.token,
-                "distance_to_logged_ego_m": dist}
+        return {"collision": bool(colliding), "colliding": list(colliding), "offroad": offroad, "time_s": self.t,
+                "token": self.token, "distance_to_logged_ego_m": dist}
 
     # ---------------------------------------------------------------- scene at the simulated pose
     def _past(self, samples: list[tuple[float, float, float, float]], pose: Pose) -> tuple[np.ndarray, np.ndarray]:
@@ -251,19 +461,22 @@ class NuScenesReplay(gym.Env):
         past_xy, past_yaw = self._past(self.history, pose)
         target = TargetAgent(self.ego_category, v, self.last_accel, self.last_yaw_rate, self.ego_length,
                              self.ego_width, past_xy=past_xy, past_yaw_rad=past_yaw)
+        tokens, xy, yaws, speeds, _, _ = self._bodies()
+        position = {tok: k for k, tok in enumerate(self.tracks)}
         agents = []
         target_index = 0  # the target's place among the agents present now (the devkit's drawing order)
-        for k, tr in enumerate(self.tracks.values()):
-            at = tr.at(self.t)
-            if at is None:
-                continue
-            target_index += k < self.target_index
-            keys = [(float(t), float(p[0]), float(p[1]), float(w)) for t, p, w in zip(tr.t_s, tr.xy, tr.yaw) if t < self.t - 1e-6]
-            keys.append((self.t, float(at[0][0]), float(at[0][1]), at[1]))
+        for tok, p, w, speed in zip(tokens, xy, yaws, speeds):
+            tr = self.tracks[tok]
+            target_index += position[tok] < self.target_index
+            if tok in self.idm:
+                keys = [h for h in self.idm[tok].history if h[0] < self.t - 1e-6]
+            else:
+                keys = tr.keys_before(self.t)
+            keys.append((self.t, float(p[0]), float(p[1]), float(w)))
             p_xy, p_yaw = self._past(keys, pose)
-            agents.append(OtherAgent(tr.category, world_to_agent(at[0], pose), float(yaw_world_to_agent(at[1], pose)),
+            agents.append(OtherAgent(tr.category, world_to_agent(p, pose), float(yaw_world_to_agent(w, pose)),
                                      tr.length_m, tr.width_m, past_xy=p_xy, past_yaw_rad=p_yaw,
-                                     speed_mps=tr.speed_at(self.t), token=tr.instance))
+                                     speed_mps=float(speed), token=tr.instance))
         return scene_at(self.index, pose, target, agents, future_xy=self._logged_future(pose),
                         instance_token=self.instance, sample_token=self.start_sample, target_index=target_index)
 

@@ -10,11 +10,12 @@ from simeval.representations.prompts import (
     bezier_prompt_from_controls,
     discretized_prompt,
     prompt_from_lane_points,
+    prompt_lanes,
     prompt_stats,
 )
 from simeval.representations.raster import DEFAULT_CONFIG, RasterConfig, agent_color, lane_colors, rasterize
 
 __all__ = [
     "DEFAULT_CONFIG", "PromptStats", "RasterConfig", "agent_color", "bezier_prompt", "bezier_prompt_from_controls",
-    "discretized_prompt", "lane_colors", "prompt_from_lane_points", "prompt_stats", "rasterize",
+    "discretized_prompt", "lane_colors", "prompt_from_lane_points", "prompt_lanes", "prompt_stats", "rasterize",
 ]

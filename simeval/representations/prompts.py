@@ -18,6 +18,11 @@ current lane ("No current lane: the vehicle is not on a mapped lane.") and no
 outgoing lane ("No possible outgoing lane."). The figure's title line
 "Possible Outgoing Lane Information (...)" appears once, followed by one table
 per outgoing lane, each with its own `x[m] y[m]` header, as in the figure.
+
+A lane of the prompt is one map lane, fitted by its own cubic as in the paper:
+an outgoing lane that joins a lane connector and the lane after it
+(`Lane.pieces`) is written as two lanes, and a piece shared by several outgoing
+lanes (the connector before a fork) is written once (`prompt_lanes`).
 """
 from __future__ import annotations
 
@@ -115,28 +120,42 @@ def bezier_prompt_from_controls(target: TargetAgent, current_ctrl: np.ndarray | 
     return prompt_from_lane_points(target, current_ctrl, outgoing_ctrls, discretized=False)
 
 
+def prompt_lanes(scene: Scene) -> tuple[np.ndarray | None, list[np.ndarray]]:
+    """The lanes the prompts of `scene` describe, each (N >= 2, 2) [m] in the agent frame: the current lane (None
+    without one) and the map lanes the target can continue on -- every piece of the outgoing lanes, in scene
+    order, a piece shared by several of them once."""
+    current = scene.current_lane.points if scene.current_lane is not None else None
+    outgoing: dict[bytes, np.ndarray] = {}
+    for lane in scene.outgoing_lanes:
+        for piece in lane.pieces:
+            outgoing.setdefault(piece.tobytes(), piece)
+    return current, list(outgoing.values())
+
+
 def bezier_prompt(scene: Scene, refine: bool = False) -> str:
     """The paper's Bézier prompt (Figure 2) for `scene`.
 
-    Each lane becomes the 4 control points of `simeval.geometry.fit_cubic_bezier`
-    (ends fixed, inner two by least squares to the lane resampled at 1 m;
-    refine=True also optimises the curve parameters, ~10x slower, exact on
-    lanes that are themselves cubic Béziers).
+    Each lane of `prompt_lanes` becomes the 4 control points of
+    `simeval.geometry.fit_cubic_bezier` (ends fixed, inner two by least squares
+    to the lane resampled at 1 m; refine=True also optimises the curve
+    parameters, ~20x slower, exact on lanes that are themselves cubic Béziers).
     """
-    fit = (lambda lane: fit_cubic_bezier(lane.points, refine=refine))
-    current = fit(scene.current_lane) if scene.current_lane is not None else None
-    return bezier_prompt_from_controls(scene.target, current, [fit(lane) for lane in scene.outgoing_lanes])
+    current, outgoing = prompt_lanes(scene)
+    fit = (lambda points: fit_cubic_bezier(points, refine=refine))
+    return bezier_prompt_from_controls(scene.target, fit(current) if current is not None else None,
+                                       [fit(points) for points in outgoing])
 
 
 def discretized_prompt(scene: Scene, step_m: float = LANE_RESOLUTION_M) -> str:
-    """The paper's discretized prompt: the Figure 2 template with every lane listed as points every `step_m` [m].
+    """The paper's discretized prompt: the Figure 2 template with every lane of `prompt_lanes` listed as points
+    every `step_m` [m].
 
     Not truncated here: a text encoder truncates at its context length (512
     tokens for the paper's DistilBERT); `prompt_stats` reports how often.
     """
-    current = resample_polyline(scene.current_lane.points, step_m) if scene.current_lane is not None else None
-    outgoing = [resample_polyline(lane.points, step_m) for lane in scene.outgoing_lanes]
-    return prompt_from_lane_points(scene.target, current, outgoing, discretized=True)
+    current, outgoing = prompt_lanes(scene)
+    return prompt_from_lane_points(scene.target, resample_polyline(current, step_m) if current is not None else None,
+                                   [resample_polyline(points, step_m) for points in outgoing], discretized=True)
 
 
 @dataclass(frozen=True)

@@ -214,15 +214,19 @@ def text_checkpoint(folder, trajectories):
     return save_checkpoint(folder, CoverNetModel(cfg, tset.trajectories))
 
 
-def test_checkpoint_for_another_trajectory_set_is_refused(small_dataroot, tmp_path, capsys):
+def test_checkpoint_alone_uses_its_own_trajectory_set_and_refuses_another_modes(small_dataroot, tmp_path, capsys):
     from simeval.app.cli import main
 
     other = np.cumsum(np.random.default_rng(0).normal(size=(5, 12, 2)), axis=1)
     ckpt = text_checkpoint(tmp_path / "ckpt", other)
-    rc = main(["nuscenes", "--model", "text", "--checkpoint", str(ckpt), "--dataroot", str(small_dataroot),
-               "--limit", "5", "--out", str(tmp_path / "o"), "--open-loop-only"])
+    args = ["nuscenes", "--model", "text", "--checkpoint", str(ckpt), "--dataroot", str(small_dataroot), "--limit", "5",
+            "--open-loop-only"]
+    rc = main(args + ["--modes", "64", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and "trajectory set" in err[-1] and "5 modes" in err[-1]
+    assert main(args + ["--out", str(tmp_path / "own")]) == 0
+    _, results = read_metrics_json(tmp_path / "own" / "metrics.json")
+    assert results[0].modes == 5
 
 
 def test_checkpoint_on_this_data_evaluates_multimode_with_devkit_parity(small_dataroot, val_source, train_source, tmp_path,

@@ -10,9 +10,9 @@ from simeval.predictor import make as create
 from simeval.app.policy import PredictorPolicy
 from scenarios.highway import make_env
 from simeval.app.cli import main
-from simeval.app.episodes import EpisodeSpec, drive_highway, replay_table, run_highway_episode
+from simeval.app.episodes import EpisodeSpec, drive_highway, run_highway_episode
 from simeval.app.runs import read_episodes, run_episodes
-from simeval.closed_loop import at_fault, is_offroad, summarize, summarize_by_label, time_to_collision_s, wilson_interval
+from simeval.closed_loop import MetricsAccumulator, is_offroad, summarize, summarize_by_label, wilson_interval
 from simeval.scene import MapLayers, OtherAgent, Pose, Scene, TargetAgent
 
 
@@ -131,14 +131,27 @@ def test_video_writes_one_mp4_per_episode(tmp_path):
 
 
 def test_time_to_collision_and_fault_rules():
-    ahead = _scene([_car(0.0, 25.0, speed=10.0)])
-    assert time_to_collision_s(ahead) == pytest.approx((25.0 - 5.0) / (20.0 - 10.0))
-    assert time_to_collision_s(_scene([_car(4.0, 25.0)])) == float("inf")  # another lane
-    assert time_to_collision_s(_scene([_car(0.0, 25.0, speed=30.0)])) == float("inf")  # pulling away
-    assert at_fault(_scene([_car(0.0, -4.5, speed=30.0)]), 0) is False  # rear-ended
-    assert at_fault(_scene([_car(0.0, 4.5)]), 0) is True
-    assert at_fault(_scene([_car(0.0, 4.5)], speed=0.0), 0) is False  # stopped
-    assert at_fault(_scene(), None) is None
+    """EpisodeMetrics' min_ttc_s and at_fault_collision are nuPlan's (simeval.nuplan), on two-frame episodes."""
+    def episode(scene, collided=False):
+        acc = MetricsAccumulator(dt_s=0.1)
+        acc.start(scene)
+        acc.update(scene, collided=collided)
+        return acc.result()
+
+    # the ego (20 m/s, box y in [-2.5, 2.5]) behind a car 25.5 m ahead at 10 m/s: the 20.5 m gap closes at 10 m/s
+    # in 2.05 s, first seen at nuPlan's 0.1 s sample 2.1 s
+    assert episode(_scene([_car(0.0, 25.5, speed=10.0)])).min_ttc_s == pytest.approx(2.1)
+    assert episode(_scene([_car(4.0, 25.5)])).min_ttc_s is None  # another lane: 4 m aside, never overlapping
+    assert episode(_scene([_car(0.0, 25.5, speed=30.0)])).min_ttc_s is None  # pulling away
+    # overlapping boxes: a car ahead meets the ego's front edge (ACTIVE_FRONT, at fault, TTC 0); a car hitting it
+    # from behind (ACTIVE_REAR) or a stopped ego (STOPPED_EGO) is not at fault
+    front = episode(_scene([_car(0.0, 4.5, speed=10.0)]), collided=True)
+    assert front.at_fault_collision is True and front.min_ttc_s == 0.0
+    assert episode(_scene([_car(0.0, -4.5, speed=30.0)]), collided=True).at_fault_collision is False
+    assert episode(_scene([_car(0.0, 4.5)], speed=0.0), collided=True).at_fault_collision is False
+    assert episode(_scene(), collided=False).at_fault_collision is None
+    # the simulator reports a collision that no frame's boxes show: undecided
+    assert episode(_scene([_car(0.0, 8.0)]), collided=True).at_fault_collision is None
 
 
 def test_offroad_uses_the_box_corners_with_nuplan_tolerance():
@@ -154,46 +167,6 @@ def test_wilson_interval_known_values():
     s = summarize([{"collision": True, "at_fault_collision": None, "progress_m": 1.0, "error": None},
                    {"collision": False, "at_fault_collision": None, "progress_m": 3.0, "error": None}])
     assert s["collision_rate"] == 0.5 and s["undecided_faults"] == 1 and s["progress_m"] == 2.0
-
-
-class LogFollower:
-    """Test predictor: the logged future the replay env puts in each Scene."""
-
-    name = "log"
-
-    def predict(self, scenes):
-        from simeval.predictor import Prediction
-
-        return [Prediction(s.future_xy[None], np.ones(1)) for s in scenes]
-
-
-def _remaining_keyframes(source, token: str) -> int:
-    """How many later keyframes the agent of `token` has in its log (a replay episode lasts 5 steps per keyframe)."""
-    ann = source.helper.get_sample_annotation(*token.split("_"))
-    n = 0
-    while ann["next"]:
-        ann = source.nusc.get("sample_annotation", ann["next"])
-        n += 1
-    return n
-
-
-def test_replay_table_with_a_log_following_policy_stays_on_the_log(val_source):
-    from simeval.gym.replay import replay_starts
-
-    source = val_source
-    rows, summary = replay_table(LogFollower(), source, progress=False)
-    assert len(rows) == len(replay_starts(source)) == len({source.nusc.get("sample", t.split("_")[1])["scene_token"]
-                                                            for t in source.tokens})
-    assert all(r["error"] is None for r in rows), rows
-    assert summary["collision_rate"] == 0.0 and summary["drivable_area_compliance"] == 1.0
-    # no crash: every episode lasts the ego's remaining log, five 0.1 s policy steps per 0.5 s keyframe
-    assert [r["steps"] for r in rows] == [5 * _remaining_keyframes(source, r["token"]) for r in rows]
-    assert summary["distance_to_log_m"] < 1.0  # the plan + LQR tracker on the bicycle track the log within a metre
-    cv_rows, cv_summary = replay_table(create("cv"), source, limit=1, progress=False)
-    assert len(cv_rows) == 1 and cv_rows[0]["token"] == rows[0]["token"] and cv_rows[0]["error"] is None
-    # the same start, driven without looking at the log: constant velocity drifts off it (~33 m on average here
-    # against ~0.3 m for the log follower)
-    assert cv_rows[0]["distance_to_log_m"] > 10 * max(rows[0]["distance_to_log_m"], 0.1)
 
 
 def test_an_intersection_episode_does_not_change_later_episodes():
@@ -275,28 +248,6 @@ def test_several_strategies_give_one_row_each(tmp_path, capsys):
     assert main(["highway", "--episodes", "1", "--model", "cv", "--replan-hz", "3", "--out", str(tmp_path / "x")]) == 2
 
 
-class StandStill:
-    """Test predictor: stay where you are."""
-
-    name = "still"
-
-    def predict(self, scenes):
-        from simeval.predictor import Prediction
-
-        return [Prediction(np.zeros((1, 12, 2)), np.ones(1)) for _ in scenes]
-
-
-def test_replay_scores_progress_against_the_logged_ego(val_source):
-    rows, _ = replay_table(LogFollower(), val_source, limit=1, progress=False)
-    log = rows[0]
-    assert log["error"] is None and log["ego_progress_along_expert_route"] > 0.9 and log["ego_is_making_progress"] == 1.0
-    still_rows, _ = replay_table(StandStill(), val_source, limit=1, progress=False)
-    still = still_rows[0]
-    assert still["error"] is None
-    # the logged ego drives on (replay starts are agents that move >= 10 m in 6 s): standing still is no progress
-    assert still["ego_is_making_progress"] == 0.0 and still["score"] == 0.0
-
-
 def test_ood_speed_share_counts_the_steps_outside_the_training_speeds():
     from simeval.closed_loop import MetricsAccumulator
 
@@ -306,3 +257,34 @@ def test_ood_speed_share_counts_the_steps_outside_the_training_speeds():
         acc.update(_scene(speed=speed), collided=False)
     assert acc.result().ood_speed_share == 0.5
     assert MetricsAccumulator(dt_s=0.1).result().ood_speed_share is None  # unknown range: not reported
+
+
+def _ego_and_one_car(ego_speed_mps: float, gap_m: float, car_speed_mps: float):
+    """highway-fast-v0 with the ego at `ego_speed_mps` and a single non-reactive car `gap_m` ahead of it in its
+    lane (behind it for gap_m < 0) driving straight on at `car_speed_mps`."""
+    from highway_env.vehicle.kinematics import Vehicle
+
+    env = make_env("highway-fast-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    ego = u.vehicle
+    ego.speed = ego_speed_mps
+    lane = ego.lane
+    s = lane.local_coordinates(ego.position)[0] + gap_m
+    car = Vehicle(u.road, lane.position(s, 0.0), heading=lane.heading_at(s), speed=car_speed_mps)
+    u.road.vehicles = [ego, car]
+    return env
+
+
+def test_rear_ending_a_slower_car_is_at_fault():
+    # cv keeps the ego's 25 m/s; the car 30 m ahead drives 15 m/s: the ego's front edge hits its back (ACTIVE_FRONT)
+    metrics = drive_highway(_ego_and_one_car(25.0, 30.0, 15.0), PredictorPolicy(create("cv")))
+    assert metrics.collision and metrics.at_fault_collision is True
+    assert metrics.no_ego_at_fault_collisions == 0.0 and metrics.min_ttc_s == 0.0
+
+
+def test_being_rear_ended_by_a_faster_car_is_not_at_fault():
+    # the ego keeps 15 m/s; a car 20 m behind at 30 m/s runs into its back: ACTIVE_REAR, not the ego's fault
+    metrics = drive_highway(_ego_and_one_car(15.0, -20.0, 30.0), PredictorPolicy(create("cv")))
+    assert metrics.collision and metrics.at_fault_collision is False
+    assert metrics.no_ego_at_fault_collisions == 1.0

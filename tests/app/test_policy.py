@@ -9,8 +9,8 @@ import pytest
 
 from predictors.lane import LaneConstantVelocity
 from simeval.predictor import Prediction, Predictor, make as create
-from simeval.app.policy import (PredictorPolicy, expected_trajectory, hysteresis_mode, meta_action, plan_cost,
-                               safe_mode, trajectory_speed_mps)
+from simeval.app.policy import (EgoState, PredictorPolicy, expected_trajectory, hysteresis_mode, meta_action,
+                               plan_cost, safe_mode, trajectory_speed_mps)
 from scenarios.highway import SceneTracker, make_env
 from scenarios.highway.scene import hw_to_world_yaw
 from simeval.app.episodes import drive_highway
@@ -258,3 +258,31 @@ def test_expected_is_the_weighted_mean_of_the_top_k_modes():
     prediction = Prediction(np.stack([straight, left, third]), np.array([0.5, 0.3, 0.2]))
     np.testing.assert_allclose(expected_trajectory(prediction, k=2), (0.5 * straight + 0.3 * left) / 0.8)
     np.testing.assert_allclose(expected_trajectory(prediction, k=1), straight)
+
+
+def test_between_replans_an_ego_state_drives_exactly_as_the_scene():
+    """`replans_next` tells when `act` needs a Scene; between replans the EgoState gives the very same actions."""
+    runs = []
+    for light in (False, True):
+        env = make_env("highway-fast-v0")
+        env.reset(seed=1)
+        tracker = SceneTracker(env)
+        tracker.observe()
+        policy = PredictorPolicy(LeftLaneChange())
+        actions, replans = [], []
+        for _ in range(12):
+            replans.append(policy.replans_next)
+            scene = tracker.scene()
+            actions.append(policy.act(EgoState.of(scene) if light and not policy.replans_next else scene))
+            env.step(actions[-1])
+            tracker.observe()
+        runs.append((np.array(actions), replans))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    assert runs[0][1] == runs[1][1] == [True, False, False, False, False] * 2 + [True, False]
+    ego = EgoState.of(scene)
+    assert (ego.pose, ego.speed_mps, ego.length_m) == (scene.pose, scene.target.speed_mps, scene.target.length_m)
+    policy.reset()
+    with pytest.raises(ValueError, match="needs a Scene"):
+        policy.act(ego)  # the first step replans
+    with pytest.raises(ValueError, match="length_m"):
+        EgoState(ego.pose, 10.0, 0.0, 0.0)

@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from predictors.lane import IDM_MIN_GAP_M, LaneConstantVelocity, LaneIDM, idm_stations
+from predictors.lane import LaneConstantVelocity, LaneIDM, idm_stations
+from simeval.idm import IDM_MIN_GAP_M
 from simeval.checks import check_predictor
 from simeval.predictor import make
 from simeval.scene import Lane, OtherAgent, Pose, Scene, TargetAgent

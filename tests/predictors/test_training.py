@@ -15,33 +15,23 @@ from predictors.encoders import ImageEncoder, TextEncoder
 from predictors.models import CoverNetModel, ModelConfig, load_checkpoint, save_checkpoint
 from simeval.app.cli import main
 from simeval.errors import UserError
+from simeval.predictor import names
+from conftest import tiny_training_profile
 
 VERSION = "v1.0-trainval"
-TINY = {"image": T.TrainConfig(epochs=3, batch_size=16, lr=3e-3, max_train=48, max_val=24),
-        "text": T.TrainConfig(epochs=3, batch_size=16, lr=3e-3, max_train=16, max_val=8),
-        "text-discrete": T.TrainConfig(epochs=2, batch_size=16, lr=3e-3, max_train=8, max_val=8),
-        "joint": T.TrainConfig(epochs=3, batch_size=16, lr=3e-3, max_train=16, max_val=8)}
-
-
-def _tiny() -> T.Profile:
-    prof = T.PROFILES["default"]
-    return replace(prof, image=replace(prof.image, image_size=64, frozen_blocks=14), train=TINY)
 
 
 @pytest.fixture()
 def tiny_profile(monkeypatch):
-    monkeypatch.setitem(T.PROFILES, "default", _tiny())
+    monkeypatch.setitem(T.PROFILES, "default", tiny_training_profile())
 
 
 @pytest.fixture(scope="module")
 def full_image_run(small_dataroot, tmp_path_factory):
     """A tiny image training run, uninterrupted."""
-    saved = T.PROFILES["default"]
-    T.PROFILES["default"] = _tiny()
-    try:
+    with pytest.MonkeyPatch.context() as m:
+        m.setitem(T.PROFILES, "default", tiny_training_profile())
         return _train(small_dataroot, tmp_path_factory.mktemp("runs") / "full", model="image")
-    finally:
-        T.PROFILES["default"] = saved
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +56,8 @@ def test_tiny_image_training_lowers_the_loss_and_reloads_identically(full_image_
         assert p.config[key]
     lo, hi = p.config["data"]["future_speed_mps_p1_p99"]  # the speeds it has seen, for ood_speed_share
     assert 0.0 <= lo < hi < 40.0 and p.training_speed_range_mps == (lo, hi)
-    assert p.config["data"]["train_split"] == "train" and p.config["data"]["selection_split"] == "val"
+    # selected on train_val, so the val split it is reported on chose nothing
+    assert p.config["data"]["train_split"] == "train" and p.config["data"]["selection_split"] == "train_val"
     preds = p.predict(val_scenes)
     assert len(preds) == len(val_scenes)
     assert preds[0].trajectories.shape == (p.config["num_modes"], 12, 2)
@@ -180,7 +171,7 @@ def test_checkpoint_mismatches_are_named(small_dataroot, tiny_profile):
         load_checkpoint(text, prompt="discretized")
     with pytest.raises(UserError, match="text encoder"):
         load_checkpoint(text, text_model="distilbert-base-uncased")
-    with pytest.raises(UserError, match="cv, image, joint, lane-cv, lane-idm, oracle, text, text-discrete"):
+    with pytest.raises(UserError, match=", ".join(names())):  # the unknown name lists every registered one
         zoo.load_predictor("resnet")
 
 

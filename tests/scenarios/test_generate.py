@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from scenarios.embedded.arcs import dubins_arcline
-from scenarios.embedded.generate import dataset_digest, default_workers, generate_dataset, plan_scenes
+from scenarios.embedded.generate import (dataset_digest, default_workers, generate_dataset, least_scenes, mini_scenes,
+                                        plan_scenes)
 from scenarios.embedded.layout import MAP_NAME
 
 VERSION = "v1.0-trainval"
@@ -68,18 +69,88 @@ def test_challenge_splits(small_dataroot, nusc):
             assert helper_map[(inst, samp)]["category_name"].startswith("vehicle")
 
 
-def test_plan_scenes_uses_official_names():
+@pytest.mark.parametrize("version, n", [("v1.0-trainval", 40), ("v1.0-trainval", 3), ("v1.0-mini", 40), ("v1.0-mini", 13)])
+def test_plan_scenes_uses_official_names(version, n):
     from nuscenes.utils.splits import create_splits_scenes
 
     official = create_splits_scenes()
-    plan = plan_scenes(40)
-    assert len(plan.train) + len(plan.train_val) + len(plan.val) == 40
+    plan = plan_scenes(n, version)
+    assert len(plan.train) + len(plan.train_val) + len(plan.val) == n
     assert set(plan.train) <= set(official["train"][200:])
     assert set(plan.train_val) <= set(official["train"][:200])
     assert set(plan.val) <= set(official["val"])
-    assert set(official["mini_val"]) <= set(plan.val)
+    if n >= 13:  # every mini scene, and (for the mini tables to lack some) one more per challenge split
+        mini = set(mini_scenes())
+        assert mini <= set(plan.train + plan.train_val + plan.val)
+        assert all(set(names) - mini for names in (plan.train, plan.train_val, plan.val))
+
+
+def test_plan_scenes_refuses_too_few():
     with pytest.raises(ValueError, match="at least 3"):
         plan_scenes(2)
+    assert least_scenes("v1.0-mini") == 13
+    with pytest.raises(ValueError, match="v1.0-mini needs at least 13 scenes"):
+        plan_scenes(12, "v1.0-mini")
+
+
+def test_mini_holds_the_ten_mini_scenes_and_lists_every_scene_as_the_real_download(mini_dataroot):
+    from nuscenes import NuScenes
+    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+
+    nusc = NuScenes("v1.0-mini", dataroot=str(mini_dataroot), verbose=False)
+    assert sorted(s["name"] for s in nusc.scene) == sorted(mini_scenes())
+    assert not (mini_dataroot / "v1.0-trainval").exists()
+    samples = {s["token"] for s in nusc.sample}
+    assert len(nusc.ego_pose) == len(nusc.sample_data) == len(samples) == 10 * 40
+    assert {r["token"] for r in nusc.log} == {r["log_token"] for r in nusc.scene} == set(nusc.map[0]["log_tokens"])
+    listed = json.loads((mini_dataroot / "maps" / "prediction" / "prediction_scenes.json").read_text())
+    assert len(listed) == least_scenes("v1.0-mini") > len(nusc.scene)
+    for split in ("mini_train", "mini_val"):
+        tokens = get_prediction_challenge_split(split, str(mini_dataroot))
+        assert tokens and all(t.split("_")[1] in samples for t in tokens)
+    for split in ("train", "train_val", "val"):  # each lists scenes whose samples the tables lack
+        tokens = get_prediction_challenge_split(split, str(mini_dataroot))
+        assert any(t.split("_")[1] not in samples for t in tokens), split
+
+
+def test_the_data_collection_car_is_the_ego_pose_of_every_keyframe(nusc):
+    """As on real nuScenes: sample['data']['LIDAR_TOP'] -> sample_data -> ego_pose, the unannotated car's pose."""
+    from nuscenes.eval.common.utils import quaternion_yaw
+    from pyquaternion import Quaternion
+
+    from scenarios.nuscenes_format import (DATA_COLLECTION_CAR_LENGTH_M, DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M,
+                                           DATA_COLLECTION_CAR_WIDTH_M)
+    from simeval.geometry import box_corners, boxes_overlap
+
+    assert len(nusc.ego_pose) == len(nusc.sample_data) == len(nusc.sample)
+    for scene in nusc.scene:
+        poses, token = [], scene["first_sample_token"]
+        while token:
+            sample = nusc.get("sample", token)
+            data = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+            assert data["is_key_frame"] and data["channel"] == "LIDAR_TOP" and data["timestamp"] == sample["timestamp"]
+            pose = nusc.get("ego_pose", data["ego_pose_token"])
+            assert pose["timestamp"] == sample["timestamp"] and pose["translation"][2] == 0.0
+            yaw = quaternion_yaw(Quaternion(pose["rotation"]))
+            poses.append((*pose["translation"][:2], yaw))
+            # the rear axle is the pose; the box centre lies ahead of it
+            centre = np.array(pose["translation"][:2]) + DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M * np.array(
+                [math.cos(yaw), math.sin(yaw)])
+            car = box_corners(centre, yaw, DATA_COLLECTION_CAR_LENGTH_M, DATA_COLLECTION_CAR_WIDTH_M)
+            anns = [nusc.get("sample_annotation", t) for t in sample["anns"]]
+            xy = np.array([a["translation"][:2] for a in anns])  # (N, 2)
+            boxes = box_corners(xy, [quaternion_yaw(Quaternion(a["rotation"])) for a in anns],
+                                [a["size"][1] for a in anns], [a["size"][0] for a in anns])
+            assert not boxes_overlap(car, boxes).any()
+            assert np.linalg.norm(xy - centre, axis=1).min() > 2.0  # the ego is nobody's annotation
+            token = sample["next"]
+        # the pose moves along its heading, at a car's speed
+        poses = np.array(poses)
+        step = np.diff(poses[:, :2], axis=0)  # (39, 2) [m] per 0.5 s
+        assert (np.linalg.norm(step, axis=1) / 0.5 < 40.0).all()
+        moving = np.linalg.norm(step, axis=1) > 1.0
+        heading = np.arctan2(step[moving, 1], step[moving, 0])
+        assert (np.abs(np.angle(np.exp(1j * (heading - poses[:-1][moving, 2])))) < math.radians(30)).all()
 
 
 def test_map_expansion_in_the_devkit(nmap):

@@ -111,6 +111,35 @@ def test_current_and_outgoing_lanes(val_source, tokens):
     assert with_lane >= 0.9 * len(tokens)
 
 
+def test_a_joined_outgoing_lane_keeps_its_map_lanes_apart(train_source):
+    """A lane connector continued by the lane after it is one outgoing Lane of two pieces, each the devkit's own
+    discretized map lane, so the prompt fits each by its own cubic (the paper's encoding). The small dataset's
+    intersections are in its train split."""
+    from nuscenes.prediction.helper import convert_global_coords_to_local
+
+    from simeval.geometry import bezier_fit_error, fit_cubic_bezier
+    from simeval.representations import prompt_lanes
+
+    index = train_source.map_index("boston-seaport")
+    joined = 0
+    for tok in train_source.tokens[::50][:40]:
+        scene = train_source.scene(tok)
+        ann = train_source.helper.get_sample_annotation(*tok.split("_"))
+        for lane in scene.outgoing_lanes:
+            tokens_of_pieces = lane.token.split("+")
+            assert len(lane.pieces) == len(tokens_of_pieces)
+            for piece, piece_token in zip(lane.pieces, tokens_of_pieces):
+                world = index.poses(piece_token)[:, :2]
+                np.testing.assert_allclose(piece, convert_global_coords_to_local(world, *_q(ann)), atol=1e-9)
+            if len(lane.pieces) == 2:
+                joined += 1
+                pieces_err = max(bezier_fit_error(p, fit_cubic_bezier(p))[0] for p in lane.pieces)
+                assert pieces_err <= bezier_fit_error(lane.points, fit_cubic_bezier(lane.points))[0] + 1e-9
+                _, outgoing = prompt_lanes(scene)
+                assert all(any(np.array_equal(p, o) for o in outgoing) for p in lane.pieces)
+    assert joined > 0, "no outgoing lane of these tokens joins a lane connector and the lane after it"
+
+
 def test_agents_are_what_the_devkit_draws(val_source, tokens):
     helper = val_source.helper
     for tok in tokens[:15]:

@@ -56,17 +56,15 @@ def test_nuscenes_replay_passes_check_env(val_source):
         obs, reward, terminated, truncated, info = env.step(np.zeros(2, dtype=np.float32))
         steps += 1
     u = env.unwrapped
-    if info["collision"]:
-        assert terminated and steps <= u.max_steps  # a crash ends the episode early
-    else:
-        assert truncated and steps == u.max_steps  # else it lasts the ego's remaining log
+    assert truncated and not terminated and steps == u.max_steps  # the horizon or the ego's remaining log; a
+    # collision does not end it (nuPlan)
     assert "offroad" in info and info["time_s"] == pytest.approx(0.1 * steps)  # 10 Hz steps
     assert u.metadata["render_fps"] == pytest.approx(10.0)
 
 
 def test_replay_agents_follow_their_log(val_source):
     from simeval.geometry import agent_to_world
-    from simeval.gym.replay import NuScenesReplay
+    from simeval.gym.replay import DATA_COLLECTION_CAR, NuScenesReplay, data_collection_car_pose
 
     source = val_source
     env = NuScenesReplay(source=source)
@@ -78,7 +76,8 @@ def test_replay_agents_follow_their_log(val_source):
     for _ in range(5):
         env.step(np.array([1.0, 0.5], dtype=np.float32))  # whatever the ego does, the others replay
     logged = {a["instance_token"]: a["translation"][:2] for a in source.helper.get_annotations_for_sample(nxt["token"])}
-    assert env.scene.agents
+    logged[DATA_COLLECTION_CAR] = data_collection_car_pose(source.nusc, nxt)[0]  # the unannotated ego_pose car
+    assert env.scene.agents and DATA_COLLECTION_CAR in [a.token for a in env.scene.agents]
     for agent in env.scene.agents:
         assert agent_to_world(agent.xy, env.scene.pose) == pytest.approx(logged[agent.token], abs=1e-6)
 
@@ -89,11 +88,11 @@ def test_replay_detects_collisions_and_offroad(val_source):
     source = val_source
     env = NuScenesReplay(source=source)
     env.reset(seed=0)
-    other = next(iter(env.tracks.values()))
+    other = next(tr for tr in env.tracks.values() if tr.at(0.1) is not None)
     xy, yaw = other.at(0.1)
     env.state = [float(xy[0]), float(xy[1]), yaw, 0.0]  # parked on top of another agent
     *_, terminated, _, info = env.step(np.zeros(2, dtype=np.float32))
-    assert info["collision"] and terminated
+    assert info["collision"] and other.instance in info["colliding"] and not terminated  # recorded; it goes on
     env.reset(seed=0)
     env.state = [env.state[0] + 5000.0, env.state[1], env.state[2], 0.0]  # far from any road
     *_, info = env.step(np.zeros(2, dtype=np.float32))
@@ -107,7 +106,7 @@ def test_replay_scene_is_the_sources_scene_at_the_same_agent_time_and_pose(val_s
 
     source = val_source
     for token in replay_starts(source)[:3]:
-        env = NuScenesReplay(source=source, token=token)
+        env = NuScenesReplay(source=source, token=token, data_collection_car=False)  # open-loop Scenes have none
         env.reset(seed=0)
         logged = source.scene(token)
         p, q = env.scene.pose, logged.pose

@@ -138,7 +138,7 @@ def test_refined_fit_commutes_with_rotation_and_translation(pts, theta, shift):
     moved = _rotate(pts, theta) + shift
     expected = _rotate(fit_cubic_bezier(pts, refine=True), theta) + shift
     got = fit_cubic_bezier(moved, refine=True)
-    # the refinement stops at a relative cost change of 1e-12: its result is invariant to well within 1e-4
+    # the refinement stops at steps under 1e-10 of the lane length: its result is invariant to well within 1e-4
     assert np.abs(got - expected).max() <= 1e-4 * length
 
 
@@ -155,9 +155,7 @@ def bezier_controls(draw):
     return np.vstack([start, start + np.cumsum(steps, axis=0)])
 
 
-# the Levenberg-Marquardt refinement stalls on a few per cent of such curves (see the xfail test below): the
-# examples are fixed (derandomize) so that the suite does not depend on the luck of the draw
-@settings(max_examples=25, deadline=None, database=None, derandomize=True)
+@SLOW
 @given(bezier_controls())
 def test_refined_fit_recovers_a_sampled_bezier_closely(ctrl):
     pts = bezier_points(ctrl, 4001)
@@ -169,13 +167,13 @@ def test_refined_fit_recovers_a_sampled_bezier_closely(ctrl):
     assert there < 0.1 * bezier_fit_error(pts, fit_cubic_bezier(pts))[0]
 
 
-@pytest.mark.xfail(strict=True, reason="BUG simeval/geometry.py _refine_bezier: with the default max_iter=50 the "
-                   "refinement stops millimetres (and metres of control point) away from a sampled Bézier; on "
-                   "uneven control legs it converges to a wrong local minimum whatever max_iter")
+# Béziers the refinement once missed (max distance of its fit, how far off its control points were): it needed
+# more than 50 steps on the first, and the chord-length start lies in the basin of a wrong local minimum on the
+# two with uneven control legs (speed falling 3.5x, growing 12x from end to end)
 @pytest.mark.parametrize("ctrl", [
-    [[0.0, 0.0], [-22.57, 144.09], [-7.93, 291.85], [90.05, 355.14]],  # 5.2 mm, control points 4.8 m off (50 its)
-    [[0.0, 0.0], [-66.16, 24.44], [-100.89, 22.07], [-118.77, 13.08]],  # 5.9 mm, 40 m off, even with 1000 its
-    [[0.0, 0.0], [3.34, -5.5], [30.38, -75.52], [102.35, -109.64]],  # 9 cm, 55 m off, even with 1000 its
+    [[0.0, 0.0], [-22.57, 144.09], [-7.93, 291.85], [90.05, 355.14]],  # 5.2 mm, control points 4.8 m off
+    [[0.0, 0.0], [-66.16, 24.44], [-100.89, 22.07], [-118.77, 13.08]],  # 5.9 mm, 40 m off
+    [[0.0, 0.0], [3.34, -5.5], [30.38, -75.52], [102.35, -109.64]],  # 9 cm, 55 m off
 ])
 def test_refined_fit_recovers_these_beziers_exactly(ctrl):
     ctrl = np.array(ctrl)

@@ -11,7 +11,7 @@ from nuscenes.prediction.input_representation.static_layers import color_by_yaw
 from simeval.geometry import bezier_points, fit_cubic_bezier, resample_polyline
 from simeval.representations import (
     PromptStats, RasterConfig, bezier_prompt, bezier_prompt_from_controls, discretized_prompt, lane_colors,
-    prompt_stats, rasterize,
+    prompt_lanes, prompt_stats, rasterize,
 )
 from simeval.scene import Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent
 
@@ -97,6 +97,54 @@ def test_several_outgoing_lanes_get_one_table_each():
     assert tail.count("x[m]\ty[m]") == 2
     assert "2.77\t19.19" in tail and "-0.23\t19.19" in tail
     assert text.count("Possible Outgoing Lane Information") == 1
+
+
+def _joined_scene(*outgoing_controls) -> Scene:
+    """The figure scene whose outgoing lanes each join the figure's outgoing Bézier with one after it (a lane
+    connector and the lane after it, as scenarios.nuscenes builds them)."""
+    lanes = []
+    for k, ctrl in enumerate(outgoing_controls):
+        connector, after = bezier_points(FIG_OUTGOING, 3000), bezier_points(ctrl, 3000)
+        lanes.append(Lane(f"connector+lane{k}", np.concatenate([connector, after]), piece_starts=(len(connector),)))
+    return Scene(_target(), Pose(0.0, 0.0, np.pi / 2), current_lane=_figure_scene().current_lane,
+                 outgoing_lanes=tuple(lanes))
+
+
+AFTER = np.array([[-0.98, 51.29], [-1.5, 60.0], [-4.0, 68.0], [-9.0, 74.0]])  # a lane after the outgoing one
+FORK = np.array([[-0.98, 51.29], [4.5, 60.0], [2.0, 68.0], [-3.0, 74.0]])  # another lane after it
+
+
+def _outgoing_tables(text: str) -> str:
+    return text.split("Possible Outgoing Lane Information (Bezier curve, as explained above):\n")[1].split("\n\n")[0]
+
+
+def _table_text(ctrl: np.ndarray) -> str:
+    return "\n".join(["x[m]\ty[m]"] + [f"{x:.2f}\t{y:.2f}" for x, y in ctrl])
+
+
+def test_each_map_lane_of_a_joined_outgoing_lane_gets_its_own_bezier():
+    text = bezier_prompt(_joined_scene(AFTER), refine=True)
+    assert _outgoing_tables(text) == _table_text(FIG_OUTGOING) + "\n" + _table_text(AFTER)
+    # the discretized prompt lists the same two lanes
+    tables = discretized_prompt(_joined_scene(AFTER)).split("Possible Outgoing Lane Information")[1].split("\n\n")[0]
+    assert tables.count("x[m]\ty[m]") == 2
+
+
+def test_a_piece_shared_by_two_outgoing_lanes_is_written_once():
+    scene = _joined_scene(AFTER, FORK)  # one lane connector, then a fork into two lanes
+    current, outgoing = prompt_lanes(scene)
+    np.testing.assert_array_equal(current, scene.current_lane.points)
+    assert len(outgoing) == 3
+    for got, want in zip(outgoing, (scene.outgoing_lanes[0].pieces + scene.outgoing_lanes[1].pieces[1:])):
+        np.testing.assert_array_equal(got, want)
+    text = bezier_prompt(scene, refine=True)
+    assert _outgoing_tables(text) == "\n".join(_table_text(c) for c in (FIG_OUTGOING, AFTER, FORK))
+
+
+@pytest.mark.parametrize("starts", [(1,), (2999,), (5, 5), (7, 3), 4, ("a",)])
+def test_lane_pieces_are_checked(starts):
+    with pytest.raises(ValueError, match=r"Lane\('joined'\).piece_starts: expected increasing point indices"):
+        Lane("joined", np.zeros((3000, 2)), piece_starts=starts)
 
 
 def test_missing_pieces_are_said_in_a_sentence():

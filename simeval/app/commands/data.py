@@ -1,6 +1,7 @@
 """`simeval data generate|stats`: write the embedded-style nuScenes dataset, or print dataset and prompt statistics."""
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -10,7 +11,7 @@ import numpy as np
 from nuscenes.eval.prediction.splits import get_prediction_challenge_split
 from tqdm import tqdm
 
-from scenarios.embedded.generate import DEFAULT_SCENES, VERSION, generate_dataset
+from scenarios.embedded.generate import DEFAULT_SCENES, generate_dataset, plan_scenes
 from scenarios.nuscenes import SPLITS, default_split, open_split
 from simeval.app.outputs import writable_folder
 from simeval.errors import UserError
@@ -39,19 +40,26 @@ def _generate(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} is a file; give a folder to write the dataroot into")
-    if args.scenes is not None and args.scenes < 3:
-        raise UserError(f"--scenes must be at least 3 (one per challenge split: train, train_val, val), got {args.scenes}")
+    try:
+        plan_scenes(args.scenes or DEFAULT_SCENES, args.version)
+    except ValueError as exc:
+        raise UserError(f"--scenes: {exc}") from exc
     if out.is_dir() and any(out.iterdir()) and not args.overwrite:
         raise UserError(f"--out {out} is not empty (a dataroot there would be overwritten); pass --overwrite to "
                         "replace the files this command writes, or give an empty or new folder")
     writable_folder(out, "--out")
     start = time.perf_counter()
-    generate_dataset(out, scenes=args.scenes, seed=args.seed, workers=args.workers)
+    generate_dataset(out, scenes=args.scenes, seed=args.seed, workers=args.workers, version=args.version)
     took = time.perf_counter() - start
-    print(f"wrote {args.scenes or DEFAULT_SCENES} scenes ({VERSION}, seed {args.seed}) to {out} in {took:.1f} s")
-    rows = [(split, len(get_prediction_challenge_split(split, str(out))))
-            for split in SPLITS]
-    print(format_table(["split", "prediction tokens"], [[s, str(n)] for s, n in rows]))
+    samples = {r["token"] for r in json.loads((out / args.version / "sample.json").read_text())}
+    scenes = len(json.loads((out / args.version / "scene.json").read_text()))
+    print(f"wrote {args.scenes or DEFAULT_SCENES} scenes ({args.version}: {scenes} of them in the tables, all in the "
+          f"split file; seed {args.seed}) to {out} in {took:.1f} s")
+    rows = []
+    for split in SPLITS:
+        tokens = get_prediction_challenge_split(split, str(out))
+        rows.append([split, str(len(tokens)), str(sum(t.split("_")[1] in samples for t in tokens))])
+    print(format_table(["split", "prediction tokens", "in the tables"], rows))
     return 0
 
 
@@ -59,23 +67,26 @@ def _generate(args) -> int:
 
 @dataclass(frozen=True)
 class SplitCount:
-    """Scenes, keyframes (samples) and prediction tokens of one challenge split."""
+    """Scenes, keyframes (samples) and prediction tokens of one challenge split, as far as the tables hold them."""
 
     split: str
-    scenes: int
-    samples: int
-    tokens: int
+    scenes: int  # scenes of the tables that hold its tokens
+    samples: int  # their keyframes
+    tokens: int  # its tokens whose samples are in the tables
+    missing: int  # its tokens whose samples the tables lack (v1.0-mini: every split but mini_train / mini_val)
 
 
 def split_counts(source) -> list[SplitCount]:
-    """Per challenge split: the scenes that hold its tokens, their keyframes, and the tokens."""
+    """Per challenge split: the scenes that hold its tokens, their keyframes, the tokens, the tokens not there."""
     nusc = source.nusc
+    sample_scene = {r["token"]: r["scene_token"] for r in nusc.sample}
     out = []
     for split in SPLITS:
         tokens = get_prediction_challenge_split(split, str(source.dataroot))
-        scenes = {nusc.get("sample", t.split("_")[1])["scene_token"] for t in tokens}
+        present = [t for t in tokens if t.split("_")[1] in sample_scene]
+        scenes = {sample_scene[t.split("_")[1]] for t in present}
         samples = sum(nusc.get("scene", s)["nbr_samples"] for s in scenes)
-        out.append(SplitCount(split, len(scenes), samples, len(tokens)))
+        out.append(SplitCount(split, len(scenes), samples, len(present), len(tokens) - len(present)))
     return out
 
 
@@ -100,10 +111,8 @@ def _stats(args) -> int:
     source = open_split(args.dataroot, args.version, split)
     print(f"dataset: {source.dataroot} ({source.version}), split {split}: {len(source)} prediction tokens")
     counts = split_counts(source)
-    print(format_table(["split", "scenes", "samples", "prediction tokens"],
-                 [[c.split, str(c.scenes), str(c.samples), str(c.tokens)] for c in counts]))
-    if len(source) == 0:
-        raise UserError(f"split {split!r} of {source.dataroot} has no prediction tokens; try another --split")
+    print(format_table(["split", "scenes", "samples", "prediction tokens", "not in the tables"],
+                 [[c.split, str(c.scenes), str(c.samples), str(c.tokens), str(c.missing)] for c in counts]))
     tokens = source.tokens
     if args.limit is not None:  # (>= 1: simeval.app.cli.validate)
         # spread over the split: consecutive tokens come from one scene and would describe only that one

@@ -17,7 +17,8 @@ from typing import Any, Sequence
 from tqdm import tqdm
 
 from scenarios.nuscenes import default_split
-from simeval.app.episodes import replay_table
+from simeval.app.replay import replay_table
+from simeval.gym.replay import replay_starts
 from simeval.app.outputs import prepare_out
 from simeval.app.zoo import load_predictor, open_source
 from simeval.closed_loop import summary_table
@@ -93,15 +94,25 @@ def _with_offroad(metrics, records, metric, name):
     return dataclasses.replace(metrics, offroad=values)
 
 
+NUSCENES_REPLAY_EPISODES = 16  # the replay subset `simeval nuscenes` drives (keeps the main command short)
+
+
 def closed_loop_tables(loaded: list[tuple[str, Any]], source, limit: int | None, out: Path) -> None:
-    """The closed-loop nuScenes-replay table after the open-loop one (simeval.closed_loop); episodes in replay.json."""
+    """The closed-loop nuScenes-replay table after the open-loop one (simeval.closed_loop), on the first
+    NUSCENES_REPLAY_EPISODES (at most `limit`) episodes of the default set, with the `log` expert as a row;
+    episodes in replay.json. `simeval replay` drives the whole set."""
+    episodes_total = len(replay_starts(source))
+    n = min(NUSCENES_REPLAY_EPISODES, limit or NUSCENES_REPLAY_EPISODES, episodes_total)
     summaries, episodes = {}, {}
+    if "log" not in {name for name, _ in loaded}:
+        loaded = loaded + [("log", load_predictor("log"))]
     for name, predictor in loaded:
-        say(f"closed-loop nuScenes replay of {name}" + (f" (first {limit} scenes)" if limit else ""))
-        episodes[name], summaries[name] = replay_table(predictor, source, limit=limit)
+        say(f"closed-loop nuScenes replay of {name}: {n} of the split's {episodes_total} episodes")
+        episodes[name], summaries[name] = replay_table(predictor, source, limit=n)
     write_json_atomic(out / "replay.json", {"summaries": summaries, "episodes": episodes}, indent=1, default=str)
     print()
-    print(summary_table(summaries, title="Closed loop, nuScenes log replay", with_log=True))
+    print(summary_table(summaries, title=f"Closed loop, nuScenes log replay, {n} of {episodes_total} episodes "
+                        f"(all of them, more baselines and --select: simeval replay)", with_log=True))
     print(f"\nwritten: {out / 'replay.json'}")
 
 

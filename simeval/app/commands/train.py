@@ -1,4 +1,9 @@
-"""`simeval train`: train an image, text, text-discrete or joint CoverNet predictor and keep the best checkpoint."""
+"""`simeval train`: train an image, text, text-discrete or joint CoverNet predictor and keep the best checkpoint.
+
+The splits come with the dataroot's version (scenarios.nuscenes.VersionSplits): trained on train and selected on
+train_val, or on v1.0-mini trained on mini_train less a held-out share of its scenes and selected on that share;
+`simeval nuscenes` reports on the third split (val, mini_val).
+"""
 from __future__ import annotations
 
 import argparse
@@ -29,7 +34,8 @@ def run(args: argparse.Namespace) -> int:
             ("image encoder", (cfg.get("image") or {}).get("model", "-")),
             ("text encoder", (cfg.get("text") or {}).get("model", "-")),
             ("prompt", (cfg.get("text") or {}).get("prompt", "-")),
-            ("samples (train / val)", f"{cfg['data']['train_samples']} / {cfg['data']['val_samples']}"),
+            ("splits (train / selection)", f"{cfg['data']['train_split']} / {cfg['data']['selection_split']}"),
+            ("samples (train / selection)", f"{cfg['data']['train_samples']} / {cfg['data']['val_samples']}"),
             ("best val loss", f"{tr.get('best_val_loss', float('nan')):.4f} (epoch {tr.get('best_epoch')} of {tr.get('epochs')})"),
             ("time", f"{tr.get('total_seconds', tr.get('train_seconds', 0.0)):.0f} s"),
             ("checkpoint", str(folder))]

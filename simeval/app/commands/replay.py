@@ -1,0 +1,83 @@
+"""`simeval replay`: drive a predictor closed loop in nuScenes log replay beside the log and lane baselines.
+
+The episode set is `simeval.gym.replay.replay_starts` of the split (eligible target vehicles at several start
+times of each scene); the model runs once per `--select` strategy, the baselines once, on the same episodes.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from scenarios.nuscenes import default_split
+from simeval.app.replay import ReplaySpec
+from simeval.app.runs import EPISODES_FILE, check_closed_loop_options, open_run, report_run, run_episodes, start_run
+from simeval.app.zoo import load_predictor, open_source
+from simeval.errors import UserError
+from simeval.gym.replay import POLICY_DT_S, replay_starts
+
+BASELINES = ("log", "lane-idm", "cv")  # the default --baselines: the expert, the rule-based anchor, physics
+
+
+def policies_for(args: argparse.Namespace) -> list[str]:
+    """The model first, then the baselines it is not itself."""
+    return [args.model] + [b for b in dict.fromkeys(args.baselines) if b != args.model]
+
+
+def episode_tokens(source, episodes: int | None, seed: int) -> list[str]:
+    """The run's episodes: the default set of the split, or a seeded sample of `episodes` of it (in set order)."""
+    tokens = replay_starts(source)
+    if episodes is not None and episodes < len(tokens):
+        keep = np.sort(np.random.default_rng(seed).permutation(len(tokens))[:episodes])
+        tokens = [tokens[i] for i in keep]
+    return tokens
+
+
+def specs_for(args: argparse.Namespace, split: str, tokens: list[str]) -> list[ReplaySpec]:
+    """The model once per strategy, then each baseline once (argmax), episode by episode."""
+    specs = []
+    selects = list(dict.fromkeys(args.select))
+    for p in policies_for(args):
+        for select in (selects if p == args.model else ["argmax"]):
+            specs += [ReplaySpec(policy=p, token=t, agents=args.agents, dataroot=args.dataroot, version=args.version,
+                                 split=split, checkpoint=args.checkpoint if p == args.model else None, seed=args.seed,
+                                 select=select, replan_hz=args.replan_hz, margin=args.margin, top_k=args.top_k,
+                                 horizon_s=args.horizon, video_dir=args.video)
+                      for t in tokens]
+    return specs
+
+
+def run(args: argparse.Namespace) -> int:
+    # counts, seed and device are checked by simeval.app.cli.validate before any command runs
+    check_closed_loop_options(args, POLICY_DT_S)
+    if not args.horizon >= POLICY_DT_S:
+        raise UserError(f"--horizon {args.horizon:g}: must be at least {POLICY_DT_S:g} s")
+    if "idm" in policies_for(args):
+        raise UserError("idm is highway-env's own driver; in replay use lane-idm (IDM along the lane, through the same tracker)")
+    split = default_split(args.split, args.dataroot, args.version)
+    source = open_source(args.dataroot, args.version, split)
+    tokens = episode_tokens(source, args.episodes, args.seed)
+    if not tokens:
+        raise UserError(f"split {split!r} has no eligible replay episode (a moving vehicle with a velocity and 6 s of future)")
+    settings = {"env": "nuscenes-replay", "dataroot": str(source.dataroot), "version": source.version, "split": split,
+                "agents": args.agents, "seed": args.seed, "episodes": len(tokens), "horizon_s": args.horizon,
+                "policies": policies_for(args), "checkpoint": args.checkpoint, "select": list(dict.fromkeys(args.select)),
+                "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k}
+    out = open_run(args, "replay-", settings, same=("dataroot", "version", "split", "agents", "seed", "horizon_s",
+                                                     "checkpoint", "replan_hz", "margin", "top_k"))
+    # fail fast on a policy that cannot be loaded, before any episode runs
+    for name in policies_for(args):
+        load_predictor(name, args.checkpoint if name == args.model else None, dataroot=args.dataroot, version=args.version)
+    start_run(args, out, settings)
+    specs = specs_for(args, split, tokens)
+    labels = list(dict.fromkeys(s.label for s in specs))
+    start = time.perf_counter()
+    rows = run_episodes(specs, out / EPISODES_FILE, workers=args.workers, resume=args.resume,
+                        retry_errors=args.retry_errors)
+    title = (f"Closed loop, nuScenes log replay, {source.version} {split}, {len(tokens)} episodes per policy "
+             f"({args.horizon:g} s, {args.agents} agents), replanning at {args.replan_hz:g} Hz, tracked at "
+             f"{1 / POLICY_DT_S:g} Hz")
+    return report_run("replay", rows, labels, out, settings, title, time.perf_counter() - start, args.video)
+
+

@@ -1,0 +1,125 @@
+"""Closed-loop nuScenes-replay episodes: drive a policy through simeval/NuScenesReplay-v0 and score it.
+
+One episode is a `ReplaySpec` (a policy, a prediction token = ego agent and start time, how the others move);
+`ReplaySpec.run()` gives the JSON-ready row that `simeval replay` writes to episodes.jsonl. `replay_table`
+is the replay table `simeval nuscenes` prints after open loop, for predictors already loaded.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from simeval.app.episodes import write_video
+from simeval.app.policy import PredictorPolicy
+from simeval.app.zoo import load_predictor, open_source
+from simeval.closed_loop import EpisodeMetrics, MetricsAccumulator, row_label, summarize
+from simeval.gym.replay import EPISODE_S, NuScenesReplay, replay_starts
+
+REPLAY_ENV = "nuscenes-replay"  # the `env` of replay rows
+
+
+@dataclass(frozen=True)
+class ReplaySpec:
+    """One nuScenes-replay episode to run.
+
+    policy: a predictor name ("log", "lane-idm", "joint", ...) or import path; token: the prediction token
+    `instance_sample` (the ego agent and the start keyframe); agents: "log" or "idm" (simeval.gym.replay);
+    dataroot / version / split: the dataset (None: the embedded one); checkpoint: the predictor's checkpoint
+    folder (None: its default); seed: the run's seed (it chose the episode set when capped); select / replan_hz /
+    margin / top_k: as `simeval.app.episodes.EpisodeSpec`; horizon_s: [s] episode length; video_dir: where to
+    write <label>_<token>.mp4 (None: no video).
+    """
+
+    policy: str
+    token: str
+    agents: str = "log"
+    dataroot: str | None = None
+    version: str | None = None
+    split: str = "val"
+    checkpoint: str | None = None
+    seed: int = 0
+    select: str = "argmax"
+    replan_hz: float = 2.0
+    margin: float = 0.1
+    top_k: int = 5
+    horizon_s: float = EPISODE_S
+    video_dir: str | None = None
+
+    @property
+    def header(self) -> dict[str, Any]:
+        """The fields of the episode's row that tell it apart from every other row."""
+        return {"policy": self.policy, "env": REPLAY_ENV, "action": "continuous", "seed": self.seed,
+                "select": self.select, "agents": self.agents, "token": self.token}
+
+    @property
+    def label(self) -> str:
+        return row_label(self.policy, self.select)
+
+    def run(self) -> dict[str, Any]:
+        """Run the episode; a JSON-ready row (header, scene name, EpisodeMetrics fields, or `error`)."""
+        row = dict(self.header)
+        try:
+            source = open_source(self.dataroot, self.version, self.split)
+            row["scene"] = source.nusc.get("scene", source.nusc.get("sample", self.token.split("_")[1])["scene_token"])["name"]
+            env = NuScenesReplay(source=source, token=self.token, agents=self.agents, horizon_s=self.horizon_s,
+                                 render_mode="rgb_array" if self.video_dir else None)
+            policy = PredictorPolicy(load_predictor(self.policy, self.checkpoint), dt_s=env.policy_dt_s,
+                                     select=self.select, replan_hz=self.replan_hz, margin=self.margin, top_k=self.top_k)
+            frames: list | None = [] if self.video_dir else None
+            row.update(asdict(run_replay_episode(env, policy, frames=frames)))
+            if self.select == "safe":
+                share = policy.override_share
+                row["override_share"] = None if share is None else round(share, 6)
+            if frames:
+                name = self.label.replace("[", "-").replace("]", "")
+                write_video(Path(self.video_dir) / f"{name}_{self.agents}_{self.token}.mp4", frames, fps=1 / env.policy_dt_s)
+            row["error"] = None
+        except Exception as exc:  # an episode that raises is recorded and the run goes on
+            row["error"] = f"{type(exc).__name__}: {exc}"
+        return row
+
+
+def run_replay_episode(env, policy, frames: list | None = None) -> EpisodeMetrics:
+    """Drive one NuScenesReplay episode with a PredictorPolicy-like policy (act(scene) -> action), one action per
+    0.1 s step; the policy reads `env.scene`, so the observation (raster, prompt) is not built (`env.advance`).
+    frames: a list to append `env.render()` to after each step (the env must render rgb_array), or None."""
+    env.reset(seed=0)
+    policy.reset()
+    speed_range = getattr(getattr(policy, "predictor", None), "training_speed_range_mps", None)
+    metrics = MetricsAccumulator(dt_s=env.policy_dt_s, speed_range_mps=speed_range)
+    metrics.start(env.scene)
+    if frames is not None:
+        frames.append(env.render())
+    while True:
+        _, _, truncated, info = env.advance(policy.act(env.scene))
+        metrics.update(env.scene, collided=bool(info["collision"]), log_distance_m=info["distance_to_logged_ego_m"])
+        if frames is not None:
+            frames.append(env.render())
+        if truncated:
+            break
+    # the expert of nuPlan's progress metrics: the logged ego over the same time
+    return metrics.result(expert_xy_m=env.logged_path_world)
+
+
+def replay_table(predictor, source, limit: int | None = None, agents: str = "log", progress: bool = True
+                 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Closed-loop nuScenes replay of a loaded `predictor` over the first `limit` episodes of the default set
+    (`simeval.gym.replay.replay_starts`) of `source`, arg-max mode replanned at 2 Hz and tracked at 10 Hz.
+
+    Returns (rows, summary): one dict per episode (token, EpisodeMetrics fields with `distance_to_log_m`,
+    `error`) and `summarize(rows)`.
+    """
+    rows = []
+    for token in tqdm(replay_starts(source, limit), desc="replay", unit="ep", disable=not progress):
+        row: dict[str, Any] = {"token": token, "agents": agents}
+        try:
+            env = NuScenesReplay(source=source, token=token, agents=agents)
+            row.update(asdict(run_replay_episode(env, PredictorPolicy(predictor, dt_s=env.policy_dt_s))))
+            row["error"] = None
+        except Exception as exc:
+            row["error"] = f"{type(exc).__name__}: {exc}"
+        rows.append(row)
+    return rows, summarize(rows)

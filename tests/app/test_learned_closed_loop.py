@@ -1,0 +1,49 @@
+"""A learned predictor driven closed loop: a tiny trained text model through the plan + tracker, in highway-env
+and in nuScenes replay, on the command line as a user runs it."""
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import pytest
+
+import predictors.train as T
+from simeval.app import zoo
+from simeval.app.cli import main
+from simeval.app.episodes import EpisodeSpec, run_highway_episode
+
+VERSION = "v1.0-trainval"
+TINY_TEXT = T.TrainConfig(epochs=2, batch_size=16, lr=3e-3, max_train=16, max_val=8)
+
+
+@pytest.fixture(scope="module")
+def text_checkpoint(small_dataroot, tmp_path_factory):
+    """A text model trained for seconds on the session dataset (frozen MiniLM, the head on 16 prompts)."""
+    saved = T.PROFILES["default"]
+    T.PROFILES["default"] = replace(saved, train={**saved.train, "text": TINY_TEXT})
+    try:
+        return zoo.train_model("text", dataroot=small_dataroot, version=VERSION,
+                               out=tmp_path_factory.mktemp("ckpt") / "text", progress=False)
+    finally:
+        T.PROFILES["default"] = saved
+
+
+def test_a_trained_model_drives_a_highway_episode(text_checkpoint):
+    row = run_highway_episode(EpisodeSpec(policy="text", checkpoint=str(text_checkpoint), seed=3, max_steps=30))
+    assert row["error"] is None, row["error"]
+    assert row["steps"] == 30 or row["collision"]  # it drove until the cap (or crashed trying)
+    assert 0.0 <= row["score"] <= 1.0 and row["distance_m"] > 10.0
+    assert row["ood_speed_share"] is not None  # the checkpoint's training speeds are known
+
+
+def test_a_trained_model_drives_replay_from_the_command_line(text_checkpoint, small_dataroot, tmp_path, capsys):
+    out = tmp_path / "replay"
+    rc = main(["replay", "--model", "text", "--checkpoint", str(text_checkpoint), "--baselines", "log", "--episodes", "2",
+               "--horizon", "3", "--select", "argmax", "safe", "--workers", "1", "--dataroot", str(small_dataroot),
+               "--version", VERSION, "--out", str(out)])
+    assert rc == 0
+    table = capsys.readouterr().out
+    assert "text[safe]" in table and "text[safe]: took another mode than the arg-max" in table
+    rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert [(r["policy"], r["select"]) for r in rows] == [("text", "argmax")] * 2 + [("text", "safe")] * 2 + [("log", "argmax")] * 2
+    assert all(r["error"] is None and r["steps"] == 30 and r["ood_speed_share"] is not None for r in rows if r["policy"] == "text")

@@ -1,0 +1,238 @@
+"""nuScenes replay closed loop: the episode set, the data-collection car, collisions that do not end the episode,
+the fault of a rear-end, reactive IDM agents, the log expert, and `simeval replay` end to end."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from simeval.app.cli import main
+from simeval.geometry import box_corners, boxes_overlap
+from simeval.app.policy import PredictorPolicy
+from simeval.app.replay import ReplaySpec, replay_table, run_replay_episode
+from simeval.gym.replay import (DATA_COLLECTION_CAR, MOVING_M, TARGETS_PER_START, NuScenesReplay, data_collection_car_pose,
+                                replay_starts)
+from simeval.predictor import Prediction, make
+
+VERSION = "v1.0-trainval"
+
+
+class StandStill:
+    """Test predictor: a plan that stays where the agent is (the tracker brakes to a stop and holds)."""
+
+    name = "still"
+
+    def predict(self, scenes):
+        return [Prediction(np.zeros((1, 12, 2)), np.ones(1)) for _ in scenes]
+
+
+def _scene_of(source, token: str) -> str:
+    return source.nusc.get("sample", token.split("_")[1])["scene_token"]
+
+
+def _remaining_keyframes(source, token: str) -> int:
+    """How many later keyframes the agent of `token` has in its log (five 0.1 s steps per 0.5 s keyframe)."""
+    ann = source.helper.get_sample_annotation(*token.split("_"))
+    n = 0
+    while ann["next"]:
+        ann = source.nusc.get("sample_annotation", ann["next"])
+        n += 1
+    return n
+
+
+def test_the_episode_set_is_eligible_targets_at_several_start_times_spread_over_the_scenes(val_source):
+    source = val_source
+    tokens = replay_starts(source)
+    assert len(tokens) == len(set(tokens)) and set(tokens) <= set(source.tokens)
+    scenes = [_scene_of(source, t) for t in tokens]
+    per_start: dict[str, int] = {}
+    for t in tokens:
+        per_start[t.split("_")[1]] = per_start.get(t.split("_")[1], 0) + 1
+        instance, sample = t.split("_")
+        future = source.helper.get_future_for_agent(instance, sample, 6.0, in_agent_frame=False)
+        start = np.asarray(source.helper.get_sample_annotation(instance, sample)["translation"][:2])
+        assert np.linalg.norm(np.diff(np.vstack([start, future]), axis=0), axis=1).sum() >= MOVING_M
+    assert max(per_start.values()) <= TARGETS_PER_START and len(per_start) > len(set(scenes))  # several starts a scene
+    n_scenes = len(set(scenes))
+    assert n_scenes >= 2 and len(set(scenes[:n_scenes])) == n_scenes  # any prefix spreads over the scenes
+    assert replay_starts(source, limit=3) == tokens[:3]
+
+
+def test_the_embedded_val_split_has_at_least_100_episodes():
+    from scenarios import NuScenesSource
+
+    assert len(replay_starts(NuScenesSource(split="val"))) >= 100
+
+
+def test_the_data_collection_car_is_an_obstacle_and_a_collision_does_not_end_the_episode(val_source):
+    env = NuScenesReplay(source=val_source, token=replay_starts(val_source)[0], horizon_s=1.0)
+    env.reset(seed=0)
+    car = env.tracks[DATA_COLLECTION_CAR]
+    start = val_source.nusc.get("sample", env.start_sample)
+    xy, yaw = data_collection_car_pose(val_source.nusc, start)
+    assert (car.length_m, car.width_m) == pytest.approx((4.084, 1.730))  # the nuScenes Renault Zoe
+    np.testing.assert_allclose(car.at(0.0)[0], xy)
+    assert DATA_COLLECTION_CAR in [a.token for a in env.scene.agents]  # the policy sees it too
+    env.state = [float(xy[0]), float(xy[1]), yaw, 0.0]  # on top of the data-collection car
+    steps = 0
+    while True:
+        _, _, terminated, truncated, info = env.step(np.zeros(2, dtype=np.float32))
+        steps += 1
+        if steps == 1:
+            assert info["collision"] and DATA_COLLECTION_CAR in info["colliding"]
+        assert not terminated
+        if truncated:
+            break
+    assert steps == env.max_steps == 10  # it went on to the horizon
+
+
+def test_without_ego_poses_there_is_no_data_collection_car(val_source):
+    env = NuScenesReplay(source=val_source, token=replay_starts(val_source)[0], data_collection_car=False)
+    env.reset(seed=0)
+    assert DATA_COLLECTION_CAR not in env.tracks
+
+
+def test_the_log_expert_stays_on_the_log_and_scores_full_progress(val_source):
+    source = val_source
+    rows, summary = replay_table(make("log"), source, limit=6, progress=False)
+    assert len(rows) == 6 and all(r["error"] is None for r in rows), rows
+    assert summary["collision_rate"] == 0.0 and summary["drivable_area_compliance"] == 1.0
+    # each episode lasts the 8 s horizon or the ego's remaining log, five 0.1 s steps per 0.5 s keyframe
+    assert [r["steps"] for r in rows] == [min(80, 5 * _remaining_keyframes(source, r["token"])) for r in rows]
+    assert summary["distance_to_log_m"] < 1.0  # the plan + LQR tracker on the bicycle track the log within a metre
+    assert all(r["ego_progress_along_expert_route"] > 0.9 for r in rows)
+    cv_rows, cv_summary = replay_table(make("cv"), source, limit=6, progress=False)
+    assert [r["token"] for r in cv_rows] == [r["token"] for r in rows] and all(r["error"] is None for r in cv_rows)
+    # the same starts, driven without looking at the log: constant velocity drifts off it
+    assert cv_summary["distance_to_log_m"] > 3 * summary["distance_to_log_m"]
+
+
+class _StartingAtRest(NuScenesReplay):
+    """The replay env with the ego's initial speed set to 0 (the logged ego drives off)."""
+
+    def _load(self, token: str) -> None:
+        super()._load(token)
+        self.state[3] = 0.0
+
+
+def test_an_ego_that_stands_still_makes_no_progress(val_source):
+    env = _StartingAtRest(source=val_source, token=replay_starts(val_source)[0])
+    metrics = run_replay_episode(env, PredictorPolicy(StandStill(), dt_s=env.policy_dt_s))
+    assert metrics.distance_m < 0.01 and metrics.at_fault_collision in (None, False)  # log agents may run into it
+    # the logged ego drives on (replay targets move >= 10 m in 6 s): standing still is no progress
+    assert metrics.ego_is_making_progress == 0.0 and metrics.score == 0.0
+
+
+def _follower_and_spot(env: NuScenesReplay, room_to_stop: bool):
+    """A logged vehicle moving at > 6 m/s, present over the whole episode, and the logged pose it reaches
+    1.5 s later (room_to_stop=False) or far enough ahead for IDM's 2 m/s^2 to stop it before it (True); no other
+    logged agent comes near an ego box standing there during the episode."""
+    end_s = env.max_steps * env.policy_dt_s
+    for tok, tr in env.tracks.items():
+        v = tr.speed_at(0.0)
+        ahead_s = v / 4.0 + 15.0 / max(v, 1e-3) if room_to_stop else 1.5  # v t >= v^2 / (2 * 2 m/s^2) + 15 m
+        if not (tok != DATA_COLLECTION_CAR and tr.category.startswith("vehicle") and tr.t_s[0] <= 0 and v > 6.0
+                and tr.t_s[-1] >= end_s >= ahead_s + (3.0 if room_to_stop else 1.0) and tr.speed_at(ahead_s) > 6.0):
+            continue
+        spot = tr.at(ahead_s)
+        ego = box_corners(spot[0], spot[1], env.ego_length + 2.0, env.ego_width + 1.0)  # the ego box with a margin
+        clear = not any(boxes_overlap(ego, box_corners(other.at(t)[0], other.at(t)[1], other.length_m, other.width_m))
+                        for name, other in env.tracks.items() if name != tok
+                        for t in np.arange(0.0, end_s + 0.05, 0.1) if other.at(t) is not None)
+        if clear:
+            return tok, spot
+    return None
+
+
+class _StandingInFrontOf(NuScenesReplay):
+    """The replay env with the ego put, standing, on the path of a logged vehicle ahead of it: it comes from behind."""
+
+    room_to_stop = False
+
+    def _load(self, token: str) -> None:
+        super()._load(token)
+        found = _follower_and_spot(self, self.room_to_stop)
+        if found is None:
+            raise LookupError("no fast logged vehicle")
+        self.follower = found[0]
+        (x, y), yaw = found[1]
+        self.state = [float(x), float(y), yaw, 0.0]
+        self.history = [(0.0, float(x), float(y), yaw)]
+
+
+def _rear_end_setup(source, agents: str, room_to_stop: bool = False, horizon_s: float | None = 4.0):
+    for token in replay_starts(source):
+        env = _StandingInFrontOf(source=source, token=token, agents=agents, horizon_s=horizon_s, data_collection_car=False)
+        env.room_to_stop = room_to_stop
+        try:
+            env.reset(seed=0)
+        except LookupError:
+            continue
+        return env
+    raise AssertionError("no logged vehicle fast enough for a rear-end in the session dataset")
+
+
+def test_a_rear_end_by_a_logged_agent_is_not_at_fault(val_source):
+    env = _rear_end_setup(val_source, "log")
+    metrics = run_replay_episode(env, PredictorPolicy(StandStill(), dt_s=env.policy_dt_s))
+    assert metrics.collision and metrics.at_fault_collision is False
+    assert metrics.no_ego_at_fault_collisions == 1.0 and metrics.steps == env.max_steps  # and the episode went on
+
+
+def test_reactive_idm_agents_brake_behind_a_standing_ego(val_source):
+    log_env, idm_env = (_rear_end_setup(val_source, agents, room_to_stop=True, horizon_s=None) for agents in ("log", "idm"))
+    assert log_env.follower == idm_env.follower and idm_env.follower in idm_env.idm
+    for env in (log_env, idm_env):
+        env.collided = []
+        while True:
+            *_, truncated, info = env.advance(np.array([-1.0, 0.0], dtype=np.float32))
+            env.collided += info["colliding"]
+            if truncated:
+                break
+    assert log_env.follower in log_env.collided  # the log drives through the ego
+    assert idm_env.follower not in idm_env.collided  # IDM stops behind it
+    agent = idm_env.idm[idm_env.follower]
+    assert agent.v < 0.5 * agent.track.speed_at(0.0)  # braking behind the ego ...
+    gap = np.linalg.norm(agent.pose()[0] - np.array(idm_env.state[:2])) - (agent.track.length_m + idm_env.ego_length) / 2
+    assert 0.0 < gap < 15.0  # ... close behind it
+
+
+def test_replay_spec_rows_are_deterministic_and_name_their_episode(small_dataroot):
+    token = replay_starts(__import__("scenarios").NuScenesSource(dataroot=small_dataroot, version=VERSION, split="val"))[0]
+    spec = ReplaySpec(policy="lane-idm", token=token, agents="idm", dataroot=str(small_dataroot), version=VERSION,
+                      horizon_s=2.0)
+    a, b = spec.run(), spec.run()
+    assert a == b and a["error"] is None
+    assert (a["env"], a["agents"], a["token"], a["select"], a["steps"]) == ("nuscenes-replay", "idm", token, "argmax", 20)
+    assert a["scene"].startswith("scene-")
+
+
+def test_simeval_replay_end_to_end_resume_and_workers(small_dataroot, tmp_path, capsys):
+    base = ["replay", "--model", "lane-idm", "--baselines", "log", "--episodes", "2", "--horizon", "2",
+            "--dataroot", str(small_dataroot), "--version", VERSION]
+    out = tmp_path / "serial"
+    assert main(base + ["--workers", "1", "--out", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert "lane-idm" in table and "log" in table and "To log [m]" in table
+    rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert [r["policy"] for r in rows] == ["lane-idm"] * 2 + ["log"] * 2 and all(r["error"] is None for r in rows)
+    assert len({r["token"] for r in rows}) == 2 and all(r["agents"] == "log" and r["steps"] == 20 for r in rows)
+    settings = json.loads((out / "run.json").read_text())
+    assert settings["episodes"] == 2 and settings["split"] == "val"
+    before = (out / "episodes.jsonl").read_text()
+    assert main(base + ["--workers", "1", "--out", str(out), "--resume"]) == 0  # nothing left to run
+    assert (out / "episodes.jsonl").read_text() == before
+    assert main(base + ["--workers", "2", "--out", str(tmp_path / "workers")]) == 0
+    assert (tmp_path / "workers" / "episodes.jsonl").read_text() == before  # same rows, same order
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--model", "idm"], "lane-idm"),
+    (["--horizon", "0"], "--horizon 0"),
+    (["--episodes", "0"], "--episodes 0"),
+])
+def test_bad_replay_options_are_one_line_and_exit_2(small_dataroot, tmp_path, capsys, argv, message):
+    rc = main(["replay", "--dataroot", str(small_dataroot), "--version", VERSION, "--out", str(tmp_path / "o"), *argv])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and message in err[0], err

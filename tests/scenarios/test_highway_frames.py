@@ -1,0 +1,75 @@
+"""SceneTracker.frame(): the light TraceFrame straight from highway-env equals the one built from the full Scene."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from scenarios.highway import SceneTracker, ego_to_idm, make_env
+from simeval.nuplan import TraceFrame, scene_frame, score_episode, trace_from_frames
+
+FLOAT_ATOL = 1e-6  # the two paths differ by world <-> agent frame round trips only (~1e-14 m)
+
+
+def _assert_same_frame(light: TraceFrame, full: TraceFrame, where: str) -> None:
+    for name in ("ego_length_m", "ego_width_m", "ego_xy_m", "ego_yaw_rad", "ego_speed_mps", "ego_accel_mps2",
+                 "ego_yaw_rate_radps", "ego_corner_drivable_distance_m"):
+        np.testing.assert_allclose(getattr(light, name), getattr(full, name), atol=FLOAT_ATOL, rtol=0, err_msg=where)
+    assert light.ego_within_one_lane == full.ego_within_one_lane, where
+    assert light.ego_lane_token == full.ego_lane_token, where
+    if full.ego_lane_xy_m is not None:
+        np.testing.assert_allclose(light.ego_lane_xy_m, full.ego_lane_xy_m, atol=FLOAT_ATOL, rtol=0, err_msg=where)
+    assert (light.current_lane_heading_rad is None) == (full.current_lane_heading_rad is None), where
+    if full.current_lane_heading_rad is not None:
+        assert math.remainder(light.current_lane_heading_rad - full.current_lane_heading_rad, 2 * math.pi) \
+            == pytest.approx(0.0, abs=FLOAT_ATOL), where
+    a, b = light.tracks, full.tracks
+    assert (a.tokens, a.categories) == (b.tokens, b.categories), where
+    for name in ("xy_m", "length_m", "width_m", "velocity_mps"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=FLOAT_ATOL, rtol=0, err_msg=where)
+    np.testing.assert_allclose(np.remainder(a.yaw_rad - b.yaw_rad + np.pi, 2 * np.pi) - np.pi, 0.0,
+                               atol=FLOAT_ATOL, err_msg=where)  # headings near +-pi may wrap differently
+
+
+@pytest.mark.parametrize("env_name, steps", [("highway-fast-v0", 80), ("roundabout-v0", 60)])
+def test_light_frames_equal_the_frames_of_full_scenes(env_name, steps):
+    """highway-fast-v0 with a forced lane change (frames off a single lane, in the gap between simeval's 3.5 m lanes
+    on highway-env's 4 m ones); roundabout-v0 for curved lanes, successors and lanes entered before highway-env
+    switches the ego's lane index."""
+    env = make_env(env_name)
+    env.reset(seed=1)
+    ego_to_idm(env)
+    u = env.unwrapped
+    tracker = SceneTracker(env)
+    tracker.observe()
+    light, full = [], []
+    for step in range(steps):
+        if env_name == "highway-fast-v0" and step == 10:
+            _from, _to, lane_id = u.vehicle.lane_index
+            u.vehicle.target_lane_index = (_from, _to, lane_id + 1 if lane_id == 0 else lane_id - 1)
+        light.append(tracker.frame())
+        full.append(scene_frame(tracker.scene()))
+        _assert_same_frame(light[-1], full[-1], f"{env_name} step {step}")
+        _, _, terminated, truncated, _ = env.step(np.zeros(2, dtype=np.float32))
+        tracker.observe()
+        if terminated or truncated:
+            break
+    assert len(light) > 20
+    assert not all(f.ego_within_one_lane for f in full)  # the lane change / the roundabout leaves a single lane
+    # the metrics cannot tell the two apart
+    ours, theirs = score_episode(trace_from_frames(light, 0.1)), score_episode(trace_from_frames(full, 0.1))
+    assert ours.score == pytest.approx(theirs.score, abs=FLOAT_ATOL)
+    for m, n in zip(ours.metrics, theirs.metrics):
+        assert (m is None) == (n is None)
+        if m is not None:
+            assert (m.name, m.score) == (n.name, pytest.approx(n.score, abs=FLOAT_ATOL))
+            assert m.value == pytest.approx(n.value, abs=FLOAT_ATOL) or m.value == n.value  # inf == inf
+
+
+def test_frame_needs_a_vehicle():
+    env = make_env("highway-fast-v0")
+    env.reset(seed=0)
+    env.unwrapped.vehicle = None
+    with pytest.raises(ValueError, match="no controlled vehicle"):
+        SceneTracker(env).frame()
