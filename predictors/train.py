@@ -35,6 +35,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
+from predictors.cache import code_digest
 from predictors.covernet import HeadConfig
 from predictors.encoders import ImageEncoderConfig, TextEncoderConfig
 from predictors.kinds import KINDS as TRAINABLE
@@ -340,7 +341,13 @@ def _settings_digest(kind: str, profile: Profile) -> str:
         relevant["text"] = asdict(profile.text)
     if kind == "joint":
         relevant["blend_dim"] = profile.blend_dim
+    # the code that turns Scenes into the model's inputs: a changed prompt or raster must not reuse a model
+    # trained on the old one
+    relevant["inputs"] = [code_digest(f"simeval.representations.{m}") for m in _INPUT_MODULES[kind]]
     return sha256_hex(json.dumps(relevant, sort_keys=True, default=str), length=6)
+
+
+_INPUT_MODULES = {"image": ("raster",), "text": ("prompts",), "text-discrete": ("prompts",), "joint": ("raster", "prompts")}
 
 
 def is_finished(folder: Path) -> bool:
