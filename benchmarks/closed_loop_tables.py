@@ -4,11 +4,14 @@ and whether the open-loop ranking predicts the closed-loop one (Spearman rank co
     python benchmarks/closed_loop_tables.py                      # 50 highway seeds, the whole replay set
     python benchmarks/closed_loop_tables.py --episodes 5 --replay-episodes 10 --out /tmp/quick
 
-Runs the `simeval` commands a user would (each into its own folder under --out, resumed when rerun):
+Runs the `simeval` commands a user would (each into its own folder under --out, resumed when rerun), the
+defaults first, timed (the README's budgets: `simeval highway --episodes 50` <= 10 min, `simeval replay` <= 5 min):
     simeval nuscenes --model M --open-loop-only               (minADE_5 of every model)
-    simeval highway --model joint --select argmax safe --baselines lane-cv lane-idm idm cv --episodes 50
+    simeval highway --episodes 50                             (joint, idm, cv)
+    simeval highway --model joint --select safe --baselines lane-cv lane-idm --episodes 50
     simeval highway --model text|image --select argmax safe --baselines --episodes 50
-    simeval replay  --model joint --select argmax safe --baselines log lane-idm lane-cv cv
+    simeval replay                                            (joint, log, lane-idm, cv; the whole episode set)
+    simeval replay  --model joint --select safe --baselines lane-cv
     simeval replay  --model text|image --select argmax safe --baselines
 then prints both tables and the rank correlations (argmax rows; models with an open-loop minADE_5).
 """
@@ -23,8 +26,6 @@ import time
 from pathlib import Path
 
 LEARNED = ("joint", "text", "image")
-HIGHWAY_BASELINES = ("lane-cv", "lane-idm", "idm", "cv")
-REPLAY_BASELINES = ("log", "lane-idm", "lane-cv", "cv")
 OPEN_LOOP = LEARNED + ("lane-cv", "lane-idm", "cv")  # idm has no open-loop prediction, log is the ground truth
 
 
@@ -61,26 +62,34 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", type=Path, default=Path("runs/closed-loop-tables"))
     a = p.parse_args()
-    common = ["--workers", str(a.workers), "--select", "argmax", "safe"]
+    workers = ["--workers", str(a.workers)]
+    both = ["--select", "argmax", "safe"]
+    n = ["--episodes", str(a.episodes)]
+    cap = ["--episodes", str(a.replay_episodes)] if a.replay_episodes else []
+    runs = {  # folder -> the simeval command line
+        "highway/default": ["highway", *n],
+        "highway/joint-safe": ["highway", "--model", "joint", "--select", "safe", "--baselines", "lane-cv", "lane-idm", *n],
+        "highway/text": ["highway", "--model", "text", *both, "--baselines", *n],
+        "highway/image": ["highway", "--model", "image", *both, "--baselines", *n],
+        "replay/default": ["replay", *cap],
+        "replay/joint-safe": ["replay", "--model", "joint", "--select", "safe", "--baselines", "lane-cv", *cap],
+        "replay/text": ["replay", "--model", "text", *both, "--baselines", *cap],
+        "replay/image": ["replay", "--model", "image", *both, "--baselines", *cap],
+    }
     wall: dict[str, float] = {}
     for m in OPEN_LOOP:
         wall[f"nuscenes {m}"] = _simeval(["nuscenes", "--model", m, "--open-loop-only"], a.out / "open" / m)
-    for m in LEARNED:
-        base = list(HIGHWAY_BASELINES) if m == LEARNED[0] else []
-        wall[f"highway {m}"] = _simeval(["highway", "--model", m, "--episodes", str(a.episodes), *common, "--baselines", *base],
-                                        a.out / "highway" / m)
-    for m in LEARNED:
-        base = list(REPLAY_BASELINES) if m == LEARNED[0] else []
-        cap = ["--episodes", str(a.replay_episodes)] if a.replay_episodes else []
-        wall[f"replay {m}"] = _simeval(["replay", "--model", m, *cap, *common, "--baselines", *base], a.out / "replay" / m)
+    for folder, cmd in runs.items():
+        wall[folder] = _simeval(cmd + workers, a.out / folder)
 
     from simeval.closed_loop import summary_table
 
     ade = {m: _min_ade5(a.out / "open" / m) for m in OPEN_LOOP}
     for env in ("highway", "replay"):
         rows: dict[str, dict] = {}
-        for m in LEARNED:
-            rows.update(_summaries(a.out / env / m))
+        for folder in runs:
+            if folder.startswith(env):
+                rows.update(_summaries(a.out / folder))
         print(summary_table(rows, title=f"{env} ({rows[LEARNED[0]]['episodes']} episodes per policy)",
                             with_log=env == "replay"))
         both = [m for m in OPEN_LOOP if m in rows]

@@ -7,7 +7,8 @@
 Runs in a fresh SIMEVAL_HOME (the embedded dataset is linked in, not regenerated) so every
 frozen feature is computed, as on a fresh machine. Prints one row per model: wall seconds
 (features + training), samples, best validation loss and epoch, and minADE_5 / minFDE_1 /
-MissRate_5 on the validation samples used for model selection. Uses the load average
+MissRate_5 on a seeded subset of the val split (as many samples as the selection subset; val chose
+nothing: the best epoch is selected on train_val). Uses the load average
 to flag a busy machine: timings on shared cores are upper bounds.
 """
 from __future__ import annotations

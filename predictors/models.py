@@ -47,7 +47,7 @@ class ModelConfig:
     head: HeadConfig = field(default_factory=HeadConfig)
     blend_dim: int = 0  # joint: width of the dense layer that blends the two frozen embeddings
     profile: str = "default"  # training profile the checkpoint came from
-    data_fingerprint: str = ""  # fingerprint of the training data (scenarios.nuscenes.NuScenesSource.fingerprint)
+    data_fingerprint: str = ""  # fingerprint of the training and selection data (predictors.train.data_fingerprint)
     parts: dict[str, str] = field(default_factory=dict)  # joint: {"image": digest, "text": digest} of its sub-models
 
     def __post_init__(self) -> None:

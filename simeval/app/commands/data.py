@@ -17,7 +17,7 @@ from simeval.app.outputs import writable_folder
 from simeval.errors import UserError
 from simeval.geometry import bezier_fit_error, fit_cubic_bezier
 from simeval.report import format_table
-from simeval.representations import bezier_prompt, discretized_prompt, prompt_stats
+from simeval.representations import bezier_prompt, discretized_prompt, prompt_lanes, prompt_stats
 from simeval.scene import FUTURE_S
 from simeval.textmodel import minilm_path
 
@@ -122,8 +122,9 @@ def _stats(args) -> int:
         scene = source.scene(tok)
         bez.append(bezier_prompt(scene))
         disc.append(discretized_prompt(scene))
-        for lane in ((scene.current_lane,) if scene.current_lane is not None else ()) + scene.outgoing_lanes:
-            errors.append(bezier_fit_error(lane.points, fit_cubic_bezier(lane.points)))
+        current, outgoing = prompt_lanes(scene)  # the lanes the prompt fits, one cubic each
+        for points in ([current] if current is not None else []) + outgoing:
+            errors.append(bezier_fit_error(points, fit_cubic_bezier(points)))
         if scene.future_xy is not None:
             path = np.vstack([[0.0, 0.0], scene.future_xy])
             speeds.append(float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum() / FUTURE_S))
@@ -137,7 +138,7 @@ def _stats(args) -> int:
     print(format_table(["tokenizer", "prompt", "mean", "median", "max", "truncated"], rows))
     if errors:
         err = np.array(errors)  # (N, 2) max, mean per lane [m]
-        print(f"\nBezier fit error over {len(err)} lanes (current + outgoing): mean {err[:, 1].mean():.3f} m, "
+        print(f"\nBezier fit error over {len(err)} prompt lanes (current + each outgoing map lane): mean {err[:, 1].mean():.3f} m, "
               f"max {err[:, 0].max():.3f} m (per-lane max, mean over lanes {err[:, 0].mean():.3f} m)")
     if speeds:
         v = np.array(speeds)
