@@ -2,6 +2,7 @@
 and whether the open-loop ranking predicts the closed-loop one (Spearman rank correlation of minADE_5 and score).
 
     python benchmarks/closed_loop_tables.py                      # 50 highway seeds, the whole replay set
+    python benchmarks/closed_loop_tables.py --replay-sample 40     # the other replay rows on 40 of the episodes
     python benchmarks/closed_loop_tables.py --episodes 5 --replay-episodes 10 --out /tmp/quick
 
 Runs the `simeval` commands a user would (each into its own folder under --out, resumed when rerun), the
@@ -41,10 +42,6 @@ def _simeval(args: list[str], out: Path) -> float:
     return time.perf_counter() - t0
 
 
-def _summaries(out: Path) -> dict[str, dict]:
-    return json.loads((out / "summary.json").read_text())["summaries"]
-
-
 def _min_ade5(out: Path) -> float:
     return json.loads((out / "metrics.json").read_text())["models"][0]["metrics"]["MinADEK_5"]
 
@@ -58,7 +55,9 @@ def spearman(xs: list[float], ys: list[float]) -> float:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=50, help="highway episodes per policy (seeds 0..N-1, default 50)")
-    p.add_argument("--replay-episodes", type=int, help="replay episodes per policy (default: the whole set)")
+    p.add_argument("--replay-episodes", type=int, help="replay episodes of `simeval replay` (default: the whole set)")
+    p.add_argument("--replay-sample", type=int, help="replay episodes of the other replay runs, a seeded sample of the "
+                   "set (default: the whole set); the replay table compares every row on the episodes they share")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", type=Path, default=Path("runs/closed-loop-tables"))
     a = p.parse_args()
@@ -66,15 +65,16 @@ def main() -> None:
     both = ["--select", "argmax", "safe"]
     n = ["--episodes", str(a.episodes)]
     cap = ["--episodes", str(a.replay_episodes)] if a.replay_episodes else []
+    sample = ["--episodes", str(a.replay_sample)] if a.replay_sample else cap
     runs = {  # folder -> the simeval command line
         "highway/default": ["highway", *n],
         "highway/joint-safe": ["highway", "--model", "joint", "--select", "safe", "--baselines", "lane-cv", "lane-idm", *n],
         "highway/text": ["highway", "--model", "text", *both, "--baselines", *n],
         "highway/image": ["highway", "--model", "image", *both, "--baselines", *n],
         "replay/default": ["replay", *cap],
-        "replay/joint-safe": ["replay", "--model", "joint", "--select", "safe", "--baselines", "lane-cv", *cap],
-        "replay/text": ["replay", "--model", "text", *both, "--baselines", *cap],
-        "replay/image": ["replay", "--model", "image", *both, "--baselines", *cap],
+        "replay/joint-safe": ["replay", "--model", "joint", "--select", "safe", "--baselines", "lane-cv", *sample],
+        "replay/text": ["replay", "--model", "text", *(both if not a.replay_sample else []), "--baselines", *sample],
+        "replay/image": ["replay", "--model", "image", *(both if not a.replay_sample else []), "--baselines", *sample],
     }
     wall: dict[str, float] = {}
     for m in OPEN_LOOP:
@@ -82,16 +82,20 @@ def main() -> None:
     for folder, cmd in runs.items():
         wall[folder] = _simeval(cmd + workers, a.out / folder)
 
-    from simeval.closed_loop import summary_table
+    from simeval.app.runs import read_episodes
+    from simeval.closed_loop import row_label, summarize_by_label, summary_table
 
     ade = {m: _min_ade5(a.out / "open" / m) for m in OPEN_LOOP}
     for env in ("highway", "replay"):
-        rows: dict[str, dict] = {}
-        for folder in runs:
-            if folder.startswith(env):
-                rows.update(_summaries(a.out / folder))
-        print(summary_table(rows, title=f"{env} ({rows[LEARNED[0]]['episodes']} episodes per policy)",
-                            with_log=env == "replay"))
+        episodes = [r for folder in runs if folder.startswith(env) for r in read_episodes(a.out / folder / "episodes.jsonl")]
+        # every row on the episodes all of them ran (replay runs may be seeded samples of the set)
+        per_label: dict[str, set] = {}
+        for r in episodes:
+            per_label.setdefault(row_label(r["policy"], r.get("select")), set()).add(r.get("token") or r["seed"])
+        shared = set.intersection(*per_label.values())
+        episodes = [r for r in episodes if (r.get("token") or r["seed"]) in shared]
+        rows = summarize_by_label(episodes, list(per_label))
+        print(summary_table(rows, title=f"{env} ({len(shared)} episodes per policy)", with_log=env == "replay"))
         both = [m for m in OPEN_LOOP if m in rows]
         rho = spearman([ade[m] for m in both], [-rows[m]["score"] for m in both])
         print(f"{env}: Spearman rank correlation of minADE_5 (low is good) and score (high is good) over "
