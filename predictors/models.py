@@ -25,6 +25,7 @@ from torch import nn
 from predictors.cache import code_digest, digest, feature_cache, scene_digest
 from predictors.covernet import CoverNetHead, HeadConfig, covernet_loss
 from predictors.kinds import KINDS, PROMPT_OF_KIND
+from predictors.trajectory_sets import TrajectorySet, set_label
 from predictors.encoders import ImageEncoder, ImageEncoderConfig, TextEncoder, TextEncoderConfig, module_digest
 from simeval.errors import UserError
 from simeval.predictor import Prediction, Predictor
@@ -269,14 +270,27 @@ def read_config(folder: str | Path) -> dict[str, Any]:
     return cfg
 
 
-def check_expectations(cfg: dict[str, Any], where: str, model: str | None = None, trajectory_set_sha: str | None = None,
-                       prompt: str | None = None, image_model: str | None = None, text_model: str | None = None) -> None:
+def trajectory_set_label(cfg: dict[str, Any]) -> str:
+    """What the set of a checkpoint config is called (TrajectorySet.label as its training recorded it), or
+    "unrecorded set" for a checkpoint written without a training record."""
+    record = cfg.get("trajectory_set") or {}
+    if record.get("label"):
+        return record["label"]
+    if record.get("source"):  # recorded before labels were: a greedy cover's source says so, a file's is its path
+        return set_label(record["source"], record.get("epsilon_m"), not record["source"].startswith("greedy cover"))
+    return "unrecorded set"
+
+
+def check_expectations(cfg: dict[str, Any], where: str, model: str | None = None,
+                       trajectory_set: TrajectorySet | None = None, prompt: str | None = None,
+                       image_model: str | None = None, text_model: str | None = None) -> None:
     """UserError naming the first mismatch between a checkpoint config and what the caller needs."""
     if model is not None and cfg["model"] != model:
         raise UserError(f"{where}: checkpoint is a {cfg['model']!r} model, not {model!r}")
-    if trajectory_set_sha is not None and cfg["trajectory_set_sha"] != trajectory_set_sha:
-        raise UserError(f"{where}: checkpoint was trained for trajectory set {cfg['trajectory_set_sha']} "
-                        f"({cfg['num_modes']} modes), not the requested set {trajectory_set_sha}")
+    if trajectory_set is not None and cfg["trajectory_set_sha"] != trajectory_set.sha:
+        raise UserError(f"{where}: checkpoint was trained for trajectory set {trajectory_set_label(cfg)} "
+                        f"({cfg['num_modes']} modes, hash {cfg['trajectory_set_sha']}), not the requested "
+                        f"{trajectory_set.label} ({len(trajectory_set)} modes, hash {trajectory_set.sha})")
     text = cfg.get("text") or {}
     if prompt is not None and text.get("prompt") != prompt:
         raise UserError(f"{where}: checkpoint uses {text.get('prompt') or 'no'} prompts, not {prompt!r} prompts")
@@ -324,8 +338,6 @@ def load_model(folder: str | Path, device: str = "cpu", **expect) -> tuple[Cover
         model = build_model(cfg, weights, str(folder))
     except (TypeError, ValueError, KeyError) as exc:
         raise damaged(folder, f"its config does not describe a model ({type(exc).__name__}: {exc})") from exc
-    from predictors.trajectory_sets import TrajectorySet
-
     if TrajectorySet(model.trajectory_set.numpy()).sha != cfg["trajectory_set_sha"]:
         raise damaged(folder, "the stored trajectory set does not match the hash in its config")
     return model.to(device).eval(), cfg
@@ -351,6 +363,7 @@ class CoverNetPredictor(Predictor):
         self.use_cache = use_cache
         self.checkpoint = checkpoint
         self.trajectory_set = model.trajectory_set.cpu().numpy().astype(np.float64)
+        self.trajectory_set_label = trajectory_set_label(config)
         self.uses_image = config["model"] in ("image", "joint")
         self.uses_text = config["model"] != "image"
         self.prompt = (config.get("text") or {}).get("prompt")  # "bezier", "discretized" or None
@@ -379,6 +392,6 @@ class CoverNetPredictor(Predictor):
 
 
 def load_checkpoint(path: str | Path, device: str = "cpu", batch_size: int = 64, use_cache: bool = True, **expect) -> CoverNetPredictor:
-    """A checkpoint folder -> CoverNetPredictor; `expect` (model=, trajectory_set_sha=, prompt=, ...) must match."""
+    """A checkpoint folder -> CoverNetPredictor; `expect` (model=, trajectory_set=, prompt=, ...) must match."""
     model, cfg = load_model(path, device, **expect)
     return CoverNetPredictor(model, cfg, device, batch_size, use_cache, Path(path))

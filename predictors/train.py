@@ -42,7 +42,7 @@ from predictors.kinds import KINDS as TRAINABLE
 from predictors.kinds import PROFILE_NAMES
 from predictors.models import (PROMPT_OF_KIND, CoverNetModel, ModelConfig, load_model, read_config, save_checkpoint,
                                state_tensor)
-from predictors.trajectory_sets import TrajectorySet, load_official, trajectory_set_for
+from predictors.trajectory_sets import TrajectorySet, select_trajectory_set
 from simeval.errors import UserError
 from simeval.scene import HISTORY_HZ, Scene
 from simeval.source import SceneSource
@@ -372,8 +372,9 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
 
     The sources are any `simeval.source.SceneSource` (tokens, scene(token), fingerprint), with disjoint scenes;
     the split results are reported on must be a third one.
-    The trajectory set is the greedy cover of the training futures for --modes / --epsilon (default 64 / 8 m),
-    or an official nuScenes pickle given as `trajectory_set` (read with the restricted unpickler).
+    The trajectory set is `predictors.trajectory_sets.select_trajectory_set`: an official nuScenes pickle given as
+    `trajectory_set` (read with the restricted unpickler); for --modes (default 64) the official file in the cache
+    folder when it is there; else the greedy cover of the training futures for --modes / --epsilon.
     `joint` needs `parts`: the checkpoint folders of its trained image and text models (same data, set and
     profile), whose encoders it freezes. Without `out` the checkpoint goes to the default cache folder
     (`default_folder`).
@@ -393,7 +394,7 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
         raise UserError("training joint needs the checkpoint folders of its trained image and text parts")
     torch.manual_seed(seed)
     train_src, selection_src = train_source, selection_source
-    tset = _trajectory_set(train_src, modes, epsilon, trajectory_set)
+    tset = select_trajectory_set(train_src, modes, epsilon, trajectory_set)
     fingerprint = data_fingerprint(train_src, selection_src)
     cfg = _model_config(model, prof, tset, fingerprint, image_model, text_model)
     key = folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, **overrides)
@@ -434,7 +435,8 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
                       "train_split": train_src.split, "selection_split": selection_src.split,
                       "future_speed_mps_p1_p99": future_speed_range_mps(tr.future.numpy())},
              "train_config": asdict(tcfg), "seed": seed, "trajectory_set": {"sha": tset.sha, "size": len(tset),
-                                                                            "epsilon_m": tset.epsilon_m, "source": tset.source}}
+                                                                            "epsilon_m": tset.epsilon_m, "source": tset.source,
+                                                                            "label": tset.label}}
     record = fit(mdl, tr, va, tcfg, folder, seed=seed, resume=resume, extra=extra, progress=progress, device=device)
     total = time.perf_counter() - t_start
     cfg_json = read_config(folder)
@@ -466,17 +468,9 @@ def _check_same(folder: Path, cfg: ModelConfig, tcfg: TrainConfig) -> None:
                         "resume with the same settings or choose another --out")
 
 
-def _trajectory_set(source, modes: int | None, epsilon: float | None, path: str | Path | None) -> TrajectorySet:
-    if path is not None:
-        if modes is not None or epsilon is not None:
-            raise UserError("give --trajectory-set or --modes / --epsilon, not both")
-        return load_official(path)
-    return trajectory_set_for(source, modes=modes, epsilon=epsilon)
-
-
 def _joint_model(cfg: ModelConfig, tset: TrajectorySet, parts: dict[str, Path]) -> tuple[CoverNetModel, ModelConfig]:
     """The joint model built on its trained image and text parts (checkpoint folders), encoders frozen."""
-    part_models = {part: load_model(parts[part], device="cpu", model=part, trajectory_set_sha=tset.sha)[0]
+    part_models = {part: load_model(parts[part], device="cpu", model=part, trajectory_set=tset)[0]
                    for part in ("image", "text")}
     cfg = replace(cfg, image=part_models["image"].config.image, text=part_models["text"].config.text,
                   parts={p: f"{Path(f).name}@{_weights_digest(f)}" for p, f in parts.items()})

@@ -8,7 +8,9 @@ nuScenes sets `epsilon_8.pkl`, `epsilon_4.pkl`, `epsilon_2.pkl` hold 64, 415
 and 2206 trajectories. Those pickles are read with `load_official`, a
 restricted unpickler that accepts lists of float arrays (nested lists or numpy
 float arrays) and refuses every other global, so a crafted file cannot run
-code.
+code. `select_trajectory_set` is the one choice every command makes: a file
+given by --trajectory-set, else for --modes the official file when it lies in
+`cache_dir()/trajectory_sets/`, else the greedy cover of the training futures.
 """
 from __future__ import annotations
 
@@ -37,11 +39,13 @@ class TrajectorySet:
     trajectories: (K, 12, 2) float32 [m], agent frame, 0.5 s .. 6 s at 2 Hz.
     epsilon_m:    [m] cover tolerance it was built for (None when unknown).
     source:       where it came from ("greedy cover of <fingerprint>" or a file path).
+    official:     read from a file in the official nuScenes format (`load_official`); False: a greedy cover.
     """
 
     trajectories: np.ndarray
     epsilon_m: float | None = None
     source: str = ""
+    official: bool = False
 
     def __post_init__(self) -> None:
         traj = np.ascontiguousarray(np.asarray(self.trajectories, dtype=np.float32))
@@ -59,6 +63,18 @@ class TrajectorySet:
     def sha(self) -> str:
         """Content hash (sha256 of the float32 trajectories, first 16 hex digits): checkpoints record it."""
         return sha256_hex(self.trajectories.tobytes())
+
+    @property
+    def label(self) -> str:
+        """What tables and errors call it: "official epsilon_8.pkl" or "greedy cover 8 m"."""
+        return set_label(self.source, self.epsilon_m, self.official)
+
+
+def set_label(source: str, epsilon_m: float | None, official: bool) -> str:
+    """TrajectorySet.label of a set described by its fields (as a checkpoint's training record holds them)."""
+    if official:
+        return f"official {Path(source).name}"
+    return "greedy cover" if epsilon_m is None else f"greedy cover {epsilon_m:g} m"
 
 
 def max_pointwise_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -212,8 +228,13 @@ def load_official(path: str | Path) -> TrajectorySet:
         raise UserError(f"{path}: the trajectories are not all float arrays of one shape ({exc})") from exc
     if arr.ndim != 3 or arr.shape[1:] != (FUTURE_STEPS, 2):
         raise UserError(f"{path}: expected trajectories of shape (K, {FUTURE_STEPS}, 2), got {arr.shape}")
-    eps = {"epsilon_8": 8.0, "epsilon_4": 4.0, "epsilon_2": 2.0}.get(path.stem)
-    return TrajectorySet(arr, eps, str(path))
+    eps = next((e for e in EPSILON_TO_MODES if Path(official_file_name(e)).stem == path.stem), None)
+    return TrajectorySet(arr, eps, str(path), official=True)
+
+
+def official_file_name(epsilon_m: float) -> str:
+    """The name of the official nuScenes set for a tolerance [m]: 8 -> epsilon_8.pkl."""
+    return f"epsilon_{epsilon_m:g}.pkl"
 
 
 # --- building from a dataset, with a cache -------------------------------------------------------
@@ -244,17 +265,34 @@ def training_futures(source: SceneSource) -> np.ndarray:
     return np.asarray(out, dtype=np.float32)
 
 
-def trajectory_set_for(source: SceneSource, modes: int | None = None, epsilon: float | None = None, cache: Path | None = None) -> TrajectorySet:
-    """The greedy-cover set of `source`'s futures (its training split) for --modes / --epsilon, cached.
+def select_trajectory_set(source: SceneSource | None, modes: int | None = None, epsilon: float | None = None,
+                          path: str | Path | None = None) -> TrajectorySet:
+    """The set of --trajectory-set FILE (`path`, an official-format pickle), else `trajectory_set_for` `source`
+    and --modes / --epsilon. source: the training split; not read (None is fine) when `path` is given."""
+    if path is not None:
+        if modes is not None or epsilon is not None:
+            raise UserError("give --trajectory-set or --modes / --epsilon, not both")
+        return load_official(path)
+    return trajectory_set_for(source, modes=modes, epsilon=epsilon)
 
-    Cached under `cache_dir()/trajectory_sets`, keyed by the source fingerprint, split, epsilon and
-    the construction version; the file holds only a float32 array (np.load without pickle).
+
+def trajectory_set_for(source: SceneSource, modes: int | None = None, epsilon: float | None = None, cache: Path | None = None) -> TrajectorySet:
+    """The set --modes (default 64) or --epsilon selects for `source` (its training split).
+
+    --modes: the official nuScenes file (epsilon_8.pkl for 64, ...) when it lies in the folder
+    `cache_dir()/trajectory_sets` (or `cache`), where a user puts the downloaded files; else, and always for
+    --epsilon, the greedy cover of the source's futures, cached in that folder keyed by the source
+    fingerprint, split, epsilon and the construction version (the file holds only a float32 array: np.load
+    without pickle).
     """
     from simeval.paths import cache_dir
 
     eps = resolve_epsilon(modes, epsilon)
     folder = Path(cache) if cache is not None else cache_dir() / "trajectory_sets"
     folder.mkdir(parents=True, exist_ok=True)
+    official = folder / official_file_name(eps)
+    if epsilon is None and official.is_file():
+        return load_official(official)
     split = getattr(source, "split", "train")
     key = sha256_hex(f"{source.fingerprint}|{split}|{eps}|{COVER_VERSION}")
     path = folder / f"eps{eps:g}_{key}.npy"

@@ -14,13 +14,13 @@ from typing import Any, Sequence
 
 from simeval.storage import replacing, write_json_atomic
 
-TABLE_I_COLUMNS = ["Method", "Image", "Text", "#Modes", "minADE_1", "minADE_5", "minADE_10",
+TABLE_I_COLUMNS = ["Method", "Image", "Text", "#Modes", "Trajectory set", "minADE_1", "minADE_5", "minADE_10",
                    "MissRate_1", "MissRate_5", "MissRate_10", "minFDE_1", "Params"]
 # Table I column -> key of OpenLoopMetrics.summary() (the devkit's flatten_metrics names)
 _METRIC_KEYS = {"minADE_1": "MinADEK_1", "minADE_5": "MinADEK_5", "minADE_10": "MinADEK_10",
                 "MissRate_1": "MissRateTopK_2_1", "MissRate_5": "MissRateTopK_2_5", "MissRate_10": "MissRateTopK_2_10",
                 "minFDE_1": "MinFDEK_1", "minFDE_5": "MinFDEK_5", "minFDE_10": "MinFDEK_10", "OffRoadRate": "OffRoadRate"}
-CSV_COLUMNS = ["method", "image", "text", "modes", "minADE_1", "minADE_5", "minADE_10", "MissRate_1", "MissRate_5",
+CSV_COLUMNS = ["method", "image", "text", "modes", "trajectory_set", "minADE_1", "minADE_5", "minADE_10", "MissRate_1", "MissRate_5",
                "MissRate_10", "minFDE_1", "minFDE_5", "minFDE_10", "OffRoadRate", "params", "samples", "seconds"]
 
 
@@ -31,6 +31,8 @@ class ModelResult:
     method:      registry name of the predictor ("cv", "joint", ...).
     image, text: whether the predictor reads the raster / the text prompt (Table I's check marks).
     modes:       number of modes the predictor outputs (its trajectory-set size for CoverNet models).
+    trajectory_set: the set a CoverNet model classifies over, as TrajectorySet.label names it ("official
+                 epsilon_8.pkl", "greedy cover 8 m"); "" for predictors without one.
     params:      parameter count (0 for physics baselines).
     metrics:     split means keyed like the devkit's flatten_metrics (MinADEK_1, MissRateTopK_2_1, ...).
     samples:     number of evaluated prediction tokens.
@@ -51,6 +53,7 @@ class ModelResult:
     checkpoint: str = ""
     submission: str = ""
     devkit: dict[str, Any] = field(default_factory=dict)
+    trajectory_set: str = ""
 
 
 def format_table(headers: Sequence[str], rows: Sequence[Sequence[Any]], title: str | None = None,
@@ -96,8 +99,8 @@ def table_i_rows(results: Sequence[ModelResult]) -> list[list[Any]]:
     """Rows of Table I (columns TABLE_I_COLUMNS); metric cells are floats, N/A when missing."""
     rows = []
     for r in results:
-        vals = [r.metrics.get(_METRIC_KEYS[c], float("nan")) for c in TABLE_I_COLUMNS[4:-1]]
-        rows.append([r.method, r.image, r.text, r.modes, *vals, format_params(r.params)])
+        vals = [r.metrics.get(_METRIC_KEYS[c], float("nan")) for c in TABLE_I_COLUMNS if c in _METRIC_KEYS]
+        rows.append([r.method, r.image, r.text, r.modes, r.trajectory_set or "-", *vals, format_params(r.params)])
     return rows
 
 
@@ -114,7 +117,7 @@ def table_i(results: Sequence[ModelResult], title: str | None = None) -> str:
 
 def csv_row(r: ModelResult) -> dict[str, Any]:
     row: dict[str, Any] = {"method": r.method, "image": int(r.image), "text": int(r.text), "modes": r.modes,
-                           "params": r.params, "samples": r.samples, "seconds": round(r.seconds, 3)}
+                           "trajectory_set": r.trajectory_set, "params": r.params, "samples": r.samples, "seconds": round(r.seconds, 3)}
     for c in CSV_COLUMNS:
         if c in _METRIC_KEYS:
             row[c] = r.metrics.get(_METRIC_KEYS[c], "")

@@ -38,9 +38,23 @@ def _dataset_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--version", metavar="V", help="nuScenes version folder: v1.0-mini or v1.0-trainval (default: the one found in --dataroot)")
 
 
+OFFICIAL_SETS = "$SIMEVAL_HOME/trajectory_sets/ (default ~/.cache/simeval/trajectory_sets/)"  # where official files are found
+MODES_HELP = (f"trajectory-set size, i.e. epsilon 8, 4 or 2 m (default 64): the official nuScenes file epsilon_8.pkl, "
+              f"epsilon_4.pkl or epsilon_2.pkl when it lies in {OFFICIAL_SETS}, else a greedy cover of the training futures")
+
+
+def _trajectory_set_option(p, beside_checkpoint: bool = True) -> None:
+    """--trajectory-set, on every command that loads or trains a CoverNet model."""
+    p.add_argument("--trajectory-set", metavar="FILE.pkl",
+                   help="the trajectory set of the model: a file in the official nuScenes format (epsilon_8.pkl, ...), "
+                   "read with a restricted unpickler" + ("; beside --checkpoint it must be the checkpoint's own set"
+                                                         if beside_checkpoint else ""))
+
+
 def _closed_loop_options(p: argparse.ArgumentParser) -> None:
     """The options `simeval highway` and `simeval replay` share."""
     p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder instead of the cached default")
+    _trajectory_set_option(p)
     p.add_argument("--select", nargs="+", default=["argmax"], choices=SELECT_STRATEGIES, metavar="STRATEGY",
                    help="how the model's mode is chosen at each replanning step, one table row each: argmax (default), "
                    "hysteresis (keep the current mode unless another is more probable by --margin), expected "
@@ -81,7 +95,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True, metavar="MODEL", help=_model_help(", or all (every registered one)"))
     _dataset_options(p)
     p.add_argument("--split", choices=SPLITS, help="challenge split (default val; mini_val on v1.0-mini)")
-    p.add_argument("--modes", type=int, choices=MODE_CHOICES, help="trajectory-set size, i.e. epsilon 8, 4 or 2 m (default 64)")
+    tset = p.add_mutually_exclusive_group()
+    tset.add_argument("--modes", type=int, choices=MODE_CHOICES, help=MODES_HELP + "; beside --checkpoint it must be "
+                      "the checkpoint's own set (without --modes a checkpoint uses its own)")
+    _trajectory_set_option(tset)
     p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder to evaluate instead of the cached default")
     p.add_argument("--out", metavar="DIR", help="output folder for metrics.json, metrics.csv and the submission (default runs/<timestamp>)")
     p.add_argument("--limit", type=int, metavar="N", help="evaluate only the first N tokens of the split")
@@ -138,9 +155,9 @@ def build_parser() -> argparse.ArgumentParser:
     _dataset_options(p)
     p.add_argument("--profile", default="default", choices=PROFILE_NAMES, help="default: sized for a 2-core CPU; paper: the paper's settings (GPU)")
     eps = p.add_mutually_exclusive_group()
-    eps.add_argument("--modes", type=int, choices=MODE_CHOICES, help="the official set sizes, i.e. epsilon 8, 4 or 2 m of a greedy cover of the training futures (default 64)")
+    eps.add_argument("--modes", type=int, choices=MODE_CHOICES, help=MODES_HELP)
     eps.add_argument("--epsilon", type=float, choices=sorted(EPSILON_TO_MODES, reverse=True), help="greedy set-cover tolerance [m] for a set built from the training futures")
-    eps.add_argument("--trajectory-set", metavar="FILE.pkl", help="an official nuScenes set (epsilon_8.pkl, ...), read with a restricted unpickler")
+    _trajectory_set_option(eps, beside_checkpoint=False)
     p.add_argument("--image-encoder", metavar="NAME", help="image encoder: efficientnet-lite0, microsoft/resnet-50, microsoft/resnet-152, "
                    "microsoft/beit-base-patch16-224-pt22k-ft22k or a local folder (default from the profile)")
     p.add_argument("--text-encoder", metavar="NAME", help="BERT-style text encoder: all-MiniLM-L6-v2 (offline), distilbert-base-uncased "
@@ -176,6 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     _dataset_options(s)
     s.add_argument("--split", choices=SPLITS, help="challenge split to analyse (default val; mini_val on v1.0-mini)")
     s.add_argument("--limit", type=int, metavar="N", help="analyse N tokens spread evenly over the split (default all)")
+    s.add_argument("--json", action="store_true", help="print the statistics as one JSON object instead of tables")
 
     p = sub.add_parser("show", help="draw one sample: raster, ground truth, top-5 predictions and the prompt",
                        description="Write one picture of a sample: the raster with the ground-truth future and the top-5 predicted "
@@ -187,6 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     which.add_argument("--index", type=int, default=0, metavar="I", help="index of the sample in the split (default 0)")
     which.add_argument("--token", metavar="INSTANCE_SAMPLE", help="prediction token instance_sample")
     p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder")
+    _trajectory_set_option(p)
     p.add_argument("--out", default="show.png", metavar="FILE.png", help="picture to write (default show.png)")
     p.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default cpu)")
     return parser

@@ -28,9 +28,10 @@ class ReplaySpec:
     policy: a predictor name ("log", "lane-idm", "joint", ...) or import path; token: the prediction token
     `instance_sample` (the ego agent and the start keyframe); agents: "log" or "idm" (simeval.gym.replay);
     dataroot / version / split: the dataset (None: the embedded one); checkpoint: the predictor's checkpoint
-    folder (None: its default); seed: the run's seed (it chose the episode set when capped); select / replan_hz /
-    margin / top_k: as `simeval.app.episodes.EpisodeSpec`; horizon_s: [s] episode length; video_dir: where to
-    write <label>_<token>.mp4 (None: no video).
+    folder (None: its default); trajectory_set: an official-format trajectory-set file the predictor is trained
+    for (None: its default, or the checkpoint's own); seed: the run's seed (it chose the episode set when
+    capped); select / replan_hz / margin / top_k: as `simeval.app.episodes.EpisodeSpec`; horizon_s: [s]
+    episode length; video_dir: where to write <label>_<token>.mp4 (None: no video).
     """
 
     policy: str
@@ -40,6 +41,7 @@ class ReplaySpec:
     version: str | None = None
     split: str = "val"
     checkpoint: str | None = None
+    trajectory_set: str | None = None
     seed: int = 0
     select: str = "argmax"
     replan_hz: float = 2.0
@@ -66,7 +68,9 @@ class ReplaySpec:
             row["scene"] = source.nusc.get("scene", source.nusc.get("sample", self.token.split("_")[1])["scene_token"])["name"]
             env = NuScenesReplay(source=source, token=self.token, agents=self.agents, horizon_s=self.horizon_s,
                                  render_mode="rgb_array" if self.video_dir else None)
-            policy = PredictorPolicy(load_predictor(self.policy, self.checkpoint), dt_s=env.policy_dt_s,
+            predictor = load_predictor(self.policy, self.checkpoint, dataroot=self.dataroot, version=self.version,
+                                       trajectory_set=self.trajectory_set)
+            policy = PredictorPolicy(predictor, dt_s=env.policy_dt_s,
                                      select=self.select, replan_hz=self.replan_hz, margin=self.margin, top_k=self.top_k)
             frames: list | None = [] if self.video_dir else None
             row.update(asdict(run_replay_episode(env, policy, frames=frames)))

@@ -14,12 +14,10 @@ from typing import Any
 from predictors.kinds import KINDS as TRAINABLE
 from predictors.models import CoverNetPredictor, load_checkpoint
 from predictors.train import data_fingerprint, default_folder, folder_overrides, get_profile, is_finished, train
-from predictors.trajectory_sets import EPSILON_TO_MODES, load_official, trajectory_set_for
+from predictors.trajectory_sets import TrajectorySet, select_trajectory_set
 from scenarios.nuscenes import NuScenesSource, open_split, version_splits
 from simeval.errors import UserError
 from simeval.predictor import Predictor, accepts, is_import_path, make, names, resolve
-
-DEFAULT_MODES = 64  # epsilon 8 m, the paper's smallest set
 
 _SOURCES: dict[tuple, NuScenesSource] = {}
 _LOADED: dict[tuple, Predictor] = {}
@@ -45,81 +43,77 @@ def training_sources(dataroot: str | None, version: str | None) -> tuple[NuScene
     return open_source(dataroot, version, splits.train), open_source(dataroot, version, splits.selection)
 
 
-def ensure_trained(model: str, dataroot: str | None = None, version: str | None = None, modes: int | None = DEFAULT_MODES,
+def ensure_trained(model: str, dataroot: str | None = None, version: str | None = None, modes: int | None = None,
                    profile: str = "default", device: str = "cpu", progress: bool = True, seed: int = 0,
-                   image_model: str | None = None, text_model: str | None = None,
+                   image_model: str | None = None, text_model: str | None = None, epsilon: float | None = None,
                    trajectory_set: str | Path | None = None) -> Path:
     """The cached default checkpoint folder of `model`; trained first (one line, then progress) when missing.
 
-    Cached under `cache_dir()/checkpoints`, keyed by model, profile settings, trajectory-set hash and data.
+    The trajectory set is the one `modes` / `epsilon` / `trajectory_set` select
+    (predictors.trajectory_sets.select_trajectory_set; default 64 modes). Cached under
+    `cache_dir()/checkpoints`, keyed by model, profile settings, trajectory-set hash and data.
     """
     if model not in TRAINABLE:
         raise UserError(f"{model!r} is not a trained model; trained models: {', '.join(TRAINABLE)}")
     prof = get_profile(profile)
     train_src, selection_src = training_sources(dataroot, version)
-    tset = load_official(trajectory_set) if trajectory_set is not None else trajectory_set_for(train_src, modes=modes)
+    tset = select_trajectory_set(train_src, modes, epsilon, trajectory_set)
     folder = default_folder(model, profile, tset.sha, data_fingerprint(train_src, selection_src),
                             folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model))
     if is_finished(folder):
         return folder
     print(f"simeval: no trained {model!r} checkpoint for these data yet; training it now ({profile} profile, "
-          f"{len(tset)} trajectories) into {folder}", flush=True)
-    return train_model(model, dataroot=dataroot, version=version, profile=profile,
-                       modes=modes if trajectory_set is None else None, device=device, seed=seed,
-                       image_model=image_model, text_model=text_model, trajectory_set=trajectory_set,
-                       progress=progress)
+          f"{len(tset)} trajectories, {tset.label}) into {folder}", flush=True)
+    return train_model(model, dataroot=dataroot, version=version, profile=profile, modes=modes, epsilon=epsilon,
+                       trajectory_set=trajectory_set, device=device, seed=seed, image_model=image_model,
+                       text_model=text_model, progress=progress)
 
 
 def train_model(model: str, dataroot: str | None = None, version: str | None = None, **options: Any) -> Path:
     """`predictors.train.train` on the training and selection splits of a dataroot (`training_sources`); joint's
-    parts are trained first if missing.
+    parts are trained first if missing, for the same trajectory set.
 
     `options` are those of `predictors.train.train` (profile, modes, epsilon, trajectory_set, epochs, ...).
     """
     parts = None
     if model == "joint":
-        part_options = {k: options.get(k) for k in ("profile", "device", "progress", "seed", "trajectory_set")
-                        if options.get(k) is not None}
-        if options.get("trajectory_set") is None:
-            part_options["modes"] = _modes_of(options)
+        part_options = {k: options.get(k) for k in ("profile", "device", "progress", "seed", "modes", "epsilon",
+                                                    "trajectory_set") if options.get(k) is not None}
         parts = {"image": ensure_trained("image", dataroot, version, image_model=options.get("image_model"), **part_options),
                  "text": ensure_trained("text", dataroot, version, text_model=options.get("text_model"), **part_options)}
     return train(model, *training_sources(dataroot, version), parts=parts, **options)
 
 
-def _modes_of(options: dict[str, Any]) -> int:
-    """The --modes a joint model's parts are trained for: --modes, or the size --epsilon names."""
-    if options.get("modes") is not None:
-        return int(options["modes"])
-    if options.get("epsilon") is not None:
-        return EPSILON_TO_MODES[float(options["epsilon"])]
-    return DEFAULT_MODES
-
-
-def expected_trajectory_set_sha(dataroot: str | None, version: str | None, modes: int | None) -> str:
-    """Hash of the trajectory set --modes selects for these data (greedy cover of their training futures)."""
-    return trajectory_set_for(training_sources(dataroot, version)[0], modes=modes or DEFAULT_MODES).sha
+def requested_trajectory_set(dataroot: str | None, version: str | None, modes: int | None,
+                             trajectory_set: str | Path | None) -> TrajectorySet:
+    """The set --modes or --trajectory-set selects for these data (select_trajectory_set); a file is read without
+    opening the dataset."""
+    if trajectory_set is not None:
+        return select_trajectory_set(None, modes, None, trajectory_set)
+    return select_trajectory_set(training_sources(dataroot, version)[0], modes)
 
 
 def load_predictor(model: str, checkpoint: str | None = None, dataroot: str | None = None, version: str | None = None,
-                   modes: int | None = None, device: str = "cpu", batch_size: int = 64) -> Predictor:
+                   modes: int | None = None, device: str = "cpu", batch_size: int = 64,
+                   trajectory_set: str | None = None) -> Predictor:
     """The predictor `model` names, built once per process.
 
     model: a registered name (`simeval.predictor.names()`), an import path `package.module:factory`, or a
-    checkpoint folder. A trainable name without `checkpoint` loads its cached default checkpoint (trained first
-    when missing); with `checkpoint` that folder, which must hold a `model` model (trained, when `modes` is
-    given, for the trajectory set --modes selects: UserError naming the part that differs). Other factories receive `checkpoint`,
-    `dataroot`, `version`, `modes`, `device`, `batch_size` as keyword arguments they may ignore; one that does
-    not take `checkpoint` refuses it.
+    checkpoint folder. A trainable name without `checkpoint` loads its cached default checkpoint for the set
+    `modes` / `trajectory_set` select (trained first when missing); with `checkpoint` that folder, which must
+    hold a `model` model (and, when `modes` or `trajectory_set` is given, be trained for that set: UserError
+    naming both sets; without them it uses its own set). Other factories receive `checkpoint`, `dataroot`,
+    `version`, `modes`, `trajectory_set`, `device`, `batch_size` as keyword arguments they may ignore; one that
+    does not take `checkpoint` refuses it.
     """
-    key = (model, checkpoint, dataroot, version, modes, device, batch_size)
+    key = (model, checkpoint, dataroot, version, modes, device, batch_size, trajectory_set)
     if key not in _LOADED:
-        _LOADED[key] = _load(model, checkpoint, dataroot, version, modes, device, batch_size)
+        _LOADED[key] = _load(model, checkpoint, dataroot, version, modes, device, batch_size, trajectory_set)
     return _LOADED[key]
 
 
 def _load(model: str, checkpoint: str | None, dataroot: str | None, version: str | None, modes: int | None,
-          device: str, batch_size: int) -> Predictor:
+          device: str, batch_size: int, trajectory_set: str | None) -> Predictor:
     if checkpoint is not None and not Path(checkpoint).is_dir():
         raise UserError(f"--checkpoint {checkpoint}: no such checkpoint folder")
     if model not in names() and not is_import_path(model):
@@ -128,25 +122,28 @@ def _load(model: str, checkpoint: str | None, dataroot: str | None, version: str
         resolve(model)  # raises the unknown-name error
     if model in TRAINABLE:
         if checkpoint is not None:
-            # --checkpoint alone uses the checkpoint's own trajectory set; with --modes the two must agree
-            expect = {} if modes is None else {"trajectory_set_sha": expected_trajectory_set_sha(dataroot, version, modes)}
+            # --checkpoint alone uses the checkpoint's own trajectory set; a set given beside it must be that one
+            given = modes is not None or trajectory_set is not None
+            expect = {"trajectory_set": requested_trajectory_set(dataroot, version, modes, trajectory_set)} if given else {}
             return load_checkpoint(checkpoint, device=device, batch_size=batch_size, model=model, **expect)
-        return make(model, dataroot=dataroot, version=version, modes=modes, device=device, batch_size=batch_size)
+        return make(model, dataroot=dataroot, version=version, modes=modes, trajectory_set=trajectory_set,
+                    device=device, batch_size=batch_size)
     if checkpoint is not None and not accepts(resolve(model), "checkpoint"):
         raise UserError(f"--checkpoint: predictor {model!r} takes no checkpoint (it is not trained); "
                         f"leave --checkpoint out, or use it with {', '.join(TRAINABLE)}")
-    return make(model, checkpoint=checkpoint, dataroot=dataroot, version=version, modes=modes, device=device,
-                batch_size=batch_size)
+    return make(model, checkpoint=checkpoint, dataroot=dataroot, version=version, modes=modes,
+                trajectory_set=trajectory_set, device=device, batch_size=batch_size)
 
 
 def _trained(kind: str):
     def factory(dataroot: str | None = None, version: str | None = None, modes: int | None = None,
-                device: str = "cpu", batch_size: int = 64) -> CoverNetPredictor:
-        folder = ensure_trained(kind, dataroot=dataroot, version=version, modes=modes or DEFAULT_MODES, device=device)
+                trajectory_set: str | None = None, device: str = "cpu", batch_size: int = 64) -> CoverNetPredictor:
+        folder = ensure_trained(kind, dataroot=dataroot, version=version, modes=modes, trajectory_set=trajectory_set,
+                                device=device)
         return load_checkpoint(folder, device=device, batch_size=batch_size, model=kind)
 
     factory.__name__ = kind.replace("-", "_")
-    factory.__doc__ = f"The cached default {kind!r} checkpoint of the data (trained first when missing)."
+    factory.__doc__ = f"The cached default {kind!r} checkpoint of the data and set (trained first when missing)."
     return factory
 
 

@@ -59,16 +59,19 @@ def test_table_i_layout_and_files(tmp_path):
     metrics = {"MinADEK_1": 4.61, "MinADEK_5": 4.61, "MinADEK_10": 4.61, "MissRateTopK_2_1": 0.91,
                "MissRateTopK_2_5": 0.91, "MissRateTopK_2_10": 0.91, "MinFDEK_1": 11.21, "MinFDEK_5": 11.21, "MinFDEK_10": 11.21}
     results = [ModelResult("cv", False, False, 1, 0, metrics, 10),
-               ModelResult("joint", True, True, 64, 159_000_000, dict(metrics, MinADEK_1=3.93), 10)]
+               ModelResult("joint", True, True, 64, 159_000_000, dict(metrics, MinADEK_1=3.93), 10,
+                           trajectory_set="official epsilon_8.pkl")]
     text = table_i(results)
-    header = text.splitlines()[0].split()
-    assert header == TABLE_I_COLUMNS
+    header = text.splitlines()[0].split("  ")
+    assert [h.strip() for h in header if h.strip()] == TABLE_I_COLUMNS
     assert "159M" in text and "3.93" in text and "11.21" in text
+    assert " 64  official epsilon_8.pkl " in text.splitlines()[-1]
     meta, back = read_metrics_json(write_metrics_json(tmp_path / "m.json", results, {"split": "val"}))
     assert back == results and meta == {"split": "val"}
     with open(write_metrics_csv(tmp_path / "m.csv", results)) as f:
         rows = list(csv.DictReader(f))
     assert [r["method"] for r in rows] == ["cv", "joint"] and float(rows[1]["minADE_1"]) == 3.93
+    assert [r["trajectory_set"] for r in rows] == ["", "official epsilon_8.pkl"]
 
 
 def test_format_table_aligns_columns():

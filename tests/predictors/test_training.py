@@ -13,6 +13,7 @@ import predictors.train as T
 from simeval.app import zoo
 from predictors.encoders import ImageEncoder, TextEncoder
 from predictors.models import CoverNetModel, ModelConfig, load_checkpoint, save_checkpoint
+from predictors.trajectory_sets import TrajectorySet
 from simeval.app.cli import main
 from simeval.errors import UserError
 from simeval.predictor import names
@@ -74,7 +75,6 @@ def test_save_load_gives_identical_predictions(tmp_path, val_scenes):
     tset = np.cumsum(rng.normal(0, 1, (20, 12, 2)), axis=1)
     from predictors.encoders import ImageEncoderConfig
     from predictors.covernet import HeadConfig
-    from predictors.trajectory_sets import TrajectorySet
 
     ts = TrajectorySet(tset)
     cfg = ModelConfig("image", 20, ts.sha, image=ImageEncoderConfig(image_size=64, frozen_blocks=12), head=HeadConfig((32,)))
@@ -161,10 +161,21 @@ def test_joint_trains_on_cached_frozen_embeddings(small_dataroot, monkeypatch, t
     assert all(abs(x.probabilities.sum() - 1) < 1e-9 for x in preds)
 
 
+@pytest.mark.parametrize("record, label", [
+    ({"label": "official epsilon_8.pkl", "source": "/sets/epsilon_8.pkl"}, "official epsilon_8.pkl"),
+    # recorded before labels were: the greedy cover's source names it, a file's source is its path
+    ({"source": "greedy cover (eps 4 m) of the train futures of 0123", "epsilon_m": 4.0}, "greedy cover 4 m"),
+    ({"source": "/sets/epsilon_2.pkl", "epsilon_m": 2.0}, "official epsilon_2.pkl"),
+    (None, "unrecorded set"),
+])
+def test_a_checkpoint_names_its_trajectory_set(record, label):
+    assert predictors.models.trajectory_set_label({"trajectory_set": record}) == label
+
+
 def test_checkpoint_mismatches_are_named(small_dataroot, tiny_profile):
     text = zoo.ensure_trained("text", dataroot=small_dataroot, version=VERSION, progress=False)
     with pytest.raises(UserError, match="trajectory set"):
-        load_checkpoint(text, trajectory_set_sha="0123456789abcdef")
+        load_checkpoint(text, trajectory_set=TrajectorySet(np.zeros((3, 12, 2))))
     with pytest.raises(UserError, match="'text' model, not 'image'"):
         load_checkpoint(text, model="image")
     with pytest.raises(UserError, match="bezier prompts, not 'discretized'"):
@@ -180,7 +191,7 @@ def test_cli_train(small_dataroot, tmp_path, capsys, tiny_profile):
             "--epochs", "1", "--out", str(tmp_path / "td")]
     assert main(args) == 0
     out = capsys.readouterr().out
-    assert "best val loss" in out and "discretized" in out
+    assert "best val loss" in out and "discretized" in out and "greedy cover 8 m" in out
     assert main(args) == 2
     assert "already holds a training run" in capsys.readouterr().err
     assert main(args + ["--resume"]) == 0  # finished: nothing to do

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from predictors.trajectory_sets import (MODES_TO_EPSILON, TrajectorySet, build_cover_set, covers, greedy_cover,
-                                        load_official, max_pointwise_distance, safe_unpickle, trajectory_set_for)
+                                        load_official, max_pointwise_distance, safe_unpickle, select_trajectory_set,
+                                        trajectory_set_for)
 from simeval.errors import UserError
 
 
@@ -65,6 +66,28 @@ def test_set_from_generated_data_is_cached(train_source, tmp_path):
     assert again.sha == first.sha and again.epsilon_m == MODES_TO_EPSILON[64]
     with pytest.raises(UserError, match="415"):
         trajectory_set_for(src, modes=100, cache=tmp_path)
+
+
+def test_an_official_file_in_the_folder_is_the_set_of_its_modes(train_source, tmp_path):
+    official = tmp_path / "epsilon_8.pkl"
+    official.write_bytes(pickle.dumps(_futures(7).tolist()))
+    by_modes = trajectory_set_for(train_source, modes=64, cache=tmp_path)
+    default = trajectory_set_for(train_source, cache=tmp_path)  # the default is --modes 64
+    assert by_modes.official and default.sha == by_modes.sha == load_official(official).sha and len(by_modes) == 7
+    assert by_modes.label == "official epsilon_8.pkl"
+    by_epsilon = trajectory_set_for(train_source, epsilon=8.0, cache=tmp_path)  # --epsilon: always the greedy cover
+    other_modes = trajectory_set_for(train_source, modes=415, cache=tmp_path)  # no epsilon_4.pkl there
+    assert not by_epsilon.official and by_epsilon.label == "greedy cover 8 m"
+    assert not other_modes.official and other_modes.label == "greedy cover 4 m"
+
+
+def test_select_trajectory_set_takes_a_file_or_the_modes_not_both(train_source, tmp_path):
+    path = tmp_path / "mine.pkl"
+    path.write_bytes(pickle.dumps(_futures(5).tolist()))
+    tset = select_trajectory_set(None, path=path)  # a file needs no dataset
+    assert len(tset) == 5 and tset.label == "official mine.pkl" and tset.epsilon_m is None
+    with pytest.raises(UserError, match="not both"):
+        select_trajectory_set(train_source, modes=64, path=path)
 
 
 # --- official files --------------------------------------------------------------------------------

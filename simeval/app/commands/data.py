@@ -23,6 +23,7 @@ from simeval.textmodel import minilm_path
 
 SPEED_BINS_MPS = (0.0, 0.5, 2.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0, np.inf)  # [m/s] future mean-speed histogram
 DISTILBERT = "distilbert-base-uncased"
+PROMPT_CONTEXT_TOKENS = 512  # [tokens] the encoders' context length: longer prompts are truncated
 
 
 def run(args) -> int:
@@ -109,14 +110,22 @@ def _tokenizers() -> list[tuple[str, object]]:
 def _stats(args) -> int:
     split = default_split(args.split, args.dataroot, args.version)
     source = open_split(args.dataroot, args.version, split)
-    print(f"dataset: {source.dataroot} ({source.version}), split {split}: {len(source)} prediction tokens")
-    counts = split_counts(source)
-    print(format_table(["split", "scenes", "samples", "prediction tokens", "not in the tables"],
-                 [[c.split, str(c.scenes), str(c.samples), str(c.tokens), str(c.missing)] for c in counts]))
     tokens = source.tokens
     if args.limit is not None:  # (>= 1: simeval.app.cli.validate)
         # spread over the split: consecutive tokens come from one scene and would describe only that one
         tokens = [tokens[i] for i in np.unique(np.linspace(0, len(tokens) - 1, min(args.limit, len(tokens))).astype(int))]
+    stats = dataset_stats(source, split, tokens)
+    if args.json:
+        print(json.dumps(stats))
+    else:
+        print_stats(stats)
+    return 0
+
+
+def dataset_stats(source, split: str, tokens: list[str]) -> dict:
+    """The statistics `simeval data stats` prints, JSON-ready: the split counts, prompt token lengths per
+    tokenizer and prompt kind, the Bézier fit error of the prompt lanes and the speed histogram of the futures
+    over `tokens` of `split` (None where no scene has a lane or a future)."""
     bez, disc, errors, speeds = [], [], [], []
     for tok in tqdm(tokens, desc=f"scenes {split}", unit="scene", leave=False):
         scene = source.scene(tok)
@@ -128,24 +137,55 @@ def _stats(args) -> int:
         if scene.future_xy is not None:
             path = np.vstack([[0.0, 0.0], scene.future_xy])
             speeds.append(float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum() / FUTURE_S))
-    print(f"\nprompt lengths over {len(bez)} scenes (tokens incl. [CLS]/[SEP]; truncated = longer than 512):")
-    rows = []
-    for name, tok in _tokenizers():
+    prompt_tokens: dict[str, dict] = {}
+    for name, tokenizer in _tokenizers():
         for kind, prompts in (("bezier", bez), ("discretized", disc)):
-            st = prompt_stats(prompts, tok, max_length=512)
-            rows.append([name, kind, f"{st.mean_tokens:.0f}", f"{st.median_tokens:.0f}", str(st.max_tokens),
-                         f"{100 * st.truncated_fraction:.1f} %"])
-    print(format_table(["tokenizer", "prompt", "mean", "median", "max", "truncated"], rows))
+            st = prompt_stats(prompts, tokenizer, max_length=PROMPT_CONTEXT_TOKENS)
+            prompt_tokens.setdefault(name, {})[kind] = {"mean": st.mean_tokens, "median": st.median_tokens,
+                                                        "max": st.max_tokens, "truncated_share": st.truncated_fraction}
+    fit = None
     if errors:
-        err = np.array(errors)  # (N, 2) max, mean per lane [m]
-        print(f"\nBezier fit error over {len(err)} prompt lanes (current + each outgoing map lane): mean {err[:, 1].mean():.3f} m, "
-              f"max {err[:, 0].max():.3f} m (per-lane max, mean over lanes {err[:, 0].mean():.3f} m)")
+        err = np.array(errors)  # (N, 2) per lane: max, mean distance [m]
+        fit = {"lanes": len(err), "mean": float(err[:, 0].mean()), "p50": float(np.percentile(err[:, 0], 50)),
+               "p99": float(np.percentile(err[:, 0], 99)), "max": float(err[:, 0].max()),
+               "mean_point_distance": float(err[:, 1].mean())}
+    speed = None
     if speeds:
         v = np.array(speeds)
-        hist, _ = np.histogram(v, bins=SPEED_BINS_MPS)
-        print(f"\nmean speed of the 6 s futures [m/s] over {len(v)} scenes: median {np.median(v):.1f}, "
-              f"90th percentile {np.percentile(v, 90):.1f}, max {v.max():.1f}")
-        labels = [f"{lo:g}-{hi:g}" if np.isfinite(hi) else f">{lo:g}" for lo, hi in zip(SPEED_BINS_MPS[:-1], SPEED_BINS_MPS[1:])]
+        counts, _ = np.histogram(v, bins=SPEED_BINS_MPS)
+        speed = {"scenes": len(v), "median": float(np.median(v)), "p90": float(np.percentile(v, 90)), "max": float(v.max()),
+                 "histogram": [{"from": lo, "to": hi if np.isfinite(hi) else None, "scenes": int(n)}
+                               for lo, hi, n in zip(SPEED_BINS_MPS[:-1], SPEED_BINS_MPS[1:], counts)]}
+    return {"dataroot": str(source.dataroot), "version": source.version, "split": split,
+            "split_tokens": len(source), "analysed_tokens": len(tokens),
+            "splits": {c.split: {"scenes": c.scenes, "samples": c.samples, "tokens": c.tokens, "missing": c.missing}
+                       for c in split_counts(source)},
+            "prompt_tokens": prompt_tokens, "prompt_context_tokens": PROMPT_CONTEXT_TOKENS,
+            "bezier_fit_error_m": fit, "future_speed_mps": speed}
+
+
+def print_stats(stats: dict) -> None:
+    """`dataset_stats` as readable tables."""
+    print(f"dataset: {stats['dataroot']} ({stats['version']}), split {stats['split']}: {stats['split_tokens']} "
+          "prediction tokens")
+    print(format_table(["split", "scenes", "samples", "prediction tokens", "not in the tables"],
+                       [[name, str(c["scenes"]), str(c["samples"]), str(c["tokens"]), str(c["missing"])]
+                        for name, c in stats["splits"].items()]))
+    print(f"\nprompt lengths over {stats['analysed_tokens']} scenes (tokens incl. [CLS]/[SEP]; truncated = longer "
+          f"than {stats['prompt_context_tokens']}):")
+    print(format_table(["tokenizer", "prompt", "mean", "median", "max", "truncated"],
+                       [[name, kind, f"{st['mean']:.0f}", f"{st['median']:.0f}", str(st["max"]),
+                         f"{100 * st['truncated_share']:.1f} %"]
+                        for name, kinds in stats["prompt_tokens"].items() for kind, st in kinds.items()]))
+    fit = stats["bezier_fit_error_m"]
+    if fit:
+        print(f"\nBezier fit error over {fit['lanes']} prompt lanes (current + each outgoing map lane), per-lane maximum "
+              f"distance: mean {fit['mean']:.3f} m, median {fit['p50']:.3f} m, p99 {fit['p99']:.3f} m, max "
+              f"{fit['max']:.3f} m; mean distance over the lane points {fit['mean_point_distance']:.3f} m")
+    speed = stats["future_speed_mps"]
+    if speed:
+        print(f"\nmean speed of the 6 s futures [m/s] over {speed['scenes']} scenes: median {speed['median']:.1f}, "
+              f"90th percentile {speed['p90']:.1f}, max {speed['max']:.1f}")
         print(format_table(["speed [m/s]", "scenes", "share"],
-                     [[lab, str(n), f"{100 * n / len(v):.1f} %"] for lab, n in zip(labels, hist)]))
-    return 0
+                           [[f"{b['from']:g}-{b['to']:g}" if b["to"] is not None else f">{b['from']:g}", str(b["scenes"]),
+                             f"{100 * b['scenes'] / speed['scenes']:.1f} %"] for b in speed["histogram"]]))

@@ -70,6 +70,7 @@ def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int
     modes = trajectory_set_size(predictor) or max(len(p.probabilities) for p in predictions)
     return ModelResult(method=name, image=bool(getattr(predictor, "uses_image", False)),
                        text=bool(getattr(predictor, "uses_text", False)), modes=int(modes),
+                       trajectory_set=getattr(predictor, "trajectory_set_label", ""),
                        params=int(predictor.num_parameters()), metrics=metrics.summary(), samples=len(scenes),
                        seconds=time.perf_counter() - t0, checkpoint=checkpoint, submission=sub_name,
                        devkit=metrics.devkit_results())
@@ -131,7 +132,8 @@ def run(args) -> int:
     loaded = []
     for name in names:
         predictor = load_predictor(name, args.checkpoint, dataroot=args.dataroot, version=args.version,
-                                   modes=args.modes, device=args.device, batch_size=args.batch_size)
+                                   modes=args.modes, device=args.device, batch_size=args.batch_size,
+                                   trajectory_set=args.trajectory_set)
         loaded.append((name, predictor, str(getattr(predictor, "checkpoint", None) or "")))
     # Table I's order: the physics baselines, then image, text and joint models (stable within a group)
     loaded.sort(key=lambda item: (getattr(item[1], "uses_image", False) + getattr(item[1], "uses_text", False),

@@ -41,7 +41,8 @@ def specs_for(args: argparse.Namespace, split: str, tokens: list[str]) -> list[R
     for p in policies_for(args):
         for select in (selects if p == args.model else ["argmax"]):
             specs += [ReplaySpec(policy=p, token=t, agents=args.agents, dataroot=args.dataroot, version=args.version,
-                                 split=split, checkpoint=args.checkpoint if p == args.model else None, seed=args.seed,
+                                 split=split, checkpoint=args.checkpoint if p == args.model else None,
+                                 trajectory_set=args.trajectory_set if p == args.model else None, seed=args.seed,
                                  select=select, replan_hz=args.replan_hz, margin=args.margin, top_k=args.top_k,
                                  horizon_s=args.horizon, video_dir=args.video)
                       for t in tokens]
@@ -62,13 +63,18 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"split {split!r} has no eligible replay episode (a moving vehicle with a velocity and 6 s of future)")
     settings = {"env": "nuscenes-replay", "dataroot": str(source.dataroot), "version": source.version, "split": split,
                 "agents": args.agents, "seed": args.seed, "episodes": len(tokens), "horizon_s": args.horizon,
-                "policies": policies_for(args), "checkpoint": args.checkpoint, "select": list(dict.fromkeys(args.select)),
+                "policies": policies_for(args), "checkpoint": args.checkpoint,
+                "trajectory_set": args.trajectory_set, "select": list(dict.fromkeys(args.select)),
                 "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k}
     out = open_run(args, "replay-", settings, same=("dataroot", "version", "split", "agents", "seed", "horizon_s",
-                                                     "checkpoint", "replan_hz", "margin", "top_k"))
+                                                     "checkpoint", "trajectory_set", "replan_hz", "margin", "top_k"))
     # fail fast on a policy that cannot be loaded, before any episode runs
     for name in policies_for(args):
-        load_predictor(name, args.checkpoint if name == args.model else None, dataroot=args.dataroot, version=args.version)
+        if name == args.model:
+            load_predictor(name, args.checkpoint, dataroot=args.dataroot, version=args.version,
+                           trajectory_set=args.trajectory_set)
+        else:
+            load_predictor(name, dataroot=args.dataroot, version=args.version)
     start_run(args, out, settings)
     specs = specs_for(args, split, tokens)
     labels = list(dict.fromkeys(s.label for s in specs))

@@ -10,6 +10,7 @@ import argparse
 import json
 from pathlib import Path
 
+from predictors.models import trajectory_set_label
 from simeval.app.outputs import writable_folder
 from simeval.app.zoo import train_model
 from simeval.errors import UserError
@@ -30,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = json.loads((Path(folder) / "config.json").read_text())
     tr = cfg.get("training", {})
     rows = [("model", cfg["model"]), ("profile", cfg["profile"]),
-            ("trajectory set", f"{cfg['num_modes']} modes, hash {cfg['trajectory_set_sha']}"),
+            ("trajectory set", f"{trajectory_set_label(cfg)}, {cfg['num_modes']} modes, hash {cfg['trajectory_set_sha']}"),
             ("image encoder", (cfg.get("image") or {}).get("model", "-")),
             ("text encoder", (cfg.get("text") or {}).get("model", "-")),
             ("prompt", (cfg.get("text") or {}).get("prompt", "-")),
