@@ -3,6 +3,7 @@
     python benchmarks/training.py                       # image, text, joint of the default profile, fresh caches
     python benchmarks/training.py --variants            # also what the default's subsampling costs in accuracy
     python benchmarks/training.py --home /tmp/bench     # where caches and checkpoints go (default: a temp folder)
+    python benchmarks/training.py --home /tmp/bench --head linear   # the other head, on the features cached there
 
 Runs in a fresh SIMEVAL_HOME (the embedded dataset is linked in, not regenerated) so every
 frozen feature is computed, as on a fresh machine. Prints one row per model: wall seconds
@@ -19,6 +20,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from predictors.kinds import HEAD_NAMES
 
 
 def _metrics(folder: Path, dataroot, version) -> dict[str, float]:
@@ -44,6 +47,7 @@ def main() -> int:
     ap.add_argument("--variants", action="store_true", help="also train the larger variants that price the default's shortcuts")
     ap.add_argument("--dataroot", help="nuScenes dataroot (default: the embedded dataset)")
     ap.add_argument("--version")
+    ap.add_argument("--head", choices=HEAD_NAMES, help="head of the three models (default: the profile's)")
     args = ap.parse_args()
 
     from simeval.paths import cache_dir
@@ -66,8 +70,9 @@ def main() -> int:
     t_all = time.perf_counter()
     for model in ("image", "text", "joint"):
         t0 = time.perf_counter()
-        folder = ensure_trained(model, dataroot=args.dataroot, version=args.version)
-        rows.append((model, "default", time.perf_counter() - t0, read_config(folder), folder))
+        folder = ensure_trained(model, dataroot=args.dataroot, version=args.version, head=args.head)
+        rows.append((model, f"default {read_config(folder)['head']['kind']}", time.perf_counter() - t0, read_config(folder),
+                     folder))
     total = time.perf_counter() - t_all
     if args.variants:
         for model, kw in (("image", {"max_train": 4000}), ("text", {"max_train": 4000})):

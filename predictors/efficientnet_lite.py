@@ -25,6 +25,7 @@ from simeval.errors import UserError
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 FEATURE_DIM = 1280  # channels of the head convolution = embedding size
+CLASSIFIER_DROPOUT = 0.2  # before the classifier in training (efficientnet_lite_builder: lite0 dropout_rate)
 
 
 @dataclass(frozen=True)

@@ -4,3 +4,4 @@ from __future__ import annotations
 KINDS = ("image", "text", "text-discrete", "joint")  # the models `simeval train` trains
 PROMPT_OF_KIND = {"text": "bezier", "text-discrete": "discretized"}  # joint reads Bézier prompts too
 PROFILE_NAMES = ("default", "paper")  # predictors.train.PROFILES, in this order
+HEAD_NAMES = ("linear", "covernet")  # predictors.covernet.HEADS, in this order

@@ -1,12 +1,12 @@
 """CoverNet-style image / text / joint predictors: model configs, the network, checkpoints and the Predictor.
 
 A model is an encoder (image, text, or both frozen and blended for `joint`)
-followed by the CoverNet head over a fixed trajectory set
-(predictors.covernet). A checkpoint is a folder with `model.safetensors`
+followed by a head over a fixed trajectory set (predictors.covernet: the
+encoder's Hugging Face `linear` classifier head, or the devkit's `covernet` head). A checkpoint is a folder with `model.safetensors`
 (every trained tensor and the trajectory set; layers kept as pre-trained are
 not stored but named, with a digest, in the config) and `config.json` (model
-kind, encoders, prompt type, trajectory-set hash, profile, data fingerprint,
-training record). `load_checkpoint` refuses a checkpoint that does not match
+kind, encoders, head, prompt type, trajectory-set hash, profile, data
+fingerprint, training record). `load_checkpoint` refuses a checkpoint that does not match
 what the caller expects and says which part differs.
 """
 from __future__ import annotations
@@ -23,7 +23,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from predictors.cache import code_digest, digest, feature_cache, scene_digest
-from predictors.covernet import CoverNetHead, HeadConfig, covernet_loss
+from predictors.covernet import ClassifierLayout, HeadConfig, build_head, covernet_loss
 from predictors.kinds import KINDS, PROMPT_OF_KIND
 from predictors.encoders import ImageEncoder, ImageEncoderConfig, TextEncoder, TextEncoderConfig, module_digest
 from simeval.errors import UserError
@@ -44,7 +44,7 @@ class ModelConfig:
     epsilon_m: float | None = None  # [m] cover tolerance of the set (None when unknown)
     image: ImageEncoderConfig | None = None  # image and joint models
     text: TextEncoderConfig | None = None  # text, text-discrete and joint models
-    head: HeadConfig = field(default_factory=HeadConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)  # which head, and the covernet head's layers
     blend_dim: int = 0  # joint: width of the dense layer that blends the two frozen embeddings
     profile: str = "default"  # training profile the checkpoint came from
     data_fingerprint: str = ""  # fingerprint of the training and selection data (predictors.train.data_fingerprint)
@@ -82,31 +82,42 @@ class ModelConfig:
 
 
 class CoverNetModel(nn.Module):
-    """Encoder(s) + CoverNet head. `forward(features, state, targets=None) -> (logits (B, K), loss or None)`.
+    """Encoder(s) + head. `forward(features, state, targets=None) -> (logits (B, K), loss or None)`.
 
     `features` is a list of per-sample frozen-part tensors (see predictors.encoders); for
     `joint` the frozen-part tensor is the concatenation of the frozen image and text embeddings.
+    pretrained=False builds the encoders' architectures alone (no weights read), for counting parameters.
     """
 
-    def __init__(self, config: ModelConfig, trajectory_set: np.ndarray) -> None:
+    def __init__(self, config: ModelConfig, trajectory_set: np.ndarray, pretrained: bool = True) -> None:
         super().__init__()
         self.config = config
         traj = torch.tensor(np.array(trajectory_set, dtype=np.float32))
         if traj.shape != (config.num_modes, 12, 2):
             raise ValueError(f"CoverNetModel: trajectory set of shape {tuple(traj.shape)} does not match num_modes {config.num_modes}")
         self.register_buffer("trajectory_set", traj)  # (K, 12, 2)
-        self.image = ImageEncoder(config.image) if config.image is not None else None
-        self.text = TextEncoder(config.text) if config.text is not None else None
+        self.image = ImageEncoder(config.image, pretrained) if config.image is not None else None
+        self.text = TextEncoder(config.text, pretrained) if config.text is not None else None
         if config.model == "joint":
             self.image.requires_grad_(False)
             self.text.requires_grad_(False)
             self.blend = nn.Sequential(nn.Linear(self.image.dim + self.text.dim, config.blend_dim), nn.ReLU())
-            embed_dim = config.blend_dim
+            # the blend layer is the joint classifier's dense layer: a linear head adds only the last one
+            embed_dim, layout = config.blend_dim, ClassifierLayout()
         else:
             self.blend = None
-            embed_dim = (self.image or self.text).dim
-        self.head = CoverNetHead(embed_dim, config.num_modes, config.head)
+            encoder = self.image or self.text
+            embed_dim, layout = encoder.dim, encoder.classifier_layout
+        self.head = build_head(config.head, embed_dim, config.num_modes, layout)
         self._identity: str | None = None
+
+    def parameter_counts(self) -> dict[str, Any]:
+        """{"parameters": all, "trainable": those that train, "parts": {image, text, blend, head: all of each}}."""
+        parts = {name: sum(p.numel() for p in part.parameters())
+                 for name, part in (("image", self.image), ("text", self.text), ("blend", self.blend), ("head", self.head))
+                 if part is not None}
+        return {"parameters": sum(p.numel() for p in self.parameters()),
+                "trainable": sum(p.numel() for p in self.parameters() if p.requires_grad), "parts": parts}
 
     # -- what is kept as pre-trained ----------------------------------------------------------
 

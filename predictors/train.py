@@ -13,14 +13,16 @@ this package never opens a dataset itself (the shell's `simeval.app.zoo` does, a
 trains a missing default checkpoint on first use).
 
 Profiles. `paper` follows the paper: BEiT-B and DistilBERT fully fine-tuned on
-the whole training split (GPU). `default` is sized for the README's first
+the whole training split (GPU), each under its Hugging Face classifier head
+(`linear`; `--head covernet` with ResNet-50 gives the CoverNet rows of Table I). `default` is sized for the README's first
 command on a 2-core CPU (image + text + joint in at most ~6 minutes): the text
 encoder (offline all-MiniLM-L6-v2) is frozen and its CLS embeddings cached;
 the image encoder (ImageNet EfficientNet-Lite0 on the raster resized to
 `image_size`) keeps its first blocks frozen and cached and fine-tunes the
 rest; each model trains on a seeded subset of the training split; joint
 trains only its blend layer and head on the cached frozen embeddings. See the
-README for the measured time and accuracy cost.
+README for the measured time and accuracy cost. `architecture` builds the model
+a profile would train without weights or data, to count its parameters.
 """
 from __future__ import annotations
 
@@ -36,7 +38,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from predictors.cache import code_digest
-from predictors.covernet import HeadConfig
+from predictors.covernet import HEADS, HeadConfig
 from predictors.encoders import ImageEncoderConfig, TextEncoderConfig
 from predictors.kinds import KINDS as TRAINABLE
 from predictors.kinds import PROFILE_NAMES
@@ -69,7 +71,7 @@ class Profile:
     name: str
     image: ImageEncoderConfig
     text: TextEncoderConfig
-    head: HeadConfig
+    head: HeadConfig  # its kind is the default of --head
     blend_dim: int  # joint: width of the dense layer blending the frozen embeddings
     train: dict[str, TrainConfig] = field(default_factory=dict)  # per model kind
 
@@ -80,7 +82,10 @@ PROFILES: dict[str, Profile] = {
         name="default",
         image=ImageEncoderConfig(model="efficientnet-lite0", image_size=128, frozen_blocks=15),
         text=TextEncoderConfig(model="all-MiniLM-L6-v2", max_length=512, frozen=True),
-        head=HeadConfig(hidden=(512,), dropout=0.1),
+        # covernet: on train_val it beat linear by far for text (the frozen MiniLM's CLS embedding carries little
+        # of the prompt's speed, which this head is given as the state) and lost little for image (README,
+        # benchmarks/training.py --head)
+        head=HeadConfig(kind="covernet", hidden=(512,), dropout=0.1),
         blend_dim=512,
         train={
             "image": TrainConfig(epochs=8, batch_size=64, lr=1e-3, max_train=2000, max_val=500),
@@ -94,8 +99,9 @@ PROFILES: dict[str, Profile] = {
         name="paper",
         image=ImageEncoderConfig(model="microsoft/beit-base-patch16-224-pt22k-ft22k", image_size=224, frozen_blocks=0),
         text=TextEncoderConfig(model="distilbert-base-uncased", max_length=512, frozen=False),
-        head=HeadConfig(hidden=(4096,), dropout=0.0),
-        blend_dim=1024,
+        # the Hugging Face classifiers of the paper; with --head covernet the devkit head (4096 hidden)
+        head=HeadConfig(kind="linear", hidden=(4096,), dropout=0.0),
+        blend_dim=4096,  # the joint classifier: concatenated embeddings -> 4096 -> K
         train={
             "image": TrainConfig(epochs=20, batch_size=16, lr=2e-5),
             "text": TrainConfig(epochs=20, batch_size=16, lr=2e-5),
@@ -113,6 +119,15 @@ def get_profile(name: str) -> Profile:
     if name not in PROFILES:
         raise UserError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}")
     return PROFILES[name]
+
+
+def head_of(profile: Profile, head: str | None) -> HeadConfig:
+    """The profile's head, of kind `head` when one is given (--head)."""
+    if head is None:
+        return profile.head
+    if head not in HEADS:
+        raise UserError(f"unknown head {head!r}; known: {', '.join(HEADS)}")
+    return replace(profile.head, kind=head)
 
 
 # --- data -----------------------------------------------------------------------------------------
@@ -302,17 +317,17 @@ def _write_json(path: Path, obj: Any) -> None:
 # --- putting it together --------------------------------------------------------------------------
 
 
-def _model_config(kind: str, profile: Profile, tset: TrajectorySet, fingerprint: str, image_model: str | None,
-                  text_model: str | None) -> ModelConfig:
+def _model_config(kind: str, profile: Profile, head: HeadConfig, num_modes: int, trajectory_set_sha: str,
+                  epsilon_m: float | None, fingerprint: str, image_model: str | None, text_model: str | None) -> ModelConfig:
     image = replace(profile.image, model=image_model) if image_model else profile.image
     if image_model and image_model != "efficientnet-lite0" and image.frozen_blocks > 0:
         image = replace(image, frozen_blocks=-1)  # transformers image models freeze all or nothing
     text = replace(profile.text, model=text_model) if text_model else profile.text
     text = replace(text, prompt=PROMPT_OF_KIND.get(kind, "bezier"))
-    return ModelConfig(model=kind, num_modes=len(tset), trajectory_set_sha=tset.sha, epsilon_m=tset.epsilon_m,
+    return ModelConfig(model=kind, num_modes=num_modes, trajectory_set_sha=trajectory_set_sha, epsilon_m=epsilon_m,
                        image=image if kind in ("image", "joint") else None,
                        text=text if kind != "image" else None,
-                       head=profile.head, blend_dim=profile.blend_dim if kind == "joint" else 0,
+                       head=head, blend_dim=profile.blend_dim if kind == "joint" else 0,
                        profile=profile.name, data_fingerprint=fingerprint)
 
 
@@ -334,7 +349,9 @@ def default_folder(kind: str, profile: str, tset_sha: str, fingerprint: str, ove
 def _settings_digest(kind: str, profile: Profile) -> str:
     """Hash of the profile settings that shape a `kind` model (joint: its parts' too), 6 hex digits."""
     parts = ("image", "text", "joint") if kind == "joint" else (kind,)
-    relevant = {"head": asdict(profile.head), "train": {p: asdict(profile.train[p]) for p in parts if p in profile.train}}
+    # a covernet head hashes as before heads had kinds, so the checkpoints trained then keep their folders
+    head = {k: v for k, v in asdict(profile.head).items() if (k, v) != ("kind", "covernet")}
+    relevant = {"head": head, "train": {p: asdict(profile.train[p]) for p in parts if p in profile.train}}
     if kind in ("image", "joint"):
         relevant["image"] = asdict(profile.image)
     if kind != "image":
@@ -365,7 +382,7 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
           modes: int | None = None, epsilon: float | None = None, epochs: int | None = None,
           batch_size: int | None = None, device: str = "cpu", out: str | Path | None = None, resume: bool = False,
           seed: int = 0, image_model: str | None = None, text_model: str | None = None, max_train: int | None = None,
-          max_val: int | None = None, trajectory_set: str | Path | None = None,
+          max_val: int | None = None, trajectory_set: str | Path | None = None, head: str | None = None,
           parts: dict[str, Path] | None = None, progress: bool = True) -> Path:
     """Train `model` on `train_source`, keep the epoch of least loss on `selection_source`; returns the checkpoint
     folder (that epoch).
@@ -374,6 +391,7 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
     the split results are reported on must be a third one.
     The trajectory set is the greedy cover of the training futures for --modes / --epsilon (default 64 / 8 m),
     or an official nuScenes pickle given as `trajectory_set` (read with the restricted unpickler).
+    `head` ("linear" or "covernet", predictors.covernet.HEADS) replaces the profile's kind of head.
     `joint` needs `parts`: the checkpoint folders of its trained image and text models (same data, set and
     profile), whose encoders it freezes. Without `out` the checkpoint goes to the default cache folder
     (`default_folder`).
@@ -381,6 +399,7 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
     if model not in TRAINABLE:
         raise UserError(f"cannot train {model!r}; trainable models: {', '.join(TRAINABLE)}")
     prof = get_profile(profile)
+    head_cfg = head_of(prof, head)
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise UserError("--device cuda: no CUDA device is available here (use --device cpu)")
     tcfg = prof.train[model]
@@ -395,8 +414,8 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
     train_src, selection_src = train_source, selection_source
     tset = _trajectory_set(train_src, modes, epsilon, trajectory_set)
     fingerprint = data_fingerprint(train_src, selection_src)
-    cfg = _model_config(model, prof, tset, fingerprint, image_model, text_model)
-    key = folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, **overrides)
+    cfg = _model_config(model, prof, head_cfg, len(tset), tset.sha, tset.epsilon_m, fingerprint, image_model, text_model)
+    key = folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, head=head, **overrides)
     folder = Path(out) if out is not None else default_folder(model, profile, tset.sha, fingerprint, key)
     folder.mkdir(parents=True, exist_ok=True)
     if (folder / "train_state.json").is_file():
@@ -457,6 +476,7 @@ def _check_same(folder: Path, cfg: ModelConfig, tcfg: TrainConfig) -> None:
               ("prompt type", prev.prompt, cfg.prompt),
               ("image encoder", prev.image and prev.image.model, cfg.image and cfg.image.model),
               ("text encoder", prev.text and prev.text.model, cfg.text and cfg.text.model),
+              ("head", prev.head.kind, cfg.head.kind),
               ("data", prev.data_fingerprint, cfg.data_fingerprint), ("profile", prev.profile, cfg.profile)]
     for what, a, b in checks:
         if a != b:
@@ -493,7 +513,7 @@ def _weights_digest(folder: Path) -> str:
 
 
 def folder_overrides(profile: Profile, seed: int = 0, image_model: str | None = None, text_model: str | None = None,
-                   **settings: Any) -> dict[str, Any]:
+                     head: str | None = None, **settings: Any) -> dict[str, Any]:
     """The settings that differ from the profile's defaults: they become part of the default folder's name."""
     out = {k: v for k, v in settings.items() if v is not None}
     if seed:
@@ -502,4 +522,26 @@ def folder_overrides(profile: Profile, seed: int = 0, image_model: str | None = 
         out["image_model"] = image_model
     if text_model and text_model != profile.text.model:
         out["text_model"] = text_model
+    if head and head != profile.head.kind:
+        out["head"] = head
     return out
+
+
+def architecture(model: str, num_modes: int, profile: str = "default", head: str | None = None,
+                 image_model: str | None = None, text_model: str | None = None) -> dict[str, Any]:
+    """What `train` would build for `model`, built from the encoders' published configurations on the meta device
+    (no weights, no data, no hub, nothing allocated) with the head sized for `num_modes` trajectories: the
+    model's settings and its parameter counts (CoverNetModel.parameter_counts). A joint model's encoders are the
+    profile's, frozen, as its trained parts would give them."""
+    if model not in TRAINABLE:
+        raise UserError(f"cannot train {model!r}; trainable models: {', '.join(TRAINABLE)}")
+    if num_modes < 1:
+        raise UserError(f"--modes {num_modes}: must be at least 1")
+    prof = get_profile(profile)
+    cfg = _model_config(model, prof, head_of(prof, head), num_modes, trajectory_set_sha="", epsilon_m=None,
+                        fingerprint="", image_model=image_model, text_model=text_model)
+    with torch.device("meta"):
+        net = CoverNetModel(cfg, np.zeros((num_modes, 12, 2), dtype=np.float32), pretrained=False)
+    return {"model": model, "profile": profile, "head": cfg.head.kind, "num_modes": num_modes,
+            "image_encoder": cfg.image and cfg.image.model, "text_encoder": cfg.text and cfg.text.model,
+            **net.parameter_counts()}

@@ -11,7 +11,7 @@ from datetime import datetime
 from pathlib import Path
 
 from predictors.kinds import KINDS as TRAINABLE
-from predictors.kinds import PROFILE_NAMES
+from predictors.kinds import HEAD_NAMES, PROFILE_NAMES
 from predictors.trajectory_sets import EPSILON_TO_MODES
 from scenarios.embedded.generate import GENERATED_VERSIONS, MINI_VERSION
 from scenarios.embedded.generate import VERSION as GENERATED_VERSION
@@ -137,6 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True, choices=TRAINABLE, help="model to train")
     _dataset_options(p)
     p.add_argument("--profile", default="default", choices=PROFILE_NAMES, help="default: sized for a 2-core CPU; paper: the paper's settings (GPU)")
+    p.add_argument("--head", choices=HEAD_NAMES, help="head over the trajectory set; linear: the encoder's Hugging "
+                   "Face classifier head, fed by the encoder alone; covernet: the nuScenes devkit's (agent state "
+                   "concatenated, dense layers) (default: the profile's)")
     eps = p.add_mutually_exclusive_group()
     eps.add_argument("--modes", type=int, choices=MODE_CHOICES, help="the official set sizes, i.e. epsilon 8, 4 or 2 m of a greedy cover of the training futures (default 64)")
     eps.add_argument("--epsilon", type=float, choices=sorted(EPSILON_TO_MODES, reverse=True), help="greedy set-cover tolerance [m] for a set built from the training futures")
@@ -153,6 +156,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     p.add_argument("--out", metavar="DIR", help="checkpoint folder (default: the user cache folder)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted training run in --out")
+    p.add_argument("--dry-run", action="store_true", help="build the model from the encoders' known configurations "
+                   "(no weights, no data, no hub), the head sized for --modes, print its parameter counts (last line: "
+                   "one JSON object) and stop")
 
     p = sub.add_parser("data", help="generate the embedded dataset, or print dataset and prompt statistics",
                        description="Work with nuScenes-format data.")

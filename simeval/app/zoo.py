@@ -48,7 +48,7 @@ def training_sources(dataroot: str | None, version: str | None) -> tuple[NuScene
 def ensure_trained(model: str, dataroot: str | None = None, version: str | None = None, modes: int | None = DEFAULT_MODES,
                    profile: str = "default", device: str = "cpu", progress: bool = True, seed: int = 0,
                    image_model: str | None = None, text_model: str | None = None,
-                   trajectory_set: str | Path | None = None) -> Path:
+                   trajectory_set: str | Path | None = None, head: str | None = None) -> Path:
     """The cached default checkpoint folder of `model`; trained first (one line, then progress) when missing.
 
     Cached under `cache_dir()/checkpoints`, keyed by model, profile settings, trajectory-set hash and data.
@@ -59,14 +59,14 @@ def ensure_trained(model: str, dataroot: str | None = None, version: str | None 
     train_src, selection_src = training_sources(dataroot, version)
     tset = load_official(trajectory_set) if trajectory_set is not None else trajectory_set_for(train_src, modes=modes)
     folder = default_folder(model, profile, tset.sha, data_fingerprint(train_src, selection_src),
-                            folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model))
+                            folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, head=head))
     if is_finished(folder):
         return folder
     print(f"simeval: no trained {model!r} checkpoint for these data yet; training it now ({profile} profile, "
           f"{len(tset)} trajectories) into {folder}", flush=True)
     return train_model(model, dataroot=dataroot, version=version, profile=profile,
                        modes=modes if trajectory_set is None else None, device=device, seed=seed,
-                       image_model=image_model, text_model=text_model, trajectory_set=trajectory_set,
+                       image_model=image_model, text_model=text_model, trajectory_set=trajectory_set, head=head,
                        progress=progress)
 
 
@@ -74,11 +74,12 @@ def train_model(model: str, dataroot: str | None = None, version: str | None = N
     """`predictors.train.train` on the training and selection splits of a dataroot (`training_sources`); joint's
     parts are trained first if missing.
 
-    `options` are those of `predictors.train.train` (profile, modes, epsilon, trajectory_set, epochs, ...).
+    `options` are those of `predictors.train.train` (profile, modes, epsilon, trajectory_set, head, epochs, ...);
+    joint's parts are trained with the same head (its encoders are theirs, fine-tuned under it).
     """
     parts = None
     if model == "joint":
-        part_options = {k: options.get(k) for k in ("profile", "device", "progress", "seed", "trajectory_set")
+        part_options = {k: options.get(k) for k in ("profile", "device", "progress", "seed", "trajectory_set", "head")
                         if options.get(k) is not None}
         if options.get("trajectory_set") is None:
             part_options["modes"] = _modes_of(options)

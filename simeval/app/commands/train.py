@@ -2,7 +2,8 @@
 
 The splits come with the dataroot's version (scenarios.nuscenes.VersionSplits): trained on train and selected on
 train_val, or on v1.0-mini trained on mini_train less a held-out share of its scenes and selected on that share;
-`simeval nuscenes` reports on the third split (val, mini_val).
+`simeval nuscenes` reports on the third split (val, mini_val). `--dry-run` builds the model without weights or
+data and prints its parameter counts instead.
 """
 from __future__ import annotations
 
@@ -10,12 +11,15 @@ import argparse
 import json
 from pathlib import Path
 
+from predictors.covernet import HeadConfig
 from simeval.app.outputs import writable_folder
-from simeval.app.zoo import train_model
+from simeval.app.zoo import DEFAULT_MODES, train_model
 from simeval.errors import UserError
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.dry_run:
+        return _dry_run(args)
     if args.version and not args.dataroot:
         raise UserError("--version needs --dataroot (the embedded dataset has a single version)")
     if args.resume and not args.out:
@@ -26,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
                    epsilon=args.epsilon, trajectory_set=args.trajectory_set, epochs=args.epochs,
                    batch_size=args.batch_size, device=args.device, out=args.out, resume=args.resume, seed=args.seed,
                    image_model=args.image_encoder, text_model=args.text_encoder, max_train=args.max_train,
-                   max_val=args.max_val)
+                   max_val=args.max_val, head=args.head)
     cfg = json.loads((Path(folder) / "config.json").read_text())
     tr = cfg.get("training", {})
     rows = [("model", cfg["model"]), ("profile", cfg["profile"]),
@@ -34,12 +38,40 @@ def run(args: argparse.Namespace) -> int:
             ("image encoder", (cfg.get("image") or {}).get("model", "-")),
             ("text encoder", (cfg.get("text") or {}).get("model", "-")),
             ("prompt", (cfg.get("text") or {}).get("prompt", "-")),
+            ("head", HeadConfig(**cfg.get("head", {})).kind),  # checkpoints before heads had kinds: covernet
             ("splits (train / selection)", f"{cfg['data']['train_split']} / {cfg['data']['selection_split']}"),
             ("samples (train / selection)", f"{cfg['data']['train_samples']} / {cfg['data']['val_samples']}"),
             ("best val loss", f"{tr.get('best_val_loss', float('nan')):.4f} (epoch {tr.get('best_epoch')} of {tr.get('epochs')})"),
             ("time", f"{tr.get('total_seconds', tr.get('train_seconds', 0.0)):.0f} s"),
             ("checkpoint", str(folder))]
+    _print_table(rows)
+    return 0
+
+
+def _dry_run(args: argparse.Namespace) -> int:
+    """The model's settings and parameter counts as a table, then as one JSON object on the last line."""
+    from predictors.train import architecture
+    from predictors.trajectory_sets import EPSILON_TO_MODES, load_official
+
+    if args.trajectory_set:
+        modes = len(load_official(args.trajectory_set))
+    elif args.epsilon is not None:
+        modes = EPSILON_TO_MODES[args.epsilon]
+    else:
+        modes = args.modes or DEFAULT_MODES
+    arch = architecture(args.model, modes, profile=args.profile, head=args.head, image_model=args.image_encoder,
+                        text_model=args.text_encoder)
+    parts = ", ".join(f"{name} {n:,}" for name, n in arch["parts"].items())
+    _print_table([("model", f"{arch['model']} ({arch['profile']} profile)"), ("head", arch["head"]),
+                  ("trajectory set", f"{arch['num_modes']} modes"), ("image encoder", arch["image_encoder"] or "-"),
+                  ("text encoder", arch["text_encoder"] or "-"),
+                  ("parameters", f"{arch['parameters']:,} ({arch['parameters'] / 1e6:.1f} M: {parts})"),
+                  ("trainable", f"{arch['trainable']:,} ({arch['trainable'] / 1e6:.1f} M)")])
+    print(json.dumps(arch, sort_keys=True))
+    return 0
+
+
+def _print_table(rows: list[tuple[str, str]]) -> None:
     width = max(len(k) for k, _ in rows)
     for k, v in rows:
         print(f"{k:<{width}}  {v}")
-    return 0
