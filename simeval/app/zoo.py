@@ -46,7 +46,7 @@ def training_sources(dataroot: str | None, version: str | None) -> tuple[NuScene
 def ensure_trained(model: str, dataroot: str | None = None, version: str | None = None, modes: int | None = None,
                    profile: str = "default", device: str = "cpu", progress: bool = True, seed: int = 0,
                    image_model: str | None = None, text_model: str | None = None, epsilon: float | None = None,
-                   trajectory_set: str | Path | None = None) -> Path:
+                   trajectory_set: str | Path | None = None, head: str | None = None) -> Path:
     """The cached default checkpoint folder of `model`; trained first (one line, then progress) when missing.
 
     The trajectory set is the one `modes` / `epsilon` / `trajectory_set` select
@@ -59,26 +59,27 @@ def ensure_trained(model: str, dataroot: str | None = None, version: str | None 
     train_src, selection_src = training_sources(dataroot, version)
     tset = select_trajectory_set(train_src, modes, epsilon, trajectory_set)
     folder = default_folder(model, profile, tset.sha, data_fingerprint(train_src, selection_src),
-                            folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model))
+                            folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, head=head))
     if is_finished(folder):
         return folder
     print(f"simeval: no trained {model!r} checkpoint for these data yet; training it now ({profile} profile, "
           f"{len(tset)} trajectories, {tset.label}) into {folder}", flush=True)
     return train_model(model, dataroot=dataroot, version=version, profile=profile, modes=modes, epsilon=epsilon,
                        trajectory_set=trajectory_set, device=device, seed=seed, image_model=image_model,
-                       text_model=text_model, progress=progress)
+                       text_model=text_model, head=head, progress=progress)
 
 
 def train_model(model: str, dataroot: str | None = None, version: str | None = None, **options: Any) -> Path:
     """`predictors.train.train` on the training and selection splits of a dataroot (`training_sources`); joint's
     parts are trained first if missing, for the same trajectory set.
 
-    `options` are those of `predictors.train.train` (profile, modes, epsilon, trajectory_set, epochs, ...).
+    `options` are those of `predictors.train.train` (profile, modes, epsilon, trajectory_set, head, epochs, ...);
+    joint's parts are trained with the same head (its encoders are theirs, fine-tuned under it).
     """
     parts = None
     if model == "joint":
         part_options = {k: options.get(k) for k in ("profile", "device", "progress", "seed", "modes", "epsilon",
-                                                    "trajectory_set") if options.get(k) is not None}
+                                                    "trajectory_set", "head") if options.get(k) is not None}
         parts = {"image": ensure_trained("image", dataroot, version, image_model=options.get("image_model"), **part_options),
                  "text": ensure_trained("text", dataroot, version, text_model=options.get("text_model"), **part_options)}
     return train(model, *training_sources(dataroot, version), parts=parts, **options)
