@@ -416,11 +416,12 @@ class NuScenesReplay(gym.Env):
             self.last_yaw_rate = yaw_rate_radps(v, steering_left, self.ego_length)
             self.state = list(bicycle_step(x, y, yaw, v, accel, steering_left, self.ego_length, SIM_DT_S))
             self.t = round(self.t + SIM_DT_S, 9)
-        colliding = self._colliding()
+        bodies = self._bodies()  # the road users now, for the collision check and the Scene
+        colliding = self._colliding(bodies)
         self.last_accel = accel
         self.steps += 1
         self.history.append((self.t, self.state[0], self.state[1], self.state[2]))
-        self.scene = self._make_scene()
+        self.scene = self._make_scene(bodies)
         offroad = is_offroad(self.scene)
         heading = np.array([math.cos(self.state[2]), math.sin(self.state[2])])
         progress = float(np.dot([self.state[0] - x0, self.state[1] - y0], heading))
@@ -428,9 +429,9 @@ class NuScenesReplay(gym.Env):
         truncated = self.steps >= self.max_steps
         return reward, False, truncated, self._info(colliding, offroad)
 
-    def _colliding(self) -> list[str]:
-        """Tokens of the road users whose box overlaps the ego's now."""
-        tokens, xy, yaw, _, length, width = self._bodies()
+    def _colliding(self, bodies) -> list[str]:
+        """Tokens of the road users (`_bodies()` now) whose box overlaps the ego's."""
+        tokens, xy, yaw, _, length, width = bodies
         if not tokens:
             return []
         x, y, ego_yaw, _ = self.state
@@ -455,13 +456,14 @@ class NuScenesReplay(gym.Env):
         yaw = np.interp(times, arr[:, 0], np.unwrap(arr[:, 3]))
         return world_to_agent(xy, pose), np.atleast_1d(yaw_world_to_agent(yaw, pose))
 
-    def _make_scene(self) -> Scene:
+    def _make_scene(self, bodies=None) -> Scene:
+        """The Scene at the current state; bodies: `_bodies()` now, when the caller has them already."""
         x, y, yaw, v = self.state
         pose = Pose(x, y, float(wrap_angle(yaw)))
         past_xy, past_yaw = self._past(self.history, pose)
         target = TargetAgent(self.ego_category, v, self.last_accel, self.last_yaw_rate, self.ego_length,
                              self.ego_width, past_xy=past_xy, past_yaw_rad=past_yaw)
-        tokens, xy, yaws, speeds, _, _ = self._bodies()
+        tokens, xy, yaws, speeds, _, _ = bodies if bodies is not None else self._bodies()
         position = {tok: k for k, tok in enumerate(self.tracks)}
         agents = []
         target_index = 0  # the target's place among the agents present now (the devkit's drawing order)
