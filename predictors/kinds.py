@@ -5,3 +5,4 @@ KINDS = ("image", "text", "text-discrete", "joint")  # the models `simeval train
 PROMPT_OF_KIND = {"text": "bezier", "text-discrete": "discretized"}  # joint reads Bézier prompts too
 PROFILE_NAMES = ("default", "paper")  # predictors.train.PROFILES, in this order
 HEAD_NAMES = ("linear", "covernet")  # predictors.covernet.HEADS, in this order
+PRECISION_NAMES = ("fp32", "bf16", "fp16")  # predictors.train.PRECISIONS, in this order (--precision)

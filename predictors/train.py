@@ -23,11 +23,23 @@ rest; each model trains on a seeded subset of the training split; joint
 trains only its blend layer and head on the cached frozen embeddings. See the
 README for the measured time and accuracy cost. `architecture` builds the model
 a profile would train without weights or data, to count its parameters.
+
+Data parallel. Under `accelerate launch` (more than one process) every process holds all features (each collects them,
+the local main process first so the others read its feature cache instead of recomputing), takes every epoch's
+same seeded global batches and trains on its share of each (`_shard`), weighted so that DDP's gradient average
+is the gradient of the global batch's mean loss: the single-process run's maths with the same --batch-size, up to
+float reduction order (and dropout masks, which each process draws for its share; BatchNorm statistics are
+synchronised on CUDA, per process on CPU, where torch has no SyncBatchNorm). The selection loss is summed over
+every process's share of the selection samples and gathered, so the best epoch is the same on every rank; only
+the main process writes files and prints. `--precision bf16|fp16` runs the forward pass under accelerate's
+autocast. One process in fp32 runs the plain loop, without accelerate.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -41,7 +53,7 @@ from predictors.cache import code_digest
 from predictors.covernet import HEADS, HeadConfig
 from predictors.encoders import ImageEncoderConfig, TextEncoderConfig
 from predictors.kinds import KINDS as TRAINABLE
-from predictors.kinds import PROFILE_NAMES
+from predictors.kinds import PRECISION_NAMES, PROFILE_NAMES
 from predictors.models import (PROMPT_OF_KIND, CoverNetModel, ModelConfig, load_model, read_config, save_checkpoint,
                                state_tensor)
 from predictors.trajectory_sets import TrajectorySet, select_trajectory_set
@@ -189,6 +201,126 @@ def collect(model: CoverNetModel, source, tokens: Sequence[str], desc: str, prog
     return Samples(kept, feats, torch.cat(states), torch.cat(futures))
 
 
+# --- processes and precision ---------------------------------------------------------------------
+
+PRECISIONS = {"fp32": "no", "bf16": "bf16", "fp16": "fp16"}  # --precision -> accelerate's mixed_precision
+assert tuple(PRECISIONS) == PRECISION_NAMES, "predictors.kinds.PRECISION_NAMES lists the precisions for the CLI"
+
+
+# what torchrun (accelerate launch --multi_gpu) and MPI (accelerate launch --cpu --mpirun_hostfile) set, as accelerate reads them
+_WORLD_SIZE_VARS = ("WORLD_SIZE", "PMI_SIZE", "OMPI_COMM_WORLD_SIZE", "MV2_COMM_WORLD_SIZE")
+_RANK_VARS = ("RANK", "PMI_RANK", "OMPI_COMM_WORLD_RANK", "MV2_COMM_WORLD_RANK")
+
+
+def _first_int_env(names: Sequence[str], default: int) -> int:
+    return next((int(os.environ[n]) for n in names if os.environ.get(n)), default)
+
+
+def launched_world_size() -> int:
+    """Processes of the data-parallel run this one is part of (the launcher's environment); 1 for a plain run."""
+    return _first_int_env(_WORLD_SIZE_VARS, 1)
+
+
+def is_main_process() -> bool:
+    """True in a plain run and in rank 0 of a launched run (the one that writes and prints)."""
+    return _first_int_env(_RANK_VARS, 0) == 0
+
+
+def _launcher_on_cpu() -> bool:
+    return os.environ.get("ACCELERATE_USE_CPU", "false").lower() in ("1", "true", "yes")
+
+
+def resolve_device(device: str | None, precision: str = "fp32") -> str:
+    """The torch device `train` runs on: `device` (default cpu) in a plain run; under `accelerate launch` cpu or
+    cuda (default: the launcher's, cuda unless it was started with --cpu or no GPU is here), each process taking
+    its own GPU. UserError for a device or precision this machine or launch cannot give."""
+    if precision not in PRECISIONS:
+        raise UserError(f"--precision {precision}: expected one of {', '.join(PRECISIONS)}")
+    cuda = torch.cuda.is_available()
+    if launched_world_size() == 1:
+        device = device or "cpu"
+        if device.startswith("cuda") and not cuda:
+            raise UserError(f"--device {device}: no CUDA device is available here (use --device cpu)")
+    elif device is None:
+        device = "cpu" if _launcher_on_cpu() or not cuda else "cuda"
+    elif device not in ("cpu", "cuda"):
+        raise UserError(f"--device {device}: under accelerate launch each process takes its own device; pass cpu or cuda")
+    elif device == "cuda" and (_launcher_on_cpu() or not cuda):
+        raise UserError("--device cuda: accelerate launch runs on CPU here (--cpu or no CUDA device); drop --device "
+                        "or launch with --multi_gpu on a machine with GPUs")
+    if precision == "fp16" and device == "cpu":
+        raise UserError("--precision fp16 needs --device cuda (CPU autocast computes in bf16: use --precision bf16 or fp32)")
+    if precision == "bf16" and device.startswith("cuda") and not torch.cuda.is_bf16_supported():
+        raise UserError("--precision bf16: this GPU has no bf16 support (use --precision fp16 or fp32)")
+    return device
+
+
+def _accelerator(device: str, precision: str) -> Any | None:
+    """The `accelerate.Accelerator` of a data-parallel or mixed-precision run; None for one process in fp32, whose
+    loop stays the plain one. The model is placed by us (`device`, under a launch cuda:<local rank>)."""
+    if launched_world_size() == 1 and precision == "fp32":
+        return None
+    from accelerate import Accelerator
+
+    return Accelerator(cpu=device == "cpu", mixed_precision=PRECISIONS[precision], device_placement=False)
+
+
+def _first_on_local_main(accelerator: Any | None):
+    """A context in which the local main process runs before the others (which then read the caches it wrote)."""
+    return accelerator.local_main_process_first() if accelerator is not None else contextlib.nullcontext()
+
+
+def _barrier(accelerator: Any | None) -> None:
+    if accelerator is not None:
+        accelerator.wait_for_everyone()
+
+
+def _shard(idx: torch.Tensor, rank: int, world: int) -> tuple[torch.Tensor, int, float]:
+    """This process's share of a global batch: (its indices, how many are real, loss weight).
+
+    The weight len(share) * world / len(batch) turns DDP's average of the processes' mean losses into the global
+    batch's mean, also when shares are unequal (the last batch). A process left without a sample (batch smaller
+    than the world) runs one at weight 0, since every process must join each gradient all-reduce.
+    """
+    mine = idx[rank::world]
+    if len(mine) == 0:
+        return idx[:1], 0, 0.0
+    return mine, len(mine), len(mine) * world / len(idx)
+
+
+def _part(samples: Samples, idx: Sequence[int]) -> Samples:
+    idx = list(idx)
+    return Samples([samples.tokens[i] for i in idx], [samples.features[i] for i in idx], samples.state[idx],
+                   samples.future[idx])
+
+
+def _summed(accelerator: Any | None, values: Sequence[float]) -> list[float]:
+    """`values` summed over the processes, in rank order, so every process gets the same bits (float64)."""
+    if accelerator is None or accelerator.num_processes == 1:
+        return list(values)
+    mine = torch.tensor(list(values), dtype=torch.float64, device=accelerator.device)
+    every = accelerator.gather(mine).view(accelerator.num_processes, len(values)).cpu()  # (world, len(values))
+    return [float(v) for v in every.sum(dim=0)]
+
+
+def _selection_loss(model: CoverNetModel, val: Samples, accelerator: Any | None) -> float:
+    """The mean loss over all selection samples: each process evaluates its share, the sums are gathered."""
+    if accelerator is None or accelerator.num_processes == 1:
+        return evaluate_loss(model, val)
+    share = _part(val, range(accelerator.process_index, len(val.tokens), accelerator.num_processes))
+    total, n = _summed(accelerator, [evaluate_loss(model, share) * len(share.tokens), len(share.tokens)])
+    return total / max(n, 1)
+
+
+def _rng_states(accelerator: Any | None) -> dict[str, torch.Tensor]:
+    """Every process's torch RNG state for the resume file: rng (rank 0, the only one of a plain run), rng.<rank>."""
+    state = torch.get_rng_state()
+    if accelerator is None or accelerator.num_processes == 1:
+        return {"rng": state}
+    every = accelerator.gather(state.to(accelerator.device)).view(accelerator.num_processes, -1).cpu()  # (world, L)
+    return {("rng" if r == 0 else f"rng.{r}"): every[r].contiguous() for r in range(accelerator.num_processes)}
+
+
 # --- the loop -------------------------------------------------------------------------------------
 
 
@@ -227,13 +359,23 @@ def _restore_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tens
 
 
 def fit(model: CoverNetModel, train: Samples, val: Samples, tcfg: TrainConfig, out: Path, seed: int = 0,
-        resume: bool = False, extra: dict[str, Any] | None = None, progress: bool = True, device: str = "cpu") -> dict[str, Any]:
-    """Train, validate each epoch, keep the best checkpoint in `out`; returns the training record."""
+        resume: bool = False, extra: dict[str, Any] | None = None, progress: bool = True, device: str = "cpu",
+        accelerator: Any | None = None) -> dict[str, Any]:
+    """Train, validate each epoch, keep the best checkpoint in `out`; returns the training record.
+
+    With an `accelerator` (`_accelerator`) the model trains under DDP and its mixed precision, each process on its
+    `_shard` of every global batch; the main process alone writes."""
     from tqdm.auto import tqdm
 
+    rank, world = (accelerator.process_index, accelerator.num_processes) if accelerator is not None else (0, 1)
+    main = rank == 0
+    progress = progress and main
+    if world > 1 and device.startswith("cuda"):  # BatchNorm over the global batch, as in one process
+        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
     model.to(device)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    # steps over global batches, stepped once per global step: the schedule of the single-process run
     steps_per_epoch = math.ceil(len(train.tokens) / tcfg.batch_size)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tcfg.lr, total_steps=max(1, tcfg.epochs * steps_per_epoch),
                                                 pct_start=0.1, anneal_strategy="cos")
@@ -248,8 +390,12 @@ def fit(model: CoverNetModel, train: Samples, val: Samples, tcfg: TrainConfig, o
         opt_tensors = load_file(str(out / "last_optimizer.safetensors"))
         _restore_optimizer(opt, {k[4:]: v for k, v in opt_tensors.items() if k.startswith("opt.")}, record["optimizer"])
         sched.load_state_dict(record["scheduler"])
-        torch.set_rng_state(opt_tensors["rng"])
+        # a rank the interrupted run did not have (it ran on fewer processes) continues rank 0's stream
+        torch.set_rng_state(opt_tensors.get(f"rng.{rank}", opt_tensors["rng"]) if rank else opt_tensors["rng"])
         start = len(record["history"])
+    net = model
+    if accelerator is not None:  # DDP (and autocast) around the loaded model; the scheduler stays ours, see above
+        net, opt = accelerator.prepare(model, opt)
     for epoch in range(start, tcfg.epochs):
         t0 = time.perf_counter()
         model.train()
@@ -259,16 +405,22 @@ def fit(model: CoverNetModel, train: Samples, val: Samples, tcfg: TrainConfig, o
                    disable=not progress, leave=False, mininterval=1.0)
         running, seen = 0.0, 0
         for idx in bar:
-            _, loss = model([train.features[i] for i in idx], train.state[idx], train.future[idx])
+            idx, real, weight = _shard(idx, rank, world)
+            _, loss = net([train.features[i] for i in idx], train.state[idx], train.future[idx])
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            if accelerator is None:
+                loss.backward()
+            else:
+                accelerator.backward(loss * weight)
             opt.step()
             sched.step()
-            running += loss.item() * len(idx)
-            seen += len(idx)
-            bar.set_postfix(loss=f"{running / seen:.3f}")
+            running += loss.item() * real
+            seen += real
+            bar.set_postfix(loss=f"{running / max(seen, 1):.3f}")
         bar.close()
-        val_loss = evaluate_loss(model, val)
+        if world > 1:
+            running, seen = _summed(accelerator, [running, seen])
+        val_loss = _selection_loss(model, val, accelerator)
         seconds = time.perf_counter() - t0
         record["history"].append({"epoch": epoch + 1, "train_loss": running / max(seen, 1), "val_loss": val_loss, "seconds": seconds})
         record["train_seconds"] += seconds
@@ -278,23 +430,28 @@ def fit(model: CoverNetModel, train: Samples, val: Samples, tcfg: TrainConfig, o
         if progress:
             print(f"  {model.config.model} epoch {epoch + 1}/{tcfg.epochs}: train loss {running / max(seen, 1):.4f}, "
                   f"val loss {val_loss:.4f}{' (best)' if improved else ''}", flush=True)
+        rng = _rng_states(accelerator)  # every process joins the gather, the main one writes
+        if not main:
+            continue
         if improved:
             save_checkpoint(out, model, extra={**(extra or {}), "training": _public(record)})
         # the last state, for --resume
         opt_tensors, opt_meta = _optimizer_tensors(opt)
         save_checkpoint(out, model, weights_name="last.safetensors")
         tensors = {f"opt.{k}": v for k, v in opt_tensors.items()}
-        tensors["rng"] = torch.get_rng_state()
+        tensors.update(rng)
         with replacing(out / "last_optimizer.safetensors") as tmp:
             save_file(tensors, str(tmp))
         record["optimizer"], record["scheduler"] = opt_meta, sched.state_dict()
         _write_json(state_path, record)
     record["finished"] = True
-    _write_json(state_path, record)
-    # the final record goes into the kept checkpoint's config too
-    cfg = read_config(out)
-    cfg["training"] = _public(record)
-    _write_json(out / "config.json", cfg)
+    if main:
+        _write_json(state_path, record)
+        # the final record goes into the kept checkpoint's config too
+        cfg = read_config(out)
+        cfg["training"] = _public(record)
+        _write_json(out / "config.json", cfg)
+    _barrier(accelerator)
     return _public(record)
 
 
@@ -380,10 +537,10 @@ def data_fingerprint(train_source: SceneSource, selection_source: SceneSource) -
 
 def train(model: str, train_source: SceneSource, selection_source: SceneSource, profile: str = "default",
           modes: int | None = None, epsilon: float | None = None, epochs: int | None = None,
-          batch_size: int | None = None, device: str = "cpu", out: str | Path | None = None, resume: bool = False,
+          batch_size: int | None = None, device: str | None = None, out: str | Path | None = None, resume: bool = False,
           seed: int = 0, image_model: str | None = None, text_model: str | None = None, max_train: int | None = None,
           max_val: int | None = None, trajectory_set: str | Path | None = None, head: str | None = None,
-          parts: dict[str, Path] | None = None, progress: bool = True) -> Path:
+          parts: dict[str, Path] | None = None, progress: bool = True, precision: str = "fp32") -> Path:
     """Train `model` on `train_source`, keep the epoch of least loss on `selection_source`; returns the checkpoint
     folder (that epoch).
 
@@ -396,13 +553,15 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
     `joint` needs `parts`: the checkpoint folders of its trained image and text models (same data, set and
     profile), whose encoders it freezes. Without `out` the checkpoint goes to the default cache folder
     (`default_folder`).
+    `device` and `precision` ("fp32", "bf16", "fp16") are `resolve_device`'s; under `accelerate launch` every
+    process calls this and they train one model data-parallel (see the module docstring), which its config.json
+    records as `world_size`.
     """
     if model not in TRAINABLE:
         raise UserError(f"cannot train {model!r}; trainable models: {', '.join(TRAINABLE)}")
     prof = get_profile(profile)
     head_cfg = head_of(prof, head)
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise UserError("--device cuda: no CUDA device is available here (use --device cpu)")
+    device = resolve_device(device, precision)
     tcfg = prof.train[model]
     overrides = {k: v for k, v in dict(epochs=epochs, batch_size=batch_size, max_train=max_train, max_val=max_val).items()
                  if v is not None}
@@ -411,12 +570,19 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
         raise UserError(f"--epochs and --batch-size must be positive, got {tcfg.epochs} and {tcfg.batch_size}")
     if model == "joint" and not parts:
         raise UserError("training joint needs the checkpoint folders of its trained image and text parts")
+    accelerator = _accelerator(device, precision)
+    if accelerator is not None and device == "cuda":
+        device = str(accelerator.device)  # cuda:<local rank>
+    world, main = launched_world_size(), is_main_process()
+    progress = progress and main
     torch.manual_seed(seed)
     train_src, selection_src = train_source, selection_source
-    tset = select_trajectory_set(train_src, modes, epsilon, trajectory_set)
+    with _first_on_local_main(accelerator):  # a greedy cover is built once and cached
+        tset = select_trajectory_set(train_src, modes, epsilon, trajectory_set)
     fingerprint = data_fingerprint(train_src, selection_src)
     cfg = _model_config(model, prof, head_cfg, len(tset), tset.sha, tset.epsilon_m, fingerprint, image_model, text_model)
-    key = folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, head=head, **overrides)
+    key = folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, head=head,
+                           precision=precision, **overrides)
     folder = Path(out) if out is not None else default_folder(model, profile, tset.sha, fingerprint, key)
     folder.mkdir(parents=True, exist_ok=True)
     if (folder / "train_state.json").is_file():
@@ -430,6 +596,7 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
         resume = True
     elif resume and out is not None:
         raise UserError(f"--resume: {folder} holds no interrupted training run (no train_state.json)")
+    _barrier(accelerator)  # every process has read the folder's state before the main one writes there
 
     t_start = time.perf_counter()
     if model == "joint":
@@ -444,10 +611,14 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
         print(f"simeval train: {model} ({profile} profile) on {len(tr_tokens)} of {n_total} training samples "
               f"({train_src.split}), {len(va_tokens)} selection samples ({selection_src.split}), {len(tset)} trajectories "
               f"({tset.source}) -> {folder}", flush=True)
-    _write_json(folder / "train_request.json", {"model": cfg.to_json(), "train": asdict(tcfg), "seed": seed})
+    if main:
+        _write_json(folder / "train_request.json", {"model": cfg.to_json(), "train": asdict(tcfg), "seed": seed})
     t0 = time.perf_counter()
-    tr = collect(mdl, train_src, tr_tokens, f"{model}: features of the training samples", progress)
-    va = collect(mdl, selection_src, va_tokens, f"{model}: features of the selection samples", progress)
+    # every process needs all features (its share of each epoch's batches changes); the local main one computes
+    # them first, the others then read them from the feature cache (and compute only what is not cacheable)
+    with _first_on_local_main(accelerator):
+        tr = collect(mdl, train_src, tr_tokens, f"{model}: features of the training samples", progress)
+        va = collect(mdl, selection_src, va_tokens, f"{model}: features of the selection samples", progress)
     feature_seconds = time.perf_counter() - t0
     extra = {"data": {"train_samples": len(tr.tokens), "val_samples": len(va.tokens), "train_split_size": n_total,
                       "dataroot": str(getattr(train_src, "dataroot", "")), "version": getattr(train_src, "version", None),
@@ -455,12 +626,16 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
                       "future_speed_mps_p1_p99": future_speed_range_mps(tr.future.numpy())},
              "train_config": asdict(tcfg), "seed": seed, "trajectory_set": {"sha": tset.sha, "size": len(tset),
                                                                             "epsilon_m": tset.epsilon_m, "source": tset.source,
-                                                                            "label": tset.label}}
-    record = fit(mdl, tr, va, tcfg, folder, seed=seed, resume=resume, extra=extra, progress=progress, device=device)
+                                                                            "label": tset.label},
+             "world_size": world, "precision": precision}
+    record = fit(mdl, tr, va, tcfg, folder, seed=seed, resume=resume, extra=extra, progress=progress, device=device,
+                 accelerator=accelerator)
     total = time.perf_counter() - t_start
-    cfg_json = read_config(folder)
-    cfg_json["training"].update({"feature_seconds": feature_seconds, "total_seconds": total})
-    _write_json(folder / "config.json", cfg_json)
+    if main:
+        cfg_json = read_config(folder)
+        cfg_json["training"].update({"feature_seconds": feature_seconds, "total_seconds": total})
+        _write_json(folder / "config.json", cfg_json)
+    _barrier(accelerator)  # the checkpoint is complete for every process (joint loads its parts next)
     if progress:
         print(f"simeval train: {model} done in {total:.0f} s (features {feature_seconds:.0f} s); best val loss "
               f"{record['best_val_loss']:.4f} at epoch {record['best_epoch']}; checkpoint {folder}", flush=True)
@@ -507,9 +682,13 @@ def _weights_digest(folder: Path) -> str:
 
 
 def folder_overrides(profile: Profile, seed: int = 0, image_model: str | None = None, text_model: str | None = None,
-                     head: str | None = None, **settings: Any) -> dict[str, Any]:
-    """The settings that differ from the profile's defaults: they become part of the default folder's name."""
+                     head: str | None = None, precision: str = "fp32", **settings: Any) -> dict[str, Any]:
+    """The settings that differ from the profile's defaults: they become part of the default folder's name.
+
+    Mixed precision trains another model, the number of processes does not (the same global batches)."""
     out = {k: v for k, v in settings.items() if v is not None}
+    if precision != "fp32":
+        out["precision"] = precision
     if seed:
         out["seed"] = seed
     if image_model and image_model != profile.image.model:

@@ -11,7 +11,7 @@ from datetime import datetime
 from pathlib import Path
 
 from predictors.kinds import KINDS as TRAINABLE
-from predictors.kinds import HEAD_NAMES, PROFILE_NAMES
+from predictors.kinds import HEAD_NAMES, PRECISION_NAMES, PROFILE_NAMES
 from predictors.trajectory_sets import EPSILON_TO_MODES
 from scenarios.embedded.generate import GENERATED_VERSIONS, MINI_VERSION
 from scenarios.embedded.generate import VERSION as GENERATED_VERSION
@@ -168,8 +168,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-train", type=int, metavar="N", help="train on a seeded subset of N training samples (default from the profile)")
     p.add_argument("--max-val", type=int, metavar="N", help="select the best epoch on a seeded subset of N samples of the selection split (default from the profile)")
     p.add_argument("--epochs", type=int, metavar="N", help="training epochs (default from the profile)")
-    p.add_argument("--batch-size", type=int, metavar="B", help="batch size (default from the profile)")
-    p.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default cpu)")
+    p.add_argument("--batch-size", type=int, metavar="B", help="batch size (default from the profile); under "
+                   "accelerate launch the global batch, shared out among the processes")
+    p.add_argument("--device", help="torch device: cpu, cuda or cuda:N (default cpu); under `accelerate launch` cpu "
+                   "or cuda, each process on its own GPU (default: the launcher's, cuda unless it was given --cpu)")
+    p.add_argument("--precision", default="fp32", choices=PRECISION_NAMES, help="bf16 or fp16: mixed precision "
+                   "through accelerate's autocast (fp16 needs cuda; bf16 runs on CPU too) (default fp32)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     p.add_argument("--out", metavar="DIR", help="checkpoint folder (default: the user cache folder)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted training run in --out")
@@ -248,6 +252,10 @@ def validate(args: argparse.Namespace) -> None:
     device = getattr(args, "device", None)
     if device is not None:
         check_device(device)
+    if getattr(args, "precision", None) is not None:  # simeval train: the device and precision it can run
+        from predictors.train import resolve_device
+
+        resolve_device(device, args.precision)
 
 
 def check_device(device: str) -> None:

@@ -13,7 +13,8 @@ from typing import Any
 
 from predictors.kinds import KINDS as TRAINABLE
 from predictors.models import CoverNetPredictor, load_checkpoint
-from predictors.train import data_fingerprint, default_folder, folder_overrides, get_profile, is_finished, train
+from predictors.train import (data_fingerprint, default_folder, folder_overrides, get_profile, is_finished,
+                              is_main_process, train)
 from predictors.trajectory_sets import TrajectorySet, select_trajectory_set
 from scenarios.nuscenes import NuScenesSource, open_split, version_splits
 from simeval.errors import UserError
@@ -44,14 +45,15 @@ def training_sources(dataroot: str | None, version: str | None) -> tuple[NuScene
 
 
 def ensure_trained(model: str, dataroot: str | None = None, version: str | None = None, modes: int | None = None,
-                   profile: str = "default", device: str = "cpu", progress: bool = True, seed: int = 0,
+                   profile: str = "default", device: str | None = None, progress: bool = True, seed: int = 0,
                    image_model: str | None = None, text_model: str | None = None, epsilon: float | None = None,
-                   trajectory_set: str | Path | None = None, head: str | None = None) -> Path:
+                   trajectory_set: str | Path | None = None, head: str | None = None, precision: str = "fp32") -> Path:
     """The cached default checkpoint folder of `model`; trained first (one line, then progress) when missing.
 
     The trajectory set is the one `modes` / `epsilon` / `trajectory_set` select
     (predictors.trajectory_sets.select_trajectory_set; default 64 modes). Cached under
     `cache_dir()/checkpoints`, keyed by model, profile settings, trajectory-set hash and data.
+    `device` and `precision` are `predictors.train.train`'s (device None: cpu, or the launcher's under accelerate).
     """
     if model not in TRAINABLE:
         raise UserError(f"{model!r} is not a trained model; trained models: {', '.join(TRAINABLE)}")
@@ -59,14 +61,16 @@ def ensure_trained(model: str, dataroot: str | None = None, version: str | None 
     train_src, selection_src = training_sources(dataroot, version)
     tset = select_trajectory_set(train_src, modes, epsilon, trajectory_set)
     folder = default_folder(model, profile, tset.sha, data_fingerprint(train_src, selection_src),
-                            folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, head=head))
+                            folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, head=head,
+                                             precision=precision))
     if is_finished(folder):
         return folder
-    print(f"simeval: no trained {model!r} checkpoint for these data yet; training it now ({profile} profile, "
-          f"{len(tset)} trajectories, {tset.label}) into {folder}", flush=True)
+    if is_main_process():
+        print(f"simeval: no trained {model!r} checkpoint for these data yet; training it now ({profile} profile, "
+              f"{len(tset)} trajectories, {tset.label}) into {folder}", flush=True)
     return train_model(model, dataroot=dataroot, version=version, profile=profile, modes=modes, epsilon=epsilon,
                        trajectory_set=trajectory_set, device=device, seed=seed, image_model=image_model,
-                       text_model=text_model, head=head, progress=progress)
+                       text_model=text_model, head=head, progress=progress, precision=precision)
 
 
 def train_model(model: str, dataroot: str | None = None, version: str | None = None, **options: Any) -> Path:
@@ -79,7 +83,7 @@ def train_model(model: str, dataroot: str | None = None, version: str | None = N
     parts = None
     if model == "joint":
         part_options = {k: options.get(k) for k in ("profile", "device", "progress", "seed", "modes", "epsilon",
-                                                    "trajectory_set", "head") if options.get(k) is not None}
+                                                    "trajectory_set", "head", "precision") if options.get(k) is not None}
         parts = {"image": ensure_trained("image", dataroot, version, image_model=options.get("image_model"), **part_options),
                  "text": ensure_trained("text", dataroot, version, text_model=options.get("text_model"), **part_options)}
     return train(model, *training_sources(dataroot, version), parts=parts, **options)

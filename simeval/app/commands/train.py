@@ -13,6 +13,7 @@ from pathlib import Path
 
 from predictors.covernet import HeadConfig
 from predictors.models import trajectory_set_label
+from predictors.train import is_main_process
 from simeval.app.outputs import writable_folder
 from simeval.app.zoo import train_model
 from simeval.errors import UserError
@@ -31,7 +32,9 @@ def run(args: argparse.Namespace) -> int:
                    epsilon=args.epsilon, trajectory_set=args.trajectory_set, epochs=args.epochs,
                    batch_size=args.batch_size, device=args.device, out=args.out, resume=args.resume, seed=args.seed,
                    image_model=args.image_encoder, text_model=args.text_encoder, max_train=args.max_train,
-                   max_val=args.max_val, head=args.head)
+                   max_val=args.max_val, head=args.head, precision=args.precision)
+    if not is_main_process():  # under accelerate launch the main process reports
+        return 0
     cfg = json.loads((Path(folder) / "config.json").read_text())
     tr = cfg.get("training", {})
     rows = [("model", cfg["model"]), ("profile", cfg["profile"]),
@@ -42,6 +45,7 @@ def run(args: argparse.Namespace) -> int:
             ("head", HeadConfig(**cfg.get("head", {})).kind),  # checkpoints before heads had kinds: covernet
             ("splits (train / selection)", f"{cfg['data']['train_split']} / {cfg['data']['selection_split']}"),
             ("samples (train / selection)", f"{cfg['data']['train_samples']} / {cfg['data']['val_samples']}"),
+            ("processes / precision", f"{cfg.get('world_size', 1)} / {cfg.get('precision', 'fp32')}"),
             ("best val loss", f"{tr.get('best_val_loss', float('nan')):.4f} (epoch {tr.get('best_epoch')} of {tr.get('epochs')})"),
             ("time", f"{tr.get('total_seconds', tr.get('train_seconds', 0.0)):.0f} s"),
             ("checkpoint", str(folder))]
