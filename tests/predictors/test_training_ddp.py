@@ -29,7 +29,7 @@ OPTIONS = {"max_train": 37, "max_val": 9, "batch_size": 8}
 # float32 losses and gradients summed in another order (two weighted share means and an all-reduce instead of one
 # batch mean) differ by ~1e-7 relative per step, and the few Adam steps here keep them there (measured: 2e-7 on
 # weights, 1e-7 on losses); 1e-5 leaves a margin of 100 while an unweighted last batch (the mean of the shares'
-# means) moves the losses by ~1e-3
+# means) moved the first epoch's selection loss by 1.4e-2
 RTOL = 1e-5
 
 
