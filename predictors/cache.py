@@ -51,6 +51,12 @@ def code_digest(module_name: str) -> str:
     return digest(*[f.read_bytes() for f in files])
 
 
+def inputs_code_digest() -> str:
+    """sha1 of the code that turns a Scene into a model's inputs: the representations and the geometry they use
+    (the prompts' Bézier fit lives in simeval.geometry)."""
+    return digest(code_digest("simeval.representations"), code_digest("simeval.geometry"))
+
+
 MIN_WRITE = 16  # values per call below which nothing is written to disk
 MAX_MEMO = 200_000  # values kept in memory per stage before the in-memory copy is dropped
 

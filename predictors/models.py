@@ -22,7 +22,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from predictors.cache import code_digest, digest, feature_cache, scene_digest
+from predictors.cache import digest, feature_cache, inputs_code_digest, scene_digest
 from predictors.covernet import ClassifierLayout, HeadConfig, build_head, covernet_loss
 from predictors.kinds import KINDS, PROMPT_OF_KIND
 from predictors.trajectory_sets import TrajectorySet, set_label
@@ -162,7 +162,7 @@ class CoverNetModel(nn.Module):
         if kind == "joint":
             if ident is None:
                 return self._joint_frozen_features(scenes, use_cache, cache_root)
-            keys = [digest(ident, scene_digest(s), code_digest("simeval.representations")) for s in scenes]
+            keys = [digest(ident, scene_digest(s), inputs_code_digest()) for s in scenes]
             return feature_cache(ident, cache_root).fetch(keys, lambda idx: self._joint_frozen_features([scenes[i] for i in idx], use_cache, cache_root))
         return _text_frozen_features(self.text, [_prompt_fn(self.config.text.prompt)(s) for s in scenes], use_cache, cache_root)
 
@@ -210,7 +210,7 @@ def _image_frozen_features(encoder: ImageEncoder, scenes: Sequence[Scene], use_c
     ident = encoder.cache_identity if use_cache else None
     if ident is None:
         return encoder.frozen_features([rasterize(s) for s in scenes])
-    keys = [digest(ident, scene_digest(s), code_digest("simeval.representations")) for s in scenes]
+    keys = [digest(ident, scene_digest(s), inputs_code_digest()) for s in scenes]
     return feature_cache(ident, cache_root).fetch(keys, lambda idx: encoder.frozen_features([rasterize(scenes[i]) for i in idx]))
 
 

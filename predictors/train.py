@@ -517,11 +517,13 @@ def _settings_digest(kind: str, profile: Profile) -> str:
         relevant["blend_dim"] = profile.blend_dim
     # the code that turns Scenes into the model's inputs: a changed prompt or raster must not reuse a model
     # trained on the old one
-    relevant["inputs"] = [code_digest(f"simeval.representations.{m}") for m in _INPUT_MODULES[kind]]
+    relevant["inputs"] = [code_digest(m) for m in _INPUT_MODULES[kind]]
     return sha256_hex(json.dumps(relevant, sort_keys=True, default=str), length=6)
 
 
-_INPUT_MODULES = {"image": ("raster",), "text": ("prompts",), "text-discrete": ("prompts",), "joint": ("raster", "prompts")}
+# the code that makes each kind's inputs (the prompts' Bézier fit is simeval.geometry's): a change retrains
+_RASTER, _PROMPTS = ("simeval.representations.raster",), ("simeval.representations.prompts", "simeval.geometry")
+_INPUT_MODULES = {"image": _RASTER, "text": _PROMPTS, "text-discrete": _PROMPTS, "joint": _RASTER + _PROMPTS}
 
 
 def is_finished(folder: Path) -> bool:

@@ -110,9 +110,15 @@ def bezier_points(ctrl, n: int = 50) -> np.ndarray:
 REFINE_SPEED_RATIOS = (0.25, 4.0)  # end-to-start speed ratios of the refinement's extra starts (see fit_cubic_bezier)
 REFINE_PROBE_ITER = 3  # Levenberg-Marquardt steps an extra start gets to beat the fit so far before it is dropped
 REFINE_STEP_TOL = 1e-10  # the refinement stops at a control-point step below this fraction of the lane length
+# refine=None refines a closed-form fit that misses a resampled lane point by more than this: straight and gently
+# curved lanes (most of them) keep the closed form, the few it fits loosely are refined (see fit_cubic_bezier)
+REFINE_ABOVE_M = 0.1  # [m]
+REFINE_MAX_ITER = 50  # Levenberg-Marquardt steps of refine=True: recovering a sampled Bézier exactly takes up to ~50
+REFINE_AUTO_MAX_ITER = 15  # those of refine=None: as close on real lanes (none is a Bézier) at a third of the cost
 
 
-def fit_cubic_bezier(points, step_m: float = LANE_RESOLUTION_M, refine: bool = False, max_iter: int = 50) -> np.ndarray:
+def fit_cubic_bezier(points, step_m: float = LANE_RESOLUTION_M, refine: bool | None = None,
+                     max_iter: int | None = None) -> np.ndarray:
     """Fit a cubic Bézier to a lane polyline; returns its control points (4, 2) [m].
 
     The first and last control points are the lane's ends. The lane is resampled
@@ -127,7 +133,7 @@ def fit_cubic_bezier(points, step_m: float = LANE_RESOLUTION_M, refine: bool = F
     distances of the points to the curve: Levenberg-Marquardt over the inner
     control points and the parameters t_i (endpoints fixed), each t_i moved back
     onto the closest point of the curve after every step, at most `max_iter`
-    steps from a start. Chord length is not the parameter a Bézier is traced with, so only
+    (default REFINE_MAX_ITER) steps from a start. Chord length is not the parameter a Bézier is traced with, so only
     the refined fit recovers a curve sampled from a Bézier exactly. Cubics whose
     control points lie metres apart can run within millimetres of each other
     (shared ends, end tangents and end curvatures), so the distances have
@@ -136,6 +142,12 @@ def fit_cubic_bezier(points, step_m: float = LANE_RESOLUTION_M, refine: bool = F
     curve whose speed grows 4x or falls 4x from end to end (REFINE_SPEED_RATIOS),
     get REFINE_PROBE_ITER steps each and are followed on when they beat the fit
     so far. It costs ~20x the closed form (see benchmarks/).
+
+    refine=None (the default, the prompts' fit) refines only where the closed-form
+    fit misses a resampled point by more than REFINE_ABOVE_M (distance to the
+    curve's closest point), with at most REFINE_AUTO_MAX_ITER steps: on the embedded
+    val split's prompt lanes that refines 15 % of them, and the per-lane maximum error falls from p99 0.65 m to 0.30 m at
+    ~7x the closed form's time (`python benchmarks/representations.py`).
     """
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2:
@@ -158,7 +170,17 @@ def fit_cubic_bezier(points, step_m: float = LANE_RESOLUTION_M, refine: bool = F
     ctrl = _inner_least_squares(q, chord)
     if ctrl is None:
         return thirds
+    if refine is None:
+        refine = _max_miss(q, ctrl, chord) > REFINE_ABOVE_M
+        max_iter = REFINE_AUTO_MAX_ITER if max_iter is None else max_iter
+    max_iter = REFINE_MAX_ITER if max_iter is None else max_iter
     return _refine_bezier(q, chord, ctrl, s[-1], max_iter) if refine else ctrl
+
+
+def _max_miss(q: np.ndarray, ctrl: np.ndarray, t: np.ndarray) -> float:
+    """[m] the largest distance from the points q (N, 2) to the Bézier `ctrl`, each at its closest parameter
+    (Newton from t)."""
+    return float(np.sqrt(((_bernstein(_closest_parameters(q, ctrl, t)) @ ctrl - q) ** 2).sum(1)).max())
 
 
 def _inner_least_squares(q: np.ndarray, t: np.ndarray) -> np.ndarray | None:

@@ -132,13 +132,14 @@ def prompt_lanes(scene: Scene) -> tuple[np.ndarray | None, list[np.ndarray]]:
     return current, list(outgoing.values())
 
 
-def bezier_prompt(scene: Scene, refine: bool = False) -> str:
+def bezier_prompt(scene: Scene, refine: bool | None = None) -> str:
     """The paper's Bézier prompt (Figure 2) for `scene`.
 
     Each lane of `prompt_lanes` becomes the 4 control points of
     `simeval.geometry.fit_cubic_bezier` (ends fixed, inner two by least squares
-    to the lane resampled at 1 m; refine=True also optimises the curve
-    parameters, ~20x slower, exact on lanes that are themselves cubic Béziers).
+    to the lane resampled at 1 m, then the curve parameters optimised where that
+    misses the lane by more than 10 cm; refine=True optimises every lane, exact
+    on lanes that are themselves cubic Béziers, refine=False none).
     """
     current, outgoing = prompt_lanes(scene)
     fit = (lambda points: fit_cubic_bezier(points, refine=refine))

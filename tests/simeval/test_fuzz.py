@@ -42,7 +42,7 @@ def test_target_agent(speed, accel, length, width, past, category):
 
 
 @FUZZ
-@given(points=arrays(max_rows=8), step=numbers, refine=st.booleans())
+@given(points=arrays(max_rows=8), step=numbers, refine=st.sampled_from([False, None, True]))
 def test_fit_cubic_bezier(points, step, refine):
     ctrl = _valid_or_value_error(lambda: fit_cubic_bezier(points, step_m=step, refine=refine))
     if ctrl is not None:

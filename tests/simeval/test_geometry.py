@@ -4,6 +4,8 @@ import numpy as np
 import pytest
 
 from simeval.geometry import (
+    REFINE_ABOVE_M,
+    REFINE_AUTO_MAX_ITER,
     agent_to_world,
     bezier_fit_error,
     bezier_points,
@@ -77,6 +79,34 @@ def test_fit_arc_within_15cm():
     np.testing.assert_allclose(ctrl[0], arc[0])
     np.testing.assert_allclose(ctrl[-1], arc[-1])
     assert bezier_fit_error(arc, fit_cubic_bezier(arc, refine=True))[0] < max_err
+
+
+def _l_shaped_connector(straight_m: int, radius_m: float) -> np.ndarray:
+    """A junction connector as the embedded map draws it: straight, a quarter circle, straight (1 m points)."""
+    first = np.stack([np.zeros(straight_m + 1), np.arange(straight_m + 1.0)], 1)
+    theta = np.linspace(0, np.pi / 2, 30)[1:]
+    arc = np.stack([radius_m - radius_m * np.cos(theta), straight_m + radius_m * np.sin(theta)], 1)
+    last = np.stack([radius_m + np.arange(1, straight_m + 1.0), np.full(straight_m, straight_m + radius_m)], 1)
+    return np.vstack([first, arc, last])
+
+
+@pytest.mark.parametrize("straight_m, radius_m", [(8, 10), (10, 8), (12, 6)])
+def test_default_fit_refines_a_loosely_fitted_lane(straight_m, radius_m):
+    # one cubic through straight - arc - straight: the closed form misses by 0.66-1.27 m, the refined fit by < 0.2 m
+    lane = _l_shaped_connector(straight_m, radius_m)
+    closed = fit_cubic_bezier(lane, refine=False)
+    assert bezier_fit_error(lane, closed)[0] > 0.5
+    default = fit_cubic_bezier(lane)
+    np.testing.assert_array_equal(default, fit_cubic_bezier(lane, refine=True, max_iter=REFINE_AUTO_MAX_ITER))
+    assert bezier_fit_error(lane, default)[0] < 0.2
+
+
+def test_default_fit_keeps_the_closed_form_where_it_is_close():
+    theta = np.linspace(0, 20 / 200, 60)  # 20 m of a radius-200 m arc: the closed form is within millimetres
+    arc = np.stack([200 * np.cos(theta) - 200, 200 * np.sin(theta)], axis=1)
+    closed = fit_cubic_bezier(arc, refine=False)
+    assert bezier_fit_error(arc, closed)[0] < REFINE_ABOVE_M
+    np.testing.assert_array_equal(fit_cubic_bezier(arc), closed)
 
 
 @pytest.mark.parametrize(

@@ -126,8 +126,9 @@ def test_fit_keeps_the_lane_ends_exactly(pts, refine):
 def test_fit_commutes_with_rotation_and_translation(pts, theta, shift):
     length = np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()
     moved = _rotate(pts, theta) + shift
-    expected = _rotate(fit_cubic_bezier(pts), theta) + shift
-    got = fit_cubic_bezier(moved)
+    # the closed form (the default's decision to refine could flip on rounding at the threshold)
+    expected = _rotate(fit_cubic_bezier(pts, refine=False), theta) + shift
+    got = fit_cubic_bezier(moved, refine=False)
     assert np.abs(got - expected).max() <= 1e-6 * length
 
 
@@ -164,7 +165,7 @@ def test_refined_fit_recovers_a_sampled_bezier_closely(ctrl):
     # the two curves are within a centimetre of each other, both ways, and far closer than the closed-form fit
     there, back = bezier_fit_error(pts, fitted)[0], bezier_fit_error(bezier_points(fitted, 4001), ctrl)[0]
     assert there < 0.01 and back < 0.01
-    assert there < 0.1 * bezier_fit_error(pts, fit_cubic_bezier(pts))[0]
+    assert there < 0.1 * bezier_fit_error(pts, fit_cubic_bezier(pts, refine=False))[0]
 
 
 # Béziers the refinement once missed (max distance of its fit, how far off its control points were): it needed
