@@ -15,11 +15,18 @@ from typing import Any, Sequence
 from simeval.storage import replacing, write_json_atomic
 
 TABLE_I_COLUMNS = ["Method", "Image", "Text", "#Modes", "Trajectory set", "minADE_1", "minADE_5", "minADE_10",
-                   "MissRate_1", "MissRate_5", "MissRate_10", "minFDE_1", "Params"]
+                   "MissRate_1", "MissRate_5", "MissRate_10", "minFDE_1", "Params", "Seconds"]
 # Table I column -> key of OpenLoopMetrics.summary() (the devkit's flatten_metrics names)
 _METRIC_KEYS = {"minADE_1": "MinADEK_1", "minADE_5": "MinADEK_5", "minADE_10": "MinADEK_10",
                 "MissRate_1": "MissRateTopK_2_1", "MissRate_5": "MissRateTopK_2_5", "MissRate_10": "MissRateTopK_2_10",
                 "minFDE_1": "MinFDEK_1", "minFDE_5": "MinFDEK_5", "minFDE_10": "MinFDEK_10", "OffRoadRate": "OffRoadRate"}
+
+
+def metric_key(column: str) -> str:
+    """The OpenLoopMetrics.summary() key of a Table I metric column ("minADE_5" -> "MinADEK_5")."""
+    return _METRIC_KEYS[column]
+
+
 CSV_COLUMNS = ["method", "image", "text", "modes", "trajectory_set", "minADE_1", "minADE_5", "minADE_10", "MissRate_1", "MissRate_5",
                "MissRate_10", "minFDE_1", "minFDE_5", "minFDE_10", "OffRoadRate", "params", "samples", "seconds"]
 
@@ -100,7 +107,8 @@ def table_i_rows(results: Sequence[ModelResult]) -> list[list[Any]]:
     rows = []
     for r in results:
         vals = [r.metrics.get(_METRIC_KEYS[c], float("nan")) for c in TABLE_I_COLUMNS if c in _METRIC_KEYS]
-        rows.append([r.method, r.image, r.text, r.modes, r.trajectory_set or "-", *vals, format_params(r.params)])
+        rows.append([r.method, r.image, r.text, r.modes or "", r.trajectory_set or "-", *vals, format_params(r.params),
+                     float(r.seconds)])  # NaN (N/A): not timed
     return rows
 
 
@@ -109,9 +117,9 @@ def table_i(results: Sequence[ModelResult], title: str | None = None) -> str:
     headers = list(TABLE_I_COLUMNS)
     rows = table_i_rows(results)
     if any("OffRoadRate" in r.metrics for r in results):
-        headers.insert(-1, "OffRoad")
+        headers.insert(-2, "OffRoad")
         for row, r in zip(rows, results):
-            row.insert(-1, r.metrics.get("OffRoadRate", float("nan")))
+            row.insert(-2, r.metrics.get("OffRoadRate", float("nan")))
     return format_table(headers, rows, title)
 
 

@@ -92,7 +92,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("nuscenes", help="open-loop nuScenes metrics (the paper's Table I) and the closed-loop replay table",
                        description="Predict every sample of a nuScenes prediction-challenge split and print minADE_k, minFDE_k and "
                        "MissRate_k (k = 1, 5, 10) in the layout of the paper's Table I, then the closed-loop nuScenes-replay table.")
-    p.add_argument("--model", required=True, metavar="MODEL", help=_model_help(", or all (every registered one)"))
+    p.add_argument("--model", required=True, metavar="MODEL", help=_model_help(", or all (every row of --profile: "
+                   "on default every registered predictor, on paper the 23 rows of the paper's Table I)"))
+    p.add_argument("--profile", default="default", choices=PROFILE_NAMES, help="how trained models are trained when "
+                   "missing: default (2-core CPU) or paper (the paper's encoders and heads, each Table I row at its "
+                   "own set size; for a GPU)")
+    p.add_argument("--checkpoint-dir", metavar="DIR", help="each trained row's checkpoint is DIR/<row> (e.g. "
+                   "DIR/beit-b-415, DIR/text): loaded when finished there, else trained there first")
+    p.add_argument("--compare-paper", action="store_true", help="print the paper's Table I figures under each row "
+                   "it has (the physics baselines; every row of the paper profile)")
+    p.add_argument("--no-baselines", action="store_true", help="with one --model: leave out the physics baselines' "
+                   "rows (cv, oracle) printed above it")
     _dataset_options(p)
     p.add_argument("--split", choices=SPLITS, help="challenge split (default val; mini_val on v1.0-mini)")
     tset = p.add_mutually_exclusive_group()

@@ -140,6 +140,36 @@ def _load(model: str, checkpoint: str | None, dataroot: str | None, version: str
                 trajectory_set=trajectory_set, device=device, batch_size=batch_size)
 
 
+def load_row(row, profile: str = "default", checkpoint_dir: str | Path | None = None, dataroot: str | None = None,
+             version: str | None = None, modes: int | None = None, device: str = "cpu", batch_size: int = 64,
+             trajectory_set: str | None = None, checkpoint: str | None = None) -> Predictor:
+    """The predictor of a Table I row (`simeval.app.table_i.Row`) under `profile`.
+
+    A trained row uses its own set size (row.modes) or else `modes` / `trajectory_set`, and is trained on first
+    use with its encoders and head: into `checkpoint_dir`/<row.slug> when a checkpoint folder is given there (a
+    finished one there is loaded as it is), else into the cache (`ensure_trained`). Other rows, and the default
+    profile's plain rows, load as `load_predictor` does.
+    """
+    custom = row.image_model or row.text_model or row.head or row.modes
+    if not row.trained or checkpoint is not None or (profile == "default" and not custom and checkpoint_dir is None):
+        return load_predictor(row.model, checkpoint, dataroot=dataroot, version=version, modes=modes, device=device,
+                              batch_size=batch_size, trajectory_set=trajectory_set)
+    modes = row.modes or modes
+    trajectory_set = None if row.modes else trajectory_set
+    options = dict(profile=profile, modes=modes, trajectory_set=trajectory_set, device=device,
+                   image_model=row.image_model, text_model=row.text_model, head=row.head)
+    if checkpoint_dir is None:
+        folder = ensure_trained(row.model, dataroot, version, **options)
+    else:
+        folder = Path(checkpoint_dir).expanduser() / row.slug
+        if not is_finished(folder):
+            if is_main_process():
+                print(f"simeval: no finished checkpoint in {folder}; training {row.label} ({row.model}, {profile} "
+                      "profile) there now", flush=True)
+            train_model(row.model, dataroot=dataroot, version=version, out=folder, **options)
+    return load_checkpoint(folder, device=device, batch_size=batch_size, model=row.model)
+
+
 def _trained(kind: str):
     def factory(dataroot: str | None = None, version: str | None = None, modes: int | None = None,
                 trajectory_set: str | None = None, device: str = "cpu", batch_size: int = 64) -> CoverNetPredictor:

@@ -126,7 +126,7 @@ def test_sigterm_stops_the_run_with_130_and_leaves_no_process(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "simeval", "highway", "--model", "cv", "--episodes", "20",
                              "--workers", "2", "--out", str(out)], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 120  # a loaded machine starts the workers slowly
     while time.monotonic() < deadline and not ((out / "episodes.jsonl").exists()
                                                and (out / "episodes.jsonl").read_text().count("\n") >= 1):
         time.sleep(0.2)  # wait until the workers are really running episodes

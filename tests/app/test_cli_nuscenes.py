@@ -147,12 +147,15 @@ def test_cli_limit_writes_table_metrics_and_submission(small_dataroot, val_sourc
     assert rc == 0
     stdout = capsys.readouterr().out
     assert "minADE_1" in stdout and "MissRate_10" in stdout and "Params" in stdout
-    assert {p.name for p in out.iterdir()} == {"metrics.json", "metrics.csv", "submission_cv.json"}
+    # cv's row, then the physics oracle's (the baselines print above a single model; cv is one of them)
+    assert {p.name for p in out.iterdir()} == {"metrics.json", "metrics.csv", "submission_cv.json",
+                                               "submission_oracle.json"}
     records = json.loads((out / "submission_cv.json").read_text())
     assert len(records) == 25
     for rec in records:
         DevkitPrediction.deserialize(rec)  # Prediction.is_valid
     meta, results = read_metrics_json(out / "metrics.json")
+    assert [r.method for r in results] == ["cv", "oracle"]
     assert meta["tokens"] == 25 and meta["split"] == "val" and results[0].samples == 25
     assert_equals_devkit(records, val_source.helper, results[0].devkit)
     with open(out / "metrics.csv") as f:
@@ -229,7 +232,7 @@ def test_checkpoint_alone_uses_its_own_trajectory_set_and_refuses_another_modes(
     assert rc == 2 and "trajectory set" in err[-1] and "5 modes" in err[-1]
     assert main(args + ["--out", str(tmp_path / "own")]) == 0
     _, results = read_metrics_json(tmp_path / "own" / "metrics.json")
-    assert results[0].modes == 5
+    assert results[-1].modes == 5
 
 
 def test_checkpoint_on_this_data_evaluates_multimode_with_devkit_parity(small_dataroot, val_source, train_source, tmp_path,
@@ -244,7 +247,7 @@ def test_checkpoint_on_this_data_evaluates_multimode_with_devkit_parity(small_da
                "--limit", "12", "--out", str(out), "--open-loop-only"])
     assert rc == 0, capsys.readouterr().err
     _, results = read_metrics_json(out / "metrics.json")
-    assert results[0].modes == len(tset) and results[0].text and not results[0].image and results[0].params > 10**6
+    assert results[-1].modes == len(tset) and results[-1].text and not results[-1].image and results[-1].params > 10**6
     records = load_submission(out / "submission_text.json")
     assert all(len(r["probabilities"]) == min(25, len(tset)) for r in records)
-    assert_equals_devkit(records, val_source.helper, results[0].devkit)
+    assert_equals_devkit(records, val_source.helper, results[-1].devkit)

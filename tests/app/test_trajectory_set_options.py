@@ -74,7 +74,7 @@ def test_modes_64_uses_the_official_file_and_table_i_says_so(official_home, smal
     row = next(line for line in table.splitlines() if line.startswith("text"))
     assert "official epsilon_8.pkl" in row and f" {OFFICIAL_8_MODES} " in row
     _, results = read_metrics_json(out / "metrics.json")
-    assert (results[0].trajectory_set, results[0].modes, results[0].checkpoint) == (
+    assert (results[-1].trajectory_set, results[-1].modes, results[-1].checkpoint) == (
         "official epsilon_8.pkl", OFFICIAL_8_MODES, str(checkpoint))
 
 
@@ -85,7 +85,7 @@ def test_trajectory_set_file_on_nuscenes_and_show(official_home, small_dataroot,
                "--limit", "4", "--open-loop-only", "--out", str(out)])
     assert rc == 0, capsys.readouterr().err
     _, results = read_metrics_json(out / "metrics.json")
-    assert (results[0].trajectory_set, results[0].modes) == ("official other.pkl", OTHER_MODES)
+    assert (results[-1].trajectory_set, results[-1].modes) == ("official other.pkl", OTHER_MODES)
     assert "official other.pkl" in capsys.readouterr().out
 
     import simeval.app.commands.show as show

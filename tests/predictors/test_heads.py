@@ -18,21 +18,12 @@ from predictors.encoders import ImageEncoder, ImageEncoderConfig, TextEncoder, T
 from predictors.models import CoverNetModel, ModelConfig, load_checkpoint, save_checkpoint
 from predictors.trajectory_sets import TrajectorySet
 from simeval.app.cli import main
+from simeval.app.table_i import PAPER_ROWS, RESNET_50 as RESNET_50_NAME
 from simeval.errors import UserError
 
 VERSION = "v1.0-trainval"
-RESNET_50 = ["--image-encoder", "microsoft/resnet-50"]
-# Table I's bracketed parameter counts [M] at 64 / 415 / 2206 modes, and the `simeval train` options of each row
-TABLE_I = {
-    "CoverNet": (["--model", "image", *RESNET_50, "--head", "covernet"], (32, 34, 41)),
-    "ResNet-50": (["--model", "image", *RESNET_50], (24, 24, 28)),
-    "ResNet-152": (["--model", "image", "--image-encoder", "microsoft/resnet-152"], (58, 59, 63)),
-    "BEiT-B": (["--model", "image"], (86, 86, 88)),
-    "DistilBERT-discr": (["--model", "text-discrete"], (67, 67, 69)),
-    "DistilBERT": (["--model", "text"], (67, 67, 69)),
-    "BEiT-B-DistilBERT": (["--model", "joint"], (159, 160, 168)),
-}
-MODES = (64, 415, 2206)
+RESNET_50 = ["--image-encoder", RESNET_50_NAME]
+PAPER_TRAINED_ROWS = [row for row in PAPER_ROWS if row.trained]  # Table I's rows, its bracketed counts [M] with them
 
 
 @pytest.fixture()
@@ -50,15 +41,13 @@ def _dry_run(capsys, argv: list[str]) -> dict:
     return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
 
 
-@pytest.mark.parametrize("row", TABLE_I)
+@pytest.mark.parametrize("row", PAPER_TRAINED_ROWS, ids=lambda row: row.slug)
 def test_paper_profile_dry_run_counts_equal_table_i(row, capsys, no_weights):
-    argv, table_m = TABLE_I[row]
-    for modes, expected_m in zip(MODES, table_m):
-        arch = _dry_run(capsys, [*argv, "--profile", "paper", "--modes", str(modes)])
-        assert arch["num_modes"] == modes
-        assert abs(arch["parameters"] - expected_m * 1e6) <= 1e6, (row, modes, arch["parameters"])
-        assert arch["parameters"] == sum(arch["parts"].values())
-    if row == "BEiT-B-DistilBERT":  # frozen encoders: only the blend layer and the classifier train
+    arch = _dry_run(capsys, [*row.train_options(), "--profile", "paper"])
+    assert arch["num_modes"] == row.modes
+    assert abs(arch["parameters"] - row.paper_params_m * 1e6) <= 1e6, (row.label, row.modes, arch["parameters"])
+    assert arch["parameters"] == sum(arch["parts"].values())
+    if row.model == "joint":  # frozen encoders: only the blend layer and the classifier train
         assert arch["trainable"] == arch["parts"]["blend"] + arch["parts"]["head"]
         assert arch["parts"]["blend"] == (768 + 768) * 4096 + 4096
     else:  # the paper fine-tunes every weight of a unimodal model

@@ -20,7 +20,8 @@ from scenarios.nuscenes import default_split
 from simeval.app.replay import replay_table
 from simeval.gym.replay import replay_starts
 from simeval.app.outputs import prepare_out
-from simeval.app.zoo import load_predictor, open_source
+from simeval.app.table_i import PAPER_COLUMNS, Row, profile_rows, single_rows
+from simeval.app.zoo import load_predictor, load_row, open_source
 from simeval.closed_loop import summary_table
 from simeval.errors import UserError
 from simeval.predictor import names as predictor_names
@@ -28,7 +29,7 @@ from simeval.storage import write_json_atomic
 
 RESULTS = ("metrics.json", "metrics.csv", "submission_*.json", "replay.json")  # what a run writes into --out
 from simeval.metrics import K_TO_REPORT, MAX_MODES, MISS_TOLERANCE_M, evaluate
-from simeval.report import ModelResult, table_i, write_metrics_csv, write_metrics_json
+from simeval.report import ModelResult, metric_key, table_i, write_metrics_csv, write_metrics_json
 from simeval.submission import SubmissionWriter, submission_record
 
 
@@ -43,10 +44,12 @@ def trajectory_set_size(predictor) -> int | None:
 
 
 def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int, checkpoint: str,
-              offroad_metric=None) -> ModelResult:
-    """Predict all scenes, stream the submission, compute the metrics; returns the Table I row."""
+              offroad_metric=None, file_stem: str | None = None) -> ModelResult:
+    """Predict all scenes, stream the submission (submission_<file_stem or name>.json), compute the metrics;
+    returns the Table I row."""
     t0 = time.perf_counter()
-    sub_name = f"submission_{re.sub(r'[^A-Za-z0-9_.-]+', '-', name)}.json"  # an import path has ':' in it
+    sub_name = f"submission_{re.sub(r'[^A-Za-z0-9_.-]+', '-', file_stem or name)}.json"  # an import path has ':'
+
     predictions = []
     records = []
     partial = out / f".{sub_name}.partial"  # a valid JSON list of what was predicted, if the run stops early
@@ -117,11 +120,27 @@ def closed_loop_tables(loaded: list[tuple[str, Any]], source, limit: int | None,
     print(f"\nwritten: {out / 'replay.json'}")
 
 
+PAPER_PROFILE_NOTE = ("the paper profile fine-tunes BEiT-B, ResNet-50/152 and DistilBERT on the whole training split: "
+                      "it is meant for a GPU (--device cuda), on a CPU it takes days; its encoders' weights must be "
+                      "local (Hugging Face cache or folders)")
+
+
+def requested_rows(args) -> list[Row]:
+    """The Table I rows this run evaluates: every row of --profile for --model all, else the physics baselines
+    (unless --no-baselines) above --model's row."""
+    if args.model == "all":
+        return profile_rows(args.profile, [n for n in predictor_names()])
+    return single_rows(args.model, with_baselines=not args.no_baselines)
+
+
 def run(args) -> int:
     # counts and the device are checked by simeval.app.cli.validate before any command runs
     if args.model == "all" and args.checkpoint:
-        raise UserError("--checkpoint is for one model; with --model all every model uses its cached default checkpoint")
-    names = predictor_names() if args.model == "all" else [args.model]
+        raise UserError("--checkpoint is for one model; with --model all every model uses its cached default checkpoint "
+                        "(or the one in --checkpoint-dir)")
+    rows = requested_rows(args)
+    if args.profile == "paper" and any(row.trained for row in rows) and not str(args.device).startswith("cuda"):
+        say(PAPER_PROFILE_NOTE)
     split = default_split(args.split, args.dataroot, args.version)
     source = open_source(args.dataroot, args.version, split)
     tokens = list(source.tokens)[: args.limit] if args.limit else list(source.tokens)
@@ -130,11 +149,12 @@ def run(args) -> int:
 
     # load (and train when missing) every predictor before the long prediction loop
     loaded = []
-    for name in names:
-        predictor = load_predictor(name, args.checkpoint, dataroot=args.dataroot, version=args.version,
-                                   modes=args.modes, device=args.device, batch_size=args.batch_size,
-                                   trajectory_set=args.trajectory_set)
-        loaded.append((name, predictor, str(getattr(predictor, "checkpoint", None) or "")))
+    for row in rows:
+        checkpoint = args.checkpoint if row.model == args.model else None
+        predictor = load_row(row, args.profile, args.checkpoint_dir, dataroot=args.dataroot, version=args.version,
+                             modes=args.modes, device=args.device, batch_size=args.batch_size,
+                             trajectory_set=args.trajectory_set, checkpoint=checkpoint)
+        loaded.append((row, predictor, str(getattr(predictor, "checkpoint", None) or "")))
     # Table I's order: the physics baselines, then image, text and joint models (stable within a group)
     loaded.sort(key=lambda item: (getattr(item[1], "uses_image", False) + getattr(item[1], "uses_text", False),
                                   getattr(item[1], "uses_text", False)))
@@ -146,16 +166,17 @@ def run(args) -> int:
                         "open-loop metrics need the full future (use a prediction-challenge split)")
     offroad = offroad_metric_for(source) if args.offroad else None
     results = []
-    for name, predictor, ckpt in loaded:
-        say(f"evaluating {name} on {len(scenes)} samples")
-        results.append(run_model(name, predictor, scenes, out, args.batch_size, ckpt, offroad))
+    for row, predictor, ckpt in loaded:
+        say(f"evaluating {row.label} on {len(scenes)} samples")
+        results.append(run_model(row.label, predictor, scenes, out, args.batch_size, ckpt, offroad,
+                                 file_stem=row.slug if row.modes else None))
 
     meta = {"dataroot": str(getattr(source, "dataroot", args.dataroot)), "embedded": args.dataroot is None,
             "version": getattr(source.nusc, "version", args.version),
             "split": split, "tokens": len(tokens), "split_tokens": len(source.tokens), "limit": args.limit,
             "fingerprint": getattr(source, "fingerprint", ""), "config": "predict_2020_icra.json",
             "k": list(K_TO_REPORT), "miss_tolerance_m": MISS_TOLERANCE_M, "max_modes": MAX_MODES,
-            "created": datetime.now().isoformat(timespec="seconds")}
+            "profile": args.profile, "created": datetime.now().isoformat(timespec="seconds")}
     # every model is done: only now do the new results replace an earlier run's, all together
     for r in results:
         os.replace(out / f".{r.submission}.partial", out / r.submission)
@@ -163,7 +184,28 @@ def run(args) -> int:
     write_metrics_csv(out / "metrics.csv", results)
     write_metrics_json(out / "metrics.json", results, meta)
     print(table_i(results, title=f"Open loop, nuScenes {meta['version']} {split} ({len(tokens)} samples)"))
+    if args.compare_paper:
+        print()
+        print(paper_comparison([row for row, _, _ in loaded], results))
     print(f"\nwritten: {out / 'metrics.json'}, {out / 'metrics.csv'}, " + ", ".join(str(out / r.submission) for r in results))
     if not args.open_loop_only:
-        closed_loop_tables([(n, p) for n, p, _ in loaded], source, args.limit, out)
+        # the requested models (the baselines added above a single one are open-loop rows only)
+        driven = [(row.label, p) for row, p, _ in loaded if args.model == "all" or row.model == args.model]
+        closed_loop_tables(driven, source, args.limit, out)
     return 0
+
+
+def paper_comparison(rows: Sequence[Row], results: Sequence[ModelResult]) -> str:
+    """Table I with the paper's figures under each of our rows that the paper has (`--compare-paper`)."""
+    merged = []
+    for row, ours in zip(rows, results):
+        merged.append(ours)
+        if row.paper is not None:
+            metrics = {metric_key(c): (float("nan") if v is None else v) for c, v in zip(PAPER_COLUMNS, row.paper)}
+            merged.append(ModelResult(method="  the paper", image=ours.image, text=ours.text, modes=row.modes or 0,
+                                      params=int((row.paper_params_m or 0) * 1e6), metrics=metrics, samples=0,
+                                      seconds=float("nan")))
+    title = "Ours and the paper's Table I (its rows are on the real nuScenes val split, ours on this run's data)"
+    if not any(row.paper is not None for row in rows):
+        title += "; none of this run's rows is in the paper"
+    return table_i(merged, title=title)
