@@ -67,6 +67,9 @@ def _closed_loop_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--video", metavar="DIR", help="write one mp4 per episode into DIR")
     p.add_argument("--workers", type=int, default=DEFAULT_WORKERS, metavar="N",
                    help=f"episodes run in N parallel processes, same results as serial (default {DEFAULT_WORKERS}: the CPU cores, at most 4)")
+    p.add_argument("--envs-per-worker", type=int, default=1, metavar="N",
+                   help="episodes each process steps together, their replanning Scenes predicted in one batch, same "
+                   "results as one at a time (default 1)")
     p.add_argument("--out", metavar="DIR", help="output folder for episodes.jsonl, run.json and the summary (default runs/<timestamp>)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out, skipping finished episodes")
     p.add_argument("--overwrite", action="store_true", help="replace the results an earlier run left in --out")
@@ -234,7 +237,8 @@ def _command(name: str):
     return command.run
 
 
-POSITIVE = ("limit", "batch_size", "episodes", "workers", "max_train", "max_val", "epochs", "scenes", "top_k")
+POSITIVE = ("limit", "batch_size", "episodes", "workers", "envs_per_worker", "max_train", "max_val", "epochs", "scenes",
+            "top_k")
 
 
 def validate(args: argparse.Namespace) -> None:

@@ -13,9 +13,12 @@ from typing import Any, Sequence
 import numpy as np
 
 from scenarios.highway import SceneTracker, ego_to_idm, make_env, vehicle_pose, yaw_rate_radps
+from simeval.app.batched import run_batched
 from simeval.app.policy import EgoState, PredictorPolicy
 from simeval.app.zoo import load_predictor
 from simeval.closed_loop import EpisodeMetrics, MetricsAccumulator, row_label
+from simeval.predictor import Prediction
+from simeval.scene import Scene
 
 
 @dataclass(frozen=True)
@@ -59,6 +62,10 @@ class EpisodeSpec:
     def run(self) -> dict[str, Any]:
         return run_highway_episode(self)
 
+    def start(self, row: dict[str, Any]) -> HighwayEpisode:
+        """The episode set up and reset, ready to step (simeval.app.batched); `row` gains nothing here."""
+        return HighwayEpisode(self)
+
     @property
     def label(self) -> str:
         """The policy's name in tables: the predictor, with the strategy when it is not argmax (`joint[safe]`)."""
@@ -91,19 +98,54 @@ def run_highway_episode(spec: EpisodeSpec) -> dict[str, Any]:
     """Run one highway-env episode; returns a JSON-ready row (spec fields + EpisodeMetrics, or `error`).
 
     Rows of the `safe` strategy also hold `override_share`: the share of replanning steps where it did not take
-    the arg-max mode. Deterministic for a spec: the same spec gives the same row.
+    the arg-max mode. Deterministic for a spec: the same spec gives the same row, alone or stepped in a batch
+    with others (`simeval.app.batched.run_batched`, which this is with one spec).
     """
-    row: dict[str, Any] = dict(spec.header)
-    try:
-        metrics, policy = _highway_episode(spec)
-        row.update(asdict(metrics))
-        if spec.row_select == "safe":
-            share = policy.override_share if policy is not None else None
-            row["override_share"] = None if share is None else round(share, 6)
-        row["error"] = None
-    except Exception as exc:  # an episode that raises is recorded and the run goes on
-        row["error"] = f"{type(exc).__name__}: {exc}"
-    return row
+    return run_batched([spec])[0]
+
+
+def override_share_fields(select: str | None, policy) -> dict[str, Any]:
+    """What a row of the `safe` strategy adds: `override_share` of its PredictorPolicy (rounded; None before any
+    replan); nothing for the other strategies."""
+    if select != "safe":
+        return {}
+    share = policy.override_share if policy is not None else None
+    return {"override_share": None if share is None else round(share, 6)}
+
+
+class HighwayEpisode:
+    """An EpisodeSpec's episode under way: its environment (reset), policy and `HighwayDrive` (`drive`).
+
+    A runner steps `drive` until it is done, then `finish()` gives the row's results (EpisodeMetrics fields,
+    `override_share` for safe; the video written) and `close()` frees the environment.
+    """
+
+    def __init__(self, spec: EpisodeSpec) -> None:
+        self.spec = spec
+        self.env = make_env(spec.env, action=spec.action, render_mode="rgb_array" if spec.video_dir else None)
+        try:
+            self.env.reset(seed=spec.seed)
+            self.policy = make_policy(spec, self.env)
+            if self.policy is None:
+                ego_to_idm(self.env)
+            self.frames: list[np.ndarray] | None = [] if spec.video_dir else None
+            self.drive = HighwayDrive(self.env, self.policy, max_steps=spec.max_steps, frames=self.frames,
+                                      expert_xy_m=highway_expert_path(spec.env, spec.seed, spec.max_steps))
+        except BaseException:
+            self.env.close()
+            raise
+
+    def finish(self) -> dict[str, Any]:
+        fields = asdict(self.drive.result())
+        fields.update(override_share_fields(self.spec.row_select, self.policy))
+        if self.frames:
+            name = self.spec.label.replace("[", "-").replace("]", "")
+            write_video(Path(self.spec.video_dir) / f"{name}_{self.spec.env}_{self.spec.seed}.mp4", self.frames,
+                        fps=self.env.unwrapped.config["policy_frequency"])
+        return fields
+
+    def close(self) -> None:
+        self.env.close()
 
 
 _EXPERT_PATHS: dict[tuple[str, int, int | None], np.ndarray] = {}
@@ -135,25 +177,6 @@ def highway_expert_path(env_name: str, seed: int, max_steps: int | None = None) 
     return _EXPERT_PATHS[key]
 
 
-def _highway_episode(spec: EpisodeSpec):
-    env = make_env(spec.env, action=spec.action, render_mode="rgb_array" if spec.video_dir else None)
-    try:
-        env.reset(seed=spec.seed)
-        policy = make_policy(spec, env)
-        if policy is None:
-            ego_to_idm(env)
-        frames: list[np.ndarray] | None = [] if spec.video_dir else None
-        metrics = drive_highway(env, policy, max_steps=spec.max_steps, frames=frames,
-                                expert_xy_m=highway_expert_path(spec.env, spec.seed, spec.max_steps))
-        if frames:
-            name = spec.label.replace("[", "-").replace("]", "")
-            write_video(Path(spec.video_dir) / f"{name}_{spec.env}_{spec.seed}.mp4", frames,
-                        fps=env.unwrapped.config["policy_frequency"])
-        return metrics, policy
-    finally:
-        env.close()
-
-
 def drive_highway(env, policy, max_steps: int | None = None, frames: list | None = None,
                   expert_xy_m: np.ndarray | None = None) -> EpisodeMetrics:
     """Drive a reset highway-env environment until it terminates or truncates; returns the episode's metrics.
@@ -166,34 +189,74 @@ def drive_highway(env, policy, max_steps: int | None = None, frames: list | None
     expert_xy_m: (M, 2) [m] world path of the expert for nuPlan's progress metrics (`highway_expert_path`), or
     None to leave them out.
     """
-    u = env.unwrapped
-    if policy is not None:
-        policy.reset()
-    neutral = np.zeros(env.action_space.shape, dtype=np.float32) if env.action_space.shape else 1
-    tracker = SceneTracker(env)
-    tracker.observe()
-    metrics = MetricsAccumulator(dt_s=1.0 / u.config["policy_frequency"], speed_range_mps=_speed_range(policy))
-    metrics.start(tracker.frame())
-    speed_limits = [lane_speed_limit_mps(u.vehicle)]  # per frame, for nuPlan's speed_limit_compliance
-    if frames is not None:
-        frames.append(_frame(env))
-    for _ in range(max_steps or 10**6):
-        if policy is None:
-            action = neutral
-        elif getattr(policy, "replans_next", True):  # the costly Scene only where the policy replans
-            action = policy.act(tracker.scene())
-        else:
-            ego = u.vehicle
-            action = policy.act(EgoState(vehicle_pose(ego), float(ego.speed), yaw_rate_radps(ego), float(ego.LENGTH)))
-        _, _, terminated, truncated, _ = env.step(action)
-        tracker.observe()
-        metrics.update(tracker.frame(), collided=bool(u.vehicle.crashed))
-        speed_limits.append(lane_speed_limit_mps(u.vehicle))
+    drive = HighwayDrive(env, policy, max_steps=max_steps, frames=frames, expert_xy_m=expert_xy_m)
+    while not drive.done:
+        drive.step()
+    return drive.result()
+
+
+class HighwayDrive:
+    """One highway-env episode stepped from outside: `drive_highway` steps one alone, simeval.app.batched
+    several together (arguments as `drive_highway`'s; the policy is reset here).
+
+    At each `step` the policy acts once (0.1 s at highway-env's 10 Hz); where `replans_next` it needs the ego's
+    `scene()`, and a runner may hand `step` the predictor's Prediction for that Scene, made in a batch.
+    `done` after the environment terminated or truncated, or `max_steps`; then `result()` gives the metrics.
+    """
+
+    def __init__(self, env, policy, max_steps: int | None = None, frames: list | None = None,
+                 expert_xy_m: np.ndarray | None = None) -> None:
+        self.env, self.policy, self.frames, self.expert_xy_m = env, policy, frames, expert_xy_m
+        self.max_steps = max_steps or 10**6
+        u = env.unwrapped
+        if policy is not None:
+            policy.reset()
+        self.neutral = np.zeros(env.action_space.shape, dtype=np.float32) if env.action_space.shape else 1
+        self.tracker = SceneTracker(env)
+        self.tracker.observe()
+        self.metrics = MetricsAccumulator(dt_s=1.0 / u.config["policy_frequency"], speed_range_mps=_speed_range(policy))
+        self.metrics.start(self.tracker.frame())
+        self.speed_limits = [lane_speed_limit_mps(u.vehicle)]  # per frame, for nuPlan's speed_limit_compliance
         if frames is not None:
             frames.append(_frame(env))
-        if terminated or truncated:
-            break
-    return metrics.result(expert_xy_m=expert_xy_m, speed_limit_mps=np.array(speed_limits))
+        self.steps = 0
+        self.done = False
+        self._scene: Scene | None = None
+
+    @property
+    def replans_next(self) -> bool:
+        """Whether the next step's action needs the ego's Scene (and so a prediction)."""
+        return self.policy is not None and getattr(self.policy, "replans_next", True)
+
+    def scene(self) -> Scene:
+        """The ego's Scene now (the costly part of a step, built once per step and only when asked)."""
+        if self._scene is None:
+            self._scene = self.tracker.scene()
+        return self._scene
+
+    def step(self, prediction: Prediction | None = None) -> None:
+        """One step; prediction: the predictor's for `scene()` where the policy replans (None: it predicts)."""
+        u = self.env.unwrapped
+        if self.policy is None:
+            action = self.neutral
+        elif self.replans_next:
+            scene = self.scene()
+            action = self.policy.act(scene) if prediction is None else self.policy.act(scene, prediction)
+        else:
+            ego = u.vehicle
+            action = self.policy.act(EgoState(vehicle_pose(ego), float(ego.speed), yaw_rate_radps(ego), float(ego.LENGTH)))
+        _, _, terminated, truncated, _ = self.env.step(action)
+        self._scene = None
+        self.steps += 1
+        self.tracker.observe()
+        self.metrics.update(self.tracker.frame(), collided=bool(u.vehicle.crashed))
+        self.speed_limits.append(lane_speed_limit_mps(u.vehicle))
+        if self.frames is not None:
+            self.frames.append(_frame(self.env))
+        self.done = bool(terminated or truncated) or self.steps >= self.max_steps
+
+    def result(self) -> EpisodeMetrics:
+        return self.metrics.result(expert_xy_m=self.expert_xy_m, speed_limit_mps=np.array(self.speed_limits))
 
 
 def _speed_range(policy) -> tuple[float, float] | None:

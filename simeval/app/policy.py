@@ -246,9 +246,11 @@ class PredictorPolicy:
         """(12, 2) [m] agent frame: the trajectory `select` picks from the predictor's modes for `scene`."""
         return self._choose(scene)[0]
 
-    def _choose(self, scene: Scene) -> tuple[np.ndarray, bool]:
-        """(the selected trajectory, whether it is not the arg-max mode)."""
-        prediction = self.predictor.predict([scene])[0]
+    def _choose(self, scene: Scene, prediction: Prediction | None = None) -> tuple[np.ndarray, bool]:
+        """(the selected trajectory, whether it is not the arg-max mode); prediction: the predictor's for `scene`
+        (None: asked for here)."""
+        if prediction is None:
+            prediction = self.predictor.predict([scene])[0]
         best = int(np.argmax(prediction.probabilities))
         if self.select == "expected":
             return expected_trajectory(prediction, self.top_k), False
@@ -277,17 +279,19 @@ class PredictorPolicy:
         """Whether the next `act` replans, and so needs a full Scene (after `reset`: True)."""
         return self.plan is None or (self.steps - self._plan_step) >= self.replan_every
 
-    def act(self, state: Scene | EgoState):
+    def act(self, state: Scene | EgoState, prediction: Prediction | None = None):
         """The action for this step: float32 (2,) [acceleration, steering] in [-1, 1], or a meta index.
 
         state: the ego's Scene; where `replans_next` is False, its EgoState is enough (ValueError otherwise).
+        prediction: at a replanning step, the predictor's Prediction for `state`, made beforehand in one batch
+        with other episodes' Scenes (simeval.app.batched); None: the policy asks its predictor for this Scene.
         """
         replan = self.replans_next
         if replan and not isinstance(state, Scene):
             raise ValueError(f"PredictorPolicy.act: this step replans and needs a Scene, got {type(state).__name__}")
         ego = EgoState.of(state) if isinstance(state, Scene) else state
         if replan:
-            traj, overridden = self._choose(state)
+            traj, overridden = self._choose(state, prediction)
             self.replans += 1
             self.overrides += overridden
             steering = self.steering_rad if self.steering_rad is not None else self._initial_steering(ego)

@@ -12,11 +12,14 @@ from typing import Any
 
 from tqdm import tqdm
 
-from simeval.app.episodes import write_video
+from simeval.app.batched import run_batched
+from simeval.app.episodes import override_share_fields, write_video
 from simeval.app.policy import PredictorPolicy
 from simeval.app.zoo import load_predictor, open_source
 from simeval.closed_loop import EpisodeMetrics, MetricsAccumulator, row_label, summarize
 from simeval.gym.replay import EPISODE_S, NuScenesReplay, replay_starts
+from simeval.predictor import Prediction
+from simeval.scene import Scene
 
 REPLAY_ENV = "nuscenes-replay"  # the `env` of replay rows
 
@@ -61,51 +64,89 @@ class ReplaySpec:
         return row_label(self.policy, self.select)
 
     def run(self) -> dict[str, Any]:
-        """Run the episode; a JSON-ready row (header, scene name, EpisodeMetrics fields, or `error`)."""
-        row = dict(self.header)
-        try:
-            source = open_source(self.dataroot, self.version, self.split)
-            row["scene"] = source.nusc.get("scene", source.nusc.get("sample", self.token.split("_")[1])["scene_token"])["name"]
-            env = NuScenesReplay(source=source, token=self.token, agents=self.agents, horizon_s=self.horizon_s,
-                                 render_mode="rgb_array" if self.video_dir else None)
-            predictor = load_predictor(self.policy, self.checkpoint, dataroot=self.dataroot, version=self.version,
-                                       trajectory_set=self.trajectory_set)
-            policy = PredictorPolicy(predictor, dt_s=env.policy_dt_s,
-                                     select=self.select, replan_hz=self.replan_hz, margin=self.margin, top_k=self.top_k)
-            frames: list | None = [] if self.video_dir else None
-            row.update(asdict(run_replay_episode(env, policy, frames=frames)))
-            if self.select == "safe":
-                share = policy.override_share
-                row["override_share"] = None if share is None else round(share, 6)
-            if frames:
-                name = self.label.replace("[", "-").replace("]", "")
-                write_video(Path(self.video_dir) / f"{name}_{self.agents}_{self.token}.mp4", frames, fps=1 / env.policy_dt_s)
-            row["error"] = None
-        except Exception as exc:  # an episode that raises is recorded and the run goes on
-            row["error"] = f"{type(exc).__name__}: {exc}"
-        return row
+        """Run the episode; a JSON-ready row (header, scene name, EpisodeMetrics fields, or `error`); the same
+        row alone or stepped in a batch with others (`simeval.app.batched.run_batched`, which this is with one)."""
+        return run_batched([self])[0]
+
+    def start(self, row: dict[str, Any]) -> ReplayEpisode:
+        """The episode set up and reset, ready to step (simeval.app.batched); `row` gains the scene's name."""
+        source = open_source(self.dataroot, self.version, self.split)
+        row["scene"] = source.nusc.get("scene", source.nusc.get("sample", self.token.split("_")[1])["scene_token"])["name"]
+        return ReplayEpisode(self, source)
+
+
+class ReplayEpisode:
+    """A ReplaySpec's episode under way: its NuScenesReplay (reset), PredictorPolicy and `ReplayDrive` (`drive`);
+    `finish()` gives the row's results once the drive is done (video written), `close()` frees the env."""
+
+    def __init__(self, spec: ReplaySpec, source) -> None:
+        self.spec = spec
+        self.env = NuScenesReplay(source=source, token=spec.token, agents=spec.agents, horizon_s=spec.horizon_s,
+                                  render_mode="rgb_array" if spec.video_dir else None)
+        predictor = load_predictor(spec.policy, spec.checkpoint, dataroot=spec.dataroot, version=spec.version,
+                                   trajectory_set=spec.trajectory_set)
+        self.policy = PredictorPolicy(predictor, dt_s=self.env.policy_dt_s, select=spec.select,
+                                      replan_hz=spec.replan_hz, margin=spec.margin, top_k=spec.top_k)
+        self.frames: list | None = [] if spec.video_dir else None
+        self.drive = ReplayDrive(self.env, self.policy, frames=self.frames)
+
+    def finish(self) -> dict[str, Any]:
+        fields = asdict(self.drive.result())
+        fields.update(override_share_fields(self.spec.select, self.policy))
+        if self.frames:
+            name = self.spec.label.replace("[", "-").replace("]", "")
+            write_video(Path(self.spec.video_dir) / f"{name}_{self.spec.agents}_{self.spec.token}.mp4", self.frames,
+                        fps=1 / self.env.policy_dt_s)
+        return fields
+
+    def close(self) -> None:
+        self.env.close()
 
 
 def run_replay_episode(env, policy, frames: list | None = None) -> EpisodeMetrics:
     """Drive one NuScenesReplay episode with a PredictorPolicy-like policy (act(scene) -> action), one action per
     0.1 s step; the policy reads `env.scene`, so the observation (raster, prompt) is not built (`env.advance`).
     frames: a list to append `env.render()` to after each step (the env must render rgb_array), or None."""
-    env.reset(seed=0)
-    policy.reset()
-    speed_range = getattr(getattr(policy, "predictor", None), "training_speed_range_mps", None)
-    metrics = MetricsAccumulator(dt_s=env.policy_dt_s, speed_range_mps=speed_range)
-    metrics.start(env.scene)
-    if frames is not None:
-        frames.append(env.render())
-    while True:
-        _, _, truncated, info = env.advance(policy.act(env.scene))
-        metrics.update(env.scene, collided=bool(info["collision"]), log_distance_m=info["distance_to_logged_ego_m"])
+    drive = ReplayDrive(env, policy, frames=frames)
+    while not drive.done:
+        drive.step()
+    return drive.result()
+
+
+class ReplayDrive:
+    """One NuScenesReplay episode stepped from outside (as `simeval.app.episodes.HighwayDrive`): reset here,
+    `scene()` is the env's Scene, `step(prediction=None)` one 0.1 s step, `done` at truncation, then `result()`."""
+
+    def __init__(self, env, policy, frames: list | None = None) -> None:
+        self.env, self.policy, self.frames = env, policy, frames
+        env.reset(seed=0)
+        policy.reset()
+        speed_range = getattr(getattr(policy, "predictor", None), "training_speed_range_mps", None)
+        self.metrics = MetricsAccumulator(dt_s=env.policy_dt_s, speed_range_mps=speed_range)
+        self.metrics.start(env.scene)
         if frames is not None:
             frames.append(env.render())
-        if truncated:
-            break
-    # the expert of nuPlan's progress metrics: the logged ego over the same time
-    return metrics.result(expert_xy_m=env.logged_path_world)
+        self.done = False
+
+    @property
+    def replans_next(self) -> bool:
+        return getattr(self.policy, "replans_next", True)
+
+    def scene(self) -> Scene:
+        return self.env.scene
+
+    def step(self, prediction: Prediction | None = None) -> None:
+        scene = self.env.scene
+        action = self.policy.act(scene) if prediction is None else self.policy.act(scene, prediction)
+        _, _, truncated, info = self.env.advance(action)
+        self.metrics.update(self.env.scene, collided=bool(info["collision"]), log_distance_m=info["distance_to_logged_ego_m"])
+        if self.frames is not None:
+            self.frames.append(self.env.render())
+        self.done = bool(truncated)
+
+    def result(self) -> EpisodeMetrics:
+        # the expert of nuPlan's progress metrics: the logged ego over the same time
+        return self.metrics.result(expert_xy_m=self.env.logged_path_world)
 
 
 def replay_table(predictor, source, limit: int | None = None, agents: str = "log", progress: bool = True

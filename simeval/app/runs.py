@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
+from simeval.app.batched import run_batched
 from simeval.app.episodes import row_key
 from simeval.app.outputs import prepare_out, writable_folder
 from simeval.app.policy import replan_every
@@ -74,13 +75,15 @@ def run_spec(spec) -> dict[str, Any]:
 
 
 def run_episodes(specs: Sequence, out_path: Path, workers: int = 1, resume: bool = False,
-                 progress: bool = True, retry_errors: bool = False) -> list[dict[str, Any]]:
+                 progress: bool = True, retry_errors: bool = False, envs_per_worker: int = 1) -> list[dict[str, Any]]:
     """Run episode specs (EpisodeSpec, ReplaySpec: `header` and `run()`), appending each finished row to `out_path` (JSON lines) at once, in spec order.
 
     resume=True skips specs whose row is already in the file (damaged lines dropped and reported first);
     retry_errors=True also runs again the specs whose row recorded an error.
     workers > 1 runs episodes in worker processes (forkserver); rows are written in spec order, so the file is the
-    same as a serial run's. Returns every row of the file that matches a spec.
+    same as a serial run's. envs_per_worker > 1 steps that many consecutive episodes together in each worker, with
+    one batched prediction per replanning step (simeval.app.batched.run_batched): the same rows again.
+    Returns every row of the file that matches a spec.
     """
     from tqdm import tqdm
 
@@ -103,10 +106,12 @@ def run_episodes(specs: Sequence, out_path: Path, workers: int = 1, resume: bool
         where = f"token {row['token'][:8]}" if row.get("token") else f"seed {row['seed']}"
         bar.set_postfix_str(f"{row_label(row['policy'], row.get('select'))} {where}" + (" ERROR" if row.get("error") else ""))
 
+    chunks = [todo[i:i + envs_per_worker] for i in range(0, len(todo), max(1, envs_per_worker))]
     try:
-        if workers <= 1 or len(todo) <= 1:
-            for spec in todo:
-                write(run_spec(spec))
+        if workers <= 1 or len(chunks) <= 1:
+            for chunk in chunks:
+                for row in run_batched(chunk):
+                    write(row)
         else:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
@@ -118,8 +123,9 @@ def run_episodes(specs: Sequence, out_path: Path, workers: int = 1, resume: bool
                                         "nuscenes", "torch"])
             pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
             try:
-                for row in pool.map(run_spec, todo):
-                    write(row)
+                for rows in pool.map(run_batched, chunks):
+                    for row in rows:
+                        write(row)
             except BaseException:  # interrupted (SIGINT / SIGTERM) or failed: leave no process behind
                 _stop_workers(pool)
                 raise

@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     start_run(args, out, settings)
     start = time.perf_counter()
     rows = run_episodes(specs, out / EPISODES_FILE, workers=args.workers, resume=args.resume,
-                        retry_errors=args.retry_errors)
+                        retry_errors=args.retry_errors, envs_per_worker=args.envs_per_worker)
     title = (f"Closed loop, {args.env}, {args.episodes} episodes per policy, seeds {args.seed}..{args.seed + args.episodes - 1}, "
              f"{args.action} actions, replanning at {args.replan_hz:g} Hz, tracked at {POLICY_HZ} Hz")
     return report_run("highway", rows, labels, out, settings, title, time.perf_counter() - start, args.video)

@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     labels = list(dict.fromkeys(s.label for s in specs))
     start = time.perf_counter()
     rows = run_episodes(specs, out / EPISODES_FILE, workers=args.workers, resume=args.resume,
-                        retry_errors=args.retry_errors)
+                        retry_errors=args.retry_errors, envs_per_worker=args.envs_per_worker)
     title = (f"Closed loop, nuScenes log replay, {source.version} {split}, {len(tokens)} episodes per policy "
              f"({args.horizon:g} s, {args.agents} agents), replanning at {args.replan_hz:g} Hz, tracked at "
              f"{1 / POLICY_DT_S:g} Hz")

@@ -1,0 +1,86 @@
+"""Closed-loop episodes stepped together: one batched `predictor.predict` per replanning step for all of them.
+
+`run_batched(specs)` runs episode specs (EpisodeSpec, ReplaySpec) side by side, one 0.1 s step of every episode
+still running at a time. The policies replan at the same step indices (every 1 / replan_hz s from the start), so
+at such a step the Scenes of the episodes that replan are predicted in one call per predictor
+(`Predictor.predict` takes a sequence of Scenes) and each policy gets its own Prediction. An episode that ends
+(or raises) leaves the batch; the others go on. Each row is the one the spec gives alone, so a run writes the
+same episodes.jsonl whatever the batch size: nothing an episode computes depends on the others, and a batch
+whose prediction raises is predicted again one Scene at a time, so only the episode at fault records the error.
+
+A spec takes part through `header` (its row's identity) and `start(row)`: its episode set up and reset (`row`
+may gain fields known before driving, e.g. replay's scene name), with `policy` (a PredictorPolicy or None),
+`drive` (`replans_next`, `scene()`, `step(prediction=None)`, `done`), `finish()` (the row's results) and `close()`.
+"""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+
+def _error(exc: BaseException) -> str:
+    """An episode's `error` field."""
+    return f"{type(exc).__name__}: {exc}"
+
+
+def run_batched(specs: Sequence) -> list[dict[str, Any]]:
+    """Run the episodes of `specs` together; their JSON-ready rows, in spec order (each as `spec.run()` gives it).
+
+    An episode that raises, at set-up or at any step, is recorded with its `error` and the others go on.
+    """
+    rows: list[dict[str, Any]] = [dict(spec.header) for spec in specs]
+    running: dict[int, Any] = {}  # spec index -> its episode under way
+    try:
+        for i, spec in enumerate(specs):
+            try:
+                running[i] = spec.start(rows[i])
+            except Exception as exc:  # an episode that cannot start is recorded and the others run
+                rows[i]["error"] = _error(exc)
+        while running:
+            predictions = _predict_replans(running, rows)
+            for i in list(running):
+                episode = running[i]
+                try:
+                    episode.drive.step(predictions.get(i))
+                    if not episode.drive.done:
+                        continue
+                    rows[i].update(episode.finish())
+                    rows[i]["error"] = None
+                except Exception as exc:  # an episode that raises is recorded and the others go on
+                    rows[i]["error"] = _error(exc)
+                del running[i]
+                episode.close()
+    finally:
+        for episode in running.values():  # interrupted: free what is still open
+            episode.close()
+    return rows
+
+
+def _predict_replans(running: dict[int, Any], rows: list[dict[str, Any]]) -> dict[int, Any]:
+    """The Predictions of the episodes that replan at this step, one `predict` call per predictor: spec index ->
+    Prediction. An episode whose Scene cannot be built is recorded as failed and leaves `running`; the episodes
+    of a batch whose prediction raises get none, so their policies predict alone (and only the faulty one fails)."""
+    batches: dict[int, tuple[Any, list[int], list]] = {}  # id(predictor) -> (predictor, spec indices, Scenes)
+    for i in list(running):
+        episode = running[i]
+        if episode.policy is None or not episode.drive.replans_next:
+            continue
+        try:
+            scene = episode.drive.scene()
+        except Exception as exc:
+            rows[i]["error"] = _error(exc)
+            del running[i]
+            episode.close()
+            continue
+        predictor = episode.policy.predictor
+        batches.setdefault(id(predictor), (predictor, [], []))
+        batches[id(predictor)][1].append(i)
+        batches[id(predictor)][2].append(scene)
+    out: dict[int, Any] = {}
+    for predictor, indices, scenes in batches.values():
+        try:
+            predictions = list(predictor.predict(scenes))
+        except Exception:
+            continue  # each policy predicts its own Scene at its step: the same error, in the faulty episode only
+        if len(predictions) == len(scenes):
+            out.update(zip(indices, predictions))
+    return out
