@@ -2,10 +2,12 @@
 from __future__ import annotations
 
 import string
+from collections.abc import Sequence
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.vector.utils import read_from_shared_memory
 
 from scenarios.highway import SceneTracker, make_env
 from simeval.dynamics import checked_action
@@ -19,11 +21,55 @@ STATE_BOUND = 1000.0  # |speed| [m/s], |acceleration| [m/s^2], |yaw rate| [rad/s
 STATE_SIZE = 3  # speed [m/s], acceleration [m/s^2], yaw rate [rad/s]
 
 
+class PromptText(spaces.Text):
+    """The prompt's Text space; batched by gymnasium's vector envs as a tuple of N strings, in both modes.
+
+    AsyncVectorEnv (gymnasium 1.4, shared_memory=True) reads its shared observation buffer once, at construction,
+    and relies on what it read being live numpy views; a plain Text batch read then is a tuple of str frozen at the
+    empty buffer, so every step would return blank prompts. For this space the read gives `SharedPrompts`, which
+    decodes the buffer whenever it is accessed.
+    """
+
+
+class SharedPrompts(Sequence):
+    """The N prompts in an AsyncVectorEnv's shared buffer, decoded (by gymnasium's own Text decoding) on access.
+
+    The vector env returns a deep copy of its observations by default (copy=True): that copy is a plain tuple of
+    str. With copy=False this live sequence is returned itself.
+    """
+
+    def __init__(self, space: PromptText, buffer, n: int) -> None:
+        self.space, self.buffer, self.n = space, buffer, n
+
+    def _decode(self) -> tuple[str, ...]:
+        return read_from_shared_memory.dispatch(spaces.Text)(self.space, self.buffer, n=self.n)
+
+    def __getitem__(self, index):
+        return self._decode()[index]
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __deepcopy__(self, memo) -> tuple[str, ...]:
+        return self._decode()
+
+    def __eq__(self, other) -> bool:
+        return tuple(self) == (tuple(other) if isinstance(other, Sequence) else other)
+
+    def __repr__(self) -> str:
+        return f"SharedPrompts({self._decode()!r})"
+
+
+@read_from_shared_memory.register(PromptText)
+def _read_prompts(space: PromptText, shared_memory, n: int = 1) -> SharedPrompts:
+    return SharedPrompts(space, shared_memory, n)
+
+
 def scene_observation_space() -> spaces.Dict:
-    """Dict(raster: Box uint8 (500, 500, 3), prompt: Text, state: Box float32 (3,))."""
+    """Dict(raster: Box uint8 (500, 500, 3), prompt: Text (PromptText), state: Box float32 (3,))."""
     return spaces.Dict({
         "raster": spaces.Box(0, 255, RASTER_SHAPE, dtype=np.uint8),
-        "prompt": spaces.Text(max_length=PROMPT_MAX_CHARS, min_length=0, charset=PROMPT_CHARSET),
+        "prompt": PromptText(max_length=PROMPT_MAX_CHARS, min_length=0, charset=PROMPT_CHARSET),
         "state": spaces.Box(-STATE_BOUND, STATE_BOUND, (STATE_SIZE,), dtype=np.float32),
     })
 
