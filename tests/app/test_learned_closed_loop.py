@@ -11,6 +11,7 @@ import predictors.train as T
 from simeval.app import zoo
 from simeval.app.cli import main
 from simeval.app.episodes import EpisodeSpec, run_highway_episode
+from simeval.app.runs import run_episodes
 
 VERSION = "v1.0-trainval"
 TINY_TEXT = T.TrainConfig(epochs=2, batch_size=16, lr=3e-3, max_train=16, max_val=8)
@@ -34,6 +35,19 @@ def test_a_trained_model_drives_a_highway_episode(text_checkpoint):
     assert row["steps"] == 30 or row["collision"]  # it drove until the cap (or crashed trying)
     assert 0.0 <= row["score"] <= 1.0 and row["distance_m"] > 10.0
     assert row["ood_speed_share"] is not None  # the checkpoint's training speeds are known
+
+
+def test_a_trained_model_gives_the_same_rows_batched(text_checkpoint, tmp_path, monkeypatch):
+    """Three episodes stepped together, their prompts encoded in one batch, give the rows they give alone."""
+    specs = [EpisodeSpec(policy="text", checkpoint=str(text_checkpoint), seed=s, max_steps=m)
+             for s, m in ((3, 20), (4, 8), (5, 14))]
+    # the process's predictor for these specs, made to encode every batch instead of reading the feature cache
+    # (which would hand the batched run the embeddings the first run computed one Scene at a time)
+    monkeypatch.setattr(zoo.load_predictor("text", str(text_checkpoint)), "use_cache", False)
+    alone = run_episodes(specs, tmp_path / "alone.jsonl", progress=False)
+    run_episodes(specs, tmp_path / "batched.jsonl", progress=False, envs_per_worker=3)
+    assert all(r["error"] is None for r in alone)
+    assert (tmp_path / "alone.jsonl").read_bytes() == (tmp_path / "batched.jsonl").read_bytes()
 
 
 def test_a_trained_model_drives_replay_from_the_command_line(text_checkpoint, small_dataroot, tmp_path, capsys):
