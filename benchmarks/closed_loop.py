@@ -1,5 +1,6 @@
 """Closed-loop harness cost per 0.1 s policy step as a ratio of highway-env's own step time, the predictor's share,
-and episodes per minute for 1 and N worker processes.
+episodes per minute for 1 and N worker processes, and the speed-up of stepping M episodes together per worker
+(--envs-per-worker, one batched predict per replanning step) over one at a time, in the same run.
 
 What `simeval highway` does per step (simeval.app.episodes.drive_highway): record the state (SceneTracker.observe)
 and build the light metrics frame (SceneTracker.frame) at every step; the full Scene only at replanning steps,
@@ -7,6 +8,7 @@ where a model that reads them (predictor.uses_image / uses_text) also builds its
 once per episode. The raster and prompt are timed at every replan here, as for a model that uses both.
 
     python benchmarks/closed_loop.py [--env highway-fast-v0] [--steps 300] [--episodes 6] [--workers 2] [--model cv]
+                                     [--checkpoint DIR] [--envs-per-worker 4] [--max-steps N]
 """
 from __future__ import annotations
 
@@ -83,14 +85,17 @@ def per_step_costs(env_name: str, steps: int, model: str | None, replan_every: i
     return {k: v / n for k, v in t.items()}
 
 
-def episodes_per_minute(env_name: str, episodes: int, workers: int, policy: str) -> float:
+def episodes_per_minute(env_name: str, episodes: int, workers: int, policy: str, envs_per_worker: int = 1,
+                        checkpoint: str | None = None, max_steps: int | None = None) -> float:
     from simeval.app.episodes import EpisodeSpec
     from simeval.app.runs import run_episodes
 
-    specs = [EpisodeSpec(policy, env=env_name, seed=s) for s in range(episodes)]
+    specs = [EpisodeSpec(policy, env=env_name, seed=s, checkpoint=checkpoint, max_steps=max_steps)
+             for s in range(episodes)]
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        rows = run_episodes(specs, Path(tmp) / "episodes.jsonl", workers=workers, progress=False)
+        rows = run_episodes(specs, Path(tmp) / "episodes.jsonl", workers=workers, progress=False,
+                            envs_per_worker=envs_per_worker)
         wall = time.perf_counter() - t0
     errors = [r for r in rows if r.get("error")]
     if errors:
@@ -111,10 +116,14 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=6, help="episodes per episodes/minute measurement (0: none)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--model", default="cv", help="predictor driven in the episodes/minute runs (and timed per step)")
+    p.add_argument("--checkpoint", help="checkpoint folder of --model in the episodes/minute runs")
+    p.add_argument("--envs-per-worker", type=int, default=4,
+                   help="episodes stepped together in the batched episodes/minute run, 1 worker (1: none)")
+    p.add_argument("--max-steps", type=int, help="cap each episode of the episodes/minute runs at this many steps")
     args = p.parse_args()
 
     every = replan_every(args.replan_hz, 1.0 / POLICY_HZ)
-    c = per_step_costs(args.env, args.steps, args.model, every)
+    c = per_step_costs(args.env, args.steps, args.model, every) if args.steps else dict.fromkeys(PARTS, float("nan"))
     env_step = c["env_step"]
     plain = c["observe"] + c["frame"] + c["metrics"] + c["scene"] + c["score"]  # a model without raster / prompt
     harness = plain + c["raster"] + c["prompt"]  # a model that uses both
@@ -132,8 +141,14 @@ def main() -> None:
     print(f"  {args.model} predict / highway-env step: {c['predict'] / env_step:.3f} "
           f"({100 * c['predict'] / total:.1f} % of the step's wall time)")
     for w in sorted({1, args.workers}) if args.episodes else ():
-        epm = episodes_per_minute(args.env, args.episodes, w, args.model)
+        epm = episodes_per_minute(args.env, args.episodes, w, args.model, checkpoint=args.checkpoint,
+                                  max_steps=args.max_steps)
         print(f"  episodes/minute ({args.model}, {w} worker{'s' if w > 1 else ''}): {epm:.1f}")
+        if w == 1 and args.envs_per_worker > 1:
+            batched = episodes_per_minute(args.env, args.episodes, 1, args.model, args.envs_per_worker,
+                                          checkpoint=args.checkpoint, max_steps=args.max_steps)
+            print(f"  episodes/minute ({args.model}, 1 worker, {args.envs_per_worker} envs stepped together): "
+                  f"{batched:.1f} ({batched / epm:.2f} x one at a time)")
 
 
 if __name__ == "__main__":

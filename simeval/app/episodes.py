@@ -1,8 +1,9 @@
 """Closed-loop highway-env episodes: drive a policy through one episode and score it.
 
 One episode is described by an `EpisodeSpec`; `EpisodeSpec.run()` gives a JSON-ready row of
-`simeval.closed_loop.EpisodeMetrics` fields (or an `error`). `row_key` tells rows apart for every kind of
-episode (simeval.app.replay's too). `write_video` keeps the frames as mp4.
+`simeval.closed_loop.EpisodeMetrics` fields (or an `error`); `EpisodeSpec.start` sets the episode up for
+`simeval.app.batched`, which steps several together (`HighwayDrive` is one episode's step). `row_key` tells rows
+apart for every kind of episode (simeval.app.replay's too). `write_video` keeps the frames as mp4.
 """
 from __future__ import annotations
 

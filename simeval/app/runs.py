@@ -76,7 +76,7 @@ def run_spec(spec) -> dict[str, Any]:
 
 def run_episodes(specs: Sequence, out_path: Path, workers: int = 1, resume: bool = False,
                  progress: bool = True, retry_errors: bool = False, envs_per_worker: int = 1) -> list[dict[str, Any]]:
-    """Run episode specs (EpisodeSpec, ReplaySpec: `header` and `run()`), appending each finished row to `out_path` (JSON lines) at once, in spec order.
+    """Run episode specs (EpisodeSpec, ReplaySpec: `header` and `start(row)`, see simeval.app.batched), appending each finished row to `out_path` (JSON lines) at once, in spec order.
 
     resume=True skips specs whose row is already in the file (damaged lines dropped and reported first);
     retry_errors=True also runs again the specs whose row recorded an error.
