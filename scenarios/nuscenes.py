@@ -175,8 +175,8 @@ class MapIndex:
     def merged_tiles(self, tiles: list[Polygon], clip: Polygon) -> list[Polygon]:
         """Clip drivable-area tiles, merge the pieces of each original polygon and drop the tile seams."""
         groups: dict[int, list] = {}
-        for t in tiles:
-            groups.setdefault(self.tile_owner[id(t)], []).append(t.intersection(clip))
+        for t, piece in zip(tiles, shapely.intersection(np.array(tiles, dtype=object), clip).tolist()):
+            groups.setdefault(self.tile_owner[id(t)], []).append(piece)
         out = []
         for owner in sorted(groups):
             pieces = groups[owner]
@@ -279,21 +279,33 @@ class MapIndex:
         patch = NuScenesMapExplorer.get_patch_coord((pose.x_m, pose.y_m, side, side), angle_deg)
         out: dict[str, list[np.ndarray]] = {"drivable_area": [], "ped_crossing": [], "walkway": [], "stop_line": []}
         holes: list[np.ndarray] = []
+        pieces: dict[str, list[Polygon]] = {}
         for layer in out:
             polys = self.polygons(layer, patch)
             if layer == "drivable_area":
-                polys = self.merged_tiles(polys, patch)
+                pieces[layer] = self.merged_tiles(polys, patch)
             else:
-                polys = [piece for p in polys for piece in _polys(p.intersection(patch))]
-            for piece in polys:
-                ring = world_to_agent(np.asarray(piece.exterior.coords)[:-1], pose)
-                if len(ring) >= 3:
-                    out[layer].append(ring)
-                if layer == "drivable_area":
-                    for interior in piece.interiors:
-                        h = world_to_agent(np.asarray(interior.coords)[:-1], pose)
-                        if len(h) >= 3:
-                            holes.append(h)
+                pieces[layer] = [piece for p in shapely.intersection(np.array(polys, dtype=object), patch).tolist()
+                                 for piece in _polys(p)]
+        # every ring of every layer read out and moved into the agent frame in one call each
+        polys = np.array([p for layer in out for p in pieces[layer]], dtype=object)
+        drivable = np.array(pieces["drivable_area"], dtype=object)
+        n_holes = shapely.get_num_interior_rings(drivable)
+        holes_of = [shapely.get_interior_ring(drivable[n_holes > k], k) for k in range(int(n_holes.max(initial=0)))]
+        # holes of each polygon in order: its 1st, 2nd, ... (hole k of the polygons that have more than k)
+        hole_rings = [[] for _ in drivable]
+        for k, rings_k in enumerate(holes_of):
+            for i, ring in zip(np.flatnonzero(n_holes > k).tolist(), rings_k.tolist()):
+                hole_rings[i].append(ring)
+        rings = list(shapely.get_exterior_ring(polys).tolist()) + [r for hs in hole_rings for r in hs]
+        dests = [out[layer] for layer in out for _ in pieces[layer]] + [holes] * (len(rings) - len(polys))
+        if rings:
+            coords, which = shapely.get_coordinates(np.array(rings, dtype=object), return_index=True)
+            ends = np.cumsum(np.bincount(which, minlength=len(rings)))
+            moved = world_to_agent(coords, pose)
+            for dest, start, end in zip(dests, np.append(0, ends[:-1]).tolist(), ends.tolist()):
+                if end - 1 - start >= 3:  # a ring repeats its first point last
+                    dest.append(moved[start:end - 1])
         return MapLayers(drivable_area=tuple(out["drivable_area"]), ped_crossings=tuple(out["ped_crossing"]),
                          walkways=tuple(out["walkway"]), stop_lines=tuple(out["stop_line"]),
                          drivable_holes=tuple(holes))
@@ -338,17 +350,21 @@ def _vertex_set(poly: Polygon) -> set:
     return out
 
 
-def _on_tile_line(x: float, y: float) -> bool:
-    return any(abs(v / TILE_M - round(v / TILE_M)) * TILE_M < 1e-6 for v in (x, y))
+def _on_tile_line(points: np.ndarray) -> np.ndarray:
+    """(N,) bool of (N, 2) points: on a tile cut (x or y a multiple of TILE_M, to 1e-6 m)."""
+    return (np.abs(points / TILE_M - np.round(points / TILE_M)) * TILE_M < 1e-6).any(axis=1)
 
 
 def _drop_seams(poly: Polygon, originals: set) -> Polygon:
     """Remove the vertices a tile cut added on the polygon's own edges (on a tile line, not an original vertex)."""
     def ring(coords):
-        pts = [c for c in coords[:-1] if not (_on_tile_line(*c) and _vkey(*c) not in originals)]
-        return pts if len(pts) >= 3 else list(coords[:-1])
+        pts = np.asarray(coords)[:-1]
+        seam = _on_tile_line(pts)
+        for i in np.flatnonzero(seam).tolist():  # few: only vertices on a cut need the original-vertex lookup
+            seam[i] = _vkey(*pts[i].tolist()) not in originals
+        return pts[~seam] if len(pts) - seam.sum() >= 3 else pts
 
-    return Polygon(ring(list(poly.exterior.coords)), [ring(list(r.coords)) for r in poly.interiors])
+    return Polygon(ring(poly.exterior.coords), [ring(r.coords) for r in poly.interiors])
 
 
 def _polys(geom) -> list[Polygon]:
