@@ -244,22 +244,26 @@ def _draw_map(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConf
     image[:] = canvas[::-1]
 
 
+def _segment_yaws(points: np.ndarray) -> np.ndarray:
+    """(N - 1,) [rad] direction of each segment of a (N, 2) polyline."""
+    d = np.diff(points, axis=0)
+    return np.arctan2(d[:, 1], d[:, 0])
+
+
 def _lane_segments(scene: Scene, frame: _Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Lane lines as the devkit draws them: (K, 2) start and end pixels (col, row) in its world-aligned canvas
     (integers), and (K, 3) float colours of each segment's first pose; lanes in scene order."""
-    starts, ends, yaws = [], [], []
-    for lane in scene.nearby_lanes:
-        px = frame.snapped_offsets(lane.points) + frame.half
-        starts.append(px[:-1])
-        ends.append(px[1:])
-        if lane.yaw_rad is not None:
-            yaws.append(lane.yaw_rad[:-1])
-        else:
-            d = np.diff(lane.points, axis=0)
-            yaws.append(np.arctan2(d[:, 1], d[:, 0]))
-    if not starts:
+    lanes = scene.nearby_lanes
+    if not lanes:
         return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 3))
-    return np.concatenate(starts), np.concatenate(ends), _lane_colors_float(wrap_angle(np.concatenate(yaws) - np.pi / 2))
+    px = frame.snapped_offsets(np.concatenate([lane.points for lane in lanes])) + frame.half  # (N, 2) every pose
+    last = np.cumsum([len(lane.points) for lane in lanes]) - 1  # each lane's last pose: no segment starts there
+    first = np.ones(len(px), bool)
+    first[last] = False
+    yaws = np.concatenate([lane.yaw_rad[:-1] if lane.yaw_rad is not None else _segment_yaws(lane.points)
+                           for lane in lanes])
+    starts = np.flatnonzero(first)
+    return px[starts], px[starts + 1], _lane_colors_float(wrap_angle(yaws - np.pi / 2))
 
 
 def _box_points(center: np.ndarray, size: np.ndarray, angle_deg: np.ndarray) -> np.ndarray:
@@ -305,6 +309,15 @@ def _overlay(image: np.ndarray, layer: np.ndarray, mask: np.ndarray | None = Non
     cv2.copyTo(layer, drawn if mask is None else cv2.bitwise_and(drawn, mask), image)
 
 
+def _reaching(p0: np.ndarray, p1: np.ndarray, frame: _Frame, thickness: int) -> np.ndarray:
+    """(K,) bool: which of the K lines from p0 to p1 (fixed-point raster coordinates, (K, 2)) can touch the
+    raster when drawn `thickness` px thick (their bounding box, grown by thickness + 2 px, meets it)."""
+    pad = (thickness + 2) * _ONE
+    lo = np.minimum(p0, p1)
+    hi = np.maximum(p0, p1)
+    return (hi[:, 0] >= -pad) & (lo[:, 0] <= frame.cols * _ONE + pad) & (hi[:, 1] >= -pad) & (lo[:, 1] <= frame.rows * _ONE + pad)
+
+
 def _segment_runs(p0: np.ndarray, p1: np.ndarray, colors: np.ndarray, frame: _Frame, thickness: int):
     """Yield (points (M, 2), colour) polylines: consecutive segments that join end to start and share a colour.
 
@@ -312,11 +325,7 @@ def _segment_runs(p0: np.ndarray, p1: np.ndarray, colors: np.ndarray, frame: _Fr
     the pixels of the separate `cv2.line` calls when the colour is the same, at a
     fraction of the calls. Segments that cannot touch the raster are dropped first.
     """
-    pad = (thickness + 2) * _ONE
-    lo = np.minimum(p0, p1)
-    hi = np.maximum(p0, p1)
-    visible = (hi[:, 0] >= -pad) & (lo[:, 0] <= frame.cols * _ONE + pad) & (hi[:, 1] >= -pad) & (lo[:, 1] <= frame.rows * _ONE + pad)
-    idx = np.flatnonzero(visible)
+    idx = np.flatnonzero(_reaching(p0, p1, frame, thickness))
     if len(idx) == 0:
         return
     p0, p1, colors = p0[idx], p1[idx], colors[idx]
@@ -439,6 +448,9 @@ def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: Rast
     # bounding rectangle in the raster grown by 3 px.
     margin = _REACH.shape[0] // 2
     shifted = frame.shifted(margin)
+    # lane segments that cannot reach that larger canvas cannot change a sampled pixel: not drawn at all
+    near = _reaching(shifted.to_image(starts - frame.half), shifted.to_image(ends - frame.half), shifted, thickness)
+    starts, ends, colors = starts[near], ends[near], colors[near]
     mask = np.zeros((shifted.rows, shifted.cols), np.uint8)
     _draw_crisp_layers(mask, shifted, starts, ends, np.full((len(starts), 3), 255), corners[:0], [], thickness)
     grown = cv2.dilate(mask, _REACH)
@@ -453,6 +465,7 @@ def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: Rast
     box_reach = _nonzero(mask, 0)
     lanes, agents = _canvases(side)
     int_corners = corners.astype(np.int32)
+    flat_image = image.reshape(-1, image.shape[2])  # (rows * cols, 3) view: one index per pixel is cheaper
     try:
         _draw_color_runs(lanes, starts, ends, colors, thickness)
         for poly, color in zip(int_corners, box_colors):
@@ -461,7 +474,7 @@ def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: Rast
             if len(rows):
                 values = warp.sample(canvas, rows, cols)  # (P, 3)
                 shown = _visible(values)  # the combinator's test, on these pixels only
-                image[rows[shown], cols[shown]] = values[shown]
+                flat_image[(rows * frame.cols + cols)[shown]] = values[shown]
     finally:  # hand the canvases back black, clearing only what was drawn
         if len(starts):
             pts = np.concatenate([starts, ends])
