@@ -405,12 +405,14 @@ class _DevkitWarp:
         big_y = (self.y0[rows] + self.bdelta[cols]) >> 5
         n = len(rows)
         width = 1024  # remap wants maps under 32767 wide: lay the P pixels out as (ceil(P / 1024), 1024)
-        pad = -n % width
-        xy = np.stack([big_x >> 5, big_y >> 5], axis=-1).astype(np.int16)
-        alpha = ((big_y & 31) * 32 + (big_x & 31)).astype(np.uint16)
-        xy = np.concatenate([xy, np.full((pad, 2), -10, np.int16)]).reshape(-1, width, 2)
-        alpha = np.concatenate([alpha, np.zeros(pad, np.uint16)]).reshape(-1, width)
-        out = cv2.remap(canvas, xy, alpha, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        padded = n + -n % width
+        xy = np.full((padded, 2), -10, np.int16)  # the padding samples outside the canvas
+        xy[:n, 0] = big_x >> 5
+        xy[:n, 1] = big_y >> 5
+        alpha = np.zeros(padded, np.uint16)
+        alpha[:n] = (big_y & 31) * 32 + (big_x & 31)
+        out = cv2.remap(canvas, xy.reshape(-1, width, 2), alpha.reshape(-1, width), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         return out.reshape(-1, canvas.shape[2])[:n].astype(np.uint8)
 
 
@@ -449,16 +451,22 @@ def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: Rast
     margin = _REACH.shape[0] // 2
     shifted = frame.shifted(margin)
     # lane segments that cannot reach that larger canvas cannot change a sampled pixel: not drawn at all
-    near = _reaching(shifted.to_image(starts - frame.half), shifted.to_image(ends - frame.half), shifted, thickness)
+    p0, p1 = shifted.to_image(starts - frame.half), shifted.to_image(ends - frame.half)
+    near = _reaching(p0, p1, shifted, thickness)
     starts, ends, colors = starts[near], ends[near], colors[near]
     mask = np.zeros((shifted.rows, shifted.cols), np.uint8)
-    _draw_crisp_layers(mask, shifted, starts, ends, np.full((len(starts), 3), 255), corners[:0], [], thickness)
+    # one colour: every segment in one call (each a 2-point polyline: the same pixels as the joined runs)
+    cv2.polylines(mask, list(np.stack([p0[near], p1[near]], axis=1)), False, 255, thickness=thickness,
+                  lineType=cv2.LINE_8, shift=_SHIFT)
     grown = cv2.dilate(mask, _REACH)
     grown[:margin], grown[-margin:], grown[:, :margin], grown[:, -margin:] = 0, 0, 0, 0
     lane_reach = _nonzero(grown, margin)
     box_px = frame.to_image(corners.reshape(-1, 2) - frame.half).reshape(-1, 4, 2) / _ONE  # (B, 4, 2) x, y
     lo = np.clip(np.floor(box_px.min(axis=1)).astype(int) - margin, 0, (frame.cols, frame.rows))
     hi = np.clip(np.ceil(box_px.max(axis=1)).astype(int) + margin + 1, 0, (frame.cols, frame.rows))
+    # a box whose grown rectangle misses the raster cannot change a sampled pixel: not drawn at all
+    near = np.flatnonzero((hi > lo).all(axis=1))
+    corners, lo, hi, box_colors = corners[near], lo[near], hi[near], [box_colors[i] for i in near.tolist()]
     mask = np.zeros((frame.rows, frame.cols), np.uint8)
     for (x0, y0), (x1, y1) in zip(lo.tolist(), hi.tolist()):
         mask[y0:y1, x0:x1] = 1
@@ -474,7 +482,8 @@ def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: Rast
             if len(rows):
                 values = warp.sample(canvas, rows, cols)  # (P, 3)
                 shown = _visible(values)  # the combinator's test, on these pixels only
-                flat_image[(rows * frame.cols + cols)[shown]] = values[shown]
+                # np.compress picks rows of a (P, 3) array ~5x faster than a boolean index does
+                flat_image[(rows * frame.cols + cols)[shown]] = np.compress(shown, values, axis=0)
     finally:  # hand the canvases back black, clearing only what was drawn
         if len(starts):
             pts = np.concatenate([starts, ends])
