@@ -175,7 +175,7 @@ class MapIndex:
     def merged_tiles(self, tiles: list[Polygon], clip: Polygon) -> list[Polygon]:
         """Clip drivable-area tiles, merge the pieces of each original polygon and drop the tile seams."""
         groups: dict[int, list] = {}
-        for t, piece in zip(tiles, shapely.intersection(np.array(tiles, dtype=object), clip).tolist()):
+        for t, piece in zip(tiles, _clipped(tiles, clip)):
             groups.setdefault(self.tile_owner[id(t)], []).append(piece)
         out = []
         for owner in sorted(groups):
@@ -285,8 +285,7 @@ class MapIndex:
             if layer == "drivable_area":
                 pieces[layer] = self.merged_tiles(polys, patch)
             else:
-                pieces[layer] = [piece for p in shapely.intersection(np.array(polys, dtype=object), patch).tolist()
-                                 for piece in _polys(p)]
+                pieces[layer] = [piece for p in _clipped(polys, patch) for piece in _polys(p)]
         # every ring of every layer read out and moved into the agent frame in one call each
         polys = np.array([p for layer in out for p in pieces[layer]], dtype=object)
         drivable = np.array(pieces["drivable_area"], dtype=object)
@@ -365,6 +364,16 @@ def _drop_seams(poly: Polygon, originals: set) -> Polygon:
         return pts[~seam] if len(pts) - seam.sum() >= 3 else pts
 
     return Polygon(ring(poly.exterior.coords), [ring(r.coords) for r in poly.interiors])
+
+
+def _clipped(polys: list[Polygon], clip: Polygon) -> list:
+    """Each polygon cut by `clip`, in one vectorised GEOS call; those inside it are kept as they are (the same
+    area, their vertices in their own order: most map polygons near a target lie wholly in the patch)."""
+    polys = np.array(polys, dtype=object)
+    shapely.prepare(clip)
+    cut = ~shapely.contains_properly(clip, polys)
+    polys[cut] = shapely.intersection(polys[cut], clip)
+    return polys.tolist()
 
 
 def _polys(geom) -> list[Polygon]:
