@@ -1,16 +1,24 @@
 """Our raster against the devkit's on the same tokens: rasters/s of each, their ratio and pixel agreement.
 
-    python benchmarks/raster.py [--dataroot DIR] [--tokens 50] [--split train]
+    python benchmarks/raster.py [--dataroot DIR] [--tokens 50] [--split train] [--repeat 3]
 
 Ours counts scene building from the devkit tables (`NuScenesSource.scene(token)`)
 plus `rasterize`, in both drawing modes (default devkit_resampling, and crisp);
 the devkit's is `InputRepresentation(StaticLayerRasterizer, AgentBoxesWithFadedHistory,
 Rasterizer).make_input_representation`. Without --dataroot a small dataset is
 generated into a temporary folder first (not timed).
+
+Both sides are warmed up on the first token (map indexes, lazy imports, the raster's
+canvases), untimed. Each pass is timed --repeat times and the fastest kept, so that a
+burst of load from other processes counts less; our scenes are built by a fresh
+NuScenesSource in every pass, so its per-sample and per-lane caches start cold each time.
+Rates are wall-clock; "x devkit (cpu)" is the same ratio in process CPU time (all threads),
+which other processes on the machine disturb less. The load average is printed beside them.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -24,6 +32,7 @@ def main() -> None:
     parser.add_argument("--version", help="version folder (default: the one found)")
     parser.add_argument("--split", default="train", help="prediction split to draw tokens from (default train)")
     parser.add_argument("--tokens", type=int, default=50, help="tokens to time (default 50, spread over the split)")
+    parser.add_argument("--repeat", type=int, default=3, help="passes per measurement, the fastest kept (default 3)")
     args = parser.parse_args()
 
     from nuscenes.prediction.input_representation.agents import AgentBoxesWithFadedHistory
@@ -45,39 +54,52 @@ def main() -> None:
     devkit = InputRepresentation(StaticLayerRasterizer(source.helper),
                                  AgentBoxesWithFadedHistory(source.helper, seconds_of_history=2), Rasterizer())
     crisp_config = RasterConfig(devkit_resampling=False)
-    # warm up both (map indexes, lazy imports) on the first token, untimed
-    source.scene(tokens[0])
+    load_before = os.getloadavg()[0]
+
+    def fresh_source() -> NuScenesSource:
+        """A new source on the same tables, warmed on the first token (its map index, the raster's canvases)."""
+        fresh = NuScenesSource(dataroot, args.version, split=args.split)
+        first = fresh.scene(tokens[0])
+        rasterize(first)
+        rasterize(first, crisp_config)
+        return fresh
+
     devkit.make_input_representation(*tokens[0].split("_"))
 
-    def timed(fn):
-        start = time.perf_counter()
-        out = [fn(tok) for tok in tokens]
-        return out, time.perf_counter() - start
+    def timed(fn, items, setup=None):
+        """(outputs, wall seconds, cpu seconds) of the fastest of --repeat passes of fn over items."""
+        best = None
+        for _ in range(max(1, args.repeat)):
+            if setup is not None:
+                fn = setup()
+            wall, cpu = time.perf_counter(), time.process_time()
+            out = [fn(item) for item in items]
+            wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+            if best is None or wall < best[1]:
+                best = (out, wall, cpu)
+        return best
 
-    theirs, t_devkit = timed(lambda tok: devkit.make_input_representation(*tok.split("_")))
-    scenes, t_scene = timed(source.scene)
-    start = time.perf_counter()
-    crisp = [rasterize(s, crisp_config) for s in scenes]
-    t_crisp = time.perf_counter() - start
-    start = time.perf_counter()
-    exact = [rasterize(s) for s in scenes]
-    t_exact = time.perf_counter() - start
+    theirs, t_devkit, c_devkit = timed(lambda tok: devkit.make_input_representation(*tok.split("_")), tokens)
+    scenes, t_scene, c_scene = timed(None, tokens, setup=lambda: fresh_source().scene)
+    crisp, t_crisp, c_crisp = timed(lambda s: rasterize(s, crisp_config), scenes)
+    exact, t_exact, c_exact = timed(rasterize, scenes)
 
     n = len(tokens)
     agree = lambda ours: np.array([(a == b).all(axis=2).mean() for a, b in zip(ours, theirs)])
     rows = [
-        ("devkit make_input_representation", n / t_devkit, 1.0, None),
-        ("ours: scene + rasterize (crisp)", n / (t_scene + t_crisp), t_devkit / (t_scene + t_crisp), agree(crisp)),
-        ("ours: scene + rasterize (default, resampled)", n / (t_scene + t_exact), t_devkit / (t_scene + t_exact), agree(exact)),
-        ("ours: rasterize only (default, resampled)", n / t_exact, t_devkit / t_exact, None),
-        ("ours: rasterize only (crisp)", n / t_crisp, t_devkit / t_crisp, None),
-        ("ours: NuScenesSource.scene only", n / t_scene, t_devkit / t_scene, None),
+        ("devkit make_input_representation", t_devkit, c_devkit, None),
+        ("ours: scene + rasterize (crisp)", t_scene + t_crisp, c_scene + c_crisp, agree(crisp)),
+        ("ours: scene + rasterize (default, resampled)", t_scene + t_exact, c_scene + c_exact, agree(exact)),
+        ("ours: rasterize only (default, resampled)", t_exact, c_exact, None),
+        ("ours: rasterize only (crisp)", t_crisp, c_crisp, None),
+        ("ours: NuScenesSource.scene only", t_scene, c_scene, None),
     ]
-    print(f"{n} tokens of {source.dataroot} ({source.version}, split {args.split})")
-    print(f"{'':<45}{'rasters/s':>10}{'x devkit':>10}{'pixels equal: mean':>20}{'min':>8}")
-    for name, rate, ratio, eq in rows:
+    print(f"{n} tokens of {source.dataroot} ({source.version}, split {args.split}), fastest of {args.repeat} passes; "
+          f"load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after on {os.cpu_count()} cores")
+    print(f"{'':<45}{'rasters/s':>10}{'x devkit':>10}{'x devkit (cpu)':>16}{'pixels equal: mean':>20}{'min':>8}")
+    for name, wall, cpu, eq in rows:
         tail = f"{eq.mean():>20.4%}{eq.min():>8.2%}" if eq is not None else ""
-        print(f"{name:<45}{rate:>10.1f}{ratio:>10.1f}{tail}")
+        print(f"{name:<45}{n / wall:>10.1f}{t_devkit / wall:>10.1f}{c_devkit / cpu:>16.1f}{tail}")
     if tmp is not None:
         tmp.cleanup()
 
