@@ -155,8 +155,10 @@ def lane_colors(relative_yaw_rad: np.ndarray) -> np.ndarray:
     return np.floor(_lane_colors_float(relative_yaw_rad) + 1e-6).astype(int)
 
 
+@functools.lru_cache(maxsize=1024)
 def agent_color(category: str) -> Color:
-    """The devkit's unfaded box colour for a nuScenes category name (vehicle / human, animal / object)."""
+    """The devkit's unfaded box colour for a nuScenes category name (vehicle / human, animal / object);
+    cached: the same few categories recur in every raster."""
     from nuscenes.prediction.input_representation.agents import default_colors  # imported on use: ~2 s
 
     try:
@@ -292,11 +294,11 @@ def _agent_boxes(scene: Scene, frame: _Frame, config: RasterConfig) -> tuple[np.
     for base, xy_now, yaw_now, past_xy, past_yaw, length_m, width_m in tracks:
         keep = min(steps, len(past_xy))
         n = keep + 1
-        xy += [past_xy[len(past_xy) - keep:], np.asarray(xy_now, dtype=np.float64)[None]]
-        yaw += [past_yaw[len(past_yaw) - keep:], [yaw_now]]
-        size += [(length_m / frame.res, width_m / frame.res)] * n
-        colors += [_faded(base, i, n - 1) if n > 1 else base for i in range(n)]
-    xy, size = np.concatenate(xy), np.array(size, dtype=np.float64)
+        xy += [past_xy[len(past_xy) - keep:], xy_now[None]]
+        yaw += [past_yaw[len(past_yaw) - keep:], (yaw_now,)]
+        size += [(length_m, width_m)] * n
+        colors += [_faded(base, i, n - 1) for i in range(n)] if n > 1 else [base]
+    xy, size = np.concatenate(xy), np.array(size, dtype=np.float64) / frame.res
     yaw_world = yaw_agent_to_world(np.concatenate(yaw), Pose(0.0, 0.0, frame.yaw))
     centers = frame.snapped_offsets(xy) + frame.half  # the devkit's convert_to_pixel_coords
     corners = np.trunc(_box_points(centers, size, -yaw_world * 180 / np.pi)).astype(np.float64)  # np.intp

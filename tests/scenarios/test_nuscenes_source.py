@@ -210,6 +210,73 @@ def test_map_index_is_built_once_and_each_lane_is_discretized_once(small_dataroo
     assert len(builds) == 1 and source.map_index("boston-seaport") is index
 
 
+def test_quaternion_yaw_is_the_devkits():
+    """The closed form equals the devkit's quaternion_yaw (pyquaternion rotation matrix), tilted and unnormalised too."""
+    from nuscenes.eval.common.utils import quaternion_yaw
+    from pyquaternion import Quaternion
+
+    from scenarios.nuscenes import quaternion_yaw_rad
+    rng = np.random.default_rng(0)
+    rotations = [list(Quaternion(axis=[0, 0, 1], angle=a)) for a in np.linspace(-np.pi, np.pi, 17)]
+    rotations += [list(q) for q in rng.normal(size=(200, 4)) * rng.uniform(0.5, 2.0, (200, 1))]
+    for r in rotations:
+        assert quaternion_yaw_rad(r) == pytest.approx(quaternion_yaw(Quaternion(r)), abs=1e-12), r
+
+
+def test_sample_tracks_are_kept_for_the_last_samples_only(small_dataroot, tokens, monkeypatch):
+    """The per-sample tracks are a bounded cache: scenes built through a full, a missed or a hit cache are equal."""
+    import scenarios.nuscenes as nuscenes_source
+
+    unbounded = NuScenesSource(small_dataroot, version=VERSION, split="val")
+    expected = [unbounded.scene(tok) for tok in tokens]
+    monkeypatch.setattr(nuscenes_source, "SAMPLE_TRACKS_KEPT", 2)
+    source = NuScenesSource(small_dataroot, version=VERSION, split="val")
+    for tok, want in zip(tokens + tokens[::-1], expected + expected[::-1]):
+        got = source.scene(tok)
+        assert len(source._tracks) <= 2
+        assert got.target_index == want.target_index and len(got.agents) == len(want.agents)
+        np.testing.assert_array_equal(got.target.past_xy, want.target.past_xy)
+        for a, b in zip(got.agents, want.agents):
+            assert (a.token, a.category, a.speed_mps, a.yaw_rad) == (b.token, b.category, b.speed_mps, b.yaw_rad)
+            np.testing.assert_array_equal(a.past_xy, b.past_xy)
+            np.testing.assert_array_equal(a.past_yaw_rad, b.past_yaw_rad)
+
+
+def test_current_lane_is_the_closest_heading_consistent_one(val_source, tokens):
+    """current_lane (all candidate segments at once) against the rule written out lane by lane, first wins ties."""
+    import math
+
+    from scenarios.nuscenes import CURRENT_LANE_RADIUS_M
+    from simeval.geometry import wrap_angle
+    from simeval.scene import Pose
+
+    index = val_source.map_index("boston-seaport")
+
+    def one_by_one(pose):
+        best, best_d = None, CURRENT_LANE_RADIUS_M
+        p = np.array([pose.x_m, pose.y_m])
+        for tok in index.nearby_tokens(pose):
+            pts = index.poses(tok)
+            if len(pts) < 2:
+                continue
+            a, ab = pts[:-1, :2], np.diff(pts[:, :2], axis=0)
+            t = np.clip(((p - a) * ab).sum(1) / np.maximum((ab ** 2).sum(1), 1e-12), 0.0, 1.0)
+            d = np.linalg.norm(a + t[:, None] * ab - p, axis=1)
+            i = int(np.argmin(d))
+            heading = math.atan2(ab[i, 1], ab[i, 0]) if (ab[i] ** 2).sum() > 1e-12 else pts[i, 2]
+            if abs(float(wrap_angle(heading - pose.yaw_rad))) <= math.pi / 2 and d[i] < best_d:
+                best, best_d = tok, float(d[i])
+        return best
+
+    rng = np.random.default_rng(3)
+    poses = [val_source.scene(tok).pose for tok in tokens]
+    poses += [Pose(p.x_m + dx, p.y_m + dy, yaw) for p in poses
+              for dx, dy, yaw in rng.uniform([-6, -6, -np.pi], [6, 6, np.pi], (3, 3))]
+    found = [index.current_lane(p) for p in poses]
+    assert found == [one_by_one(p) for p in poses]
+    assert 0 < sum(f is None for f in found) < len(found)  # both outcomes occur
+
+
 # --------------------------------------------------------------------------- bad input
 
 def _copy(small_dataroot, tmp_path):

@@ -394,6 +394,24 @@ def test_lanes_and_boxes_match_the_devkit_drawing_code(yaw):
     assert (crisp | ~drawn).mean() >= (0.999 if axis_aligned else 0.95)
 
 
+def test_devkit_canvases_are_handed_back_black():
+    """The resampled raster draws on per-thread canvases and skips lanes and boxes that cannot reach it: after
+    any raster the canvases are black again, so a raster does not depend on the ones drawn before it."""
+    from simeval.representations import raster
+
+    scenes = []
+    for seed, yaw in enumerate([0.3, -2.0, 2.9, np.pi / 2]):
+        center, lanes, history = _devkit_world(yaw, seed=seed)  # lanes and agents in and beyond the raster
+        scenes.append(_scene_of(center, yaw, lanes, history))
+    alone = []
+    for scene in scenes:
+        raster._CANVAS_CACHE.__dict__.clear()  # fresh canvases
+        alone.append(rasterize(scene))
+    for scene, expected in zip(scenes[::-1], alone[::-1]):  # now each after the others, on the same canvases
+        np.testing.assert_array_equal(rasterize(scene), expected)
+        assert not any(canvas.any() for canvas in raster._CANVAS_CACHE.canvases)
+
+
 @pytest.mark.parametrize("angle_deg", [0.0, 33.3, -71.9, 145.0])
 def test_sparse_warp_is_cv2_warp_affine(angle_deg):
     """The devkit rotates with cv2.warpAffine; our sparse evaluation gives its values bit for bit."""
