@@ -20,6 +20,8 @@
   through a shapely STRtree built once per map (drivable area pre-cut into 50 m tiles), so the cost per
   scene does not grow with the map.
 - agents: every other annotation of the sample with its 2 s history, as `AgentBoxesWithFadedHistory` draws.
+  Each sample's world-frame tracks are gathered once (`_SampleTracks`, kept for the samples used last) and
+  moved into a target's frame in one call: a split lists every target of a sample, all needing the same tracks.
 """
 from __future__ import annotations
 
@@ -268,7 +270,8 @@ class MapIndex:
         Using the devkit's own clip polygon (`NuScenesMapExplorer.get_patch_coord`) gives the same vertices
         where edges leave the patch, so edges that run on into the raster are drawn between the same ends.
         The drivable area's 50 m index tiles of one polygon are merged back and their seams (collinear
-        vertices) removed, which leaves the polygon's own vertices only.
+        vertices) removed, which leaves the polygon's own vertices only. A polygon wholly inside the patch is
+        kept as it is (the devkit's intersection gives the same area, its ring possibly starting elsewhere).
         """
         from nuscenes.map_expansion.map_api import NuScenesMapExplorer
         from nuscenes.prediction.helper import angle_of_rotation
@@ -519,20 +522,20 @@ class NuScenesSource:
         xy = world_to_agent(tracks.xy, pose)  # (A + P, 2): every box of the sample, now and past, at once
         yaw = yaw_world_to_agent(tracks.yaw_rad, pose)  # (A + P,)
         n, starts = len(tracks.instances), tracks.past_starts.tolist()
+        past = [slice(n + a, n + b) for a, b in zip(starts[:-1], starts[1:])]  # rows of each one's past boxes
         target = TargetAgent(
             category=ann["category_name"],
             speed_mps=_finite_or_zero(helper.get_velocity_for_agent(instance, sample)),
             accel_mps2=_finite_or_zero(helper.get_acceleration_for_agent(instance, sample)),
             yaw_rate_radps=_finite_or_zero(helper.get_heading_change_rate_for_agent(instance, sample)),
             length_m=ann["size"][1], width_m=ann["size"][0],
-            past_xy=xy[n + starts[k]:n + starts[k + 1]], past_yaw_rad=yaw[n + starts[k]:n + starts[k + 1]])
+            past_xy=xy[past[k]], past_yaw_rad=yaw[past[k]])
         future = helper.get_future_for_agent(instance, sample, FUTURE_S, in_agent_frame=True)
         future_xy = np.asarray(future, dtype=np.float64).reshape(-1, 2) if len(future) == FUTURE_STEPS else None
         agents = tuple(
             OtherAgent(category=tracks.categories[i], xy=xy[i], yaw_rad=float(yaw[i]), length_m=tracks.length_m[i],
-                       width_m=tracks.width_m[i], past_xy=xy[n + starts[i]:n + starts[i + 1]],
-                       past_yaw_rad=yaw[n + starts[i]:n + starts[i + 1]], speed_mps=tracks.speed_mps[i],
-                       token=tracks.instances[i])
+                       width_m=tracks.width_m[i], past_xy=xy[past[i]], past_yaw_rad=yaw[past[i]],
+                       speed_mps=tracks.speed_mps[i], token=tracks.instances[i])
             for i in range(n) if i != k)
         index = self.map_index(helper.get_map_name_from_sample_token(sample))
         return scene_at(index, pose, target, agents, future_xy=future_xy, instance_token=instance,

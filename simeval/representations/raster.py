@@ -28,7 +28,8 @@ Map polygons are filled straight into the uint8 agent-frame raster. Lanes and
 boxes, by default (`devkit_resampling=True`), are rendered the devkit's way: into
 its world-aligned 800 x 800 float canvas, rotated with its bilinear
 interpolation (evaluated only near what is drawn, with OpenCV's own fixed-point
-maps, see `_DevkitWarp`) and truncated -- the devkit's lane and box drawing code
+maps, see `_DevkitWarp`; lanes and boxes that cannot reach the raster are not
+drawn at all) and truncated -- the devkit's lane and box drawing code
 bit for bit but for ~1 pixel in a million (float32 canvases where it has
 float64), including the ~1 px blurred outlines and the corners its canvas
 does not cover at diagonal headings. `devkit_resampling=False` draws them crisp,
