@@ -9,11 +9,12 @@ Rasterizer).make_input_representation`. Without --dataroot a small dataset is
 generated into a temporary folder first (not timed).
 
 Both sides are warmed up on the first token (map indexes, lazy imports, the raster's
-canvases), untimed. Each pass is timed --repeat times and the fastest kept, so that a
-burst of load from other processes counts less; our scenes are built by a fresh
-NuScenesSource in every pass, so its per-sample and per-lane caches start cold each time.
-Rates are wall-clock; "x devkit (cpu)" is the same ratio in process CPU time (all threads),
-which other processes on the machine disturb less. The load average is printed beside them.
+canvases), untimed. Each of --repeat passes times the devkit over the tokens, then our
+scenes, crisp and default rasters, and the fastest pass is kept for each step, so that a
+burst of load from other processes counts less and falls on both sides. Our scenes come
+from a fresh NuScenesSource in every pass, so its per-sample and per-lane caches start
+cold each time. Rates are wall-clock; "x devkit (cpu)" is the same ratio in process CPU
+time (all threads), which other processes disturb less. The load average is printed too.
 """
 from __future__ import annotations
 
@@ -32,7 +33,7 @@ def main() -> None:
     parser.add_argument("--version", help="version folder (default: the one found)")
     parser.add_argument("--split", default="train", help="prediction split to draw tokens from (default train)")
     parser.add_argument("--tokens", type=int, default=50, help="tokens to time (default 50, spread over the split)")
-    parser.add_argument("--repeat", type=int, default=3, help="passes per measurement, the fastest kept (default 3)")
+    parser.add_argument("--repeat", type=int, default=3, help="passes over the tokens, the fastest kept for each step (default 3)")
     args = parser.parse_args()
 
     from nuscenes.prediction.input_representation.agents import AgentBoxesWithFadedHistory
@@ -66,23 +67,28 @@ def main() -> None:
 
     devkit.make_input_representation(*tokens[0].split("_"))
 
-    def timed(fn, items, setup=None):
-        """(outputs, wall seconds, cpu seconds) of the fastest of --repeat passes of fn over items."""
-        best = None
-        for _ in range(max(1, args.repeat)):
-            if setup is not None:
-                fn = setup()
-            wall, cpu = time.perf_counter(), time.process_time()
-            out = [fn(item) for item in items]
-            wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-            if best is None or wall < best[1]:
-                best = (out, wall, cpu)
-        return best
+    # Pass after pass, each pass timing the devkit, then our scenes, crisp and default rasters over all
+    # tokens, so that a burst of load from other processes falls on both sides; per step the fastest pass is
+    # kept. (Interleaving token by token would let the devkit's 15 MB canvases evict ours from the caches
+    # before every raster, which a pipeline of our own steps does not see.)
+    steps = ("devkit", "scene", "crisp", "default")
+    wall = {k: float("inf") for k in steps}
+    cpu = {k: float("inf") for k in steps}
 
-    theirs, t_devkit, c_devkit = timed(lambda tok: devkit.make_input_representation(*tok.split("_")), tokens)
-    scenes, t_scene, c_scene = timed(None, tokens, setup=lambda: fresh_source().scene)
-    crisp, t_crisp, c_crisp = timed(lambda s: rasterize(s, crisp_config), scenes)
-    exact, t_exact, c_exact = timed(rasterize, scenes)
+    def timed(step: str, fn, items: list) -> list:
+        start, start_cpu = time.perf_counter(), time.process_time()
+        out = [fn(item) for item in items]
+        wall[step] = min(wall[step], time.perf_counter() - start)
+        cpu[step] = min(cpu[step], time.process_time() - start_cpu)
+        return out
+
+    for _ in range(max(1, args.repeat)):
+        theirs = timed("devkit", lambda tok: devkit.make_input_representation(*tok.split("_")), tokens)
+        scenes = timed("scene", fresh_source().scene, tokens)
+        crisp = timed("crisp", lambda scene: rasterize(scene, crisp_config), scenes)
+        exact = timed("default", rasterize, scenes)
+    t_devkit, t_scene, t_crisp, t_exact = (wall[k] for k in steps)
+    c_devkit, c_scene, c_crisp, c_exact = (cpu[k] for k in steps)
 
     n = len(tokens)
     agree = lambda ours: np.array([(a == b).all(axis=2).mean() for a, b in zip(ours, theirs)])
