@@ -20,6 +20,8 @@
   through a shapely STRtree built once per map (drivable area pre-cut into 50 m tiles), so the cost per
   scene does not grow with the map.
 - agents: every other annotation of the sample with its 2 s history, as `AgentBoxesWithFadedHistory` draws.
+  Each sample's world-frame tracks are gathered once (`_SampleTracks`, kept for the samples used last) and
+  moved into a target's frame in one call: a split lists every target of a sample, all needing the same tracks.
 """
 from __future__ import annotations
 
@@ -175,8 +177,8 @@ class MapIndex:
     def merged_tiles(self, tiles: list[Polygon], clip: Polygon) -> list[Polygon]:
         """Clip drivable-area tiles, merge the pieces of each original polygon and drop the tile seams."""
         groups: dict[int, list] = {}
-        for t in tiles:
-            groups.setdefault(self.tile_owner[id(t)], []).append(t.intersection(clip))
+        for t, piece in zip(tiles, _clipped(tiles, clip)):
+            groups.setdefault(self.tile_owner[id(t)], []).append(piece)
         out = []
         for owner in sorted(groups):
             pieces = groups[owner]
@@ -198,32 +200,46 @@ class MapIndex:
 
     def lane(self, token: str, pose: Pose) -> Lane:
         """Lane `token` discretized every 1 m by the devkit, in the agent frame of `pose`, with its headings."""
-        pts = self.poses(token)
-        return Lane(token, world_to_agent(pts[:, :2], pose), yaw_rad=yaw_world_to_agent(pts[:, 2], pose))
+        return self.lanes([token], pose)[0]
+
+    def lanes(self, tokens: Sequence[str], pose: Pose) -> list[Lane]:
+        """`lane(token, pose)` of each token, all moved into the agent frame at once."""
+        if not tokens:
+            return []
+        poses = [self.poses(tok) for tok in tokens]
+        pts = np.concatenate(poses)  # (N, 3) world x, y, yaw of every lane
+        cuts = np.cumsum([len(p) for p in poses])[:-1]
+        xy = np.split(world_to_agent(pts[:, :2], pose), cuts)
+        yaw = np.split(yaw_world_to_agent(pts[:, 2], pose), cuts)
+        return [Lane(tok, p, yaw_rad=y) for tok, p, y in zip(tokens, xy, yaw)]
 
     def current_lane(self, pose: Pose, candidates: Sequence[str] | None = None) -> str | None:
         """Token of the closest lane / connector (within CURRENT_LANE_RADIUS_M) whose direction at the closest
         point is within 90 degrees of the pose's heading; None when there is none. `candidates`: the tokens
-        to consider (default: those of `nearby_tokens(pose)`)."""
-        x, y, yaw = pose.x_m, pose.y_m, pose.yaw_rad
+        to consider (default: those of `nearby_tokens(pose)`); on a tie the first one."""
         candidates = self.nearby_tokens(pose) if candidates is None else candidates
-        best, best_d = None, CURRENT_LANE_RADIUS_M
-        p = np.array([x, y])
-        for tok in candidates:
-            pts = self.poses(tok)
-            if len(pts) < 2:
-                continue
-            a, b = pts[:-1, :2], pts[1:, :2]
-            ab = b - a
-            t = np.clip(((p - a) * ab).sum(1) / np.maximum((ab**2).sum(1), 1e-12), 0.0, 1.0)
-            d = np.linalg.norm(a + t[:, None] * ab - p, axis=1)
-            i = int(np.argmin(d))
-            heading = math.atan2(ab[i, 1], ab[i, 0]) if (ab[i] ** 2).sum() > 1e-12 else pts[i, 2]
-            if abs(float(wrap_angle(heading - yaw))) > math.pi / 2:
-                continue
-            if d[i] < best_d:
-                best, best_d = tok, float(d[i])
-        return best
+        lanes = [(tok, pts) for tok in candidates if len(pts := self.poses(tok)) >= 2]
+        if not lanes:
+            return None
+        # every segment of every candidate at once: (S, 2) starts a, directions ab, owner lane of each
+        a = np.concatenate([pts[:-1, :2] for _, pts in lanes])
+        ab = np.concatenate([pts[1:, :2] - pts[:-1, :2] for _, pts in lanes])
+        yaw_at = np.concatenate([pts[:-1, 2] for _, pts in lanes])
+        first = np.cumsum([0] + [len(pts) - 1 for _, pts in lanes])[:-1]  # (L,) first segment of each lane
+        p = np.array([pose.x_m, pose.y_m])
+        t = np.clip(((p - a) * ab).sum(1) / np.maximum((ab**2).sum(1), 1e-12), 0.0, 1.0)
+        d = np.linalg.norm(a + t[:, None] * ab - p, axis=1)  # (S,) distance to each segment
+        # each lane's closest segment, the first of equals (np.argmin's choice)
+        closest = np.minimum.reduceat(d, first)  # (L,)
+        owner = np.repeat(np.arange(len(lanes)), np.diff(np.append(first, len(d))))
+        at_min = np.flatnonzero(d == closest[owner])
+        i = at_min[np.unique(owner[at_min], return_index=True)[1]]  # (L,) segment index
+        long_enough = (ab[i] ** 2).sum(1) > 1e-12
+        heading = np.where(long_enough, np.arctan2(ab[i, 1], ab[i, 0]), yaw_at[i])
+        along = np.abs(wrap_angle(heading - pose.yaw_rad)) <= math.pi / 2
+        dist = np.where(along, closest, np.inf)
+        best = int(np.argmin(dist))
+        return lanes[best][0] if dist[best] < CURRENT_LANE_RADIUS_M else None
 
     def outgoing_lanes(self, token: str, pose: Pose) -> list[Lane]:
         """Lanes a vehicle on lane `token` can continue on (agent frame of `pose`): the map's outgoing lanes,
@@ -254,7 +270,8 @@ class MapIndex:
         Using the devkit's own clip polygon (`NuScenesMapExplorer.get_patch_coord`) gives the same vertices
         where edges leave the patch, so edges that run on into the raster are drawn between the same ends.
         The drivable area's 50 m index tiles of one polygon are merged back and their seams (collinear
-        vertices) removed, which leaves the polygon's own vertices only.
+        vertices) removed, which leaves the polygon's own vertices only. A polygon wholly inside the patch is
+        kept as it is (the devkit's intersection gives the same area, its ring possibly starting elsewhere).
         """
         from nuscenes.map_expansion.map_api import NuScenesMapExplorer
         from nuscenes.prediction.helper import angle_of_rotation
@@ -265,21 +282,32 @@ class MapIndex:
         patch = NuScenesMapExplorer.get_patch_coord((pose.x_m, pose.y_m, side, side), angle_deg)
         out: dict[str, list[np.ndarray]] = {"drivable_area": [], "ped_crossing": [], "walkway": [], "stop_line": []}
         holes: list[np.ndarray] = []
+        pieces: dict[str, list[Polygon]] = {}
         for layer in out:
             polys = self.polygons(layer, patch)
             if layer == "drivable_area":
-                polys = self.merged_tiles(polys, patch)
+                pieces[layer] = self.merged_tiles(polys, patch)
             else:
-                polys = [piece for p in polys for piece in _polys(p.intersection(patch))]
-            for piece in polys:
-                ring = world_to_agent(np.asarray(piece.exterior.coords)[:-1], pose)
-                if len(ring) >= 3:
-                    out[layer].append(ring)
-                if layer == "drivable_area":
-                    for interior in piece.interiors:
-                        h = world_to_agent(np.asarray(interior.coords)[:-1], pose)
-                        if len(h) >= 3:
-                            holes.append(h)
+                pieces[layer] = [piece for p in _clipped(polys, patch) for piece in _polys(p)]
+        # every ring of every layer read out and moved into the agent frame in one call each
+        polys = np.array([p for layer in out for p in pieces[layer]], dtype=object)
+        drivable = np.array(pieces["drivable_area"], dtype=object)
+        n_holes = shapely.get_num_interior_rings(drivable)
+        holes_of = [shapely.get_interior_ring(drivable[n_holes > k], k) for k in range(int(n_holes.max(initial=0)))]
+        # holes of each polygon in order: its 1st, 2nd, ... (hole k of the polygons that have more than k)
+        hole_rings = [[] for _ in drivable]
+        for k, rings_k in enumerate(holes_of):
+            for i, ring in zip(np.flatnonzero(n_holes > k).tolist(), rings_k.tolist()):
+                hole_rings[i].append(ring)
+        rings = list(shapely.get_exterior_ring(polys).tolist()) + [r for hs in hole_rings for r in hs]
+        dests = [out[layer] for layer in out for _ in pieces[layer]] + [holes] * (len(rings) - len(polys))
+        if rings:
+            coords, which = shapely.get_coordinates(np.array(rings, dtype=object), return_index=True)
+            ends = np.cumsum(np.bincount(which, minlength=len(rings)))
+            moved = world_to_agent(coords, pose)
+            for dest, start, end in zip(dests, np.append(0, ends[:-1]).tolist(), ends.tolist()):
+                if end - 1 - start >= 3:  # a ring repeats its first point last
+                    dest.append(moved[start:end - 1])
         return MapLayers(drivable_area=tuple(out["drivable_area"]), ped_crossings=tuple(out["ped_crossing"]),
                          walkways=tuple(out["walkway"]), stop_lines=tuple(out["stop_line"]),
                          drivable_holes=tuple(holes))
@@ -324,17 +352,31 @@ def _vertex_set(poly: Polygon) -> set:
     return out
 
 
-def _on_tile_line(x: float, y: float) -> bool:
-    return any(abs(v / TILE_M - round(v / TILE_M)) * TILE_M < 1e-6 for v in (x, y))
+def _on_tile_line(points: np.ndarray) -> np.ndarray:
+    """(N,) bool of (N, 2) points: on a tile cut (x or y a multiple of TILE_M, to 1e-6 m)."""
+    return (np.abs(points / TILE_M - np.round(points / TILE_M)) * TILE_M < 1e-6).any(axis=1)
 
 
 def _drop_seams(poly: Polygon, originals: set) -> Polygon:
     """Remove the vertices a tile cut added on the polygon's own edges (on a tile line, not an original vertex)."""
     def ring(coords):
-        pts = [c for c in coords[:-1] if not (_on_tile_line(*c) and _vkey(*c) not in originals)]
-        return pts if len(pts) >= 3 else list(coords[:-1])
+        pts = np.asarray(coords)[:-1]
+        seam = _on_tile_line(pts)
+        for i in np.flatnonzero(seam).tolist():  # few: only vertices on a cut need the original-vertex lookup
+            seam[i] = _vkey(*pts[i].tolist()) not in originals
+        return pts[~seam] if len(pts) - seam.sum() >= 3 else pts
 
-    return Polygon(ring(list(poly.exterior.coords)), [ring(list(r.coords)) for r in poly.interiors])
+    return Polygon(ring(poly.exterior.coords), [ring(r.coords) for r in poly.interiors])
+
+
+def _clipped(polys: list[Polygon], clip: Polygon) -> list:
+    """Each polygon cut by `clip`, in one vectorised GEOS call; those inside it are kept as they are (the same
+    area, their vertices in their own order: most map polygons near a target lie wholly in the patch)."""
+    polys = np.array(polys, dtype=object)
+    shapely.prepare(clip)
+    cut = ~shapely.contains_properly(clip, polys)
+    polys[cut] = shapely.intersection(polys[cut], clip)
+    return polys.tolist()
 
 
 def _polys(geom) -> list[Polygon]:
@@ -346,11 +388,12 @@ def _polys(geom) -> list[Polygon]:
 
 
 def quaternion_yaw_rad(rotation) -> float:
-    """Heading [rad] of a nuScenes [w, x, y, z] rotation (the devkit's quaternion_yaw)."""
-    from nuscenes.eval.common.utils import quaternion_yaw
-    from pyquaternion import Quaternion
-
-    return float(quaternion_yaw(Quaternion(rotation)))
+    """Heading [rad] of a nuScenes [w, x, y, z] rotation: the devkit's quaternion_yaw (the direction the rotation
+    turns the x axis to, projected on the ground plane) in closed form, equal to it within 1e-15 rad and ~100x
+    faster than building a pyquaternion rotation matrix (it runs for every annotation of every scene)."""
+    w, x, y, z = (float(v) for v in rotation)
+    # first column of the rotation matrix of the normalised quaternion; the norm cancels in atan2
+    return math.atan2(2.0 * (w * z + x * y), (w * w + x * x) - (y * y + z * z))
 
 
 def _finite_or_zero(v: float) -> float:
@@ -390,7 +433,7 @@ class NuScenesSource:
         self._maps: dict[str, object] = {}
         self._index: dict[str, MapIndex] = {}
         self._fingerprint: str | None = None
-        self._yaws: dict[str, float] = {}
+        self._tracks: dict[str, _SampleTracks] = {}
 
     # ------------------------------------------------------------------ identity
     def __len__(self) -> int:
@@ -429,12 +472,16 @@ class NuScenesSource:
             self._fingerprint = sha256_hex(f"{self.version}/{self.split}", *sizes, splits)
         return self._fingerprint
 
-    def _ann_yaw(self, ann: dict) -> float:
-        """The devkit's quaternion_yaw of an annotation, memoised (every sample's agents recur in many scenes)."""
-        yaw = self._yaws.get(ann["token"])
-        if yaw is None:
-            yaw = self._yaws[ann["token"]] = quaternion_yaw_rad(ann["rotation"])
-        return yaw
+    def _sample_tracks(self, sample: str) -> "_SampleTracks":
+        """The world-frame tracks of a sample's annotations (kept for the SAMPLE_TRACKS_KEPT samples used last:
+        a split lists the targets of one sample together, and each of them needs all of the sample's tracks)."""
+        tracks = self._tracks.pop(sample, None)
+        if tracks is None:
+            tracks = _SampleTracks.build(self.nusc, self.helper, sample)
+            if len(self._tracks) >= SAMPLE_TRACKS_KEPT:
+                del self._tracks[next(iter(self._tracks))]
+        self._tracks[sample] = tracks  # re-inserted: the dict's order is the order of last use
+        return tracks
 
     # ------------------------------------------------------------------ scenes
     def future_xy(self, token: str) -> np.ndarray | None:
@@ -467,45 +514,79 @@ class NuScenesSource:
 
     def _scene(self, instance: str, sample: str, ann: dict) -> Scene:
         helper = self.helper
+        tracks = self._sample_tracks(sample)
+        # the devkit raster draws boxes in the sample's annotation order: keep the target's place in it
+        k = tracks.instances.index(instance)
         x, y = ann["translation"][:2]
-        pose = Pose(x, y, self._ann_yaw(ann))
-        past = helper.get_past_for_agent(instance, sample, HISTORY_S, in_agent_frame=False, just_xy=False)[::-1]
-        past_xy = world_to_agent(np.array([r["translation"][:2] for r in past]).reshape(-1, 2), pose)
-        past_yaw = yaw_world_to_agent(np.array([self._ann_yaw(r) for r in past]), pose).reshape(-1)
+        pose = Pose(x, y, float(tracks.yaw_rad[k]))
+        xy = world_to_agent(tracks.xy, pose)  # (A + P, 2): every box of the sample, now and past, at once
+        yaw = yaw_world_to_agent(tracks.yaw_rad, pose)  # (A + P,)
+        n, starts = len(tracks.instances), tracks.past_starts.tolist()
+        past = [slice(n + a, n + b) for a, b in zip(starts[:-1], starts[1:])]  # rows of each one's past boxes
         target = TargetAgent(
             category=ann["category_name"],
             speed_mps=_finite_or_zero(helper.get_velocity_for_agent(instance, sample)),
             accel_mps2=_finite_or_zero(helper.get_acceleration_for_agent(instance, sample)),
             yaw_rate_radps=_finite_or_zero(helper.get_heading_change_rate_for_agent(instance, sample)),
-            length_m=ann["size"][1], width_m=ann["size"][0], past_xy=past_xy, past_yaw_rad=past_yaw)
+            length_m=ann["size"][1], width_m=ann["size"][0],
+            past_xy=xy[past[k]], past_yaw_rad=yaw[past[k]])
         future = helper.get_future_for_agent(instance, sample, FUTURE_S, in_agent_frame=True)
         future_xy = np.asarray(future, dtype=np.float64).reshape(-1, 2) if len(future) == FUTURE_STEPS else None
-
-        agents = tuple(self._agents(sample, instance, pose))
-        # the devkit raster draws boxes in the sample's annotation order: keep the target's place in it
-        order = [a["instance_token"] for a in helper.get_annotations_for_sample(sample)]
+        agents = tuple(
+            OtherAgent(category=tracks.categories[i], xy=xy[i], yaw_rad=float(yaw[i]), length_m=tracks.length_m[i],
+                       width_m=tracks.width_m[i], past_xy=xy[past[i]], past_yaw_rad=yaw[past[i]],
+                       speed_mps=tracks.speed_mps[i], token=tracks.instances[i])
+            for i in range(n) if i != k)
         index = self.map_index(helper.get_map_name_from_sample_token(sample))
         return scene_at(index, pose, target, agents, future_xy=future_xy, instance_token=instance,
-                        sample_token=sample, target_index=order.index(instance))
+                        sample_token=sample, target_index=k)
 
-    def _agents(self, sample: str, target_instance: str, pose: Pose) -> Iterator[OtherAgent]:
-        helper = self.helper
-        for ann in helper.get_annotations_for_sample(sample):
-            inst = ann["instance_token"]
-            if inst == target_instance:
-                continue
-            past = helper.get_past_for_agent(inst, sample, HISTORY_S, in_agent_frame=False, just_xy=False)[::-1]
-            xy = world_to_agent(np.array(ann["translation"][:2]), pose)
-            past_xy = world_to_agent(np.array([r["translation"][:2] for r in past]).reshape(-1, 2), pose)
-            past_yaw = yaw_world_to_agent(np.array([self._ann_yaw(r) for r in past]), pose).reshape(-1)
+
+SAMPLE_TRACKS_KEPT = 256  # samples whose world-frame tracks NuScenesSource keeps (~20 annotations, ~10 kB each)
+
+
+@dataclass(frozen=True)
+class _SampleTracks:
+    """Every annotation of one sample with its HISTORY_S past (`get_past_for_agent`), world frame, in the sample's
+    annotation order: the boxes `AgentBoxesWithFadedHistory` draws, whichever of them is the target.
+
+    instances, categories: A instance tokens and category names; length_m, width_m: A box sizes [m].
+    speed_mps: A [m/s] speeds from the newest past box (0 without one, or when it is over 1.5 s old).
+    xy:          (A + P, 2) [m] world: the A boxes now, then the P past boxes of all of them, each oldest first.
+    yaw_rad:     (A + P,) [rad] world headings of the same rows.
+    past_starts: (A + 1,) annotation i's past boxes are rows A + past_starts[i] .. A + past_starts[i + 1].
+    """
+
+    instances: tuple[str, ...]
+    categories: tuple[str, ...]
+    length_m: tuple[float, ...]
+    width_m: tuple[float, ...]
+    speed_mps: tuple[float, ...]
+    xy: np.ndarray
+    yaw_rad: np.ndarray
+    past_starts: np.ndarray
+
+    @classmethod
+    def build(cls, nusc, helper, sample: str) -> "_SampleTracks":
+        anns = helper.get_annotations_for_sample(sample)
+        now = nusc.get("sample", sample)["timestamp"]
+        pasts = [helper.get_past_for_agent(a["instance_token"], sample, HISTORY_S, in_agent_frame=False,
+                                           just_xy=False)[::-1] for a in anns]
+        speeds = []
+        for ann, past in zip(anns, pasts):
             speed = 0.0
             if past:
-                dt = 1e-6 * (self.nusc.get("sample", sample)["timestamp"] - self.nusc.get("sample", past[-1]["sample_token"])["timestamp"])
+                dt = 1e-6 * (now - nusc.get("sample", past[-1]["sample_token"])["timestamp"])
                 if 0 < dt <= 1.5:
                     speed = float(np.hypot(*(np.array(ann["translation"][:2]) - past[-1]["translation"][:2])) / dt)
-            yield OtherAgent(category=ann["category_name"], xy=xy, yaw_rad=float(yaw_world_to_agent(self._ann_yaw(ann), pose)),
-                             length_m=ann["size"][1], width_m=ann["size"][0], past_xy=past_xy, past_yaw_rad=past_yaw,
-                             speed_mps=speed, token=inst)
+            speeds.append(speed)
+        rows = anns + [r for past in pasts for r in past]
+        return cls(instances=tuple(a["instance_token"] for a in anns), categories=tuple(a["category_name"] for a in anns),
+                   length_m=tuple(a["size"][1] for a in anns), width_m=tuple(a["size"][0] for a in anns),
+                   speed_mps=tuple(speeds),
+                   xy=np.array([r["translation"][:2] for r in rows], dtype=np.float64).reshape(-1, 2),
+                   yaw_rad=np.array([quaternion_yaw_rad(r["rotation"]) for r in rows], dtype=np.float64),
+                   past_starts=np.cumsum([0] + [len(p) for p in pasts]))
 
 
 def scene_at(index: MapIndex, pose: Pose, target: TargetAgent, agents: Sequence[OtherAgent],
@@ -517,7 +598,7 @@ def scene_at(index: MapIndex, pose: Pose, target: TargetAgent, agents: Sequence[
     environment with the simulated one, so both draw the same raster for the same agent, time and pose.
     """
     nearby_tokens = index.nearby_tokens(pose)
-    nearby = tuple(index.lane(tok, pose) for tok in nearby_tokens if len(index.poses(tok)) >= 2)
+    nearby = tuple(index.lanes([tok for tok in nearby_tokens if len(index.poses(tok)) >= 2], pose))
     current_tok = index.current_lane(pose, nearby_tokens)
     current, outgoing = None, ()
     if current_tok is not None:

@@ -28,7 +28,8 @@ Map polygons are filled straight into the uint8 agent-frame raster. Lanes and
 boxes, by default (`devkit_resampling=True`), are rendered the devkit's way: into
 its world-aligned 800 x 800 float canvas, rotated with its bilinear
 interpolation (evaluated only near what is drawn, with OpenCV's own fixed-point
-maps, see `_DevkitWarp`) and truncated -- the devkit's lane and box drawing code
+maps, see `_DevkitWarp`; lanes and boxes that cannot reach the raster are not
+drawn at all) and truncated -- the devkit's lane and box drawing code
 bit for bit but for ~1 pixel in a million (float32 canvases where it has
 float64), including the ~1 px blurred outlines and the corners its canvas
 does not cover at diagonal headings. `devkit_resampling=False` draws them crisp,
@@ -155,8 +156,10 @@ def lane_colors(relative_yaw_rad: np.ndarray) -> np.ndarray:
     return np.floor(_lane_colors_float(relative_yaw_rad) + 1e-6).astype(int)
 
 
+@functools.lru_cache(maxsize=1024)
 def agent_color(category: str) -> Color:
-    """The devkit's unfaded box colour for a nuScenes category name (vehicle / human, animal / object)."""
+    """The devkit's unfaded box colour for a nuScenes category name (vehicle / human, animal / object);
+    cached: the same few categories recur in every raster."""
     from nuscenes.prediction.input_representation.agents import default_colors  # imported on use: ~2 s
 
     try:
@@ -244,22 +247,26 @@ def _draw_map(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConf
     image[:] = canvas[::-1]
 
 
+def _segment_yaws(points: np.ndarray) -> np.ndarray:
+    """(N - 1,) [rad] direction of each segment of a (N, 2) polyline."""
+    d = np.diff(points, axis=0)
+    return np.arctan2(d[:, 1], d[:, 0])
+
+
 def _lane_segments(scene: Scene, frame: _Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Lane lines as the devkit draws them: (K, 2) start and end pixels (col, row) in its world-aligned canvas
     (integers), and (K, 3) float colours of each segment's first pose; lanes in scene order."""
-    starts, ends, yaws = [], [], []
-    for lane in scene.nearby_lanes:
-        px = frame.snapped_offsets(lane.points) + frame.half
-        starts.append(px[:-1])
-        ends.append(px[1:])
-        if lane.yaw_rad is not None:
-            yaws.append(lane.yaw_rad[:-1])
-        else:
-            d = np.diff(lane.points, axis=0)
-            yaws.append(np.arctan2(d[:, 1], d[:, 0]))
-    if not starts:
+    lanes = scene.nearby_lanes
+    if not lanes:
         return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 3))
-    return np.concatenate(starts), np.concatenate(ends), _lane_colors_float(wrap_angle(np.concatenate(yaws) - np.pi / 2))
+    px = frame.snapped_offsets(np.concatenate([lane.points for lane in lanes])) + frame.half  # (N, 2) every pose
+    last = np.cumsum([len(lane.points) for lane in lanes]) - 1  # each lane's last pose: no segment starts there
+    first = np.ones(len(px), bool)
+    first[last] = False
+    yaws = np.concatenate([lane.yaw_rad[:-1] if lane.yaw_rad is not None else _segment_yaws(lane.points)
+                           for lane in lanes])
+    starts = np.flatnonzero(first)
+    return px[starts], px[starts + 1], _lane_colors_float(wrap_angle(yaws - np.pi / 2))
 
 
 def _box_points(center: np.ndarray, size: np.ndarray, angle_deg: np.ndarray) -> np.ndarray:
@@ -288,11 +295,11 @@ def _agent_boxes(scene: Scene, frame: _Frame, config: RasterConfig) -> tuple[np.
     for base, xy_now, yaw_now, past_xy, past_yaw, length_m, width_m in tracks:
         keep = min(steps, len(past_xy))
         n = keep + 1
-        xy += [past_xy[len(past_xy) - keep:], np.asarray(xy_now, dtype=np.float64)[None]]
-        yaw += [past_yaw[len(past_yaw) - keep:], [yaw_now]]
-        size += [(length_m / frame.res, width_m / frame.res)] * n
-        colors += [_faded(base, i, n - 1) if n > 1 else base for i in range(n)]
-    xy, size = np.concatenate(xy), np.array(size, dtype=np.float64)
+        xy += [past_xy[len(past_xy) - keep:], xy_now[None]]
+        yaw += [past_yaw[len(past_yaw) - keep:], (yaw_now,)]
+        size += [(length_m, width_m)] * n
+        colors += [_faded(base, i, n - 1) for i in range(n)] if n > 1 else [base]
+    xy, size = np.concatenate(xy), np.array(size, dtype=np.float64) / frame.res
     yaw_world = yaw_agent_to_world(np.concatenate(yaw), Pose(0.0, 0.0, frame.yaw))
     centers = frame.snapped_offsets(xy) + frame.half  # the devkit's convert_to_pixel_coords
     corners = np.trunc(_box_points(centers, size, -yaw_world * 180 / np.pi)).astype(np.float64)  # np.intp
@@ -305,6 +312,15 @@ def _overlay(image: np.ndarray, layer: np.ndarray, mask: np.ndarray | None = Non
     cv2.copyTo(layer, drawn if mask is None else cv2.bitwise_and(drawn, mask), image)
 
 
+def _reaching(p0: np.ndarray, p1: np.ndarray, frame: _Frame, thickness: int) -> np.ndarray:
+    """(K,) bool: which of the K lines from p0 to p1 (fixed-point raster coordinates, (K, 2)) can touch the
+    raster when drawn `thickness` px thick (their bounding box, grown by thickness + 2 px, meets it)."""
+    pad = (thickness + 2) * _ONE
+    lo = np.minimum(p0, p1)
+    hi = np.maximum(p0, p1)
+    return (hi[:, 0] >= -pad) & (lo[:, 0] <= frame.cols * _ONE + pad) & (hi[:, 1] >= -pad) & (lo[:, 1] <= frame.rows * _ONE + pad)
+
+
 def _segment_runs(p0: np.ndarray, p1: np.ndarray, colors: np.ndarray, frame: _Frame, thickness: int):
     """Yield (points (M, 2), colour) polylines: consecutive segments that join end to start and share a colour.
 
@@ -312,11 +328,7 @@ def _segment_runs(p0: np.ndarray, p1: np.ndarray, colors: np.ndarray, frame: _Fr
     the pixels of the separate `cv2.line` calls when the colour is the same, at a
     fraction of the calls. Segments that cannot touch the raster are dropped first.
     """
-    pad = (thickness + 2) * _ONE
-    lo = np.minimum(p0, p1)
-    hi = np.maximum(p0, p1)
-    visible = (hi[:, 0] >= -pad) & (lo[:, 0] <= frame.cols * _ONE + pad) & (hi[:, 1] >= -pad) & (lo[:, 1] <= frame.rows * _ONE + pad)
-    idx = np.flatnonzero(visible)
+    idx = np.flatnonzero(_reaching(p0, p1, frame, thickness))
     if len(idx) == 0:
         return
     p0, p1, colors = p0[idx], p1[idx], colors[idx]
@@ -396,12 +408,14 @@ class _DevkitWarp:
         big_y = (self.y0[rows] + self.bdelta[cols]) >> 5
         n = len(rows)
         width = 1024  # remap wants maps under 32767 wide: lay the P pixels out as (ceil(P / 1024), 1024)
-        pad = -n % width
-        xy = np.stack([big_x >> 5, big_y >> 5], axis=-1).astype(np.int16)
-        alpha = ((big_y & 31) * 32 + (big_x & 31)).astype(np.uint16)
-        xy = np.concatenate([xy, np.full((pad, 2), -10, np.int16)]).reshape(-1, width, 2)
-        alpha = np.concatenate([alpha, np.zeros(pad, np.uint16)]).reshape(-1, width)
-        out = cv2.remap(canvas, xy, alpha, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        padded = n + -n % width
+        xy = np.full((padded, 2), -10, np.int16)  # the padding samples outside the canvas
+        xy[:n, 0] = big_x >> 5
+        xy[:n, 1] = big_y >> 5
+        alpha = np.zeros(padded, np.uint16)
+        alpha[:n] = (big_y & 31) * 32 + (big_x & 31)
+        out = cv2.remap(canvas, xy.reshape(-1, width, 2), alpha.reshape(-1, width), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         return out.reshape(-1, canvas.shape[2])[:n].astype(np.uint8)
 
 
@@ -439,20 +453,30 @@ def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: Rast
     # bounding rectangle in the raster grown by 3 px.
     margin = _REACH.shape[0] // 2
     shifted = frame.shifted(margin)
+    # lane segments that cannot reach that larger canvas cannot change a sampled pixel: not drawn at all
+    p0, p1 = shifted.to_image(starts - frame.half), shifted.to_image(ends - frame.half)
+    near = _reaching(p0, p1, shifted, thickness)
+    starts, ends, colors = starts[near], ends[near], colors[near]
     mask = np.zeros((shifted.rows, shifted.cols), np.uint8)
-    _draw_crisp_layers(mask, shifted, starts, ends, np.full((len(starts), 3), 255), corners[:0], [], thickness)
+    # one colour: every segment in one call (each a 2-point polyline: the same pixels as the joined runs)
+    cv2.polylines(mask, list(np.stack([p0[near], p1[near]], axis=1)), False, 255, thickness=thickness,
+                  lineType=cv2.LINE_8, shift=_SHIFT)
     grown = cv2.dilate(mask, _REACH)
     grown[:margin], grown[-margin:], grown[:, :margin], grown[:, -margin:] = 0, 0, 0, 0
     lane_reach = _nonzero(grown, margin)
     box_px = frame.to_image(corners.reshape(-1, 2) - frame.half).reshape(-1, 4, 2) / _ONE  # (B, 4, 2) x, y
     lo = np.clip(np.floor(box_px.min(axis=1)).astype(int) - margin, 0, (frame.cols, frame.rows))
     hi = np.clip(np.ceil(box_px.max(axis=1)).astype(int) + margin + 1, 0, (frame.cols, frame.rows))
+    # a box whose grown rectangle misses the raster cannot change a sampled pixel: not drawn at all
+    near = np.flatnonzero((hi > lo).all(axis=1))
+    corners, lo, hi, box_colors = corners[near], lo[near], hi[near], [box_colors[i] for i in near.tolist()]
     mask = np.zeros((frame.rows, frame.cols), np.uint8)
     for (x0, y0), (x1, y1) in zip(lo.tolist(), hi.tolist()):
         mask[y0:y1, x0:x1] = 1
     box_reach = _nonzero(mask, 0)
     lanes, agents = _canvases(side)
     int_corners = corners.astype(np.int32)
+    flat_image = image.reshape(-1, image.shape[2])  # (rows * cols, 3) view: one index per pixel is cheaper
     try:
         _draw_color_runs(lanes, starts, ends, colors, thickness)
         for poly, color in zip(int_corners, box_colors):
@@ -461,7 +485,8 @@ def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: Rast
             if len(rows):
                 values = warp.sample(canvas, rows, cols)  # (P, 3)
                 shown = _visible(values)  # the combinator's test, on these pixels only
-                image[rows[shown], cols[shown]] = values[shown]
+                # np.compress picks rows of a (P, 3) array ~5x faster than a boolean index does
+                flat_image[(rows * frame.cols + cols)[shown]] = np.compress(shown, values, axis=0)
     finally:  # hand the canvases back black, clearing only what was drawn
         if len(starts):
             pts = np.concatenate([starts, ends])
