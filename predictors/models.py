@@ -1,11 +1,13 @@
 """CoverNet-style image / text / joint predictors: model configs, the network, checkpoints and the Predictor.
 
 A model is an encoder (image, text, or both frozen and blended for `joint`)
-followed by a head over a fixed trajectory set (predictors.covernet: the
-encoder's Hugging Face `linear` classifier head, or the devkit's `covernet` head). A checkpoint is a folder with `model.safetensors`
-(every trained tensor and the trajectory set; layers kept as pre-trained are
+followed by a head (predictors.covernet: the encoder's Hugging Face `linear`
+classifier head, or the devkit's `covernet` head) and a decoder
+(predictors.decoders: `covernet` logits over a fixed trajectory set, or `mtp`
+regressed trajectories with their logits, no set). A checkpoint is a folder with `model.safetensors`
+(every trained tensor and the trajectory set, if any; layers kept as pre-trained are
 not stored but named, with a digest, in the config) and `config.json` (model
-kind, encoders, head, prompt type, trajectory-set hash, profile, data
+kind, encoders, head, decoder and its number of modes, prompt type, trajectory-set hash, profile, data
 fingerprint, training record). `load_checkpoint` refuses a checkpoint that does not match
 what the caller expects and says which part differs.
 """
@@ -23,8 +25,9 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from predictors.cache import digest, feature_cache, inputs_code_digest, scene_digest
-from predictors.covernet import ClassifierLayout, HeadConfig, build_head, covernet_loss
-from predictors.kinds import KINDS, PROMPT_OF_KIND
+from predictors.covernet import ClassifierLayout, HeadConfig, build_head
+from predictors.decoders import DECODERS
+from predictors.kinds import DECODER_NAMES, KINDS, PROMPT_OF_KIND
 from predictors.trajectory_sets import TrajectorySet, set_label
 from predictors.encoders import ImageEncoder, ImageEncoderConfig, TextEncoder, TextEncoderConfig, module_digest
 from simeval.errors import UserError
@@ -40,8 +43,8 @@ class ModelConfig:
     """Everything needed to rebuild a trained model (the joint model nests the image and text sub-configs)."""
 
     model: str  # "image", "text", "text-discrete" or "joint"
-    num_modes: int  # size K of the trajectory set
-    trajectory_set_sha: str  # TrajectorySet.sha of the set the head classifies over
+    num_modes: int  # modes K: the trajectory set's size (covernet decoder), or MTP's M regressed trajectories
+    trajectory_set_sha: str  # TrajectorySet.sha of the set the head classifies over ("" for mtp: it has none)
     epsilon_m: float | None = None  # [m] cover tolerance of the set (None when unknown)
     image: ImageEncoderConfig | None = None  # image and joint models
     text: TextEncoderConfig | None = None  # text, text-discrete and joint models
@@ -50,8 +53,15 @@ class ModelConfig:
     profile: str = "default"  # training profile the checkpoint came from
     data_fingerprint: str = ""  # fingerprint of the training and selection data (predictors.train.data_fingerprint)
     parts: dict[str, str] = field(default_factory=dict)  # joint: {"image": digest, "text": digest} of its sub-models
+    decoder: str = "covernet"  # predictors.decoders.DECODERS (checkpoints written before decoders were: covernet)
 
     def __post_init__(self) -> None:
+        if self.decoder not in DECODER_NAMES:
+            raise ValueError(f"ModelConfig.decoder: expected one of {DECODER_NAMES}, got {self.decoder!r}")
+        if self.decoder == "mtp" and self.trajectory_set_sha:
+            raise ValueError(f"ModelConfig: the mtp decoder has no trajectory set, got hash {self.trajectory_set_sha!r}")
+        if self.num_modes < 1:
+            raise ValueError(f"ModelConfig.num_modes: expected at least 1, got {self.num_modes!r}")
         if self.model not in KINDS:
             raise ValueError(f"ModelConfig.model: expected one of {KINDS}, got {self.model!r}")
         if self.model in ("image", "joint") and self.image is None:
@@ -83,20 +93,28 @@ class ModelConfig:
 
 
 class CoverNetModel(nn.Module):
-    """Encoder(s) + head. `forward(features, state, targets=None) -> (logits (B, K), loss or None)`.
+    """Encoder(s) + head + decoder. `forward(features, state, targets=None) -> (head output (B, W), loss or None)`;
+    `modes(output)` reads the output as trajectories (B, K, 12, 2) and logits (B, K) (predictors.decoders).
 
     `features` is a list of per-sample frozen-part tensors (see predictors.encoders); for
     `joint` the frozen-part tensor is the concatenation of the frozen image and text embeddings.
+    `trajectory_set` (K, 12, 2) [m] for the covernet decoder, None for mtp.
     pretrained=False builds the encoders' architectures alone (no weights read), for counting parameters.
     """
 
-    def __init__(self, config: ModelConfig, trajectory_set: np.ndarray, pretrained: bool = True) -> None:
+    def __init__(self, config: ModelConfig, trajectory_set: np.ndarray | None, pretrained: bool = True) -> None:
         super().__init__()
         self.config = config
-        traj = torch.tensor(np.array(trajectory_set, dtype=np.float32))
-        if traj.shape != (config.num_modes, 12, 2):
-            raise ValueError(f"CoverNetModel: trajectory set of shape {tuple(traj.shape)} does not match num_modes {config.num_modes}")
-        self.register_buffer("trajectory_set", traj)  # (K, 12, 2)
+        self.decoder = DECODERS[config.decoder]
+        if config.decoder == "covernet":
+            traj = torch.tensor(np.array(trajectory_set, dtype=np.float32))
+            if traj.shape != (config.num_modes, 12, 2):
+                raise ValueError(f"CoverNetModel: trajectory set of shape {tuple(traj.shape)} does not match num_modes {config.num_modes}")
+        elif trajectory_set is not None:
+            raise ValueError(f"CoverNetModel: the {config.decoder} decoder takes no trajectory set")
+        else:
+            traj = None
+        self.register_buffer("trajectory_set", traj)  # (K, 12, 2), or None
         self.image = ImageEncoder(config.image, pretrained) if config.image is not None else None
         self.text = TextEncoder(config.text, pretrained) if config.text is not None else None
         if config.model == "joint":
@@ -109,7 +127,7 @@ class CoverNetModel(nn.Module):
             self.blend = None
             encoder = self.image or self.text
             embed_dim, layout = encoder.dim, encoder.classifier_layout
-        self.head = build_head(config.head, embed_dim, config.num_modes, layout)
+        self.head = build_head(config.head, embed_dim, self.decoder.output_width(config.num_modes), layout)
         self._identity: str | None = None
 
     def parameter_counts(self) -> dict[str, Any]:
@@ -186,16 +204,20 @@ class CoverNetModel(nn.Module):
         if kind == "image":
             return self.image.embed_features(features)
         if kind == "joint":
-            return self.blend(torch.stack(list(features)).to(self.trajectory_set.device).float())
+            return self.blend(torch.stack(list(features)).to(self.blend[0].weight.device).float())
         return self.text.embed_features(features)
 
     def forward(self, features: Sequence[torch.Tensor], state: torch.Tensor,
                 targets: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """features: B frozen-part tensors; state (B, 3); targets (B, 12, 2) [m] -> logits (B, K), loss."""
+        """features: B frozen-part tensors; state (B, 3); targets (B, 12, 2) [m] -> head output (B, W), loss."""
         emb = self.embed(features)  # (B, D)
-        logits = self.head(emb.float(), state.to(emb.device).float())  # (B, K)
-        loss = None if targets is None else covernet_loss(logits, targets.to(logits.device).float(), self.trajectory_set)
-        return logits, loss
+        output = self.head(emb.float(), state.to(emb.device).float())  # (B, W)
+        loss = None if targets is None else self.decoder.loss(output, targets.to(output.device).float(), self.trajectory_set)
+        return output, loss
+
+    def modes(self, output: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, W) head output -> trajectories (B, K, 12, 2) [m] agent frame, logits (B, K)."""
+        return self.decoder.modes(output, self.trajectory_set)
 
 
 def _prompt_fn(prompt: str) -> Callable[[Scene], str]:
@@ -281,9 +303,16 @@ def read_config(folder: str | Path) -> dict[str, Any]:
     return cfg
 
 
+def decoder_of(cfg: dict[str, Any]) -> str:
+    """The decoder of a checkpoint config (covernet for checkpoints written before decoders were)."""
+    return cfg.get("decoder") or "covernet"
+
+
 def trajectory_set_label(cfg: dict[str, Any]) -> str:
-    """What the set of a checkpoint config is called (TrajectorySet.label as its training recorded it), or
-    "unrecorded set" for a checkpoint written without a training record."""
+    """What the set of a checkpoint config is called (TrajectorySet.label as its training recorded it),
+    "unrecorded set" for a checkpoint written without a training record, or what an mtp model has instead."""
+    if decoder_of(cfg) == "mtp":
+        return f"none (MTP: {cfg['num_modes']} regressed trajectories)"
     record = cfg.get("trajectory_set") or {}
     if record.get("label"):
         return record["label"]
@@ -294,10 +323,19 @@ def trajectory_set_label(cfg: dict[str, Any]) -> str:
 
 def check_expectations(cfg: dict[str, Any], where: str, model: str | None = None,
                        trajectory_set: TrajectorySet | None = None, prompt: str | None = None,
-                       image_model: str | None = None, text_model: str | None = None) -> None:
+                       image_model: str | None = None, text_model: str | None = None, decoder: str | None = None,
+                       mtp_modes: int | None = None) -> None:
     """UserError naming the first mismatch between a checkpoint config and what the caller needs."""
     if model is not None and cfg["model"] != model:
         raise UserError(f"{where}: checkpoint is a {cfg['model']!r} model, not {model!r}")
+    if decoder is not None and decoder_of(cfg) != decoder:
+        raise UserError(f"{where}: checkpoint has the {decoder_of(cfg)} decoder, not {decoder}")
+    if mtp_modes is not None and (decoder_of(cfg) != "mtp" or cfg["num_modes"] != mtp_modes):
+        raise UserError(f"{where}: checkpoint has the {decoder_of(cfg)} decoder with {cfg['num_modes']} modes, "
+                        f"not mtp with {mtp_modes}")
+    if trajectory_set is not None and decoder_of(cfg) == "mtp":
+        raise UserError(f"{where}: checkpoint has the mtp decoder, which regresses its {cfg['num_modes']} "
+                        "trajectories and has no trajectory set; leave out --modes and --trajectory-set")
     if trajectory_set is not None and cfg["trajectory_set_sha"] != trajectory_set.sha:
         raise UserError(f"{where}: checkpoint was trained for trajectory set {trajectory_set_label(cfg)} "
                         f"({cfg['num_modes']} modes, hash {cfg['trajectory_set_sha']}), not the requested "
@@ -315,9 +353,9 @@ def check_expectations(cfg: dict[str, Any], where: str, model: str | None = None
 def build_model(cfg: dict[str, Any] | ModelConfig, weights: dict[str, torch.Tensor], where: str = "checkpoint") -> CoverNetModel:
     """Rebuild a CoverNetModel from a config and its trained tensors; checks pre-trained digests and tensor names."""
     config = cfg if isinstance(cfg, ModelConfig) else ModelConfig.from_json({k: cfg[k] for k in ModelConfig.__dataclass_fields__ if k in cfg})
-    if "trajectory_set" not in weights:
+    if config.decoder == "covernet" and "trajectory_set" not in weights:
         raise UserError(f"{where}: the weights hold no trajectory_set")
-    model = CoverNetModel(config, weights["trajectory_set"].numpy())
+    model = CoverNetModel(config, weights["trajectory_set"].numpy() if config.decoder == "covernet" else None)
     if not isinstance(cfg, ModelConfig):
         for part, rec in (cfg.get("pretrained") or {}).items():
             now = _pretrained_record(model).get(part)
@@ -349,7 +387,7 @@ def load_model(folder: str | Path, device: str = "cpu", **expect) -> tuple[Cover
         model = build_model(cfg, weights, str(folder))
     except (TypeError, ValueError, KeyError) as exc:
         raise damaged(folder, f"its config does not describe a model ({type(exc).__name__}: {exc})") from exc
-    if TrajectorySet(model.trajectory_set.numpy()).sha != cfg["trajectory_set_sha"]:
+    if model.trajectory_set is not None and TrajectorySet(model.trajectory_set.numpy()).sha != cfg["trajectory_set_sha"]:
         raise damaged(folder, "the stored trajectory set does not match the hash in its config")
     return model.to(device).eval(), cfg
 
@@ -358,9 +396,11 @@ def load_model(folder: str | Path, device: str = "cpu", **expect) -> tuple[Cover
 
 
 class CoverNetPredictor(Predictor):
-    """A trained CoverNet model as a Predictor: every set trajectory with its softmax probability.
+    """A trained model as a Predictor: its K modes with their softmax probabilities (every set trajectory for the
+    covernet decoder, the M regressed trajectories of each scene for mtp).
 
-    trajectory_set: (K, 12, 2) [m] agent frame; config: the checkpoint's config dict.
+    trajectory_set: (K, 12, 2) [m] agent frame, None for mtp; decoder: "covernet" or "mtp";
+    config: the checkpoint's config dict.
     Frozen stages are looked up in the content-keyed feature cache (predictors.cache).
     """
 
@@ -373,7 +413,9 @@ class CoverNetPredictor(Predictor):
         self.batch_size = batch_size
         self.use_cache = use_cache
         self.checkpoint = checkpoint
-        self.trajectory_set = model.trajectory_set.cpu().numpy().astype(np.float64)
+        self.decoder = decoder_of(config)
+        self.trajectory_set = (None if model.trajectory_set is None
+                               else model.trajectory_set.cpu().numpy().astype(np.float64))
         self.trajectory_set_label = trajectory_set_label(config)
         self.uses_image = config["model"] in ("image", "joint")
         self.uses_text = config["model"] != "image"
@@ -385,18 +427,22 @@ class CoverNetPredictor(Predictor):
         scenes = list(scenes)
         out: list[Prediction] = []
         for s in range(0, len(scenes), self.batch_size):
-            chunk = scenes[s:s + self.batch_size]
-            probs = self.probabilities(chunk)
-            out.extend(Prediction(self.trajectory_set, p) for p in probs)
+            trajectories, probs = self.modes(scenes[s:s + self.batch_size])
+            out.extend(Prediction(t, p) for t, p in zip(trajectories, probs))
         return out
 
-    def probabilities(self, scenes: Sequence[Scene]) -> np.ndarray:
-        """(B, K) softmax over the trajectory set."""
+    def modes(self, scenes: Sequence[Scene]) -> tuple[np.ndarray, np.ndarray]:
+        """(B, K, 12, 2) [m] agent frame trajectories and (B, K) their softmax probabilities."""
         with torch.inference_mode():
             feats = self.model.frozen_features(scenes, use_cache=self.use_cache)
-            logits, _ = self.model(feats, state_tensor(scenes))
+            output, _ = self.model(feats, state_tensor(scenes))
+            trajectories, logits = self.model.modes(output)
             p = torch.softmax(logits.double(), dim=-1).cpu().numpy()
-        return p / p.sum(1, keepdims=True)
+        if self.trajectory_set is not None:  # the set itself, in float64, for every scene
+            trajectories = np.broadcast_to(self.trajectory_set, (len(p), *self.trajectory_set.shape))
+        else:
+            trajectories = trajectories.double().cpu().numpy()
+        return trajectories, p / p.sum(1, keepdims=True)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.model.parameters())

@@ -1,5 +1,8 @@
 """Training of the CoverNet image / text / joint predictors: profiles, the loop, checkpoints, resume, the default cache.
 
+Every model kind trains with either decoder (predictors.decoders, `--decoder`): `covernet` over a trajectory set
+(`select_trajectory_set`) or `mtp` with M regressed trajectories (`--mtp-modes`) and no set (`decoder_modes`).
+
 `train(...)` fits one model on a training split, computes the loss on a
 selection split after every epoch and keeps the best model by that validation
 loss (as the paper does) as a checkpoint folder (predictors.models). The
@@ -51,9 +54,10 @@ from safetensors.torch import load_file, save_file
 
 from predictors.cache import code_digest
 from predictors.covernet import HEADS, HeadConfig
+from predictors.decoders import DECODERS, seeded_python_random
 from predictors.encoders import ImageEncoderConfig, TextEncoderConfig
 from predictors.kinds import KINDS as TRAINABLE
-from predictors.kinds import PRECISION_NAMES, PROFILE_NAMES
+from predictors.kinds import DEVKIT_MTP_MODES, PRECISION_NAMES, PROFILE_NAMES
 from predictors.models import (PROMPT_OF_KIND, CoverNetModel, ModelConfig, load_model, read_config, save_checkpoint,
                                state_tensor)
 from predictors.trajectory_sets import TrajectorySet, select_trajectory_set
@@ -140,6 +144,45 @@ def head_of(profile: Profile, head: str | None) -> HeadConfig:
     if head not in HEADS:
         raise UserError(f"unknown head {head!r}; known: {', '.join(HEADS)}")
     return replace(profile.head, kind=head)
+
+
+@dataclass(frozen=True)
+class DecoderModes:
+    """What a decoder predicts over: the trajectory set (covernet) or none (mtp), and how many modes."""
+
+    decoder: str  # predictors.decoders.DECODERS
+    trajectory_set: TrajectorySet | None  # covernet: the set the head classifies over; mtp: None
+    num_modes: int  # K: the set's size, or MTP's M
+
+    @property
+    def key(self) -> str:
+        """The part of the default checkpoint folder's name that tells the outputs apart: the set's hash, mtp<M>."""
+        return self.trajectory_set.sha if self.trajectory_set is not None else f"{self.decoder}{self.num_modes}"
+
+
+def decoder_modes(train_source: SceneSource | None, decoder: str | None = None, mtp_modes: int | None = None,
+                  modes: int | None = None, epsilon: float | None = None,
+                  trajectory_set: str | Path | None = None) -> DecoderModes:
+    """The decoder's outputs: for covernet (default) the set `select_trajectory_set` gives for `modes` /
+    `epsilon` / `trajectory_set`; for mtp `mtp_modes` trajectories (default DEVKIT_MTP_MODES) and no set.
+    UserError for a set option beside mtp, or `mtp_modes` beside covernet."""
+    decoder = decoder or "covernet"
+    if decoder not in DECODERS:
+        raise UserError(f"unknown decoder {decoder!r}; known: {', '.join(DECODERS)}")
+    if decoder == "covernet":
+        if mtp_modes is not None:
+            raise UserError(f"--mtp-modes {mtp_modes}: needs --decoder mtp (the covernet decoder's modes are its trajectory set)")
+        tset = select_trajectory_set(train_source, modes, epsilon, trajectory_set)
+        return DecoderModes(decoder, tset, len(tset))
+    given = [name for name, v in (("--modes", modes), ("--epsilon", epsilon), ("--trajectory-set", trajectory_set))
+             if v is not None]
+    if given:
+        raise UserError(f"{' and '.join(given)}: the mtp decoder regresses its trajectories and has no trajectory set "
+                        "(its number of modes is --mtp-modes)")
+    num_modes = DEVKIT_MTP_MODES if mtp_modes is None else mtp_modes
+    if num_modes < 1:
+        raise UserError(f"--mtp-modes {num_modes}: must be at least 1")
+    return DecoderModes(decoder, None, num_modes)
 
 
 # --- data -----------------------------------------------------------------------------------------
@@ -330,10 +373,10 @@ def _batches(n: int, batch_size: int, generator: torch.Generator | None) -> list
 
 
 def evaluate_loss(model: CoverNetModel, samples: Samples, batch_size: int = 256) -> float:
-    """Mean CoverNet loss over `samples` (eval mode, no gradients)."""
+    """Mean loss of the model's decoder over `samples` (eval mode, no gradients; MTPLoss's random draws seeded)."""
     model.eval()
     total, n = 0.0, 0
-    with torch.inference_mode():
+    with torch.inference_mode(), seeded_python_random(0):
         for idx in _batches(len(samples.tokens), batch_size, None):
             _, loss = model([samples.features[i] for i in idx], samples.state[idx], samples.future[idx])
             total += float(loss) * len(idx)
@@ -404,19 +447,20 @@ def fit(model: CoverNetModel, train: Samples, val: Samples, tcfg: TrainConfig, o
         bar = tqdm(batches, desc=f"train {model.config.model} epoch {epoch + 1}/{tcfg.epochs}", unit="batch",
                    disable=not progress, leave=False, mininterval=1.0)
         running, seen = 0.0, 0
-        for idx in bar:
-            idx, real, weight = _shard(idx, rank, world)
-            _, loss = net([train.features[i] for i in idx], train.state[idx], train.future[idx])
-            opt.zero_grad(set_to_none=True)
-            if accelerator is None:
-                loss.backward()
-            else:
-                accelerator.backward(loss * weight)
-            opt.step()
-            sched.step()
-            running += loss.item() * real
-            seen += real
-            bar.set_postfix(loss=f"{running / max(seen, 1):.3f}")
+        with seeded_python_random(seed * 100003 + epoch):  # MTPLoss's draws: a function of (seed, epoch), as the batches
+            for idx in bar:
+                idx, real, weight = _shard(idx, rank, world)
+                _, loss = net([train.features[i] for i in idx], train.state[idx], train.future[idx])
+                opt.zero_grad(set_to_none=True)
+                if accelerator is None:
+                    loss.backward()
+                else:
+                    accelerator.backward(loss * weight)
+                opt.step()
+                sched.step()
+                running += loss.item() * real
+                seen += real
+                bar.set_postfix(loss=f"{running / max(seen, 1):.3f}")
         bar.close()
         if world > 1:
             running, seen = _summed(accelerator, [running, seen])
@@ -475,7 +519,8 @@ def _write_json(path: Path, obj: Any) -> None:
 
 
 def _model_config(kind: str, profile: Profile, head: HeadConfig, num_modes: int, trajectory_set_sha: str,
-                  epsilon_m: float | None, fingerprint: str, image_model: str | None, text_model: str | None) -> ModelConfig:
+                  epsilon_m: float | None, fingerprint: str, image_model: str | None, text_model: str | None,
+                  decoder: str = "covernet") -> ModelConfig:
     image = replace(profile.image, model=image_model) if image_model else profile.image
     if image_model and image_model != "efficientnet-lite0" and image.frozen_blocks > 0:
         image = replace(image, frozen_blocks=-1)  # transformers image models freeze all or nothing
@@ -485,11 +530,13 @@ def _model_config(kind: str, profile: Profile, head: HeadConfig, num_modes: int,
                        image=image if kind in ("image", "joint") else None,
                        text=text if kind != "image" else None,
                        head=head, blend_dim=profile.blend_dim if kind == "joint" else 0,
-                       profile=profile.name, data_fingerprint=fingerprint)
+                       profile=profile.name, data_fingerprint=fingerprint, decoder=decoder)
 
 
 def default_folder(kind: str, profile: str, tset_sha: str, fingerprint: str, overrides: dict[str, Any] | None = None) -> Path:
     """cache_dir()/checkpoints/<model>-<profile><settings hash>-<set hash>-<data fingerprint>[-<overrides hash>].
+
+    `tset_sha` is `DecoderModes.key`: the set's hash for the covernet decoder, mtp<M> for mtp, so the two coexist.
 
     The settings hash covers the profile settings that shape this model (`_settings_digest`), so changing them
     never reuses an old checkpoint, and changing another model's settings does not retrain this one.
@@ -542,7 +589,8 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
           batch_size: int | None = None, device: str | None = None, out: str | Path | None = None, resume: bool = False,
           seed: int = 0, image_model: str | None = None, text_model: str | None = None, max_train: int | None = None,
           max_val: int | None = None, trajectory_set: str | Path | None = None, head: str | None = None,
-          parts: dict[str, Path] | None = None, progress: bool = True, precision: str = "fp32") -> Path:
+          parts: dict[str, Path] | None = None, progress: bool = True, precision: str = "fp32",
+          decoder: str | None = None, mtp_modes: int | None = None) -> Path:
     """Train `model` on `train_source`, keep the epoch of least loss on `selection_source`; returns the checkpoint
     folder (that epoch).
 
@@ -552,6 +600,8 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
     `trajectory_set` (read with the restricted unpickler); for --modes (default 64) the official file in the cache
     folder when it is there; else the greedy cover of the training futures for --modes / --epsilon.
     `head` ("linear" or "covernet", predictors.covernet.HEADS) replaces the profile's kind of head.
+    `decoder` "mtp" (predictors.decoders) trains `mtp_modes` regressed trajectories instead, with no set
+    (`decoder_modes`).
     `joint` needs `parts`: the checkpoint folders of its trained image and text models (same data, set and
     profile), whose encoders it freezes. Without `out` the checkpoint goes to the default cache folder
     (`default_folder`).
@@ -580,12 +630,15 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
     torch.manual_seed(seed)
     train_src, selection_src = train_source, selection_source
     with _first_on_local_main(accelerator):  # a greedy cover is built once and cached
-        tset = select_trajectory_set(train_src, modes, epsilon, trajectory_set)
+        outputs = decoder_modes(train_src, decoder, mtp_modes, modes, epsilon, trajectory_set)
+    tset = outputs.trajectory_set
     fingerprint = data_fingerprint(train_src, selection_src)
-    cfg = _model_config(model, prof, head_cfg, len(tset), tset.sha, tset.epsilon_m, fingerprint, image_model, text_model)
+    cfg = _model_config(model, prof, head_cfg, outputs.num_modes, tset.sha if tset is not None else "",
+                        tset.epsilon_m if tset is not None else None,
+                        fingerprint, image_model, text_model, outputs.decoder)
     key = folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, head=head,
                            precision=precision, **overrides)
-    folder = Path(out) if out is not None else default_folder(model, profile, tset.sha, fingerprint, key)
+    folder = Path(out) if out is not None else default_folder(model, profile, outputs.key, fingerprint, key)
     folder.mkdir(parents=True, exist_ok=True)
     if (folder / "train_state.json").is_file():
         state = json.loads((folder / "train_state.json").read_text())
@@ -604,15 +657,16 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
     if model == "joint":
         mdl, cfg = _joint_model(cfg, tset, parts)
     else:
-        mdl = CoverNetModel(cfg, tset.trajectories)
+        mdl = CoverNetModel(cfg, tset.trajectories if tset is not None else None)
     mdl.to(device)
     n_total = len(train_src.tokens)
     tr_tokens = subset(train_src.tokens, tcfg.max_train, seed)
     va_tokens = subset(selection_src.tokens, tcfg.max_val, seed)
     if progress:
         print(f"simeval train: {model} ({profile} profile) on {len(tr_tokens)} of {n_total} training samples "
-              f"({train_src.split}), {len(va_tokens)} selection samples ({selection_src.split}), {len(tset)} trajectories "
-              f"({tset.source}) -> {folder}", flush=True)
+              f"({train_src.split}), {len(va_tokens)} selection samples ({selection_src.split}), "
+              f"{f'{len(tset)} trajectories ({tset.source})' if tset is not None else f'mtp decoder, {outputs.num_modes} modes'} "
+              f"-> {folder}", flush=True)
     if main:
         _write_json(folder / "train_request.json", {"model": cfg.to_json(), "train": asdict(tcfg), "seed": seed})
     t0 = time.perf_counter()
@@ -626,9 +680,9 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
                       "dataroot": str(getattr(train_src, "dataroot", "")), "version": getattr(train_src, "version", None),
                       "train_split": train_src.split, "selection_split": selection_src.split,
                       "future_speed_mps_p1_p99": future_speed_range_mps(tr.future.numpy())},
-             "train_config": asdict(tcfg), "seed": seed, "trajectory_set": {"sha": tset.sha, "size": len(tset),
-                                                                            "epsilon_m": tset.epsilon_m, "source": tset.source,
-                                                                            "label": tset.label},
+             "train_config": asdict(tcfg), "seed": seed,
+             "trajectory_set": None if tset is None else {"sha": tset.sha, "size": len(tset), "epsilon_m": tset.epsilon_m,
+                                         "source": tset.source, "label": tset.label},
              "world_size": world, "precision": precision}
     record = fit(mdl, tr, va, tcfg, folder, seed=seed, resume=resume, extra=extra, progress=progress, device=device,
                  accelerator=accelerator)
@@ -655,7 +709,8 @@ def _check_same(folder: Path, cfg: ModelConfig, tcfg: TrainConfig) -> None:
               ("prompt type", prev.prompt, cfg.prompt),
               ("image encoder", prev.image and prev.image.model, cfg.image and cfg.image.model),
               ("text encoder", prev.text and prev.text.model, cfg.text and cfg.text.model),
-              ("head", prev.head.kind, cfg.head.kind),
+              ("head", prev.head.kind, cfg.head.kind), ("decoder", prev.decoder, cfg.decoder),
+              ("number of modes", prev.num_modes, cfg.num_modes),
               ("data", prev.data_fingerprint, cfg.data_fingerprint), ("profile", prev.profile, cfg.profile)]
     for what, a, b in checks:
         if a != b:
@@ -665,13 +720,15 @@ def _check_same(folder: Path, cfg: ModelConfig, tcfg: TrainConfig) -> None:
                         "resume with the same settings or choose another --out")
 
 
-def _joint_model(cfg: ModelConfig, tset: TrajectorySet, parts: dict[str, Path]) -> tuple[CoverNetModel, ModelConfig]:
-    """The joint model built on its trained image and text parts (checkpoint folders), encoders frozen."""
-    part_models = {part: load_model(parts[part], device="cpu", model=part, trajectory_set=tset)[0]
+def _joint_model(cfg: ModelConfig, tset: TrajectorySet | None, parts: dict[str, Path]) -> tuple[CoverNetModel, ModelConfig]:
+    """The joint model built on its trained image and text parts (checkpoint folders, the same decoder and
+    modes), encoders frozen."""
+    same = {"trajectory_set": tset} if tset is not None else {"mtp_modes": cfg.num_modes}
+    part_models = {part: load_model(parts[part], device="cpu", model=part, decoder=cfg.decoder, **same)[0]
                    for part in ("image", "text")}
     cfg = replace(cfg, image=part_models["image"].config.image, text=part_models["text"].config.text,
                   parts={p: f"{Path(f).name}@{_weights_digest(f)}" for p, f in parts.items()})
-    model = CoverNetModel(cfg, tset.trajectories)
+    model = CoverNetModel(cfg, tset.trajectories if tset is not None else None)
     model.image.load_state_dict(part_models["image"].image.state_dict())
     model.text.load_state_dict(part_models["text"].text.state_dict())
     model.image.requires_grad_(False)
@@ -703,9 +760,9 @@ def folder_overrides(profile: Profile, seed: int = 0, image_model: str | None = 
 
 
 def architecture(model: str, num_modes: int, profile: str = "default", head: str | None = None,
-                 image_model: str | None = None, text_model: str | None = None) -> dict[str, Any]:
+                 image_model: str | None = None, text_model: str | None = None, decoder: str = "covernet") -> dict[str, Any]:
     """What `train` would build for `model`, built from the encoders' published configurations on the meta device
-    (no weights, no data, no hub, nothing allocated) with the head sized for `num_modes` trajectories: the
+    (no weights, no data, no hub, nothing allocated) with the head sized for `num_modes` modes of `decoder`: the
     model's settings and its parameter counts (CoverNetModel.parameter_counts). A joint model's encoders are the
     profile's, frozen, as its trained parts would give them."""
     if model not in TRAINABLE:
@@ -713,10 +770,13 @@ def architecture(model: str, num_modes: int, profile: str = "default", head: str
     if num_modes < 1:
         raise UserError(f"--modes {num_modes}: must be at least 1")
     prof = get_profile(profile)
+    if decoder not in DECODERS:
+        raise UserError(f"unknown decoder {decoder!r}; known: {', '.join(DECODERS)}")
     cfg = _model_config(model, prof, head_of(prof, head), num_modes, trajectory_set_sha="", epsilon_m=None,
-                        fingerprint="", image_model=image_model, text_model=text_model)
+                        fingerprint="", image_model=image_model, text_model=text_model, decoder=decoder)
+    tset = np.zeros((num_modes, 12, 2), dtype=np.float32) if decoder == "covernet" else None
     with torch.device("meta"):
-        net = CoverNetModel(cfg, np.zeros((num_modes, 12, 2), dtype=np.float32), pretrained=False)
-    return {"model": model, "profile": profile, "head": cfg.head.kind, "num_modes": num_modes,
+        net = CoverNetModel(cfg, tset, pretrained=False)
+    return {"model": model, "profile": profile, "head": cfg.head.kind, "decoder": decoder, "num_modes": num_modes,
             "image_encoder": cfg.image and cfg.image.model, "text_encoder": cfg.text and cfg.text.model,
             **net.parameter_counts()}

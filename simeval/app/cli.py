@@ -11,7 +11,7 @@ from datetime import datetime
 from pathlib import Path
 
 from predictors.kinds import KINDS as TRAINABLE
-from predictors.kinds import HEAD_NAMES, PRECISION_NAMES, PROFILE_NAMES
+from predictors.kinds import DECODER_NAMES, DEVKIT_MTP_MODES, HEAD_NAMES, PRECISION_NAMES, PROFILE_NAMES
 from predictors.trajectory_sets import EPSILON_TO_MODES
 from scenarios.embedded.generate import GENERATED_VERSIONS, MINI_VERSION
 from scenarios.embedded.generate import VERSION as GENERATED_VERSION
@@ -51,10 +51,22 @@ def _trajectory_set_option(p, beside_checkpoint: bool = True) -> None:
                                                          if beside_checkpoint else ""))
 
 
+def _decoder_options(p: argparse.ArgumentParser, training: bool = False) -> None:
+    """--decoder and --mtp-modes, on every command that trains or loads a trained model."""
+    where = ("" if training else " of the trained model's cached default checkpoint; beside --checkpoint it must be "
+             "the checkpoint's own (without it the checkpoint's is used)")
+    p.add_argument("--decoder", choices=DECODER_NAMES, help=f"decoder{where}: covernet (logits over the trajectory "
+                   "set) or mtp (Multiple-Trajectory Prediction: --mtp-modes regressed trajectories and their "
+                   "probabilities, trained with the nuScenes devkit's MTPLoss; no trajectory set) (default covernet)")
+    p.add_argument("--mtp-modes", type=int, metavar="M", help="with --decoder mtp: the number of regressed trajectories "
+                   f"(default {DEVKIT_MTP_MODES}, the devkit's MTP default)")
+
+
 def _closed_loop_options(p: argparse.ArgumentParser) -> None:
     """The options `simeval highway` and `simeval replay` share."""
     p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder instead of the cached default")
     _trajectory_set_option(p)
+    _decoder_options(p)
     p.add_argument("--select", nargs="+", default=["argmax"], choices=SELECT_STRATEGIES, metavar="STRATEGY",
                    help="how the model's mode is chosen at each replanning step, one table row each: argmax (default), "
                    "hysteresis (keep the current mode unless another is more probable by --margin), expected "
@@ -113,6 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
                       "the checkpoint's own set (without --modes a checkpoint uses its own)")
     _trajectory_set_option(tset)
     p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder to evaluate instead of the cached default")
+    _decoder_options(p)
     p.add_argument("--out", metavar="DIR", help="output folder for metrics.json, metrics.csv and the submission (default runs/<timestamp>)")
     p.add_argument("--limit", type=int, metavar="N", help="evaluate only the first N tokens of the split")
     p.add_argument("--batch-size", type=int, default=32, metavar="B", help="prediction batch size (default 32)")
@@ -174,6 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     eps.add_argument("--modes", type=int, choices=MODE_CHOICES, help=MODES_HELP)
     eps.add_argument("--epsilon", type=float, choices=sorted(EPSILON_TO_MODES, reverse=True), help="greedy set-cover tolerance [m] for a set built from the training futures")
     _trajectory_set_option(eps, beside_checkpoint=False)
+    _decoder_options(p, training=True)
     p.add_argument("--image-encoder", metavar="NAME", help="image encoder: efficientnet-lite0, microsoft/resnet-50, microsoft/resnet-152, "
                    "microsoft/beit-base-patch16-224-pt22k-ft22k or a local folder (default from the profile)")
     p.add_argument("--text-encoder", metavar="NAME", help="BERT-style text encoder: all-MiniLM-L6-v2 (offline), distilbert-base-uncased "
@@ -191,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="checkpoint folder (default: the user cache folder)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted training run in --out")
     p.add_argument("--dry-run", action="store_true", help="build the model from the encoders' known configurations "
-                   "(no weights, no data, no hub), the head sized for --modes, print its parameter counts (last line: "
+                   "(no weights, no data, no hub), the head sized for --modes (--mtp-modes with --decoder mtp), print its parameter counts (last line: "
                    "one JSON object) and stop")
 
     p = sub.add_parser("data", help="generate the embedded dataset, or print dataset and prompt statistics",
@@ -229,6 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     which.add_argument("--token", metavar="INSTANCE_SAMPLE", help="prediction token instance_sample")
     p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder")
     _trajectory_set_option(p)
+    _decoder_options(p)
     p.add_argument("--out", default="show.png", metavar="FILE.png", help="picture to write (default show.png)")
     p.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default cpu)")
     return parser
@@ -252,7 +267,7 @@ def _command(name: str):
 
 
 POSITIVE = ("limit", "batch_size", "episodes", "workers", "envs_per_worker", "max_train", "max_val", "epochs", "scenes",
-            "top_k")
+            "top_k", "mtp_modes")
 
 
 def validate(args: argparse.Namespace) -> None:
@@ -261,6 +276,12 @@ def validate(args: argparse.Namespace) -> None:
         value = getattr(args, name, None)
         if value is not None and value < 1:
             raise UserError(f"--{name.replace('_', '-')} {value}: must be at least 1")
+    if getattr(args, "mtp_modes", None) is not None and args.decoder != "mtp":
+        raise UserError(f"--mtp-modes {args.mtp_modes}: needs --decoder mtp")
+    if getattr(args, "decoder", None) == "mtp" and (getattr(args, "modes", None) or getattr(args, "trajectory_set", None)
+                                                    or getattr(args, "epsilon", None)):
+        raise UserError("--decoder mtp regresses its trajectories and has no trajectory set: leave out --modes, "
+                        "--epsilon and --trajectory-set (its number of modes is --mtp-modes)")
     if getattr(args, "seed", None) is not None and args.seed < 0:
         raise UserError(f"--seed {args.seed}: must be 0 or more (environment and dataset seeds are non-negative)")
     device = getattr(args, "device", None)

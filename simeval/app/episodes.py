@@ -30,7 +30,8 @@ class EpisodeSpec:
     action: "continuous" or "meta"; video_dir: where to write <label>_<env>_<seed>.mp4 (None: no video);
     checkpoint: trained checkpoint folder for the predictor (None: its default); trajectory_set: an
     official-format trajectory-set file the predictor is trained for (None: its default, or the checkpoint's
-    own); max_steps: at most this many 0.1 s steps (None: until the environment ends the episode); select: how
+    own); decoder / mtp_modes: the trained predictor's decoder (predictors.decoders; None: its default, or the
+    checkpoint's own); max_steps: at most this many 0.1 s steps (None: until the environment ends the episode); select: how
     the predictor's mode is chosen
     (simeval.app.policy.SELECT_STRATEGIES; ignored by idm); replan_hz: [Hz] the predictor's replanning rate;
     margin: the hysteresis margin; top_k: the modes `expected` averages and `safe` re-ranks.
@@ -43,6 +44,8 @@ class EpisodeSpec:
     video_dir: str | None = None
     checkpoint: str | None = None
     trajectory_set: str | None = None
+    decoder: str | None = None
+    mtp_modes: int | None = None
     max_steps: int | None = None
     select: str = "argmax"
     replan_hz: float = 2.0
@@ -90,7 +93,9 @@ def make_policy(spec: EpisodeSpec, env):
         return None
     u = env.unwrapped
     meta = dict(u.action_type.actions_indexes) if spec.action == "meta" else None
-    return PredictorPolicy(load_predictor(spec.policy, spec.checkpoint, trajectory_set=spec.trajectory_set), meta_actions=meta, select=spec.select,
+    predictor = load_predictor(spec.policy, spec.checkpoint, trajectory_set=spec.trajectory_set, decoder=spec.decoder,
+                               mtp_modes=spec.mtp_modes)
+    return PredictorPolicy(predictor, meta_actions=meta, select=spec.select,
                            replan_hz=spec.replan_hz, dt_s=1.0 / u.config["policy_frequency"], margin=spec.margin,
                            top_k=spec.top_k)
 

@@ -32,7 +32,8 @@ class ReplaySpec:
     `instance_sample` (the ego agent and the start keyframe); agents: "log" or "idm" (simeval.gym.replay);
     dataroot / version / split: the dataset (None: the embedded one); checkpoint: the predictor's checkpoint
     folder (None: its default); trajectory_set: an official-format trajectory-set file the predictor is trained
-    for (None: its default, or the checkpoint's own); seed: the run's seed (it chose the episode set when
+    for (None: its default, or the checkpoint's own); decoder / mtp_modes: the trained predictor's decoder (None: its
+    default, or the checkpoint's own); seed: the run's seed (it chose the episode set when
     capped); select / replan_hz / margin / top_k: as `simeval.app.episodes.EpisodeSpec`; horizon_s: [s]
     episode length; video_dir: where to write <label>_<token>.mp4 (None: no video).
     """
@@ -45,6 +46,8 @@ class ReplaySpec:
     split: str = "val"
     checkpoint: str | None = None
     trajectory_set: str | None = None
+    decoder: str | None = None
+    mtp_modes: int | None = None
     seed: int = 0
     select: str = "argmax"
     replan_hz: float = 2.0
@@ -84,7 +87,7 @@ class ReplayEpisode:
         self.env = NuScenesReplay(source=source, token=spec.token, agents=spec.agents, horizon_s=spec.horizon_s,
                                   render_mode="rgb_array" if spec.video_dir else None)
         predictor = load_predictor(spec.policy, spec.checkpoint, dataroot=spec.dataroot, version=spec.version,
-                                   trajectory_set=spec.trajectory_set)
+                                   trajectory_set=spec.trajectory_set, decoder=spec.decoder, mtp_modes=spec.mtp_modes)
         self.policy = PredictorPolicy(predictor, dt_s=self.env.policy_dt_s, select=spec.select,
                                       replan_hz=spec.replan_hz, margin=spec.margin, top_k=spec.top_k)
         self.frames: list | None = [] if spec.video_dir else None

@@ -13,8 +13,8 @@ from typing import Any
 
 from predictors.kinds import KINDS as TRAINABLE
 from predictors.models import CoverNetPredictor, load_checkpoint
-from predictors.train import (data_fingerprint, default_folder, folder_overrides, get_profile, is_finished,
-                              is_main_process, train)
+from predictors.train import (data_fingerprint, decoder_modes, default_folder, folder_overrides, get_profile,
+                              is_finished, is_main_process, train)
 from predictors.trajectory_sets import TrajectorySet, select_trajectory_set
 from scenarios.nuscenes import NuScenesSource, open_split, version_splits
 from simeval.errors import UserError
@@ -47,30 +47,35 @@ def training_sources(dataroot: str | None, version: str | None) -> tuple[NuScene
 def ensure_trained(model: str, dataroot: str | None = None, version: str | None = None, modes: int | None = None,
                    profile: str = "default", device: str | None = None, progress: bool = True, seed: int = 0,
                    image_model: str | None = None, text_model: str | None = None, epsilon: float | None = None,
-                   trajectory_set: str | Path | None = None, head: str | None = None, precision: str = "fp32") -> Path:
+                   trajectory_set: str | Path | None = None, head: str | None = None, precision: str = "fp32",
+                   decoder: str | None = None, mtp_modes: int | None = None) -> Path:
     """The cached default checkpoint folder of `model`; trained first (one line, then progress) when missing.
 
     The trajectory set is the one `modes` / `epsilon` / `trajectory_set` select
-    (predictors.trajectory_sets.select_trajectory_set; default 64 modes). Cached under
-    `cache_dir()/checkpoints`, keyed by model, profile settings, trajectory-set hash and data.
+    (predictors.trajectory_sets.select_trajectory_set; default 64 modes); `decoder` mtp has `mtp_modes`
+    regressed trajectories instead (predictors.train.decoder_modes). Cached under
+    `cache_dir()/checkpoints`, keyed by model, profile settings, trajectory-set hash (or mtp<M>) and data.
     `device` and `precision` are `predictors.train.train`'s (device None: cpu, or the launcher's under accelerate).
     """
     if model not in TRAINABLE:
         raise UserError(f"{model!r} is not a trained model; trained models: {', '.join(TRAINABLE)}")
     prof = get_profile(profile)
     train_src, selection_src = training_sources(dataroot, version)
-    tset = select_trajectory_set(train_src, modes, epsilon, trajectory_set)
-    folder = default_folder(model, profile, tset.sha, data_fingerprint(train_src, selection_src),
+    outputs = decoder_modes(train_src, decoder, mtp_modes, modes, epsilon, trajectory_set)
+    folder = default_folder(model, profile, outputs.key, data_fingerprint(train_src, selection_src),
                             folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, head=head,
                                              precision=precision))
     if is_finished(folder):
         return folder
     if is_main_process():
+        tset = outputs.trajectory_set
+        what = f"{len(tset)} trajectories, {tset.label}" if tset is not None else f"mtp decoder, {outputs.num_modes} modes"
         print(f"simeval: no trained {model!r} checkpoint for these data yet; training it now ({profile} profile, "
-              f"{len(tset)} trajectories, {tset.label}) into {folder}", flush=True)
+              f"{what}) into {folder}", flush=True)
     return train_model(model, dataroot=dataroot, version=version, profile=profile, modes=modes, epsilon=epsilon,
                        trajectory_set=trajectory_set, device=device, seed=seed, image_model=image_model,
-                       text_model=text_model, head=head, progress=progress, precision=precision)
+                       text_model=text_model, head=head, progress=progress, precision=precision, decoder=decoder,
+                       mtp_modes=mtp_modes)
 
 
 def train_model(model: str, dataroot: str | None = None, version: str | None = None, **options: Any) -> Path:
@@ -78,12 +83,13 @@ def train_model(model: str, dataroot: str | None = None, version: str | None = N
     parts are trained first if missing, for the same trajectory set.
 
     `options` are those of `predictors.train.train` (profile, modes, epsilon, trajectory_set, head, epochs, ...);
-    joint's parts are trained with the same head (its encoders are theirs, fine-tuned under it).
+    joint's parts are trained with the same head and decoder (its encoders are theirs, fine-tuned under them).
     """
     parts = None
     if model == "joint":
         part_options = {k: options.get(k) for k in ("profile", "device", "progress", "seed", "modes", "epsilon",
-                                                    "trajectory_set", "head", "precision") if options.get(k) is not None}
+                                                    "trajectory_set", "head", "precision", "decoder", "mtp_modes")
+                        if options.get(k) is not None}
         parts = {"image": ensure_trained("image", dataroot, version, image_model=options.get("image_model"), **part_options),
                  "text": ensure_trained("text", dataroot, version, text_model=options.get("text_model"), **part_options)}
     return train(model, *training_sources(dataroot, version), parts=parts, **options)
@@ -100,39 +106,47 @@ def requested_trajectory_set(dataroot: str | None, version: str | None, modes: i
 
 def load_predictor(model: str, checkpoint: str | None = None, dataroot: str | None = None, version: str | None = None,
                    modes: int | None = None, device: str = "cpu", batch_size: int = 64,
-                   trajectory_set: str | None = None) -> Predictor:
+                   trajectory_set: str | None = None, decoder: str | None = None,
+                   mtp_modes: int | None = None) -> Predictor:
     """The predictor `model` names, built once per process.
 
     model: a registered name (`simeval.predictor.names()`), an import path `package.module:factory`, or a
     checkpoint folder. A trainable name without `checkpoint` loads its cached default checkpoint for the set
     `modes` / `trajectory_set` select (trained first when missing); with `checkpoint` that folder, which must
     hold a `model` model (and, when `modes` or `trajectory_set` is given, be trained for that set: UserError
-    naming both sets; without them it uses its own set). Other factories receive `checkpoint`, `dataroot`,
+    naming both sets; without them it uses its own set). `decoder` / `mtp_modes` (predictors.decoders) pick
+    the default checkpoint of that decoder, or must be the checkpoint's. Other factories receive `checkpoint`, `dataroot`,
     `version`, `modes`, `trajectory_set`, `device`, `batch_size` as keyword arguments they may ignore; one that
     does not take `checkpoint` refuses it.
     """
-    key = (model, checkpoint, dataroot, version, modes, device, batch_size, trajectory_set)
+    key = (model, checkpoint, dataroot, version, modes, device, batch_size, trajectory_set, decoder, mtp_modes)
     if key not in _LOADED:
-        _LOADED[key] = _load(model, checkpoint, dataroot, version, modes, device, batch_size, trajectory_set)
+        _LOADED[key] = _load(model, checkpoint, dataroot, version, modes, device, batch_size, trajectory_set, decoder,
+                             mtp_modes)
     return _LOADED[key]
 
 
 def _load(model: str, checkpoint: str | None, dataroot: str | None, version: str | None, modes: int | None,
-          device: str, batch_size: int, trajectory_set: str | None) -> Predictor:
+          device: str, batch_size: int, trajectory_set: str | None, decoder: str | None = None,
+          mtp_modes: int | None = None) -> Predictor:
     if checkpoint is not None and not Path(checkpoint).is_dir():
         raise UserError(f"--checkpoint {checkpoint}: no such checkpoint folder")
+    decoded = {k: v for k, v in (("decoder", decoder), ("mtp_modes", mtp_modes)) if v is not None}
+    if decoded and model not in TRAINABLE and not Path(model).expanduser().is_dir():
+        raise UserError(f"--decoder: predictor {model!r} is not trained and has no decoder; use it with "
+                        f"{', '.join(TRAINABLE)}")
     if model not in names() and not is_import_path(model):
         if Path(model).expanduser().is_dir():
-            return load_checkpoint(Path(model).expanduser(), device=device, batch_size=batch_size)
+            return load_checkpoint(Path(model).expanduser(), device=device, batch_size=batch_size, **decoded)
         resolve(model)  # raises the unknown-name error
     if model in TRAINABLE:
         if checkpoint is not None:
             # --checkpoint alone uses the checkpoint's own trajectory set; a set given beside it must be that one
             given = modes is not None or trajectory_set is not None
             expect = {"trajectory_set": requested_trajectory_set(dataroot, version, modes, trajectory_set)} if given else {}
-            return load_checkpoint(checkpoint, device=device, batch_size=batch_size, model=model, **expect)
+            return load_checkpoint(checkpoint, device=device, batch_size=batch_size, model=model, **expect, **decoded)
         return make(model, dataroot=dataroot, version=version, modes=modes, trajectory_set=trajectory_set,
-                    device=device, batch_size=batch_size)
+                    device=device, batch_size=batch_size, **decoded)
     if checkpoint is not None and not accepts(resolve(model), "checkpoint"):
         raise UserError(f"--checkpoint: predictor {model!r} takes no checkpoint (it is not trained); "
                         f"leave --checkpoint out, or use it with {', '.join(TRAINABLE)}")
@@ -142,22 +156,24 @@ def _load(model: str, checkpoint: str | None, dataroot: str | None, version: str
 
 def load_row(row, profile: str = "default", checkpoint_dir: str | Path | None = None, dataroot: str | None = None,
              version: str | None = None, modes: int | None = None, device: str = "cpu", batch_size: int = 64,
-             trajectory_set: str | None = None, checkpoint: str | None = None) -> Predictor:
+             trajectory_set: str | None = None, checkpoint: str | None = None, decoder: str | None = None,
+             mtp_modes: int | None = None) -> Predictor:
     """The predictor of a Table I row (`simeval.app.table_i.Row`) under `profile`.
 
     A trained row uses its own set size (row.modes) or else `modes` / `trajectory_set`, and is trained on first
     use with its encoders and head: into `checkpoint_dir`/<row.slug> when a checkpoint folder is given there (a
     finished one there is loaded as it is), else into the cache (`ensure_trained`). Other rows, and the default
-    profile's plain rows, load as `load_predictor` does.
+    profile's plain rows, load as `load_predictor` does. `decoder` / `mtp_modes` are those of a trained row.
     """
     custom = row.image_model or row.text_model or row.head or row.modes
+    decoded = {k: v for k, v in (("decoder", decoder), ("mtp_modes", mtp_modes)) if v is not None and row.trained}
     if not row.trained or checkpoint is not None or (profile == "default" and not custom and checkpoint_dir is None):
         return load_predictor(row.model, checkpoint, dataroot=dataroot, version=version, modes=modes, device=device,
-                              batch_size=batch_size, trajectory_set=trajectory_set)
+                              batch_size=batch_size, trajectory_set=trajectory_set, **decoded)
     modes = row.modes or modes
     trajectory_set = None if row.modes else trajectory_set
     options = dict(profile=profile, modes=modes, trajectory_set=trajectory_set, device=device,
-                   image_model=row.image_model, text_model=row.text_model, head=row.head)
+                   image_model=row.image_model, text_model=row.text_model, head=row.head, **decoded)
     if checkpoint_dir is None:
         folder = ensure_trained(row.model, dataroot, version, **options)
     else:
@@ -167,14 +183,15 @@ def load_row(row, profile: str = "default", checkpoint_dir: str | Path | None = 
                 print(f"simeval: no finished checkpoint in {folder}; training {row.label} ({row.model}, {profile} "
                       "profile) there now", flush=True)
             train_model(row.model, dataroot=dataroot, version=version, out=folder, **options)
-    return load_checkpoint(folder, device=device, batch_size=batch_size, model=row.model)
+    return load_checkpoint(folder, device=device, batch_size=batch_size, model=row.model, **decoded)
 
 
 def _trained(kind: str):
     def factory(dataroot: str | None = None, version: str | None = None, modes: int | None = None,
-                trajectory_set: str | None = None, device: str = "cpu", batch_size: int = 64) -> CoverNetPredictor:
+                trajectory_set: str | None = None, device: str = "cpu", batch_size: int = 64,
+                decoder: str | None = None, mtp_modes: int | None = None) -> CoverNetPredictor:
         folder = ensure_trained(kind, dataroot=dataroot, version=version, modes=modes, trajectory_set=trajectory_set,
-                                device=device)
+                                device=device, decoder=decoder, mtp_modes=mtp_modes)
         return load_checkpoint(folder, device=device, batch_size=batch_size, model=kind)
 
     factory.__name__ = kind.replace("-", "_")

@@ -138,6 +138,9 @@ def run(args) -> int:
     if args.model == "all" and args.checkpoint:
         raise UserError("--checkpoint is for one model; with --model all every model uses its cached default checkpoint "
                         "(or the one in --checkpoint-dir)")
+    if args.model == "all" and args.profile == "paper" and args.decoder == "mtp":
+        raise UserError("--decoder mtp: the paper profile's rows are CoverNet models, each at its own set size; use "
+                        "--decoder mtp with one --model (or --model all on the default profile)")
     rows = requested_rows(args)
     if args.profile == "paper" and any(row.trained for row in rows) and not str(args.device).startswith("cuda"):
         say(PAPER_PROFILE_NOTE)
@@ -153,7 +156,9 @@ def run(args) -> int:
         checkpoint = args.checkpoint if row.model == args.model else None
         predictor = load_row(row, args.profile, args.checkpoint_dir, dataroot=args.dataroot, version=args.version,
                              modes=args.modes, device=args.device, batch_size=args.batch_size,
-                             trajectory_set=args.trajectory_set, checkpoint=checkpoint)
+                             trajectory_set=args.trajectory_set, checkpoint=checkpoint,
+                             **({"decoder": args.decoder, "mtp_modes": args.mtp_modes}
+                                if args.model == "all" or row.model == args.model else {}))
         loaded.append((row, predictor, str(getattr(predictor, "checkpoint", None) or "")))
     # Table I's order: the physics baselines, then image, text and joint models (stable within a group)
     loaded.sort(key=lambda item: (getattr(item[1], "uses_image", False) + getattr(item[1], "uses_text", False),

@@ -42,7 +42,9 @@ def specs_for(args: argparse.Namespace, split: str, tokens: list[str]) -> list[R
         for select in (selects if p == args.model else ["argmax"]):
             specs += [ReplaySpec(policy=p, token=t, agents=args.agents, dataroot=args.dataroot, version=args.version,
                                  split=split, checkpoint=args.checkpoint if p == args.model else None,
-                                 trajectory_set=args.trajectory_set if p == args.model else None, seed=args.seed,
+                                 trajectory_set=args.trajectory_set if p == args.model else None,
+                                 decoder=args.decoder if p == args.model else None,
+                                 mtp_modes=args.mtp_modes if p == args.model else None, seed=args.seed,
                                  select=select, replan_hz=args.replan_hz, margin=args.margin, top_k=args.top_k,
                                  horizon_s=args.horizon, video_dir=args.video)
                       for t in tokens]
@@ -64,15 +66,17 @@ def run(args: argparse.Namespace) -> int:
     settings = {"env": "nuscenes-replay", "dataroot": str(source.dataroot), "version": source.version, "split": split,
                 "agents": args.agents, "seed": args.seed, "episodes": len(tokens), "horizon_s": args.horizon,
                 "policies": policies_for(args), "checkpoint": args.checkpoint,
-                "trajectory_set": args.trajectory_set, "select": list(dict.fromkeys(args.select)),
+                "trajectory_set": args.trajectory_set, "decoder": args.decoder, "mtp_modes": args.mtp_modes,
+                "select": list(dict.fromkeys(args.select)),
                 "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k}
     out = open_run(args, "replay-", settings, same=("dataroot", "version", "split", "agents", "seed", "horizon_s",
-                                                     "checkpoint", "trajectory_set", "replan_hz", "margin", "top_k"))
+                                                     "checkpoint", "trajectory_set", "decoder", "mtp_modes", "replan_hz",
+                                                     "margin", "top_k"))
     # fail fast on a policy that cannot be loaded, before any episode runs
     for name in policies_for(args):
         if name == args.model:
             load_predictor(name, args.checkpoint, dataroot=args.dataroot, version=args.version,
-                           trajectory_set=args.trajectory_set)
+                           trajectory_set=args.trajectory_set, decoder=args.decoder, mtp_modes=args.mtp_modes)
         else:
             load_predictor(name, dataroot=args.dataroot, version=args.version)
     start_run(args, out, settings)

@@ -110,7 +110,8 @@ def run(args) -> int:
     token = pick_token(list(source.tokens), args.index, args.token)
     scene = source.scene(token)
     predictor = load_predictor(args.model, args.checkpoint, dataroot=args.dataroot, version=args.version,
-                               device=args.device, trajectory_set=args.trajectory_set)
+                               device=args.device, trajectory_set=args.trajectory_set, decoder=args.decoder,
+                               mtp_modes=args.mtp_modes)
     prediction = predictor.predict([scene])[0]
     prompt = discretized_prompt(scene) if getattr(predictor, "prompt", None) == "discretized" else bezier_prompt(scene)
     raster = rasterize(scene)

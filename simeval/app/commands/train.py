@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 
 from predictors.covernet import HeadConfig
-from predictors.models import trajectory_set_label
+from predictors.models import decoder_of, trajectory_set_label
 from predictors.train import is_main_process
 from simeval.app.outputs import writable_folder
 from simeval.app.zoo import train_model
@@ -32,7 +32,8 @@ def run(args: argparse.Namespace) -> int:
                    epsilon=args.epsilon, trajectory_set=args.trajectory_set, epochs=args.epochs,
                    batch_size=args.batch_size, device=args.device, out=args.out, resume=args.resume, seed=args.seed,
                    image_model=args.image_encoder, text_model=args.text_encoder, max_train=args.max_train,
-                   max_val=args.max_val, head=args.head, precision=args.precision)
+                   max_val=args.max_val, head=args.head, precision=args.precision, decoder=args.decoder,
+                   mtp_modes=args.mtp_modes)
     if not is_main_process():  # under accelerate launch the main process reports
         return 0
     cfg = json.loads((Path(folder) / "config.json").read_text())
@@ -43,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
             ("text encoder", (cfg.get("text") or {}).get("model", "-")),
             ("prompt", (cfg.get("text") or {}).get("prompt", "-")),
             ("head", HeadConfig(**cfg.get("head", {})).kind),  # checkpoints before heads had kinds: covernet
+            ("decoder", f"{decoder_of(cfg)}, {cfg['num_modes']} modes"),
             ("splits (train / selection)", f"{cfg['data']['train_split']} / {cfg['data']['selection_split']}"),
             ("samples (train / selection)", f"{cfg['data']['train_samples']} / {cfg['data']['val_samples']}"),
             ("processes / precision", f"{cfg.get('world_size', 1)} / {cfg.get('precision', 'fp32')}"),
@@ -55,18 +57,21 @@ def run(args: argparse.Namespace) -> int:
 
 def _dry_run(args: argparse.Namespace) -> int:
     """The model's settings and parameter counts as a table, then as one JSON object on the last line."""
-    from predictors.train import architecture
+    from predictors.train import architecture, decoder_modes
     from predictors.trajectory_sets import EPSILON_TO_MODES, load_official, resolve_epsilon
 
-    if args.trajectory_set:
+    if args.decoder == "mtp":  # M regressed trajectories, no set (decoder_modes checks the options, reads no data)
+        modes = decoder_modes(None, args.decoder, args.mtp_modes, args.modes, args.epsilon, args.trajectory_set).num_modes
+    elif args.trajectory_set:
         modes = len(load_official(args.trajectory_set))
     else:  # the size of the set --modes / --epsilon name (default 64), without building it
         modes = EPSILON_TO_MODES[resolve_epsilon(args.modes, args.epsilon)]
     arch = architecture(args.model, modes, profile=args.profile, head=args.head, image_model=args.image_encoder,
-                        text_model=args.text_encoder)
+                        text_model=args.text_encoder, decoder=args.decoder or "covernet")
     parts = ", ".join(f"{name} {n:,}" for name, n in arch["parts"].items())
     _print_table([("model", f"{arch['model']} ({arch['profile']} profile)"), ("head", arch["head"]),
-                  ("trajectory set", f"{arch['num_modes']} modes"), ("image encoder", arch["image_encoder"] or "-"),
+                  ("decoder", arch["decoder"]),
+                  ("trajectory set" if arch["decoder"] == "covernet" else "regressed trajectories", f"{arch['num_modes']} modes"), ("image encoder", arch["image_encoder"] or "-"),
                   ("text encoder", arch["text_encoder"] or "-"),
                   ("parameters", f"{arch['parameters']:,} ({arch['parameters'] / 1e6:.1f} M: {parts})"),
                   ("trainable", f"{arch['trainable']:,} ({arch['trainable'] / 1e6:.1f} M)")])
