@@ -9,17 +9,25 @@ predictors.covernet (`covernet` or `linear`), which only sizes its last layer by
   the devkit's own `MTPLoss` (called, not copied): the mode whose end point lies within 5 degrees of the ground
   truth's and is closest by mean L2 is regressed (smooth L1) and classified (cross-entropy). The model has no
   trajectory set.
-MTPLoss picks a random mode (Python's `random`) when no mode is within its angle; `seeded_python_random` makes
+The devkit's mtp.py imports its CNN backbones from torchvision, which MTPLoss does not use and which cannot be
+installed beside every torch build: without torchvision, `devkit_mtp_loss` executes the MTPLoss class alone from
+the installed devkit's source file. MTPLoss picks a random mode (Python's `random`) when no mode is within its angle; `seeded_python_random` makes
 that draw a function of the training seed and epoch, so training stays reproducible and resumable.
 """
 from __future__ import annotations
 
+import ast
 import contextlib
+import functools
+import importlib.util
+import math
 import random
 from abc import ABC, abstractmethod
-from typing import Iterator
+from pathlib import Path
+from typing import Iterator, List, Tuple
 
 import torch
+from torch.nn import functional as F
 
 from predictors.covernet import covernet_loss
 from predictors.kinds import DECODER_NAMES
@@ -68,12 +76,10 @@ class MTPDecoder(Decoder):
         return num_modes * FUTURE_STEPS * 2 + num_modes  # the devkit MTP's fc2 width
 
     def loss(self, output, targets, trajectory_set):
-        from nuscenes.prediction.models.mtp import MTPLoss
-
         num_modes = output.shape[1] // (FUTURE_STEPS * 2 + 1)
         # the devkit's defaults (regression weight 1, angle threshold 5 degrees), as its run_mtp.py uses them;
         # its targets are (B, 1, T, 2); float32, as autocast may hand a bf16 output
-        return MTPLoss(num_modes)(output.float(), targets[:, None].float())
+        return devkit_mtp_loss()(num_modes)(output.float(), targets[:, None].float())
 
     def modes(self, output, trajectory_set):
         num_modes = output.shape[1] // (FUTURE_STEPS * 2 + 1)
@@ -94,3 +100,24 @@ def seeded_python_random(seed: int) -> Iterator[None]:
         yield
     finally:
         random.setstate(state)
+
+
+@functools.cache
+def devkit_mtp_loss() -> type:
+    """The nuscenes-devkit's `MTPLoss` class: imported, or without torchvision executed alone from the installed
+    `nuscenes/prediction/models/mtp.py` with the names that module gives it (its draws use the global `random`)."""
+    try:
+        from nuscenes.prediction.models.mtp import MTPLoss
+    except ModuleNotFoundError as exc:
+        if exc.name is None or not exc.name.startswith("torchvision"):
+            raise
+    else:
+        return MTPLoss
+    spec = importlib.util.find_spec("nuscenes.prediction.models")
+    path = Path(spec.submodule_search_locations[0], "mtp.py")
+    tree = ast.parse(path.read_text())
+    body = [n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "MTPLoss"]
+    namespace = {"math": math, "random": random, "torch": torch, "nn": torch.nn, "f": F, "List": List, "Tuple": Tuple,
+                 "__name__": "nuscenes.prediction.models.mtp"}
+    exec(compile(ast.Module(body=body, type_ignores=[]), str(path), "exec"), namespace)
+    return namespace["MTPLoss"]
