@@ -163,10 +163,10 @@ def load_row(row, profile: str = "default", checkpoint_dir: str | Path | None = 
     A trained row uses its own set size (row.modes) or else `modes` / `trajectory_set`, and is trained on first
     use with its encoders and head: into `checkpoint_dir`/<row.slug> when a checkpoint folder is given there (a
     finished one there is loaded as it is), else into the cache (`ensure_trained`). Other rows, and the default
-    profile's plain rows, load as `load_predictor` does. `decoder` / `mtp_modes` are those of a trained row.
+    profile's plain rows, load as `load_predictor` does. `decoder` / `mtp_modes`: those of a trained row (UserError for another).
     """
     custom = row.image_model or row.text_model or row.head or row.modes
-    decoded = {k: v for k, v in (("decoder", decoder), ("mtp_modes", mtp_modes)) if v is not None and row.trained}
+    decoded = {k: v for k, v in (("decoder", decoder), ("mtp_modes", mtp_modes)) if v is not None}
     if not row.trained or checkpoint is not None or (profile == "default" and not custom and checkpoint_dir is None):
         return load_predictor(row.model, checkpoint, dataroot=dataroot, version=version, modes=modes, device=device,
                               batch_size=batch_size, trajectory_set=trajectory_set, **decoded)

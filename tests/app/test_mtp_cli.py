@@ -68,8 +68,8 @@ def test_replay_drives_it_with_every_select_strategy(mtp_text, tmp_path, capsys)
 ])
 def test_bad_decoder_options_are_one_line_and_exit_2(argv, message, capsys):
     assert main(argv) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and message in err[0]
+    err = capsys.readouterr().err.strip().splitlines()  # progress lines first where data were opened
+    assert message in err[-1] and sum("error" in line for line in err) == 1
 
 
 def test_an_mtp_checkpoint_refuses_another_decoder(mtp_text, small_dataroot, tmp_path, capsys):

@@ -158,7 +158,7 @@ def run(args) -> int:
                              modes=args.modes, device=args.device, batch_size=args.batch_size,
                              trajectory_set=args.trajectory_set, checkpoint=checkpoint,
                              **({"decoder": args.decoder, "mtp_modes": args.mtp_modes}
-                                if args.model == "all" or row.model == args.model else {}))
+                                if (args.model == "all" and row.trained) or row.model == args.model else {}))
         loaded.append((row, predictor, str(getattr(predictor, "checkpoint", None) or "")))
     # Table I's order: the physics baselines, then image, text and joint models (stable within a group)
     loaded.sort(key=lambda item: (getattr(item[1], "uses_image", False) + getattr(item[1], "uses_text", False),
