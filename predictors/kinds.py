@@ -7,6 +7,6 @@ PROFILE_NAMES = ("default", "paper")  # predictors.train.PROFILES, in this order
 HEAD_NAMES = ("linear", "covernet")  # predictors.covernet.HEADS, in this order
 PRECISION_NAMES = ("fp32", "bf16", "fp16")  # predictors.train.PRECISIONS, in this order (--precision)
 DECODER_NAMES = ("covernet", "mtp")  # predictors.decoders.DECODERS, in this order (--decoder)
-# MTP's M (--mtp-modes): the devkit's MTP class takes num_modes without a default; its own runs default to 1
-# (nuscenes/prediction/tests/run_mtp.py --num_modes, run_image_generation.py NUM_MODES)
-DEVKIT_MTP_MODES = 1
+# MTP's M (--mtp-modes): the devkit's MTP class takes num_modes without a default and its own runs use 1
+# (nuscenes/prediction/tests/run_mtp.py --num_modes); 10 gives minADE_5 / minADE_10 something to choose from
+MTP_MODES = 10

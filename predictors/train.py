@@ -57,7 +57,7 @@ from predictors.covernet import HEADS, HeadConfig
 from predictors.decoders import DECODERS, seeded_python_random
 from predictors.encoders import ImageEncoderConfig, TextEncoderConfig
 from predictors.kinds import KINDS as TRAINABLE
-from predictors.kinds import DEVKIT_MTP_MODES, PRECISION_NAMES, PROFILE_NAMES
+from predictors.kinds import MTP_MODES, PRECISION_NAMES, PROFILE_NAMES
 from predictors.models import (PROMPT_OF_KIND, CoverNetModel, ModelConfig, load_model, read_config, save_checkpoint,
                                state_tensor)
 from predictors.trajectory_sets import TrajectorySet, select_trajectory_set
@@ -164,7 +164,7 @@ def decoder_modes(train_source: SceneSource | None, decoder: str | None = None, 
                   modes: int | None = None, epsilon: float | None = None,
                   trajectory_set: str | Path | None = None) -> DecoderModes:
     """The decoder's outputs: for covernet (default) the set `select_trajectory_set` gives for `modes` /
-    `epsilon` / `trajectory_set`; for mtp `mtp_modes` trajectories (default DEVKIT_MTP_MODES) and no set.
+    `epsilon` / `trajectory_set`; for mtp `mtp_modes` trajectories (default MTP_MODES) and no set.
     UserError for a set option beside mtp, or `mtp_modes` beside covernet."""
     decoder = decoder or "covernet"
     if decoder not in DECODERS:
@@ -179,7 +179,7 @@ def decoder_modes(train_source: SceneSource | None, decoder: str | None = None, 
     if given:
         raise UserError(f"{' and '.join(given)}: the mtp decoder regresses its trajectories and has no trajectory set "
                         "(its number of modes is --mtp-modes)")
-    num_modes = DEVKIT_MTP_MODES if mtp_modes is None else mtp_modes
+    num_modes = MTP_MODES if mtp_modes is None else mtp_modes
     if num_modes < 1:
         raise UserError(f"--mtp-modes {num_modes}: must be at least 1")
     return DecoderModes(decoder, None, num_modes)

@@ -11,7 +11,7 @@ from datetime import datetime
 from pathlib import Path
 
 from predictors.kinds import KINDS as TRAINABLE
-from predictors.kinds import DECODER_NAMES, DEVKIT_MTP_MODES, HEAD_NAMES, PRECISION_NAMES, PROFILE_NAMES
+from predictors.kinds import DECODER_NAMES, MTP_MODES, HEAD_NAMES, PRECISION_NAMES, PROFILE_NAMES
 from predictors.trajectory_sets import EPSILON_TO_MODES
 from scenarios.embedded.generate import GENERATED_VERSIONS, MINI_VERSION
 from scenarios.embedded.generate import VERSION as GENERATED_VERSION
@@ -59,7 +59,7 @@ def _decoder_options(p: argparse.ArgumentParser, training: bool = False) -> None
                    "set) or mtp (Multiple-Trajectory Prediction: --mtp-modes regressed trajectories and their "
                    "probabilities, trained with the nuScenes devkit's MTPLoss; no trajectory set) (default covernet)")
     p.add_argument("--mtp-modes", type=int, metavar="M", help="with --decoder mtp: the number of regressed trajectories "
-                   f"(default {DEVKIT_MTP_MODES}, the devkit's MTP default)")
+                   f"(default {MTP_MODES}, the largest k of the metrics; the devkit's own MTP runs use 1)")
 
 
 def _closed_loop_options(p: argparse.ArgumentParser) -> None:

@@ -20,7 +20,7 @@ from conftest import tiny_training_profile
 from predictors.covernet import HeadConfig
 from predictors.decoders import DECODERS
 from predictors.encoders import TextEncoderConfig
-from predictors.kinds import DEVKIT_MTP_MODES
+from predictors.kinds import MTP_MODES
 from predictors.models import CoverNetModel, ModelConfig, load_checkpoint, state_tensor
 from simeval.app import zoo
 from simeval.checks import check_predictor
@@ -155,7 +155,7 @@ def test_the_default_folders_of_both_decoders_coexist(small_dataroot, tiny_profi
     mtp = zoo.ensure_trained("text", small_dataroot, VERSION, decoder="mtp", progress=False)
     mtp3 = zoo.ensure_trained("text", small_dataroot, VERSION, decoder="mtp", mtp_modes=3, progress=False)
     assert len({covernet, mtp, mtp3}) == 3 and all(T.is_finished(f) for f in (covernet, mtp, mtp3))
-    assert f"-mtp{DEVKIT_MTP_MODES}-" in mtp.name and "-mtp3-" in mtp3.name
+    assert f"-mtp{MTP_MODES}-" in mtp.name and "-mtp3-" in mtp3.name
     assert load_checkpoint(covernet).config.get("decoder") == "covernet" and load_checkpoint(mtp).config["num_modes"] == 1
     # each loads only as what it is, with one line saying why
     with pytest.raises(UserError, match="mtp decoder, not covernet"):
