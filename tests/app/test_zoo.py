@@ -51,7 +51,7 @@ def test_nuscenes_evaluates_a_predictor_given_by_import_path(plugin, small_datar
     rc = main(["nuscenes", "--model", "my_plugin:make", "--dataroot", str(small_dataroot), "--limit", "6",
                "--out", str(out), "--open-loop-only"])
     assert rc == 0, capsys.readouterr().err
-    row = json.loads((out / "metrics.json").read_text())["models"][0]
+    row = json.loads((out / "metrics.json").read_text())["models"][-1]  # below the physics baselines
     assert row["method"] == "my_plugin:make" and row["modes"] == 2 and row["text"] and not row["image"]
     records = json.loads((out / "submission_my_plugin-make.json").read_text())
     assert len(records) == 6 and all(r["probabilities"] == [0.75, 0.25] for r in records)
