@@ -156,7 +156,7 @@ def test_the_default_folders_of_both_decoders_coexist(small_dataroot, tiny_profi
     mtp3 = zoo.ensure_trained("text", small_dataroot, VERSION, decoder="mtp", mtp_modes=3, progress=False)
     assert len({covernet, mtp, mtp3}) == 3 and all(T.is_finished(f) for f in (covernet, mtp, mtp3))
     assert f"-mtp{MTP_MODES}-" in mtp.name and "-mtp3-" in mtp3.name
-    assert load_checkpoint(covernet).config.get("decoder") == "covernet" and load_checkpoint(mtp).config["num_modes"] == 1
+    assert load_checkpoint(covernet).config.get("decoder") == "covernet" and load_checkpoint(mtp).config["num_modes"] == MTP_MODES
     # each loads only as what it is, with one line saying why
     with pytest.raises(UserError, match="mtp decoder, not covernet"):
         load_checkpoint(mtp, decoder="covernet")
