@@ -9,6 +9,7 @@ from simeval.representations.prompts import (
     bezier_prompt,
     bezier_prompt_from_controls,
     discretized_prompt,
+    nearest_agents,
     prompt_from_lane_points,
     prompt_lanes,
     prompt_stats,
@@ -17,5 +18,5 @@ from simeval.representations.raster import DEFAULT_CONFIG, RasterConfig, agent_c
 
 __all__ = [
     "DEFAULT_CONFIG", "PromptStats", "RasterConfig", "agent_color", "bezier_prompt", "bezier_prompt_from_controls",
-    "discretized_prompt", "lane_colors", "prompt_from_lane_points", "prompt_lanes", "prompt_stats", "rasterize",
+    "discretized_prompt", "lane_colors", "nearest_agents", "prompt_from_lane_points", "prompt_lanes", "prompt_stats", "rasterize",
 ]

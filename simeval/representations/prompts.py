@@ -15,7 +15,8 @@ One deliberate deviation: the figure labels the yaw rate `[2π/s]`, but the valu
 Missing pieces are said in a sentence rather than left as an empty table:
 no past positions ("No past positions: the vehicle has just appeared."), no
 current lane ("No current lane: the vehicle is not on a mapped lane.") and no
-outgoing lane ("No possible outgoing lane."). The figure's title line
+outgoing lane ("No possible outgoing lane."), no other agent when some are asked
+for ("No other agents."). The figure's title line
 "Possible Outgoing Lane Information (...)" appears once, followed by one table
 per outgoing lane, each with its own `x[m] y[m]` header, as in the figure.
 
@@ -23,6 +24,19 @@ A lane of the prompt is one map lane, fitted by its own cubic as in the paper:
 an outgoing lane that joins a lane connector and the lane after it
 (`Lane.pieces`) is written as two lanes, and a piece shared by several outgoing
 lanes (the connector before a fork) is written once (`prompt_lanes`).
+
+The figure names no other agent, so a text-only model is blind to the car
+ahead. `bezier_prompt(scene, neighbours=N)` adds, after the lane sections, the
+N agents nearest to the target (distance of the box centres in the agent
+frame, nearest first, ties in scene order): one block each with its category,
+position, heading (agent frame, counter-clockwise from the x axis: the
+prediction vehicle's own is 1.57) and speed, in the units and rounding above,
+and its past positions like the prediction vehicle's (2 s at 2 Hz, or what
+there is of it; none: "No past positions: the agent has just appeared.").
+`OtherAgent.speed_mps` is 0 when the source has no estimate, which sources
+that measure speed from positions have exactly when there are no past
+positions: an agent with no past and speed 0 is printed "Current Speed:
+unknown". N = 0 is the figure's prompt unchanged.
 """
 from __future__ import annotations
 
@@ -31,8 +45,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from simeval.geometry import LANE_RESOLUTION_M, fit_cubic_bezier, resample_polyline
-from simeval.scene import HISTORY_HZ, Scene, TargetAgent
+from simeval.geometry import LANE_RESOLUTION_M, fit_cubic_bezier, resample_polyline, wrap_angle
+from simeval.scene import HISTORY_HZ, OtherAgent, Scene, TargetAgent
 
 OPENING = (
     "You are an expert self-driving-car model, that can predict the future trajectory for a given vehicle, "
@@ -51,6 +65,11 @@ DISCRETIZED_LANE_NOTE = "(points every 1 meter, as explained above)"
 NO_PAST = "No past positions: the vehicle has just appeared."
 NO_CURRENT_LANE = "No current lane: the vehicle is not on a mapped lane."
 NO_OUTGOING_LANE = "No possible outgoing lane."
+AGENTS_TITLE = ("Other Agents Information (nearest first; heading in radians counter-clockwise from the x axis, "
+                f"the prediction vehicle's is {np.pi / 2:.2f}):")  # the agent frame puts the target's heading at pi/2
+NO_AGENTS = "No other agents."
+NO_AGENT_PAST = "No past positions: the agent has just appeared."
+UNKNOWN_SPEED = "unknown"
 
 
 def _num(value: float) -> str:
@@ -61,6 +80,37 @@ def _num(value: float) -> str:
 
 def _table(points: np.ndarray) -> list[str]:
     return ["x[m]\ty[m]"] + [f"{_num(x)}\t{_num(y)}" for x, y in points]
+
+
+def _past_table(past_xy: np.ndarray, none: str) -> list[str]:
+    """The `Time[s] x[m] y[m]` table of past positions (oldest first; the newest is one step before now), or the
+    sentence `none` without any."""
+    if len(past_xy) == 0:
+        return [none]
+    n = len(past_xy)
+    return ["Time[s]\tx[m]\ty[m]"] + [f"{-(n - i) / HISTORY_HZ:.1f}\t{_num(x)}\t{_num(y)}" for i, (x, y) in enumerate(past_xy)]
+
+
+def nearest_agents(scene: Scene, neighbours: int) -> tuple[OtherAgent, ...]:
+    """The `neighbours` agents of `scene` nearest to the target (box centre distance in the agent frame), nearest
+    first, ties in scene order; all of them when there are fewer."""
+    if isinstance(neighbours, bool) or not isinstance(neighbours, (int, np.integer)) or neighbours < 0:
+        raise ValueError(f"neighbours: expected a number of agents >= 0, got {neighbours!r}")
+    distance = [float(np.hypot(*agent.xy)) for agent in scene.agents]
+    order = sorted(range(len(scene.agents)), key=distance.__getitem__)  # stable: ties keep scene order
+    return tuple(scene.agents[i] for i in order[:neighbours])
+
+
+def _agent_lines(number: int, agent: OtherAgent) -> list[str]:
+    known = len(agent.past_xy) > 0 or agent.speed_mps != 0.0  # see the module docstring
+    speed = f"{_num(agent.speed_mps)}[m/s]" if known else UNKNOWN_SPEED
+    return [f"Other Agent {number}:",
+            f"Category: {agent.category}",
+            f"Current Position (x,y): {_num(agent.xy[0])}[m], {_num(agent.xy[1])}[m]",
+            f"Current Heading: {_num(wrap_angle(agent.yaw_rad))}[rad]",
+            f"Current Speed: {speed}",
+            f"Past (x,y) positions in meters, sampled at {HISTORY_HZ:g} Hertz:",
+            *_past_table(agent.past_xy, NO_AGENT_PAST)]
 
 
 def _check_points(name: str, points, exact: int | None = None) -> np.ndarray:
@@ -74,13 +124,16 @@ def _check_points(name: str, points, exact: int | None = None) -> np.ndarray:
 
 
 def prompt_from_lane_points(target: TargetAgent, current_lane: np.ndarray | None,
-                            outgoing_lanes: Sequence[np.ndarray], discretized: bool = False) -> str:
+                            outgoing_lanes: Sequence[np.ndarray], discretized: bool = False,
+                            agents: Sequence[OtherAgent] | None = None) -> str:
     """The Figure 2 prompt for `target` with lanes given as ready-made point tables.
 
     current_lane:   (P, 2) [m] agent frame -- 4 Bézier control points, or the 1 m lane points
                     when discretized -- or None when the target is on no lane.
     outgoing_lanes: one (P, 2) array per possible outgoing lane.
     discretized:    False for the Bézier wording, True for the discretized-lane wording.
+    agents:         the other agents to describe after the lanes, in this order (`nearest_agents`);
+                    None: no such section (the figure's prompt), () a section saying there are none.
     """
     exact = None if discretized else 4
     lane_note = DISCRETIZED_LANE_NOTE if discretized else BEZIER_LANE_NOTE
@@ -92,14 +145,7 @@ def prompt_from_lane_points(target: TargetAgent, current_lane: np.ndarray | None
              f"Current Acceleration: {_num(target.accel_mps2)}[m/s²]",
              f"Current Yaw rate: {_num(target.yaw_rate_radps)}[rad/s]",
              f"Past (x,y) positions in meters, sampled at {HISTORY_HZ:g} Hertz:"]
-    past = target.past_xy
-    if len(past) == 0:
-        lines.append(NO_PAST)
-    else:
-        lines.append("Time[s]\tx[m]\ty[m]")
-        n = len(past)
-        for i, (x, y) in enumerate(past):  # oldest first; the newest is one step before now
-            lines.append(f"{-(n - i) / HISTORY_HZ:.1f}\t{_num(x)}\t{_num(y)}")
+    lines += _past_table(target.past_xy, NO_PAST)
     lines += ["", f"Current Lane Information {lane_note}:"]
     if current_lane is None:
         lines.append(NO_CURRENT_LANE)
@@ -110,14 +156,22 @@ def prompt_from_lane_points(target: TargetAgent, current_lane: np.ndarray | None
         lines.append(NO_OUTGOING_LANE)
     for i, lane in enumerate(outgoing_lanes):
         lines += _table(_check_points(f"outgoing_lanes[{i}]", lane, exact))
+    if agents is not None:
+        lines += ["", AGENTS_TITLE]
+        if len(agents) == 0:
+            lines.append(NO_AGENTS)
+        for number, agent in enumerate(agents, start=1):
+            lines += _agent_lines(number, agent)
     lines += ["", "Predicted trajectory number:"]
     return "\n".join(lines)
 
 
 def bezier_prompt_from_controls(target: TargetAgent, current_ctrl: np.ndarray | None,
-                                outgoing_ctrls: Sequence[np.ndarray] = ()) -> str:
-    """The Bézier prompt from already fitted control points: current_ctrl (4, 2) or None, outgoing_ctrls [(4, 2)]."""
-    return prompt_from_lane_points(target, current_ctrl, outgoing_ctrls, discretized=False)
+                                outgoing_ctrls: Sequence[np.ndarray] = (),
+                                agents: Sequence[OtherAgent] | None = None) -> str:
+    """The Bézier prompt from already fitted control points: current_ctrl (4, 2) or None, outgoing_ctrls [(4, 2)];
+    `agents` as in `prompt_from_lane_points`."""
+    return prompt_from_lane_points(target, current_ctrl, outgoing_ctrls, discretized=False, agents=agents)
 
 
 def prompt_lanes(scene: Scene) -> tuple[np.ndarray | None, list[np.ndarray]]:
@@ -132,8 +186,9 @@ def prompt_lanes(scene: Scene) -> tuple[np.ndarray | None, list[np.ndarray]]:
     return current, list(outgoing.values())
 
 
-def bezier_prompt(scene: Scene, refine: bool | None = None) -> str:
-    """The paper's Bézier prompt (Figure 2) for `scene`.
+def bezier_prompt(scene: Scene, refine: bool | None = None, neighbours: int = 0) -> str:
+    """The paper's Bézier prompt (Figure 2) for `scene`, with the `neighbours` agents nearest to the target after
+    the lanes (`nearest_agents`; see the module docstring; 0: the figure's prompt).
 
     Each lane of `prompt_lanes` becomes the 4 control points of
     `simeval.geometry.fit_cubic_bezier` (ends fixed, inner two by least squares
@@ -141,10 +196,11 @@ def bezier_prompt(scene: Scene, refine: bool | None = None) -> str:
     misses the lane by more than 10 cm; refine=True optimises every lane, exact
     on lanes that are themselves cubic Béziers, refine=False none).
     """
+    agents = nearest_agents(scene, neighbours) if neighbours else None
     current, outgoing = prompt_lanes(scene)
     fit = (lambda points: fit_cubic_bezier(points, refine=refine))
     return bezier_prompt_from_controls(scene.target, fit(current) if current is not None else None,
-                                       [fit(points) for points in outgoing])
+                                       [fit(points) for points in outgoing], agents=agents)
 
 
 def discretized_prompt(scene: Scene, step_m: float = LANE_RESOLUTION_M) -> str:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import colorsys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from nuscenes.prediction.input_representation.static_layers import color_by_yaw
 from simeval.geometry import bezier_points, fit_cubic_bezier, resample_polyline
 from simeval.representations import (
     PromptStats, RasterConfig, bezier_prompt, bezier_prompt_from_controls, discretized_prompt, lane_colors,
-    prompt_lanes, prompt_stats, rasterize,
+    nearest_agents, prompt_lanes, prompt_stats, rasterize,
 )
 from simeval.scene import Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent
 
@@ -89,6 +90,89 @@ def test_closed_form_fit_is_close_to_the_figure():
     assert text[:head] == GOLDEN[:head]
     ctrl = fit_cubic_bezier(_figure_scene().current_lane.points)
     assert np.abs(ctrl - FIG_CURRENT).max() < 0.5
+
+
+# The Figure 2 prompt with its two nearest agents, written by hand: a truck ahead on the lane with a full 2 s past
+# and a pedestrian to the left seen for 0.5 s; a car farther behind is left out.
+GOLDEN_NEIGHBOURS = GOLDEN.replace("\n\nPredicted trajectory number:", """
+
+Other Agents Information (nearest first; heading in radians counter-clockwise from the x axis, the prediction \
+vehicle's is 1.57):
+Other Agent 1:
+Category: vehicle.truck
+Current Position (x,y): -0.20[m], 12.50[m]
+Current Heading: 1.60[rad]
+Current Speed: 4.00[m/s]
+Past (x,y) positions in meters, sampled at 2 Hertz:
+Time[s]\tx[m]\ty[m]
+-2.0\t-0.10\t4.50
+-1.5\t-0.12\t6.50
+-1.0\t-0.15\t8.50
+-0.5\t-0.18\t10.50
+Other Agent 2:
+Category: human.pedestrian.adult
+Current Position (x,y): -14.00[m], 3.00[m]
+Current Heading: 0.00[rad]
+Current Speed: 1.20[m/s]
+Past (x,y) positions in meters, sampled at 2 Hertz:
+Time[s]\tx[m]\ty[m]
+-0.5\t-14.60\t3.00
+
+Predicted trajectory number:""")
+
+
+def _neighbours_scene() -> Scene:
+    truck = OtherAgent("vehicle.truck", (-0.2, 12.5), 1.6, 8.0, 2.5, speed_mps=4.0, token="truck",
+                       past_xy=[(-0.1, 4.5), (-0.12, 6.5), (-0.15, 8.5), (-0.18, 10.5)], past_yaw_rad=[1.6] * 4)
+    pedestrian = OtherAgent("human.pedestrian.adult", (-14.0, 3.0), -0.004, 0.7, 0.7, speed_mps=1.2, token="ped",
+                            past_xy=[(-14.6, 3.0)], past_yaw_rad=[0.0])
+    car = OtherAgent("vehicle.car", (3.5, -25.0), np.pi / 2, 4.5, 1.9, speed_mps=8.0, token="car")
+    return replace(_figure_scene(), agents=(car, pedestrian, truck))  # scene order is not distance order
+
+
+def test_bezier_prompt_with_two_neighbours_is_golden():
+    assert bezier_prompt(_neighbours_scene(), refine=True, neighbours=2) == GOLDEN_NEIGHBOURS
+
+
+def test_no_neighbours_is_the_figure_prompt():
+    assert bezier_prompt(_neighbours_scene(), refine=True) == bezier_prompt(_neighbours_scene(), refine=True,
+                                                                           neighbours=0) == GOLDEN
+
+
+def test_neighbours_are_the_nearest_first_and_all_when_fewer():
+    scene = _neighbours_scene()
+    assert [a.token for a in nearest_agents(scene, 2)] == ["truck", "ped"]
+    assert [a.token for a in nearest_agents(scene, 10)] == ["truck", "ped", "car"]
+    text = bezier_prompt(scene, refine=True, neighbours=10)
+    assert text.startswith(GOLDEN_NEIGHBOURS.split("\n\nPredicted")[0]) and text.count("Other Agent ") == 3
+    assert "Category: vehicle.car\nCurrent Position (x,y): 3.50[m], -25.00[m]\nCurrent Heading: 1.57[rad]" in text
+
+
+def test_a_new_agent_says_it_has_no_past_and_an_unknown_speed():
+    scene = _neighbours_scene()
+    just_seen = OtherAgent("vehicle.car", (3.0, 2.0), 4.0, 4.5, 1.9, token="new")  # no past, no speed estimate
+    parked = OtherAgent("vehicle.car", (3.0, 9.0), np.pi / 2, 4.5, 1.9, token="parked", past_xy=[(3.0, 9.0)],
+                        past_yaw_rad=[np.pi / 2])
+    moving = OtherAgent("vehicle.car", (-3.0, 9.5), np.pi / 2, 4.5, 1.9, speed_mps=7.0, token="moving")
+    text = bezier_prompt(replace(scene, agents=(just_seen, parked, moving)), neighbours=3)
+    first, second, third = text.split("Other Agent ")[1:]
+    assert "Current Heading: -2.28[rad]\nCurrent Speed: unknown\n" in first  # 4.0 rad wraps to (-pi, pi]
+    assert first.endswith("sampled at 2 Hertz:\nNo past positions: the agent has just appeared.\n")
+    assert "Current Speed: 0.00[m/s]" in second and "-0.5\t3.00\t9.00" in second  # standing still, and seen
+    assert "Current Speed: 7.00[m/s]" in third and "No past positions: the agent has just appeared." in third
+
+
+def test_neighbours_without_agents_say_so():
+    text = bezier_prompt(_figure_scene(), refine=True, neighbours=5)
+    title = ("Other Agents Information (nearest first; heading in radians counter-clockwise from the x axis, the "
+             "prediction vehicle's is 1.57):")
+    assert text == GOLDEN.replace("\n\nPredicted", f"\n\n{title}\nNo other agents.\n\nPredicted")
+
+
+@pytest.mark.parametrize("neighbours", [-1, 2.0, True, "5"])
+def test_bad_neighbour_counts_are_rejected(neighbours):
+    with pytest.raises(ValueError, match="neighbours: expected a number of agents >= 0, got"):
+        bezier_prompt(_figure_scene(), neighbours=neighbours)
 
 
 def test_several_outgoing_lanes_get_one_table_each():
