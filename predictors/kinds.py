@@ -1,8 +1,28 @@
 """The trainable CoverNet model kinds and the prompt each reads (torch-free, so the CLI can list them quickly)."""
 from __future__ import annotations
 
-KINDS = ("image", "text", "text-discrete", "joint")  # the models `simeval train` trains
-PROMPT_OF_KIND = {"text": "bezier", "text-discrete": "discretized"}  # joint reads Bézier prompts too
+KINDS = ("image", "text", "text-discrete", "joint", "text-agents", "joint-agents")  # the models `simeval train` trains
+PROMPT_OF_KIND = {"text": "bezier", "text-discrete": "discretized", "joint": "bezier",
+                  "text-agents": "bezier-agents", "joint-agents": "bezier-agents"}  # predictors.encoders.PROMPT_TYPES
+# the kinds whose prompt lists the nearest other agents, and the kind each is otherwise (network, training settings)
+AGENTS_KINDS = {"text-agents": "text", "joint-agents": "joint"}
+AGENTS_PROMPT_NEIGHBOURS = 5  # [agents] the nearest other agents a "bezier-agents" prompt lists
+JOINT_TEXT_PART = {"joint": "text", "joint-agents": "text-agents"}  # a joint kind freezes an image model and this kind
 PROFILE_NAMES = ("default", "paper")  # predictors.train.PROFILES, in this order
 HEAD_NAMES = ("linear", "covernet")  # predictors.covernet.HEADS, in this order
 PRECISION_NAMES = ("fp32", "bf16", "fp16")  # predictors.train.PRECISIONS, in this order (--precision)
+
+
+def base_kind(kind: str) -> str:
+    """The kind `kind` is apart from its prompt: "text" for "text-agents", "joint" for "joint-agents", else itself."""
+    return AGENTS_KINDS.get(kind, kind)
+
+
+def is_joint(kind: str) -> bool:
+    """True for the kinds that blend a frozen image and a frozen text encoder."""
+    return base_kind(kind) == "joint"
+
+
+def uses_image(kind: str) -> bool:
+    """True for the kinds that read the raster."""
+    return kind == "image" or is_joint(kind)

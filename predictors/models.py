@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -24,7 +25,7 @@ from torch import nn
 
 from predictors.cache import digest, feature_cache, inputs_code_digest, scene_digest
 from predictors.covernet import ClassifierLayout, HeadConfig, build_head, covernet_loss
-from predictors.kinds import KINDS, PROMPT_OF_KIND
+from predictors.kinds import AGENTS_PROMPT_NEIGHBOURS, KINDS, PROMPT_OF_KIND, is_joint, uses_image
 from predictors.trajectory_sets import TrajectorySet, set_label
 from predictors.encoders import ImageEncoder, ImageEncoderConfig, TextEncoder, TextEncoderConfig, module_digest
 from simeval.errors import UserError
@@ -39,7 +40,7 @@ FORMAT = "simeval-covernet-1"
 class ModelConfig:
     """Everything needed to rebuild a trained model (the joint model nests the image and text sub-configs)."""
 
-    model: str  # "image", "text", "text-discrete" or "joint"
+    model: str  # one of predictors.kinds.KINDS: "image", "text", "text-discrete", "joint", "text-agents", ...
     num_modes: int  # size K of the trajectory set
     trajectory_set_sha: str  # TrajectorySet.sha of the set the head classifies over
     epsilon_m: float | None = None  # [m] cover tolerance of the set (None when unknown)
@@ -54,13 +55,13 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.model not in KINDS:
             raise ValueError(f"ModelConfig.model: expected one of {KINDS}, got {self.model!r}")
-        if self.model in ("image", "joint") and self.image is None:
+        if uses_image(self.model) and self.image is None:
             raise ValueError(f"ModelConfig: model {self.model!r} needs an image encoder config")
         if self.model != "image" and self.text is None:
             raise ValueError(f"ModelConfig: model {self.model!r} needs a text encoder config")
         if self.model in PROMPT_OF_KIND and self.text.prompt != PROMPT_OF_KIND[self.model]:
             raise ValueError(f"ModelConfig: model {self.model!r} uses {PROMPT_OF_KIND[self.model]} prompts, got {self.text.prompt!r}")
-        if self.model == "joint" and self.blend_dim <= 0:
+        if is_joint(self.model) and self.blend_dim <= 0:
             raise ValueError(f"ModelConfig.blend_dim: the joint model needs a positive width, got {self.blend_dim!r}")
 
     @property
@@ -99,7 +100,7 @@ class CoverNetModel(nn.Module):
         self.register_buffer("trajectory_set", traj)  # (K, 12, 2)
         self.image = ImageEncoder(config.image, pretrained) if config.image is not None else None
         self.text = TextEncoder(config.text, pretrained) if config.text is not None else None
-        if config.model == "joint":
+        if is_joint(config.model):
             self.image.requires_grad_(False)
             self.text.requires_grad_(False)
             self.blend = nn.Sequential(nn.Linear(self.image.dim + self.text.dim, config.blend_dim), nn.ReLU())
@@ -137,7 +138,7 @@ class CoverNetModel(nn.Module):
 
     def train(self, mode: bool = True) -> "CoverNetModel":
         super().train(mode)
-        if self.config.model == "joint":  # the fine-tuned encoders stay frozen, in eval mode
+        if is_joint(self.config.model):  # the fine-tuned encoders stay frozen, in eval mode
             self.image.eval()
             self.text.eval()
         return self
@@ -146,7 +147,7 @@ class CoverNetModel(nn.Module):
 
     def frozen_identity(self) -> str | None:
         """Identity of this model's the frozen part for the feature cache (None when the frozen part is not worth caching)."""
-        if self.config.model == "joint":
+        if is_joint(self.config.model):
             if self._identity is None:
                 self._identity = f"joint|{module_digest(self.image)}|{module_digest(self.text)}|{self.config.text.prompt}"
             return self._identity
@@ -159,16 +160,16 @@ class CoverNetModel(nn.Module):
         ident = self.frozen_identity() if use_cache else None
         if kind == "image":  # the image encoder caches its own frozen layers
             return _image_frozen_features(self.image, scenes, use_cache, cache_root)
-        if kind == "joint":
+        if is_joint(kind):
             if ident is None:
                 return self._joint_frozen_features(scenes, use_cache, cache_root)
             keys = [digest(ident, scene_digest(s), inputs_code_digest()) for s in scenes]
             return feature_cache(ident, cache_root).fetch(keys, lambda idx: self._joint_frozen_features([scenes[i] for i in idx], use_cache, cache_root))
-        return _text_frozen_features(self.text, [_prompt_fn(self.config.text.prompt)(s) for s in scenes], use_cache, cache_root)
+        return _text_frozen_features(self.text, [prompt_function(self.config.text.prompt)(s) for s in scenes], use_cache, cache_root)
 
     def _joint_frozen_features(self, scenes: Sequence[Scene], use_cache: bool, cache_root: Path | None) -> list[torch.Tensor]:
         img_feats = _image_frozen_features(self.image, scenes, use_cache, cache_root)
-        prompt_fn = _prompt_fn(self.config.text.prompt)
+        prompt_fn = prompt_function(self.config.text.prompt)
         txt_feats = _text_frozen_features(self.text, [prompt_fn(s) for s in scenes], use_cache, cache_root)
         out = []
         with torch.inference_mode():
@@ -185,7 +186,7 @@ class CoverNetModel(nn.Module):
         kind = self.config.model
         if kind == "image":
             return self.image.embed_features(features)
-        if kind == "joint":
+        if is_joint(kind):
             return self.blend(torch.stack(list(features)).to(self.trajectory_set.device).float())
         return self.text.embed_features(features)
 
@@ -198,9 +199,12 @@ class CoverNetModel(nn.Module):
         return logits, loss
 
 
-def _prompt_fn(prompt: str) -> Callable[[Scene], str]:
+def prompt_function(prompt: str) -> Callable[[Scene], str]:
+    """Scene -> the text of a `prompt` type (predictors.encoders.PROMPT_TYPES), what a text encoder of it reads."""
     from simeval import representations
 
+    if prompt == "bezier-agents":
+        return partial(representations.bezier_prompt, neighbours=AGENTS_PROMPT_NEIGHBOURS)
     return representations.bezier_prompt if prompt == "bezier" else representations.discretized_prompt
 
 
@@ -375,9 +379,9 @@ class CoverNetPredictor(Predictor):
         self.checkpoint = checkpoint
         self.trajectory_set = model.trajectory_set.cpu().numpy().astype(np.float64)
         self.trajectory_set_label = trajectory_set_label(config)
-        self.uses_image = config["model"] in ("image", "joint")
+        self.uses_image = uses_image(config["model"])
         self.uses_text = config["model"] != "image"
-        self.prompt = (config.get("text") or {}).get("prompt")  # "bezier", "discretized" or None
+        self.prompt = (config.get("text") or {}).get("prompt")  # a predictors.encoders.PROMPT_TYPES or None
         speeds = (config.get("data") or {}).get("future_speed_mps_p1_p99")
         self.training_speed_range_mps = tuple(speeds) if speeds else None
 

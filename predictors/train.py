@@ -53,7 +53,8 @@ from predictors.cache import code_digest
 from predictors.covernet import HEADS, HeadConfig
 from predictors.encoders import ImageEncoderConfig, TextEncoderConfig
 from predictors.kinds import KINDS as TRAINABLE
-from predictors.kinds import PRECISION_NAMES, PROFILE_NAMES
+from predictors.kinds import (AGENTS_KINDS, AGENTS_PROMPT_NEIGHBOURS, JOINT_TEXT_PART, PRECISION_NAMES, PROFILE_NAMES,
+                              base_kind, is_joint, uses_image)
 from predictors.models import (PROMPT_OF_KIND, CoverNetModel, ModelConfig, load_model, read_config, save_checkpoint,
                                state_tensor)
 from predictors.trajectory_sets import TrajectorySet, select_trajectory_set
@@ -482,9 +483,9 @@ def _model_config(kind: str, profile: Profile, head: HeadConfig, num_modes: int,
     text = replace(profile.text, model=text_model) if text_model else profile.text
     text = replace(text, prompt=PROMPT_OF_KIND.get(kind, "bezier"))
     return ModelConfig(model=kind, num_modes=num_modes, trajectory_set_sha=trajectory_set_sha, epsilon_m=epsilon_m,
-                       image=image if kind in ("image", "joint") else None,
+                       image=image if uses_image(kind) else None,
                        text=text if kind != "image" else None,
-                       head=head, blend_dim=profile.blend_dim if kind == "joint" else 0,
+                       head=head, blend_dim=profile.blend_dim if is_joint(kind) else 0,
                        profile=profile.name, data_fingerprint=fingerprint)
 
 
@@ -505,19 +506,22 @@ def default_folder(kind: str, profile: str, tset_sha: str, fingerprint: str, ove
 
 def _settings_digest(kind: str, profile: Profile) -> str:
     """Hash of the profile settings that shape a `kind` model (joint: its parts' too), 6 hex digits."""
-    parts = ("image", "text", "joint") if kind == "joint" else (kind,)
+    base = base_kind(kind)  # a *-agents kind trains like the kind it extends; its name keeps its folders apart
+    parts = ("image", "text", "joint") if base == "joint" else (base,)
     # a covernet head hashes as before heads had kinds, so the checkpoints trained then keep their folders
     head = {k: v for k, v in asdict(profile.head).items() if (k, v) != ("kind", "covernet")}
     relevant = {"head": head, "train": {p: asdict(profile.train[p]) for p in parts if p in profile.train}}
-    if kind in ("image", "joint"):
+    if uses_image(kind):
         relevant["image"] = asdict(profile.image)
     if kind != "image":
         relevant["text"] = asdict(profile.text)
-    if kind == "joint":
+    if is_joint(kind):
         relevant["blend_dim"] = profile.blend_dim
+    if kind in AGENTS_KINDS:
+        relevant["neighbours"] = AGENTS_PROMPT_NEIGHBOURS
     # the code that turns Scenes into the model's inputs: a changed prompt or raster must not reuse a model
     # trained on the old one
-    relevant["inputs"] = [code_digest(m) for m in _INPUT_MODULES[kind]]
+    relevant["inputs"] = [code_digest(m) for m in _INPUT_MODULES[base]]
     return sha256_hex(json.dumps(relevant, sort_keys=True, default=str), length=6)
 
 
@@ -564,14 +568,15 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
     prof = get_profile(profile)
     head_cfg = head_of(prof, head)
     device = resolve_device(device, precision)
-    tcfg = prof.train[model]
+    tcfg = prof.train[base_kind(model)]
     overrides = {k: v for k, v in dict(epochs=epochs, batch_size=batch_size, max_train=max_train, max_val=max_val).items()
                  if v is not None}
     tcfg = replace(tcfg, **overrides)
     if tcfg.epochs < 1 or tcfg.batch_size < 1:
         raise UserError(f"--epochs and --batch-size must be positive, got {tcfg.epochs} and {tcfg.batch_size}")
-    if model == "joint" and not parts:
-        raise UserError("training joint needs the checkpoint folders of its trained image and text parts")
+    if is_joint(model) and not parts:
+        raise UserError(f"training {model} needs the checkpoint folders of its trained image and "
+                        f"{JOINT_TEXT_PART[model]} parts")
     accelerator = _accelerator(device, precision)
     if accelerator is not None and device == "cuda":
         device = str(accelerator.device)  # cuda:<local rank>
@@ -601,7 +606,7 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
     _barrier(accelerator)  # every process has read the folder's state before the main one writes there
 
     t_start = time.perf_counter()
-    if model == "joint":
+    if is_joint(model):
         mdl, cfg = _joint_model(cfg, tset, parts)
     else:
         mdl = CoverNetModel(cfg, tset.trajectories)
@@ -667,8 +672,9 @@ def _check_same(folder: Path, cfg: ModelConfig, tcfg: TrainConfig) -> None:
 
 def _joint_model(cfg: ModelConfig, tset: TrajectorySet, parts: dict[str, Path]) -> tuple[CoverNetModel, ModelConfig]:
     """The joint model built on its trained image and text parts (checkpoint folders), encoders frozen."""
-    part_models = {part: load_model(parts[part], device="cpu", model=part, trajectory_set=tset)[0]
-                   for part in ("image", "text")}
+    part_kinds = {"image": "image", "text": JOINT_TEXT_PART[cfg.model]}
+    part_models = {part: load_model(parts[part], device="cpu", model=kind, trajectory_set=tset)[0]
+                   for part, kind in part_kinds.items()}
     cfg = replace(cfg, image=part_models["image"].config.image, text=part_models["text"].config.text,
                   parts={p: f"{Path(f).name}@{_weights_digest(f)}" for p, f in parts.items()})
     model = CoverNetModel(cfg, tset.trajectories)

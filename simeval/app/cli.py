@@ -11,7 +11,7 @@ from datetime import datetime
 from pathlib import Path
 
 from predictors.kinds import KINDS as TRAINABLE
-from predictors.kinds import HEAD_NAMES, PRECISION_NAMES, PROFILE_NAMES
+from predictors.kinds import AGENTS_PROMPT_NEIGHBOURS, HEAD_NAMES, PRECISION_NAMES, PROFILE_NAMES
 from predictors.trajectory_sets import EPSILON_TO_MODES
 from scenarios.embedded.generate import GENERATED_VERSIONS, MINI_VERSION
 from scenarios.embedded.generate import VERSION as GENERATED_VERSION
@@ -159,12 +159,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"episode length, cut to the ego's remaining log (default {EPISODE_S:g})")
     _closed_loop_options(p)
 
-    p = sub.add_parser("train", help="train an image, text, text-discrete or joint predictor",
+    p = sub.add_parser("train", help="train an image, text, text-discrete, joint, text-agents or joint-agents predictor",
                        description="Train a CoverNet-style predictor on a nuScenes(-format) training split (train; on "
                        "v1.0-mini mini_train less a held-out share of its scenes) and keep the epoch of least loss on the "
                        "selection split (train_val; on v1.0-mini that held-out share) as safetensors plus a JSON config; "
                        "`simeval nuscenes` reports on a third split (val, mini_val).")
-    p.add_argument("--model", required=True, choices=TRAINABLE, help="model to train")
+    p.add_argument("--model", required=True, choices=TRAINABLE, help="model to train (text-agents, joint-agents: "
+                   f"text, joint reading the Bézier prompt that lists the {AGENTS_PROMPT_NEIGHBOURS} nearest other agents)")
     _dataset_options(p)
     p.add_argument("--profile", default="default", choices=PROFILE_NAMES, help="default: sized for a 2-core CPU; paper: the paper's settings (GPU)")
     p.add_argument("--head", choices=HEAD_NAMES, help="head over the trajectory set; linear: the encoder's Hugging "
@@ -212,7 +213,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"simulate logs in N processes, same bytes as serial (default {DEFAULT_WORKERS}: the CPU cores, at most 4)")
     s = dsub.add_parser("stats", help="scenes and samples per split, prompt token lengths, Bézier fit error",
                         description="Dataset statistics: scenes and samples per split, Bézier vs discretized prompt token lengths "
-                        "(the paper's 352 vs 804 tokens), Bézier fit error, speed distribution of the futures.")
+                        "(the paper's 352 vs 804 tokens), the Bézier prompt's also with its N nearest agents listed "
+                        "(rows bezier+N-agents: what text-agents reads), Bézier fit error, speed distribution of the futures.")
     _dataset_options(s)
     s.add_argument("--split", choices=SPLITS, help="challenge split to analyse (default val; mini_val on v1.0-mini)")
     s.add_argument("--limit", type=int, metavar="N", help="analyse N tokens spread evenly over the split (default all)")

@@ -3,14 +3,15 @@
 This is the one place that opens datasets for training and turns "the default `joint`" into a checkpoint:
 `load_predictor` is what every command calls; `ensure_trained` returns the cached default checkpoint of a
 trainable model (training it, and for joint its image and text parts, on first use); `train_model` is
-`simeval train`. The built-in trained predictors are the factories `image`, `text`, `text_discrete` and
-`joint` below, registered as entry points of `simeval.predictors` in pyproject.toml.
+`simeval train`. The built-in trained predictors are the factories `image`, `text`, `text_discrete`, `joint`,
+`text_agents` and `joint_agents` below, registered as entry points of `simeval.predictors` in pyproject.toml.
 """
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
 
+from predictors.kinds import JOINT_TEXT_PART
 from predictors.kinds import KINDS as TRAINABLE
 from predictors.models import CoverNetPredictor, load_checkpoint
 from predictors.train import (data_fingerprint, default_folder, folder_overrides, get_profile, is_finished,
@@ -74,18 +75,20 @@ def ensure_trained(model: str, dataroot: str | None = None, version: str | None 
 
 
 def train_model(model: str, dataroot: str | None = None, version: str | None = None, **options: Any) -> Path:
-    """`predictors.train.train` on the training and selection splits of a dataroot (`training_sources`); joint's
-    parts are trained first if missing, for the same trajectory set.
+    """`predictors.train.train` on the training and selection splits of a dataroot (`training_sources`); a joint
+    kind's parts (image, and its text kind: text, or text-agents for joint-agents) are trained first if missing,
+    for the same trajectory set.
 
     `options` are those of `predictors.train.train` (profile, modes, epsilon, trajectory_set, head, epochs, ...);
     joint's parts are trained with the same head (its encoders are theirs, fine-tuned under it).
     """
     parts = None
-    if model == "joint":
+    if model in JOINT_TEXT_PART:
         part_options = {k: options.get(k) for k in ("profile", "device", "progress", "seed", "modes", "epsilon",
                                                     "trajectory_set", "head", "precision") if options.get(k) is not None}
         parts = {"image": ensure_trained("image", dataroot, version, image_model=options.get("image_model"), **part_options),
-                 "text": ensure_trained("text", dataroot, version, text_model=options.get("text_model"), **part_options)}
+                 "text": ensure_trained(JOINT_TEXT_PART[model], dataroot, version, text_model=options.get("text_model"),
+                                        **part_options)}
     return train(model, *training_sources(dataroot, version), parts=parts, **options)
 
 
@@ -187,3 +190,5 @@ image = _trained("image")
 text = _trained("text")
 text_discrete = _trained("text-discrete")
 joint = _trained("joint")
+text_agents = _trained("text-agents")
+joint_agents = _trained("joint-agents")

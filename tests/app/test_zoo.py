@@ -3,10 +3,18 @@ from __future__ import annotations
 
 import json
 import textwrap
+import tomllib
+from dataclasses import replace
+from pathlib import Path
 
+import numpy as np
 import pytest
 
+import predictors.train as T
 import simeval.predictor as registry
+from conftest import VERSION, tiny_training_profile
+from predictors.kinds import KINDS, JOINT_TEXT_PART
+from predictors.models import read_config
 from simeval.app import zoo
 from simeval.app.cli import build_parser, main
 from simeval.errors import UserError
@@ -95,3 +103,40 @@ def test_bad_names_and_checkpoints_are_one_line_user_errors(plugin, tmp_path):
 def test_register_refuses_a_duplicate_name():
     with pytest.raises(ValueError, match="registered twice"):
         registry.register("cv", lambda: None)
+
+
+def test_every_trained_kind_is_an_entry_point_of_its_zoo_factory():
+    toml = tomllib.loads((Path(__file__).parents[2] / "pyproject.toml").read_text())
+    registered = toml["project"]["entry-points"]["simeval.predictors"]
+    for kind in KINDS:
+        assert registered[kind] == f"simeval.app.zoo:{kind.replace('-', '_')}"
+        assert getattr(zoo, kind.replace("-", "_")).__name__ == kind.replace("-", "_")
+    assert {"text-agents", "joint-agents"} <= set(registry.names())  # installed: the metadata is pyproject's
+
+
+def _moved_neighbour(scene):
+    """`scene` with its nearest other agent 3 m further to the left (the raster and the agents prompt see it)."""
+    nearest = min(range(len(scene.agents)), key=lambda i: float(np.hypot(*scene.agents[i].xy)))
+    agents = list(scene.agents)
+    agents[nearest] = replace(agents[nearest], xy=agents[nearest].xy + (-3.0, 0.0))
+    return replace(scene, agents=tuple(agents))
+
+
+def test_agents_models_train_on_first_use_and_see_the_neighbours(small_dataroot, val_source, monkeypatch):
+    monkeypatch.setitem(T.PROFILES, "default", tiny_training_profile(epochs=1, max_train=8, max_val=8))
+    load = {kind: zoo.load_predictor(kind, dataroot=str(small_dataroot), version=VERSION)
+            for kind in ("text", "text-agents", "joint-agents")}
+    folders = {kind: p.checkpoint for kind, p in load.items()}
+    assert len(set(folders.values())) == 3 and folders["text-agents"].name.startswith("text-agents-")
+    assert (load["text-agents"].name, load["text-agents"].prompt, load["joint-agents"].prompt) == \
+        ("text-agents", "bezier-agents", "bezier-agents")
+    assert load["joint-agents"].uses_image and load["joint-agents"].uses_text
+    joint = read_config(folders["joint-agents"])
+    assert JOINT_TEXT_PART["joint-agents"] == "text-agents"
+    assert joint["parts"]["text"].startswith(folders["text-agents"].name + "@")  # its text part lists agents too
+    scene = next(s for s in (val_source.scene(t) for t in val_source.tokens) if s.agents)
+    moved = _moved_neighbour(scene)
+    def probs(kind, s):
+        return load[kind].predict([s])[0].probabilities
+    np.testing.assert_array_equal(probs("text", scene), probs("text", moved))  # the figure's prompt is blind to it
+    assert np.abs(probs("text-agents", scene) - probs("text-agents", moved)).max() > 0

@@ -17,13 +17,20 @@ from simeval.app.outputs import writable_folder
 from simeval.errors import UserError
 from simeval.geometry import bezier_fit_error, fit_cubic_bezier
 from simeval.report import format_table
-from simeval.representations import bezier_prompt, discretized_prompt, prompt_lanes, prompt_stats
+from simeval.representations import (bezier_prompt_from_controls, discretized_prompt, nearest_agents, prompt_lanes,
+                                     prompt_stats)
 from simeval.scene import FUTURE_S
 from simeval.textmodel import minilm_path
 
 SPEED_BINS_MPS = (0.0, 0.5, 2.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0, np.inf)  # [m/s] future mean-speed histogram
 DISTILBERT = "distilbert-base-uncased"
 PROMPT_CONTEXT_TOKENS = 512  # [tokens] the encoders' context length: longer prompts are truncated
+STATS_NEIGHBOURS = (3, 5, 10)  # [agents] the Bézier prompt's lengths are also reported with this many neighbours
+
+
+def neighbours_prompt_name(neighbours: int) -> str:
+    """The stats' name of the Bézier prompt with `neighbours` nearest agents ("bezier" without any)."""
+    return f"bezier+{neighbours}-agents" if neighbours else "bezier"
 
 
 def run(args) -> int:
@@ -124,22 +131,30 @@ def _stats(args) -> int:
 
 def dataset_stats(source, split: str, tokens: list[str]) -> dict:
     """The statistics `simeval data stats` prints, JSON-ready: the split counts, prompt token lengths per
-    tokenizer and prompt kind, the Bézier fit error of the prompt lanes and the speed histogram of the futures
-    over `tokens` of `split` (None where no scene has a lane or a future)."""
-    bez, disc, errors, speeds = [], [], [], []
+    tokenizer and prompt kind (the Bézier prompt also with STATS_NEIGHBOURS nearest agents: `neighbours_prompt_name`),
+    the Bézier fit error of the prompt lanes and the speed histogram of the futures over `tokens` of `split` (None
+    where no scene has a lane or a future)."""
+    counts = (0, *STATS_NEIGHBOURS)
+    bez: dict[int, list[str]] = {n: [] for n in counts}
+    disc, errors, speeds = [], [], []
     for tok in tqdm(tokens, desc=f"scenes {split}", unit="scene", leave=False):
         scene = source.scene(tok)
-        bez.append(bezier_prompt(scene))
-        disc.append(discretized_prompt(scene))
         current, outgoing = prompt_lanes(scene)  # the lanes the prompt fits, one cubic each
-        for points in ([current] if current is not None else []) + outgoing:
-            errors.append(bezier_fit_error(points, fit_cubic_bezier(points)))
+        current_ctrl = fit_cubic_bezier(current) if current is not None else None
+        outgoing_ctrls = [fit_cubic_bezier(points) for points in outgoing]
+        for n in counts:  # bezier_prompt(scene, neighbours=n), the lanes fitted once
+            bez[n].append(bezier_prompt_from_controls(scene.target, current_ctrl, outgoing_ctrls,
+                                                      agents=nearest_agents(scene, n) if n else None))
+        disc.append(discretized_prompt(scene))
+        lanes = ([(current, current_ctrl)] if current is not None else []) + list(zip(outgoing, outgoing_ctrls))
+        errors += [bezier_fit_error(points, ctrl) for points, ctrl in lanes]
         if scene.future_xy is not None:
             path = np.vstack([[0.0, 0.0], scene.future_xy])
             speeds.append(float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum() / FUTURE_S))
     prompt_tokens: dict[str, dict] = {}
     for name, tokenizer in _tokenizers():
-        for kind, prompts in (("bezier", bez), ("discretized", disc)):
+        kinds = [(neighbours_prompt_name(n), bez[n]) for n in counts] + [("discretized", disc)]
+        for kind, prompts in kinds:
             st = prompt_stats(prompts, tokenizer, max_length=PROMPT_CONTEXT_TOKENS)
             prompt_tokens.setdefault(name, {})[kind] = {"mean": st.mean_tokens, "median": st.median_tokens,
                                                         "max": st.max_tokens, "truncated_share": st.truncated_fraction}

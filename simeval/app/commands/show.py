@@ -13,7 +13,8 @@ from simeval.app.outputs import writable_folder
 from simeval.app.zoo import load_predictor, open_source
 from simeval.errors import UserError
 from simeval.storage import replacing
-from simeval.representations import DEFAULT_CONFIG, bezier_prompt, discretized_prompt, rasterize
+from predictors.models import prompt_function
+from simeval.representations import DEFAULT_CONFIG, bezier_prompt, rasterize
 
 FIGURE_SIZE_IN = (16.0, 8.0)  # [inch] raster panel left, prompt panel right
 FIGURE_DPI = 100  # -> a 1600 x 800 px PNG
@@ -112,7 +113,8 @@ def run(args) -> int:
     predictor = load_predictor(args.model, args.checkpoint, dataroot=args.dataroot, version=args.version,
                                device=args.device, trajectory_set=args.trajectory_set)
     prediction = predictor.predict([scene])[0]
-    prompt = discretized_prompt(scene) if getattr(predictor, "prompt", None) == "discretized" else bezier_prompt(scene)
+    prompt_type = getattr(predictor, "prompt", None)  # the prompt a text model reads; the figure's for the others
+    prompt = prompt_function(prompt_type)(scene) if prompt_type else bezier_prompt(scene)
     raster = rasterize(scene)
     path = render_sample(raster, scene, prediction, prompt, args.out,
                          title=f"{args.model} on {split} {token} ({scene.target.category}, {scene.target.speed_mps:.1f} m/s)")

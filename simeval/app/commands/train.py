@@ -1,4 +1,4 @@
-"""`simeval train`: train an image, text, text-discrete or joint CoverNet predictor and keep the best checkpoint.
+"""`simeval train`: train a CoverNet predictor of a kind of predictors.kinds.KINDS and keep the best checkpoint.
 
 The splits come with the dataroot's version (scenarios.nuscenes.VersionSplits): trained on train and selected on
 train_val, or on v1.0-mini trained on mini_train less a held-out share of its scenes and selected on that share;
