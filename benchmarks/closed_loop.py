@@ -85,12 +85,13 @@ def per_step_costs(env_name: str, steps: int, model: str | None, replan_every: i
 
 def episodes_per_minute(env_name: str, episodes: int, workers: int, policy: str) -> float:
     from simeval.app.episodes import EpisodeSpec
+    from simeval.app.executors import ProcessExecutor
     from simeval.app.runs import run_episodes
 
     specs = [EpisodeSpec(policy, env=env_name, seed=s) for s in range(episodes)]
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        rows = run_episodes(specs, Path(tmp) / "episodes.jsonl", workers=workers, progress=False)
+        rows = run_episodes(specs, Path(tmp) / "episodes.jsonl", ProcessExecutor(workers), progress=False)
         wall = time.perf_counter() - t0
     errors = [r for r in rows if r.get("error")]
     if errors:

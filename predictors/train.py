@@ -31,7 +31,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 import torch
@@ -168,21 +168,46 @@ class Samples:
     future: torch.Tensor
 
 
-def collect(model: CoverNetModel, source, tokens: Sequence[str], desc: str, progress: bool = True, chunk: int = 128) -> Samples:
-    """Build scenes and frozen-part features (cached when frozen) for `tokens`, with a progress bar."""
+@dataclass(frozen=True)
+class ChunkFeatures:
+    """Scenes and frozen-part features of a chunk of tokens: what `collect` maps over the chunks (picklable, so a
+    worker process or a Ray actor can run it; the source reopens there from its dataroot)."""
+
+    model: CoverNetModel
+    source: Any
+
+    def __call__(self, tokens: Sequence[str]) -> tuple[list[str], list[torch.Tensor], torch.Tensor | None, torch.Tensor | None]:
+        """(kept tokens, their features, states (N, 3), futures (N, 12, 2) [m]) of the tokens with a full future."""
+        scenes = [sc for sc in _scenes(self.source, tokens) if sc.future_xy is not None]
+        if not scenes:
+            return [], [], None, None
+        futures = torch.from_numpy(np.stack([sc.future_xy for sc in scenes]).astype(np.float32))  # (N, 12, 2)
+        return [sc.token for sc in scenes], list(self.model.frozen_features(scenes)), state_tensor(scenes), futures
+
+
+MapChunks = Callable[[Callable[[Sequence[str]], Any], list[Sequence[str]]], Iterable[Any]]
+
+
+def collect(model: CoverNetModel, source, tokens: Sequence[str], desc: str, progress: bool = True, chunk: int = 128,
+            map_chunks: MapChunks | None = None) -> Samples:
+    """Build scenes and frozen-part features (cached when frozen) for `tokens`, with a progress bar.
+
+    map_chunks(fn, chunks): fn of each chunk of `chunk` tokens, yielded in chunk order (default: the built-in
+    `map`, in this process); the shell hands in its executors' so the chunks run in worker processes or on Ray.
+    """
     from tqdm.auto import tqdm
 
     feats: list[torch.Tensor] = []
     states, futures, kept = [], [], []
+    chunks = [tokens[s:s + chunk] for s in range(0, len(tokens), chunk)]
     bar = tqdm(total=len(tokens), desc=desc, unit="sample", disable=not progress, leave=False)
-    for s in range(0, len(tokens), chunk):
-        scenes = [sc for sc in _scenes(source, tokens[s:s + chunk]) if sc.future_xy is not None]
-        if scenes:
-            feats.extend(model.frozen_features(scenes))
-            states.append(state_tensor(scenes))
-            futures.append(torch.from_numpy(np.stack([sc.future_xy for sc in scenes]).astype(np.float32)))
-            kept.extend(sc.token for sc in scenes)
-        bar.update(min(chunk, len(tokens) - s))
+    for part, (kept_tokens, part_feats, part_states, part_futures) in zip(chunks, (map_chunks or map)(ChunkFeatures(model, source), chunks)):
+        if kept_tokens:
+            feats.extend(part_feats)
+            states.append(part_states)
+            futures.append(part_futures)
+            kept.extend(kept_tokens)
+        bar.update(len(part))
     bar.close()
     if not kept:
         raise UserError(f"{desc}: no sample with a full 6 s future")
@@ -383,7 +408,7 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
           batch_size: int | None = None, device: str = "cpu", out: str | Path | None = None, resume: bool = False,
           seed: int = 0, image_model: str | None = None, text_model: str | None = None, max_train: int | None = None,
           max_val: int | None = None, trajectory_set: str | Path | None = None, head: str | None = None,
-          parts: dict[str, Path] | None = None, progress: bool = True) -> Path:
+          parts: dict[str, Path] | None = None, progress: bool = True, map_chunks: MapChunks | None = None) -> Path:
     """Train `model` on `train_source`, keep the epoch of least loss on `selection_source`; returns the checkpoint
     folder (that epoch).
 
@@ -395,7 +420,7 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
     `head` ("linear" or "covernet", predictors.covernet.HEADS) replaces the profile's kind of head.
     `joint` needs `parts`: the checkpoint folders of its trained image and text models (same data, set and
     profile), whose encoders it freezes. Without `out` the checkpoint goes to the default cache folder
-    (`default_folder`).
+    (`default_folder`). `map_chunks` runs the frozen-feature extraction (`collect`).
     """
     if model not in TRAINABLE:
         raise UserError(f"cannot train {model!r}; trainable models: {', '.join(TRAINABLE)}")
@@ -446,8 +471,8 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
               f"({tset.source}) -> {folder}", flush=True)
     _write_json(folder / "train_request.json", {"model": cfg.to_json(), "train": asdict(tcfg), "seed": seed})
     t0 = time.perf_counter()
-    tr = collect(mdl, train_src, tr_tokens, f"{model}: features of the training samples", progress)
-    va = collect(mdl, selection_src, va_tokens, f"{model}: features of the selection samples", progress)
+    tr = collect(mdl, train_src, tr_tokens, f"{model}: features of the training samples", progress, map_chunks=map_chunks)
+    va = collect(mdl, selection_src, va_tokens, f"{model}: features of the selection samples", progress, map_chunks=map_chunks)
     feature_seconds = time.perf_counter() - t0
     extra = {"data": {"train_samples": len(tr.tokens), "val_samples": len(va.tokens), "train_split_size": n_total,
                       "dataroot": str(getattr(train_src, "dataroot", "")), "version": getattr(train_src, "version", None),

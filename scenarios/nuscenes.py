@@ -392,6 +392,16 @@ class NuScenesSource:
         self._fingerprint: str | None = None
         self._yaws: dict[str, float] = {}
 
+    def __reduce__(self):
+        # pickled for a worker process or a Ray actor: reopened there from its path (the tables are too big to
+        # ship; the dataroot must be the same path on every node)
+        return (open_split, (self.dataroot, self.version, self.split))
+
+    def __copy__(self) -> "NuScenesSource":
+        new = object.__new__(type(self))  # a plain shallow copy (not __reduce__'s reopening)
+        new.__dict__.update(self.__dict__)
+        return new
+
     # ------------------------------------------------------------------ identity
     def __len__(self) -> int:
         return len(self.tokens)

@@ -36,6 +36,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from shapely.geometry import Polygon
@@ -519,13 +520,14 @@ def _map_token(name: str) -> str:
 
 
 def generate_dataset(out: Path, scenes: int | None = None, seed: int = 0, workers: int | None = None,
-                     version: str = VERSION) -> Path:
+                     version: str = VERSION, map_logs: Callable[[Callable, list], list] | None = None) -> Path:
     """Simulate and write a nuScenes-format dataroot with `scenes` scenes (default DEFAULT_SCENES); returns `out`.
 
     version: `v1.0-trainval` (every scene in the tables) or `v1.0-mini` (the ten mini scenes in the tables, every
     scene in the split file; at least `least_scenes(version)` scenes). Existing files in `out` are overwritten.
     The train (+ train_val) and val scenes come from two independent simulation logs; `workers` > 1 runs them in
-    parallel processes (default `default_workers()`; the same bytes for any worker count).
+    parallel processes (default `default_workers()`; the same bytes for any worker count). `map_logs(fn, jobs)`,
+    when given, runs the logs instead (a list of fn(job) in job order: the shell's executors, Ray included).
     """
     out = Path(out)
     workers = default_workers() if workers is None else workers
@@ -533,7 +535,9 @@ def generate_dataset(out: Path, scenes: int | None = None, seed: int = 0, worker
     plan = plan_scenes(n, version)
     jobs = [_LogJob("train", plan.train + plan.train_val, 1_533_151_603_547_590, seed, seed * 1000 + 0),
             _LogJob("val", plan.val, 1_538_984_233_547_259, seed, seed * 1000 + 1)]
-    if workers > 1:
+    if map_logs is not None:
+        parts = list(map_logs(_run_log, jobs))
+    elif workers > 1:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 

@@ -17,13 +17,13 @@ from scenarios.embedded.generate import GENERATED_VERSIONS, MINI_VERSION
 from scenarios.embedded.generate import VERSION as GENERATED_VERSION
 from scenarios.highway.envs import ACTION_SPACES, ENV_NAMES
 from scenarios.nuscenes_format import SPLITS
+from simeval.app.executors import BACKENDS, DEFAULT_BACKEND, DEFAULT_WORKERS
 from simeval.app.policy import SELECT_STRATEGIES
 from simeval.errors import UserError
 from simeval.gym.replay import AGENT_MODES, EPISODE_S, MOVING_M, START_SPACING_S, STARTS_PER_SCENE, TARGETS_PER_START
 from simeval.paths import cache_dir
 from simeval.predictor import names as predictor_names
 
-DEFAULT_WORKERS = max(1, min(4, os.cpu_count() or 1))  # parallel processes: the CPU cores, at most 4
 MODE_CHOICES = sorted(EPSILON_TO_MODES.values())  # 64, 415, 2206: the official set sizes
 
 
@@ -51,6 +51,21 @@ def _trajectory_set_option(p, beside_checkpoint: bool = True) -> None:
                                                          if beside_checkpoint else ""))
 
 
+def _executor_options(p: argparse.ArgumentParser, what: str) -> None:
+    """--backend, --workers, --ray-address: where `what` runs (simeval.app.executors)."""
+    g = p.add_argument_group("where the work runs")
+    g.add_argument("--backend", default=DEFAULT_BACKEND, choices=BACKENDS,
+                   help=f"run {what} in this process (local), in --workers processes on this machine (processes) or in "
+                   f"--workers Ray actors (ray); the same results for every backend (default {DEFAULT_BACKEND})")
+    g.add_argument("--workers", type=int, default=DEFAULT_WORKERS, metavar="N",
+                   help=f"parallel workers, each with its share of the cores for torch (default {DEFAULT_WORKERS}: "
+                   "the CPU cores, at most 4)")
+    g.add_argument("--ray-address", metavar="ADDRESS",
+                   help="with --backend ray: the cluster, auto (the one `ray start` runs here) or ray://HOST:PORT "
+                   "(default: a local cluster started for the run); the dataroot and SIMEVAL_HOME must be the same "
+                   "path on every node")
+
+
 def _closed_loop_options(p: argparse.ArgumentParser) -> None:
     """The options `simeval highway` and `simeval replay` share."""
     p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder instead of the cached default")
@@ -65,8 +80,7 @@ def _closed_loop_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--margin", type=float, default=0.1, metavar="P", help="hysteresis margin in probability (default 0.1)")
     p.add_argument("--top-k", type=int, default=5, metavar="K", help="modes averaged by expected / re-ranked by safe (default 5)")
     p.add_argument("--video", metavar="DIR", help="write one mp4 per episode into DIR")
-    p.add_argument("--workers", type=int, default=DEFAULT_WORKERS, metavar="N",
-                   help=f"episodes run in N parallel processes, same results as serial (default {DEFAULT_WORKERS}: the CPU cores, at most 4)")
+    _executor_options(p, "the episodes")
     p.add_argument("--out", metavar="DIR", help="output folder for episodes.jsonl, run.json and the summary (default runs/<timestamp>)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out, skipping finished episodes")
     p.add_argument("--overwrite", action="store_true", help="replace the results an earlier run left in --out")
@@ -106,6 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default cpu)")
     p.add_argument("--offroad", action="store_true", help="also compute the devkit's OffRoadRate (slow: rasterizes whole maps)")
     p.add_argument("--open-loop-only", action="store_true", help="skip the closed-loop nuScenes-replay table")
+    _executor_options(p, "the prediction (in batches of --batch-size tokens)")
     p.add_argument("--overwrite", action="store_true", help="replace the results an earlier run left in --out")
 
     p = sub.add_parser("highway", help="closed-loop episodes in highway-env, scored with nuPlan's closed-loop score",
@@ -173,6 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     p.add_argument("--out", metavar="DIR", help="checkpoint folder (default: the user cache folder)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted training run in --out")
+    _executor_options(p, "the frozen-feature extraction")
     p.add_argument("--dry-run", action="store_true", help="build the model from the encoders' known configurations "
                    "(no weights, no data, no hub), the head sized for --modes, print its parameter counts (last line: "
                    "one JSON object) and stop")
@@ -191,8 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "the tables and every scene in the split file, as in the real mini download "
                    f"(default {GENERATED_VERSION})")
     g.add_argument("--seed", type=int, default=0, metavar="S", help="random seed; the same seed writes byte-identical files (default 0)")
-    g.add_argument("--workers", type=int, default=DEFAULT_WORKERS, metavar="N",
-                   help=f"simulate logs in N processes, same bytes as serial (default {DEFAULT_WORKERS}: the CPU cores, at most 4)")
+    _executor_options(g, "the simulation of the dataset's logs (one task per log: train and val)")
     s = dsub.add_parser("stats", help="scenes and samples per split, prompt token lengths, Bézier fit error",
                         description="Dataset statistics: scenes and samples per split, Bézier vs discretized prompt token lengths "
                         "(the paper's 352 vs 804 tokens), Bézier fit error, speed distribution of the futures.")
@@ -245,9 +260,22 @@ def validate(args: argparse.Namespace) -> None:
             raise UserError(f"--{name.replace('_', '-')} {value}: must be at least 1")
     if getattr(args, "seed", None) is not None and args.seed < 0:
         raise UserError(f"--seed {args.seed}: must be 0 or more (environment and dataset seeds are non-negative)")
+    address = getattr(args, "ray_address", None)
+    if address is not None:
+        check_ray_address(address, args.backend)
     device = getattr(args, "device", None)
     if device is not None:
         check_device(device)
+
+
+def check_ray_address(address: str, backend: str) -> None:
+    """UserError unless `address` is auto, ray://HOST:PORT or HOST:PORT, given with --backend ray."""
+    if backend != "ray":
+        raise UserError(f"--ray-address is for --backend ray (got --backend {backend})")
+    host, _, port = address.split("://", 1)[-1].rpartition(":")
+    scheme = address.split("://", 1)[0] if "://" in address else "ray"
+    if address != "auto" and (scheme != "ray" or not host or not port.isdigit()):
+        raise UserError(f"--ray-address {address}: expected auto or ray://HOST:PORT")
 
 
 def check_device(device: str) -> None:

@@ -1,4 +1,4 @@
-"""Runs of many episodes: episodes.jsonl written as they finish, resume, worker processes."""
+"""Runs of many episodes: episodes.jsonl written as they finish, resume, on any executor (simeval.app.executors)."""
 from __future__ import annotations
 
 import csv
@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from simeval.app.episodes import row_key
+from simeval.app.executors import Executor, LocalExecutor, TaskFailed
 from simeval.app.outputs import prepare_out, writable_folder
 from simeval.app.policy import replan_every
 from simeval.closed_loop import row_label, summarize_by_label, summary_table
@@ -43,47 +44,25 @@ def read_episodes(path: Path, warn: bool = False) -> list[dict[str, Any]]:
     return rows
 
 
-def _stop_workers(pool) -> None:
-    """Terminate a process pool's workers now, then the forkserver and resource tracker they came from.
-
-    ProcessPoolExecutor.shutdown would wait for the running episodes; an interrupted run must end at once and
-    leave no child process. The forkserver and resource tracker would outlive the workers otherwise.
-    """
-    from multiprocessing import forkserver, resource_tracker
-
-    processes = list((getattr(pool, "_processes", None) or {}).values())
-    pool.shutdown(wait=False, cancel_futures=True)
-    for process in processes:
-        process.terminate()
-    for process in processes:
-        process.join(timeout=5)
-    forkserver._forkserver._stop()
-    resource_tracker._resource_tracker._stop()
-
-
-def _worker_init() -> None:
-    import torch
-
-    torch.set_num_threads(1)
-
-
 def run_spec(spec) -> dict[str, Any]:
     """Run one episode spec (anything with `run()` -> row: an EpisodeSpec or a ReplaySpec); module level so
-    worker processes can be handed it."""
+    worker processes and Ray actors can be handed it."""
     return spec.run()
 
 
-def run_episodes(specs: Sequence, out_path: Path, workers: int = 1, resume: bool = False,
+def run_episodes(specs: Sequence, out_path: Path, executor: Executor | None = None, resume: bool = False,
                  progress: bool = True, retry_errors: bool = False) -> list[dict[str, Any]]:
     """Run episode specs (EpisodeSpec, ReplaySpec: `header` and `run()`), appending each finished row to `out_path` (JSON lines) at once, in spec order.
 
     resume=True skips specs whose row is already in the file (damaged lines dropped and reported first);
     retry_errors=True also runs again the specs whose row recorded an error.
-    workers > 1 runs episodes in worker processes (forkserver); rows are written in spec order, so the file is the
-    same as a serial run's. Returns every row of the file that matches a spec.
+    executor: where the episodes run (simeval.app.executors; default: this process); rows are written in spec
+    order, so the file is the same for every backend and worker count. An episode whose task fails twice (its
+    worker died, say) becomes an error row and the run goes on. Returns every row of the file that matches a spec.
     """
     from tqdm import tqdm
 
+    executor = executor or LocalExecutor()
     out_path.parent.mkdir(parents=True, exist_ok=True)
     done_rows = read_episodes(out_path, warn=True) if resume else []
     if retry_errors:
@@ -104,32 +83,12 @@ def run_episodes(specs: Sequence, out_path: Path, workers: int = 1, resume: bool
         bar.set_postfix_str(f"{row_label(row['policy'], row.get('select'))} {where}" + (" ERROR" if row.get("error") else ""))
 
     try:
-        if workers <= 1 or len(todo) <= 1:
-            for spec in todo:
-                write(run_spec(spec))
-        else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
-
-            # forkserver: the workers fork from one clean process that imported the harness once (a plain fork
-            # of a parent whose torch thread pool is running can deadlock; spawn re-imports everything per worker)
-            ctx = mp.get_context("forkserver")
-            ctx.set_forkserver_preload(["simeval.app.episodes", "simeval.app.replay", "scenarios.highway", "highway_env",
-                                        "nuscenes", "torch"])
-            pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
-            try:
-                for row in pool.map(run_spec, todo):
-                    write(row)
-            except BaseException:  # interrupted (SIGINT / SIGTERM) or failed: leave no process behind
-                _stop_workers(pool)
-                raise
-            pool.shutdown()
+        for spec, row in zip(todo, executor.map(run_spec, todo)):
+            write({**spec.header, "error": row.error} if isinstance(row, TaskFailed) else row)
     finally:
         bar.close()
     wanted = {row_key(s.header) for s in specs}
     return [r for r in read_episodes(out_path) if row_key(r) in wanted]
-
-
 
 
 # ---------------------------------------------------------------- a closed-loop run of `simeval highway` / `replay`

@@ -11,6 +11,7 @@ from simeval.app.policy import PredictorPolicy
 from scenarios.highway import make_env
 from simeval.app.cli import main
 from simeval.app.episodes import EpisodeSpec, drive_highway, run_highway_episode
+from simeval.app.executors import ProcessExecutor
 from simeval.app.runs import read_episodes, run_episodes
 from simeval.closed_loop import MetricsAccumulator, is_offroad, summarize, summarize_by_label, wilson_interval
 from simeval.scene import MapLayers, OtherAgent, Pose, Scene, TargetAgent
@@ -90,7 +91,7 @@ def test_resume_refuses_a_different_run(tmp_path):
 def test_workers_give_the_same_rows_as_serial(tmp_path):
     specs = [EpisodeSpec("cv", seed=s, max_steps=40) for s in (0, 1)]
     serial = run_episodes(specs, tmp_path / "serial.jsonl", progress=False)
-    parallel = run_episodes(specs, tmp_path / "parallel.jsonl", workers=2, progress=False)
+    parallel = run_episodes(specs, tmp_path / "parallel.jsonl", ProcessExecutor(2), progress=False)
     assert serial == parallel
     assert (tmp_path / "serial.jsonl").read_bytes() == (tmp_path / "parallel.jsonl").read_bytes()
 

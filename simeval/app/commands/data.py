@@ -13,6 +13,7 @@ from tqdm import tqdm
 
 from scenarios.embedded.generate import DEFAULT_SCENES, generate_dataset, plan_scenes
 from scenarios.nuscenes import SPLITS, default_split, open_split
+from simeval.app.executors import executor_from_args
 from simeval.app.outputs import writable_folder
 from simeval.errors import UserError
 from simeval.geometry import bezier_fit_error, fit_cubic_bezier
@@ -50,7 +51,8 @@ def _generate(args) -> int:
                         "replace the files this command writes, or give an empty or new folder")
     writable_folder(out, "--out")
     start = time.perf_counter()
-    generate_dataset(out, scenes=args.scenes, seed=args.seed, workers=args.workers, version=args.version)
+    with executor_from_args(args) as executor:
+        generate_dataset(out, scenes=args.scenes, seed=args.seed, version=args.version, map_logs=executor.map_or_raise)
     took = time.perf_counter() - start
     samples = {r["token"] for r in json.loads((out / args.version / "sample.json").read_text())}
     scenes = len(json.loads((out / args.version / "scene.json").read_text()))

@@ -10,6 +10,7 @@ import time
 
 from scenarios.highway.envs import POLICY_HZ
 from simeval.app.episodes import EpisodeSpec
+from simeval.app.executors import executor_from_args
 from simeval.app.runs import EPISODES_FILE, check_closed_loop_options, open_run, report_run, run_episodes, start_run
 from simeval.app.zoo import load_predictor
 from simeval.errors import UserError
@@ -67,8 +68,8 @@ def run(args: argparse.Namespace) -> int:
                             "use it with `simeval nuscenes` or `simeval replay`, or pick cv, idm, lane-cv, lane-idm or a trained model")
     start_run(args, out, settings)
     start = time.perf_counter()
-    rows = run_episodes(specs, out / EPISODES_FILE, workers=args.workers, resume=args.resume,
-                        retry_errors=args.retry_errors)
+    with executor_from_args(args) as executor:
+        rows = run_episodes(specs, out / EPISODES_FILE, executor, resume=args.resume, retry_errors=args.retry_errors)
     title = (f"Closed loop, {args.env}, {args.episodes} episodes per policy, seeds {args.seed}..{args.seed + args.episodes - 1}, "
              f"{args.action} actions, replanning at {args.replan_hz:g} Hz, tracked at {POLICY_HZ} Hz")
     return report_run("highway", rows, labels, out, settings, title, time.perf_counter() - start, args.video)

@@ -10,6 +10,7 @@ import os
 import re
 import sys
 import time
+from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import Any, Sequence
@@ -17,6 +18,7 @@ from typing import Any, Sequence
 from tqdm import tqdm
 
 from scenarios.nuscenes import default_split
+from simeval.app.executors import Executor, LocalExecutor, TaskFailed, executor_from_args
 from simeval.app.replay import replay_table
 from simeval.gym.replay import replay_starts
 from simeval.app.outputs import prepare_out
@@ -42,9 +44,41 @@ def trajectory_set_size(predictor) -> int | None:
     return None if ts is None else int(len(ts))
 
 
+@dataclass(frozen=True)
+class BatchPrediction:
+    """predict() of a batch of scenes by the predictor these `load_predictor` arguments name: what an executor's
+    workers run, each loading the predictor once (zoo's per-process cache) and keeping it for every batch."""
+
+    model: str
+    checkpoint: str | None
+    dataroot: str | None
+    version: str | None
+    modes: int | None
+    device: str
+    batch_size: int
+    trajectory_set: str | None
+
+    def load(self):
+        return load_predictor(self.model, self.checkpoint, dataroot=self.dataroot, version=self.version, modes=self.modes,
+                              device=self.device, batch_size=self.batch_size, trajectory_set=self.trajectory_set)
+
+    def __call__(self, scenes: Sequence) -> list:
+        return list(self.load().predict(scenes))
+
+
 def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int, checkpoint: str,
-              offroad_metric=None) -> ModelResult:
-    """Predict all scenes, stream the submission, compute the metrics; returns the Table I row."""
+              offroad_metric=None, executor: Executor | None = None, predict: BatchPrediction | None = None) -> ModelResult:
+    """Predict all scenes in batches of `batch_size`, stream the submission in scene order, compute the metrics;
+    returns the Table I row.
+
+    executor: where the batches are predicted (default: this process); its workers run `predict`, which loads
+    the same predictor there (without it, only the local backend can run `predictor`).
+    """
+    executor = executor or LocalExecutor()
+    if predict is None:
+        if executor.backend != "local":
+            raise ValueError("run_model: a worker backend needs `predict`, the BatchPrediction that loads the predictor")
+        predict = predictor.predict
     t0 = time.perf_counter()
     sub_name = f"submission_{re.sub(r'[^A-Za-z0-9_.-]+', '-', name)}.json"  # an import path has ':' in it
     predictions = []
@@ -52,9 +86,11 @@ def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int
     partial = out / f".{sub_name}.partial"  # a valid JSON list of what was predicted, if the run stops early
     with SubmissionWriter(partial) as writer, tqdm(total=len(scenes), desc=f"predicting {name}", unit="sample",
                                                         file=sys.stderr, leave=False) as bar:
-        for start in range(0, len(scenes), batch_size):
-            batch = scenes[start:start + batch_size]
-            preds = predictor.predict(batch)
+        batches = [scenes[start:start + batch_size] for start in range(0, len(scenes), batch_size)]
+        for batch, preds in zip(batches, executor.map(predict, batches)):
+            if isinstance(preds, TaskFailed):
+                raise RuntimeError(f"predicting {name}: a batch of {len(batch)} scenes from {batch[0].token} failed "
+                                   f"twice on the {executor.backend} backend: {preds.error}")
             if len(preds) != len(batch):
                 raise RuntimeError(f"predictor {name} returned {len(preds)} predictions for {len(batch)} scenes")
             for scene, pred in zip(batch, preds):
@@ -131,10 +167,10 @@ def run(args) -> int:
     # load (and train when missing) every predictor before the long prediction loop
     loaded = []
     for name in names:
-        predictor = load_predictor(name, args.checkpoint, dataroot=args.dataroot, version=args.version,
-                                   modes=args.modes, device=args.device, batch_size=args.batch_size,
-                                   trajectory_set=args.trajectory_set)
-        loaded.append((name, predictor, str(getattr(predictor, "checkpoint", None) or "")))
+        predict = BatchPrediction(name, args.checkpoint, args.dataroot, args.version, args.modes, args.device,
+                                  args.batch_size, args.trajectory_set)
+        predictor = predict.load()
+        loaded.append((name, predictor, str(getattr(predictor, "checkpoint", None) or ""), predict))
     # Table I's order: the physics baselines, then image, text and joint models (stable within a group)
     loaded.sort(key=lambda item: (getattr(item[1], "uses_image", False) + getattr(item[1], "uses_text", False),
                                   getattr(item[1], "uses_text", False)))
@@ -146,9 +182,10 @@ def run(args) -> int:
                         "open-loop metrics need the full future (use a prediction-challenge split)")
     offroad = offroad_metric_for(source) if args.offroad else None
     results = []
-    for name, predictor, ckpt in loaded:
-        say(f"evaluating {name} on {len(scenes)} samples")
-        results.append(run_model(name, predictor, scenes, out, args.batch_size, ckpt, offroad))
+    with executor_from_args(args) as executor:
+        for name, predictor, ckpt, predict in loaded:
+            say(f"evaluating {name} on {len(scenes)} samples")
+            results.append(run_model(name, predictor, scenes, out, args.batch_size, ckpt, offroad, executor, predict))
 
     meta = {"dataroot": str(getattr(source, "dataroot", args.dataroot)), "embedded": args.dataroot is None,
             "version": getattr(source.nusc, "version", args.version),
@@ -165,5 +202,5 @@ def run(args) -> int:
     print(table_i(results, title=f"Open loop, nuScenes {meta['version']} {split} ({len(tokens)} samples)"))
     print(f"\nwritten: {out / 'metrics.json'}, {out / 'metrics.csv'}, " + ", ".join(str(out / r.submission) for r in results))
     if not args.open_loop_only:
-        closed_loop_tables([(n, p) for n, p, _ in loaded], source, args.limit, out)
+        closed_loop_tables([(n, p) for n, p, _, _ in loaded], source, args.limit, out)
     return 0

@@ -12,6 +12,7 @@ import numpy as np
 
 from scenarios.nuscenes import default_split
 from simeval.app.replay import ReplaySpec
+from simeval.app.executors import executor_from_args
 from simeval.app.runs import EPISODES_FILE, check_closed_loop_options, open_run, report_run, run_episodes, start_run
 from simeval.app.zoo import load_predictor, open_source
 from simeval.errors import UserError
@@ -79,8 +80,8 @@ def run(args: argparse.Namespace) -> int:
     specs = specs_for(args, split, tokens)
     labels = list(dict.fromkeys(s.label for s in specs))
     start = time.perf_counter()
-    rows = run_episodes(specs, out / EPISODES_FILE, workers=args.workers, resume=args.resume,
-                        retry_errors=args.retry_errors)
+    with executor_from_args(args) as executor:
+        rows = run_episodes(specs, out / EPISODES_FILE, executor, resume=args.resume, retry_errors=args.retry_errors)
     title = (f"Closed loop, nuScenes log replay, {source.version} {split}, {len(tokens)} episodes per policy "
              f"({args.horizon:g} s, {args.agents} agents), replanning at {args.replan_hz:g} Hz, tracked at "
              f"{1 / POLICY_DT_S:g} Hz")

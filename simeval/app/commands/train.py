@@ -13,6 +13,7 @@ from pathlib import Path
 
 from predictors.covernet import HeadConfig
 from predictors.models import trajectory_set_label
+from simeval.app.executors import executor_from_args
 from simeval.app.outputs import writable_folder
 from simeval.app.zoo import train_model
 from simeval.errors import UserError
@@ -27,11 +28,13 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--resume needs --out: the folder of the interrupted run")
     if args.out:
         writable_folder(Path(args.out), "--out")
-    folder = train_model(args.model, dataroot=args.dataroot, version=args.version, profile=args.profile, modes=args.modes,
-                   epsilon=args.epsilon, trajectory_set=args.trajectory_set, epochs=args.epochs,
-                   batch_size=args.batch_size, device=args.device, out=args.out, resume=args.resume, seed=args.seed,
-                   image_model=args.image_encoder, text_model=args.text_encoder, max_train=args.max_train,
-                   max_val=args.max_val, head=args.head)
+    with executor_from_args(args) as executor:  # runs the frozen-feature extraction; training stays here
+        folder = train_model(args.model, dataroot=args.dataroot, version=args.version, profile=args.profile,
+                             modes=args.modes, epsilon=args.epsilon, trajectory_set=args.trajectory_set,
+                             epochs=args.epochs, batch_size=args.batch_size, device=args.device, out=args.out,
+                             resume=args.resume, seed=args.seed, image_model=args.image_encoder,
+                             text_model=args.text_encoder, max_train=args.max_train, max_val=args.max_val,
+                             head=args.head, map_chunks=executor.map_or_raise)
     cfg = json.loads((Path(folder) / "config.json").read_text())
     tr = cfg.get("training", {})
     rows = [("model", cfg["model"]), ("profile", cfg["profile"]),

@@ -1,0 +1,448 @@
+"""Executors: one interface that maps a function over work items in this process, in worker processes or on Ray.
+
+`Executor.map(fn, items)` yields one result per item, in item order, whichever worker finished first: that is what
+keeps episodes.jsonl, submissions and metrics byte-identical across backends and worker counts. A task that
+raises (or whose worker dies) is run once more; when it fails again `map` yields a `TaskFailed` in its place and
+goes on with the others, so a caller decides what a failure means (an episode error row, or a stopped run).
+
+Backends (`--backend`): `local` runs in this process; `processes` in a forkserver process pool on this machine;
+`ray` in Ray actors on a Ray cluster (`--ray-address`, or a local cluster started for the run). A worker binds the
+function once (a process-pool initializer, an actor method), then is fed items: a predictor that the function
+loads through `simeval.app.zoo.load_predictor` is loaded once per worker and kept there. Each worker limits torch
+to its share of the cores, `worker_threads(cores, workers)`.
+
+On a cluster, what the workers read by path (the dataroot, SIMEVAL_HOME with its checkpoints and embedded
+dataset, --checkpoint, --trajectory-set, --video) must be the same path on every node (a shared file system);
+results are written by the driver only. Every actor checks that its node runs the same versions of simeval's
+packages as the driver (`package_versions`) and refuses to start otherwise.
+"""
+from __future__ import annotations
+
+import os
+import socket
+import sys
+import traceback
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any, Callable, Iterator, Sequence
+
+from simeval.errors import UserError
+
+BACKENDS = ("local", "processes", "ray")
+DEFAULT_BACKEND = "processes"
+MAX_DEFAULT_WORKERS = 4
+DEFAULT_WORKERS = max(1, min(MAX_DEFAULT_WORKERS, os.cpu_count() or 1))  # the CPU cores, at most 4
+ATTEMPTS = 2  # a failing task is run once more before it is recorded as failed
+# the packages whose versions must match between the driver and every Ray node
+PINNED_PACKAGES = ("simeval", "torch", "numpy", "nuscenes-devkit", "highway-env", "gymnasium", "transformers", "ray")
+# the environment a Ray worker needs from the driver's (offline hub, headless rendering, the cache folder)
+FORWARDED_ENV = ("SIMEVAL_HOME", "HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE", "SDL_VIDEODRIVER", "PYTHONPATH")
+RAY_CONNECT_TIMEOUT_S = 5.0  # [s] an address that does not answer within this is unreachable
+
+
+@dataclass(frozen=True)
+class TaskFailed:
+    """What `Executor.map` yields for an item whose task failed on every attempt; error: "Type: message"."""
+
+    error: str
+
+
+def worker_threads(cores: int, workers: int) -> int:
+    """Torch threads of each of `workers` workers sharing `cores` CPU cores (at least one)."""
+    return max(1, cores // max(1, workers))
+
+
+def package_versions() -> dict[str, str | None]:
+    """The installed versions of PINNED_PACKAGES (None: not installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out: dict[str, str | None] = {}
+    for name in PINNED_PACKAGES:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def _describe(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[-1] if text else ''}".rstrip(": ")
+
+
+class Executor(ABC):
+    """Maps a function over items on `workers` workers of one backend; a context manager that frees them."""
+
+    backend: str
+    workers: int
+
+    @abstractmethod
+    def map(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Any]:
+        """fn(item) for every item, yielded in item order (a `TaskFailed` where it failed twice). `fn` must be
+        picklable for the processes and ray backends (a module-level function or a picklable object)."""
+
+    def map_or_raise(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Any]:
+        """`map` for work that cannot go on without every result (features, dataset logs): the results in item
+        order; RuntimeError naming the first item that failed twice."""
+        for i, result in enumerate(self.map(fn, items)):
+            if isinstance(result, TaskFailed):
+                raise RuntimeError(f"task {i + 1} of {len(items)} failed twice on the {self.backend} backend: {result.error}")
+            yield result
+
+    def close(self) -> None:
+        """Stop the workers (nothing to do for a backend without any)."""
+
+    def __enter__(self) -> "Executor":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class LocalExecutor(Executor):
+    """Runs every task in this process, one after another (torch keeps every core)."""
+
+    backend = "local"
+    workers = 1
+
+    def map(self, fn, items):
+        for item in items:
+            yield _attempt(fn, item)
+
+
+def _attempt(fn, item):
+    """fn(item), run once more when it raises; a TaskFailed when it raised both times."""
+    for attempt in range(ATTEMPTS):
+        try:
+            return fn(item)
+        except UserError:
+            raise  # a mistake in the input fails the same way again: said at once, not retried
+        except Exception as exc:  # noqa: BLE001 -- a failed task is recorded, the run goes on
+            if attempt == ATTEMPTS - 1:
+                return TaskFailed(_describe(exc))
+    raise AssertionError("unreachable")
+
+
+class _Scheduler:
+    """Keeps every worker busy with one task, retries failures once and yields results in item order.
+
+    A backend supplies `submit(index) -> handle`, `wait(handles) -> finished handles` and `outcome(handle) ->
+    (ok, value)`; a backend whose failure takes other running tasks down (a broken process pool) reports them
+    through `casualties`.
+    """
+
+    def __init__(self, n_items: int, slots: int) -> None:
+        self.n = n_items
+        self.slots = slots
+
+    def run(self, submit, wait, outcome) -> Iterator[Any]:
+        results: dict[int, Any] = {}
+        attempts = [0] * self.n
+        queue = list(range(self.n))
+        queue.reverse()  # pop() takes the next item in order
+        running: dict[Any, int] = {}
+        emitted = 0
+        while emitted < self.n:
+            while queue and len(running) < self.slots:
+                i = queue.pop()
+                running[submit(i)] = i
+            if running:
+                for handle in wait(list(running)):
+                    if handle not in running:  # already counted as taken down by another task's crash
+                        continue
+                    i = running.pop(handle)
+                    ok, value, lost = outcome(handle)
+                    if ok:
+                        results[i] = value
+                    else:
+                        attempts[i] += 1
+                        if attempts[i] >= ATTEMPTS:
+                            results[i] = TaskFailed(value)
+                        else:
+                            queue.append(i)  # next to run
+                    for other in lost(running) if lost else ():  # tasks a crashed worker took down with it
+                        j = running.pop(other)
+                        attempts[j] += 1
+                        if attempts[j] >= ATTEMPTS:
+                            results[j] = TaskFailed(value)
+                        else:
+                            queue.append(j)
+            while emitted in results:
+                yield results.pop(emitted)
+                emitted += 1
+
+
+# ------------------------------------------------------------------------------------------- processes
+
+_BOUND: dict[str, Any] = {}  # the function a worker process was started with
+
+
+def _bind_worker(fn, threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+    _BOUND["fn"] = fn
+
+
+def _call_bound(item):
+    return _BOUND["fn"](item)
+
+
+def _stop_pool(pool) -> None:
+    """Terminate a process pool's workers now, then the forkserver and resource tracker they came from.
+
+    ProcessPoolExecutor.shutdown would wait for the running tasks; an interrupted run must end at once and leave
+    no child process. The forkserver and resource tracker would outlive the workers otherwise.
+    """
+    from multiprocessing import forkserver, resource_tracker
+
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.terminate()
+    for process in processes:
+        process.join(timeout=5)
+    forkserver._forkserver._stop()
+    resource_tracker._resource_tracker._stop()
+
+
+# what a worker process imports once, in the forkserver it forks from
+PRELOAD = ["simeval.app.episodes", "simeval.app.replay", "scenarios.highway", "highway_env", "nuscenes", "torch"]
+
+
+class ProcessExecutor(Executor):
+    """A forkserver process pool on this machine, started per `map` (workers fork from one clean process that
+    imported the harness once: a plain fork of a parent whose torch thread pool runs can deadlock, spawn would
+    re-import everything per worker). One worker, or a single item, runs in this process."""
+
+    backend = "processes"
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+
+    def map(self, fn, items):
+        if self.workers <= 1 or len(items) <= 1:
+            yield from LocalExecutor().map(fn, items)
+            return
+        import multiprocessing as mp
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor
+        from concurrent.futures import wait as wait_futures
+        from concurrent.futures.process import BrokenProcessPool
+
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(PRELOAD)
+        workers = min(self.workers, len(items))
+        threads = worker_threads(os.cpu_count() or 1, workers)
+        state = {"pool": None}
+
+        def new_pool():
+            state["pool"] = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_bind_worker,
+                                                initargs=(fn, threads))
+
+        def submit(i):
+            return state["pool"].submit(_call_bound, items[i])
+
+        def wait(handles):
+            return wait_futures(handles, return_when=FIRST_COMPLETED).done
+
+        def outcome(future):
+            exc = future.exception()
+            if exc is None:
+                return True, future.result(), None
+            if isinstance(exc, UserError):
+                raise exc
+            if isinstance(exc, BrokenProcessPool):  # a worker died: the pool and every task in it are gone
+                state["pool"].shutdown(wait=False, cancel_futures=True)
+                new_pool()
+                return False, "WorkerDied: the worker process running it exited", lambda running: list(running)
+            return False, _describe(exc), None
+
+        new_pool()
+        try:
+            yield from _Scheduler(len(items), workers).run(submit, wait, outcome)
+        except BaseException:  # interrupted (SIGINT / SIGTERM) or failed: leave no process behind
+            _stop_pool(state["pool"])
+            raise
+        state["pool"].shutdown()
+
+
+# ------------------------------------------------------------------------------------------- ray
+
+def _ray_actor_class():
+    import ray
+
+    @ray.remote
+    class Worker:
+        """One Ray worker: binds a function once, then runs it on the items it is fed."""
+
+        def __init__(self, threads: int, versions: dict[str, str | None]) -> None:
+            import torch
+
+            here = package_versions()
+            differ = {k: (v, here.get(k)) for k, v in versions.items() if here.get(k) != v}
+            self.refusal = (f"node {socket.gethostname()} runs other package versions than the driver: "
+                            + ", ".join(f"{k} {h} (driver {d})" for k, (d, h) in differ.items())) if differ else None
+            torch.set_num_threads(threads)
+            self.fn = None
+            self.bound = None
+
+        def ready(self) -> str | None:
+            return self.refusal
+
+        def bind(self, key: int, fn) -> None:
+            self.fn, self.bound = fn, key
+
+        def run(self, key: int, item):
+            if self.bound != key:
+                raise RuntimeError("the worker was not bound to this map's function")
+            try:
+                return True, self.fn(item)
+            except UserError as exc:
+                return None, str(exc)  # the driver raises it: not retried
+            except Exception as exc:  # noqa: BLE001 -- reported to the driver, which retries once
+                traceback.print_exc()
+                return False, _describe(exc)
+
+    return Worker
+
+
+def _reachable(address: str) -> bool:
+    """Whether HOST:PORT (of `ray://HOST:PORT` or `HOST:PORT`) accepts a TCP connection."""
+    hostport = address.split("://", 1)[-1]
+    host, _, port = hostport.rpartition(":")
+    if not host or not port.isdigit():
+        return False
+    try:
+        with socket.create_connection((host, int(port)), timeout=RAY_CONNECT_TIMEOUT_S):
+            return True
+    except OSError:
+        return False
+
+
+def connect_ray(address: str | None) -> bool:
+    """Connect this process to Ray; returns whether it started (and must stop) the cluster.
+
+    address None: the cluster this process already joined, else a new local one on this machine's cores;
+    "auto": the cluster `ray start` runs on this machine; `ray://HOST:PORT` (Ray Client) or `HOST:PORT` (GCS).
+    UserError (one line) when the address cannot be reached.
+    """
+    import ray
+
+    if ray.is_initialized():
+        return False
+    env = {k: os.environ[k] for k in FORWARDED_ENV if k in os.environ}
+    from simeval.paths import cache_dir
+
+    env["SIMEVAL_HOME"] = str(cache_dir())  # the same checkpoints and embedded dataset on every node (shared path)
+    runtime_env = {"env_vars": env}
+    if address is None:
+        ray.init(num_cpus=os.cpu_count() or 1, include_dashboard=False, log_to_driver=False, runtime_env=runtime_env,
+                 configure_logging=False)
+        return True
+    if address != "auto" and not _reachable(address):
+        raise UserError(f"--ray-address {address}: no Ray cluster answers there (start one with `ray start --head`, "
+                        "or leave --ray-address out to start a local one)")
+    try:
+        ray.init(address=address, log_to_driver=False, runtime_env=runtime_env, configure_logging=False)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        raise UserError(f"--ray-address {address}: cannot connect to a Ray cluster ({str(exc).splitlines()[0]})") from exc
+    return False
+
+
+class RayExecutor(Executor):
+    """Ray actors, one per worker, each holding `cores // workers` of the cluster's CPUs; kept for the executor's
+    life, so a predictor is loaded once per actor for every `map` of a run."""
+
+    backend = "ray"
+
+    def __init__(self, workers: int, address: str | None = None) -> None:
+        import ray
+
+        self.started = connect_ray(address)
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        if workers > cpus:
+            print(f"simeval: --workers {workers}: the Ray cluster has {cpus} CPU(s); running {cpus} workers", file=sys.stderr)
+        self.workers = max(1, min(workers, cpus))
+        self.threads = worker_threads(cpus, self.workers)
+        self._actor_class = _ray_actor_class()
+        self._versions = package_versions()
+        self.actors = [self._new_actor() for _ in range(self.workers)]
+        refusals = [r for r in ray.get([a.ready.remote() for a in self.actors]) if r]
+        if refusals:
+            self.close()
+            raise UserError(refusals[0] + "; install the same versions on every node")
+        self._maps = 0
+
+    def _new_actor(self):
+        return self._actor_class.options(num_cpus=self.threads).remote(self.threads, self._versions)
+
+    def map(self, fn, items):
+        import ray
+        from ray.exceptions import RayActorError, RayError
+
+        if not items:
+            return
+        self._maps += 1
+        key = self._maps
+        fn_ref = ray.put(fn)  # shipped once through the object store, bound once per actor
+        ray.get([a.bind.remote(key, fn_ref) for a in self.actors])
+        idle = list(self.actors)
+        owner: dict[Any, Any] = {}
+
+        def submit(i):
+            actor = idle.pop()
+            ref = actor.run.remote(key, items[i])
+            owner[ref] = actor
+            return ref
+
+        def wait(handles):
+            done, _ = ray.wait(handles, num_returns=1)
+            return done
+
+        def outcome(ref):
+            actor = owner.pop(ref)
+            try:
+                ok, value = ray.get(ref)
+            except RayActorError as exc:  # the actor's process or node died: a fresh actor takes its place
+                self.actors.remove(actor)
+                actor = self._new_actor()
+                ray.get(actor.bind.remote(key, fn_ref))
+                self.actors.append(actor)
+                ok, value = False, f"WorkerDied: {_describe(exc)}"
+            except RayError as exc:  # the task could not run (an item or result that does not (un)pickle)
+                ok, value = False, _describe(exc)
+            idle.append(actor)
+            if ok is None:
+                raise UserError(value)
+            return ok, value, None
+
+        yield from _Scheduler(len(items), len(self.actors)).run(submit, wait, outcome)
+
+    def close(self) -> None:
+        import ray
+
+        for actor in getattr(self, "actors", []):
+            ray.kill(actor)
+        self.actors = []
+        if getattr(self, "started", False):
+            ray.shutdown()
+            self.started = False
+
+
+def make_executor(backend: str = DEFAULT_BACKEND, workers: int = DEFAULT_WORKERS, ray_address: str | None = None) -> Executor:
+    """The executor of `--backend`, `--workers`, `--ray-address` (UserError for a bad combination)."""
+    if backend not in BACKENDS:
+        raise UserError(f"--backend {backend}: expected one of {', '.join(BACKENDS)}")
+    if ray_address is not None and backend != "ray":
+        raise UserError(f"--ray-address is for --backend ray (got --backend {backend})")
+    if backend == "local":
+        return LocalExecutor()
+    if backend == "processes":
+        return ProcessExecutor(workers)
+    return RayExecutor(workers, ray_address)
+
+
+def executor_from_args(args) -> Executor:
+    """`make_executor` of a command's parsed --backend / --workers / --ray-address."""
+    return make_executor(getattr(args, "backend", DEFAULT_BACKEND), getattr(args, "workers", DEFAULT_WORKERS),
+                         getattr(args, "ray_address", None))
