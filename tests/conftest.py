@@ -87,3 +87,14 @@ def mini_dataroot(tmp_path_factory):
         assert main(["data", "generate", "--out", str(root), "--version", MINI_VERSION,
                      "--scenes", str(least_scenes(MINI_VERSION))]) == 0
     return root
+
+
+@pytest.fixture(scope="session")
+def ray_cluster():
+    """A local Ray cluster of 2 CPUs, started once for the session and shut down at its end; `--backend ray`
+    without --ray-address joins it (simeval.app.executors.connect_ray) instead of starting its own."""
+    import ray
+
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield
+    ray.shutdown()

@@ -126,9 +126,8 @@ def _attempt(fn, item):
 class _Scheduler:
     """Keeps every worker busy with one task, retries failures once and yields results in item order.
 
-    A backend supplies `submit(index) -> handle`, `wait(handles) -> finished handles` and `outcome(handle) ->
-    (ok, value)`; a backend whose failure takes other running tasks down (a broken process pool) reports them
-    through `casualties`.
+    A backend supplies `submit(index) -> handle` (on an idle worker), `wait(handles) -> finished handles` and
+    `outcome(handle) -> (ok, result or error text)`, which frees the handle's worker (or replaces it, when it died).
     """
 
     def __init__(self, n_items: int, slots: int) -> None:
@@ -148,10 +147,8 @@ class _Scheduler:
                 running[submit(i)] = i
             if running:
                 for handle in wait(list(running)):
-                    if handle not in running:  # already counted as taken down by another task's crash
-                        continue
                     i = running.pop(handle)
-                    ok, value, lost = outcome(handle)
+                    ok, value = outcome(handle)
                     if ok:
                         results[i] = value
                     else:
@@ -160,13 +157,6 @@ class _Scheduler:
                             results[i] = TaskFailed(value)
                         else:
                             queue.append(i)  # next to run
-                    for other in lost(running) if lost else ():  # tasks a crashed worker took down with it
-                        j = running.pop(other)
-                        attempts[j] += 1
-                        if attempts[j] >= ATTEMPTS:
-                            results[j] = TaskFailed(value)
-                        else:
-                            queue.append(j)
             while emitted in results:
                 yield results.pop(emitted)
                 emitted += 1
@@ -188,16 +178,17 @@ def _call_bound(item):
     return _BOUND["fn"](item)
 
 
-def _stop_pool(pool) -> None:
-    """Terminate a process pool's workers now, then the forkserver and resource tracker they came from.
+def _stop_pools(pools) -> None:
+    """Terminate the process pools' workers now, then the forkserver and resource tracker they came from.
 
     ProcessPoolExecutor.shutdown would wait for the running tasks; an interrupted run must end at once and leave
     no child process. The forkserver and resource tracker would outlive the workers otherwise.
     """
     from multiprocessing import forkserver, resource_tracker
 
-    processes = list((getattr(pool, "_processes", None) or {}).values())
-    pool.shutdown(wait=False, cancel_futures=True)
+    processes = [p for pool in pools for p in (getattr(pool, "_processes", None) or {}).values()]
+    for pool in pools:
+        pool.shutdown(wait=False, cancel_futures=True)
     for process in processes:
         process.terminate()
     for process in processes:
@@ -211,9 +202,10 @@ PRELOAD = ["simeval.app.episodes", "simeval.app.replay", "scenarios.highway", "h
 
 
 class ProcessExecutor(Executor):
-    """A forkserver process pool on this machine, started per `map` (workers fork from one clean process that
-    imported the harness once: a plain fork of a parent whose torch thread pool runs can deadlock, spawn would
-    re-import everything per worker). One worker, or a single item, runs in this process."""
+    """Worker processes on this machine, started per `map` from a forkserver (one clean process that imported the
+    harness once: a plain fork of a parent whose torch thread pool runs can deadlock, spawn would re-import
+    everything per worker). Each worker is a pool of one process, so a worker that dies takes only its own task
+    down. One worker, or a single item, runs in this process."""
 
     backend = "processes"
 
@@ -233,37 +225,43 @@ class ProcessExecutor(Executor):
         ctx.set_forkserver_preload(PRELOAD)
         workers = min(self.workers, len(items))
         threads = worker_threads(os.cpu_count() or 1, workers)
-        state = {"pool": None}
 
         def new_pool():
-            state["pool"] = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_bind_worker,
-                                                initargs=(fn, threads))
+            return ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_bind_worker, initargs=(fn, threads))
+
+        idle = [new_pool() for _ in range(workers)]
+        owner: dict[Any, Any] = {}
 
         def submit(i):
-            return state["pool"].submit(_call_bound, items[i])
+            pool = idle.pop()
+            future = pool.submit(_call_bound, items[i])
+            owner[future] = pool
+            return future
 
         def wait(handles):
             return wait_futures(handles, return_when=FIRST_COMPLETED).done
 
         def outcome(future):
+            pool = owner.pop(future)
             exc = future.exception()
+            if isinstance(exc, BrokenProcessPool):  # the worker died: a fresh one takes its place
+                pool.shutdown(wait=False, cancel_futures=True)
+                idle.append(new_pool())
+                return False, "WorkerDied: the worker process running it exited"
+            idle.append(pool)
             if exc is None:
-                return True, future.result(), None
+                return True, future.result()
             if isinstance(exc, UserError):
                 raise exc
-            if isinstance(exc, BrokenProcessPool):  # a worker died: the pool and every task in it are gone
-                state["pool"].shutdown(wait=False, cancel_futures=True)
-                new_pool()
-                return False, "WorkerDied: the worker process running it exited", lambda running: list(running)
-            return False, _describe(exc), None
+            return False, _describe(exc)
 
-        new_pool()
         try:
             yield from _Scheduler(len(items), workers).run(submit, wait, outcome)
         except BaseException:  # interrupted (SIGINT / SIGTERM) or failed: leave no process behind
-            _stop_pool(state["pool"])
+            _stop_pools(idle + list(owner.values()))
             raise
-        state["pool"].shutdown()
+        for pool in idle:
+            pool.shutdown()
 
 
 # ------------------------------------------------------------------------------------------- ray
@@ -328,6 +326,9 @@ def connect_ray(address: str | None) -> bool:
     """
     import ray
 
+    if address not in (None, "auto") and not _reachable(address):
+        raise UserError(f"--ray-address {address}: no Ray cluster answers there (start one with `ray start --head`, "
+                        "or leave --ray-address out to start a local one)")
     if ray.is_initialized():
         return False
     env = {k: os.environ[k] for k in FORWARDED_ENV if k in os.environ}
@@ -339,9 +340,6 @@ def connect_ray(address: str | None) -> bool:
         ray.init(num_cpus=os.cpu_count() or 1, include_dashboard=False, log_to_driver=False, runtime_env=runtime_env,
                  configure_logging=False)
         return True
-    if address != "auto" and not _reachable(address):
-        raise UserError(f"--ray-address {address}: no Ray cluster answers there (start one with `ray start --head`, "
-                        "or leave --ray-address out to start a local one)")
     try:
         ray.init(address=address, log_to_driver=False, runtime_env=runtime_env, configure_logging=False)
     except (ConnectionError, RuntimeError, ValueError) as exc:
@@ -414,7 +412,7 @@ class RayExecutor(Executor):
             idle.append(actor)
             if ok is None:
                 raise UserError(value)
-            return ok, value, None
+            return ok, value
 
         yield from _Scheduler(len(items), len(self.actors)).run(submit, wait, outcome)
 

@@ -1,0 +1,172 @@
+"""The executors (simeval.app.executors): the same bytes from every backend and worker count, a failing task
+retried once and then recorded, --resume across backends, one-line errors for a cluster that is not there.
+The Ray tests run on the session's local 2-CPU cluster (conftest.ray_cluster)."""
+from __future__ import annotations
+
+import json
+import os
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+import predictors.train as T
+from simeval.app import zoo
+from simeval.app.cli import main
+from simeval.app.executors import LocalExecutor, ProcessExecutor, RayExecutor, TaskFailed, make_executor, worker_threads
+
+VERSION = "v1.0-trainval"
+TINY_TEXT = T.TrainConfig(epochs=2, batch_size=16, lr=3e-3, max_train=16, max_val=8)
+BACKENDS = [("local", 1), ("processes", 2), ("ray", 1), ("ray", 2)]  # processes with 1 worker is local
+
+
+@pytest.fixture(scope="module")
+def text_checkpoint(small_dataroot, tmp_path_factory):
+    """A text model trained for seconds on the session dataset: a learned predictor whose torch threads differ
+    between backends."""
+    saved = T.PROFILES["default"]
+    T.PROFILES["default"] = replace(saved, train={**saved.train, "text": TINY_TEXT})
+    try:
+        return zoo.train_model("text", dataroot=small_dataroot, version=VERSION,
+                               out=tmp_path_factory.mktemp("ckpt") / "text", progress=False)
+    finally:
+        T.PROFILES["default"] = saved
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _pickled_by_value():
+    # the tasks below are this module's functions: Ray ships them by value (its workers cannot import a test file)
+    import ray.cloudpickle
+
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    yield
+    ray.cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
+
+
+def _backend_args(backend: str, workers: int) -> list[str]:
+    return ["--backend", backend, "--workers", str(workers)]
+
+
+def test_highway_and_replay_episodes_are_byte_identical_on_every_backend(ray_cluster, text_checkpoint, small_dataroot, tmp_path):
+    outputs = {}
+    for backend, workers in BACKENDS:
+        hw, rp = tmp_path / f"hw-{backend}-{workers}", tmp_path / f"rp-{backend}-{workers}"
+        assert main(["highway", "--model", "cv", "--baselines", "idm", "--episodes", "2", "--out", str(hw)]
+                    + _backend_args(backend, workers)) == 0
+        assert main(["replay", "--model", "text", "--checkpoint", str(text_checkpoint), "--baselines", "lane-idm",
+                     "--episodes", "2", "--horizon", "3", "--dataroot", str(small_dataroot), "--version", VERSION,
+                     "--out", str(rp)] + _backend_args(backend, workers)) == 0
+        outputs[backend, workers] = ((hw / "episodes.jsonl").read_bytes(), (rp / "episodes.jsonl").read_bytes())
+    reference = outputs["local", 1]
+    assert all(r["error"] is None for part in reference for r in map(json.loads, part.decode().splitlines()))
+    assert len(reference[1].decode().splitlines()) == 4  # text and lane-idm on two episodes
+    for key, got in outputs.items():
+        assert got == reference, key
+
+
+def test_open_loop_submissions_and_metrics_are_byte_identical_on_every_backend(ray_cluster, text_checkpoint,
+                                                                              small_dataroot, tmp_path):
+    import csv
+
+    def stable_metrics(folder: Path) -> tuple:
+        """metrics.json's models and metrics.csv's rows, less the wall time (and the run's creation time)."""
+        models = json.loads((folder / "metrics.json").read_text())["models"]
+        rows = list(csv.DictReader((folder / "metrics.csv").open()))
+        for row in models + rows:
+            row.pop("seconds")
+        return json.dumps(models), json.dumps(rows)
+
+    outputs = {}
+    for backend, workers in BACKENDS:
+        out = tmp_path / f"nu-{backend}-{workers}"
+        assert main(["nuscenes", "--model", "text", "--checkpoint", str(text_checkpoint), "--dataroot", str(small_dataroot),
+                     "--version", VERSION, "--limit", "24", "--batch-size", "8", "--open-loop-only", "--out", str(out)]
+                    + _backend_args(backend, workers)) == 0
+        outputs[backend, workers] = ((out / "submission_text.json").read_bytes(), stable_metrics(out))
+    for key, got in outputs.items():
+        assert got == outputs["local", 1], key
+
+
+def test_data_generate_writes_the_same_bytes_on_ray_and_locally(ray_cluster, tmp_path, capsys):
+    from scenarios.embedded.generate import dataset_digest, least_scenes
+
+    digests = []
+    for backend in ("local", "ray"):
+        out = tmp_path / backend
+        assert main(["data", "generate", "--out", str(out), "--scenes", str(least_scenes()), "--backend", backend,
+                     "--workers", "2"]) == 0
+        digests.append(dataset_digest(out))
+    assert digests[0] == digests[1]
+
+
+def test_frozen_features_are_the_same_on_ray_and_locally(ray_cluster, text_checkpoint, train_source):
+    import torch
+
+    model = zoo.load_predictor("text", str(text_checkpoint)).model
+    tokens = train_source.tokens[:20]
+    local = T.collect(model, train_source, tokens, "features", progress=False, chunk=8)
+    with RayExecutor(2) as executor:
+        remote = T.collect(model, train_source, tokens, "features", progress=False, chunk=8,
+                           map_chunks=executor.map_or_raise)
+    assert remote.tokens == local.tokens and len(local.tokens) > 0
+    assert all(torch.equal(a, b) for a, b in zip(remote.features, local.features))
+    assert torch.equal(remote.state, local.state) and torch.equal(remote.future, local.future)
+
+
+# --------------------------------------------------------------------------- failures
+
+def crash_once_then_square(item: tuple[str, int]) -> int:
+    """Kills its worker the first time it sees an item (a marker file remembers), then returns the square; the
+    item "always" kills its worker every time. In this process (the local backend) it raises instead."""
+    marker, x = item
+    if x < 0 or not Path(marker).exists():
+        Path(marker).touch()
+        if os.getpid() == PARENT:
+            raise RuntimeError(f"task {x} failed")
+        os._exit(3)
+    return x * x
+
+
+PARENT = os.getpid()
+
+
+@pytest.mark.parametrize("backend", ["local", "processes", "ray"])
+def test_a_failing_task_is_retried_once_then_recorded_and_the_rest_go_on(backend, request, tmp_path):
+    if backend == "ray":
+        request.getfixturevalue("ray_cluster")
+    items = [(str(tmp_path / f"{i}"), x) for i, x in enumerate([2, 3, -1, 4])]
+    with make_executor(backend, 2) as executor:
+        results = list(executor.map(crash_once_then_square, items))
+    assert results[:2] == [4, 9] and results[3] == 16  # each failed once and ran again
+    assert isinstance(results[2], TaskFailed) and results[2].error  # failed twice: recorded, not raised
+    with make_executor(backend, 2) as executor, pytest.raises(RuntimeError, match="task 3 of 4 failed twice"):
+        list(executor.map_or_raise(crash_once_then_square, items))
+
+
+def test_resume_continues_a_processes_run_on_ray(ray_cluster, tmp_path):
+    base = ["highway", "--model", "cv", "--baselines", "--episodes", "3"]
+    assert main(base + ["--backend", "local", "--out", str(tmp_path / "full")]) == 0
+    cut = tmp_path / "cut"
+    assert main(base + ["--backend", "processes", "--workers", "2", "--out", str(cut)]) == 0
+    lines = (cut / "episodes.jsonl").read_text().splitlines()
+    (cut / "episodes.jsonl").write_text(lines[0] + "\n" + lines[1][:20])  # interrupted after one episode, mid-write
+    assert main(base + ["--backend", "ray", "--workers", "2", "--out", str(cut), "--resume"]) == 0
+    assert (cut / "episodes.jsonl").read_bytes() == (tmp_path / "full" / "episodes.jsonl").read_bytes()
+
+
+def test_each_worker_gets_its_share_of_the_cores():
+    assert [worker_threads(2, w) for w in (1, 2, 3)] == [2, 1, 1]
+    assert worker_threads(16, 4) == 4
+    assert LocalExecutor().workers == 1 and ProcessExecutor(2).workers == 2
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--backend", "ray", "--ray-address", "ray://127.0.0.1:1"], "no Ray cluster answers there"),
+    (["--backend", "ray", "--ray-address", "nonsense"], "expected auto or ray://HOST:PORT"),
+    (["--backend", "processes", "--ray-address", "auto"], "--ray-address is for --backend ray"),
+])
+def test_a_cluster_that_is_not_there_is_one_line_and_exit_2(args, message, tmp_path, capsys):
+    rc = main(["highway", "--model", "cv", "--episodes", "1", "--out", str(tmp_path / "x")] + args)
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
