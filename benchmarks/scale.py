@@ -7,8 +7,10 @@
   env step would call it.
 
 The learned model runs without its frozen-feature cache (`uncached`), else a second run of the same seeds would
-read the first run's embeddings. Startup is part of each wall time: the process pool (per run) and the Ray
-actors (per executor; the Ray cluster itself is started once, before any timing).
+read the first run's embeddings. The process pool's startup (forkserver, workers, each loading the predictor)
+is part of its wall time, as in a run; Ray actors outlive a `map` (one executor per command), so they are
+warmed by one task per worker first (the cluster itself is started once, before any timing). Batched predict
+is the best of 3 timings (other jobs on the machine add noise, never speed).
 
     python benchmarks/scale.py [--episodes 4] [--max-steps 60] [--samples 48]
 """
@@ -61,10 +63,12 @@ def episodes_per_minute(policy: str, checkpoint: str | None, episodes: int, max_
     from simeval.app.runs import run_episodes
 
     specs = [EpisodeSpec(policy, seed=s, checkpoint=checkpoint, max_steps=max_steps) for s in range(episodes)]
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, make_executor(backend, workers) as executor:
+        if backend == "ray":  # actors start and load the predictor once per command: not per map
+            warm = [EpisodeSpec(policy, seed=episodes + s, checkpoint=checkpoint, max_steps=2) for s in range(workers)]
+            run_episodes(warm, Path(tmp) / "warm.jsonl", executor, progress=False)
         t0 = time.perf_counter()
-        with make_executor(backend, workers) as executor:
-            rows = run_episodes(specs, Path(tmp) / "episodes.jsonl", executor, progress=False)
+        rows = run_episodes(specs, Path(tmp) / "episodes.jsonl", executor, progress=False)
         wall = time.perf_counter() - t0
     errors = [r for r in rows if r.get("error")]
     if errors:
@@ -78,21 +82,26 @@ def open_loop_samples_per_s(checkpoint: str, scenes: list, batch_size: int, back
 
     predict = BatchPrediction(MODEL, checkpoint, None, None, None, "cpu", batch_size, None)
     batches = [scenes[s:s + batch_size] for s in range(0, len(scenes), batch_size)]
-    t0 = time.perf_counter()
     with make_executor(backend, workers) as executor:
+        if backend == "ray":  # as for episodes: warm actors
+            list(executor.map_or_raise(predict, [scenes[:1]] * executor.workers))
+        t0 = time.perf_counter()
         n = sum(len(p) for p in executor.map_or_raise(predict, batches))
-    return n / (time.perf_counter() - t0)
+        return n / (time.perf_counter() - t0)
 
 
 def batched_samples_per_s(checkpoint: str, scenes: list, batch: int, repeats: int) -> float:
     predictor = uncached(checkpoint)
     predictor.predict(scenes[:batch])  # warm-up (first call allocates)
-    t0 = time.perf_counter()
-    done = 0
-    for r in range(repeats):
-        start = (r * batch) % max(1, len(scenes) - batch)
-        done += len(predictor.predict(scenes[start:start + batch]))
-    return done / (time.perf_counter() - t0)
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        done = 0
+        for r in range(repeats):
+            start = (r * batch) % max(1, len(scenes) - batch)
+            done += len(predictor.predict(scenes[start:start + batch]))
+        best = min(best, time.perf_counter() - t0)
+    return done / best
 
 
 def main() -> None:
