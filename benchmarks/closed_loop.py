@@ -88,6 +88,7 @@ def per_step_costs(env_name: str, steps: int, model: str | None, replan_every: i
 def episodes_per_minute(env_name: str, episodes: int, workers: int, policy: str, envs_per_worker: int = 1,
                         checkpoint: str | None = None, max_steps: int | None = None) -> float:
     from simeval.app.episodes import EpisodeSpec
+    from simeval.app.executors import ProcessExecutor
     from simeval.app.runs import run_episodes
 
     specs = [EpisodeSpec(policy, env=env_name, seed=s, checkpoint=checkpoint, max_steps=max_steps)
@@ -106,7 +107,7 @@ def episodes_per_minute(env_name: str, episodes: int, workers: int, policy: str,
             highway_expert_path(spec.env, spec.seed, spec.max_steps)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        rows = run_episodes(specs, Path(tmp) / "episodes.jsonl", workers=workers, progress=False,
+        rows = run_episodes(specs, Path(tmp) / "episodes.jsonl", ProcessExecutor(workers), progress=False,
                             envs_per_worker=envs_per_worker)
         wall = time.perf_counter() - t0
     errors = [r for r in rows if r.get("error")]

@@ -1,4 +1,4 @@
-"""Runs of many episodes: episodes.jsonl written as they finish, resume, worker processes."""
+"""Runs of many episodes: episodes.jsonl written as they finish, resume, on any executor (simeval.app.executors)."""
 from __future__ import annotations
 
 import csv
@@ -10,6 +10,7 @@ from typing import Any, Sequence
 
 from simeval.app.batched import run_batched
 from simeval.app.episodes import row_key
+from simeval.app.executors import Executor, LocalExecutor, TaskFailed
 from simeval.app.outputs import prepare_out, writable_folder
 from simeval.app.policy import replan_every
 from simeval.closed_loop import row_label, summarize_by_label, summary_table
@@ -44,49 +45,21 @@ def read_episodes(path: Path, warn: bool = False) -> list[dict[str, Any]]:
     return rows
 
 
-def _stop_workers(pool) -> None:
-    """Terminate a process pool's workers now, then the forkserver and resource tracker they came from.
-
-    ProcessPoolExecutor.shutdown would wait for the running episodes; an interrupted run must end at once and
-    leave no child process. The forkserver and resource tracker would outlive the workers otherwise.
-    """
-    from multiprocessing import forkserver, resource_tracker
-
-    processes = list((getattr(pool, "_processes", None) or {}).values())
-    pool.shutdown(wait=False, cancel_futures=True)
-    for process in processes:
-        process.terminate()
-    for process in processes:
-        process.join(timeout=5)
-    forkserver._forkserver._stop()
-    resource_tracker._resource_tracker._stop()
-
-
-def _worker_init() -> None:
-    import torch
-
-    torch.set_num_threads(1)
-
-
-def run_spec(spec) -> dict[str, Any]:
-    """Run one episode spec (anything with `run()` -> row: an EpisodeSpec or a ReplaySpec); module level so
-    worker processes can be handed it."""
-    return spec.run()
-
-
-def run_episodes(specs: Sequence, out_path: Path, workers: int = 1, resume: bool = False,
+def run_episodes(specs: Sequence, out_path: Path, executor: Executor | None = None, resume: bool = False,
                  progress: bool = True, retry_errors: bool = False, envs_per_worker: int = 1) -> list[dict[str, Any]]:
     """Run episode specs (EpisodeSpec, ReplaySpec: `header` and `start(row)`, see simeval.app.batched), appending each finished row to `out_path` (JSON lines) at once, in spec order.
 
     resume=True skips specs whose row is already in the file (damaged lines dropped and reported first);
     retry_errors=True also runs again the specs whose row recorded an error.
-    workers > 1 runs episodes in worker processes (forkserver); rows are written in spec order, so the file is the
-    same as a serial run's. envs_per_worker > 1 steps that many consecutive episodes together in each worker, with
-    one batched prediction per replanning step (simeval.app.batched.run_batched): the same rows again.
-    Returns every row of the file that matches a spec.
+    executor: where the episodes run (simeval.app.executors; default: this process); rows are written in spec
+    order, so the file is the same for every backend and worker count. envs_per_worker > 1 steps that many
+    consecutive episodes together in each task, with one batched prediction per replanning step
+    (simeval.app.batched.run_batched): the same rows again. A task that fails twice (its worker died, say) gives
+    its episodes error rows and the run goes on. Returns every row of the file that matches a spec.
     """
     from tqdm import tqdm
 
+    executor = executor or LocalExecutor()
     out_path.parent.mkdir(parents=True, exist_ok=True)
     done_rows = read_episodes(out_path, warn=True) if resume else []
     if retry_errors:
@@ -108,34 +81,15 @@ def run_episodes(specs: Sequence, out_path: Path, workers: int = 1, resume: bool
 
     chunks = [todo[i:i + envs_per_worker] for i in range(0, len(todo), max(1, envs_per_worker))]
     try:
-        if workers <= 1 or len(chunks) <= 1:
-            for chunk in chunks:
-                for row in run_batched(chunk):
-                    write(row)
-        else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
-
-            # forkserver: the workers fork from one clean process that imported the harness once (a plain fork
-            # of a parent whose torch thread pool is running can deadlock; spawn re-imports everything per worker)
-            ctx = mp.get_context("forkserver")
-            ctx.set_forkserver_preload(["simeval.app.episodes", "simeval.app.replay", "scenarios.highway", "highway_env",
-                                        "nuscenes", "torch"])
-            pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
-            try:
-                for rows in pool.map(run_batched, chunks):
-                    for row in rows:
-                        write(row)
-            except BaseException:  # interrupted (SIGINT / SIGTERM) or failed: leave no process behind
-                _stop_workers(pool)
-                raise
-            pool.shutdown()
+        for chunk, rows in zip(chunks, executor.map(run_batched, chunks)):
+            if isinstance(rows, TaskFailed):  # failed twice: every episode of the task gets the error
+                rows = [{**spec.header, "error": rows.error} for spec in chunk]
+            for row in rows:
+                write(row)
     finally:
         bar.close()
     wanted = {row_key(s.header) for s in specs}
     return [r for r in read_episodes(out_path) if row_key(r) in wanted]
-
-
 
 
 # ---------------------------------------------------------------- a closed-loop run of `simeval highway` / `replay`

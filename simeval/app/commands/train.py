@@ -14,6 +14,7 @@ from pathlib import Path
 from predictors.covernet import HeadConfig
 from predictors.models import decoder_of, trajectory_set_label
 from predictors.train import is_main_process
+from simeval.app.executors import executor_from_args
 from simeval.app.outputs import writable_folder
 from simeval.app.zoo import train_model
 from simeval.errors import UserError
@@ -28,12 +29,14 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--resume needs --out: the folder of the interrupted run")
     if args.out:
         writable_folder(Path(args.out), "--out")
-    folder = train_model(args.model, dataroot=args.dataroot, version=args.version, profile=args.profile, modes=args.modes,
-                   epsilon=args.epsilon, trajectory_set=args.trajectory_set, epochs=args.epochs,
-                   batch_size=args.batch_size, device=args.device, out=args.out, resume=args.resume, seed=args.seed,
-                   image_model=args.image_encoder, text_model=args.text_encoder, max_train=args.max_train,
-                   max_val=args.max_val, head=args.head, precision=args.precision, decoder=args.decoder,
-                   mtp_modes=args.mtp_modes)
+    with executor_from_args(args) as executor:  # runs the frozen-feature extraction; training stays here
+        folder = train_model(args.model, dataroot=args.dataroot, version=args.version, profile=args.profile,
+                             modes=args.modes, epsilon=args.epsilon, trajectory_set=args.trajectory_set,
+                             epochs=args.epochs, batch_size=args.batch_size, device=args.device, out=args.out,
+                             resume=args.resume, seed=args.seed, image_model=args.image_encoder,
+                             text_model=args.text_encoder, max_train=args.max_train, max_val=args.max_val,
+                             head=args.head, precision=args.precision, decoder=args.decoder,
+                             mtp_modes=args.mtp_modes, map_chunks=executor.map_or_raise)
     if not is_main_process():  # under accelerate launch the main process reports
         return 0
     cfg = json.loads((Path(folder) / "config.json").read_text())
