@@ -173,8 +173,17 @@ def load_row(row, profile: str = "default", checkpoint_dir: str | Path | None = 
     if not row.trained or checkpoint is not None or (profile == "default" and not custom and checkpoint_dir is None):
         return load_predictor(row.model, checkpoint, dataroot=dataroot, version=version, modes=modes, device=device,
                               batch_size=batch_size, trajectory_set=trajectory_set, **decoded)
-    modes = row.modes or modes
-    trajectory_set = None if row.modes else trajectory_set
+    key = ("row", row, profile, str(checkpoint_dir), dataroot, version, modes, device, batch_size, trajectory_set,
+           decoder, mtp_modes)
+    if key not in _LOADED:  # built once per process, as load_predictor's
+        _LOADED[key] = _load_trained_row(row, profile, checkpoint_dir, dataroot, version, row.modes or modes, device,
+                                         batch_size, None if row.modes else trajectory_set, decoded)
+    return _LOADED[key]
+
+
+def _load_trained_row(row, profile: str, checkpoint_dir: str | Path | None, dataroot: str | None, version: str | None,
+                      modes: int | None, device: str, batch_size: int, trajectory_set: str | None,
+                      decoded: dict[str, Any]) -> Predictor:
     options = dict(profile=profile, modes=modes, trajectory_set=trajectory_set, device=device,
                    image_model=row.image_model, text_model=row.text_model, head=row.head, **decoded)
     if checkpoint_dir is None:

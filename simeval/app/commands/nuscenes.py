@@ -48,7 +48,8 @@ def trajectory_set_size(predictor) -> int | None:
 @dataclass(frozen=True)
 class BatchPrediction:
     """predict() of a batch of scenes by the predictor of a Table I row (`simeval.app.zoo.load_row` with these
-    arguments): what an executor's workers run, each loading the predictor once and keeping it for every batch."""
+    arguments): what an executor's workers run, each loading the predictor once (the zoo's per-process cache) and
+    keeping it for every batch."""
 
     row: Row
     profile: str
@@ -64,18 +65,13 @@ class BatchPrediction:
     mtp_modes: int | None = None
 
     def load(self):
-        if self not in _LOADED_ROWS:
-            _LOADED_ROWS[self] = load_row(
-                self.row, self.profile, self.checkpoint_dir, dataroot=self.dataroot, version=self.version,
-                modes=self.modes, device=self.device, batch_size=self.batch_size, trajectory_set=self.trajectory_set,
-                checkpoint=self.checkpoint, decoder=self.decoder, mtp_modes=self.mtp_modes)
-        return _LOADED_ROWS[self]
+        return load_row(self.row, self.profile, self.checkpoint_dir, dataroot=self.dataroot, version=self.version,
+                        modes=self.modes, device=self.device, batch_size=self.batch_size,
+                        trajectory_set=self.trajectory_set, checkpoint=self.checkpoint, decoder=self.decoder,
+                        mtp_modes=self.mtp_modes)
 
     def __call__(self, scenes: Sequence) -> list:
         return list(self.load().predict(scenes))
-
-
-_LOADED_ROWS: dict[BatchPrediction, object] = {}  # per process: a worker loads each row's predictor once
 
 
 def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int, checkpoint: str,
@@ -239,7 +235,7 @@ def run(args) -> int:
     print(table_i(results, title=f"Open loop, nuScenes {meta['version']} {split} ({len(tokens)} samples)"))
     if args.compare_paper:
         print()
-        print(paper_comparison([row for row, _, _ in loaded], results))
+        print(paper_comparison([row for row, _, _, _ in loaded], results))
     print(f"\nwritten: {out / 'metrics.json'}, {out / 'metrics.csv'}, " + ", ".join(str(out / r.submission) for r in results))
     if not args.open_loop_only:
         # the requested models (the baselines added above a single one are open-loop rows only)
