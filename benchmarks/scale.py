@@ -20,12 +20,18 @@ import argparse
 import contextlib
 import io
 import os
+import sys
 import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+# the workers (forkserver processes, Ray actors) import this module by name (`uncached`): the repository root on
+# their path, and on ours when run as `python benchmarks/scale.py`
+ROOT = str(Path(__file__).resolve().parents[1])
+os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (ROOT, os.environ.get("PYTHONPATH")) if p)
+sys.path.insert(0, ROOT)
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 VERSION = "v1.0-trainval"
@@ -78,9 +84,10 @@ def episodes_per_minute(policy: str, checkpoint: str | None, episodes: int, max_
 
 def open_loop_samples_per_s(checkpoint: str, scenes: list, batch_size: int, backend: str, workers: int) -> float:
     from simeval.app.commands.nuscenes import BatchPrediction
+    from simeval.app.table_i import Row
     from simeval.app.executors import make_executor
 
-    predict = BatchPrediction(MODEL, checkpoint, None, None, None, "cpu", batch_size, None)
+    predict = BatchPrediction(Row(MODEL, MODEL), "default", None, None, None, None, "cpu", batch_size, None, checkpoint)
     batches = [scenes[s:s + batch_size] for s in range(0, len(scenes), batch_size)]
     with make_executor(backend, workers) as executor:
         if backend == "ray":  # as for episodes: warm actors

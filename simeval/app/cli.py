@@ -17,7 +17,7 @@ from scenarios.embedded.generate import GENERATED_VERSIONS, MINI_VERSION
 from scenarios.embedded.generate import VERSION as GENERATED_VERSION
 from scenarios.highway.envs import ACTION_SPACES, ENV_NAMES
 from scenarios.nuscenes_format import SPLITS
-from simeval.app.executors import BACKENDS, DEFAULT_BACKEND, DEFAULT_WORKERS
+from simeval.app.executors import BACKENDS, DEFAULT_BACKEND, DEFAULT_WORKERS, IN_PROCESS_BACKEND
 from simeval.app.policy import SELECT_STRATEGIES
 from simeval.errors import UserError
 from simeval.gym.replay import AGENT_MODES, EPISODE_S, MOVING_M, START_SPACING_S, STARTS_PER_SCENE, TARGETS_PER_START
@@ -62,12 +62,12 @@ def _decoder_options(p: argparse.ArgumentParser, training: bool = False) -> None
                    f"(default {MTP_MODES}, the largest k of the metrics; the devkit's own MTP runs use 1)")
 
 
-def _executor_options(p: argparse.ArgumentParser, what: str) -> None:
-    """--backend, --workers, --ray-address: where `what` runs (simeval.app.executors)."""
+def _executor_options(p: argparse.ArgumentParser, what: str, default: str = DEFAULT_BACKEND) -> None:
+    """--backend, --workers, --ray-address: where `what` runs (simeval.app.executors), by default on `default`."""
     g = p.add_argument_group("where the work runs")
-    g.add_argument("--backend", default=DEFAULT_BACKEND, choices=BACKENDS,
+    g.add_argument("--backend", default=default, choices=BACKENDS,
                    help=f"run {what} in this process (local), in --workers processes on this machine (processes) or in "
-                   f"--workers Ray actors (ray); the same results for every backend (default {DEFAULT_BACKEND})")
+                   f"--workers Ray actors (ray); the same results for every backend (default {default})")
     g.add_argument("--workers", type=int, default=DEFAULT_WORKERS, metavar="N",
                    help=f"parallel workers, each with its share of the cores for torch (default {DEFAULT_WORKERS}: "
                    "the CPU cores, at most 4)")
@@ -146,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default cpu)")
     p.add_argument("--offroad", action="store_true", help="also compute the devkit's OffRoadRate (slow: rasterizes whole maps)")
     p.add_argument("--open-loop-only", action="store_true", help="skip the closed-loop nuScenes-replay table")
-    _executor_options(p, "the prediction (in batches of --batch-size tokens)")
+    _executor_options(p, "the prediction (in batches of --batch-size tokens)", IN_PROCESS_BACKEND)
     p.add_argument("--overwrite", action="store_true", help="replace the results an earlier run left in --out")
 
     p = sub.add_parser("highway", help="closed-loop episodes in highway-env, scored with nuPlan's closed-loop score",
@@ -220,7 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     p.add_argument("--out", metavar="DIR", help="checkpoint folder (default: the user cache folder)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted training run in --out")
-    _executor_options(p, "the frozen-feature extraction")
+    _executor_options(p, "the frozen-feature extraction", IN_PROCESS_BACKEND)
     p.add_argument("--dry-run", action="store_true", help="build the model from the encoders' known configurations "
                    "(no weights, no data, no hub), the head sized for --modes (--mtp-modes with --decoder mtp), print its parameter counts (last line: "
                    "one JSON object) and stop")

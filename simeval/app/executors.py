@@ -30,6 +30,10 @@ from simeval.errors import UserError
 
 BACKENDS = ("local", "processes", "ray")
 DEFAULT_BACKEND = "processes"
+# where tasks are Scenes with their maps, pickling them to worker processes costs more than the workers gain on
+# 2 cores (`python benchmarks/scale.py`: open-loop text prediction in 2 processes 0.59x of in-process): those
+# commands (open-loop prediction, feature extraction) default to the local backend
+IN_PROCESS_BACKEND = "local"
 MAX_DEFAULT_WORKERS = 4
 DEFAULT_WORKERS = max(1, min(MAX_DEFAULT_WORKERS, os.cpu_count() or 1))  # the CPU cores, at most 4
 ATTEMPTS = 2  # a failing task is run once more before it is recorded as failed
