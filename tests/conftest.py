@@ -43,6 +43,23 @@ def tiny_training_profile(**settings):
                    train={kind: T.TrainConfig(**{**tiny, **settings}) for kind, tiny in TINY_TRAINING.items()})
 
 
+def interrupt_training_in_epoch(monkeypatch, epoch: int = 2):
+    """Make the next training run stop with KeyboardInterrupt when it selects after `epoch` (as Ctrl-C would
+    there); returns the function that undoes it."""
+    import predictors.train as T
+
+    calls, real = {"n": 0}, T.evaluate_loss
+
+    def interrupting(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == epoch:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(T, "evaluate_loss", interrupting)
+    return lambda: monkeypatch.setattr(T, "evaluate_loss", real)
+
+
 def pytest_unconfigure(config):
     shutil.rmtree(SESSION_HOME, ignore_errors=True)
 
@@ -53,6 +70,25 @@ def small_dataroot(tmp_path_factory):
     from scenarios.embedded.generate import generate_dataset
 
     return generate_dataset(tmp_path_factory.mktemp("nuscenes") / "dataroot", scenes=SMALL_DATAROOT_SCENES, seed=0)
+
+
+@pytest.fixture(scope="session")
+def text_checkpoint(small_dataroot, tmp_path_factory):
+    """A text model trained for seconds on the session dataset (frozen MiniLM, the head on 16 prompts): a learned
+    predictor for closed-loop and executor tests."""
+    from dataclasses import replace
+
+    import predictors.train as T
+    from simeval.app import zoo
+
+    saved = T.PROFILES["default"]
+    tiny = T.TrainConfig(epochs=2, batch_size=16, lr=3e-3, max_train=16, max_val=8)
+    T.PROFILES["default"] = replace(saved, train={**saved.train, "text": tiny})
+    try:
+        return zoo.train_model("text", dataroot=small_dataroot, version=VERSION,
+                               out=tmp_path_factory.mktemp("ckpt") / "text", progress=False)
+    finally:
+        T.PROFILES["default"] = saved
 
 
 @pytest.fixture(scope="session")

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -17,21 +16,7 @@ from simeval.app.cli import main
 from simeval.app.executors import LocalExecutor, ProcessExecutor, RayExecutor, TaskFailed, make_executor, worker_threads
 
 VERSION = "v1.0-trainval"
-TINY_TEXT = T.TrainConfig(epochs=2, batch_size=16, lr=3e-3, max_train=16, max_val=8)
 BACKENDS = [("local", 1), ("processes", 2), ("ray", 1), ("ray", 2)]  # processes with 1 worker is local
-
-
-@pytest.fixture(scope="module")
-def text_checkpoint(small_dataroot, tmp_path_factory):
-    """A text model trained for seconds on the session dataset: a learned predictor whose torch threads differ
-    between backends."""
-    saved = T.PROFILES["default"]
-    T.PROFILES["default"] = replace(saved, train={**saved.train, "text": TINY_TEXT})
-    try:
-        return zoo.train_model("text", dataroot=small_dataroot, version=VERSION,
-                               out=tmp_path_factory.mktemp("ckpt") / "text", progress=False)
-    finally:
-        T.PROFILES["default"] = saved
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -3,30 +3,13 @@ and in nuScenes replay, on the command line as a user runs it."""
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 
-import pytest
-
-import predictors.train as T
 from simeval.app import zoo
 from simeval.app.cli import main
 from simeval.app.episodes import EpisodeSpec, run_highway_episode
 from simeval.app.runs import run_episodes
 
 VERSION = "v1.0-trainval"
-TINY_TEXT = T.TrainConfig(epochs=2, batch_size=16, lr=3e-3, max_train=16, max_val=8)
-
-
-@pytest.fixture(scope="module")
-def text_checkpoint(small_dataroot, tmp_path_factory):
-    """A text model trained for seconds on the session dataset (frozen MiniLM, the head on 16 prompts)."""
-    saved = T.PROFILES["default"]
-    T.PROFILES["default"] = replace(saved, train={**saved.train, "text": TINY_TEXT})
-    try:
-        return zoo.train_model("text", dataroot=small_dataroot, version=VERSION,
-                               out=tmp_path_factory.mktemp("ckpt") / "text", progress=False)
-    finally:
-        T.PROFILES["default"] = saved
 
 
 def test_a_trained_model_drives_a_highway_episode(text_checkpoint):

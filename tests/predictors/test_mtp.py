@@ -16,7 +16,7 @@ from safetensors.torch import load_file
 from torch.nn import functional as F
 
 import predictors.train as T
-from conftest import tiny_training_profile
+from conftest import interrupt_training_in_epoch, tiny_training_profile
 from predictors.covernet import HeadConfig
 from predictors.decoders import DECODERS
 from predictors.encoders import TextEncoderConfig
@@ -128,19 +128,10 @@ def test_mtp_training_resumes_exactly(small_dataroot, tmp_path, monkeypatch, tin
     interrupted in its second epoch and resumed ends with the weights and losses of an uninterrupted one."""
     options = dict(dataroot=small_dataroot, version=VERSION, decoder="mtp", mtp_modes=4, progress=False)
     full = zoo.train_model("text", out=tmp_path / "full", **options)
-    calls = {"n": 0}
-    real = T.evaluate_loss
-
-    def interrupt_in_epoch_2(*a, **k):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
-        return real(*a, **k)
-
-    monkeypatch.setattr(T, "evaluate_loss", interrupt_in_epoch_2)
+    undo = interrupt_training_in_epoch(monkeypatch, 2)
     with pytest.raises(KeyboardInterrupt):
         zoo.train_model("text", out=tmp_path / "cut", **options)
-    monkeypatch.setattr(T, "evaluate_loss", real)
+    undo()
     random.seed(123)  # whatever the process's own draws were, the resumed run's are its seed's
     resumed = zoo.train_model("text", out=tmp_path / "cut", resume=True, **options)
     a, b = load_file(str(full / "last.safetensors")), load_file(str(resumed / "last.safetensors"))

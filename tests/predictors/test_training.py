@@ -17,7 +17,7 @@ from predictors.trajectory_sets import TrajectorySet
 from simeval.app.cli import main
 from simeval.errors import UserError
 from simeval.predictor import names
-from conftest import tiny_training_profile
+from conftest import interrupt_training_in_epoch, tiny_training_profile
 
 VERSION = "v1.0-trainval"
 
@@ -98,19 +98,10 @@ def test_save_load_gives_identical_predictions(tmp_path, val_scenes):
 def test_resume_after_an_interruption_ends_like_an_uninterrupted_run(small_dataroot, tmp_path, monkeypatch, tiny_profile,
                                                                     full_image_run):
     full = full_image_run
-    calls = {"n": 0}
-    real = T.evaluate_loss
-
-    def interrupt_in_epoch_2(*a, **k):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
-        return real(*a, **k)
-
-    monkeypatch.setattr(T, "evaluate_loss", interrupt_in_epoch_2)
+    undo = interrupt_training_in_epoch(monkeypatch, 2)
     with pytest.raises(KeyboardInterrupt):
         _train(small_dataroot, tmp_path / "cut", model="image")
-    monkeypatch.setattr(T, "evaluate_loss", real)
+    undo()
     with pytest.raises(UserError, match="--resume"):
         _train(small_dataroot, tmp_path / "cut", model="image")
     with pytest.raises(UserError, match="training settings"):
