@@ -30,7 +30,8 @@ from predictors.covernet import ClassifierLayout, HeadConfig, build_head
 from predictors.decoders import DECODERS
 from predictors.kinds import AGENTS_PROMPT_NEIGHBOURS, DECODER_NAMES, KINDS, PROMPT_OF_KIND, is_joint, uses_image
 from predictors.trajectory_sets import TrajectorySet, set_label
-from predictors.encoders import ImageEncoder, ImageEncoderConfig, TextEncoder, TextEncoderConfig, module_digest
+from predictors.encoders import (ImageEncoder, ImageEncoderConfig, LoraSettings, TextEncoder, TextEncoderConfig,
+                                 module_digest)
 from simeval.errors import UserError
 from simeval.predictor import Prediction, Predictor
 from simeval.storage import replacing, write_atomic
@@ -84,8 +85,9 @@ class ModelConfig:
     @staticmethod
     def from_json(d: dict[str, Any]) -> "ModelConfig":
         d = dict(d)
-        d["image"] = ImageEncoderConfig(**d["image"]) if d.get("image") else None
-        d["text"] = TextEncoderConfig(**d["text"]) if d.get("text") else None
+        for part, cls in (("image", ImageEncoderConfig), ("text", TextEncoderConfig)):
+            sub = d.get(part)
+            d[part] = cls(**{**sub, "lora": LoraSettings.from_json(sub.get("lora"))}) if sub else None
         head = dict(d.get("head") or {})
         if "hidden" in head:
             head["hidden"] = tuple(head["hidden"])
@@ -141,18 +143,17 @@ class CoverNetModel(nn.Module):
 
     # -- what is kept as pre-trained ----------------------------------------------------------
 
-    def pretrained_prefixes(self) -> tuple[str, ...]:
-        out: list[str] = []
-        if self.image is not None:
-            out += [f"image.{p}" for p in self.image.frozen_prefixes]
-        if self.text is not None:
-            out += [f"text.{p}" for p in self.text.frozen_prefixes]
-        return tuple(out)
+    def is_pretrained(self, key: str) -> bool:
+        """True for the state_dict keys left as pre-trained (frozen encoder weights, the base under LoRA adapters),
+        which checkpoints do not store: the config names the pre-trained model they come from."""
+        for name, encoder in (("image", self.image), ("text", self.text)):
+            if encoder is not None and key.startswith(f"{name}."):
+                return encoder.is_pretrained(key[len(name) + 1:])
+        return False
 
     def trained_state_dict(self) -> dict[str, torch.Tensor]:
-        """Every tensor except those left as pre-trained (which the config names)."""
-        pre = self.pretrained_prefixes()
-        return {k: v for k, v in self.state_dict().items() if not k.startswith(pre)}
+        """Every tensor except those left as pre-trained."""
+        return {k: v for k, v in self.state_dict().items() if not self.is_pretrained(k)}
 
     def train(self, mode: bool = True) -> "CoverNetModel":
         super().train(mode)
@@ -367,8 +368,7 @@ def build_model(cfg: dict[str, Any] | ModelConfig, weights: dict[str, torch.Tens
                 raise UserError(f"{where}: the {part} encoder was trained from pre-trained weights {rec}, "
                                 f"but {now} is installed here; the checkpoint cannot be rebuilt")
     missing, unexpected = model.load_state_dict(weights, strict=False)
-    pre = model.pretrained_prefixes()
-    missing = [k for k in missing if not k.startswith(pre)]
+    missing = [k for k in missing if not model.is_pretrained(k)]
     if missing or unexpected:
         raise UserError(f"{where}: weights do not fit the {config.model} model of its config "
                         f"(missing {missing[:3]}, unexpected {unexpected[:3]})")

@@ -55,10 +55,10 @@ from safetensors.torch import load_file, save_file
 from predictors.cache import code_digest
 from predictors.covernet import HEADS, HeadConfig
 from predictors.decoders import DECODERS, seeded_python_random
-from predictors.encoders import ImageEncoderConfig, TextEncoderConfig
+from predictors.encoders import LITE0, ImageEncoderConfig, LoraSettings, TextEncoderConfig, architecture_config, lora_targets
 from predictors.kinds import KINDS as TRAINABLE
-from predictors.kinds import (AGENTS_KINDS, AGENTS_PROMPT_NEIGHBOURS, JOINT_TEXT_PART, MTP_MODES, PRECISION_NAMES,
-                              PROFILE_NAMES, base_kind, is_joint, uses_image)
+from predictors.kinds import (AGENTS_KINDS, AGENTS_PROMPT_NEIGHBOURS, FINETUNE_MODES, JOINT_TEXT_PART, MTP_MODES,
+                              PRECISION_NAMES, PROFILE_NAMES, base_kind, is_joint, uses_image)
 from predictors.models import (PROMPT_OF_KIND, CoverNetModel, ModelConfig, load_model, read_config, save_checkpoint,
                                state_tensor)
 from predictors.trajectory_sets import TrajectorySet, select_trajectory_set
@@ -544,14 +544,53 @@ def _write_json(path: Path, obj: Any) -> None:
 # --- putting it together --------------------------------------------------------------------------
 
 
+def finetune_mode(encoder: ImageEncoderConfig | TextEncoderConfig) -> str:
+    """How an encoder config trains, as --finetune names it (an EfficientNet-Lite0 with some blocks frozen: "partial")."""
+    if encoder.lora is not None:
+        return "lora"
+    if isinstance(encoder, TextEncoderConfig):
+        return "frozen" if encoder.frozen else "full"
+    return {-1: "frozen", 0: "full"}.get(encoder.frozen_blocks, "partial")
+
+
+def _finetuned(kind: str, image: ImageEncoderConfig, text: TextEncoderConfig, finetune: str | None,
+               lora: LoraSettings | None) -> tuple[ImageEncoderConfig, TextEncoderConfig]:
+    """The encoder configs with the encoder of `kind` trained as `finetune` says (None: as the profile has it);
+    LoRA's targets are resolved for the encoder's architecture, so the checkpoint names them."""
+    if finetune is None:
+        if lora is not None:
+            raise UserError("--lora-rank, --lora-alpha and --lora-targets need --finetune lora")
+        return image, text
+    if finetune not in FINETUNE_MODES:
+        raise UserError(f"--finetune {finetune}: expected one of {', '.join(FINETUNE_MODES)}")
+    if is_joint(kind):
+        raise UserError(f"--finetune: {kind} trains its blend layer and head on its frozen, already trained parts; "
+                        "train its image and text parts with --finetune instead")
+    if finetune != "lora" and lora is not None:
+        raise UserError(f"--lora-rank, --lora-alpha and --lora-targets need --finetune lora, not {finetune}")
+    encoder = image if kind == "image" else text
+    if finetune == "lora":
+        if encoder.model == LITE0:
+            raise UserError(f"--finetune lora: {LITE0} has no attention projections to adapt; use a transformers image "
+                            "encoder (--image-encoder microsoft/beit-base-patch16-224-pt22k-ft22k) or --finetune full")
+        lora = lora or LoraSettings()
+        lora = replace(lora, targets=lora_targets(lora, architecture_config(encoder.model)))
+    else:
+        lora = None
+    if kind == "image":
+        return replace(image, frozen_blocks={"frozen": -1}.get(finetune, 0), lora=lora), text
+    return image, replace(text, frozen=finetune == "frozen", lora=lora)
+
+
 def _model_config(kind: str, profile: Profile, head: HeadConfig, num_modes: int, trajectory_set_sha: str,
                   epsilon_m: float | None, fingerprint: str, image_model: str | None, text_model: str | None,
-                  decoder: str = "covernet") -> ModelConfig:
+                  decoder: str = "covernet", finetune: str | None = None, lora: LoraSettings | None = None) -> ModelConfig:
     image = replace(profile.image, model=image_model) if image_model else profile.image
     if image_model and image_model != "efficientnet-lite0" and image.frozen_blocks > 0:
         image = replace(image, frozen_blocks=-1)  # transformers image models freeze all or nothing
     text = replace(profile.text, model=text_model) if text_model else profile.text
     text = replace(text, prompt=PROMPT_OF_KIND.get(kind, "bezier"))
+    image, text = _finetuned(kind, image, text, finetune, lora)
     return ModelConfig(model=kind, num_modes=num_modes, trajectory_set_sha=trajectory_set_sha, epsilon_m=epsilon_m,
                        image=image if uses_image(kind) else None,
                        text=text if kind != "image" else None,
@@ -584,9 +623,9 @@ def _settings_digest(kind: str, profile: Profile) -> str:
     head = {k: v for k, v in asdict(profile.head).items() if (k, v) != ("kind", "covernet")}
     relevant = {"head": head, "train": {p: asdict(profile.train[p]) for p in parts if p in profile.train}}
     if uses_image(kind):
-        relevant["image"] = asdict(profile.image)
+        relevant["image"] = _encoder_settings(profile.image)
     if kind != "image":
-        relevant["text"] = asdict(profile.text)
+        relevant["text"] = _encoder_settings(profile.text)
     if is_joint(kind):
         relevant["blend_dim"] = profile.blend_dim
     if kind in AGENTS_KINDS:
@@ -595,6 +634,15 @@ def _settings_digest(kind: str, profile: Profile) -> str:
     # trained on the old one
     relevant["inputs"] = [code_digest(m) for m in _INPUT_MODULES[base]]
     return sha256_hex(json.dumps(relevant, sort_keys=True, default=str), length=6)
+
+
+def _encoder_settings(encoder: ImageEncoderConfig | TextEncoderConfig) -> dict[str, Any]:
+    """An encoder config as its settings hash sees it: without LoRA it hashes as before LoRA was, so the
+    checkpoints trained then keep their folders."""
+    out = asdict(encoder)
+    if out["lora"] is None:
+        del out["lora"]
+    return out
 
 
 # the code that makes each kind's inputs (the prompts' Bézier fit is simeval.geometry's): a change retrains
@@ -619,7 +667,8 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
           seed: int = 0, image_model: str | None = None, text_model: str | None = None, max_train: int | None = None,
           max_val: int | None = None, trajectory_set: str | Path | None = None, head: str | None = None,
           parts: dict[str, Path] | None = None, progress: bool = True, precision: str = "fp32",
-          decoder: str | None = None, mtp_modes: int | None = None, map_chunks: MapChunks | None = None) -> Path:
+          decoder: str | None = None, mtp_modes: int | None = None, map_chunks: MapChunks | None = None,
+          finetune: str | None = None, lora: LoraSettings | None = None) -> Path:
     """Train `model` on `train_source`, keep the epoch of least loss on `selection_source`; returns the checkpoint
     folder (that epoch).
 
@@ -631,6 +680,8 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
     `head` ("linear" or "covernet", predictors.covernet.HEADS) replaces the profile's kind of head.
     `decoder` "mtp" (predictors.decoders) trains `mtp_modes` regressed trajectories instead, with no set
     (`decoder_modes`).
+    `finetune` ("frozen", "full", "lora": predictors.kinds.FINETUNE_MODES) trains the encoder so instead of as the
+    profile has it; "lora" with `lora`'s rank, alpha and targets (default LoraSettings()).
     `joint` needs `parts`: the checkpoint folders of its trained image and text models (same data, set and
     profile), whose encoders it freezes. Without `out` the checkpoint goes to the default cache folder
     (`default_folder`). `map_chunks` runs the frozen-feature extraction (`collect`).
@@ -665,9 +716,9 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
     fingerprint = data_fingerprint(train_src, selection_src)
     cfg = _model_config(model, prof, head_cfg, outputs.num_modes, tset.sha if tset is not None else "",
                         tset.epsilon_m if tset is not None else None,
-                        fingerprint, image_model, text_model, outputs.decoder)
+                        fingerprint, image_model, text_model, outputs.decoder, finetune, lora)
     key = folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, head=head,
-                           precision=precision, **overrides)
+                           precision=precision, finetune=finetune, lora=lora, **overrides)
     folder = Path(out) if out is not None else default_folder(model, profile, outputs.key, fingerprint, key)
     folder.mkdir(parents=True, exist_ok=True)
     if (folder / "train_state.json").is_file():
@@ -742,6 +793,9 @@ def _check_same(folder: Path, cfg: ModelConfig, tcfg: TrainConfig) -> None:
               ("image encoder", prev.image and prev.image.model, cfg.image and cfg.image.model),
               ("text encoder", prev.text and prev.text.model, cfg.text and cfg.text.model),
               ("head", prev.head.kind, cfg.head.kind), ("decoder", prev.decoder, cfg.decoder),
+              ("image fine-tuning", prev.image and prev.image.lora, cfg.image and cfg.image.lora),
+              ("text fine-tuning", prev.text and (finetune_mode(prev.text), prev.text.lora),
+               cfg.text and (finetune_mode(cfg.text), cfg.text.lora)),
               ("number of modes", prev.num_modes, cfg.num_modes),
               ("data", prev.data_fingerprint, cfg.data_fingerprint), ("profile", prev.profile, cfg.profile)]
     for what, a, b in checks:
@@ -774,11 +828,18 @@ def _weights_digest(folder: Path) -> str:
 
 
 def folder_overrides(profile: Profile, seed: int = 0, image_model: str | None = None, text_model: str | None = None,
-                     head: str | None = None, precision: str = "fp32", **settings: Any) -> dict[str, Any]:
+                     head: str | None = None, precision: str = "fp32", finetune: str | None = None,
+                     lora: LoraSettings | None = None, **settings: Any) -> dict[str, Any]:
     """The settings that differ from the profile's defaults: they become part of the default folder's name.
 
-    Mixed precision trains another model, the number of processes does not (the same global batches)."""
+    Mixed precision trains another model, the number of processes does not (the same global batches). A
+    --finetune mode is named whenever it is given (the profile's mode differs between image and text models),
+    LoRA with its rank, alpha and targets as given."""
     out = {k: v for k, v in settings.items() if v is not None}
+    if finetune is not None:
+        out["finetune"] = finetune
+    if lora is not None:
+        out["lora"] = asdict(lora)
     if precision != "fp32":
         out["precision"] = precision
     if seed:
@@ -793,11 +854,13 @@ def folder_overrides(profile: Profile, seed: int = 0, image_model: str | None = 
 
 
 def architecture(model: str, num_modes: int, profile: str = "default", head: str | None = None,
-                 image_model: str | None = None, text_model: str | None = None, decoder: str = "covernet") -> dict[str, Any]:
+                 image_model: str | None = None, text_model: str | None = None, decoder: str = "covernet",
+                 finetune: str | None = None, lora: LoraSettings | None = None) -> dict[str, Any]:
     """What `train` would build for `model`, built from the encoders' published configurations on the meta device
     (no weights, no data, no hub, nothing allocated) with the head sized for `num_modes` modes of `decoder`: the
     model's settings and its parameter counts (CoverNetModel.parameter_counts). A joint model's encoders are the
-    profile's, frozen, as its trained parts would give them."""
+    profile's, frozen, as its trained parts would give them. With `finetune` "lora" peft adds the adapters on the
+    meta device too, so "trainable" counts them and the head (nothing else requires gradients)."""
     if model not in TRAINABLE:
         raise UserError(f"cannot train {model!r}; trainable models: {', '.join(TRAINABLE)}")
     if num_modes < 1:
@@ -806,10 +869,14 @@ def architecture(model: str, num_modes: int, profile: str = "default", head: str
     if decoder not in DECODERS:
         raise UserError(f"unknown decoder {decoder!r}; known: {', '.join(DECODERS)}")
     cfg = _model_config(model, prof, head_of(prof, head), num_modes, trajectory_set_sha="", epsilon_m=None,
-                        fingerprint="", image_model=image_model, text_model=text_model, decoder=decoder)
+                        fingerprint="", image_model=image_model, text_model=text_model, decoder=decoder,
+                        finetune=finetune, lora=lora)
     tset = np.zeros((num_modes, 12, 2), dtype=np.float32) if decoder == "covernet" else None
     with torch.device("meta"):
         net = CoverNetModel(cfg, tset, pretrained=False)
+    encoder = cfg.image if model == "image" else cfg.text  # the one that trains (joint: neither, see above)
     return {"model": model, "profile": profile, "head": cfg.head.kind, "decoder": decoder, "num_modes": num_modes,
             "image_encoder": cfg.image and cfg.image.model, "text_encoder": cfg.text and cfg.text.model,
+            "finetune": "frozen" if is_joint(model) else finetune_mode(encoder),
+            "lora": asdict(encoder.lora) if encoder.lora is not None else None,
             **net.parameter_counts()}

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from predictors.kinds import KINDS as TRAINABLE
 from predictors.kinds import AGENTS_PROMPT_NEIGHBOURS, DECODER_NAMES, HEAD_NAMES, MTP_MODES, PRECISION_NAMES, PROFILE_NAMES
+from predictors.kinds import FINETUNE_MODES, LORA_ALPHA, LORA_RANK, LORA_TARGETS
 from predictors.trajectory_sets import EPSILON_TO_MODES
 from scenarios.embedded.generate import GENERATED_VERSIONS, MINI_VERSION
 from scenarios.embedded.generate import VERSION as GENERATED_VERSION
@@ -60,6 +61,24 @@ def _decoder_options(p: argparse.ArgumentParser, training: bool = False) -> None
                    "probabilities, trained with the nuScenes devkit's MTPLoss; no trajectory set) (default covernet)")
     p.add_argument("--mtp-modes", type=int, metavar="M", help="with --decoder mtp: the number of regressed trajectories "
                    f"(default {MTP_MODES}, the largest k of the metrics; the devkit's own MTP runs use 1)")
+
+
+def _finetune_options(p: argparse.ArgumentParser, training: bool = False) -> None:
+    """--finetune and the LoRA settings, on every command that trains or picks a trained model's default checkpoint."""
+    where = "" if training else " of the trained model's cached default checkpoint (ignored beside --checkpoint)"
+    defaults = "; ".join(f"{kind} {','.join(names)}" for kind, names in LORA_TARGETS.items())
+    g = p.add_argument_group("fine-tuning of the encoder" + where)
+    g.add_argument("--finetune", choices=FINETUNE_MODES, help="how the pre-trained encoder trains: frozen (not "
+                   "trained; its embeddings are computed once and cached), full (every weight trained), lora (its "
+                   "weights frozen, low-rank LoRA adapters trained through peft; the encoder runs at every step); "
+                   "the text encoders take all three, transformers image encoders (BEiT, ResNet) too, "
+                   "efficientnet-lite0 frozen or full; not the joint models, whose parts are trained "
+                   "(default: the profile's: default frozen text, partly frozen image; paper full)")
+    g.add_argument("--lora-rank", type=int, metavar="R", help=f"with --finetune lora: the adapters' rank r (default {LORA_RANK})")
+    g.add_argument("--lora-alpha", type=float, metavar="A", help="with --finetune lora: the adapters' scale, the update "
+                   f"is multiplied by A / R (default {LORA_ALPHA:g})")
+    g.add_argument("--lora-targets", metavar="NAME,NAME", help="with --finetune lora: comma-separated names of the "
+                   f"linear modules adapted (default: the attention query and value projections: {defaults})")
 
 
 def _executor_options(p: argparse.ArgumentParser, what: str, default: str = DEFAULT_BACKEND) -> None:
@@ -204,6 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     eps.add_argument("--epsilon", type=float, choices=sorted(EPSILON_TO_MODES, reverse=True), help="greedy set-cover tolerance [m] for a set built from the training futures")
     _trajectory_set_option(eps, beside_checkpoint=False)
     _decoder_options(p, training=True)
+    _finetune_options(p, training=True)
     p.add_argument("--image-encoder", metavar="NAME", help="image encoder: efficientnet-lite0, microsoft/resnet-50, microsoft/resnet-152, "
                    "microsoft/beit-base-patch16-224-pt22k-ft22k or a local folder (default from the profile)")
     p.add_argument("--text-encoder", metavar="NAME", help="BERT-style text encoder: all-MiniLM-L6-v2 (offline), distilbert-base-uncased "
@@ -299,6 +319,7 @@ def validate(args: argparse.Namespace) -> None:
                                                     or getattr(args, "epsilon", None)):
         raise UserError("--decoder mtp regresses its trajectories and has no trajectory set: leave out --modes, "
                         "--epsilon and --trajectory-set (its number of modes is --mtp-modes)")
+    check_finetune_options(args)
     if getattr(args, "seed", None) is not None and args.seed < 0:
         raise UserError(f"--seed {args.seed}: must be 0 or more (environment and dataset seeds are non-negative)")
     address = getattr(args, "ray_address", None)
@@ -311,6 +332,21 @@ def validate(args: argparse.Namespace) -> None:
         from predictors.train import resolve_device
 
         resolve_device(device, args.precision)
+
+
+def check_finetune_options(args: argparse.Namespace) -> None:
+    """UserError for LoRA settings given without --finetune lora or out of range."""
+    given = [f"--{name.replace('_', '-')}" for name in ("lora_rank", "lora_alpha", "lora_targets")
+             if getattr(args, name, None) is not None]
+    if given and getattr(args, "finetune", None) != "lora":
+        raise UserError(f"{', '.join(given)}: need --finetune lora")
+    if getattr(args, "lora_rank", None) is not None and args.lora_rank < 1:
+        raise UserError(f"--lora-rank {args.lora_rank}: must be at least 1")
+    if getattr(args, "lora_alpha", None) is not None and not args.lora_alpha > 0:
+        raise UserError(f"--lora-alpha {args.lora_alpha:g}: must be positive")
+    targets = getattr(args, "lora_targets", None)
+    if targets is not None and not all(t.strip() for t in targets.split(",")):
+        raise UserError(f"--lora-targets {targets!r}: expected comma-separated module names, e.g. query,value")
 
 
 def check_ray_address(address: str, backend: str) -> None:

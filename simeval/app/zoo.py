@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from predictors.encoders import LoraSettings
 from predictors.kinds import JOINT_TEXT_PART
 from predictors.kinds import KINDS as TRAINABLE
 from predictors.models import CoverNetPredictor, load_checkpoint
@@ -45,18 +46,34 @@ def training_sources(dataroot: str | None, version: str | None) -> tuple[NuScene
     return open_source(dataroot, version, splits.train), open_source(dataroot, version, splits.selection)
 
 
+def finetune_settings(args: Any) -> dict[str, Any]:
+    """{"finetune": mode or None, "lora": LoraSettings or None} from the --finetune / --lora-* options (the CLI has
+    checked that the LoRA ones come with --finetune lora): what `ensure_trained` and `train` take."""
+    finetune = getattr(args, "finetune", None)
+    if finetune != "lora":
+        return {"finetune": finetune, "lora": None}
+    given = {"rank": args.lora_rank, "alpha": args.lora_alpha,
+             "targets": tuple(t.strip() for t in args.lora_targets.split(",")) if args.lora_targets else None}
+    try:
+        return {"finetune": finetune, "lora": LoraSettings(**{k: v for k, v in given.items() if v is not None})}
+    except ValueError as exc:
+        raise UserError(f"--finetune lora: {exc}") from exc
+
+
 def ensure_trained(model: str, dataroot: str | None = None, version: str | None = None, modes: int | None = None,
                    profile: str = "default", device: str | None = None, progress: bool = True, seed: int = 0,
                    image_model: str | None = None, text_model: str | None = None, epsilon: float | None = None,
                    trajectory_set: str | Path | None = None, head: str | None = None, precision: str = "fp32",
-                   decoder: str | None = None, mtp_modes: int | None = None) -> Path:
+                   decoder: str | None = None, mtp_modes: int | None = None, finetune: str | None = None,
+                   lora: LoraSettings | None = None) -> Path:
     """The cached default checkpoint folder of `model`; trained first (one line, then progress) when missing.
 
     The trajectory set is the one `modes` / `epsilon` / `trajectory_set` select
     (predictors.trajectory_sets.select_trajectory_set; default 64 modes); `decoder` mtp has `mtp_modes`
     regressed trajectories instead (predictors.train.decoder_modes). Cached under
     `cache_dir()/checkpoints`, keyed by model, profile settings, trajectory-set hash (or mtp<M>) and data.
-    `device` and `precision` are `predictors.train.train`'s (device None: cpu, or the launcher's under accelerate).
+    `device` and `precision` are `predictors.train.train`'s (device None: cpu, or the launcher's under accelerate);
+    so are `finetune` and `lora`, which key the folder too.
     """
     if model not in TRAINABLE:
         raise UserError(f"{model!r} is not a trained model; trained models: {', '.join(TRAINABLE)}")
@@ -65,7 +82,7 @@ def ensure_trained(model: str, dataroot: str | None = None, version: str | None 
     outputs = decoder_modes(train_src, decoder, mtp_modes, modes, epsilon, trajectory_set)
     folder = default_folder(model, profile, outputs.key, data_fingerprint(train_src, selection_src),
                             folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, head=head,
-                                             precision=precision))
+                                             precision=precision, finetune=finetune, lora=lora))
     if is_finished(folder):
         return folder
     if is_main_process():
@@ -76,7 +93,7 @@ def ensure_trained(model: str, dataroot: str | None = None, version: str | None 
     return train_model(model, dataroot=dataroot, version=version, profile=profile, modes=modes, epsilon=epsilon,
                        trajectory_set=trajectory_set, device=device, seed=seed, image_model=image_model,
                        text_model=text_model, head=head, progress=progress, precision=precision, decoder=decoder,
-                       mtp_modes=mtp_modes)
+                       mtp_modes=mtp_modes, finetune=finetune, lora=lora)
 
 
 def train_model(model: str, dataroot: str | None = None, version: str | None = None, **options: Any) -> Path:

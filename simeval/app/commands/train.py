@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 from predictors.covernet import HeadConfig
@@ -16,7 +17,7 @@ from predictors.models import decoder_of, trajectory_set_label
 from predictors.train import is_main_process
 from simeval.app.executors import executor_from_args
 from simeval.app.outputs import writable_folder
-from simeval.app.zoo import train_model
+from simeval.app.zoo import finetune_settings, train_model
 from simeval.errors import UserError
 
 
@@ -36,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
                              resume=args.resume, seed=args.seed, image_model=args.image_encoder,
                              text_model=args.text_encoder, max_train=args.max_train, max_val=args.max_val,
                              head=args.head, precision=args.precision, decoder=args.decoder,
-                             mtp_modes=args.mtp_modes, map_chunks=executor.map_or_raise)
+                             mtp_modes=args.mtp_modes, map_chunks=executor.map_or_raise, **finetune_settings(args))
     if not is_main_process():  # under accelerate launch the main process reports
         return 0
     cfg = json.loads((Path(folder) / "config.json").read_text())
@@ -48,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
             ("prompt", (cfg.get("text") or {}).get("prompt", "-")),
             ("head", HeadConfig(**cfg.get("head", {})).kind),  # checkpoints before heads had kinds: covernet
             ("decoder", f"{decoder_of(cfg)}, {cfg['num_modes']} modes"),
+            ("fine-tuning", _finetune_label(cfg)),
             ("splits (train / selection)", f"{cfg['data']['train_split']} / {cfg['data']['selection_split']}"),
             ("samples (train / selection)", f"{cfg['data']['train_samples']} / {cfg['data']['val_samples']}"),
             ("processes / precision", f"{cfg.get('world_size', 1)} / {cfg.get('precision', 'fp32')}"),
@@ -70,16 +72,35 @@ def _dry_run(args: argparse.Namespace) -> int:
     else:  # the size of the set --modes / --epsilon name (default 64), without building it
         modes = EPSILON_TO_MODES[resolve_epsilon(args.modes, args.epsilon)]
     arch = architecture(args.model, modes, profile=args.profile, head=args.head, image_model=args.image_encoder,
-                        text_model=args.text_encoder, decoder=args.decoder or "covernet")
+                        text_model=args.text_encoder, decoder=args.decoder or "covernet", **finetune_settings(args))
     parts = ", ".join(f"{name} {n:,}" for name, n in arch["parts"].items())
     _print_table([("model", f"{arch['model']} ({arch['profile']} profile)"), ("head", arch["head"]),
                   ("decoder", arch["decoder"]),
                   ("trajectory set" if arch["decoder"] == "covernet" else "regressed trajectories", f"{arch['num_modes']} modes"), ("image encoder", arch["image_encoder"] or "-"),
                   ("text encoder", arch["text_encoder"] or "-"),
+                  ("fine-tuning", _lora_label(arch["finetune"], arch["lora"])),
                   ("parameters", f"{arch['parameters']:,} ({arch['parameters'] / 1e6:.1f} M: {parts})"),
                   ("trainable", f"{arch['trainable']:,} ({arch['trainable'] / 1e6:.1f} M)")])
     print(json.dumps(arch, sort_keys=True))
     return 0
+
+
+def _finetune_label(cfg: dict) -> str:
+    """How a checkpoint's encoder trained, from its config.json (joint: on its parts' frozen encoders)."""
+    from predictors.models import ModelConfig
+    from predictors.train import finetune_mode
+
+    model = ModelConfig.from_json({k: cfg[k] for k in ModelConfig.__dataclass_fields__ if k in cfg})
+    if model.blend_dim:
+        return "frozen (its trained parts' encoders)"
+    encoder = model.image if model.model == "image" else model.text
+    return _lora_label(finetune_mode(encoder), asdict(encoder.lora) if encoder.lora is not None else None)
+
+
+def _lora_label(mode: str, lora: dict | None) -> str:
+    if not lora:
+        return mode
+    return f"lora (rank {lora['rank']}, alpha {lora['alpha']:g}, targets {','.join(lora['targets'])})"
 
 
 def _print_table(rows: list[tuple[str, str]]) -> None:
