@@ -6,7 +6,9 @@ compute the frozen stage once (predictors.cache). `frozen_features(items)` maps 
 inputs (prompts, rasters) to per-sample tensors; `embed_features(batch)` maps a list of
 those to (B, dim) embeddings and is the only part that receives gradients.
 With nothing frozen, the frozen part is only tokenization / resizing and the whole
-network is fine-tuned (the paper profile).
+network is fine-tuned (the paper profile). With `lora` (LoraSettings) the frozen part is that too, and peft's
+LoRA adapters on the frozen pre-trained weights are all of the encoder that trains (`is_pretrained` says which
+state_dict entries stay as pre-trained and out of checkpoints).
 
 Models are loaded through `transformers` by hub name or local folder; no
 download is attempted when `HF_HUB_OFFLINE=1`. The default text encoder is the

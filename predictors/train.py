@@ -24,7 +24,11 @@ the image encoder (ImageNet EfficientNet-Lite0 on the raster resized to
 `image_size`) keeps its first blocks frozen and cached and fine-tunes the
 rest; each model trains on a seeded subset of the training split; joint
 trains only its blend layer and head on the cached frozen embeddings. See the
-README for the measured time and accuracy cost. `architecture` builds the model
+README for the measured time and accuracy cost. `--finetune frozen|full|lora` trains the model's encoder
+otherwise than its profile does: frozen (cached embeddings), full, or LoRA adapters through peft on the frozen
+weights (`LoraSettings`; like full fine-tuning the encoder then runs at every step, with no feature cache, but
+only the adapters and the head train and are stored); the mode and LoRA settings key the default folder.
+`architecture` builds the model
 a profile would train without weights or data, to count its parameters.
 
 Data parallel. Under `accelerate launch` (more than one process) every process holds all features (each collects them,
