@@ -71,8 +71,8 @@ def _finetune_options(p: argparse.ArgumentParser, training: bool = False) -> Non
     g.add_argument("--finetune", choices=FINETUNE_MODES, help="how the pre-trained encoder trains: frozen (not "
                    "trained; its embeddings are computed once and cached), full (every weight trained), lora (its "
                    "weights frozen, low-rank LoRA adapters trained through peft; the encoder runs at every step); "
-                   "the text encoders take all three, transformers image encoders (BEiT, ResNet) too, "
-                   "efficientnet-lite0 frozen or full; not the joint models, whose parts are trained "
+                   "the text encoders and BEiT take all three (other transformers models lora with --lora-targets "
+                   "naming their linear layers), ResNet and efficientnet-lite0 frozen or full; not the joint models, whose parts are trained "
                    "(default: the profile's: default frozen text, partly frozen image; paper full)")
     g.add_argument("--lora-rank", type=int, metavar="R", help=f"with --finetune lora: the adapters' rank r (default {LORA_RANK})")
     g.add_argument("--lora-alpha", type=float, metavar="A", help="with --finetune lora: the adapters' scale, the update "
