@@ -60,6 +60,29 @@ def interrupt_training_in_epoch(monkeypatch, epoch: int = 2):
     return lambda: monkeypatch.setattr(T, "evaluate_loss", real)
 
 
+@pytest.fixture()
+def no_weights(monkeypatch):
+    """Any attempt to read pre-trained weights or a tokenizer fails the test (dry runs build from configurations)."""
+    import predictors.efficientnet_lite
+    import predictors.encoders
+
+    def refuse(*a, **k):
+        raise AssertionError("a dry run read pre-trained weights")
+
+    monkeypatch.setattr(predictors.encoders, "_from_pretrained", refuse)
+    monkeypatch.setattr(predictors.efficientnet_lite, "load_pretrained", refuse)
+
+
+def dry_run(capsys, argv: list[str]) -> dict:
+    """The JSON object `simeval train ARGV --dry-run` prints as its last line."""
+    import json
+
+    from simeval.app.cli import main
+
+    assert main(["train", *argv, "--dry-run"]) == 0
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
 def pytest_unconfigure(config):
     shutil.rmtree(SESSION_HOME, ignore_errors=True)
 

@@ -9,10 +9,9 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-import predictors.efficientnet_lite
 import predictors.encoders
 import predictors.train as T
-from conftest import tiny_training_profile
+from conftest import dry_run, tiny_training_profile
 from predictors.covernet import CoverNetHead, HeadConfig, LinearHead
 from predictors.encoders import ImageEncoder, ImageEncoderConfig, TextEncoder, TextEncoderConfig
 from predictors.models import CoverNetModel, ModelConfig, load_checkpoint, save_checkpoint
@@ -26,24 +25,9 @@ RESNET_50 = ["--image-encoder", RESNET_50_NAME]
 PAPER_TRAINED_ROWS = [row for row in PAPER_ROWS if row.trained]  # Table I's rows, its bracketed counts [M] with them
 
 
-@pytest.fixture()
-def no_weights(monkeypatch):
-    """Any attempt to read pre-trained weights or a tokenizer fails the test."""
-    def refuse(*a, **k):
-        raise AssertionError("a dry run read pre-trained weights")
-
-    monkeypatch.setattr(predictors.encoders, "_from_pretrained", refuse)
-    monkeypatch.setattr(predictors.efficientnet_lite, "load_pretrained", refuse)
-
-
-def _dry_run(capsys, argv: list[str]) -> dict:
-    assert main(["train", *argv, "--dry-run"]) == 0
-    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-
-
 @pytest.mark.parametrize("row", PAPER_TRAINED_ROWS, ids=lambda row: row.slug)
 def test_paper_profile_dry_run_counts_equal_table_i(row, capsys, no_weights):
-    arch = _dry_run(capsys, [*row.train_options(), "--profile", "paper"])
+    arch = dry_run(capsys, [*row.train_options(), "--profile", "paper"])
     assert arch["num_modes"] == row.modes
     assert abs(arch["parameters"] - row.paper_params_m * 1e6) <= 1e6, (row.label, row.modes, arch["parameters"])
     assert arch["parameters"] == sum(arch["parts"].values())
@@ -56,13 +40,13 @@ def test_paper_profile_dry_run_counts_equal_table_i(row, capsys, no_weights):
 
 def test_dry_run_of_the_default_profile_and_heads(capsys, no_weights):
     """MiniLM and EfficientNet-Lite0 build from their configurations too; the head decides the count."""
-    covernet = _dry_run(capsys, ["--model", "joint", "--head", "covernet"])
-    linear = _dry_run(capsys, ["--model", "joint", "--head", "linear"])
+    covernet = dry_run(capsys, ["--model", "joint", "--head", "covernet"])
+    linear = dry_run(capsys, ["--model", "joint", "--head", "linear"])
     assert covernet["head"] == "covernet" and linear["head"] == "linear"
     assert covernet["parts"]["image"] == linear["parts"]["image"] and covernet["parts"]["text"] == 22_713_216
     assert linear["parts"]["head"] == 512 * 64 + 64  # the blend layer's 512 -> K
     assert covernet["parts"]["head"] > linear["parts"]["head"]
-    default = _dry_run(capsys, ["--model", "image"])
+    default = dry_run(capsys, ["--model", "image"])
     assert default["head"] == "covernet" and default["trainable"] < default["parameters"]  # blocks kept frozen
 
 

@@ -10,10 +10,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-import predictors.efficientnet_lite
-import predictors.encoders
 import predictors.train as T
-from conftest import tiny_training_profile
+from conftest import dry_run, tiny_training_profile
 from predictors.encoders import LoraSettings, is_lora_tensor
 from predictors.models import load_checkpoint, load_model
 from simeval.app import zoo
@@ -79,21 +77,6 @@ def test_lora_checkpoint_reloads_to_the_same_predictions(lora_run, val_scenes):
     assert not torch.allclose(plain, adapted)
 
 
-@pytest.fixture()
-def no_weights(monkeypatch):
-    """Any attempt to read pre-trained weights or a tokenizer fails the test."""
-    def refuse(*a, **k):
-        raise AssertionError("a dry run read pre-trained weights")
-
-    monkeypatch.setattr(predictors.encoders, "_from_pretrained", refuse)
-    monkeypatch.setattr(predictors.efficientnet_lite, "load_pretrained", refuse)
-
-
-def _dry_run(capsys, argv: list[str]) -> dict:
-    assert main(["train", *argv, "--dry-run"]) == 0
-    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-
-
 # (options, LoRA options, layers x targets x rank x (in + out)) by hand: MiniLM 6 x 384, DistilBERT and BEiT-B 768
 @pytest.mark.parametrize("argv, lora_argv, adapters", [
     (["--model", "text"], [], 6 * 2 * 8 * (384 + 384)),
@@ -102,9 +85,9 @@ def _dry_run(capsys, argv: list[str]) -> dict:
     (["--model", "image", "--profile", "paper"], [], 12 * 2 * 8 * (768 + 768)),  # BEiT: q_proj, v_proj
 ], ids=["minilm-r8", "minilm-r4-qkv", "distilbert-r8", "beit-r8"])
 def test_dry_run_counts_adapters_and_head(argv, lora_argv, adapters, capsys, no_weights):
-    lora = _dry_run(capsys, [*argv, "--finetune", "lora", *lora_argv])
-    full = _dry_run(capsys, [*argv, "--finetune", "full"])
-    frozen = _dry_run(capsys, [*argv, "--finetune", "frozen"])
+    lora = dry_run(capsys, [*argv, "--finetune", "lora", *lora_argv])
+    full = dry_run(capsys, [*argv, "--finetune", "full"])
+    frozen = dry_run(capsys, [*argv, "--finetune", "frozen"])
     assert lora["finetune"] == "lora" and lora["lora"]["rank"] in (4, 8)
     assert lora["trainable"] == adapters + lora["parts"]["head"]
     assert lora["parameters"] == full["parameters"] + adapters
