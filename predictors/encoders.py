@@ -63,6 +63,15 @@ class LoraSettings:
         return None if d is None else LoraSettings(**{**d, "targets": tuple(d.get("targets", ()))})
 
 
+def finetune_mode(encoder: ImageEncoderConfig | TextEncoderConfig) -> str:
+    """How an encoder config trains, as --finetune names it (an EfficientNet-Lite0 with some blocks frozen: "partial")."""
+    if encoder.lora is not None:
+        return "lora"
+    if isinstance(encoder, TextEncoderConfig):
+        return "frozen" if encoder.frozen else "full"
+    return {-1: "frozen", 0: "full"}.get(encoder.frozen_blocks, "partial")
+
+
 def lora_targets(settings: LoraSettings, model_config: Any) -> tuple[str, ...]:
     """The module names `settings` adapts in a model of `model_config`: its own, or the architecture's default."""
     if settings.targets:
@@ -101,8 +110,14 @@ class TextEncoderConfig:
     max_length: int = 512  # tokens; longer prompts are truncated, batches padded to their longest prompt
     frozen: bool = False  # True: the encoder is not trained and its CLS embeddings are cached
     lora: LoraSettings | None = None  # LoRA adapters trained on the frozen weights (not cached: it runs every step)
+    # attention-probability dropout while training; None: the pre-trained model's own (0.1 for BERT-style models).
+    # 0.0 lets torch's scaled_dot_product_attention take its fused CPU kernel: MiniLM fine-tunes ~4x faster on
+    # 2 cores (batch 64 of 470 tokens, forward + backward: 1.19 -> 0.30 s a prompt), hidden dropout unchanged
+    attention_dropout: float | None = None
 
     def __post_init__(self) -> None:
+        if self.attention_dropout is not None and not 0.0 <= self.attention_dropout < 1.0:
+            raise ValueError(f"TextEncoderConfig.attention_dropout: expected 0 <= p < 1, got {self.attention_dropout!r}")
         if self.lora is not None and self.frozen:
             raise ValueError("TextEncoderConfig: a frozen encoder has no LoRA adapters (frozen=True with lora set)")
         if self.prompt not in PROMPT_TYPES:
@@ -260,6 +275,21 @@ def module_digest(module: nn.Module) -> str:
 # --- text -----------------------------------------------------------------------------------------
 
 
+# the names transformers' text configurations give their attention-probability dropout (BERT / MiniLM, DistilBERT)
+_ATTENTION_DROPOUT_NAMES = ("attention_probs_dropout_prob", "attention_dropout")
+
+
+def _attention_dropout_settings(config: TextEncoderConfig) -> dict[str, float]:
+    """The model-config overrides that set `config.attention_dropout` (none when it is None)."""
+    if config.attention_dropout is None:
+        return {}
+    arch = architecture_config(config.model)
+    names = [n for n in _ATTENTION_DROPOUT_NAMES if hasattr(arch, n)]
+    if not names:
+        raise UserError(f"attention dropout: a {arch.model_type} model names none of {', '.join(_ATTENTION_DROPOUT_NAMES)}")
+    return {n: config.attention_dropout for n in names}
+
+
 class TextEncoder(nn.Module):
     """Prompts -> (B, hidden) first-token embeddings of a BERT-style transformers encoder.
 
@@ -271,12 +301,16 @@ class TextEncoder(nn.Module):
         from transformers import AutoModel, AutoTokenizer
 
         self.config = config
+        dropout = _attention_dropout_settings(config)
         if pretrained:
             self.tokenizer = _from_pretrained(AutoTokenizer, config.model)
-            self.model = _from_pretrained(AutoModel, config.model)
+            self.model = _from_pretrained(AutoModel, config.model, **dropout)
         else:
             self.tokenizer = None
-            self.model = AutoModel.from_config(architecture_config(config.model))
+            arch = architecture_config(config.model)
+            for name, value in dropout.items():
+                setattr(arch, name, value)
+            self.model = AutoModel.from_config(arch)
         self.dim = int(self.model.config.hidden_size)
         self.classifier_layout = _classifier_layout(self.model.config)  # Hugging Face's classifier head on it
         if config.frozen:

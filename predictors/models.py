@@ -31,7 +31,7 @@ from predictors.decoders import DECODERS
 from predictors.kinds import AGENTS_PROMPT_NEIGHBOURS, DECODER_NAMES, KINDS, PROMPT_OF_KIND, is_joint, uses_image
 from predictors.trajectory_sets import TrajectorySet, set_label
 from predictors.encoders import (ImageEncoder, ImageEncoderConfig, LoraSettings, TextEncoder, TextEncoderConfig,
-                                 module_digest)
+                                 finetune_mode, module_digest)
 from simeval.errors import UserError
 from simeval.predictor import Prediction, Predictor
 from simeval.storage import replacing, write_atomic
@@ -54,7 +54,8 @@ class ModelConfig:
     blend_dim: int = 0  # joint: width of the dense layer that blends the two frozen embeddings
     profile: str = "default"  # training profile the checkpoint came from
     data_fingerprint: str = ""  # fingerprint of the training and selection data (predictors.train.data_fingerprint)
-    parts: dict[str, str] = field(default_factory=dict)  # joint: {"image": digest, "text": digest} of its sub-models
+    parts: dict[str, str] = field(default_factory=dict)  # joint: {"image": digest, "text": digest} of its sub-models;
+    #                                                      a FinetuneStage: {"start": digest} of the checkpoint it began from
     decoder: str = "covernet"  # predictors.decoders.DECODERS (checkpoints written before decoders were: covernet)
 
     def __post_init__(self) -> None:
@@ -326,13 +327,31 @@ def trajectory_set_label(cfg: dict[str, Any]) -> str:
     return "unrecorded set"
 
 
+def _check_finetune(cfg: dict[str, Any], where: str, finetune: str | None, lora: LoraSettings | None) -> None:
+    """UserError unless the checkpoint's encoder trained as --finetune (and --lora-*) say; a joint model's encoders
+    are its frozen parts'."""
+    config = ModelConfig.from_json({k: cfg[k] for k in ModelConfig.__dataclass_fields__ if k in cfg})
+    encoder = config.image if config.model == "image" else config.text
+    mode = "frozen" if config.blend_dim else finetune_mode(encoder)
+    if finetune is not None and mode != finetune:
+        raise UserError(f"{where}: checkpoint's encoder trained {mode}, not {finetune} (--finetune)")
+    theirs = encoder.lora if encoder is not None else None
+    if lora is not None and theirs is not None and (
+            (lora.rank, lora.alpha) != (theirs.rank, theirs.alpha) or (lora.targets and lora.targets != theirs.targets)):
+        raise UserError(f"{where}: checkpoint's LoRA adapters have rank {theirs.rank}, alpha {theirs.alpha:g}, targets "
+                        f"{','.join(theirs.targets)}, not those of --lora-rank / --lora-alpha / --lora-targets")
+
+
 def check_expectations(cfg: dict[str, Any], where: str, model: str | None = None,
                        trajectory_set: TrajectorySet | None = None, prompt: str | None = None,
                        image_model: str | None = None, text_model: str | None = None, decoder: str | None = None,
-                       mtp_modes: int | None = None) -> None:
+                       mtp_modes: int | None = None, finetune: str | None = None,
+                       lora: LoraSettings | None = None) -> None:
     """UserError naming the first mismatch between a checkpoint config and what the caller needs."""
     if model is not None and cfg["model"] != model:
         raise UserError(f"{where}: checkpoint is a {cfg['model']!r} model, not {model!r}")
+    if finetune is not None or lora is not None:
+        _check_finetune(cfg, where, finetune, lora)
     if decoder is not None and decoder_of(cfg) != decoder:
         raise UserError(f"{where}: checkpoint has the {decoder_of(cfg)} decoder, not {decoder}")
     if mtp_modes is not None and (decoder_of(cfg) != "mtp" or cfg["num_modes"] != mtp_modes):

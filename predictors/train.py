@@ -59,11 +59,12 @@ from safetensors.torch import load_file, save_file
 from predictors.cache import code_digest
 from predictors.covernet import HEADS, HeadConfig
 from predictors.decoders import DECODERS, seeded_python_random
-from predictors.encoders import LITE0, ImageEncoderConfig, LoraSettings, TextEncoderConfig, architecture_config, lora_targets
+from predictors.encoders import (LITE0, ImageEncoderConfig, LoraSettings, TextEncoderConfig, architecture_config,
+                                finetune_mode, lora_targets)
 from predictors.kinds import KINDS as TRAINABLE
 from predictors.kinds import (AGENTS_KINDS, AGENTS_PROMPT_NEIGHBOURS, FINETUNE_MODES, JOINT_TEXT_PART, MTP_MODES,
                               PRECISION_NAMES, PROFILE_NAMES, base_kind, is_joint, uses_image)
-from predictors.models import (PROMPT_OF_KIND, CoverNetModel, ModelConfig, load_model, read_config, save_checkpoint,
+from predictors.models import (PROMPT_OF_KIND, CoverNetModel, ModelConfig, damaged, load_model, read_config, save_checkpoint,
                                state_tensor)
 from predictors.trajectory_sets import TrajectorySet, select_trajectory_set
 from simeval.errors import UserError
@@ -86,6 +87,18 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
+class FinetuneStage:
+    """How `--finetune full|lora` trains a kind whose encoder its profile keeps frozen: as a second stage, from the
+    profile's own (frozen-encoder) checkpoint of the kind, whose head it starts with; LoRA's adapters start at
+    zero, so that stage starts at the frozen model exactly (linear probing, then fine-tuning: Kumar et al. 2022,
+    "Fine-tuning can distort pretrained features"). The frozen stage saw its samples for many epochs on cached
+    embeddings; an encoder that runs at every step affords a pass or two on the default profile's CPU budget."""
+
+    train: TrainConfig
+    attention_dropout: float | None = 0.0  # TextEncoderConfig.attention_dropout of the trained text encoder
+
+
+@dataclass(frozen=True)
 class Profile:
     """A named set of encoder, head and optimisation settings."""
 
@@ -95,6 +108,7 @@ class Profile:
     head: HeadConfig  # its kind is the default of --head
     blend_dim: int  # joint: width of the dense layer blending the frozen embeddings
     train: dict[str, TrainConfig] = field(default_factory=dict)  # per model kind
+    finetune: dict[str, FinetuneStage] = field(default_factory=dict)  # per --finetune mode, see FinetuneStage
 
 
 PROFILES: dict[str, Profile] = {
@@ -113,6 +127,12 @@ PROFILES: dict[str, Profile] = {
             "text": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=2000, max_val=500),
             "text-discrete": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=2000, max_val=500),
             "joint": TrainConfig(epochs=30, batch_size=64, lr=1e-4, max_train=2000, max_val=500),
+        },
+        # one pass over 1,000 samples: ~6 minutes on 2 cores, the frozen profile's budget (README, issue 14); the
+        # adapters take a LoRA learning rate, the full encoder one of BERT fine-tuning (its head starts trained)
+        finetune={
+            "lora": FinetuneStage(TrainConfig(epochs=1, batch_size=16, lr=5e-4, max_train=1000, max_val=500)),
+            "full": FinetuneStage(TrainConfig(epochs=1, batch_size=16, lr=5e-5, max_train=1000, max_val=500)),
         },
     ),
     # the paper's encoders, fully fine-tuned on the whole split; meant for a GPU
@@ -548,23 +568,22 @@ def _write_json(path: Path, obj: Any) -> None:
 # --- putting it together --------------------------------------------------------------------------
 
 
-def finetune_mode(encoder: ImageEncoderConfig | TextEncoderConfig) -> str:
-    """How an encoder config trains, as --finetune names it (an EfficientNet-Lite0 with some blocks frozen: "partial")."""
-    if encoder.lora is not None:
-        return "lora"
-    if isinstance(encoder, TextEncoderConfig):
-        return "frozen" if encoder.frozen else "full"
-    return {-1: "frozen", 0: "full"}.get(encoder.frozen_blocks, "partial")
+def finetune_stage(kind: str, profile: Profile, finetune: str | None) -> FinetuneStage | None:
+    """The profile's FinetuneStage when `finetune` trains an encoder the profile keeps frozen for `kind`, else None
+    (then the kind trains as the profile's `train` says, from scratch)."""
+    stage = profile.finetune.get(finetune) if finetune is not None else None
+    if stage is None or is_joint(kind):
+        return None
+    encoder = profile.image if kind == "image" else profile.text
+    return stage if finetune_mode(encoder) == "frozen" else None
 
 
-def _finetuned(kind: str, image: ImageEncoderConfig, text: TextEncoderConfig, finetune: str | None,
-               lora: LoraSettings | None) -> tuple[ImageEncoderConfig, TextEncoderConfig]:
-    """The encoder configs with the encoder of `kind` trained as `finetune` says (None: as the profile has it);
-    LoRA's targets are resolved for the encoder's architecture, so the checkpoint names them."""
+def check_finetune(kind: str, finetune: str | None, lora: LoraSettings | None) -> None:
+    """UserError for fine-tuning options no `kind` model takes (before any data or weights are read)."""
     if finetune is None:
         if lora is not None:
             raise UserError("--lora-rank, --lora-alpha and --lora-targets need --finetune lora")
-        return image, text
+        return
     if finetune not in FINETUNE_MODES:
         raise UserError(f"--finetune {finetune}: expected one of {', '.join(FINETUNE_MODES)}")
     if is_joint(kind):
@@ -572,6 +591,15 @@ def _finetuned(kind: str, image: ImageEncoderConfig, text: TextEncoderConfig, fi
                         "train its image and text parts with --finetune instead")
     if finetune != "lora" and lora is not None:
         raise UserError(f"--lora-rank, --lora-alpha and --lora-targets need --finetune lora, not {finetune}")
+
+
+def _finetuned(kind: str, profile: Profile, image: ImageEncoderConfig, text: TextEncoderConfig, finetune: str | None,
+               lora: LoraSettings | None) -> tuple[ImageEncoderConfig, TextEncoderConfig]:
+    """The encoder configs with the encoder of `kind` trained as `finetune` says (None: as the profile has it);
+    LoRA's targets are resolved for the encoder's architecture, so the checkpoint names them."""
+    check_finetune(kind, finetune, lora)
+    if finetune is None:
+        return image, text
     encoder = image if kind == "image" else text
     if finetune == "lora":
         if encoder.model == LITE0:
@@ -583,7 +611,9 @@ def _finetuned(kind: str, image: ImageEncoderConfig, text: TextEncoderConfig, fi
         lora = None
     if kind == "image":
         return replace(image, frozen_blocks={"frozen": -1}.get(finetune, 0), lora=lora), text
-    return image, replace(text, frozen=finetune == "frozen", lora=lora)
+    stage = finetune_stage(kind, profile, finetune)
+    return image, replace(text, frozen=finetune == "frozen", lora=lora,
+                          attention_dropout=stage.attention_dropout if stage is not None else text.attention_dropout)
 
 
 def _model_config(kind: str, profile: Profile, head: HeadConfig, num_modes: int, trajectory_set_sha: str,
@@ -594,7 +624,7 @@ def _model_config(kind: str, profile: Profile, head: HeadConfig, num_modes: int,
         image = replace(image, frozen_blocks=-1)  # transformers image models freeze all or nothing
     text = replace(profile.text, model=text_model) if text_model else profile.text
     text = replace(text, prompt=PROMPT_OF_KIND.get(kind, "bezier"))
-    image, text = _finetuned(kind, image, text, finetune, lora)
+    image, text = _finetuned(kind, profile, image, text, finetune, lora)
     return ModelConfig(model=kind, num_modes=num_modes, trajectory_set_sha=trajectory_set_sha, epsilon_m=epsilon_m,
                        image=image if uses_image(kind) else None,
                        text=text if kind != "image" else None,
@@ -644,8 +674,9 @@ def _encoder_settings(encoder: ImageEncoderConfig | TextEncoderConfig) -> dict[s
     """An encoder config as its settings hash sees it: without LoRA it hashes as before LoRA was, so the
     checkpoints trained then keep their folders."""
     out = asdict(encoder)
-    if out["lora"] is None:
-        del out["lora"]
+    for name in ("lora", "attention_dropout"):
+        if out.get(name, 0) is None:
+            del out[name]
     return out
 
 
@@ -698,7 +729,8 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
     prof = get_profile(profile)
     head_cfg = head_of(prof, head)
     device = resolve_device(device, precision)
-    tcfg = prof.train[base_kind(model)]
+    stage = finetune_stage(model, prof, finetune)
+    tcfg = stage.train if stage is not None else prof.train[base_kind(model)]
     overrides = {k: v for k, v in dict(epochs=epochs, batch_size=batch_size, max_train=max_train, max_val=max_val).items()
                  if v is not None}
     tcfg = replace(tcfg, **overrides)
@@ -739,10 +771,19 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
     _barrier(accelerator)  # every process has read the folder's state before the main one writes there
 
     t_start = time.perf_counter()
+    start_from = None
+    if stage is not None:  # the frozen-encoder checkpoint this stage starts from, trained first when missing
+        start_from = train(model, train_source, selection_source, profile=profile, modes=modes, epsilon=epsilon,
+                           device=device, seed=seed, image_model=image_model, text_model=text_model,
+                           trajectory_set=trajectory_set, head=head, progress=progress, precision=precision,
+                           decoder=decoder, mtp_modes=mtp_modes, map_chunks=map_chunks)
+        cfg = replace(cfg, parts={"start": f"{start_from.name}@{_weights_digest(start_from)}"})
     if is_joint(model):
         mdl, cfg = _joint_model(cfg, tset, parts)
     else:
         mdl = CoverNetModel(cfg, tset.trajectories if tset is not None else None)
+    if start_from is not None:
+        _start_from(mdl, start_from)
     mdl.to(device)
     n_total = len(train_src.tokens)
     tr_tokens = subset(train_src.tokens, tcfg.max_train, seed)
@@ -827,6 +868,17 @@ def _joint_model(cfg: ModelConfig, tset: TrajectorySet | None, parts: dict[str, 
     return model, cfg
 
 
+def _start_from(model: CoverNetModel, folder: Path) -> None:
+    """Load a FinetuneStage's starting checkpoint into `model`: every weight but the encoders' (the pre-trained ones
+    they both start from; LoRA's adapters start at zero, so `model` then computes what that checkpoint does)."""
+    start, _ = load_model(folder, device="cpu", model=model.config.model, decoder=model.config.decoder)
+    weights = {k: v for k, v in start.state_dict().items() if not k.startswith(("text.", "image."))}
+    missing, unexpected = model.load_state_dict(weights, strict=False)
+    stray = [k for k in missing if not k.startswith(("text.", "image."))] + list(unexpected)
+    if stray:
+        raise damaged(folder, f"its weights do not fit this model ({', '.join(stray[:3])})")
+
+
 def _weights_digest(folder: Path) -> str:
     return file_sha256_hex(Path(folder) / "model.safetensors")
 
@@ -842,6 +894,8 @@ def folder_overrides(profile: Profile, seed: int = 0, image_model: str | None = 
     out = {k: v for k, v in settings.items() if v is not None}
     if finetune is not None:
         out["finetune"] = finetune
+        if finetune in profile.finetune:  # its stage's settings (used where the kind's encoder is frozen)
+            out["finetune_stage"] = asdict(profile.finetune[finetune])
     if lora is not None:
         out["lora"] = asdict(lora)
     if precision != "fp32":

@@ -39,8 +39,10 @@ def tiny_training_profile(**settings):
     import predictors.train as T
 
     prof = T.PROFILES["default"]
+    tiny_text = T.TrainConfig(**{**TINY_TRAINING["text"], **settings})
     return replace(prof, image=replace(prof.image, image_size=64, frozen_blocks=14),
-                   train={kind: T.TrainConfig(**{**tiny, **settings}) for kind, tiny in TINY_TRAINING.items()})
+                   train={kind: T.TrainConfig(**{**tiny, **settings}) for kind, tiny in TINY_TRAINING.items()},
+                   finetune={mode: replace(stage, train=tiny_text) for mode, stage in prof.finetune.items()})
 
 
 def interrupt_training_in_epoch(monkeypatch, epoch: int = 2):

@@ -65,7 +65,7 @@ def _decoder_options(p: argparse.ArgumentParser, training: bool = False) -> None
 
 def _finetune_options(p: argparse.ArgumentParser, training: bool = False) -> None:
     """--finetune and the LoRA settings, on every command that trains or picks a trained model's default checkpoint."""
-    where = "" if training else " of the trained model's cached default checkpoint (ignored beside --checkpoint)"
+    where = "" if training else " of the trained model's cached default checkpoint (beside --checkpoint: must be the checkpoint's)"
     defaults = "; ".join(f"{kind} {','.join(names)}" for kind, names in LORA_TARGETS.items())
     g = p.add_argument_group("fine-tuning of the encoder" + where)
     g.add_argument("--finetune", choices=FINETUNE_MODES, help="how the pre-trained encoder trains: frozen (not "
@@ -73,7 +73,9 @@ def _finetune_options(p: argparse.ArgumentParser, training: bool = False) -> Non
                    "weights frozen, low-rank LoRA adapters trained through peft; the encoder runs at every step); "
                    "the text encoders and BEiT take all three (other transformers models lora with --lora-targets "
                    "naming their linear layers), ResNet and efficientnet-lite0 frozen or full; not the joint models, whose parts are trained "
-                   "(default: the profile's: default frozen text, partly frozen image; paper full)")
+                   "(default: the profile's: default frozen text, partly frozen image; paper full). On the default "
+                   "profile a text model's full and lora start from its frozen checkpoint (trained first) and train "
+                   "one pass over 1,000 samples, ~6 minutes on 2 cores")
     g.add_argument("--lora-rank", type=int, metavar="R", help=f"with --finetune lora: the adapters' rank r (default {LORA_RANK})")
     g.add_argument("--lora-alpha", type=float, metavar="A", help="with --finetune lora: the adapters' scale, the update "
                    f"is multiplied by A / R (default {LORA_ALPHA:g})")
@@ -101,6 +103,7 @@ def _closed_loop_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder instead of the cached default")
     _trajectory_set_option(p)
     _decoder_options(p)
+    _finetune_options(p)
     p.add_argument("--select", nargs="+", default=["argmax"], choices=SELECT_STRATEGIES, metavar="STRATEGY",
                    help="how the model's mode is chosen at each replanning step, one table row each: argmax (default), "
                    "hysteresis (keep the current mode unless another is more probable by --margin), expected "
@@ -159,6 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
     _trajectory_set_option(tset)
     p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder to evaluate instead of the cached default")
     _decoder_options(p)
+    _finetune_options(p)
     p.add_argument("--out", metavar="DIR", help="output folder for metrics.json, metrics.csv and the submission (default runs/<timestamp>)")
     p.add_argument("--limit", type=int, metavar="N", help="evaluate only the first N tokens of the split")
     p.add_argument("--batch-size", type=int, default=32, metavar="B", help="prediction batch size (default 32)")
@@ -281,6 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", metavar="PATH", help="trained checkpoint folder")
     _trajectory_set_option(p)
     _decoder_options(p)
+    _finetune_options(p)
     p.add_argument("--out", default="show.png", metavar="FILE.png", help="picture to write (default show.png)")
     p.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default cpu)")
     return parser

@@ -13,6 +13,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from predictors.encoders import LoraSettings
 from scenarios.highway import SceneTracker, ego_to_idm, make_env, vehicle_pose, yaw_rate_radps
 from simeval.app.batched import run_batched
 from simeval.app.policy import EgoState, PredictorPolicy
@@ -31,7 +32,7 @@ class EpisodeSpec:
     checkpoint: trained checkpoint folder for the predictor (None: its default); trajectory_set: an
     official-format trajectory-set file the predictor is trained for (None: its default, or the checkpoint's
     own); decoder / mtp_modes: the trained predictor's decoder (predictors.decoders; None: its default, or the
-    checkpoint's own); max_steps: at most this many 0.1 s steps (None: until the environment ends the episode); select: how
+    checkpoint's own); finetune / lora: how its encoder trained (simeval.app.zoo.finetune_settings); max_steps: at most this many 0.1 s steps (None: until the environment ends the episode); select: how
     the predictor's mode is chosen
     (simeval.app.policy.SELECT_STRATEGIES; ignored by idm); replan_hz: [Hz] the predictor's replanning rate;
     margin: the hysteresis margin; top_k: the modes `expected` averages and `safe` re-ranks.
@@ -46,6 +47,8 @@ class EpisodeSpec:
     trajectory_set: str | None = None
     decoder: str | None = None
     mtp_modes: int | None = None
+    finetune: str | None = None
+    lora: LoraSettings | None = None
     max_steps: int | None = None
     select: str = "argmax"
     replan_hz: float = 2.0
@@ -94,7 +97,7 @@ def make_policy(spec: EpisodeSpec, env):
     u = env.unwrapped
     meta = dict(u.action_type.actions_indexes) if spec.action == "meta" else None
     predictor = load_predictor(spec.policy, spec.checkpoint, trajectory_set=spec.trajectory_set, decoder=spec.decoder,
-                               mtp_modes=spec.mtp_modes)
+                               mtp_modes=spec.mtp_modes, finetune=spec.finetune, lora=spec.lora)
     return PredictorPolicy(predictor, meta_actions=meta, select=spec.select,
                            replan_hz=spec.replan_hz, dt_s=1.0 / u.config["policy_frequency"], margin=spec.margin,
                            top_k=spec.top_k)

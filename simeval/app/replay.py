@@ -12,6 +12,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from predictors.encoders import LoraSettings
 from simeval.app.batched import run_batched
 from simeval.app.episodes import override_share_fields, write_video
 from simeval.app.policy import PredictorPolicy
@@ -33,7 +34,7 @@ class ReplaySpec:
     dataroot / version / split: the dataset (None: the embedded one); checkpoint: the predictor's checkpoint
     folder (None: its default); trajectory_set: an official-format trajectory-set file the predictor is trained
     for (None: its default, or the checkpoint's own); decoder / mtp_modes: the trained predictor's decoder (None: its
-    default, or the checkpoint's own); seed: the run's seed (it chose the episode set when
+    default, or the checkpoint's own); finetune / lora: how its encoder trained (simeval.app.zoo.finetune_settings); seed: the run's seed (it chose the episode set when
     capped); select / replan_hz / margin / top_k: as `simeval.app.episodes.EpisodeSpec`; horizon_s: [s]
     episode length; video_dir: where to write <label>_<token>.mp4 (None: no video).
     """
@@ -48,6 +49,8 @@ class ReplaySpec:
     trajectory_set: str | None = None
     decoder: str | None = None
     mtp_modes: int | None = None
+    finetune: str | None = None
+    lora: LoraSettings | None = None
     seed: int = 0
     select: str = "argmax"
     replan_hz: float = 2.0
@@ -87,7 +90,8 @@ class ReplayEpisode:
         self.env = NuScenesReplay(source=source, token=spec.token, agents=spec.agents, horizon_s=spec.horizon_s,
                                   render_mode="rgb_array" if spec.video_dir else None)
         predictor = load_predictor(spec.policy, spec.checkpoint, dataroot=spec.dataroot, version=spec.version,
-                                   trajectory_set=spec.trajectory_set, decoder=spec.decoder, mtp_modes=spec.mtp_modes)
+                                   trajectory_set=spec.trajectory_set, decoder=spec.decoder, mtp_modes=spec.mtp_modes,
+                                   finetune=spec.finetune, lora=spec.lora)
         self.policy = PredictorPolicy(predictor, dt_s=self.env.policy_dt_s, select=spec.select,
                                       replan_hz=spec.replan_hz, margin=spec.margin, top_k=spec.top_k)
         self.frames: list | None = [] if spec.video_dir else None

@@ -6,6 +6,7 @@ import json
 import os
 import sys
 from pathlib import Path
+from dataclasses import asdict
 from typing import Any, Sequence
 
 from simeval.app.batched import run_batched
@@ -13,9 +14,26 @@ from simeval.app.episodes import row_key
 from simeval.app.executors import Executor, LocalExecutor, TaskFailed
 from simeval.app.outputs import prepare_out, writable_folder
 from simeval.app.policy import replan_every
+from simeval.app.zoo import finetune_settings
 from simeval.closed_loop import row_label, summarize_by_label, summary_table
 from simeval.errors import UserError
 from simeval.storage import replacing, write_atomic, write_json_atomic
+
+
+# the options that pick the --model's trained checkpoint, and the run settings that record them
+TRAINED_MODEL_OPTIONS = ("checkpoint", "trajectory_set", "decoder", "mtp_modes", "finetune", "lora")
+
+
+def trained_model_options(args) -> dict[str, Any]:
+    """The --model's checkpoint options as `load_predictor` / the episode specs take them (baselines take none)."""
+    return {"checkpoint": args.checkpoint, "trajectory_set": args.trajectory_set, "decoder": args.decoder,
+            "mtp_modes": args.mtp_modes, **finetune_settings(args)}
+
+
+def trained_model_settings(args) -> dict[str, Any]:
+    """`trained_model_options` as a run's settings.json records them (JSON: LoRA settings as a dict)."""
+    options = trained_model_options(args)
+    return {**options, "lora": asdict(options["lora"]) if options["lora"] is not None else None}
 
 
 ROW_KEYS = ("policy", "env", "action", "seed")  # what every episode row holds; with `select`, its key (row_key)

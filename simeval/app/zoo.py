@@ -15,7 +15,7 @@ from predictors.encoders import LoraSettings
 from predictors.kinds import JOINT_TEXT_PART
 from predictors.kinds import KINDS as TRAINABLE
 from predictors.models import CoverNetPredictor, load_checkpoint
-from predictors.train import (data_fingerprint, decoder_modes, default_folder, folder_overrides, get_profile,
+from predictors.train import (check_finetune, data_fingerprint, decoder_modes, default_folder, folder_overrides, get_profile,
                               is_finished, is_main_process, train)
 from predictors.trajectory_sets import TrajectorySet, select_trajectory_set
 from scenarios.nuscenes import NuScenesSource, open_split, version_splits
@@ -77,6 +77,7 @@ def ensure_trained(model: str, dataroot: str | None = None, version: str | None 
     """
     if model not in TRAINABLE:
         raise UserError(f"{model!r} is not a trained model; trained models: {', '.join(TRAINABLE)}")
+    check_finetune(model, finetune, lora)
     prof = get_profile(profile)
     train_src, selection_src = training_sources(dataroot, version)
     outputs = decoder_modes(train_src, decoder, mtp_modes, modes, epsilon, trajectory_set)
@@ -127,7 +128,8 @@ def requested_trajectory_set(dataroot: str | None, version: str | None, modes: i
 def load_predictor(model: str, checkpoint: str | None = None, dataroot: str | None = None, version: str | None = None,
                    modes: int | None = None, device: str = "cpu", batch_size: int = 64,
                    trajectory_set: str | None = None, decoder: str | None = None,
-                   mtp_modes: int | None = None) -> Predictor:
+                   mtp_modes: int | None = None, finetune: str | None = None,
+                   lora: LoraSettings | None = None) -> Predictor:
     """The predictor `model` names, built once per process.
 
     model: a registered name (`simeval.predictor.names()`), an import path `package.module:factory`, or a
@@ -135,38 +137,48 @@ def load_predictor(model: str, checkpoint: str | None = None, dataroot: str | No
     `modes` / `trajectory_set` select (trained first when missing); with `checkpoint` that folder, which must
     hold a `model` model (and, when `modes` or `trajectory_set` is given, be trained for that set: UserError
     naming both sets; without them it uses its own set). `decoder` / `mtp_modes` (predictors.decoders) pick
-    the default checkpoint of that decoder, or must be the checkpoint's. Other factories receive `checkpoint`, `dataroot`,
+    the default checkpoint of that decoder, or must be the checkpoint's; so do `finetune` / `lora` (how its encoder
+    trained: `finetune_settings`; a missing default one trains on first use). Other factories receive `checkpoint`, `dataroot`,
     `version`, `modes`, `trajectory_set`, `device`, `batch_size` as keyword arguments they may ignore; one that
     does not take `checkpoint` refuses it.
     """
-    key = (model, checkpoint, dataroot, version, modes, device, batch_size, trajectory_set, decoder, mtp_modes)
+    key = (model, checkpoint, dataroot, version, modes, device, batch_size, trajectory_set, decoder, mtp_modes,
+           finetune, lora)
     if key not in _LOADED:
-        _LOADED[key] = _load(model, checkpoint, dataroot, version, modes, device, batch_size, trajectory_set, decoder,
-                             mtp_modes)
+        _LOADED[key] = _load(model, checkpoint, dataroot, version, modes, device, batch_size, trajectory_set,
+                             _trained_variant(model, decoder, mtp_modes, finetune, lora))
     return _LOADED[key]
 
 
+def _trained_variant(model: str, decoder: str | None, mtp_modes: int | None, finetune: str | None,
+                     lora: LoraSettings | None) -> dict[str, Any]:
+    """The given decoder / fine-tuning options as keyword arguments (None left out); UserError when `model` is not
+    a trained one, which has none of them."""
+    variant = {k: v for k, v in (("decoder", decoder), ("mtp_modes", mtp_modes), ("finetune", finetune), ("lora", lora))
+               if v is not None}
+    if variant and model not in TRAINABLE and not Path(model).expanduser().is_dir():
+        option = "--decoder" if decoder is not None or mtp_modes is not None else "--finetune"
+        raise UserError(f"{option}: predictor {model!r} is not trained and has no "
+                        f"{'decoder' if option == '--decoder' else 'encoder to fine-tune'}; use it with {', '.join(TRAINABLE)}")
+    return variant
+
+
 def _load(model: str, checkpoint: str | None, dataroot: str | None, version: str | None, modes: int | None,
-          device: str, batch_size: int, trajectory_set: str | None, decoder: str | None = None,
-          mtp_modes: int | None = None) -> Predictor:
+          device: str, batch_size: int, trajectory_set: str | None, variant: dict[str, Any]) -> Predictor:
     if checkpoint is not None and not Path(checkpoint).is_dir():
         raise UserError(f"--checkpoint {checkpoint}: no such checkpoint folder")
-    decoded = {k: v for k, v in (("decoder", decoder), ("mtp_modes", mtp_modes)) if v is not None}
-    if decoded and model not in TRAINABLE and not Path(model).expanduser().is_dir():
-        raise UserError(f"--decoder: predictor {model!r} is not trained and has no decoder; use it with "
-                        f"{', '.join(TRAINABLE)}")
     if model not in names() and not is_import_path(model):
         if Path(model).expanduser().is_dir():
-            return load_checkpoint(Path(model).expanduser(), device=device, batch_size=batch_size, **decoded)
+            return load_checkpoint(Path(model).expanduser(), device=device, batch_size=batch_size, **variant)
         resolve(model)  # raises the unknown-name error
     if model in TRAINABLE:
         if checkpoint is not None:
             # --checkpoint alone uses the checkpoint's own trajectory set; a set given beside it must be that one
             given = modes is not None or trajectory_set is not None
             expect = {"trajectory_set": requested_trajectory_set(dataroot, version, modes, trajectory_set)} if given else {}
-            return load_checkpoint(checkpoint, device=device, batch_size=batch_size, model=model, **expect, **decoded)
+            return load_checkpoint(checkpoint, device=device, batch_size=batch_size, model=model, **expect, **variant)
         return make(model, dataroot=dataroot, version=version, modes=modes, trajectory_set=trajectory_set,
-                    device=device, batch_size=batch_size, **decoded)
+                    device=device, batch_size=batch_size, **variant)
     if checkpoint is not None and not accepts(resolve(model), "checkpoint"):
         raise UserError(f"--checkpoint: predictor {model!r} takes no checkpoint (it is not trained); "
                         f"leave --checkpoint out, or use it with {', '.join(TRAINABLE)}")
@@ -177,32 +189,33 @@ def _load(model: str, checkpoint: str | None, dataroot: str | None, version: str
 def load_row(row, profile: str = "default", checkpoint_dir: str | Path | None = None, dataroot: str | None = None,
              version: str | None = None, modes: int | None = None, device: str = "cpu", batch_size: int = 64,
              trajectory_set: str | None = None, checkpoint: str | None = None, decoder: str | None = None,
-             mtp_modes: int | None = None) -> Predictor:
+             mtp_modes: int | None = None, finetune: str | None = None, lora: LoraSettings | None = None) -> Predictor:
     """The predictor of a Table I row (`simeval.app.table_i.Row`) under `profile`.
 
     A trained row uses its own set size (row.modes) or else `modes` / `trajectory_set`, and is trained on first
     use with its encoders and head: into `checkpoint_dir`/<row.slug> when a checkpoint folder is given there (a
     finished one there is loaded as it is), else into the cache (`ensure_trained`). Other rows, and the default
-    profile's plain rows, load as `load_predictor` does. `decoder` / `mtp_modes`: those of a trained row (UserError for another).
+    profile's plain rows, load as `load_predictor` does. `decoder` / `mtp_modes` / `finetune` / `lora`: those of a
+    trained row (UserError for another).
     """
     custom = row.image_model or row.text_model or row.head or row.modes
-    decoded = {k: v for k, v in (("decoder", decoder), ("mtp_modes", mtp_modes)) if v is not None}
+    variant = _trained_variant(row.model, decoder, mtp_modes, finetune, lora)
     if not row.trained or checkpoint is not None or (profile == "default" and not custom and checkpoint_dir is None):
         return load_predictor(row.model, checkpoint, dataroot=dataroot, version=version, modes=modes, device=device,
-                              batch_size=batch_size, trajectory_set=trajectory_set, **decoded)
+                              batch_size=batch_size, trajectory_set=trajectory_set, **variant)
     key = ("row", row, profile, str(checkpoint_dir), dataroot, version, modes, device, batch_size, trajectory_set,
-           decoder, mtp_modes)
+           decoder, mtp_modes, finetune, lora)
     if key not in _LOADED:  # built once per process, as load_predictor's
         _LOADED[key] = _load_trained_row(row, profile, checkpoint_dir, dataroot, version, row.modes or modes, device,
-                                         batch_size, None if row.modes else trajectory_set, decoded)
+                                         batch_size, None if row.modes else trajectory_set, variant)
     return _LOADED[key]
 
 
 def _load_trained_row(row, profile: str, checkpoint_dir: str | Path | None, dataroot: str | None, version: str | None,
                       modes: int | None, device: str, batch_size: int, trajectory_set: str | None,
-                      decoded: dict[str, Any]) -> Predictor:
+                      variant: dict[str, Any]) -> Predictor:
     options = dict(profile=profile, modes=modes, trajectory_set=trajectory_set, device=device,
-                   image_model=row.image_model, text_model=row.text_model, head=row.head, **decoded)
+                   image_model=row.image_model, text_model=row.text_model, head=row.head, **variant)
     if checkpoint_dir is None:
         folder = ensure_trained(row.model, dataroot, version, **options)
     else:
@@ -212,15 +225,16 @@ def _load_trained_row(row, profile: str, checkpoint_dir: str | Path | None, data
                 print(f"simeval: no finished checkpoint in {folder}; training {row.label} ({row.model}, {profile} "
                       "profile) there now", flush=True)
             train_model(row.model, dataroot=dataroot, version=version, out=folder, **options)
-    return load_checkpoint(folder, device=device, batch_size=batch_size, model=row.model, **decoded)
+    return load_checkpoint(folder, device=device, batch_size=batch_size, model=row.model, **variant)
 
 
 def _trained(kind: str):
     def factory(dataroot: str | None = None, version: str | None = None, modes: int | None = None,
                 trajectory_set: str | None = None, device: str = "cpu", batch_size: int = 64,
-                decoder: str | None = None, mtp_modes: int | None = None) -> CoverNetPredictor:
+                decoder: str | None = None, mtp_modes: int | None = None, finetune: str | None = None,
+                lora: LoraSettings | None = None) -> CoverNetPredictor:
         folder = ensure_trained(kind, dataroot=dataroot, version=version, modes=modes, trajectory_set=trajectory_set,
-                                device=device, decoder=decoder, mtp_modes=mtp_modes)
+                                device=device, decoder=decoder, mtp_modes=mtp_modes, finetune=finetune, lora=lora)
         return load_checkpoint(folder, device=device, batch_size=batch_size, model=kind)
 
     factory.__name__ = kind.replace("-", "_")

@@ -11,11 +11,12 @@ import torch
 from safetensors.torch import load_file
 
 import predictors.train as T
-from conftest import dry_run, tiny_training_profile
+from conftest import TINY_TRAINING, dry_run, tiny_training_profile
 from predictors.encoders import LoraSettings, is_lora_tensor
-from predictors.models import load_checkpoint, load_model
+from predictors.models import CoverNetPredictor, load_checkpoint, load_model
 from simeval.app import zoo
 from simeval.app.cli import main
+from simeval.paths import cache_dir
 
 VERSION = "v1.0-trainval"
 MINILM_LAYERS, MINILM_HIDDEN = 6, 384  # all-MiniLM-L6-v2: 6 layers, query and value projections 384 -> 384
@@ -75,6 +76,28 @@ def test_lora_checkpoint_reloads_to_the_same_predictions(lora_run, val_scenes):
     with torch.no_grad():
         adapted = model.embed(model.frozen_features(val_scenes, use_cache=False))
     assert not torch.allclose(plain, adapted)
+
+
+def test_lora_stage_starts_at_the_frozen_checkpoint_exactly(lora_run, val_scenes):
+    """The default profile keeps MiniLM frozen, so --finetune lora is its FinetuneStage: it begins from the frozen
+    model's checkpoint (trained first), and with peft's adapters at zero that is the frozen model's output."""
+    cfg = json.loads((lora_run / "config.json").read_text())
+    start_name, digest = cfg["parts"]["start"].split("@")
+    start = cache_dir() / "checkpoints" / start_name  # the default folder of the (tiny) frozen profile's text model
+    assert start_name.startswith("text-default") and T.is_finished(start)
+    assert digest == T._weights_digest(start)
+    frozen_cfg = json.loads((start / "config.json").read_text())
+    assert frozen_cfg["text"]["frozen"] is True and cfg["train_config"] == T.asdict(T.TrainConfig(**TINY_TRAINING["text"]))
+    assert cfg["text"]["attention_dropout"] == 0.0  # the stage's: MiniLM's fused attention kernel on CPU
+    untrained = T.CoverNetModel(T.ModelConfig.from_json({k: cfg[k] for k in T.ModelConfig.__dataclass_fields__ if k in cfg}),
+                                torch.as_tensor(load_file(str(lora_run / "model.safetensors"))["trajectory_set"]))
+    T._start_from(untrained, start)
+    ours = CoverNetPredictor(untrained, cfg, use_cache=False).predict(val_scenes)
+    theirs = load_checkpoint(start, use_cache=False).predict(val_scenes)
+    for a, b in zip(ours, theirs):
+        np.testing.assert_allclose(a.probabilities, b.probabilities, atol=1e-5)
+    trained = load_checkpoint(lora_run, use_cache=False).predict(val_scenes)  # and training moved it from there
+    assert any(not np.allclose(a.probabilities, b.probabilities, atol=1e-4) for a, b in zip(trained, theirs))
 
 
 # (options, LoRA options, layers x targets x rank x (in + out)) by hand: MiniLM 6 x 384, DistilBERT and BEiT-B 768

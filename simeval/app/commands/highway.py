@@ -11,7 +11,8 @@ import time
 from scenarios.highway.envs import POLICY_HZ
 from simeval.app.episodes import EpisodeSpec
 from simeval.app.executors import executor_from_args
-from simeval.app.runs import EPISODES_FILE, check_closed_loop_options, open_run, report_run, run_episodes, start_run
+from simeval.app.runs import (EPISODES_FILE, TRAINED_MODEL_OPTIONS, check_closed_loop_options, open_run, report_run,
+                              run_episodes, start_run, trained_model_options, trained_model_settings)
 from simeval.app.zoo import load_predictor
 from simeval.errors import UserError
 
@@ -34,10 +35,7 @@ def specs_for(args: argparse.Namespace) -> list[EpisodeSpec]:
     for p in policies_for(args.model, args.baselines):
         for select in (selects_of(args) if p == args.model and p != "idm" else ["argmax"]):
             specs += [EpisodeSpec(policy=p, env=args.env, seed=args.seed + i, action=args.action, video_dir=args.video,
-                                  checkpoint=args.checkpoint if p == args.model else None,
-                                  trajectory_set=args.trajectory_set if p == args.model else None,
-                                  decoder=args.decoder if p == args.model else None,
-                                  mtp_modes=args.mtp_modes if p == args.model else None, select=select,
+                                  **(trained_model_options(args) if p == args.model else {}), select=select,
                                   replan_hz=args.replan_hz, margin=args.margin, top_k=args.top_k)
                       for i in range(args.episodes)]
     return specs
@@ -45,8 +43,7 @@ def specs_for(args: argparse.Namespace) -> list[EpisodeSpec]:
 
 def _run_settings(args: argparse.Namespace) -> dict:
     return {"env": args.env, "action": args.action, "seed": args.seed, "episodes": args.episodes,
-            "policies": policies_for(args.model, args.baselines), "checkpoint": args.checkpoint,
-            "trajectory_set": args.trajectory_set, "decoder": args.decoder, "mtp_modes": args.mtp_modes,
+            "policies": policies_for(args.model, args.baselines), **trained_model_settings(args),
             "select": selects_of(args),
             "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k}
 
@@ -55,8 +52,8 @@ def run(args: argparse.Namespace) -> int:
     # counts, seed and device are checked by simeval.app.cli.validate before any command runs
     check_closed_loop_options(args, 1.0 / POLICY_HZ)
     settings = _run_settings(args)
-    out = open_run(args, "highway-", settings, same=("env", "action", "seed", "checkpoint", "trajectory_set", "decoder",
-                                                          "mtp_modes", "replan_hz", "margin", "top_k"))
+    out = open_run(args, "highway-", settings, same=("env", "action", "seed", *TRAINED_MODEL_OPTIONS, "replan_hz",
+                                                          "margin", "top_k"))
     specs = specs_for(args)
     labels = list(dict.fromkeys(s.label for s in specs))
     # fail fast on a policy that cannot be loaded or cannot drive, before any episode runs
@@ -64,9 +61,7 @@ def run(args: argparse.Namespace) -> int:
         if name == "idm":
             continue
         option = "--model" if name == args.model else "--baselines"
-        predictor = (load_predictor(name, args.checkpoint, trajectory_set=args.trajectory_set, decoder=args.decoder,
-                                    mtp_modes=args.mtp_modes) if name == args.model
-                     else load_predictor(name))
+        predictor = load_predictor(name, **(trained_model_options(args) if name == args.model else {}))
         if getattr(predictor, "uses_future", False):
             raise UserError(f"{option} {name} needs the ground-truth future, which highway-env does not have; "
                             "use it with `simeval nuscenes` or `simeval replay`, or pick cv, idm, lane-cv, lane-idm or a trained model")

@@ -17,13 +17,14 @@ from typing import Any, Sequence
 
 from tqdm import tqdm
 
+from predictors.encoders import LoraSettings
 from scenarios.nuscenes import default_split
 from simeval.app.executors import Executor, LocalExecutor, TaskFailed, executor_from_args
 from simeval.app.replay import replay_table
 from simeval.gym.replay import replay_starts
 from simeval.app.outputs import prepare_out
 from simeval.app.table_i import PAPER_COLUMNS, Row, profile_rows, single_rows
-from simeval.app.zoo import load_predictor, load_row, open_source
+from simeval.app.zoo import finetune_settings, load_predictor, load_row, open_source
 from simeval.closed_loop import summary_table
 from simeval.errors import UserError
 from simeval.predictor import names as predictor_names
@@ -63,12 +64,14 @@ class BatchPrediction:
     checkpoint: str | None
     decoder: str | None = None
     mtp_modes: int | None = None
+    finetune: str | None = None
+    lora: LoraSettings | None = None
 
     def load(self):
         return load_row(self.row, self.profile, self.checkpoint_dir, dataroot=self.dataroot, version=self.version,
                         modes=self.modes, device=self.device, batch_size=self.batch_size,
                         trajectory_set=self.trajectory_set, checkpoint=self.checkpoint, decoder=self.decoder,
-                        mtp_modes=self.mtp_modes)
+                        mtp_modes=self.mtp_modes, finetune=self.finetune, lora=self.lora)
 
     def __call__(self, scenes: Sequence) -> list:
         return list(self.load().predict(scenes))
@@ -184,6 +187,9 @@ def run(args) -> int:
     if args.model == "all" and args.profile == "paper" and args.decoder == "mtp":
         raise UserError("--decoder mtp: the paper profile's rows are CoverNet models, each at its own set size; use "
                         "--decoder mtp with one --model (or --model all on the default profile)")
+    if args.model == "all" and args.finetune:
+        raise UserError(f"--finetune {args.finetune}: is for one --model (the joint rows train their parts' encoders "
+                        "frozen); with --model all every model trains as its profile says")
     rows = requested_rows(args)
     if args.profile == "paper" and any(row.trained for row in rows) and not str(args.device).startswith("cuda"):
         say(PAPER_PROFILE_NOTE)
@@ -200,7 +206,8 @@ def run(args) -> int:
         predict = BatchPrediction(row, args.profile, args.checkpoint_dir, args.dataroot, args.version, args.modes,
                                   args.device, args.batch_size, args.trajectory_set,
                                   args.checkpoint if row.model == args.model else None,
-                                  args.decoder if decoded else None, args.mtp_modes if decoded else None)
+                                  args.decoder if decoded else None, args.mtp_modes if decoded else None,
+                                  **(finetune_settings(args) if row.model == args.model else {}))
         predictor = predict.load()
         loaded.append((row, predictor, str(getattr(predictor, "checkpoint", None) or ""), predict))
     # Table I's order: the physics baselines, then image, text and joint models (stable within a group)

@@ -13,7 +13,8 @@ import numpy as np
 from scenarios.nuscenes import default_split
 from simeval.app.replay import ReplaySpec
 from simeval.app.executors import executor_from_args
-from simeval.app.runs import EPISODES_FILE, check_closed_loop_options, open_run, report_run, run_episodes, start_run
+from simeval.app.runs import (EPISODES_FILE, TRAINED_MODEL_OPTIONS, check_closed_loop_options, open_run, report_run,
+                              run_episodes, start_run, trained_model_options, trained_model_settings)
 from simeval.app.zoo import load_predictor, open_source
 from simeval.errors import UserError
 from simeval.gym.replay import POLICY_DT_S, replay_starts
@@ -42,10 +43,7 @@ def specs_for(args: argparse.Namespace, split: str, tokens: list[str]) -> list[R
     for p in policies_for(args):
         for select in (selects if p == args.model else ["argmax"]):
             specs += [ReplaySpec(policy=p, token=t, agents=args.agents, dataroot=args.dataroot, version=args.version,
-                                 split=split, checkpoint=args.checkpoint if p == args.model else None,
-                                 trajectory_set=args.trajectory_set if p == args.model else None,
-                                 decoder=args.decoder if p == args.model else None,
-                                 mtp_modes=args.mtp_modes if p == args.model else None, seed=args.seed,
+                                 split=split, **(trained_model_options(args) if p == args.model else {}), seed=args.seed,
                                  select=select, replan_hz=args.replan_hz, margin=args.margin, top_k=args.top_k,
                                  horizon_s=args.horizon, video_dir=args.video)
                       for t in tokens]
@@ -66,20 +64,15 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"split {split!r} has no eligible replay episode (a moving vehicle with a velocity and 6 s of future)")
     settings = {"env": "nuscenes-replay", "dataroot": str(source.dataroot), "version": source.version, "split": split,
                 "agents": args.agents, "seed": args.seed, "episodes": len(tokens), "horizon_s": args.horizon,
-                "policies": policies_for(args), "checkpoint": args.checkpoint,
-                "trajectory_set": args.trajectory_set, "decoder": args.decoder, "mtp_modes": args.mtp_modes,
+                "policies": policies_for(args), **trained_model_settings(args),
                 "select": list(dict.fromkeys(args.select)),
                 "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k}
     out = open_run(args, "replay-", settings, same=("dataroot", "version", "split", "agents", "seed", "horizon_s",
-                                                     "checkpoint", "trajectory_set", "decoder", "mtp_modes", "replan_hz",
-                                                     "margin", "top_k"))
+                                                     *TRAINED_MODEL_OPTIONS, "replan_hz", "margin", "top_k"))
     # fail fast on a policy that cannot be loaded, before any episode runs
     for name in policies_for(args):
-        if name == args.model:
-            load_predictor(name, args.checkpoint, dataroot=args.dataroot, version=args.version,
-                           trajectory_set=args.trajectory_set, decoder=args.decoder, mtp_modes=args.mtp_modes)
-        else:
-            load_predictor(name, dataroot=args.dataroot, version=args.version)
+        load_predictor(name, dataroot=args.dataroot, version=args.version,
+                       **(trained_model_options(args) if name == args.model else {}))
     start_run(args, out, settings)
     specs = specs_for(args, split, tokens)
     labels = list(dict.fromkeys(s.label for s in specs))
