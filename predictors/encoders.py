@@ -110,14 +110,16 @@ class TextEncoderConfig:
     max_length: int = 512  # tokens; longer prompts are truncated, batches padded to their longest prompt
     frozen: bool = False  # True: the encoder is not trained and its CLS embeddings are cached
     lora: LoraSettings | None = None  # LoRA adapters trained on the frozen weights (not cached: it runs every step)
-    # attention-probability dropout while training; None: the pre-trained model's own (0.1 for BERT-style models).
-    # 0.0 lets torch's scaled_dot_product_attention take its fused CPU kernel: MiniLM fine-tunes ~4x faster on
-    # 2 cores (batch 64 of 470 tokens, forward + backward: 1.19 -> 0.30 s a prompt), hidden dropout unchanged
-    attention_dropout: float | None = None
+    # the encoder's dropout while it trains (hidden states and attention probabilities); None: the pre-trained
+    # model's own (0.1 for BERT-style models). 0.0 computes in training what the frozen encoder computed (a
+    # FinetuneStage starts from a head fitted to those embeddings) and lets torch's scaled_dot_product_attention
+    # take its fused CPU kernel: MiniLM fine-tunes ~4x faster on 2 cores (batch 64 of 470 tokens, forward +
+    # backward, attention dropout 0.1 -> 0: 1.19 -> 0.30 s a prompt)
+    dropout: float | None = None
 
     def __post_init__(self) -> None:
-        if self.attention_dropout is not None and not 0.0 <= self.attention_dropout < 1.0:
-            raise ValueError(f"TextEncoderConfig.attention_dropout: expected 0 <= p < 1, got {self.attention_dropout!r}")
+        if self.dropout is not None and not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"TextEncoderConfig.dropout: expected 0 <= p < 1, got {self.dropout!r}")
         if self.lora is not None and self.frozen:
             raise ValueError("TextEncoderConfig: a frozen encoder has no LoRA adapters (frozen=True with lora set)")
         if self.prompt not in PROMPT_TYPES:
@@ -275,19 +277,19 @@ def module_digest(module: nn.Module) -> str:
 # --- text -----------------------------------------------------------------------------------------
 
 
-# the names transformers' text configurations give their attention-probability dropout (BERT / MiniLM, DistilBERT)
-_ATTENTION_DROPOUT_NAMES = ("attention_probs_dropout_prob", "attention_dropout")
+# the names transformers' text configurations give their dropout: BERT / MiniLM (hidden, attention), DistilBERT
+_DROPOUT_NAMES = ("hidden_dropout_prob", "attention_probs_dropout_prob", "dropout", "attention_dropout")
 
 
-def _attention_dropout_settings(config: TextEncoderConfig) -> dict[str, float]:
-    """The model-config overrides that set `config.attention_dropout` (none when it is None)."""
-    if config.attention_dropout is None:
+def _dropout_settings(config: TextEncoderConfig) -> dict[str, float]:
+    """The model-config overrides that set `config.dropout` (none when it is None)."""
+    if config.dropout is None:
         return {}
     arch = architecture_config(config.model)
-    names = [n for n in _ATTENTION_DROPOUT_NAMES if hasattr(arch, n)]
+    names = [n for n in _DROPOUT_NAMES if isinstance(getattr(arch, n, None), float)]
     if not names:
-        raise UserError(f"attention dropout: a {arch.model_type} model names none of {', '.join(_ATTENTION_DROPOUT_NAMES)}")
-    return {n: config.attention_dropout for n in names}
+        raise UserError(f"--finetune: a {arch.model_type} model names none of {', '.join(_DROPOUT_NAMES)} (its dropout)")
+    return {n: config.dropout for n in names}
 
 
 class TextEncoder(nn.Module):
@@ -301,7 +303,7 @@ class TextEncoder(nn.Module):
         from transformers import AutoModel, AutoTokenizer
 
         self.config = config
-        dropout = _attention_dropout_settings(config)
+        dropout = _dropout_settings(config)
         if pretrained:
             self.tokenizer = _from_pretrained(AutoTokenizer, config.model)
             self.model = _from_pretrained(AutoModel, config.model, **dropout)

@@ -95,7 +95,7 @@ class FinetuneStage:
     embeddings; an encoder that runs at every step affords a pass or two on the default profile's CPU budget."""
 
     train: TrainConfig
-    attention_dropout: float | None = 0.0  # TextEncoderConfig.attention_dropout of the trained text encoder
+    dropout: float | None = 0.0  # TextEncoderConfig.dropout of the trained text encoder: as the frozen one computed
 
 
 @dataclass(frozen=True)
@@ -128,11 +128,11 @@ PROFILES: dict[str, Profile] = {
             "text-discrete": TrainConfig(epochs=30, batch_size=64, lr=1e-3, max_train=2000, max_val=500),
             "joint": TrainConfig(epochs=30, batch_size=64, lr=1e-4, max_train=2000, max_val=500),
         },
-        # one pass over 1,000 samples: ~6 minutes on 2 cores, the frozen profile's budget (README, issue 14); the
-        # adapters take a LoRA learning rate, the full encoder one of BERT fine-tuning (its head starts trained)
+        # one pass over the frozen model's 2,000 samples (the same seeded subset): ~7 minutes on 2 cores (README);
+        # the adapters take a LoRA learning rate, the full encoder one of BERT fine-tuning (its head starts trained)
         finetune={
-            "lora": FinetuneStage(TrainConfig(epochs=1, batch_size=16, lr=5e-4, max_train=1000, max_val=500)),
-            "full": FinetuneStage(TrainConfig(epochs=1, batch_size=16, lr=5e-5, max_train=1000, max_val=500)),
+            "lora": FinetuneStage(TrainConfig(epochs=1, batch_size=16, lr=5e-4, max_train=2000, max_val=500)),
+            "full": FinetuneStage(TrainConfig(epochs=1, batch_size=16, lr=5e-5, max_train=2000, max_val=500)),
         },
     ),
     # the paper's encoders, fully fine-tuned on the whole split; meant for a GPU
@@ -613,7 +613,7 @@ def _finetuned(kind: str, profile: Profile, image: ImageEncoderConfig, text: Tex
         return replace(image, frozen_blocks={"frozen": -1}.get(finetune, 0), lora=lora), text
     stage = finetune_stage(kind, profile, finetune)
     return image, replace(text, frozen=finetune == "frozen", lora=lora,
-                          attention_dropout=stage.attention_dropout if stage is not None else text.attention_dropout)
+                          dropout=stage.dropout if stage is not None else text.dropout)
 
 
 def _model_config(kind: str, profile: Profile, head: HeadConfig, num_modes: int, trajectory_set_sha: str,
@@ -674,7 +674,7 @@ def _encoder_settings(encoder: ImageEncoderConfig | TextEncoderConfig) -> dict[s
     """An encoder config as its settings hash sees it: without LoRA it hashes as before LoRA was, so the
     checkpoints trained then keep their folders."""
     out = asdict(encoder)
-    for name in ("lora", "attention_dropout"):
+    for name in ("lora", "dropout"):
         if out.get(name, 0) is None:
             del out[name]
     return out
@@ -731,8 +731,9 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
     device = resolve_device(device, precision)
     stage = finetune_stage(model, prof, finetune)
     tcfg = stage.train if stage is not None else prof.train[base_kind(model)]
+    # settings given as they are anyway do not key another folder (--max-train 2000 on the default profile)
     overrides = {k: v for k, v in dict(epochs=epochs, batch_size=batch_size, max_train=max_train, max_val=max_val).items()
-                 if v is not None}
+                 if v is not None and v != getattr(tcfg, k)}
     tcfg = replace(tcfg, **overrides)
     if tcfg.epochs < 1 or tcfg.batch_size < 1:
         raise UserError(f"--epochs and --batch-size must be positive, got {tcfg.epochs} and {tcfg.batch_size}")

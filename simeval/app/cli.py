@@ -75,7 +75,7 @@ def _finetune_options(p: argparse.ArgumentParser, training: bool = False) -> Non
                    "naming their linear layers), ResNet and efficientnet-lite0 frozen or full; not the joint models, whose parts are trained "
                    "(default: the profile's: default frozen text, partly frozen image; paper full). On the default "
                    "profile a text model's full and lora start from its frozen checkpoint (trained first) and train "
-                   "one pass over 1,000 samples, ~6 minutes on 2 cores")
+                   "one pass over the frozen model's 2,000 samples, ~7 minutes on 2 cores")
     g.add_argument("--lora-rank", type=int, metavar="R", help=f"with --finetune lora: the adapters' rank r (default {LORA_RANK})")
     g.add_argument("--lora-alpha", type=float, metavar="A", help="with --finetune lora: the adapters' scale, the update "
                    f"is multiplied by A / R (default {LORA_ALPHA:g})")

@@ -122,6 +122,19 @@ def override_share_fields(select: str | None, policy) -> dict[str, Any]:
     return {"override_share": None if share is None else round(share, 6)}
 
 
+def finished_row(episode, video_name: str, fps: float) -> dict[str, Any]:
+    """The results of a finished episode (HighwayEpisode, simeval.app.replay.ReplayEpisode: `spec`, `drive`,
+    `policy`, `frames`) for its row: EpisodeMetrics fields, `override_share` for safe; its video, when frames were
+    kept, written to <video_dir>/<label>_<video_name>.mp4 (`joint[safe]` -> `joint-safe`)."""
+    spec = episode.spec
+    fields = asdict(episode.drive.result())
+    fields.update(override_share_fields(spec.row_select, episode.policy))
+    if episode.frames:
+        label = spec.label.replace("[", "-").replace("]", "")
+        write_video(Path(spec.video_dir) / f"{label}_{video_name}.mp4", episode.frames, fps=fps)
+    return fields
+
+
 class HighwayEpisode:
     """An EpisodeSpec's episode under way: its environment (reset), policy and `HighwayDrive` (`drive`).
 
@@ -145,13 +158,7 @@ class HighwayEpisode:
             raise
 
     def finish(self) -> dict[str, Any]:
-        fields = asdict(self.drive.result())
-        fields.update(override_share_fields(self.spec.row_select, self.policy))
-        if self.frames:
-            name = self.spec.label.replace("[", "-").replace("]", "")
-            write_video(Path(self.spec.video_dir) / f"{name}_{self.spec.env}_{self.spec.seed}.mp4", self.frames,
-                        fps=self.env.unwrapped.config["policy_frequency"])
-        return fields
+        return finished_row(self, f"{self.spec.env}_{self.spec.seed}", fps=self.env.unwrapped.config["policy_frequency"])
 
     def close(self) -> None:
         self.env.close()

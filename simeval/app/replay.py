@@ -7,14 +7,13 @@ is the replay table `simeval nuscenes` prints after open loop, for predictors al
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
 
 from predictors.encoders import LoraSettings
 from simeval.app.batched import run_batched
-from simeval.app.episodes import override_share_fields, write_video
+from simeval.app.episodes import finished_row
 from simeval.app.policy import PredictorPolicy
 from simeval.app.zoo import load_predictor, open_source
 from simeval.closed_loop import EpisodeMetrics, MetricsAccumulator, row_label, summarize
@@ -66,6 +65,11 @@ class ReplaySpec:
                 "select": self.select, "agents": self.agents, "token": self.token}
 
     @property
+    def row_select(self) -> str:
+        """The `select` an episode row records (every replay policy drives through the predictor's modes)."""
+        return self.select
+
+    @property
     def label(self) -> str:
         return row_label(self.policy, self.select)
 
@@ -98,13 +102,7 @@ class ReplayEpisode:
         self.drive = ReplayDrive(self.env, self.policy, frames=self.frames)
 
     def finish(self) -> dict[str, Any]:
-        fields = asdict(self.drive.result())
-        fields.update(override_share_fields(self.spec.select, self.policy))
-        if self.frames:
-            name = self.spec.label.replace("[", "-").replace("]", "")
-            write_video(Path(self.spec.video_dir) / f"{name}_{self.spec.agents}_{self.spec.token}.mp4", self.frames,
-                        fps=1 / self.env.policy_dt_s)
-        return fields
+        return finished_row(self, f"{self.spec.agents}_{self.spec.token}", fps=1 / self.env.policy_dt_s)
 
     def close(self) -> None:
         self.env.close()

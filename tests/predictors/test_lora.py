@@ -88,10 +88,15 @@ def test_lora_stage_starts_at_the_frozen_checkpoint_exactly(lora_run, val_scenes
     assert digest == T._weights_digest(start)
     frozen_cfg = json.loads((start / "config.json").read_text())
     assert frozen_cfg["text"]["frozen"] is True and cfg["train_config"] == T.asdict(T.TrainConfig(**TINY_TRAINING["text"]))
-    assert cfg["text"]["attention_dropout"] == 0.0  # the stage's: MiniLM's fused attention kernel on CPU
+    assert cfg["text"]["dropout"] == 0.0  # the stage's: the frozen encoder's embeddings, fused attention on CPU
     untrained = T.CoverNetModel(T.ModelConfig.from_json({k: cfg[k] for k in T.ModelConfig.__dataclass_fields__ if k in cfg}),
                                 torch.as_tensor(load_file(str(lora_run / "model.safetensors"))["trajectory_set"]))
     T._start_from(untrained, start)
+    ids = untrained.frozen_features(val_scenes[:2], use_cache=False)  # token ids: the encoder runs in embed
+    with torch.no_grad():
+        training = untrained.train().text.embed_features(ids)
+        evaluating = untrained.eval().text.embed_features(ids)
+    torch.testing.assert_close(training, evaluating)  # no dropout in the encoder: it trains on what it computes
     ours = CoverNetPredictor(untrained, cfg, use_cache=False).predict(val_scenes)
     theirs = load_checkpoint(start, use_cache=False).predict(val_scenes)
     for a, b in zip(ours, theirs):
