@@ -1,7 +1,9 @@
 """Scaling of the executors (simeval.app.executors) on this machine, as ratios within one run.
 
-- closed loop: highway-env episodes/minute with 1 and 2 workers on each backend, for a learned text model (the
-  default profile's MiniLM text encoder, trained for seconds here) and for cv (physics: the harness alone);
+- closed loop: highway-env episodes/minute with 1 and 2 workers on each backend, for a learned model (`--model
+  text`: the default profile's MiniLM text encoder; `--model joint`: that and its EfficientNet-Lite0 on the
+  raster; each trained for seconds here, the encoders as the default profile builds them) and for cv (physics:
+  the harness alone);
 - open loop: samples/s of the text model's prediction in token batches with 1 and 2 workers per backend;
 - batching: samples/s of one predictor.predict call on 1, 4 and 16 scenes (the text encoder), as a vectorised
   env step would call it.
@@ -12,7 +14,7 @@ is part of its wall time, as in a run; Ray actors outlive a `map` (one executor 
 warmed by one task per worker first (the cluster itself is started once, before any timing). Batched predict
 is the best of 3 timings (other jobs on the machine add noise, never speed).
 
-    python benchmarks/scale.py [--episodes 4] [--max-steps 60] [--samples 48]
+    python benchmarks/scale.py [--model text|joint] [--episodes 4] [--max-steps 60] [--samples 48]
 """
 from __future__ import annotations
 
@@ -49,15 +51,17 @@ def uncached(checkpoint: str, batch_size: int = 64, **_) -> object:
 MODEL = f"{__name__ if __name__ != '__main__' else 'benchmarks.scale'}:uncached"
 
 
-def tiny_text_checkpoint(dataroot: Path, out: Path) -> Path:
+def tiny_checkpoint(model: str, dataroot: Path, out: Path) -> Path:
+    """A `model` checkpoint of the default profile's architecture trained for one epoch on 32 samples (a joint
+    model's parts too, into the cache folder, which main points at a temporary one)."""
     import predictors.train as T
     from simeval.app import zoo
 
     saved = T.PROFILES["default"]
     tiny = T.TrainConfig(epochs=1, batch_size=16, lr=3e-3, max_train=32, max_val=8)
-    T.PROFILES["default"] = replace(saved, train={**saved.train, "text": tiny})
+    T.PROFILES["default"] = replace(saved, train={**saved.train, "image": tiny, "text": tiny, "joint": tiny})
     try:
-        return zoo.train_model("text", dataroot=dataroot, version=VERSION, out=out, progress=False)
+        return zoo.train_model(model, dataroot=dataroot, version=VERSION, out=out, progress=False)
     finally:
         T.PROFILES["default"] = saved
 
@@ -113,6 +117,7 @@ def batched_samples_per_s(checkpoint: str, scenes: list, batch: int, repeats: in
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", choices=("text", "joint"), default="text", help="the learned model (default text)")
     p.add_argument("--episodes", type=int, default=4, help="episodes per episodes/minute measurement")
     p.add_argument("--max-steps", type=int, default=60, help="0.1 s steps per episode at most")
     p.add_argument("--samples", type=int, default=48, help="open-loop samples per measurement")
@@ -128,24 +133,25 @@ def main() -> None:
     print(f"{os.cpu_count()} CPU cores, torch {torch.__version__}, ray {ray.__version__}; load average before: "
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     with tempfile.TemporaryDirectory() as tmp:
+        os.environ["SIMEVAL_HOME"] = str(Path(tmp) / "home")  # the tiny parts, features and sets: not the user's cache
         root = generate_dataset(Path(tmp) / "dataroot", scenes=16, seed=0)
         with contextlib.redirect_stdout(io.StringIO()):
-            ckpt = str(tiny_text_checkpoint(root, Path(tmp) / "text"))
+            ckpt = str(tiny_checkpoint(args.model, root, Path(tmp) / args.model))
         source = NuScenesSource(dataroot=root, version=VERSION, split="val")
         scenes = [source.scene(t) for t in source.tokens[: max(args.samples, max(BATCHES) * 2)]]
         ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False, configure_logging=False)
         try:
             print(f"\nclosed loop, highway-fast-v0, {args.episodes} episodes of at most {args.max_steps} steps [episodes/min]")
-            print(f"  {'backend':10s} {'workers':>7s} {'text':>8s} {'cv':>8s}")
+            print(f"  {'backend':10s} {'workers':>7s} {args.model:>8s} {'cv':>8s}")
             base = {}
             for backend, workers in RUNS:
                 text = episodes_per_minute(MODEL, ckpt, args.episodes, args.max_steps, backend, workers)
                 cv = episodes_per_minute("cv", None, args.episodes, args.max_steps, backend, workers)
                 base.setdefault(backend, (text, cv))
                 ref = base["local"] if backend != "ray" else base["ray"]
-                print(f"  {backend:10s} {workers:7d} {text:8.1f} {cv:8.1f}   x{text / base['local'][0]:.2f} text, "
-                      f"x{cv / base['local'][1]:.2f} cv vs local; x{text / ref[0]:.2f} text vs 1 {backend} worker")
-            print(f"\nopen loop, text model, {len(scenes[:args.samples])} samples in batches of {args.batch_size} [samples/s]")
+                print(f"  {backend:10s} {workers:7d} {text:8.1f} {cv:8.1f}   x{text / base['local'][0]:.2f} {args.model}, "
+                      f"x{cv / base['local'][1]:.2f} cv vs local; x{text / ref[0]:.2f} {args.model} vs 1 {backend} worker")
+            print(f"\nopen loop, {args.model} model, {len(scenes[:args.samples])} samples in batches of {args.batch_size} [samples/s]")
             first = {}
             for backend, workers in RUNS:
                 rate = open_loop_samples_per_s(ckpt, scenes[:args.samples], args.batch_size, backend, workers)
@@ -155,7 +161,7 @@ def main() -> None:
                       f"x{rate / one:.2f} vs 1 {backend} worker")
         finally:
             ray.shutdown()
-        print("\nbatched predict (text model, one predict() call, this process) [samples/s]")
+        print(f"\nbatched predict ({args.model} model, one predict() call, this process) [samples/s]")
         single = None
         for batch in BATCHES:
             rate = batched_samples_per_s(ckpt, scenes, batch, repeats=max(2, 32 // batch))

@@ -27,7 +27,9 @@ trains only its blend layer and head on the cached frozen embeddings. See the
 README for the measured time and accuracy cost. `--finetune frozen|full|lora` trains the model's encoder
 otherwise than its profile does: frozen (cached embeddings), full, or LoRA adapters through peft on the frozen
 weights (`LoraSettings`; like full fine-tuning the encoder then runs at every step, with no feature cache, but
-only the adapters and the head train and are stored); the mode and LoRA settings key the default folder.
+only the adapters and the head train and are stored); the mode and LoRA settings key the default folder. Where
+the profile keeps that encoder frozen (the default profile's text models), full and lora are a `FinetuneStage`:
+a short second stage that starts from the frozen model's checkpoint.
 `architecture` builds the model
 a profile would train without weights or data, to count its parameters.
 
@@ -671,11 +673,11 @@ def _settings_digest(kind: str, profile: Profile) -> str:
 
 
 def _encoder_settings(encoder: ImageEncoderConfig | TextEncoderConfig) -> dict[str, Any]:
-    """An encoder config as its settings hash sees it: without LoRA it hashes as before LoRA was, so the
-    checkpoints trained then keep their folders."""
+    """An encoder config as its settings hash sees it: without LoRA (and a text encoder's own dropout) it hashes as
+    before those settings were, so the checkpoints trained then keep their folders."""
     out = asdict(encoder)
     for name in ("lora", "dropout"):
-        if out.get(name, 0) is None:
+        if name in out and out[name] is None:
             del out[name]
     return out
 
@@ -716,7 +718,10 @@ def train(model: str, train_source: SceneSource, selection_source: SceneSource, 
     `decoder` "mtp" (predictors.decoders) trains `mtp_modes` regressed trajectories instead, with no set
     (`decoder_modes`).
     `finetune` ("frozen", "full", "lora": predictors.kinds.FINETUNE_MODES) trains the encoder so instead of as the
-    profile has it; "lora" with `lora`'s rank, alpha and targets (default LoraSettings()).
+    profile has it; "lora" with `lora`'s rank, alpha and targets (default LoraSettings()). Where the profile keeps
+    the encoder frozen and has a FinetuneStage for the mode, training follows the stage's TrainConfig and starts
+    from the kind's frozen default checkpoint (trained first, into the cache, when missing), recorded in the
+    config's `parts["start"]`.
     `joint` needs `parts`: the checkpoint folders of its trained image and text models (same data, set and
     profile), whose encoders it freezes. Without `out` the checkpoint goes to the default cache folder
     (`default_folder`). `map_chunks` runs the frozen-feature extraction (`collect`).
