@@ -2,6 +2,7 @@
 and v1.0-mini) and their sources, and the tiny training profile that keeps training tests fast."""
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import tempfile
@@ -83,6 +84,21 @@ def dry_run(capsys, argv: list[str]) -> dict:
 
     assert main(["train", *argv, "--dry-run"]) == 0
     return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+@contextlib.contextmanager
+def trained_from_the_cli(dataroot, model_options: list[str]):
+    """`simeval train MODEL_OPTIONS` on `dataroot` under the tiny training profile; yields the command-line options
+    that name that cached default checkpoint (--dataroot and --version added) while the tiny profile stays in
+    place, so the commands a test runs with them find it instead of training the real default."""
+    import predictors.train as T
+    from simeval.app.cli import main
+
+    with pytest.MonkeyPatch.context() as m:
+        m.setitem(T.PROFILES, "default", tiny_training_profile())
+        argv = [*model_options, "--dataroot", str(dataroot), "--version", VERSION]
+        assert main(["train", *argv]) == 0
+        yield argv
 
 
 def pytest_unconfigure(config):

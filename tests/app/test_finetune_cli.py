@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 import predictors.train as T
-from conftest import tiny_training_profile
+from conftest import tiny_training_profile, trained_from_the_cli
 from predictors.encoders import LoraSettings
 from simeval.app.cli import main
 from simeval.app.episodes import EpisodeSpec, run_highway_episode
@@ -22,12 +22,8 @@ RANK = 4
 @pytest.fixture(scope="module")
 def lora_text(small_dataroot):
     """The cached default LoRA (rank 4) text checkpoint of the session dataset, trained by `simeval train`."""
-    with pytest.MonkeyPatch.context() as m:
-        m.setitem(T.PROFILES, "default", tiny_training_profile())
-        assert main(["train", "--model", "text", "--finetune", "lora", "--lora-rank", str(RANK), "--dataroot",
-                     str(small_dataroot), "--version", VERSION]) == 0
-        yield ["--model", "text", "--finetune", "lora", "--lora-rank", str(RANK), "--dataroot", str(small_dataroot),
-               "--version", VERSION]
+    with trained_from_the_cli(small_dataroot, ["--model", "text", "--finetune", "lora", "--lora-rank", str(RANK)]) as argv:
+        yield argv
 
 
 def test_nuscenes_loads_the_lora_checkpoint(lora_text, tmp_path, capsys):

@@ -8,7 +8,7 @@ import json
 import pytest
 
 import predictors.train as T
-from conftest import tiny_training_profile
+from conftest import tiny_training_profile, trained_from_the_cli
 from simeval.app.cli import main
 from simeval.report import read_metrics_json
 from simeval.submission import load_submission
@@ -21,12 +21,8 @@ M = 3
 @pytest.fixture(scope="module")
 def mtp_text(small_dataroot):
     """The cached default mtp text checkpoint (M = 3) of the session dataset, trained by `simeval train`."""
-    with pytest.MonkeyPatch.context() as m:
-        m.setitem(T.PROFILES, "default", tiny_training_profile())
-        assert main(["train", "--model", "text", "--decoder", "mtp", "--mtp-modes", str(M), "--dataroot",
-                     str(small_dataroot), "--version", VERSION]) == 0
-        yield ["--model", "text", "--decoder", "mtp", "--mtp-modes", str(M), "--dataroot", str(small_dataroot),
-               "--version", VERSION]
+    with trained_from_the_cli(small_dataroot, ["--model", "text", "--decoder", "mtp", "--mtp-modes", str(M)]) as argv:
+        yield argv
 
 
 def test_nuscenes_open_loop_writes_a_devkit_valid_submission_with_devkit_metrics(mtp_text, val_source, tmp_path, capsys):
