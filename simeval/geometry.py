@@ -110,6 +110,11 @@ def bezier_points(ctrl, n: int = 50) -> np.ndarray:
 REFINE_SPEED_RATIOS = (0.25, 4.0)  # end-to-start speed ratios of the refinement's extra starts (see fit_cubic_bezier)
 REFINE_PROBE_ITER = 3  # Levenberg-Marquardt steps an extra start gets to beat the fit so far before it is dropped
 REFINE_STEP_TOL = 1e-10  # the refinement stops at a control-point step below this fraction of the lane length
+# the refinement keeps each inner control point within this many lane lengths of its end: a cubic can trace a
+# short, nearly straight lane with a handle kilometres long and its points crowded near one end, a valley of
+# the cost that runs off to infinity (and, that far, rotating the lane changes the result); lane-like curves
+# have handles under a lane length
+REFINE_MAX_HANDLE = 2.0
 # refine=None refines a closed-form fit that misses a resampled lane point by more than this: straight and gently
 # curved lanes (most of them) keep the closed form, the few it fits loosely are refined (see fit_cubic_bezier)
 REFINE_ABOVE_M = 0.1  # [m]
@@ -263,17 +268,24 @@ def _levenberg_marquardt(q: np.ndarray, t: np.ndarray, ctrl: np.ndarray, length_
         h_tt = h_tt0 * (1 + lam) + 1e-12
         g_p, g_t = (inner.T @ r).reshape(4), (d1 * r).sum(1)
         schur = h_pp * (1 + lam * np.eye(4)) - (h_pt / h_tt[:, None]).T @ h_pt
-        d_p = -np.linalg.solve(schur, g_p - (g_t / h_tt) @ h_pt)
-        if np.abs(d_p).max() <= REFINE_STEP_TOL * length_m:
+        try:
+            d_p = -np.linalg.solve(schur, g_p - (g_t / h_tt) @ h_pt)
+        except np.linalg.LinAlgError:  # singular (a degenerate curve): more damping makes it regular
+            d_p = None
+        if d_p is not None and np.abs(d_p).max() <= REFINE_STEP_TOL * length_m:
             break
-        d_t = -(g_t + h_pt @ d_p) / h_tt
-        cand = ctrl.copy()
-        cand[1:3] += d_p.reshape(2, 2)
-        cand_t = _closest_parameters(q, cand, np.clip(t + d_t, 0.0, 1.0))
-        c = cost(cand, cand_t)
-        # the decrease the damped linear model predicts: (d . (lam D d) - g . d) / 2
-        predicted = 0.5 * (lam * (np.diag(h_pp) @ d_p**2 + h_tt0 @ d_t**2) - g_p @ d_p - g_t @ d_t)
+        c = np.inf
+        if d_p is not None:
+            d_t = -(g_t + h_pt @ d_p) / h_tt
+            cand = ctrl.copy()
+            cand[1:3] += d_p.reshape(2, 2)
+            handles = np.linalg.norm(cand[1:3] - cand[[0, 3]], axis=1)
+            if handles.max() <= REFINE_MAX_HANDLE * length_m:  # else rejected: a step down the runaway valley
+                cand_t = _closest_parameters(q, cand, np.clip(t + d_t, 0.0, 1.0))
+                c = cost(cand, cand_t)
         if c < best:
+            # the decrease the damped linear model predicts: (d . (lam D d) - g . d) / 2
+            predicted = 0.5 * (lam * (np.diag(h_pp) @ d_p**2 + h_tt0 @ d_t**2) - g_p @ d_p - g_t @ d_t)
             gain = (best - c) / max(predicted, 1e-300)
             ctrl, t, best = cand, cand_t, c
             lam *= max(1 / 3, 1 - (2 * gain - 1) ** 3)
