@@ -204,8 +204,10 @@ def replay_starts(source, limit: int | None = None) -> list[str]:
     by_sample: dict[str, list[str]] = {}
     for tok in source.tokens:
         by_sample.setdefault(tok.split("_")[1], []).append(tok)
+    # by start time, then token: scenes that start together (generated logs do) must not be ordered by the set's
+    # iteration, which changes from process to process with Python's string hashing
     scenes = sorted({nusc.get("sample", s)["scene_token"] for s in by_sample},
-                    key=lambda sc: nusc.get("sample", nusc.get("scene", sc)["first_sample_token"])["timestamp"])
+                    key=lambda sc: (nusc.get("sample", nusc.get("scene", sc)["first_sample_token"])["timestamp"], sc))
     ranked: list[tuple[int, int, str]] = []  # (place in its scene, scene number, token)
     every = max(1, int(round(START_SPACING_S * HISTORY_HZ)))
     for scene_no, scene_token in enumerate(scenes):

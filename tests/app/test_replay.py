@@ -59,6 +59,20 @@ def test_the_episode_set_is_eligible_targets_at_several_start_times_spread_over_
     assert replay_starts(source, limit=3) == tokens[:3]
 
 
+def test_the_episode_set_is_the_same_in_every_process(small_dataroot):
+    """Its order decides `--episodes N` and the first episodes `simeval nuscenes` drives: it must not follow
+    Python's per-process string hashing (the generated scenes start at the same time)."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys; from scenarios.nuscenes import NuScenesSource; from simeval.gym.replay import replay_starts; "
+            f"print(' '.join(replay_starts(NuScenesSource({str(small_dataroot)!r}, {VERSION!r}, split='val'))))")
+    orders = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                             env={**os.environ, "PYTHONHASHSEED": seed}).stdout for seed in ("1", "2", "3")}
+    assert len(orders) == 1 and len(orders.pop().split()) >= 4
+
+
 def test_the_embedded_val_split_has_at_least_100_episodes():
     from scenarios import NuScenesSource
 
