@@ -327,15 +327,22 @@ def trajectory_set_label(cfg: dict[str, Any]) -> str:
     return "unrecorded set"
 
 
+def checkpoint_finetune(cfg: dict[str, Any]) -> tuple[str, LoraSettings | None, bool]:
+    """How a checkpoint config's encoder trained: (--finetune mode, its LoRA settings, whether it is a joint model,
+    whose encoders are its trained parts', frozen under it)."""
+    config = ModelConfig.from_json({k: cfg[k] for k in ModelConfig.__dataclass_fields__ if k in cfg})
+    if config.blend_dim:
+        return "frozen", None, True
+    encoder = config.image if config.model == "image" else config.text
+    return finetune_mode(encoder), encoder.lora, False
+
+
 def _check_finetune(cfg: dict[str, Any], where: str, finetune: str | None, lora: LoraSettings | None) -> None:
     """UserError unless the checkpoint's encoder trained as --finetune (and --lora-*) say; a joint model's encoders
     are its frozen parts'."""
-    config = ModelConfig.from_json({k: cfg[k] for k in ModelConfig.__dataclass_fields__ if k in cfg})
-    encoder = config.image if config.model == "image" else config.text
-    mode = "frozen" if config.blend_dim else finetune_mode(encoder)
+    mode, theirs, _ = checkpoint_finetune(cfg)
     if finetune is not None and mode != finetune:
         raise UserError(f"{where}: checkpoint's encoder trained {mode}, not {finetune} (--finetune)")
-    theirs = encoder.lora if encoder is not None else None
     if lora is not None and theirs is not None and (
             (lora.rank, lora.alpha) != (theirs.rank, theirs.alpha) or (lora.targets and lora.targets != theirs.targets)):
         raise UserError(f"{where}: checkpoint's LoRA adapters have rank {theirs.rank}, alpha {theirs.alpha:g}, targets "

@@ -87,14 +87,12 @@ def _dry_run(args: argparse.Namespace) -> int:
 
 def _finetune_label(cfg: dict) -> str:
     """How a checkpoint's encoder trained, from its config.json (joint: on its parts' frozen encoders)."""
-    from predictors.models import ModelConfig
-    from predictors.train import finetune_mode
+    from predictors.models import checkpoint_finetune
 
-    model = ModelConfig.from_json({k: cfg[k] for k in ModelConfig.__dataclass_fields__ if k in cfg})
-    if model.blend_dim:
+    mode, lora, joint = checkpoint_finetune(cfg)
+    if joint:
         return "frozen (its trained parts' encoders)"
-    encoder = model.image if model.model == "image" else model.text
-    return _lora_label(finetune_mode(encoder), asdict(encoder.lora) if encoder.lora is not None else None)
+    return _lora_label(mode, asdict(lora) if lora is not None else None)
 
 
 def _lora_label(mode: str, lora: dict | None) -> str:
