@@ -1,6 +1,6 @@
 """Our raster against the devkit's on the same tokens: rasters/s of each, their ratio and pixel agreement.
 
-    python benchmarks/raster.py [--dataroot DIR] [--tokens 50] [--split train] [--repeat 3]
+    python benchmarks/raster.py [--dataroot DIR] [--tokens 50] [--split train] [--repeat 3] [--threads N]
 
 Ours counts scene building from the devkit tables (`NuScenesSource.scene(token)`)
 plus `rasterize`, in both drawing modes (default devkit_resampling, and crisp);
@@ -34,7 +34,14 @@ def main() -> None:
     parser.add_argument("--split", default="train", help="prediction split to draw tokens from (default train)")
     parser.add_argument("--tokens", type=int, default=50, help="tokens to time (default 50, spread over the split)")
     parser.add_argument("--repeat", type=int, default=3, help="passes over the tokens, the fastest kept for each step (default 3)")
+    parser.add_argument("--threads", type=int, help="OpenCV threads of both sides (default: OpenCV's, one per core; "
+                        "1 compares them per core: the devkit's cv2.warpAffine of its 800 x 800 canvases is the "
+                        "one step that runs on several)")
     args = parser.parse_args()
+    if args.threads is not None:
+        import cv2
+
+        cv2.setNumThreads(args.threads)
 
     from nuscenes.prediction.input_representation.agents import AgentBoxesWithFadedHistory
     from nuscenes.prediction.input_representation.combinators import Rasterizer
@@ -100,8 +107,11 @@ def main() -> None:
         ("ours: rasterize only (crisp)", t_crisp, c_crisp, None),
         ("ours: NuScenesSource.scene only", t_scene, c_scene, None),
     ]
+    import cv2
+
     print(f"{n} tokens of {source.dataroot} ({source.version}, split {args.split}), fastest of {args.repeat} passes; "
-          f"load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after on {os.cpu_count()} cores")
+          f"load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after on {os.cpu_count()} cores; "
+          f"OpenCV threads {cv2.getNumThreads()}")
     print(f"{'':<45}{'rasters/s':>10}{'x devkit':>10}{'x devkit (cpu)':>16}{'pixels equal: mean':>20}{'min':>8}")
     for name, wall, cpu, eq in rows:
         tail = f"{eq.mean():>20.4%}{eq.min():>8.2%}" if eq is not None else ""

@@ -8,6 +8,7 @@ world frame; `simeval.geometry.world_to_agent` / `agent_to_world` convert.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,7 +28,9 @@ def _as_array(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:
     if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
         want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    # a finite sum proves every value finite (~2x cheaper than np.isfinite on the small arrays of a Scene); an
+    # overflowing sum of finite values falls through to the element-wise test
+    if not math.isfinite(arr.sum()) and not np.isfinite(arr).all():
         bad = arr[~np.isfinite(arr)][0]
         raise ValueError(f"{name}: contains a non-finite value ({bad}): {arr.tolist()!r}")
     arr.setflags(write=False)
@@ -39,7 +42,7 @@ def _finite(name: str, value) -> float:
         v = float(value)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name}: expected a number, got {value!r}") from exc
-    if not np.isfinite(v):
+    if not math.isfinite(v):
         raise ValueError(f"{name}: expected a finite number, got {value!r}")
     return v
 

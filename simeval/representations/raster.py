@@ -255,10 +255,12 @@ def _segment_yaws(points: np.ndarray) -> np.ndarray:
 
 def _lane_segments(scene: Scene, frame: _Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Lane lines as the devkit draws them: (K, 2) start and end pixels (col, row) in its world-aligned canvas
-    (integers), and (K, 3) float colours of each segment's first pose; lanes in scene order."""
+    (integers), and (K,) headings [rad] of each segment's first pose relative to the target, which
+    `_lane_colors_float` colours them by (the caller, once it has dropped the segments it will not draw);
+    lanes in scene order."""
     lanes = scene.nearby_lanes
     if not lanes:
-        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 3))
+        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
     px = frame.snapped_offsets(np.concatenate([lane.points for lane in lanes])) + frame.half  # (N, 2) every pose
     last = np.cumsum([len(lane.points) for lane in lanes]) - 1  # each lane's last pose: no segment starts there
     first = np.ones(len(px), bool)
@@ -266,7 +268,7 @@ def _lane_segments(scene: Scene, frame: _Frame) -> tuple[np.ndarray, np.ndarray,
     yaws = np.concatenate([lane.yaw_rad[:-1] if lane.yaw_rad is not None else _segment_yaws(lane.points)
                            for lane in lanes])
     starts = np.flatnonzero(first)
-    return px[starts], px[starts + 1], _lane_colors_float(wrap_angle(yaws - np.pi / 2))
+    return px[starts], px[starts + 1], wrap_angle(yaws - np.pi / 2)
 
 
 def _box_points(center: np.ndarray, size: np.ndarray, angle_deg: np.ndarray) -> np.ndarray:
@@ -361,9 +363,10 @@ def _draw_crisp(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterCo
     """Lanes and agents straight into the agent-frame raster (uint8, 1/16 px vertices)."""
     mask = frame.canvas_mask() if config.devkit_clip else None
     target = image if mask is None else np.zeros_like(image)
-    starts, ends, colors = _lane_segments(scene, frame)
+    starts, ends, yaws = _lane_segments(scene, frame)
     corners, box_colors = _agent_boxes(scene, frame, config)
-    _draw_crisp_layers(target, frame, starts, ends, colors, corners, box_colors, int(config.lane_thickness_px))
+    _draw_crisp_layers(target, frame, starts, ends, _lane_colors_float(yaws), corners, box_colors,
+                       int(config.lane_thickness_px))
     if mask is not None:
         _overlay(image, target, mask)
 
@@ -419,13 +422,19 @@ class _DevkitWarp:
         return out.reshape(-1, canvas.shape[2])[:n].astype(np.uint8)
 
 
-def _draw_color_runs(canvas: np.ndarray, p0: np.ndarray, p1: np.ndarray, colors: np.ndarray, thickness: int) -> None:
-    """Lane segments (integer canvas pixels) as the devkit's `cv2.line` calls draw them, consecutive joined
-    segments of identical colour merged into one polyline (the same pixels: a round cap at every vertex)."""
+def _color_runs(p0: np.ndarray, p1: np.ndarray, colors: np.ndarray) -> list[int]:
+    """Boundaries of the runs of consecutive lane segments that join end to start and share a colour: run k is
+    segments breaks[k] .. breaks[k + 1]."""
     if len(p0) == 0:
-        return
+        return []
     joined = (p1[:-1] == p0[1:]).all(1) & (colors[1:] == colors[:-1]).all(1)
-    breaks = np.concatenate([[0], np.flatnonzero(~joined) + 1, [len(p0)]]).tolist()
+    return np.concatenate([[0], np.flatnonzero(~joined) + 1, [len(p0)]]).astype(int).tolist()
+
+
+def _draw_color_runs(canvas: np.ndarray, p0: np.ndarray, p1: np.ndarray, colors: np.ndarray, breaks: list[int],
+                     thickness: int) -> None:
+    """Lane segments (integer canvas pixels) as the devkit's `cv2.line` calls draw them, each run of joined
+    segments of one colour as one polyline (the same pixels: a round cap at every vertex)."""
     p0i, p1i = p0.astype(np.int32), p1.astype(np.int32)
     starts, ends, color_list = p0i.tolist(), p1i.tolist(), colors.tolist()
     for a, b in zip(breaks[:-1], breaks[1:]):
@@ -434,6 +443,16 @@ def _draw_color_runs(canvas: np.ndarray, p0: np.ndarray, p1: np.ndarray, colors:
         else:
             run = np.concatenate([p0i[a:b], p1i[b - 1:b]])
             cv2.polylines(canvas, [run], False, color_list[a], thickness=thickness)
+
+
+def _run_boxes(p0: np.ndarray, p1: np.ndarray, breaks: list[int], thickness: int, side: int) -> list[list[int]]:
+    """[x0, y0, x1, y1] canvas rectangles holding every pixel each run draws: what is cleared afterwards (lanes
+    are thin lines spread over the canvas: their rectangles cover a fraction of its bounding box)."""
+    if len(p0) == 0:
+        return []
+    lo = np.minimum.reduceat(np.minimum(p0, p1), breaks[:-1]).astype(int) - thickness - 2
+    hi = np.maximum.reduceat(np.maximum(p0, p1), breaks[:-1]).astype(int) + thickness + 3
+    return np.clip(np.concatenate([lo, hi], axis=1), 0, side).tolist()
 
 
 _REACH = np.ones((7, 7), np.uint8)  # [px] crisp footprint -> every pixel the bilinear rotation can reach
@@ -446,7 +465,7 @@ def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: Rast
     warp = _DevkitWarp(frame)
     side = warp.side
     thickness = int(config.lane_thickness_px)
-    starts, ends, colors = _lane_segments(scene, frame)
+    starts, ends, yaws = _lane_segments(scene, frame)
     corners, box_colors = _agent_boxes(scene, frame, config)
     # Pixels the rotation can make non-zero: for lanes, the crisp drawing on a canvas 3 px larger all
     # round (a line just outside the raster still blurs into it) grown by 3 px; for boxes, each box's
@@ -456,7 +475,7 @@ def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: Rast
     # lane segments that cannot reach that larger canvas cannot change a sampled pixel: not drawn at all
     p0, p1 = shifted.to_image(starts - frame.half), shifted.to_image(ends - frame.half)
     near = _reaching(p0, p1, shifted, thickness)
-    starts, ends, colors = starts[near], ends[near], colors[near]
+    starts, ends, colors = starts[near], ends[near], _lane_colors_float(yaws[near])
     mask = np.zeros((shifted.rows, shifted.cols), np.uint8)
     # one colour: every segment in one call (each a 2-point polyline: the same pixels as the joined runs)
     cv2.polylines(mask, list(np.stack([p0[near], p1[near]], axis=1)), False, 255, thickness=thickness,
@@ -476,23 +495,23 @@ def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: Rast
     box_reach = _nonzero(mask, 0)
     lanes, agents = _canvases(side)
     int_corners = corners.astype(np.int32)
-    flat_image = image.reshape(-1, image.shape[2])  # (rows * cols, 3) view: one index per pixel is cheaper
+    pixels = image.reshape(-1).view("V3")  # (rows * cols,) view: one 3-byte item per pixel
+    breaks = _color_runs(starts, ends, colors)
+    drawn = _run_boxes(starts, ends, breaks, thickness, side)
     try:
-        _draw_color_runs(lanes, starts, ends, colors, thickness)
+        _draw_color_runs(lanes, starts, ends, colors, breaks, thickness)
         for poly, color in zip(int_corners, box_colors):
             cv2.fillPoly(agents, [poly], color)
         for canvas, (rows, cols) in ((lanes, lane_reach), (agents, box_reach)):
             if len(rows):
                 values = warp.sample(canvas, rows, cols)  # (P, 3)
                 shown = _visible(values)  # the combinator's test, on these pixels only
-                # np.compress picks rows of a (P, 3) array ~5x faster than a boolean index does
-                flat_image[(rows * frame.cols + cols)[shown]] = np.compress(shown, values, axis=0)
+                # one 3-byte item per pixel (a void view), picked by np.compress and written by np.put:
+                # ~3x faster than a boolean index and a fancy assignment of (P, 3) rows
+                np.put(pixels, np.compress(shown, rows * frame.cols + cols), np.compress(shown, values.view("V3")[:, 0]))
     finally:  # hand the canvases back black, clearing only what was drawn
-        if len(starts):
-            pts = np.concatenate([starts, ends])
-            a = np.clip(pts.min(axis=0).astype(int) - thickness - 2, 0, side)
-            b = np.clip(pts.max(axis=0).astype(int) + thickness + 3, 0, side)
-            lanes[a[1]:b[1], a[0]:b[0]] = 0
+        for x0, y0, x1, y1 in drawn:
+            lanes[y0:y1, x0:x1] = 0
         for (x0, y0), (x1, y1) in zip(np.clip(int_corners.min(axis=1), 0, side).tolist(),
                                       np.clip(int_corners.max(axis=1) + 1, 0, side).tolist()):
             agents[y0:y1, x0:x1] = 0
