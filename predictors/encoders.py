@@ -22,6 +22,7 @@ the `linear` head (predictors.covernet) follows.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from dataclasses import dataclass
@@ -186,11 +187,28 @@ def resolve_pretrained(name: str) -> str:
     return name
 
 
+@contextlib.contextmanager
+def _no_loading_bar():
+    """Without transformers' progress bars: its "Loading weights" bar of a local load is over at once, and noise in
+    a run's output (each worker process that loads the predictor would print one)."""
+    from transformers.utils import logging as hf_logging
+
+    shown = hf_logging.is_progress_bar_enabled()
+    hf_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        if shown:
+            hf_logging.enable_progress_bar()
+
+
 def _from_pretrained(cls, name: str, **kw):
-    """`cls.from_pretrained` from local files first; then the hub unless offline; else a UserError naming the places."""
+    """`cls.from_pretrained` from local files first; then the hub unless offline (its download bars shown); else a
+    UserError naming the places."""
     target = resolve_pretrained(name)
     try:
-        return cls.from_pretrained(target, local_files_only=True, **kw)
+        with _no_loading_bar():
+            return cls.from_pretrained(target, local_files_only=True, **kw)
     except OSError as local_exc:
         offline = os.environ.get("HF_HUB_OFFLINE", "0") not in ("0", "", "false", "False")
         if not offline:

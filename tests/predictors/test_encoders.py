@@ -76,6 +76,14 @@ def test_text_is_truncated_at_max_length(minilm):
     assert len(ids[0]) == 512
 
 
+def test_loading_the_encoder_prints_no_progress_bar_and_leaves_transformers_bars_on(capfd):
+    from transformers.utils import logging as hf_logging
+
+    TextEncoder(TextEncoderConfig(frozen=True))
+    assert "Loading weights" not in capfd.readouterr().err
+    assert hf_logging.is_progress_bar_enabled()  # only for the load: a user's own transformers bars stay on
+
+
 def test_missing_weights_say_where_they_were_looked_for(tmp_path):
     with pytest.raises(UserError, match=r"microsoft/resnet-152.*Hugging Face cache"):
         ImageEncoder(ImageEncoderConfig(model="microsoft/resnet-152", frozen_blocks=0))
