@@ -38,9 +38,10 @@ def main() -> None:
                         "1 compares them per core: the devkit's cv2.warpAffine of its 800 x 800 canvases is the "
                         "one step that runs on several)")
     args = parser.parse_args()
-    if args.threads is not None:
-        import cv2
 
+    import cv2
+
+    if args.threads is not None:
         cv2.setNumThreads(args.threads)
 
     from nuscenes.prediction.input_representation.agents import AgentBoxesWithFadedHistory
@@ -107,8 +108,6 @@ def main() -> None:
         ("ours: rasterize only (crisp)", t_crisp, c_crisp, None),
         ("ours: NuScenesSource.scene only", t_scene, c_scene, None),
     ]
-    import cv2
-
     print(f"{n} tokens of {source.dataroot} ({source.version}, split {args.split}), fastest of {args.repeat} passes; "
           f"load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after on {os.cpu_count()} cores; "
           f"OpenCV threads {cv2.getNumThreads()}")
