@@ -4,8 +4,8 @@
   text`: the default profile's MiniLM text encoder; `--model joint`: that and its EfficientNet-Lite0 on the
   raster; each trained for seconds here, the encoders as the default profile builds them) and for cv (physics:
   the harness alone);
-- open loop: samples/s of the text model's prediction in token batches with 1 and 2 workers per backend;
-- batching: samples/s of one predictor.predict call on 1, 4 and 16 scenes (the text encoder), as a vectorised
+- open loop: samples/s of the learned model's prediction in token batches with 1 and 2 workers per backend;
+- batching: samples/s of one predictor.predict call of the learned model on 1, 4 and 16 scenes, as a vectorised
   env step would call it.
 
 The learned model runs without its frozen-feature cache (`uncached`), else a second run of the same seeds would
@@ -145,12 +145,12 @@ def main() -> None:
             print(f"  {'backend':10s} {'workers':>7s} {args.model:>8s} {'cv':>8s}")
             base = {}
             for backend, workers in RUNS:
-                text = episodes_per_minute(MODEL, ckpt, args.episodes, args.max_steps, backend, workers)
+                learned = episodes_per_minute(MODEL, ckpt, args.episodes, args.max_steps, backend, workers)
                 cv = episodes_per_minute("cv", None, args.episodes, args.max_steps, backend, workers)
-                base.setdefault(backend, (text, cv))
+                base.setdefault(backend, (learned, cv))
                 ref = base["local"] if backend != "ray" else base["ray"]
-                print(f"  {backend:10s} {workers:7d} {text:8.1f} {cv:8.1f}   x{text / base['local'][0]:.2f} {args.model}, "
-                      f"x{cv / base['local'][1]:.2f} cv vs local; x{text / ref[0]:.2f} {args.model} vs 1 {backend} worker")
+                print(f"  {backend:10s} {workers:7d} {learned:8.1f} {cv:8.1f}   x{learned / base['local'][0]:.2f} {args.model}, "
+                      f"x{cv / base['local'][1]:.2f} cv vs local; x{learned / ref[0]:.2f} {args.model} vs 1 {backend} worker")
             print(f"\nopen loop, {args.model} model, {len(scenes[:args.samples])} samples in batches of {args.batch_size} [samples/s]")
             first = {}
             for backend, workers in RUNS:
