@@ -1,10 +1,11 @@
 """Fuzzing the core's constructors and functions: valid output or a ValueError, never any other exception."""
 from __future__ import annotations
 
+import math
 import os
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from simeval.geometry import fit_cubic_bezier
@@ -35,10 +36,50 @@ def _valid_or_value_error(build):
         return None
 
 
+def _number(x) -> bool:
+    """A plain finite int or float: what every numeric field must accept (strings like "1" may go either way)."""
+    return isinstance(x, (int, float)) and math.isfinite(x)
+
+
+def _positive(x) -> bool:
+    return _number(x) and x > 0
+
+
+# a valid agent with at most one field swapped for a weird value (boundary values included): both directions of the
+# check are exercised, an accepted value is a valid agent holding what was passed and a valid input is never refused
+boundary = st.sampled_from([0, 0.0, -0.0, -1, 1e-300, float("nan"), float("inf"), "", "1", None])
+AGENT_FIELDS = ("category", "speed", "accel", "length", "width", "past")
+
+
 @FUZZ
-@given(speed=numbers, accel=numbers, length=numbers, width=numbers, past=arrays(), category=st.one_of(st.text(max_size=8), numbers))
-def test_target_agent(speed, accel, length, width, past, category):
-    _valid_or_value_error(lambda: TargetAgent(category, speed, accel, 0.0, length, width, past_xy=past))
+@given(speed=coords, accel=coords, length=st.floats(min_value=0.1, max_value=30),
+       width=st.floats(min_value=0.1, max_value=30), past=arrays(weird=False),
+       swapped=st.sampled_from((None,) + AGENT_FIELDS), weird=st.one_of(boundary, numbers, arrays()))
+@example(speed=0.0, accel=0.0, length=4.5, width=1.9, past=np.zeros((0, 2)), swapped="length", weird=0)  # the edges
+@example(speed=0.0, accel=0.0, length=4.5, width=1.9, past=np.zeros((0, 2)), swapped="width", weird=-0.0)
+@example(speed=0.0, accel=0.0, length=4.5, width=1.9, past=np.zeros((4, 2)), swapped=None, weird=None)
+def test_target_agent(speed, accel, length, width, past, swapped, weird):
+    fields = dict(category="vehicle.car", speed=speed, accel=accel, length=length, width=width, past=past)
+    if swapped is not None:
+        fields[swapped] = weird
+    f = fields
+    agent = _valid_or_value_error(lambda: TargetAgent(f["category"], f["speed"], f["accel"], 0.0, f["length"],
+                                                      f["width"], past_xy=f["past"]))
+    clean = (isinstance(f["category"], str) and f["category"] != "" and _number(f["speed"]) and _number(f["accel"])
+             and _positive(f["length"]) and _positive(f["width"]) and isinstance(f["past"], np.ndarray)
+             and f["past"].ndim == 2 and f["past"].shape[1] == 2 and np.isfinite(f["past"]).all())
+    if clean:
+        assert agent is not None, f"a valid agent was refused: {f}"
+    if agent is None:
+        return
+    assert isinstance(agent.category, str) and agent.category == f["category"] != ""
+    assert (agent.speed_mps, agent.accel_mps2) == (float(f["speed"]), float(f["accel"]))
+    assert math.isfinite(agent.speed_mps) and math.isfinite(agent.accel_mps2)
+    assert agent.length_m == float(f["length"]) > 0 and agent.width_m == float(f["width"]) > 0, f
+    assert agent.past_xy.dtype == np.float64 and agent.past_xy.ndim == 2 and agent.past_xy.shape[1] == 2
+    assert np.isfinite(agent.past_xy).all() and not agent.past_xy.flags.writeable
+    np.testing.assert_array_equal(agent.past_xy, np.asarray(f["past"], dtype=np.float64).reshape(-1, 2))
+    assert agent.past_yaw_rad.shape == (len(agent.past_xy),)
 
 
 @FUZZ
@@ -49,21 +90,55 @@ def test_fit_cubic_bezier(points, step, refine):
         assert ctrl.shape == (4, 2) and np.all(np.isfinite(ctrl))
 
 
+extents = st.floats(min_value=0.0, max_value=100.0)
+
+
 @FUZZ
-@given(ahead=numbers, behind=numbers, left=numbers, res=numbers)
+@given(ahead=st.one_of(extents, numbers), behind=st.one_of(extents, numbers), left=st.one_of(extents, numbers),
+       res=st.one_of(st.floats(min_value=0.05, max_value=2.0), numbers))
 def test_raster_config(ahead, behind, left, res):
-    _valid_or_value_error(lambda: RasterConfig(meters_ahead=ahead, meters_behind=behind, meters_left=left,
-                                               resolution_m_per_px=res))
+    config = _valid_or_value_error(lambda: RasterConfig(meters_ahead=ahead, meters_behind=behind, meters_left=left,
+                                                        resolution_m_per_px=res))
+    # exactly the finite numbers that give a non-empty image (meters_right keeps its 25 m): no string or None gets in
+    valid = (all(_number(v) for v in (ahead, behind, left, res)) and res > 0 and min(ahead, behind, left) >= 0
+             and ahead + behind > 0)
+    assert (config is not None) == valid, (ahead, behind, left, res)
+    if config is not None:
+        assert (config.meters_ahead, config.meters_behind, config.meters_left, config.resolution_m_per_px) == \
+            (ahead, behind, left, res)
+
+
+def _probabilities(k: int):
+    """k non-negative weights normalised to sum to 1 (k = 0: none)."""
+    return st.lists(st.floats(min_value=0.01, max_value=1.0), min_size=k, max_size=k).map(
+        lambda w: [x / sum(w) for x in w])
 
 
 @FUZZ
-@given(traj=arrays(max_rows=14), prob=st.one_of(st.lists(numbers, max_size=3), numbers), k=st.integers(0, 3))
-def test_prediction(traj, prob, k):
+@given(traj=st.one_of(arrays(min_rows=12, max_rows=12, weird=False), arrays(max_rows=14)), k=st.integers(0, 3),
+       prob=st.one_of(st.lists(numbers, max_size=3), numbers, st.none()), data=st.data())
+def test_prediction(traj, k, prob, data):
+    if prob is None:  # a third of the examples: k probabilities that sum to 1
+        prob = data.draw(_probabilities(k))
+
     def build():
         t = np.asarray(traj, dtype=object)
         return Prediction(np.broadcast_to(t, (k,) + t.shape) if t.ndim == 2 else t, prob)
 
-    _valid_or_value_error(build)
+    prediction = _valid_or_value_error(build)
+    clean = (isinstance(traj, np.ndarray) and traj.shape == (12, 2) and isinstance(prob, list) and len(prob) == k
+             and all(_number(p) and p >= 0 for p in prob) and (k == 0 or abs(sum(prob) - 1) <= 1e-6))
+    if clean:
+        assert prediction is not None, "a valid prediction was refused"
+    if prediction is None:
+        return
+    n = len(prediction.trajectories)
+    assert prediction.trajectories.shape == (n, 12, 2) and prediction.probabilities.shape == (n,)
+    assert np.isfinite(prediction.trajectories).all() and np.isfinite(prediction.probabilities).all()
+    assert (prediction.probabilities >= 0).all() and (n == 0 or abs(prediction.probabilities.sum() - 1) <= 1e-4)
+    if clean:
+        np.testing.assert_array_equal(prediction.trajectories, np.broadcast_to(traj, (k, 12, 2)))
+        np.testing.assert_array_equal(prediction.probabilities, prob)
 
 
 lanes = st.lists(arrays(min_rows=2, max_rows=8, weird=False), max_size=3)
