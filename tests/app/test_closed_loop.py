@@ -83,9 +83,41 @@ def test_resume_after_an_interrupted_run_gives_the_same_summary(tmp_path, capsys
         json.loads((full / "summary.json").read_text())["summaries"]
 
 
-def test_resume_refuses_a_different_run(tmp_path):
+def test_resume_refuses_a_different_run(tmp_path, capsys):
+    import csv
+    import hashlib
+
     assert main(["highway", "--episodes", "1", "--workers", "1", "--model", "cv", "--out", str(tmp_path)]) == 0
+    table = capsys.readouterr().out.splitlines()
+    # the table: a header naming the run, then one line per policy, one episode each
+    assert "highway-fast-v0" in table[0] and "1 episodes per policy" in table[0]
+    assert [line.split()[:2] for line in table if line.split()[:1] in (["cv"], ["idm"])] == [["cv", "1"], ["idm", "1"]]
+    rows = read_episodes(tmp_path / "episodes.jsonl")
+    assert [(r["policy"], r["env"], r["seed"], r["error"]) for r in rows] == \
+        [("cv", "highway-fast-v0", 0, None), ("idm", "highway-fast-v0", 0, None)]
+    cv, idm = rows
+    # cv holds highway-env's 25 m/s start speed down a straight lane until it runs into a car: its progress is
+    # 25 m/s times the time driven; idm brakes and drives highway-fast-v0's whole 30 s, 300 steps of 0.1 s
+    assert cv["collision"] and cv["mean_speed_mps"] == pytest.approx(25.0)
+    assert cv["length_s"] == pytest.approx(cv["time_to_first_collision_s"]) == pytest.approx(cv["steps"] * 0.1)
+    assert cv["progress_m"] == pytest.approx(25.0 * cv["length_s"], rel=1e-3)
+    assert not idm["collision"] and idm["steps"] == 300 and idm["length_s"] == pytest.approx(30.0)
+    summaries = json.loads((tmp_path / "summary.json").read_text())["summaries"]
+    assert list(summaries) == ["cv", "idm"]
+    assert (summaries["cv"]["episodes"], summaries["cv"]["collision_rate"]) == (1, 1.0)
+    assert (summaries["idm"]["episodes"], summaries["idm"]["collision_rate"]) == (1, 0.0)
+    with open(tmp_path / "summary.csv", newline="") as fh:
+        csv_rows = list(csv.DictReader(fh))
+    assert [(r["policy"], r["episodes"], float(r["progress_m"])) for r in csv_rows] == \
+        [("cv", "1", cv["progress_m"]), ("idm", "1", idm["progress_m"])]
+    before = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in tmp_path.iterdir()}
+
     assert main(["highway", "--episodes", "1", "--workers", "1", "--model", "cv", "--env", "merge-v0", "--out", str(tmp_path), "--resume"]) == 2
+    out, err = capsys.readouterr()
+    # one line naming the option that differs and both values; nothing run, nothing written
+    assert err.count("\n") == 1 and "--resume" in err and "highway-fast-v0" in err and "merge-v0" in err, err
+    assert "Traceback" not in err and "merge-v0" not in out
+    assert {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in tmp_path.iterdir()} == before
 
 
 def test_workers_give_the_same_rows_as_serial(tmp_path):
@@ -110,12 +142,25 @@ def test_every_environment_runs_with_continuous_actions(env_name):
     # no crash in 0.3 s: the episode runs exactly max_steps policy steps at the env's policy frequency (10 Hz)
     frequency = make_env(env_name).unwrapped.config["policy_frequency"]
     assert frequency == 10 and row["steps"] == 3 and row["length_s"] == pytest.approx(0.3)
-    assert row["progress_m"] > 0.0
+    # cv holds the start speed highway-env gives the ego in this env: 0.3 s at that speed along the lane
+    start_speed_mps = _start_speed_mps(env_name)
+    assert row["mean_speed_mps"] == pytest.approx(start_speed_mps, rel=1e-3)
+    assert row["progress_m"] == pytest.approx(start_speed_mps * 0.3, rel=1e-2)
+
+
+def _start_speed_mps(env_name: str) -> float:
+    """highway-env's speed of the ego at reset in `env_name` (its own number, e.g. 25 m/s on highway-fast-v0)."""
+    env = make_env(env_name)
+    env.reset(seed=0)
+    return float(env.unwrapped.vehicle.speed)
 
 
 def test_meta_actions_drive_too():
     row = run_highway_episode(EpisodeSpec("cv", action="meta", max_steps=20))  # 2 s: 4 meta decisions at 2 Hz
-    assert row["error"] is None and row["steps"] == 20 and row["progress_m"] > 0.0
+    assert row["error"] is None and row["steps"] == 20 and row["length_s"] == pytest.approx(2.0)
+    # cv's plan keeps the speed: the meta action is IDLE at every decision, 2 s at the 25 m/s start speed along the lane
+    assert row["mean_speed_mps"] == pytest.approx(_start_speed_mps("highway-fast-v0")) == pytest.approx(25.0)
+    assert row["progress_m"] == pytest.approx(25.0 * 2.0, rel=1e-3)
 
 
 def test_video_writes_one_mp4_per_episode(tmp_path):
