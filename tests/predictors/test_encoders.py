@@ -53,7 +53,12 @@ def test_resize_keeps_thin_lines():
     raster = np.zeros((500, 500, 3), np.uint8)
     raster[:, 250] = 255  # a 1 px lane
     small = resize_raster(raster, 100)
-    assert small.shape == (100, 100, 3) and small[:, 50].max() > 0
+    # area averaging over 5 x 5 px blocks: the lane's block column keeps a fifth of its brightness in every row,
+    # every other column stays black, and the image's total light is kept (a nearest-pixel resize gives 255 or 0)
+    assert small.shape == (100, 100, 3) and small.dtype == np.uint8
+    assert (small[:, 50] == 255 // 5).all()
+    assert not np.delete(small, 50, axis=1).any()
+    assert int(small.sum(dtype=np.int64)) * 25 == int(raster.sum(dtype=np.int64))
 
 
 @pytest.fixture(scope="module")
