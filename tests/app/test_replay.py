@@ -73,10 +73,16 @@ def test_the_episode_set_is_the_same_in_every_process(small_dataroot):
     assert len(orders) == 1 and len(orders.pop().split()) >= 4
 
 
-def test_the_embedded_val_split_has_at_least_100_episodes():
+def test_the_embedded_val_split_has_112_episodes_at_29_starts_in_8_scenes():
+    """The embedded dataset is generated from a fixed seed: its episode set is a known one (the replay results
+    are over these 112), so a change of the eligibility rule or of the data shows here as a changed count."""
     from scenarios import NuScenesSource
 
-    assert len(replay_starts(NuScenesSource(split="val"))) >= 100
+    source = NuScenesSource(split="val")
+    tokens = replay_starts(source)
+    assert len(tokens) == len(set(tokens)) == 112
+    assert len({t.split("_")[1] for t in tokens}) == 29
+    assert len({_scene_of(source, t) for t in tokens}) == 8
 
 
 def test_the_data_collection_car_is_an_obstacle_and_a_collision_does_not_end_the_episode(val_source):
