@@ -112,33 +112,79 @@ def _processes_with(marker: str) -> list[int]:
     return found
 
 
+def _holding_files(pids: list[int]) -> list[int]:
+    """Those of `pids` that still hold open files: running, not exiting (the kernel closes a process's files
+    before it turns into a zombie, so one that has none left is on its way out)."""
+    import os
+
+    holding = []
+    for pid in pids:
+        try:
+            if os.listdir(f"/proc/{pid}/fd"):
+                holding.append(pid)
+        except OSError:
+            continue
+    return holding
+
+
+def _wait_for(condition, timeout_s: float, what: str, proc=None) -> None:
+    """Poll `condition` until it holds; fail the test at `timeout_s` (or as soon as `proc` exits) saying `what`."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if proc is not None and proc.poll() is not None:
+            pytest.fail(f"the run exited ({proc.returncode}) before {what}: {proc.stderr.read()[-2000:]}")
+        if time.monotonic() > deadline:
+            pytest.fail(f"not within {timeout_s} s: {what}")
+        time.sleep(0.05)  # the poll interval: it decides nothing, the deadline does
+
+
 def test_sigterm_stops_the_run_with_130_and_leaves_no_process(tmp_path):
     import os
     import signal
     import subprocess
     import sys
-    import time
     import uuid
 
     marker = f"SIMEVAL_TEST_MARKER={uuid.uuid4().hex}"
     env = dict(os.environ, **dict([marker.split("=")]))
     out = tmp_path / "hw"
+    episodes = out / "episodes.jsonl"
+
+    def finished_rows() -> int:
+        return episodes.read_text().count("\n") if episodes.exists() else 0
+
     proc = subprocess.Popen([sys.executable, "-m", "simeval", "highway", "--model", "cv", "--episodes", "20",
                              "--workers", "2", "--out", str(out)], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120  # a loaded machine starts the workers slowly
-    while time.monotonic() < deadline and not ((out / "episodes.jsonl").exists()
-                                               and (out / "episodes.jsonl").read_text().count("\n") >= 1):
-        time.sleep(0.2)  # wait until the workers are really running episodes
-    assert len(_processes_with(marker)) >= 3  # the parent, the forkserver, its workers
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=30)
-    assert proc.returncode == 130, err
-    assert "interrupted" in err.strip().splitlines()[-1] and "Traceback" not in err
-    time.sleep(0.5)
-    assert _processes_with(marker) == []
-    rows = (out / "episodes.jsonl").read_text().splitlines()
-    assert rows and all(r.startswith("{") for r in rows)  # what was finished is kept, whole
+    try:
+        # the workers are really running episodes: a row is written and the parent, the forkserver and its two
+        # workers are alive (a loaded machine starts them slowly)
+        _wait_for(lambda: finished_rows() >= 1 and len(_processes_with(marker)) >= 4, 120,
+                  "a finished episode with the workers alive", proc)
+        proc.send_signal(signal.SIGTERM)
+        try:
+            _, err = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            pytest.fail("the run did not stop within 60 s of SIGTERM")
+        assert proc.returncode == 130, err
+        assert "interrupted" in err.strip().splitlines()[-1] and "Traceback" not in err
+        rows = episodes.read_text()
+        # the parent stopped and reaped its workers and forkserver before exiting: none of them still runs (one
+        # that has closed its files is exiting; it may take a moment more to vanish)
+        assert _holding_files(_processes_with(marker)) == [], "a child process outlived the run"
+        _wait_for(lambda: _processes_with(marker) == [], 10, "the exiting child processes gone")
+        assert episodes.read_text() == rows  # nothing wrote after the run ended
+        assert rows and all(r.startswith("{") and r.endswith("}") for r in rows.splitlines())  # finished rows, whole
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for pid in _processes_with(marker):  # what this test started, if it failed midway
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
 
 
 def _text_checkpoint(folder):
