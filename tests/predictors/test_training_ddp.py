@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -33,12 +32,6 @@ OPTIONS = {"max_train": 37, "max_val": 9, "batch_size": 8}
 RTOL = 1e-5
 
 
-def _free_port() -> int:
-    with socket.socket() as s:  # other test sessions on this machine launch too: not torchrun's fixed 29500
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_two_processes_train_what_one_trains_and_resume(small_dataroot, tmp_path, monkeypatch):
     monkeypatch.setitem(T.PROFILES, "default", ddp_profile())
     one = zoo.train_model("text", dataroot=small_dataroot, version=VERSION, out=tmp_path / "one", progress=False,
@@ -47,10 +40,14 @@ def test_two_processes_train_what_one_trains_and_resume(small_dataroot, tmp_path
     # --multi_gpu is accelerate's torchrun launcher; --device cpu runs its processes on CPU (gloo); --cpu alone
     # would start a single process unless MPI is installed (--mpirun_hostfile)
     cmd = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2", "--num_machines",
-           "1", "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", str(_free_port()),
-           str(ENTRY), "train", "--model", "text", "--dataroot", str(small_dataroot), "--version", VERSION,
+           "1", "--mixed_precision", "no", "--dynamo_backend", "no", str(ENTRY), "train", "--model", "text", "--dataroot", str(small_dataroot), "--version", VERSION,
            "--device", "cpu", "--out", str(tmp_path / "ddp"), *options]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "SIMEVAL_TEST_INTERRUPT_AT_EPOCH": "2"}
+    # other test sessions on this machine launch too, so neither torchrun's fixed 29500 nor a port picked by binding
+    # and releasing it (accelerate's --main_process_port 0 does that: another process can take it in between).
+    # PET_STANDALONE=1 is torchrun's --standalone (its options read PET_<NAME> when not given; accelerate launch
+    # passes them through): a c10d rendezvous on localhost:0, whose TCP store the launcher binds on a port the OS
+    # picks and keeps open while the workers connect to it (TORCHELASTIC_USE_AGENT_STORE)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "SIMEVAL_TEST_INTERRUPT_AT_EPOCH": "2", "PET_STANDALONE": "1"}
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "interrupted" in proc.stderr  # epoch 2 was cut in both processes, then resumed
