@@ -161,7 +161,7 @@ def test_sigterm_stops_the_run_with_130_and_leaves_no_process(tmp_path):
     try:
         # the workers are really running episodes: a row is written and the parent, the forkserver and its two
         # workers are alive (a loaded machine starts them slowly)
-        _wait_for(lambda: finished_rows() >= 1 and len(_processes_with(marker)) >= 4, 120,
+        _wait_for(lambda: finished_rows() >= 1 and len(_processes_with(marker)) >= 4, 300,
                   "a finished episode with the workers alive", proc)
         proc.send_signal(signal.SIGTERM)
         try:
