@@ -336,11 +336,6 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return overlap
 
 
-def box_polygon(xy, yaw_rad: float, length_m: float, width_m: float) -> Polygon:
-    """The oriented box of an agent as a shapely Polygon (see `box_corners`)."""
-    return Polygon(box_corners(xy, yaw_rad, length_m, width_m))
-
-
 def drivable_geometry(layers: MapLayers):
     """The drivable area of a Scene's map layers as one shapely geometry (holes cut out), agent frame;
     None when there is none."""

@@ -62,10 +62,6 @@ class Prediction:
         order = np.argsort(-self.probabilities, kind="stable")
         return Prediction(self.trajectories[order], self.probabilities[order])
 
-    def most_probable(self) -> np.ndarray:
-        """(12, 2) [m] agent frame: the mode with the highest probability (the first of equals)."""
-        return self.trajectories[int(np.argmax(self.probabilities))]
-
 
 class Predictor(ABC):
     """Anything that turns scenes into predictions.
