@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from simeval.checks import CheckError, check_predictor, check_source
+from simeval.checks import CheckError, check_predictor, check_source, reference_scenes
 from simeval.predictor import Prediction, Predictor, make
 
 
@@ -39,8 +39,19 @@ def test_a_covernet_checkpoint_conforms(scenes, tmp_path):
     check_predictor(load_checkpoint(folder, use_cache=False), scenes[:2])
 
 
-def test_without_scenes_the_embedded_dataset_is_used():
-    check_predictor(make("cv"))  # generates the embedded dataset into the test session's SIMEVAL_HOME once
+@pytest.mark.parametrize("name", ["cv", "oracle", "lane-cv", "lane-idm"])
+def test_without_scenes_the_reference_scenes_are_checked(name):
+    check_predictor(make(name))  # the core's hand-made scenes: no dataset is read
+
+
+def test_the_reference_scenes_ask_real_questions():
+    scenes = reference_scenes()
+    # constant velocity answers the straight cruise exactly and misses the turn by the arc's bend
+    cv = make("cv").predict(scenes)
+    np.testing.assert_allclose(cv[0].trajectories[0], scenes[0].future_xy, atol=1e-6)
+    assert np.linalg.norm(cv[1].trajectories[0][-1] - scenes[1].future_xy[-1]) > 5.0
+    with pytest.raises(CheckError, match="returned 4 predictions for 3 scenes"):
+        check_predictor(_Broken("count"))  # the default scenes go through the same checks
 
 
 def test_the_nuscenes_source_conforms(source):
