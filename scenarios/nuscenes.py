@@ -3,9 +3,10 @@
 `NuScenesSource(dataroot, version, split)` iterates a prediction-challenge split and builds a `Scene` for each
 `instance_sample` token with the devkit's own queries:
 
-- target state from `PredictHelper` (velocity, acceleration, heading change rate). NaN (an agent seen for the
-  first time, or a gap over 1.5 s) becomes 0, exactly as the devkit's physics baselines do
-  (`nuscenes.prediction.models.physics._kinematics_from_tokens`).
+- target state from `PredictHelper` (velocity, acceleration, heading change rate: `agent_kinematics`). NaN (an
+  agent seen for the first time, or a gap over 1.5 s) becomes 0, exactly as the devkit's physics baselines do
+  (`nuscenes.prediction.models.physics._kinematics_from_tokens`); the other agents' speeds are the same
+  velocity estimate (`keyframe_speeds_mps`).
 - past: `get_past_for_agent(..., seconds=2)`, i.e. up to 4 keyframes within 2 s (+0.15 s buffer), fewer for
   an agent seen for less time; the devkit raster (`AgentBoxesWithFadedHistory`) draws exactly these boxes and
   fades over however many there are, so nothing is padded or invented.
@@ -22,6 +23,10 @@
 - agents: every other annotation of the sample with its 2 s history, as `AgentBoxesWithFadedHistory` draws.
   Each sample's world-frame tracks are gathered once (`_SampleTracks`, kept for the samples used last) and
   moved into a target's frame in one call: a split lists every target of a sample, all needing the same tracks.
+
+`NuScenesSource.replay_log(token)` reads the same tables for closed-loop replay (`simeval.gym.replay`): every
+agent's keyframe `Track` around the token's keyframe and the target's start state from the same estimates, so
+an agent at a keyframe has one state whether it is read as a Scene or replayed.
 """
 from __future__ import annotations
 
@@ -29,6 +34,7 @@ import copy
 import json
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Iterator, Sequence
 
@@ -37,7 +43,8 @@ import shapely
 from shapely.geometry import Polygon, box
 
 from scenarios.embedded import default_dataroot
-from scenarios.nuscenes_format import LOCATIONS, SPLITS, TABLES, VERSIONS
+from scenarios.nuscenes_format import (DATA_COLLECTION_CAR_LENGTH_M, DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M,
+                                       DATA_COLLECTION_CAR_WIDTH_M, EGO_CHANNEL, LOCATIONS, SPLITS, TABLES, VERSIONS)
 from simeval.errors import UserError
 from simeval.storage import sha256_hex
 from simeval.geometry import world_to_agent, wrap_angle, yaw_world_to_agent
@@ -47,6 +54,8 @@ from simeval.scene import FUTURE_S, FUTURE_STEPS, HISTORY_S, Lane, MapLayers, Ot
 LANE_QUERY_RADIUS_M = 50.0  # [m] StaticLayerRasterizer's get_lanes_in_radius radius
 LANE_DISCRETIZATION_M = 1.0  # [m] StaticLayerRasterizer's discretization
 CURRENT_LANE_RADIUS_M = 5.0  # [m]
+VELOCITY_MAX_GAP_S = 1.5  # [s] PredictHelper's max_time_diff: no velocity over a longer gap between keyframes
+DATA_COLLECTION_CAR = "data-collection-car"  # the token of the data-collection car's track
 TILE_M = 50.0  # [m] drivable-area tile size of the spatial index
 
 DOWNLOADS = {
@@ -400,6 +409,25 @@ def _finite_or_zero(v: float) -> float:
     return 0.0 if v is None or not np.isfinite(v) else float(v)
 
 
+def agent_kinematics(helper, instance: str, sample: str) -> tuple[float, float, float]:
+    """(speed [m/s], acceleration [m/s^2], yaw rate [rad/s]) of an agent at a keyframe: PredictHelper's
+    velocity, acceleration and heading change rate, NaN as 0 (the devkit's physics baselines do the same)."""
+    return (_finite_or_zero(helper.get_velocity_for_agent(instance, sample)),
+            _finite_or_zero(helper.get_acceleration_for_agent(instance, sample)),
+            _finite_or_zero(helper.get_heading_change_rate_for_agent(instance, sample)))
+
+
+def keyframe_speeds_mps(t_s: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(N,) [m/s] an agent's speed at each of its N keyframes (t_s (N,) [s], xy (N, 2) [m]): the distance from the
+    previous keyframe over the time since it, PredictHelper.get_velocity_for_agent's estimate; 0 at the first
+    keyframe and after a gap over VELOCITY_MAX_GAP_S (the devkit's NaN, 0 as `agent_kinematics` makes it)."""
+    t_s, xy = np.asarray(t_s, dtype=np.float64), np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    dt = np.diff(t_s)
+    ok = (dt > 0) & (dt <= VELOCITY_MAX_GAP_S)
+    speeds = np.linalg.norm(np.diff(xy, axis=0), axis=1) / np.where(ok, dt, 1.0)
+    return np.concatenate([[0.0], np.where(ok, speeds, 0.0)])
+
+
 class NuScenesSource:
     """Scenes of one nuScenes prediction-challenge split (see the module docstring for how each field is built).
 
@@ -522,6 +550,10 @@ class NuScenesSource:
             raise UserError(f"cannot build the scene of {token} from {self.dataroot / self.version}: a record is "
                             f"malformed ({what}); re-download or regenerate the tables") from exc
 
+    def replay_log(self, token: str, data_collection_car: bool = True) -> ReplayLog:
+        """The log around a prediction token for closed-loop replay (`replay_log`; ValueError for an unknown one)."""
+        return replay_log(self.nusc, self.helper, token, data_collection_car)
+
     def _scene(self, instance: str, sample: str, ann: dict) -> Scene:
         helper = self.helper
         tracks = self._sample_tracks(sample)
@@ -533,11 +565,9 @@ class NuScenesSource:
         yaw = yaw_world_to_agent(tracks.yaw_rad, pose)  # (A + P,)
         n, starts = len(tracks.instances), tracks.past_starts.tolist()
         past = [slice(n + a, n + b) for a, b in zip(starts[:-1], starts[1:])]  # rows of each one's past boxes
+        speed, accel, yaw_rate = agent_kinematics(helper, instance, sample)
         target = TargetAgent(
-            category=ann["category_name"],
-            speed_mps=_finite_or_zero(helper.get_velocity_for_agent(instance, sample)),
-            accel_mps2=_finite_or_zero(helper.get_acceleration_for_agent(instance, sample)),
-            yaw_rate_radps=_finite_or_zero(helper.get_heading_change_rate_for_agent(instance, sample)),
+            category=ann["category_name"], speed_mps=speed, accel_mps2=accel, yaw_rate_radps=yaw_rate,
             length_m=ann["size"][1], width_m=ann["size"][0],
             past_xy=xy[past[k]], past_yaw_rad=yaw[past[k]])
         future = helper.get_future_for_agent(instance, sample, FUTURE_S, in_agent_frame=True)
@@ -561,7 +591,8 @@ class _SampleTracks:
     annotation order: the boxes `AgentBoxesWithFadedHistory` draws, whichever of them is the target.
 
     instances, categories: A instance tokens and category names; length_m, width_m: A box sizes [m].
-    speed_mps: A [m/s] speeds from the newest past box (0 without one, or when it is over 1.5 s old).
+    speed_mps: A [m/s] speeds from the newest past box (`keyframe_speeds_mps`: 0 without one, or when it is over
+                 VELOCITY_MAX_GAP_S old).
     xy:          (A + P, 2) [m] world: the A boxes now, then the P past boxes of all of them, each oldest first.
     yaw_rad:     (A + P,) [rad] world headings of the same rows.
     past_starts: (A + 1,) annotation i's past boxes are rows A + past_starts[i] .. A + past_starts[i + 1].
@@ -587,8 +618,7 @@ class _SampleTracks:
             speed = 0.0
             if past:
                 dt = 1e-6 * (now - nusc.get("sample", past[-1]["sample_token"])["timestamp"])
-                if 0 < dt <= 1.5:
-                    speed = float(np.hypot(*(np.array(ann["translation"][:2]) - past[-1]["translation"][:2])) / dt)
+                speed = float(keyframe_speeds_mps([-dt, 0.0], [past[-1]["translation"][:2], ann["translation"][:2]])[-1])
             speeds.append(speed)
         rows = anns + [r for past in pasts for r in past]
         return cls(instances=tuple(a["instance_token"] for a in anns), categories=tuple(a["category_name"] for a in anns),
@@ -617,6 +647,159 @@ def scene_at(index: MapIndex, pose: Pose, target: TargetAgent, agents: Sequence[
     return Scene(target=target, pose=pose, current_lane=current, outgoing_lanes=outgoing, nearby_lanes=nearby,
                  agents=tuple(agents), map=index.map_layers(pose), future_xy=future_xy,
                  instance_token=instance_token, sample_token=sample_token, target_index=target_index)
+
+
+# ---------------------------------------------------------------------- the log around a token, for replay
+@dataclass(frozen=True)
+class Track:
+    """One logged agent: keyframe states, world frame.
+
+    t_s: (N,) [s] since the episode start; xy: (N, 2) [m]; yaw: (N,) [rad] unwrapped; size (length, width) [m].
+    """
+
+    instance: str
+    category: str
+    t_s: np.ndarray
+    xy: np.ndarray
+    yaw: np.ndarray
+    length_m: float
+    width_m: float
+
+    @cached_property
+    def speeds_mps(self) -> np.ndarray:
+        """(N,) [m/s] the speed at each keyframe (`keyframe_speeds_mps`, the estimate a Scene's agents get)."""
+        return keyframe_speeds_mps(self.t_s, self.xy)
+
+    def at(self, t: float) -> tuple[np.ndarray, float] | None:
+        """Interpolated (xy, yaw) at time t, None outside the logged interval."""
+        if t < self.t_s[0] - 1e-6 or t > self.t_s[-1] + 1e-6:
+            return None
+        xy = np.array([np.interp(t, self.t_s, self.xy[:, 0]), np.interp(t, self.t_s, self.xy[:, 1])])
+        return xy, float(np.interp(t, self.t_s, self.yaw))
+
+    def speed_at(self, t: float) -> float:
+        """[m/s] the speed of the keyframe at or after t: at a keyframe its Scene speed, between two keyframes the
+        later one's (the distance between them over their time: the speed the interpolated agent moves at)."""
+        i = int(np.searchsorted(self.t_s, t - 1e-6))
+        return float(self.speeds_mps[min(i, len(self.t_s) - 1)])
+
+    @property
+    def max_speed_mps(self) -> float:
+        """[m/s] the highest keyframe speed of the log."""
+        return float(self.speeds_mps.max())
+
+    def keys_before(self, t: float) -> list[tuple[float, float, float, float]]:
+        """(t, x, y, yaw) of the keyframes before t: the past of a Scene."""
+        k = int(np.searchsorted(self.t_s, t - 1e-6))
+        return [(float(a), float(p[0]), float(p[1]), float(w)) for a, p, w in zip(self.t_s[:k], self.xy[:k], self.yaw[:k])]
+
+
+@dataclass(frozen=True)
+class ReplayLog:
+    """The log around one prediction token `instance_sample`, world frame, times [s] since its keyframe.
+
+    instance, sample: the token's parts; location: the map's name.
+    ego: the token's agent's Track (every keyframe of its scene from HISTORY_S before the start on).
+    tracks: every other agent's Track, in the start sample's annotation order (the devkit raster's drawing
+            order), then the agents that appear later, then the data-collection car (DATA_COLLECTION_CAR) when
+            asked for and the dataset has ego poses.
+    target_index: the ego's place in the start sample's annotation order.
+    x_m, y_m, yaw_rad: the ego's box at the start; speed_mps, accel_mps2, yaw_rate_radps: its state there, from
+            `agent_kinematics` (the Scene's TargetAgent of the same token has the same).
+    category, length_m, width_m: the ego's category and box size [m].
+    """
+
+    instance: str
+    sample: str
+    location: str
+    ego: Track
+    tracks: dict[str, Track]
+    target_index: int
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    speed_mps: float
+    accel_mps2: float
+    yaw_rate_radps: float
+    category: str
+    length_m: float
+    width_m: float
+
+
+def scene_samples(nusc, scene_token: str) -> list[dict]:
+    """The sample records of a nuScenes scene, in time order."""
+    rec = nusc.get("sample", nusc.get("scene", scene_token)["first_sample_token"])
+    samples = [rec]
+    while rec["next"]:
+        rec = nusc.get("sample", rec["next"])
+        samples.append(rec)
+    return samples
+
+
+def data_collection_car_xy(nusc, sample: dict) -> np.ndarray | None:
+    """(2,) [m] the data-collection car's position at a keyframe (its LIDAR_TOP ego pose), None without one."""
+    pose = data_collection_car_pose(nusc, sample)
+    return None if pose is None else pose[0]
+
+
+def data_collection_car_pose(nusc, sample: dict) -> tuple[np.ndarray, float] | None:
+    """(box centre xy [m], yaw [rad]) of the data-collection car at a keyframe, None when the dataset has no ego
+    pose. nuScenes' ego pose is the middle of the rear axle: the box centre lies ahead of it along the heading."""
+    token = sample.get("data", {}).get(EGO_CHANNEL)
+    if not token:
+        return None
+    try:
+        pose = nusc.get("ego_pose", nusc.get("sample_data", token)["ego_pose_token"])
+    except KeyError:
+        return None
+    yaw = quaternion_yaw_rad(pose["rotation"])
+    centre = np.asarray(pose["translation"][:2], dtype=np.float64) + \
+        DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M * np.array([math.cos(yaw), math.sin(yaw)])
+    return centre, yaw
+
+
+def replay_log(nusc, helper, token: str, data_collection_car: bool = True) -> ReplayLog:
+    """The ReplayLog of a prediction token `instance_sample` (ValueError for an unknown one)."""
+    try:
+        instance, sample = token.split("_")
+        ann = helper.get_sample_annotation(instance, sample)
+    except (ValueError, KeyError) as exc:
+        raise ValueError(f"unknown prediction token {token!r}; expected instance_sample") from exc
+    start_rec = nusc.get("sample", sample)
+    t0 = start_rec["timestamp"]
+    # every keyframe of the scene, with their annotations, from HISTORY_S before the start (a Scene's past)
+    keyed: dict[str, list] = {}
+    car: list[tuple[float, np.ndarray, float]] = []
+    for rec in scene_samples(nusc, start_rec["scene_token"]):
+        t = 1e-6 * (rec["timestamp"] - t0)
+        if t < -HISTORY_S - 0.2:
+            continue
+        for a in helper.get_annotations_for_sample(rec["token"]):
+            keyed.setdefault(a["instance_token"], []).append((t, a))
+        pose = data_collection_car_pose(nusc, rec) if data_collection_car else None
+        if pose is not None:
+            car.append((t, pose[0], pose[1]))
+    start_order = [a["instance_token"] for a in helper.get_annotations_for_sample(sample)]
+    later = [inst for inst in keyed if inst not in set(start_order)]
+    tracks: dict[str, Track] = {}
+    for inst in start_order + later:
+        items = keyed[inst]
+        first = items[0][1]
+        tracks[inst] = Track(inst, first["category_name"], np.array([i[0] for i in items]),
+                             np.array([i[1]["translation"][:2] for i in items], dtype=np.float64),
+                             np.unwrap(np.array([quaternion_yaw_rad(i[1]["rotation"]) for i in items])),
+                             float(first["size"][1]), float(first["size"][0]))
+    if car:
+        tracks[DATA_COLLECTION_CAR] = Track(DATA_COLLECTION_CAR, "vehicle.car", np.array([c[0] for c in car]),
+                                            np.array([c[1] for c in car]), np.unwrap(np.array([c[2] for c in car])),
+                                            DATA_COLLECTION_CAR_LENGTH_M, DATA_COLLECTION_CAR_WIDTH_M)
+    speed, accel, yaw_rate = agent_kinematics(helper, instance, sample)
+    return ReplayLog(instance=instance, sample=sample, location=helper.get_map_name_from_sample_token(sample),
+                     ego=tracks.pop(instance), tracks=tracks, target_index=start_order.index(instance),
+                     x_m=float(ann["translation"][0]), y_m=float(ann["translation"][1]),
+                     yaw_rad=quaternion_yaw_rad(ann["rotation"]), speed_mps=speed, accel_mps2=accel,
+                     yaw_rate_radps=yaw_rate, category=ann["category_name"],
+                     length_m=float(ann["size"][1]), width_m=float(ann["size"][0]))
 
 
 # ---------------------------------------------------------------------- opening a split for a command

@@ -21,20 +21,20 @@ The other road users:
 Collisions are oriented-box overlaps at every step; the episode goes on after one (as in nuPlan, whose
 metrics classify each collision). Off-road is the ego box against the map's drivable area. Observations are
 SceneObservation's {raster, prompt, state}; the Scene at the simulated pose is built from the devkit map
-through `scenarios.nuscenes.NuScenesSource`'s map index, exactly as the source builds its own scenes.
+through `scenarios.nuscenes.NuScenesSource`'s map index, exactly as the source builds its own scenes. The log
+comes from the source too (`NuScenesSource.replay_log`): the logged agents' keyframes and speeds, and the ego's
+start state (speed, acceleration, yaw rate), are the ones its Scenes have.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from scenarios.nuscenes import NuScenesSource, quaternion_yaw_rad, scene_at
-from scenarios.nuscenes_format import (DATA_COLLECTION_CAR_LENGTH_M, DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M,
-                                       DATA_COLLECTION_CAR_WIDTH_M, EGO_CHANNEL)
+from scenarios.nuscenes import (DATA_COLLECTION_CAR, NuScenesSource, Track, data_collection_car_pose,  # noqa: F401
+                                data_collection_car_xy, scene_at, scene_samples)
 from simeval.closed_loop import is_offroad
 from simeval.dynamics import action_to_controls, checked_action, bicycle_step, yaw_rate_radps
 from simeval.geometry import box_corners, boxes_overlap, polyline_lengths, world_to_agent, wrap_angle, yaw_world_to_agent
@@ -46,7 +46,6 @@ SIM_DT_S = 0.1  # [s] simulation step
 POLICY_DT_S = 0.1  # [s] policy step: one action per simulation step (the logged agents are interpolated at any t)
 EPISODE_S = 8.0  # [s] default episode length (nuPlan's scenarios last 15 s; a nuScenes scene is 20 s)
 AGENT_MODES = ("log", "idm")  # how the other road users move: replay their log, or IDM along their logged path
-DATA_COLLECTION_CAR = "data-collection-car"  # the token of the data-collection car's track
 MOVING_M = 10.0  # [m] a target must drive at least this far in its logged 6 s future (a parked car tests nothing)
 MOVING_MPS = 0.5  # [m/s] a vehicle whose logged speed never exceeds this is parked: it replays its log under idm
 START_SPACING_S = 4.0  # [s] between the start times of a scene's episodes
@@ -54,49 +53,6 @@ STARTS_PER_SCENE = 4  # start times per scene: its second keyframe, then every S
 TARGETS_PER_START = 4  # eligible targets per start time, nearest to the data-collection car first
 PATH_EXTENSION_M = 100.0  # [m] an IDM agent's path goes on straight past its last keyframe
 LEAD_LATERAL_MARGIN_M = 0.0  # [m] a body is ahead on a path when its centre is within the two half widths of it
-
-
-@dataclass(frozen=True)
-class Track:
-    """One logged agent: keyframe states, world frame.
-
-    t_s: (N,) [s] since the episode start; xy: (N, 2) [m]; yaw: (N,) [rad] unwrapped; size (length, width) [m].
-    """
-
-    instance: str
-    category: str
-    t_s: np.ndarray
-    xy: np.ndarray
-    yaw: np.ndarray
-    length_m: float
-    width_m: float
-
-    def at(self, t: float) -> tuple[np.ndarray, float] | None:
-        """Interpolated (xy, yaw) at time t, None outside the logged interval."""
-        if t < self.t_s[0] - 1e-6 or t > self.t_s[-1] + 1e-6:
-            return None
-        xy = np.array([np.interp(t, self.t_s, self.xy[:, 0]), np.interp(t, self.t_s, self.xy[:, 1])])
-        return xy, float(np.interp(t, self.t_s, self.yaw))
-
-    def speed_at(self, t: float) -> float:
-        if len(self.t_s) < 2:
-            return 0.0
-        i = int(np.clip(np.searchsorted(self.t_s, t) - 1, 0, len(self.t_s) - 2))
-        dt = self.t_s[i + 1] - self.t_s[i]
-        return float(np.linalg.norm(self.xy[i + 1] - self.xy[i]) / dt) if dt > 0 else 0.0
-
-    @property
-    def max_speed_mps(self) -> float:
-        """[m/s] the highest speed between two keyframes of the log."""
-        if len(self.t_s) < 2:
-            return 0.0
-        dt = np.maximum(np.diff(self.t_s), 1e-6)
-        return float(np.max(np.linalg.norm(np.diff(self.xy, axis=0), axis=1) / dt))
-
-    def keys_before(self, t: float) -> list[tuple[float, float, float, float]]:
-        """(t, x, y, yaw) of the keyframes before t: the past of a Scene."""
-        k = int(np.searchsorted(self.t_s, t - 1e-6))
-        return [(float(a), float(p[0]), float(p[1]), float(w)) for a, p, w in zip(self.t_s[:k], self.xy[:k], self.yaw[:k])]
 
 
 class IDMAgent:
@@ -158,37 +114,6 @@ class IDMAgent:
         self.s = min(self.s + self.v * dt_s, float(self.path_s[-1]))
 
 
-def _scene_samples(nusc, scene_token: str) -> list[dict]:
-    rec = nusc.get("sample", nusc.get("scene", scene_token)["first_sample_token"])
-    samples = [rec]
-    while rec["next"]:
-        rec = nusc.get("sample", rec["next"])
-        samples.append(rec)
-    return samples
-
-
-def data_collection_car_xy(nusc, sample: dict) -> np.ndarray | None:
-    """(2,) [m] the data-collection car's position at a keyframe (its LIDAR_TOP ego pose), None without one."""
-    pose = data_collection_car_pose(nusc, sample)
-    return None if pose is None else pose[0]
-
-
-def data_collection_car_pose(nusc, sample: dict) -> tuple[np.ndarray, float] | None:
-    """(box centre xy [m], yaw [rad]) of the data-collection car at a keyframe, None when the dataset has no ego
-    pose. nuScenes' ego pose is the middle of the rear axle: the box centre lies ahead of it along the heading."""
-    token = sample.get("data", {}).get(EGO_CHANNEL)
-    if not token:
-        return None
-    try:
-        pose = nusc.get("ego_pose", nusc.get("sample_data", token)["ego_pose_token"])
-    except KeyError:
-        return None
-    yaw = quaternion_yaw_rad(pose["rotation"])
-    centre = np.asarray(pose["translation"][:2], dtype=np.float64) + \
-        DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M * np.array([math.cos(yaw), math.sin(yaw)])
-    return centre, yaw
-
-
 def replay_starts(source, limit: int | None = None) -> list[str]:
     """The default episode set of a split: prediction tokens `instance_sample`, each an ego agent and start time.
 
@@ -211,7 +136,7 @@ def replay_starts(source, limit: int | None = None) -> list[str]:
     ranked: list[tuple[int, int, str]] = []  # (place in its scene, scene number, token)
     every = max(1, int(round(START_SPACING_S * HISTORY_HZ)))
     for scene_no, scene_token in enumerate(scenes):
-        samples = _scene_samples(nusc, scene_token)
+        samples = scene_samples(nusc, scene_token)
         mine: list[tuple[int, int, str]] = []  # (rank at its start time, start number, token)
         for start_no, sample in enumerate(samples[1::every][:STARTS_PER_SCENE]):
             car = data_collection_car_xy(nusc, sample)
@@ -293,75 +218,37 @@ class NuScenesReplay(gym.Env):
         return scene_observation(self.scene), self._info([], is_offroad(self.scene))
 
     def _load(self, token: str) -> None:
-        nusc, helper = self.source.nusc, self.source.helper
         try:
-            instance, sample = token.split("_")
-            ann = helper.get_sample_annotation(instance, sample)
-        except (ValueError, KeyError) as exc:
-            raise ValueError(f"NuScenesReplay: unknown prediction token {token!r}; expected instance_sample") from exc
-        self.instance, self.start_sample = instance, sample
-        start_rec = nusc.get("sample", sample)
-        t0 = start_rec["timestamp"]
-        self.location = helper.get_map_name_from_sample_token(sample)
-        self.index = self.source.map_index(self.location)
-        # every keyframe of the scene, with their annotations, from 2 s before the start
-        keyed: dict[str, list] = {}
-        car: list[tuple[float, np.ndarray, float]] = []
-        for rec in _scene_samples(nusc, start_rec["scene_token"]):
-            t = 1e-6 * (rec["timestamp"] - t0)
-            if t < -HISTORY_S - 0.2:
-                continue
-            for a in helper.get_annotations_for_sample(rec["token"]):
-                keyed.setdefault(a["instance_token"], []).append((t, a))
-            pose = data_collection_car_pose(nusc, rec) if self.with_data_collection_car else None
-            if pose is not None:
-                car.append((t, pose[0], pose[1]))
-        # agents in the start sample's annotation order (the order the devkit raster draws them), then the rest,
-        # then the data-collection car
-        start_order = [a["instance_token"] for a in helper.get_annotations_for_sample(sample)]
-        order = start_order + [inst for inst in keyed if inst not in set(start_order)]
-        self.target_index = start_order.index(instance)
-        tracks: dict[str, Track] = {}
-        for inst in order:
-            items = keyed[inst]
-            first = items[0][1]
-            tracks[inst] = Track(inst, first["category_name"], np.array([i[0] for i in items]),
-                                 np.array([i[1]["translation"][:2] for i in items], dtype=np.float64),
-                                 np.unwrap(np.array([quaternion_yaw_rad(i[1]["rotation"]) for i in items])),
-                                 float(first["size"][1]), float(first["size"][0]))
-        if car:
-            tracks[DATA_COLLECTION_CAR] = Track(DATA_COLLECTION_CAR, "vehicle.car", np.array([c[0] for c in car]),
-                                                np.array([c[1] for c in car]), np.unwrap(np.array([c[2] for c in car])),
-                                                DATA_COLLECTION_CAR_LENGTH_M, DATA_COLLECTION_CAR_WIDTH_M)
-        ego = tracks.pop(instance)
-        self.tracks = tracks
-        self.ego_track = ego
-        log_end = float(ego.t_s[-1])
-        end = log_end if self.horizon_s is None else min(log_end, self.horizon_s)
+            log = self.source.replay_log(token, self.with_data_collection_car)
+        except ValueError as exc:
+            raise ValueError(f"NuScenesReplay: {exc}") from exc
+        self.instance, self.start_sample, self.location = log.instance, log.sample, log.location
+        self.index = self.source.map_index(log.location)
+        self.target_index = log.target_index
+        self.tracks, self.ego_track = dict(log.tracks), log.ego
+        end = log.ego.t_s[-1] if self.horizon_s is None else min(log.ego.t_s[-1], self.horizon_s)
         self.max_steps = int(math.floor(end / POLICY_DT_S + 1e-6))
         if self.max_steps < 1:
             raise ValueError(f"NuScenesReplay: token {token!r} has no logged future to replay")
         # the expert of nuPlan's progress metrics: the logged ego over the episode's time
         times = np.arange(0, self.max_steps + 1) * POLICY_DT_S
-        self.logged_path_world = np.stack([np.interp(times, ego.t_s, ego.xy[:, 0]), np.interp(times, ego.t_s, ego.xy[:, 1])], axis=1)
+        self.logged_path_world = np.stack([np.interp(times, log.ego.t_s, log.ego.xy[:, 0]),
+                                           np.interp(times, log.ego.t_s, log.ego.xy[:, 1])], axis=1)
         # reactive agents: the vehicles present at the start that move in their log (nuPlan spawns IDM agents at
         # iteration 0 only; the others, pedestrians and parked cars replay their log)
         self.idm: dict[str, IDMAgent] = {}
         if self.agents == "idm":
-            for tok, tr in tracks.items():
+            for tok, tr in self.tracks.items():
                 if tr.category.startswith("vehicle") and tr.at(0.0) is not None and tr.max_speed_mps > MOVING_MPS:
                     self.idm[tok] = IDMAgent(tr)
-        # the ego's state at the start, from the devkit's helper (NaN -> 0, as the source does)
-        speed = helper.get_velocity_for_agent(instance, sample)
-        self.state = [float(ann["translation"][0]), float(ann["translation"][1]), quaternion_yaw_rad(ann["rotation"]),
-                      float(speed) if np.isfinite(speed) else 0.0]
-        self.ego_category = ann["category_name"]
-        self.ego_length, self.ego_width = float(ann["size"][1]), float(ann["size"][0])
+        # the ego starts in the logged state its Scene has (the source's estimates)
+        self.state = [log.x_m, log.y_m, log.yaw_rad, log.speed_mps]
+        self.ego_category, self.ego_length, self.ego_width = log.category, log.length_m, log.width_m
         self.t = 0.0
         self.steps = 0
-        self.last_accel = 0.0
-        self.last_yaw_rate = 0.0
-        self.history = ego.keys_before(0.0)  # the logged past seeds the ego's history
+        self.last_accel = log.accel_mps2
+        self.last_yaw_rate = log.yaw_rate_radps
+        self.history = log.ego.keys_before(0.0)  # the logged past seeds the ego's history
         self.history.append((0.0, self.state[0], self.state[1], self.state[2]))
 
     # ---------------------------------------------------------------- the others

@@ -6,7 +6,7 @@ import shutil
 import numpy as np
 import pytest
 
-from scenarios.nuscenes import LANE_QUERY_RADIUS_M, NuScenesSource
+from scenarios.nuscenes import LANE_QUERY_RADIUS_M, NuScenesSource, keyframe_speeds_mps
 from simeval.errors import UserError
 
 VERSION = "v1.0-trainval"
@@ -57,6 +57,37 @@ def test_future_past_and_state_match_the_devkit(val_source, tokens):
         if scene.current_lane is not None:
             world = np.array(val_source.map_index("boston-seaport").poses(scene.current_lane.token))[:, :2]
             np.testing.assert_allclose(scene.current_lane.points, convert_global_coords_to_local(world, *_q(ann)), atol=1e-9)
+
+
+def test_an_agent_at_a_keyframe_has_one_state_as_a_scene_and_in_replay(val_source, tokens):
+    """The replay env reads its log through the source: the ego's start state and every other agent's speed at
+    the start keyframe are the Scene's of the same token (the devkit's velocity, acceleration, yaw rate)."""
+    from simeval.gym.replay import NuScenesReplay
+
+    compared = moving = 0
+    for tok in tokens[:12]:
+        scene = val_source.scene(tok)
+        env = NuScenesReplay(val_source, token=tok, data_collection_car=False)
+        env.reset()
+        replayed = env.scene
+        assert (replayed.pose.x_m, replayed.pose.y_m) == pytest.approx((scene.pose.x_m, scene.pose.y_m), abs=1e-9)
+        for name in ("speed_mps", "accel_mps2", "yaw_rate_radps"):
+            assert getattr(replayed.target, name) == pytest.approx(getattr(scene.target, name), abs=1e-9), (tok, name)
+        np.testing.assert_allclose(replayed.target.past_xy, scene.target.past_xy, atol=1e-6)
+        speeds = {a.token: a.speed_mps for a in replayed.agents}
+        for agent in scene.agents:
+            assert speeds[agent.token] == pytest.approx(agent.speed_mps, abs=1e-9), (tok, agent.token)
+            compared, moving = compared + 1, moving + (agent.speed_mps > 0.5)
+    assert compared >= 50 and moving >= 10  # the check saw many agents, moving ones among them
+
+
+@pytest.mark.parametrize("t_s, xy, speeds", [
+    ([0.0, 0.5, 1.0], [[0, 0], [3, 4], [3, 4]], [0.0, 10.0, 0.0]),  # the first keyframe has no velocity
+    ([0.0, 2.0, 2.5], [[0, 0], [20, 0], [21, 0]], [0.0, 0.0, 2.0]),  # a 2 s gap: the devkit's NaN, 0 here
+    ([0.0, 1.5], [[0, 0], [0, 3]], [0.0, 2.0]),  # 1.5 s is still within PredictHelper's max_time_diff
+])
+def test_keyframe_speeds_are_the_devkits_velocity(t_s, xy, speeds):
+    np.testing.assert_allclose(keyframe_speeds_mps(np.array(t_s), np.array(xy, dtype=float)), speeds, atol=1e-12)
 
 
 def test_agent_without_history_is_handled_like_the_devkit(val_source):
