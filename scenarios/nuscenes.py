@@ -419,13 +419,13 @@ def agent_kinematics(helper, instance: str, sample: str) -> tuple[float, float, 
 
 def keyframe_speeds_mps(t_s: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """(N,) [m/s] an agent's speed at each of its N keyframes (t_s (N,) [s], xy (N, 2) [m]): the distance from the
-    previous keyframe over the time since it, PredictHelper.get_velocity_for_agent's estimate; 0 at the first
-    keyframe and after a gap over VELOCITY_MAX_GAP_S (the devkit's NaN, 0 as `agent_kinematics` makes it)."""
+    previous keyframe over the time since it, PredictHelper.get_velocity_for_agent's estimate; NaN as the devkit's
+    at the first keyframe and after a gap over VELOCITY_MAX_GAP_S (a Scene then says 0, as `agent_kinematics`)."""
     t_s, xy = np.asarray(t_s, dtype=np.float64), np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     dt = np.diff(t_s)
     ok = (dt > 0) & (dt <= VELOCITY_MAX_GAP_S)
     speeds = np.linalg.norm(np.diff(xy, axis=0), axis=1) / np.where(ok, dt, 1.0)
-    return np.concatenate([[0.0], np.where(ok, speeds, 0.0)])
+    return np.concatenate([[np.nan], np.where(ok, speeds, np.nan)])
 
 
 class NuScenesSource:
@@ -618,7 +618,7 @@ class _SampleTracks:
             speed = 0.0
             if past:
                 dt = 1e-6 * (now - nusc.get("sample", past[-1]["sample_token"])["timestamp"])
-                speed = float(keyframe_speeds_mps([-dt, 0.0], [past[-1]["translation"][:2], ann["translation"][:2]])[-1])
+                speed = _finite_or_zero(keyframe_speeds_mps([-dt, 0.0], [past[-1]["translation"][:2], ann["translation"][:2]])[-1])
             speeds.append(speed)
         rows = anns + [r for past in pasts for r in past]
         return cls(instances=tuple(a["instance_token"] for a in anns), categories=tuple(a["category_name"] for a in anns),
@@ -667,7 +667,7 @@ class Track:
 
     @cached_property
     def speeds_mps(self) -> np.ndarray:
-        """(N,) [m/s] the speed at each keyframe (`keyframe_speeds_mps`, the estimate a Scene's agents get)."""
+        """(N,) [m/s] the speed at each keyframe (`keyframe_speeds_mps`: NaN where the devkit has none)."""
         return keyframe_speeds_mps(self.t_s, self.xy)
 
     def at(self, t: float) -> tuple[np.ndarray, float] | None:
@@ -677,16 +677,29 @@ class Track:
         xy = np.array([np.interp(t, self.t_s, self.xy[:, 0]), np.interp(t, self.t_s, self.xy[:, 1])])
         return xy, float(np.interp(t, self.t_s, self.yaw))
 
+    def _next_keyframe(self, t: float) -> int:
+        return min(int(np.searchsorted(self.t_s, t - 1e-6)), len(self.t_s) - 1)
+
     def speed_at(self, t: float) -> float:
         """[m/s] the speed of the keyframe at or after t: at a keyframe its Scene speed, between two keyframes the
-        later one's (the distance between them over their time: the speed the interpolated agent moves at)."""
-        i = int(np.searchsorted(self.t_s, t - 1e-6))
-        return float(self.speeds_mps[min(i, len(self.t_s) - 1)])
+        later one's (the distance between them over their time: the speed the interpolated agent moves at); 0
+        where the log has no estimate, as a Scene."""
+        return _finite_or_zero(self.speeds_mps[self._next_keyframe(t)])
+
+    def start_speed_at(self, t: float) -> float:
+        """[m/s] the speed a simulated agent starts at t with: `speed_at(t)`, or where the log has no estimate at t
+        (a vehicle first seen then, or after a long gap) the speed of its next logged segment -- a Scene says 0
+        there, but a car that drives on in the log must not start from standstill."""
+        k = self._next_keyframe(t)
+        if np.isfinite(self.speeds_mps[k]) or k + 1 >= len(self.t_s):
+            return self.speed_at(t)
+        return _finite_or_zero(self.speeds_mps[k + 1])
 
     @property
     def max_speed_mps(self) -> float:
-        """[m/s] the highest keyframe speed of the log."""
-        return float(self.speeds_mps.max())
+        """[m/s] the highest keyframe speed of the log (0 without any)."""
+        finite = self.speeds_mps[np.isfinite(self.speeds_mps)]
+        return float(finite.max()) if len(finite) else 0.0
 
     def keys_before(self, t: float) -> list[tuple[float, float, float, float]]:
         """(t, x, y, yaw) of the keyframes before t: the past of a Scene."""

@@ -13,6 +13,9 @@ import math
 
 import numpy as np
 
+# [s] the one simulation step of simeval's closed loop (10 Hz, highway-env's and nuPlan's): the replay env, the
+# highway-env settings, the tracker and the IDM integrate at it; everything that steps a vehicle imports it
+SIMULATION_STEP_S = 0.1
 ACCELERATION_RANGE_MPS2 = 5.0  # [m/s^2] highway-env ContinuousAction: action[0] = +-1 maps to +-this
 STEERING_RANGE_RAD = math.pi / 4  # [rad] highway-env ContinuousAction: action[1] = +-1 maps to +-this
 MAX_SIN_SLIP = 0.99  # |sin(beta)| the inverse model asks for at most (beyond: no steering angle reaches it)

@@ -1,29 +1,59 @@
-"""The intelligent driver model (IDM) with nuPlan's IDM-agent constants: one law for every IDM in simeval.
+"""The intelligent driver model (IDM): one law for every IDM in simeval, with nuPlan's IDM-agent constants.
 
-Used by the `lane-idm` baseline (predictors/lane.py) and by the reactive agents of nuScenes replay
-(`simeval/NuScenesReplay-v0` with agents="idm"). Constants: nuPlan `idm_agents_observation.yaml`; law:
-nuplan/planning/simulation/observation/idm/idm_policy.py (forward Euler at 0.1 s, speed >= 0).
+Used by the `lane-idm` baseline (predictors/lane.py), by the reactive agents of nuScenes replay
+(`simeval/NuScenesReplay-v0` with agents="idm") and, with `IDMParameters` of its own, by the traffic that
+generates the embedded dataset (scenarios/embedded/traffic.py). Constants: nuPlan `idm_agents_observation.yaml`.
+The law is Treiber and Kesting's (desired gap s* = s0 + max(0, vT + v dv / 2 sqrt(ab))), integrated by forward
+Euler at the simulation step with speed >= 0 and clipped as nuPlan's
+nuplan/planning/simulation/observation/idm/idm_policy.py clips it. nuPlan's own law differs in two corners, where
+simeval keeps the textbook's: its s* drops below s0 when the leader pulls away, and it divides by the gap floored
+at s0, which brakes too softly in the last metre before an obstacle.
 """
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
-IDM_MIN_GAP_M = 1.0  # [m] min_gap_to_lead_agent
-IDM_HEADWAY_S = 1.5  # [s] headway_time
-IDM_ACCEL_MAX_MPS2 = 1.0  # [m/s^2] accel_max
-IDM_DECEL_MAX_MPS2 = 2.0  # [m/s^2] decel_max
-IDM_EXPONENT = 4.0  # delta
-IDM_DT_S = 0.1  # [s] integration step (nuPlan's simulation step)
+from simeval.dynamics import SIMULATION_STEP_S
+
+
+@dataclass(frozen=True)
+class IDMParameters:
+    """The constants of one IDM driver.
+
+    min_gap_m:      [m] jam distance s0.
+    headway_s:      [s] desired time headway T.
+    accel_max_mps2: [m/s^2] maximum acceleration a.
+    decel_max_mps2: [m/s^2] comfortable deceleration b of the desired gap's braking term.
+    brake_max_mps2: [m/s^2] the hardest braking the law returns (nuPlan clips at decel_max; inf: unclipped,
+                    for a driver model that compares raw accelerations, as MOBIL does).
+    exponent:       delta, the free-road exponent.
+    """
+
+    min_gap_m: float = 1.0  # min_gap_to_lead_agent
+    headway_s: float = 1.5  # headway_time
+    accel_max_mps2: float = 1.0  # accel_max
+    decel_max_mps2: float = 2.0  # decel_max
+    brake_max_mps2: float = 2.0  # decel_max: nuPlan clips the law's output to [-decel_max, accel_max]
+    exponent: float = 4.0  # delta
+
+
+NUPLAN_IDM = IDMParameters()  # nuPlan's IDM agents
+IDM_MIN_GAP_M = NUPLAN_IDM.min_gap_m  # [m] nuPlan's jam distance (tests/predictors/test_lane.py checks gaps against it)
+IDM_DT_S = SIMULATION_STEP_S  # [s] integration step: the simulation step (nuPlan's too)
+MIN_DESIRED_MPS = 0.1  # [m/s] the desired speed the law divides by at least (a standing agent's is 0)
+MIN_GAP_DIVISOR_M = 0.1  # [m] the gap the law divides by at least (a touching leader's is 0)
 
 
 def idm_acceleration_mps2(speed_mps: float, desired_mps: float, gap_m: float = math.inf,
-                          lead_speed_mps: float = 0.0) -> float:
+                          lead_speed_mps: float = 0.0, params: IDMParameters = NUPLAN_IDM) -> float:
     """[m/s^2] IDM acceleration at `speed_mps` towards `desired_mps` behind a leader `gap_m` ahead (bumper to
-    bumper; inf: free road) moving at `lead_speed_mps` along the same path; clipped to [-decel_max, accel_max]."""
-    v = speed_mps
-    free = 1.0 - (v / max(desired_mps, 1e-3)) ** IDM_EXPONENT
+    bumper; inf: free road) moving at `lead_speed_mps` along the same path; clipped to
+    [-brake_max, accel_max] of `params` (nuPlan's IDM agents by default)."""
+    v, p = speed_mps, params
+    free = 1.0 - (v / max(desired_mps, MIN_DESIRED_MPS)) ** p.exponent
     interaction = 0.0
     if math.isfinite(gap_m):
-        s_star = IDM_MIN_GAP_M + v * IDM_HEADWAY_S + v * (v - lead_speed_mps) / (2 * math.sqrt(IDM_ACCEL_MAX_MPS2 * IDM_DECEL_MAX_MPS2))
-        interaction = (max(s_star, 0.0) / max(gap_m, IDM_MIN_GAP_M)) ** 2
-    return float(min(max(IDM_ACCEL_MAX_MPS2 * (free - interaction), -IDM_DECEL_MAX_MPS2), IDM_ACCEL_MAX_MPS2))
+        s_star = p.min_gap_m + max(0.0, v * p.headway_s + v * (v - lead_speed_mps) / (2 * math.sqrt(p.accel_max_mps2 * p.decel_max_mps2)))
+        interaction = (s_star / max(gap_m, MIN_GAP_DIVISOR_M)) ** 2
+    return float(min(max(p.accel_max_mps2 * (free - interaction), -p.brake_max_mps2), p.accel_max_mps2))

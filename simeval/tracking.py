@@ -32,11 +32,12 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.linalg import solve_discrete_are
 
-from simeval.dynamics import ACCELERATION_RANGE_MPS2, MAX_SIN_SLIP, STEERING_RANGE_RAD, steering_for_curvature
+from simeval.dynamics import (ACCELERATION_RANGE_MPS2, MAX_SIN_SLIP, SIMULATION_STEP_S, STEERING_RANGE_RAD,
+                               steering_for_curvature)
 from simeval.geometry import agent_to_world
 from simeval.scene import FUTURE_STEPS, HISTORY_HZ, Pose
 
-CONTROL_DT_S = 0.1  # [s] the tracker's step: both environments step at 10 Hz (nuPlan's discretization_time)
+CONTROL_DT_S = SIMULATION_STEP_S  # [s] the tracker's step: one control per simulation step (nuPlan's discretization_time)
 # [rad/s] front-wheel angle rate limit: NHTSA's fishhook rollover manoeuvre turns the hand wheel at 720 deg/s, which
 # over a typical 16:1 steering ratio is 0.79 rad/s at the road wheels, about the fastest a driver or steering robot
 # steers. highway-env's sharpest corner, the roundabout entry meeting the ring at ~0.9 rad, needs >= 0.7 rad/s at its

@@ -1,8 +1,8 @@
 """Traffic on the embedded world: IDM car following, MOBIL lane changes, junction rules and pedestrians.
 
 Vehicles follow their lane's centreline (the map's arcline paths) with the
-Intelligent Driver Model; they slow for curves (2.5 m/s^2 lateral), stop at
-stop signs, yield at junctions and roundabouts until the movements crossing
+Intelligent Driver Model (`simeval.idm`, the one law, with constants of their
+own); they slow for curves (2.5 m/s^2 lateral), stop at stop signs, yield at junctions and roundabouts until the movements crossing
 theirs are clear, stop for pedestrians on crosswalks, pick a random movement
 at every junction and change lanes with MOBIL (mandatory at a lane drop or the
 end of an on-ramp's acceleration lane). Pedestrians walk walkway-crosswalk-
@@ -18,9 +18,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from scenarios.embedded.network import LaneGeom, World
+from simeval.idm import IDMParameters, idm_acceleration_mps2
+from simeval.scene import HISTORY_HZ
 
-DT_S = 0.1  # [s] integration step (10 Hz)
-RECORD_EVERY = 5  # steps between recorded keyframes (2 Hz)
+# [s] the generator's integration step: equal to simeval.dynamics.SIMULATION_STEP_S but not it -- it is part of
+# what the embedded dataset is (another step is another dataset, a new GENERATOR_VERSION), which must not change
+# when the closed loop's step does
+DT_S = 0.1
+RECORD_EVERY = round(1 / (HISTORY_HZ * DT_S))  # steps between recorded keyframes (the 2 Hz keyframes)
 
 
 @dataclass(frozen=True)
@@ -35,6 +40,13 @@ class VehicleType:
     max_accel_mps2: float  # IDM maximum acceleration a
     comfort_decel_mps2: float  # IDM comfortable deceleration b
 
+    @property
+    def idm(self) -> IDMParameters:
+        """This kind's IDM driver (simeval.idm, the one law): a, b of the kind, the shared s0 and T; unclipped
+        (MOBIL weighs raw accelerations; a step brakes at most EMERGENCY_BRAKE_MPS2)."""
+        return IDMParameters(min_gap_m=MIN_GAP_M, headway_s=HEADWAY_S, accel_max_mps2=self.max_accel_mps2,
+                             decel_max_mps2=self.comfort_decel_mps2, brake_max_mps2=math.inf)
+
 
 VEHICLE_TYPES: dict[str, VehicleType] = {
     "car": VehicleType("vehicle.car", 4.6, 1.9, 1.6, (0.85, 1.1), 1.6, 2.2),
@@ -46,6 +58,7 @@ PEDESTRIAN_CATEGORY = "human.pedestrian.adult"
 PEDESTRIAN_SIZE_M = (0.7, 0.7, 1.75)  # [m] (width, length, height)
 MIN_GAP_M = 2.0  # [m] IDM jam distance s0
 HEADWAY_S = 1.3  # [s] IDM time headway T
+EMERGENCY_BRAKE_MPS2 = 8.0  # [m/s^2] the hardest a simulated driver brakes (IDM asks for more near an obstacle)
 LANE_CHANGE_S = 3.5  # [s] duration of a lane change
 POLITENESS = 0.3  # MOBIL p
 LC_THRESHOLD_MPS2 = 0.25  # [m/s^2] MOBIL switching threshold
@@ -134,16 +147,6 @@ class AgentState:
     speed_mps: float
     size_m: tuple[float, float, float]
     parked: bool = False
-
-
-def _idm(speed_mps: float, desired_mps: float, gap_m: float, closing_mps: float, max_accel_mps2: float,
-         comfort_decel_mps2: float) -> float:
-    """IDM acceleration [m/s^2] at a speed, with a desired speed, a gap to a leader approaching at closing_mps
-    (own speed minus the leader's)."""
-    desired_mps = max(desired_mps, 0.1)
-    s_star = MIN_GAP_M + max(0.0, speed_mps * HEADWAY_S
-                             + speed_mps * closing_mps / (2 * math.sqrt(max_accel_mps2 * comfort_decel_mps2)))
-    return max_accel_mps2 * (1 - (speed_mps / desired_mps) ** 4 - (s_star / max(gap_m, 0.1)) ** 2)
 
 
 class Traffic:
@@ -336,14 +339,14 @@ class Traffic:
         for veh in self.vehicles.values():
             self._extend_route(veh)
             vtype = veh.type
-            a_max, b = vtype.max_accel_mps2, vtype.comfort_decel_mps2
+            idm = vtype.idm
             horizon = max(60.0, veh.speed_mps * 5 + 30)
             gap, v_lead = self._leader(veh, veh.lane, veh.s_m, veh.route, horizon)
             stop, v_des = self._obstacles(veh, horizon)
-            acc = _idm(veh.speed_mps, v_des, gap, veh.speed_mps - v_lead, a_max, b)
+            acc = idm_acceleration_mps2(veh.speed_mps, v_des, gap, v_lead, idm)
             if stop < math.inf:
-                acc = min(acc, _idm(veh.speed_mps, v_des, stop + MIN_GAP_M - 0.5, veh.speed_mps, a_max, b))
-            veh.accel_mps2 = max(acc, -8.0)
+                acc = min(acc, idm_acceleration_mps2(veh.speed_mps, v_des, stop + MIN_GAP_M - 0.5, 0.0, idm))
+            veh.accel_mps2 = max(acc, -EMERGENCY_BRAKE_MPS2)
             # junction entry: ask for the movement once close to the stop position
             cur = lanes[veh.lane]
             nxt = veh.route[0] if veh.route else None
@@ -351,7 +354,7 @@ class Traffic:
                 to_line = cur.stop_s - veh.s_m - veh.length_m / 2
                 if cur.stop == "stop" and to_line < 4.0 and veh.speed_mps < 0.5:
                     veh.stopped_at_line = True
-                ask = to_line < max(6.0, veh.speed_mps**2 / (2 * b) + 4.0)
+                ask = to_line < max(6.0, veh.speed_mps**2 / (2 * vtype.comfort_decel_mps2) + 4.0)
                 if ask and (cur.stop != "stop" or veh.stopped_at_line) and self._zones_free(nxt, veh.vid):
                     veh.granted = nxt
                     self.reserved[nxt] = self.reserved.get(nxt, 0) + 1
@@ -424,14 +427,14 @@ class Traffic:
         if not ends and (veh.route and lanes[veh.route[0]].kind == "connector") and cur.length_m - veh.s_m < 40:
             return
         vtype = veh.type
-        a_max, b = vtype.max_accel_mps2, vtype.comfort_decel_mps2
+        idm = vtype.idm
         _, v_des = self._obstacles(veh, 60.0)
         gap, v_lead = self._leader(veh, veh.lane, veh.s_m, veh.route, 120.0)
-        a_cur = _idm(veh.speed_mps, v_des, gap, veh.speed_mps - v_lead, a_max, b)
+        a_cur = idm_acceleration_mps2(veh.speed_mps, v_des, gap, v_lead, idm)
         if ends:
             stop, _ = self._obstacles(veh, 200.0)
             if stop < math.inf:
-                a_cur = min(a_cur, _idm(veh.speed_mps, v_des, stop + 1.5, veh.speed_mps, a_max, b))
+                a_cur = min(a_cur, idm_acceleration_mps2(veh.speed_mps, v_des, stop + 1.5, 0.0, idm))
         best = None
         for side, target in (("left", cur.left), ("right", cur.right)):
             if target is None:
@@ -452,7 +455,7 @@ class Traffic:
                     follower = other
             if lead_gap < 1.0:
                 continue
-            a_new = _idm(veh.speed_mps, v_des, lead_gap, veh.speed_mps - lead_v, a_max, b)
+            a_new = idm_acceleration_mps2(veh.speed_mps, v_des, lead_gap, lead_v, idm)
             if tl.stop == "end" and not tl.outgoing:
                 continue
             gain_f = 0.0
@@ -463,10 +466,8 @@ class Traffic:
                     continue
                 fv_des = follower.speed_factor * tl.speed_limit_mps
                 f_old_gap, f_old_v = self._leader(follower, target, follower.s_m, [], 120.0, ignore=veh.vid)
-                a_f_old = _idm(follower.speed_mps, fv_des, f_old_gap, follower.speed_mps - f_old_v,
-                               ftype.max_accel_mps2, ftype.comfort_decel_mps2)
-                a_f_new = _idm(follower.speed_mps, fv_des, f_gap, follower.speed_mps - veh.speed_mps,
-                               ftype.max_accel_mps2, ftype.comfort_decel_mps2)
+                a_f_old = idm_acceleration_mps2(follower.speed_mps, fv_des, f_old_gap, f_old_v, ftype.idm)
+                a_f_new = idm_acceleration_mps2(follower.speed_mps, fv_des, f_gap, veh.speed_mps, ftype.idm)
                 if a_f_new < -SAFE_DECEL_MPS2:
                     continue
                 gain_f = a_f_new - a_f_old

@@ -10,11 +10,12 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
+from simeval.dynamics import SIMULATION_STEP_S
 from simeval.errors import UserError
 
 ENV_NAMES = ("highway-v0", "highway-fast-v0", "merge-v0", "roundabout-v0", "intersection-v0", "racetrack-v0")
-SIMULATION_HZ = 10  # [Hz] a multiple of POLICY_HZ
-POLICY_HZ = 10  # [Hz] = SIMULATION_HZ: one env.step is one 0.1 s simulation step (the tracker's rate; predictors
+SIMULATION_HZ = round(1 / SIMULATION_STEP_S)  # [Hz] highway-env's frequencies are integers; a multiple of POLICY_HZ
+POLICY_HZ = SIMULATION_HZ  # [Hz] one env.step is one simulation step (the tracker's rate; predictors
 # replan at a divisor of it, simeval.app.policy.PredictorPolicy replan_hz)
 ACTION_SPACES = ("continuous", "meta")  # ContinuousAction [acceleration, steering]; DiscreteMetaAction
 # merge-v0 and roundabout-v0 reward lane changes with `action in [0, 2]`, which raises on a ContinuousAction array

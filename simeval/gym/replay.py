@@ -3,7 +3,7 @@
 The ego is the agent of a prediction token `instance_sample`; from that keyframe on it is driven by the
 policy through a kinematic bicycle (the same model and action convention as highway-env's ContinuousAction:
 [acceleration, steering] in [-1, 1] -> +-5 m/s^2, +-pi/4 rad, steering positive = clockwise, so one policy
-drives both). The simulation and the policy step 0.1 s (10 Hz, as highway-env's and nuPlan's); an episode
+drives both). The simulation and the policy step `simeval.dynamics.SIMULATION_STEP_S` (0.1 s); an episode
 lasts `horizon_s` (default EPISODE_S) or the ego's remaining log, whichever is shorter.
 
 The other road users:
@@ -36,14 +36,13 @@ from gymnasium import spaces
 from scenarios.nuscenes import (DATA_COLLECTION_CAR, NuScenesSource, Track, data_collection_car_pose,  # noqa: F401
                                 data_collection_car_xy, scene_at, scene_samples)
 from simeval.closed_loop import is_offroad
-from simeval.dynamics import action_to_controls, checked_action, bicycle_step, yaw_rate_radps
+from simeval.dynamics import SIMULATION_STEP_S, action_to_controls, checked_action, bicycle_step, yaw_rate_radps
 from simeval.geometry import box_corners, boxes_overlap, polyline_lengths, world_to_agent, wrap_angle, yaw_world_to_agent
 from simeval.gym.wrappers import scene_observation, scene_observation_space
 from simeval.idm import idm_acceleration_mps2
 from simeval.scene import FUTURE_S, FUTURE_STEPS, HISTORY_HZ, HISTORY_S, OtherAgent, Pose, Scene, TargetAgent
 
-SIM_DT_S = 0.1  # [s] simulation step
-POLICY_DT_S = 0.1  # [s] policy step: one action per simulation step (the logged agents are interpolated at any t)
+POLICY_DT_S = SIMULATION_STEP_S  # [s] policy step: one action per simulation step (the logged agents are interpolated at any t)
 EPISODE_S = 8.0  # [s] default episode length (nuPlan's scenarios last 15 s; a nuScenes scene is 20 s)
 AGENT_MODES = ("log", "idm")  # how the other road users move: replay their log, or IDM along their logged path
 MOVING_M = 10.0  # [m] a target must drive at least this far in its logged 6 s future (a parked car tests nothing)
@@ -75,7 +74,7 @@ class IDMAgent:
         end_yaw = float(yaw[-1])
         xy = np.concatenate([xy, xy[-1:] + PATH_EXTENSION_M * np.array([[math.cos(end_yaw), math.sin(end_yaw)]])])
         self.path_xy, self.path_yaw, self.path_s = xy, np.concatenate([yaw, [end_yaw]]), np.concatenate([s, [s[-1] + PATH_EXTENSION_M]])
-        self.s, self.v = 0.0, track.speed_at(0.0)
+        self.s, self.v = 0.0, track.start_speed_at(0.0)
         self.desired_mps = track.max_speed_mps
         self.history: list[tuple[float, float, float, float]] = track.keys_before(0.0)
         self.history.append((0.0, float(xy0[0]), float(xy0[1]), float(yaw0)))
@@ -285,9 +284,9 @@ class NuScenesReplay(gym.Env):
                 leads[tok] = self.idm[tok].leader(xy[others], yaw[others], speed[others], length[others], width[others])
         for tok, (gap, lead_speed) in leads.items():
             agent = self.idm[tok]
-            agent.step(SIM_DT_S, gap, lead_speed)
+            agent.step(SIMULATION_STEP_S, gap, lead_speed)
             p, w = agent.pose()
-            agent.history.append((round(self.t + SIM_DT_S, 9), float(p[0]), float(p[1]), w))
+            agent.history.append((round(self.t + SIMULATION_STEP_S, 9), float(p[0]), float(p[1]), w))
 
     # ---------------------------------------------------------------- dynamics
     def step(self, action):
@@ -299,12 +298,12 @@ class NuScenesReplay(gym.Env):
         the new state is `self.scene`."""
         accel, steering_left = action_to_controls(checked_action(action, self.action_space))
         x0, y0 = self.state[0], self.state[1]
-        for _ in range(int(round(POLICY_DT_S / SIM_DT_S))):
+        for _ in range(int(round(POLICY_DT_S / SIMULATION_STEP_S))):
             x, y, yaw, v = self.state
             self._step_idm_agents()
             self.last_yaw_rate = yaw_rate_radps(v, steering_left, self.ego_length)
-            self.state = list(bicycle_step(x, y, yaw, v, accel, steering_left, self.ego_length, SIM_DT_S))
-            self.t = round(self.t + SIM_DT_S, 9)
+            self.state = list(bicycle_step(x, y, yaw, v, accel, steering_left, self.ego_length, SIMULATION_STEP_S))
+            self.t = round(self.t + SIMULATION_STEP_S, 9)
         bodies = self._bodies()  # the road users now, for the collision check and the Scene
         colliding = self._colliding(bodies)
         self.last_accel = accel

@@ -82,12 +82,23 @@ def test_an_agent_at_a_keyframe_has_one_state_as_a_scene_and_in_replay(val_sourc
 
 
 @pytest.mark.parametrize("t_s, xy, speeds", [
-    ([0.0, 0.5, 1.0], [[0, 0], [3, 4], [3, 4]], [0.0, 10.0, 0.0]),  # the first keyframe has no velocity
-    ([0.0, 2.0, 2.5], [[0, 0], [20, 0], [21, 0]], [0.0, 0.0, 2.0]),  # a 2 s gap: the devkit's NaN, 0 here
-    ([0.0, 1.5], [[0, 0], [0, 3]], [0.0, 2.0]),  # 1.5 s is still within PredictHelper's max_time_diff
+    ([0.0, 0.5, 1.0], [[0, 0], [3, 4], [3, 4]], [np.nan, 10.0, 0.0]),  # the first keyframe has no velocity
+    ([0.0, 2.0, 2.5], [[0, 0], [20, 0], [21, 0]], [np.nan, np.nan, 2.0]),  # a 2 s gap: none either
+    ([0.0, 1.5], [[0, 0], [0, 3]], [np.nan, 2.0]),  # 1.5 s is still within PredictHelper's max_time_diff
 ])
 def test_keyframe_speeds_are_the_devkits_velocity(t_s, xy, speeds):
     np.testing.assert_allclose(keyframe_speeds_mps(np.array(t_s), np.array(xy, dtype=float)), speeds, atol=1e-12)
+
+
+def test_a_track_first_seen_now_reads_speed_0_but_starts_at_its_logged_speed():
+    from scenarios.nuscenes import Track
+
+    track = Track("a", "vehicle.car", np.array([0.0, 0.5, 1.0]), np.array([[0.0, 0.0], [5.0, 0.0], [9.0, 0.0]]),
+                  np.zeros(3), 4.5, 1.9)
+    assert track.speed_at(0.0) == 0.0 and track.speed_at(0.5) == pytest.approx(10.0)  # as its Scenes say
+    assert track.speed_at(0.7) == pytest.approx(8.0)  # between keyframes: the segment it is interpolated along
+    assert track.start_speed_at(0.0) == pytest.approx(10.0)  # an IDM agent does not start from standstill
+    assert track.start_speed_at(0.5) == pytest.approx(10.0) and track.max_speed_mps == pytest.approx(10.0)
 
 
 def test_agent_without_history_is_handled_like_the_devkit(val_source):
