@@ -132,9 +132,6 @@ class FeatureCache:
                 out[i] = v
         return out  # type: ignore[return-value]
 
-    def clear_memo(self) -> None:
-        self._memo.clear()
-
 
 _OPEN: dict[tuple[str, str], FeatureCache] = {}
 

@@ -22,17 +22,3 @@ DECODER_NAMES = ("covernet", "mtp")  # predictors.decoders.DECODERS, in this ord
 # (nuscenes/prediction/tests/run_mtp.py --num_modes); 10 gives minADE_5 / minADE_10 something to choose from
 MTP_MODES = 10
 
-
-def base_kind(kind: str) -> str:
-    """The kind `kind` is apart from its prompt: "text" for "text-agents", "joint" for "joint-agents", else itself."""
-    return AGENTS_KINDS.get(kind, kind)
-
-
-def is_joint(kind: str) -> bool:
-    """True for the kinds that blend a frozen image and a frozen text encoder."""
-    return base_kind(kind) == "joint"
-
-
-def uses_image(kind: str) -> bool:
-    """True for the kinds that read the raster."""
-    return kind == "image" or is_joint(kind)

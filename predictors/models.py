@@ -15,9 +15,8 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field
-from functools import partial
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -25,13 +24,12 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from predictors.cache import digest, feature_cache, inputs_code_digest, scene_digest
-from predictors.covernet import ClassifierLayout, HeadConfig, build_head
+from predictors.covernet import HeadConfig, build_head
 from predictors.decoders import DECODERS
-from predictors.kinds import AGENTS_PROMPT_NEIGHBOURS, DECODER_NAMES, KINDS, PROMPT_OF_KIND, is_joint, uses_image
+from predictors.encoders import ImageEncoder, ImageEncoderConfig, LoraSettings, TextEncoder, TextEncoderConfig, finetune_mode
+from predictors.inputs import INPUTS, inputs_of, prompt_function  # noqa: F401 (prompt_function: the shell's import)
+from predictors.kinds import DECODER_NAMES, KINDS
 from predictors.trajectory_sets import TrajectorySet, set_label
-from predictors.encoders import (ImageEncoder, ImageEncoderConfig, LoraSettings, TextEncoder, TextEncoderConfig,
-                                 finetune_mode, module_digest)
 from simeval.errors import UserError
 from simeval.predictor import Prediction, Predictor
 from simeval.storage import replacing, write_atomic
@@ -65,15 +63,16 @@ class ModelConfig:
             raise ValueError(f"ModelConfig: the mtp decoder has no trajectory set, got hash {self.trajectory_set_sha!r}")
         if self.num_modes < 1:
             raise ValueError(f"ModelConfig.num_modes: expected at least 1, got {self.num_modes!r}")
-        if self.model not in KINDS:
+        if self.model not in INPUTS:
             raise ValueError(f"ModelConfig.model: expected one of {KINDS}, got {self.model!r}")
-        if uses_image(self.model) and self.image is None:
+        inputs = INPUTS[self.model]
+        if inputs.reads_image and self.image is None:
             raise ValueError(f"ModelConfig: model {self.model!r} needs an image encoder config")
-        if self.model != "image" and self.text is None:
+        if inputs.reads_text and self.text is None:
             raise ValueError(f"ModelConfig: model {self.model!r} needs a text encoder config")
-        if self.model in PROMPT_OF_KIND and self.text.prompt != PROMPT_OF_KIND[self.model]:
-            raise ValueError(f"ModelConfig: model {self.model!r} uses {PROMPT_OF_KIND[self.model]} prompts, got {self.text.prompt!r}")
-        if is_joint(self.model) and self.blend_dim <= 0:
+        if inputs.prompt is not None and self.text.prompt != inputs.prompt:
+            raise ValueError(f"ModelConfig: model {self.model!r} uses {inputs.prompt} prompts, got {self.text.prompt!r}")
+        if inputs.blends and self.blend_dim <= 0:
             raise ValueError(f"ModelConfig.blend_dim: the joint model needs a positive width, got {self.blend_dim!r}")
 
     @property
@@ -100,8 +99,9 @@ class CoverNetModel(nn.Module):
     """Encoder(s) + head + decoder. `forward(features, state, targets=None) -> (head output (B, W), loss or None)`;
     `modes(output)` reads the output as trajectories (B, K, 12, 2) and logits (B, K) (predictors.decoders).
 
-    `features` is a list of per-sample frozen-part tensors (see predictors.encoders); for
-    `joint` the frozen-part tensor is the concatenation of the frozen image and text embeddings.
+    What the model reads and how its scenes become `features` (a list of per-sample frozen-stage tensors) is its
+    kind's input object, `self.inputs` (predictors.inputs: image, text or joint, whose features are the
+    concatenated frozen image and text embeddings).
     `trajectory_set` (K, 12, 2) [m] for the covernet decoder, None for mtp.
     pretrained=False builds the encoders' architectures alone (no weights read), for counting parameters.
     """
@@ -109,6 +109,7 @@ class CoverNetModel(nn.Module):
     def __init__(self, config: ModelConfig, trajectory_set: np.ndarray | None, pretrained: bool = True) -> None:
         super().__init__()
         self.config = config
+        self.inputs = inputs_of(config.model)
         self.decoder = DECODERS[config.decoder]
         if config.decoder == "covernet":
             traj = torch.tensor(np.array(trajectory_set, dtype=np.float32))
@@ -121,16 +122,7 @@ class CoverNetModel(nn.Module):
         self.register_buffer("trajectory_set", traj)  # (K, 12, 2), or None
         self.image = ImageEncoder(config.image, pretrained) if config.image is not None else None
         self.text = TextEncoder(config.text, pretrained) if config.text is not None else None
-        if is_joint(config.model):
-            self.image.requires_grad_(False)
-            self.text.requires_grad_(False)
-            self.blend = nn.Sequential(nn.Linear(self.image.dim + self.text.dim, config.blend_dim), nn.ReLU())
-            # the blend layer is the joint classifier's dense layer: a linear head adds only the last one
-            embed_dim, layout = config.blend_dim, ClassifierLayout()
-        else:
-            self.blend = None
-            encoder = self.image or self.text
-            embed_dim, layout = encoder.dim, encoder.classifier_layout
+        self.blend, embed_dim, layout = self.inputs.build(self)
         self.head = build_head(config.head, embed_dim, self.decoder.output_width(config.num_modes), layout)
         self._identity: str | None = None
 
@@ -158,57 +150,28 @@ class CoverNetModel(nn.Module):
 
     def train(self, mode: bool = True) -> "CoverNetModel":
         super().train(mode)
-        if is_joint(self.config.model):  # the fine-tuned encoders stay frozen, in eval mode
-            self.image.eval()
-            self.text.eval()
+        for module in self.inputs.frozen_modules(self):
+            module.eval()
         return self
 
     # -- frozen part: scenes -> per-sample tensors, cached when frozen -----------------------------
 
     def frozen_identity(self) -> str | None:
-        """Identity of this model's the frozen part for the feature cache (None when the frozen part is not worth caching)."""
-        if is_joint(self.config.model):
-            if self._identity is None:
-                self._identity = f"joint|{module_digest(self.image)}|{module_digest(self.text)}|{self.config.text.prompt}"
-            return self._identity
-        enc = self.image if self.config.model == "image" else self.text
-        return enc.cache_identity
+        """Identity of this model's frozen part for the feature cache (None when it is not worth caching); fixed once
+        the model is built (a joint model's digests its encoders' weights once)."""
+        if self._identity is None:
+            self._identity = self.inputs.cache_key(self)
+        return self._identity
 
     def frozen_features(self, scenes: Sequence[Scene], use_cache: bool = True, cache_root: Path | None = None) -> list[torch.Tensor]:
         """Per-sample frozen-part tensors for `scenes` (raster / prompt built here)."""
-        kind = self.config.model
-        ident = self.frozen_identity() if use_cache else None
-        if kind == "image":  # the image encoder caches its own frozen layers
-            return _image_frozen_features(self.image, scenes, use_cache, cache_root)
-        if is_joint(kind):
-            if ident is None:
-                return self._joint_frozen_features(scenes, use_cache, cache_root)
-            keys = [digest(ident, scene_digest(s), inputs_code_digest()) for s in scenes]
-            return feature_cache(ident, cache_root).fetch(keys, lambda idx: self._joint_frozen_features([scenes[i] for i in idx], use_cache, cache_root))
-        return _text_frozen_features(self.text, [prompt_function(self.config.text.prompt)(s) for s in scenes], use_cache, cache_root)
-
-    def _joint_frozen_features(self, scenes: Sequence[Scene], use_cache: bool, cache_root: Path | None) -> list[torch.Tensor]:
-        img_feats = _image_frozen_features(self.image, scenes, use_cache, cache_root)
-        prompt_fn = prompt_function(self.config.text.prompt)
-        txt_feats = _text_frozen_features(self.text, [prompt_fn(s) for s in scenes], use_cache, cache_root)
-        out = []
-        with torch.inference_mode():
-            for s in range(0, len(scenes), 64):
-                e_img = self.image.embed_features(img_feats[s:s + 64]).float().cpu()
-                e_txt = self.text.embed_features(txt_feats[s:s + 64]).float().cpu()
-                out.extend(torch.cat([e_img, e_txt], dim=1).clone())
-        return out
+        return self.inputs.features(self, scenes, use_cache, cache_root)
 
     # -- trainable part + head --------------------------------------------------------------------------
 
     def embed(self, features: Sequence[torch.Tensor]) -> torch.Tensor:
         """list of frozen-part tensors -> (B, D) embedding fed to the head."""
-        kind = self.config.model
-        if kind == "image":
-            return self.image.embed_features(features)
-        if is_joint(kind):
-            return self.blend(torch.stack(list(features)).to(self.blend[0].weight.device).float())
-        return self.text.embed_features(features)
+        return self.inputs.embed(self, features)
 
     def forward(self, features: Sequence[torch.Tensor], state: torch.Tensor,
                 targets: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -221,33 +184,6 @@ class CoverNetModel(nn.Module):
     def modes(self, output: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, W) head output -> trajectories (B, K, 12, 2) [m] agent frame, logits (B, K)."""
         return self.decoder.modes(output, self.trajectory_set)
-
-
-def prompt_function(prompt: str) -> Callable[[Scene], str]:
-    """Scene -> the text of a `prompt` type (predictors.encoders.PROMPT_TYPES), what a text encoder of it reads."""
-    from simeval import representations
-
-    if prompt == "bezier-agents":
-        return partial(representations.bezier_prompt, neighbours=AGENTS_PROMPT_NEIGHBOURS)
-    return representations.bezier_prompt if prompt == "bezier" else representations.discretized_prompt
-
-
-def _image_frozen_features(encoder: ImageEncoder, scenes: Sequence[Scene], use_cache: bool, cache_root: Path | None) -> list[torch.Tensor]:
-    from simeval.representations import rasterize
-
-    ident = encoder.cache_identity if use_cache else None
-    if ident is None:
-        return encoder.frozen_features([rasterize(s) for s in scenes])
-    keys = [digest(ident, scene_digest(s), inputs_code_digest()) for s in scenes]
-    return feature_cache(ident, cache_root).fetch(keys, lambda idx: encoder.frozen_features([rasterize(scenes[i]) for i in idx]))
-
-
-def _text_frozen_features(encoder: TextEncoder, prompts: Sequence[str], use_cache: bool, cache_root: Path | None) -> list[torch.Tensor]:
-    ident = encoder.cache_identity if use_cache else None
-    if ident is None:
-        return encoder.frozen_features(prompts)
-    keys = [digest(ident, p) for p in prompts]
-    return feature_cache(ident, cache_root).fetch(keys, lambda idx: encoder.frozen_features([prompts[i] for i in idx]))
 
 
 def state_tensor(scenes: Sequence[Scene]) -> torch.Tensor:
@@ -331,9 +267,10 @@ def checkpoint_finetune(cfg: dict[str, Any]) -> tuple[str, LoraSettings | None, 
     """How a checkpoint config's encoder trained: (--finetune mode, its LoRA settings, whether it is a joint model,
     whose encoders are its trained parts', frozen under it)."""
     config = ModelConfig.from_json({k: cfg[k] for k in ModelConfig.__dataclass_fields__ if k in cfg})
-    if config.blend_dim:
+    trains = inputs_of(config.model).trains
+    if trains is None:
         return "frozen", None, True
-    encoder = config.image if config.model == "image" else config.text
+    encoder = getattr(config, trains)
     return finetune_mode(encoder), encoder.lora, False
 
 
@@ -447,8 +384,8 @@ class CoverNetPredictor(Predictor):
         self.trajectory_set = (None if model.trajectory_set is None
                                else model.trajectory_set.cpu().numpy().astype(np.float64))
         self.trajectory_set_label = trajectory_set_label(config)
-        self.uses_image = uses_image(config["model"])
-        self.uses_text = config["model"] != "image"
+        self.uses_image = model.inputs.reads_image
+        self.uses_text = model.inputs.reads_text
         self.prompt = (config.get("text") or {}).get("prompt")  # a predictors.encoders.PROMPT_TYPES or None
         speeds = (config.get("data") or {}).get("future_speed_mps_p1_p99")
         self.training_speed_range_mps = tuple(speeds) if speeds else None

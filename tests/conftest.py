@@ -49,7 +49,7 @@ def tiny_training_profile(**settings):
 def interrupt_training_in_epoch(monkeypatch, epoch: int = 2):
     """Make the next training run stop with KeyboardInterrupt when it selects after `epoch` (as Ctrl-C would
     there); returns the function that undoes it."""
-    import predictors.train as T
+    import predictors.train.loop as T  # the loop's module, where fit looks evaluate_loss up
 
     calls, real = {"n": 0}, T.evaluate_loss
 

@@ -24,10 +24,10 @@ def profile():
 
 
 def _interrupted(epoch: int):
-    """A context in which `predictors.train.evaluate_loss` raises Ctrl-C at its `epoch`-th call."""
+    """A context in which `predictors.train.loop.evaluate_loss` raises Ctrl-C at its `epoch`-th call."""
     import contextlib
 
-    import predictors.train as T
+    import predictors.train.loop as T
 
     @contextlib.contextmanager
     def context():

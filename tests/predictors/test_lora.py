@@ -4,6 +4,7 @@ modes coexist; bad options are one line and exit 2."""
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from safetensors.torch import load_file
 import predictors.train as T
 from conftest import TINY_TRAINING, dry_run, tiny_training_profile
 from predictors.encoders import LoraSettings, is_lora_tensor
-from predictors.models import CoverNetPredictor, load_checkpoint, load_model
+from predictors.models import CoverNetModel, CoverNetPredictor, ModelConfig, load_checkpoint, load_model
 from simeval.app import zoo
 from simeval.app.cli import main
 from simeval.paths import cache_dir
@@ -85,13 +86,13 @@ def test_lora_stage_starts_at_the_frozen_checkpoint_exactly(lora_run, val_scenes
     start_name, digest = cfg["parts"]["start"].split("@")
     start = cache_dir() / "checkpoints" / start_name  # the default folder of the (tiny) frozen profile's text model
     assert start_name.startswith("text-default") and T.is_finished(start)
-    assert digest == T._weights_digest(start)
+    assert digest == T.weights_digest(start)
     frozen_cfg = json.loads((start / "config.json").read_text())
-    assert frozen_cfg["text"]["frozen"] is True and cfg["train_config"] == T.asdict(T.TrainConfig(**TINY_TRAINING["text"]))
+    assert frozen_cfg["text"]["frozen"] is True and cfg["train_config"] == asdict(T.TrainConfig(**TINY_TRAINING["text"]))
     assert cfg["text"]["dropout"] == 0.0  # the stage's: the frozen encoder's embeddings, fused attention on CPU
-    untrained = T.CoverNetModel(T.ModelConfig.from_json({k: cfg[k] for k in T.ModelConfig.__dataclass_fields__ if k in cfg}),
-                                torch.as_tensor(load_file(str(lora_run / "model.safetensors"))["trajectory_set"]))
-    T._start_from(untrained, start)
+    untrained = CoverNetModel(ModelConfig.from_json({k: cfg[k] for k in ModelConfig.__dataclass_fields__ if k in cfg}),
+                              torch.as_tensor(load_file(str(lora_run / "model.safetensors"))["trajectory_set"]))
+    T.load_stage_start(untrained, start)
     ids = untrained.frozen_features(val_scenes[:2], use_cache=False)  # token ids: the encoder runs in embed
     with torch.no_grad():
         training = untrained.train().text.embed_features(ids)

@@ -78,7 +78,7 @@ def test_two_processes_train_what_one_trains_and_resume(small_dataroot, tmp_path
 @pytest.mark.parametrize("batch, world", [(8, 2), (5, 2), (1, 2), (7, 3), (16, 1)])
 def test_the_shares_of_a_batch_are_the_batch_and_their_weights_give_its_mean(batch, world):
     idx = torch.randperm(100)[:batch]
-    shares = [T._shard(idx, rank, world) for rank in range(world)]
+    shares = [T.shard(idx, rank, world) for rank in range(world)]
     real = torch.cat([mine[:n] for mine, n, _ in shares])
     assert sorted(real.tolist()) == sorted(idx.tolist())  # the union of the shares, each sample once
     # DDP averages the processes' gradients: mean over ranks of weight * share mean == the batch mean
