@@ -1,6 +1,6 @@
 """What each trainable model kind reads and how: its input (raster, prompt or both), its features and their cache key.
 
-One object per kind, registered by its name (`INPUTS`, `inputs_of`); `CoverNetModel` (predictors.models) and the
+One object per kind, registered by its name (`register`; `INPUTS` lists them); `CoverNetModel` (predictors.models) and the
 training (predictors.train) ask it instead of branching on the kind:
 
 - `ImageInput`: the raster (simeval.representations.rasterize) through the image encoder;
@@ -17,7 +17,7 @@ with the code that draws it (`inputs_code_digest`).
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 from typing import Any, Callable, ClassVar, Sequence
@@ -104,6 +104,7 @@ class ModelInput(ABC):
     kind: str  # predictors.kinds.KINDS
     prompt: str | None  # the prompt type its text encoder reads (predictors.encoders.PROMPT_TYPES); None: no text
     train_as: str  # the profile's TrainConfig it takes (a *-agents kind trains as the kind it extends)
+    parts: dict[str, str]  # {"image": kind, "text": kind}: the trained models whose encoders it freezes; {} for none
     reads_image: ClassVar[bool]
     reads_text: ClassVar[bool]
     blends: ClassVar[bool] = False  # True: a dense layer blends two frozen embeddings (ModelConfig.blend_dim)
@@ -116,11 +117,6 @@ class ModelInput(ABC):
     def profile_kinds(self) -> tuple[str, ...]:
         """The profile's TrainConfig entries that shape a model of this kind (joint: its parts' too)."""
         return (self.train_as,)
-
-    @property
-    def parts(self) -> dict[str, str]:
-        """{"image": kind, "text": kind}: the trained models whose encoders this kind freezes; {} for none."""
-        return {}
 
     def build(self, model: Any) -> tuple[nn.Module | None, int, ClassifierLayout]:
         """What lies between the encoders and the head: (the blend layer or None, the head's input width, the
@@ -153,6 +149,7 @@ class ImageInput(ModelInput):
     kind: str
     prompt: None = None
     train_as: str = "image"
+    parts: dict[str, str] = field(default_factory=dict)
     reads_image: ClassVar[bool] = True
     reads_text: ClassVar[bool] = False
     trains: ClassVar[str | None] = "image"
@@ -170,6 +167,7 @@ class TextInput(ModelInput):
     kind: str
     prompt: str
     train_as: str
+    parts: dict[str, str] = field(default_factory=dict)
     reads_image: ClassVar[bool] = False
     reads_text: ClassVar[bool] = True
     trains: ClassVar[str | None] = "text"
@@ -183,13 +181,13 @@ class TextInput(ModelInput):
 
 @dataclass(frozen=True)
 class JointInput(ModelInput):
-    """The raster and a prompt through the frozen encoders of a trained image and a trained `text_part` model; the
+    """The raster and a prompt through the frozen encoders of its trained image and text models (`parts`); the
     features are their embeddings concatenated (cached as one value per Scene)."""
 
     kind: str
     prompt: str
     train_as: str
-    text_part: str  # the text kind whose trained encoder it freezes (predictors.kinds.JOINT_TEXT_PART)
+    parts: dict[str, str]  # {"image": "image", "text": its text kind (predictors.kinds.JOINT_TEXT_PART)}
     reads_image: ClassVar[bool] = True
     reads_text: ClassVar[bool] = True
     blends: ClassVar[bool] = True
@@ -199,10 +197,6 @@ class JointInput(ModelInput):
     @property
     def profile_kinds(self) -> tuple[str, ...]:
         return ("image", "text", self.train_as)
-
-    @property
-    def parts(self) -> dict[str, str]:
-        return {"image": "image", "text": self.text_part}
 
     def build(self, model: Any) -> tuple[nn.Module | None, int, ClassifierLayout]:
         model.image.requires_grad_(False)
@@ -257,18 +251,12 @@ def register(inputs: ModelInput) -> ModelInput:
     return inputs
 
 
-def inputs_of(kind: str) -> ModelInput:
-    """The input object of a model kind (ValueError naming the known kinds for another)."""
-    if kind not in INPUTS:
-        raise ValueError(f"unknown model kind {kind!r}; known: {', '.join(INPUTS)}")
-    return INPUTS[kind]
-
-
 register(ImageInput("image"))
 register(TextInput("text", PROMPT_OF_KIND["text"], train_as="text"))
 register(TextInput("text-discrete", PROMPT_OF_KIND["text-discrete"], train_as="text-discrete"))
-register(JointInput("joint", PROMPT_OF_KIND["joint"], train_as="joint", text_part=JOINT_TEXT_PART["joint"]))
+register(JointInput("joint", PROMPT_OF_KIND["joint"], train_as="joint",
+                    parts={"image": "image", "text": JOINT_TEXT_PART["joint"]}))
 register(TextInput("text-agents", PROMPT_OF_KIND["text-agents"], train_as=AGENTS_KINDS["text-agents"]))
 register(JointInput("joint-agents", PROMPT_OF_KIND["joint-agents"], train_as=AGENTS_KINDS["joint-agents"],
-                    text_part=JOINT_TEXT_PART["joint-agents"]))
+                    parts={"image": "image", "text": JOINT_TEXT_PART["joint-agents"]}))
 assert tuple(INPUTS) == KINDS, "predictors.kinds.KINDS lists the registered kinds for the CLI, in this order"

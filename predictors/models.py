@@ -27,7 +27,7 @@ from torch import nn
 from predictors.covernet import HeadConfig, build_head
 from predictors.decoders import DECODERS
 from predictors.encoders import ImageEncoder, ImageEncoderConfig, LoraSettings, TextEncoder, TextEncoderConfig, finetune_mode
-from predictors.inputs import INPUTS, inputs_of, prompt_function  # noqa: F401 (prompt_function: the shell's import)
+from predictors.inputs import INPUTS, prompt_function  # noqa: F401 (prompt_function: the shell's import)
 from predictors.kinds import DECODER_NAMES, KINDS
 from predictors.trajectory_sets import TrajectorySet, set_label
 from simeval.errors import UserError
@@ -109,7 +109,7 @@ class CoverNetModel(nn.Module):
     def __init__(self, config: ModelConfig, trajectory_set: np.ndarray | None, pretrained: bool = True) -> None:
         super().__init__()
         self.config = config
-        self.inputs = inputs_of(config.model)
+        self.inputs = INPUTS[config.model]
         self.decoder = DECODERS[config.decoder]
         if config.decoder == "covernet":
             traj = torch.tensor(np.array(trajectory_set, dtype=np.float32))
@@ -267,7 +267,7 @@ def checkpoint_finetune(cfg: dict[str, Any]) -> tuple[str, LoraSettings | None, 
     """How a checkpoint config's encoder trained: (--finetune mode, its LoRA settings, whether it is a joint model,
     whose encoders are its trained parts', frozen under it)."""
     config = ModelConfig.from_json({k: cfg[k] for k in ModelConfig.__dataclass_fields__ if k in cfg})
-    trains = inputs_of(config.model).trains
+    trains = INPUTS[config.model].trains
     if trains is None:
         return "frozen", None, True
     encoder = getattr(config, trains)

@@ -16,7 +16,7 @@ from typing import Any
 
 from predictors.cache import code_digest
 from predictors.encoders import ImageEncoderConfig, LoraSettings, TextEncoderConfig, finetune_mode
-from predictors.inputs import PROMPTS, inputs_of
+from predictors.inputs import INPUTS, PROMPTS
 from predictors.models import CoverNetModel, ModelConfig, damaged, load_model
 from predictors.train.profiles import Profile, TrainConfig, get_profile
 from predictors.trajectory_sets import TrajectorySet
@@ -48,7 +48,7 @@ def default_folder(kind: str, profile: str, tset_sha: str, fingerprint: str, ove
 
 def _settings_digest(kind: str, profile: Profile) -> str:
     """Hash of the profile settings that shape a `kind` model (joint: its parts' too), 6 hex digits."""
-    inputs = inputs_of(kind)  # a *-agents kind trains like the kind it extends; its name keeps its folders apart
+    inputs = INPUTS[kind]  # a *-agents kind trains like the kind it extends; its name keeps its folders apart
     # a covernet head hashes as before heads had kinds, so the checkpoints trained then keep their folders
     head = {k: v for k, v in asdict(profile.head).items() if (k, v) != ("kind", "covernet")}
     relevant = {"head": head, "train": {p: asdict(profile.train[p]) for p in inputs.profile_kinds if p in profile.train}}
@@ -119,7 +119,7 @@ def on_trained_parts(cfg: ModelConfig, tset: TrajectorySet | None,
     modes), whose encoders it freezes (predictors.inputs.JointInput)."""
     same = {"trajectory_set": tset} if tset is not None else {"mtp_modes": cfg.num_modes}
     part_models = {part: load_model(parts[part], device="cpu", model=kind, decoder=cfg.decoder, **same)[0]
-                   for part, kind in inputs_of(cfg.model).parts.items()}
+                   for part, kind in INPUTS[cfg.model].parts.items()}
     cfg = replace(cfg, image=part_models["image"].config.image, text=part_models["text"].config.text,
                   parts={p: f"{Path(f).name}@{weights_digest(f)}" for p, f in parts.items()})
     model = CoverNetModel(cfg, tset.trajectories if tset is not None else None)

@@ -10,7 +10,7 @@ import torch
 
 from predictors.decoders import DECODERS
 from predictors.encoders import LoraSettings, finetune_mode
-from predictors.inputs import inputs_of
+from predictors.inputs import INPUTS
 from predictors.kinds import KINDS
 from predictors.models import CoverNetModel
 from predictors.train.profiles import get_profile, head_of, model_config
@@ -38,7 +38,7 @@ def architecture(model: str, num_modes: int, profile: str = "default", head: str
     tset = np.zeros((num_modes, 12, 2), dtype=np.float32) if decoder == "covernet" else None
     with torch.device("meta"):
         net = CoverNetModel(cfg, tset, pretrained=False)
-    trains = inputs_of(model).trains  # the encoder that trains (joint: neither, see above)
+    trains = INPUTS[model].trains  # the encoder that trains (joint: neither, see above)
     encoder = getattr(cfg, trains) if trains is not None else None
     return {"model": model, "profile": profile, "head": cfg.head.kind, "decoder": decoder, "num_modes": num_modes,
             "image_encoder": cfg.image and cfg.image.model, "text_encoder": cfg.text and cfg.text.model,

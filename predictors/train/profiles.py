@@ -25,7 +25,7 @@ from predictors.covernet import HEADS, HeadConfig
 from predictors.decoders import DECODERS
 from predictors.encoders import (LITE0, ImageEncoderConfig, LoraSettings, TextEncoderConfig, architecture_config,
                                  finetune_mode, lora_targets)
-from predictors.inputs import inputs_of
+from predictors.inputs import INPUTS
 from predictors.kinds import FINETUNE_MODES, MTP_MODES, PROFILE_NAMES
 from predictors.models import ModelConfig
 from predictors.trajectory_sets import TrajectorySet, select_trajectory_set
@@ -173,10 +173,10 @@ def finetune_stage(kind: str, profile: Profile, finetune: str | None) -> Finetun
     """The profile's FinetuneStage when `finetune` trains an encoder the profile keeps frozen for `kind`, else None
     (then the kind trains as the profile's `train` says, from scratch)."""
     stage = profile.finetune.get(finetune) if finetune is not None else None
-    trains = inputs_of(kind).trains
-    if stage is None or trains is None:
+    if stage is None:
         return None
-    return stage if finetune_mode(getattr(profile, trains)) == "frozen" else None
+    trains = INPUTS[kind].trains
+    return stage if trains is not None and finetune_mode(getattr(profile, trains)) == "frozen" else None
 
 
 def check_finetune(kind: str, finetune: str | None, lora: LoraSettings | None) -> None:
@@ -187,7 +187,7 @@ def check_finetune(kind: str, finetune: str | None, lora: LoraSettings | None) -
         return
     if finetune not in FINETUNE_MODES:
         raise UserError(f"--finetune {finetune}: expected one of {', '.join(FINETUNE_MODES)}")
-    if inputs_of(kind).trains is None:
+    if INPUTS[kind].trains is None:
         raise UserError(f"--finetune: {kind} trains its blend layer and head on its frozen, already trained parts; "
                         "train its image and text parts with --finetune instead")
     if finetune != "lora" and lora is not None:
@@ -201,7 +201,7 @@ def _finetuned(kind: str, profile: Profile, encoders: dict[str, ImageEncoderConf
     check_finetune(kind, finetune, lora)
     if finetune is None:
         return encoders
-    trains = inputs_of(kind).trains
+    trains = INPUTS[kind].trains
     encoder = encoders[trains]
     if finetune == "lora":
         if encoder.model == LITE0:
@@ -218,7 +218,7 @@ def model_config(kind: str, profile: Profile, head: HeadConfig, num_modes: int, 
                  epsilon_m: float | None, fingerprint: str, image_model: str | None, text_model: str | None,
                  decoder: str = "covernet", finetune: str | None = None, lora: LoraSettings | None = None) -> ModelConfig:
     """The ModelConfig a `kind` model of `profile` trains as, with the options of `simeval train` applied."""
-    inputs = inputs_of(kind)
+    inputs = INPUTS[kind]
     image = replace(profile.image, model=image_model) if image_model else profile.image
     if image_model and image_model != LITE0 and image.frozen_blocks > 0:
         image = replace(image, frozen_blocks=-1)  # transformers image models freeze all or nothing

@@ -17,7 +17,7 @@ from typing import Any
 import torch
 
 from predictors.encoders import LoraSettings
-from predictors.inputs import ModelInput, inputs_of
+from predictors.inputs import INPUTS, ModelInput
 from predictors.kinds import KINDS
 from predictors.models import CoverNetModel, ModelConfig, read_config
 from predictors.train.checkpoints import (check_same_run, data_fingerprint, default_folder, folder_overrides,
@@ -171,7 +171,7 @@ def _resolve(kind: str, settings: TrainingSettings) -> _Run:
     """The profile, training settings, device and processes of a run; UserError for settings no run can take."""
     if kind not in KINDS:
         raise UserError(f"cannot train {kind!r}; trainable models: {', '.join(KINDS)}")
-    inputs = inputs_of(kind)
+    inputs = INPUTS[kind]
     prof = get_profile(settings.profile)
     head_of(prof, settings.head)  # an unknown head fails before the device is looked at
     device = resolve_device(settings.device, settings.precision)
