@@ -5,10 +5,10 @@ main process first so the others read its feature cache instead of recomputing),
 global batches and trains on its share of each (`shard`), weighted so that DDP's gradient average is the gradient
 of the global batch's mean loss: the single-process run's maths with the same --batch-size, up to float reduction
 order (and dropout masks, which each process draws for its share; BatchNorm statistics are synchronised on CUDA, per
-process on CPU, where torch has no SyncBatchNorm). Sums over the processes (`_summed`) come back in rank order, so
+process on CPU, where torch has no SyncBatchNorm). Sums over the processes (`summed`) come back in rank order, so
 every rank gets the same bits and picks the same best epoch; only the main process writes files and prints.
 `--precision bf16|fp16` runs the forward pass under accelerate's autocast. One process in fp32 runs the plain loop,
-without accelerate (`_accelerator` is None).
+without accelerate (`accelerator_for` gives None).
 """
 from __future__ import annotations
 
