@@ -1,8 +1,9 @@
 """nuPlan's closed-loop score (CLS) of one episode, as plain functions of a world-frame `EpisodeTrace`.
 
 The definitions and constants are nuPlan's as its code computes them (nuplan-devkit v1.2; see
-/work/shared/NUPLAN_METRICS.md sections 1-4 and 7, whose path abbreviations the constant comments use:
-SM = `nuplan/planning/script/config/common/simulation_metric/`, AG = `.../simulation/metric_aggregator/`,
+docs/closed-loop.md for the deviations below and the direction each biases the score; constant comments use:
+SM = `nuplan/planning/script/config/common/simulation_metric/`,
+AG = `nuplan/planning/script/config/simulation/metric_aggregator/`,
 EM = `nuplan/planning/metrics/evaluation_metrics/common/`).
 
 Use: `trace = episode_trace(scenes, dt_s)` (one `simeval.scene.Scene` per frame, the reset scene first), or

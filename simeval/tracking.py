@@ -5,8 +5,8 @@ through the current position (t = 0, with the current velocity as its slope, so 
 pose, direction of travel and speed) and the 12 points, in the world frame. `plan_state` gives its position, heading, speed
 and curvature at any t (past its end the plan goes on straight at its last speed).
 
-`track` is one control step on a plan, after nuPlan's LQR tracker (`lqr.py`, see /work/shared/NUPLAN_METRICS.md
-section 4), on the kinematic bicycle of `simeval.dynamics` (highway-env's, pivoting on half the vehicle length,
+`track` is one control step on a plan, after nuPlan's LQR tracker (`lqr.py`; differences: docs/closed-loop.md rows
+10-13), on the kinematic bicycle of `simeval.dynamics` (highway-env's, pivoting on half the vehicle length,
 explicit Euler at dt):
 
 - lateral: state x = [lateral error e [m], heading error psi [rad]] against the plan at the current time, input
