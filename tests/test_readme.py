@@ -1,22 +1,24 @@
 """The front door cannot rot: every shell command and Python snippet of README.md runs, and every relative link of
-README.md and docs/*.md resolves.
+README.md and docs/*.md resolves (its #anchor too, when it points into a Markdown page).
 
-A ```bash or ```python block of README.md is run as written unless an HTML comment right before it,
+A ```bash or ```python block of README.md runs as written unless an HTML comment right before it,
 
     <!-- test:
     simeval nuscenes --model joint --limit 8 --open-loop-only
     -->
 
-gives a quick variant for each of its commands, line for line (the same subcommand, so the same code path, on less
-work; `{dataroot}` and `{mini_dataroot}` name the session's v1.0-trainval and v1.0-mini dataroots). `simeval` commands run in-process through
-`simeval.app.cli.main` in a scratch folder, with the session's small dataset as the embedded default and the tiny
-training profile in place, so a learned model is trained in seconds. The two set-up commands are not run: they are
-checked to be `.ci/run`'s test command and its install with the main command instead. A snippet whose first line is
-`# NAME.py` is also written to the scratch folder as NAME.py, so the commands after it can import it."""
+gives a quick variant for each of its commands, line for line: the same subcommand, so the same code path, on less
+work (`{dataroot}` and `{mini_dataroot}` name the session's v1.0-trainval and v1.0-mini dataroots). `simeval`
+commands run in-process through `simeval.app.cli.main` in a scratch folder, with the session's small dataset as the
+embedded default and the tiny training profile in place, so a learned model trains in seconds. The two set-up
+commands are not run: they are checked to be `.ci/run`'s test command and its install with the main command, which
+runs (by its quick variant) among the usage commands. A Python block whose first line is `# NAME.py` is also
+written to the scratch folder as NAME.py, so the commands after it can import it."""
 from __future__ import annotations
 
 import re
 import shlex
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -77,7 +79,8 @@ def snippets(text: str) -> list[Snippet]:
             assert variant is None, f"README.md:{first}: a Python block runs as written"
             out.append(Snippet("python", first, code, code))
         elif lang == "bash":
-            commands = [(first + n, ln.strip()) for n, ln in enumerate(lines) if ln.strip() and not ln.lstrip().startswith("#")]
+            commands = [(first + n, ln.strip()) for n, ln in enumerate(lines)
+                        if ln.strip() and not ln.lstrip().startswith("#")]
             if variant is not None:
                 assert len(variant) == len(commands), f"README.md:{first}: one quick variant per command"
             for n, (line, command) in enumerate(commands):
@@ -136,9 +139,12 @@ def readme_home(small_dataroot, tmp_path_factory):
         with trained_from_the_cli(small_dataroot, ["--model", "joint"]) as argv:
             assert argv[-1] == VERSION
             work = tmp_path_factory.mktemp("readme-work")
-            for name, code in module_files(TEXT).items():
+            files = module_files(TEXT)
+            for name, code in files.items():
                 (work / name).write_text(code)
             yield work
+            for name in files:  # imported by the commands through PYTHONPATH=.
+                sys.modules.pop(name.removesuffix(".py"), None)
 
 
 def run_command(command: str, work: Path, request, monkeypatch, capsys) -> None:
