@@ -8,12 +8,13 @@ A ```bash or ```python block of README.md runs as written unless an HTML comment
     -->
 
 gives a quick variant for each of its commands, line for line: the same subcommand, so the same code path, on less
-work (`{dataroot}` and `{mini_dataroot}` name the session's v1.0-trainval and v1.0-mini dataroots). `simeval`
-commands run in-process through `simeval.app.cli.main` in a scratch folder, with the session's small dataset as the
-embedded default and the tiny training profile in place, so a learned model trains in seconds. The two set-up
-commands are not run: they are checked to be `.ci/run`'s test command and its install with the main command, which
-runs (by its quick variant) among the usage commands. A Python block whose first line is `# NAME.py` is also
-written to the scratch folder as NAME.py, so the commands after it can import it."""
+work (`{dataroot}` and `{mini_dataroot}` name the session's v1.0-trainval and v1.0-mini dataroots); the command as
+written must still parse, so a renamed option fails here. `simeval` commands run in-process through
+`simeval.app.cli.main` in a scratch folder, with the session's small dataset as the embedded default and the tiny
+training profile in place, so a learned model trains in seconds. The two set-up commands are not run: they are
+checked to be `.ci/run`'s test command and its install with the main command, which runs (by its quick variant)
+among the usage commands. A Python block whose first line is `# NAME.py` is also written to the scratch folder as
+NAME.py, so the commands after it can import it."""
 from __future__ import annotations
 
 import re
@@ -183,12 +184,20 @@ def quick_variants_match():
 
 
 @pytest.mark.parametrize("snippet", quick_variants_match(), ids=[s.id for s in quick_variants_match()])
-def test_a_quick_variant_runs_the_same_subcommand(snippet):
+def test_a_quick_variant_runs_the_same_subcommand_and_the_written_command_parses(snippet):
+    """The command the README shows is not run, but every option of it must be one the CLI takes."""
+    from simeval.app.cli import build_parser
+
+    def words(command):
+        return [w for w in shlex.split(command, comments=True) if not re.fullmatch(r"[A-Z_]+=.*", w)]
+
     def subcommand(command):
-        words = [w for w in shlex.split(command, comments=True) if "=" not in w or w.startswith("-")]
-        return words[:3] if words[1:2] == ["data"] else words[:2]
+        w = words(command)
+        return w[:3] if w[1:2] == ["data"] else w[:2]
 
     assert subcommand(snippet.text) == subcommand(snippet.written)
+    if "--help" not in words(snippet.written):
+        build_parser().parse_args(words(snippet.written)[1:])  # SystemExit(2) on an option it does not know
 
 
 def slug(heading: str) -> str:
