@@ -1,4 +1,4 @@
-"""The README's closed-loop tables: highway-env and nuScenes replay for the learned models and the baselines,
+"""The closed-loop tables of docs/results.md: highway-env and nuScenes replay for the learned models and the baselines,
 and whether the open-loop ranking predicts the closed-loop one (Spearman rank correlation of minADE_5 and score).
 
     python benchmarks/closed_loop_tables.py                      # 50 highway seeds, the whole replay set
@@ -6,7 +6,7 @@ and whether the open-loop ranking predicts the closed-loop one (Spearman rank co
     python benchmarks/closed_loop_tables.py --episodes 5 --replay-episodes 10 --out /tmp/quick
 
 Runs the `simeval` commands a user would (each into its own folder under --out, resumed when rerun), the
-defaults first, timed (the README's budgets: `simeval highway --episodes 50` <= 10 min, `simeval replay` <= 5 min):
+defaults first, timed (docs/results.md's budgets: `simeval highway --episodes 50` <= 10 min, `simeval replay` <= 5 min):
     simeval nuscenes --model M --open-loop-only               (minADE_5 of every model)
     simeval highway --episodes 50                             (joint, idm, cv)
     simeval highway --model joint --select safe --baselines lane-cv lane-idm --episodes 50

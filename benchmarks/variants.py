@@ -1,4 +1,4 @@
-"""The README's table of the paper's outlook (issue 14): each variant of the text and joint models beside its base
+"""docs/results.md's table of the paper's outlook (issue 14): each variant of the text and joint models beside its base
 model, open loop on embedded val and closed loop in highway-env and nuScenes replay, with what it cost to train.
 
     python benchmarks/variants.py                         # every variant: 50 highway seeds, the whole replay set
