@@ -45,7 +45,8 @@ class VehicleType:
         """This kind's IDM driver (simeval.idm, the one law): a, b of the kind, the shared s0 and T; unclipped
         (MOBIL weighs raw accelerations; a step brakes at most EMERGENCY_BRAKE_MPS2)."""
         return IDMParameters(min_gap_m=MIN_GAP_M, headway_s=HEADWAY_S, accel_max_mps2=self.max_accel_mps2,
-                             decel_max_mps2=self.comfort_decel_mps2, brake_max_mps2=math.inf)
+                             decel_max_mps2=self.comfort_decel_mps2, brake_max_mps2=math.inf,
+                             desired_gap_floor_m=MIN_GAP_M, gap_divisor_floor_m=0.1, desired_speed_floor_mps=0.1)
 
 
 VEHICLE_TYPES: dict[str, VehicleType] = {

@@ -18,9 +18,20 @@ def test_standing_at_the_jam_distance_behind_a_standing_leader_holds():
     assert idm_acceleration_mps2(0.0, 10.0, gap_m=NUPLAN_IDM.min_gap_m, lead_speed_mps=0.0) == pytest.approx(0.0)
 
 
-def test_a_leader_pulling_away_keeps_the_jam_distance_in_the_desired_gap():
-    # s* = s0 + max(0, 5 * 1.5 + 5 * (5 - 20) / (2 sqrt(2))) = s0: the interaction is (1 / 10)^2
-    assert idm_acceleration_mps2(5.0, 10.0, gap_m=10.0, lead_speed_mps=20.0) == pytest.approx(1.0 - 0.5**4 - 0.01)
+def test_a_leader_pulling_away_floors_the_desired_gap_by_the_parameters():
+    # s* = 1 + 5 * 1.5 + 5 * (5 - 20) / (2 sqrt(2)) = -18.0: nuPlan's agents floor it at 0 (no interaction) ...
+    assert idm_acceleration_mps2(5.0, 10.0, gap_m=10.0, lead_speed_mps=20.0) == pytest.approx(1.0 - 0.5**4)
+    # ... the textbook's s0 + max(0, ...) at s0 = 1: the interaction is (1 / 10)^2
+    textbook = IDMParameters(desired_gap_floor_m=1.0)
+    assert idm_acceleration_mps2(5.0, 10.0, gap_m=10.0, lead_speed_mps=20.0, params=textbook) == pytest.approx(1.0 - 0.5**4 - 0.01)
+
+
+def test_the_gap_divisor_floor_is_nuplans_jam_distance_for_its_agents():
+    # a leader 0.2 m ahead at standstill: nuPlan divides by max(0.2, s0 = 1); a 0.1 m floor brakes 25x harder
+    raw = IDMParameters(brake_max_mps2=math.inf)
+    assert idm_acceleration_mps2(0.0, 10.0, gap_m=0.2, params=raw) == pytest.approx(1.0 - 1.0)
+    assert idm_acceleration_mps2(0.0, 10.0, gap_m=0.2, params=IDMParameters(brake_max_mps2=math.inf, gap_divisor_floor_m=0.1)) \
+        == pytest.approx(1.0 - 25.0)
 
 
 def test_braking_is_clipped_at_brake_max_and_unclipped_when_it_is_inf():
