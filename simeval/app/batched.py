@@ -1,6 +1,6 @@
 """Closed-loop episodes stepped together: one batched `predictor.predict` per replanning step for all of them.
 
-`run_batched(specs)` runs episode specs (EpisodeSpec, ReplaySpec) side by side, one 0.1 s step of every episode
+`run_batched(specs)` runs episode specs (any `simeval.app.episode.Episode`: EpisodeSpec, ReplaySpec) side by side, one 0.1 s step of every episode
 still running at a time. The policies replan at the same step indices (every 1 / replan_hz s from the start), so
 at such a step the Scenes of the episodes that replan are predicted in one call per predictor
 (`Predictor.predict` takes a sequence of Scenes) and each policy gets its own Prediction. An episode that ends
@@ -8,13 +8,15 @@ at such a step the Scenes of the episodes that replan are predicted in one call 
 same episodes.jsonl whatever the batch size: nothing an episode computes depends on the others, and a batch
 whose prediction raises is predicted again one Scene at a time, so only the episode at fault records the error.
 
-A spec takes part through `header` (its row's identity) and `start(row)`: its episode set up and reset (`row`
-may gain fields known before driving, e.g. replay's scene name), with `policy` (a PredictorPolicy or None),
-`drive` (`replans_next`, `scene()`, `step(prediction=None)`, `done`), `finish()` (the row's results) and `close()`.
+A spec takes part through the protocols of simeval/app/episode.py only: `Episode.header` and `start(row)`, whose
+`RunningEpisode` has a `Policy` (simeval/policy.py: `replans_next`, `predictor`) and a `Drive`.
 """
 from __future__ import annotations
 
 from typing import Any, Sequence
+
+from simeval.app.episode import Episode, RunningEpisode
+from simeval.predictor import Prediction
 
 
 def _error(exc: BaseException) -> str:
@@ -22,13 +24,13 @@ def _error(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
-def run_batched(specs: Sequence) -> list[dict[str, Any]]:
+def run_batched(specs: Sequence[Episode]) -> list[dict[str, Any]]:
     """Run the episodes of `specs` together; their JSON-ready rows, in spec order (each as `spec.run()` gives it).
 
     An episode that raises, at set-up or at any step, is recorded with its `error` and the others go on.
     """
     rows: list[dict[str, Any]] = [dict(spec.header) for spec in specs]
-    running: dict[int, Any] = {}  # spec index -> its episode under way
+    running: dict[int, RunningEpisode] = {}  # spec index -> its episode under way
     try:
         for i, spec in enumerate(specs):
             try:
@@ -55,14 +57,15 @@ def run_batched(specs: Sequence) -> list[dict[str, Any]]:
     return rows
 
 
-def _predict_replans(running: dict[int, Any], rows: list[dict[str, Any]]) -> dict[int, Any]:
+def _predict_replans(running: dict[int, RunningEpisode], rows: list[dict[str, Any]]) -> dict[int, Prediction]:
     """The Predictions of the episodes that replan at this step, one `predict` call per predictor: spec index ->
     Prediction. An episode whose Scene cannot be built is recorded as failed and leaves `running`; the episodes
     of a batch whose prediction raises get none, so their policies predict alone (and only the faulty one fails)."""
     batches: dict[int, tuple[Any, list[int], list]] = {}  # id(predictor) -> (predictor, spec indices, Scenes)
     for i in list(running):
         episode = running[i]
-        if episode.policy is None or not episode.drive.replans_next:
+        predictor = episode.policy.predictor
+        if predictor is None or not episode.drive.replans_next:
             continue
         try:
             scene = episode.drive.scene()
@@ -71,11 +74,10 @@ def _predict_replans(running: dict[int, Any], rows: list[dict[str, Any]]) -> dic
             del running[i]
             episode.close()
             continue
-        predictor = episode.policy.predictor
         batches.setdefault(id(predictor), (predictor, [], []))
         batches[id(predictor)][1].append(i)
         batches[id(predictor)][2].append(scene)
-    out: dict[int, Any] = {}
+    out: dict[int, Prediction] = {}
     for predictor, indices, scenes in batches.values():
         try:
             predictions = list(predictor.predict(scenes))

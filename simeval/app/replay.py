@@ -1,23 +1,24 @@
 """Closed-loop nuScenes-replay episodes: drive a policy through simeval/NuScenesReplay-v0 and score it.
 
-One episode is a `ReplaySpec` (a policy, a prediction token = ego agent and start time, how the others move);
-`ReplaySpec.run()` gives the JSON-ready row that `simeval replay` writes to episodes.jsonl. `replay_table`
-is the replay table `simeval nuscenes` prints after open loop, for predictors already loaded.
+One episode is a `ReplaySpec` (a `simeval.app.episode.Episode`: a policy, a prediction token = ego agent and start
+time, how the others move), registered as the `nuscenes-replay` kind; `ReplaySpec.run()` gives the JSON-ready row
+that `simeval replay` writes to episodes.jsonl. `replay_table` is the replay table `simeval nuscenes` prints after
+open loop, run through the same episodes.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
-from tqdm import tqdm
-
-from predictors.encoders import LoraSettings
 from simeval.app.batched import run_batched
-from simeval.app.episodes import finished_row
+from simeval.app.episode import PolicyDrive, finished_row, register
 from simeval.app.policy import PredictorPolicy
+from simeval.app.request import ModelRequest, PredictorRequest
+from simeval.app.runs import EpisodeBar, run_specs
 from simeval.app.zoo import load_predictor, open_source
-from simeval.closed_loop import EpisodeMetrics, MetricsAccumulator, row_label, summarize
+from simeval.closed_loop import EpisodeMetrics, row_label, summarize
 from simeval.gym.replay import EPISODE_S, NuScenesReplay, replay_starts
+from simeval.policy import Policy
 from simeval.predictor import Prediction
 from simeval.scene import Scene
 
@@ -28,28 +29,20 @@ REPLAY_ENV = "nuscenes-replay"  # the `env` of replay rows
 class ReplaySpec:
     """One nuScenes-replay episode to run.
 
-    policy: a predictor name ("log", "lane-idm", "joint", ...) or import path; token: the prediction token
+    request: what drives: the predictor's `simeval.app.request.ModelRequest` ("log", "lane-idm", "joint", ... or an
+    import path; a name is taken as one) or another PredictorRequest (a Table I row's); token: the prediction token
     `instance_sample` (the ego agent and the start keyframe); agents: "log" or "idm" (simeval.gym.replay);
-    dataroot / version / split: the dataset (None: the embedded one); checkpoint: the predictor's checkpoint
-    folder (None: its default); trajectory_set: an official-format trajectory-set file the predictor is trained
-    for (None: its default, or the checkpoint's own); decoder / mtp_modes: the trained predictor's decoder (None: its
-    default, or the checkpoint's own); finetune / lora: how its encoder trained (simeval.app.zoo.finetune_settings); seed: the run's seed (it chose the episode set when
-    capped); select / replan_hz / margin / top_k: as `simeval.app.episodes.EpisodeSpec`; horizon_s: [s]
+    dataroot / version / split: the dataset (None: the embedded one); seed: the run's seed (it chose the episode
+    set when capped); select / replan_hz / margin / top_k: as `simeval.app.episodes.EpisodeSpec`; horizon_s: [s]
     episode length; video_dir: where to write <label>_<token>.mp4 (None: no video).
     """
 
-    policy: str
+    request: PredictorRequest
     token: str
     agents: str = "log"
     dataroot: str | None = None
     version: str | None = None
     split: str = "val"
-    checkpoint: str | None = None
-    trajectory_set: str | None = None
-    decoder: str | None = None
-    mtp_modes: int | None = None
-    finetune: str | None = None
-    lora: LoraSettings | None = None
     seed: int = 0
     select: str = "argmax"
     replan_hz: float = 2.0
@@ -57,6 +50,15 @@ class ReplaySpec:
     top_k: int = 5
     horizon_s: float = EPISODE_S
     video_dir: str | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.request, str):
+            object.__setattr__(self, "request", ModelRequest(self.request, dataroot=self.dataroot, version=self.version))
+
+    @property
+    def policy(self) -> str:
+        """The policy's name in the row."""
+        return self.request.name
 
     @property
     def header(self) -> dict[str, Any]:
@@ -85,6 +87,9 @@ class ReplaySpec:
         return ReplayEpisode(self, source)
 
 
+register(REPLAY_ENV, ReplaySpec)
+
+
 class ReplayEpisode:
     """A ReplaySpec's episode under way: its NuScenesReplay (reset), PredictorPolicy and `ReplayDrive` (`drive`);
     `finish()` gives the row's results once the drive is done (video written), `close()` frees the env."""
@@ -93,13 +98,9 @@ class ReplayEpisode:
         self.spec = spec
         self.env = NuScenesReplay(source=source, token=spec.token, agents=spec.agents, horizon_s=spec.horizon_s,
                                   render_mode="rgb_array" if spec.video_dir else None)
-        predictor = load_predictor(spec.policy, spec.checkpoint, dataroot=spec.dataroot, version=spec.version,
-                                   trajectory_set=spec.trajectory_set, decoder=spec.decoder, mtp_modes=spec.mtp_modes,
-                                   finetune=spec.finetune, lora=spec.lora)
-        self.policy = PredictorPolicy(predictor, dt_s=self.env.policy_dt_s, select=spec.select,
+        self.policy = PredictorPolicy(load_predictor(spec.request), dt_s=self.env.policy_dt_s, select=spec.select,
                                       replan_hz=spec.replan_hz, margin=spec.margin, top_k=spec.top_k)
-        self.frames: list | None = [] if spec.video_dir else None
-        self.drive = ReplayDrive(self.env, self.policy, frames=self.frames)
+        self.drive = ReplayDrive(self.env, self.policy, frames=[] if spec.video_dir else None)
 
     def finish(self) -> dict[str, Any]:
         return finished_row(self, f"{self.spec.agents}_{self.spec.token}", fps=1 / self.env.policy_dt_s)
@@ -108,9 +109,9 @@ class ReplayEpisode:
         self.env.close()
 
 
-def run_replay_episode(env, policy, frames: list | None = None) -> EpisodeMetrics:
-    """Drive one NuScenesReplay episode with a PredictorPolicy-like policy (act(scene) -> action), one action per
-    0.1 s step; the policy reads `env.scene`, so the observation (raster, prompt) is not built (`env.advance`).
+def run_replay_episode(env, policy: Policy, frames: list | None = None) -> EpisodeMetrics:
+    """Drive one NuScenesReplay episode with a Policy (a PredictorPolicy), one action per 0.1 s step; the policy
+    reads `env.scene`, so the observation (raster, prompt) is not built (`env.advance`).
     frames: a list to append `env.render()` to after each step (the env must render rgb_array), or None."""
     drive = ReplayDrive(env, policy, frames=frames)
     while not drive.done:
@@ -118,35 +119,25 @@ def run_replay_episode(env, policy, frames: list | None = None) -> EpisodeMetric
     return drive.result()
 
 
-class ReplayDrive:
+class ReplayDrive(PolicyDrive):
     """One NuScenesReplay episode stepped from outside (as `simeval.app.episodes.HighwayDrive`): reset here,
     `scene()` is the env's Scene, `step(prediction=None)` one 0.1 s step, `done` at truncation, then `result()`."""
 
-    def __init__(self, env, policy, frames: list | None = None) -> None:
-        self.env, self.policy, self.frames = env, policy, frames
+    def __init__(self, env, policy: Policy, frames: list | None = None) -> None:
+        self.env = env
         env.reset(seed=0)
-        policy.reset()
-        speed_range = getattr(getattr(policy, "predictor", None), "training_speed_range_mps", None)
-        self.metrics = MetricsAccumulator(dt_s=env.policy_dt_s, speed_range_mps=speed_range)
-        self.metrics.start(env.scene)
-        if frames is not None:
-            frames.append(env.render())
-        self.done = False
-
-    @property
-    def replans_next(self) -> bool:
-        return getattr(self.policy, "replans_next", True)
+        super().__init__(policy, env.policy_dt_s, lambda: env.scene, frames, env.render)
 
     def scene(self) -> Scene:
         return self.env.scene
 
+    def ego_state(self) -> Scene:
+        return self.env.scene  # the env keeps its Scene up to date: nothing lighter to build
+
     def step(self, prediction: Prediction | None = None) -> None:
-        scene = self.env.scene
-        action = self.policy.act(scene) if prediction is None else self.policy.act(scene, prediction)
-        _, _, truncated, info = self.env.advance(action)
+        _, _, truncated, info = self.env.advance(self.action(prediction))
         self.metrics.update(self.env.scene, collided=bool(info["collision"]), log_distance_m=info["distance_to_logged_ego_m"])
-        if self.frames is not None:
-            self.frames.append(self.env.render())
+        self.keep_frame()
         self.done = bool(truncated)
 
     def result(self) -> EpisodeMetrics:
@@ -154,22 +145,24 @@ class ReplayDrive:
         return self.metrics.result(expert_xy_m=self.env.logged_path_world)
 
 
-def replay_table(predictor, source, limit: int | None = None, agents: str = "log", progress: bool = True
+def replay_table(request: PredictorRequest, dataroot: str | None, version: str | None, split: str,
+                 limit: int | None = None, agents: str = "log", progress: bool = True
                  ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Closed-loop nuScenes replay of a loaded `predictor` over the first `limit` episodes of the default set
-    (`simeval.gym.replay.replay_starts`) of `source`, arg-max mode replanned at 2 Hz and tracked at 10 Hz.
+    """Closed-loop nuScenes replay of a predictor over the first `limit` episodes of the default set
+    (`simeval.gym.replay.replay_starts`) of a split, arg-max mode replanned at 2 Hz and tracked at 10 Hz: the same
+    ReplaySpec episodes `simeval replay` runs, on the same path (simeval.app.runs.run_specs), all stepped together
+    with one batched prediction per replanning step (the rows as one at a time).
 
-    Returns (rows, summary): one dict per episode (token, EpisodeMetrics fields with `distance_to_log_m`,
-    `error`) and `summarize(rows)`.
+    request: the predictor's (a ModelRequest, or a Table I row's BatchPrediction; loaded through the zoo's cache).
+    Returns (rows, summary): one dict per episode (its header, scene, EpisodeMetrics fields with
+    `distance_to_log_m`, `error`) and `summarize(rows)`.
     """
-    rows = []
-    for token in tqdm(replay_starts(source, limit), desc="replay", unit="ep", disable=not progress):
-        row: dict[str, Any] = {"token": token, "agents": agents}
-        try:
-            env = NuScenesReplay(source=source, token=token, agents=agents)
-            row.update(asdict(run_replay_episode(env, PredictorPolicy(predictor, dt_s=env.policy_dt_s))))
-            row["error"] = None
-        except Exception as exc:
-            row["error"] = f"{type(exc).__name__}: {exc}"
-        rows.append(row)
+    source = open_source(dataroot, version, split)
+    specs = [ReplaySpec(request, token, agents=agents, dataroot=dataroot, version=version, split=split)
+             for token in replay_starts(source, limit)]
+    bar = EpisodeBar(len(specs), progress=progress, desc="replay")
+    try:
+        rows = run_specs(specs, envs_per_worker=max(1, len(specs)), on_row=bar.update)
+    finally:
+        bar.close()
     return rows, summarize(rows)

@@ -6,34 +6,16 @@ import json
 import os
 import sys
 from pathlib import Path
-from dataclasses import asdict
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 from simeval.app.batched import run_batched
-from simeval.app.episodes import row_key
+from simeval.app.episode import Episode, row_key
 from simeval.app.executors import Executor, LocalExecutor, TaskFailed
 from simeval.app.outputs import prepare_out, writable_folder
 from simeval.app.policy import replan_every
-from simeval.app.zoo import finetune_settings
 from simeval.closed_loop import row_label, summarize_by_label, summary_table
 from simeval.errors import UserError
 from simeval.storage import replacing, write_atomic, write_json_atomic
-
-
-# the options that pick the --model's trained checkpoint, and the run settings that record them
-TRAINED_MODEL_OPTIONS = ("checkpoint", "trajectory_set", "decoder", "mtp_modes", "finetune", "lora")
-
-
-def trained_model_options(args) -> dict[str, Any]:
-    """The --model's checkpoint options as `load_predictor` / the episode specs take them (baselines take none)."""
-    return {"checkpoint": args.checkpoint, "trajectory_set": args.trajectory_set, "decoder": args.decoder,
-            "mtp_modes": args.mtp_modes, **finetune_settings(args)}
-
-
-def trained_model_settings(args) -> dict[str, Any]:
-    """`trained_model_options` as a run's settings.json records them (JSON: LoRA settings as a dict)."""
-    options = trained_model_options(args)
-    return {**options, "lora": asdict(options["lora"]) if options["lora"] is not None else None}
 
 
 ROW_KEYS = ("policy", "env", "action", "seed")  # what every episode row holds; with `select`, its key (row_key)
@@ -63,21 +45,37 @@ def read_episodes(path: Path, warn: bool = False) -> list[dict[str, Any]]:
     return rows
 
 
-def run_episodes(specs: Sequence, out_path: Path, executor: Executor | None = None, resume: bool = False,
+def run_specs(specs: Sequence[Episode], executor: Executor | None = None, envs_per_worker: int = 1,
+              on_row: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+    """The rows of episode specs (any `simeval.app.episode.Episode`), in spec order, each passed to `on_row` as it
+    comes: tasks of `envs_per_worker` consecutive specs stepped together (simeval.app.batched.run_batched) on
+    `executor` (default: this process). A task that fails twice (its worker died, say) gives its episodes error
+    rows and the others go on."""
+    executor = executor or LocalExecutor()
+    chunks = [list(specs[i:i + envs_per_worker]) for i in range(0, len(specs), max(1, envs_per_worker))]
+    out: list[dict[str, Any]] = []
+    for chunk, rows in zip(chunks, executor.map(run_batched, chunks)):
+        if isinstance(rows, TaskFailed):  # failed twice: every episode of the task gets the error
+            rows = [{**spec.header, "error": rows.error} for spec in chunk]
+        for row in rows:
+            out.append(row)
+            if on_row is not None:
+                on_row(row)
+    return out
+
+
+def run_episodes(specs: Sequence[Episode], out_path: Path, executor: Executor | None = None, resume: bool = False,
                  progress: bool = True, retry_errors: bool = False, envs_per_worker: int = 1) -> list[dict[str, Any]]:
-    """Run episode specs (EpisodeSpec, ReplaySpec: `header` and `start(row)`, see simeval.app.batched), appending each finished row to `out_path` (JSON lines) at once, in spec order.
+    """Run episode specs (`simeval.app.episode.Episode`: EpisodeSpec, ReplaySpec), appending each finished row to
+    `out_path` (JSON lines) at once, in spec order (`run_specs`).
 
     resume=True skips specs whose row is already in the file (damaged lines dropped and reported first);
     retry_errors=True also runs again the specs whose row recorded an error.
     executor: where the episodes run (simeval.app.executors; default: this process); rows are written in spec
     order, so the file is the same for every backend and worker count. envs_per_worker > 1 steps that many
     consecutive episodes together in each task, with one batched prediction per replanning step
-    (simeval.app.batched.run_batched): the same rows again. A task that fails twice (its worker died, say) gives
-    its episodes error rows and the run goes on. Returns every row of the file that matches a spec.
+    (simeval.app.batched.run_batched): the same rows again. Returns every row of the file that matches a spec.
     """
-    from tqdm import tqdm
-
-    executor = executor or LocalExecutor()
     out_path.parent.mkdir(parents=True, exist_ok=True)
     done_rows = read_episodes(out_path, warn=True) if resume else []
     if retry_errors:
@@ -86,28 +84,38 @@ def run_episodes(specs: Sequence, out_path: Path, executor: Executor | None = No
     write_atomic(out_path, "".join(json.dumps(r) + "\n" for r in done_rows))
     done = {row_key(r) for r in done_rows}
     todo = [s for s in specs if row_key(s.header) not in done]
-    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), desc="episodes", unit="ep", disable=not progress)
+    bar = EpisodeBar(len(specs), len(specs) - len(todo), progress)
 
     def write(row: dict[str, Any]) -> None:
         with open(out_path, "a") as fh:
             fh.write(json.dumps(row) + "\n")
             fh.flush()
             os.fsync(fh.fileno())
-        bar.update(1)
-        where = f"token {row['token'][:8]}" if row.get("token") else f"seed {row['seed']}"
-        bar.set_postfix_str(f"{row_label(row['policy'], row.get('select'))} {where}" + (" ERROR" if row.get("error") else ""))
+        bar.update(row)
 
-    chunks = [todo[i:i + envs_per_worker] for i in range(0, len(todo), max(1, envs_per_worker))]
     try:
-        for chunk, rows in zip(chunks, executor.map(run_batched, chunks)):
-            if isinstance(rows, TaskFailed):  # failed twice: every episode of the task gets the error
-                rows = [{**spec.header, "error": rows.error} for spec in chunk]
-            for row in rows:
-                write(row)
+        run_specs(todo, executor, envs_per_worker, on_row=write)
     finally:
         bar.close()
     wanted = {row_key(s.header) for s in specs}
     return [r for r in read_episodes(out_path) if row_key(r) in wanted]
+
+
+class EpisodeBar:
+    """The progress bar of a run of episodes: one tick per row, the last row's policy and seed or token."""
+
+    def __init__(self, total: int, done: int = 0, progress: bool = True, desc: str = "episodes") -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, initial=done, desc=desc, unit="ep", disable=not progress)
+
+    def update(self, row: dict[str, Any]) -> None:
+        self.bar.update(1)
+        where = f"token {row['token'][:8]}" if row.get("token") else f"seed {row['seed']}"
+        self.bar.set_postfix_str(f"{row_label(row['policy'], row.get('select'))} {where}" + (" ERROR" if row.get("error") else ""))
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 # ---------------------------------------------------------------- a closed-loop run of `simeval highway` / `replay`

@@ -11,7 +11,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from predictors.encoders import LoraSettings
 from predictors.kinds import JOINT_TEXT_PART
 from predictors.kinds import KINDS as TRAINABLE
 from predictors.models import CoverNetPredictor, load_checkpoint
@@ -19,11 +18,12 @@ from predictors.train import (check_finetune, data_fingerprint, decoder_modes, d
                               is_finished, is_main_process, train)
 from predictors.trajectory_sets import TrajectorySet, select_trajectory_set
 from scenarios.nuscenes import NuScenesSource, open_split, version_splits
+from simeval.app.request import ModelRequest, PredictorRequest
 from simeval.errors import UserError
 from simeval.predictor import Predictor, accepts, is_import_path, make, names, resolve
 
 _SOURCES: dict[tuple, NuScenesSource] = {}
-_LOADED: dict[tuple, Predictor] = {}
+_LOADED: dict[Any, Predictor] = {}  # ModelRequest (or a Table I row's key) -> its predictor
 
 
 def open_source(dataroot: str | None = None, version: str | None = None, split: str | None = None) -> NuScenesSource:
@@ -46,55 +46,41 @@ def training_sources(dataroot: str | None, version: str | None) -> tuple[NuScene
     return open_source(dataroot, version, splits.train), open_source(dataroot, version, splits.selection)
 
 
-def finetune_settings(args: Any) -> dict[str, Any]:
-    """{"finetune": mode or None, "lora": LoraSettings or None} from the --finetune / --lora-* options (the CLI has
-    checked that the LoRA ones come with --finetune lora): what `ensure_trained` and `train` take."""
-    finetune = getattr(args, "finetune", None)
-    if finetune != "lora":
-        return {"finetune": finetune, "lora": None}
-    given = {"rank": args.lora_rank, "alpha": args.lora_alpha,
-             "targets": tuple(t.strip() for t in args.lora_targets.split(",")) if args.lora_targets else None}
-    try:
-        return {"finetune": finetune, "lora": LoraSettings(**{k: v for k, v in given.items() if v is not None})}
-    except ValueError as exc:
-        raise UserError(f"--finetune lora: {exc}") from exc
+def ensure_trained(model: str | ModelRequest, dataroot: str | None = None, version: str | None = None, *,
+                   profile: str = "default", progress: bool = True, seed: int = 0, image_model: str | None = None,
+                   text_model: str | None = None, epsilon: float | None = None, head: str | None = None,
+                   precision: str = "fp32", **request: Any) -> Path:
+    """The cached default checkpoint folder of a trainable model's request; trained first (one line, then
+    progress) when missing.
 
-
-def ensure_trained(model: str, dataroot: str | None = None, version: str | None = None, modes: int | None = None,
-                   profile: str = "default", device: str | None = None, progress: bool = True, seed: int = 0,
-                   image_model: str | None = None, text_model: str | None = None, epsilon: float | None = None,
-                   trajectory_set: str | Path | None = None, head: str | None = None, precision: str = "fp32",
-                   decoder: str | None = None, mtp_modes: int | None = None, finetune: str | None = None,
-                   lora: LoraSettings | None = None) -> Path:
-    """The cached default checkpoint folder of `model`; trained first (one line, then progress) when missing.
-
-    The trajectory set is the one `modes` / `epsilon` / `trajectory_set` select
-    (predictors.trajectory_sets.select_trajectory_set; default 64 modes); `decoder` mtp has `mtp_modes`
-    regressed trajectories instead (predictors.train.decoder_modes). Cached under
-    `cache_dir()/checkpoints`, keyed by model, profile settings, trajectory-set hash (or mtp<M>) and data.
-    `device` and `precision` are `predictors.train.train`'s (device None: cpu, or the launcher's under accelerate);
-    so are `finetune` and `lora`, which key the folder too.
+    model: a ModelRequest, or a name with the request's fields as keywords (`dataroot`, `version`, `modes`,
+    `trajectory_set`, `decoder`, ...; simeval.app.request.ModelRequest). The trajectory set is the one its `modes` /
+    `trajectory_set` (or `epsilon`) select (predictors.trajectory_sets.select_trajectory_set; default 64 modes);
+    decoder mtp has `mtp_modes` regressed trajectories instead (predictors.train.decoder_modes). Cached under
+    `cache_dir()/checkpoints`, keyed by model, profile settings, trajectory-set hash (or mtp<M>), fine-tuning and
+    data. The other keywords are `predictors.train.train`'s (device None: cpu, or the launcher's under accelerate).
     """
-    if model not in TRAINABLE:
-        raise UserError(f"{model!r} is not a trained model; trained models: {', '.join(TRAINABLE)}")
-    check_finetune(model, finetune, lora)
+    req = ModelRequest.of(model, **request, **{k: v for k, v in (("dataroot", dataroot), ("version", version))
+                                                 if v is not None})
+    if req.model not in TRAINABLE:
+        raise UserError(f"{req.model!r} is not a trained model; trained models: {', '.join(TRAINABLE)}")
+    check_finetune(req.model, req.finetune, req.lora)
     prof = get_profile(profile)
-    train_src, selection_src = training_sources(dataroot, version)
-    outputs = decoder_modes(train_src, decoder, mtp_modes, modes, epsilon, trajectory_set)
-    folder = default_folder(model, profile, outputs.key, data_fingerprint(train_src, selection_src),
+    train_src, selection_src = training_sources(req.dataroot, req.version)
+    outputs = decoder_modes(train_src, req.decoder, req.mtp_modes, req.modes, epsilon, req.trajectory_set)
+    folder = default_folder(req.model, profile, outputs.key, data_fingerprint(train_src, selection_src),
                             folder_overrides(prof, seed=seed, image_model=image_model, text_model=text_model, head=head,
-                                             precision=precision, finetune=finetune, lora=lora))
+                                             precision=precision, finetune=req.finetune, lora=req.lora))
     if is_finished(folder):
         return folder
     if is_main_process():
         tset = outputs.trajectory_set
         what = f"{len(tset)} trajectories, {tset.label}" if tset is not None else f"mtp decoder, {outputs.num_modes} modes"
-        print(f"simeval: no trained {model!r} checkpoint for these data yet; training it now ({profile} profile, "
+        print(f"simeval: no trained {req.model!r} checkpoint for these data yet; training it now ({profile} profile, "
               f"{what}) into {folder}", flush=True)
-    return train_model(model, dataroot=dataroot, version=version, profile=profile, modes=modes, epsilon=epsilon,
-                       trajectory_set=trajectory_set, device=device, seed=seed, image_model=image_model,
-                       text_model=text_model, head=head, progress=progress, precision=precision, decoder=decoder,
-                       mtp_modes=mtp_modes, finetune=finetune, lora=lora)
+    return train_model(req.model, dataroot=req.dataroot, version=req.version, profile=profile, epsilon=epsilon,
+                       seed=seed, image_model=image_model, text_model=text_model, head=head, progress=progress,
+                       precision=precision, **req.training_options())
 
 
 def train_model(model: str, dataroot: str | None = None, version: str | None = None, **options: Any) -> Path:
@@ -109,7 +95,7 @@ def train_model(model: str, dataroot: str | None = None, version: str | None = N
     if model in JOINT_TEXT_PART:
         part_options = {k: options.get(k) for k in ("profile", "device", "progress", "seed", "modes", "epsilon",
                                                     "trajectory_set", "head", "precision", "decoder", "mtp_modes")
-                        if options.get(k) is not None}
+                        if options.get(k) is not None}  # the parts train frozen: not the joint's fine-tuning
         parts = {"image": ensure_trained("image", dataroot, version, image_model=options.get("image_model"), **part_options),
                  "text": ensure_trained(JOINT_TEXT_PART[model], dataroot, version, text_model=options.get("text_model"),
                                         **part_options)}
@@ -125,46 +111,41 @@ def requested_trajectory_set(dataroot: str | None, version: str | None, modes: i
     return select_trajectory_set(training_sources(dataroot, version)[0], modes)
 
 
-def load_predictor(model: str, checkpoint: str | None = None, dataroot: str | None = None, version: str | None = None,
-                   modes: int | None = None, device: str = "cpu", batch_size: int = 64,
-                   trajectory_set: str | None = None, decoder: str | None = None,
-                   mtp_modes: int | None = None, finetune: str | None = None,
-                   lora: LoraSettings | None = None) -> Predictor:
-    """The predictor `model` names, built once per process.
+def load_predictor(request: str | PredictorRequest, checkpoint: str | None = None, **fields: Any) -> Predictor:
+    """The predictor of a request (simeval.app.request.ModelRequest; or a name, with the request's fields as
+    keywords), built once per process: the one function that turns a request into a loaded predictor (another
+    PredictorRequest, a Table I row's, loads itself: `request.load()`).
 
     model: a registered name (`simeval.predictor.names()`), an import path `package.module:factory`, or a
     checkpoint folder. A trainable name without `checkpoint` loads its cached default checkpoint for the set
-    `modes` / `trajectory_set` select (trained first when missing); with `checkpoint` that folder, which must
-    hold a `model` model (and, when `modes` or `trajectory_set` is given, be trained for that set: UserError
-    naming both sets; without them it uses its own set). `decoder` / `mtp_modes` (predictors.decoders) pick
-    the default checkpoint of that decoder, or must be the checkpoint's; so do `finetune` / `lora` (how its encoder
-    trained: `finetune_settings`; a missing default one trains on first use). Other factories receive `checkpoint`, `dataroot`,
-    `version`, `modes`, `trajectory_set`, `device`, `batch_size` as keyword arguments they may ignore; one that
-    does not take `checkpoint` refuses it.
+    `modes` / `trajectory_set` select (trained first when missing: `ensure_trained`); with `checkpoint` that
+    folder, which must hold a `model` model (and, when `modes` or `trajectory_set` is given, be trained for that
+    set: UserError naming both sets; without them it uses its own set). `decoder` / `mtp_modes` pick the default
+    checkpoint of that decoder, or must be the checkpoint's; so do `finetune` / `lora`. Other factories receive
+    `checkpoint`, `dataroot`, `version`, `modes`, `trajectory_set`, `device`, `batch_size` as keyword arguments
+    they may ignore; one that does not take `checkpoint` refuses it.
     """
-    key = (model, checkpoint, dataroot, version, modes, device, batch_size, trajectory_set, decoder, mtp_modes,
-           finetune, lora)
-    if key not in _LOADED:
-        _LOADED[key] = _load(model, checkpoint, dataroot, version, modes, device, batch_size, trajectory_set,
-                             _trained_variant(model, decoder, mtp_modes, finetune, lora))
-    return _LOADED[key]
+    if not isinstance(request, (str, ModelRequest)):
+        return request.load()
+    req = ModelRequest.of(request, **({"checkpoint": checkpoint} if checkpoint is not None else {}), **fields)
+    if req not in _LOADED:
+        _LOADED[req] = _load(req, _trained_variant(req.model, req))
+    return _LOADED[req]
 
 
-def _trained_variant(model: str, decoder: str | None, mtp_modes: int | None, finetune: str | None,
-                     lora: LoraSettings | None) -> dict[str, Any]:
-    """The given decoder / fine-tuning options as keyword arguments (None left out); UserError when `model` is not
-    a trained one, which has none of them."""
-    variant = {k: v for k, v in (("decoder", decoder), ("mtp_modes", mtp_modes), ("finetune", finetune), ("lora", lora))
-               if v is not None}
+def _trained_variant(model: str, request: ModelRequest) -> dict[str, Any]:
+    """The request's decoder / fine-tuning options (None left out); UserError when `model` is not a trained one,
+    which has none of them."""
+    variant = request.trained_variant()
     if variant and model not in TRAINABLE and not Path(model).expanduser().is_dir():
-        option = "--decoder" if decoder is not None or mtp_modes is not None else "--finetune"
+        option = "--decoder" if "decoder" in variant or "mtp_modes" in variant else "--finetune"
         raise UserError(f"{option}: predictor {model!r} is not trained and has no "
                         f"{'decoder' if option == '--decoder' else 'encoder to fine-tune'}; use it with {', '.join(TRAINABLE)}")
     return variant
 
 
-def _load(model: str, checkpoint: str | None, dataroot: str | None, version: str | None, modes: int | None,
-          device: str, batch_size: int, trajectory_set: str | None, variant: dict[str, Any]) -> Predictor:
+def _load(req: ModelRequest, variant: dict[str, Any]) -> Predictor:
+    model, checkpoint, device, batch_size = req.model, req.checkpoint, req.load_device, req.batch_size
     if checkpoint is not None and not Path(checkpoint).is_dir():
         raise UserError(f"--checkpoint {checkpoint}: no such checkpoint folder")
     if model not in names() and not is_import_path(model):
@@ -174,71 +155,64 @@ def _load(model: str, checkpoint: str | None, dataroot: str | None, version: str
     if model in TRAINABLE:
         if checkpoint is not None:
             # --checkpoint alone uses the checkpoint's own trajectory set; a set given beside it must be that one
-            given = modes is not None or trajectory_set is not None
-            expect = {"trajectory_set": requested_trajectory_set(dataroot, version, modes, trajectory_set)} if given else {}
+            given = req.modes is not None or req.trajectory_set is not None
+            expect = ({"trajectory_set": requested_trajectory_set(req.dataroot, req.version, req.modes, req.trajectory_set)}
+                      if given else {})
             return load_checkpoint(checkpoint, device=device, batch_size=batch_size, model=model, **expect, **variant)
-        return make(model, dataroot=dataroot, version=version, modes=modes, trajectory_set=trajectory_set,
-                    device=device, batch_size=batch_size, **variant)
+        return load_checkpoint(ensure_trained(req), device=device, batch_size=batch_size, model=model)
     if checkpoint is not None and not accepts(resolve(model), "checkpoint"):
         raise UserError(f"--checkpoint: predictor {model!r} takes no checkpoint (it is not trained); "
                         f"leave --checkpoint out, or use it with {', '.join(TRAINABLE)}")
-    return make(model, checkpoint=checkpoint, dataroot=dataroot, version=version, modes=modes,
-                trajectory_set=trajectory_set, device=device, batch_size=batch_size)
+    return make(model, checkpoint=checkpoint, dataroot=req.dataroot, version=req.version, modes=req.modes,
+                trajectory_set=req.trajectory_set, device=device, batch_size=batch_size)
 
 
-def load_row(row, profile: str = "default", checkpoint_dir: str | Path | None = None, dataroot: str | None = None,
-             version: str | None = None, modes: int | None = None, device: str = "cpu", batch_size: int = 64,
-             trajectory_set: str | None = None, checkpoint: str | None = None, decoder: str | None = None,
-             mtp_modes: int | None = None, finetune: str | None = None, lora: LoraSettings | None = None) -> Predictor:
-    """The predictor of a Table I row (`simeval.app.table_i.Row`) under `profile`.
+def load_row(row, request: ModelRequest, profile: str = "default", checkpoint_dir: str | Path | None = None) -> Predictor:
+    """The predictor of a Table I row (`simeval.app.table_i.Row`) under `profile`, with the request's options
+    (its model is the row's).
 
-    A trained row uses its own set size (row.modes) or else `modes` / `trajectory_set`, and is trained on first
-    use with its encoders and head: into `checkpoint_dir`/<row.slug> when a checkpoint folder is given there (a
-    finished one there is loaded as it is), else into the cache (`ensure_trained`). Other rows, and the default
-    profile's plain rows, load as `load_predictor` does. `decoder` / `mtp_modes` / `finetune` / `lora`: those of a
-    trained row (UserError for another).
+    A trained row uses its own set size (row.modes) or else the request's `modes` / `trajectory_set`, and is
+    trained on first use with its encoders and head: into `checkpoint_dir`/<row.slug> when a checkpoint folder is
+    given there (a finished one there is loaded as it is), else into the cache (`ensure_trained`). Other rows, and
+    the default profile's plain rows, load as `load_predictor` does. The request's decoder / fine-tuning options:
+    those of a trained row (UserError for another).
     """
+    request = ModelRequest.of(request, model=row.model)
     custom = row.image_model or row.text_model or row.head or row.modes
-    variant = _trained_variant(row.model, decoder, mtp_modes, finetune, lora)
-    if not row.trained or checkpoint is not None or (profile == "default" and not custom and checkpoint_dir is None):
-        return load_predictor(row.model, checkpoint, dataroot=dataroot, version=version, modes=modes, device=device,
-                              batch_size=batch_size, trajectory_set=trajectory_set, **variant)
-    key = ("row", row, profile, str(checkpoint_dir), dataroot, version, modes, device, batch_size, trajectory_set,
-           decoder, mtp_modes, finetune, lora)
+    variant = _trained_variant(row.model, request)
+    if not row.trained or request.checkpoint is not None or (profile == "default" and not custom and checkpoint_dir is None):
+        return load_predictor(request)
+    key = ("row", row, profile, str(checkpoint_dir), request)
     if key not in _LOADED:  # built once per process, as load_predictor's
-        _LOADED[key] = _load_trained_row(row, profile, checkpoint_dir, dataroot, version, row.modes or modes, device,
-                                         batch_size, None if row.modes else trajectory_set, variant)
+        if row.modes:
+            request = ModelRequest.of(request, modes=row.modes, trajectory_set=None)
+        _LOADED[key] = _load_trained_row(row, profile, checkpoint_dir, request, variant)
     return _LOADED[key]
 
 
-def _load_trained_row(row, profile: str, checkpoint_dir: str | Path | None, dataroot: str | None, version: str | None,
-                      modes: int | None, device: str, batch_size: int, trajectory_set: str | None,
+def _load_trained_row(row, profile: str, checkpoint_dir: str | Path | None, request: ModelRequest,
                       variant: dict[str, Any]) -> Predictor:
-    options = dict(profile=profile, modes=modes, trajectory_set=trajectory_set, device=device,
-                   image_model=row.image_model, text_model=row.text_model, head=row.head, **variant)
+    options = dict(profile=profile, image_model=row.image_model, text_model=row.text_model, head=row.head)
     if checkpoint_dir is None:
-        folder = ensure_trained(row.model, dataroot, version, **options)
+        folder = ensure_trained(request, **options)
     else:
         folder = Path(checkpoint_dir).expanduser() / row.slug
         if not is_finished(folder):
             if is_main_process():
                 print(f"simeval: no finished checkpoint in {folder}; training {row.label} ({row.model}, {profile} "
                       "profile) there now", flush=True)
-            train_model(row.model, dataroot=dataroot, version=version, out=folder, **options)
-    return load_checkpoint(folder, device=device, batch_size=batch_size, model=row.model, **variant)
+            train_model(row.model, dataroot=request.dataroot, version=request.version, out=folder, **options,
+                        **request.training_options())
+    return load_checkpoint(folder, device=request.load_device, batch_size=request.batch_size, model=row.model, **variant)
 
 
 def _trained(kind: str):
-    def factory(dataroot: str | None = None, version: str | None = None, modes: int | None = None,
-                trajectory_set: str | None = None, device: str = "cpu", batch_size: int = 64,
-                decoder: str | None = None, mtp_modes: int | None = None, finetune: str | None = None,
-                lora: LoraSettings | None = None) -> CoverNetPredictor:
-        folder = ensure_trained(kind, dataroot=dataroot, version=version, modes=modes, trajectory_set=trajectory_set,
-                                device=device, decoder=decoder, mtp_modes=mtp_modes, finetune=finetune, lora=lora)
-        return load_checkpoint(folder, device=device, batch_size=batch_size, model=kind)
+    def factory(**fields: Any) -> CoverNetPredictor:
+        return load_predictor(ModelRequest(kind, **fields))
 
     factory.__name__ = kind.replace("-", "_")
-    factory.__doc__ = f"The cached default {kind!r} checkpoint of the data and set (trained first when missing)."
+    factory.__doc__ = (f"The cached default {kind!r} checkpoint of the data and set (trained first when missing); "
+                       "keywords: simeval.app.request.ModelRequest's fields.")
     return factory
 
 

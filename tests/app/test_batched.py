@@ -83,7 +83,7 @@ def test_batched_replay_rows_are_byte_identical(val_source, small_dataroot, tmp_
     from simeval.gym.replay import replay_starts
 
     tokens = replay_starts(val_source)[:2]
-    specs = [ReplaySpec(policy=p, token=t, dataroot=str(small_dataroot), version="v1.0-trainval", split="val",
+    specs = [ReplaySpec(p, token=t, dataroot=str(small_dataroot), version="v1.0-trainval", split="val",
                         horizon_s=h) for p in ("lane-cv", "log") for t, h in zip(tokens, (1.2, 2.0))]
     run_episodes(specs, tmp_path / "alone.jsonl", progress=False)
     rows = run_episodes(specs, tmp_path / "batched.jsonl", progress=False, envs_per_worker=3)

@@ -13,6 +13,7 @@ from conftest import tiny_training_profile, trained_from_the_cli
 from predictors.encoders import LoraSettings
 from simeval.app.cli import main
 from simeval.app.episodes import EpisodeSpec, run_highway_episode
+from simeval.app.request import ModelRequest
 from simeval.report import read_metrics_json
 
 VERSION = "v1.0-trainval"
@@ -48,7 +49,7 @@ def test_replay_and_highway_drive_the_lora_checkpoint(lora_text, tmp_path, capsy
     assert len(rows) == 4 and all(r["error"] is None and r["steps"] == 30 for r in rows)
     with pytest.MonkeyPatch.context() as m:  # the highway spec finds the same default folder
         m.setitem(T.PROFILES, "default", tiny_training_profile())
-        row = run_highway_episode(EpisodeSpec(policy="text", finetune="lora", lora=LoraSettings(rank=RANK), seed=1,
+        row = run_highway_episode(EpisodeSpec(ModelRequest("text", finetune="lora", lora=LoraSettings(rank=RANK)), seed=1,
                                               max_steps=10))
     assert row["error"] is None and row["steps"] == 10
 

@@ -7,13 +7,14 @@ import json
 from simeval.app import zoo
 from simeval.app.cli import main
 from simeval.app.episodes import EpisodeSpec, run_highway_episode
+from simeval.app.request import ModelRequest
 from simeval.app.runs import run_episodes
 
 VERSION = "v1.0-trainval"
 
 
 def test_a_trained_model_drives_a_highway_episode(text_checkpoint):
-    row = run_highway_episode(EpisodeSpec(policy="text", checkpoint=str(text_checkpoint), seed=3, max_steps=30))
+    row = run_highway_episode(EpisodeSpec(ModelRequest("text", checkpoint=str(text_checkpoint)), seed=3, max_steps=30))
     assert row["error"] is None, row["error"]
     assert row["steps"] == 30 or row["collision"]  # it drove until the cap (or crashed trying)
     assert 0.0 <= row["score"] <= 1.0 and row["distance_m"] > 10.0
@@ -22,7 +23,7 @@ def test_a_trained_model_drives_a_highway_episode(text_checkpoint):
 
 def test_a_trained_model_gives_the_same_rows_batched(text_checkpoint, tmp_path, monkeypatch):
     """Three episodes stepped together, their prompts encoded in one batch, give the rows they give alone."""
-    specs = [EpisodeSpec(policy="text", checkpoint=str(text_checkpoint), seed=s, max_steps=m)
+    specs = [EpisodeSpec(ModelRequest("text", checkpoint=str(text_checkpoint)), seed=s, max_steps=m)
              for s, m in ((3, 20), (4, 8), (5, 14))]
     # the process's predictor for these specs, made to encode every batch instead of reading the feature cache
     # (which would hand the batched run the embeddings the first run computed one Scene at a time)

@@ -11,6 +11,7 @@ from simeval.app.cli import main
 from simeval.geometry import box_corners, boxes_overlap
 from simeval.app.policy import PredictorPolicy
 from simeval.app.replay import ReplaySpec, replay_table, run_replay_episode
+from simeval.app.request import ModelRequest
 from simeval.gym.replay import (DATA_COLLECTION_CAR, MOVING_M, TARGETS_PER_START, NuScenesReplay, data_collection_car_pose,
                                 replay_starts)
 from simeval.predictor import Prediction, make
@@ -109,14 +110,16 @@ def test_without_ego_poses_there_is_no_data_collection_car(val_source):
 
 def test_the_log_expert_stays_on_the_log_and_scores_full_progress(val_source):
     source = val_source
-    rows, summary = replay_table(make("log"), source, limit=6, progress=False)
+    rows, summary = replay_table(ModelRequest("log"), str(source.dataroot), source.version, "val", limit=6,
+                                 progress=False)
     assert len(rows) == 6 and all(r["error"] is None for r in rows), rows
     assert summary["collision_rate"] == 0.0 and summary["drivable_area_compliance"] == 1.0
     # each episode lasts the 8 s horizon or the ego's remaining log, five 0.1 s steps per 0.5 s keyframe
     assert [r["steps"] for r in rows] == [min(80, 5 * _remaining_keyframes(source, r["token"])) for r in rows]
     assert summary["distance_to_log_m"] < 1.0  # the plan + LQR tracker on the bicycle track the log within a metre
     assert all(r["ego_progress_along_expert_route"] > 0.9 for r in rows)
-    cv_rows, cv_summary = replay_table(make("cv"), source, limit=6, progress=False)
+    cv_rows, cv_summary = replay_table(ModelRequest("cv"), str(source.dataroot), source.version, "val", limit=6,
+                                       progress=False)
     assert [r["token"] for r in cv_rows] == [r["token"] for r in rows] and all(r["error"] is None for r in cv_rows)
     # the same starts, driven without looking at the log: constant velocity drifts off it
     assert cv_summary["distance_to_log_m"] > 3 * summary["distance_to_log_m"]
@@ -214,7 +217,7 @@ def test_reactive_idm_agents_brake_behind_a_standing_ego(val_source):
 
 def test_replay_spec_rows_are_deterministic_and_name_their_episode(small_dataroot):
     token = replay_starts(__import__("scenarios").NuScenesSource(dataroot=small_dataroot, version=VERSION, split="val"))[0]
-    spec = ReplaySpec(policy="lane-idm", token=token, agents="idm", dataroot=str(small_dataroot), version=VERSION,
+    spec = ReplaySpec("lane-idm", token=token, agents="idm", dataroot=str(small_dataroot), version=VERSION,
                       horizon_s=2.0)
     a, b = spec.run(), spec.run()
     assert a == b and a["error"] is None

@@ -9,10 +9,10 @@ import argparse
 import time
 
 from scenarios.highway.envs import POLICY_HZ
-from simeval.app.episodes import EpisodeSpec
+from simeval.app.episodes import HIGHWAY_IDM, EpisodeSpec
 from simeval.app.executors import executor_from_args
-from simeval.app.runs import (EPISODES_FILE, TRAINED_MODEL_OPTIONS, check_closed_loop_options, open_run, report_run,
-                              run_episodes, start_run, trained_model_options, trained_model_settings)
+from simeval.app.request import SETTINGS_KEYS, ModelRequest
+from simeval.app.runs import check_closed_loop_options, EPISODES_FILE, open_run, report_run, run_episodes, start_run
 from simeval.app.zoo import load_predictor
 from simeval.errors import UserError
 
@@ -29,21 +29,27 @@ def selects_of(args: argparse.Namespace) -> list[str]:
     return list(dict.fromkeys(getattr(args, "select", None) or ["argmax"]))
 
 
-def specs_for(args: argparse.Namespace) -> list[EpisodeSpec]:
+def requests_for(args: argparse.Namespace) -> list[ModelRequest]:
+    """The requests of the run's policies: the --model's from its options, the baselines' their defaults."""
+    model = ModelRequest.from_args(args)
+    return [model if p == args.model else model.baseline(p) for p in policies_for(args.model, args.baselines)]
+
+
+def specs_for(args: argparse.Namespace, requests: list[ModelRequest]) -> list[EpisodeSpec]:
     """The episodes of a run: the model once per strategy, then each baseline once (argmax), seed by seed."""
     specs = []
-    for p in policies_for(args.model, args.baselines):
-        for select in (selects_of(args) if p == args.model and p != "idm" else ["argmax"]):
-            specs += [EpisodeSpec(policy=p, env=args.env, seed=args.seed + i, action=args.action, video_dir=args.video,
-                                  **(trained_model_options(args) if p == args.model else {}), select=select,
-                                  replan_hz=args.replan_hz, margin=args.margin, top_k=args.top_k)
+    for request in requests:
+        p = request.model
+        for select in (selects_of(args) if p == args.model and p != HIGHWAY_IDM else ["argmax"]):
+            specs += [EpisodeSpec(request, env=args.env, seed=args.seed + i, action=args.action, video_dir=args.video,
+                                  select=select, replan_hz=args.replan_hz, margin=args.margin, top_k=args.top_k)
                       for i in range(args.episodes)]
     return specs
 
 
-def _run_settings(args: argparse.Namespace) -> dict:
+def _run_settings(args: argparse.Namespace, model: ModelRequest) -> dict:
     return {"env": args.env, "action": args.action, "seed": args.seed, "episodes": args.episodes,
-            "policies": policies_for(args.model, args.baselines), **trained_model_settings(args),
+            "policies": policies_for(args.model, args.baselines), **model.to_settings(),
             "select": selects_of(args),
             "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k}
 
@@ -51,19 +57,19 @@ def _run_settings(args: argparse.Namespace) -> dict:
 def run(args: argparse.Namespace) -> int:
     # counts, seed and device are checked by simeval.app.cli.validate before any command runs
     check_closed_loop_options(args, 1.0 / POLICY_HZ)
-    settings = _run_settings(args)
-    out = open_run(args, "highway-", settings, same=("env", "action", "seed", *TRAINED_MODEL_OPTIONS, "replan_hz",
+    requests = requests_for(args)
+    settings = _run_settings(args, requests[0])
+    out = open_run(args, "highway-", settings, same=("env", "action", "seed", *SETTINGS_KEYS, "replan_hz",
                                                           "margin", "top_k"))
-    specs = specs_for(args)
+    specs = specs_for(args, requests)
     labels = list(dict.fromkeys(s.label for s in specs))
     # fail fast on a policy that cannot be loaded or cannot drive, before any episode runs
-    for name in policies_for(args.model, args.baselines):
-        if name == "idm":
+    for request in requests:
+        if request.model == HIGHWAY_IDM:
             continue
-        option = "--model" if name == args.model else "--baselines"
-        predictor = load_predictor(name, **(trained_model_options(args) if name == args.model else {}))
-        if getattr(predictor, "uses_future", False):
-            raise UserError(f"{option} {name} needs the ground-truth future, which highway-env does not have; "
+        option = "--model" if request.model == args.model else "--baselines"
+        if getattr(load_predictor(request), "uses_future", False):
+            raise UserError(f"{option} {request.model} needs the ground-truth future, which highway-env does not have; "
                             "use it with `simeval nuscenes` or `simeval replay`, or pick cv, idm, lane-cv, lane-idm or a trained model")
     start_run(args, out, settings)
     start = time.perf_counter()

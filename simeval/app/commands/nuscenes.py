@@ -17,14 +17,14 @@ from typing import Any, Sequence
 
 from tqdm import tqdm
 
-from predictors.encoders import LoraSettings
 from scenarios.nuscenes import default_split
 from simeval.app.executors import Executor, LocalExecutor, TaskFailed, executor_from_args
 from simeval.app.replay import replay_table
 from simeval.gym.replay import replay_starts
 from simeval.app.outputs import prepare_out
 from simeval.app.table_i import PAPER_COLUMNS, Row, profile_rows, single_rows
-from simeval.app.zoo import finetune_settings, load_predictor, load_row, open_source
+from simeval.app.request import ModelRequest
+from simeval.app.zoo import load_row, open_source
 from simeval.closed_loop import summary_table
 from simeval.errors import UserError
 from simeval.predictor import names as predictor_names
@@ -48,30 +48,22 @@ def trajectory_set_size(predictor) -> int | None:
 
 @dataclass(frozen=True)
 class BatchPrediction:
-    """predict() of a batch of scenes by the predictor of a Table I row (`simeval.app.zoo.load_row` with these
-    arguments): what an executor's workers run, each loading the predictor once (the zoo's per-process cache) and
-    keeping it for every batch."""
+    """predict() of a batch of scenes by the predictor of a Table I row (`simeval.app.zoo.load_row` of the row, its
+    ModelRequest, profile and checkpoint folder): what an executor's workers run, each loading the predictor once
+    (the zoo's per-process cache) and keeping it for every batch; a `simeval.app.request.PredictorRequest` too, so
+    the replay table drives the same predictor."""
 
     row: Row
-    profile: str
-    checkpoint_dir: str | None
-    dataroot: str | None
-    version: str | None
-    modes: int | None
-    device: str
-    batch_size: int
-    trajectory_set: str | None
-    checkpoint: str | None
-    decoder: str | None = None
-    mtp_modes: int | None = None
-    finetune: str | None = None
-    lora: LoraSettings | None = None
+    request: ModelRequest
+    profile: str = "default"
+    checkpoint_dir: str | None = None
+
+    @property
+    def name(self) -> str:
+        return self.row.label
 
     def load(self):
-        return load_row(self.row, self.profile, self.checkpoint_dir, dataroot=self.dataroot, version=self.version,
-                        modes=self.modes, device=self.device, batch_size=self.batch_size,
-                        trajectory_set=self.trajectory_set, checkpoint=self.checkpoint, decoder=self.decoder,
-                        mtp_modes=self.mtp_modes, finetune=self.finetune, lora=self.lora)
+        return load_row(self.row, self.request, self.profile, self.checkpoint_dir)
 
     def __call__(self, scenes: Sequence) -> list:
         return list(self.load().predict(scenes))
@@ -147,23 +139,32 @@ def _with_offroad(metrics, records, metric, name):
 NUSCENES_REPLAY_EPISODES = 16  # the replay subset `simeval nuscenes` drives (keeps the main command short)
 
 
-def closed_loop_tables(loaded: list[tuple[str, Any]], source, limit: int | None, out: Path) -> None:
+def closed_loop_tables(driven: list[BatchPrediction], request: ModelRequest, split: str, limit: int | None,
+                       out: Path) -> None:
     """The closed-loop nuScenes-replay table after the open-loop one (simeval.closed_loop), on the first
-    NUSCENES_REPLAY_EPISODES (at most `limit`) episodes of the default set, with the `log` expert as a row;
-    episodes in replay.json. `simeval replay` drives the whole set."""
-    episodes_total = len(replay_starts(source))
+    NUSCENES_REPLAY_EPISODES (at most `limit`) episodes of the default set of `split`, with the `log` expert as a
+    row; episodes in replay.json. `simeval replay` drives the whole set. driven: the evaluated rows' predictors."""
+    episodes_total = len(replay_starts(open_source(request.dataroot, request.version, split)))
     n = min(NUSCENES_REPLAY_EPISODES, limit or NUSCENES_REPLAY_EPISODES, episodes_total)
     summaries, episodes = {}, {}
-    if "log" not in {name for name, _ in loaded}:
-        loaded = loaded + [("log", load_predictor("log"))]
-    for name, predictor in loaded:
-        say(f"closed-loop nuScenes replay of {name}: {n} of the split's {episodes_total} episodes")
-        episodes[name], summaries[name] = replay_table(predictor, source, limit=n)
+    drivers = list(driven)
+    if "log" not in {d.name for d in drivers}:
+        drivers.append(request.baseline("log"))
+    for driver in drivers:
+        say(f"closed-loop nuScenes replay of {driver.name}: {n} of the split's {episodes_total} episodes")
+        episodes[driver.name], summaries[driver.name] = replay_table(driver, request.dataroot, request.version, split,
+                                                                     limit=n)
     write_json_atomic(out / "replay.json", {"summaries": summaries, "episodes": episodes}, indent=1, default=str)
     print()
     print(summary_table(summaries, title=f"Closed loop, nuScenes log replay, {n} of {episodes_total} episodes "
                         f"(all of them, more baselines and --select: simeval replay)", with_log=True))
     print(f"\nwritten: {out / 'replay.json'}")
+
+
+def row_baseline(request: ModelRequest, row: Row) -> ModelRequest:
+    """The request of a row added beside the --model (a baseline): the run's data, set and device, none of the
+    model's checkpoint, decoder or fine-tuning."""
+    return ModelRequest.of(request.baseline(row.model), modes=request.modes, trajectory_set=request.trajectory_set)
 
 
 PAPER_PROFILE_NOTE = ("the paper profile fine-tunes BEiT-B, ResNet-50/152 and DistilBERT on the whole training split: "
@@ -200,14 +201,12 @@ def run(args) -> int:
     say(f"split {split}: {len(tokens)} of {len(source.tokens)} tokens; output in {out}")
 
     # load (and train when missing) every predictor before the long prediction loop
+    request = ModelRequest.from_args(args)
     loaded = []
     for row in rows:
         decoded = (args.model == "all" and row.trained) or row.model == args.model  # not the baselines added
-        predict = BatchPrediction(row, args.profile, args.checkpoint_dir, args.dataroot, args.version, args.modes,
-                                  args.device, args.batch_size, args.trajectory_set,
-                                  args.checkpoint if row.model == args.model else None,
-                                  args.decoder if decoded else None, args.mtp_modes if decoded else None,
-                                  **(finetune_settings(args) if row.model == args.model else {}))
+        predict = BatchPrediction(row, ModelRequest.of(request, model=row.model) if decoded else row_baseline(request, row),
+                                  args.profile, args.checkpoint_dir)
         predictor = predict.load()
         loaded.append((row, predictor, str(getattr(predictor, "checkpoint", None) or ""), predict))
     # Table I's order: the physics baselines, then image, text and joint models (stable within a group)
@@ -246,8 +245,8 @@ def run(args) -> int:
     print(f"\nwritten: {out / 'metrics.json'}, {out / 'metrics.csv'}, " + ", ".join(str(out / r.submission) for r in results))
     if not args.open_loop_only:
         # the requested models (the baselines added above a single one are open-loop rows only)
-        driven = [(row.label, p) for row, p, _, _ in loaded if args.model == "all" or row.model == args.model]
-        closed_loop_tables(driven, source, args.limit, out)
+        driven = [predict for row, _, _, predict in loaded if args.model == "all" or row.model == args.model]
+        closed_loop_tables(driven, request, split, args.limit, out)
     return 0
 
 

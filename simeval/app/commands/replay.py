@@ -13,8 +13,8 @@ import numpy as np
 from scenarios.nuscenes import default_split
 from simeval.app.replay import ReplaySpec
 from simeval.app.executors import executor_from_args
-from simeval.app.runs import (EPISODES_FILE, TRAINED_MODEL_OPTIONS, check_closed_loop_options, open_run, report_run,
-                              run_episodes, start_run, trained_model_options, trained_model_settings)
+from simeval.app.request import SETTINGS_KEYS, ModelRequest
+from simeval.app.runs import check_closed_loop_options, EPISODES_FILE, open_run, report_run, run_episodes, start_run
 from simeval.app.zoo import load_predictor, open_source
 from simeval.errors import UserError
 from simeval.gym.replay import POLICY_DT_S, replay_starts
@@ -36,16 +36,21 @@ def episode_tokens(source, episodes: int | None, seed: int) -> list[str]:
     return tokens
 
 
-def specs_for(args: argparse.Namespace, split: str, tokens: list[str]) -> list[ReplaySpec]:
+def requests_for(args: argparse.Namespace) -> list[ModelRequest]:
+    """The requests of the run's policies: the --model's from its options, the baselines' their defaults."""
+    model = ModelRequest.from_args(args)
+    return [model if p == args.model else model.baseline(p) for p in policies_for(args)]
+
+
+def specs_for(args: argparse.Namespace, requests: list[ModelRequest], split: str, tokens: list[str]) -> list[ReplaySpec]:
     """The model once per strategy, then each baseline once (argmax), episode by episode."""
     specs = []
     selects = list(dict.fromkeys(args.select))
-    for p in policies_for(args):
-        for select in (selects if p == args.model else ["argmax"]):
-            specs += [ReplaySpec(policy=p, token=t, agents=args.agents, dataroot=args.dataroot, version=args.version,
-                                 split=split, **(trained_model_options(args) if p == args.model else {}), seed=args.seed,
-                                 select=select, replan_hz=args.replan_hz, margin=args.margin, top_k=args.top_k,
-                                 horizon_s=args.horizon, video_dir=args.video)
+    for request in requests:
+        for select in (selects if request.model == args.model else ["argmax"]):
+            specs += [ReplaySpec(request, token=t, agents=args.agents, dataroot=args.dataroot, version=args.version,
+                                 split=split, seed=args.seed, select=select, replan_hz=args.replan_hz,
+                                 margin=args.margin, top_k=args.top_k, horizon_s=args.horizon, video_dir=args.video)
                       for t in tokens]
     return specs
 
@@ -62,19 +67,19 @@ def run(args: argparse.Namespace) -> int:
     tokens = episode_tokens(source, args.episodes, args.seed)
     if not tokens:
         raise UserError(f"split {split!r} has no eligible replay episode (a moving vehicle with a velocity and 6 s of future)")
+    requests = requests_for(args)
     settings = {"env": "nuscenes-replay", "dataroot": str(source.dataroot), "version": source.version, "split": split,
                 "agents": args.agents, "seed": args.seed, "episodes": len(tokens), "horizon_s": args.horizon,
-                "policies": policies_for(args), **trained_model_settings(args),
+                "policies": policies_for(args), **requests[0].to_settings(),
                 "select": list(dict.fromkeys(args.select)),
                 "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k}
     out = open_run(args, "replay-", settings, same=("dataroot", "version", "split", "agents", "seed", "horizon_s",
-                                                     *TRAINED_MODEL_OPTIONS, "replan_hz", "margin", "top_k"))
+                                                     *SETTINGS_KEYS, "replan_hz", "margin", "top_k"))
     # fail fast on a policy that cannot be loaded, before any episode runs
-    for name in policies_for(args):
-        load_predictor(name, dataroot=args.dataroot, version=args.version,
-                       **(trained_model_options(args) if name == args.model else {}))
+    for request in requests:
+        load_predictor(request)
     start_run(args, out, settings)
-    specs = specs_for(args, split, tokens)
+    specs = specs_for(args, requests, split, tokens)
     labels = list(dict.fromkeys(s.label for s in specs))
     start = time.perf_counter()
     with executor_from_args(args) as executor:

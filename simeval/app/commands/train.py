@@ -17,7 +17,8 @@ from predictors.models import decoder_of, trajectory_set_label
 from predictors.train import is_main_process
 from simeval.app.executors import executor_from_args
 from simeval.app.outputs import writable_folder
-from simeval.app.zoo import finetune_settings, train_model
+from simeval.app.request import ModelRequest
+from simeval.app.zoo import train_model
 from simeval.errors import UserError
 
 
@@ -32,12 +33,11 @@ def run(args: argparse.Namespace) -> int:
         writable_folder(Path(args.out), "--out")
     with executor_from_args(args) as executor:  # runs the frozen-feature extraction; training stays here
         folder = train_model(args.model, dataroot=args.dataroot, version=args.version, profile=args.profile,
-                             modes=args.modes, epsilon=args.epsilon, trajectory_set=args.trajectory_set,
-                             epochs=args.epochs, batch_size=args.batch_size, device=args.device, out=args.out,
+                             epsilon=args.epsilon, epochs=args.epochs, batch_size=args.batch_size, out=args.out,
                              resume=args.resume, seed=args.seed, image_model=args.image_encoder,
                              text_model=args.text_encoder, max_train=args.max_train, max_val=args.max_val,
-                             head=args.head, precision=args.precision, decoder=args.decoder,
-                             mtp_modes=args.mtp_modes, map_chunks=executor.map_or_raise, **finetune_settings(args))
+                             head=args.head, precision=args.precision, map_chunks=executor.map_or_raise,
+                             **ModelRequest.from_args(args).training_options())
     if not is_main_process():  # under accelerate launch the main process reports
         return 0
     cfg = json.loads((Path(folder) / "config.json").read_text())
@@ -71,8 +71,10 @@ def _dry_run(args: argparse.Namespace) -> int:
         modes = len(load_official(args.trajectory_set))
     else:  # the size of the set --modes / --epsilon name (default 64), without building it
         modes = EPSILON_TO_MODES[resolve_epsilon(args.modes, args.epsilon)]
+    request = ModelRequest.from_args(args)
     arch = architecture(args.model, modes, profile=args.profile, head=args.head, image_model=args.image_encoder,
-                        text_model=args.text_encoder, decoder=args.decoder or "covernet", **finetune_settings(args))
+                        text_model=args.text_encoder, decoder=args.decoder or "covernet", finetune=request.finetune,
+                        lora=request.lora)
     parts = ", ".join(f"{name} {n:,}" for name, n in arch["parts"].items())
     _print_table([("model", f"{arch['model']} ({arch['profile']} profile)"), ("head", arch["head"]),
                   ("decoder", arch["decoder"]),
