@@ -15,8 +15,40 @@ from __future__ import annotations
 
 from typing import Any, Sequence
 
-from simeval.app.episode import Episode, RunningEpisode
+from simeval.app.episode import Episode, RunningEpisode, check_registered
+from simeval.app.request import ModelRequest
+from simeval.closed_loop import row_label
 from simeval.predictor import Prediction
+
+
+class SpecBase:
+    """What every kind's spec (a frozen dataclass with `request` and `select` fields) shares: its policy's name,
+    the `select` its row records, its label in tables, and `run()`, its row alone (run_batched of one)."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.request, str):  # a predictor's name: its request with the spec's data, if it has any
+            data = {k: getattr(self, k) for k in ("dataroot", "version") if getattr(self, k, None) is not None}
+            object.__setattr__(self, "request", ModelRequest(self.request, **data))
+
+    @property
+    def policy(self) -> str:
+        """The policy's name in the row."""
+        return self.request.name
+
+    @property
+    def row_select(self) -> str | None:
+        """The `select` an episode row records."""
+        return self.select
+
+    @property
+    def label(self) -> str:
+        """The policy's name in tables: the predictor, with the strategy when it is not argmax (`joint[safe]`)."""
+        return row_label(self.policy, self.row_select)
+
+    def run(self) -> dict[str, Any]:
+        """The episode's JSON-ready row (header, EpisodeMetrics fields, or `error`): the same row alone or stepped
+        in a batch with others (`run_batched`, which this is with one spec)."""
+        return run_batched([self])[0]
 
 
 def _error(exc: BaseException) -> str:
@@ -27,8 +59,11 @@ def _error(exc: BaseException) -> str:
 def run_batched(specs: Sequence[Episode]) -> list[dict[str, Any]]:
     """Run the episodes of `specs` together; their JSON-ready rows, in spec order (each as `spec.run()` gives it).
 
-    An episode that raises, at set-up or at any step, is recorded with its `error` and the others go on.
+    An episode that raises, at set-up or at any step, is recorded with its `error` and the others go on; a spec
+    of no registered kind is a TypeError (simeval.app.episode.register).
     """
+    for spec in specs:
+        check_registered(spec)
     rows: list[dict[str, Any]] = [dict(spec.header) for spec in specs]
     running: dict[int, RunningEpisode] = {}  # spec index -> its episode under way
     try:

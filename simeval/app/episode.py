@@ -84,6 +84,13 @@ def register(env: str, spec: type) -> type:
     return spec
 
 
+def check_registered(spec: Any) -> None:
+    """TypeError unless `spec` is an `Episode` of a registered kind (what the runners take)."""
+    if type(spec) not in _KINDS.values() or not isinstance(spec, Episode):
+        raise TypeError(f"{type(spec).__name__} is not a registered episode kind (simeval.app.episode.register); "
+                        f"registered: {', '.join(f'{k} ({c.__name__})' for k, c in sorted(_KINDS.items()))}")
+
+
 def kinds() -> list[str]:
     """The registered environments' names."""
     return sorted(_KINDS)

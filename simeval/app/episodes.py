@@ -13,12 +13,12 @@ from typing import Any
 import numpy as np
 
 from scenarios.highway import SceneTracker, ego_to_idm, make_env, vehicle_pose, yaw_rate_radps
-from simeval.app.batched import run_batched
+from simeval.app.batched import SpecBase, run_batched
 from simeval.app.episode import PolicyDrive, finished_row, register
 from simeval.app.policy import EgoState, PredictorPolicy
-from simeval.app.request import ModelRequest, PredictorRequest
+from simeval.app.request import PredictorRequest
 from simeval.app.zoo import load_predictor
-from simeval.closed_loop import EpisodeMetrics, row_label
+from simeval.closed_loop import EpisodeMetrics
 from simeval.policy import Policy
 from simeval.predictor import Prediction
 from simeval.scene import Scene
@@ -27,7 +27,7 @@ HIGHWAY_IDM = "idm"  # the policy name of highway-env's own driver
 
 
 @dataclass(frozen=True)
-class EpisodeSpec:
+class EpisodeSpec(SpecBase):
     """One highway-env episode to run.
 
     request: what drives: the predictor's `simeval.app.request.ModelRequest` (a name is taken as one; "idm":
@@ -49,15 +49,6 @@ class EpisodeSpec:
     margin: float = 0.1
     top_k: int = 5
 
-    def __post_init__(self) -> None:
-        if isinstance(self.request, str):
-            object.__setattr__(self, "request", ModelRequest(self.request))
-
-    @property
-    def policy(self) -> str:
-        """The policy's name in the row."""
-        return self.request.name
-
     @property
     def row_select(self) -> str | None:
         """The `select` an episode row records: None for idm, which drives without the predictor."""
@@ -69,17 +60,9 @@ class EpisodeSpec:
         return {"policy": self.policy, "env": self.env, "action": self.action, "seed": self.seed,
                 "select": self.row_select}
 
-    def run(self) -> dict[str, Any]:
-        return run_highway_episode(self)
-
     def start(self, row: dict[str, Any]) -> HighwayEpisode:
         """The episode set up and reset, ready to step (simeval.app.batched); `row` gains nothing here."""
         return HighwayEpisode(self)
-
-    @property
-    def label(self) -> str:
-        """The policy's name in tables: the predictor, with the strategy when it is not argmax (`joint[safe]`)."""
-        return row_label(self.policy, self.row_select)
 
 
 register("highway", EpisodeSpec)

@@ -10,13 +10,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from simeval.app.batched import run_batched
+from simeval.app.batched import SpecBase
 from simeval.app.episode import PolicyDrive, finished_row, register
 from simeval.app.policy import PredictorPolicy
-from simeval.app.request import ModelRequest, PredictorRequest
+from simeval.app.request import PredictorRequest
 from simeval.app.runs import EpisodeBar, run_specs
 from simeval.app.zoo import load_predictor, open_source
-from simeval.closed_loop import EpisodeMetrics, row_label, summarize
+from simeval.closed_loop import EpisodeMetrics, summarize
 from simeval.gym.replay import EPISODE_S, NuScenesReplay, replay_starts
 from simeval.policy import Policy
 from simeval.predictor import Prediction
@@ -26,7 +26,7 @@ REPLAY_ENV = "nuscenes-replay"  # the `env` of replay rows
 
 
 @dataclass(frozen=True)
-class ReplaySpec:
+class ReplaySpec(SpecBase):
     """One nuScenes-replay episode to run.
 
     request: what drives: the predictor's `simeval.app.request.ModelRequest` ("log", "lane-idm", "joint", ... or an
@@ -51,34 +51,11 @@ class ReplaySpec:
     horizon_s: float = EPISODE_S
     video_dir: str | None = None
 
-    def __post_init__(self) -> None:
-        if isinstance(self.request, str):
-            object.__setattr__(self, "request", ModelRequest(self.request, dataroot=self.dataroot, version=self.version))
-
-    @property
-    def policy(self) -> str:
-        """The policy's name in the row."""
-        return self.request.name
-
     @property
     def header(self) -> dict[str, Any]:
         """The fields of the episode's row that tell it apart from every other row."""
         return {"policy": self.policy, "env": REPLAY_ENV, "action": "continuous", "seed": self.seed,
                 "select": self.select, "agents": self.agents, "token": self.token}
-
-    @property
-    def row_select(self) -> str:
-        """The `select` an episode row records (every replay policy drives through the predictor's modes)."""
-        return self.select
-
-    @property
-    def label(self) -> str:
-        return row_label(self.policy, self.select)
-
-    def run(self) -> dict[str, Any]:
-        """Run the episode; a JSON-ready row (header, scene name, EpisodeMetrics fields, or `error`); the same
-        row alone or stepped in a batch with others (`simeval.app.batched.run_batched`, which this is with one)."""
-        return run_batched([self])[0]
 
     def start(self, row: dict[str, Any]) -> ReplayEpisode:
         """The episode set up and reset, ready to step (simeval.app.batched); `row` gains the scene's name."""

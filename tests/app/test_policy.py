@@ -46,21 +46,27 @@ def _alone(env_name: str, seed: int):
 
 
 class _Recorder:
-    """Wraps a policy; records the ego's lateral offset [m] and heading error [rad] to its lane before each step."""
+    """Wraps a policy (a simeval.policy.Policy itself); records the ego's lateral offset [m] and heading error [rad]
+    to its lane before each step."""
 
     def __init__(self, policy, env):
         self.policy, self.env, self.offsets, self.heading_errors, self.lanes = policy, env, [], [], []
+        self.name, self.predictor = policy.name, policy.predictor
+
+    @property
+    def replans_next(self):
+        return self.policy.replans_next
 
     def reset(self):
         self.policy.reset()
 
-    def act(self, scene):
+    def act(self, scene, prediction=None):
         v = self.env.unwrapped.vehicle
         s, lat = v.lane.local_coordinates(v.position)
         self.offsets.append(float(lat))
         self.heading_errors.append(float(math.remainder(v.heading - v.lane.heading_at(s), 2 * math.pi)))
         self.lanes.append(v.lane_index)
-        return self.policy.act(scene)
+        return self.policy.act(scene, prediction)
 
 
 def test_straight_trajectory_needs_no_steering_nor_throttle():

@@ -14,7 +14,7 @@ from simeval.app.replay import ReplaySpec, replay_table, run_replay_episode
 from simeval.app.request import ModelRequest
 from simeval.gym.replay import (DATA_COLLECTION_CAR, MOVING_M, TARGETS_PER_START, NuScenesReplay, data_collection_car_pose,
                                 replay_starts)
-from simeval.predictor import Prediction, make
+from simeval.predictor import Prediction
 
 VERSION = "v1.0-trainval"
 
