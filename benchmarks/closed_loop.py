@@ -89,9 +89,10 @@ def episodes_per_minute(env_name: str, episodes: int, workers: int, policy: str,
                         checkpoint: str | None = None, max_steps: int | None = None) -> float:
     from simeval.app.episodes import EpisodeSpec
     from simeval.app.executors import ProcessExecutor
+    from simeval.app.request import ModelRequest
     from simeval.app.runs import run_episodes
 
-    specs = [EpisodeSpec(policy, env=env_name, seed=s, checkpoint=checkpoint, max_steps=max_steps)
+    specs = [EpisodeSpec(ModelRequest(policy, checkpoint=checkpoint), env=env_name, seed=s, max_steps=max_steps)
              for s in range(episodes)]
     if workers == 1 and policy != "idm":
         from simeval.app.zoo import load_predictor

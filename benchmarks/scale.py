@@ -70,12 +70,14 @@ def episodes_per_minute(policy: str, checkpoint: str | None, episodes: int, max_
                         workers: int) -> float:
     from simeval.app.episodes import EpisodeSpec
     from simeval.app.executors import make_executor
+    from simeval.app.request import ModelRequest
     from simeval.app.runs import run_episodes
 
-    specs = [EpisodeSpec(policy, seed=s, checkpoint=checkpoint, max_steps=max_steps) for s in range(episodes)]
+    request = ModelRequest(policy, checkpoint=checkpoint)
+    specs = [EpisodeSpec(request, seed=s, max_steps=max_steps) for s in range(episodes)]
     with tempfile.TemporaryDirectory() as tmp, make_executor(backend, workers) as executor:
         if backend == "ray":  # actors start and load the predictor once per command: not per map
-            warm = [EpisodeSpec(policy, seed=episodes + s, checkpoint=checkpoint, max_steps=2) for s in range(workers)]
+            warm = [EpisodeSpec(request, seed=episodes + s, max_steps=2) for s in range(workers)]
             run_episodes(warm, Path(tmp) / "warm.jsonl", executor, progress=False)
         t0 = time.perf_counter()
         rows = run_episodes(specs, Path(tmp) / "episodes.jsonl", executor, progress=False)
@@ -90,8 +92,9 @@ def open_loop_samples_per_s(checkpoint: str, scenes: list, batch_size: int, back
     from simeval.app.commands.nuscenes import BatchPrediction
     from simeval.app.table_i import Row
     from simeval.app.executors import make_executor
+    from simeval.app.request import ModelRequest
 
-    predict = BatchPrediction(Row(MODEL, MODEL), "default", None, None, None, None, "cpu", batch_size, None, checkpoint)
+    predict = BatchPrediction(Row(MODEL, MODEL), ModelRequest(MODEL, checkpoint=checkpoint, device="cpu", batch_size=batch_size))
     batches = [scenes[s:s + batch_size] for s in range(0, len(scenes), batch_size)]
     with make_executor(backend, workers) as executor:
         if backend == "ray":  # as for episodes: warm actors

@@ -61,11 +61,11 @@ class ModelRequest:
         return cls(**options, lora=_lora_of(args))
 
     @classmethod
-    def of(cls, model: str | ModelRequest, **options: Any) -> ModelRequest:
-        """`model` as a request (a name with `options`; a request with `options` replaced)."""
-        if isinstance(model, ModelRequest):
-            return replace(model, **options) if options else model
-        return cls(model, **options)
+    def of(cls, base: str | ModelRequest, /, **options: Any) -> ModelRequest:
+        """`base` as a request: a name with `options` as its fields, or a request with `options` replaced."""
+        if isinstance(base, ModelRequest):
+            return replace(base, **options) if options else base
+        return cls(base, **options)
 
     @property
     def name(self) -> str:
@@ -81,11 +81,6 @@ class ModelRequest:
         own default checkpoint (none of this request's checkpoint, set, decoder or fine-tuning options)."""
         return ModelRequest(model, device=self.device, batch_size=self.batch_size, dataroot=self.dataroot,
                             version=self.version)
-
-    def trained_variant(self) -> dict[str, Any]:
-        """The decoder / fine-tuning options given (None left out): what a trained checkpoint must match."""
-        return {k: v for k, v in (("decoder", self.decoder), ("mtp_modes", self.mtp_modes),
-                                  ("finetune", self.finetune), ("lora", self.lora)) if v is not None}
 
     def training_options(self) -> dict[str, Any]:
         """The keyword arguments of `predictors.train.train` this request sets (the rest are the profile's)."""

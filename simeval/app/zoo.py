@@ -60,8 +60,8 @@ def ensure_trained(model: str | ModelRequest, dataroot: str | None = None, versi
     `cache_dir()/checkpoints`, keyed by model, profile settings, trajectory-set hash (or mtp<M>), fine-tuning and
     data. The other keywords are `predictors.train.train`'s (device None: cpu, or the launcher's under accelerate).
     """
-    req = ModelRequest.of(model, **request, **{k: v for k, v in (("dataroot", dataroot), ("version", version))
-                                                 if v is not None})
+    given = {k: v for k, v in (("dataroot", dataroot), ("version", version)) if v is not None}
+    req = model if isinstance(model, ModelRequest) and not (given or request) else ModelRequest.of(model, **given, **request)
     if req.model not in TRAINABLE:
         raise UserError(f"{req.model!r} is not a trained model; trained models: {', '.join(TRAINABLE)}")
     check_finetune(req.model, req.finetune, req.lora)
@@ -127,16 +127,18 @@ def load_predictor(request: str | PredictorRequest, checkpoint: str | None = Non
     """
     if not isinstance(request, (str, ModelRequest)):
         return request.load()
-    req = ModelRequest.of(request, **({"checkpoint": checkpoint} if checkpoint is not None else {}), **fields)
+    given = {"checkpoint": checkpoint, **fields} if checkpoint is not None else fields
+    req = request if isinstance(request, ModelRequest) and not given else ModelRequest.of(request, **given)
     if req not in _LOADED:
         _LOADED[req] = _load(req, _trained_variant(req.model, req))
     return _LOADED[req]
 
 
 def _trained_variant(model: str, request: ModelRequest) -> dict[str, Any]:
-    """The request's decoder / fine-tuning options (None left out); UserError when `model` is not a trained one,
-    which has none of them."""
-    variant = request.trained_variant()
+    """The request's decoder / fine-tuning options given (None left out): what a trained checkpoint must match;
+    UserError when `model` is not a trained one, which has none of them."""
+    variant = {k: v for k, v in (("decoder", request.decoder), ("mtp_modes", request.mtp_modes),
+                                 ("finetune", request.finetune), ("lora", request.lora)) if v is not None}
     if variant and model not in TRAINABLE and not Path(model).expanduser().is_dir():
         option = "--decoder" if "decoder" in variant or "mtp_modes" in variant else "--finetune"
         raise UserError(f"{option}: predictor {model!r} is not trained and has no "
