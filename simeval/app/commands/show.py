@@ -11,7 +11,7 @@ from scenarios.nuscenes import default_split
 from simeval.app.commands.nuscenes import say
 from simeval.app.outputs import writable_folder
 from simeval.app.request import ModelRequest
-from simeval.app.zoo import open_source
+from simeval.app.zoo import load_predictor, open_source
 from simeval.errors import UserError
 from simeval.storage import replacing
 from predictors.models import prompt_function
@@ -111,7 +111,7 @@ def run(args) -> int:
     source = open_source(args.dataroot, args.version, split)
     token = pick_token(list(source.tokens), args.index, args.token)
     scene = source.scene(token)
-    predictor = ModelRequest.from_args(args).load()
+    predictor = load_predictor(ModelRequest.from_args(args))
     prediction = predictor.predict([scene])[0]
     prompt_type = getattr(predictor, "prompt", None)  # the prompt a text model reads; the figure's for the others
     prompt = prompt_function(prompt_type)(scene) if prompt_type else bezier_prompt(scene)
