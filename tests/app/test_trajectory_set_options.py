@@ -135,16 +135,16 @@ def test_the_set_reaches_the_closed_loop_episodes(official_home, small_dataroot)
     _, eps8, other, checkpoint = official_home
     common = ["--model", "text", "--checkpoint", str(checkpoint), "--trajectory-set", str(eps8), "--episodes", "1"]
     specs = highway.specs_for(build_parser().parse_args(["highway", *common]))
-    assert [(s.policy, s.trajectory_set) for s in specs] == [("text", str(eps8)), ("idm", None), ("cv", None)]
-    assert specs[0].checkpoint == str(checkpoint)
+    assert [(s.policy, s.request.trajectory_set) for s in specs] == [("text", str(eps8)), ("idm", None), ("cv", None)]
+    assert specs[0].request.checkpoint == str(checkpoint)
     args = build_parser().parse_args(["replay", *common, "--dataroot", str(small_dataroot), "--version", VERSION])
     tokens = replay.episode_tokens(zoo.open_source(str(small_dataroot), VERSION, "val"), 1, 0)
     replay_specs = replay.specs_for(args, "val", tokens)
-    assert [(s.policy, s.trajectory_set) for s in replay_specs] == [
+    assert [(s.policy, s.request.trajectory_set) for s in replay_specs] == [
         ("text", str(eps8)), ("log", None), ("lane-idm", None), ("cv", None)]
     for spec in (replace(specs[0], max_steps=10), replace(replay_specs[0], horizon_s=1.0)):
         assert spec.run()["error"] is None  # the episode loads the checkpoint for its own set
-        wrong = replace(spec, trajectory_set=str(other)).run()["error"]  # and checks the set it is given
+        wrong = replace(spec, request=replace(spec.request, trajectory_set=str(other))).run()["error"]  # and checks the set it is given
         assert "not the requested official other.pkl" in wrong, wrong
 
 

@@ -35,10 +35,11 @@ def requests_for(args: argparse.Namespace) -> list[ModelRequest]:
     return [model if p == args.model else model.baseline(p) for p in policies_for(args.model, args.baselines)]
 
 
-def specs_for(args: argparse.Namespace, requests: list[ModelRequest]) -> list[EpisodeSpec]:
-    """The episodes of a run: the model once per strategy, then each baseline once (argmax), seed by seed."""
+def specs_for(args: argparse.Namespace, requests: list[ModelRequest] | None = None) -> list[EpisodeSpec]:
+    """The episodes of a run: the model once per strategy, then each baseline once (argmax), seed by seed;
+    requests: the policies' (default `requests_for(args)`)."""
     specs = []
-    for request in requests:
+    for request in requests or requests_for(args):
         p = request.model
         for select in (selects_of(args) if p == args.model and p != HIGHWAY_IDM else ["argmax"]):
             specs += [EpisodeSpec(request, env=args.env, seed=args.seed + i, action=args.action, video_dir=args.video,

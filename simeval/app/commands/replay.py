@@ -42,11 +42,13 @@ def requests_for(args: argparse.Namespace) -> list[ModelRequest]:
     return [model if p == args.model else model.baseline(p) for p in policies_for(args)]
 
 
-def specs_for(args: argparse.Namespace, requests: list[ModelRequest], split: str, tokens: list[str]) -> list[ReplaySpec]:
-    """The model once per strategy, then each baseline once (argmax), episode by episode."""
+def specs_for(args: argparse.Namespace, split: str, tokens: list[str],
+              requests: list[ModelRequest] | None = None) -> list[ReplaySpec]:
+    """The model once per strategy, then each baseline once (argmax), episode by episode; requests: the policies'
+    (default `requests_for(args)`)."""
     specs = []
     selects = list(dict.fromkeys(args.select))
-    for request in requests:
+    for request in requests or requests_for(args):
         for select in (selects if request.model == args.model else ["argmax"]):
             specs += [ReplaySpec(request, token=t, agents=args.agents, dataroot=args.dataroot, version=args.version,
                                  split=split, seed=args.seed, select=select, replan_hz=args.replan_hz,
@@ -79,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     for request in requests:
         load_predictor(request)
     start_run(args, out, settings)
-    specs = specs_for(args, requests, split, tokens)
+    specs = specs_for(args, split, tokens, requests)
     labels = list(dict.fromkeys(s.label for s in specs))
     start = time.perf_counter()
     with executor_from_args(args) as executor:
