@@ -1,4 +1,4 @@
-"""Speed of simeval.metrics (vectorized over the split) against the devkit's per-sample metric loop.
+"""Speed of simeval.metric.open_loop (vectorized over the split) against the devkit's per-sample metric loop.
 
 Run: /work/venv/bin/python benchmarks/metrics.py [N]   (N samples, default 9041 = the real nuScenes val split)
 Prints both times and the largest difference between the two results.
@@ -15,7 +15,7 @@ import nuscenes.eval.prediction as devkit_prediction
 from nuscenes.eval.prediction.data_classes import Prediction as DevkitPrediction
 from nuscenes.eval.prediction.metrics import deserialize_metric
 
-from simeval.metrics import compute_open_loop, stack_predictions, stack_top_modes
+from simeval.metric.open_loop import compute_open_loop, stack_predictions, stack_top_modes
 
 
 def main(n: int = 9041, modes: int = 25) -> None:

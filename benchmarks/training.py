@@ -28,7 +28,7 @@ def _metrics(folder: Path, dataroot, version) -> dict[str, float]:
     from predictors import train as T
     from predictors.models import load_checkpoint
     from simeval.app.zoo import open_source
-    from simeval.metrics import evaluate
+    from simeval.metric.open_loop import evaluate
 
     p = load_checkpoint(folder)
     cfg = p.config

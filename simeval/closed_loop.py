@@ -1,44 +1,48 @@
 """Closed-loop metrics: per-episode metrics from the states an episode passes through, and their summaries.
 
-An episode is scored from one `simeval.nuplan.TraceFrame` per step (the reset state first): a simulator gives
+An episode is scored from one `simeval.metric.TraceFrame` per step (the reset state first): a simulator gives
 them directly (`scenarios.highway.SceneTracker.frame`, cheap at every 0.1 s step) or `MetricsAccumulator` makes
-them from Scenes (`simeval.nuplan.scene_frame`). Metrics follow nuPlan's names where they match:
-- `score` and nuPlan's metrics (`no_ego_at_fault_collisions`, `time_to_collision_within_bound`, ...): nuPlan's
-  closed-loop score of the episode, `simeval.nuplan.score_episode`.
+them from Scenes (`simeval.metric.scene_frame`). Metrics follow nuPlan's names where they match:
+- `score` and every metric of the registry (`simeval.metric`: nuPlan's `no_ego_at_fault_collisions`,
+  `time_to_collision_within_bound`, ..., installed plugins, and the run's `--metric` import paths): each a field
+  of the row under its name; `score` is the one they compose by their roles (`simeval.metric.score_episode`).
 - `collision`: the simulator reported one (the time of the first: `time_to_first_collision_s`).
   `at_fault_collision`: one of the ego's collisions is at fault by nuPlan's classification
-  (`simeval.nuplan.ego_collisions`: the first box overlap per track; at fault when ACTIVE_FRONT, STOPPED_TRACK,
+  (`simeval.metric.no_at_fault_collisions.ego_collisions`: the first box overlap per track; at fault when ACTIVE_FRONT, STOPPED_TRACK,
   or ACTIVE_LATERAL while not within one lane; never when the ego is stopped or hit from behind, ACTIVE_REAR).
   None without a collision, and when the simulator reported one that no frame's boxes show (undecided).
 - `drivable_area_compliance`: every corner of the ego box stayed within 0.3 m of the drivable area
-  (nuPlan's max_violation_threshold), at every step.
+  (nuPlan's max_violation_threshold), at every step: the row field of nuPlan's metric of that name is this
+  episode flag (kept from before the registry; the score uses nuPlan's own rule).
 - `progress_m` (nuPlan `ego_progress_along_expert_route`, without an expert): distance driven along the
   current lane's direction [m] (the ego's heading where it has no current lane).
-- `min_ttc_s`: the smallest of nuPlan's per-frame time to collision (`simeval.nuplan.time_to_collision_per_frame`:
+- `min_ttc_s`: the smallest of nuPlan's per-frame time to collision (`simeval.metric.time_to_collision.time_to_collision_per_frame`:
   constant-velocity boxes, tracks ahead or, off a single lane, beside; 0 at an at-fault collision); None when no
   frame has one within its 2.9 s horizon.
 - `mean_speed_mps`, `length_s`, `steps`, `distance_m`; `ood_speed_share`, the share of steps outside the
   predictor's training speeds.
 - replay only: `distance_to_log_m`, the mean distance from the ego to where the logged ego was at the same
   time [m] (a distance to the path alone would not see an ego that lags behind or stands still).
-Summary: the collision rate with its 95 % Wilson interval, the means of the rest.
+Summary: the collision rate with its 95 % Wilson interval, the means of the rest (every metric's where it is not
+None), and the share of episodes where each multiplier cut the score (`<name>_failed`).
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from simeval.nuplan import (DRIVABLE_AREA_MAX_VIOLATION_M, METRIC_WEIGHTS, MULTIPLIER_METRICS, TraceFrame,
-                            scene_corner_drivable_distances_m, scene_frame, score_episode, trace_from_frames)
+from simeval.errors import UserError
+from simeval.metric import Metric, Multiplier, TraceFrame, metrics_for, role_of, scene_frame, score_episode, trace_from_frames
+from simeval.metric.frames import scene_corner_drivable_distances_m
+from simeval.metric.no_at_fault_collisions import ego_collisions
+from simeval.metric.time_to_collision import time_to_collision_per_frame
+from simeval.metric.trace import DRIVABLE_AREA_MAX_VIOLATION_M
 from simeval.report import format_table
 from simeval.scene import Scene
 
-# nuPlan's metrics as EpisodeMetrics fields (drivable_area_compliance is simeval's own field of the same rule)
-NUPLAN_FIELDS = tuple(m for m in MULTIPLIER_METRICS + tuple(METRIC_WEIGHTS) if m != "drivable_area_compliance")
-NUPLAN_MULTIPLIER_FIELDS = tuple(m for m in MULTIPLIER_METRICS if m != "drivable_area_compliance")
 OFFROAD_TOLERANCE_M = DRIVABLE_AREA_MAX_VIOLATION_M  # [m] nuPlan drivable_area_compliance max_violation_threshold
 
 
@@ -65,10 +69,10 @@ class EpisodeMetrics:
     length_s:                  [s] simulated duration; steps: policy steps.
     distance_to_log_m:         [m] mean distance to the logged ego at the same time (nuScenes replay; None elsewhere).
     distance_m:                [m] path length driven by the ego (for rates per 1000 km).
-    score:                     nuPlan's closed-loop score of the episode in [0, 1] (simeval.nuplan; None without steps).
-    no_ego_at_fault_collisions, driving_direction_compliance, ego_is_making_progress: nuPlan's multipliers;
-    ego_progress_along_expert_route, time_to_collision_within_bound, speed_limit_compliance, ego_is_comfortable:
-                               its weighted metrics (None where undefined: progress without an expert).
+    score:                     nuPlan's closed-loop score of the episode in [0, 1] (simeval.metric; None without steps).
+    metrics:                   every metric's value by name (`simeval.metric`: nuPlan's multipliers and weighted
+                               metrics, plugins', --metric's; None where undefined: progress without an expert, all
+                               of them without a step); in the row each is a field of its own (`row`).
     ood_speed_share:           share of steps whose speed lies outside the predictor's training speeds (1st-99th
                                percentile, from its checkpoint; None when unknown).
     """
@@ -85,23 +89,52 @@ class EpisodeMetrics:
     distance_to_log_m: float | None = None
     distance_m: float = 0.0
     score: float | None = None
-    no_ego_at_fault_collisions: float | None = None
-    driving_direction_compliance: float | None = None
-    ego_is_making_progress: float | None = None
-    ego_progress_along_expert_route: float | None = None
-    time_to_collision_within_bound: float | None = None
-    speed_limit_compliance: float | None = None
-    ego_is_comfortable: float | None = None
+    metrics: dict[str, float | None] = field(default_factory=dict)
     ood_speed_share: float | None = None
+
+    def row(self) -> dict[str, Any]:
+        """The JSON-ready fields of the episode's row: the episode's own, each metric's in the place of `metrics`
+        (one whose name is a field of its own, drivable_area_compliance, is that field)."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            if f.name == "metrics":
+                out.update((k, v) for k, v in self.metrics.items() if k not in EPISODE_FIELDS)
+            else:
+                out[f.name] = getattr(self, f.name)
+        return out
+
+
+EPISODE_FIELDS = frozenset(f.name for f in fields(EpisodeMetrics)) - {"metrics"}
+# the names a metric of the registry keeps for itself: nuPlan's drivable_area_compliance is the episode's own field
+SHARED_FIELDS = frozenset({"drivable_area_compliance"})
+# what else a row or a summary holds (simeval.app's episode headers, `summarize`'s own statistics)
+RESERVED_NAMES = EPISODE_FIELDS | {
+    "policy", "env", "action", "seed", "select", "agents", "token", "scene", "error", "override_share",
+    "episodes", "errors", "collision_rate", "collision_ci95", "at_fault_rate", "undecided_faults", "score_ci95",
+    "distance_km", "collisions_per_1000km", "at_fault_collisions_per_1000km"}
+
+
+def episode_metrics(paths: Sequence[str] = ()) -> tuple[Metric, ...]:
+    """The metrics of an episode: the registry's and the import paths' (`--metric`; `simeval.metric.metrics_for`);
+    UserError when one's name is a field the row or the summary already has."""
+    metrics = metrics_for(paths)
+    for m in metrics:
+        if m.name in RESERVED_NAMES - SHARED_FIELDS or m.name.endswith("_failed"):
+            raise UserError(f"metric {m.name!r}: the name is taken by a field of the closed-loop rows or summaries; "
+                            "give the metric another name")
+    return metrics
 
 
 class MetricsAccumulator:
-    """Collects one episode's metrics from the state after each step: a `simeval.nuplan.TraceFrame`, or a Scene
-    (turned into its frame by `simeval.nuplan.scene_frame`: frames are the one input of the metrics)."""
+    """Collects one episode's metrics from the state after each step: a `simeval.metric.TraceFrame`, or a Scene
+    (turned into its frame by `simeval.metric.scene_frame`: frames are the one input of the metrics).
+    metrics: import paths `pkg.mod:factory` of metrics beyond the registry's (`--metric`)."""
 
-    def __init__(self, dt_s: float, speed_range_mps: tuple[float, float] | None = None) -> None:
+    def __init__(self, dt_s: float, speed_range_mps: tuple[float, float] | None = None,
+                 metrics: Sequence[str] = ()) -> None:
         self.dt_s = dt_s
         self.speed_range_mps = speed_range_mps  # the predictor's training speeds (ood_speed_share), None: unknown
+        self.metric_paths = tuple(metrics)  # --metric import paths, resolved here (in the worker) by episode_metrics
         self.steps = 0
         self.collision = False
         self.first_collision_s: float | None = None
@@ -110,7 +143,7 @@ class MetricsAccumulator:
         self.speeds: list[float] = []
         self.log_distances: list[float] = []
         self.distance_m = 0.0
-        self.frames: list[TraceFrame] = []  # every frame, for nuPlan's metrics (simeval.nuplan)
+        self.frames: list[TraceFrame] = []  # every frame, for the metrics (simeval.metric)
 
     def _add(self, state: Scene | TraceFrame) -> TraceFrame:
         frame = state if isinstance(state, TraceFrame) else scene_frame(state)
@@ -140,21 +173,23 @@ class MetricsAccumulator:
             self.first_collision_s = round(self.steps * self.dt_s, 6)
 
     def result(self, expert_xy_m=None, speed_limit_mps=None) -> EpisodeMetrics:
-        """The episode's metrics; nuPlan's score from the frames seen (expert_xy_m: (M, 2) [m] world path of the
-        expert for the progress metrics, None drops them; speed_limit_mps: (T,) per-frame limits or None)."""
-        cls = None
+        """The episode's metrics; every metric and the score from the frames seen (expert_xy_m: (M, 2) [m] world
+        path of the expert for the progress metrics, None drops them; speed_limit_mps: (T,) per-frame limits or None)."""
+        metrics = episode_metrics(self.metric_paths)
+        values: dict[str, float | None] = {m.name: None for m in metrics}
+        score, collisions, min_ttc = None, (), math.inf
         if len(self.frames) >= 2:
-            cls = score_episode(trace_from_frames(self.frames, self.dt_s), expert_xy_m, speed_limit_mps)
-        nuplan = {m.name: (None if m.score is None else round(float(m.score), 6)) for m in (cls.metrics if cls else ())
-                  if m is not None and m.name in NUPLAN_FIELDS}
-        collisions = cls.metric("no_ego_at_fault_collisions").collisions if cls else ()
-        min_ttc = cls.metric("time_to_collision_within_bound").value if cls else math.inf
+            trace = trace_from_frames(self.frames, self.dt_s, expert_xy_m, speed_limit_mps)
+            cls = score_episode(trace, metrics)
+            values, score = cls.values, round(float(cls.score), 6)
+            collisions, min_ttc = ego_collisions(trace), float(time_to_collision_per_frame(trace).min())
         ood = None
         if self.speed_range_mps is not None and self.speeds:
             lo, hi = self.speed_range_mps
             ood = round(float(np.mean([not (lo <= v <= hi) for v in self.speeds])), 6)
-        return EpisodeMetrics(**nuplan, score=None if cls is None else round(float(cls.score), 6), ood_speed_share=ood,
-                              distance_m=round(self.distance_m, 6),
+        return EpisodeMetrics(
+            metrics={k: None if v is None else round(float(v), 6) for k, v in values.items()}, score=score,
+            ood_speed_share=ood, distance_m=round(self.distance_m, 6),
             collision=self.collision,
             at_fault_collision=any(c.at_fault for c in collisions) if self.collision and collisions else None,
             drivable_area_compliance=not self.offroad, progress_m=round(self.progress_m, 6),
@@ -181,16 +216,18 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
 
 
 SUMMARY_MEANS = ("ood_speed_share", "drivable_area_compliance", "progress_m", "mean_speed_mps", "min_ttc_s",
-                 "time_to_first_collision_s", "length_s", "distance_to_log_m") + tuple(METRIC_WEIGHTS)
+                 "time_to_first_collision_s", "length_s", "distance_to_log_m")  # the episode fields averaged
 
 
-def summarize(rows: Iterable[dict]) -> dict[str, Any]:
+def summarize(rows: Iterable[dict], metrics: Sequence[str] = ()) -> dict[str, Any]:
     """Summary of episode rows (dicts with EpisodeMetrics fields; rows with an `error` are counted apart).
 
     collision_rate with collision_ci95 (Wilson); at_fault_rate = episodes with an at-fault collision /
     episodes (undecided_faults counts the collisions whose fault could not be decided); the mean of each
-    other metric over the episodes where it is defined.
+    other field and of every metric (the registry's and the `metrics` import paths', `episode_metrics`) over the
+    episodes where it is defined; `<name>_failed`, the share of episodes where a multiplier was below 1.
     """
+    metric_list = episode_metrics(metrics)
     rows = list(rows)
     ok = [r for r in rows if not r.get("error")]
     n = len(ok)
@@ -203,7 +240,7 @@ def summarize(rows: Iterable[dict]) -> dict[str, Any]:
         "at_fault_rate": sum(decided) / n if n else float("nan"),
         "undecided_faults": hits - len(decided),
     }
-    for key in SUMMARY_MEANS:
+    for key in SUMMARY_MEANS + tuple(m.name for m in metric_list if m.name not in SHARED_FIELDS):
         vals = [float(r[key]) for r in ok if r.get(key) is not None]
         out[key] = float(np.mean(vals)) if vals else float("nan")
     scores = [float(r["score"]) for r in ok if r.get("score") is not None]
@@ -214,7 +251,7 @@ def summarize(rows: Iterable[dict]) -> dict[str, Any]:
     out["distance_km"] = km
     out["collisions_per_1000km"] = 1000.0 * hits / km if km > 0 else float("nan")
     out["at_fault_collisions_per_1000km"] = 1000.0 * at_fault / km if km > 0 else float("nan")
-    for key in NUPLAN_MULTIPLIER_FIELDS:  # the share of episodes where a multiplier cut the score
+    for key in (m.name for m in metric_list if isinstance(role_of(m), Multiplier) and m.name not in SHARED_FIELDS):
         vals = [float(r[key]) for r in ok if r.get(key) is not None]
         out[f"{key}_failed"] = float(np.mean([v < 1.0 for v in vals])) if vals else float("nan")
     return out
@@ -267,7 +304,8 @@ def row_label(policy: str, select: str | None) -> str:
     return policy if select in (None, "argmax") else f"{policy}[{select}]"
 
 
-def summarize_by_label(rows: Iterable[dict[str, Any]], labels: Sequence[str]) -> dict[str, dict[str, Any]]:
+def summarize_by_label(rows: Iterable[dict[str, Any]], labels: Sequence[str], metrics: Sequence[str] = ()
+                       ) -> dict[str, dict[str, Any]]:
     """summarize() per table row label (`row_label`), in `labels` order, rows sorted by seed (and replay token) so
     the result does not depend on file order; `safe` rows add `override_share`, the mean share of replanning steps where it did
     not take the arg-max mode."""
@@ -276,7 +314,7 @@ def summarize_by_label(rows: Iterable[dict[str, Any]], labels: Sequence[str]) ->
     for label in labels:
         mine = sorted((r for r in rows if row_label(r["policy"], r.get("select")) == label),
                       key=lambda r: (r["seed"], r.get("token") or ""))
-        out[label] = summarize(mine)
+        out[label] = summarize(mine, metrics)
         shares = [r["override_share"] for r in mine if not r.get("error") and r.get("override_share") is not None]
         if any("override_share" in r for r in mine):
             out[label]["override_share"] = sum(shares) / len(shares) if shares else float("nan")

@@ -10,7 +10,6 @@ A factory is called with keyword arguments it may ignore: `make` passes only tho
 """
 from __future__ import annotations
 
-import importlib
 import inspect
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -20,6 +19,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from simeval.errors import UserError
+from simeval.plugins import is_import_path, load_object
 from simeval.scene import FUTURE_STEPS, Scene
 
 ENTRY_POINT_GROUP = "simeval.predictors"
@@ -127,12 +127,6 @@ def names() -> list[str]:
     return list(_REGISTRY)
 
 
-def is_import_path(spec: str) -> bool:
-    """True for `package.module:factory`."""
-    module, sep, attr = spec.partition(":")
-    return bool(sep and module and attr)
-
-
 def resolve(spec: str) -> Factory:
     """The factory of a registered name or an import path `package.module:factory` (UserError otherwise)."""
     _load_entry_points()
@@ -148,15 +142,7 @@ def resolve(spec: str) -> Factory:
 
 
 def _import(path: str) -> Factory:
-    module_name, _, attr = path.partition(":")
-    try:
-        obj: Any = importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:
-        raise UserError(f"predictor {path!r}: cannot import module {module_name!r} ({exc})") from exc
-    for part in attr.split("."):
-        if not hasattr(obj, part):
-            raise UserError(f"predictor {path!r}: module {module_name!r} has no attribute {attr!r}")
-        obj = getattr(obj, part)
+    obj = load_object(path, "predictor")
     if not callable(obj):
         raise UserError(f"predictor {path!r}: {attr!r} is not callable (expected a class or factory function)")
     return obj

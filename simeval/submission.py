@@ -14,7 +14,7 @@ from typing import Any, Sequence
 from nuscenes.eval.prediction.data_classes import Prediction as DevkitPrediction
 
 from simeval.geometry import agent_to_world
-from simeval.metrics import MAX_MODES, top_modes
+from simeval.metric.open_loop import MAX_MODES, top_modes
 
 
 def submission_record(scene, prediction, max_modes: int = MAX_MODES) -> dict[str, Any]:

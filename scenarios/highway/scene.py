@@ -13,9 +13,9 @@ Lanes (StraightLane, SineLane, CircularLane, PolyLane, ...) are sampled every
 lanes' footprints (centre +- width_at(s) / 2). The past positions come from a
 `History` recorded at each observation and resampled to 2 Hz.
 
-`SceneTracker.frame()` gives the ego's `simeval.nuplan.TraceFrame` (what the closed-loop metrics read at every
+`SceneTracker.frame()` gives the ego's `simeval.metric.TraceFrame` (what the closed-loop metrics read at every
 0.1 s step) straight from the highway-env state, without building a Scene: the same numbers as
-`simeval.nuplan.scene_frame(tracker.scene())`, from world-frame lane geometry built once per road network.
+`simeval.metric.scene_frame(tracker.scene())`, from world-frame lane geometry built once per road network.
 """
 from __future__ import annotations
 
@@ -29,7 +29,8 @@ from scenarios.highway.envs import sim_time_s
 from simeval import dynamics
 from simeval.geometry import (LANE_RESOLUTION_M, agent_to_world, box_corners, polyline_lengths, world_to_agent,
                               wrap_angle, yaw_world_to_agent)
-from simeval.nuplan import LANE_HALF_WIDTH_M, TraceFrame, TrackBoxes, lane_heading_rad
+from simeval.metric.frames import LANE_HALF_WIDTH_M, lane_heading_rad
+from simeval.metric.trace import TraceFrame, TrackBoxes
 from simeval.representations import DEFAULT_CONFIG
 from simeval.scene import HISTORY_HZ, HISTORY_S, Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent
 
@@ -349,7 +350,7 @@ class SceneTracker:
         return vehicle_scene(u.road, vehicle, self.history, sim_time_s(u), self.token_of, self._lanes)
 
     def frame(self, vehicle=None) -> TraceFrame:
-        """The TraceFrame of the ego (default) or any vehicle now: `simeval.nuplan.scene_frame(self.scene(vehicle))`
+        """The TraceFrame of the ego (default) or any vehicle now: `simeval.metric.scene_frame(self.scene(vehicle))`
         without building the Scene (no history, raster window or map polygons), for the metrics at every step."""
         road = self.env.unwrapped.road
         vehicle = self._vehicle(vehicle, "frame")
@@ -441,7 +442,7 @@ def _current_and_outgoing(network, vehicle, pose: Pose) -> tuple[Lane | None, li
 class _RoadGeometry:
     """A road network's lanes as world-frame shapely geometry, built once per network (highway-env builds a new
     one at each reset; its lanes do not move within an episode): each lane's centreline and simeval lane polygon
-    (the centreline buffered by LANE_HALF_WIDTH_M with flat ends, simeval.nuplan's deviation 1) and the drivable
+    (the centreline buffered by LANE_HALF_WIDTH_M with flat ends, deviation 1 of simeval/metric/__init__.py) and the drivable
     area (the union of the lanes' simplified footprints, as a Scene's map). A StraightLane is sampled at its two ends
     only: the same line as a Scene's 1 m samples, without a 10 km lane's 10 000 vertices in every distance query.
     """
@@ -479,7 +480,7 @@ class _RoadGeometry:
     def ego_lanes(self, centre_xy: np.ndarray, corners: np.ndarray, corner_in_drivable: np.ndarray,
                   current: tuple | None, successors: list[tuple]) -> tuple[bool, tuple | None]:
         """(the ego box is within one lane, the index of the lane containing its centre or None), by
-        simeval.nuplan's rule for a Scene (deviations 1-2): all corners (that lie in the drivable area) in one lane,
+        the rule of simeval/metric/frames.py for a Scene (deviations 1-2): all corners (that lie in the drivable area) in one lane,
         or each in the current lane or in one of its `successors` (given only near the current lane's end); the
         current lane contains the centre first, else the nearest centreline among the successors, then all lanes."""
         if not self.indices:
@@ -517,7 +518,7 @@ def _tracks(road, vehicle, pose: Pose, token_of) -> TrackBoxes:
 def vehicle_frame(road, vehicle, token_of=None, geometry: _RoadGeometry | None = None,
                   lane_cache: _LaneCache | None = None) -> TraceFrame:
     """The TraceFrame of `vehicle` on a highway-env `road`, without a Scene: equal (to float rounding) to
-    `simeval.nuplan.scene_frame(vehicle_scene(road, vehicle, ...))`. Its lane centreline is the one the Scene would
+    `simeval.metric.scene_frame(vehicle_scene(road, vehicle, ...))`. Its lane centreline is the one the Scene would
     hold: the current lane's or a successor's stretch as `_current_and_outgoing` samples it, or for another lane its
     piece inside the Scene window (from `lane_cache`'s sample, "#k"-suffixed tokens included)."""
     token_of = token_of or (lambda obj: id(obj))

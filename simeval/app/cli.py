@@ -114,6 +114,9 @@ def _closed_loop_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--margin", type=float, default=0.1, metavar="P", help="hysteresis margin in probability (default 0.1)")
     p.add_argument("--top-k", type=int, default=5, metavar="K", help="modes averaged by expected / re-ranked by safe (default 5)")
     p.add_argument("--video", metavar="DIR", help="write one mp4 per episode into DIR")
+    p.add_argument("--metric", action="append", default=[], metavar="PKG.MOD:FACTORY",
+                   help="a metric of your own (repeatable): an import path of a simeval.metric.Metric or of a factory "
+                   "returning one; a field of every episode row and a summary column, in the score if it has a role")
     _executor_options(p, "the episodes")
     p.add_argument("--envs-per-worker", type=int, default=1, metavar="N",
                    help="episodes each worker steps together, their replanning Scenes predicted in one batch, same "

@@ -35,7 +35,8 @@ class EpisodeSpec:
     checkpoint's own); finetune / lora: how its encoder trained (simeval.app.zoo.finetune_settings); max_steps: at most this many 0.1 s steps (None: until the environment ends the episode); select: how
     the predictor's mode is chosen
     (simeval.app.policy.SELECT_STRATEGIES; ignored by idm); replan_hz: [Hz] the predictor's replanning rate;
-    margin: the hysteresis margin; top_k: the modes `expected` averages and `safe` re-ranks.
+    margin: the hysteresis margin; top_k: the modes `expected` averages and `safe` re-ranks; metrics: import
+    paths `pkg.mod:factory` of metrics beyond the registry's (--metric, resolved in the worker; simeval.metric).
     """
 
     policy: str
@@ -54,6 +55,7 @@ class EpisodeSpec:
     replan_hz: float = 2.0
     margin: float = 0.1
     top_k: int = 5
+    metrics: tuple[str, ...] = ()
 
     @property
     def row_select(self) -> str | None:
@@ -127,7 +129,7 @@ def finished_row(episode, video_name: str, fps: float) -> dict[str, Any]:
     `policy`, `frames`) for its row: EpisodeMetrics fields, `override_share` for safe; its video, when frames were
     kept, written to <video_dir>/<label>_<video_name>.mp4 (`joint[safe]` -> `joint-safe`)."""
     spec = episode.spec
-    fields = asdict(episode.drive.result())
+    fields = episode.drive.result().row()
     fields.update(override_share_fields(spec.row_select, episode.policy))
     if episode.frames:
         label = spec.label.replace("[", "-").replace("]", "")
@@ -152,7 +154,8 @@ class HighwayEpisode:
                 ego_to_idm(self.env)
             self.frames: list[np.ndarray] | None = [] if spec.video_dir else None
             self.drive = HighwayDrive(self.env, self.policy, max_steps=spec.max_steps, frames=self.frames,
-                                      expert_xy_m=highway_expert_path(spec.env, spec.seed, spec.max_steps))
+                                      expert_xy_m=highway_expert_path(spec.env, spec.seed, spec.max_steps),
+                                      metrics=spec.metrics)
         except BaseException:
             self.env.close()
             raise
@@ -221,7 +224,7 @@ class HighwayDrive:
     """
 
     def __init__(self, env, policy, max_steps: int | None = None, frames: list | None = None,
-                 expert_xy_m: np.ndarray | None = None) -> None:
+                 expert_xy_m: np.ndarray | None = None, metrics: Sequence[str] = ()) -> None:
         self.env, self.policy, self.frames, self.expert_xy_m = env, policy, frames, expert_xy_m
         self.max_steps = max_steps or 10**6
         u = env.unwrapped
@@ -230,7 +233,8 @@ class HighwayDrive:
         self.neutral = np.zeros(env.action_space.shape, dtype=np.float32) if env.action_space.shape else 1
         self.tracker = SceneTracker(env)
         self.tracker.observe()
-        self.metrics = MetricsAccumulator(dt_s=1.0 / u.config["policy_frequency"], speed_range_mps=_speed_range(policy))
+        self.metrics = MetricsAccumulator(dt_s=1.0 / u.config["policy_frequency"], speed_range_mps=_speed_range(policy),
+                                          metrics=metrics)
         self.metrics.start(self.tracker.frame())
         self.speed_limits = [lane_speed_limit_mps(u.vehicle)]  # per frame, for nuPlan's speed_limit_compliance
         if frames is not None:

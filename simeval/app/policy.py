@@ -21,7 +21,7 @@ import numpy as np
 import shapely
 
 from simeval.closed_loop import OFFROAD_TOLERANCE_M
-from simeval.nuplan import TTC_LEAST_MIN_S
+from simeval.metric.time_to_collision import TTC_LEAST_MIN_S
 from simeval.dynamics import action_to_controls, controls_to_action, slip_angle_rad, steering_for_curvature
 from simeval.geometry import box_corners, boxes_overlap, drivable_geometry, world_to_agent
 from simeval.predictor import Prediction, Predictor

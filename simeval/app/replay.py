@@ -6,8 +6,8 @@ is the replay table `simeval nuscenes` prints after open loop, for predictors al
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Sequence
 
 from tqdm import tqdm
 
@@ -35,7 +35,7 @@ class ReplaySpec:
     for (None: its default, or the checkpoint's own); decoder / mtp_modes: the trained predictor's decoder (None: its
     default, or the checkpoint's own); finetune / lora: how its encoder trained (simeval.app.zoo.finetune_settings); seed: the run's seed (it chose the episode set when
     capped); select / replan_hz / margin / top_k: as `simeval.app.episodes.EpisodeSpec`; horizon_s: [s]
-    episode length; video_dir: where to write <label>_<token>.mp4 (None: no video).
+    episode length; video_dir: where to write <label>_<token>.mp4 (None: no video); metrics: as EpisodeSpec's.
     """
 
     policy: str
@@ -57,6 +57,7 @@ class ReplaySpec:
     top_k: int = 5
     horizon_s: float = EPISODE_S
     video_dir: str | None = None
+    metrics: tuple[str, ...] = ()
 
     @property
     def header(self) -> dict[str, Any]:
@@ -99,7 +100,7 @@ class ReplayEpisode:
         self.policy = PredictorPolicy(predictor, dt_s=self.env.policy_dt_s, select=spec.select,
                                       replan_hz=spec.replan_hz, margin=spec.margin, top_k=spec.top_k)
         self.frames: list | None = [] if spec.video_dir else None
-        self.drive = ReplayDrive(self.env, self.policy, frames=self.frames)
+        self.drive = ReplayDrive(self.env, self.policy, frames=self.frames, metrics=spec.metrics)
 
     def finish(self) -> dict[str, Any]:
         return finished_row(self, f"{self.spec.agents}_{self.spec.token}", fps=1 / self.env.policy_dt_s)
@@ -122,12 +123,12 @@ class ReplayDrive:
     """One NuScenesReplay episode stepped from outside (as `simeval.app.episodes.HighwayDrive`): reset here,
     `scene()` is the env's Scene, `step(prediction=None)` one 0.1 s step, `done` at truncation, then `result()`."""
 
-    def __init__(self, env, policy, frames: list | None = None) -> None:
+    def __init__(self, env, policy, frames: list | None = None, metrics: Sequence[str] = ()) -> None:
         self.env, self.policy, self.frames = env, policy, frames
         env.reset(seed=0)
         policy.reset()
         speed_range = getattr(getattr(policy, "predictor", None), "training_speed_range_mps", None)
-        self.metrics = MetricsAccumulator(dt_s=env.policy_dt_s, speed_range_mps=speed_range)
+        self.metrics = MetricsAccumulator(dt_s=env.policy_dt_s, speed_range_mps=speed_range, metrics=metrics)
         self.metrics.start(env.scene)
         if frames is not None:
             frames.append(env.render())
@@ -167,7 +168,7 @@ def replay_table(predictor, source, limit: int | None = None, agents: str = "log
         row: dict[str, Any] = {"token": token, "agents": agents}
         try:
             env = NuScenesReplay(source=source, token=token, agents=agents)
-            row.update(asdict(run_replay_episode(env, PredictorPolicy(predictor, dt_s=env.policy_dt_s))))
+            row.update(run_replay_episode(env, PredictorPolicy(predictor, dt_s=env.policy_dt_s)).row())
             row["error"] = None
         except Exception as exc:
             row["error"] = f"{type(exc).__name__}: {exc}"

@@ -15,7 +15,7 @@ from simeval.app.executors import Executor, LocalExecutor, TaskFailed
 from simeval.app.outputs import prepare_out, writable_folder
 from simeval.app.policy import replan_every
 from simeval.app.zoo import finetune_settings
-from simeval.closed_loop import row_label, summarize_by_label, summary_table
+from simeval.closed_loop import episode_metrics, row_label, summarize_by_label, summary_table
 from simeval.errors import UserError
 from simeval.storage import replacing, write_atomic, write_json_atomic
 
@@ -131,6 +131,7 @@ def check_closed_loop_options(args, step_s: float) -> None:
         raise UserError(f"--margin {args.margin:g}: must be a probability between 0 and 1")
     if args.top_k < 1:
         raise UserError(f"--top-k {args.top_k}: must be at least 1")
+    episode_metrics(args.metric)  # every --metric imports and is a Metric with a name of its own (UserError)
 
 
 def open_run(args, prefix: str, settings: dict[str, Any], same: Sequence[str]) -> Path:
@@ -165,7 +166,7 @@ def report_run(command: str, rows: list[dict[str, Any]], labels: Sequence[str], 
                title: str, elapsed_s: float, video: str | None = None) -> int:
     """Print the summary table of a closed-loop run and write summary.json / summary.csv; the exit code
     (1 when episodes failed)."""
-    summaries = summarize_by_label(rows, labels)
+    summaries = summarize_by_label(rows, labels, settings.get("metrics", ()))
     with_log = any(r.get("distance_to_log_m") is not None for r in rows)
     print(summary_table(summaries, title=title, with_log=with_log))
     for label, s in summaries.items():

@@ -45,7 +45,7 @@ def test_drive_into_a_stopped_vehicle_collides_and_is_counted():
     assert metrics.time_to_first_collision_s == pytest.approx(2.2)
     assert metrics.min_ttc_s < 0.1 + 1e-9  # the step before the crash
     assert metrics.drivable_area_compliance
-    assert summarize([dict(vars(metrics), error=None)])["collision_rate"] == 1.0
+    assert summarize([dict(metrics.row(), error=None)])["collision_rate"] == 1.0
 
 
 def test_idm_collides_less_often_than_a_policy_that_never_brakes(tmp_path):
@@ -132,7 +132,7 @@ def test_video_writes_one_mp4_per_episode(tmp_path):
 
 
 def test_time_to_collision_and_fault_rules():
-    """EpisodeMetrics' min_ttc_s and at_fault_collision are nuPlan's (simeval.nuplan), on two-frame episodes."""
+    """EpisodeMetrics' min_ttc_s and at_fault_collision are nuPlan's (simeval.metric), on two-frame episodes."""
     def episode(scene, collided=False):
         acc = MetricsAccumulator(dt_s=0.1)
         acc.start(scene)
@@ -281,11 +281,11 @@ def test_rear_ending_a_slower_car_is_at_fault():
     # cv keeps the ego's 25 m/s; the car 30 m ahead drives 15 m/s: the ego's front edge hits its back (ACTIVE_FRONT)
     metrics = drive_highway(_ego_and_one_car(25.0, 30.0, 15.0), PredictorPolicy(create("cv")))
     assert metrics.collision and metrics.at_fault_collision is True
-    assert metrics.no_ego_at_fault_collisions == 0.0 and metrics.min_ttc_s == 0.0
+    assert metrics.metrics["no_ego_at_fault_collisions"] == 0.0 and metrics.min_ttc_s == 0.0
 
 
 def test_being_rear_ended_by_a_faster_car_is_not_at_fault():
     # the ego keeps 15 m/s; a car 20 m behind at 30 m/s runs into its back: ACTIVE_REAR, not the ego's fault
     metrics = drive_highway(_ego_and_one_car(15.0, -20.0, 30.0), PredictorPolicy(create("cv")))
     assert metrics.collision and metrics.at_fault_collision is False
-    assert metrics.no_ego_at_fault_collisions == 1.0
+    assert metrics.metrics["no_ego_at_fault_collisions"] == 1.0

@@ -135,7 +135,7 @@ def test_an_ego_that_stands_still_makes_no_progress(val_source):
     metrics = run_replay_episode(env, PredictorPolicy(StandStill(), dt_s=env.policy_dt_s))
     assert metrics.distance_m < 0.01 and metrics.at_fault_collision in (None, False)  # log agents may run into it
     # the logged ego drives on (replay targets move >= 10 m in 6 s): standing still is no progress
-    assert metrics.ego_is_making_progress == 0.0 and metrics.score == 0.0
+    assert metrics.metrics["ego_is_making_progress"] == 0.0 and metrics.score == 0.0
 
 
 def _follower_and_spot(env: NuScenesReplay, room_to_stop: bool):
@@ -191,7 +191,7 @@ def test_a_rear_end_by_a_logged_agent_is_not_at_fault(val_source):
     env = _rear_end_setup(val_source, "log")
     metrics = run_replay_episode(env, PredictorPolicy(StandStill(), dt_s=env.policy_dt_s))
     assert metrics.collision and metrics.at_fault_collision is False
-    assert metrics.no_ego_at_fault_collisions == 1.0 and metrics.steps == env.max_steps  # and the episode went on
+    assert metrics.metrics["no_ego_at_fault_collisions"] == 1.0 and metrics.steps == env.max_steps  # and the episode went on
 
 
 def test_reactive_idm_agents_brake_behind_a_standing_ego(val_source):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from scenarios.highway import SceneTracker, ego_to_idm, make_env
-from simeval.nuplan import TraceFrame, scene_frame, score_episode, trace_from_frames
+from simeval.metric import TraceFrame, registered, scene_frame, score_episode, trace_from_frames
 
 FLOAT_ATOL = 1e-6  # the two paths differ by world <-> agent frame round trips only (~1e-14 m)
 
@@ -58,9 +58,11 @@ def test_light_frames_equal_the_frames_of_full_scenes(env_name, steps):
     assert len(light) > 20
     assert not all(f.ego_within_one_lane for f in full)  # the lane change / the roundabout leaves a single lane
     # the metrics cannot tell the two apart
-    ours, theirs = score_episode(trace_from_frames(light, 0.1)), score_episode(trace_from_frames(full, 0.1))
+    light_trace, full_trace = trace_from_frames(light, 0.1), trace_from_frames(full, 0.1)
+    ours, theirs = score_episode(light_trace), score_episode(full_trace)
     assert ours.score == pytest.approx(theirs.score, abs=FLOAT_ATOL)
-    for m, n in zip(ours.metrics, theirs.metrics):
+    for metric in registered():  # nuPlan's: the statistic each measures, not only its score
+        m, n = metric.function(light_trace), metric.function(full_trace)
         assert (m is None) == (n is None)
         if m is not None:
             assert (m.name, m.score) == (n.name, pytest.approx(n.score, abs=FLOAT_ATOL))

@@ -1,4 +1,4 @@
-"""Parity of simeval.metrics with the nuscenes-devkit's prediction metrics on arrays (no dataset needed)."""
+"""Parity of simeval.metric.open_loop with the nuscenes-devkit's prediction metrics on arrays (no dataset needed)."""
 from __future__ import annotations
 
 import json
@@ -10,7 +10,7 @@ import pytest
 from nuscenes.eval.prediction.data_classes import Prediction as DevkitPrediction
 from nuscenes.eval.prediction.metrics import deserialize_metric
 
-from simeval.metrics import (
+from simeval.metric.open_loop import (
     K_TO_REPORT,
     StackedPredictions,
     compute_open_loop,

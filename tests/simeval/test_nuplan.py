@@ -16,13 +16,18 @@ import pytest
 from shapely.geometry import LineString, Point
 
 from simeval.geometry import world_to_agent, yaw_world_to_agent
-from simeval.nuplan import (
-    DIRECTION_TIME_HORIZON_S, LANE_HALF_WIDTH_M, MetricResult, TrackBoxes, closed_loop_score, collision_group,
-    drivable_area_compliance, driving_direction_compliance, ego_collisions, ego_is_comfortable,
-    ego_is_making_progress, ego_progress_along_expert_route, episode_trace, lane_progress_increments,
-    no_ego_at_fault_collisions, score_episode, speed_limit_compliance, time_to_collision_per_frame,
-    time_to_collision_within_bound,
-)
+from simeval.metric import TrackBoxes, closed_loop_score, episode_trace, score_episode
+from simeval.metric.comfort import ego_is_comfortable
+from simeval.metric.drivable_area_compliance import drivable_area_compliance
+from simeval.metric.driving_direction_compliance import (DIRECTION_TIME_HORIZON_S, driving_direction_compliance,
+                                                         lane_progress_increments)
+from simeval.metric.ego_progress import ego_progress_along_expert_route
+from simeval.metric.frames import LANE_HALF_WIDTH_M
+from simeval.metric.making_progress import ego_is_making_progress
+from simeval.metric.no_at_fault_collisions import ego_collisions, no_ego_at_fault_collisions
+from simeval.metric.speed_limit_compliance import speed_limit_compliance
+from simeval.metric.time_to_collision import time_to_collision_per_frame, time_to_collision_within_bound
+from simeval.metric.tracks import collision_group
 from simeval.scene import Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent
 
 DT = 0.1
@@ -60,6 +65,12 @@ def _scene(x, y, yaw=0.0, speed=0.0, accel=0.0, yaw_rate=0.0, objs=(), lanes=LAN
 def _one(**kw):
     """A one-frame episode."""
     return episode_trace([_scene(**kw)], DT)
+
+
+def _with(trace, expert=None, limits=None):
+    """The trace with the episode's context: the expert's path (an (M, 2) array or the expert's trace), the limits."""
+    expert = expert.ego_xy_m if hasattr(expert, "ego_xy_m") else expert
+    return dataclasses.replace(trace, expert_xy_m=expert, speed_limit_mps=limits)
 
 
 def _drive(n, speed, x0=0.0, y=0.0, accel=0.0, objs=lambda i: (), dt=DT, **kw):
@@ -202,18 +213,18 @@ def _expert_path(length_m, n=31):
 def test_progress_ratio_along_expert_path():
     # expert drives 30 m; the ego 15 m (31 frames at 5 m/s) -> 15 / 30 = 0.5
     tr = _drive(31, 5.0)
-    res = ego_progress_along_expert_route(tr, _expert_path(30.0))
+    res = ego_progress_along_expert_route(_with(tr, _expert_path(30.0)))
     assert res.ego_progress_m == pytest.approx(15.0) and res.expert_progress_m == pytest.approx(30.0)
     assert res.score == pytest.approx(0.5)
     # the expert against its own path -> 1
     expert = _drive(31, 10.0)
-    assert ego_progress_along_expert_route(expert, expert).score == pytest.approx(1.0)
+    assert ego_progress_along_expert_route(_with(expert, expert)).score == pytest.approx(1.0)
     # reversing 3 m: progress -3 < -2 -> 0
-    assert ego_progress_along_expert_route(_drive(11, -3.0), _expert_path(30.0)).score == 0.0
+    assert ego_progress_along_expert_route(_with(_drive(11, -3.0), _expert_path(30.0))).score == 0.0
     # both move 1 m: max(1, 2) / max(1, 2) = 1
-    assert ego_progress_along_expert_route(_drive(11, 1.0), _expert_path(1.0)).score == pytest.approx(1.0)
+    assert ego_progress_along_expert_route(_with(_drive(11, 1.0), _expert_path(1.0))).score == pytest.approx(1.0)
     # a standing expert (a single point: empty route) -> 1
-    assert ego_progress_along_expert_route(_drive(11, 1.0), np.zeros((5, 2))).score == 1.0
+    assert ego_progress_along_expert_route(_with(_drive(11, 1.0), np.zeros((5, 2)))).score == 1.0
 
 
 def test_progress_along_a_u_turn_does_not_jump_to_the_return_leg():
@@ -224,7 +235,7 @@ def test_progress_along_a_u_turn_does_not_jump_to_the_return_leg():
     back = np.stack([np.linspace(30, 0, 31), np.ones(31)], axis=1)
     path = np.concatenate([out, back])
     assert LineString(path).project(Point(28.0, 0.6)) == pytest.approx(33.0)
-    res = ego_progress_along_expert_route(_drive(15, 20.0, y=0.6), path)  # x = 0, 2, .., 28
+    res = ego_progress_along_expert_route(_with(_drive(15, 20.0, y=0.6), path))  # x = 0, 2, .., 28
     assert res.ego_progress_m == pytest.approx(28.0)
     assert res.expert_progress_m == pytest.approx(61.0)
     assert res.score == pytest.approx(28.0 / 61.0)
@@ -234,11 +245,11 @@ def test_ego_standing_still_makes_no_progress_and_scores_zero():
     # the ego stands still while the expert drives 30 m: ratio max(0, 2) / 30 = 0.067 < 0.2 -> making progress 0,
     # a multiplier -> score 0
     tr = _drive(31, 0.0)
-    res = ego_is_making_progress(tr, _expert_path(30.0))
+    res = ego_is_making_progress(_with(tr, _expert_path(30.0)))
     assert res.value == pytest.approx(2 / 30) and res.score == 0.0
-    assert score_episode(tr, _expert_path(30.0)).score == 0.0
+    assert score_episode(_with(tr, _expert_path(30.0))).score == 0.0
     # 9 m of 30: 0.3 >= 0.2 -> 1
-    assert ego_is_making_progress(_drive(31, 3.0), _expert_path(30.0)).score == 1.0
+    assert ego_is_making_progress(_with(_drive(31, 3.0), _expert_path(30.0))).score == 1.0
 
 
 # ---------------------------------------------------------------- time_to_collision_within_bound
@@ -291,18 +302,18 @@ def test_speed_limit_compliance():
     # 11 frames (T = 1.0 s), limit 10 m/s. 12.23 m/s throughout: sum(over) dt = 11 * 2.23 * 0.1;
     # / (2.23 * 1.0) = 1.1 -> max(0, 1 - 1.1) = 0
     tr = _drive(11, 12.23)
-    assert speed_limit_compliance(tr, np.full(11, 10.0)).score == 0.0
+    assert speed_limit_compliance(_with(tr, limits=np.full(11, 10.0))).score == 0.0
     # 2.23 m/s over for half the episode (5 of the 10 intervals' worth: 5 frames) -> 5 * 2.23 * 0.1 / 2.23 = 0.5
     speeds = [12.23] * 5 + [10.0] * 6
     tr = episode_trace([_scene(float(i), 0.0, speed=v) for i, v in enumerate(speeds)], DT)
-    res = speed_limit_compliance(tr, [10.0] * 11)
+    res = speed_limit_compliance(_with(tr, limits=[10.0] * 11))
     assert res.score == pytest.approx(0.5) and res.value == pytest.approx(2.23 / 2)
     # no limit (None, NaN, None entries) -> no violation -> 1
     assert speed_limit_compliance(tr).score == 1.0
-    assert speed_limit_compliance(tr, np.full(11, np.nan)).score == 1.0
-    assert speed_limit_compliance(tr, [None] * 5 + [10.0] * 6).score == 1.0
+    assert speed_limit_compliance(_with(tr, limits=np.full(11, np.nan))).score == 1.0
+    assert speed_limit_compliance(_with(tr, limits=[None] * 5 + [10.0] * 6)).score == 1.0
     with pytest.raises(ValueError, match="11 limits"):
-        speed_limit_compliance(tr, [10.0] * 3)
+        _with(tr, limits=[10.0] * 3)
 
 
 # ---------------------------------------------------------------- ego_is_comfortable
@@ -338,48 +349,43 @@ def test_comfort_needs_four_frames():
 # ---------------------------------------------------------------- the score
 
 
-def _m(name, score):
-    return MetricResult(name, score, score)
-
-
-ALL_ONE = [_m(n, 1.0) for n in ("no_ego_at_fault_collisions", "drivable_area_compliance", "ego_is_making_progress",
-                                 "driving_direction_compliance", "ego_progress_along_expert_route",
-                                 "time_to_collision_within_bound", "speed_limit_compliance", "ego_is_comfortable")]
+ALL_ONE = {n: 1.0 for n in ("no_ego_at_fault_collisions", "drivable_area_compliance", "ego_is_making_progress",
+                            "driving_direction_compliance", "ego_progress_along_expert_route",
+                            "time_to_collision_within_bound", "speed_limit_compliance", "ego_is_comfortable")}
+MULTIPLIERS = ("no_ego_at_fault_collisions", "drivable_area_compliance", "ego_is_making_progress",
+               "driving_direction_compliance")
 
 
 def test_score_combinations():
     assert closed_loop_score(ALL_ONE) == 1.0
     # two 0.5 multipliers: 0.5 * 0.5 * 16/16 = 0.25
-    two_halves = [_m(r.name, 0.5) if r.name in ("no_ego_at_fault_collisions", "driving_direction_compliance") else r
-                  for r in ALL_ONE]
+    two_halves = {**ALL_ONE, "no_ego_at_fault_collisions": 0.5, "driving_direction_compliance": 0.5}
     assert closed_loop_score(two_halves) == pytest.approx(0.25)
     # progress 0.5, ttc 1, speed None (dropped), comfort 0: (5 * 0.5 + 5 * 1 + 2 * 0) / (5 + 5 + 2) = 7.5 / 12
-    mixed = ALL_ONE[:4] + [_m("ego_progress_along_expert_route", 0.5), _m("time_to_collision_within_bound", 1.0),
-                           None, _m("ego_is_comfortable", 0.0)]
+    mixed = {**ALL_ONE, "ego_progress_along_expert_route": 0.5, "speed_limit_compliance": None,
+             "ego_is_comfortable": 0.0}
     assert closed_loop_score(mixed) == pytest.approx(0.625)
     # weights: speed only 0 and comfort 1 -> (4 * 0 + 2 * 1) / 6 = 1/3
-    assert closed_loop_score([_m("speed_limit_compliance", 0.0), _m("ego_is_comfortable", 1.0)]) == pytest.approx(1 / 3)
+    assert closed_loop_score({"speed_limit_compliance": 0.0, "ego_is_comfortable": 1.0}) == pytest.approx(1 / 3)
     # no weighted metric -> the weighted part is 0
-    assert closed_loop_score(ALL_ONE[:4]) == 0.0
-    with pytest.raises(ValueError, match="twice"):
-        closed_loop_score(ALL_ONE + ALL_ONE[:1])
+    assert closed_loop_score({n: 1.0 for n in MULTIPLIERS}) == 0.0
 
 
 def test_score_episode_of_a_clean_drive_is_one_and_a_crash_is_zero():
     # 31 frames at 10 m/s in lane A, the expert on the same path: every metric 1 -> 1
     tr = _drive(31, 10.0)
-    res = score_episode(tr, tr)
+    res = score_episode(_with(tr, tr))
     assert res.score == pytest.approx(1.0)
-    assert all(m is not None and m.score == pytest.approx(1.0) for m in res.metrics)
+    assert res.values == pytest.approx(ALL_ONE)
     # the same drive into a car standing at x=20: at-fault vehicle collision -> 0
     tr = _drive(31, 10.0, objs=lambda i: [Obj("c", 20.0, 0.0)])
-    res = score_episode(tr, _drive(31, 10.0))
-    assert res.metric("no_ego_at_fault_collisions").score == 0.0 and res.score == 0.0
+    res = score_episode(_with(tr, _drive(31, 10.0)))
+    assert res.values["no_ego_at_fault_collisions"] == 0.0 and res.score == 0.0
     # without an expert the progress metrics are dropped; a 0.5 speed score then gives 4 * 0.5 + 5 + 2 over 11
     speeds = [12.23] * 5 + [10.0] * 6
     tr = episode_trace([_scene(float(i), 0.0, speed=v) for i, v in enumerate(speeds)], DT)
-    res = score_episode(tr, None, speed_limit_mps=[10.0] * 11)
-    assert res.metric("ego_progress_along_expert_route") is None
+    res = score_episode(_with(tr, limits=[10.0] * 11))
+    assert res.values["ego_progress_along_expert_route"] is None and res.values["ego_is_making_progress"] is None
     assert res.score == pytest.approx((4 * 0.5 + 5 + 2) / 11)
 
 

@@ -36,7 +36,8 @@ def specs_for(args: argparse.Namespace) -> list[EpisodeSpec]:
         for select in (selects_of(args) if p == args.model and p != "idm" else ["argmax"]):
             specs += [EpisodeSpec(policy=p, env=args.env, seed=args.seed + i, action=args.action, video_dir=args.video,
                                   **(trained_model_options(args) if p == args.model else {}), select=select,
-                                  replan_hz=args.replan_hz, margin=args.margin, top_k=args.top_k)
+                                  replan_hz=args.replan_hz, margin=args.margin, top_k=args.top_k,
+                                  metrics=tuple(args.metric))
                       for i in range(args.episodes)]
     return specs
 
@@ -45,7 +46,7 @@ def _run_settings(args: argparse.Namespace) -> dict:
     return {"env": args.env, "action": args.action, "seed": args.seed, "episodes": args.episodes,
             "policies": policies_for(args.model, args.baselines), **trained_model_settings(args),
             "select": selects_of(args),
-            "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k}
+            "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k, "metrics": list(args.metric)}
 
 
 def run(args: argparse.Namespace) -> int:

@@ -31,7 +31,7 @@ from simeval.predictor import names as predictor_names
 from simeval.storage import write_json_atomic
 
 RESULTS = ("metrics.json", "metrics.csv", "submission_*.json", "replay.json")  # what a run writes into --out
-from simeval.metrics import K_TO_REPORT, MAX_MODES, MISS_TOLERANCE_M, evaluate
+from simeval.metric.open_loop import K_TO_REPORT, MAX_MODES, MISS_TOLERANCE_M, evaluate
 from simeval.report import ModelResult, metric_key, table_i, write_metrics_csv, write_metrics_json
 from simeval.submission import SubmissionWriter, submission_record
 

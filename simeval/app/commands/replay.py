@@ -45,7 +45,7 @@ def specs_for(args: argparse.Namespace, split: str, tokens: list[str]) -> list[R
             specs += [ReplaySpec(policy=p, token=t, agents=args.agents, dataroot=args.dataroot, version=args.version,
                                  split=split, **(trained_model_options(args) if p == args.model else {}), seed=args.seed,
                                  select=select, replan_hz=args.replan_hz, margin=args.margin, top_k=args.top_k,
-                                 horizon_s=args.horizon, video_dir=args.video)
+                                 horizon_s=args.horizon, video_dir=args.video, metrics=tuple(args.metric))
                       for t in tokens]
     return specs
 
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
                 "agents": args.agents, "seed": args.seed, "episodes": len(tokens), "horizon_s": args.horizon,
                 "policies": policies_for(args), **trained_model_settings(args),
                 "select": list(dict.fromkeys(args.select)),
-                "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k}
+                "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k, "metrics": list(args.metric)}
     out = open_run(args, "replay-", settings, same=("dataroot", "version", "split", "agents", "seed", "horizon_s",
                                                      *TRAINED_MODEL_OPTIONS, "replan_hz", "margin", "top_k"))
     # fail fast on a policy that cannot be loaded, before any episode runs

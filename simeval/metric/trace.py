@@ -1,0 +1,279 @@
+"""The input of every closed-loop metric: `EpisodeTrace`, one episode in the world frame, built from `TraceFrame`s.
+
+A simulator gives one `TraceFrame` per step (`scenarios.highway.SceneTracker.frame`), or `simeval.metric.frames`
+makes it from a Scene; `trace_from_frames` stacks them, with the episode's context (the expert's path, the speed
+limits), into the `EpisodeTrace` a `simeval.metric.Metric` computes on. `per_trace` lets metrics share a costly
+computation (the collisions, the time to collision, the progress): it runs once per trace.
+"""
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+from typing import Callable, Sequence, TypeVar
+
+import numpy as np
+
+# drivable_area_compliance: SM/high_level/drivable_area_compliance_statistics.yaml (SM: see simeval/metric/__init__.py);
+# shared: the drivable-area metric, the collisions' fault rule and the closed-loop off-road flag read it
+DRIVABLE_AREA_MAX_VIOLATION_M = 0.3  # [m] max_violation_threshold
+
+
+def _array(name: str, value, shape: tuple[int | None, ...], dtype=np.float64, finite: bool = True) -> np.ndarray:
+    arr = np.array(value, dtype=dtype)
+    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
+    if finite and dtype is np.float64 and not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: contains a non-finite value")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True)
+class TrackBoxes:
+    """The tracked objects (every road user but the ego) at one frame, world frame.
+
+    tokens:       (K,) id of each track, stable over the episode.
+    categories:   (K,) nuScenes category names ("vehicle.car", "movable_object.trafficcone", ...).
+    xy_m:         (K, 2) [m] box centres.
+    yaw_rad:      (K,) [rad] headings, counter-clockwise from world +x.
+    length_m, width_m: (K,) [m] box sizes (length along the heading).
+    velocity_mps: (K, 2) [m/s] velocity vectors.
+    """
+
+    tokens: tuple[str, ...] = ()
+    categories: tuple[str, ...] = ()
+    xy_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    yaw_rad: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    length_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    width_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    velocity_mps: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+
+    def __post_init__(self) -> None:
+        k = len(self.tokens)
+        object.__setattr__(self, "tokens", tuple(str(t) for t in self.tokens))
+        object.__setattr__(self, "categories", tuple(str(c) for c in self.categories))
+        if len(self.categories) != k:
+            raise ValueError(f"TrackBoxes.categories: expected {k} names, got {len(self.categories)}")
+        if len(set(self.tokens)) != k:
+            raise ValueError(f"TrackBoxes.tokens: tokens must be unique within a frame, got {self.tokens!r}")
+        for name, shape in (("xy_m", (k, 2)), ("yaw_rad", (k,)), ("length_m", (k,)), ("width_m", (k,)),
+                            ("velocity_mps", (k, 2))):
+            object.__setattr__(self, name, _array(f"TrackBoxes.{name}", getattr(self, name), shape))
+
+    def __len__(self) -> int:
+        return len(self.tokens)
+
+
+@dataclass(frozen=True)
+class EpisodeTrace:
+    """One closed-loop episode, T >= 1 frames at a fixed step, in the world frame.
+
+    dt_s:                [s] time between frames.
+    ego_length_m, ego_width_m: [m] the ego box.
+    ego_xy_m:            (T, 2) [m] ego box centre.
+    ego_yaw_rad:         (T,) [rad] ego heading, counter-clockwise from world +x.
+    ego_speed_mps:       (T,) [m/s] signed speed of the centre along the heading.
+    ego_accel_mps2:      (T,) [m/s^2] longitudinal acceleration of the centre.
+    ego_yaw_rate_radps:  (T,) [rad/s] yaw rate, counter-clockwise positive.
+    tracks:              (T,) the other road users at each frame.
+    ego_corner_drivable_distance_m: (T, 4) [m] distance of each ego box corner (front-left, rear-left,
+                         rear-right, front-right) to the drivable area: 0 inside, inf when the map has none.
+    ego_within_one_lane: (T,) bool, the ego box lies in one lane or in a lane and its successor (deviation 2 of
+                         simeval/metric/__init__.py).
+    ego_lane_tokens:     (T,) token of the lane containing the ego centre, None when off every lane.
+    ego_lane_xy_m:       (T,) (N, 2) [m] that lane's centreline in driving order, None when off every lane.
+    expert_xy_m:         (M, 2) [m] the expert's centre positions in time order over the same time span (the
+                         logged ego's, or highway-env's IDM from the same seed), None without an expert.
+    speed_limit_mps:     (T,) [m/s] the speed limit at each frame, NaN where there is none; None: no limits.
+    """
+
+    dt_s: float
+    ego_length_m: float
+    ego_width_m: float
+    ego_xy_m: np.ndarray
+    ego_yaw_rad: np.ndarray
+    ego_speed_mps: np.ndarray
+    ego_accel_mps2: np.ndarray
+    ego_yaw_rate_radps: np.ndarray
+    tracks: tuple[TrackBoxes, ...]
+    ego_corner_drivable_distance_m: np.ndarray
+    ego_within_one_lane: np.ndarray
+    ego_lane_tokens: tuple[str | None, ...]
+    ego_lane_xy_m: tuple[np.ndarray | None, ...]
+    expert_xy_m: np.ndarray | None = None
+    speed_limit_mps: np.ndarray | None = None
+    _memo: dict = field(default_factory=dict, init=False, repr=False, compare=False)  # per_trace's results
+
+    def __post_init__(self) -> None:
+        for name in ("dt_s", "ego_length_m", "ego_width_m"):
+            v = float(getattr(self, name))
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"EpisodeTrace.{name}: expected a positive number, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, v)
+        xy = _array("EpisodeTrace.ego_xy_m", self.ego_xy_m, (None, 2))
+        t = len(xy)
+        if t < 1:
+            raise ValueError("EpisodeTrace: an episode needs at least one frame")
+        object.__setattr__(self, "ego_xy_m", xy)
+        for name in ("ego_yaw_rad", "ego_speed_mps", "ego_accel_mps2", "ego_yaw_rate_radps"):
+            object.__setattr__(self, name, _array(f"EpisodeTrace.{name}", getattr(self, name), (t,)))
+        dist = _array("EpisodeTrace.ego_corner_drivable_distance_m", self.ego_corner_drivable_distance_m, (t, 4),
+                      finite=False)
+        if np.any(np.isnan(dist)) or np.any(dist < 0):
+            raise ValueError("EpisodeTrace.ego_corner_drivable_distance_m: expected distances >= 0 (inf allowed)")
+        object.__setattr__(self, "ego_corner_drivable_distance_m", dist)
+        object.__setattr__(self, "ego_within_one_lane", _array("EpisodeTrace.ego_within_one_lane",
+                                                               self.ego_within_one_lane, (t,), dtype=bool))
+        tracks = tuple(self.tracks)
+        if len(tracks) != t or not all(isinstance(f, TrackBoxes) for f in tracks):
+            raise ValueError(f"EpisodeTrace.tracks: expected {t} TrackBoxes, got {len(tracks)}")
+        object.__setattr__(self, "tracks", tracks)
+        tokens = tuple(None if k is None else str(k) for k in self.ego_lane_tokens)
+        lanes = tuple(None if p is None else _array("EpisodeTrace.ego_lane_xy_m[i]", p, (None, 2))
+                      for p in self.ego_lane_xy_m)
+        if len(tokens) != t or len(lanes) != t:
+            raise ValueError(f"EpisodeTrace.ego_lane_tokens / ego_lane_xy_m: expected {t} entries each")
+        if any((k is None) != (p is None) or (p is not None and len(p) < 2) for k, p in zip(tokens, lanes)):
+            raise ValueError("EpisodeTrace.ego_lane_xy_m: a lane token needs a centreline of >= 2 points, None none")
+        object.__setattr__(self, "ego_lane_tokens", tokens)
+        object.__setattr__(self, "ego_lane_xy_m", lanes)
+        if self.expert_xy_m is not None:
+            object.__setattr__(self, "expert_xy_m", _array("EpisodeTrace.expert_xy_m", self.expert_xy_m, (None, 2)))
+        if self.speed_limit_mps is not None:
+            limit = np.array([np.nan if x is None else x for x in np.asarray(self.speed_limit_mps, dtype=object).reshape(-1)],
+                             dtype=np.float64)
+            if limit.shape != (t,):
+                raise ValueError(f"EpisodeTrace.speed_limit_mps: expected {t} limits (one per frame), got {limit.shape}")
+            object.__setattr__(self, "speed_limit_mps", _array("EpisodeTrace.speed_limit_mps", limit, (t,), finite=False))
+
+    def __len__(self) -> int:
+        return len(self.ego_xy_m)
+
+    @property
+    def ego_corner_in_drivable(self) -> np.ndarray:
+        """(T, 4) bool: the corner lies in the drivable area."""
+        return self.ego_corner_drivable_distance_m <= 0.0
+
+    @property
+    def ego_corner_far_from_drivable(self) -> np.ndarray:
+        """(T, 4) bool: the corner is at least DRIVABLE_AREA_MAX_VIOLATION_M outside the drivable area."""
+        return self.ego_corner_drivable_distance_m >= DRIVABLE_AREA_MAX_VIOLATION_M
+
+
+    @property
+    def ego_corner_far_from_drivable(self) -> np.ndarray:
+        """(T, 4) bool: the corner is at least DRIVABLE_AREA_MAX_VIOLATION_M outside the drivable area."""
+        return self.ego_corner_drivable_distance_m >= DRIVABLE_AREA_MAX_VIOLATION_M
+
+# ---------------------------------------------------------------- frames -> EpisodeTrace
+
+
+@dataclass(frozen=True)
+class TraceFrame:
+    """One frame of an episode in the world frame: the ego's state and what nuPlan's metrics read around it.
+
+    `simeval.metric.frames.scene_frame` builds it from a Scene; a simulator can build it straight from its own state, without a Scene
+    (`scenarios.highway.SceneTracker.frame`). `trace_from_frames` stacks frames into an EpisodeTrace, whose
+    docstring defines each quantity.
+
+    ego_length_m, ego_width_m: [m] the ego box.
+    ego_xy_m:            (2,) [m] ego box centre.
+    ego_yaw_rad:         [rad] ego heading, counter-clockwise from world +x.
+    ego_speed_mps:       [m/s] signed speed of the centre along the heading.
+    ego_accel_mps2:      [m/s^2] longitudinal acceleration of the centre.
+    ego_yaw_rate_radps:  [rad/s] yaw rate, counter-clockwise positive.
+    tracks:              the other road users.
+    ego_corner_drivable_distance_m: (4,) [m] distance of each ego box corner (front-left, rear-left, rear-right,
+                         front-right) to the drivable area: 0 inside, inf when the map has none.
+    ego_within_one_lane: the ego box lies in one lane or in a lane and its successor (deviation 2).
+    ego_lane_token:      the lane containing the ego centre, None when off every lane.
+    ego_lane_xy_m:       (N, 2) [m] that lane's centreline in driving order, None when off every lane.
+    current_lane_heading_rad: [rad] heading of the source's current lane (a Scene's `current_lane`) at its point
+                         nearest the ego (`lane_heading_rad`), None without one: not a nuPlan input, the direction
+                         simeval's own progress metric (simeval.closed_loop) is measured along.
+    """
+
+    ego_length_m: float
+    ego_width_m: float
+    ego_xy_m: np.ndarray
+    ego_yaw_rad: float
+    ego_speed_mps: float
+    ego_accel_mps2: float
+    ego_yaw_rate_radps: float
+    tracks: TrackBoxes
+    ego_corner_drivable_distance_m: np.ndarray
+    ego_within_one_lane: bool
+    ego_lane_token: str | None
+    ego_lane_xy_m: np.ndarray | None
+    current_lane_heading_rad: float | None
+
+    def __post_init__(self) -> None:
+        for name in ("ego_length_m", "ego_width_m"):
+            v = float(getattr(self, name))
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"TraceFrame.{name}: expected a positive number, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, v)
+        for name in ("ego_yaw_rad", "ego_speed_mps", "ego_accel_mps2", "ego_yaw_rate_radps"):
+            v = float(getattr(self, name))
+            if not np.isfinite(v):
+                raise ValueError(f"TraceFrame.{name}: expected a finite number, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, v)
+        object.__setattr__(self, "ego_xy_m", _array("TraceFrame.ego_xy_m", self.ego_xy_m, (2,)))
+        dist = _array("TraceFrame.ego_corner_drivable_distance_m", self.ego_corner_drivable_distance_m, (4,),
+                      finite=False)
+        if np.any(np.isnan(dist)) or np.any(dist < 0):
+            raise ValueError(f"TraceFrame.ego_corner_drivable_distance_m: expected distances >= 0 (inf allowed), "
+                             f"got {dist.tolist()!r}")
+        object.__setattr__(self, "ego_corner_drivable_distance_m", dist)
+        if not isinstance(self.tracks, TrackBoxes):
+            raise ValueError(f"TraceFrame.tracks: expected TrackBoxes, got {type(self.tracks).__name__}")
+        object.__setattr__(self, "ego_within_one_lane", bool(self.ego_within_one_lane))
+        if (self.ego_lane_token is None) != (self.ego_lane_xy_m is None):
+            raise ValueError(f"TraceFrame.ego_lane_xy_m: a lane token needs a centreline and None none, got token "
+                             f"{self.ego_lane_token!r}")
+        if self.ego_lane_token is not None:
+            object.__setattr__(self, "ego_lane_token", str(self.ego_lane_token))
+            object.__setattr__(self, "ego_lane_xy_m", _array("TraceFrame.ego_lane_xy_m", self.ego_lane_xy_m, (None, 2)))
+        if self.current_lane_heading_rad is not None:
+            object.__setattr__(self, "current_lane_heading_rad", float(self.current_lane_heading_rad))
+
+
+def trace_from_frames(frames: Sequence[TraceFrame], dt_s: float, expert_xy_m=None, speed_limit_mps=None
+                      ) -> EpisodeTrace:
+    """The EpisodeTrace of one TraceFrame per frame, dt_s [s] apart (the reset frame first); every frame must have
+    the same ego box. expert_xy_m: (M, 2) [m] the expert's path, speed_limit_mps: (T,) [m/s] per-frame limits (None
+    / NaN entries: none), as EpisodeTrace's fields."""
+    frames = list(frames)
+    if not frames:
+        raise ValueError("trace_from_frames: an episode needs at least one frame")
+    box = (frames[0].ego_length_m, frames[0].ego_width_m)
+    for i, f in enumerate(frames):
+        if (f.ego_length_m, f.ego_width_m) != box:
+            raise ValueError(f"trace_from_frames: frame {i} has an ego box of {f.ego_length_m} x {f.ego_width_m} m, "
+                             f"frame 0 one of {box[0]} x {box[1]} m")
+    return EpisodeTrace(
+        dt_s=dt_s, ego_length_m=box[0], ego_width_m=box[1], ego_xy_m=[f.ego_xy_m for f in frames],
+        ego_yaw_rad=[f.ego_yaw_rad for f in frames], ego_speed_mps=[f.ego_speed_mps for f in frames],
+        ego_accel_mps2=[f.ego_accel_mps2 for f in frames], ego_yaw_rate_radps=[f.ego_yaw_rate_radps for f in frames],
+        tracks=tuple(f.tracks for f in frames),
+        ego_corner_drivable_distance_m=[f.ego_corner_drivable_distance_m for f in frames],
+        ego_within_one_lane=[f.ego_within_one_lane for f in frames],
+        ego_lane_tokens=tuple(f.ego_lane_token for f in frames), ego_lane_xy_m=tuple(f.ego_lane_xy_m for f in frames),
+        expert_xy_m=expert_xy_m, speed_limit_mps=speed_limit_mps)
+
+
+T = TypeVar("T")
+
+
+def per_trace(compute: Callable[[EpisodeTrace], T]) -> Callable[[EpisodeTrace], T]:
+    """`compute(trace)` computed once per trace and kept on it: metrics that share a computation (the collisions,
+    the time to collision, the progress) call it freely. The result must not be changed by its callers."""
+    @functools.wraps(compute)
+    def once(trace: EpisodeTrace) -> T:
+        memo = trace._memo
+        if compute not in memo:
+            memo[compute] = compute(trace)
+        return memo[compute]
+
+    return once
