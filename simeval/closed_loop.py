@@ -8,7 +8,7 @@ them from Scenes (`simeval.metric.scene_frame`). Metrics follow nuPlan's names w
   of the row under its name; `score` is the one they compose by their roles (`simeval.metric.score_episode`).
 - `collision`: the simulator reported one (the time of the first: `time_to_first_collision_s`).
   `at_fault_collision`: one of the ego's collisions is at fault by nuPlan's classification
-  (`simeval.metric.no_at_fault_collisions.ego_collisions`: the first box overlap per track; at fault when ACTIVE_FRONT, STOPPED_TRACK,
+  (simeval/metric/no_at_fault_collisions.py: the first box overlap per track; at fault when ACTIVE_FRONT, STOPPED_TRACK,
   or ACTIVE_LATERAL while not within one lane; never when the ego is stopped or hit from behind, ACTIVE_REAR).
   None without a collision, and when the simulator reported one that no frame's boxes show (undecided).
 - `drivable_area_compliance`: every corner of the ego box stayed within 0.3 m of the drivable area
@@ -16,7 +16,7 @@ them from Scenes (`simeval.metric.scene_frame`). Metrics follow nuPlan's names w
   episode flag (kept from before the registry; the score uses nuPlan's own rule).
 - `progress_m` (nuPlan `ego_progress_along_expert_route`, without an expert): distance driven along the
   current lane's direction [m] (the ego's heading where it has no current lane).
-- `min_ttc_s`: the smallest of nuPlan's per-frame time to collision (`simeval.metric.time_to_collision.time_to_collision_per_frame`:
+- `min_ttc_s`: the smallest of nuPlan's per-frame time to collision (simeval/metric/time_to_collision.py:
   constant-velocity boxes, tracks ahead or, off a single lane, beside; 0 at an at-fault collision); None when no
   frame has one within its 2.9 s horizon.
 - `mean_speed_mps`, `length_s`, `steps`, `distance_m`; `ood_speed_share`, the share of steps outside the
@@ -35,7 +35,8 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from simeval.errors import UserError
-from simeval.metric import Metric, Multiplier, TraceFrame, metrics_for, role_of, scene_frame, score_episode, trace_from_frames
+from simeval.metric import (Metric, Multiplier, TraceFrame, metrics_for, role_of, scene_frame, score_episode,
+                            trace_from_frames)
 from simeval.metric.frames import scene_corner_drivable_distances_m
 from simeval.metric.no_at_fault_collisions import ego_collisions
 from simeval.metric.time_to_collision import time_to_collision_per_frame

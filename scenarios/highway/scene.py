@@ -442,7 +442,7 @@ def _current_and_outgoing(network, vehicle, pose: Pose) -> tuple[Lane | None, li
 class _RoadGeometry:
     """A road network's lanes as world-frame shapely geometry, built once per network (highway-env builds a new
     one at each reset; its lanes do not move within an episode): each lane's centreline and simeval lane polygon
-    (the centreline buffered by LANE_HALF_WIDTH_M with flat ends, deviation 1 of simeval/metric/__init__.py) and the drivable
+    (the centreline buffered by LANE_HALF_WIDTH_M with flat ends, simeval/metric/__init__.py's deviation 1) and the drivable
     area (the union of the lanes' simplified footprints, as a Scene's map). A StraightLane is sampled at its two ends
     only: the same line as a Scene's 1 m samples, without a 10 km lane's 10 000 vertices in every distance query.
     """
@@ -480,7 +480,7 @@ class _RoadGeometry:
     def ego_lanes(self, centre_xy: np.ndarray, corners: np.ndarray, corner_in_drivable: np.ndarray,
                   current: tuple | None, successors: list[tuple]) -> tuple[bool, tuple | None]:
         """(the ego box is within one lane, the index of the lane containing its centre or None), by
-        the rule of simeval/metric/frames.py for a Scene (deviations 1-2): all corners (that lie in the drivable area) in one lane,
+        simeval/metric/frames.py's rule for a Scene (deviations 1-2): all corners (that lie in the drivable area) in one lane,
         or each in the current lane or in one of its `successors` (given only near the current lane's end); the
         current lane contains the centre first, else the nearest centreline among the successors, then all lanes."""
         if not self.indices:

@@ -5,7 +5,7 @@ Three ways in, as waymax's `metrics/metric_factory.py` and nuPlan's metric build
 - installed plugins: entry points of the group `simeval.metrics` (pyproject.toml), each `name = "pkg.mod:factory"`;
 - `--metric pkg.mod:factory` on `simeval highway` / `simeval replay`: resolved in each process by `metrics_for`
   (the episode specs carry the import paths, so workers resolve them themselves), never put in the registry.
-A factory is a Metric, or a callable without arguments that returns one.
+A factory is a Metric, or a class or callable without arguments that returns one.
 """
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ def register(metric: Metric) -> Metric:
 
 
 def _check(metric: Any, where: str) -> None:
-    if not isinstance(metric, Metric) or not isinstance(metric.name, str) or not metric.name:
+    if isinstance(metric, type) or not isinstance(metric, Metric) or not isinstance(metric.name, str) or not metric.name:
         raise ValueError(f"{where}: expected a Metric (a non-empty `name` and `compute(trace)`), got {metric!r}")
     role_of(metric)
 
@@ -65,11 +65,11 @@ def names() -> list[str]:
 
 
 def load(path: str) -> Metric:
-    """The metric an import path `pkg.mod:factory` names (a Metric, or a no-argument callable returning one),
+    """The metric an import path `pkg.mod:factory` names (a Metric, or a class / no-argument callable giving one),
     once per process; UserError when the module, the attribute or a Metric is missing."""
     if path not in _LOADED:
         obj = load_object(path, "metric")
-        if not isinstance(obj, Metric) and callable(obj):
+        if isinstance(obj, type) or (callable(obj) and not isinstance(obj, Metric)):  # a class or a factory
             try:
                 obj = obj()
             except Exception as exc:

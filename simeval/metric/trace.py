@@ -173,9 +173,9 @@ class EpisodeTrace:
 class TraceFrame:
     """One frame of an episode in the world frame: the ego's state and what nuPlan's metrics read around it.
 
-    `simeval.metric.frames.scene_frame` builds it from a Scene; a simulator can build it straight from its own state, without a Scene
-    (`scenarios.highway.SceneTracker.frame`). `trace_from_frames` stacks frames into an EpisodeTrace, whose
-    docstring defines each quantity.
+    `simeval.metric.frames.scene_frame` builds it from a Scene; a simulator can build it straight from its own state,
+    without a Scene (`scenarios.highway.SceneTracker.frame`). `trace_from_frames` stacks frames into an
+    EpisodeTrace, whose docstring defines each quantity.
 
     ego_length_m, ego_width_m: [m] the ego box.
     ego_xy_m:            (2,) [m] ego box centre.
