@@ -7,7 +7,7 @@ apart for every kind of episode (simeval.app.replay's too). `write_video` keeps 
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
