@@ -9,7 +9,6 @@ any mix of kinds through these protocols only; `run_episodes` (simeval/app/runs.
 """
 from __future__ import annotations
 
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable, Protocol, Sequence, runtime_checkable
 
@@ -125,14 +124,15 @@ class PolicyDrive:
     state, the kept frames. A kind gives `scene()`, `ego_state()` (what `act` reads between replans) and its step.
 
     observe: () -> the first state the metrics read, called after the policy's reset (which may change the
-    environment: IdmPolicy hands the ego over); frame: () -> the rendered frame to keep (with `frames`).
+    environment: IdmPolicy hands the ego over); frame: () -> the rendered frame to keep (with `frames`); metrics:
+    the --metric import paths scored beside the registry's (simeval.metric).
     """
 
     def __init__(self, policy: Policy, dt_s: float, observe: Callable[[], Any], frames: list | None,
-                 frame: Callable[[], np.ndarray]) -> None:
+                 frame: Callable[[], np.ndarray], metrics: Sequence[str] = ()) -> None:
         self.policy, self.frames, self._frame = policy, frames, frame
         policy.reset()
-        self.metrics = MetricsAccumulator(dt_s=dt_s, speed_range_mps=speed_range(policy))
+        self.metrics = MetricsAccumulator(dt_s=dt_s, speed_range_mps=speed_range(policy), metrics=metrics)
         self.metrics.start(observe())
         self.keep_frame()
         self.done = False
@@ -171,7 +171,7 @@ def finished_row(episode: RunningEpisode, video_name: str, fps: float) -> dict[s
     """The results of a finished episode for its row: EpisodeMetrics fields, `override_share` for safe; its video,
     when frames were kept, written to <video_dir>/<label>_<video_name>.mp4 (`joint[safe]` -> `joint-safe`)."""
     spec = episode.spec
-    fields = asdict(episode.drive.result())
+    fields = episode.drive.result().row()
     fields.update(override_share_fields(spec.row_select, episode.policy))
     frames = getattr(episode.drive, "frames", None)
     if frames:

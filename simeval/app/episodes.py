@@ -8,7 +8,7 @@ highway-env's own IDM drives as `IdmPolicy`, the predictors as `simeval.app.poli
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -35,7 +35,8 @@ class EpisodeSpec(SpecBase):
     write <label>_<env>_<seed>.mp4 (None: no video); max_steps: at most this many 0.1 s steps (None: until the
     environment ends the episode); select: how the predictor's mode is chosen (simeval.app.policy.SELECT_STRATEGIES;
     ignored by idm); replan_hz: [Hz] the predictor's replanning rate; margin: the hysteresis margin; top_k: the
-    modes `expected` averages and `safe` re-ranks.
+    modes `expected` averages and `safe` re-ranks.; metrics: import paths
+    `pkg.mod:factory` of metrics beyond the registry's (--metric, resolved in the worker; simeval.metric).
     """
 
     request: PredictorRequest
@@ -48,6 +49,7 @@ class EpisodeSpec(SpecBase):
     replan_hz: float = 2.0
     margin: float = 0.1
     top_k: int = 5
+    metrics: tuple[str, ...] = ()
 
     @property
     def row_select(self) -> str | None:
@@ -124,7 +126,8 @@ class HighwayEpisode:
             self.policy = make_policy(spec, self.env)
             self.drive = HighwayDrive(self.env, self.policy, max_steps=spec.max_steps,
                                       frames=[] if spec.video_dir else None,
-                                      expert_xy_m=highway_expert_path(spec.env, spec.seed, spec.max_steps))
+                                      expert_xy_m=highway_expert_path(spec.env, spec.seed, spec.max_steps),
+                                      metrics=spec.metrics)
         except BaseException:
             self.env.close()
             raise
@@ -192,12 +195,13 @@ class HighwayDrive(PolicyDrive):
     """
 
     def __init__(self, env, policy: Policy, max_steps: int | None = None, frames: list | None = None,
-                 expert_xy_m: np.ndarray | None = None) -> None:
+                 expert_xy_m: np.ndarray | None = None, metrics: Sequence[str] = ()) -> None:
         self.env, self.expert_xy_m = env, expert_xy_m
         self.max_steps = max_steps or 10**6
         u = env.unwrapped
         self._scene: Scene | None = None
-        super().__init__(policy, 1.0 / u.config["policy_frequency"], self._first_frame, frames, lambda: _frame(env))
+        super().__init__(policy, 1.0 / u.config["policy_frequency"], self._first_frame, frames, lambda: _frame(env),
+                         metrics)
         self.speed_limits = [lane_speed_limit_mps(u.vehicle)]  # per frame, for nuPlan's speed_limit_compliance
         self.steps = 0
 

@@ -8,7 +8,7 @@ open loop, run through the same episodes.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Sequence
 
 from simeval.app.batched import SpecBase
 from simeval.app.episode import PolicyDrive, finished_row, register
@@ -34,7 +34,7 @@ class ReplaySpec(SpecBase):
     `instance_sample` (the ego agent and the start keyframe); agents: "log" or "idm" (simeval.gym.replay);
     dataroot / version / split: the dataset (None: the embedded one); seed: the run's seed (it chose the episode
     set when capped); select / replan_hz / margin / top_k: as `simeval.app.episodes.EpisodeSpec`; horizon_s: [s]
-    episode length; video_dir: where to write <label>_<token>.mp4 (None: no video).
+    episode length; video_dir: where to write <label>_<token>.mp4 (None: no video); metrics: as EpisodeSpec's.
     """
 
     request: PredictorRequest
@@ -50,6 +50,7 @@ class ReplaySpec(SpecBase):
     top_k: int = 5
     horizon_s: float = EPISODE_S
     video_dir: str | None = None
+    metrics: tuple[str, ...] = ()
 
     @property
     def header(self) -> dict[str, Any]:
@@ -77,7 +78,8 @@ class ReplayEpisode:
                                   render_mode="rgb_array" if spec.video_dir else None)
         self.policy = PredictorPolicy(load_predictor(spec.request), dt_s=self.env.policy_dt_s, select=spec.select,
                                       replan_hz=spec.replan_hz, margin=spec.margin, top_k=spec.top_k)
-        self.drive = ReplayDrive(self.env, self.policy, frames=[] if spec.video_dir else None)
+        self.drive = ReplayDrive(self.env, self.policy, frames=[] if spec.video_dir else None,
+                                 metrics=spec.metrics)
 
     def finish(self) -> dict[str, Any]:
         return finished_row(self, f"{self.spec.agents}_{self.spec.token}", fps=1 / self.env.policy_dt_s)
@@ -100,10 +102,10 @@ class ReplayDrive(PolicyDrive):
     """One NuScenesReplay episode stepped from outside (as `simeval.app.episodes.HighwayDrive`): reset here,
     `scene()` is the env's Scene, `step(prediction=None)` one 0.1 s step, `done` at truncation, then `result()`."""
 
-    def __init__(self, env, policy: Policy, frames: list | None = None) -> None:
+    def __init__(self, env, policy: Policy, frames: list | None = None, metrics: Sequence[str] = ()) -> None:
         self.env = env
         env.reset(seed=0)
-        super().__init__(policy, env.policy_dt_s, lambda: env.scene, frames, env.render)
+        super().__init__(policy, env.policy_dt_s, lambda: env.scene, frames, env.render, metrics)
 
     def scene(self) -> Scene:
         return self.env.scene

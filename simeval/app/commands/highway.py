@@ -43,7 +43,8 @@ def specs_for(args: argparse.Namespace, requests: list[ModelRequest] | None = No
         p = request.model
         for select in (selects_of(args) if p == args.model and p != HIGHWAY_IDM else ["argmax"]):
             specs += [EpisodeSpec(request, env=args.env, seed=args.seed + i, action=args.action, video_dir=args.video,
-                                  select=select, replan_hz=args.replan_hz, margin=args.margin, top_k=args.top_k)
+                                  select=select, replan_hz=args.replan_hz, margin=args.margin, top_k=args.top_k,
+                                  metrics=tuple(args.metric))
                       for i in range(args.episodes)]
     return specs
 
@@ -52,7 +53,7 @@ def _run_settings(args: argparse.Namespace, model: ModelRequest) -> dict:
     return {"env": args.env, "action": args.action, "seed": args.seed, "episodes": args.episodes,
             "policies": policies_for(args.model, args.baselines), **model.to_settings(),
             "select": selects_of(args),
-            "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k}
+            "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k, "metrics": list(args.metric)}
 
 
 def run(args: argparse.Namespace) -> int:

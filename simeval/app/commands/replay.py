@@ -52,7 +52,8 @@ def specs_for(args: argparse.Namespace, split: str, tokens: list[str],
         for select in (selects if request.model == args.model else ["argmax"]):
             specs += [ReplaySpec(request, token=t, agents=args.agents, dataroot=args.dataroot, version=args.version,
                                  split=split, seed=args.seed, select=select, replan_hz=args.replan_hz,
-                                 margin=args.margin, top_k=args.top_k, horizon_s=args.horizon, video_dir=args.video)
+                                 margin=args.margin, top_k=args.top_k, horizon_s=args.horizon, video_dir=args.video,
+                                 metrics=tuple(args.metric))
                       for t in tokens]
     return specs
 
@@ -74,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
                 "agents": args.agents, "seed": args.seed, "episodes": len(tokens), "horizon_s": args.horizon,
                 "policies": policies_for(args), **requests[0].to_settings(),
                 "select": list(dict.fromkeys(args.select)),
-                "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k}
+                "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k, "metrics": list(args.metric)}
     out = open_run(args, "replay-", settings, same=("dataroot", "version", "split", "agents", "seed", "horizon_s",
                                                      *SETTINGS_KEYS, "replan_hz", "margin", "top_k"))
     # fail fast on a policy that cannot be loaded, before any episode runs
