@@ -71,21 +71,3 @@ def controls_to_action(accel_mps2: float, steering_left_rad: float) -> np.ndarra
     return np.clip(np.array([accel_mps2 / ACCELERATION_RANGE_MPS2, -steering_left_rad / STEERING_RANGE_RAD],
                             dtype=np.float32), -1.0, 1.0)
 
-
-def checked_action(action, space) -> np.ndarray:
-    """`action` as a float64 array of `space`'s shape, or ValueError naming the expected space.
-
-    Refuses None, a wrong shape and NaN / inf (clipping would hide them, and a NaN state never recovers);
-    values outside the bounds are allowed and clipped by the dynamics, as highway-env does.
-    """
-    if action is None:
-        raise ValueError(f"action is None; expected an array in {space}")
-    try:
-        arr = np.asarray(action, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"action {action!r} is not numeric; expected an array in {space}") from exc
-    if arr.shape != tuple(space.shape):
-        raise ValueError(f"action of shape {arr.shape}; expected shape {tuple(space.shape)} of {space}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"action {arr.tolist()} is not finite; expected an array in {space}")
-    return arr

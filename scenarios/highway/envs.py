@@ -7,6 +7,8 @@ per environment; `ego_to_idm` hands the ego to highway-env's IDM/MOBIL driver (t
 """
 from __future__ import annotations
 
+import functools
+
 import gymnasium as gym
 import numpy as np
 
@@ -29,7 +31,9 @@ def make_env(name: str = "highway-fast-v0", action: str = "continuous", render_m
     action: "continuous" ([acceleration, steering] in [-1, 1], both axes on) or "meta" (DiscreteMetaAction).
     Settings: 10 Hz simulation and policy (0.1 s steps); highway-env's own observation is replaced by a
     free one (the `time` attribute): simeval observes through SceneTracker / SceneObservation, and the
-    Kinematics table (pandas) was ~30 % of a highway-fast step. Everything else is the environment's own
+    Kinematics table (pandas) was ~30 % of a highway-fast step; it is given a real observation space (highway-env's
+    AttributesObservation has a bare `Space` there, which no checker or learner takes). Everything else is the
+    environment's own
     default (highway-fast-v0 keeps its 3 lanes, 20 vehicles, 30 s and ego-only collision checks).
     merge-v0 and roundabout-v0 get their lane-change reward term disabled under continuous actions,
     where it cannot be evaluated. `config` entries override all of this.
@@ -41,7 +45,7 @@ def make_env(name: str = "highway-fast-v0", action: str = "continuous", render_m
     if action not in ACTION_SPACES:
         raise UserError(f"unknown action space {action!r}; choose continuous or meta")
     restore_vehicle_defaults()
-    cls = gym.envs.registration.load_env_creator(gym.spec(name).entry_point)
+    cls = _with_observation_space(gym.envs.registration.load_env_creator(gym.spec(name).entry_point))
     if action == "continuous" and name in _DISCRETE_REWARD_ENVS:
         cls = _continuous_reward_safe(cls)
     base_action = cls.default_config()["action"]
@@ -82,6 +86,42 @@ def restore_vehicle_defaults() -> None:
 
 
 _SAFE_CLASSES: dict[type, type] = {}
+_SPACED_CLASSES: dict[type, type] = {}
+
+
+@functools.cache
+def _real_attributes_observation() -> type:
+    """highway-env's AttributesObservation with what it lacks: a Dict of float64 Boxes as its space (highway-env
+    builds it from an observation made before `time` exists, falling back to a bare Space) and numpy values (at
+    least 1-d: scalars are (1,), the shape learners take)."""
+    from highway_env.envs.common.observation import AttributesObservation
+
+    class RealAttributesObservation(AttributesObservation):
+        def space(self) -> gym.spaces.Dict:
+            shapes = {a: np.shape(np.atleast_1d(getattr(self.env, a, 0.0))) for a in self.attributes}
+            return gym.spaces.Dict({a: gym.spaces.Box(-np.inf, np.inf, shape, dtype=np.float64)
+                                    for a, shape in shapes.items()})
+
+        def observe(self) -> dict[str, np.ndarray]:
+            return {a: np.atleast_1d(np.asarray(getattr(self.env, a), dtype=np.float64)) for a in self.attributes}
+
+    return RealAttributesObservation
+
+
+def _with_observation_space(cls: type) -> type:
+    """Subclass (same name) whose AttributesObservation has a real space, so `check_env(env.unwrapped)` works."""
+    if cls not in _SPACED_CLASSES:
+        def define_spaces(self) -> None:
+            from highway_env.envs.common.observation import AttributesObservation
+
+            cls.define_spaces(self)
+            if type(self.observation_type) is AttributesObservation:
+                self.observation_type = _real_attributes_observation()(self, self.observation_type.attributes)
+                self.observation_space = self.observation_type.space()
+
+        _SPACED_CLASSES[cls] = type(cls.__name__, (cls,), {"define_spaces": define_spaces, "__module__": __name__,
+                                                           "__qualname__": cls.__name__})
+    return _SPACED_CLASSES[cls]
 
 
 def _continuous_reward_safe(cls: type) -> type:

@@ -3,9 +3,12 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-from simeval.gym.wrappers import SceneObservation, make_highway, scene_observation, scene_observation_space
+from simeval.gym.actions import checked_action
+from simeval.gym.wrappers import (OBS_KEYS, ObservationOptions, SceneObservation, make_highway, scene_observation,
+                                  scene_observation_space)
 
-__all__ = ["SceneObservation", "make_highway", "scene_observation", "scene_observation_space"]
+__all__ = ["OBS_KEYS", "ObservationOptions", "SceneObservation", "checked_action", "make_highway",
+           "scene_observation", "scene_observation_space"]
 
 _ENVS = {
     "simeval/Highway-v0": "simeval.gym.wrappers:make_highway",

@@ -36,9 +36,10 @@ from gymnasium import spaces
 from scenarios.nuscenes import (DATA_COLLECTION_CAR, NuScenesSource, Track, data_collection_car_pose,  # noqa: F401
                                 data_collection_car_xy, scene_at, scene_samples)
 from simeval.closed_loop import is_offroad
-from simeval.dynamics import SIMULATION_STEP_S, action_to_controls, checked_action, bicycle_step, yaw_rate_radps
+from simeval.dynamics import SIMULATION_STEP_S, action_to_controls, bicycle_step, yaw_rate_radps
 from simeval.geometry import box_corners, boxes_overlap, polyline_lengths, world_to_agent, wrap_angle, yaw_world_to_agent
-from simeval.gym.wrappers import scene_observation, scene_observation_space
+from simeval.gym.actions import checked_action
+from simeval.gym.wrappers import OBS_KEYS, RASTER_PX, ObservationOptions
 from simeval.idm import idm_acceleration_mps2
 from simeval.scene import FUTURE_S, FUTURE_STEPS, HISTORY_HZ, HISTORY_S, OtherAgent, Pose, Scene, TargetAgent
 
@@ -165,13 +166,14 @@ class NuScenesReplay(gym.Env):
     agents: "log" (the others replay their log) or "idm" (vehicles follow their logged paths with IDM).
     horizon_s: [s] the episode length (None: the ego's whole remaining log); data_collection_car: include the
             car of `ego_pose` (False: only annotated agents, as the open-loop Scenes have).
+    obs_keys, raster_px: the observation's keys and the raster's side (`simeval.gym.wrappers.ObservationOptions`).
 
     Reward, for reinforcement-learning users (simeval's own scores ignore it and use
     `simeval.closed_loop`): progress along the ego's heading in the step / 10 m, -1 for each step in
     collision, -0.1 while off the drivable area. Episodes are truncated at the horizon, never terminated.
     info: collision (the ego box overlaps another now), colliding (their tokens), offroad, time_s, token,
     distance_to_logged_ego_m. Actions are highway-env's ContinuousAction, float32 (2,) in [-1, 1]; anything
-    else raises ValueError before the state changes. `advance(action)` is `step` without building the
+    else (out of bounds included) raises ValueError before the state changes (`simeval.gym.actions`). `advance(action)` is `step` without building the
     observation (raster and prompt), for harnesses that read `env.scene`.
     """
 
@@ -179,11 +181,16 @@ class NuScenesReplay(gym.Env):
 
     def __init__(self, source=None, token: str | None = None, dataroot=None, version: str | None = None,
                  split: str = "val", render_mode: str | None = None, agents: str = "log",
-                 horizon_s: float | None = EPISODE_S, data_collection_car: bool = True) -> None:
+                 horizon_s: float | None = EPISODE_S, data_collection_car: bool = True,
+                 obs_keys: tuple[str, ...] = OBS_KEYS, raster_px: int = RASTER_PX) -> None:
         if agents not in AGENT_MODES:
             raise ValueError(f"NuScenesReplay: agents must be one of {', '.join(AGENT_MODES)}, not {agents!r}")
         if horizon_s is not None and not (np.isfinite(horizon_s) and horizon_s >= POLICY_DT_S):
             raise ValueError(f"NuScenesReplay: horizon_s must be at least {POLICY_DT_S} s, not {horizon_s!r}")
+        try:
+            self.options = ObservationOptions(obs_keys, raster_px)
+        except ValueError as exc:
+            raise ValueError(f"NuScenesReplay: {exc}") from exc
         if source is None:
             source = NuScenesSource(dataroot=dataroot, version=version, split=split)
         self.source = source
@@ -192,7 +199,7 @@ class NuScenesReplay(gym.Env):
         self.agents, self.horizon_s, self.with_data_collection_car = agents, horizon_s, data_collection_car
         self._starts: list[str] | None = None
         self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
-        self.observation_space = scene_observation_space()
+        self.observation_space = self.options.space()
         self.policy_dt_s = POLICY_DT_S
         self.scene: Scene | None = None
         if token is None and not self.starts:
@@ -214,7 +221,7 @@ class NuScenesReplay(gym.Env):
         self.token = token
         self._load(token)
         self.scene = self._make_scene()
-        return scene_observation(self.scene), self._info([], is_offroad(self.scene))
+        return self.options.observe(self.scene), self._info([], is_offroad(self.scene))
 
     def _load(self, token: str) -> None:
         try:
@@ -291,7 +298,7 @@ class NuScenesReplay(gym.Env):
     # ---------------------------------------------------------------- dynamics
     def step(self, action):
         reward, terminated, truncated, info = self.advance(action)
-        return scene_observation(self.scene), reward, terminated, truncated, info
+        return self.options.observe(self.scene), reward, terminated, truncated, info
 
     def advance(self, action) -> tuple[float, bool, bool, dict]:
         """One step of the episode without the observation: (reward, terminated, truncated, info); the Scene at
