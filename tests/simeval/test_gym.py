@@ -133,23 +133,79 @@ def test_replay_advance_is_step_without_the_observation(val_source):
     np.testing.assert_array_equal(a.scene.target.past_xy, b.scene.target.past_xy)
 
 
-@pytest.mark.parametrize("bad", [None, np.zeros(3, dtype=np.float32), np.array([np.nan, 0.0], dtype=np.float32),
-                                 np.array([0.0, np.inf], dtype=np.float32), "left"])
-def test_envs_refuse_bad_actions_and_keep_their_state(bad, val_source):
+# One rule for both envs (simeval.gym.actions): an action is a member of the action space, or a ValueError that
+# names the space and quotes the action, before the state changes. No float, string or bool is a menu choice; no
+# string, complex number, bool or out-of-bounds value is a continuous action (1e308 is refused, not clipped).
+HOSTILE_DISCRETE = {"float 2.7": 2.7, "str '1'": "1", "float 0.5": 0.5, "bool True": True, "np.float64 1.0": np.float64(1.0),
+                    "np.bool_": np.bool_(True), "5 beyond the menu": 5, "-1": -1, "None": None, "shape (1,)": np.array([1]),
+                    "0-d float array": np.array(1.0)}
+HOSTILE_BOX = {"None": None, "shape (3,)": np.zeros(3, dtype=np.float32), "shape (1, 2)": [[0.0, 0.0]],
+               "NaN": np.array([np.nan, 0.0], dtype=np.float32), "inf": np.array([0.0, np.inf], dtype=np.float32),
+               "str": "left", "str list": ["1", "0"], "bytes": b"ab", "complex list": [1 + 2j, 0.0],
+               "complex array": np.array([0.5j, 0.0]), "bool list": [True, False], "bool array": np.array([True, False]),
+               "bool and float": [True, 0.5], "None inside": [None, 0.0], "1e308": [1e308, -1e308],
+               "out of bounds": [2.0, 0.0], "just out of bounds": np.array([1.01, 0.0]), "ragged": [[0.0], 0.0]}
+GOOD_DISCRETE = [1, np.int32(1), np.int64(3), np.array(2), np.array(0, dtype=np.uint8)]
+GOOD_BOX = [[0.5, -0.5], np.array([0.1, 0.2]), np.array([1, -1], dtype=np.int64), (np.float32(0.3), 0), [1.0, -1.0]]
+
+
+@pytest.fixture(scope="module")
+def stepped_envs(val_source):
+    """{"highway", "meta", "replay"}: a continuous highway env, a meta-action highway env and a replay env, each
+    reset, with a function giving its state (compared before and after a refused action)."""
     from simeval.gym.replay import NuScenesReplay
 
-    highway = gym.make("simeval/Highway-v0")
-    highway.reset(seed=0)
-    before = highway.unwrapped.vehicle.position.copy()
-    with pytest.raises(ValueError, match="action"):
-        highway.step(bad)
-    np.testing.assert_array_equal(highway.unwrapped.vehicle.position, before)
+    highway = gym.make("simeval/Highway-v0", obs_keys=("state",))
+    meta = gym.make("simeval/Highway-v0", action="meta", obs_keys=("state",))
+    replay = NuScenesReplay(source=val_source, obs_keys=("state",))
+    envs = {}
+    for name, env in (("highway", highway), ("meta", meta), ("replay", replay)):
+        env.reset(seed=0)
+        u = env.unwrapped
+        if name == "replay":
+            envs[name] = (env, lambda u=u: (tuple(u.state), u.t, u.steps))
+        else:
+            envs[name] = (env, lambda u=u: (tuple(u.vehicle.position), u.vehicle.speed, u.steps, u.time))
+    yield envs
+    for env, _ in envs.values():
+        env.close()
 
-    replay = NuScenesReplay(source=val_source)
-    replay.reset(seed=0)
-    state, t = list(replay.state), replay.t
-    with pytest.raises(ValueError, match="action"):
-        replay.step(bad)
-    assert replay.state == state and replay.t == t
-    replay.step(np.zeros(2, dtype=np.float32))  # and it still steps
-    assert np.all(np.isfinite(replay.state))
+
+CASES = ([("meta", k, v) for k, v in HOSTILE_DISCRETE.items()]
+         + [(env, k, v) for env in ("highway", "replay") for k, v in HOSTILE_BOX.items()])
+
+
+@pytest.mark.parametrize("env_name, case, bad", CASES, ids=[f"{e}-{k}" for e, k, _ in CASES])
+def test_envs_refuse_actions_outside_their_space_and_keep_their_state(env_name, case, bad, stepped_envs):
+    env, state = stepped_envs[env_name]
+    before = state()
+    with pytest.raises(ValueError, match=r"action .* is not in the action space (Discrete|Box)\(") as refused:
+        env.step(bad)
+    text = repr(bad)
+    assert text[:200] in str(refused.value), "the message quotes the action"
+    assert state() == before
+
+
+@pytest.mark.parametrize("env_name, good", [("meta", g) for g in GOOD_DISCRETE]
+                         + [(e, g) for e in ("highway", "replay") for g in GOOD_BOX])
+def test_envs_step_every_member_of_their_space(env_name, good, stepped_envs):
+    env, state = stepped_envs[env_name]
+    before = state()
+    obs, reward, *_ = env.step(good)
+    assert state() != before and np.isfinite(reward) and env.observation_space.contains(obs)
+
+
+def test_one_action_rule_for_both_envs(val_source):
+    """Both envs call the same function, so what one refuses the other refuses: here every hostile Box case."""
+    from simeval.gym import checked_action
+    from simeval.gym.replay import NuScenesReplay
+
+    highway = gym.make("simeval/Highway-v0").action_space
+    replay = NuScenesReplay(source=val_source).action_space
+    assert highway == replay
+    for bad in HOSTILE_BOX.values():
+        for space in (highway, replay):
+            with pytest.raises(ValueError, match="is not in the action space"):
+                checked_action(bad, space)
+    np.testing.assert_array_equal(checked_action([1, 0.5], highway), np.array([1, 0.5], dtype=np.float32))
+    assert checked_action(np.int16(2), gym.spaces.Discrete(5)) == 2
