@@ -61,8 +61,8 @@ def _box(action, space: spaces.Box) -> np.ndarray:
         raise _refuse(action, space, f"shape {arr.shape}, expected {tuple(space.shape)}")
     if not np.all(np.isfinite(arr)):
         raise _refuse(action, space, "not finite (NaN or inf)")
-    with np.errstate(over="ignore"):
-        cast = np.asarray(arr, dtype=space.dtype)
+    with np.errstate(over="ignore"):  # a copy: the env keeps no reference to the caller's array (highway-env's info)
+        cast = np.array(arr, dtype=space.dtype)
     if not (np.all(np.isfinite(cast)) and space.contains(cast)):
         raise _refuse(action, space, f"outside the bounds [{space.low.tolist()}, {space.high.tolist()}] "
                                      "(refused, not clipped)")

@@ -208,4 +208,6 @@ def test_one_action_rule_for_both_envs(val_source):
             with pytest.raises(ValueError, match="is not in the action space"):
                 checked_action(bad, space)
     np.testing.assert_array_equal(checked_action([1, 0.5], highway), np.array([1, 0.5], dtype=np.float32))
+    mine = np.zeros(2, dtype=np.float32)
+    assert checked_action(mine, highway) is not mine  # highway-env keeps the action in its info
     assert checked_action(np.int16(2), gym.spaces.Discrete(5)) == 2
