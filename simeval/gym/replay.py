@@ -173,8 +173,9 @@ class NuScenesReplay(gym.Env):
     collision, -0.1 while off the drivable area. Episodes are truncated at the horizon, never terminated.
     info: collision (the ego box overlaps another now), colliding (their tokens), offroad, time_s, token,
     distance_to_logged_ego_m. Actions are highway-env's ContinuousAction, float32 (2,) in [-1, 1]; anything
-    else (out of bounds included) raises ValueError before the state changes (`simeval.gym.actions`). `advance(action)` is `step` without building the
-    observation (raster and prompt), for harnesses that read `env.scene`.
+    else (out of bounds included) raises ValueError before the state changes (`simeval.gym.actions`).
+    `advance(action)` is `step` without building the observation (raster and prompt), for harnesses that read
+    `env.scene`.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 1 / POLICY_DT_S}
