@@ -7,6 +7,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import simeval.gym  # noqa: F401  (registers the environments)
 from scenarios.highway import make_env
@@ -211,3 +213,29 @@ def test_one_action_rule_for_both_envs(val_source):
     mine = np.zeros(2, dtype=np.float32)
     assert checked_action(mine, highway) is not mine  # highway-env keeps the action in its info
     assert checked_action(np.int16(2), gym.spaces.Discrete(5)) == 2
+
+
+ANYTHING = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(-10, 10), st.floats(width=64),
+                                  st.complex_numbers(max_magnitude=3), st.text(max_size=2), st.binary(max_size=2)),
+                        lambda inner: st.lists(inner, max_size=3), max_leaves=6) \
+    | st.lists(st.one_of(st.floats(-1.5, 1.5), st.integers(-2, 2)), min_size=2, max_size=2)  # near the bounds
+
+
+@settings(max_examples=100, deadline=None, derandomize=True)
+@given(action=ANYTHING)
+def test_checked_action_returns_a_member_or_raises_value_error(action):
+    """Whatever it is given: a member of the space (equal to the action, nothing rounded or clipped) or ValueError."""
+    from simeval.gym import checked_action
+
+    box, menu = gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32), gym.spaces.Discrete(5)
+    for space in (box, menu):
+        try:
+            member = checked_action(action, space)
+        except ValueError:
+            continue
+        assert space.contains(member)
+        if space is menu:
+            assert type(action) is int and member == action
+        else:
+            np.testing.assert_array_equal(member, np.asarray(action, dtype=np.float32))
+            assert all(type(x) in (int, float) for x in action)
