@@ -218,7 +218,7 @@ def test_one_action_rule_for_both_envs(val_source):
 ANYTHING = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(-10, 10), st.floats(width=64),
                                   st.complex_numbers(max_magnitude=3), st.text(max_size=2), st.binary(max_size=2)),
                         lambda inner: st.lists(inner, max_size=3), max_leaves=6) \
-    | st.lists(st.one_of(st.floats(-1.5, 1.5), st.integers(-2, 2)), min_size=2, max_size=2)  # near the bounds
+    | st.lists(st.one_of(st.floats(-1.5, 1.5), st.integers(-2, 2)), min_size=2, max_size=2) | st.integers(-1, 6)
 
 
 @settings(max_examples=100, deadline=None, derandomize=True)
