@@ -1,18 +1,27 @@
-"""Writing files so that a crash or an interrupt never leaves half of one, and the content hashes that key caches.
+"""Writing files and folders so that a crash or an interrupt never leaves half of one, and the content hashes that
+key caches.
 
 Every result, checkpoint and cache file of simeval is written through `replacing(path)`: the data go to a
 temporary name beside the target, which is renamed over it only when complete (a rename is atomic on one
-file system), so a reader sees the old file or the new one, never a torn one.
+file system), so a reader sees the old file or the new one, never a torn one. What is many files (a dataset, the
+results of a run) is written into a `staging_folder` beside its place and put there whole (`swap_folder`,
+`replace_together`) only when complete: until then the earlier one stays as it was.
 """
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import errno
 import hashlib
 import json
 import os
+import shutil
+import signal
+import tempfile
 import uuid
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Sequence
 
 
 @contextmanager
@@ -41,6 +50,81 @@ def write_atomic(path: str | Path, data: str | bytes) -> Path:
 def write_json_atomic(path: str | Path, obj: Any, **dumps_options: Any) -> Path:
     """`json.dumps(obj, **dumps_options)` + a newline, written atomically."""
     return write_atomic(path, json.dumps(obj, **dumps_options) + "\n")
+
+
+@contextmanager
+def staging_folder(path: str | Path) -> Iterator[Path]:
+    """Yield a new empty folder beside `path` (on its file system, so it can be renamed onto it) to write what will
+    replace `path` whole; whatever is still there on exit, an interrupt's or a failure's leftovers, is removed."""
+    path = Path(path)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.partial-", dir=path.parent))
+    try:
+        yield tmp
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextmanager
+def signals_deferred() -> Iterator[None]:
+    """SIGINT and SIGTERM held back for the block (delivered after it), so that a few renames that belong together
+    are not cut in between by an interrupt."""
+    held = {signal.SIGINT, signal.SIGTERM}
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+def replace_together(moves: Sequence[tuple[Path, Path]]) -> None:
+    """os.replace(new, final) for each pair, with interrupts held back until all are done: the completed files of a
+    run replace the earlier run's together."""
+    with signals_deferred():
+        for new, final in moves:
+            os.replace(new, final)
+
+
+_RENAME_EXCHANGE = 2  # renameat2(2) flag: swap two paths atomically (Linux >= 3.15)
+_AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap the folders `a` and `b` in one atomic step; False where the system cannot (then nothing changed)."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError, TypeError):
+        return False
+    if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
+        return False
+    raise OSError(code, os.strerror(code), str(b))
+
+
+def swap_folder(new: str | Path, path: str | Path, keep_others: bool = False) -> None:
+    """Put the complete folder `new` (a `staging_folder` of `path`) in the place of `path` whole, and remove the
+    earlier folder; keep_others: entries of the earlier folder's top level that `new` lacks (a user's own files,
+    another version of a dataset) are moved into the new one first. A reader sees the earlier folder or the new
+    one, never a mix (one atomic exchange where the system has it, else two renames with interrupts held back)."""
+    new, path = Path(new), Path(path)
+    with signals_deferred():
+        if not path.exists():
+            os.rename(new, path)
+            return
+        if _exchange(new, path):
+            earlier = new
+        else:
+            earlier = new.with_name(new.name + "-earlier")
+            os.rename(path, earlier)
+            os.rename(new, path)
+        if keep_others:
+            for entry in earlier.iterdir():
+                if not (path / entry.name).exists():
+                    os.rename(entry, path / entry.name)
+    shutil.rmtree(earlier, ignore_errors=True)
 
 
 def sha256_hex(*parts: str | bytes, length: int = 16) -> str:

@@ -4,11 +4,11 @@ from __future__ import annotations
 import os
 import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 from scenarios.embedded.generate import GENERATOR_VERSION, VERSION, generate_dataset
 from simeval.paths import cache_dir
+from simeval.storage import staging_folder
 
 DEFAULT_SEED = 0
 _DONE_MARKER = ".complete"
@@ -30,8 +30,7 @@ def default_dataroot(seed: int = DEFAULT_SEED, progress: bool = True, workers: i
     if (root / _DONE_MARKER).exists():
         return root, VERSION
     root.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=root.name + ".tmp-", dir=root.parent))
-    try:
+    with staging_folder(root) as tmp:
         if progress:
             print(f"simeval: generating the embedded nuScenes-format dataset into {root} (once) ...", file=sys.stderr,
                   flush=True)
@@ -44,7 +43,4 @@ def default_dataroot(seed: int = DEFAULT_SEED, progress: bool = True, workers: i
                 # a stale, incomplete folder from an older crash: replace it
                 shutil.rmtree(root, ignore_errors=True)
                 os.replace(tmp, root)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return root, VERSION

@@ -19,6 +19,7 @@ from scenarios.embedded.generate import VERSION as GENERATED_VERSION
 from scenarios.highway.envs import ACTION_SPACES, ENV_NAMES
 from scenarios.nuscenes_format import SPLITS
 from simeval.app.executors import BACKENDS, DEFAULT_BACKEND, DEFAULT_WORKERS, IN_PROCESS_BACKEND
+from simeval.app.outputs import interrupt_note, release_out_folders
 from simeval.app.policy import SELECT_STRATEGIES
 from simeval.errors import UserError
 from simeval.gym.replay import AGENT_MODES, EPISODE_S, MOVING_M, START_SPACING_S, STARTS_PER_SCENE, TARGETS_PER_START
@@ -415,8 +416,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"simeval {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"simeval {args.command}: interrupted; results written so far are kept (rerun with --resume where "
-              "the command has it)", file=sys.stderr)
+        print(f"simeval {args.command}: interrupted; {interrupt_note(hasattr(args, 'resume'))}", file=sys.stderr)
         return 130
     except Exception as exc:  # noqa: BLE001 -- a traceback on the terminal is never the interface
         if args.debug:
@@ -427,6 +427,7 @@ def main(argv: list[str] | None = None) -> int:
               f" ({where}; --debug prints it)", file=sys.stderr)
         return 1
     finally:
+        release_out_folders()
         signal.signal(signal.SIGTERM, previous)
 
 

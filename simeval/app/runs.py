@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -11,38 +12,79 @@ from typing import Any, Callable, Sequence
 from simeval.app.batched import run_batched
 from simeval.app.episode import Episode, row_key
 from simeval.app.executors import Executor, LocalExecutor, TaskFailed
-from simeval.app.outputs import prepare_out, writable_folder
+from simeval.app.outputs import add_scratch, prepare_out, set_interrupt_note, writable_folder
 from simeval.app.policy import replan_every
-from simeval.closed_loop import episode_metrics, row_label, summarize_by_label, summary_table
+from simeval.closed_loop import EPISODE_FIELDS, episode_metrics, row_label, summarize_by_label, summary_table
 from simeval.errors import UserError
-from simeval.storage import replacing, write_atomic, write_json_atomic
+from simeval.storage import replace_together, replacing, write_atomic, write_json_atomic
 
 
 ROW_KEYS = ("policy", "env", "action", "seed")  # what every episode row holds; with `select`, its key (row_key)
 
 
+def _damage(row: Any) -> str | None:
+    """Why a parsed episodes.jsonl line is not an episode row (None: it is one)."""
+    if not isinstance(row, dict):
+        return f"a {type(row).__name__}, not an object"
+    missing = [k for k in ROW_KEYS if k not in row]
+    if missing:
+        return f"no {missing[0]}"
+    if not isinstance(row["policy"], str) or not isinstance(row["seed"], int) or isinstance(row["seed"], bool):
+        return "policy or seed of the wrong type"
+    if row.get("error"):
+        return None  # an error row has no metrics
+    for name in sorted(EPISODE_FIELDS):  # numbers (bools too) or null in every row without an error
+        value = row.get(name)
+        if value is not None and not isinstance(value, (int, float)):
+            return f"{name} {value!r} is not a number"
+    return None
+
+
 def read_episodes(path: Path, warn: bool = False) -> list[dict[str, Any]]:
-    """Rows of an episodes.jsonl; damaged lines (a torn last line from an interrupted write, or anything that is
-    not a JSON object with the episode keys) are skipped, and with `warn` reported on stderr by line number."""
+    """Rows of an episodes.jsonl; damaged lines (a torn last line from an interrupted write, a byte that is not
+    UTF-8, anything that is not a JSON object with the episode keys and numbers where the metrics are) are skipped,
+    and so is a second row of an episode already read (two runs wrote the file at once); with `warn` both are
+    reported on stderr by line number. UserError when `path` is there but cannot be read as a file."""
     rows: list[dict[str, Any]] = []
     if not path.exists():
         return rows
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise UserError(f"{path}: cannot be read as the run's episode rows ({exc.strerror or exc}); "
+                        "move it away or choose another --out") from exc
     damaged: list[int] = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    duplicates: list[int] = []
+    seen: set[tuple] = set()
+    for number, raw in enumerate(data.split(b"\n"), start=1):
+        if not raw.strip():
+            continue
         try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
+            row = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError):
             damaged.append(number)
             continue
-        if not isinstance(row, dict) or not all(k in row for k in ROW_KEYS):
+        if _damage(row) is not None:
             damaged.append(number)
             continue
+        key = row_key(row)
+        if key in seen:
+            duplicates.append(number)
+            continue
+        seen.add(key)
         rows.append(row)
-    if damaged and warn:
-        shown = ", ".join(map(str, damaged[:10])) + (", ..." if len(damaged) > 10 else "")
-        print(f"simeval: {path}: skipped {len(damaged)} damaged line(s) (line {shown}); "
-              "their episodes run again", file=sys.stderr)
+    if warn:
+        if damaged:
+            print(f"simeval: {path}: skipped {len(damaged)} damaged line(s) (line {_lines(damaged)}); "
+                  "their episodes run again", file=sys.stderr)
+        if duplicates:
+            print(f"simeval: {path}: dropped {len(duplicates)} duplicate row(s) of episodes already in the file "
+                  f"(line {_lines(duplicates)}); the first row of each episode is kept", file=sys.stderr)
     return rows
+
+
+def _lines(numbers: list[int]) -> str:
+    return ", ".join(map(str, numbers[:10])) + (", ..." if len(numbers) > 10 else "")
 
 
 def run_specs(specs: Sequence[Episode], executor: Executor | None = None, envs_per_worker: int = 1,
@@ -142,15 +184,32 @@ def check_closed_loop_options(args, step_s: float) -> None:
     episode_metrics(args.metric)  # every --metric imports and is a Metric with a name of its own (UserError)
 
 
+def read_run_settings(path: Path) -> dict[str, Any]:
+    """The settings in a run's run.json; UserError naming the file when it is not a JSON object."""
+    try:
+        settings = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UserError(f"{path} is damaged ({getattr(exc, 'strerror', None) or exc}); pass --overwrite to run "
+                        "again from the start, or choose another --out") from exc
+    if not isinstance(settings, dict):
+        raise UserError(f"{path} is damaged (a JSON {type(settings).__name__}, not the run's settings); pass "
+                        "--overwrite to run again from the start, or choose another --out")
+    return settings
+
+
 def open_run(args, prefix: str, settings: dict[str, Any], same: Sequence[str]) -> Path:
-    """The --out folder of a closed-loop run, ready for its episodes: refused when it holds another run's results
-    (unless --resume with the same `same` settings, or --overwrite); run.json written, stale summaries gone."""
+    """The --out folder of a closed-loop run, its writer lock held, ready for its episodes: refused when it holds
+    another run's results (unless --resume with the same `same` settings, or --overwrite) or when one of them
+    is not a file."""
     out = prepare_out(args.out, prefix, RESULTS, resume=args.resume, overwrite=args.overwrite)
+    for name in RESULTS:
+        if (out / name).exists() and not (out / name).is_file():
+            raise UserError(f"{out / name} is not a file; move it away or choose another --out")
     if args.resume:
         if not (out / EPISODES_FILE).exists():
             raise UserError(f"--resume: no {EPISODES_FILE} in {out}; start the run without --resume")
         if (out / RUN_FILE).exists():
-            old = json.loads((out / RUN_FILE).read_text())
+            old = read_run_settings(out / RUN_FILE)
             for key in same:
                 if old.get(key) != settings.get(key):
                     raise UserError(f"--resume: {out} was run with {key}={old.get(key)!r}, not {settings.get(key)!r}; "
@@ -160,20 +219,35 @@ def open_run(args, prefix: str, settings: dict[str, Any], same: Sequence[str]) -
     return out
 
 
-def start_run(args, out: Path, settings: dict[str, Any]) -> None:
-    """Clear what the run replaces (after every check passed) and write its run.json."""
+STAGING = ".simeval-next"  # in --out: an --overwrite run's results until they replace the earlier run's
+
+
+def start_run(args, out: Path, settings: dict[str, Any]) -> Path:
+    """Write the run's run.json (after every check passed); the folder the run writes its results into: `out`,
+    or with --overwrite a staging folder in it, whose results replace the earlier run's all together when the run
+    completes (`report_run`): until then the earlier run stays as it was. (A --resume keeps the summaries until
+    the new ones replace them.)"""
+    work = out
     if args.overwrite:
-        for name in RESULTS:
-            (out / name).unlink(missing_ok=True)  # the user asked to replace the earlier run
-    for name in SUMMARIES:
-        (out / name).unlink(missing_ok=True)  # rewritten with the rows they summarise, at the end
-    write_json_atomic(out / RUN_FILE, settings, indent=2)
+        work = out / STAGING
+        shutil.rmtree(work, ignore_errors=True)  # an interrupted --overwrite's (we hold the folder's lock)
+        work.mkdir()
+        add_scratch(out, work)
+        set_interrupt_note(f"the earlier run in {out} is kept as it was (an --overwrite replaces it only when the "
+                           "new run completes); run the command again with --overwrite to replace it")
+    else:
+        set_interrupt_note(f"the finished episodes are kept in {out / EPISODES_FILE}; rerun with --resume to "
+                           "continue")
+    write_json_atomic(work / RUN_FILE, settings, indent=2)
+    return work
 
 
 def report_run(command: str, rows: list[dict[str, Any]], labels: Sequence[str], out: Path, settings: dict[str, Any],
-               title: str, elapsed_s: float, video: str | None = None) -> int:
+               title: str, elapsed_s: float, video: str | None = None, work: Path | None = None) -> int:
     """Print the summary table of a closed-loop run and write summary.json / summary.csv; the exit code
-    (1 when episodes failed)."""
+    (1 when episodes failed). work: the folder the run wrote into (`start_run`); a staging folder's results then
+    replace those in `out`, all together."""
+    work = work or out
     summaries = summarize_by_label(rows, labels, settings.get("metrics", ()))
     with_log = any(r.get("distance_to_log_m") is not None for r in rows)
     print(summary_table(summaries, title=title, with_log=with_log))
@@ -185,14 +259,17 @@ def report_run(command: str, rows: list[dict[str, Any]], labels: Sequence[str], 
         where = f"token {errors[0]['token']}" if errors[0].get("token") else f"seed {errors[0]['seed']}"
         print(f"{len(errors)} episode(s) raised; their errors are in {out / EPISODES_FILE}, e.g. "
               f"{errors[0]['policy']} {where}: {errors[0]['error']}")
-    write_json_atomic(out / "summary.json", {"settings": settings, "summaries": summaries, "wall_s": round(elapsed_s, 1)},
+    write_json_atomic(work / "summary.json", {"settings": settings, "summaries": summaries, "wall_s": round(elapsed_s, 1)},
                       indent=2)
-    with replacing(out / "summary.csv") as tmp, open(tmp, "w", newline="") as fh:
+    with replacing(work / "summary.csv") as tmp, open(tmp, "w", newline="") as fh:
         keys = ["policy"] + list(dict.fromkeys(k for s in summaries.values() for k in s))
         w = csv.DictWriter(fh, fieldnames=keys)
         w.writeheader()
         for p, s in summaries.items():
             w.writerow({"policy": p, **{k: (json.dumps(v) if isinstance(v, list) else v) for k, v in s.items()}})
+    if work != out:
+        replace_together([(work / name, out / name) for name in RESULTS])
+        work.rmdir()
     print(f"wrote {out / EPISODES_FILE}, {out / 'summary.json'}, {out / 'summary.csv'}"
           + (f" and videos in {video}" if video else "") + f" ({elapsed_s:.0f} s)")
     if errors:

@@ -14,13 +14,14 @@ from tqdm import tqdm
 from scenarios.embedded.generate import DEFAULT_SCENES, generate_dataset, plan_scenes
 from scenarios.nuscenes import SPLITS, default_split, open_split
 from simeval.app.executors import executor_from_args
-from simeval.app.outputs import writable_folder
+from simeval.app.outputs import set_interrupt_note, writable_folder
 from simeval.errors import UserError
 from simeval.geometry import bezier_fit_error, fit_cubic_bezier
 from simeval.report import format_table
 from simeval.representations import (bezier_prompt_from_controls, discretized_prompt, nearest_agents, prompt_lanes,
                                      prompt_stats)
 from simeval.scene import FUTURE_S
+from simeval.storage import staging_folder, swap_folder
 from simeval.textmodel import minilm_path
 
 SPEED_BINS_MPS = (0.0, 0.5, 2.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0, np.inf)  # [m/s] future mean-speed histogram
@@ -56,10 +57,18 @@ def _generate(args) -> int:
     if out.is_dir() and any(out.iterdir()) and not args.overwrite:
         raise UserError(f"--out {out} is not empty (a dataroot there would be overwritten); pass --overwrite to "
                         "replace the files this command writes, or give an empty or new folder")
-    writable_folder(out, "--out")
+    target = out.resolve()  # the dataset is written beside it, then takes its place whole
+    writable_folder(target.parent, "--out's parent folder")
     start = time.perf_counter()
-    with executor_from_args(args) as executor:
-        generate_dataset(out, scenes=args.scenes, seed=args.seed, version=args.version, map_logs=executor.map_or_raise)
+    as_before = f"{out} is as it was before the command (a dataset takes its place whole, only when complete)"
+    set_interrupt_note(f"{as_before}; run the command again")
+    with staging_folder(target) as staged, executor_from_args(args) as executor:
+        try:
+            generate_dataset(staged, scenes=args.scenes, seed=args.seed, version=args.version,
+                             map_logs=executor.map_or_raise)
+        except OSError as exc:  # the disk full, say: the staging folder goes
+            raise UserError(f"--out {out}: writing the dataset failed ({exc.strerror or exc}); {as_before}") from exc
+        swap_folder(staged, target, keep_others=True)  # files of the earlier folder the dataset does not write stay
     took = time.perf_counter() - start
     samples = {r["token"] for r in json.loads((out / args.version / "sample.json").read_text())}
     scenes = len(json.loads((out / args.version / "scene.json").read_text()))

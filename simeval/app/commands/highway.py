@@ -73,11 +73,12 @@ def run(args: argparse.Namespace) -> int:
         if getattr(load_predictor(request), "uses_future", False):
             raise UserError(f"{option} {request.model} needs the ground-truth future, which highway-env does not have; "
                             "use it with `simeval nuscenes` or `simeval replay`, or pick cv, idm, lane-cv, lane-idm or a trained model")
-    start_run(args, out, settings)
+    work = start_run(args, out, settings)  # out, or a staging folder that replaces its results at the end
     start = time.perf_counter()
     with executor_from_args(args) as executor:
-        rows = run_episodes(specs, out / EPISODES_FILE, executor, resume=args.resume, retry_errors=args.retry_errors,
+        rows = run_episodes(specs, work / EPISODES_FILE, executor, resume=args.resume, retry_errors=args.retry_errors,
                             envs_per_worker=args.envs_per_worker)
     title = (f"Closed loop, {args.env}, {args.episodes} episodes per policy, seeds {args.seed}..{args.seed + args.episodes - 1}, "
              f"{args.action} actions, replanning at {args.replan_hz:g} Hz, tracked at {POLICY_HZ} Hz")
-    return report_run("highway", rows, labels, out, settings, title, time.perf_counter() - start, args.video)
+    return report_run("highway", rows, labels, out, settings, title, time.perf_counter() - start, args.video,
+                      work=work)

@@ -21,7 +21,7 @@ from scenarios.nuscenes import default_split
 from simeval.app.executors import Executor, LocalExecutor, TaskFailed, executor_from_args
 from simeval.app.replay import replay_table
 from simeval.gym.replay import replay_starts
-from simeval.app.outputs import prepare_out
+from simeval.app.outputs import add_scratch, prepare_out, set_interrupt_note
 from simeval.app.table_i import PAPER_COLUMNS, Row, profile_rows, single_rows
 from simeval.app.request import ModelRequest
 from simeval.app.zoo import load_row, open_source
@@ -89,6 +89,7 @@ def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int
     predictions = []
     records = []
     partial = out / f".{sub_name}.partial"  # a valid JSON list of what was predicted, if the run stops early
+    add_scratch(out, partial)  # removed when the command ends, unless it became the submission
     with SubmissionWriter(partial) as writer, tqdm(total=len(scenes), desc=f"predicting {name}", unit="sample",
                                                         file=sys.stderr, leave=False) as bar:
         batches = [scenes[start:start + batch_size] for start in range(0, len(scenes), batch_size)]
@@ -197,7 +198,12 @@ def run(args) -> int:
     split = default_split(args.split, args.dataroot, args.version)
     source = open_source(args.dataroot, args.version, split)
     tokens = list(source.tokens)[: args.limit] if args.limit else list(source.tokens)
-    out = prepare_out(args.out, "", RESULTS, overwrite=args.overwrite)
+    if args.checkpoint_dir and Path(args.checkpoint_dir).exists() and not Path(args.checkpoint_dir).is_dir():
+        raise UserError(f"--checkpoint-dir {args.checkpoint_dir}: exists and is not a folder (the trained rows' "
+                        "checkpoints go into DIR/<row>)")
+    out = prepare_out(args.out, "", RESULTS, overwrite=args.overwrite, resumable=False)
+    set_interrupt_note(f"the results already in {out} are kept as they were (a run replaces them only when every "
+                       "model is done); run the command again to start over")
     say(f"split {split}: {len(tokens)} of {len(source.tokens)} tokens; output in {out}")
 
     # load (and train when missing) every predictor before the long prediction loop

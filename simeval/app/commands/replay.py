@@ -81,16 +81,17 @@ def run(args: argparse.Namespace) -> int:
     # fail fast on a policy that cannot be loaded, before any episode runs
     for request in requests:
         load_predictor(request)
-    start_run(args, out, settings)
+    work = start_run(args, out, settings)  # out, or a staging folder that replaces its results at the end
     specs = specs_for(args, split, tokens, requests)
     labels = list(dict.fromkeys(s.label for s in specs))
     start = time.perf_counter()
     with executor_from_args(args) as executor:
-        rows = run_episodes(specs, out / EPISODES_FILE, executor, resume=args.resume, retry_errors=args.retry_errors,
+        rows = run_episodes(specs, work / EPISODES_FILE, executor, resume=args.resume, retry_errors=args.retry_errors,
                             envs_per_worker=args.envs_per_worker)
     title = (f"Closed loop, nuScenes log replay, {source.version} {split}, {len(tokens)} episodes per policy "
              f"({args.horizon:g} s, {args.agents} agents), replanning at {args.replan_hz:g} Hz, tracked at "
              f"{1 / POLICY_DT_S:g} Hz")
-    return report_run("replay", rows, labels, out, settings, title, time.perf_counter() - start, args.video)
+    return report_run("replay", rows, labels, out, settings, title, time.perf_counter() - start, args.video,
+                      work=work)
 
 
