@@ -289,3 +289,44 @@ def test_usage_errors_are_one_line_too(argv, words, capsys):
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and all(w in err[0] for w in words) and "--help" in err[0]
+
+
+def test_a_failed_start_removes_the_out_folder_it_created(tmp_path, capsys):
+    out = tmp_path / "new" / "hw"
+    assert main(["highway", "--model", "oracle", "--episodes", "1", "--out", str(out)]) == 2
+    _one_line_error(capsys, "ground-truth future")
+    assert not out.exists()  # made by the run, left empty by its failure: gone (its parent was the user's path)
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    assert main(["highway", "--model", "oracle", "--episodes", "1", "--out", str(mine)]) == 2
+    assert mine.is_dir()  # the user's own folder stays
+
+
+def test_hints_name_resume_only_where_the_command_has_it(small_dataroot, tmp_path, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "metrics.json").write_text("{}")
+    assert main(["nuscenes", "--model", "cv", "--dataroot", str(small_dataroot), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "already holds results" in err and "--overwrite" in err and "--resume" not in err
+
+
+def test_a_checkpoint_dir_that_is_a_file_is_one_line(small_dataroot, tmp_path, capsys):
+    (tmp_path / "ckpts").write_text("")
+    assert main(["nuscenes", "--model", "cv", "--dataroot", str(small_dataroot), "--checkpoint-dir",
+                 str(tmp_path / "ckpts"), "--out", str(tmp_path / "o")]) == 2
+    _one_line_error(capsys, "--checkpoint-dir", "not a folder")
+
+
+def test_an_out_held_by_another_run_is_refused_in_one_line(tmp_path, capsys):
+    import fcntl
+
+    from simeval.app.outputs import LOCK_FILE
+
+    out = tmp_path / "hw"
+    out.mkdir()
+    with open(out / LOCK_FILE, "w") as lock:  # what a run writing there holds
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        assert main(["highway", "--model", "cv", "--baselines", "--episodes", "1", "--out", str(out)]) == 2
+    _one_line_error(capsys, f"--out {out} is being written by another simeval run")
+    assert [p.name for p in out.iterdir()] == [LOCK_FILE]  # nothing written

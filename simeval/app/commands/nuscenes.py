@@ -183,6 +183,9 @@ def requested_rows(args) -> list[Row]:
 
 def run(args) -> int:
     # counts and the device are checked by simeval.app.cli.validate before any command runs
+    if args.checkpoint_dir and Path(args.checkpoint_dir).exists() and not Path(args.checkpoint_dir).is_dir():
+        raise UserError(f"--checkpoint-dir {args.checkpoint_dir}: exists and is not a folder (the trained rows' "
+                        "checkpoints go into DIR/<row>)")
     if args.model == "all" and args.checkpoint:
         raise UserError("--checkpoint is for one model; with --model all every model uses its cached default checkpoint "
                         "(or the one in --checkpoint-dir)")
@@ -198,9 +201,6 @@ def run(args) -> int:
     split = default_split(args.split, args.dataroot, args.version)
     source = open_source(args.dataroot, args.version, split)
     tokens = list(source.tokens)[: args.limit] if args.limit else list(source.tokens)
-    if args.checkpoint_dir and Path(args.checkpoint_dir).exists() and not Path(args.checkpoint_dir).is_dir():
-        raise UserError(f"--checkpoint-dir {args.checkpoint_dir}: exists and is not a folder (the trained rows' "
-                        "checkpoints go into DIR/<row>)")
     out = prepare_out(args.out, "", RESULTS, overwrite=args.overwrite, resumable=False)
     set_interrupt_note(f"the results already in {out} are kept as they were (a run replaces them only when every "
                        "model is done); run the command again to start over")
