@@ -71,8 +71,8 @@ def hold_writer_lock(folder: Path, option: str = "--out", created: bool = False)
 
 
 def add_scratch(folder: Path, path: Path) -> None:
-    """Remove `path` (a staging folder or partial file inside the locked `folder`) when the command ends, if it is
-    still there (nothing when this process holds no lock on `folder`: a library call, not a command)."""
+    """Remove `path` (a staging folder or file inside the locked `folder`) when the command ends, if it is still
+    there (nothing when this process holds no lock on `folder`: a library call, not a command)."""
     held = _held.get(folder.resolve())
     if held is not None:
         held.scratch.append(path)

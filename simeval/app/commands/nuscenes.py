@@ -6,7 +6,6 @@ Table I layout and write metrics.json / metrics.csv beside the submissions in --
 """
 from __future__ import annotations
 
-import os
 import re
 import sys
 import time
@@ -21,14 +20,14 @@ from scenarios.nuscenes import default_split
 from simeval.app.executors import Executor, LocalExecutor, TaskFailed, executor_from_args
 from simeval.app.replay import replay_table
 from simeval.gym.replay import replay_starts
-from simeval.app.outputs import add_scratch, prepare_out, set_interrupt_note
+from simeval.app.outputs import prepare_out, set_interrupt_note
 from simeval.app.table_i import PAPER_COLUMNS, Row, profile_rows, single_rows
 from simeval.app.request import ModelRequest
 from simeval.app.zoo import load_row, open_source
 from simeval.closed_loop import summary_table
 from simeval.errors import UserError
 from simeval.predictor import names as predictor_names
-from simeval.storage import write_json_atomic
+from simeval.storage import replace_together, write_json_atomic
 
 RESULTS = ("metrics.json", "metrics.csv", "submission_*.json", "replay.json")  # what a run writes into --out
 from simeval.metric.open_loop import K_TO_REPORT, MAX_MODES, MISS_TOLERANCE_M, evaluate
@@ -89,7 +88,6 @@ def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int
     predictions = []
     records = []
     partial = out / f".{sub_name}.partial"  # a valid JSON list of what was predicted, if the run stops early
-    add_scratch(out, partial)  # removed when the command ends, unless it became the submission
     with SubmissionWriter(partial) as writer, tqdm(total=len(scenes), desc=f"predicting {name}", unit="sample",
                                                         file=sys.stderr, leave=False) as bar:
         batches = [scenes[start:start + batch_size] for start in range(0, len(scenes), batch_size)]
@@ -239,8 +237,7 @@ def run(args) -> int:
             "k": list(K_TO_REPORT), "miss_tolerance_m": MISS_TOLERANCE_M, "max_modes": MAX_MODES,
             "profile": args.profile, "created": datetime.now().isoformat(timespec="seconds")}
     # every model is done: only now do the new results replace an earlier run's, all together
-    for r in results:
-        os.replace(out / f".{r.submission}.partial", out / r.submission)
+    replace_together([(out / f".{r.submission}.partial", out / r.submission) for r in results])
     (out / "replay.json").unlink(missing_ok=True)  # an earlier run's replay would not match these models
     write_metrics_csv(out / "metrics.csv", results)
     write_metrics_json(out / "metrics.json", results, meta)
