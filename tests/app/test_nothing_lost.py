@@ -18,7 +18,7 @@ import pytest
 from simeval.app.cli import main
 from simeval.app.outputs import LOCK_FILE
 
-RUN = ["highway", "--model", "cv", "--baselines", "--workers", "1"]  # cv alone: an episode takes about a second
+RUN = ["highway", "--model", "cv", "--baselines", "--backend", "local"]  # cv alone, in-process: about a second an episode
 
 
 def _snapshot(folder: Path) -> dict[Path, str]:
@@ -76,7 +76,7 @@ def test_an_interrupted_rerun_keeps_the_earlier_run_byte_identical(again, earlie
     """SIGINT after the rerun's first new row: an --overwrite leaves the earlier run as it was (the new one would
     have replaced it only on completion); a --resume that extends the run keeps its summaries."""
     before = _snapshot(earlier_run)
-    proc = _start(RUN + ["--episodes", "6", "--out", str(earlier_run), *again])
+    proc = _start(RUN + ["--episodes", "4", "--out", str(earlier_run), *again])
     _wait_for_row(earlier_run, 10 if "--overwrite" in again else 1, proc)
     err = _interrupt(proc)
     last = err.strip().splitlines()[-1]
