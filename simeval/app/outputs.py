@@ -58,6 +58,9 @@ def hold_writer_lock(folder: Path, option: str = "--out", created: bool = False)
             raise UserError(f"{option} {folder} is being written by another simeval run"
                             f"{f' (pid {holder})' if holder else ''}; one folder takes one run at a time: wait for it "
                             "to finish or choose another folder") from None
+        except OSError:  # a file system without locks (some network mounts): written without one
+            os.close(fd)
+            return
         try:
             same = os.fstat(fd).st_ino == os.stat(lock).st_ino
         except FileNotFoundError:

@@ -204,3 +204,15 @@ def test_damaged_run_files_are_one_line(damage, words, earlier_run, capsys):
     last = _last_line(capsys)
     assert all(w in last for w in words), last
     assert _snapshot(earlier_run) == before
+
+
+def test_an_overwrite_replaces_a_damaged_run_whole(earlier_run):
+    """How to go on from a damaged run: --overwrite; its results replace the earlier ones together, and nothing of
+    the run (staging folder, lock) is left beside them."""
+    (earlier_run / "run.json").write_text("[1, 2]")
+    assert main(RUN + ["--episodes", "1", "--seed", "3", "--out", str(earlier_run), "--overwrite"]) == 0
+    assert json.loads((earlier_run / "run.json").read_text())["seed"] == 3
+    assert [json.loads(line)["seed"] for line in (earlier_run / "episodes.jsonl").read_text().splitlines()] == [3]
+    assert json.loads((earlier_run / "summary.json").read_text())["settings"]["seed"] == 3
+    assert sorted(p.name for p in earlier_run.iterdir()) == ["episodes.jsonl", "run.json", "summary.csv",
+                                                              "summary.json"]
