@@ -54,6 +54,7 @@ def read_episodes(path: Path, warn: bool = False) -> list[dict[str, Any]]:
         raise UserError(f"{path}: cannot be read as the run's episode rows ({exc.strerror or exc}); "
                         "move it away or choose another --out") from exc
     damaged: list[int] = []
+    first_damage = ""
     duplicates: list[int] = []
     seen: set[tuple] = set()
     for number, raw in enumerate(data.split(b"\n"), start=1):
@@ -61,11 +62,14 @@ def read_episodes(path: Path, warn: bool = False) -> list[dict[str, Any]]:
             continue
         try:
             row = json.loads(raw.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError):
+            damage = _damage(row)
+        except UnicodeDecodeError:
+            damage = "a byte that is not UTF-8"
+        except json.JSONDecodeError:
+            damage = "not JSON (torn?)"
+        if damage is not None:
             damaged.append(number)
-            continue
-        if _damage(row) is not None:
-            damaged.append(number)
+            first_damage = first_damage or f"line {number}: {damage}"
             continue
         key = row_key(row)
         if key in seen:
@@ -75,7 +79,7 @@ def read_episodes(path: Path, warn: bool = False) -> list[dict[str, Any]]:
         rows.append(row)
     if warn:
         if damaged:
-            print(f"simeval: {path}: skipped {len(damaged)} damaged line(s) (line {_lines(damaged)}); "
+            print(f"simeval: {path}: skipped {len(damaged)} damaged line(s) (line {_lines(damaged)}; {first_damage}); "
                   "their episodes run again", file=sys.stderr)
         if duplicates:
             print(f"simeval: {path}: dropped {len(duplicates)} duplicate row(s) of episodes already in the file "

@@ -91,7 +91,7 @@ def test_highway_exits_1_when_episodes_fail_and_resume_reports_damaged_lines(tmp
     capsys.readouterr()
     assert main(args + ["--resume"]) == 0
     err = capsys.readouterr().err
-    assert "skipped 2 damaged line(s) (line 2, 3)" in err
+    assert "skipped 2 damaged line(s) (line 2, 3; line 2: a list, not an object)" in err
     assert len((out / "episodes.jsonl").read_text().splitlines()) == len(rows)
 
 

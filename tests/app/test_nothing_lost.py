@@ -163,11 +163,11 @@ def test_a_staged_folder_is_swapped_in_whole_or_not_at_all(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["nusc"]
 
 
-@pytest.mark.parametrize("name, damage", [
-    ("non-utf8", lambda line: line.replace(b'"cv"', b'"c\xff"')),
-    ("score-abc", lambda line: line.replace(b'"score": 0.0', b'"score": "abc"')),
-])
-def test_a_damaged_episode_line_is_named_and_runs_again(name, damage, earlier_run, capsys):
+@pytest.mark.parametrize("damage, why", [
+    (lambda line: line.replace(b'"cv"', b'"c\xff"'), "a byte that is not UTF-8"),
+    (lambda line: line.replace(b'"score": 0.0', b'"score": "abc"'), "score 'abc' is not a number"),
+], ids=["non-utf8", "score-abc"])
+def test_a_damaged_episode_line_is_named_and_runs_again(damage, why, earlier_run, capsys):
     path = earlier_run / "episodes.jsonl"
     good = path.read_bytes()
     damaged = damage(good.rstrip(b"\n")) + b"\n"
@@ -175,7 +175,7 @@ def test_a_damaged_episode_line_is_named_and_runs_again(name, damage, earlier_ru
     path.write_bytes(damaged)
     capsys.readouterr()
     assert main(RUN + ["--episodes", "1", "--out", str(earlier_run), "--resume"]) == 0
-    assert f"{path}: skipped 1 damaged line(s) (line 1)" in capsys.readouterr().err
+    assert f"{path}: skipped 1 damaged line(s) (line 1; line 1: {why})" in capsys.readouterr().err
     assert path.read_bytes() == good  # the episode ran again, with the same row
 
 
