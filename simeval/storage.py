@@ -18,6 +18,7 @@ import os
 import shutil
 import signal
 import tempfile
+import threading
 import uuid
 from contextlib import contextmanager
 from pathlib import Path
@@ -67,14 +68,22 @@ def staging_folder(path: str | Path) -> Iterator[Path]:
 
 @contextmanager
 def signals_deferred() -> Iterator[None]:
-    """SIGINT and SIGTERM held back for the block (delivered after it), so that a few renames that belong together
-    are not cut in between by an interrupt."""
-    held = {signal.SIGINT, signal.SIGTERM}
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    """SIGINT and SIGTERM held back for the block and delivered after it, so that a few renames that belong
+    together are not cut in between by an interrupt. (Python handlers, not the thread's signal mask: Python runs
+    them in the main thread whichever thread the system picks; outside the main thread nothing is held back.)"""
+    held = (signal.SIGINT, signal.SIGTERM)
+    if threading.current_thread() is not threading.main_thread() or None in map(signal.getsignal, held):
+        yield
+        return
+    caught: list[int] = []
+    previous = {number: signal.signal(number, lambda n, _frame: caught.append(n)) for number in held}
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+        for number in caught:
+            signal.raise_signal(number)  # now to the handlers of before
 
 
 def replace_together(moves: Sequence[tuple[Path, Path]]) -> None:
