@@ -318,15 +318,17 @@ def test_a_checkpoint_dir_that_is_a_file_is_one_line(small_dataroot, tmp_path, c
     _one_line_error(capsys, "--checkpoint-dir", "not a folder")
 
 
-def test_an_out_held_by_another_run_is_refused_in_one_line(tmp_path, capsys):
+@pytest.mark.parametrize("argv", [["highway", "--model", "cv", "--baselines", "--episodes", "1"],
+                                  ["train", "--model", "text"]], ids=["highway", "train"])
+def test_an_out_held_by_another_run_is_refused_in_one_line(argv, tmp_path, capsys):
     import fcntl
 
     from simeval.app.outputs import LOCK_FILE
 
-    out = tmp_path / "hw"
+    out = tmp_path / "out"
     out.mkdir()
     with open(out / LOCK_FILE, "w") as lock:  # what a run writing there holds
         fcntl.flock(lock, fcntl.LOCK_EX)
-        assert main(["highway", "--model", "cv", "--baselines", "--episodes", "1", "--out", str(out)]) == 2
+        assert main(argv + ["--out", str(out)]) == 2
     _one_line_error(capsys, f"--out {out} is being written by another simeval run")
     assert [p.name for p in out.iterdir()] == [LOCK_FILE]  # nothing written

@@ -16,7 +16,7 @@ from predictors.covernet import HeadConfig
 from predictors.models import decoder_of, trajectory_set_label
 from predictors.train import is_main_process
 from simeval.app.executors import executor_from_args
-from simeval.app.outputs import writable_folder
+from simeval.app.outputs import hold_writer_lock, writable_folder
 from simeval.app.request import ModelRequest
 from simeval.app.zoo import train_model
 from simeval.errors import UserError
@@ -30,7 +30,10 @@ def run(args: argparse.Namespace) -> int:
     if args.resume and not args.out:
         raise UserError("--resume needs --out: the folder of the interrupted run")
     if args.out:
+        created = not Path(args.out).exists()
         writable_folder(Path(args.out), "--out")
+        if is_main_process():  # the rank that writes (under accelerate launch every rank runs this)
+            hold_writer_lock(Path(args.out), created=created)
     with executor_from_args(args) as executor:  # runs the frozen-feature extraction; training stays here
         folder = train_model(args.model, dataroot=args.dataroot, version=args.version, profile=args.profile,
                              epsilon=args.epsilon, epochs=args.epochs, batch_size=args.batch_size, out=args.out,
