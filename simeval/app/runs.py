@@ -231,10 +231,10 @@ def start_run(args, out: Path, settings: dict[str, Any]) -> Path:
     or with --overwrite a staging folder in it, whose results replace the earlier run's all together when the run
     completes (`report_run`): until then the earlier run stays as it was. (A --resume keeps the summaries until
     the new ones replace them.)"""
+    shutil.rmtree(out / STAGING, ignore_errors=True)  # a killed --overwrite's (we hold the folder's lock)
     work = out
     if args.overwrite:
         work = out / STAGING
-        shutil.rmtree(work, ignore_errors=True)  # an interrupted --overwrite's (we hold the folder's lock)
         work.mkdir()
         add_scratch(out, work)
         set_interrupt_note(f"the earlier run in {out} is kept as it was (an --overwrite replaces it only when the "
