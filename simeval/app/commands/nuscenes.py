@@ -6,7 +6,6 @@ Table I layout and write metrics.json / metrics.csv beside the submissions in --
 """
 from __future__ import annotations
 
-import os
 import re
 import sys
 import time
@@ -21,14 +20,14 @@ from scenarios.nuscenes import default_split
 from simeval.app.executors import Executor, LocalExecutor, TaskFailed, executor_from_args
 from simeval.app.replay import replay_table
 from simeval.gym.replay import replay_starts
-from simeval.app.outputs import prepare_out
+from simeval.app.outputs import prepare_out, set_interrupt_note
 from simeval.app.table_i import PAPER_COLUMNS, Row, profile_rows, single_rows
 from simeval.app.request import ModelRequest
 from simeval.app.zoo import load_row, open_source
 from simeval.closed_loop import summary_table
 from simeval.errors import UserError
 from simeval.predictor import names as predictor_names
-from simeval.storage import write_json_atomic
+from simeval.storage import replace_together, write_json_atomic
 
 RESULTS = ("metrics.json", "metrics.csv", "submission_*.json", "replay.json")  # what a run writes into --out
 from simeval.metric.open_loop import K_TO_REPORT, MAX_MODES, MISS_TOLERANCE_M, evaluate
@@ -182,6 +181,9 @@ def requested_rows(args) -> list[Row]:
 
 def run(args) -> int:
     # counts and the device are checked by simeval.app.cli.validate before any command runs
+    if args.checkpoint_dir and Path(args.checkpoint_dir).exists() and not Path(args.checkpoint_dir).is_dir():
+        raise UserError(f"--checkpoint-dir {args.checkpoint_dir}: exists and is not a folder (the trained rows' "
+                        "checkpoints go into DIR/<row>)")
     if args.model == "all" and args.checkpoint:
         raise UserError("--checkpoint is for one model; with --model all every model uses its cached default checkpoint "
                         "(or the one in --checkpoint-dir)")
@@ -197,7 +199,9 @@ def run(args) -> int:
     split = default_split(args.split, args.dataroot, args.version)
     source = open_source(args.dataroot, args.version, split)
     tokens = list(source.tokens)[: args.limit] if args.limit else list(source.tokens)
-    out = prepare_out(args.out, "", RESULTS, overwrite=args.overwrite)
+    out = prepare_out(args.out, "", RESULTS, overwrite=args.overwrite, resumable=False)
+    set_interrupt_note(f"the results already in {out} are kept as they were (a run replaces them only when every "
+                       "model is done); run the command again to start over")
     say(f"split {split}: {len(tokens)} of {len(source.tokens)} tokens; output in {out}")
 
     # load (and train when missing) every predictor before the long prediction loop
@@ -233,8 +237,7 @@ def run(args) -> int:
             "k": list(K_TO_REPORT), "miss_tolerance_m": MISS_TOLERANCE_M, "max_modes": MAX_MODES,
             "profile": args.profile, "created": datetime.now().isoformat(timespec="seconds")}
     # every model is done: only now do the new results replace an earlier run's, all together
-    for r in results:
-        os.replace(out / f".{r.submission}.partial", out / r.submission)
+    replace_together([(out / f".{r.submission}.partial", out / r.submission) for r in results])
     (out / "replay.json").unlink(missing_ok=True)  # an earlier run's replay would not match these models
     write_metrics_csv(out / "metrics.csv", results)
     write_metrics_json(out / "metrics.json", results, meta)
