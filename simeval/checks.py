@@ -15,7 +15,7 @@ from typing import Sequence
 import numpy as np
 
 from simeval.errors import UserError
-from simeval.predictor import Prediction, Predictor
+from simeval.predictor import Prediction, Predictor, parameter_count
 from simeval.scene import FUTURE_STEPS, HISTORY_HZ, Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent
 
 PROBABILITY_TOLERANCE = 1e-4  # |sum(p) - 1| allowed (the devkit's Prediction accepts float32 rounding)
@@ -45,7 +45,7 @@ def check_predictor(predictor: Predictor, scenes: Sequence[Scene] | None = None)
                 np.array_equal(a.trajectories, b.trajectories) and np.allclose(a.probabilities, b.probabilities,
                                                                                rtol=0, atol=1e-9)):
             raise CheckError(f"predict is not deterministic: scene {i} gave different predictions on a second call")
-    params = predictor.num_parameters() if hasattr(predictor, "num_parameters") else 0
+    params = parameter_count(predictor)
     if not isinstance(params, (int, np.integer)) or params < 0:
         raise CheckError(f"num_parameters() must return a non-negative int, got {params!r}")
 

@@ -88,6 +88,12 @@ class Predictor(ABC):
         return 0
 
 
+def parameter_count(predictor: Any) -> int:
+    """`predictor.num_parameters()`, or 0 for a duck-typed predictor that has only `predict`."""
+    count = getattr(predictor, "num_parameters", None)
+    return 0 if count is None else count()
+
+
 Factory = Callable[..., Predictor]
 _REGISTRY: dict[str, Factory | str] = {}  # name -> factory, or "module:attr" of an entry point not imported yet
 _entry_points_loaded = False
@@ -140,7 +146,7 @@ def resolve(spec: str) -> Factory:
 def _import(path: str) -> Factory:
     obj = load_object(path, "predictor")
     if not callable(obj):
-        raise UserError(f"predictor {path!r}: {attr!r} is not callable (expected a class or factory function)")
+        raise UserError(f"predictor {path!r} is not callable (expected a class or factory function)")
     return obj
 
 

@@ -28,6 +28,7 @@ from simeval.app.zoo import load_row, open_source
 from simeval.closed_loop import summary_table
 from simeval.errors import UserError
 from simeval.predictor import names as predictor_names
+from simeval.predictor import parameter_count
 from simeval.storage import write_json_atomic
 
 RESULTS = ("metrics.json", "metrics.csv", "submission_*.json", "replay.json")  # what a run writes into --out
@@ -112,7 +113,7 @@ def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int
     return ModelResult(method=name, image=bool(getattr(predictor, "uses_image", False)),
                        text=bool(getattr(predictor, "uses_text", False)), modes=int(modes),
                        trajectory_set=getattr(predictor, "trajectory_set_label", ""),
-                       params=int(predictor.num_parameters()), metrics=metrics.summary(), samples=len(scenes),
+                       params=int(parameter_count(predictor)), metrics=metrics.summary(), samples=len(scenes),
                        seconds=time.perf_counter() - t0, checkpoint=checkpoint, submission=sub_name,
                        devkit=metrics.devkit_results())
 
