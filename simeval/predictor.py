@@ -63,6 +63,46 @@ class Prediction:
         return Prediction(self.trajectories[order], self.probabilities[order])
 
 
+class InvalidPrediction(UserError, ValueError):
+    """A predictor returned something that is not one valid Prediction per scene (the plugin author's to fix)."""
+
+
+def valid_prediction(predictor_name: str, scene: Scene, prediction: Any) -> Prediction:
+    """`prediction` as a validated Prediction: a Prediction, or any object with `trajectories` (K, 12, 2) and
+    `probabilities` (K,) (a duck-typed predictor's own type), checked as Prediction checks its fields (finite,
+    non-negative probabilities summing to 1, K >= 1); InvalidPrediction naming the predictor and the scene's
+    instance_sample token otherwise."""
+    where = f"predictor {predictor_name!r} returned an invalid prediction for " + (
+        f"instance_sample {scene.token}" if scene.token else "its scene")
+    if isinstance(prediction, Prediction):
+        valid = prediction
+    else:
+        try:
+            valid = Prediction(prediction.trajectories, prediction.probabilities)
+        except AttributeError:
+            raise InvalidPrediction(f"{where}: a {type(prediction).__name__}, not a simeval.predictor.Prediction "
+                                    "(trajectories, probabilities)") from None
+        except ValueError as exc:
+            raise InvalidPrediction(f"{where}: {exc}") from None
+    if not len(valid.probabilities):
+        raise InvalidPrediction(f"{where}: no mode (expected K >= 1 trajectories)")
+    return valid
+
+
+def valid_predictions(predictor_name: str, scenes: Sequence[Scene], predictions: Any) -> list[Prediction]:
+    """What `predict(scenes)` returned, as one validated Prediction per scene (`valid_prediction`); InvalidPrediction
+    when it is not a sequence of len(scenes) or one of them is invalid."""
+    try:
+        predictions = list(predictions)
+    except TypeError:
+        raise InvalidPrediction(f"predictor {predictor_name!r}: predict returned a {type(predictions).__name__}, "
+                                "not a list of Predictions") from None
+    if len(predictions) != len(scenes):
+        raise InvalidPrediction(f"predictor {predictor_name!r}: predict returned {len(predictions)} predictions for "
+                                f"{len(scenes)} scenes (expected one per scene)")
+    return [valid_prediction(predictor_name, s, p) for s, p in zip(scenes, predictions)]
+
+
 class Predictor(ABC):
     """Anything that turns scenes into predictions.
 

@@ -8,11 +8,14 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import uuid
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
+
+import numpy as np
 
 
 @contextmanager
@@ -38,9 +41,26 @@ def write_atomic(path: str | Path, data: str | bytes) -> Path:
     return Path(path)
 
 
+def finite_json(obj: Any) -> Any:
+    """`obj` with every NaN or infinite float (in dicts, lists and tuples, at any depth) replaced by None: JSON has
+    no NaN, and a bare `NaN` token is refused by strict readers (JavaScript, jq, Go), so undefined values are null."""
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_json(v) for v in obj]
+    return obj
+
+
+def json_text(obj: Any, **dumps_options: Any) -> str:
+    """`json.dumps` of `finite_json(obj)`, strict: what simeval writes is valid JSON, never a bare NaN."""
+    return json.dumps(finite_json(obj), allow_nan=False, **dumps_options)
+
+
 def write_json_atomic(path: str | Path, obj: Any, **dumps_options: Any) -> Path:
-    """`json.dumps(obj, **dumps_options)` + a newline, written atomically."""
-    return write_atomic(path, json.dumps(obj, **dumps_options) + "\n")
+    """`json_text(obj, **dumps_options)` + a newline, written atomically."""
+    return write_atomic(path, json_text(obj, **dumps_options) + "\n")
 
 
 def sha256_hex(*parts: str | bytes, length: int = 16) -> str:

@@ -53,7 +53,7 @@ class SubmissionWriter:
         self.count = 0
 
     def write(self, record: dict[str, Any]) -> None:
-        self._file.write(("\n" if self.count == 0 else ",\n") + json.dumps(record))
+        self._file.write(("\n" if self.count == 0 else ",\n") + json.dumps(record, allow_nan=False))  # valid JSON
         self.count += 1
 
     def close(self) -> None:

@@ -24,7 +24,7 @@ from simeval.closed_loop import OFFROAD_TOLERANCE_M
 from simeval.metric.time_to_collision import TTC_LEAST_MIN_S
 from simeval.dynamics import action_to_controls, controls_to_action, slip_angle_rad, steering_for_curvature
 from simeval.geometry import box_corners, boxes_overlap, drivable_geometry, world_to_agent
-from simeval.predictor import Prediction, Predictor
+from simeval.predictor import Prediction, Predictor, valid_prediction, valid_predictions
 from simeval.representations import DEFAULT_CONFIG
 from simeval.scene import HISTORY_HZ, Pose, Scene
 from simeval.tracking import CONTROL_DT_S, Plan, TrackerGains, plan_array, plan_from_trajectory, prediction_times_s, track
@@ -226,7 +226,7 @@ class PredictorPolicy:
 
     @property
     def name(self) -> str:
-        return self.predictor.name
+        return getattr(self.predictor, "name", "") or type(self.predictor).__name__
 
     def reset(self) -> None:
         self.plan: Plan | None = None
@@ -250,7 +250,9 @@ class PredictorPolicy:
         """(the selected trajectory, whether it is not the arg-max mode); prediction: the predictor's for `scene`
         (None: asked for here)."""
         if prediction is None:
-            prediction = self.predictor.predict([scene])[0]
+            prediction = valid_predictions(self.name, [scene], self.predictor.predict([scene]))[0]
+        else:
+            prediction = valid_prediction(self.name, scene, prediction)
         best = int(np.argmax(prediction.probabilities))
         if self.select == "expected":
             return expected_trajectory(prediction, self.top_k), False

@@ -15,7 +15,7 @@ from simeval.app.outputs import prepare_out, writable_folder
 from simeval.app.policy import replan_every
 from simeval.closed_loop import episode_metrics, row_label, summarize_by_label, summary_table
 from simeval.errors import UserError
-from simeval.storage import replacing, write_atomic, write_json_atomic
+from simeval.storage import json_text, replacing, write_atomic, write_json_atomic
 
 
 ROW_KEYS = ("policy", "env", "action", "seed")  # what every episode row holds; with `select`, its key (row_key)
@@ -81,14 +81,14 @@ def run_episodes(specs: Sequence[Episode], out_path: Path, executor: Executor | 
     if retry_errors:
         done_rows = [r for r in done_rows if not r.get("error")]
     # rewritten atomically, so a damaged line cannot corrupt what follows and a crash here loses nothing
-    write_atomic(out_path, "".join(json.dumps(r) + "\n" for r in done_rows))
+    write_atomic(out_path, "".join(json_text(r) + "\n" for r in done_rows))
     done = {row_key(r) for r in done_rows}
     todo = [s for s in specs if row_key(s.header) not in done]
     bar = EpisodeBar(len(specs), len(specs) - len(todo), progress)
 
     def write(row: dict[str, Any]) -> None:
         with open(out_path, "a") as fh:
-            fh.write(json.dumps(row) + "\n")
+            fh.write(json_text(row) + "\n")
             fh.flush()
             os.fsync(fh.fileno())
         bar.update(row)

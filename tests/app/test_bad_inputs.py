@@ -289,3 +289,60 @@ def test_usage_errors_are_one_line_too(argv, words, capsys):
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and all(w in err[0] for w in words) and "--help" in err[0]
+
+
+BAD_PREDICTIONS = """
+import types
+import numpy as np
+
+class Bad:  # duck-typed: no Predictor base, its own prediction type
+    def __init__(self, trajectories, probabilities):
+        self.trajectories, self.probabilities = trajectories, probabilities
+    def predict(self, scenes):
+        return [types.SimpleNamespace(trajectories=self.trajectories, probabilities=self.probabilities)
+                for _ in scenes]
+
+def nan_trajectories():
+    return Bad(np.full((2, 12, 2), np.nan), np.array([0.5, 0.5]))
+
+def unnormalised():
+    return Bad(np.zeros((2, 12, 2)), np.array([0.9, 0.9]))
+
+def wrong_shape():
+    return Bad(np.zeros((2, 6, 2)), np.array([0.5, 0.5]))
+
+def negative():
+    return Bad(np.zeros((2, 12, 2)), np.array([1.5, -0.5]))
+"""
+
+
+@pytest.mark.parametrize("factory, words", [("nan_trajectories", "NaN"), ("unnormalised", "sum to 1"),
+                                            ("wrong_shape", "(K, 12, 2)"), ("negative", "negative")])
+def test_a_predictor_returning_invalid_predictions_is_named_open_loop(factory, words, small_dataroot, tmp_path,
+                                                                      monkeypatch, capsys):
+    """The plugin author's mistake, found before any result is written: one line naming the predictor and the
+    instance_sample token, exit 2, no submission (a bare NaN in one would not be JSON)."""
+    (tmp_path / "bad_predictions.py").write_text(BAD_PREDICTIONS)
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "run"
+    rc = main(["nuscenes", "--model", f"bad_predictions:{factory}", "--no-baselines", "--dataroot",
+               str(small_dataroot), "--limit", "2", "--open-loop-only", "--out", str(out)])
+    assert rc == 2
+    _one_line_error(capsys, f"predictor 'bad_predictions:{factory}'", "invalid prediction for instance_sample ", words)
+    assert not list(out.glob("*.json"))
+
+
+def test_a_predictor_returning_nan_fails_its_closed_loop_episode(tmp_path, monkeypatch, capsys):
+    """In closed loop the bad output is the episode's error, as any predictor error is: the row records it, the
+    command exits 1, and every JSON line written is strict JSON."""
+    import json
+
+    (tmp_path / "bad_predictions.py").write_text(BAD_PREDICTIONS)
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "hw"
+    assert main(["highway", "--model", "bad_predictions:nan_trajectories", "--episodes", "1", "--backend", "local",
+                 "--out", str(out)]) == 1
+    rows = [json.loads(line, parse_constant=pytest.fail) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    bad = [r for r in rows if r["policy"] == "bad_predictions:nan_trajectories"]
+    assert len(bad) == 1 and "invalid prediction" in bad[0]["error"] and "NaN" in bad[0]["error"]
+    json.loads((out / "summary.json").read_text(), parse_constant=pytest.fail)  # no bare NaN: null where undefined

@@ -28,7 +28,7 @@ from simeval.app.zoo import load_row, open_source
 from simeval.closed_loop import summary_table
 from simeval.errors import UserError
 from simeval.predictor import names as predictor_names
-from simeval.predictor import parameter_count
+from simeval.predictor import parameter_count, valid_predictions
 from simeval.storage import write_json_atomic
 
 RESULTS = ("metrics.json", "metrics.csv", "submission_*.json", "replay.json")  # what a run writes into --out
@@ -97,8 +97,7 @@ def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int
             if isinstance(preds, TaskFailed):
                 raise RuntimeError(f"predicting {name}: a batch of {len(batch)} scenes from {batch[0].token} failed "
                                    f"twice on the {executor.backend} backend: {preds.error}")
-            if len(preds) != len(batch):
-                raise RuntimeError(f"predictor {name} returned {len(preds)} predictions for {len(batch)} scenes")
+            preds = valid_predictions(name, batch, preds)  # InvalidPrediction: one line naming the instance_sample
             for scene, pred in zip(batch, preds):
                 rec = submission_record(scene, pred)
                 writer.write(rec)

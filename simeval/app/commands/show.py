@@ -13,6 +13,7 @@ from simeval.app.outputs import writable_folder
 from simeval.app.request import ModelRequest
 from simeval.app.zoo import load_predictor, open_source
 from simeval.errors import UserError
+from simeval.predictor import valid_predictions
 from simeval.storage import replacing
 from predictors.models import prompt_function
 from simeval.representations import DEFAULT_CONFIG, bezier_prompt, rasterize
@@ -112,7 +113,7 @@ def run(args) -> int:
     token = pick_token(list(source.tokens), args.index, args.token)
     scene = source.scene(token)
     predictor = load_predictor(ModelRequest.from_args(args))
-    prediction = predictor.predict([scene])[0]
+    prediction = valid_predictions(args.model, [scene], predictor.predict([scene]))[0]
     prompt_type = getattr(predictor, "prompt", None)  # the prompt a text model reads; the figure's for the others
     prompt = prompt_function(prompt_type)(scene) if prompt_type else bezier_prompt(scene)
     raster = rasterize(scene)
