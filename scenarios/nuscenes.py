@@ -771,6 +771,19 @@ def data_collection_car_pose(nusc, sample: dict) -> tuple[np.ndarray, float] | N
     return centre, yaw
 
 
+def required_data_collection_car_pose(nusc, sample: dict) -> tuple[np.ndarray, float]:
+    """`data_collection_car_pose`, or UserError naming ego_pose.json when the dataset has none for the keyframe:
+    log replay drives beside that car (an obstacle, and its default episodes are the targets nearest to it), so
+    without it another, easier episode would be run silently."""
+    pose = data_collection_car_pose(nusc, sample)
+    if pose is None:
+        path = Path(nusc.dataroot) / nusc.version / "ego_pose.json"
+        raise UserError(f"{path}: no ego pose of the data-collection car at sample {sample['token']} ("
+                        f"{len(nusc.ego_pose)} poses in the table); log replay drives beside that car: re-download "
+                        "the nuScenes metadata or regenerate the dataset (`simeval data generate`)")
+    return pose
+
+
 def replay_log(nusc, helper, token: str, data_collection_car: bool = True) -> ReplayLog:
     """The ReplayLog of a prediction token `instance_sample` (ValueError for an unknown one)."""
     try:
@@ -789,8 +802,8 @@ def replay_log(nusc, helper, token: str, data_collection_car: bool = True) -> Re
             continue
         for a in helper.get_annotations_for_sample(rec["token"]):
             keyed.setdefault(a["instance_token"], []).append((t, a))
-        pose = data_collection_car_pose(nusc, rec) if data_collection_car else None
-        if pose is not None:
+        if data_collection_car:
+            pose = required_data_collection_car_pose(nusc, rec)
             car.append((t, pose[0], pose[1]))
     start_order = [a["instance_token"] for a in helper.get_annotations_for_sample(sample)]
     later = [inst for inst in keyed if inst not in set(start_order)]

@@ -16,7 +16,8 @@ The other road users:
   nuScenes maps lack), the path continues straight on past its last keyframe, agents that appear later and
   parked vehicles replay their log (nuPlan spawns nothing later);
 - the data-collection car, from `ego_pose` at each keyframe (the car no annotation covers) with the nuScenes
-  vehicle's size, a logged (or IDM) vehicle like any other; datasets without ego poses have none.
+  vehicle's size, a logged (or IDM) vehicle like any other; a dataset without those poses is refused, naming
+  ego_pose.json (with `data_collection_car=False` and a given token it replays without the car).
 
 Collisions are oriented-box overlaps at every step; the episode goes on after one (as in nuPlan, whose
 metrics classify each collision). Off-road is the ego box against the map's drivable area. Observations are
@@ -34,7 +35,8 @@ import numpy as np
 from gymnasium import spaces
 
 from scenarios.nuscenes import (DATA_COLLECTION_CAR, NuScenesSource, Track, data_collection_car_pose,  # noqa: F401
-                                data_collection_car_xy, scene_at, scene_samples)
+                                data_collection_car_xy, required_data_collection_car_pose, scene_at,
+                                scene_samples)
 from simeval.closed_loop import is_offroad
 from simeval.dynamics import SIMULATION_STEP_S, action_to_controls, checked_action, bicycle_step, yaw_rate_radps
 from simeval.geometry import box_corners, boxes_overlap, polyline_lengths, world_to_agent, wrap_angle, yaw_world_to_agent
@@ -118,7 +120,8 @@ def replay_starts(source, limit: int | None = None) -> list[str]:
 
     Per nuScenes scene of the split, STARTS_PER_SCENE start times (its second keyframe, then every
     START_SPACING_S; the first has no previous keyframe for a velocity); at each, up to TARGETS_PER_START
-    eligible targets, nearest to the data-collection car first (by token without ego poses). Eligible: a
+    eligible targets, nearest to the data-collection car first (UserError naming ego_pose.json without its
+    poses: the set would silently be another one). Eligible: a
     prediction token of the split (a vehicle, not parked, with 6 s of logged future) whose agent drives at
     least MOVING_M in that future and whose velocity the devkit can estimate. Ordered so that any prefix
     spreads over the scenes: round-robin over the scenes, each scene's episodes ordered by (rank at its start
@@ -138,7 +141,7 @@ def replay_starts(source, limit: int | None = None) -> list[str]:
         samples = scene_samples(nusc, scene_token)
         mine: list[tuple[int, int, str]] = []  # (rank at its start time, start number, token)
         for start_no, sample in enumerate(samples[1::every][:STARTS_PER_SCENE]):
-            car = data_collection_car_xy(nusc, sample)
+            car = required_data_collection_car_pose(nusc, sample)[0]  # UserError naming ego_pose.json
             eligible = []
             for tok in by_sample.get(sample["token"], []):
                 instance = tok.split("_")[0]
@@ -147,7 +150,7 @@ def replay_starts(source, limit: int | None = None) -> list[str]:
                 path = np.concatenate([np.asarray(ann["translation"][:2])[None], future])
                 if polyline_lengths(path)[-1] < MOVING_M or not np.isfinite(helper.get_velocity_for_agent(instance, sample["token"])):
                     continue
-                near = 0.0 if car is None else float(np.hypot(*(np.asarray(ann["translation"][:2]) - car)))
+                near = float(np.hypot(*(np.asarray(ann["translation"][:2]) - car)))
                 eligible.append((near, tok))
             for rank, (_, tok) in enumerate(sorted(eligible)[:TARGETS_PER_START]):
                 mine.append((rank, start_no, tok))

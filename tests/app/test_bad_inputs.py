@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import hashlib
+from pathlib import Path
 
 import pytest
 
@@ -346,3 +347,19 @@ def test_a_predictor_returning_nan_fails_its_closed_loop_episode(tmp_path, monke
     bad = [r for r in rows if r["policy"] == "bad_predictions:nan_trajectories"]
     assert len(bad) == 1 and "invalid prediction" in bad[0]["error"] and "NaN" in bad[0]["error"]
     json.loads((out / "summary.json").read_text(), parse_constant=pytest.fail)  # no bare NaN: null where undefined
+
+
+def test_replay_without_ego_poses_is_refused_naming_the_file(small_dataroot, tmp_path, capsys):
+    """Without the data-collection car replay would drive other, easier episodes (its default set is the targets
+    nearest to that car) and silently: one line naming ego_pose.json instead."""
+    root = tmp_path / "nusc"
+    for path in Path(small_dataroot).rglob("*"):  # the dataset, linked, but for an empty ego_pose table
+        if path.is_file():
+            (root / path.relative_to(small_dataroot)).parent.mkdir(parents=True, exist_ok=True)
+            (root / path.relative_to(small_dataroot)).symlink_to(path)
+    table = root / "v1.0-trainval" / "ego_pose.json"
+    table.unlink()
+    table.write_text("[]")
+    assert main(["replay", "--model", "cv", "--baselines", "cv", "--episodes", "1", "--backend", "local",
+                 "--dataroot", str(root), "--out", str(tmp_path / "run")]) == 2
+    _one_line_error(capsys, str(table), "no ego pose of the data-collection car")
