@@ -71,8 +71,10 @@ def _restore_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tens
 
 def fit(model: CoverNetModel, train: Samples, val: Samples, tcfg: TrainConfig, out: Path, seed: int = 0,
         resume: bool = False, extra: dict[str, Any] | None = None, progress: bool = True, device: str = "cpu",
-        accelerator: Any | None = None) -> dict[str, Any]:
+        accelerator: Any | None = None, selection_split: str = "selection") -> dict[str, Any]:
     """Train, validate each epoch, keep the best checkpoint in `out`; returns the training record.
+
+    `val` is the selection split's samples, `selection_split` its name in the progress lines (train_val, ...).
 
     With an `accelerator` (`accelerator_for`, predictors.train.distributed) the model trains under DDP and its mixed precision, each process on its
     `shard` of every global batch; the main process alone writes."""
@@ -112,11 +114,13 @@ def fit(model: CoverNetModel, train: Samples, val: Samples, tcfg: TrainConfig, o
         model.train()
         gen = torch.Generator().manual_seed(seed * 100003 + epoch)
         batches = _batches(len(train.tokens), tcfg.batch_size, gen)
-        bar = tqdm(batches, desc=f"train {model.config.model} epoch {epoch + 1}/{tcfg.epochs}", unit="batch",
+        # counted by hand: a bar over the batches counts them only when it redraws (every mininterval), so the
+        # loss in its postfix would be shown beside a stale count (0/32)
+        bar = tqdm(total=len(batches), desc=f"train {model.config.model} epoch {epoch + 1}/{tcfg.epochs}", unit="batch",
                    disable=not progress, leave=False, mininterval=1.0)
         running, seen = 0.0, 0
         with seeded_python_random(seed * 100003 + epoch):  # MTPLoss's draws: a function of (seed, epoch), as the batches
-            for idx in bar:
+            for idx in batches:
                 idx, real, weight = shard(idx, rank, world)
                 _, loss = net([train.features[i] for i in idx], train.state[idx], train.future[idx])
                 opt.zero_grad(set_to_none=True)
@@ -128,7 +132,9 @@ def fit(model: CoverNetModel, train: Samples, val: Samples, tcfg: TrainConfig, o
                 sched.step()
                 running += loss.item() * real
                 seen += real
-                bar.set_postfix(loss=f"{running / max(seen, 1):.3f}")
+                bar.set_postfix(loss=f"{running / max(seen, 1):.3f}", refresh=False)
+                bar.update()
+        bar.refresh()  # the epoch's last count and loss, whatever the interval
         bar.close()
         if world > 1:
             running, seen = summed(accelerator, [running, seen])
@@ -141,7 +147,7 @@ def fit(model: CoverNetModel, train: Samples, val: Samples, tcfg: TrainConfig, o
             record["best_val_loss"], record["best_epoch"] = val_loss, epoch + 1
         if progress:
             print(f"  {model.config.model} epoch {epoch + 1}/{tcfg.epochs}: train loss {running / max(seen, 1):.4f}, "
-                  f"val loss {val_loss:.4f}{' (best)' if improved else ''}", flush=True)
+                  f"{selection_split} loss {val_loss:.4f}{' (best)' if improved else ''}", flush=True)
         rng = rng_states(accelerator)  # every process joins the gather, the main one writes
         if not main:
             continue

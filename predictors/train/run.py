@@ -154,7 +154,7 @@ def train_with(kind: str, train_source: SceneSource, selection_source: SceneSour
     feature_seconds = time.perf_counter() - t0
     extra = _record(run, tr, va, train_source, selection_source, tset)
     record = fit(mdl, tr, va, run.train, folder, seed=settings.seed, resume=resume, extra=extra, progress=run.progress,
-                 device=run.device, accelerator=run.accelerator)
+                 device=run.device, accelerator=run.accelerator, selection_split=selection_source.split)
     total = time.perf_counter() - t_start
     if run.main:
         cfg_json = read_config(folder)
@@ -162,8 +162,8 @@ def train_with(kind: str, train_source: SceneSource, selection_source: SceneSour
         write_json(folder / "config.json", cfg_json)
     barrier(run.accelerator)  # the checkpoint is complete for every process (joint loads its parts next)
     if run.progress:
-        print(f"simeval train: {kind} done in {total:.0f} s (features {feature_seconds:.0f} s); best val loss "
-              f"{record['best_val_loss']:.4f} at epoch {record['best_epoch']}; checkpoint {folder}", flush=True)
+        print(f"simeval train: {kind} done in {total:.0f} s (features {feature_seconds:.0f} s); best "
+              f"{selection_source.split} loss {record['best_val_loss']:.4f} at epoch {record['best_epoch']}; checkpoint {folder}", flush=True)
     return folder
 
 

@@ -178,11 +178,19 @@ def test_checkpoint_mismatches_are_named(small_dataroot, tiny_profile):
 
 
 def test_cli_train(small_dataroot, tmp_path, capsys, tiny_profile):
+    import re
+
     args = ["train", "--model", "text-discrete", "--dataroot", str(small_dataroot), "--version", VERSION,
-            "--epochs", "1", "--out", str(tmp_path / "td")]
+            "--epochs", "1", "--batch-size", "4", "--out", str(tmp_path / "td")]  # 8 samples: 2 batches
     assert main(args) == 0
-    out = capsys.readouterr().out
-    assert "best val loss" in out and "discretized" in out and "greedy cover 8 m" in out
+    captured = capsys.readouterr()
+    out = captured.out
+    # the split it selected on, by name (train_val on v1.0-trainval: not the val split results are reported on)
+    assert "best train_val loss" in out and "best val loss" not in out and "train_val loss" in out
+    assert "discretized" in out and "greedy cover 8 m" in out
+    bar = [s for s in re.split(r"[\r\n]", captured.err) if s.startswith("train text-discrete epoch 1/1")]
+    assert any(re.search(r"\b2/2 .*loss=", s) for s in bar), bar  # the epoch's last batch, counted
+    assert not any(re.search(r"\b0/2 .*loss=", s) for s in bar), bar  # a loss is never shown beside no batch
     assert main(args) == 2
     assert "already holds a training run" in capsys.readouterr().err
     assert main(args + ["--resume"]) == 0  # finished: nothing to do
