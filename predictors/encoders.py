@@ -212,25 +212,70 @@ def _no_loading_bar():
             hf_logging.enable_progress_bar()
 
 
+HUB_PROBE_TIMEOUT_S = 3.0  # [s] how long a connection to the hub may take before it counts as unreachable
+
+
+def _offline() -> bool:
+    return any(os.environ.get(v, "0") not in ("0", "", "false", "False") for v in ("HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE"))
+
+
+def hub_unreachable() -> str | None:
+    """Why no download from the Hugging Face hub can be tried (offline mode, or no connection to its host within
+    HUB_PROBE_TIMEOUT_S), None when it can: probed once, so a machine without network gets one line at once
+    instead of huggingface_hub's retry lines (5 per file) and a minute of back-off."""
+    if _offline():
+        return "offline: no download tried"
+    import socket
+    from urllib.parse import urlparse
+
+    from huggingface_hub import constants
+
+    url = urlparse(constants.ENDPOINT)
+    try:
+        socket.create_connection((url.hostname, url.port or (443 if url.scheme == "https" else 80)),
+                                 timeout=HUB_PROBE_TIMEOUT_S).close()
+    except OSError as exc:
+        return f"the hub {constants.ENDPOINT} is unreachable ({exc}): no download tried"
+    return None
+
+
+def _weights_not_found(name: str, why: str) -> UserError:
+    return UserError(
+        f"weights for {name!r} not found: looked for a local folder {str(Path(name).expanduser())!r} and in the "
+        f"Hugging Face cache {_hf_cache()} ({why}); download it on a connected machine "
+        f"(huggingface-cli download {name}) or pass a local folder")
+
+
+def check_weights_available(name: str) -> None:
+    """UserError now, before any data is read, unless the weights of encoder `name` (a name or a folder) are local
+    or the hub can be reached to download them."""
+    target = resolve_pretrained(name)
+    if Path(target).is_dir():
+        return
+    from huggingface_hub import try_to_load_from_cache
+
+    if isinstance(try_to_load_from_cache(target, "config.json"), str):
+        return
+    why = hub_unreachable()
+    if why is not None:
+        raise _weights_not_found(name, why)
+
+
 def _from_pretrained(cls, name: str, **kw):
-    """`cls.from_pretrained` from local files first; then the hub unless offline (its download bars shown); else a
-    UserError naming the places."""
+    """`cls.from_pretrained` from local files first; then the hub when it can be reached (its download bars
+    shown); else a UserError naming the places."""
     target = resolve_pretrained(name)
     try:
         with _no_loading_bar():
             return cls.from_pretrained(target, local_files_only=True, **kw)
     except OSError as local_exc:
-        offline = os.environ.get("HF_HUB_OFFLINE", "0") not in ("0", "", "false", "False")
-        if not offline:
+        why = hub_unreachable()
+        if why is None:
             try:
                 return cls.from_pretrained(target, **kw)
             except OSError:
-                pass
-        raise UserError(
-            f"weights for {name!r} not found: looked for a local folder {str(Path(name).expanduser())!r} and in the "
-            f"Hugging Face cache {_hf_cache()}{' (offline: no download tried)' if offline else ' and on the hub'}; "
-            f"download it on a connected machine (huggingface-cli download {name}) or pass a local folder"
-        ) from local_exc
+                why = "not on the hub either"
+        raise _weights_not_found(name, why) from local_exc
 
 
 def _resnet_config(depths: list[int]) -> Any:

@@ -66,14 +66,19 @@ class TrajectorySet:
 
     @property
     def label(self) -> str:
-        """What tables and errors call it: "official epsilon_8.pkl" or "greedy cover 8 m"."""
+        """What tables and errors call it: "official epsilon_8.pkl", "my_set.pkl" (a file of the user's) or
+        "greedy cover 8 m"."""
         return set_label(self.source, self.epsilon_m, self.official)
 
 
 def set_label(source: str, epsilon_m: float | None, official: bool) -> str:
-    """TrajectorySet.label of a set described by its fields (as a checkpoint's training record holds them)."""
+    """TrajectorySet.label of a set described by its fields (as a checkpoint's training record holds them).
+
+    official: read from a file in the official format; it is called "official" only under an official file name
+    (epsilon_8.pkl, epsilon_4.pkl, epsilon_2.pkl), any other file, a user's own set, by its file name."""
     if official:
-        return f"official {Path(source).name}"
+        name = Path(source).name
+        return f"official {name}" if name in {official_file_name(e) for e in EPSILON_TO_MODES} else name
     return "greedy cover" if epsilon_m is None else f"greedy cover {epsilon_m:g} m"
 
 
@@ -228,6 +233,10 @@ def load_official(path: str | Path) -> TrajectorySet:
         raise UserError(f"{path}: the trajectories are not all float arrays of one shape ({exc})") from exc
     if arr.ndim != 3 or arr.shape[1:] != (FUTURE_STEPS, 2):
         raise UserError(f"{path}: expected trajectories of shape (K, {FUTURE_STEPS}, 2), got {arr.shape}")
+    bad = np.flatnonzero(~np.isfinite(arr).all(axis=(1, 2)))
+    if len(bad):
+        raise UserError(f"{path}: {len(bad)} of its {len(arr)} trajectories hold NaN or inf, e.g. trajectory "
+                        f"{bad[0]}; a trajectory set is finite positions [m]")
     eps = next((e for e in EPSILON_TO_MODES if Path(official_file_name(e)).stem == path.stem), None)
     return TrajectorySet(arr, eps, str(path), official=True)
 

@@ -219,9 +219,10 @@ def model_config(kind: str, profile: Profile, head: HeadConfig, num_modes: int, 
                  decoder: str = "covernet", finetune: str | None = None, lora: LoraSettings | None = None) -> ModelConfig:
     """The ModelConfig a `kind` model of `profile` trains as, with the options of `simeval train` applied."""
     inputs = INPUTS[kind]
-    image = replace(profile.image, model=image_model) if image_model else profile.image
-    if image_model and image_model != LITE0 and image.frozen_blocks > 0:
-        image = replace(image, frozen_blocks=-1)  # transformers image models freeze all or nothing
+    image = profile.image
+    if image_model:  # a transformers image model freezes all or nothing: a partly frozen one (default) is frozen
+        partly = image_model != LITE0 and image.frozen_blocks > 0
+        image = replace(image, model=image_model, frozen_blocks=-1 if partly else image.frozen_blocks)
     text = replace(profile.text, model=text_model) if text_model else profile.text
     text = replace(text, prompt=inputs.prompt or "bezier")
     encoders = _finetuned(kind, profile, {"image": image, "text": text}, finetune, lora)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import sys
@@ -26,6 +27,21 @@ from simeval.paths import cache_dir
 from simeval.predictor import names as predictor_names
 
 MODE_CHOICES = sorted(EPSILON_TO_MODES.values())  # 64, 415, 2206: the official set sizes
+
+
+def finite_float(text: str) -> float:
+    """argparse type of a float option: a finite number (inf and nan are usage errors, refused before any work)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number")
+    return value
+
+
+MAX_HIGHWAY_EPISODES = 100_000  # per policy: every episode's spec and row header are built up front, ~0.4 kB each (~130 MB for
+#                                 100,000 episodes of the three default policies; 10**9 would grow memory for hours)
 
 
 def _model_help(extra: str = "") -> str:
@@ -77,7 +93,7 @@ def _finetune_options(p: argparse.ArgumentParser, training: bool = False) -> Non
                    "profile a text model's full and lora start from its frozen checkpoint (trained first) and train "
                    "one pass over the frozen model's 2,000 samples, ~7 minutes on 2 cores")
     g.add_argument("--lora-rank", type=int, metavar="R", help=f"with --finetune lora: the adapters' rank r (default {LORA_RANK})")
-    g.add_argument("--lora-alpha", type=float, metavar="A", help="with --finetune lora: the adapters' scale, the update "
+    g.add_argument("--lora-alpha", type=finite_float, metavar="A", help="with --finetune lora: the adapters' scale, the update "
                    f"is multiplied by A / R (default {LORA_ALPHA:g})")
     g.add_argument("--lora-targets", metavar="NAME,NAME", help="with --finetune lora: comma-separated names of the "
                    f"linear modules adapted (default: the attention query and value projections: {defaults})")
@@ -109,9 +125,9 @@ def _closed_loop_options(p: argparse.ArgumentParser) -> None:
                    "hysteresis (keep the current mode unless another is more probable by --margin), expected "
                    "(probability-weighted mean of the --top-k modes), safe (the --top-k modes re-ranked by collision, "
                    "drivable area and TTC along their plans)")
-    p.add_argument("--replan-hz", type=float, default=2.0, metavar="HZ",
+    p.add_argument("--replan-hz", type=finite_float, default=2.0, metavar="HZ",
                    help="replanning rate of the model; the plan is tracked at every 0.1 s step (default 2; must divide 10)")
-    p.add_argument("--margin", type=float, default=0.1, metavar="P", help="hysteresis margin in probability (default 0.1)")
+    p.add_argument("--margin", type=finite_float, default=0.1, metavar="P", help="hysteresis margin in probability (default 0.1)")
     p.add_argument("--top-k", type=int, default=5, metavar="K", help="modes averaged by expected / re-ranked by safe (default 5)")
     p.add_argument("--video", metavar="DIR", help="write one mp4 per episode into DIR")
     p.add_argument("--metric", action="append", default=[], metavar="PKG.MOD:FACTORY",
@@ -184,7 +200,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--baselines", nargs="*", default=["idm", "cv"], metavar="NAME",
                    help="baselines driven on the same seeds (default idm cv; lane-cv and lane-idm follow the lane "
                         "centreline through the same tracker as the model: the harness without a learned predictor)")
-    p.add_argument("--episodes", type=int, default=50, metavar="N", help="episodes per policy (default 50)")
+    p.add_argument("--episodes", type=int, default=50, metavar="N",
+                   help=f"episodes per policy, at most {MAX_HIGHWAY_EPISODES:,} (default 50)")
     p.add_argument("--action", default="continuous", choices=ACTION_SPACES, help="action space the policy drives through (default continuous)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the first episode; episode i uses S + i (default 0)")
     _closed_loop_options(p)
@@ -209,7 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "paths with IDM behind whatever is ahead, nuPlan's CLS-R) (default log)")
     p.add_argument("--episodes", type=int, metavar="N", help="run a seeded sample of N episodes of the set (default: all of them)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the --episodes sample (default 0)")
-    p.add_argument("--horizon", type=float, default=EPISODE_S, metavar="SECONDS",
+    p.add_argument("--horizon", type=finite_float, default=EPISODE_S, metavar="SECONDS",
                    help=f"episode length, cut to the ego's remaining log (default {EPISODE_S:g})")
     _closed_loop_options(p)
 
@@ -321,6 +338,9 @@ def validate(args: argparse.Namespace) -> None:
         value = getattr(args, name, None)
         if value is not None and value < 1:
             raise UserError(f"--{name.replace('_', '-')} {value}: must be at least 1")
+    if args.command == "highway" and args.episodes > MAX_HIGHWAY_EPISODES:
+        raise UserError(f"--episodes {args.episodes}: at most {MAX_HIGHWAY_EPISODES:,} per policy (split a larger "
+                        "study into runs with different --seed)")
     if getattr(args, "mtp_modes", None) is not None and args.decoder != "mtp":
         raise UserError(f"--mtp-modes {args.mtp_modes}: needs --decoder mtp")
     if getattr(args, "decoder", None) == "mtp" and (getattr(args, "modes", None) or getattr(args, "trajectory_set", None)
@@ -340,6 +360,22 @@ def validate(args: argparse.Namespace) -> None:
         from predictors.train import resolve_device
 
         resolve_device(device, args.precision)
+    check_encoder_options(args)
+
+
+def check_encoder_options(args: argparse.Namespace) -> None:
+    """simeval train's --image-encoder / --text-encoder: a folder that exists with a model in it, or a name whose
+    weights are local or downloadable (a dry run needs no weights); UserError naming the option otherwise."""
+    from predictors.encoders import LITE0, check_weights_available, resolve_pretrained
+
+    for option in ("image_encoder", "text_encoder"):
+        name = getattr(args, option, None)
+        if name is None or name == LITE0:
+            continue
+        try:
+            resolve_pretrained(name) if getattr(args, "dry_run", False) else check_weights_available(name)
+        except UserError as exc:
+            raise UserError(f"--{option.replace('_', '-')} {name}: {exc}") from exc
 
 
 def check_finetune_options(args: argparse.Namespace) -> None:

@@ -85,8 +85,9 @@ def test_trajectory_set_file_on_nuscenes_and_show(official_home, small_dataroot,
                "--limit", "4", "--open-loop-only", "--out", str(out)])
     assert rc == 0, capsys.readouterr().err
     _, results = read_metrics_json(out / "metrics.json")
-    assert (results[-1].trajectory_set, results[-1].modes) == ("official other.pkl", OTHER_MODES)
-    assert "official other.pkl" in capsys.readouterr().out
+    assert (results[-1].trajectory_set, results[-1].modes) == ("other.pkl", OTHER_MODES)  # the user's: its file
+    table = capsys.readouterr().out
+    assert " other.pkl " in table and "official other.pkl" not in table
 
     import simeval.app.commands.show as show
 
@@ -115,7 +116,7 @@ def test_a_set_beside_the_checkpoint_must_be_its_own(official_home, small_dataro
              "show": ["--out", str(tmp_path / "s.png")]}[command]
     assert main(argv) == 2
     line = _one_line_error(capsys)
-    assert "official epsilon_8.pkl" in line and "official other.pkl" in line  # both sets named
+    assert "official epsilon_8.pkl" in line and "other.pkl" in line and "official other" not in line  # both named
     assert f"{OFFICIAL_8_MODES} modes" in line and f"{OTHER_MODES} modes" in line
 
 

@@ -157,6 +157,8 @@ def test_joint_trains_on_cached_frozen_embeddings(small_dataroot, monkeypatch, t
     # recorded before labels were: the greedy cover's source names it, a file's source is its path
     ({"source": "greedy cover (eps 4 m) of the train futures of 0123", "epsilon_m": 4.0}, "greedy cover 4 m"),
     ({"source": "/sets/epsilon_2.pkl", "epsilon_m": 2.0}, "official epsilon_2.pkl"),
+    ({"label": "my_set.pkl", "source": "/sets/my_set.pkl"}, "my_set.pkl"),  # a user's own file: by its name
+    ({"source": "/sets/my_set.pkl"}, "my_set.pkl"),
     (None, "unrecorded set"),
 ])
 def test_a_checkpoint_names_its_trajectory_set(record, label):
