@@ -30,6 +30,11 @@ def _one_line_error(capsys, *words):
     (["highway", "--model", "oracle", "--episodes", "1"], ("ground-truth future",)),
     (["nuscenes", "--model", "no_such_module:make"], ("no_such_module",)),
     (["nuscenes", "--model", "cv", "--out", "/proc/simeval-test"], ("--out /proc/simeval-test", "cannot write")),
+    (["train", "--model", "image", "--image-encoder", "/no/such/dir"], ("--image-encoder /no/such/dir", "not found")),
+    (["train", "--model", "text", "--text-encoder", "/no/such/dir"], ("--text-encoder /no/such/dir", "not found")),
+    (["train", "--model", "text", "--text-encoder", "/no/such/dir", "--dry-run"], ("--text-encoder /no/such/dir",)),
+    (["train", "--model", "text", "--text-encoder", "/"], ("--text-encoder /", "no config.json")),
+    (["highway", "--model", "cv", "--episodes", "1000000000"], ("--episodes 1000000000", "at most 100,000")),
 ])
 def test_bad_options_are_one_line_and_exit_2(argv, words, capsys, small_dataroot, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # default output folders land in the test's folder
@@ -283,6 +288,10 @@ def test_official_trajectory_sets_load_with_every_pickle_protocol(protocol, tmp_
 
 @pytest.mark.parametrize("argv, words", [(["nuscenes", "--model", "cv", "--split", "foo"], ("--split", "'foo'")),
                                          (["highway", "--env", "nope"], ("--env", "'nope'")),
+                                         (["replay", "--horizon", "inf"], ("--horizon", "'inf'", "finite")),
+                                         (["replay", "--horizon", "nan"], ("--horizon", "'nan'", "finite")),
+                                         (["highway", "--replan-hz", "inf"], ("--replan-hz", "'inf'", "finite")),
+                                         (["highway", "--margin", "nan"], ("--margin", "'nan'", "finite")),
                                          (["train"], ("--model",))])
 def test_usage_errors_are_one_line_too(argv, words, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -363,3 +372,41 @@ def test_replay_without_ego_poses_is_refused_naming_the_file(small_dataroot, tmp
     assert main(["replay", "--model", "cv", "--baselines", "cv", "--episodes", "1", "--backend", "local",
                  "--dataroot", str(root), "--out", str(tmp_path / "run")]) == 2
     _one_line_error(capsys, str(table), "no ego pose of the data-collection car")
+
+
+def test_a_paper_image_encoder_on_the_default_profile_is_frozen_whole():
+    """The README lists microsoft/resnet-50 for --image-encoder: on the default profile (whose EfficientNet-Lite0
+    is partly frozen, which a transformers model cannot be) it is frozen whole (it raised ValueError: exit 1)."""
+    from predictors.train import PROFILES, head_of, model_config
+
+    profile = PROFILES["default"]
+    assert profile.image.frozen_blocks > 0  # partly frozen
+    cfg = model_config("image", profile, head_of(profile, None), 64, "sha", 8.0, "fp", "microsoft/resnet-50", None)
+    assert (cfg.image.model, cfg.image.frozen_blocks) == ("microsoft/resnet-50", -1)
+
+
+def test_a_trajectory_set_holding_nan_is_named(tmp_path, capsys):
+    import pickle
+
+    import numpy as np
+
+    sets = [np.cumsum(np.ones((12, 2)), axis=0) for _ in range(3)]
+    sets[1][4, 0] = np.nan
+    path = tmp_path / "my_set.pkl"
+    path.write_bytes(pickle.dumps(sets))
+    assert main(["train", "--model", "text", "--trajectory-set", str(path), "--dry-run"]) == 2
+    _one_line_error(capsys, str(path), "1 of its 3 trajectories hold NaN or inf", "trajectory 1")
+
+
+def test_an_encoder_the_hub_cannot_give_is_one_line_without_retries(small_dataroot, monkeypatch, capsys):
+    """Online mode on a machine that cannot reach the hub: one line at once, not huggingface_hub's retry lines
+    (22 of them over a minute) before it."""
+    from huggingface_hub import constants
+
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    monkeypatch.delenv("TRANSFORMERS_OFFLINE", raising=False)
+    monkeypatch.setattr(constants, "ENDPOINT", "http://127.0.0.1:9")  # the discard port: nothing listens there
+    assert main(["train", "--model", "text", "--text-encoder", "simeval-test/not-local", "--dataroot",
+                 str(small_dataroot)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--text-encoder simeval-test/not-local" in err[0] and "unreachable" in err[0], err

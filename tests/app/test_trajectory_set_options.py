@@ -146,7 +146,7 @@ def test_the_set_reaches_the_closed_loop_episodes(official_home, small_dataroot)
     for spec in (replace(specs[0], max_steps=10), replace(replay_specs[0], horizon_s=1.0)):
         assert spec.run()["error"] is None  # the episode loads the checkpoint for its own set
         wrong = replace(spec, request=replace(spec.request, trajectory_set=str(other))).run()["error"]  # and checks the set it is given
-        assert "not the requested official other.pkl" in wrong, wrong
+        assert "not the requested other.pkl" in wrong, wrong
 
 
 @pytest.mark.parametrize("where", ["home", "option"])

@@ -85,7 +85,7 @@ def test_select_trajectory_set_takes_a_file_or_the_modes_not_both(train_source, 
     path = tmp_path / "mine.pkl"
     path.write_bytes(pickle.dumps(_futures(5).tolist()))
     tset = select_trajectory_set(None, path=path)  # a file needs no dataset
-    assert len(tset) == 5 and tset.label == "official mine.pkl" and tset.epsilon_m is None
+    assert len(tset) == 5 and tset.label == "mine.pkl" and tset.epsilon_m is None
     with pytest.raises(UserError, match="not both"):
         select_trajectory_set(train_source, modes=64, path=path)
 
@@ -144,3 +144,12 @@ def test_wrong_shapes_and_missing_files_are_clear_errors(tmp_path):
     truncated.write_bytes(pickle.dumps(_futures(4).tolist())[:50])
     with pytest.raises(UserError, match="not a readable"):
         load_official(truncated)
+
+
+@pytest.mark.parametrize("name, label", [("epsilon_8.pkl", "official epsilon_8.pkl"), ("my_set.pkl", "my_set.pkl"),
+                                         ("epsilon_8_mine.pkl", "epsilon_8_mine.pkl")])
+def test_a_file_is_called_official_only_under_an_official_name(name, label, tmp_path):
+    """A user's own --trajectory-set is named by its file in tables and metrics.json, not "official"."""
+    path = tmp_path / name
+    path.write_bytes(pickle.dumps(_futures(5).tolist()))
+    assert load_official(path).label == label
