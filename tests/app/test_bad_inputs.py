@@ -350,11 +350,10 @@ def test_a_predictor_returning_nan_fails_its_closed_loop_episode(tmp_path, monke
     (tmp_path / "bad_predictions.py").write_text(BAD_PREDICTIONS)
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "hw"
-    assert main(["highway", "--model", "bad_predictions:nan_trajectories", "--episodes", "1", "--backend", "local",
-                 "--out", str(out)]) == 1
+    assert main(["highway", "--model", "bad_predictions:nan_trajectories", "--baselines", "--episodes", "1",
+                 "--backend", "local", "--out", str(out)]) == 1
     rows = [json.loads(line, parse_constant=pytest.fail) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    bad = [r for r in rows if r["policy"] == "bad_predictions:nan_trajectories"]
-    assert len(bad) == 1 and "invalid prediction" in bad[0]["error"] and "NaN" in bad[0]["error"]
+    assert len(rows) == 1 and "invalid prediction" in rows[0]["error"] and "NaN" in rows[0]["error"]
     json.loads((out / "summary.json").read_text(), parse_constant=pytest.fail)  # no bare NaN: null where undefined
 
 

@@ -84,9 +84,9 @@ def test_a_predictor_plugin_in_the_working_folder(console_script, plugin_folder,
 
 
 def test_a_metric_plugin_in_the_working_folder(console_script, plugin_folder):
-    done = _simeval(console_script, plugin_folder, "highway", "--model", "duck_models:make", "--episodes", "1",
-                    "--backend", "local", "--metric", "duck_metrics:PeakSpeed", "--out", "hw")
+    done = _simeval(console_script, plugin_folder, "highway", "--model", "duck_models:make", "--baselines", "--episodes",
+                    "1", "--backend", "local", "--metric", "duck_metrics:PeakSpeed", "--out", "hw")
     assert done.returncode == 0, done.stderr[-3000:]
     rows = [json.loads(line) for line in (plugin_folder / "hw" / "episodes.jsonl").read_text().splitlines()]
-    ours = [r for r in rows if r["policy"] == "duck_models:make"]  # beside the baselines
-    assert len(ours) == 1 and all(r["peak_speed_mps"] > 0 and not r.get("error") for r in rows)
+    assert [r["policy"] for r in rows] == ["duck_models:make"]  # no baselines
+    assert rows[0]["peak_speed_mps"] > 0 and not rows[0].get("error")
