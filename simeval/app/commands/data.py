@@ -22,6 +22,7 @@ from simeval.representations import (bezier_prompt_from_controls, discretized_pr
                                      prompt_stats)
 from simeval.scene import FUTURE_S
 from simeval.textmodel import minilm_path
+from simeval.storage import json_text
 
 SPEED_BINS_MPS = (0.0, 0.5, 2.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0, np.inf)  # [m/s] future mean-speed histogram
 DISTILBERT = "distilbert-base-uncased"
@@ -125,7 +126,7 @@ def _stats(args) -> int:
         tokens = [tokens[i] for i in np.unique(np.linspace(0, len(tokens) - 1, min(args.limit, len(tokens))).astype(int))]
     stats = dataset_stats(source, split, tokens)
     if args.json:
-        print(json.dumps(stats))
+        print(json_text(stats))  # strict JSON: null where a statistic is undefined
     else:
         print_stats(stats)
     return 0

@@ -53,11 +53,16 @@ def run(args: argparse.Namespace) -> int:
             ("splits (train / selection)", f"{cfg['data']['train_split']} / {cfg['data']['selection_split']}"),
             ("samples (train / selection)", f"{cfg['data']['train_samples']} / {cfg['data']['val_samples']}"),
             ("processes / precision", f"{cfg.get('world_size', 1)} / {cfg.get('precision', 'fp32')}"),
-            (f"best {cfg['data']['selection_split']} loss", f"{tr.get('best_val_loss', float('nan')):.4f} (epoch {tr.get('best_epoch')} of {tr.get('epochs')})"),
+            (f"best {cfg['data']['selection_split']} loss", f"{_loss_text(tr.get('best_val_loss'))} (epoch {tr.get('best_epoch')} of {tr.get('epochs')})"),
             ("time", f"{tr.get('total_seconds', tr.get('train_seconds', 0.0)):.0f} s"),
             ("checkpoint", str(folder))]
     _print_table(rows)
     return 0
+
+
+def _loss_text(loss: float | None) -> str:
+    """A loss of the training record: None where it was not finite (strict JSON holds no NaN)."""
+    return "nan" if loss is None else f"{loss:.4f}"
 
 
 def _dry_run(args: argparse.Namespace) -> int:
