@@ -225,6 +225,8 @@ def hub_unreachable() -> str | None:
     instead of huggingface_hub's retry lines (5 per file) and a minute of back-off."""
     if _offline():
         return "offline: no download tried"
+    if any(os.environ.get(v) for v in ("HTTPS_PROXY", "https_proxy", "HTTP_PROXY", "http_proxy", "ALL_PROXY", "all_proxy")):
+        return None  # through a proxy a direct connection says nothing: let huggingface_hub try
     import socket
     from urllib.parse import urlparse
 

@@ -404,6 +404,8 @@ def test_an_encoder_the_hub_cannot_give_is_one_line_without_retries(small_dataro
 
     monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
     monkeypatch.delenv("TRANSFORMERS_OFFLINE", raising=False)
+    for proxy in ("HTTPS_PROXY", "https_proxy", "HTTP_PROXY", "http_proxy", "ALL_PROXY", "all_proxy"):
+        monkeypatch.delenv(proxy, raising=False)  # a direct connection, so the probe decides
     monkeypatch.setattr(constants, "ENDPOINT", "http://127.0.0.1:9")  # the discard port: nothing listens there
     assert main(["train", "--model", "text", "--text-encoder", "simeval-test/not-local", "--dataroot",
                  str(small_dataroot)]) == 2
