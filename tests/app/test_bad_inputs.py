@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import hashlib
+from pathlib import Path
 
 import pytest
 
@@ -29,6 +30,11 @@ def _one_line_error(capsys, *words):
     (["highway", "--model", "oracle", "--episodes", "1"], ("ground-truth future",)),
     (["nuscenes", "--model", "no_such_module:make"], ("no_such_module",)),
     (["nuscenes", "--model", "cv", "--out", "/proc/simeval-test"], ("--out /proc/simeval-test", "cannot write")),
+    (["train", "--model", "image", "--image-encoder", "/no/such/dir"], ("--image-encoder /no/such/dir", "not found")),
+    (["train", "--model", "text", "--text-encoder", "/no/such/dir"], ("--text-encoder /no/such/dir", "not found")),
+    (["train", "--model", "text", "--text-encoder", "/no/such/dir", "--dry-run"], ("--text-encoder /no/such/dir",)),
+    (["train", "--model", "text", "--text-encoder", "/"], ("--text-encoder /", "no config.json")),
+    (["highway", "--model", "cv", "--episodes", "1000000000"], ("--episodes 1000000000", "at most 100,000")),
 ])
 def test_bad_options_are_one_line_and_exit_2(argv, words, capsys, small_dataroot, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # default output folders land in the test's folder
@@ -282,6 +288,10 @@ def test_official_trajectory_sets_load_with_every_pickle_protocol(protocol, tmp_
 
 @pytest.mark.parametrize("argv, words", [(["nuscenes", "--model", "cv", "--split", "foo"], ("--split", "'foo'")),
                                          (["highway", "--env", "nope"], ("--env", "'nope'")),
+                                         (["replay", "--horizon", "inf"], ("--horizon", "'inf'", "finite")),
+                                         (["replay", "--horizon", "nan"], ("--horizon", "'nan'", "finite")),
+                                         (["highway", "--replan-hz", "inf"], ("--replan-hz", "'inf'", "finite")),
+                                         (["highway", "--margin", "nan"], ("--margin", "'nan'", "finite")),
                                          (["train"], ("--model",))])
 def test_usage_errors_are_one_line_too(argv, words, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -332,3 +342,115 @@ def test_an_out_held_by_another_run_is_refused_in_one_line(argv, tmp_path, capsy
         assert main(argv + ["--out", str(out)]) == 2
     _one_line_error(capsys, f"--out {out} is being written by another simeval run")
     assert [p.name for p in out.iterdir()] == [LOCK_FILE]  # nothing written
+
+
+BAD_PREDICTIONS = """
+import types
+import numpy as np
+
+class Bad:  # duck-typed: no Predictor base, its own prediction type
+    def __init__(self, trajectories, probabilities):
+        self.trajectories, self.probabilities = trajectories, probabilities
+    def predict(self, scenes):
+        return [types.SimpleNamespace(trajectories=self.trajectories, probabilities=self.probabilities)
+                for _ in scenes]
+
+def nan_trajectories():
+    return Bad(np.full((2, 12, 2), np.nan), np.array([0.5, 0.5]))
+
+def unnormalised():
+    return Bad(np.zeros((2, 12, 2)), np.array([0.9, 0.9]))
+
+def wrong_shape():
+    return Bad(np.zeros((2, 6, 2)), np.array([0.5, 0.5]))
+
+def negative():
+    return Bad(np.zeros((2, 12, 2)), np.array([1.5, -0.5]))
+"""
+
+
+@pytest.mark.parametrize("factory, words", [("nan_trajectories", "NaN"), ("unnormalised", "sum to 1"),
+                                            ("wrong_shape", "(K, 12, 2)"), ("negative", "negative")])
+def test_a_predictor_returning_invalid_predictions_is_named_open_loop(factory, words, small_dataroot, tmp_path,
+                                                                      monkeypatch, capsys):
+    """The plugin author's mistake, found before any result is written: one line naming the predictor and the
+    instance_sample token, exit 2, no submission (a bare NaN in one would not be JSON)."""
+    (tmp_path / "bad_predictions.py").write_text(BAD_PREDICTIONS)
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "run"
+    rc = main(["nuscenes", "--model", f"bad_predictions:{factory}", "--no-baselines", "--dataroot",
+               str(small_dataroot), "--limit", "2", "--open-loop-only", "--out", str(out)])
+    assert rc == 2
+    _one_line_error(capsys, f"predictor 'bad_predictions:{factory}'", "invalid prediction for instance_sample ", words)
+    assert not list(out.glob("*.json"))
+
+
+def test_a_predictor_returning_nan_fails_its_closed_loop_episode(tmp_path, monkeypatch, capsys):
+    """In closed loop the bad output is the episode's error, as any predictor error is: the row records it, the
+    command exits 1, and every JSON line written is strict JSON."""
+    import json
+
+    (tmp_path / "bad_predictions.py").write_text(BAD_PREDICTIONS)
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "hw"
+    assert main(["highway", "--model", "bad_predictions:nan_trajectories", "--baselines", "--episodes", "1",
+                 "--backend", "local", "--out", str(out)]) == 1
+    rows = [json.loads(line, parse_constant=pytest.fail) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert len(rows) == 1 and "invalid prediction" in rows[0]["error"] and "NaN" in rows[0]["error"]
+    json.loads((out / "summary.json").read_text(), parse_constant=pytest.fail)  # no bare NaN: null where undefined
+
+
+def test_replay_without_ego_poses_is_refused_naming_the_file(small_dataroot, tmp_path, capsys):
+    """Without the data-collection car replay would drive other, easier episodes (its default set is the targets
+    nearest to that car) and silently: one line naming ego_pose.json instead."""
+    root = tmp_path / "nusc"
+    for path in Path(small_dataroot).rglob("*"):  # the dataset, linked, but for an empty ego_pose table
+        if path.is_file():
+            (root / path.relative_to(small_dataroot)).parent.mkdir(parents=True, exist_ok=True)
+            (root / path.relative_to(small_dataroot)).symlink_to(path)
+    table = root / "v1.0-trainval" / "ego_pose.json"
+    table.unlink()
+    table.write_text("[]")
+    assert main(["replay", "--model", "cv", "--baselines", "cv", "--episodes", "1", "--backend", "local",
+                 "--dataroot", str(root), "--out", str(tmp_path / "run")]) == 2
+    _one_line_error(capsys, str(table), "no ego pose of the data-collection car")
+
+
+def test_a_paper_image_encoder_on_the_default_profile_is_frozen_whole():
+    """The README lists microsoft/resnet-50 for --image-encoder: on the default profile (whose EfficientNet-Lite0
+    is partly frozen, which a transformers model cannot be) it is frozen whole (it raised ValueError: exit 1)."""
+    from predictors.train import PROFILES, head_of, model_config
+
+    profile = PROFILES["default"]
+    assert profile.image.frozen_blocks > 0  # partly frozen
+    cfg = model_config("image", profile, head_of(profile, None), 64, "sha", 8.0, "fp", "microsoft/resnet-50", None)
+    assert (cfg.image.model, cfg.image.frozen_blocks) == ("microsoft/resnet-50", -1)
+
+
+def test_a_trajectory_set_holding_nan_is_named(tmp_path, capsys):
+    import pickle
+
+    import numpy as np
+
+    sets = [np.cumsum(np.ones((12, 2)), axis=0) for _ in range(3)]
+    sets[1][4, 0] = np.nan
+    path = tmp_path / "my_set.pkl"
+    path.write_bytes(pickle.dumps(sets))
+    assert main(["train", "--model", "text", "--trajectory-set", str(path), "--dry-run"]) == 2
+    _one_line_error(capsys, str(path), "1 of its 3 trajectories hold NaN or inf", "trajectory 1")
+
+
+def test_an_encoder_the_hub_cannot_give_is_one_line_without_retries(small_dataroot, monkeypatch, capsys):
+    """Online mode on a machine that cannot reach the hub: one line at once, not huggingface_hub's retry lines
+    (22 of them over a minute) before it."""
+    from huggingface_hub import constants
+
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    monkeypatch.delenv("TRANSFORMERS_OFFLINE", raising=False)
+    for proxy in ("HTTPS_PROXY", "https_proxy", "HTTP_PROXY", "http_proxy", "ALL_PROXY", "all_proxy"):
+        monkeypatch.delenv(proxy, raising=False)  # a direct connection, so the probe decides
+    monkeypatch.setattr(constants, "ENDPOINT", "http://127.0.0.1:9")  # the discard port: nothing listens there
+    assert main(["train", "--model", "text", "--text-encoder", "simeval-test/not-local", "--dataroot",
+                 str(small_dataroot)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--text-encoder simeval-test/not-local" in err[0] and "unreachable" in err[0], err

@@ -157,6 +157,8 @@ def test_joint_trains_on_cached_frozen_embeddings(small_dataroot, monkeypatch, t
     # recorded before labels were: the greedy cover's source names it, a file's source is its path
     ({"source": "greedy cover (eps 4 m) of the train futures of 0123", "epsilon_m": 4.0}, "greedy cover 4 m"),
     ({"source": "/sets/epsilon_2.pkl", "epsilon_m": 2.0}, "official epsilon_2.pkl"),
+    ({"label": "my_set.pkl", "source": "/sets/my_set.pkl"}, "my_set.pkl"),  # a user's own file: by its name
+    ({"source": "/sets/my_set.pkl"}, "my_set.pkl"),
     (None, "unrecorded set"),
 ])
 def test_a_checkpoint_names_its_trajectory_set(record, label):
@@ -178,11 +180,19 @@ def test_checkpoint_mismatches_are_named(small_dataroot, tiny_profile):
 
 
 def test_cli_train(small_dataroot, tmp_path, capsys, tiny_profile):
+    import re
+
     args = ["train", "--model", "text-discrete", "--dataroot", str(small_dataroot), "--version", VERSION,
-            "--epochs", "1", "--out", str(tmp_path / "td")]
+            "--epochs", "1", "--batch-size", "4", "--out", str(tmp_path / "td")]  # 8 samples: 2 batches
     assert main(args) == 0
-    out = capsys.readouterr().out
-    assert "best val loss" in out and "discretized" in out and "greedy cover 8 m" in out
+    captured = capsys.readouterr()
+    out = captured.out
+    # the split it selected on, by name (train_val on v1.0-trainval: not the val split results are reported on)
+    assert "best train_val loss" in out and "best val loss" not in out and "train_val loss" in out
+    assert "discretized" in out and "greedy cover 8 m" in out
+    bar = [s for s in re.split(r"[\r\n]", captured.err) if s.startswith("train text-discrete epoch 1/1")]
+    assert any(re.search(r"\b2/2 .*loss=", s) for s in bar), bar  # the epoch's last batch, counted
+    assert not any(re.search(r"\b0/2 .*loss=", s) for s in bar), bar  # a loss is never shown beside no batch
     assert main(args) == 2
     assert "already holds a training run" in capsys.readouterr().err
     assert main(args + ["--resume"]) == 0  # finished: nothing to do
