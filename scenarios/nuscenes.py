@@ -686,6 +686,28 @@ class Track:
         where the log has no estimate, as a Scene."""
         return _finite_or_zero(self.speeds_mps[self._next_keyframe(t)])
 
+    @cached_property
+    def kinematics(self) -> np.ndarray:
+        """(N, 3) [speed [m/s], acceleration [m/s^2], yaw rate [rad/s]] at each keyframe: PredictHelper's velocity,
+        acceleration and heading change rate (each the difference to the previous keyframe over the time since it,
+        NaN as 0 where the devkit has none), what `agent_kinematics` gives a Scene at that keyframe."""
+        speeds = self.speeds_mps
+        dt = np.diff(self.t_s)
+        ok = (dt > 0) & (dt <= VELOCITY_MAX_GAP_S)
+        safe_dt = np.where(ok, dt, 1.0)
+        accel = np.concatenate([[np.nan], np.where(ok, np.diff(speeds) / safe_dt, np.nan)])
+        turn = np.remainder(np.diff(self.yaw) + np.pi, 2 * np.pi) - np.pi  # the devkit's angle_diff
+        yaw_rate = np.concatenate([[np.nan], np.where(ok, turn / safe_dt, np.nan)])
+        out = np.stack([speeds, accel, yaw_rate], axis=1)
+        return np.where(np.isfinite(out), out, 0.0)
+
+    def kinematics_at(self, t: float) -> tuple[float, float, float]:
+        """(speed [m/s], acceleration [m/s^2], yaw rate [rad/s]) at time t: the keyframes' `kinematics` interpolated
+        linearly in time (as nuPlan's InterpolatedTrajectory interpolates the logged ego states its log-future
+        planner returns), held before the first and after the last keyframe."""
+        k = self.kinematics
+        return tuple(float(np.interp(t, self.t_s, k[:, i])) for i in range(3))
+
     def start_speed_at(self, t: float) -> float:
         """[m/s] the speed a simulated agent starts at t with: `speed_at(t)`, or where the log has no estimate at t
         (a vehicle first seen then, or after a long gap) the speed of its next logged segment -- a Scene says 0

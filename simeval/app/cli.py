@@ -201,7 +201,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", default="joint", metavar="MODEL", help=_model_help() + "; driven as the policy (default joint)")
     p.add_argument("--baselines", nargs="*", default=["log", "lane-idm", "cv"], metavar="NAME",
                    help="baselines driven on the same episodes (default log lane-idm cv; log follows the logged ego "
-                        "through the same tracker: the expert, its distance to the log is the tracker's error)")
+                        "through the same tracker: the expert, its distance to the log is the tracker's error; "
+                        "log-exact places the ego on its logged poses at every step: the data's own ceiling)")
     _dataset_options(p)
     p.add_argument("--split", choices=SPLITS, help="challenge split (default val; mini_val on v1.0-mini)")
     p.add_argument("--agents", default="log", choices=AGENT_MODES,

@@ -8,7 +8,9 @@ open loop, run through the same episodes.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
+
+import numpy as np
 
 from simeval.app.batched import SpecBase
 from simeval.app.episode import PolicyDrive, finished_row, register
@@ -23,6 +25,32 @@ from simeval.predictor import Prediction
 from simeval.scene import Scene
 
 REPLAY_ENV = "nuscenes-replay"  # the `env` of replay rows
+LOG_EXACT = "log-exact"  # the policy name of the ego placed on its logged poses
+
+
+class LogExactPolicy:
+    """`log-exact`: nuPlan's log-future planner with perfect tracking as a Policy, the data's own ceiling: `reset`
+    puts the ego on its logged poses (NuScenesReplay.follow_log), every `act` sends the neutral action, which the
+    env then ignores. It never replans nor predicts; beside the tracked `log` it measures what the harness costs."""
+
+    name = LOG_EXACT
+    predictor = None
+    replans_next = False
+
+    def __init__(self, env: NuScenesReplay) -> None:
+        self.env = env
+        self.neutral = np.zeros(env.action_space.shape, dtype=np.float32)
+
+    def reset(self) -> None:
+        self.env.follow_log()
+
+    def act(self, state: Any, prediction: Prediction | None = None) -> np.ndarray:
+        return self.neutral
+
+
+# replay's policies that drive without a predictor, by name (beside the registered predictors, which drive
+# through PredictorPolicy): `--baselines` / `--model` take these names too
+REPLAY_POLICIES: dict[str, Callable[[NuScenesReplay], Policy]] = {LOG_EXACT: LogExactPolicy}
 
 
 @dataclass(frozen=True)
@@ -76,8 +104,7 @@ class ReplayEpisode:
         self.spec = spec
         self.env = NuScenesReplay(source=source, token=spec.token, agents=spec.agents, horizon_s=spec.horizon_s,
                                   render_mode="rgb_array" if spec.video_dir else None)
-        self.policy = PredictorPolicy(load_predictor(spec.request), dt_s=self.env.policy_dt_s, select=spec.select,
-                                      replan_hz=spec.replan_hz, margin=spec.margin, top_k=spec.top_k)
+        self.policy = make_policy(spec, self.env)
         self.drive = ReplayDrive(self.env, self.policy, frames=[] if spec.video_dir else None,
                                  metrics=spec.metrics)
 
@@ -86,6 +113,14 @@ class ReplayEpisode:
 
     def close(self) -> None:
         self.env.close()
+
+
+def make_policy(spec: ReplaySpec, env: NuScenesReplay) -> Policy:
+    """The policy of a spec: one of REPLAY_POLICIES by its name, else a PredictorPolicy at the env's step."""
+    if spec.policy in REPLAY_POLICIES:
+        return REPLAY_POLICIES[spec.policy](env)
+    return PredictorPolicy(load_predictor(spec.request), dt_s=env.policy_dt_s, select=spec.select,
+                           replan_hz=spec.replan_hz, margin=spec.margin, top_k=spec.top_k)
 
 
 def run_replay_episode(env, policy: Policy, frames: list | None = None) -> EpisodeMetrics:

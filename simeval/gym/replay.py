@@ -249,6 +249,19 @@ class NuScenesReplay(gym.Env):
         self.last_yaw_rate = log.yaw_rate_radps
         self.history = log.ego.keys_before(0.0)  # the logged past seeds the ego's history
         self.history.append((0.0, self.state[0], self.state[1], self.state[2]))
+        self.ego_on_log = False  # `follow_log`: the ego is placed on its logged pose at every step
+
+    def follow_log(self) -> None:
+        """From now on until the next reset, place the ego on its logged pose at every step (nuPlan's log-future
+        planner with perfect tracking, the `log-exact` baseline): actions are still checked, then ignored. The
+        ego's speed, acceleration and yaw rate are then the log's (`Track.kinematics_at`: the devkit's keyframe
+        estimates, interpolated in time as nuPlan interpolates logged states); its distance to the log is 0."""
+        self.ego_on_log = True
+
+    def _place_ego_on_log(self, t: float) -> None:
+        xy, yaw = self.ego_track.at(min(t, float(self.ego_track.t_s[-1])))
+        speed, self.last_accel, self.last_yaw_rate = self.ego_track.kinematics_at(t)
+        self.state = [float(xy[0]), float(xy[1]), float(yaw), speed]
 
     # ---------------------------------------------------------------- the others
     def _bodies(self) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -301,12 +314,15 @@ class NuScenesReplay(gym.Env):
         for _ in range(int(round(POLICY_DT_S / SIMULATION_STEP_S))):
             x, y, yaw, v = self.state
             self._step_idm_agents()
-            self.last_yaw_rate = yaw_rate_radps(v, steering_left, self.ego_length)
-            self.state = list(bicycle_step(x, y, yaw, v, accel, steering_left, self.ego_length, SIMULATION_STEP_S))
+            if self.ego_on_log:
+                self._place_ego_on_log(round(self.t + SIMULATION_STEP_S, 9))
+            else:
+                self.last_yaw_rate = yaw_rate_radps(v, steering_left, self.ego_length)
+                self.state = list(bicycle_step(x, y, yaw, v, accel, steering_left, self.ego_length, SIMULATION_STEP_S))
+                self.last_accel = accel
             self.t = round(self.t + SIMULATION_STEP_S, 9)
         bodies = self._bodies()  # the road users now, for the collision check and the Scene
         colliding = self._colliding(bodies)
-        self.last_accel = accel
         self.steps += 1
         self.history.append((self.t, self.state[0], self.state[1], self.state[2]))
         self.scene = self._make_scene(bodies)

@@ -259,3 +259,32 @@ def test_bad_replay_options_are_one_line_and_exit_2(small_dataroot, tmp_path, ca
     rc = main(["replay", "--dataroot", str(small_dataroot), "--version", VERSION, "--out", str(tmp_path / "o"), *argv])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and message in err[0], err
+
+
+def test_log_exact_drives_on_the_logged_poses_and_scores_at_least_the_tracked_log(small_dataroot, tmp_path, capsys):
+    out = tmp_path / "exact"
+    assert main(["replay", "--model", "log", "--baselines", "log-exact", "--episodes", "3", "--horizon", "4",
+                 "--workers", "1", "--dataroot", str(small_dataroot), "--version", VERSION, "--out", str(out)]) == 0
+    assert "log-exact" in capsys.readouterr().out
+    rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert [r["policy"] for r in rows] == ["log"] * 3 + ["log-exact"] * 3 and all(r["error"] is None for r in rows)
+    tracked = {r["token"]: r for r in rows if r["policy"] == "log"}
+    for exact in rows[3:]:
+        assert exact["distance_to_log_m"] == 0.0 and exact["steps"] == tracked[exact["token"]]["steps"]
+        assert exact["score"] >= tracked[exact["token"]]["score"], (exact, tracked[exact["token"]])
+        assert exact["ego_progress_along_expert_route"] == 1.0
+
+
+def test_an_env_following_the_log_reports_the_logged_kinematics(val_source):
+    env = NuScenesReplay(source=val_source, token=replay_starts(val_source)[0], horizon_s=2.0)
+    env.reset(seed=0)
+    env.follow_log()
+    for _ in range(20):
+        *_, info = env.advance(np.array([1.0, 1.0], dtype=np.float32))  # full throttle and steering: ignored
+        assert info["distance_to_logged_ego_m"] == 0.0
+        speed, accel, yaw_rate = env.ego_track.kinematics_at(env.t)
+        target = env.scene.target
+        assert (target.speed_mps, target.accel_mps2, target.yaw_rate_radps) == (speed, accel, yaw_rate)
+    env.reset(seed=0)
+    env.advance(np.array([1.0, 0.0], dtype=np.float32))  # a reset hands the ego back to the actions
+    assert env.scene.target.accel_mps2 == 5.0

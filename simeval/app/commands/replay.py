@@ -11,7 +11,7 @@ import time
 import numpy as np
 
 from scenarios.nuscenes import default_split
-from simeval.app.replay import ReplaySpec
+from simeval.app.replay import REPLAY_POLICIES, ReplaySpec
 from simeval.app.executors import executor_from_args
 from simeval.app.request import SETTINGS_KEYS, ModelRequest
 from simeval.app.runs import check_closed_loop_options, EPISODES_FILE, open_run, report_run, run_episodes, start_run
@@ -80,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
                                                      *SETTINGS_KEYS, "replan_hz", "margin", "top_k"))
     # fail fast on a policy that cannot be loaded, before any episode runs
     for request in requests:
-        load_predictor(request)
+        if request.name not in REPLAY_POLICIES:
+            load_predictor(request)
     start_run(args, out, settings)
     specs = specs_for(args, split, tokens, requests)
     labels = list(dict.fromkeys(s.label for s in specs))
