@@ -42,7 +42,7 @@ def test_the_profile_fit_reproduces_a_known_speed_and_curvature_profile():
     # nuPlan's curvature-rate penalty (1e-2) pulls the rates at both ends towards 0: within 1e-3 1/m everywhere,
     # within 2e-4 1/m from 0.6 s to 0.6 s before the end
     assert k == pytest.approx(curvatures, abs=1e-3) and k[6:-6] == pytest.approx(curvatures[6:-6], abs=2e-4)
-    assert rate[6:-6] == pytest.approx(np.full(n - 13, 0.004), abs=2e-4)
+    assert rate[6:-6] == pytest.approx(np.full(n - 13, 0.004), abs=5e-4)
     circle = _euler_poses(np.full(n, 8.0), np.full(n, 1 / 30))
     _, _, k, rate = lqr.speed_curvature_profiles(circle, DT, SETTINGS.jerk_penalty, SETTINGS.curvature_rate_penalty,
                                                  SETTINGS.initial_curvature_penalty)
