@@ -19,7 +19,7 @@ from scenarios.embedded.generate import VERSION as GENERATED_VERSION
 from scenarios.highway.envs import ACTION_SPACES, ENV_NAMES
 from scenarios.nuscenes_format import SPLITS
 from simeval.app.executors import BACKENDS, DEFAULT_BACKEND, DEFAULT_WORKERS, IN_PROCESS_BACKEND
-from simeval.app.policy import SELECT_STRATEGIES
+from simeval.app.policy import SELECT_STRATEGIES, TRACKERS
 from simeval.errors import UserError
 from simeval.gym.replay import AGENT_MODES, EPISODE_S, MOVING_M, START_SPACING_S, STARTS_PER_SCENE, TARGETS_PER_START
 from simeval.paths import cache_dir
@@ -212,6 +212,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the --episodes sample (default 0)")
     p.add_argument("--horizon", type=float, default=EPISODE_S, metavar="SECONDS",
                    help=f"episode length, cut to the ego's remaining log (default {EPISODE_S:g})")
+    p.add_argument("--tracker", default="simeval", choices=TRACKERS,
+                   help="how plans are tracked: simeval (spline plan, lateral LQR on highway-env's centre-pivot "
+                        "bicycle) or lqr (nuPlan's LQR tracker on nuPlan's rear-axle bicycle with its 0.2 s / 0.05 s "
+                        "actuator lags, steering within pi/3; simeval/lqr.py) (default simeval)")
     _closed_loop_options(p)
 
     p = sub.add_parser("train", help="train an image, text, text-discrete, joint, text-agents or joint-agents predictor",

@@ -11,18 +11,25 @@ between.
 
 Between replans the tracker reads only the ego's pose, speed and length, so `act` then also takes an `EgoState`
 instead of a Scene: a harness asks `policy.replans_next` and builds the (costly) Scene only when it is True.
+
+`tracker` picks the tracker (TRACKERS): "simeval" (the default above) or "lqr", nuPlan's LQR tracker
+(`simeval.lqr`) on nuPlan's rear-axle bicycle, which reads the vehicle's rear-axle state (`vehicle_state`, e.g.
+NuScenesReplay's with vehicle="nuplan") and returns nuPlan's commands [acceleration [m/s^2], steering rate [rad/s]].
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import shapely
 
 from simeval.closed_loop import OFFROAD_TOLERANCE_M
 from simeval.metric.time_to_collision import TTC_LEAST_MIN_S
-from simeval.dynamics import action_to_controls, controls_to_action, slip_angle_rad, steering_for_curvature
+from simeval.dynamics import (RearAxleState, action_to_controls, centre_slip_angle_rad, controls_to_action,
+                              rear_axle_to_centre_m, slip_angle_rad, steering_for_curvature, wheelbase_m)
+from simeval.lqr import LqrReference, LqrSettings, lqr_controls, reference_from_plan
 from simeval.geometry import box_corners, boxes_overlap, drivable_geometry, world_to_agent
 from simeval.predictor import Prediction, Predictor
 from simeval.representations import DEFAULT_CONFIG
@@ -30,6 +37,10 @@ from simeval.scene import HISTORY_HZ, Pose, Scene
 from simeval.tracking import CONTROL_DT_S, Plan, TrackerGains, plan_array, plan_from_trajectory, prediction_times_s, track
 
 META_ACTIONS = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
+# the trackers and the vehicle model each drives (simeval.gym.replay VEHICLE_MODELS): simeval's own on highway-env's
+# bicycle, nuPlan's LQR on nuPlan's rear-axle bicycle
+TRACKER_VEHICLES = {"simeval": "highway", "lqr": "nuplan"}
+TRACKERS = tuple(TRACKER_VEHICLES)
 SELECT_STRATEGIES = ("argmax", "hysteresis", "expected", "safe")
 HYSTERESIS_MARGIN = 0.1  # a new mode must beat the current mode's probability by this much to replace it
 MODE_MATCH_M = 4.0  # [m] mean distance beyond which no predicted mode continues the current plan (it is gone)
@@ -208,14 +219,22 @@ class PredictorPolicy:
     replan_hz:    [Hz] replanning rate; 1 / (replan_hz * dt_s) must be a whole number of steps.
     dt_s:         [s] the environment's step (one `act` per step).
     select:       one of SELECT_STRATEGIES; margin: hysteresis margin; top_k: modes for expected / safe.
+    tracker:      one of TRACKERS; "lqr" needs `vehicle_state`, a callable giving the vehicle's RearAxleState now.
     After an episode: `replans` replanning steps, `overrides` of them where `safe` did not take the arg-max mode.
     """
 
     def __init__(self, predictor: Predictor, gains: TrackerGains | None = None,
                  meta_actions: dict[str, int] | None = None, replan_hz: float = 2.0, dt_s: float = CONTROL_DT_S,
-                 select: str = "argmax", margin: float = HYSTERESIS_MARGIN, top_k: int = TOP_K) -> None:
+                 select: str = "argmax", margin: float = HYSTERESIS_MARGIN, top_k: int = TOP_K,
+                 tracker: str = "simeval", vehicle_state: Callable[[], RearAxleState] | None = None) -> None:
         if select not in SELECT_STRATEGIES:
             raise ValueError(f"PredictorPolicy: unknown select {select!r}; choose one of {', '.join(SELECT_STRATEGIES)}")
+        if tracker not in TRACKERS:
+            raise ValueError(f"PredictorPolicy: unknown tracker {tracker!r}; choose one of {', '.join(TRACKERS)}")
+        if tracker == "lqr" and (vehicle_state is None or meta_actions is not None):
+            raise ValueError("PredictorPolicy: the lqr tracker needs vehicle_state and drives continuous actions only")
+        self.tracker, self.vehicle_state = tracker, vehicle_state
+        self.lqr_settings = LqrSettings()
         every = replan_every(replan_hz, dt_s)
         self.predictor = predictor
         self.gains = gains or TrackerGains()
@@ -230,6 +249,7 @@ class PredictorPolicy:
 
     def reset(self) -> None:
         self.plan: Plan | None = None
+        self.reference: LqrReference | None = None  # the lqr tracker's fit of the plan
         self.steps = 0
         self._plan_step = 0
         self.steering_rad: float | None = None
@@ -294,9 +314,16 @@ class PredictorPolicy:
             traj, overridden = self._choose(state, prediction)
             self.replans += 1
             self.overrides += overridden
-            steering = self.steering_rad if self.steering_rad is not None else self._initial_steering(ego)
-            course = ego.pose.yaw_rad + slip_angle_rad(steering)  # where the car moves now
+            if self.tracker == "lqr":
+                steering_now = self.vehicle_state().steering_rad
+                course = ego.pose.yaw_rad + centre_slip_angle_rad(steering_now, wheelbase_m(ego.length_m),
+                                                                  rear_axle_to_centre_m(ego.length_m))
+            else:
+                steering = self.steering_rad if self.steering_rad is not None else self._initial_steering(ego)
+                course = ego.pose.yaw_rad + slip_angle_rad(steering)  # where the car moves now
             self.plan = plan_from_trajectory(traj, ego.pose, ego.speed_mps, course_rad=course)
+            if self.tracker == "lqr":
+                self.reference = reference_from_plan(self.plan, ego.length_m, self.lqr_settings)
             self._plan_step = self.steps
             if self.meta_actions is not None:
                 name = meta_action(traj, ego.speed_mps)
@@ -305,6 +332,10 @@ class PredictorPolicy:
         self.steps += 1
         if self.meta_actions is not None:
             return self._meta_index if replan else int(self.meta_actions.get("IDLE", 0))
+        if self.tracker == "lqr":
+            accel, steering_rate = lqr_controls(self.reference, t, self.vehicle_state(), wheelbase_m(ego.length_m),
+                                                self.lqr_settings)
+            return np.array([accel, steering_rate])
         if self.steering_rad is None:
             self.steering_rad = self._initial_steering(ego)
         pose = ego.pose

@@ -14,7 +14,7 @@ import numpy as np
 
 from simeval.app.batched import SpecBase
 from simeval.app.episode import PolicyDrive, finished_row, register
-from simeval.app.policy import PredictorPolicy
+from simeval.app.policy import TRACKER_VEHICLES, TRACKERS, PredictorPolicy
 from simeval.app.request import PredictorRequest
 from simeval.app.runs import EpisodeBar, run_specs
 from simeval.app.zoo import load_predictor, open_source
@@ -25,6 +25,7 @@ from simeval.predictor import Prediction
 from simeval.scene import Scene
 
 REPLAY_ENV = "nuscenes-replay"  # the `env` of replay rows
+DEFAULT_TRACKER = TRACKERS[0]  # "simeval": the plan + LQR of simeval.tracking on highway-env's bicycle
 LOG_EXACT = "log-exact"  # the policy name of the ego placed on its logged poses
 
 
@@ -62,7 +63,9 @@ class ReplaySpec(SpecBase):
     `instance_sample` (the ego agent and the start keyframe); agents: "log" or "idm" (simeval.gym.replay);
     dataroot / version / split: the dataset (None: the embedded one); seed: the run's seed (it chose the episode
     set when capped); select / replan_hz / margin / top_k: as `simeval.app.episodes.EpisodeSpec`; horizon_s: [s]
-    episode length; video_dir: where to write <label>_<token>.mp4 (None: no video); metrics: as EpisodeSpec's.
+    episode length; video_dir: where to write <label>_<token>.mp4 (None: no video); metrics: as EpisodeSpec's;
+    tracker: one of simeval.app.policy.TRACKERS, with the ego's vehicle model it drives (TRACKER_VEHICLES): rows of
+    another than the default "simeval" say so in their `tracker` field.
     """
 
     request: PredictorRequest
@@ -79,12 +82,16 @@ class ReplaySpec(SpecBase):
     horizon_s: float = EPISODE_S
     video_dir: str | None = None
     metrics: tuple[str, ...] = ()
+    tracker: str = DEFAULT_TRACKER
 
     @property
     def header(self) -> dict[str, Any]:
         """The fields of the episode's row that tell it apart from every other row."""
-        return {"policy": self.policy, "env": REPLAY_ENV, "action": "continuous", "seed": self.seed,
-                "select": self.select, "agents": self.agents, "token": self.token}
+        header = {"policy": self.policy, "env": REPLAY_ENV, "action": "continuous", "seed": self.seed,
+                  "select": self.select, "agents": self.agents, "token": self.token}
+        if self.tracker != DEFAULT_TRACKER:  # rows of the default tracker stay as they were before it had a name
+            header["tracker"] = self.tracker
+        return header
 
     def start(self, row: dict[str, Any]) -> ReplayEpisode:
         """The episode set up and reset, ready to step (simeval.app.batched); `row` gains the scene's name."""
@@ -103,7 +110,8 @@ class ReplayEpisode:
     def __init__(self, spec: ReplaySpec, source) -> None:
         self.spec = spec
         self.env = NuScenesReplay(source=source, token=spec.token, agents=spec.agents, horizon_s=spec.horizon_s,
-                                  render_mode="rgb_array" if spec.video_dir else None)
+                                  render_mode="rgb_array" if spec.video_dir else None,
+                                  vehicle=TRACKER_VEHICLES[spec.tracker])
         self.policy = make_policy(spec, self.env)
         self.drive = ReplayDrive(self.env, self.policy, frames=[] if spec.video_dir else None,
                                  metrics=spec.metrics)
@@ -120,7 +128,8 @@ def make_policy(spec: ReplaySpec, env: NuScenesReplay) -> Policy:
     if spec.policy in REPLAY_POLICIES:
         return REPLAY_POLICIES[spec.policy](env)
     return PredictorPolicy(load_predictor(spec.request), dt_s=env.policy_dt_s, select=spec.select,
-                           replan_hz=spec.replan_hz, margin=spec.margin, top_k=spec.top_k)
+                           replan_hz=spec.replan_hz, margin=spec.margin, top_k=spec.top_k, tracker=spec.tracker,
+                           vehicle_state=(lambda: env.vehicle_state) if spec.tracker == "lqr" else None)
 
 
 def run_replay_episode(env, policy: Policy, frames: list | None = None) -> EpisodeMetrics:

@@ -36,7 +36,9 @@ from gymnasium import spaces
 from scenarios.nuscenes import (DATA_COLLECTION_CAR, NuScenesSource, Track, data_collection_car_pose,  # noqa: F401
                                 data_collection_car_xy, scene_at, scene_samples)
 from simeval.closed_loop import is_offroad
-from simeval.dynamics import SIMULATION_STEP_S, action_to_controls, checked_action, bicycle_step, yaw_rate_radps
+from simeval.dynamics import (SIMULATION_STEP_S, RearAxleState, action_to_controls, bicycle_step, centre_of_rear_axle,
+                              checked_action, rear_axle_of_centre, rear_axle_step, rear_axle_yaw_rate_radps,
+                              wheelbase_m, yaw_rate_radps)
 from simeval.geometry import box_corners, boxes_overlap, polyline_lengths, world_to_agent, wrap_angle, yaw_world_to_agent
 from simeval.gym.wrappers import scene_observation, scene_observation_space
 from simeval.idm import idm_acceleration_mps2
@@ -45,6 +47,9 @@ from simeval.scene import FUTURE_S, FUTURE_STEPS, HISTORY_HZ, HISTORY_S, OtherAg
 POLICY_DT_S = SIMULATION_STEP_S  # [s] policy step: one action per simulation step (the logged agents are interpolated at any t)
 EPISODE_S = 8.0  # [s] default episode length (nuPlan's scenarios last 15 s; a nuScenes scene is 20 s)
 AGENT_MODES = ("log", "idm")  # how the other road users move: replay their log, or IDM along their logged path
+# the ego's vehicle model: highway-env's bicycle driven by ContinuousAction, or nuPlan's rear-axle bicycle with its
+# lags driven by nuPlan's tracker commands [acceleration [m/s^2], steering rate [rad/s]] (simeval.dynamics)
+VEHICLE_MODELS = ("highway", "nuplan")
 MOVING_M = 10.0  # [m] a target must drive at least this far in its logged 6 s future (a parked car tests nothing)
 MOVING_MPS = 0.5  # [m/s] a vehicle whose logged speed never exceeds this is parked: it replays its log under idm
 START_SPACING_S = 4.0  # [s] between the start times of a scene's episodes
@@ -165,6 +170,10 @@ class NuScenesReplay(gym.Env):
     agents: "log" (the others replay their log) or "idm" (vehicles follow their logged paths with IDM).
     horizon_s: [s] the episode length (None: the ego's whole remaining log); data_collection_car: include the
             car of `ego_pose` (False: only annotated agents, as the open-loop Scenes have).
+    vehicle: "highway" (default: highway-env's bicycle, ContinuousAction) or "nuplan": nuPlan's rear-axle bicycle
+            (`simeval.dynamics.rear_axle_step`, its state `vehicle_state`), whose actions are float (2,)
+            [acceleration [m/s^2], steering rate [rad/s]], unbounded as nuPlan's tracker commands; the ego's box
+            centre is then the rear axle moved ahead along the heading, and its speed never goes below 0.
 
     Reward, for reinforcement-learning users (simeval's own scores ignore it and use
     `simeval.closed_loop`): progress along the ego's heading in the step / 10 m, -1 for each step in
@@ -179,9 +188,13 @@ class NuScenesReplay(gym.Env):
 
     def __init__(self, source=None, token: str | None = None, dataroot=None, version: str | None = None,
                  split: str = "val", render_mode: str | None = None, agents: str = "log",
-                 horizon_s: float | None = EPISODE_S, data_collection_car: bool = True) -> None:
+                 horizon_s: float | None = EPISODE_S, data_collection_car: bool = True, vehicle: str = "highway") -> None:
         if agents not in AGENT_MODES:
             raise ValueError(f"NuScenesReplay: agents must be one of {', '.join(AGENT_MODES)}, not {agents!r}")
+        if vehicle not in VEHICLE_MODELS:
+            raise ValueError(f"NuScenesReplay: vehicle must be one of {', '.join(VEHICLE_MODELS)}, not {vehicle!r}")
+        self.vehicle = vehicle
+        self.vehicle_state: RearAxleState | None = None  # nuPlan's vehicle: the rear-axle state
         if horizon_s is not None and not (np.isfinite(horizon_s) and horizon_s >= POLICY_DT_S):
             raise ValueError(f"NuScenesReplay: horizon_s must be at least {POLICY_DT_S} s, not {horizon_s!r}")
         if source is None:
@@ -191,7 +204,8 @@ class NuScenesReplay(gym.Env):
         self.render_mode = render_mode
         self.agents, self.horizon_s, self.with_data_collection_car = agents, horizon_s, data_collection_car
         self._starts: list[str] | None = None
-        self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        self.action_space = (spaces.Box(-1.0, 1.0, (2,), dtype=np.float32) if vehicle == "highway"
+                             else spaces.Box(-np.inf, np.inf, (2,), dtype=np.float64))
         self.observation_space = scene_observation_space()
         self.policy_dt_s = POLICY_DT_S
         self.scene: Scene | None = None
@@ -250,6 +264,9 @@ class NuScenesReplay(gym.Env):
         self.history = log.ego.keys_before(0.0)  # the logged past seeds the ego's history
         self.history.append((0.0, self.state[0], self.state[1], self.state[2]))
         self.ego_on_log = False  # `follow_log`: the ego is placed on its logged pose at every step
+        if self.vehicle == "nuplan":
+            self.vehicle_state = rear_axle_of_centre(log.x_m, log.y_m, log.yaw_rad, log.speed_mps, log.accel_mps2,
+                                                     log.yaw_rate_radps, log.length_m)
 
     def follow_log(self) -> None:
         """From now on until the next reset, place the ego on its logged pose at every step (nuPlan's log-future
@@ -257,6 +274,17 @@ class NuScenesReplay(gym.Env):
         ego's speed, acceleration and yaw rate are then the log's (`Track.kinematics_at`: the devkit's keyframe
         estimates, interpolated in time as nuPlan interpolates logged states); its distance to the log is 0."""
         self.ego_on_log = True
+
+    def _step_rear_axle(self, accel_cmd_mps2: float, steering_rate_cmd_radps: float) -> None:
+        """One step of nuPlan's bicycle; the box-centre state, yaw rate and acceleration follow from it."""
+        wheelbase = wheelbase_m(self.ego_length)
+        nxt = rear_axle_step(self.vehicle_state, accel_cmd_mps2, steering_rate_cmd_radps, wheelbase, SIMULATION_STEP_S)
+        if nxt.speed_mps < 0.0:  # the replay ego stops rather than reverse
+            nxt = RearAxleState(nxt.x_m, nxt.y_m, nxt.yaw_rad, 0.0, nxt.accel_mps2, nxt.steering_rad)
+        self.vehicle_state = nxt
+        self.state = list(centre_of_rear_axle(nxt, self.ego_length))
+        self.last_yaw_rate = rear_axle_yaw_rate_radps(nxt.speed_mps, nxt.steering_rad, wheelbase)
+        self.last_accel = nxt.accel_mps2
 
     def _place_ego_on_log(self, t: float) -> None:
         xy, yaw = self.ego_track.at(min(t, float(self.ego_track.t_s[-1])))
@@ -309,13 +337,18 @@ class NuScenesReplay(gym.Env):
     def advance(self, action) -> tuple[float, bool, bool, dict]:
         """One step of the episode without the observation: (reward, terminated, truncated, info); the Scene at
         the new state is `self.scene`."""
-        accel, steering_left = action_to_controls(checked_action(action, self.action_space))
+        if self.vehicle == "nuplan":
+            accel, steering_rate = (float(c) for c in checked_action(action, self.action_space))
+        else:
+            accel, steering_left = action_to_controls(checked_action(action, self.action_space))
         x0, y0 = self.state[0], self.state[1]
         for _ in range(int(round(POLICY_DT_S / SIMULATION_STEP_S))):
             x, y, yaw, v = self.state
             self._step_idm_agents()
             if self.ego_on_log:
                 self._place_ego_on_log(round(self.t + SIMULATION_STEP_S, 9))
+            elif self.vehicle == "nuplan":
+                self._step_rear_axle(accel, steering_rate)
             else:
                 self.last_yaw_rate = yaw_rate_radps(v, steering_left, self.ego_length)
                 self.state = list(bicycle_step(x, y, yaw, v, accel, steering_left, self.ego_length, SIMULATION_STEP_S))

@@ -11,7 +11,7 @@ import time
 import numpy as np
 
 from scenarios.nuscenes import default_split
-from simeval.app.replay import REPLAY_POLICIES, ReplaySpec
+from simeval.app.replay import DEFAULT_TRACKER, REPLAY_POLICIES, ReplaySpec
 from simeval.app.executors import executor_from_args
 from simeval.app.request import SETTINGS_KEYS, ModelRequest
 from simeval.app.runs import check_closed_loop_options, EPISODES_FILE, open_run, report_run, run_episodes, start_run
@@ -53,7 +53,7 @@ def specs_for(args: argparse.Namespace, split: str, tokens: list[str],
             specs += [ReplaySpec(request, token=t, agents=args.agents, dataroot=args.dataroot, version=args.version,
                                  split=split, seed=args.seed, select=select, replan_hz=args.replan_hz,
                                  margin=args.margin, top_k=args.top_k, horizon_s=args.horizon, video_dir=args.video,
-                                 metrics=tuple(args.metric))
+                                 metrics=tuple(args.metric), tracker=args.tracker)
                       for t in tokens]
     return specs
 
@@ -76,8 +76,10 @@ def run(args: argparse.Namespace) -> int:
                 "policies": policies_for(args), **requests[0].to_settings(),
                 "select": list(dict.fromkeys(args.select)),
                 "replan_hz": args.replan_hz, "margin": args.margin, "top_k": args.top_k, "metrics": list(args.metric)}
+    if args.tracker != DEFAULT_TRACKER:  # run.json of the default tracker stays as it was before it had a name
+        settings["tracker"] = args.tracker
     out = open_run(args, "replay-", settings, same=("dataroot", "version", "split", "agents", "seed", "horizon_s",
-                                                     *SETTINGS_KEYS, "replan_hz", "margin", "top_k"))
+                                                     *SETTINGS_KEYS, "replan_hz", "margin", "top_k", "tracker"))
     # fail fast on a policy that cannot be loaded, before any episode runs
     for request in requests:
         if request.name not in REPLAY_POLICIES:
@@ -91,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
                             envs_per_worker=args.envs_per_worker)
     title = (f"Closed loop, nuScenes log replay, {source.version} {split}, {len(tokens)} episodes per policy "
              f"({args.horizon:g} s, {args.agents} agents), replanning at {args.replan_hz:g} Hz, tracked at "
-             f"{1 / POLICY_DT_S:g} Hz")
+             f"{1 / POLICY_DT_S:g} Hz" + ("" if args.tracker == DEFAULT_TRACKER else f" by the {args.tracker} tracker"))
     return report_run("replay", rows, labels, out, settings, title, time.perf_counter() - start, args.video)
 
 
