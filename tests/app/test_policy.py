@@ -292,3 +292,12 @@ def test_between_replans_an_ego_state_drives_exactly_as_the_scene():
         policy.act(ego)  # the first step replans
     with pytest.raises(ValueError, match="length_m"):
         EgoState(ego.pose, 10.0, 0.0, 0.0)
+
+
+def test_the_lqr_tracker_needs_the_vehicle_state():
+    from predictors.physics import ConstantVelocityHeading
+
+    with pytest.raises(ValueError, match="lqr tracker needs vehicle_state"):
+        PredictorPolicy(ConstantVelocityHeading(), tracker="lqr")
+    with pytest.raises(ValueError, match="unknown tracker 'pid'"):
+        PredictorPolicy(ConstantVelocityHeading(), tracker="pid")

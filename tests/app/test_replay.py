@@ -288,3 +288,28 @@ def test_an_env_following_the_log_reports_the_logged_kinematics(val_source):
     env.reset(seed=0)
     env.advance(np.array([1.0, 0.0], dtype=np.float32))  # a reset hands the ego back to the actions
     assert env.scene.target.accel_mps2 == 5.0
+
+
+def test_the_lqr_tracker_follows_the_log_on_nuplans_rear_axle_bicycle(val_source, small_dataroot):
+    token = replay_starts(val_source)[0]
+    options = dict(token=token, dataroot=str(small_dataroot), version=VERSION, horizon_s=4.0)
+    lqr_row = ReplaySpec("log", tracker="lqr", **options).run()
+    assert lqr_row["error"] is None and lqr_row["tracker"] == "lqr" and lqr_row["steps"] == 40
+    assert lqr_row["distance_to_log_m"] < 1.0 and lqr_row["drivable_area_compliance"]  # as the default tracker (above)
+    assert "tracker" not in ReplaySpec("log", **options).run()  # the default's rows are as they were
+
+
+def test_nuplans_vehicle_in_the_env_moves_its_rear_axle_by_nuplans_bicycle(val_source):
+    from simeval import dynamics
+
+    env = NuScenesReplay(source=val_source, token=replay_starts(val_source)[0], vehicle="nuplan")
+    env.reset(seed=0)
+    before = env.vehicle_state
+    assert dynamics.centre_of_rear_axle(before, env.ego_length)[:2] == pytest.approx(env.state[:2], abs=1e-9)
+    env.advance(np.array([1.0, 0.2]))  # nuPlan's commands: 1 m/s^2, 0.2 rad/s steering rate
+    expected = dynamics.rear_axle_step(before, 1.0, 0.2, dynamics.wheelbase_m(env.ego_length), 0.1)
+    assert env.vehicle_state == expected
+    assert (env.scene.pose.x_m, env.scene.pose.y_m) == pytest.approx(
+        dynamics.centre_of_rear_axle(expected, env.ego_length)[:2], abs=1e-9)
+    with pytest.raises(ValueError, match="vehicle must be one of highway, nuplan"):
+        NuScenesReplay(source=val_source, token=replay_starts(val_source)[0], vehicle="truck")
