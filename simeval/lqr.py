@@ -6,8 +6,8 @@ settings of its `lqr_tracker.yaml` (`LqrSettings`):
 
 - reference: the plan's rear-axle poses (x, y, heading) resampled every dt = 0.1 s from its start to its end
   (`get_interpolated_reference_trajectory_poses`); nothing else of the plan is used. A simeval plan is of the box
-  centre (`simeval.tracking.Plan`), so each pose is moved back to the rear axle: the body heading is the plan's
-  course less the centre's slip angle on its curvature (asin(d kappa), d the centre's offset ahead of the axle).
+  centre (`simeval.tracking.Plan`), so the rear axle is the one that drives that centre: towed behind it from the
+  vehicle's own heading (`reference_from_plan`).
 - profiles (`speed_curvature_profiles`): the initial speed and the accelerations by least squares on the pose
   displacements with a jerk penalty 1e-4, then the initial curvature and curvature rates by least squares on the
   heading displacements with a curvature-rate penalty 1e-2 (and 1e-10 on the initial curvature).
@@ -171,18 +171,33 @@ def reference_from_poses(t_s, poses, settings: LqrSettings = LqrSettings()) -> L
     return LqrReference(t, p, speeds, curvatures)
 
 
-def reference_from_plan(plan: Plan, length_m: float, settings: LqrSettings = LqrSettings()) -> LqrReference:
-    """The LqrReference of a (box-centre) plan for a vehicle of `length_m`: its states every dt from 0 to its end,
-    each moved back to the rear axle (the body heading is the plan's course less asin(d kappa), the centre's slip
-    angle on a path of curvature kappa, d = `rear_axle_to_centre_m`)."""
+REAR_AXLE_SUBSTEPS = 10  # Euler substeps per reference step of the rear axle towed behind the plan's centre
+
+
+def reference_from_plan(plan: Plan, length_m: float, yaw_rad: float,
+                        settings: LqrSettings = LqrSettings()) -> LqrReference:
+    """The LqrReference of a (box-centre) plan for a vehicle of `length_m` heading `yaw_rad` [rad] at its start: the
+    rear axle that drives the plan's centre, every dt from 0 to the plan's end.
+
+    A rear axle moves along the body heading and the centre lies d = `rear_axle_to_centre_m` ahead of it, so the
+    heading follows the centre like a towed trailer, yaw' = (c' . n(yaw)) / d (n: the heading's left normal),
+    integrated from the vehicle's own heading (Euler, REAR_AXLE_SUBSTEPS per dt): the reference starts at the
+    vehicle's rear axle, as nuPlan's (which starts at the current state) does."""
     dt = settings.discretization_time_s
     n = int(math.floor(plan.duration_s / dt + 1e-9))
-    t = np.arange(n + 1) * dt
-    states = plan_array(plan, t)  # (N, 5) x, y, yaw, speed, curvature of the centre
+    h = dt / REAR_AXLE_SUBSTEPS
+    fine = np.arange(n * REAR_AXLE_SUBSTEPS + 1) * h
+    velocity = plan.spline(fine, 1)  # (F, 2) [m/s] the centre's
     d = rear_axle_to_centre_m(length_m)
-    body = states[:, 2] - np.arcsin(np.clip(d * states[:, 4], -0.99, 0.99))
-    poses = np.stack([states[:, 0] - d * np.cos(body), states[:, 1] - d * np.sin(body), body], axis=1)
-    return reference_from_poses(t, poses, settings)
+    yaw = np.empty(len(fine))
+    yaw[0] = float(yaw_rad)
+    for i in range(len(fine) - 1):
+        normal_speed = -velocity[i, 0] * math.sin(yaw[i]) + velocity[i, 1] * math.cos(yaw[i])
+        yaw[i + 1] = yaw[i] + normal_speed / d * h
+    body = yaw[::REAR_AXLE_SUBSTEPS]
+    centre = plan_array(plan, fine[::REAR_AXLE_SUBSTEPS])[:, :2]
+    poses = np.stack([centre[:, 0] - d * np.cos(body), centre[:, 1] - d * np.sin(body), body], axis=1)
+    return reference_from_poses(np.arange(n + 1) * dt, poses, settings)
 
 
 # ---------------------------------------------------------------- the controller

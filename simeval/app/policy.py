@@ -323,7 +323,7 @@ class PredictorPolicy:
                 course = ego.pose.yaw_rad + slip_angle_rad(steering)  # where the car moves now
             self.plan = plan_from_trajectory(traj, ego.pose, ego.speed_mps, course_rad=course)
             if self.tracker == "lqr":
-                self.reference = reference_from_plan(self.plan, ego.length_m, self.lqr_settings)
+                self.reference = reference_from_plan(self.plan, ego.length_m, ego.pose.yaw_rad, self.lqr_settings)
             self._plan_step = self.steps
             if self.meta_actions is not None:
                 name = meta_action(traj, ego.speed_mps)

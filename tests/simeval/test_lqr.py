@@ -82,7 +82,7 @@ def test_a_constant_curvature_reference_is_followed_within_a_small_error():
 def test_a_centre_plan_becomes_rear_axle_poses_behind_it():
     t = np.arange(13) * 0.5
     plan = make_plan(t, np.stack([10.0 * t, np.full_like(t, 2.0)], axis=1), yaw_rad=0.0, speed_mps=10.0)
-    reference = lqr.reference_from_plan(plan, 5.176)
+    reference = lqr.reference_from_plan(plan, 5.176, yaw_rad=0.0)
     assert len(reference.t_s) == 61 and reference.t_s[-1] == pytest.approx(6.0)
     back = dynamics.rear_axle_to_centre_m(5.176)  # 1.461 m: nuPlan's car
     assert reference.poses[:, 0] == pytest.approx(10.0 * reference.t_s - back, abs=1e-6)
