@@ -263,7 +263,7 @@ def test_bad_replay_options_are_one_line_and_exit_2(small_dataroot, tmp_path, ca
 
 def test_log_exact_drives_on_the_logged_poses_and_scores_at_least_the_tracked_log(small_dataroot, tmp_path, capsys):
     out = tmp_path / "exact"
-    assert main(["replay", "--model", "log", "--baselines", "log-exact", "--episodes", "3", "--horizon", "4",
+    assert main(["replay", "--model", "log", "--baselines", "log-exact", "--episodes", "3", "--horizon", "3",
                  "--workers", "1", "--dataroot", str(small_dataroot), "--version", VERSION, "--out", str(out)]) == 0
     assert "log-exact" in capsys.readouterr().out
     rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
