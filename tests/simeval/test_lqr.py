@@ -87,3 +87,12 @@ def test_a_centre_plan_becomes_rear_axle_poses_behind_it():
     back = dynamics.rear_axle_to_centre_m(5.176)  # 1.461 m: nuPlan's car
     assert reference.poses[:, 0] == pytest.approx(10.0 * reference.t_s - back, abs=1e-6)
     assert reference.poses[:, 1] == pytest.approx(2.0, abs=1e-9) and reference.speed_mps == pytest.approx(10.0, abs=1e-6)
+
+
+def test_the_fits_linear_solve_is_nuplans_pseudo_inverse(monkeypatch):
+    t = np.arange(61) * DT
+    poses = np.stack([10 * t + 0.2 * t**2, 0.05 * t**3, 0.01 * t**2], axis=1)
+    fitted = lqr.speed_curvature_profiles(poses, DT, 1e-4, 1e-2, 1e-10)
+    monkeypatch.setattr(lqr, "_regularised_least_squares", lambda normal, rhs: np.linalg.pinv(normal) @ rhs)
+    for ours, nuplans in zip(fitted, lqr.speed_curvature_profiles(poses, DT, 1e-4, 1e-2, 1e-10)):
+        assert ours == pytest.approx(nuplans, abs=1e-9)
