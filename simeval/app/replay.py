@@ -8,11 +8,13 @@ open loop, run through the same episodes.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
+
+import numpy as np
 
 from simeval.app.batched import SpecBase
 from simeval.app.episode import PolicyDrive, finished_row, register
-from simeval.app.policy import PredictorPolicy
+from simeval.app.policy import TRACKER_VEHICLES, TRACKERS, PredictorPolicy
 from simeval.app.request import PredictorRequest
 from simeval.app.runs import EpisodeBar, run_specs
 from simeval.app.zoo import load_predictor, open_source
@@ -23,6 +25,33 @@ from simeval.predictor import Prediction
 from simeval.scene import Scene
 
 REPLAY_ENV = "nuscenes-replay"  # the `env` of replay rows
+DEFAULT_TRACKER = TRACKERS[0]  # "simeval": the plan + LQR of simeval.tracking on highway-env's bicycle
+LOG_EXACT = "log-exact"  # the policy name of the ego placed on its logged poses
+
+
+class LogExactPolicy:
+    """`log-exact`: nuPlan's log-future planner with perfect tracking as a Policy, the data's own ceiling: `reset`
+    puts the ego on its logged poses (NuScenesReplay.follow_log), every `act` sends the neutral action, which the
+    env then ignores. It never replans nor predicts; beside the tracked `log` it measures what the harness costs."""
+
+    name = LOG_EXACT
+    predictor = None
+    replans_next = False
+
+    def __init__(self, env: NuScenesReplay) -> None:
+        self.env = env
+        self.neutral = np.zeros(env.action_space.shape, dtype=np.float32)
+
+    def reset(self) -> None:
+        self.env.follow_log()
+
+    def act(self, state: Any, prediction: Prediction | None = None) -> np.ndarray:
+        return self.neutral
+
+
+# replay's policies that drive without a predictor, by name (beside the registered predictors, which drive
+# through PredictorPolicy): `--baselines` / `--model` take these names too
+REPLAY_POLICIES: dict[str, Callable[[NuScenesReplay], Policy]] = {LOG_EXACT: LogExactPolicy}
 
 
 @dataclass(frozen=True)
@@ -34,7 +63,9 @@ class ReplaySpec(SpecBase):
     `instance_sample` (the ego agent and the start keyframe); agents: "log" or "idm" (simeval.gym.replay);
     dataroot / version / split: the dataset (None: the embedded one); seed: the run's seed (it chose the episode
     set when capped); select / replan_hz / margin / top_k: as `simeval.app.episodes.EpisodeSpec`; horizon_s: [s]
-    episode length; video_dir: where to write <label>_<token>.mp4 (None: no video); metrics: as EpisodeSpec's.
+    episode length; video_dir: where to write <label>_<token>.mp4 (None: no video); metrics: as EpisodeSpec's;
+    tracker: one of simeval.app.policy.TRACKERS, with the ego's vehicle model it drives (TRACKER_VEHICLES): rows of
+    another than the default "simeval" say so in their `tracker` field.
     """
 
     request: PredictorRequest
@@ -51,12 +82,16 @@ class ReplaySpec(SpecBase):
     horizon_s: float = EPISODE_S
     video_dir: str | None = None
     metrics: tuple[str, ...] = ()
+    tracker: str = DEFAULT_TRACKER
 
     @property
     def header(self) -> dict[str, Any]:
         """The fields of the episode's row that tell it apart from every other row."""
-        return {"policy": self.policy, "env": REPLAY_ENV, "action": "continuous", "seed": self.seed,
-                "select": self.select, "agents": self.agents, "token": self.token}
+        header = {"policy": self.policy, "env": REPLAY_ENV, "action": "continuous", "seed": self.seed,
+                  "select": self.select, "agents": self.agents, "token": self.token}
+        if self.tracker != DEFAULT_TRACKER:  # rows of the default tracker stay as they were before it had a name
+            header["tracker"] = self.tracker
+        return header
 
     def start(self, row: dict[str, Any]) -> ReplayEpisode:
         """The episode set up and reset, ready to step (simeval.app.batched); `row` gains the scene's name."""
@@ -75,9 +110,9 @@ class ReplayEpisode:
     def __init__(self, spec: ReplaySpec, source) -> None:
         self.spec = spec
         self.env = NuScenesReplay(source=source, token=spec.token, agents=spec.agents, horizon_s=spec.horizon_s,
-                                  render_mode="rgb_array" if spec.video_dir else None)
-        self.policy = PredictorPolicy(load_predictor(spec.request), dt_s=self.env.policy_dt_s, select=spec.select,
-                                      replan_hz=spec.replan_hz, margin=spec.margin, top_k=spec.top_k)
+                                  render_mode="rgb_array" if spec.video_dir else None,
+                                  vehicle=TRACKER_VEHICLES[spec.tracker])
+        self.policy = make_policy(spec, self.env)
         self.drive = ReplayDrive(self.env, self.policy, frames=[] if spec.video_dir else None,
                                  metrics=spec.metrics)
 
@@ -86,6 +121,15 @@ class ReplayEpisode:
 
     def close(self) -> None:
         self.env.close()
+
+
+def make_policy(spec: ReplaySpec, env: NuScenesReplay) -> Policy:
+    """The policy of a spec: one of REPLAY_POLICIES by its name, else a PredictorPolicy at the env's step."""
+    if spec.policy in REPLAY_POLICIES:
+        return REPLAY_POLICIES[spec.policy](env)
+    return PredictorPolicy(load_predictor(spec.request), dt_s=env.policy_dt_s, select=spec.select,
+                           replan_hz=spec.replan_hz, margin=spec.margin, top_k=spec.top_k, tracker=spec.tracker,
+                           vehicle_state=(lambda: env.vehicle_state) if spec.tracker == "lqr" else None)
 
 
 def run_replay_episode(env, policy: Policy, frames: list | None = None) -> EpisodeMetrics:

@@ -38,7 +38,9 @@ from scenarios.nuscenes import (DATA_COLLECTION_CAR, NuScenesSource, Track, data
                                 data_collection_car_xy, required_data_collection_car_pose, scene_at,
                                 scene_samples)
 from simeval.closed_loop import is_offroad
-from simeval.dynamics import SIMULATION_STEP_S, action_to_controls, bicycle_step, yaw_rate_radps
+from simeval.dynamics import (SIMULATION_STEP_S, RearAxleState, action_to_controls, bicycle_step, centre_of_rear_axle,
+                              rear_axle_of_centre, rear_axle_step, rear_axle_yaw_rate_radps, wheelbase_m,
+                              yaw_rate_radps)
 from simeval.geometry import box_corners, boxes_overlap, polyline_lengths, world_to_agent, wrap_angle, yaw_world_to_agent
 from simeval.gym.actions import checked_action
 from simeval.gym.wrappers import OBS_KEYS, RASTER_PX, ObservationOptions
@@ -48,6 +50,9 @@ from simeval.scene import FUTURE_S, FUTURE_STEPS, HISTORY_HZ, HISTORY_S, OtherAg
 POLICY_DT_S = SIMULATION_STEP_S  # [s] policy step: one action per simulation step (the logged agents are interpolated at any t)
 EPISODE_S = 8.0  # [s] default episode length (nuPlan's scenarios last 15 s; a nuScenes scene is 20 s)
 AGENT_MODES = ("log", "idm")  # how the other road users move: replay their log, or IDM along their logged path
+# the ego's vehicle model: highway-env's bicycle driven by ContinuousAction, or nuPlan's rear-axle bicycle with its
+# lags driven by nuPlan's tracker commands [acceleration [m/s^2], steering rate [rad/s]] (simeval.dynamics)
+VEHICLE_MODELS = ("highway", "nuplan")
 MOVING_M = 10.0  # [m] a target must drive at least this far in its logged 6 s future (a parked car tests nothing)
 MOVING_MPS = 0.5  # [m/s] a vehicle whose logged speed never exceeds this is parked: it replays its log under idm
 START_SPACING_S = 4.0  # [s] between the start times of a scene's episodes
@@ -170,6 +175,10 @@ class NuScenesReplay(gym.Env):
     horizon_s: [s] the episode length (None: the ego's whole remaining log); data_collection_car: include the
             car of `ego_pose` (False: only annotated agents, as the open-loop Scenes have).
     obs_keys, raster_px: the observation's keys and the raster's side (`simeval.gym.wrappers.ObservationOptions`).
+    vehicle: "highway" (default: highway-env's bicycle, ContinuousAction) or "nuplan": nuPlan's rear-axle bicycle
+            (`simeval.dynamics.rear_axle_step`, its state `vehicle_state`), whose actions are float (2,)
+            [acceleration [m/s^2], steering rate [rad/s]], unbounded as nuPlan's tracker commands; the ego's box
+            centre is then the rear axle moved ahead along the heading, and its speed never goes below 0.
 
     Reward, for reinforcement-learning users (simeval's own scores ignore it and use
     `simeval.closed_loop`): progress along the ego's heading in the step / 10 m, -1 for each step in
@@ -186,9 +195,13 @@ class NuScenesReplay(gym.Env):
     def __init__(self, source=None, token: str | None = None, dataroot=None, version: str | None = None,
                  split: str = "val", render_mode: str | None = None, agents: str = "log",
                  horizon_s: float | None = EPISODE_S, data_collection_car: bool = True,
-                 obs_keys: tuple[str, ...] = OBS_KEYS, raster_px: int = RASTER_PX) -> None:
+                 obs_keys: tuple[str, ...] = OBS_KEYS, raster_px: int = RASTER_PX, vehicle: str = "highway") -> None:
         if agents not in AGENT_MODES:
             raise ValueError(f"NuScenesReplay: agents must be one of {', '.join(AGENT_MODES)}, not {agents!r}")
+        if vehicle not in VEHICLE_MODELS:
+            raise ValueError(f"NuScenesReplay: vehicle must be one of {', '.join(VEHICLE_MODELS)}, not {vehicle!r}")
+        self.vehicle = vehicle
+        self.vehicle_state: RearAxleState | None = None  # nuPlan's vehicle: the rear-axle state
         if horizon_s is not None and not (np.isfinite(horizon_s) and horizon_s >= POLICY_DT_S):
             raise ValueError(f"NuScenesReplay: horizon_s must be at least {POLICY_DT_S} s, not {horizon_s!r}")
         try:
@@ -202,7 +215,8 @@ class NuScenesReplay(gym.Env):
         self.render_mode = render_mode
         self.agents, self.horizon_s, self.with_data_collection_car = agents, horizon_s, data_collection_car
         self._starts: list[str] | None = None
-        self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        self.action_space = (spaces.Box(-1.0, 1.0, (2,), dtype=np.float32) if vehicle == "highway"
+                             else spaces.Box(-np.inf, np.inf, (2,), dtype=np.float64))
         self.observation_space = self.options.space()
         self.policy_dt_s = POLICY_DT_S
         self.scene: Scene | None = None
@@ -260,6 +274,33 @@ class NuScenesReplay(gym.Env):
         self.last_yaw_rate = log.yaw_rate_radps
         self.history = log.ego.keys_before(0.0)  # the logged past seeds the ego's history
         self.history.append((0.0, self.state[0], self.state[1], self.state[2]))
+        self.ego_on_log = False  # `follow_log`: the ego is placed on its logged pose at every step
+        if self.vehicle == "nuplan":
+            self.vehicle_state = rear_axle_of_centre(log.x_m, log.y_m, log.yaw_rad, log.speed_mps, log.accel_mps2,
+                                                     log.yaw_rate_radps, log.length_m)
+
+    def follow_log(self) -> None:
+        """From now on until the next reset, place the ego on its logged pose at every step (nuPlan's log-future
+        planner with perfect tracking, the `log-exact` baseline): actions are still checked, then ignored. The
+        ego's speed, acceleration and yaw rate are then the log's (`Track.kinematics_at`: the devkit's keyframe
+        estimates, interpolated in time as nuPlan interpolates logged states); its distance to the log is 0."""
+        self.ego_on_log = True
+
+    def _step_rear_axle(self, accel_cmd_mps2: float, steering_rate_cmd_radps: float) -> None:
+        """One step of nuPlan's bicycle; the box-centre state, yaw rate and acceleration follow from it."""
+        wheelbase = wheelbase_m(self.ego_length)
+        nxt = rear_axle_step(self.vehicle_state, accel_cmd_mps2, steering_rate_cmd_radps, wheelbase, SIMULATION_STEP_S)
+        if nxt.speed_mps < 0.0:  # the replay ego stops rather than reverse
+            nxt = RearAxleState(nxt.x_m, nxt.y_m, nxt.yaw_rad, 0.0, nxt.accel_mps2, nxt.steering_rad)
+        self.vehicle_state = nxt
+        self.state = list(centre_of_rear_axle(nxt, self.ego_length))
+        self.last_yaw_rate = rear_axle_yaw_rate_radps(nxt.speed_mps, nxt.steering_rad, wheelbase)
+        self.last_accel = nxt.accel_mps2
+
+    def _place_ego_on_log(self, t: float) -> None:
+        xy, yaw = self.ego_track.at(min(t, float(self.ego_track.t_s[-1])))
+        speed, self.last_accel, self.last_yaw_rate = self.ego_track.kinematics_at(t)
+        self.state = [float(xy[0]), float(xy[1]), float(yaw), speed]
 
     # ---------------------------------------------------------------- the others
     def _bodies(self) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -307,17 +348,25 @@ class NuScenesReplay(gym.Env):
     def advance(self, action) -> tuple[float, bool, bool, dict]:
         """One step of the episode without the observation: (reward, terminated, truncated, info); the Scene at
         the new state is `self.scene`."""
-        accel, steering_left = action_to_controls(checked_action(action, self.action_space))
+        if self.vehicle == "nuplan":
+            accel, steering_rate = (float(c) for c in checked_action(action, self.action_space))
+        else:
+            accel, steering_left = action_to_controls(checked_action(action, self.action_space))
         x0, y0 = self.state[0], self.state[1]
         for _ in range(int(round(POLICY_DT_S / SIMULATION_STEP_S))):
             x, y, yaw, v = self.state
             self._step_idm_agents()
-            self.last_yaw_rate = yaw_rate_radps(v, steering_left, self.ego_length)
-            self.state = list(bicycle_step(x, y, yaw, v, accel, steering_left, self.ego_length, SIMULATION_STEP_S))
+            if self.ego_on_log:
+                self._place_ego_on_log(round(self.t + SIMULATION_STEP_S, 9))
+            elif self.vehicle == "nuplan":
+                self._step_rear_axle(accel, steering_rate)
+            else:
+                self.last_yaw_rate = yaw_rate_radps(v, steering_left, self.ego_length)
+                self.state = list(bicycle_step(x, y, yaw, v, accel, steering_left, self.ego_length, SIMULATION_STEP_S))
+                self.last_accel = accel
             self.t = round(self.t + SIMULATION_STEP_S, 9)
         bodies = self._bodies()  # the road users now, for the collision check and the Scene
         colliding = self._colliding(bodies)
-        self.last_accel = accel
         self.steps += 1
         self.history.append((self.t, self.state[0], self.state[1], self.state[2]))
         self.scene = self._make_scene(bodies)

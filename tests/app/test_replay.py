@@ -259,3 +259,57 @@ def test_bad_replay_options_are_one_line_and_exit_2(small_dataroot, tmp_path, ca
     rc = main(["replay", "--dataroot", str(small_dataroot), "--version", VERSION, "--out", str(tmp_path / "o"), *argv])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and message in err[0], err
+
+
+def test_log_exact_drives_on_the_logged_poses_and_scores_at_least_the_tracked_log(small_dataroot, tmp_path, capsys):
+    out = tmp_path / "exact"
+    assert main(["replay", "--model", "log", "--baselines", "log-exact", "--episodes", "3", "--horizon", "3",
+                 "--workers", "1", "--dataroot", str(small_dataroot), "--version", VERSION, "--out", str(out)]) == 0
+    assert "log-exact" in capsys.readouterr().out
+    rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert [r["policy"] for r in rows] == ["log"] * 3 + ["log-exact"] * 3 and all(r["error"] is None for r in rows)
+    tracked = {r["token"]: r for r in rows if r["policy"] == "log"}
+    for exact in rows[3:]:
+        assert exact["distance_to_log_m"] == 0.0 and exact["steps"] == tracked[exact["token"]]["steps"]
+        assert exact["score"] >= tracked[exact["token"]]["score"], (exact, tracked[exact["token"]])
+        assert exact["ego_progress_along_expert_route"] == 1.0
+
+
+def test_an_env_following_the_log_reports_the_logged_kinematics(val_source):
+    env = NuScenesReplay(source=val_source, token=replay_starts(val_source)[0], horizon_s=2.0)
+    env.reset(seed=0)
+    env.follow_log()
+    for _ in range(20):
+        *_, info = env.advance(np.array([1.0, 1.0], dtype=np.float32))  # full throttle and steering: ignored
+        assert info["distance_to_logged_ego_m"] == 0.0
+        speed, accel, yaw_rate = env.ego_track.kinematics_at(env.t)
+        target = env.scene.target
+        assert (target.speed_mps, target.accel_mps2, target.yaw_rate_radps) == (speed, accel, yaw_rate)
+    env.reset(seed=0)
+    env.advance(np.array([1.0, 0.0], dtype=np.float32))  # a reset hands the ego back to the actions
+    assert env.scene.target.accel_mps2 == 5.0
+
+
+def test_the_lqr_tracker_follows_the_log_on_nuplans_rear_axle_bicycle(val_source, small_dataroot):
+    token = replay_starts(val_source)[0]
+    options = dict(token=token, dataroot=str(small_dataroot), version=VERSION, horizon_s=4.0)
+    lqr_row = ReplaySpec("log", tracker="lqr", **options).run()
+    assert lqr_row["error"] is None and lqr_row["tracker"] == "lqr" and lqr_row["steps"] == 40
+    assert lqr_row["distance_to_log_m"] < 1.0 and lqr_row["drivable_area_compliance"]  # as the default tracker (above)
+    assert "tracker" not in ReplaySpec("log", **options).run()  # the default's rows are as they were
+
+
+def test_nuplans_vehicle_in_the_env_moves_its_rear_axle_by_nuplans_bicycle(val_source):
+    from simeval import dynamics
+
+    env = NuScenesReplay(source=val_source, token=replay_starts(val_source)[0], vehicle="nuplan")
+    env.reset(seed=0)
+    before = env.vehicle_state
+    assert dynamics.centre_of_rear_axle(before, env.ego_length)[:2] == pytest.approx(env.state[:2], abs=1e-9)
+    env.advance(np.array([1.0, 0.2]))  # nuPlan's commands: 1 m/s^2, 0.2 rad/s steering rate
+    expected = dynamics.rear_axle_step(before, 1.0, 0.2, dynamics.wheelbase_m(env.ego_length), 0.1)
+    assert env.vehicle_state == expected
+    assert (env.scene.pose.x_m, env.scene.pose.y_m) == pytest.approx(
+        dynamics.centre_of_rear_axle(expected, env.ego_length)[:2], abs=1e-9)
+    with pytest.raises(ValueError, match="vehicle must be one of highway, nuplan"):
+        NuScenesReplay(source=val_source, token=replay_starts(val_source)[0], vehicle="truck")
