@@ -3,6 +3,6 @@ from __future__ import annotations
 
 import sys
 
-from simeval.app.cli import main
+from simeval.app.console import main
 
 sys.exit(main())

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
 import tempfile
 import traceback
@@ -19,6 +18,7 @@ from scenarios.embedded.generate import VERSION as GENERATED_VERSION
 from scenarios.highway.envs import ACTION_SPACES, ENV_NAMES
 from scenarios.nuscenes_format import SPLITS
 from simeval.app.executors import BACKENDS, DEFAULT_BACKEND, DEFAULT_WORKERS, IN_PROCESS_BACKEND
+from simeval.app.interrupts import INTERRUPTED_EXIT, interrupts_raised
 from simeval.app.policy import SELECT_STRATEGIES
 from simeval.errors import UserError
 from simeval.gym.replay import AGENT_MODES, EPISODE_S, MOVING_M, START_SPACING_S, STARTS_PER_SCENE, TARGETS_PER_START
@@ -382,10 +382,6 @@ def check_device(device: str) -> None:
         raise UserError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s)")
 
 
-def _sigterm(signum, frame) -> None:
-    raise KeyboardInterrupt  # SIGTERM ends a run as Ctrl-C does: workers stopped, exit 130
-
-
 def _log_traceback(command: str) -> Path | None:
     """Write the current exception's traceback to a log file under the cache folder (a temp folder if that fails)."""
     text = traceback.format_exc()
@@ -401,13 +397,12 @@ def _log_traceback(command: str) -> Path | None:
     return None
 
 
-def main(argv: list[str] | None = None) -> int:
+def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 2
-    previous = signal.signal(signal.SIGTERM, _sigterm)
     try:
         validate(args)
         return int(_command(args.command)(args) or 0)
@@ -417,7 +412,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"simeval {args.command}: interrupted; results written so far are kept (rerun with --resume where "
               "the command has it)", file=sys.stderr)
-        return 130
+        return INTERRUPTED_EXIT
     except Exception as exc:  # noqa: BLE001 -- a traceback on the terminal is never the interface
         if args.debug:
             raise
@@ -426,8 +421,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"simeval {args.command}: unexpected error: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
               f" ({where}; --debug prints it)", file=sys.stderr)
         return 1
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The `simeval` command: SIGINT and SIGTERM end it as Ctrl-C does (workers stopped, exit 130)."""
+    with interrupts_raised():
+        try:
+            return _main(argv)
+        except KeyboardInterrupt:  # while the arguments were read, before the command began
+            print("simeval: interrupted", file=sys.stderr)
+            return INTERRUPTED_EXIT
 
 
 if __name__ == "__main__":

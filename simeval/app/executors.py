@@ -21,11 +21,13 @@ from __future__ import annotations
 import os
 import socket
 import sys
+import time
 import traceback
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
+from simeval.app.interrupts import KILL_GRACE_S, interrupts_deferred, kill_children
 from simeval.errors import UserError
 
 BACKENDS = ("local", "processes", "ray")
@@ -172,8 +174,12 @@ _BOUND: dict[str, Any] = {}  # the function a worker process was started with
 
 
 def _bind_worker(fn, threads: int) -> None:
+    import signal
+
     import torch
 
+    # Ctrl-C reaches the whole process group: the driver stops the workers, which need not print tracebacks of it
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(threads)
     _BOUND["fn"] = fn
 
@@ -183,22 +189,38 @@ def _call_bound(item):
 
 
 def _stop_pools(pools) -> None:
-    """Terminate the process pools' workers now, then the forkserver and resource tracker they came from.
+    """Terminate the process pools' workers now (killed when they have not exited within KILL_GRACE_S), then the
+    forkserver with any child it still has, then the resource tracker.
 
     ProcessPoolExecutor.shutdown would wait for the running tasks; an interrupted run must end at once and leave
-    no child process. The forkserver and resource tracker would outlive the workers otherwise.
+    no child process. The forkserver and resource tracker would outlive the workers otherwise, and a forkserver
+    child that no pool knows of (one whose start was cut short) keeps the forkserver, and so its `_stop`, waiting.
     """
+    import psutil
     from multiprocessing import forkserver, resource_tracker
 
-    processes = [p for pool in pools for p in (getattr(pool, "_processes", None) or {}).values()]
-    for pool in pools:
-        pool.shutdown(wait=False, cancel_futures=True)
-    for process in processes:
-        process.terminate()
-    for process in processes:
-        process.join(timeout=5)
-    forkserver._forkserver._stop()
-    resource_tracker._resource_tracker._stop()
+    with interrupts_deferred():  # a second Ctrl-C must not cut the clean-up short
+        processes = [p for pool in pools for p in (getattr(pool, "_processes", None) or {}).values()]
+        for pool in pools:
+            pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.terminate()
+        deadline = time.monotonic() + KILL_GRACE_S
+        for process in processes:
+            process.join(timeout=max(0.0, deadline - time.monotonic()))
+        for process in processes:
+            if process.is_alive():
+                process.kill()
+                process.join(timeout=KILL_GRACE_S)
+        server = forkserver._forkserver
+        if server._forkserver_pid is not None:
+            kill_children(server._forkserver_pid)
+            try:  # the server ends when the last holder of its "alive" pipe (this process, its children) is gone
+                psutil.Process(server._forkserver_pid).terminate()
+            except psutil.Error:
+                pass
+            server._stop()
+        resource_tracker._resource_tracker._stop()
 
 
 # what a worker process imports once, in the forkserver it forks from
@@ -209,12 +231,14 @@ class ProcessExecutor(Executor):
     """Worker processes on this machine, started per `map` from a forkserver (one clean process that imported the
     harness once: a plain fork of a parent whose torch thread pool runs can deadlock, spawn would re-import
     everything per worker). Each worker is a pool of one process, so a worker that dies takes only its own task
-    down. One worker, or a single item, runs in this process."""
+    down. One worker, or a single item, runs in this process. Workers start and stop with SIGINT / SIGTERM
+    deferred (`interrupts_deferred`); an interrupted `map`, or `close` while one runs, stops every worker."""
 
     backend = "processes"
 
     def __init__(self, workers: int) -> None:
         self.workers = workers
+        self._running: list[list[Any]] = []  # the pools of each map that runs now
 
     def map(self, fn, items):
         if self.workers <= 1 or len(items) <= 1:
@@ -229,17 +253,21 @@ class ProcessExecutor(Executor):
         ctx.set_forkserver_preload(PRELOAD)
         workers = min(self.workers, len(items))
         threads = worker_threads(os.cpu_count() or 1, workers)
-
-        def new_pool():
-            return ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_bind_worker, initargs=(fn, threads))
-
-        idle = [new_pool() for _ in range(workers)]
+        pools: list[Any] = []  # this map's
+        self._running.append(pools)
+        idle: list[Any] = []
         owner: dict[Any, Any] = {}
 
+        def new_pool():
+            pool = ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_bind_worker, initargs=(fn, threads))
+            pools.append(pool)
+            return pool
+
         def submit(i):
-            pool = idle.pop()
-            future = pool.submit(_call_bound, items[i])
-            owner[future] = pool
+            with interrupts_deferred():  # submit starts the pool's process (and the forkserver, the first time)
+                pool = idle.pop()
+                future = pool.submit(_call_bound, items[i])
+                owner[future] = pool
             return future
 
         def wait(handles):
@@ -249,8 +277,10 @@ class ProcessExecutor(Executor):
             pool = owner.pop(future)
             exc = future.exception()
             if isinstance(exc, BrokenProcessPool):  # the worker died: a fresh one takes its place
-                pool.shutdown(wait=False, cancel_futures=True)
-                idle.append(new_pool())
+                with interrupts_deferred():
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    pools.remove(pool)
+                    idle.append(new_pool())
                 return False, "WorkerDied: the worker process running it exited"
             idle.append(pool)
             if exc is None:
@@ -260,12 +290,24 @@ class ProcessExecutor(Executor):
             return False, _describe(exc)
 
         try:
+            with interrupts_deferred():
+                idle.extend(new_pool() for _ in range(workers))
             yield from _Scheduler(len(items), workers).run(submit, wait, outcome)
-        except BaseException:  # interrupted (SIGINT / SIGTERM) or failed: leave no process behind
-            _stop_pools(idle + list(owner.values()))
+            with interrupts_deferred():
+                for pool in idle:
+                    pool.shutdown()
+                pools.clear()
+        except BaseException:  # interrupted (SIGINT / SIGTERM), failed or closed early: leave no process behind
+            _stop_pools(pools)
+            pools.clear()
             raise
-        for pool in idle:
-            pool.shutdown()
+        finally:
+            self._running.remove(pools)
+
+    def close(self) -> None:
+        for pools in self._running:
+            _stop_pools(pools)
+            pools.clear()
 
 
 # ------------------------------------------------------------------------------------------- ray
@@ -360,20 +402,25 @@ class RayExecutor(Executor):
     def __init__(self, workers: int, address: str | None = None) -> None:
         import ray
 
-        self.started = connect_ray(address)
-        cpus = int(ray.cluster_resources().get("CPU", 1))
-        if workers > cpus:
-            print(f"simeval: --workers {workers}: the Ray cluster has {cpus} CPU(s); running {cpus} workers", file=sys.stderr)
-        self.workers = max(1, min(workers, cpus))
-        self.threads = worker_threads(cpus, self.workers)
-        self._actor_class = _ray_actor_class()
-        self._versions = package_versions()
-        self.actors = [self._new_actor() for _ in range(self.workers)]
-        refusals = [r for r in ray.get([a.ready.remote() for a in self.actors]) if r]
+        self.started, self.actors, self._maps = False, [], 0
+        try:
+            with interrupts_deferred():  # a cluster half started would be left running (and Ray sets its own SIGTERM handler)
+                self.started = connect_ray(address)
+            cpus = int(ray.cluster_resources().get("CPU", 1))
+            if workers > cpus:
+                print(f"simeval: --workers {workers}: the Ray cluster has {cpus} CPU(s); running {cpus} workers", file=sys.stderr)
+            self.workers = max(1, min(workers, cpus))
+            self.threads = worker_threads(cpus, self.workers)
+            self._actor_class = _ray_actor_class()
+            self._versions = package_versions()
+            self.actors = [self._new_actor() for _ in range(self.workers)]
+            refusals = [r for r in ray.get([a.ready.remote() for a in self.actors]) if r]
+        except BaseException:  # interrupted or refused while starting: the actors and a cluster started go
+            self.close()
+            raise
         if refusals:
             self.close()
             raise UserError(refusals[0] + "; install the same versions on every node")
-        self._maps = 0
 
     def _new_actor(self):
         return self._actor_class.options(num_cpus=self.threads).remote(self.threads, self._versions)
@@ -423,12 +470,13 @@ class RayExecutor(Executor):
     def close(self) -> None:
         import ray
 
-        for actor in getattr(self, "actors", []):
-            ray.kill(actor)
-        self.actors = []
-        if getattr(self, "started", False):
-            ray.shutdown()
-            self.started = False
+        with interrupts_deferred():  # a second Ctrl-C must not leave the local cluster running
+            for actor in self.actors:
+                ray.kill(actor)
+            self.actors = []
+            if self.started:
+                ray.shutdown()
+                self.started = False
 
 
 def make_executor(backend: str = DEFAULT_BACKEND, workers: int = DEFAULT_WORKERS, ray_address: str | None = None) -> Executor:
