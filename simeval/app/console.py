@@ -6,11 +6,12 @@ it stops what it started, but only here may the whole process be ended and its c
 """
 from __future__ import annotations
 
+import os
 import sys
 
 from simeval.app.interrupts import INTERRUPTED_EXIT, interrupts_raised, kill_children
 
-HARD_EXIT_AFTER_S = 8.0  # [s] after an interrupt, what has not stopped by then is killed (the promise is 10 s)
+HARD_EXIT_AFTER_S = 7.0  # [s] after an interrupt, what has not stopped by then is killed (the promise is 10 s)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -24,6 +25,11 @@ def main(argv: list[str] | None = None) -> int:
             rc = INTERRUPTED_EXIT
         if rc == INTERRUPTED_EXIT:
             kill_children()  # the last resort for "no process left": whatever the orderly stop missed
+            # the command has stopped what it started and closed its files; the interpreter's own teardown (torch,
+            # Ray, thread joins) takes seconds on a busy machine, which an interrupted run has not got
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(rc)
         return rc
 
 

@@ -21,9 +21,11 @@ from __future__ import annotations
 import os
 import socket
 import sys
+import threading
 import time
 import traceback
 from abc import ABC, abstractmethod
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
@@ -363,12 +365,46 @@ def _reachable(address: str) -> bool:
         return False
 
 
+@contextmanager
+def _ray_keeps_signal_handlers() -> Iterator[None]:
+    """ray.init sets SIGTERM handlers of its own: in Python (sys.exit: exit 15, or 1 after a drain), which it may not
+    while this runs, and in C++ (abseil's failure-signal handler: a stack dump, then an abort 3 s later), which the
+    Python handler, set again at the end, replaces. An interrupted start is shut down by connect_ray."""
+    import signal
+
+    import ray._private.utils as ray_utils
+
+    original = getattr(ray_utils, "set_sigterm_handler", None)
+    if original is not None:
+        ray_utils.set_sigterm_handler = lambda handler: None
+    try:
+        yield
+    finally:
+        if original is not None:
+            ray_utils.set_sigterm_handler = original
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, signal.getsignal(signal.SIGTERM))
+
+
+def running_cluster() -> str | None:
+    """The address of the Ray cluster that this machine's `ray start` (or RAY_ADDRESS) names, when it answers;
+    None when there is none, or its record is stale (/tmp/ray/ray_current_cluster of a cluster that was killed)."""
+    from ray._private.services import get_ray_address_from_environment
+
+    try:
+        address = get_ray_address_from_environment(None, None)
+    except Exception:  # noqa: BLE001 -- an unreadable record is no cluster
+        return None
+    return address if address and address not in ("auto", "local") and _reachable(address) else None
+
+
 def connect_ray(address: str | None) -> bool:
     """Connect this process to Ray; returns whether it started (and must stop) the cluster.
 
-    address None: the cluster this process already joined, else a new local one on this machine's cores;
-    "auto": the cluster `ray start` runs on this machine; `ray://HOST:PORT` (Ray Client) or `HOST:PORT` (GCS).
-    UserError (one line) when the address cannot be reached.
+    address None: the cluster this process already joined, else the one running on this machine (`ray start`;
+    joined, and said so on stderr), else a new local one on this machine's cores; "auto": the cluster `ray start`
+    runs on this machine; `ray://HOST:PORT` (Ray Client) or `HOST:PORT` (GCS). UserError (one line) when the
+    address cannot be reached.
     """
     import ray
 
@@ -377,17 +413,32 @@ def connect_ray(address: str | None) -> bool:
                         "or leave --ray-address out to start a local one)")
     if ray.is_initialized():
         return False
+    if address is None and os.environ.get("RAY_ADDRESS"):
+        address = os.environ["RAY_ADDRESS"]
+        if not _reachable(address):
+            raise UserError(f"RAY_ADDRESS={address}: no Ray cluster answers there (unset it to start a local one)")
     env = {k: os.environ[k] for k in FORWARDED_ENV if k in os.environ}
     from simeval.paths import cache_dir
 
     env["SIMEVAL_HOME"] = str(cache_dir())  # the same checkpoints and embedded dataset on every node (shared path)
     runtime_env = {"env_vars": env}
     if address is None:
-        ray.init(num_cpus=os.cpu_count() or 1, include_dashboard=False, log_to_driver=False, runtime_env=runtime_env,
-                 configure_logging=False)
-        return True
+        address = running_cluster()
+        if address is None:
+            try:
+                with _ray_keeps_signal_handlers():  # "local": a new cluster, whatever a stale record names
+                    ray.init(address="local", num_cpus=os.cpu_count() or 1, include_dashboard=False,
+                             log_to_driver=False, runtime_env=runtime_env, configure_logging=False)
+            except BaseException:  # interrupted while starting (seconds, on a busy machine): what started goes
+                with interrupts_deferred():
+                    ray.shutdown()
+                raise
+            return True
+        print(f"simeval: --backend ray: joining the Ray cluster already running at {address} "
+              "(--ray-address chooses another)", file=sys.stderr)
     try:
-        ray.init(address=address, log_to_driver=False, runtime_env=runtime_env, configure_logging=False)
+        with _ray_keeps_signal_handlers():
+            ray.init(address=address, log_to_driver=False, runtime_env=runtime_env, configure_logging=False)
     except (ConnectionError, RuntimeError, ValueError) as exc:
         raise UserError(f"--ray-address {address}: cannot connect to a Ray cluster ({str(exc).splitlines()[0]})") from exc
     return False
@@ -404,8 +455,7 @@ class RayExecutor(Executor):
 
         self.started, self.actors, self._maps = False, [], 0
         try:
-            with interrupts_deferred():  # a cluster half started would be left running (and Ray sets its own SIGTERM handler)
-                self.started = connect_ray(address)
+            self.started = connect_ray(address)
             cpus = int(ray.cluster_resources().get("CPU", 1))
             if workers > cpus:
                 print(f"simeval: --workers {workers}: the Ray cluster has {cpus} CPU(s); running {cpus} workers", file=sys.stderr)

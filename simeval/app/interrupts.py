@@ -3,15 +3,18 @@
 `interrupts_raised()` turns both signals into KeyboardInterrupt for a command's life; the console command also arms
 a hard deadline (`hard_exit_after_s`): if the orderly stop has not ended the process by then, its remaining child
 processes are killed and it exits 130. `interrupts_deferred()` holds both signals during code that must not stop
-half-way, such as starting or stopping a worker process: a forkserver child interrupted between its fork and the
-parent's hand-over of its start data waits on that pipe forever, and the forkserver and the parent wait for it.
+half-way, such as starting or stopping a worker process: a worker whose start is cut short (the parent waiting
+for its pid while the forkserver preloads) belongs to no pool, so nothing stops it; it waits for work forever,
+holding the forkserver's "alive" pipe, and the parent's stop of the forkserver waits for both.
 """
 from __future__ import annotations
 
 import os
 import signal
+import socket
 import sys
 import threading
+import time
 from contextlib import contextmanager
 from typing import Any, Iterator
 
@@ -22,8 +25,6 @@ KILL_GRACE_S = 2.0  # [s] a child process asked to terminate is killed when it h
 
 class _State:
     raising = False  # interrupts_raised is active
-    hard_exit_after_s: float | None = None
-    watchdog: threading.Timer | None = None
     depth = 0  # nesting of interrupts_deferred
     held: list[int] = []  # signals received while deferred
     before_deferral: dict[int, Any] = {}
@@ -34,19 +35,20 @@ def _in_main_thread() -> bool:
 
 
 def kill_children(pid: int | None = None, grace_s: float = KILL_GRACE_S) -> None:
-    """Terminate every descendant process of `pid` (default: this one), kill those left after `grace_s`."""
+    """Terminate every descendant process of `pid` (default: this one), kill those left after `grace_s`
+    (grace_s 0: kill them at once)."""
     import psutil
 
     try:
         children = psutil.Process(pid or os.getpid()).children(recursive=True)
     except psutil.Error:
         return
-    for child in children:
+    for child in children if grace_s > 0 else ():
         try:
             child.terminate()
         except psutil.Error:
             pass
-    _, alive = psutil.wait_procs(children, timeout=grace_s)
+    _, alive = psutil.wait_procs(children, timeout=grace_s) if grace_s > 0 else ([], children)
     for child in alive:
         try:
             child.kill()
@@ -55,25 +57,33 @@ def kill_children(pid: int | None = None, grace_s: float = KILL_GRACE_S) -> None
     psutil.wait_procs(alive, timeout=grace_s)
 
 
-def _hard_exit() -> None:
+def _watchdog(wakeup: socket.socket, after_s: float) -> None:
+    """From the first SIGINT / SIGTERM on, give the process `after_s` to end, then kill its children and end it.
+
+    It hears the signal through the wakeup fd, which the interpreter writes when the signal arrives: a Python
+    handler runs only when the main thread runs Python code, which a start-up in C (Ray's) may not for seconds.
+    """
+    numbers = {int(s) for s in SIGNALS}
+    while True:
+        try:
+            received = wakeup.recv(64)
+        except OSError:
+            return
+        if not received:  # closed: the command ended
+            wakeup.close()
+            return
+        if numbers & set(received):
+            break
+    time.sleep(after_s)
     try:
-        print(f"simeval: still stopping {_State.hard_exit_after_s:g} s after the interrupt; killing its processes",
+        print(f"simeval: interrupted; still stopping {after_s:g} s after the signal: its processes are killed",
               file=sys.stderr, flush=True)
-        kill_children(grace_s=0.5)
+        kill_children(grace_s=0.0)
     finally:
         os._exit(INTERRUPTED_EXIT)
 
 
-def _arm_watchdog() -> None:
-    """Start the hard deadline at the first signal, raised or held (a held one may wait on a slow start-up)."""
-    if _State.raising and _State.hard_exit_after_s is not None and _State.watchdog is None:
-        _State.watchdog = threading.Timer(_State.hard_exit_after_s, _hard_exit)
-        _State.watchdog.daemon = True
-        _State.watchdog.start()
-
-
 def _raise_interrupt(signum: int, frame: Any) -> None:
-    _arm_watchdog()
     raise KeyboardInterrupt
 
 
@@ -86,17 +96,26 @@ def interrupts_raised(hard_exit_after_s: float | None = None) -> Iterator[None]:
         yield
         return
     previous = {s: signal.signal(s, _raise_interrupt) for s in SIGNALS}
-    _State.raising, _State.hard_exit_after_s = True, hard_exit_after_s
+    _State.raising = True
+    sockets, previous_wakeup = None, -1
+    if hard_exit_after_s is not None:
+        sockets = socket.socketpair()
+        sockets[1].setblocking(False)
+        previous_wakeup = signal.set_wakeup_fd(sockets[1].fileno())
+        threading.Thread(target=_watchdog, args=(sockets[0], hard_exit_after_s), daemon=True,
+                         name="simeval-interrupt-watchdog").start()
     try:
         yield
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-        _State.raising, _State.hard_exit_after_s = False, None
+        _State.raising = False
+        if sockets is not None:
+            signal.set_wakeup_fd(previous_wakeup)
+            sockets[1].close()  # the watchdog, unless already counting down, ends
 
 
 def _hold(signum: int, frame: Any) -> None:
-    _arm_watchdog()
     _State.held.append(signum)
 
 
