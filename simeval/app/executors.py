@@ -353,16 +353,30 @@ def _ray_actor_class():
 
 
 def _reachable(address: str) -> bool:
-    """Whether HOST:PORT (of `ray://HOST:PORT` or `HOST:PORT`) accepts a TCP connection."""
+    """Whether HOST:PORT (of `ray://HOST:PORT` or `HOST:PORT`) accepts a TCP connection and speaks gRPC (as Ray's GCS
+    and Ray Client server do) within RAY_CONNECT_TIMEOUT_S. Ray itself would retry a port that is open but no Ray's
+    for minutes, printing a warning each time."""
     hostport = address.split("://", 1)[-1]
     host, _, port = hostport.rpartition(":")
     if not host or not port.isdigit():
         return False
     try:
         with socket.create_connection((host, int(port)), timeout=RAY_CONNECT_TIMEOUT_S):
-            return True
+            pass
     except OSError:
         return False
+    try:
+        import grpc  # ray[client]
+    except ImportError:
+        return True  # cannot tell: ray.init will
+    channel = grpc.insecure_channel(hostport)
+    try:
+        grpc.channel_ready_future(channel).result(timeout=RAY_CONNECT_TIMEOUT_S)
+        return True
+    except grpc.FutureTimeoutError:
+        return False
+    finally:
+        channel.close()
 
 
 @contextmanager

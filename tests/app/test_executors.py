@@ -1,11 +1,19 @@
 """The executors (simeval.app.executors): the same bytes from every backend and worker count, a failing task
-retried once and then recorded, --resume across backends, one-line errors for a cluster that is not there.
-The Ray tests run on the session's local 2-CPU cluster (conftest.ray_cluster)."""
+retried once and then recorded, --resume across backends, one-line errors for a cluster that is not there, a
+cluster already running joined, a stale record of a dead one ignored. Most Ray tests run on the session's local
+2-CPU cluster (conftest.ray_cluster); those of other clusters run `simeval` in a process of its own."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import shutil
+import signal
+import socket
+import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -13,7 +21,8 @@ import pytest
 import predictors.train as T
 from simeval.app import zoo
 from simeval.app.cli import main
-from simeval.app.executors import LocalExecutor, ProcessExecutor, RayExecutor, TaskFailed, make_executor, worker_threads
+from simeval.app.executors import LocalExecutor, ProcessExecutor, RayExecutor, TaskFailed, _reachable, make_executor
+from simeval.app.executors import worker_threads
 
 VERSION = "v1.0-trainval"
 BACKENDS = [("local", 1), ("processes", 2), ("ray", 1), ("ray", 2)]  # processes with 1 worker is local
@@ -155,3 +164,85 @@ def test_a_cluster_that_is_not_there_is_one_line_and_exit_2(args, message, tmp_p
     rc = main(["highway", "--model", "cv", "--episodes", "1", "--out", str(tmp_path / "x")] + args)
     err = capsys.readouterr().err
     assert rc == 2 and message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_ray_client_comes_with_the_ray_extra():
+    """`--ray-address ray://HEAD_IP:10001` (README) is Ray Client, which needs ray[client] (grpcio)."""
+    import tomllib
+
+    extras = tomllib.loads((Path(__file__).parents[2] / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    assert any(r.startswith("ray[client]") for r in extras["ray"]) and any(r.startswith("ray[client]") for r in extras["test"])
+    import ray.util.client.worker  # noqa: F401 -- imports grpc
+
+
+# --------------------------------------------------------------------------- clusters of other processes
+
+JOIN = ("from simeval.app.executors import RayExecutor\n"
+        "with RayExecutor(1) as executor:\n"
+        "    print(executor.started, list(executor.map(abs, [-2, 3])))")  # joined (False) or started (True)
+
+
+def _python(code: str, env: dict[str, str], timeout_s: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=timeout_s)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def ray_env():
+    """The environment with a Ray temp folder of this test's own (RAY_TMPDIR; short, for Ray's socket paths): its
+    ray_current_cluster record is not the machine's."""
+    folder = tempfile.mkdtemp(prefix="rt", dir="/tmp")
+    yield {**os.environ, "RAY_TMPDIR": folder}
+    shutil.rmtree(folder, ignore_errors=True)
+
+
+def test_backend_ray_joins_the_cluster_already_running_and_says_so(ray_env):
+    ray_cli = str(Path(sys.executable).with_name("ray"))
+    head = subprocess.Popen([ray_cli, "start", "--head", "--block", "--num-cpus", "1", "--include-dashboard=false",
+                             f"--port={_free_port()}", "--disable-usage-stats"], env=ray_env, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        record = Path(ray_env["RAY_TMPDIR"]) / "ray" / "ray_current_cluster"
+        deadline = time.monotonic() + 120
+        while not record.is_file():
+            assert head.poll() is None and time.monotonic() < deadline, "ray start did not start"
+            time.sleep(0.1)
+        done = _python(JOIN, ray_env)
+    finally:
+        head.terminate()  # `ray start --block` stops its cluster on SIGTERM; what is left goes with its session
+        try:
+            head.wait(timeout=30)
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(head.pid, signal.SIGKILL)
+    assert done.returncode == 0 and done.stdout.split("\n")[0] == "False [2, 3]", done.stderr
+    joined = [line for line in done.stderr.splitlines() if "joining the Ray cluster already running at" in line]
+    assert len(joined) == 1 and record.read_text().strip() in joined[0], done.stderr
+
+
+def test_backend_ray_starts_a_cluster_when_the_record_names_a_dead_one(ray_env):
+    record = Path(ray_env["RAY_TMPDIR"]) / "ray" / "ray_current_cluster"
+    record.parent.mkdir()
+    record.write_text(f"127.0.0.1:{_free_port()}")  # what `ray start` leaves when its cluster was killed
+    done = _python(JOIN, ray_env)
+    assert done.returncode == 0 and done.stdout.split("\n")[0] == "True [2, 3]", done.stderr
+    assert "joining" not in done.stderr
+
+
+def test_a_port_that_is_open_but_no_rays_is_one_line_and_exit_2(tmp_path):
+    """Ray would retry it for minutes, a GCS warning each time (from C++: seen only in a process of its own)."""
+    with socket.socket() as listener:
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()  # connections are accepted by the kernel, nothing answers them
+        port = listener.getsockname()[1]
+        done = subprocess.run([sys.executable, "-m", "simeval", "highway", "--model", "cv", "--episodes", "1",
+                               "--backend", "ray", "--ray-address", f"127.0.0.1:{port}", "--out", str(tmp_path / "x")],
+                              capture_output=True, text=True, timeout=60)
+        assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+        assert "no Ray cluster answers there" in done.stderr
+        assert not _reachable(f"ray://127.0.0.1:{port}")  # Ray Client: a minute, then a UserWarning, otherwise
