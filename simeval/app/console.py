@@ -9,12 +9,13 @@ from __future__ import annotations
 import os
 import sys
 
-from simeval.app.interrupts import INTERRUPTED_EXIT, interrupts_raised, kill_children
+from simeval.app.interrupts import INTERRUPTED_EXIT, adopt_orphans, interrupts_raised, kill_children
 
 HARD_EXIT_AFTER_S = 7.0  # [s] after an interrupt, what has not stopped by then is killed (the promise is 10 s)
 
 
 def main(argv: list[str] | None = None) -> int:
+    adopt_orphans()
     with interrupts_raised(hard_exit_after_s=HARD_EXIT_AFTER_S):
         try:
             from simeval.app.cli import main as command

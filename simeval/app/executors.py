@@ -29,7 +29,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
-from simeval.app.interrupts import KILL_GRACE_S, interrupts_deferred, kill_children
+from simeval.app.interrupts import KILL_GRACE_S, children, interrupts_deferred, kill_children, stop_processes
 from simeval.errors import UserError
 
 BACKENDS = ("local", "processes", "ray")
@@ -412,6 +412,17 @@ def running_cluster() -> str | None:
     return address if address and address not in ("auto", "local") and _reachable(address) else None
 
 
+def stop_local_cluster(existing: set[int]) -> None:
+    """ray.shutdown() of the cluster this process started, then stop what is left of the processes it started
+    (those of this process's descendants not in `existing`): Ray's agents outlive the raylet they belong to."""
+    import ray
+
+    with interrupts_deferred():  # a second Ctrl-C must not leave the local cluster running
+        started = [p for p in children() if p.pid not in existing]
+        ray.shutdown()
+        stop_processes(started)
+
+
 def connect_ray(address: str | None) -> bool:
     """Connect this process to Ray; returns whether it started (and must stop) the cluster.
 
@@ -437,6 +448,7 @@ def connect_ray(address: str | None) -> bool:
     env["SIMEVAL_HOME"] = str(cache_dir())  # the same checkpoints and embedded dataset on every node (shared path)
     runtime_env = {"env_vars": env}
     if address is None:
+        existing = {p.pid for p in children()}
         address = running_cluster()
         if address is None:
             try:
@@ -444,8 +456,7 @@ def connect_ray(address: str | None) -> bool:
                     ray.init(address="local", num_cpus=os.cpu_count() or 1, include_dashboard=False,
                              log_to_driver=False, runtime_env=runtime_env, configure_logging=False)
             except BaseException:  # interrupted while starting (seconds, on a busy machine): what started goes
-                with interrupts_deferred():
-                    ray.shutdown()
+                stop_local_cluster(existing)
                 raise
             return True
         print(f"simeval: --backend ray: joining the Ray cluster already running at {address} "
@@ -468,6 +479,7 @@ class RayExecutor(Executor):
         import ray
 
         self.started, self.actors, self._maps = False, [], 0
+        self._existing = {p.pid for p in children()}  # the processes that are not the local cluster's
         try:
             self.started = connect_ray(address)
             cpus = int(ray.cluster_resources().get("CPU", 1))
@@ -539,7 +551,7 @@ class RayExecutor(Executor):
                 ray.kill(actor)
             self.actors = []
             if self.started:
-                ray.shutdown()
+                stop_local_cluster(self._existing)
                 self.started = False
 
 

@@ -34,27 +34,51 @@ def _in_main_thread() -> bool:
     return threading.current_thread() is threading.main_thread()
 
 
-def kill_children(pid: int | None = None, grace_s: float = KILL_GRACE_S) -> None:
-    """Terminate every descendant process of `pid` (default: this one), kill those left after `grace_s`
-    (grace_s 0: kill them at once)."""
+def adopt_orphans() -> None:
+    """Make this process the child subreaper of its descendants (Linux): one whose parent ends is re-parented to
+    this process instead of init, so `kill_children` still finds it (Ray's agents outlive a killed raylet)."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    PR_SET_CHILD_SUBREAPER = 36
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
+def children(pid: int | None = None) -> list[Any]:
+    """The descendant processes (psutil.Process) of `pid` (default: this one), children's children included."""
     import psutil
 
     try:
-        children = psutil.Process(pid or os.getpid()).children(recursive=True)
+        return psutil.Process(pid or os.getpid()).children(recursive=True)
     except psutil.Error:
-        return
-    for child in children if grace_s > 0 else ():
+        return []
+
+
+def stop_processes(processes: list[Any], grace_s: float = KILL_GRACE_S) -> None:
+    """Terminate the processes (psutil.Process), kill those left after `grace_s` (grace_s 0: kill them at once)."""
+    import psutil
+
+    for process in processes if grace_s > 0 else ():
         try:
-            child.terminate()
+            process.terminate()
         except psutil.Error:
             pass
-    _, alive = psutil.wait_procs(children, timeout=grace_s) if grace_s > 0 else ([], children)
-    for child in alive:
+    _, alive = psutil.wait_procs(processes, timeout=grace_s) if grace_s > 0 else ([], processes)
+    for process in alive:
         try:
-            child.kill()
+            process.kill()
         except psutil.Error:
             pass
-    psutil.wait_procs(alive, timeout=grace_s)
+    psutil.wait_procs(alive, timeout=max(grace_s, 0.5))
+
+
+def kill_children(pid: int | None = None, grace_s: float = KILL_GRACE_S) -> None:
+    """`stop_processes` of every descendant of `pid` (default: this one)."""
+    stop_processes(children(pid), grace_s)
 
 
 def _watchdog(wakeup: socket.socket, after_s: float) -> None:

@@ -26,6 +26,10 @@ from simeval.app.executors import worker_threads
 
 VERSION = "v1.0-trainval"
 BACKENDS = [("local", 1), ("processes", 2), ("ray", 1), ("ray", 2)]  # processes with 1 worker is local
+# replay with a learned model on each kind of worker (one Ray actor is ray with 2 less the spreading); highway's cv
+# and idm on Ray: in worker processes they are test_closed_loop.test_workers_give_the_same_rows_as_serial's
+REPLAY_BACKENDS = [("local", 1), ("processes", 2), ("ray", 2)]
+HIGHWAY_BACKENDS = [("local", 1), ("ray", 2)]
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -43,20 +47,24 @@ def _backend_args(backend: str, workers: int) -> list[str]:
 
 
 def test_highway_and_replay_episodes_are_byte_identical_on_every_backend(ray_cluster, text_checkpoint, small_dataroot, tmp_path):
-    outputs = {}
-    for backend, workers in BACKENDS:
-        hw, rp = tmp_path / f"hw-{backend}-{workers}", tmp_path / f"rp-{backend}-{workers}"
-        assert main(["highway", "--model", "cv", "--baselines", "idm", "--episodes", "2", "--out", str(hw)]
-                    + _backend_args(backend, workers)) == 0
+    replay, highway = {}, {}
+    for backend, workers in REPLAY_BACKENDS:
+        rp = tmp_path / f"rp-{backend}-{workers}"
         assert main(["replay", "--model", "text", "--checkpoint", str(text_checkpoint), "--baselines", "lane-idm",
                      "--episodes", "2", "--horizon", "3", "--dataroot", str(small_dataroot), "--version", VERSION,
                      "--out", str(rp)] + _backend_args(backend, workers)) == 0
-        outputs[backend, workers] = ((hw / "episodes.jsonl").read_bytes(), (rp / "episodes.jsonl").read_bytes())
-    reference = outputs["local", 1]
-    assert all(r["error"] is None for part in reference for r in map(json.loads, part.decode().splitlines()))
-    assert len(reference[1].decode().splitlines()) == 4  # text and lane-idm on two episodes
-    for key, got in outputs.items():
-        assert got == reference, key
+        replay[backend, workers] = (rp / "episodes.jsonl").read_bytes()
+    for backend, workers in HIGHWAY_BACKENDS:
+        hw = tmp_path / f"hw-{backend}-{workers}"
+        assert main(["highway", "--model", "cv", "--baselines", "idm", "--episodes", "2", "--out", str(hw)]
+                    + _backend_args(backend, workers)) == 0
+        highway[backend, workers] = (hw / "episodes.jsonl").read_bytes()
+    for outputs in (replay, highway):
+        reference = outputs["local", 1]
+        rows = [json.loads(line) for line in reference.decode().splitlines()]
+        assert len(rows) == 4 and all(r["error"] is None for r in rows)  # two policies on two episodes
+        for key, got in outputs.items():
+            assert got == reference, key
 
 
 def test_open_loop_submissions_and_metrics_are_byte_identical_on_every_backend(ray_cluster, text_checkpoint,

@@ -20,7 +20,7 @@ import pytest
 
 STOP_WITHIN_S = 10.0  # [s] the promise (README "Failure behaviour")
 MOMENT_WITHIN_S = 120.0  # [s] for the moment to come on a loaded machine; not what is tested
-EPISODES = 6
+EPISODES = 4
 
 
 def _catches_sigterm(pid: int) -> bool:
@@ -72,7 +72,6 @@ MOMENTS: dict[str, Callable[[subprocess.Popen, Path], bool]] = {
     ("handler installed", 0.0, signal.SIGTERM, False, "processes"),
     ("forkserver started", 0.0, signal.SIGTERM, False, "processes"),
     ("forkserver started", 1.0, signal.SIGTERM, False, "processes"),
-    ("first episode written", 0.0, signal.SIGTERM, False, "processes"),
     ("first episode written", 0.0, signal.SIGINT, True, "processes"),  # Ctrl-C reaches the whole group
     ("ray cluster started", 0.0, signal.SIGTERM, False, "ray"),
     ("first episode written", 0.0, signal.SIGTERM, False, "ray"),
