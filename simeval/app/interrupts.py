@@ -59,21 +59,21 @@ def children(pid: int | None = None) -> list[Any]:
 
 
 def stop_processes(processes: list[Any], grace_s: float = KILL_GRACE_S) -> None:
-    """Terminate the processes (psutil.Process), kill those left after `grace_s` (grace_s 0: kill them at once)."""
+    """Terminate the processes (psutil.Process), kill those left after `grace_s`."""
     import psutil
 
-    for process in processes if grace_s > 0 else ():
+    for process in processes:
         try:
             process.terminate()
         except psutil.Error:
             pass
-    _, alive = psutil.wait_procs(processes, timeout=grace_s) if grace_s > 0 else ([], processes)
+    _, alive = psutil.wait_procs(processes, timeout=grace_s)
     for process in alive:
         try:
             process.kill()
         except psutil.Error:
             pass
-    psutil.wait_procs(alive, timeout=max(grace_s, 0.5))
+    psutil.wait_procs(alive, timeout=grace_s)
 
 
 def kill_children(pid: int | None = None, grace_s: float = KILL_GRACE_S) -> None:
@@ -102,7 +102,14 @@ def _watchdog(wakeup: socket.socket, after_s: float) -> None:
     try:
         print(f"simeval: interrupted; still stopping {after_s:g} s after the signal: its processes are killed",
               file=sys.stderr, flush=True)
-        kill_children(grace_s=0.0)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        for fd in (1, 2):  # what the main thread says of its children's deaths, in the moment left, is noise
+            os.dup2(devnull, fd)
+        for child in children():
+            try:
+                child.kill()
+            except Exception:  # noqa: BLE001 -- gone already
+                pass
     finally:
         os._exit(INTERRUPTED_EXIT)
 
