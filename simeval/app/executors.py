@@ -21,11 +21,15 @@ from __future__ import annotations
 import os
 import socket
 import sys
+import threading
+import time
 import traceback
 from abc import ABC, abstractmethod
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
+from simeval.app.interrupts import KILL_GRACE_S, children, interrupts_deferred, kill_children, stop_processes
 from simeval.errors import UserError
 
 BACKENDS = ("local", "processes", "ray")
@@ -172,8 +176,12 @@ _BOUND: dict[str, Any] = {}  # the function a worker process was started with
 
 
 def _bind_worker(fn, threads: int) -> None:
+    import signal
+
     import torch
 
+    # Ctrl-C reaches the whole process group: the driver stops the workers, which need not print tracebacks of it
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(threads)
     _BOUND["fn"] = fn
 
@@ -183,22 +191,38 @@ def _call_bound(item):
 
 
 def _stop_pools(pools) -> None:
-    """Terminate the process pools' workers now, then the forkserver and resource tracker they came from.
+    """Terminate the process pools' workers now (killed when they have not exited within KILL_GRACE_S), then the
+    forkserver with any child it still has, then the resource tracker.
 
     ProcessPoolExecutor.shutdown would wait for the running tasks; an interrupted run must end at once and leave
-    no child process. The forkserver and resource tracker would outlive the workers otherwise.
+    no child process. The forkserver and resource tracker would outlive the workers otherwise, and a forkserver
+    child that no pool knows of (one whose start was cut short) keeps the forkserver, and so its `_stop`, waiting.
     """
+    import psutil
     from multiprocessing import forkserver, resource_tracker
 
-    processes = [p for pool in pools for p in (getattr(pool, "_processes", None) or {}).values()]
-    for pool in pools:
-        pool.shutdown(wait=False, cancel_futures=True)
-    for process in processes:
-        process.terminate()
-    for process in processes:
-        process.join(timeout=5)
-    forkserver._forkserver._stop()
-    resource_tracker._resource_tracker._stop()
+    with interrupts_deferred():  # a second Ctrl-C must not cut the clean-up short
+        processes = [p for pool in pools for p in (getattr(pool, "_processes", None) or {}).values()]
+        for pool in pools:
+            pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.terminate()
+        deadline = time.monotonic() + KILL_GRACE_S
+        for process in processes:
+            process.join(timeout=max(0.0, deadline - time.monotonic()))
+        for process in processes:
+            if process.is_alive():
+                process.kill()
+                process.join(timeout=KILL_GRACE_S)
+        server = forkserver._forkserver
+        if server._forkserver_pid is not None:
+            kill_children(server._forkserver_pid)
+            try:  # the server ends when the last holder of its "alive" pipe (this process, its children) is gone
+                psutil.Process(server._forkserver_pid).terminate()
+            except psutil.Error:
+                pass
+            server._stop()
+        resource_tracker._resource_tracker._stop()
 
 
 # what a worker process imports once, in the forkserver it forks from
@@ -209,12 +233,14 @@ class ProcessExecutor(Executor):
     """Worker processes on this machine, started per `map` from a forkserver (one clean process that imported the
     harness once: a plain fork of a parent whose torch thread pool runs can deadlock, spawn would re-import
     everything per worker). Each worker is a pool of one process, so a worker that dies takes only its own task
-    down. One worker, or a single item, runs in this process."""
+    down. One worker, or a single item, runs in this process. Workers start and stop with SIGINT / SIGTERM
+    deferred (`interrupts_deferred`); an interrupted `map`, or `close` while one runs, stops every worker."""
 
     backend = "processes"
 
     def __init__(self, workers: int) -> None:
         self.workers = workers
+        self._running: list[list[Any]] = []  # the pools of each map that runs now
 
     def map(self, fn, items):
         if self.workers <= 1 or len(items) <= 1:
@@ -229,17 +255,21 @@ class ProcessExecutor(Executor):
         ctx.set_forkserver_preload(PRELOAD)
         workers = min(self.workers, len(items))
         threads = worker_threads(os.cpu_count() or 1, workers)
-
-        def new_pool():
-            return ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_bind_worker, initargs=(fn, threads))
-
-        idle = [new_pool() for _ in range(workers)]
+        pools: list[Any] = []  # this map's
+        self._running.append(pools)
+        idle: list[Any] = []
         owner: dict[Any, Any] = {}
 
+        def new_pool():
+            pool = ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_bind_worker, initargs=(fn, threads))
+            pools.append(pool)
+            return pool
+
         def submit(i):
-            pool = idle.pop()
-            future = pool.submit(_call_bound, items[i])
-            owner[future] = pool
+            with interrupts_deferred():  # submit starts the pool's process (and the forkserver, the first time)
+                pool = idle.pop()
+                future = pool.submit(_call_bound, items[i])
+                owner[future] = pool
             return future
 
         def wait(handles):
@@ -249,8 +279,10 @@ class ProcessExecutor(Executor):
             pool = owner.pop(future)
             exc = future.exception()
             if isinstance(exc, BrokenProcessPool):  # the worker died: a fresh one takes its place
-                pool.shutdown(wait=False, cancel_futures=True)
-                idle.append(new_pool())
+                with interrupts_deferred():
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    pools.remove(pool)
+                    idle.append(new_pool())
                 return False, "WorkerDied: the worker process running it exited"
             idle.append(pool)
             if exc is None:
@@ -260,12 +292,24 @@ class ProcessExecutor(Executor):
             return False, _describe(exc)
 
         try:
+            with interrupts_deferred():
+                idle.extend(new_pool() for _ in range(workers))
             yield from _Scheduler(len(items), workers).run(submit, wait, outcome)
-        except BaseException:  # interrupted (SIGINT / SIGTERM) or failed: leave no process behind
-            _stop_pools(idle + list(owner.values()))
+            with interrupts_deferred():
+                for pool in idle:
+                    pool.shutdown()
+                pools.clear()
+        except BaseException:  # interrupted (SIGINT / SIGTERM), failed or closed early: leave no process behind
+            _stop_pools(pools)
+            pools.clear()
             raise
-        for pool in idle:
-            pool.shutdown()
+        finally:
+            self._running.remove(pools)
+
+    def close(self) -> None:
+        for pools in self._running:
+            _stop_pools(pools)
+            pools.clear()
 
 
 # ------------------------------------------------------------------------------------------- ray
@@ -309,24 +353,83 @@ def _ray_actor_class():
 
 
 def _reachable(address: str) -> bool:
-    """Whether HOST:PORT (of `ray://HOST:PORT` or `HOST:PORT`) accepts a TCP connection."""
+    """Whether HOST:PORT (of `ray://HOST:PORT` or `HOST:PORT`) accepts a TCP connection and speaks gRPC (as Ray's GCS
+    and Ray Client server do) within RAY_CONNECT_TIMEOUT_S. Ray itself would retry a port that is open but no Ray's
+    for minutes, printing a warning each time."""
     hostport = address.split("://", 1)[-1]
     host, _, port = hostport.rpartition(":")
     if not host or not port.isdigit():
         return False
     try:
         with socket.create_connection((host, int(port)), timeout=RAY_CONNECT_TIMEOUT_S):
-            return True
+            pass
     except OSError:
         return False
+    try:
+        import grpc  # ray[client]
+    except ImportError:
+        return True  # cannot tell: ray.init will
+    channel = grpc.insecure_channel(hostport)
+    try:
+        grpc.channel_ready_future(channel).result(timeout=RAY_CONNECT_TIMEOUT_S)
+        return True
+    except grpc.FutureTimeoutError:
+        return False
+    finally:
+        channel.close()
+
+
+@contextmanager
+def _ray_keeps_signal_handlers() -> Iterator[None]:
+    """ray.init sets SIGTERM handlers of its own: in Python (sys.exit: exit 15, or 1 after a drain), which it may not
+    while this runs, and in C++ (abseil's failure-signal handler: a stack dump, then an abort 3 s later), which the
+    Python handler, set again at the end, replaces. An interrupted start is shut down by connect_ray."""
+    import signal
+
+    import ray._private.utils as ray_utils
+
+    original = getattr(ray_utils, "set_sigterm_handler", None)
+    if original is not None:
+        ray_utils.set_sigterm_handler = lambda handler: None
+    try:
+        yield
+    finally:
+        if original is not None:
+            ray_utils.set_sigterm_handler = original
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, signal.getsignal(signal.SIGTERM))
+
+
+def running_cluster() -> str | None:
+    """The address of the Ray cluster that this machine's `ray start` (or RAY_ADDRESS) names, when it answers;
+    None when there is none, or its record is stale (/tmp/ray/ray_current_cluster of a cluster that was killed)."""
+    from ray._private.services import get_ray_address_from_environment
+
+    try:
+        address = get_ray_address_from_environment(None, None)
+    except Exception:  # noqa: BLE001 -- an unreadable record is no cluster
+        return None
+    return address if address and address not in ("auto", "local") and _reachable(address) else None
+
+
+def stop_local_cluster(existing: set[int]) -> None:
+    """ray.shutdown() of the cluster this process started, then stop what is left of the processes it started
+    (those of this process's descendants not in `existing`): Ray's agents outlive the raylet they belong to."""
+    import ray
+
+    with interrupts_deferred():  # a second Ctrl-C must not leave the local cluster running
+        started = [p for p in children() if p.pid not in existing]
+        ray.shutdown()
+        stop_processes(started)
 
 
 def connect_ray(address: str | None) -> bool:
     """Connect this process to Ray; returns whether it started (and must stop) the cluster.
 
-    address None: the cluster this process already joined, else a new local one on this machine's cores;
-    "auto": the cluster `ray start` runs on this machine; `ray://HOST:PORT` (Ray Client) or `HOST:PORT` (GCS).
-    UserError (one line) when the address cannot be reached.
+    address None: the cluster this process already joined, else the one running on this machine (`ray start`;
+    joined, and said so on stderr), else a new local one on this machine's cores; "auto": the cluster `ray start`
+    runs on this machine; `ray://HOST:PORT` (Ray Client) or `HOST:PORT` (GCS). UserError (one line) when the
+    address cannot be reached.
     """
     import ray
 
@@ -335,17 +438,32 @@ def connect_ray(address: str | None) -> bool:
                         "or leave --ray-address out to start a local one)")
     if ray.is_initialized():
         return False
+    if address is None and os.environ.get("RAY_ADDRESS"):
+        address = os.environ["RAY_ADDRESS"]
+        if not _reachable(address):
+            raise UserError(f"RAY_ADDRESS={address}: no Ray cluster answers there (unset it to start a local one)")
     env = {k: os.environ[k] for k in FORWARDED_ENV if k in os.environ}
     from simeval.paths import cache_dir
 
     env["SIMEVAL_HOME"] = str(cache_dir())  # the same checkpoints and embedded dataset on every node (shared path)
     runtime_env = {"env_vars": env}
     if address is None:
-        ray.init(num_cpus=os.cpu_count() or 1, include_dashboard=False, log_to_driver=False, runtime_env=runtime_env,
-                 configure_logging=False)
-        return True
+        existing = {p.pid for p in children()}
+        address = running_cluster()
+        if address is None:
+            try:
+                with _ray_keeps_signal_handlers():  # "local": a new cluster, whatever a stale record names
+                    ray.init(address="local", num_cpus=os.cpu_count() or 1, include_dashboard=False,
+                             log_to_driver=False, runtime_env=runtime_env, configure_logging=False)
+            except BaseException:  # interrupted while starting (seconds, on a busy machine): what started goes
+                stop_local_cluster(existing)
+                raise
+            return True
+        print(f"simeval: --backend ray: joining the Ray cluster already running at {address} "
+              "(--ray-address chooses another)", file=sys.stderr)
     try:
-        ray.init(address=address, log_to_driver=False, runtime_env=runtime_env, configure_logging=False)
+        with _ray_keeps_signal_handlers():
+            ray.init(address=address, log_to_driver=False, runtime_env=runtime_env, configure_logging=False)
     except (ConnectionError, RuntimeError, ValueError) as exc:
         raise UserError(f"--ray-address {address}: cannot connect to a Ray cluster ({str(exc).splitlines()[0]})") from exc
     return False
@@ -360,20 +478,25 @@ class RayExecutor(Executor):
     def __init__(self, workers: int, address: str | None = None) -> None:
         import ray
 
-        self.started = connect_ray(address)
-        cpus = int(ray.cluster_resources().get("CPU", 1))
-        if workers > cpus:
-            print(f"simeval: --workers {workers}: the Ray cluster has {cpus} CPU(s); running {cpus} workers", file=sys.stderr)
-        self.workers = max(1, min(workers, cpus))
-        self.threads = worker_threads(cpus, self.workers)
-        self._actor_class = _ray_actor_class()
-        self._versions = package_versions()
-        self.actors = [self._new_actor() for _ in range(self.workers)]
-        refusals = [r for r in ray.get([a.ready.remote() for a in self.actors]) if r]
+        self.started, self.actors, self._maps = False, [], 0
+        self._existing = {p.pid for p in children()}  # the processes that are not the local cluster's
+        try:
+            self.started = connect_ray(address)
+            cpus = int(ray.cluster_resources().get("CPU", 1))
+            if workers > cpus:
+                print(f"simeval: --workers {workers}: the Ray cluster has {cpus} CPU(s); running {cpus} workers", file=sys.stderr)
+            self.workers = max(1, min(workers, cpus))
+            self.threads = worker_threads(cpus, self.workers)
+            self._actor_class = _ray_actor_class()
+            self._versions = package_versions()
+            self.actors = [self._new_actor() for _ in range(self.workers)]
+            refusals = [r for r in ray.get([a.ready.remote() for a in self.actors]) if r]
+        except BaseException:  # interrupted or refused while starting: the actors and a cluster started go
+            self.close()
+            raise
         if refusals:
             self.close()
             raise UserError(refusals[0] + "; install the same versions on every node")
-        self._maps = 0
 
     def _new_actor(self):
         return self._actor_class.options(num_cpus=self.threads).remote(self.threads, self._versions)
@@ -423,12 +546,13 @@ class RayExecutor(Executor):
     def close(self) -> None:
         import ray
 
-        for actor in getattr(self, "actors", []):
-            ray.kill(actor)
-        self.actors = []
-        if getattr(self, "started", False):
-            ray.shutdown()
-            self.started = False
+        with interrupts_deferred():  # a second Ctrl-C must not leave the local cluster running
+            for actor in self.actors:
+                ray.kill(actor)
+            self.actors = []
+            if self.started:
+                stop_local_cluster(self._existing)
+                self.started = False
 
 
 def make_executor(backend: str = DEFAULT_BACKEND, workers: int = DEFAULT_WORKERS, ray_address: str | None = None) -> Executor:
