@@ -25,11 +25,11 @@ from simeval.app.executors import LocalExecutor, ProcessExecutor, RayExecutor, T
 from simeval.app.executors import worker_threads
 
 VERSION = "v1.0-trainval"
-BACKENDS = [("local", 1), ("processes", 2), ("ray", 1), ("ray", 2)]  # processes with 1 worker is local
-# replay with a learned model on each kind of worker (one Ray actor is ray with 2 less the spreading); highway's cv
-# and idm on Ray: in worker processes they are test_closed_loop.test_workers_give_the_same_rows_as_serial's
-REPLAY_BACKENDS = [("local", 1), ("processes", 2), ("ray", 2)]
-HIGHWAY_BACKENDS = [("local", 1), ("ray", 2)]
+# each kind of worker once (processes with 1 worker is local; one Ray actor is two less the spreading)
+BACKENDS = [("local", 1), ("processes", 2), ("ray", 2)]
+# replay with a learned model on each kind of worker; highway's rows on Ray are test_resume_continues_a_processes_run_on_ray's
+# (local vs processes then ray, byte for byte), in worker processes test_closed_loop.test_workers_give_the_same_rows_as_serial's
+REPLAY_BACKENDS = BACKENDS
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -46,25 +46,19 @@ def _backend_args(backend: str, workers: int) -> list[str]:
     return ["--backend", backend, "--workers", str(workers)]
 
 
-def test_highway_and_replay_episodes_are_byte_identical_on_every_backend(ray_cluster, text_checkpoint, small_dataroot, tmp_path):
-    replay, highway = {}, {}
+def test_replay_episodes_are_byte_identical_on_every_backend(ray_cluster, text_checkpoint, small_dataroot, tmp_path):
+    replay = {}
     for backend, workers in REPLAY_BACKENDS:
         rp = tmp_path / f"rp-{backend}-{workers}"
         assert main(["replay", "--model", "text", "--checkpoint", str(text_checkpoint), "--baselines", "lane-idm",
                      "--episodes", "2", "--horizon", "3", "--dataroot", str(small_dataroot), "--version", VERSION,
                      "--out", str(rp)] + _backend_args(backend, workers)) == 0
         replay[backend, workers] = (rp / "episodes.jsonl").read_bytes()
-    for backend, workers in HIGHWAY_BACKENDS:
-        hw = tmp_path / f"hw-{backend}-{workers}"
-        assert main(["highway", "--model", "cv", "--baselines", "idm", "--episodes", "2", "--out", str(hw)]
-                    + _backend_args(backend, workers)) == 0
-        highway[backend, workers] = (hw / "episodes.jsonl").read_bytes()
-    for outputs in (replay, highway):
-        reference = outputs["local", 1]
-        rows = [json.loads(line) for line in reference.decode().splitlines()]
-        assert len(rows) == 4 and all(r["error"] is None for r in rows)  # two policies on two episodes
-        for key, got in outputs.items():
-            assert got == reference, key
+    reference = replay["local", 1]
+    rows = [json.loads(line) for line in reference.decode().splitlines()]
+    assert len(rows) == 4 and all(r["error"] is None for r in rows)  # two policies on two episodes
+    for key, got in replay.items():
+        assert got == reference, key
 
 
 def test_open_loop_submissions_and_metrics_are_byte_identical_on_every_backend(ray_cluster, text_checkpoint,
@@ -142,12 +136,14 @@ def test_a_failing_task_is_retried_once_then_recorded_and_the_rest_go_on(backend
         results = list(executor.map(crash_once_then_square, items))
     assert results[:2] == [4, 9] and results[3] == 16  # each failed once and ran again
     assert isinstance(results[2], TaskFailed) and results[2].error  # failed twice: recorded, not raised
+    if backend == "ray":
+        return  # map_or_raise is the base class's, over map: checked on the in-process and process backends
     with make_executor(backend, 2) as executor, pytest.raises(RuntimeError, match="task 3 of 4 failed twice"):
         list(executor.map_or_raise(crash_once_then_square, items))
 
 
 def test_resume_continues_a_processes_run_on_ray(ray_cluster, tmp_path):
-    base = ["highway", "--model", "cv", "--baselines", "--episodes", "3"]
+    base = ["highway", "--model", "cv", "--baselines", "--episodes", "2"]
     assert main(base + ["--backend", "local", "--out", str(tmp_path / "full")]) == 0
     cut = tmp_path / "cut"
     assert main(base + ["--backend", "processes", "--workers", "2", "--out", str(cut)]) == 0

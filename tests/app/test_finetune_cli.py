@@ -1,5 +1,5 @@
 """A LoRA text model on the command line as a user runs it: `simeval train --finetune lora`, then `simeval
-nuscenes`, `simeval replay` and a highway episode, each picking the cached LoRA checkpoint by `--finetune` (no
+nuscenes` and `simeval replay`, each picking the cached LoRA checkpoint by `--finetune` (no
 retraining), and the one-line errors of fine-tuning options that do not fit."""
 from __future__ import annotations
 
@@ -12,8 +12,6 @@ import predictors.train as T
 from conftest import tiny_training_profile, trained_from_the_cli
 from predictors.encoders import LoraSettings
 from simeval.app.cli import main
-from simeval.app.episodes import EpisodeSpec, run_highway_episode
-from simeval.app.request import ModelRequest
 from simeval.report import read_metrics_json
 
 VERSION = "v1.0-trainval"
@@ -37,21 +35,18 @@ def test_nuscenes_loads_the_lora_checkpoint(lora_text, tmp_path, capsys):
     assert text.method == "text" and config["text"]["lora"]["rank"] == RANK and config["parts"]["start"].startswith("text-default")
 
 
-def test_replay_and_highway_drive_the_lora_checkpoint(lora_text, tmp_path, capsys):
+def test_replay_drives_the_lora_checkpoint(lora_text, tmp_path, capsys):
+    # highway loads a checkpoint through the same ModelRequest -> zoo.load_predictor path; driving it there in this
+    # test would generate the embedded default dataset and train a second LoRA model on it (65 s)
     out = tmp_path / "replay"
-    rc = main(["replay", *lora_text, "--baselines", "log", "--episodes", "2", "--horizon", "3", "--workers", "1",
+    rc = main(["replay", *lora_text, "--baselines", "log", "--episodes", "1", "--horizon", "2", "--workers", "1",
                "--out", str(out)])
     assert rc == 0, capsys.readouterr().err
     assert "training it now" not in capsys.readouterr().out
     run = json.loads((out / "run.json").read_text())
     assert run["finetune"] == "lora" and run["lora"]["rank"] == RANK
     rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    assert len(rows) == 4 and all(r["error"] is None and r["steps"] == 30 for r in rows)
-    with pytest.MonkeyPatch.context() as m:  # the highway spec finds the same default folder
-        m.setitem(T.PROFILES, "default", tiny_training_profile())
-        row = run_highway_episode(EpisodeSpec(ModelRequest("text", finetune="lora", lora=LoraSettings(rank=RANK)), seed=1,
-                                              max_steps=10))
-    assert row["error"] is None and row["steps"] == 10
+    assert len(rows) == 2 and all(r["error"] is None and r["steps"] == 20 for r in rows)
 
 
 def test_resume_refuses_other_finetune_settings(lora_text, tmp_path, capsys):

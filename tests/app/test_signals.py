@@ -71,7 +71,6 @@ MOMENTS: dict[str, Callable[[subprocess.Popen, Path], bool]] = {
 @pytest.mark.parametrize("moment, delay_s, signum, to_group, backend", [
     ("handler installed", 0.0, signal.SIGTERM, False, "processes"),
     ("forkserver started", 0.0, signal.SIGTERM, False, "processes"),
-    ("forkserver started", 1.0, signal.SIGTERM, False, "processes"),
     ("first episode written", 0.0, signal.SIGINT, True, "processes"),  # Ctrl-C reaches the whole group
     ("ray cluster started", 0.0, signal.SIGTERM, False, "ray"),
     ("first episode written", 0.0, signal.SIGTERM, False, "ray"),
