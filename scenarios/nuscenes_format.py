@@ -18,3 +18,8 @@ DATA_COLLECTION_CAR_LENGTH_M = 4.084  # [m] Renault Zoe (2013-2019) length
 DATA_COLLECTION_CAR_WIDTH_M = 1.730  # [m] Renault Zoe width without mirrors
 DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M = 1.385  # [m] half the length minus the 0.657 m rear overhang
 EGO_CHANNEL = "LIDAR_TOP"  # the keyframe channel whose sample_data carries the ego pose
+# nuScenes' six cameras (clockwise from the front, as its sensor table lists them): every keyframe's
+# `sample['data']` holds one sample_data per camera besides LIDAR_TOP, and third-party loaders read them
+# (trajdata takes the ego pose from CAM_FRONT's sample_data).
+CAMERA_CHANNELS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT")
+KEYFRAME_CHANNELS = (EGO_CHANNEL, *CAMERA_CHANNELS)  # the sample_data channels of every generated keyframe

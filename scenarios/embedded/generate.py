@@ -20,9 +20,12 @@ lack -- exactly like the real mini download, whose split file is the trainval on
 
 The data-collection car. Each scene is cut around a simulated "ego" car that is not annotated, as the car that
 recorded a real scene is not. It is written as nuScenes writes its own car: per keyframe one `sample_data` record
-(channel LIDAR_TOP, `is_key_frame` true, of the log's one `calibrated_sensor` of the one `sensor`; no point cloud
-file is written) whose `ego_pose` (same token, as in nuScenes) holds the timestamp, the rotation [w, x, y, z] of
-the car's yaw and the translation [x, y, 0] of the midpoint of its rear axle (nuScenes' ego frame origin):
+for each of its seven sensors (LIDAR_TOP and the six cameras of CAMERA_CHANNELS, `is_key_frame` true, each of the
+log's `calibrated_sensor` of its `sensor`, the cameras with nuScenes-like mounts and intrinsics; prev / next chain
+each channel's keyframes; no point cloud or image file is written, the `filename`s are named as nuScenes names
+them), each with its `ego_pose` (same token, as in nuScenes). All fire at the keyframe's time, so the seven poses
+are one: the timestamp, the rotation [w, x, y, z] of the car's yaw and the translation [x, y, 0] of the midpoint
+of its rear axle (nuScenes' ego frame origin):
 `DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M` behind the simulated car's centre (scenarios.nuscenes_format). So
 `nusc.get('ego_pose', nusc.get('sample_data', sample['data']['LIDAR_TOP'])['ego_pose_token'])` is the
 data-collection car's pose at every keyframe, on generated and real data alike. The simulated car is larger than
@@ -45,10 +48,11 @@ from shapely.ops import unary_union
 from scenarios.embedded.layout import MAP_EXTENT_M, MAP_NAME, build_world
 from scenarios.embedded.network import World
 from scenarios.embedded.traffic import DT_S, RECORD_EVERY, AgentState, Traffic
-from scenarios.nuscenes_format import DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M, EGO_CHANNEL, LOCATIONS, TABLES
+from scenarios.nuscenes_format import (CAMERA_CHANNELS, DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M, EGO_CHANNEL,
+                                       KEYFRAME_CHANNELS, LOCATIONS, TABLES)
 from simeval.scene import FUTURE_STEPS
 
-GENERATOR_VERSION = "4"  # bump when the output changes for a given seed (keys the embedded cache)
+GENERATOR_VERSION = "5"  # bump when the output changes for a given seed (keys the embedded cache)
 VERSION = "v1.0-trainval"  # the embedded default's version
 MINI_VERSION = "v1.0-mini"
 GENERATED_VERSIONS = (VERSION, MINI_VERSION)
@@ -61,6 +65,18 @@ WARMUP_S = 20.0  # [s] simulated after pre-populating the roads, so queues and g
 SEMANTIC_PRIOR = "maps/36092f0b03a857c6a3403e25b4b7aab3.png"  # boston-seaport's prior file name in nuScenes
 LIDAR_TRANSLATION_M = [0.943, 0.0, 1.841]  # [m] about where nuScenes' LIDAR_TOP sits on the Zoe (ego frame)
 LIDAR_ROTATION = [0.70710678, 0.0, 0.0, -0.70710678]  # [w, x, y, z] yawed -90 degrees, as nuScenes mounts it
+IMAGE_SIZE_PX = (1600, 900)  # (width, height) of nuScenes' camera images (none is written: no pixels are simulated)
+# channel -> (translation [m] in the ego frame, optical axis yaw [deg] left of ahead, focal length [px], principal
+# point (u, v) [px]): about where nuScenes mounts its six cameras on the Zoe, and their intrinsics
+CAMERAS = {
+    "CAM_FRONT": ((1.701, 0.016, 1.511), 0.0, 1266.417, (816.267, 491.507)),
+    "CAM_FRONT_RIGHT": ((1.551, -0.493, 1.496), -55.0, 1260.847, (807.968, 495.334)),
+    "CAM_BACK_RIGHT": ((1.015, -0.481, 1.562), -110.0, 1259.514, (807.253, 501.196)),
+    "CAM_BACK": ((0.028, 0.003, 1.579), 180.0, 809.221, (829.220, 481.778)),
+    "CAM_BACK_LEFT": ((1.036, 0.485, 1.591), 110.0, 1256.741, (792.113, 492.776)),
+    "CAM_FRONT_LEFT": ((1.524, 0.495, 1.509), 55.0, 1272.598, (826.615, 479.752)),
+}
+CAMERA_AXES = (0.5, -0.5, 0.5, -0.5)  # [w, x, y, z] camera frame (z ahead, x right, y down) -> ego frame, looking ahead
 MAX_WORKERS = 4
 
 
@@ -214,12 +230,34 @@ def _yaw_quaternion(yaw: float) -> list[float]:
     return [_r(math.cos(yaw / 2), 8), 0.0, 0.0, _r(math.sin(yaw / 2), 8)]
 
 
-def _sensor_token() -> str:
-    return _token("sensor", EGO_CHANNEL)
+def _sensor_token(channel: str) -> str:
+    return _token("sensor", channel)
 
 
-def _calibrated_sensor_token(seed: int, log_token: str) -> str:
-    return _token(seed, "calibrated_sensor", log_token)  # one calibration per log, as one car drove each
+def _calibrated_sensor_token(seed: int, log_token: str, channel: str) -> str:
+    # one calibration per log and sensor, as one car drove each log
+    return _token(seed, "calibrated_sensor", log_token) if channel == EGO_CHANNEL else \
+        _token(seed, "calibrated_sensor", log_token, channel)
+
+
+def _camera_rotation(yaw_deg: float) -> list[float]:
+    """[w, x, y, z] of a camera whose optical axis points yaw_deg left of ahead (the yaw, then CAMERA_AXES)."""
+    h = math.radians(yaw_deg) / 2
+    w1, z1 = math.cos(h), math.sin(h)
+    w2, x2, y2, z2 = CAMERA_AXES
+    return [_r(v, 8) for v in (w1 * w2 - z1 * z2, w1 * x2 - z1 * y2, w1 * y2 + z1 * x2, w1 * z2 + z1 * w2)]
+
+
+def _calibrated_sensors(seed: int, log_token: str) -> list[dict]:
+    """The calibrated_sensor records of one log: LIDAR_TOP, then the six cameras with their intrinsics."""
+    records = [{"token": _calibrated_sensor_token(seed, log_token, EGO_CHANNEL), "sensor_token": _sensor_token(EGO_CHANNEL),
+                "translation": LIDAR_TRANSLATION_M, "rotation": LIDAR_ROTATION, "camera_intrinsic": []}]
+    for channel in CAMERA_CHANNELS:
+        translation, yaw_deg, focal, (u, v) = CAMERAS[channel]
+        records.append({"token": _calibrated_sensor_token(seed, log_token, channel), "sensor_token": _sensor_token(channel),
+                        "translation": list(translation), "rotation": _camera_rotation(yaw_deg),
+                        "camera_intrinsic": [[focal, 0.0, u], [0.0, focal, v], [0.0, 0.0, 1.0]]})
+    return records
 
 
 class _Tables:
@@ -277,13 +315,14 @@ def _attribute_token(a: AgentState) -> str:
     return _token("attribute", name)
 
 
-def _write_scene(tables: _Tables, seed: int, log_token: str, name: str, frames: list[dict[int, AgentState]],
+def _write_scene(tables: _Tables, seed: int, log: dict, name: str, frames: list[dict[int, AgentState]],
                  start: int, ego: int, base_us: int) -> None:
     """One scene: SCENE_SAMPLES keyframes from frames[start:], agents within ANNOTATION_RADIUS_M of the ego,
-    the ego itself as the data-collection car (sample_data + ego_pose, see the module docstring)."""
+    the ego itself as the data-collection car (sample_data + ego_pose per channel, see the module docstring)."""
+    log_token = log["token"]
     scene_token = _token(seed, "scene", name)
     samples = [_token(seed, "sample", name, k) for k in range(SCENE_SAMPLES)]
-    keyframe_data = [_token(seed, "sample_data", name, EGO_CHANNEL, k) for k in range(SCENE_SAMPLES)]
+    data = {ch: [_token(seed, "sample_data", name, ch, k) for k in range(SCENE_SAMPLES)] for ch in KEYFRAME_CHANNELS}
     for k, tok in enumerate(samples):
         timestamp = base_us + (start + k) * 500_000
         tables.t["sample"].append({"token": tok, "timestamp": timestamp,
@@ -291,16 +330,20 @@ def _write_scene(tables: _Tables, seed: int, log_token: str, name: str, frames: 
                                    "scene_token": scene_token})
         car = frames[start + k][ego]
         back = DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M  # from the simulated centre to the rear axle
-        tables.t["ego_pose"].append({"token": keyframe_data[k], "timestamp": timestamp,
-                                     "rotation": _yaw_quaternion(car.yaw_rad),
-                                     "translation": [_r(car.x_m - back * math.cos(car.yaw_rad)),
-                                                     _r(car.y_m - back * math.sin(car.yaw_rad)), 0.0]})
-        tables.t["sample_data"].append({
-            "token": keyframe_data[k], "sample_token": tok, "ego_pose_token": keyframe_data[k],
-            "calibrated_sensor_token": _calibrated_sensor_token(seed, log_token), "timestamp": timestamp,
-            "fileformat": "pcd", "is_key_frame": True, "height": 0, "width": 0,
-            "filename": f"samples/{EGO_CHANNEL}/{name}__{EGO_CHANNEL}__{timestamp}.pcd.bin",
-            "prev": keyframe_data[k - 1] if k else "", "next": keyframe_data[k + 1] if k + 1 < SCENE_SAMPLES else ""})
+        rotation = _yaw_quaternion(car.yaw_rad)
+        translation = [_r(car.x_m - back * math.cos(car.yaw_rad)), _r(car.y_m - back * math.sin(car.yaw_rad)), 0.0]
+        # every sensor of a keyframe fires at the sample's time here, so all its ego poses are the same pose
+        for ch, tokens in data.items():
+            tables.t["ego_pose"].append({"token": tokens[k], "timestamp": timestamp, "rotation": rotation,
+                                         "translation": translation})
+            camera = ch != EGO_CHANNEL
+            width, height = IMAGE_SIZE_PX if camera else (0, 0)
+            tables.t["sample_data"].append({
+                "token": tokens[k], "sample_token": tok, "ego_pose_token": tokens[k],
+                "calibrated_sensor_token": _calibrated_sensor_token(seed, log_token, ch), "timestamp": timestamp,
+                "fileformat": "jpg" if camera else "pcd", "is_key_frame": True, "height": height, "width": width,
+                "filename": f"samples/{ch}/{log['logfile']}__{ch}__{timestamp}" + (".jpg" if camera else ".pcd.bin"),
+                "prev": tokens[k - 1] if k else "", "next": tokens[k + 1] if k + 1 < SCENE_SAMPLES else ""})
     tables.t["scene"].append({"token": scene_token, "log_token": log_token, "nbr_samples": SCENE_SAMPLES,
                               "first_sample_token": samples[0], "last_sample_token": samples[-1], "name": name,
                               "description": f"simulated traffic around vehicle {ego}"})
@@ -504,14 +547,13 @@ def _run_log(job: _LogJob) -> _Tables:
     world = build_world(_map_token)
     tables = _Tables()
     log_token = _token(job.seed, "log", job.name)
-    tables.t["log"].append({"token": log_token, "logfile": f"simeval-{job.name}-seed{job.seed}", "vehicle": "sim",
-                            "date_captured": "2018-08-01", "location": MAP_NAME})
-    tables.t["calibrated_sensor"].append({"token": _calibrated_sensor_token(job.seed, log_token), "sensor_token": _sensor_token(),
-                                          "translation": LIDAR_TRANSLATION_M, "rotation": LIDAR_ROTATION,
-                                          "camera_intrinsic": []})
+    log = {"token": log_token, "logfile": f"simeval-{job.name}-seed{job.seed}", "vehicle": "sim",
+           "date_captured": "2018-08-01", "location": MAP_NAME}
+    tables.t["log"].append(log)
+    tables.t["calibrated_sensor"].extend(_calibrated_sensors(job.seed, log_token))
     frames, slots = _simulate_log(world, job.sim_seed, len(job.scenes))
     for name, (window, ego) in zip(job.scenes, slots):
-        _write_scene(tables, job.seed, log_token, name, frames, window * SCENE_SAMPLES, ego, job.base_us)
+        _write_scene(tables, job.seed, log, name, frames, window * SCENE_SAMPLES, ego, job.base_us)
     return tables
 
 
@@ -549,7 +591,9 @@ def generate_dataset(out: Path, scenes: int | None = None, seed: int = 0, worker
     tables = _Tables()
     for name in ATTRIBUTES:
         tables.t["attribute"].append({"token": _token("attribute", name), "name": name, "description": name})
-    tables.t["sensor"].append({"token": _sensor_token(), "channel": EGO_CHANNEL, "modality": "lidar"})
+    for ch in KEYFRAME_CHANNELS:
+        tables.t["sensor"].append({"token": _sensor_token(ch), "channel": ch,
+                                   "modality": "lidar" if ch == EGO_CHANNEL else "camera"})
     for vis, level in (("1", "v0-40"), ("2", "v40-60"), ("3", "v60-80"), ("4", "v80-100")):
         tables.t["visibility"].append({"token": vis, "level": level, "description": f"visibility of the instance is {level}"})
     for part in parts:

@@ -12,6 +12,7 @@ from scenarios.embedded.arcs import dubins_arcline
 from scenarios.embedded.generate import (dataset_digest, default_workers, generate_dataset, least_scenes, mini_scenes,
                                         plan_scenes)
 from scenarios.embedded.layout import MAP_NAME
+from scenarios.nuscenes_format import KEYFRAME_CHANNELS
 
 VERSION = "v1.0-trainval"
 
@@ -101,7 +102,7 @@ def test_mini_holds_the_ten_mini_scenes_and_lists_every_scene_as_the_real_downlo
     assert sorted(s["name"] for s in nusc.scene) == sorted(mini_scenes())
     assert not (mini_dataroot / "v1.0-trainval").exists()
     samples = {s["token"] for s in nusc.sample}
-    assert len(nusc.ego_pose) == len(nusc.sample_data) == len(samples) == 10 * 40
+    assert len(nusc.ego_pose) == len(nusc.sample_data) == len(KEYFRAME_CHANNELS) * len(samples) == 7 * 10 * 40
     assert {r["token"] for r in nusc.log} == {r["log_token"] for r in nusc.scene} == set(nusc.map[0]["log_tokens"])
     listed = json.loads((mini_dataroot / "maps" / "prediction" / "prediction_scenes.json").read_text())
     assert len(listed) == least_scenes("v1.0-mini") > len(nusc.scene)
@@ -122,7 +123,7 @@ def test_the_data_collection_car_is_the_ego_pose_of_every_keyframe(nusc):
                                            DATA_COLLECTION_CAR_WIDTH_M)
     from simeval.geometry import box_corners, boxes_overlap
 
-    assert len(nusc.ego_pose) == len(nusc.sample_data) == len(nusc.sample)
+    assert len(nusc.ego_pose) == len(nusc.sample_data) == len(KEYFRAME_CHANNELS) * len(nusc.sample)
     for scene in nusc.scene:
         poses, token = [], scene["first_sample_token"]
         while token:
