@@ -536,6 +536,13 @@ class NuScenesSource:
         for tok in tqdm(tokens, desc=f"scenes {self.split}", unit="scene", disable=not progress, leave=False):
             yield self.scene(tok)
 
+    def location(self, token: str) -> str:
+        """The map (log location) of a prediction token `instance_sample`: one of LOCATIONS."""
+        try:
+            return self.helper.get_map_name_from_sample_token(token.split("_")[1])
+        except (IndexError, KeyError) as exc:
+            raise UserError(f"unknown prediction token {token!r}: expected instance_sample of this dataset") from exc
+
     def scene(self, token: str) -> Scene:
         """The Scene of one prediction token `instance_sample` (UserError for an unknown token or a malformed record)."""
         try:

@@ -33,6 +33,7 @@ the Renault Zoe (4.6 x 1.9 m against 4.084 x 1.730 m), so the Zoe's box there ov
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -45,7 +46,7 @@ import numpy as np
 from shapely.geometry import Polygon
 from shapely.ops import unary_union
 
-from scenarios.embedded.layout import MAP_EXTENT_M, MAP_NAME, build_world
+from scenarios.embedded.layout import MAP_NAME, PLACEMENTS, Placement, build_world
 from scenarios.embedded.network import World
 from scenarios.embedded.traffic import DT_S, RECORD_EVERY, AgentState, Traffic
 from scenarios.nuscenes_format import (CAMERA_CHANNELS, DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M, EGO_CHANNEL,
@@ -62,7 +63,13 @@ ANNOTATION_RADIUS_M = 70.0  # [m] agents this close to the ego vehicle are annot
 EGOS_PER_WINDOW = 8  # scenes cut from one 20 s stretch of simulation, around egos far apart
 EGO_SPACING_M = 220.0  # [m] minimum distance between the egos of one window
 WARMUP_S = 20.0  # [s] simulated after pre-populating the roads, so queues and gaps settle
-SEMANTIC_PRIOR = "maps/36092f0b03a857c6a3403e25b4b7aab3.png"  # boston-seaport's prior file name in nuScenes
+SEMANTIC_PRIORS = {  # location -> its semantic prior's file name in nuScenes (a stub is written: nothing reads it)
+    "singapore-onenorth": "maps/53992ee3023e5494b90c316c183be829.png",
+    "singapore-hollandvillage": "maps/37819e65e09e5547b8a3ceaefba56bb2.png",
+    "singapore-queenstown": "maps/93406b464a165eaba6d9de76ca09f5da.png",
+    "boston-seaport": "maps/36092f0b03a857c6a3403e25b4b7aab3.png",
+}
+DAY_US = 86_400_000_000  # [us] the logs of one split group start a day apart, one location after another
 LIDAR_TRANSLATION_M = [0.943, 0.0, 1.841]  # [m] about where nuScenes' LIDAR_TOP sits on the Zoe (ego frame)
 LIDAR_ROTATION = [0.70710678, 0.0, 0.0, -0.70710678]  # [w, x, y, z] yawed -90 degrees, as nuScenes mounts it
 IMAGE_SIZE_PX = (1600, 900)  # (width, height) of nuScenes' camera images (none is written: no pixels are simulated)
@@ -139,13 +146,16 @@ def least_scenes(version: str = VERSION) -> int:
 
 
 def plan_scenes(n: int, version: str = VERSION) -> ScenePlan:
-    """Split n scenes ~70 / 10 / 20 % into challenge train / train_val / val, the mini scene names first."""
+    """Split n scenes ~70 / 10 / 20 % into challenge train / train_val / val, the mini scene names first; small n
+    gets at least one val scene per location (PLACEMENTS) where the train scenes can spare them."""
     least = _least_per_split(version)
     if n < sum(least.values()):
         why = "the ten mini scenes and one more per challenge split" if version == MINI_VERSION else "one per challenge split"
         raise ValueError(f"{version} needs at least {sum(least.values())} scenes ({why}), got {n}")
     challenge = _challenge_scenes()
     counts = {"val": max(least["val"], round(0.2 * n)), "train_val": max(least["train_val"], round(0.1 * n))}
+    spare = n - counts["val"] - counts["train_val"] - max(least["train"], len(PLACEMENTS))
+    counts["val"] += max(0, min(len(PLACEMENTS) - counts["val"], spare))
     counts["train"] = n - counts["val"] - counts["train_val"]  # >= least["train"] for every n allowed above
 
     def take(split: str) -> tuple[str, ...]:
@@ -316,9 +326,10 @@ def _attribute_token(a: AgentState) -> str:
 
 
 def _write_scene(tables: _Tables, seed: int, log: dict, name: str, frames: list[dict[int, AgentState]],
-                 start: int, ego: int, base_us: int) -> None:
+                 start: int, ego: int, base_us: int, placement: Placement) -> None:
     """One scene: SCENE_SAMPLES keyframes from frames[start:], agents within ANNOTATION_RADIUS_M of the ego,
-    the ego itself as the data-collection car (sample_data + ego_pose per channel, see the module docstring)."""
+    the ego itself as the data-collection car (sample_data + ego_pose per channel, see the module docstring),
+    every state placed on the log's map by `placement`."""
     log_token = log["token"]
     scene_token = _token(seed, "scene", name)
     samples = [_token(seed, "sample", name, k) for k in range(SCENE_SAMPLES)]
@@ -328,7 +339,7 @@ def _write_scene(tables: _Tables, seed: int, log: dict, name: str, frames: list[
         tables.t["sample"].append({"token": tok, "timestamp": timestamp,
                                    "prev": samples[k - 1] if k else "", "next": samples[k + 1] if k + 1 < SCENE_SAMPLES else "",
                                    "scene_token": scene_token})
-        car = frames[start + k][ego]
+        car = placement.state(frames[start + k][ego])
         back = DATA_COLLECTION_CAR_REAR_AXLE_TO_CENTER_M  # from the simulated centre to the rear axle
         rotation = _yaw_quaternion(car.yaw_rad)
         translation = [_r(car.x_m - back * math.cos(car.yaw_rad)), _r(car.y_m - back * math.sin(car.yaw_rad)), 0.0]
@@ -370,12 +381,12 @@ def _write_scene(tables: _Tables, seed: int, log: dict, name: str, frames: list[
     for (aid, rn), ks in sorted(runs.items()):
         inst = _token(seed, "instance", name, aid, rn)
         anns = [_token(seed, "ann", name, aid, rn, k) for k in ks]
-        first = frames[start + ks[0]][aid]
+        first = frames[start + ks[0]][aid]  # (its category and parked flag: placing it changes neither)
         tables.t["instance"].append({"token": inst, "category_token": tables.category(first.category),
                                      "nbr_annotations": len(ks), "first_annotation_token": anns[0],
                                      "last_annotation_token": anns[-1]})
         for i, k in enumerate(ks):
-            a = frames[start + k][aid]
+            a = placement.state(frames[start + k][aid])
             tables.t["sample_annotation"].append({
                 "token": anns[i], "sample_token": samples[k], "instance_token": inst,
                 "visibility_token": "4", "attribute_tokens": [_attribute_token(a)],
@@ -395,20 +406,31 @@ def _write_scene(tables: _Tables, seed: int, log: dict, name: str, frames: list[
 
 # --------------------------------------------------------------------------- map expansion
 
-class _MapWriter:
-    """Collects nodes / lines / polygons with de-duplicated nodes (shared between adjacent records)."""
+def _map_record_token(location: str, *parts) -> str:
+    """The token of a map record (Boston's as before the other maps were filled, so they stay unique over maps)."""
+    return _token("map", *parts) if location == MAP_NAME else _token("map", location, *parts)
 
-    def __init__(self) -> None:
+
+class _MapWriter:
+    """Collects nodes / lines / polygons with de-duplicated nodes (shared between adjacent records), placed on
+    one location's canvas."""
+
+    def __init__(self, placement: Placement) -> None:
+        self.placement = placement
         self.nodes: dict[tuple[int, int], str] = {}
         self.node_list: list[dict] = []
         self.polygons: list[dict] = []
         self.lines: list[dict] = []
 
+    def token(self, *parts) -> str:
+        return _map_record_token(self.placement.location, *parts)
+
     def node(self, x: float, y: float) -> str:
+        x, y = self.placement.point(x, y)
         key = (int(round(x * 100)), int(round(y * 100)))  # 1 cm grid: adjacent lanes share their edge nodes
         tok = self.nodes.get(key)
         if tok is None:
-            tok = _token("map", "node", *key)
+            tok = self.token("node", *key)
             self.nodes[key] = tok
             self.node_list.append({"token": tok, "x": key[0] / 100, "y": key[1] / 100})
         return tok
@@ -424,13 +446,13 @@ class _MapWriter:
         return out
 
     def polygon(self, name: str, exterior, holes=()) -> str:
-        tok = _token("map", "polygon", name)
+        tok = self.token("polygon", name)
         self.polygons.append({"token": tok, "exterior_node_tokens": self._ring(exterior),
                               "holes": [{"node_tokens": self._ring(h)} for h in holes]})
         return tok
 
     def line(self, name: str, coords) -> str:
-        tok = _token("map", "line", name)
+        tok = self.token("line", name)
         self.lines.append({"token": tok, "node_tokens": [self.node(x, y) for x, y in coords]})
         return tok
 
@@ -453,11 +475,12 @@ def _polygons_of(geom) -> list[Polygon]:
     return [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon)]
 
 
-def build_map_expansion(world: World) -> dict:
-    """The boston-seaport map expansion (v1.3) of the embedded world."""
-    mw = _MapWriter()
+def build_map_expansion(world: World, placement: Placement = PLACEMENTS[MAP_NAME]) -> dict:
+    """The map expansion (v1.3) of the world placed on one location's canvas (`world` built for that placement)."""
+    mw = _MapWriter(placement)
+    token = mw.token
     m = _empty_map()
-    m["canvas_edge"] = list(MAP_EXTENT_M)
+    m["canvas_edge"] = list(placement.extent_m)
     lane_polys = []
     for tok in sorted(world.lanes):
         lane = world.lanes[tok]
@@ -471,9 +494,10 @@ def build_map_expansion(world: World) -> dict:
                               "left_lane_divider_segments": [], "right_lane_divider_segments": []})
         else:
             m["lane_connector"].append({"token": tok, "polygon_token": ptok})
+        placed = [placement.arcline(a) for a in lane.arclines]
         m["arcline_path_3"][tok] = [
             {"start_pose": [_r(v, 6) for v in a["start_pose"]], "shape": a["shape"], "radius": _r(a["radius"], 6),
-             "segment_length": [_r(v, 6) for v in a["segment_length"]]} for a in lane.arclines]
+             "segment_length": [_r(v, 6) for v in a["segment_length"]]} for a in placed]
         m["connectivity"][tok] = {"incoming": list(lane.incoming), "outgoing": list(lane.outgoing)}
     junctions = [Polygon(p) for _, p in sorted(world.junction_areas.items())]
     parking = [Polygon(p) for p in world.parking]
@@ -483,33 +507,33 @@ def build_map_expansion(world: World) -> dict:
         poly = poly.simplify(0.01)
         holes = [h.coords for h in poly.interiors if Polygon(h).area > 1.0]
         da_polys.append(mw.polygon(f"drivable/{i}", poly.exterior.coords, holes))
-    da_token = _token("map", "drivable_area", 0)
+    da_token = token("drivable_area", 0)
     m["drivable_area"].append({"token": da_token, "polygon_tokens": da_polys})
     for name in sorted(world.road_areas):
         geom = unary_union([Polygon(np.concatenate([world.lanes[t].left_boundary, world.lanes[t].right_boundary[::-1]]))
                             for t in world.road_areas[name]])
         for i, poly in enumerate(_polygons_of(geom)):
             poly = poly.simplify(0.01)
-            m["road_segment"].append({"token": _token("map", "road_segment", name, i),
+            m["road_segment"].append({"token": token("road_segment", name, i),
                                       "polygon_token": mw.polygon(f"road/{name}/{i}", poly.exterior.coords),
                                       "is_intersection": False, "drivable_area_token": da_token})
     for name, ring in sorted(world.junction_areas.items()):
-        m["road_segment"].append({"token": _token("map", "road_segment", name), "polygon_token": mw.polygon(f"junction/{name}", ring),
+        m["road_segment"].append({"token": token("road_segment", name), "polygon_token": mw.polygon(f"junction/{name}", ring),
                                   "is_intersection": True, "drivable_area_token": da_token})
     crossing_tokens = []
     for i, c in enumerate(world.crossings):
-        tok = _token("map", "ped_crossing", i)
+        tok = token("ped_crossing", i)
         crossing_tokens.append(tok)
         m["ped_crossing"].append({"token": tok, "polygon_token": mw.polygon(f"crossing/{i}", c.polygon),
                                   "road_segment_token": ""})
     for i, p in enumerate(world.walkways):
-        m["walkway"].append({"token": _token("map", "walkway", i), "polygon_token": mw.polygon(f"walkway/{i}", p)})
+        m["walkway"].append({"token": token("walkway", i), "polygon_token": mw.polygon(f"walkway/{i}", p)})
     for i, (p, kind, crossings) in enumerate(world.stop_lines):
-        m["stop_line"].append({"token": _token("map", "stop_line", i), "polygon_token": mw.polygon(f"stop/{i}", p),
+        m["stop_line"].append({"token": token("stop_line", i), "polygon_token": mw.polygon(f"stop/{i}", p),
                                "stop_line_type": kind, "ped_crossing_tokens": [crossing_tokens[c] for c in crossings],
                                "traffic_light_tokens": [], "road_block_token": ""})
     for i, p in enumerate(world.parking):
-        m["carpark_area"].append({"token": _token("map", "carpark_area", i), "polygon_token": mw.polygon(f"park/{i}", p),
+        m["carpark_area"].append({"token": token("carpark_area", i), "polygon_token": mw.polygon(f"park/{i}", p),
                                   "orientation": 0.0, "road_block_token": ""})
     m["polygon"], m["line"], m["node"] = mw.polygons, mw.lines, mw.node_list
     return m
@@ -533,10 +557,11 @@ def _write_png_stub(path: Path) -> None:
 
 @dataclass(frozen=True)
 class _LogJob:
-    """One simulation log: the scenes cut from it, its first keyframe time and its random seed."""
+    """One simulation log: the scenes cut from it, its location, its first keyframe time and its random seed."""
 
     name: str
     scenes: tuple[str, ...]
+    location: str
     base_us: int  # [us] timestamp of the log's first keyframe
     seed: int  # dataset seed
     sim_seed: int
@@ -544,21 +569,38 @@ class _LogJob:
 
 def _run_log(job: _LogJob) -> _Tables:
     """Simulate one log and fill the tables of its scenes (runs in a worker process when workers > 1)."""
-    world = build_world(_map_token)
+    placement = PLACEMENTS[job.location]
+    world = build_world(functools.partial(_map_token, job.location), placement)
     tables = _Tables()
     log_token = _token(job.seed, "log", job.name)
     log = {"token": log_token, "logfile": f"simeval-{job.name}-seed{job.seed}", "vehicle": "sim",
-           "date_captured": "2018-08-01", "location": MAP_NAME}
+           "date_captured": "2018-08-01", "location": job.location}
     tables.t["log"].append(log)
     tables.t["calibrated_sensor"].extend(_calibrated_sensors(job.seed, log_token))
     frames, slots = _simulate_log(world, job.sim_seed, len(job.scenes))
     for name, (window, ego) in zip(job.scenes, slots):
-        _write_scene(tables, job.seed, log, name, frames, window * SCENE_SAMPLES, ego, job.base_us)
+        _write_scene(tables, job.seed, log, name, frames, window * SCENE_SAMPLES, ego, job.base_us, placement)
     return tables
 
 
-def _map_token(name: str) -> str:
-    return _token("map", "lane", name)
+def _map_token(location: str, name: str) -> str:
+    return _map_record_token(location, "lane", name)
+
+
+def _log_jobs(plan: ScenePlan, seed: int) -> list[_LogJob]:
+    """One log per split group (train + train_val, val) and location: the group's scenes dealt to the locations in
+    turn (PLACEMENTS order), so train and val both hold every location once they have four scenes."""
+    jobs = []
+    for group, (names, base_us) in enumerate(((plan.train + plan.train_val, 1_533_151_603_547_590),
+                                              (plan.val, 1_538_984_233_547_259))):
+        for i, location in enumerate(PLACEMENTS):
+            dealt = names[i::len(PLACEMENTS)]
+            if dealt:
+                # Boston's logs keep the names and seeds they had when it was the only location
+                split = ("train", "val")[group]
+                name = split if location == MAP_NAME else f"{split}-{location}"
+                jobs.append(_LogJob(name, dealt, location, base_us + i * DAY_US, seed, seed * 1000 + 2 * i + group))
+    return jobs
 
 
 def generate_dataset(out: Path, scenes: int | None = None, seed: int = 0, workers: int | None = None,
@@ -567,16 +609,16 @@ def generate_dataset(out: Path, scenes: int | None = None, seed: int = 0, worker
 
     version: `v1.0-trainval` (every scene in the tables) or `v1.0-mini` (the ten mini scenes in the tables, every
     scene in the split file; at least `least_scenes(version)` scenes). Existing files in `out` are overwritten.
-    The train (+ train_val) and val scenes come from two independent simulation logs; `workers` > 1 runs them in
-    parallel processes (default `default_workers()`; the same bytes for any worker count). `map_logs(fn, jobs)`,
-    when given, runs the logs instead (a list of fn(job) in job order: the shell's executors, Ray included).
+    The train (+ train_val) and val scenes come from independent simulation logs, one per split group and location
+    (`_log_jobs`); `workers` > 1 runs them in parallel processes (default `default_workers()`; the same bytes for
+    any worker count). `map_logs(fn, jobs)`, when given, runs the logs instead (a list of fn(job) in job order: the
+    shell's executors, Ray included).
     """
     out = Path(out)
     workers = default_workers() if workers is None else workers
     n = DEFAULT_SCENES if scenes is None else int(scenes)
     plan = plan_scenes(n, version)
-    jobs = [_LogJob("train", plan.train + plan.train_val, 1_533_151_603_547_590, seed, seed * 1000 + 0),
-            _LogJob("val", plan.val, 1_538_984_233_547_259, seed, seed * 1000 + 1)]
+    jobs = _log_jobs(plan, seed)
     if map_logs is not None:
         parts = list(map_logs(_run_log, jobs))
     elif workers > 1:
@@ -587,7 +629,6 @@ def generate_dataset(out: Path, scenes: int | None = None, seed: int = 0, worker
             parts = list(pool.map(_run_log, jobs))
     else:
         parts = [_run_log(job) for job in jobs]
-    world = build_world(_map_token)
     tables = _Tables()
     for name in ATTRIBUTES:
         tables.t["attribute"].append({"token": _token("attribute", name), "name": name, "description": name})
@@ -604,17 +645,19 @@ def generate_dataset(out: Path, scenes: int | None = None, seed: int = 0, worker
     for i, cat in enumerate(sorted({c["name"] for part in parts for c in part.t["category"]})):
         tables.t["category"].append({"token": _token("category", cat), "name": cat, "description": f"simulated {cat}",
                                      "index": i})
-    tables.t["map"].append({"token": _token("map", "semantic_prior", MAP_NAME),
-                            "log_tokens": [log["token"] for log in tables.t["log"]],
-                            "category": "semantic_prior", "filename": SEMANTIC_PRIOR})
+    for loc in LOCATIONS:  # one map record per location, as in nuScenes, each listing its logs
+        tables.t["map"].append({"token": _map_record_token(loc, "semantic_prior", loc),
+                                "log_tokens": [log["token"] for log in tables.t["log"] if log["location"] == loc],
+                                "category": "semantic_prior", "filename": SEMANTIC_PRIORS[loc]})
     if version == MINI_VERSION:
         tables.keep_scenes(set(mini_scenes()))
     version_dir = out / version
     for name in TABLES:
         _dump(version_dir / f"{name}.json", tables.t[name])
-    _write_png_stub(out / SEMANTIC_PRIOR)
     for loc in LOCATIONS:
-        _dump(out / "maps" / "expansion" / f"{loc}.json", build_map_expansion(world) if loc == MAP_NAME else _empty_map())
+        _write_png_stub(out / SEMANTIC_PRIORS[loc])
+        world = build_world(functools.partial(_map_token, loc), PLACEMENTS[loc])
+        _dump(out / "maps" / "expansion" / f"{loc}.json", build_map_expansion(world, PLACEMENTS[loc]))
     _dump(out / "maps" / "prediction" / "prediction_scenes.json", dict(sorted(tables.prediction.items())))
     return out
 

@@ -1,21 +1,91 @@
-"""The embedded map: the concrete road network on nuScenes' `boston-seaport` canvas.
+"""The embedded map: the concrete road network, and where each of nuScenes' four maps holds it.
 
 `build_world` lays out a highway with an on-ramp, a winding rural road and an urban grid (junctions, a
-roundabout, crosswalks, walkways, parking) with the builders of scenarios.embedded.network. Coordinates are
-world metres on the `boston-seaport` canvas (right-hand traffic, inside the devkit's hard-coded map extent).
+roundabout, crosswalks, walkways, parking) with the builders of scenarios.embedded.network. It is built, and its
+traffic simulated, with right-hand traffic in its own metres, as it lies on the `boston-seaport` canvas.
+
+A `Placement` puts it on one location's canvas: an isometry p' = M p + offset. Boston keeps it as built. Singapore
+drives on the LEFT, so its three maps hold the world reflected (det M = -1): a reflection turns right-hand traffic
+into left-hand traffic as a whole and consistently -- forward lanes end up left of the road's centre line, left
+turns become right turns across the oncoming traffic, the roundabout runs clockwise, every vehicle keeps the left
+lane as it kept the right, and yaw and arclines (L <-> R) follow. singapore-onenorth, whose canvas is too small for
+the urban grid, holds the highway and the rural road only.
 """
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from scenarios.embedded.arcs import offset_arcline, offset_points
+from scenarios.embedded.arcs import Pose3, offset_arcline, offset_points, wrap_angle
 from scenarios.embedded.network import (LANE_WIDTH_M, Arm, LaneGeom, Road, Spawn, World, add_crossing, add_parking,
                                         add_walkways, build_junction, build_road, build_roundabout)
 
-MAP_NAME = "boston-seaport"
+MAP_NAME = "boston-seaport"  # the canvas the world is built on (right-hand traffic, unchanged by its Placement)
 MAP_EXTENT_M = (2979.5, 2118.1)  # [m] the devkit's hard-coded size of boston-seaport (get_map_mask)
+PARTS = ("highway", "rural", "urban")  # the world's independent parts (road networks sharing no lane)
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where one location's map holds the world: p' = matrix @ p + offset_m (an isometry), and which parts.
+
+    extent_m: [m] the devkit's hard-coded canvas size of the location (get_map_mask).
+    A reflection (det matrix = -1) makes the right-hand world left-hand: see the module docstring.
+    """
+
+    location: str
+    extent_m: tuple[float, float]
+    matrix: tuple[tuple[int, int], tuple[int, int]]  # orthogonal, entries 0 / +-1
+    offset_m: tuple[float, float]  # [m] multiples of 1 cm, so the map's 1 cm node grid maps onto itself
+    parts: tuple[str, ...] = PARTS
+
+    @property
+    def left_hand(self) -> bool:
+        """Whether traffic drives on the left here (the placement is a reflection)."""
+        (a, b), (c, d) = self.matrix
+        return a * d - b * c < 0
+
+    def point(self, x: float, y: float) -> tuple[float, float]:
+        (a, b), (c, d) = self.matrix
+        return (a * x + b * y + self.offset_m[0], c * x + d * y + self.offset_m[1])
+
+    def points(self, xy: np.ndarray) -> np.ndarray:
+        """(N, 2) world points [m] placed on the canvas."""
+        return np.asarray(xy, dtype=np.float64)[:, :2] @ np.array(self.matrix, dtype=np.float64).T + self.offset_m
+
+    def yaw(self, yaw_rad: float) -> float:
+        (a, b), (c, d) = self.matrix
+        cos, sin = math.cos(yaw_rad), math.sin(yaw_rad)
+        return math.atan2(c * cos + d * sin, a * cos + b * sin)
+
+    def pose(self, pose: Pose3) -> Pose3:
+        return (*self.point(pose[0], pose[1]), self.yaw(pose[2]))
+
+    def arcline(self, record: dict) -> dict:
+        """An arcline_path_3 record placed: its start pose moved, its turns mirrored (L <-> R) by a reflection."""
+        shape = record["shape"]
+        if self.left_hand:
+            shape = shape.translate(str.maketrans("LR", "RL"))
+        return {**record, "start_pose": list(self.pose(tuple(record["start_pose"]))), "shape": shape}
+
+    def state(self, agent):
+        """A simulated AgentState (scenarios.embedded.traffic) placed on the canvas."""
+        x, y, yaw = self.pose((agent.x_m, agent.y_m, agent.yaw_rad))
+        return replace(agent, x_m=x, y_m=y, yaw_rad=wrap_angle(yaw))
+
+
+# location -> its placement, in the order scenes are dealt to locations (Boston first: the smallest datasets
+# stay on the unreflected map)
+PLACEMENTS = {
+    "boston-seaport": Placement("boston-seaport", MAP_EXTENT_M, ((1, 0), (0, 1)), (0.0, 0.0)),
+    "singapore-onenorth": Placement("singapore-onenorth", (1585.6, 2025.0), ((0, 1), (1, 0)), (300.0, 0.0),
+                                    parts=("highway", "rural")),
+    "singapore-queenstown": Placement("singapore-queenstown", (3228.6, 3687.1), ((0, 1), (1, 0)), (100.0, 300.0)),
+    "singapore-hollandvillage": Placement("singapore-hollandvillage", (2808.3, 2922.9), ((-1, 0), (0, 1)),
+                                          (2760.0, 400.0)),
+}
 
 
 def _ends_at(road: Road) -> tuple[list[str], list[str]]:
@@ -28,14 +98,31 @@ def _starts_at(road: Road) -> tuple[list[str], list[str]]:
     return [b[-1] for b in road.backward], [f[0] for f in road.forward]
 
 
-def build_world(token) -> World:
-    """The embedded world: a 3+3-lane highway with an on-ramp, a winding rural road, and an urban grid with a
-    two-way-stop four-way junction, a priority T-junction, a roundabout, crosswalks, walkways and parking.
+def build_world(token, placement: Placement = PLACEMENTS[MAP_NAME]) -> World:
+    """The embedded world of a placement's parts: a 3+3-lane highway with an on-ramp, a winding rural road, and an
+    urban grid with a two-way-stop four-way junction, a priority T-junction, a roundabout, crosswalks, walkways and
+    parking. Built in the world's own right-hand frame; raises unless the placement puts it inside its canvas.
 
     token(name) -> str makes the 32-hex record token for a name (deterministic).
     """
     world = World()
-    deg = math.radians
+    builders = {"highway": _build_highway, "rural": _build_rural, "urban": _build_urban}
+    for part in placement.parts:
+        builders[part](world, token)
+    _check_extent(world, placement)
+    return world
+
+
+car, truck, bus, bike = "car", "truck", "bus", "bicycle"  # the vehicle kinds of scenarios.embedded.traffic
+deg = math.radians
+
+
+def _spawn(world: World, lanes: list[list[str]], piece: int, rate: float, mix) -> None:
+    for lane_pieces in lanes:
+        world.spawns.append(Spawn(lane_pieces[piece], rate, mix))
+
+
+def _build_highway(world: World, token) -> None:
     # highway: several curve radii, 33 m/s limit, trucks; the on-ramp's acceleration lane ends (must merge)
     hw = build_road(world, Road("highway", (60.0, 150.0, 0.0),
                                 [("S", 500.0), ("A", 700.0, deg(30)), ("S", 250.0), ("A", 350.0, deg(-60)),
@@ -57,14 +144,23 @@ def build_world(token) -> World:
     a0 = world.lanes[acc[0]].poses[0]
     ramp = build_road(world, Road("ramp", (a0[0] - 230.0, a0[1] - 38.25, 0.0), [("S", 90.0)], 1, 0, 20.0), token)
     world.add_connector(token("ramp/merge"), ramp.forward[0][-1], acc[0], 110.0, "ramp", 20.0)
+    _spawn(world, hw.forward, 0, 0.35, ((car, 0.8), (truck, 0.2)))
+    _spawn(world, hw.backward, 0, 0.35, ((car, 0.8), (truck, 0.2)))
+    _spawn(world, ramp.forward, 0, 0.15, ((car, 0.9), (truck, 0.1)))
 
+
+def _build_rural(world: World, token) -> None:
     # a winding two-lane rural road: tight curves (25 .. 80 m) like highway-env's racetrack
     rural = build_road(world, Road("rural", (80.0, 700.0, 0.0),
                                    [("S", 150.0), ("A", 60.0, deg(90)), ("S", 60.0), ("A", 30.0, deg(-180)),
                                     ("S", 60.0), ("A", 45.0, deg(90)), ("S", 120.0), ("A", 80.0, deg(-60)), ("S", 80.0),
                                     ("A", 25.0, deg(120)), ("S", 100.0), ("A", 120.0, deg(-60)), ("S", 300.0)],
                                    1, 1, 22.0), token)
+    _spawn(world, rural.forward, 0, 0.15, ((car, 0.9), (truck, 0.1)))
+    _spawn(world, rural.backward, 0, 0.15, ((car, 0.9), (truck, 0.1)))
 
+
+def _build_urban(world: World, token) -> None:
     # urban grid, 13.9 m/s (50 km/h)
     y0 = 1500.0
     main_a = build_road(world, Road("mainA", (300.0, y0, 0.0), [("S", 580.0)], 2, 2, 13.9), token)
@@ -121,13 +217,7 @@ def build_world(token) -> World:
     for road in (main_c, main_d, north_x, south_x, north_t, ring_e, ring_n, ring_s):
         add_walkways(world, road)
 
-    car, truck, bus, bike = "car", "truck", "bus", "bicycle"
     spawn_plan = [
-        (hw.forward, 0, 0.35, ((car, 0.8), (truck, 0.2))),
-        (hw.backward, 0, 0.35, ((car, 0.8), (truck, 0.2))),
-        (ramp.forward, 0, 0.15, ((car, 0.9), (truck, 0.1))),
-        (rural.forward, 0, 0.15, ((car, 0.9), (truck, 0.1))),
-        (rural.backward, 0, 0.15, ((car, 0.9), (truck, 0.1))),
         (main_a.forward, 0, 0.12, ((car, 0.8), (bus, 0.07), (bike, 0.13))),
         (ring_e.backward, 0, 0.12, ((car, 0.85), (bike, 0.15))),
         (north_x.backward, 0, 0.06, ((car, 0.85), (bike, 0.15))),
@@ -137,18 +227,17 @@ def build_world(token) -> World:
         (ring_s.backward, 0, 0.08, ((car, 1.0),)),
     ]
     for lanes, piece, rate, mix in spawn_plan:
-        for lane_pieces in lanes:
-            world.spawns.append(Spawn(lane_pieces[piece], rate, mix))
+        _spawn(world, lanes, piece, rate, mix)
     # westbound main street traffic enters at its far east end (mainC backward starts at the lane drop)
     world.spawns.append(Spawn(main_c.backward[1][0], 0.2, ((car, 0.85), (bus, 0.05), (bike, 0.10))))
-    _check_extent(world)
-    return world
 
 
-def _check_extent(world: World) -> None:
-    """Raise unless every lane and walkway lies at least 5 m inside the map canvas."""
-    pts = np.concatenate([lane.poses[:, :2] for lane in world.lanes.values()] + world.walkways)
+def _check_extent(world: World, placement: Placement) -> None:
+    """Raise unless every lane, walkway and parking strip lies at least 5 m inside the placement's canvas."""
+    pts = placement.points(np.concatenate([lane.poses[:, :2] for lane in world.lanes.values()] + world.walkways
+                                          + world.parking))
     lo, hi = pts.min(0), pts.max(0)
-    if lo.min() < 5 or hi[0] > MAP_EXTENT_M[0] - 5 or hi[1] > MAP_EXTENT_M[1] - 5:
-        raise ValueError(f"the embedded world leaves the {MAP_NAME} canvas: x {lo[0]:.0f}..{hi[0]:.0f}, "
-                         f"y {lo[1]:.0f}..{hi[1]:.0f} (canvas {MAP_EXTENT_M})")
+    extent = placement.extent_m
+    if lo.min() < 5 or hi[0] > extent[0] - 5 or hi[1] > extent[1] - 5:
+        raise ValueError(f"the embedded world leaves the {placement.location} canvas: x {lo[0]:.0f}..{hi[0]:.0f}, "
+                         f"y {lo[1]:.0f}..{hi[1]:.0f} (canvas {extent})")

@@ -38,7 +38,7 @@ def test_layout_and_tables(small_dataroot, nusc):
         assert (small_dataroot / "maps" / "expansion" / f"{loc}.json").is_file()
     assert (small_dataroot / nusc.map[0]["filename"]).is_file()
     assert all(len(t) == 32 and "_" not in t for t in (r["token"] for r in nusc.sample_annotation[:200]))
-    assert {log["location"] for log in nusc.log} == {MAP_NAME}
+    assert {log["location"] for log in nusc.log} == set(locations)  # scenes in all four maps
     # 2 Hz keyframes, 20 s scenes
     for scene in nusc.scene:
         assert scene["nbr_samples"] == 40
@@ -103,7 +103,8 @@ def test_mini_holds_the_ten_mini_scenes_and_lists_every_scene_as_the_real_downlo
     assert not (mini_dataroot / "v1.0-trainval").exists()
     samples = {s["token"] for s in nusc.sample}
     assert len(nusc.ego_pose) == len(nusc.sample_data) == len(KEYFRAME_CHANNELS) * len(samples) == 7 * 10 * 40
-    assert {r["token"] for r in nusc.log} == {r["log_token"] for r in nusc.scene} == set(nusc.map[0]["log_tokens"])
+    assert {r["token"] for r in nusc.log} == {r["log_token"] for r in nusc.scene} == {
+        t for m in nusc.map for t in m["log_tokens"]}
     listed = json.loads((mini_dataroot / "maps" / "prediction" / "prediction_scenes.json").read_text())
     assert len(listed) == least_scenes("v1.0-mini") > len(nusc.scene)
     for split in ("mini_train", "mini_val"):

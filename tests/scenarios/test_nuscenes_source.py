@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from scenarios.nuscenes import LANE_QUERY_RADIUS_M, NuScenesSource, keyframe_speeds_mps
+from scenarios.nuscenes_format import LOCATIONS
 from simeval.errors import UserError
 
 VERSION = "v1.0-trainval"
@@ -28,7 +29,8 @@ def test_tokens_and_scenes(val_source, train_source, tokens):
     assert len(val_source) == len(val_source.tokens) >= 50
     scenes = list(val_source.scenes(limit=3, progress=False))
     assert [s.token for s in scenes] == val_source.tokens[:3]
-    assert set(val_source.maps) == {"boston-seaport"}
+    assert set(val_source.maps) == set(LOCATIONS)  # val holds scenes of all four maps
+    assert {val_source.location(t) for t in val_source.tokens} == set(LOCATIONS)
     assert len(val_source.fingerprint) == 16
     assert val_source.fingerprint == NuScenesSource(val_source.dataroot, split="val").fingerprint  # a new instance
     assert val_source.fingerprint != train_source.fingerprint
@@ -55,7 +57,7 @@ def test_future_past_and_state_match_the_devkit(val_source, tokens):
         assert (scene.pose.x_m, scene.pose.y_m) == tuple(ann["translation"][:2])
         assert (scene.target.width_m, scene.target.length_m) == tuple(ann["size"][:2])
         if scene.current_lane is not None:
-            world = np.array(val_source.map_index("boston-seaport").poses(scene.current_lane.token))[:, :2]
+            world = np.array(val_source.map_index(val_source.location(tok)).poses(scene.current_lane.token))[:, :2]
             np.testing.assert_allclose(scene.current_lane.points, convert_global_coords_to_local(world, *_q(ann)), atol=1e-9)
 
 
@@ -116,8 +118,8 @@ def test_nearby_lanes_are_the_devkit_raster_lanes(val_source, tokens):
     from nuscenes.prediction.helper import convert_global_coords_to_local
     from nuscenes.prediction.input_representation.static_layers import get_lanes_in_radius
 
-    nmap = val_source.maps["boston-seaport"]
     for tok in tokens[:15]:
+        nmap = val_source.maps[val_source.location(tok)]
         scene = val_source.scene(tok)
         ann = val_source.helper.get_sample_annotation(*tok.split("_"))
         x, y = ann["translation"][:2]
@@ -129,10 +131,10 @@ def test_nearby_lanes_are_the_devkit_raster_lanes(val_source, tokens):
 
 
 def test_current_and_outgoing_lanes(val_source, tokens):
-    nmap = val_source.maps["boston-seaport"]
-    connectors = {r["token"] for r in nmap.lane_connector}
     with_lane = 0
     for tok in tokens:
+        nmap = val_source.maps[val_source.location(tok)]
+        connectors = {r["token"] for r in nmap.lane_connector}
         scene = val_source.scene(tok)
         if scene.current_lane is None:
             continue
@@ -162,9 +164,9 @@ def test_a_joined_outgoing_lane_keeps_its_map_lanes_apart(train_source):
     from simeval.geometry import bezier_fit_error, fit_cubic_bezier
     from simeval.representations import prompt_lanes
 
-    index = train_source.map_index("boston-seaport")
     joined = 0
     for tok in train_source.tokens[::50][:40]:
+        index = train_source.map_index(train_source.location(tok))
         scene = train_source.scene(tok)
         ann = train_source.helper.get_sample_annotation(*tok.split("_"))
         for lane in scene.outgoing_lanes:
@@ -205,8 +207,8 @@ def test_map_polygons_are_the_devkit_patch_polygons(val_source, tokens):
 
     from simeval.geometry import agent_to_world
 
-    explorer = val_source.maps["boston-seaport"].explorer
     for tok in tokens[:10]:
+        explorer = val_source.maps[val_source.location(tok)].explorer
         scene = val_source.scene(tok)
         angle = angle_of_rotation(correct_yaw(scene.pose.yaw_rad)) * 180 / np.pi
         patch = (scene.pose.x_m, scene.pose.y_m, 80.0, 80.0)
@@ -223,7 +225,7 @@ def test_map_polygons_are_the_devkit_patch_polygons(val_source, tokens):
             assert ours.symmetric_difference(theirs).area < 1e-6, layer
 
 
-def test_map_index_is_built_once_and_each_lane_is_discretized_once(small_dataroot, tokens, monkeypatch):
+def test_map_index_is_built_once_and_each_lane_is_discretized_once(small_dataroot, val_source, tokens, monkeypatch):
     """What makes scene building cheap (timed in benchmarks/, not here): one MapIndex per map, built on first use,
     and each lane discretized by the devkit once per source, however many scenes it appears in."""
     import nuscenes.map_expansion.arcline_path_utils as arcline
@@ -235,8 +237,9 @@ def test_map_index_is_built_once_and_each_lane_is_discretized_once(small_dataroo
     monkeypatch.setattr(arcline, "discretize_lane", lambda *a, **k: discretized.append(a) or real_discretize(*a, **k))
     # a new source, not the session's val_source: the caches under test must start empty
     source = NuScenesSource(small_dataroot, version=VERSION, split="val")
+    location = val_source.location(tokens[0])
     first = source.scene(tokens[0])
-    index = source.map_index("boston-seaport")
+    index = source.map_index(location)
     assert len(builds) == 1 and first.nearby_lanes and len(discretized) == len(index.discretized) > 0
     calls = len(discretized)
     again = source.scene(tokens[0])  # every lane of this scene is cached now: the devkit is not asked again
@@ -248,8 +251,11 @@ def test_map_index_is_built_once_and_each_lane_is_discretized_once(small_dataroo
     for tok in tokens[1:]:
         needed |= {lane.token for lane in source.scene(tok).nearby_lanes}
     assert len(discretized) > calls  # the other scenes needed lanes the first did not ...
-    assert len(discretized) == len(index.discretized) and needed <= set(index.discretized)  # ... each discretized once
-    assert len(builds) == 1 and source.map_index("boston-seaport") is index
+    locations = {val_source.location(tok) for tok in tokens}
+    indexes = [source.map_index(loc) for loc in locations]  # one per map, built on first use
+    assert len(builds) == len(locations) and source.map_index(location) is index
+    cached = [tok for i in indexes for tok in i.discretized]
+    assert len(discretized) == len(cached) and needed <= set(cached)  # ... each discretized once
 
 
 def test_quaternion_yaw_is_the_devkits():
@@ -292,7 +298,9 @@ def test_current_lane_is_the_closest_heading_consistent_one(val_source, tokens):
     from simeval.geometry import wrap_angle
     from simeval.scene import Pose
 
-    index = val_source.map_index("boston-seaport")
+    location = val_source.location(tokens[0])
+    tokens = [tok for tok in tokens if val_source.location(tok) == location]
+    index = val_source.map_index(location)
 
     def one_by_one(pose):
         best, best_d = None, CURRENT_LANE_RADIUS_M
