@@ -70,3 +70,114 @@ def test_every_keyframe_has_six_cameras_and_the_lidar_with_linked_records(nusc, 
     sample = nusc.get("sample", nusc.scene[0]["first_sample_token"])
     _, boxes, intrinsic = nusc.get_sample_data(sample["data"]["CAM_FRONT"])
     assert intrinsic.shape == (3, 3) and math.isclose(intrinsic[2, 2], 1.0)
+
+
+SINGAPORE = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown")
+
+
+@pytest.fixture(scope="module")
+def maps(small_dataroot):
+    from nuscenes.map_expansion.map_api import NuScenesMap, locations
+
+    return {loc: NuScenesMap(str(small_dataroot), map_name=loc) for loc in locations}
+
+
+def test_all_four_maps_hold_roads_and_scenes_of_train_and_val(nusc, maps, small_dataroot):
+    """trajdata stopped on the three empty Singapore maps: each map now has its layers, and scenes of both split
+    groups (challenge train + train_val, and val), as real nuScenes has Boston and Singapore in train and val."""
+    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+
+    from scenarios.nuscenes_format import LOCATIONS
+
+    assert set(maps) == set(LOCATIONS)
+    for loc, nmap in maps.items():
+        for layer in ("lane", "lane_connector", "drivable_area", "road_segment", "polygon", "line", "node"):
+            assert getattr(nmap, layer), (loc, layer)
+        assert set(nmap.arcline_path_3) == {r["token"] for r in nmap.lane + nmap.lane_connector}
+        width, height = nmap.canvas_edge
+        nodes = np.array([(n["x"], n["y"]) for n in nmap.node])
+        assert nodes.min() > 0 and nodes[:, 0].max() < width and nodes[:, 1].max() < height, loc
+        if loc != "singapore-onenorth":  # onenorth's smaller canvas holds the highway and the rural road only
+            for layer in ("ped_crossing", "walkway", "stop_line", "carpark_area"):
+                assert getattr(nmap, layer), (loc, layer)
+    location_of_sample = {s["token"]: nusc.get("log", nusc.get("scene", s["scene_token"])["log_token"])["location"]
+                          for s in nusc.sample}
+    for groups in (("train", "train_val"), ("val",)):
+        tokens = [t for split in groups for t in get_prediction_challenge_split(split, str(small_dataroot))]
+        assert {location_of_sample[t.split("_")[1]] for t in tokens} == set(LOCATIONS), groups
+    tokens = {m["token"] for nmap in maps.values() for m in nmap.lane}
+    assert len(tokens) == sum(len(nmap.lane) for nmap in maps.values())  # lane tokens unique over the maps
+
+
+def _oncoming_side(nmap) -> np.ndarray:
+    """For each lane with an oncoming lane beside it (within 9 m, heading reversed): the oncoming lane's side,
+    +1 left of the lane's direction of travel, -1 right of it."""
+    from nuscenes.map_expansion.arcline_path_utils import discretize_lane
+
+    mids = []
+    for lane in nmap.lane:
+        pts = np.array(discretize_lane(nmap.arcline_path_3[lane["token"]], 1.0))
+        mids.append(pts[len(pts) // 2])
+    mids = np.array(mids)
+    sides = []
+    for x, y, yaw in mids:
+        d = mids[:, :2] - (x, y)
+        along = d @ (math.cos(yaw), math.sin(yaw))
+        left = d @ (-math.sin(yaw), math.cos(yaw))
+        reversed_ = np.cos(mids[:, 2] - yaw) < -0.95
+        beside = reversed_ & (np.abs(along) < 2.0) & (np.abs(left) < 9.0)
+        if beside.any():
+            sides.append(np.sign(left[beside][np.argmin(np.abs(left[beside]))]))
+    return np.array(sides)
+
+
+def test_singapore_drives_on_the_left_and_boston_on_the_right(maps):
+    """Oncoming traffic passes on the driver's right in Singapore (left-hand traffic), on the left in Boston;
+    a right-hand network on a Singapore map fails this."""
+    boston = _oncoming_side(maps["boston-seaport"])
+    assert len(boston) > 100 and (boston > 0).all()
+    for loc in SINGAPORE:
+        sides = _oncoming_side(maps[loc])
+        assert len(sides) > 100 and (sides < 0).all(), loc
+
+
+def test_singapore_roundabout_runs_clockwise_and_its_traffic_follows_the_lanes(nusc, maps):
+    """The ring lanes turn right (clockwise) in Singapore, left in Boston; every ego drives along the lane it is
+    on, in its direction (traffic on the reflected lanes, not against them)."""
+    from nuscenes.map_expansion.arcline_path_utils import project_pose_to_lane
+    from pyquaternion import Quaternion
+
+    def ring_turns(nmap):
+        ring = [lane for lane in nmap.lane if any(a["radius"] < 30 and a["segment_length"][0] > 0
+                                                  for a in nmap.arcline_path_3[lane["token"]])]
+        return {a["shape"] for lane in ring for a in nmap.arcline_path_3[lane["token"]] if a["radius"] == 24.0}
+
+    assert ring_turns(maps["boston-seaport"]) == {"LSL"}
+    for loc in ("singapore-hollandvillage", "singapore-queenstown"):
+        assert ring_turns(maps[loc]) == {"RSR"}, loc
+    for scene in nusc.scene:
+        nmap = maps[nusc.get("log", scene["log_token"])["location"]]
+        sample = nusc.get("sample", scene["first_sample_token"])
+        pose = nusc.get("ego_pose", nusc.get("sample_data", sample["data"]["CAM_FRONT"])["ego_pose_token"])
+        x, y = pose["translation"][:2]
+        yaw = Quaternion(pose["rotation"]).yaw_pitch_roll[0]
+        lane = nmap.get_closest_lane(x, y, radius=5.0)
+        assert lane, scene["name"]
+        (px, py, lane_yaw), _ = project_pose_to_lane((x, y, yaw), nmap.get_arcline_path(lane))
+        assert math.hypot(px - x, py - y) < 3.0 and math.cos(lane_yaw - yaw) > 0.9, scene["name"]
+
+
+def test_predict_helper_on_a_singapore_sample(nusc, small_dataroot):
+    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+    from nuscenes.prediction import PredictHelper
+
+    helper = PredictHelper(nusc)
+    tokens = get_prediction_challenge_split("val", str(small_dataroot))
+    for loc in SINGAPORE:
+        on_map = [t for t in tokens if helper.get_map_name_from_sample_token(t.split("_")[1]) == loc]
+        token = next(t for t in on_map if len(helper.get_past_for_agent(*t.split("_"), 2, in_agent_frame=False)))
+        instance, sample = token.split("_")
+        future = helper.get_future_for_agent(instance, sample, 6, in_agent_frame=True)
+        assert future.shape == (12, 2) and np.isfinite(future).all()
+        assert np.isfinite(helper.get_velocity_for_agent(instance, sample))
+        assert len(helper.get_annotations_for_sample(sample)) >= 1
