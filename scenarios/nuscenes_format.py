@@ -10,6 +10,7 @@ SPLITS = ("train", "train_val", "val", "mini_train", "mini_val")  # the devkit's
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
           "scene", "sample", "sample_data", "sample_annotation", "map")
 LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
+TRAFFIC_SIDE = {loc: "left" if loc.startswith("singapore") else "right" for loc in LOCATIONS}  # Singapore: left-hand
 
 # The data-collection car, a Renault Zoe, is never annotated: its pose is the `ego_pose` of each keyframe's
 # LIDAR_TOP sample_data, which nuScenes gives at the midpoint of the rear axle (the ego vehicle frame's origin),

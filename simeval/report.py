@@ -27,7 +27,7 @@ def metric_key(column: str) -> str:
     return _METRIC_KEYS[column]
 
 
-CSV_COLUMNS = ["method", "image", "text", "modes", "trajectory_set", "minADE_1", "minADE_5", "minADE_10", "MissRate_1", "MissRate_5",
+CSV_COLUMNS = ["method", "location", "image", "text", "modes", "trajectory_set", "minADE_1", "minADE_5", "minADE_10", "MissRate_1", "MissRate_5",
                "MissRate_10", "minFDE_1", "minFDE_5", "minFDE_10", "OffRoadRate", "params", "samples", "seconds"]
 
 
@@ -47,6 +47,7 @@ class ModelResult:
     checkpoint:  checkpoint folder the predictor came from ("" for baselines).
     submission:  file name of its devkit-format submission inside the output folder.
     devkit:      the nested dict compute_metrics returns for the same predictions.
+    location:    the map whose samples these are ("": every sample of the split; see `table_by_location`).
     """
 
     method: str
@@ -61,6 +62,7 @@ class ModelResult:
     submission: str = ""
     devkit: dict[str, Any] = field(default_factory=dict)
     trajectory_set: str = ""
+    location: str = ""
 
 
 def format_table(headers: Sequence[str], rows: Sequence[Sequence[Any]], title: str | None = None,
@@ -124,7 +126,7 @@ def table_i(results: Sequence[ModelResult], title: str | None = None) -> str:
 
 
 def csv_row(r: ModelResult) -> dict[str, Any]:
-    row: dict[str, Any] = {"method": r.method, "image": int(r.image), "text": int(r.text), "modes": r.modes,
+    row: dict[str, Any] = {"method": r.method, "location": r.location or "all", "image": int(r.image), "text": int(r.text), "modes": r.modes,
                            "trajectory_set": r.trajectory_set, "params": r.params, "samples": r.samples, "seconds": round(r.seconds, 3)}
     for c in CSV_COLUMNS:
         if c in _METRIC_KEYS:
@@ -133,7 +135,8 @@ def csv_row(r: ModelResult) -> dict[str, Any]:
 
 
 def write_metrics_csv(path: str | Path, results: Sequence[ModelResult]) -> Path:
-    """One row per model with the Table I columns plus minFDE_5/10, OffRoadRate, samples and seconds."""
+    """One row per result with the Table I columns plus minFDE_5/10, OffRoadRate, samples and seconds; its
+    `location` is "all" for a model's whole split, else the map of a by-location row."""
     path = Path(path)
     with replacing(path) as tmp, tmp.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
@@ -143,10 +146,25 @@ def write_metrics_csv(path: str | Path, results: Sequence[ModelResult]) -> Path:
     return path
 
 
-def write_metrics_json(path: str | Path, results: Sequence[ModelResult], meta: dict[str, Any]) -> Path:
-    """{"meta": run settings, "models": [ModelResult as dict, ...]}."""
-    payload = {"meta": meta, "models": [asdict(r) for r in results]}
+def write_metrics_json(path: str | Path, results: Sequence[ModelResult], meta: dict[str, Any],
+                       by_location: Sequence[ModelResult] = ()) -> Path:
+    """{"meta": run settings, "models": [ModelResult as dict, ...]} (+ "by_location": the same per map, when given)."""
+    payload: dict[str, Any] = {"meta": meta, "models": [asdict(r) for r in results]}
+    if by_location:
+        payload["by_location"] = [asdict(r) for r in by_location]
     return write_json_atomic(path, payload, indent=2)
+
+
+BY_LOCATION_COLUMNS = ["Location", "Traffic", "Method", "Samples", "minADE_1", "minADE_5", "minADE_10", "MissRate_5",
+                       "MissRate_10", "minFDE_1"]
+
+
+def table_by_location(results: Sequence[ModelResult], traffic: dict[str, str], title: str | None = None) -> str:
+    """The open-loop metrics per map and model (results with `location` set); traffic: location -> "left" / "right"
+    (the side its traffic keeps to: a left-hand-traffic generalisation table)."""
+    rows = [[r.location, traffic.get(r.location, ""), r.method, r.samples,
+             *[r.metrics.get(_METRIC_KEYS[c], float("nan")) for c in BY_LOCATION_COLUMNS[4:]]] for r in results]
+    return format_table(BY_LOCATION_COLUMNS, rows, title, left_columns=3)
 
 
 def read_metrics_json(path: str | Path) -> tuple[dict[str, Any], list[ModelResult]]:

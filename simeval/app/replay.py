@@ -59,9 +59,10 @@ class ReplaySpec(SpecBase):
                 "select": self.select, "agents": self.agents, "token": self.token}
 
     def start(self, row: dict[str, Any]) -> ReplayEpisode:
-        """The episode set up and reset, ready to step (simeval.app.batched); `row` gains the scene's name."""
+        """The episode set up and reset, ready to step (simeval.app.batched); `row` gains the scene's name and map."""
         source = open_source(self.dataroot, self.version, self.split)
         row["scene"] = source.nusc.get("scene", source.nusc.get("sample", self.token.split("_")[1])["scene_token"])["name"]
+        row["location"] = source.location(self.token)  # the map: Singapore's drive on the left
         return ReplayEpisode(self, source)
 
 

@@ -13,7 +13,8 @@ from simeval.app.episode import Episode, row_key
 from simeval.app.executors import Executor, LocalExecutor, TaskFailed
 from simeval.app.outputs import prepare_out, writable_folder
 from simeval.app.policy import replan_every
-from simeval.closed_loop import episode_metrics, row_label, summarize_by_label, summary_table
+from scenarios.nuscenes_format import TRAFFIC_SIDE
+from simeval.closed_loop import episode_metrics, row_label, summarize_by_label, summarize_by_location, summary_table
 from simeval.errors import UserError
 from simeval.storage import replacing, write_atomic, write_json_atomic
 
@@ -177,6 +178,7 @@ def report_run(command: str, rows: list[dict[str, Any]], labels: Sequence[str], 
     summaries = summarize_by_label(rows, labels, settings.get("metrics", ()))
     with_log = any(r.get("distance_to_log_m") is not None for r in rows)
     print(summary_table(summaries, title=title, with_log=with_log))
+    by_location = report_by_location(rows, labels, settings, with_log)
     for label, s in summaries.items():
         if "override_share" in s:
             print(f"{label}: took another mode than the arg-max at {100 * s['override_share']:.1f} % of the replanning steps")
@@ -185,17 +187,40 @@ def report_run(command: str, rows: list[dict[str, Any]], labels: Sequence[str], 
         where = f"token {errors[0]['token']}" if errors[0].get("token") else f"seed {errors[0]['seed']}"
         print(f"{len(errors)} episode(s) raised; their errors are in {out / EPISODES_FILE}, e.g. "
               f"{errors[0]['policy']} {where}: {errors[0]['error']}")
-    write_json_atomic(out / "summary.json", {"settings": settings, "summaries": summaries, "wall_s": round(elapsed_s, 1)},
-                      indent=2)
+    write_json_atomic(out / "summary.json", {"settings": settings, "summaries": summaries, "wall_s": round(elapsed_s, 1),
+                                             **({"by_location": by_location} if by_location else {})}, indent=2)
+    csv_rows = summary_csv_rows(summaries, by_location)
     with replacing(out / "summary.csv") as tmp, open(tmp, "w", newline="") as fh:
-        keys = ["policy"] + list(dict.fromkeys(k for s in summaries.values() for k in s))
+        keys = list(dict.fromkeys(k for row in csv_rows for k in row))
         w = csv.DictWriter(fh, fieldnames=keys)
         w.writeheader()
-        for p, s in summaries.items():
-            w.writerow({"policy": p, **{k: (json.dumps(v) if isinstance(v, list) else v) for k, v in s.items()}})
+        for row in csv_rows:
+            w.writerow({k: (json.dumps(v) if isinstance(v, list) else v) for k, v in row.items()})
     print(f"wrote {out / EPISODES_FILE}, {out / 'summary.json'}, {out / 'summary.csv'}"
           + (f" and videos in {video}" if video else "") + f" ({elapsed_s:.0f} s)")
     if errors:
         print(f"simeval {command}: {len(errors)} of {len(rows)} episodes failed (exit 1)", file=sys.stderr)
         return 1
     return 0
+
+
+def report_by_location(rows: list[dict[str, Any]], labels: Sequence[str], settings: dict[str, Any],
+                       with_log: bool) -> dict[str, dict[str, dict[str, Any]]]:
+    """Print the closed-loop table of each map (rows that carry `location`: replay episodes) and return the
+    summaries per map and label for summary.json: how the policies do on right- and left-hand traffic."""
+    by_location = summarize_by_location(rows, labels, settings.get("metrics", ()))
+    for loc, summaries in by_location.items():
+        print()
+        print(summary_table(summaries, title=f"{loc} ({TRAFFIC_SIDE.get(loc, 'unknown')}-hand traffic)",
+                            with_log=with_log))
+    return by_location
+
+
+def summary_csv_rows(summaries: dict[str, dict[str, Any]], by_location: dict[str, dict[str, dict[str, Any]]]
+                     ) -> list[dict[str, Any]]:
+    """summary.csv's rows: one per policy; with a by-location section, a `location` column ("all" for those rows)
+    and one row per map and policy after them."""
+    if not by_location:
+        return [{"policy": p, **s} for p, s in summaries.items()]
+    return [{"policy": p, "location": "all", **s} for p, s in summaries.items()] + [
+        {"policy": p, "location": loc, **s} for loc, per_label in by_location.items() for p, s in per_label.items()]

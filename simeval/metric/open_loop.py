@@ -19,7 +19,7 @@ how ties are ordered. `tests/simeval/test_metrics.py` checks equality with the d
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import numpy as np
@@ -148,6 +148,11 @@ class OpenLoopMetrics:
 
     def __len__(self) -> int:
         return len(self.min_ade)
+
+    def subset(self, rows: np.ndarray) -> OpenLoopMetrics:
+        """The metrics of some samples only (a boolean mask or indices over the N samples), e.g. one map's."""
+        return replace(self, min_ade=self.min_ade[rows], min_fde=self.min_fde[rows], miss=self.miss[rows],
+                       offroad=None if self.offroad is None else self.offroad[rows])
 
     def summary(self) -> dict[str, float]:
         """Split means keyed like the devkit's `flatten_metrics`: MinADEK_1, MinFDEK_1, MissRateTopK_2_1, OffRoadRate."""

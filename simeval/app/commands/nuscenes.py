@@ -6,6 +6,7 @@ Table I layout and write metrics.json / metrics.csv beside the submissions in --
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 import sys
@@ -18,6 +19,7 @@ from typing import Sequence
 from tqdm import tqdm
 
 from scenarios.nuscenes import default_split
+from scenarios.nuscenes_format import TRAFFIC_SIDE
 from simeval.app.executors import Executor, LocalExecutor, TaskFailed, executor_from_args
 from simeval.app.replay import replay_table
 from simeval.gym.replay import replay_starts
@@ -25,14 +27,15 @@ from simeval.app.outputs import prepare_out
 from simeval.app.table_i import PAPER_COLUMNS, Row, profile_rows, single_rows
 from simeval.app.request import ModelRequest
 from simeval.app.zoo import load_row, open_source
-from simeval.closed_loop import summary_table
+from simeval.app.runs import report_by_location
+from simeval.closed_loop import row_label, summary_table
 from simeval.errors import UserError
 from simeval.predictor import names as predictor_names
 from simeval.storage import write_json_atomic
 
 RESULTS = ("metrics.json", "metrics.csv", "submission_*.json", "replay.json")  # what a run writes into --out
 from simeval.metric.open_loop import K_TO_REPORT, MAX_MODES, MISS_TOLERANCE_M, evaluate
-from simeval.report import ModelResult, metric_key, table_i, write_metrics_csv, write_metrics_json
+from simeval.report import ModelResult, metric_key, table_by_location, table_i, write_metrics_csv, write_metrics_json
 from simeval.submission import SubmissionWriter, submission_record
 
 
@@ -71,9 +74,12 @@ class BatchPrediction:
 
 def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int, checkpoint: str,
               offroad_metric=None, file_stem: str | None = None, executor: Executor | None = None,
-              predict: BatchPrediction | None = None) -> ModelResult:
+              predict: BatchPrediction | None = None, locations: Sequence[str] = (),
+              by_location: list[ModelResult] | None = None) -> ModelResult:
     """Predict all scenes in batches of `batch_size`, stream the submission (submission_<file_stem or name>.json)
     in scene order, compute the metrics; returns the Table I row.
+
+    locations: the map of each scene; with them, `by_location` receives the row of each map's scenes (sorted by map).
 
     executor: where the batches are predicted (default: this process); its workers run `predict`, which loads
     the same predictor there (without it, only the local backend can run `predictor`).
@@ -109,12 +115,21 @@ def run_model(name: str, predictor, scenes: Sequence, out: Path, batch_size: int
     if offroad_metric is not None:
         metrics = _with_offroad(metrics, records, offroad_metric, name)
     modes = trajectory_set_size(predictor) or max(len(p.probabilities) for p in predictions)
-    return ModelResult(method=name, image=bool(getattr(predictor, "uses_image", False)),
-                       text=bool(getattr(predictor, "uses_text", False)), modes=int(modes),
-                       trajectory_set=getattr(predictor, "trajectory_set_label", ""),
-                       params=int(predictor.num_parameters()), metrics=metrics.summary(), samples=len(scenes),
-                       seconds=time.perf_counter() - t0, checkpoint=checkpoint, submission=sub_name,
-                       devkit=metrics.devkit_results())
+    result = ModelResult(method=name, image=bool(getattr(predictor, "uses_image", False)),
+                         text=bool(getattr(predictor, "uses_text", False)), modes=int(modes),
+                         trajectory_set=getattr(predictor, "trajectory_set_label", ""),
+                         params=int(predictor.num_parameters()), metrics=metrics.summary(), samples=len(scenes),
+                         seconds=time.perf_counter() - t0, checkpoint=checkpoint, submission=sub_name,
+                         devkit=metrics.devkit_results())
+    if by_location is not None and locations:
+        import numpy as np
+
+        where = np.asarray(locations)
+        for loc in sorted(set(locations)):
+            part = metrics.subset(where == loc)
+            by_location.append(dataclasses.replace(result, metrics=part.summary(), samples=len(part), seconds=0.0,
+                                                   devkit={}, location=loc))
+    return result
 
 
 def offroad_metric_for(source):
@@ -126,8 +141,6 @@ def offroad_metric_for(source):
 
 
 def _with_offroad(metrics, records, metric, name):
-    import dataclasses
-
     import numpy as np
     from nuscenes.eval.prediction.data_classes import Prediction as DevkitPrediction
 
@@ -154,10 +167,15 @@ def closed_loop_tables(driven: list[BatchPrediction], request: ModelRequest, spl
         say(f"closed-loop nuScenes replay of {driver.name}: {n} of the split's {episodes_total} episodes")
         episodes[driver.name], summaries[driver.name] = replay_table(driver, request.dataroot, request.version, split,
                                                                      limit=n)
-    write_json_atomic(out / "replay.json", {"summaries": summaries, "episodes": episodes}, indent=1, default=str)
     print()
     print(summary_table(summaries, title=f"Closed loop, nuScenes log replay, {n} of {episodes_total} episodes "
                         f"(all of them, more baselines and --select: simeval replay)", with_log=True))
+    rows = [r for driven_rows in episodes.values() for r in driven_rows]
+    by_location = report_by_location(rows, list(dict.fromkeys(row_label(r["policy"], r.get("select")) for r in rows)),
+                                     {}, with_log=True)
+    write_json_atomic(out / "replay.json", {"summaries": summaries, "episodes": episodes,
+                                            **({"by_location": by_location} if by_location else {})},
+                      indent=1, default=str)
     print(f"\nwritten: {out / 'replay.json'}")
 
 
@@ -219,12 +237,16 @@ def run(args) -> int:
         raise UserError(f"{len(no_future)} token(s) of split {split!r} have less than 6 s of future, e.g. {no_future[0]}; "
                         "open-loop metrics need the full future (use a prediction-challenge split)")
     offroad = offroad_metric_for(source) if args.offroad else None
-    results = []
+    locations = [source.location(t) for t in tokens] if hasattr(source, "location") else []
+    results: list[ModelResult] = []
+    by_location: list[ModelResult] = []
     with executor_from_args(args) as executor:
         for row, predictor, ckpt, predict in loaded:
             say(f"evaluating {row.label} on {len(scenes)} samples")
             results.append(run_model(row.label, predictor, scenes, out, args.batch_size, ckpt, offroad,
-                                     file_stem=row.slug if row.modes else None, executor=executor, predict=predict))
+                                     file_stem=row.slug if row.modes else None, executor=executor, predict=predict,
+                                     locations=locations, by_location=by_location))
+    by_location.sort(key=lambda r: r.location)  # stable: each map's models in Table I order
 
     meta = {"dataroot": str(getattr(source, "dataroot", args.dataroot)), "embedded": args.dataroot is None,
             "version": getattr(source.nusc, "version", args.version),
@@ -236,9 +258,12 @@ def run(args) -> int:
     for r in results:
         os.replace(out / f".{r.submission}.partial", out / r.submission)
     (out / "replay.json").unlink(missing_ok=True)  # an earlier run's replay would not match these models
-    write_metrics_csv(out / "metrics.csv", results)
-    write_metrics_json(out / "metrics.json", results, meta)
+    write_metrics_csv(out / "metrics.csv", results + by_location)
+    write_metrics_json(out / "metrics.json", results, meta, by_location)
     print(table_i(results, title=f"Open loop, nuScenes {meta['version']} {split} ({len(tokens)} samples)"))
+    if by_location:
+        print()
+        print(table_by_location(by_location, TRAFFIC_SIDE, title="Open loop by location (Singapore drives on the left)"))
     if args.compare_paper:
         print()
         print(paper_comparison([row for row, _, _, _ in loaded], results))
