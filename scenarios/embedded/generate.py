@@ -6,12 +6,17 @@ map, and writes:
 
     out/<version>/{category,attribute,visibility,instance,sensor,calibrated_sensor,ego_pose,log,scene,
                    sample,sample_data,sample_annotation,map}.json
-    out/maps/<semantic prior>.png                          (a tiny stub: nothing here reads it)
-    out/maps/expansion/{boston-seaport,singapore-*}.json  (map expansion v1.3; the three Singapore maps empty)
+    out/maps/<semantic prior>.png                          (one tiny stub per map: nothing here reads them)
+    out/maps/expansion/{boston-seaport,singapore-*}.json  (map expansion v1.3 of each map's placed world)
     out/maps/prediction/prediction_scenes.json             (train / train_val / val / mini_train / mini_val)
 
 Scene names come from the official nuScenes split lists so the devkit's `get_prediction_challenge_split`
 accepts them. Same seed -> byte-identical files.
+
+Locations. Every map holds the world, placed by its `Placement` (scenarios.embedded.layout): boston-seaport as
+built, the three Singapore maps reflected, so that they drive on the left. Each split group (challenge train +
+train_val, val) has one simulation log per map, simulated in the world's own right-hand frame with its own seed
+and placed on its map as its scenes are written (`_log_jobs`, `_write_scene`).
 
 Versions, as nuScenes ships them: `v1.0-trainval` holds every scene in its tables. `v1.0-mini` simulates the same
 way but its tables hold only the ten official mini scenes (the devkit's mini_train + mini_val), while
