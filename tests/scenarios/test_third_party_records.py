@@ -181,3 +181,21 @@ def test_predict_helper_on_a_singapore_sample(nusc, small_dataroot):
         assert future.shape == (12, 2) and np.isfinite(future).all()
         assert np.isfinite(helper.get_velocity_for_agent(instance, sample))
         assert len(helper.get_annotations_for_sample(sample)) >= 1
+
+
+def test_each_lane_polygon_splits_into_one_left_and_one_right_edge(maps):
+    """trajdata takes a lane's edges from its polygon: the nodes left of the centreline, then those right of it,
+    one run each around the ring (its `.item()` raises otherwise) -- on the reflected maps too."""
+    from nuscenes.map_expansion.arcline_path_utils import discretize_lane
+
+    for loc, nmap in maps.items():
+        for lane in nmap.lane[::3]:  # a third of them: seconds, every kind of lane
+            ring = nmap.get("polygon", lane["polygon_token"])["exterior_node_tokens"]
+            pts = np.array([(nmap.get("node", t)["x"], nmap.get("node", t)["y"]) for t in ring])
+            mid = np.array(discretize_lane(nmap.arcline_path_3[lane["token"]], 0.5))[:, :2]
+            mid = mid[np.concatenate([[True], np.linalg.norm(np.diff(mid, axis=0), axis=1) > 1e-10])]
+            closest = np.argmin(((pts[:, None] - mid[None]) ** 2).sum(-1), axis=1)
+            ahead = np.diff(mid, axis=0, prepend=mid[[0]] - (mid[[1]] - mid[[0]]))[closest]
+            out = pts - mid[closest]
+            on_right = ahead[:, 0] * out[:, 1] - ahead[:, 1] * out[:, 0] < 0
+            assert np.count_nonzero(np.roll(on_right, 1) < on_right) == 1, (loc, lane["token"])
