@@ -132,11 +132,14 @@ def prediction_times_s(n: int = FUTURE_STEPS, hz: float = HISTORY_HZ) -> np.ndar
 
 
 def plan_from_trajectory(trajectory, pose: Pose, speed_mps: float, hz: float = HISTORY_HZ,
-                         course_rad: float | None = None, start: Pose | None = None) -> Plan:
+                         course_rad: float | None = None, start: Pose | None = None,
+                         length_m: float | None = None) -> Plan:
     """The world-frame plan of an agent-frame trajectory (T, 2) [m] at 1/hz .. T/hz s, from `pose` at `speed_mps`.
 
-    course_rad: [rad] the world direction the vehicle moves in now (default the pose's heading; a bicycle with
-    its wheels turned moves at its slip angle to it). Pass Pose(0, 0, pi / 2) for a plan in the agent frame itself.
+    course_rad: [rad] the world direction the plan leaves its start in (default the start's heading). Pass
+    Pose(0, 0, pi / 2) for a plan in the agent frame itself.
+    length_m: [m] given (and no course_rad), the plan starts at the body heading of a bicycle of this length: it
+    leaves in `body_course_rad`, the direction that body moves in when it steers the plan's own initial curvature.
     start: where the plan starts (default `pose`): the trajectory stays in `pose`'s frame, its first knot moves
     (nuPlan's log-future planner starts at the logged state, not at the ego).
     """
@@ -144,8 +147,46 @@ def plan_from_trajectory(trajectory, pose: Pose, speed_mps: float, hz: float = H
     world = agent_to_world(traj, pose)
     t = np.concatenate([[0.0], prediction_times_s(len(traj), hz)])
     origin = pose if start is None else start
-    return make_plan(t, np.concatenate([[[origin.x_m, origin.y_m]], world]),
-                     origin.yaw_rad if course_rad is None else course_rad, speed_mps)
+    xy = np.concatenate([[[origin.x_m, origin.y_m]], world])
+    if course_rad is None:
+        course_rad = origin.yaw_rad if length_m is None else body_course_rad(t, xy, origin.yaw_rad, speed_mps, length_m)
+    return make_plan(t, xy, course_rad, speed_mps)
+
+
+def body_course_rad(t_s, xy, body_yaw_rad: float, speed_mps: float, length_m: float,
+                    max_steering_rad: float = STEERING_RANGE_RAD) -> float:
+    """[rad] the course c a plan through `xy` (N, 2) [m] at `t_s` (N,) [s] (`make_plan`'s) leaves its start in, so
+    that a bicycle of `length_m` with body heading `body_yaw_rad` moves in it when it steers the plan's initial
+    curvature kappa_0(c): c = yaw + beta(kappa_0(c)), beta the slip angle of that curvature (as `track` aims at it:
+    at most the car's tightest).
+
+    Why not the course the car moves in now (yaw + the slip of its last steering angle): the tracker then starts
+    each plan with a heading error of beta(kappa_0) - beta(last steering), which at low speed it corrects by
+    steering further the same way (gain k_heading L / (2 v^2) > 1 below ~4 m/s), and a plan made at every step
+    (`--replan-hz 10`) fed the slip back into the next plan's course until the car left its lane.
+
+    A clamped spline's second derivative at t = 0 is A + m v0, linear in the start velocity v0 (A: the one
+    starting at rest), and v0 x v0 = 0, so kappa_0(c) = (u(c) x A) / v^2, u(c) the unit vector of c: c is found
+    by bisection on c - yaw - beta(kappa_0(c)), which is below 0 at yaw - beta_max and above at yaw + beta_max.
+    Below CURVATURE_MIN_SPEED_MPS the plan's curvature is 0 and the course is the body heading.
+    """
+    v = max(0.0, float(speed_mps))
+    if v < CURVATURE_MIN_SPEED_MPS:
+        return float(body_yaw_rad)
+    at_rest = CubicSpline(np.asarray(t_s, dtype=np.float64), np.asarray(xy, dtype=np.float64), axis=0,
+                          bc_type=((1, np.zeros(2)), "not-a-knot"))(0.0, 2)  # (2,) [m/s^2] A
+    k_max = max_curvature_per_m(length_m, max_steering_rad)
+
+    def excess(course: float) -> float:
+        curvature = (math.cos(course) * at_rest[1] - math.sin(course) * at_rest[0]) / v**2
+        return course - body_yaw_rad - slip_for_curvature(float(np.clip(curvature, -k_max, k_max)), length_m)
+
+    beta_max = slip_for_curvature(k_max, length_m)
+    lo, hi = body_yaw_rad - beta_max, body_yaw_rad + beta_max
+    for _ in range(40):  # 2^-40 of the bracket: below 1e-12 rad
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if excess(mid) < 0 else (lo, mid)
+    return 0.5 * (lo + hi)
 
 
 def plan_array(plan: Plan, times_s) -> np.ndarray:

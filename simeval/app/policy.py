@@ -32,7 +32,7 @@ import shapely
 from simeval.closed_loop import OFFROAD_TOLERANCE_M
 from simeval.metric.time_to_collision import TTC_LEAST_MIN_S
 from simeval.dynamics import (RearAxleState, action_to_controls, centre_slip_angle_rad, controls_to_action,
-                              rear_axle_to_centre_m, slip_angle_rad, steering_for_curvature, wheelbase_m)
+                              rear_axle_to_centre_m, steering_for_curvature, wheelbase_m)
 from simeval.lqr import LqrReference, LqrSettings, lqr_controls, reference_from_plan
 from simeval.geometry import agent_to_world, box_corners, boxes_overlap, drivable_geometry, world_to_agent
 from simeval.predictor import Prediction, Predictor, valid_prediction, valid_predictions
@@ -386,11 +386,10 @@ class PredictorPolicy:
                 steering_now = self.vehicle_state().steering_rad
                 course = ego.pose.yaw_rad + centre_slip_angle_rad(steering_now, wheelbase_m(ego.length_m),
                                                                   rear_axle_to_centre_m(ego.length_m))
-            else:
-                start, start_speed = ego.pose, ego.speed_mps
-                steering = self.steering_rad if self.steering_rad is not None else self._initial_steering(ego)
-                course = ego.pose.yaw_rad + slip_angle_rad(steering)  # where the car moves now
-            self.plan = plan_from_trajectory(traj, ego.pose, start_speed, course_rad=course, start=start)
+            else:  # from the ego's body heading, moving as the car will on the plan's initial curvature
+                start, start_speed, course = ego.pose, ego.speed_mps, None
+            self.plan = plan_from_trajectory(traj, ego.pose, start_speed, course_rad=course, start=start,
+                                             length_m=ego.length_m)
             if self.tracker == "lqr":
                 self.reference = reference_from_plan(self.plan, ego.length_m, start.yaw_rad, self.lqr_settings)
             self._plan_step = self.steps

@@ -14,8 +14,10 @@ from simeval.app.policy import (EgoState, PredictorPolicy, expected_trajectory, 
 from scenarios.highway import SceneTracker, make_env
 from scenarios.highway.scene import hw_to_world_yaw
 from simeval.app.episodes import drive_highway
+from simeval.dynamics import action_to_controls, bicycle_step
+from simeval.geometry import world_to_agent
 from simeval.scene import FUTURE_STEPS, MapLayers, OtherAgent, Pose, Scene, TargetAgent
-from simeval.tracking import plan_from_trajectory, track
+from simeval.tracking import CONTROL_DT_S, plan_from_trajectory, track
 
 T12 = np.arange(1, FUTURE_STEPS + 1) * 0.5
 
@@ -301,3 +303,52 @@ def test_the_lqr_tracker_needs_the_vehicle_state():
         PredictorPolicy(ConstantVelocityHeading(), tracker="lqr")
     with pytest.raises(ValueError, match="unknown tracker 'pid'"):
         PredictorPolicy(ConstantVelocityHeading(), tracker="pid")
+
+
+class CircleLane(Predictor):
+    """Test predictor: the centreline of a world-frame lane, a circle of `radius_m` about (0, radius_m) through the
+    origin (left turn; math.inf: the x axis), driven from the ego's nearest point on it at `speed_mps`."""
+
+    name = "circle-lane"
+
+    def __init__(self, radius_m: float, speed_mps: float) -> None:
+        self.radius_m, self.speed_mps = radius_m, speed_mps
+
+    def points_world(self, x_m: float, y_m: float, times_s) -> np.ndarray:
+        s = self.speed_mps * np.asarray(times_s)
+        if math.isinf(self.radius_m):
+            return np.stack([x_m + s, np.zeros_like(s)], axis=1)
+        r = self.radius_m
+        angle = math.atan2(x_m, r - y_m) + s / r  # 0 at the origin, counter-clockwise
+        return np.stack([r * np.sin(angle), r - r * np.cos(angle)], axis=1)
+
+    def predict(self, scenes):
+        return [Prediction(world_to_agent(self.points_world(s.pose.x_m, s.pose.y_m, T12), s.pose)[None], np.ones(1))
+                for s in scenes]
+
+
+def _lane_offsets(radius_m: float, replan_hz: float, speed_mps: float = 3.0, seconds: float = 8.0,
+                  offset_m: float = 0.1, heading_rad: float = 0.05) -> np.ndarray:
+    """(steps,) [m] the distance to the lane of CircleLane followed by a PredictorPolicy replanning at `replan_hz`,
+    on simeval's bicycle at 10 Hz, from `offset_m` right of the lane with a `heading_rad` heading error (left)."""
+    lane = CircleLane(radius_m, speed_mps)
+    policy = PredictorPolicy(lane, replan_hz=replan_hz)
+    length, x, y, yaw, v, yaw_rate = 4.5, 0.0, -offset_m, heading_rad, speed_mps, 0.0
+    offsets = []
+    for _ in range(int(round(seconds / CONTROL_DT_S))):
+        scene = Scene(target=TargetAgent("vehicle.car", v, 0.0, yaw_rate, length, 1.9), pose=Pose(x, y, yaw))
+        accel, steering = action_to_controls(policy.act(scene))
+        x, y, new_yaw, v = bicycle_step(x, y, yaw, v, accel, steering, length, CONTROL_DT_S)
+        yaw, yaw_rate = new_yaw, (new_yaw - yaw) / CONTROL_DT_S
+        offsets.append(abs(y) if math.isinf(radius_m) else abs(math.hypot(x, y - radius_m) - radius_m))
+    return np.array(offsets)
+
+
+@pytest.mark.parametrize("radius_m", [math.inf, 25.0])
+def test_a_slow_lane_is_followed_as_closely_replanning_at_10_hz_as_at_2_hz(radius_m):
+    """A plan made at every step starts at the ego's body heading, moving as the car does on the plan's own initial
+    curvature: a plan that started in the ego's current course (which the last steering angle's slip turns) fed the
+    steering back into the next plan, and at 3 m/s the ego turned off the lane within 2 s."""
+    for replan_hz in (2.0, 10.0):  # before, 2.7 m off at 2 Hz, 9.8 m at 10 Hz
+        offsets = _lane_offsets(radius_m, replan_hz)
+        assert offsets.max() < 0.2 and offsets[-20:].max() < 0.01, replan_hz  # never further off, then on the lane
