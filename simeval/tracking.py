@@ -1,8 +1,9 @@
 """Plans and their tracker: a predicted trajectory as a smooth world-frame plan, followed by an LQR at 10 Hz.
 
 A predictor's trajectory (agent frame, 12 points at 0.5 .. 6 s) becomes a `Plan`: a C2 cubic spline in time
-through the current position (t = 0, with the current velocity as its slope, so the plan starts at the current
-pose, direction of travel and speed) and the 12 points, in the world frame. `plan_state` gives its position, heading, speed
+through the current position (t = 0, its slope a start velocity: a policy's plan starts at the ego's speed and body
+heading, leaving in the course that body moves in on the plan's own initial curvature, `body_course_rad`) and the
+12 points, in the world frame. `plan_state` gives its position, heading, speed
 and curvature at any t (past its end the plan goes on straight at its last speed).
 
 `track` is one control step on a plan, after nuPlan's LQR tracker (`lqr.py`; differences: docs/closed-loop.md rows

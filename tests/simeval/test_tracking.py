@@ -114,3 +114,20 @@ def test_gains_are_finite_at_every_speed_and_stiffer_in_heading_at_speed():
     assert lqr_gain(30.0, LENGTH_M)[1] > lqr_gain(5.0, LENGTH_M)[1]
     # a stiffer lateral weight gives a stiffer lateral gain
     assert lqr_gain(15.0, LENGTH_M, gains=TrackerGains(q_lateral=(10.0, 10.0)))[0] > lqr_gain(15.0, LENGTH_M)[0]
+
+
+@pytest.mark.parametrize("speed", [3.0, 8.0, 15.0])
+def test_a_plan_from_the_body_heading_starts_without_a_heading_error(speed):
+    """`length_m` given, the plan leaves in the course the body moves in on the plan's initial curvature: the
+    tracker's heading error at its start is 0, whatever the points (here 0.5 m to the left at 0.5 s, then on)."""
+    pose = Pose(10.0, 5.0, 0.3)
+    t = np.arange(1, 13) * 0.5
+    traj = np.stack([-np.minimum(t, 0.5), speed * t], axis=1)  # agent frame: x right, y ahead
+    plan = plan_from_trajectory(traj, pose, speed, length_m=LENGTH_M)
+    start = plan_state(plan, 0.0)
+    assert start.curvature_per_m > 0 and start.yaw_rad > pose.yaw_rad  # a left turn, moving left of the body
+    assert tracking_errors(start, pose.x_m, pose.y_m, pose.yaw_rad, LENGTH_M) == pytest.approx((0.0, 0.0), abs=1e-9)
+    # without the length the plan leaves in the pose's heading: the body would have to turn right of it
+    heading_error = tracking_errors(plan_state(plan_from_trajectory(traj, pose, speed), 0.0), pose.x_m, pose.y_m,
+                                    pose.yaw_rad, LENGTH_M)[1]
+    assert heading_error > 0.01
