@@ -10,9 +10,9 @@ own vehicle), the table of docs/results.md's "Replanning rate and tracker".
 Runs the `simeval highway` / `simeval replay` commands a user would, one folder per (environment, rate, tracker,
 group) under --out, resumed when rerun (`--resume`; a folder with its summary.json is done): replay with the
 `simeval` tracker, highway, replay with `lqr`, each at 2 and 10 Hz, then 5 Hz, so a partial table exists early; per
-setting two runs, the rule-based baselines (lane-cv, lane-idm, cv and, in replay, log) and then the learned models
-(the cached default checkpoints of --models, one run: fewer pool starts on a loaded machine; a rerun with other
---models resumes into the same folders, so `--models joint` after a first setting drives joint alone from there).
+setting the rule-based baselines' run (lane-cv, lane-idm, cv and, in replay, log) and then one run per learned model
+(the cached default checkpoints of --models, each into its own folder, so a model added later, or a rerun with
+`--models text image --hz 5 10 --envs replay`, fills only its own cells; --hz / --trackers pick the columns to run).
 Every run of an environment drives the same episodes (highway seeds 0..N-1; replay the seeded sample of N of the
 set, seed 0). Policies the rate cannot change run once, at 2 Hz: highway-env's `idm` (it
 ignores the plan) and replay's `log-exact` (the ego placed on its logged poses). Each cell: the mean score, its
@@ -59,10 +59,11 @@ def column_name(hz: int, tracker: str | None) -> str:
 
 
 def planned_runs(out: Path, envs: list[str], models: list[str], highway_n: int, replay_n: int,
-                 workers: int, envs_per_worker: int) -> list[tuple[Path, list[str]]]:
+                 workers: int, envs_per_worker: int, rates_hz=RATES_HZ,
+                 replay_trackers=TRACKERS) -> list[tuple[Path, list[str]]]:
     """(folder, simeval command line) of every run, in the order they run: per RUN_ORDER_SETTINGS 2 Hz and 10 Hz (the
-    default against nuPlan's rate), then 5 Hz of each; within a setting the baselines' run before the learned
-    models' (one run: the first of `models` with the others as its --baselines)."""
+    default against nuPlan's rate), then 5 Hz of each, of `rates_hz` and, in replay, `replay_trackers` only; within a
+    setting the baselines' run before one run per learned model of `models`, in their order."""
     def base_cmd(env: str, hz: int, tracker: str | None) -> list[str]:
         n = highway_n if env == "highway" else replay_n
         together = max(1, min(envs_per_worker, -(-n // workers)))  # every worker gets a task of each policy
@@ -73,15 +74,14 @@ def planned_runs(out: Path, envs: list[str], models: list[str], highway_n: int, 
     order = ([(hz, env, tracker) for env, tracker in RUN_ORDER_SETTINGS for hz in RUN_ORDER_HZ[:2]]
              + [(hz, env, tracker) for hz in RUN_ORDER_HZ[2:] for env, tracker in RUN_ORDER_SETTINGS])
     for hz, env, tracker in order:
-        if env not in envs:
+        if env not in envs or hz not in rates_hz or (tracker is not None and tracker not in replay_trackers):
             continue
         first, *rest = BASELINES[env]
         extra = [RATE_FREE[env]] if hz == RATES_HZ[0] and tracker in (None, TRACKERS[0]) else []
         runs.append((folder(out, env, hz, tracker, "baselines"),
                      [*base_cmd(env, hz, tracker), "--model", first, "--baselines", *rest, *extra]))
-        if models:
-            runs.append((folder(out, env, hz, tracker, "learned"),
-                         [*base_cmd(env, hz, tracker), "--model", models[0], "--baselines", *models[1:]]))
+        runs += [(folder(out, env, hz, tracker, model), [*base_cmd(env, hz, tracker), "--model", model, "--baselines"])
+                 for model in models]
     return runs
 
 
@@ -181,6 +181,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="replay episodes per policy, a seeded sample of the val set (default 16 of the 111)")
     p.add_argument("--envs", nargs="+", default=["highway", "replay"], choices=["highway", "replay"])
     p.add_argument("--models", nargs="*", default=list(LEARNED), help="learned models (default joint text image)")
+    p.add_argument("--hz", nargs="+", type=int, default=list(RATES_HZ), choices=RATES_HZ,
+                   help="the rates to run (default 2 5 10; the table shows every finished cell)")
+    p.add_argument("--trackers", nargs="+", default=list(TRACKERS), choices=TRACKERS,
+                   help="replay's trackers to run (default simeval lqr)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--envs-per-worker", type=int, default=4,
                    help="episodes each worker steps together, predicted in one batch (default 4; fewer when "
@@ -195,7 +199,11 @@ def main(argv: list[str] | None = None) -> int:
     if a.time_main_command is not None:
         time_main_command(a.time_main_command or [2.0, 10.0], a.rounds)
         return 0
-    runs = planned_runs(a.out, a.envs, a.models, a.highway_episodes, a.replay_episodes, a.workers, a.envs_per_worker)
+    runs = planned_runs(a.out, a.envs, a.models, a.highway_episodes, a.replay_episodes, a.workers, a.envs_per_worker,
+                        a.hz, a.trackers)
+    # the table: every finished cell under --out, of whatever run filled it
+    every_run = planned_runs(a.out, ["highway", "replay"], list(dict.fromkeys([*LEARNED, *a.models])),
+                             a.highway_episodes, a.replay_episodes, a.workers, a.envs_per_worker)
     a.out.mkdir(parents=True, exist_ok=True)
     walls_file = a.out / "walls.json"
     if not a.table_only:
@@ -207,9 +215,9 @@ def main(argv: list[str] | None = None) -> int:
                 walls_file.write_text(json.dumps(walls, indent=1))
                 done = sum((q / "summary.json").exists() for q, _ in runs)
                 print(f"  {path.relative_to(a.out)}: {wall:.0f} s ({done}/{len(runs)} runs done)", file=sys.stderr)
-                (a.out / "sensitivity.md").write_text(markdown(collect(a.out, runs), a.highway_episodes,
+                (a.out / "sensitivity.md").write_text(markdown(collect(a.out, every_run), a.highway_episodes,
                                                                 a.replay_episodes))
-    table = collect(a.out, runs)
+    table = collect(a.out, every_run)
     text = markdown(table, a.highway_episodes, a.replay_episodes)
     (a.out / "sensitivity.md").write_text(text)
     (a.out / "sensitivity.json").write_text(json.dumps(table, indent=1))
