@@ -12,7 +12,7 @@ group) under --out, resumed when rerun (`--resume`; a folder with its summary.js
 `simeval` tracker, highway, replay with `lqr`, each at 2 and 10 Hz, then 5 Hz, so a partial table exists early; per
 setting the rule-based baselines' run (lane-cv, lane-idm, cv and, in replay, log) and then one run per learned model
 (the cached default checkpoints of --models, each into its own folder, so a model added later, or a rerun with
-`--models text image --hz 5 10 --envs replay`, fills only its own cells; --hz / --trackers pick the columns to run).
+`--no-baselines --models text image --hz 5 10 --envs replay`, fills only its own cells; --hz / --trackers pick the columns to run).
 Every run of an environment drives the same episodes (highway seeds 0..N-1; replay the seeded sample of N of the
 set, seed 0). Policies the rate cannot change run once, at 2 Hz: highway-env's `idm` (it
 ignores the plan) and replay's `log-exact` (the ego placed on its logged poses). Each cell: the mean score, its
@@ -60,10 +60,10 @@ def column_name(hz: int, tracker: str | None) -> str:
 
 def planned_runs(out: Path, envs: list[str], models: list[str], highway_n: int, replay_n: int,
                  workers: int, envs_per_worker: int, rates_hz=RATES_HZ,
-                 replay_trackers=TRACKERS) -> list[tuple[Path, list[str]]]:
+                 replay_trackers=TRACKERS, baselines: bool = True) -> list[tuple[Path, list[str]]]:
     """(folder, simeval command line) of every run, in the order they run: per RUN_ORDER_SETTINGS 2 Hz and 10 Hz (the
     default against nuPlan's rate), then 5 Hz of each, of `rates_hz` and, in replay, `replay_trackers` only; within a
-    setting the baselines' run before one run per learned model of `models`, in their order."""
+    setting the baselines' run (unless not `baselines`) before one run per learned model of `models`, in their order."""
     def base_cmd(env: str, hz: int, tracker: str | None) -> list[str]:
         n = highway_n if env == "highway" else replay_n
         together = max(1, min(envs_per_worker, -(-n // workers)))  # every worker gets a task of each policy
@@ -78,8 +78,9 @@ def planned_runs(out: Path, envs: list[str], models: list[str], highway_n: int, 
             continue
         first, *rest = BASELINES[env]
         extra = [RATE_FREE[env]] if hz == RATES_HZ[0] and tracker in (None, TRACKERS[0]) else []
-        runs.append((folder(out, env, hz, tracker, "baselines"),
-                     [*base_cmd(env, hz, tracker), "--model", first, "--baselines", *rest, *extra]))
+        if baselines:
+            runs.append((folder(out, env, hz, tracker, "baselines"),
+                         [*base_cmd(env, hz, tracker), "--model", first, "--baselines", *rest, *extra]))
         runs += [(folder(out, env, hz, tracker, model), [*base_cmd(env, hz, tracker), "--model", model, "--baselines"])
                  for model in models]
     return runs
@@ -185,6 +186,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="the rates to run (default 2 5 10; the table shows every finished cell)")
     p.add_argument("--trackers", nargs="+", default=list(TRACKERS), choices=TRACKERS,
                    help="replay's trackers to run (default simeval lqr)")
+    p.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=True,
+                   help="run the baselines' cells (--no-baselines: the learned models' only)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--envs-per-worker", type=int, default=4,
                    help="episodes each worker steps together, predicted in one batch (default 4; fewer when "
@@ -200,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
         time_main_command(a.time_main_command or [2.0, 10.0], a.rounds)
         return 0
     runs = planned_runs(a.out, a.envs, a.models, a.highway_episodes, a.replay_episodes, a.workers, a.envs_per_worker,
-                        a.hz, a.trackers)
+                        a.hz, a.trackers, a.baselines)
     # the table: every finished cell under --out, of whatever run filled it
     every_run = planned_runs(a.out, ["highway", "replay"], list(dict.fromkeys([*LEARNED, *a.models])),
                              a.highway_episodes, a.replay_episodes, a.workers, a.envs_per_worker)
