@@ -269,11 +269,6 @@ def _window_lanes(sample: LaneSample, pose: Pose) -> list[Lane]:
             for k, r in enumerate(runs)]
 
 
-def _ring(coords) -> np.ndarray:
-    arr = np.asarray(coords, dtype=np.float64)
-    return arr[:-1] if len(arr) > 1 and np.allclose(arr[0], arr[-1]) else arr
-
-
 def _footprint(left: np.ndarray, right: np.ndarray):
     """A lane's footprint from its borders (N, 2) (any one frame) as a valid shapely geometry; None below 2 samples."""
     ring = np.concatenate([left, right[::-1]])
@@ -283,34 +278,24 @@ def _footprint(left: np.ndarray, right: np.ndarray):
     return poly if poly.is_valid else shapely.make_valid(poly)
 
 
-def _footprints(rings: list[np.ndarray]) -> np.ndarray:
-    """`_footprint` of many lanes at once (shapely's array functions: the same geometry, one call per step for all of
-    them): rings (N_i, 2), each a lane's left border then its right border reversed; those below 4 points left out."""
-    rings = [r for r in rings if len(r) >= 4]
-    if not rings:
-        return np.zeros(0, dtype=object)
-    coords = np.concatenate(rings)
-    polys = shapely.polygons(shapely.linearrings(coords, indices=np.repeat(np.arange(len(rings)), [len(r) for r in rings])))
-    invalid = ~shapely.is_valid(polys)
-    if invalid.any():
-        polys[invalid] = shapely.make_valid(polys[invalid])
-    return polys
+_WINDOW = box(-WINDOW_HALF_WIDTH_M, -WINDOW_BEHIND_M, WINDOW_HALF_WIDTH_M, WINDOW_AHEAD_M)  # agent frame
 
 
-def _drivable(samples: list[LaneSample], pose: Pose) -> MapLayers:
-    window = box(-WINDOW_HALF_WIDTH_M, -WINDOW_BEHIND_M, WINDOW_HALF_WIDTH_M, WINDOW_AHEAD_M)
-    polys = _footprints([np.concatenate([world_to_agent(sample.left, pose), world_to_agent(sample.right, pose)[::-1]])
-                         for sample in samples])
-    polys = shapely.simplify(polys[shapely.intersects(polys, window)], FOOTPRINT_SIMPLIFY_M)
-    if not len(polys):
+def _drivable(area, pose: Pose) -> MapLayers:
+    """The Scene's map: the road's drivable area (`_RoadGeometry.drivable`, world frame, built once per network)
+    in the agent frame at `pose`, cut to the Scene window: per Scene only the window's selection, not the lane
+    footprints' simplify and union (which, redone on every Scene's rotated footprints, could also lose lanes:
+    GEOS's union of an intersection-v0 Scene's 20 footprints once gave 2730 m^2 of the road's 3530 m^2)."""
+    if area is None:
         return MapLayers()
-    area = shapely.union_all(polys).intersection(window)
+    area = shapely.transform(area, lambda xy: world_to_agent(xy, pose)).intersection(_WINDOW)
     exteriors, holes = [], []
     for geom in getattr(area, "geoms", [area]):
         if not isinstance(geom, Polygon) or geom.is_empty or geom.area < 1e-6:
             continue
-        exteriors.append(_ring(geom.exterior.coords))
-        holes.extend(_ring(r.coords) for r in geom.interiors)
+        # a shapely ring repeats its first vertex last: a Scene's ring does not
+        exteriors.append(shapely.get_coordinates(geom.exterior)[:-1])
+        holes.extend(shapely.get_coordinates(r)[:-1] for r in geom.interiors)
     return MapLayers(drivable_area=tuple(e for e in exteriors if len(e) >= 3),
                      drivable_holes=tuple(h for h in holes if len(h) >= 3))
 
@@ -378,7 +363,8 @@ class SceneTracker:
     def scene(self, vehicle=None) -> Scene:
         u = self.env.unwrapped
         vehicle = self._vehicle(vehicle, "scene")
-        return vehicle_scene(u.road, vehicle, self.history, sim_time_s(u), self.token_of, self._lanes)
+        self._geometry = _RoadGeometry.of(u.road.network, self._geometry)
+        return vehicle_scene(u.road, vehicle, self.history, sim_time_s(u), self.token_of, self._lanes, self._geometry)
 
     def frame(self, vehicle=None) -> TraceFrame:
         """The TraceFrame of the ego (default) or any vehicle now: `simeval.metric.scene_frame(self.scene(vehicle))`
@@ -402,8 +388,9 @@ class SceneTracker:
 
 
 def vehicle_scene(road, vehicle, history: History | None = None, now_s: float = 0.0, token_of=None,
-                  lane_cache: _LaneCache | None = None) -> Scene:
-    """The Scene seen from `vehicle` on a highway-env `road` (history optional: no past without it)."""
+                  lane_cache: _LaneCache | None = None, geometry: _RoadGeometry | None = None) -> Scene:
+    """The Scene seen from `vehicle` on a highway-env `road` (history optional: no past without it); `lane_cache`
+    and `geometry`: the network's lane samples and drivable area kept from an earlier call (built when None)."""
     token_of = token_of or (lambda obj: id(obj))
     history = history or History()
     pose = vehicle_pose(vehicle)
@@ -435,7 +422,7 @@ def vehicle_scene(road, vehicle, history: History | None = None, now_s: float = 
             speed_mps=float(obj.speed), token=str(token_of(obj)),
         ))
     return Scene(target=target, pose=pose, current_lane=current, outgoing_lanes=tuple(outgoing),
-                 nearby_lanes=tuple(nearby), agents=tuple(agents), map=_drivable(samples, pose))
+                 nearby_lanes=tuple(nearby), agents=tuple(agents), map=_drivable(_RoadGeometry.of(network, geometry).drivable, pose))
 
 
 def _successors(network, index: tuple, lane) -> list[tuple[tuple, object]]:

@@ -6,7 +6,8 @@ import pytest
 import shapely
 from shapely.geometry import Point, Polygon
 
-from scenarios.highway import ENV_NAMES, History, SceneTracker, ego_to_idm, make_env, vehicle_pose
+from scenarios.highway import (ENV_NAMES, History, SceneTracker, ego_to_idm, make_env, sim_time_s, vehicle_pose,
+                               vehicle_scene)
 from simeval.errors import UserError
 from simeval.geometry import agent_to_world
 from simeval.representations import DEFAULT_CONFIG, bezier_prompt, rasterize
@@ -181,3 +182,47 @@ def test_vehicles_spawned_moving_get_a_constant_velocity_past():
     env.step(np.zeros(2, dtype=np.float32))
     tracker.observe()
     assert len(tracker.scene().target.past_xy) == 4  # the real record takes over from there
+
+
+def _drive(env, tracker, steps: int) -> None:
+    for _ in range(steps):
+        env.step(np.zeros(2, dtype=np.float32))
+        tracker.observe()
+
+
+def test_the_scene_map_holds_every_lane_in_the_window():
+    # intersection-v0, seed 0, 4.1 s: a union of the Scene's 20 rotated lane footprints once lost two lanes (2730 of
+    # the road's 3530 m^2); the Scene's map is now the road's drivable area (the frames' own) cut to the window
+    env = make_env("intersection-v0")
+    env.reset(seed=0)
+    ego_to_idm(env)
+    tracker = SceneTracker(env)
+    tracker.observe()
+    _drive(env, tracker, 41)
+    scene = tracker.scene()
+    window = shapely.box(-29.0, -14.0, 29.0, 44.0)
+    # each lane's footprint, a little narrower than the lane (the centreline buffered): all of it drivable
+    footprints = shapely.union_all([shapely.LineString(lane.points).buffer(lane.width_m / 2 - 0.05, cap_style="flat")
+                                    for lane in scene.nearby_lanes]).intersection(window)
+    assert footprints.difference(_drivable(scene)).area < 1e-3
+
+
+def test_a_kept_road_is_not_reused_for_another_road():
+    # the tracker keeps the road's drivable area and lane samples per network: after a reset onto another road
+    # (another lane count) its Scenes and rasters are those of a tracker that never saw the first road
+    env = make_env("highway-fast-v0")
+    tracker = SceneTracker(env)
+    for seed, lanes in ((0, 4), (1, 2)):
+        env.unwrapped.config["lanes_count"] = lanes
+        env.reset(seed=seed)
+        ego_to_idm(env)
+        tracker.observe()
+        _drive(env, tracker, 5)
+        kept = tracker.scene()
+        u = env.unwrapped
+        scratch = vehicle_scene(u.road, u.vehicle, tracker.history, sim_time_s(u), tracker.token_of)  # no kept road
+        assert len(kept.nearby_lanes) == lanes
+        assert [np.asarray(r).tolist() for r in kept.map.drivable_area] == [np.asarray(r).tolist() for r in scratch.map.drivable_area]
+        assert [lane.points.tolist() for lane in kept.nearby_lanes] == [lane.points.tolist() for lane in scratch.nearby_lanes]
+        np.testing.assert_array_equal(rasterize(kept), rasterize(scratch))
+    env.close()
