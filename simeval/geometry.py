@@ -313,16 +313,28 @@ def bezier_fit_error(points, ctrl, n: int = 1000) -> tuple[float, float]:
     return float(d.max()), float(d.mean())
 
 
+_CORNER_LONGITUDINAL = np.array([1.0, -1.0, -1.0, 1.0])  # front-left, rear-left, rear-right, front-right
+_CORNER_LATERAL = np.array([1.0, 1.0, -1.0, -1.0])
+
+
 def box_corners(xy, yaw_rad, length_m, width_m) -> np.ndarray:
     """(..., 4, 2) [m] corners of oriented boxes (front-left, rear-left, rear-right, front-right): centres
     xy (..., 2) [m], headings yaw [rad] (length along the heading) and sizes broadcast to (...)."""
     xy = np.asarray(xy, dtype=np.float64)
     shape = xy.shape[:-1]
-    yaw = np.broadcast_to(np.asarray(yaw_rad, dtype=np.float64), shape)
-    lx = np.broadcast_to(np.asarray(length_m, dtype=np.float64) / 2, shape)[..., None] * np.array([1.0, -1.0, -1.0, 1.0])
-    ly = np.broadcast_to(np.asarray(width_m, dtype=np.float64) / 2, shape)[..., None] * np.array([1.0, 1.0, -1.0, -1.0])
+
+    def per_box(value) -> np.ndarray:  # (...) (a call at every step of every episode: no copy when it is so already)
+        arr = np.asarray(value, dtype=np.float64)
+        return arr if arr.shape == shape else np.broadcast_to(arr, shape)
+
+    yaw = per_box(yaw_rad)
+    lx = (per_box(length_m) / 2)[..., None] * _CORNER_LONGITUDINAL
+    ly = (per_box(width_m) / 2)[..., None] * _CORNER_LATERAL
     c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
-    return np.stack([xy[..., 0, None] + lx * c - ly * s, xy[..., 1, None] + lx * s + ly * c], axis=-1)
+    out = np.empty(shape + (4, 2))
+    out[..., 0] = xy[..., 0, None] + lx * c - ly * s
+    out[..., 1] = xy[..., 1, None] + lx * s + ly * c
+    return out
 
 
 def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:

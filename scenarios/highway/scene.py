@@ -19,6 +19,7 @@ lanes' footprints (centre +- width_at(s) / 2). The past positions come from a
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -141,9 +142,9 @@ class LaneSample:
     left: np.ndarray
     right: np.ndarray
 
-    @property
+    @functools.cached_property
     def width_m(self) -> float:
-        """[m] the lane's mean width (highway-env's lanes: 4 m)."""
+        """[m] the lane's mean width (highway-env's lanes: 4 m); computed once per sample."""
         return float(np.linalg.norm(self.left - self.right, axis=1).mean())
 
     @property
@@ -250,16 +251,8 @@ def _agent_near_window(xy: np.ndarray) -> np.ndarray:
 
 def _runs(mask: np.ndarray) -> list[slice]:
     """Contiguous True runs of a boolean mask, as slices."""
-    out, start = [], None
-    for i, m in enumerate(mask):
-        if m and start is None:
-            start = i
-        elif not m and start is not None:
-            out.append(slice(start, i))
-            start = None
-    if start is not None:
-        out.append(slice(start, len(mask)))
-    return out
+    edges = np.flatnonzero(np.diff(np.concatenate([[False], mask, [False]]).astype(np.int8)))  # starts, stops
+    return [slice(a, b) for a, b in zip(edges[0::2].tolist(), edges[1::2].tolist())]
 
 
 def _window_lanes(sample: LaneSample, pose: Pose) -> list[Lane]:
