@@ -153,6 +153,9 @@ def fit_cubic_bezier(points, step_m: float = LANE_RESOLUTION_M, refine: bool | N
     curve's closest point), with at most REFINE_AUTO_MAX_ITER steps: on the embedded
     val split's prompt lanes that refines 15 % of them, and the per-lane maximum error falls from p99 0.65 m to 0.30 m at
     ~7x the closed form's time (`python benchmarks/representations.py`).
+
+    The last FIT_MEMO_SIZE fits are remembered by their exact input: a parked car's scenes repeat their lanes
+    sample after sample, and the refinement is most of a Bézier prompt's time.
     """
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2:
@@ -162,6 +165,21 @@ def fit_cubic_bezier(points, step_m: float = LANE_RESOLUTION_M, refine: bool | N
     if not np.all(np.isfinite(pts)):
         raise ValueError("fit_cubic_bezier: points contain NaN or inf")
     _check_step("fit_cubic_bezier", step_m)
+    key = (pts.tobytes(), len(pts), float(step_m), refine, max_iter)
+    ctrl = _FIT_MEMO.get(key)
+    if ctrl is None:
+        if len(_FIT_MEMO) >= FIT_MEMO_SIZE:
+            _FIT_MEMO.clear()
+        ctrl = _FIT_MEMO[key] = _fit_cubic_bezier(pts, step_m, refine, max_iter)
+    return ctrl.copy()
+
+
+FIT_MEMO_SIZE = 4096  # fits fit_cubic_bezier remembers (a few MB)
+_FIT_MEMO: dict[tuple, np.ndarray] = {}
+
+
+def _fit_cubic_bezier(pts: np.ndarray, step_m: float, refine: bool | None, max_iter: int | None) -> np.ndarray:
+    """fit_cubic_bezier of checked (N, 2) float64 points."""
     p0, p3 = pts[0], pts[-1]
     thirds = np.stack([p0, p0 + (p3 - p0) / 3, p0 + 2 * (p3 - p0) / 3, p3])
     if len(pts) == 2:

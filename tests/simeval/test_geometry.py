@@ -135,3 +135,23 @@ def test_two_point_lane_control_points_at_thirds():
 def test_fit_rejects_bad_lanes(bad):
     with pytest.raises(ValueError):
         fit_cubic_bezier(bad)
+
+
+def test_a_repeated_fit_is_remembered_and_not_shared(monkeypatch):
+    # a parked car's scenes repeat their lanes: the second fit of the same points is the first one's, not recomputed
+    import simeval.geometry as geometry
+
+    calls = []
+    resample = geometry.resample_polyline
+    monkeypatch.setattr(geometry, "resample_polyline", lambda *a, **k: calls.append(1) or resample(*a, **k))
+    lane = _l_shaped_connector(9, 7.5)
+    first = fit_cubic_bezier(lane)
+    kept = first.copy()
+    first[1] += 100.0  # the caller's copy: changing it changes nothing remembered
+    again = fit_cubic_bezier(lane.copy())
+    assert len(calls) == 1
+    np.testing.assert_array_equal(again, fit_cubic_bezier(lane + 0.0))
+    np.testing.assert_array_equal(again, kept)
+    fit_cubic_bezier(lane, refine=False)  # other options are another fit
+    fit_cubic_bezier(lane[:-1])  # and other points
+    assert len(calls) == 3
