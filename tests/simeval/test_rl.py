@@ -6,7 +6,9 @@ NatureCNN forward pass 10-100 x slower.
 """
 from __future__ import annotations
 
+import tempfile
 import warnings
+from pathlib import Path
 
 import cv2
 import gymnasium as gym
@@ -105,11 +107,15 @@ def test_bad_observation_options_name_the_valid_choices(make, options, named):
     assert ("'raster', 'prompt', 'state'" if named == "obs_keys" else "from 1 to 500") in str(refused.value)
 
 
-def test_ppo_learns_on_the_env_and_predicts(make, one_torch_thread):
+def test_ppo_learns_on_the_env_and_predicts(make, one_torch_thread, tmp_path, monkeypatch):
+    # sb3's logger makes a folder even when it writes nothing: here, not a new /tmp/SB3-<time> per run
+    monkeypatch.setenv("SB3_LOGDIR", str(tmp_path / "sb3"))
+    sb3_folders = set(Path(tempfile.gettempdir()).glob("SB3-*"))
     env = make(obs_keys=RL_KEYS, raster_px=RASTER_PX)
     model = PPO("MultiInputPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0, device="cpu")
     before = [p.detach().clone() for p in model.policy.parameters()]
     model.learn(total_timesteps=PPO_STEPS)
+    assert set(Path(tempfile.gettempdir()).glob("SB3-*")) == sb3_folders
     assert model.num_timesteps >= PPO_STEPS
     assert any(not torch.equal(a, b) for a, b in zip(before, model.policy.parameters())), "PPO updated nothing"
     obs, _ = env.reset(seed=1)
