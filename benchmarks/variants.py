@@ -44,7 +44,7 @@ WHAT = {"text": "text: CoverNet, paper's prompt, frozen MiniLM", "text-mtp": "te
         "joint-mtp": "joint, MTP decoder (10 modes)", "joint-agents": "joint-agents: text part text-agents"}
 
 
-def _simeval(args: list[str], out: Path, done: str) -> float:
+def run_simeval(args: list[str], out: Path, done: str) -> float:
     """Run `simeval ARGS --out OUT` unless OUT holds its finished `done` file (an interrupted closed-loop run is
     resumed); wall seconds (0 when it was already done)."""
     if (out / done).exists():
@@ -96,10 +96,10 @@ def main() -> None:
         model, options = VARIANTS[name]
         base = ["--model", model, *options, *(["--checkpoint", checkpoints[name]] if name in checkpoints else [])]
         wall[name] = {
-            "open": _simeval(["nuscenes", *base, "--open-loop-only", "--no-baselines"], a.out / name / "open", "metrics.json"),
-            "highway": _simeval(["highway", *base, "--baselines", "--episodes", str(a.episodes), *workers],
+            "open": run_simeval(["nuscenes", *base, "--open-loop-only", "--no-baselines"], a.out / name / "open", "metrics.json"),
+            "highway": run_simeval(["highway", *base, "--baselines", "--episodes", str(a.episodes), *workers],
                                 a.out / name / "highway", "summary.json"),
-            "replay": _simeval(["replay", *base, "--baselines", *cap, *workers], a.out / name / "replay", "summary.json"),
+            "replay": run_simeval(["replay", *base, "--baselines", *cap, *workers], a.out / name / "replay", "summary.json"),
         }
         print(f"{name}: wall seconds {wall[name]}", file=sys.stderr, flush=True)
 

@@ -1,0 +1,177 @@
+"""docs/results.md's open- vs closed-loop measurement (issue 23 item 6): every predictor open loop on embedded val and
+closed loop in highway-env and nuScenes replay on the same episodes, then one `simeval compare` of all the runs.
+
+    python benchmarks/open_vs_closed.py                                  # every row, in ROWS order (resumable)
+    python benchmarks/open_vs_closed.py --only rules image text joint    # some rows
+    python benchmarks/open_vs_closed.py --compare-only                   # `simeval compare` of the finished rows
+
+Rows (ROWS, cheapest first): `rules` (cv, lane-cv, lane-idm, driven once; idm, log and oracle run beside them but
+are no points of the question: idm and log have no open-loop row, oracle is left out with --exclude), the cached
+default image / text / joint models, their variants that train a head over the same cached features (`--modes 415`,
+`--head linear`, `--decoder mtp`: `simeval train --model joint OPTIONS --out OUT/checkpoints/joint-V` trains the
+joint model and, into the cache, its image and text parts, which are the rows image-V and text-V), then those with
+new features or an encoder that trains (text-discrete, text-agents, text-lora, text-full; trained by the commands on
+first use, minutes each). Each row runs, each into OUT/<row>/<step> (a finished one kept, an interrupted
+closed-loop run resumed):
+    simeval nuscenes --model M [options] --no-baselines --open-loop-only [--limit N]
+    simeval highway  --model M [options] --baselines --episodes E --workers W          (seeds 0..E-1)
+    simeval replay   --model M [options] --baselines --episodes R --seed 0 --workers W (a seeded sample)
+and at the end (over the rows whose three runs are finished; a variant is renamed from its model's name to its row's)
+    simeval compare OUT/*/open* OUT/*/highway OUT/*/replay --rename OUT/<row> M <row> ... --exclude oracle
+Wall seconds of every step go into OUT/wall.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from variants import run_simeval
+
+HIGHWAY_RULES = ("lane-cv", "lane-idm", "cv", "idm")  # one highway run: the model lane-cv, then its baselines
+REPLAY_RULES = ("lane-cv", "lane-idm", "cv", "log")  # one replay run, likewise
+EXCLUDED = ("oracle",)  # simeval nuscenes --model lane-cv's baseline row: the ground truth's endpoint, no policy
+
+
+@dataclass(frozen=True)
+class Row:
+    """A learned predictor of the measurement.
+
+    model:   simeval's --model.
+    options: the commands' options beside it (a first-use default checkpoint: --finetune lora, ...).
+    train:   `simeval train --model joint` options whose joint checkpoint (or its `part`) the row evaluates;
+             None: the cached default of `model` with `options`, trained by the first command that needs it.
+    variant: with `train`, the name of that joint checkpoint's folder: OUT/checkpoints/joint-<variant>.
+    part:    the joint checkpoint's part the row is ("image", "text"), None for the joint model itself.
+    what:    the row in words.
+    """
+
+    model: str
+    what: str
+    options: tuple[str, ...] = ()
+    train: tuple[str, ...] | None = None
+    variant: str | None = None
+    part: str | None = None
+
+
+def _variant(variant: str, options: tuple[str, ...], what: str) -> dict[str, Row]:
+    """The image, text and joint rows of one `simeval train --model joint OPTIONS` (its parts trained with it)."""
+    return {f"{part}-{variant}": Row(part, f"{part}, {what}", train=options, variant=variant,
+                                  part=None if part == "joint" else part)
+            for part in ("image", "text", "joint")}
+
+
+ROWS: dict[str, Row] = {
+    "image": Row("image", "image: CoverNet over the 77-mode set, EfficientNet-Lite0"),
+    "text": Row("text", "text: CoverNet, the paper's prompt, frozen MiniLM"),
+    "joint": Row("joint", "joint: CoverNet over both frozen parts"),
+    **_variant("415", ("--modes", "415"), "--modes 415 (the 310-mode greedy cover, eps 4 m)"),
+    **_variant("linear", ("--head", "linear"), "--head linear"),
+    **_variant("mtp", ("--decoder", "mtp"), "--decoder mtp (10 regressed modes)"),
+    "text-discrete": Row("text-discrete", "text-discrete: the discretized prompt"),
+    "text-agents": Row("text-agents", "text-agents: + the 5 nearest agents"),
+    "text-lora": Row("text", "text, --finetune lora (r = 8, stage 2)", options=("--finetune", "lora")),
+    "text-full": Row("text", "text, --finetune full (stage 2)", options=("--finetune", "full")),
+}
+RULES = "rules"
+
+
+def _trained_joint(out: Path, options: tuple[str, ...]) -> Path:
+    """`simeval train --model joint OPTIONS --out OUT` unless finished there (an interrupted run resumed)."""
+    config = out / "config.json"
+    if config.exists() and json.loads(config.read_text()).get("training", {}).get("finished"):
+        return out
+    cmd = ["simeval", "train", "--model", "joint", *options, "--out", str(out), *(["--resume"] if out.exists() else [])]
+    print("$ " + " ".join(cmd), file=sys.stderr, flush=True)
+    subprocess.run(cmd, check=True)
+    return out
+
+
+def _checkpoint(row: Row, out: Path) -> list[str]:
+    """The --checkpoint of a trained row (its joint checkpoint, or the part that checkpoint names in config.json's
+    `parts`: a folder of the cache), training it first; [] for a cached default."""
+    if row.train is None:
+        return []
+    from simeval.paths import cache_dir  # the parts' folder: where `simeval train` put them
+
+    joint = _trained_joint(out / "checkpoints" / f"joint-{row.variant}", row.train)
+    if row.part is None:
+        return ["--checkpoint", str(joint)]
+    name = json.loads((joint / "config.json").read_text())["parts"][row.part].split("@")[0]
+    return ["--checkpoint", str(cache_dir() / "checkpoints" / name)]
+
+
+def _runs(name: str, out: Path, sizes: argparse.Namespace) -> list[tuple[list[str], Path, str]]:
+    """The (simeval arguments, folder, finished file) of a row's runs."""
+    highway = ["highway", "--episodes", str(sizes.highway_episodes), "--workers", str(sizes.workers)]
+    replay = ["replay", "--episodes", str(sizes.replay_episodes), "--seed", "0", "--workers", str(sizes.workers)]
+    open_loop = ["nuscenes", "--open-loop-only", *(["--limit", str(sizes.limit)] if sizes.limit else [])]
+    if name == RULES:  # cv and oracle are lane-cv's open-loop baselines
+        return [([*open_loop, "--model", "lane-cv"], out / name / "open", "metrics.json"),
+                ([*open_loop, "--model", "lane-idm", "--no-baselines"], out / name / "open-lane-idm", "metrics.json"),
+                ([*highway, "--model", HIGHWAY_RULES[0], "--baselines", *HIGHWAY_RULES[1:]], out / name / "highway",
+                 "summary.json"),
+                ([*replay, "--model", REPLAY_RULES[0], "--baselines", *REPLAY_RULES[1:]], out / name / "replay",
+                 "summary.json")]
+    row = ROWS[name]
+    model = ["--model", row.model, *row.options, *_checkpoint(row, out)]
+    return [([*open_loop, *model, "--no-baselines"], out / name / "open", "metrics.json"),
+            ([*highway, *model, "--baselines"], out / name / "highway", "summary.json"),
+            ([*replay, *model, "--baselines"], out / name / "replay", "summary.json")]
+
+
+def _finished(name: str, out: Path) -> bool:
+    folders = ["open", "highway", "replay"] + (["open-lane-idm"] if name == RULES else [])
+    done = {"open": "metrics.json", "open-lane-idm": "metrics.json", "highway": "summary.json", "replay": "summary.json"}
+    return all((out / name / f / done[f]).exists() for f in folders)
+
+
+def compare_command(names: list[str], out: Path, bootstrap: int) -> list[str]:
+    """The one `simeval compare` of the finished rows' runs, each variant renamed from its model to its row."""
+    runs = [str(out / n / f) for n in names for f in ("open", "open-lane-idm", "highway", "replay")
+            if (out / n / f).exists()]
+    renames = [a for n in names if n != RULES and ROWS[n].model != n for a in ("--rename", str(out / n), ROWS[n].model, n)]
+    excludes = [a for e in EXCLUDED for a in ("--exclude", e)]
+    return ["simeval", "compare", *runs, *renames, *excludes, "--bootstrap", str(bootstrap), "--out",
+            str(out / "compare"), "--overwrite"]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                epilog="rows: " + "; ".join([f"{RULES}: cv, lane-cv, lane-idm (+ idm, log, oracle "
+                                                             "beside them, not compared)"]
+                                                            + [f"{n}: {r.what}" for n, r in ROWS.items()]))
+    p.add_argument("--only", nargs="+", choices=[RULES, *ROWS], help="these rows only (default: all, in this order)")
+    p.add_argument("--highway-episodes", type=int, default=8, help="highway-fast-v0 seeds 0..N-1 (default 8)")
+    p.add_argument("--replay-episodes", type=int, default=16,
+                   help="replay episodes: a seed-0 sample of the val car episodes, the same for every row (default 16)")
+    p.add_argument("--limit", type=int, help="open-loop samples (default: all 1,703 embedded val samples)")
+    p.add_argument("--workers", type=int, default=2, help="closed-loop worker processes (default 2)")
+    p.add_argument("--bootstrap", type=int, default=1000, help="simeval compare's resamples (default 1000)")
+    p.add_argument("--compare-only", action="store_true", help="run no row: compare the finished ones")
+    p.add_argument("--out", type=Path, default=Path("runs/open-vs-closed"))
+    a = p.parse_args()
+    names = a.only or [RULES, *ROWS]
+    wall_file = a.out / "wall.json"
+    wall: dict[str, float] = json.loads(wall_file.read_text()) if wall_file.exists() else {}
+    for name in [] if a.compare_only else names:
+        for args, folder, done in _runs(name, a.out, a):
+            seconds = run_simeval(args, folder, done)
+            if seconds:
+                wall[str(folder.relative_to(a.out))] = round(seconds, 1)
+                wall_file.write_text(json.dumps(wall, indent=2))
+    finished = [n for n in [RULES, *ROWS] if _finished(n, a.out)]
+    left = [n for n in [RULES, *ROWS] if n not in finished]
+    if left:
+        print(f"not finished, not compared: {', '.join(left)}", file=sys.stderr)
+    cmd = compare_command(finished, a.out, a.bootstrap)
+    print("$ " + " ".join(cmd), file=sys.stderr, flush=True)
+    subprocess.run(cmd, check=True)
+
+
+if __name__ == "__main__":
+    main()
