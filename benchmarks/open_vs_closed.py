@@ -7,12 +7,14 @@ closed loop in highway-env and nuScenes replay on the same episodes, then one `s
 
 Rows (ROWS, cheapest first): `rules` (cv, lane-cv, lane-idm, driven once; idm, log and oracle run beside them but
 are no points of the question: idm and log have no open-loop row, oracle is left out with --exclude), the cached
-default image / text / joint models, their variants that train a head over the same cached features (`--modes 415`,
-`--head linear`, `--decoder mtp`: `simeval train --model joint OPTIONS --out OUT/checkpoints/joint-V` trains the
-joint model and, into the cache, its image and text parts, which are the rows image-V and text-V), then those with
-new features or an encoder that trains (text-discrete, text-agents, text-lora, text-full; trained by the commands on
-first use, minutes each). Each row runs, each into OUT/<row>/<step> (a finished one kept, an interrupted
-closed-loop run resumed):
+default image / text / joint models, the text variants that train a head over the same cached MiniLM features
+(`--modes 415|2206`, `--head linear`: seconds; `--decoder mtp`: minutes, the devkit's MTPLoss), then those with new
+features (text-discrete, text-agents), an image part that trains (image-* and joint-*: minutes an epoch on a loaded
+2-core machine) or a text encoder that trains (text-lora, text-full). A row whose settings the closed-loop commands
+cannot name (--modes, --head) evaluates its cached checkpoint by folder (`simeval.app.zoo.ensure_trained`: what
+`simeval train` without --out trains; a joint model's parts are the image and text rows of the same settings); the
+others are the commands' first-use defaults. Each row runs, each into OUT/<row>/<step> (a finished one kept, an
+interrupted closed-loop run resumed):
     simeval nuscenes --model M [options] --no-baselines --open-loop-only [--limit N]
     simeval highway  --model M [options] --baselines --episodes E --workers W          (seeds 0..E-1)
     simeval replay   --model M [options] --baselines --episodes R --seed 0 --workers W (a seeded sample)
@@ -29,6 +31,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from variants import run_simeval
 
@@ -42,67 +45,52 @@ class Row:
     """A learned predictor of the measurement.
 
     model:   simeval's --model.
-    options: the commands' options beside it (a first-use default checkpoint: --finetune lora, ...).
-    train:   `simeval train --model joint` options whose joint checkpoint (or its `part`) the row evaluates;
-             None: the cached default of `model` with `options`, trained by the first command that needs it.
-    variant: with `train`, the name of that joint checkpoint's folder: OUT/checkpoints/joint-<variant>.
-    part:    the joint checkpoint's part the row is ("image", "text"), None for the joint model itself.
     what:    the row in words.
+    options: the commands' options beside it, for a default checkpoint they train on first use (--finetune lora).
+    train:   the settings of a checkpoint the commands cannot name but by its folder (--modes, --head, --decoder of
+             `simeval train`): `simeval.app.zoo.ensure_trained`'s keywords; the row evaluates that cached
+             checkpoint (trained first when missing; a joint model's parts, the image and text rows of the same
+             settings, with it). None: the commands' default for `model` and `options`.
     """
 
     model: str
     what: str
     options: tuple[str, ...] = ()
-    train: tuple[str, ...] | None = None
-    variant: str | None = None
-    part: str | None = None
-
-
-def _variant(variant: str, options: tuple[str, ...], what: str) -> dict[str, Row]:
-    """The image, text and joint rows of one `simeval train --model joint OPTIONS` (its parts trained with it)."""
-    return {f"{part}-{variant}": Row(part, f"{part}, {what}", train=options, variant=variant,
-                                  part=None if part == "joint" else part)
-            for part in ("image", "text", "joint")}
+    train: dict[str, Any] | None = None
 
 
 ROWS: dict[str, Row] = {
     "image": Row("image", "image: CoverNet over the 77-mode set, EfficientNet-Lite0"),
-    "text": Row("text", "text: CoverNet, the paper's prompt, frozen MiniLM"),
+    "text": Row("text", "text: CoverNet over the 77-mode set, the paper's prompt, frozen MiniLM"),
     "joint": Row("joint", "joint: CoverNet over both frozen parts"),
-    **_variant("415", ("--modes", "415"), "--modes 415 (the 310-mode greedy cover, eps 4 m)"),
-    **_variant("linear", ("--head", "linear"), "--head linear"),
-    **_variant("mtp", ("--decoder", "mtp"), "--decoder mtp (10 regressed modes)"),
+    "text-415": Row("text", "text, --modes 415 (the 310-mode greedy cover, eps 4 m)", train={"modes": 415}),
+    "text-2206": Row("text", "text, --modes 2206 (the 1065-mode greedy cover, eps 2 m)", train={"modes": 2206}),
+    "text-linear": Row("text", "text, --head linear", train={"head": "linear"}),
+    "text-linear-415": Row("text", "text, --head linear --modes 415", train={"head": "linear", "modes": 415}),
+    "text-linear-2206": Row("text", "text, --head linear --modes 2206", train={"head": "linear", "modes": 2206}),
+    "text-mtp": Row("text", "text, --decoder mtp (10 regressed modes)", options=("--decoder", "mtp")),
     "text-discrete": Row("text-discrete", "text-discrete: the discretized prompt"),
     "text-agents": Row("text-agents", "text-agents: + the 5 nearest agents"),
+    # an image model's last block trains at every epoch: minutes, where a head over cached features takes seconds
+    "image-415": Row("image", "image, --modes 415", train={"modes": 415}),
+    "joint-415": Row("joint", "joint, --modes 415 (its parts image-415, text-415)", train={"modes": 415}),
+    "image-linear": Row("image", "image, --head linear", train={"head": "linear"}),
+    "joint-linear": Row("joint", "joint, --head linear (its parts image-linear, text-linear)", train={"head": "linear"}),
+    "image-mtp": Row("image", "image, --decoder mtp", options=("--decoder", "mtp")),
+    "joint-mtp": Row("joint", "joint, --decoder mtp (its parts image-mtp, text-mtp)", options=("--decoder", "mtp")),
     "text-lora": Row("text", "text, --finetune lora (r = 8, stage 2)", options=("--finetune", "lora")),
     "text-full": Row("text", "text, --finetune full (stage 2)", options=("--finetune", "full")),
 }
 RULES = "rules"
 
 
-def _trained_joint(out: Path, options: tuple[str, ...]) -> Path:
-    """`simeval train --model joint OPTIONS --out OUT` unless finished there (an interrupted run resumed)."""
-    config = out / "config.json"
-    if config.exists() and json.loads(config.read_text()).get("training", {}).get("finished"):
-        return out
-    cmd = ["simeval", "train", "--model", "joint", *options, "--out", str(out), *(["--resume"] if out.exists() else [])]
-    print("$ " + " ".join(cmd), file=sys.stderr, flush=True)
-    subprocess.run(cmd, check=True)
-    return out
-
-
-def _checkpoint(row: Row, out: Path) -> list[str]:
-    """The --checkpoint of a trained row (its joint checkpoint, or the part that checkpoint names in config.json's
-    `parts`: a folder of the cache), training it first; [] for a cached default."""
+def _checkpoint(row: Row) -> list[str]:
+    """The --checkpoint of a row with `train` settings (its cached folder, trained first when missing); [] else."""
     if row.train is None:
         return []
-    from simeval.paths import cache_dir  # the parts' folder: where `simeval train` put them
+    from simeval.app.zoo import ensure_trained  # torch and the dataset: only for a row that needs them
 
-    joint = _trained_joint(out / "checkpoints" / f"joint-{row.variant}", row.train)
-    if row.part is None:
-        return ["--checkpoint", str(joint)]
-    name = json.loads((joint / "config.json").read_text())["parts"][row.part].split("@")[0]
-    return ["--checkpoint", str(cache_dir() / "checkpoints" / name)]
+    return ["--checkpoint", str(ensure_trained(row.model, **row.train))]
 
 
 def _runs(name: str, out: Path, sizes: argparse.Namespace) -> list[tuple[list[str], Path, str]]:
@@ -118,7 +106,7 @@ def _runs(name: str, out: Path, sizes: argparse.Namespace) -> list[tuple[list[st
                 ([*replay, "--model", REPLAY_RULES[0], "--baselines", *REPLAY_RULES[1:]], out / name / "replay",
                  "summary.json")]
     row = ROWS[name]
-    model = ["--model", row.model, *row.options, *_checkpoint(row, out)]
+    model = ["--model", row.model, *row.options, *_checkpoint(row)]
     return [([*open_loop, *model, "--no-baselines"], out / name / "open", "metrics.json"),
             ([*highway, *model, "--baselines"], out / name / "highway", "summary.json"),
             ([*replay, *model, "--baselines"], out / name / "replay", "summary.json")]
