@@ -10,7 +10,8 @@ the raster and at negative x in the prompt.
 
 Lanes (StraightLane, SineLane, CircularLane, PolyLane, ...) are sampled every
 1 m through their own `position(s, 0)`; the drivable area is the union of the
-lanes' footprints (centre +- width_at(s) / 2). The past positions come from a
+lanes' footprints (centre +- width_at(s) / 2), built once per road network (`_RoadGeometry`, the frames' own)
+and cut to each Scene's window. The past positions come from a
 `History` recorded at each observation and resampled to 2 Hz.
 
 `SceneTracker.frame()` gives the ego's `simeval.metric.TraceFrame` (what the closed-loop metrics read at every
@@ -460,8 +461,9 @@ class _RoadGeometry:
     """A road network's lanes as world-frame shapely geometry, built once per network (highway-env builds a new
     one at each reset; its lanes do not move within an episode): each lane's centreline and lane polygon
     (the centreline buffered by half the lane's own width with flat ends, simeval/metric/__init__.py's deviation 1) and the drivable
-    area (the union of the lanes' simplified footprints, as a Scene's map). A StraightLane is sampled at its two ends
-    only: the same line as a Scene's 1 m samples, without a 10 km lane's 10 000 vertices in every distance query.
+    area (the union of the lanes' simplified footprints, which every Scene's map is cut from). A StraightLane is
+    sampled at its two ends only: the same line as a Scene's 1 m samples, without a 10 km lane's 10 000 vertices in
+    every distance query.
     """
 
     def __init__(self, network) -> None:
