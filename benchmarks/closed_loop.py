@@ -15,12 +15,14 @@ The pool's start (a map of trivial items on N workers started at once, in a fres
 simeval.app.executors.POOL_START_S stands for; with the 1-process rate it gives the break-even run length, the
 episodes from which the default backend starts its workers.
 
-Measured 2026-12-24 on the shared 2-core machine at load average 14-25 (docs/results.md, "Closed-loop harness
-speed", has the tables): harness / highway-env step with raster and prompt 0.54 x at 2 Hz and 2.2 x at 10 Hz
-(medians of 3 runs; main's 0.54 x and 2.1 x in the same hour: the 0.25 x goal is not met); the history 0.036 ->
-0.020 x of the step. The default backend runs 2 episodes in the calling process (the 1-process code itself),
-where the 2 workers started at once (the default before) ran cv at 0.49 x of 1 process; the pool's start was
-10.7-46.0 s at that load, 2-8x POOL_START_S, and 6-episode runs that started workers lost to 1 process there.
+Measured 2026-12-24 on the shared 2-core machine (docs/results.md, "Closed-loop harness speed", has the tables):
+harness / highway-env step with raster and prompt 0.42 x at 2 Hz and 1.7 x at 10 Hz (medians of 3 runs at load
+12-18, alternated with e2f5181's 0.55 x and 2.0 x: the 0.25 x goal is not met); the Scene 0.124 -> 0.081 x of the
+step at 2 Hz (its map cut from the road's drivable area, built once per network), the light frame 0.136 -> 0.122 x;
+left: the raster 0.13 x, the light frame 0.12 x, the Scene 0.08 x. Earlier the same day, at load 14-25: the default
+backend ran 2 episodes in the calling process (the 1-process code itself), where the 2 workers started at once
+(the default before) ran cv at 0.49 x of 1 process; the pool's start was 10.7-46.0 s at that load, 2-8x
+POOL_START_S, and 6-episode runs that started workers lost to 1 process there.
 
     python benchmarks/closed_loop.py [--env highway-fast-v0] [--steps 300] [--replan-hz 2 5 10] [--episodes 6 24]
                                      [--workers N] [--model cv] [--checkpoint DIR] [--envs-per-worker 4] [--max-steps N]
