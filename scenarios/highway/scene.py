@@ -287,7 +287,7 @@ def _drivable(area, pose: Pose) -> MapLayers:
     for geom in getattr(area, "geoms", [area]):
         if not isinstance(geom, Polygon) or geom.is_empty or geom.area < 1e-6:
             continue
-        # a shapely ring repeats its first vertex last: a Scene's ring does not
+        # a shapely ring repeats its first vertex last; a Scene's map rings do not
         exteriors.append(shapely.get_coordinates(geom.exterior)[:-1])
         holes.extend(shapely.get_coordinates(r)[:-1] for r in geom.interiors)
     return MapLayers(drivable_area=tuple(e for e in exteriors if len(e) >= 3),
@@ -415,8 +415,9 @@ def vehicle_scene(road, vehicle, history: History | None = None, now_s: float = 
             past_xy=world_to_agent(p_xy, pose).reshape(-1, 2), past_yaw_rad=np.atleast_1d(yaw_world_to_agent(p_yaw, pose)),
             speed_mps=float(obj.speed), token=str(token_of(obj)),
         ))
+    drivable = _drivable(_RoadGeometry.of(network, geometry).drivable, pose)
     return Scene(target=target, pose=pose, current_lane=current, outgoing_lanes=tuple(outgoing),
-                 nearby_lanes=tuple(nearby), agents=tuple(agents), map=_drivable(_RoadGeometry.of(network, geometry).drivable, pose))
+                 nearby_lanes=tuple(nearby), agents=tuple(agents), map=drivable)
 
 
 def _successors(network, index: tuple, lane) -> list[tuple[tuple, object]]:

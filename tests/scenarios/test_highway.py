@@ -222,7 +222,9 @@ def test_a_kept_road_is_not_reused_for_another_road():
         u = env.unwrapped
         scratch = vehicle_scene(u.road, u.vehicle, tracker.history, sim_time_s(u), tracker.token_of)  # no kept road
         assert len(kept.nearby_lanes) == lanes
-        assert [np.asarray(r).tolist() for r in kept.map.drivable_area] == [np.asarray(r).tolist() for r in scratch.map.drivable_area]
-        assert [lane.points.tolist() for lane in kept.nearby_lanes] == [lane.points.tolist() for lane in scratch.nearby_lanes]
+        assert ([r.tolist() for r in kept.map.drivable_area + kept.map.drivable_holes]
+                == [r.tolist() for r in scratch.map.drivable_area + scratch.map.drivable_holes])
+        assert ([lane.points.tolist() for lane in kept.nearby_lanes]
+                == [lane.points.tolist() for lane in scratch.nearby_lanes])
         np.testing.assert_array_equal(rasterize(kept), rasterize(scratch))
     env.close()
