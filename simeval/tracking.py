@@ -50,6 +50,9 @@ PLAN_TABLE_DT_S = 0.05  # [s] resolution of a plan's heading / speed / curvature
 HEADING_MIN_SPEED_MPS = 0.2  # [m/s] below this the spline's direction is noise: the plan keeps its last heading
 CURVATURE_MIN_SPEED_MPS = 0.5  # [m/s] below this the plan's curvature is taken as 0
 MAX_PLAN_CURVATURE_PER_M = 1.0  # [1/m] curvature clip (a 1 m radius: beyond any car's turning circle)
+# [rad] a plan whose initial slip is below this is straight (its points' rounding: agent_to_world leaves ~1e-15 m)
+# and leaves in the body heading itself, so a straight road is driven with the heading exactly unchanged
+STRAIGHT_SLIP_RAD = 1e-9
 
 
 @dataclass(frozen=True, eq=False)
@@ -168,7 +171,8 @@ def body_course_rad(t_s, xy, body_yaw_rad: float, speed_mps: float, length_m: fl
 
     A clamped spline's second derivative at t = 0 is A + m v0, linear in the start velocity v0 (A: the one
     starting at rest), and v0 x v0 = 0, so kappa_0(c) = (u(c) x A) / v^2, u(c) the unit vector of c: c is found
-    by bisection on c - yaw - beta(kappa_0(c)), which is below 0 at yaw - beta_max and above at yaw + beta_max.
+    by bisection on c - yaw - beta(kappa_0(c)), which is below 0 at yaw - beta_max and above at yaw + beta_max,
+    between yaw and the side of beta(kappa_0(yaw)) (a plan straight ahead, its slip below STRAIGHT_SLIP_RAD, leaves in the body heading exactly).
     Below CURVATURE_MIN_SPEED_MPS the plan's curvature is 0 and the course is the body heading.
     """
     v = max(0.0, float(speed_mps))
@@ -182,8 +186,11 @@ def body_course_rad(t_s, xy, body_yaw_rad: float, speed_mps: float, length_m: fl
         curvature = (math.cos(course) * at_rest[1] - math.sin(course) * at_rest[0]) / v**2
         return course - body_yaw_rad - slip_for_curvature(float(np.clip(curvature, -k_max, k_max)), length_m)
 
+    at_body = excess(body_yaw_rad)  # -beta(kappa_0(yaw)): the root lies on the side of the slip there
+    if abs(at_body) < STRAIGHT_SLIP_RAD:
+        return float(body_yaw_rad)  # a straight plan leaves in the body heading exactly
     beta_max = slip_for_curvature(k_max, length_m)
-    lo, hi = body_yaw_rad - beta_max, body_yaw_rad + beta_max
+    lo, hi = (body_yaw_rad, body_yaw_rad + beta_max) if at_body < 0 else (body_yaw_rad - beta_max, body_yaw_rad)
     for _ in range(40):  # 2^-40 of the bracket: below 1e-12 rad
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if excess(mid) < 0 else (lo, mid)
