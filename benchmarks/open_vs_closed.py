@@ -14,11 +14,12 @@ features (text-discrete, text-agents), an image part that trains (image-* and jo
 cannot name (--modes, --head) evaluates its cached checkpoint by folder (`simeval.app.zoo.ensure_trained`: what
 `simeval train` without --out trains; a joint model's parts are the image and text rows of the same settings); the
 others are the commands' first-use defaults. Each row runs, each into OUT/<row>/<step> (a finished one kept, an
-interrupted closed-loop run resumed):
+interrupted closed-loop run resumed), in passes: every row's open loop, then every row's replay, then highway:
     simeval nuscenes --model M [options] --no-baselines --open-loop-only [--limit N]
     simeval highway  --model M [options] --baselines --episodes E --workers W          (seeds 0..E-1)
     simeval replay   --model M [options] --baselines --episodes R --seed 0 --workers W (a seeded sample)
-and at the end (over the rows whose three runs are finished; a variant is renamed from its model's name to its row's)
+and at the end (over the finished runs of the rows whose open loop finished; a variant is renamed from its model's
+name to its row's; each environment compares the predictors it has)
     simeval compare OUT/*/open* OUT/*/highway OUT/*/replay --rename OUT/<row> M <row> ... --exclude oracle
 Wall seconds of every step go into OUT/wall.json.
 """
@@ -68,6 +69,8 @@ ROWS: dict[str, Row] = {
     "text-linear": Row("text", "text, --head linear", train={"head": "linear"}),
     "text-linear-415": Row("text", "text, --head linear --modes 415", train={"head": "linear", "modes": 415}),
     "text-linear-2206": Row("text", "text, --head linear --modes 2206", train={"head": "linear", "modes": 2206}),
+    # the same text model retrained with another seed: how far training noise alone moves both rankings
+    "text-seed1": Row("text", "text, retrained with --seed 1", train={"seed": 1}),
     "text-mtp": Row("text", "text, --decoder mtp (10 regressed modes)", options=("--decoder", "mtp")),
     "text-discrete": Row("text-discrete", "text-discrete: the discretized prompt"),
     "text-agents": Row("text-agents", "text-agents: + the 5 nearest agents"),
@@ -93,38 +96,46 @@ def _checkpoint(row: Row) -> list[str]:
     return ["--checkpoint", str(ensure_trained(row.model, **row.train))]
 
 
-def _runs(name: str, out: Path, sizes: argparse.Namespace) -> list[tuple[list[str], Path, str]]:
-    """The (simeval arguments, folder, finished file) of a row's runs."""
+STEPS = ("open", "replay", "highway")  # the order of the passes: every row's open loop and replay before any highway
+# (a learned highway episode costs ~4 replay episodes: when time runs out, replay has the most predictors)
+
+
+def _runs(name: str, out: Path, sizes: argparse.Namespace) -> dict[str, list[tuple[list[str], Path, str]]]:
+    """{step: the (simeval arguments, folder, finished file) of a row's runs}."""
     highway = ["highway", "--episodes", str(sizes.highway_episodes), "--workers", str(sizes.workers)]
     replay = ["replay", "--episodes", str(sizes.replay_episodes), "--seed", "0", "--workers", str(sizes.workers)]
     open_loop = ["nuscenes", "--open-loop-only", *(["--limit", str(sizes.limit)] if sizes.limit else [])]
     if name == RULES:  # cv and oracle are lane-cv's open-loop baselines
-        return [([*open_loop, "--model", "lane-cv"], out / name / "open", "metrics.json"),
-                ([*open_loop, "--model", "lane-idm", "--no-baselines"], out / name / "open-lane-idm", "metrics.json"),
-                ([*highway, "--model", HIGHWAY_RULES[0], "--baselines", *HIGHWAY_RULES[1:]], out / name / "highway",
-                 "summary.json"),
-                ([*replay, "--model", REPLAY_RULES[0], "--baselines", *REPLAY_RULES[1:]], out / name / "replay",
-                 "summary.json")]
+        return {"open": [([*open_loop, "--model", "lane-cv"], out / name / "open", "metrics.json"),
+                         ([*open_loop, "--model", "lane-idm", "--no-baselines"], out / name / "open-lane-idm",
+                          "metrics.json")],
+                "highway": [([*highway, "--model", HIGHWAY_RULES[0], "--baselines", *HIGHWAY_RULES[1:]],
+                             out / name / "highway", "summary.json")],
+                "replay": [([*replay, "--model", REPLAY_RULES[0], "--baselines", *REPLAY_RULES[1:]],
+                            out / name / "replay", "summary.json")]}
     row = ROWS[name]
     model = ["--model", row.model, *row.options, *_checkpoint(row)]
-    return [([*open_loop, *model, "--no-baselines"], out / name / "open", "metrics.json"),
-            ([*highway, *model, "--baselines"], out / name / "highway", "summary.json"),
-            ([*replay, *model, "--baselines"], out / name / "replay", "summary.json")]
+    return {"open": [([*open_loop, *model, "--no-baselines"], out / name / "open", "metrics.json")],
+            "highway": [([*highway, *model, "--baselines"], out / name / "highway", "summary.json")],
+            "replay": [([*replay, *model, "--baselines"], out / name / "replay", "summary.json")]}
 
 
-def _finished(name: str, out: Path) -> bool:
-    folders = ["open", "highway", "replay"] + (["open-lane-idm"] if name == RULES else [])
-    done = {"open": "metrics.json", "open-lane-idm": "metrics.json", "highway": "summary.json", "replay": "summary.json"}
-    return all((out / name / f / done[f]).exists() for f in folders)
+FINISHED = {"open": "metrics.json", "open-lane-idm": "metrics.json", "highway": "summary.json", "replay": "summary.json"}
+
+
+def finished_runs(names: list[str], out: Path) -> list[Path]:
+    """The rows' finished run folders, for the rows whose open loop finished (a closed-loop run alone is no point)."""
+    return [out / n / f for n in names if (out / n / "open" / FINISHED["open"]).exists()
+            for f in FINISHED if (out / n / f / FINISHED[f]).exists()]
 
 
 def compare_command(names: list[str], out: Path, bootstrap: int) -> list[str]:
-    """The one `simeval compare` of the finished rows' runs, each variant renamed from its model to its row."""
-    runs = [str(out / n / f) for n in names for f in ("open", "open-lane-idm", "highway", "replay")
-            if (out / n / f).exists()]
-    renames = [a for n in names if n != RULES and ROWS[n].model != n for a in ("--rename", str(out / n), ROWS[n].model, n)]
+    """The one `simeval compare` of the rows' finished runs, each variant renamed from its model to its row."""
+    runs = finished_runs(names, out)
+    renamed = [n for n in names if n != RULES and ROWS[n].model != n and out / n / "open" in runs]
+    renames = [a for n in renamed for a in ("--rename", str(out / n), ROWS[n].model, n)]
     excludes = [a for e in EXCLUDED for a in ("--exclude", e)]
-    return ["simeval", "compare", *runs, *renames, *excludes, "--bootstrap", str(bootstrap), "--out",
+    return ["simeval", "compare", *map(str, runs), *renames, *excludes, "--bootstrap", str(bootstrap), "--out",
             str(out / "compare"), "--overwrite"]
 
 
@@ -146,17 +157,19 @@ def main() -> None:
     names = a.only or [RULES, *ROWS]
     wall_file = a.out / "wall.json"
     wall: dict[str, float] = json.loads(wall_file.read_text()) if wall_file.exists() else {}
-    for name in [] if a.compare_only else names:
-        for args, folder, done in _runs(name, a.out, a):
-            seconds = run_simeval(args, folder, done)
-            if seconds:
-                wall[str(folder.relative_to(a.out))] = round(seconds, 1)
-                wall_file.write_text(json.dumps(wall, indent=2))
-    finished = [n for n in [RULES, *ROWS] if _finished(n, a.out)]
-    left = [n for n in [RULES, *ROWS] if n not in finished]
+    for step in [] if a.compare_only else STEPS:
+        for name in names:
+            for args, folder, done in _runs(name, a.out, a)[step]:
+                seconds = run_simeval(args, folder, done)
+                if seconds:
+                    wall[str(folder.relative_to(a.out))] = round(seconds, 1)
+                    wall_file.write_text(json.dumps(wall, indent=2))
+    every = [RULES, *ROWS]
+    left = [str(f.relative_to(a.out)) for f in (a.out / n / s for n in every for s in STEPS)
+            if not (f / FINISHED[f.name]).exists()]
     if left:
         print(f"not finished, not compared: {', '.join(left)}", file=sys.stderr)
-    cmd = compare_command(finished, a.out, a.bootstrap)
+    cmd = compare_command(every, a.out, a.bootstrap)
     print("$ " + " ".join(cmd), file=sys.stderr, flush=True)
     subprocess.run(cmd, check=True)
 
