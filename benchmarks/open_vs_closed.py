@@ -52,12 +52,15 @@ class Row:
              `simeval train`): `simeval.app.zoo.ensure_trained`'s keywords; the row evaluates that cached
              checkpoint (trained first when missing; a joint model's parts, the image and text rows of the same
              settings, with it). None: the commands' default for `model` and `options`.
+    train_options: `simeval train` options that no cached folder is keyed by (--epochs): the row evaluates
+             `simeval train --model M OPTIONS --out OUT/checkpoints/<row>`.
     """
 
     model: str
     what: str
     options: tuple[str, ...] = ()
     train: dict[str, Any] | None = None
+    train_options: tuple[str, ...] = ()
 
 
 ROWS: dict[str, Row] = {
@@ -65,12 +68,17 @@ ROWS: dict[str, Row] = {
     "text": Row("text", "text: CoverNet over the 77-mode set, the paper's prompt, frozen MiniLM"),
     "joint": Row("joint", "joint: CoverNet over both frozen parts"),
     "text-415": Row("text", "text, --modes 415 (the 310-mode greedy cover, eps 4 m)", train={"modes": 415}),
-    "text-2206": Row("text", "text, --modes 2206 (the 1065-mode greedy cover, eps 2 m)", train={"modes": 2206}),
     "text-linear": Row("text", "text, --head linear", train={"head": "linear"}),
     "text-linear-415": Row("text", "text, --head linear --modes 415", train={"head": "linear", "modes": 415}),
+    # shorter training (the best of the first epochs on the selection split): the same features, a weaker model
+    "text-e3": Row("text", "text, --epochs 3", train_options=("--epochs", "3")),
+    "text-e10": Row("text", "text, --epochs 10", train_options=("--epochs", "10")),
+    "joint-e3": Row("joint", "joint, --epochs 3 (the default parts)", train_options=("--epochs", "3")),
+    "text-mtp-e10": Row("text", "text, --decoder mtp --epochs 10 (MTPLoss: ~20 s an epoch loaded)",
+                        train_options=("--decoder", "mtp", "--epochs", "10")),
+    # a 1065-mode head: ~1 min an epoch on the loaded machine
+    "text-2206": Row("text", "text, --modes 2206 (the 1065-mode greedy cover, eps 2 m)", train={"modes": 2206}),
     "text-linear-2206": Row("text", "text, --head linear --modes 2206", train={"head": "linear", "modes": 2206}),
-    # the same text model retrained with another seed: how far training noise alone moves both rankings
-    "text-seed1": Row("text", "text, retrained with --seed 1", train={"seed": 1}),
     "text-mtp": Row("text", "text, --decoder mtp (10 regressed modes)", options=("--decoder", "mtp")),
     "text-discrete": Row("text-discrete", "text-discrete: the discretized prompt"),
     "text-agents": Row("text-agents", "text-agents: + the 5 nearest agents"),
@@ -87,13 +95,24 @@ ROWS: dict[str, Row] = {
 RULES = "rules"
 
 
-def _checkpoint(row: Row) -> list[str]:
-    """The --checkpoint of a row with `train` settings (its cached folder, trained first when missing); [] else."""
-    if row.train is None:
-        return []
-    from simeval.app.zoo import ensure_trained  # torch and the dataset: only for a row that needs them
+def _checkpoint(name: str, out: Path) -> list[str]:
+    """The --checkpoint of a row with `train` settings (its cached folder) or `train_options` (its folder under
+    OUT/checkpoints), trained first when missing (an interrupted `simeval train` resumed); [] else."""
+    row = ROWS[name]
+    if row.train is not None:
+        from simeval.app.zoo import ensure_trained  # torch and the dataset: only for a row that needs them
 
-    return ["--checkpoint", str(ensure_trained(row.model, **row.train))]
+        return ["--checkpoint", str(ensure_trained(row.model, **row.train))]
+    if not row.train_options:
+        return []
+    folder = out / "checkpoints" / name
+    config = folder / "config.json"
+    if not (config.exists() and json.loads(config.read_text()).get("training", {}).get("finished")):
+        cmd = ["simeval", "train", "--model", row.model, *row.train_options, "--out", str(folder),
+               *(["--resume"] if folder.exists() else [])]
+        print("$ " + " ".join(cmd), file=sys.stderr, flush=True)
+        subprocess.run(cmd, check=True)
+    return ["--checkpoint", str(folder)]
 
 
 STEPS = ("open", "replay", "highway")  # the order of the passes: every row's open loop and replay before any highway
@@ -114,7 +133,7 @@ def _runs(name: str, out: Path, sizes: argparse.Namespace) -> dict[str, list[tup
                 "replay": [([*replay, "--model", REPLAY_RULES[0], "--baselines", *REPLAY_RULES[1:]],
                             out / name / "replay", "summary.json")]}
     row = ROWS[name]
-    model = ["--model", row.model, *row.options, *_checkpoint(row)]
+    model = ["--model", row.model, *row.options, *_checkpoint(name, out)]
     return {"open": [([*open_loop, *model, "--no-baselines"], out / name / "open", "metrics.json")],
             "highway": [([*highway, *model, "--baselines"], out / name / "highway", "summary.json")],
             "replay": [([*replay, *model, "--baselines"], out / name / "replay", "summary.json")]}
