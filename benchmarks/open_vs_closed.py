@@ -73,6 +73,7 @@ ROWS: dict[str, Row] = {
     # shorter training (the best of the first epochs on the selection split): the same features, a weaker model
     "text-e3": Row("text", "text, --epochs 3", train_options=("--epochs", "3")),
     "text-e10": Row("text", "text, --epochs 10", train_options=("--epochs", "10")),
+    "joint-e1": Row("joint", "joint, --epochs 1 (the default parts)", train_options=("--epochs", "1")),
     "joint-e3": Row("joint", "joint, --epochs 3 (the default parts)", train_options=("--epochs", "3")),
     "text-mtp-e10": Row("text", "text, --decoder mtp --epochs 10 (MTPLoss: ~20 s an epoch loaded)",
                         train_options=("--decoder", "mtp", "--epochs", "10")),
@@ -170,13 +171,15 @@ def main() -> None:
     p.add_argument("--limit", type=int, help="open-loop samples (default: all 1,703 embedded val samples)")
     p.add_argument("--workers", type=int, default=2, help="closed-loop worker processes (default 2)")
     p.add_argument("--bootstrap", type=int, default=1000, help="simeval compare's resamples (default 1000)")
+    p.add_argument("--steps", nargs="+", choices=STEPS, default=list(STEPS),
+                   help="these passes only, in this order (default: open replay highway)")
     p.add_argument("--compare-only", action="store_true", help="run no row: compare the finished ones")
     p.add_argument("--out", type=Path, default=Path("runs/open-vs-closed"))
     a = p.parse_args()
     names = a.only or [RULES, *ROWS]
     wall_file = a.out / "wall.json"
     wall: dict[str, float] = json.loads(wall_file.read_text()) if wall_file.exists() else {}
-    for step in [] if a.compare_only else STEPS:
+    for step in [] if a.compare_only else a.steps:
         for name in names:
             for args, folder, done in _runs(name, a.out, a)[step]:
                 seconds = run_simeval(args, folder, done)
