@@ -178,12 +178,12 @@ def main() -> None:
     a = p.parse_args()
     names = a.only or [RULES, *ROWS]
     wall_file = a.out / "wall.json"
-    wall: dict[str, float] = json.loads(wall_file.read_text()) if wall_file.exists() else {}
     for step in [] if a.compare_only else a.steps:
         for name in names:
             for args, folder, done in _runs(name, a.out, a)[step]:
                 seconds = run_simeval(args, folder, done)
-                if seconds:
+                if seconds:  # read again: another driver of other --only rows may have written it meanwhile
+                    wall = json.loads(wall_file.read_text()) if wall_file.exists() else {}
                     wall[str(folder.relative_to(a.out))] = round(seconds, 1)
                     wall_file.write_text(json.dumps(wall, indent=2))
     every = [RULES, *ROWS]

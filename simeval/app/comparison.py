@@ -199,6 +199,7 @@ def comparison_table(result: Comparison) -> str:
     rows = [[c.metric, c.environment, c.n, format_interval(c.tau, c.tau_ci95), format_interval(c.rho, c.rho_ci95),
              "N/A" if math.isnan(c.p_tau) else f"{c.p_tau:.3g}", c.sign, c.verdict] for c in result.correlations]
     first = result.correlations[0]
+    sampled = next((c for c in result.correlations if not c.exact), first)  # an exact one's count is n!, not this
     notes = []
     for env, names in result.predictors.items():
         c = next(c for c in result.correlations if c.environment == env)
@@ -210,7 +211,7 @@ def comparison_table(result: Comparison) -> str:
            f"agreement; intervals: {first.bootstrap} bootstrap resamples of the samples and of the episodes (seed "
            f"{first.seed}); p: two-sided permutation test of tau, "
            + ("exact over all pairings" if all(c.exact for c in result.correlations)
-              else f"exact up to {EXACT_MAX_PREDICTORS} predictors, else {first.permutations} seeded random pairings"))
+              else f"exact up to {EXACT_MAX_PREDICTORS} predictors, else {sampled.permutations} seeded random pairings"))
     return "\n".join([format_table(CORRELATION_HEADERS, rows, title="Open loop vs closed loop: do the rankings agree?",
                                    left_columns=(0, 1, 2, 6, 7)), "", *notes, how])  # the words left, numbers right
 

@@ -150,3 +150,18 @@ def test_rename_tells_predictors_apart_in_a_run_or_under_a_folder(runs, tmp_path
     assert result["predictors"]["nuscenes-replay"] == ["cv", "lane-idm", "log", "oracle"]
     assert result["unmatched"]["nuscenes-replay"] == ["lane-cv", "lc"]
     assert _quiet(["compare", *opened, replay, "--rename", str(tmp_path), "lane-cv", "lc"]) == 2  # not a run's folder
+
+
+def test_the_table_names_the_monte_carlo_pairings_not_an_exact_environments_count():
+    """One environment's 3 predictors are enumerated (3! = 6 pairings), the other's 9 sampled: the note must give
+    the sampled count, not the first correlation's 6."""
+    from simeval.app.comparison import Comparison, comparison_table
+    from simeval.compare import correlate
+
+    rng = np.random.default_rng(0)
+    small = correlate("minADE_5", "a", ["p0", "p1", "p2"], rng.random((3, 4)), rng.random((3, 2)), bootstrap=5)
+    names = [f"p{i}" for i in range(9)]
+    large = correlate("minADE_5", "b", names, rng.random((9, 4)), rng.random((9, 2)), bootstrap=5, permutations=300)
+    table = comparison_table(Comparison((small, large), {"a": small.predictors, "b": large.predictors}, {}))
+    assert small.permutations == 6 and not large.exact
+    assert "else 300 seeded random pairings" in table
