@@ -75,6 +75,8 @@ ROWS: dict[str, Row] = {
     "text-e10": Row("text", "text, --epochs 10", train_options=("--epochs", "10")),
     "joint-e1": Row("joint", "joint, --epochs 1 (the default parts)", train_options=("--epochs", "1")),
     "joint-e3": Row("joint", "joint, --epochs 3 (the default parts)", train_options=("--epochs", "3")),
+    "joint-e2": Row("joint", "joint, --epochs 2 (the default parts)", train_options=("--epochs", "2")),
+    "joint-b32": Row("joint", "joint, --batch-size 32 (the default parts)", train_options=("--batch-size", "32")),
     "text-mtp-e10": Row("text", "text, --decoder mtp --epochs 10 (MTPLoss: ~20 s an epoch loaded)",
                         train_options=("--decoder", "mtp", "--epochs", "10")),
     # a 1065-mode head: ~1 min an epoch on the loaded machine
