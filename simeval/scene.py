@@ -19,18 +19,28 @@ FUTURE_S = 6.0  # [s] predicted future (the nuScenes prediction challenge)
 FUTURE_STEPS = int(FUTURE_S * HISTORY_HZ)  # 12
 
 
+def check_shape(name: str, arr: np.ndarray, shape: tuple[int | None, ...]) -> None:
+    """Raise ValueError naming `name` unless `arr` has `shape` (None = any length there)."""
+    if arr.ndim != len(shape) or not all(s is None or s == a for s, a in zip(shape, arr.shape)):
+        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
+
+
+def all_finite(arr: np.ndarray) -> bool:
+    """Whether every value of a float array is finite. A finite sum proves it (~2x cheaper than np.isfinite on the
+    small arrays of a Scene or a metrics frame, checked at every step of every episode); an overflowing sum of
+    finite values falls through to the element-wise test."""
+    return math.isfinite(arr.sum()) or bool(np.isfinite(arr).all())
+
+
 def _as_array(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:
     """Return `value` as a read-only float64 array of `shape` (None = any) or raise ValueError."""
     try:
         arr = np.array(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name}: cannot be read as numbers: {value!r}") from exc
-    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
-        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
-        raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
-    # a finite sum proves every value finite (~2x cheaper than np.isfinite on the small arrays of a Scene); an
-    # overflowing sum of finite values falls through to the element-wise test
-    if not math.isfinite(arr.sum()) and not np.isfinite(arr).all():
+    check_shape(name, arr, shape)
+    if not all_finite(arr):
         bad = arr[~np.isfinite(arr)][0]
         raise ValueError(f"{name}: contains a non-finite value ({bad}): {arr.tolist()!r}")
     arr.setflags(write=False)

@@ -8,11 +8,12 @@ computation (the collisions, the time to collision, the progress): it runs once 
 from __future__ import annotations
 
 import functools
-import math
 from dataclasses import dataclass, field
 from typing import Callable, Sequence, TypeVar
 
 import numpy as np
+
+from simeval.scene import all_finite, check_shape
 
 # drivable_area_compliance: SM/high_level/drivable_area_compliance_statistics.yaml (SM: see simeval/metric/__init__.py);
 # shared: the drivable-area metric, the collisions' fault rule and the closed-loop off-road flag read it
@@ -21,12 +22,8 @@ DRIVABLE_AREA_MAX_VIOLATION_M = 0.3  # [m] max_violation_threshold
 
 def _array(name: str, value, shape: tuple[int | None, ...], dtype=np.float64, finite: bool = True) -> np.ndarray:
     arr = np.array(value, dtype=dtype)
-    if arr.ndim != len(shape) or not all(s is None or s == a for s, a in zip(shape, arr.shape)):
-        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
-        raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
-    # a finite sum proves every value finite (as simeval.scene's `_as_array`: a frame checks eight arrays at every
-    # step of every episode); an overflowing sum of finite values falls through to the element-wise test
-    if finite and dtype is np.float64 and not math.isfinite(arr.sum()) and not np.isfinite(arr).all():
+    check_shape(name, arr, shape)
+    if finite and dtype is np.float64 and not all_finite(arr):
         raise ValueError(f"{name}: contains a non-finite value")
     arr.setflags(write=False)
     return arr
