@@ -365,6 +365,16 @@ def _segment_runs(p0: np.ndarray, p1: np.ndarray, colors: np.ndarray, frame: _Fr
         yield np.concatenate([p0[a:b], p1[b - 1:b]]), colors[a].tolist()
 
 
+def _joined(p0: np.ndarray, p1: np.ndarray) -> list[np.ndarray]:
+    """(M, 2) polylines of the K segments p0 -> p1 ((K, 2) each), a segment joined to the one before where it
+    starts at that one's end: OpenCV draws a polyline as its segments with a round cap at every vertex, the pixels
+    of the segments drawn one by one in one colour."""
+    if len(p0) == 0:
+        return []
+    breaks = np.concatenate([[0], np.flatnonzero((p1[:-1] != p0[1:]).any(axis=1)) + 1, [len(p0)]]).tolist()
+    return [np.concatenate([p0[a:b], p1[b - 1:b]]) for a, b in zip(breaks[:-1], breaks[1:])]
+
+
 def _visible(pixels: np.ndarray) -> np.ndarray:
     """(P,) bool of (P, 3) uint8 pixels: grey value > 0 in cv2.COLOR_BGR2GRAY's fixed-point arithmetic,
     i.e. where the devkit's combinator lets a foreground pixel replace the background."""
@@ -502,9 +512,9 @@ def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: Rast
     near = _reaching(p0, p1, shifted, thickness)
     starts, ends, colors = starts[near], ends[near], _lane_colors_float(yaws[near])
     mask = np.zeros((shifted.rows, shifted.cols), np.uint8)
-    # one colour: every segment in one call (each a 2-point polyline: the same pixels as the joined runs)
-    cv2.polylines(mask, list(np.stack([p0[near], p1[near]], axis=1)), False, 255, thickness=thickness,
-                  lineType=cv2.LINE_8, shift=_SHIFT)
+    # one colour: every segment in one call, joined into polylines (the same pixels, a fraction of the arrays)
+    cv2.polylines(mask, _joined(p0[near], p1[near]), False, 255, thickness=thickness, lineType=cv2.LINE_8,
+                  shift=_SHIFT)
     # dilate and scan only the lanes' bounding rectangle (grown by more than the line and the dilation reach):
     # nothing outside it is drawn, so the same pixels in the same (row-major) order
     tips = np.concatenate([p0[near], p1[near]]) / _ONE  # (2K, 2) x, y of every segment end
