@@ -8,7 +8,7 @@ import numpy as np
 import shapely
 
 from simeval.metric.base import MetricResult, Multiplier, ScoredMetric
-from simeval.metric.polyline import polyline
+from simeval.metric.polyline import polylines
 from simeval.metric.trace import EpisodeTrace
 
 DIRECTION_COMPLIANCE_THRESHOLD_M = 2.0  # [m] driving_direction_compliance_threshold: below -> 1
@@ -28,19 +28,30 @@ def lane_progress_increments(trace: EpisodeTrace) -> np.ndarray:
     tokens = trace.ego_lane_tokens
     lane = tokens[0] if len(trace) else None  # nuPlan's prev_route_obj_id
     last: int | None = None  # the frame of nuPlan's prev_distance_to_start
+    frames, lasts, lines = [], [], []  # each frame projected in its lane, its last one (-1: none), its centreline
+    lanes = polylines([xy for xy in trace.ego_lane_xy_m if xy is not None])
+    centrelines = iter(lanes)  # frame by frame, those with a lane
     for i, tok in enumerate(tokens):
         if tok is None:
             continue
+        line = next(centrelines)
         if lane is not None and tok == lane:
-            line = polyline(trace.ego_lane_xy_m[i])
             if line is None:
                 continue
-            s = float(shapely.line_locate_point(line, shapely.points(trace.ego_xy_m[i])))
-            if last is not None and s != 0.0:
-                inc[i] = s - float(shapely.line_locate_point(line, shapely.points(trace.ego_xy_m[last])))
+            frames.append(i)
+            lasts.append(-1 if last is None else last)
+            lines.append(line)
             last = i
         else:  # entering a lane: nuPlan forgets the last projection
             lane, last = tok, None
+    if not frames:
+        return inc
+    # which frames are projected does not depend on the projections: all of them in two GEOS calls, the same
+    # values as one call per frame
+    frames, lasts, lines = np.array(frames), np.array(lasts), np.array(lines, dtype=object)
+    s = shapely.line_locate_point(lines, shapely.points(trace.ego_xy_m[frames]))
+    step = (lasts >= 0) & (s != 0.0)
+    inc[frames[step]] = s[step] - shapely.line_locate_point(lines[step], shapely.points(trace.ego_xy_m[lasts[step]]))
     return inc
 
 

@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 import pytest
+import shapely
 from shapely.geometry import LineString, Point
 
 from simeval.geometry import world_to_agent, yaw_world_to_agent
@@ -25,6 +26,7 @@ from simeval.metric.ego_progress import ego_progress_along_expert_route
 from simeval.metric.frames import LANE_HALF_WIDTH_M
 from simeval.metric.making_progress import ego_is_making_progress
 from simeval.metric.no_at_fault_collisions import ego_collisions, no_ego_at_fault_collisions
+from simeval.metric.polyline import polyline, polylines
 from simeval.metric.speed_limit_compliance import speed_limit_compliance
 from simeval.metric.time_to_collision import time_to_collision_per_frame, time_to_collision_within_bound
 from simeval.metric.tracks import collision_group
@@ -230,6 +232,27 @@ def test_direction_bridges_a_frame_off_every_lane_in_the_same_lane():
     tr = _relabelled(_drive(11, -3.0), ["A"] * 5 + [None] + ["A"] * 5)
     assert lane_progress_increments(tr) == pytest.approx([0.0] + [-0.3] * 4 + [0.0, -0.6] + [-0.3] * 4)
     assert driving_direction_compliance(tr).value == pytest.approx(3.0)
+
+
+def test_direction_skips_a_frame_whose_centreline_is_one_point():
+    # frame 5's centreline repeats one point (no line to project onto): it is neither projected nor the last
+    # projection, so frame 6 gets the 0.6 m since frame 4, as a frame off every lane would
+    tr = _drive(11, -3.0)
+    lanes = list(tr.ego_lane_xy_m)
+    lanes[5] = np.array([[0.0, 0.0], [0.0, 0.0]])
+    tr = dataclasses.replace(tr, ego_lane_xy_m=tuple(lanes))
+    assert lane_progress_increments(tr) == pytest.approx([0.0] + [-0.3] * 4 + [0.0, -0.6] + [-0.3] * 4)
+
+
+def test_polylines_are_the_polyline_of_each_path():
+    paths = [np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.0], [2.0, 1.0]]), np.array([[3.0, 3.0], [3.0, 3.0]]),
+             np.zeros((0, 2)), np.array([[0.0, 0.0], [0.0, 1e-12], [5.0, 5.0]]), np.array([[1.0, 2.0], [3.0, 4.0]])]
+    got, want = polylines(paths), [polyline(p) for p in paths]
+    assert [g is None for g in got] == [w is None for w in want] == [False, True, True, False, False]
+    for g, w in zip(got, want):
+        if w is not None:
+            assert shapely.get_coordinates(g).tobytes() == shapely.get_coordinates(w).tobytes()
+    assert polylines([]) == []
 
 
 def test_direction_window_follows_dt():
