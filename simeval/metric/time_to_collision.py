@@ -64,10 +64,17 @@ def time_to_collision_per_frame(trace: EpisodeTrace) -> np.ndarray:
     if len(keep):
         times = np.arange(1, int(round(TTC_HORIZON_S / TTC_STEP_S))) * TTC_STEP_S  # (S,) 0.1 .. 2.9
         ego_xy_t = xy[keep][None] + (v[keep][None] * times[:, None])[..., None] * headings(yaw[keep])[None]  # (S, M, 2)
-        ego_t = shapely.polygons(box_corners(ego_xy_t, yaw[keep][None], L, W))  # (S, M)
-        moved = shapely.polygons(rows.corners_m[keep][None]
-                                 + (rows.velocity_mps[keep][None] * times[:, None, None])[:, :, None, :])  # (S, M)
-        hit = shapely.intersects(ego_t, moved)  # (S, M)
+        track_xy_t = rows.xy_m[keep][None] + rows.velocity_mps[keep][None] * times[:, None, None]  # (S, M, 2)
+        # only boxes whose circumscribed circles meet can intersect: GEOS tests those pairs alone (the same
+        # answers, a fraction of the polygons), with a margin far above the corners' rounding
+        reach = 0.5 * (np.hypot(L, W) + np.hypot(rows.length_m[keep], rows.width_m[keep])) + 1e-6  # (M,) [m]
+        s_at, m_at = np.nonzero(np.linalg.norm(ego_xy_t - track_xy_t, axis=-1) <= reach[None])  # (K,) each
+        hit = np.zeros((len(times), len(keep)), dtype=bool)  # (S, M)
+        if len(s_at):
+            ego_t = shapely.polygons(box_corners(ego_xy_t[s_at, m_at], yaw[keep][m_at], L, W))  # (K,)
+            moved = shapely.polygons(rows.corners_m[keep][m_at]
+                                     + (rows.velocity_mps[keep][m_at] * times[s_at, None])[:, None, :])  # (K,)
+            hit[s_at, m_at] = shapely.intersects(ego_t, moved)
         first = np.where(hit.any(axis=0), times[hit.argmax(axis=0)], np.inf)  # (M,) each track's first contact
         np.minimum.at(out, i[keep], first)
     out.setflags(write=False)

@@ -326,6 +326,14 @@ def test_ttc_to_a_standing_car_ahead():
     assert res.value == math.inf and res.score == 1.0
 
 
+def test_ttc_counts_boxes_that_meet_corner_to_corner():
+    # a car standing at (11, 2): its rear-right corner (9, 1) meets the ego's front-left corner (2 + 10 t, 1) at
+    # t = 0.7 s, where the centres are exactly the two half-diagonals apart (the closest two boxes' circumscribed
+    # circles can be while the boxes meet): TTC 0.7 s
+    res = time_to_collision_within_bound(_one(x=0.0, y=0.0, speed=10.0, objs=[Obj("c", 11.0, 2.0)]))
+    assert res.value == pytest.approx(0.7) and res.score == 0.0
+
+
 def test_ttc_ignores_stopped_ego_tracks_behind_and_no_tracks():
     # stopped ego (0.004 <= 0.005 m/s) -> inf even with a car 6 m ahead
     assert time_to_collision_within_bound(_one(x=0.0, y=0.0, speed=0.004, objs=[Obj("c", 6.0, 0.0)])).score == 1.0
