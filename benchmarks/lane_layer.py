@@ -10,8 +10,10 @@ near them). The bound leaves out what the kept layer would add: lane colours are
 the agent's (the devkit's `color_by_yaw`), so they change with every replan's yaw and would have to be re-coloured
 per pixel; uint8 leaves out the devkit's fractional colours (float32 keeps them).
 
-Measured 2026-12-24 (docs/results.md, "Closed-loop harness speed"): on highway-fast-v0 the raster's lanes cost
-about what the rotation alone of a kept layer costs, so a kept lanes layer saves nothing there; see the tables.
+Measured 2026-12-24 at load 9.5 (docs/results.md, "Closed-loop harness speed"): the raster without its lanes plus
+the float32 rotation of a kept layer is 1.03 x the raster on highway-fast-v0, 1.00 x on merge-v0 and 0.78 x on
+roundabout-v0 (0.97-1.02 and 0.85 in an earlier run), before any re-colouring: a kept lanes layer saves nothing on
+straight roads, the raster's lanes costing about what the rotation alone would.
 
     python benchmarks/lane_layer.py [--envs highway-fast-v0 merge-v0 roundabout-v0] [--replans 16] [--repeat 3]
                                     [--threads N]
