@@ -408,6 +408,8 @@ class TextEncoder(nn.Module):
         """Identity of the frozen part when it is worth caching (a frozen encoder), else None."""
         if not self.config.frozen:
             return None
+        # the same identity with or without `FirstTokenLayer`: the states agree to float rounding (~1e-6), as the
+        # checkpoints trained on either do
         return f"text|{self.config.model}|{self.base_digest}|{self.config.max_length}|cls"
 
     def train(self, mode: bool = True) -> "TextEncoder":
@@ -431,8 +433,26 @@ class TextEncoder(nn.Module):
         for i, t in enumerate(ids):
             input_ids[i, : len(t)] = t
             mask[i, : len(t)] = 1
-        out = self.model(input_ids=input_ids.to(device), attention_mask=mask.to(device))
+        with self._last_layer_for_first_token():
+            out = self.model(input_ids=input_ids.to(device), attention_mask=mask.to(device))
         return out.last_hidden_state[:, 0]  # (B, hidden)
+
+    @contextlib.contextmanager
+    def _last_layer_for_first_token(self):
+        """Without gradients, a BERT encoder's last layer computes the CLS token's state alone (`FirstTokenLayer`):
+        nothing reads the other tokens' last states, and that layer's queries, attention output and feed-forward
+        of every other token are ~14 % of MiniLM's FLOPs at the prompts' ~400 tokens. Other architectures, and
+        any pass with gradients, run whole."""
+        layers = getattr(getattr(self.model, "encoder", None), "layer", None)
+        if torch.is_grad_enabled() or not isinstance(layers, nn.ModuleList) or not _is_bert_layer(layers[-1]):
+            yield
+            return
+        last = layers[-1]
+        layers[-1] = FirstTokenLayer(last)
+        try:
+            yield
+        finally:
+            layers[-1] = last
 
     def frozen_features(self, prompts: Sequence[str]) -> list[torch.Tensor]:
         """Frozen: (hidden,) float32 CLS per prompt (computed without gradients). Trained: token ids."""
@@ -458,6 +478,41 @@ class TextEncoder(nn.Module):
 
     def _device(self) -> torch.device:
         return next(self.model.parameters()).device
+
+
+def _is_bert_layer(layer: nn.Module) -> bool:
+    """Whether `layer` has the parts of a transformers BertLayer that `FirstTokenLayer` computes with."""
+    attention = getattr(layer, "attention", None)
+    own = getattr(attention, "self", None)
+    return (all(hasattr(own, n) for n in ("query", "key", "value", "num_attention_heads", "attention_head_size"))
+            and hasattr(attention, "output") and hasattr(layer, "feed_forward_chunk")
+            and not getattr(layer, "add_cross_attention", False) and not getattr(own, "is_causal", False))
+
+
+class FirstTokenLayer(nn.Module):
+    """A BertLayer (with its weights) that outputs the first token's state alone: (B, 1, hidden), the same as the
+    whole layer's [:, :1] up to float rounding (the keys and values are every token's, the query the first's)."""
+
+    def __init__(self, layer: nn.Module) -> None:
+        super().__init__()
+        self.layer = layer
+
+    def forward(self, hidden_states: torch.Tensor, attention_mask: torch.Tensor | None = None, *args: Any,
+                **kwargs: Any) -> torch.Tensor:
+        attention = self.layer.attention
+        own = attention.self
+        batch = hidden_states.shape[0]
+        first = hidden_states[:, :1]
+
+        def heads(x: torch.Tensor) -> torch.Tensor:  # (B, L, H * d) -> (B, H, L, d)
+            return x.view(batch, -1, own.num_attention_heads, own.attention_head_size).transpose(1, 2)
+
+        # the first query's row of the mask: (B, 1, L, L) where the model expands it, (B, 1, 1, L) where it does not
+        mask = None if attention_mask is None else attention_mask[..., :1, :]
+        context = nn.functional.scaled_dot_product_attention(heads(own.query(first)), heads(own.key(hidden_states)),
+                                                             heads(own.value(hidden_states)), attn_mask=mask)
+        context = context.transpose(1, 2).reshape(batch, 1, -1)
+        return self.layer.feed_forward_chunk(attention.output(context, first))
 
 
 # --- image ----------------------------------------------------------------------------------------

@@ -76,6 +76,48 @@ def test_text_cls_embedding_with_dynamic_padding(minilm):
     assert ids[0][0] == minilm.tokenizer.cls_token_id and len(ids[0]) < len(ids[1])
 
 
+def _whole_model_cls(encoder: TextEncoder, ids: list[torch.Tensor]) -> torch.Tensor:
+    """The CLS state of every layer run for every token: the model's own forward, padded and masked."""
+    input_ids = torch.nn.utils.rnn.pad_sequence(ids, batch_first=True, padding_value=encoder.tokenizer.pad_token_id)
+    mask = torch.nn.utils.rnn.pad_sequence([torch.ones_like(t) for t in ids], batch_first=True)
+    with torch.inference_mode():
+        return encoder.model(input_ids=input_ids, attention_mask=mask).last_hidden_state[:, 0]
+
+
+@pytest.mark.parametrize("lora", [False, True])
+def test_the_last_layer_for_the_cls_token_alone_gives_the_whole_models_cls_state(minilm, lora, monkeypatch):
+    from predictors import encoders
+    from predictors.encoders import LoraSettings, with_lora
+
+    short_cuts = []  # counts the passes that took the short cut, which must be every pass without gradients
+    whole_layer = encoders.FirstTokenLayer.forward
+    monkeypatch.setattr(encoders.FirstTokenLayer, "forward",
+                        lambda self, *a, **k: short_cuts.append(1) or whole_layer(self, *a, **k))
+
+    encoder = minilm
+    if lora:  # the adapters' layers take the same short cut; B starts at zero, so perturb it to make it count
+        encoder = TextEncoder(TextEncoderConfig(frozen=False))
+        encoder.model = with_lora(encoder.model, LoraSettings())
+        with torch.no_grad():
+            for name, p in encoder.model.named_parameters():
+                if "lora_B" in name:
+                    p.normal_(0.0, 0.02, generator=torch.Generator().manual_seed(len(name)))
+    prompts = ["Current Speed: 3.20[m/s]", "Category: vehicle.car\nCurrent Speed: 12.00[m/s]\nLane: 1.25 -3.50\n" * 9,
+               "Heading: 0.31[rad]\n" * 4]
+    ids = encoder.tokenize(prompts)
+    keys = list(encoder.state_dict())
+    for batch in (ids, ids[1:2]):  # padded (a mask), and one prompt alone (the model may pass no mask)
+        with torch.inference_mode():
+            fast = encoder.encode_ids(batch)
+        torch.testing.assert_close(fast, _whole_model_cls(encoder, batch), atol=1e-5, rtol=1e-5)
+    assert len(short_cuts) == 2
+    assert list(encoder.state_dict()) == keys  # the layer is put back
+    with torch.enable_grad():  # with gradients (fine-tuning) the whole model runs: it still gives the same state
+        torch.testing.assert_close(encoder.encode_ids(ids).detach(), _whole_model_cls(encoder, ids), atol=1e-5,
+                                   rtol=1e-5)
+    assert len(short_cuts) == 2
+
+
 def test_text_is_truncated_at_max_length(minilm):
     ids = minilm.tokenize(["lane 1.00 2.00 " * 400])
     assert len(ids[0]) == 512
