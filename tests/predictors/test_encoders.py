@@ -1,6 +1,8 @@
 """Encoders: the offline ImageNet EfficientNet-Lite0 really is pre-trained, text CLS embeddings, transformers models."""
 from __future__ import annotations
 
+import copy
+
 import matplotlib.cbook
 import numpy as np
 import pytest
@@ -96,13 +98,13 @@ def test_the_last_layer_for_the_cls_token_alone_gives_the_whole_models_cls_state
 
     encoder = minilm
     if lora:  # the adapters' layers take the same short cut; B starts at zero, so perturb it to make it count
-        encoder = TextEncoder(TextEncoderConfig(frozen=False))
+        encoder = copy.deepcopy(minilm)
         encoder.model = with_lora(encoder.model, LoraSettings())
         with torch.no_grad():
             for name, p in encoder.model.named_parameters():
                 if "lora_B" in name:
                     p.normal_(0.0, 0.02, generator=torch.Generator().manual_seed(len(name)))
-    prompts = ["Current Speed: 3.20[m/s]", "Category: vehicle.car\nCurrent Speed: 12.00[m/s]\nLane: 1.25 -3.50\n" * 9,
+    prompts = ["Current Speed: 3.20[m/s]", "Category: vehicle.car\nCurrent Speed: 12.00[m/s]\nLane: 1.25 -3.50\n" * 3,
                "Heading: 0.31[rad]\n" * 4]
     ids = encoder.tokenize(prompts)
     keys = list(encoder.state_dict())
