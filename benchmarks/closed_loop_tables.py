@@ -22,26 +22,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
-import sys
-import time
 from pathlib import Path
+
+from simeval_runs import run_simeval
 
 LEARNED = ("joint", "text", "image")
 OPEN_LOOP = LEARNED + ("lane-cv", "lane-idm", "cv")  # idm has no open-loop prediction, log is the ground truth
-
-
-def _simeval(args: list[str], out: Path) -> float:
-    """Run `simeval ARGS --out OUT` (resumed when OUT holds an earlier run); wall seconds."""
-    resume = ["--resume"] if (out / "episodes.jsonl").exists() else []
-    if (out / "metrics.json").exists():
-        return 0.0
-    cmd = ["simeval", *args, "--out", str(out), *resume]
-    print("$ " + " ".join(cmd), file=sys.stderr, flush=True)
-    t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, env={**os.environ, "SDL_VIDEODRIVER": "dummy"})
-    return time.perf_counter() - t0
 
 
 def _min_ade5(out: Path) -> float:
@@ -74,9 +61,9 @@ def main() -> None:
     }
     wall: dict[str, float] = {}
     for m in OPEN_LOOP:
-        wall[f"nuscenes {m}"] = _simeval(["nuscenes", "--model", m, "--open-loop-only"], a.out / "open" / m)
+        wall[f"nuscenes {m}"] = run_simeval(["nuscenes", "--model", m, "--open-loop-only"], a.out / "open" / m)
     for folder, cmd in runs.items():
-        wall[folder] = _simeval(cmd + workers, a.out / folder)
+        wall[folder] = run_simeval(cmd + workers, a.out / folder)
 
     from simeval.app.runs import read_episodes
     from simeval.closed_loop import row_label, summarize_by_label, summary_table

@@ -29,12 +29,11 @@ import argparse
 import json
 import subprocess
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from variants import run_simeval
+from simeval_runs import run_simeval
 
 HIGHWAY_RULES = ("lane-cv", "lane-idm", "cv", "idm")  # one highway run: the model lane-cv, then its baselines
 REPLAY_RULES = ("lane-cv", "lane-idm", "cv", "log")  # one replay run, likewise
@@ -122,24 +121,23 @@ STEPS = ("open", "replay", "highway")  # the order of the passes: every row's op
 # (a learned highway episode costs ~4 replay episodes: when time runs out, replay has the most predictors)
 
 
-def _runs(name: str, out: Path, sizes: argparse.Namespace) -> dict[str, list[tuple[list[str], Path, str]]]:
-    """{step: the (simeval arguments, folder, finished file) of a row's runs}."""
+def _runs(name: str, out: Path, sizes: argparse.Namespace) -> dict[str, list[tuple[list[str], Path]]]:
+    """{step: the (simeval arguments, folder) of a row's runs}."""
     highway = ["highway", "--episodes", str(sizes.highway_episodes), "--workers", str(sizes.workers)]
     replay = ["replay", "--episodes", str(sizes.replay_episodes), "--seed", "0", "--workers", str(sizes.workers)]
     open_loop = ["nuscenes", "--open-loop-only", *(["--limit", str(sizes.limit)] if sizes.limit else [])]
     if name == RULES:  # cv and oracle are lane-cv's open-loop baselines
-        return {"open": [([*open_loop, "--model", "lane-cv"], out / name / "open", "metrics.json"),
-                         ([*open_loop, "--model", "lane-idm", "--no-baselines"], out / name / "open-lane-idm",
-                          "metrics.json")],
+        return {"open": [([*open_loop, "--model", "lane-cv"], out / name / "open"),
+                         ([*open_loop, "--model", "lane-idm", "--no-baselines"], out / name / "open-lane-idm")],
                 "highway": [([*highway, "--model", HIGHWAY_RULES[0], "--baselines", *HIGHWAY_RULES[1:]],
-                             out / name / "highway", "summary.json")],
+                             out / name / "highway")],
                 "replay": [([*replay, "--model", REPLAY_RULES[0], "--baselines", *REPLAY_RULES[1:]],
-                            out / name / "replay", "summary.json")]}
+                            out / name / "replay")]}
     row = ROWS[name]
     model = ["--model", row.model, *row.options, *_checkpoint(name, out)]
-    return {"open": [([*open_loop, *model, "--no-baselines"], out / name / "open", "metrics.json")],
-            "highway": [([*highway, *model, "--baselines"], out / name / "highway", "summary.json")],
-            "replay": [([*replay, *model, "--baselines"], out / name / "replay", "summary.json")]}
+    return {"open": [([*open_loop, *model, "--no-baselines"], out / name / "open")],
+            "highway": [([*highway, *model, "--baselines"], out / name / "highway")],
+            "replay": [([*replay, *model, "--baselines"], out / name / "replay")]}
 
 
 FINISHED = {"open": "metrics.json", "open-lane-idm": "metrics.json", "highway": "summary.json", "replay": "summary.json"}
@@ -182,8 +180,8 @@ def main() -> None:
     wall_file = a.out / "wall.json"
     for step in [] if a.compare_only else a.steps:
         for name in names:
-            for args, folder, done in _runs(name, a.out, a)[step]:
-                seconds = run_simeval(args, folder, done)
+            for args, folder in _runs(name, a.out, a)[step]:
+                seconds = run_simeval(args, folder)
                 if seconds:  # read again: another driver of other --only rows may have written it meanwhile
                     wall = json.loads(wall_file.read_text()) if wall_file.exists() else {}
                     wall[str(folder.relative_to(a.out))] = round(seconds, 1)

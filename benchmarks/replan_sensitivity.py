@@ -24,11 +24,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+from simeval_runs import run_simeval
 
 RATES_HZ = (2, 5, 10)
 RUN_ORDER_HZ = (2, 10, 5)  # the default and nuPlan's rate first, so a partial table answers the question
@@ -84,19 +84,6 @@ def planned_runs(out: Path, envs: list[str], models: list[str], highway_n: int, 
         runs += [(folder(out, env, hz, tracker, model), [*base_cmd(env, hz, tracker), "--model", model, "--baselines"])
                  for model in models]
     return runs
-
-
-def run(cmd: list[str], out: Path) -> float | None:
-    """`simeval CMD --out OUT [--resume]`; wall seconds, or None when OUT was finished before."""
-    if (out / "summary.json").exists():
-        return None
-    resume = ["--resume"] if (out / "episodes.jsonl").exists() else []
-    line = ["simeval", *cmd, "--out", str(out), *resume]
-    print("$ " + " ".join(line), file=sys.stderr, flush=True)
-    t0 = time.perf_counter()
-    subprocess.run(line, check=True, stdout=subprocess.DEVNULL,
-                   env={**os.environ, "SDL_VIDEODRIVER": "dummy", "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"})
-    return time.perf_counter() - t0
 
 
 def collect(out: Path, runs: list[tuple[Path, list[str]]]) -> dict:
@@ -211,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     walls_file = a.out / "walls.json"
     if not a.table_only:
         for path, cmd in runs:
-            wall = run(cmd, path)
+            wall = run_simeval(cmd, path, quiet=True)
             if wall is not None:
                 walls = json.loads(walls_file.read_text()) if walls_file.exists() else {}
                 walls[str(path.relative_to(a.out))] = wall

@@ -21,11 +21,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
-import time
 from pathlib import Path
+
+from simeval_runs import run_simeval
 
 # row -> (model, its options); the base rows first, each variant after the base it changes one thing of
 VARIANTS: dict[str, tuple[str, list[str]]] = {
@@ -42,19 +41,6 @@ WHAT = {"text": "text: CoverNet, paper's prompt, frozen MiniLM", "text-mtp": "te
         "text-agents": "text-agents: + 5 nearest agents", "text-lora": "text, LoRA r = 8 (stage 2)",
         "text-full": "text, full fine-tuning (stage 2)", "joint": "joint: CoverNet, frozen parts",
         "joint-mtp": "joint, MTP decoder (10 modes)", "joint-agents": "joint-agents: text part text-agents"}
-
-
-def run_simeval(args: list[str], out: Path, done: str) -> float:
-    """Run `simeval ARGS --out OUT` unless OUT holds its finished `done` file (an interrupted closed-loop run is
-    resumed); wall seconds (0 when it was already done)."""
-    if (out / done).exists():
-        return 0.0
-    resume = ["--resume"] if (out / "episodes.jsonl").exists() else []
-    cmd = ["simeval", *args, "--out", str(out), *resume, *(["--overwrite"] if out.exists() and not resume else [])]
-    print("$ " + " ".join(cmd), file=sys.stderr, flush=True)
-    t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, env={**os.environ, "SDL_VIDEODRIVER": "dummy"})
-    return time.perf_counter() - t0
 
 
 def _open_loop(out: Path) -> dict:
@@ -96,10 +82,10 @@ def main() -> None:
         model, options = VARIANTS[name]
         base = ["--model", model, *options, *(["--checkpoint", checkpoints[name]] if name in checkpoints else [])]
         wall[name] = {
-            "open": run_simeval(["nuscenes", *base, "--open-loop-only", "--no-baselines"], a.out / name / "open", "metrics.json"),
+            "open": run_simeval(["nuscenes", *base, "--open-loop-only", "--no-baselines"], a.out / name / "open"),
             "highway": run_simeval(["highway", *base, "--baselines", "--episodes", str(a.episodes), *workers],
-                                a.out / name / "highway", "summary.json"),
-            "replay": run_simeval(["replay", *base, "--baselines", *cap, *workers], a.out / name / "replay", "summary.json"),
+                                a.out / name / "highway"),
+            "replay": run_simeval(["replay", *base, "--baselines", *cap, *workers], a.out / name / "replay"),
         }
         print(f"{name}: wall seconds {wall[name]}", file=sys.stderr, flush=True)
 
