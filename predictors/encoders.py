@@ -433,18 +433,17 @@ class TextEncoder(nn.Module):
         for i, t in enumerate(ids):
             input_ids[i, : len(t)] = t
             mask[i, : len(t)] = 1
-        with self._last_layer_for_first_token():
-            out = self.model(input_ids=input_ids.to(device), attention_mask=mask.to(device))
+        out = self.model(input_ids=input_ids.to(device), attention_mask=mask.to(device))
         return out.last_hidden_state[:, 0]  # (B, hidden)
 
     @contextlib.contextmanager
-    def _last_layer_for_first_token(self):
-        """Without gradients, a BERT encoder's last layer computes the CLS token's state alone (`FirstTokenLayer`):
-        nothing reads the other tokens' last states, and that layer's queries, attention output and feed-forward
-        of every other token are ~14 % of MiniLM's FLOPs at the prompts' ~400 tokens. Other architectures, and
-        any pass with gradients, run whole."""
+    def _last_layer_for_first_token(self, without_gradients: bool):
+        """Passes without gradients through a BERT encoder compute its last layer for the CLS token alone
+        (`FirstTokenLayer`): nothing reads the other tokens' last states, and that layer's queries, attention
+        output and feed-forward for every other token are ~14 % of MiniLM's FLOPs at the prompts' ~400 tokens.
+        Other architectures, and passes with gradients, run whole."""
         layers = getattr(getattr(self.model, "encoder", None), "layer", None)
-        if torch.is_grad_enabled() or not isinstance(layers, nn.ModuleList) or not _is_bert_layer(layers[-1]):
+        if not without_gradients or not isinstance(layers, nn.ModuleList) or not _is_bert_layer(layers[-1]):
             yield
             return
         last = layers[-1]
@@ -460,24 +459,56 @@ class TextEncoder(nn.Module):
         if not self.config.frozen:
             return ids
         order = sorted(range(len(ids)), key=lambda i: len(ids[i]))  # similar lengths together: less padding
+        batches = [order[s:s + TEXT_FEATURE_BATCH] for s in range(0, len(order), TEXT_FEATURE_BATCH)]
         out: list[torch.Tensor | None] = [None] * len(ids)
-        with torch.inference_mode():
-            batch = 8  # small batches were fastest on 2 CPU cores
-            for s in range(0, len(order), batch):
-                chunk = order[s:s + batch]
-                emb = self.encode_ids([ids[i] for i in chunk]).float().cpu()
-                for j, i in enumerate(chunk):
-                    out[i] = emb[j].clone()
+
+        def encode(batch: list[int]) -> None:
+            with torch.inference_mode():  # thread-local, like the grad mode: entered in the thread that computes
+                emb = self.encode_ids([ids[i] for i in batch]).float().cpu()
+            for j, i in enumerate(batch):
+                out[i] = emb[j].clone()
+
+        with self._last_layer_for_first_token(without_gradients=True), \
+                batches_in_parallel(len(batches), self._device()) as run:
+            run(encode, batches)
         return out  # type: ignore[return-value]
 
     def embed_features(self, batch: Sequence[torch.Tensor]) -> torch.Tensor:
         """list of frozen-part outputs -> (B, hidden)."""
         if self.config.frozen:
             return torch.stack(list(batch)).to(self._device())
-        return self.encode_ids(batch)
+        with self._last_layer_for_first_token(without_gradients=not torch.is_grad_enabled()):
+            return self.encode_ids(batch)
 
     def _device(self) -> torch.device:
         return next(self.model.parameters()).device
+
+
+TEXT_FEATURE_BATCH = 8  # prompts per forward pass: small batches were fastest on 2 CPU cores
+IMAGE_FEATURE_BATCH = 32  # rasters per forward pass of an image encoder's frozen part
+
+
+@contextlib.contextmanager
+def batches_in_parallel(n_batches: int, device: torch.device):
+    """A `run(fn, batches)` that calls fn on every batch. On the CPU with torch's N > 1 intra-op threads and more
+    than one batch, it runs them on N Python threads of one intra-op thread each: whole forward passes side by side
+    use the cores better than each pass's operations split N ways (on 2 cores, MiniLM's prompt features in ~0.7x
+    the wall time and EfficientNet-Lite0's in ~0.4x: docs/results.md "Set-up and test times"); torch's threads
+    are set back afterwards.
+    Elsewhere (one thread, one batch, a GPU) it runs them one after the other."""
+    threads = torch.get_num_threads()
+    if device.type != "cpu" or threads < 2 or n_batches < 2:
+        yield lambda fn, batches: [fn(b) for b in batches]
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    torch.set_num_threads(1)
+    pool = ThreadPoolExecutor(min(threads, n_batches), thread_name_prefix="features")
+    try:
+        yield lambda fn, batches: list(pool.map(fn, batches))
+    finally:  # an interrupt waits for the batches running now, not for those queued behind them
+        pool.shutdown(wait=True, cancel_futures=True)
+        torch.set_num_threads(threads)
 
 
 def _is_bert_layer(layer: nn.Module) -> bool:
@@ -636,12 +667,15 @@ class ImageEncoder(nn.Module):
         """Frozen layers applied (float16 features, no gradients), or the normalized input when nothing is frozen."""
         if self.config.frozen_blocks == 0:
             return [torch.from_numpy(resize_raster(r, self.config.image_size)) for r in rasters]  # uint8, small
-        out = []
-        with torch.inference_mode():
-            for s in range(0, len(rasters), 32):
-                f = self._frozen_part(self.normalize(rasters[s:s + 32])).half().cpu()
-                out.extend(t.clone() for t in f)
-        return out
+        starts = list(range(0, len(rasters), IMAGE_FEATURE_BATCH))
+
+        def encode(start: int) -> list[torch.Tensor]:
+            with torch.inference_mode():  # thread-local: entered in the thread that computes
+                f = self._frozen_part(self.normalize(rasters[start:start + IMAGE_FEATURE_BATCH])).half().cpu()
+            return [t.clone() for t in f]
+
+        with batches_in_parallel(len(starts), self._device()) as run:
+            return [t for part in run(encode, starts) for t in part]
 
     def embed_features(self, batch: Sequence[torch.Tensor]) -> torch.Tensor:
         """list of frozen-part outputs -> (B, dim)."""

@@ -1,8 +1,6 @@
 """Encoders: the offline ImageNet EfficientNet-Lite0 really is pre-trained, text CLS embeddings, transformers models."""
 from __future__ import annotations
 
-import copy
-
 import matplotlib.cbook
 import numpy as np
 import pytest
@@ -86,38 +84,51 @@ def _whole_model_cls(encoder: TextEncoder, ids: list[torch.Tensor]) -> torch.Ten
         return encoder.model(input_ids=input_ids, attention_mask=mask).last_hidden_state[:, 0]
 
 
+@pytest.fixture
+def two_torch_threads():
+    """torch's intra-op threads at 2 for the test (the parallel feature path needs more than one), then as before."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.mark.parametrize("lora", [False, True])
-def test_the_last_layer_for_the_cls_token_alone_gives_the_whole_models_cls_state(minilm, lora, monkeypatch):
+def test_features_without_gradients_are_the_whole_models_cls_states(minilm, lora, monkeypatch, two_torch_threads):
+    """The short cuts of passes without gradients -- the last layer for the CLS token alone, the batches on two
+    threads -- give the CLS states of the whole model run on the padded batch."""
     from predictors import encoders
-    from predictors.encoders import LoraSettings, with_lora
+    from predictors.encoders import LoraSettings
 
-    short_cuts = []  # counts the passes that took the short cut, which must be every pass without gradients
-    whole_layer = encoders.FirstTokenLayer.forward
+    short_cuts = []  # the passes that took the last-layer short cut: every pass without gradients
+    last_layer = encoders.FirstTokenLayer.forward
     monkeypatch.setattr(encoders.FirstTokenLayer, "forward",
-                        lambda self, *a, **k: short_cuts.append(1) or whole_layer(self, *a, **k))
-
-    encoder = minilm
-    if lora:  # the adapters' layers take the same short cut; B starts at zero, so perturb it to make it count
-        encoder = copy.deepcopy(minilm)
-        encoder.model = with_lora(encoder.model, LoraSettings())
+                        lambda self, *a, **k: short_cuts.append(1) or last_layer(self, *a, **k))
+    prompts = [f"Current Speed: {i}.20[m/s]\n" + "Lane: 1.25 -3.50\n" * (i % 4) for i in range(11)]
+    prompts[5] = "Category: vehicle.car\nCurrent Speed: 12.00[m/s]\nLane: 1.25 -3.50\n" * 3
+    if lora:  # a fine-tuned encoder at evaluation; B starts at zero, so perturb it to make the adapters count
+        encoder = TextEncoder(TextEncoderConfig(frozen=False, lora=LoraSettings()))
         with torch.no_grad():
             for name, p in encoder.model.named_parameters():
                 if "lora_B" in name:
                     p.normal_(0.0, 0.02, generator=torch.Generator().manual_seed(len(name)))
-    prompts = ["Current Speed: 3.20[m/s]", "Category: vehicle.car\nCurrent Speed: 12.00[m/s]\nLane: 1.25 -3.50\n" * 3,
-               "Heading: 0.31[rad]\n" * 4]
+    else:
+        encoder = minilm
     ids = encoder.tokenize(prompts)
     keys = list(encoder.state_dict())
-    for batch in (ids, ids[1:2]):  # padded (a mask), and one prompt alone (the model may pass no mask)
+    whole = _whole_model_cls(encoder, ids)
+    if lora:
         with torch.inference_mode():
-            fast = encoder.encode_ids(batch)
-        torch.testing.assert_close(fast, _whole_model_cls(encoder, batch), atol=1e-5, rtol=1e-5)
-    assert len(short_cuts) == 2
-    assert list(encoder.state_dict()) == keys  # the layer is put back
-    with torch.enable_grad():  # with gradients (fine-tuning) the whole model runs: it still gives the same state
-        torch.testing.assert_close(encoder.encode_ids(ids).detach(), _whole_model_cls(encoder, ids), atol=1e-5,
-                                   rtol=1e-5)
-    assert len(short_cuts) == 2
+            fast, alone = encoder.embed_features(ids), encoder.embed_features(ids[5:6])[0]
+    else:  # 2 batches of 8 on 2 threads; then one prompt alone (the model may pass no mask)
+        fast, alone = torch.stack(encoder.frozen_features(prompts)), encoder.frozen_features(prompts[5:6])[0]
+    torch.testing.assert_close(fast, whole, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(alone, whole[5], atol=1e-5, rtol=1e-5)
+    assert len(short_cuts) == (2 if lora else 3)
+    assert list(encoder.state_dict()) == keys and torch.get_num_threads() == 2  # the layer and threads put back
+    if lora:  # with gradients (fine-tuning) the whole model runs, to the same states
+        torch.testing.assert_close(encoder.embed_features(ids).detach(), whole, atol=1e-5, rtol=1e-5)
+        assert len(short_cuts) == 2
 
 
 def test_text_is_truncated_at_max_length(minilm):
@@ -160,3 +171,15 @@ def test_transformers_image_models_from_a_local_folder(tmp_path, kind):
     rasters = [np.full((500, 500, 3), 100 + i, np.uint8) for i in range(2)]
     emb = enc.embed_features(enc.frozen_features(rasters))
     assert emb.shape == (2, dim) == (2, enc.dim)
+
+
+def test_image_features_on_two_threads_are_those_of_one_pass_after_another(two_torch_threads):
+    """EfficientNet-Lite0's frozen blocks, their batches on two threads of one intra-op thread each, give the
+    features of the batches run one after the other (float16, as cached)."""
+    encoder = ImageEncoder(ImageEncoderConfig(model="efficientnet-lite0", image_size=64, frozen_blocks=15))
+    rasters = list(np.random.default_rng(0).integers(0, 256, size=(40, 64, 64, 3), dtype=np.uint8))
+    threaded = torch.stack(encoder.frozen_features(rasters))  # 2 batches: 32 + 8
+    torch.set_num_threads(1)  # one thread: the batches one after the other
+    one_after_another = torch.stack(encoder.frozen_features(rasters))
+    torch.testing.assert_close(threaded.float(), one_after_another.float(), atol=2e-3, rtol=2e-3)
+    assert threaded.dtype == torch.float16 and threaded.shape[0] == 40
