@@ -408,6 +408,8 @@ class TextEncoder(nn.Module):
         """Identity of the frozen part when it is worth caching (a frozen encoder), else None."""
         if not self.config.frozen:
             return None
+        # the same identity with or without `FirstTokenLayer`: the states agree to float rounding (~1e-6), as the
+        # checkpoints trained on either do
         return f"text|{self.config.model}|{self.base_digest}|{self.config.max_length}|cls"
 
     def train(self, mode: bool = True) -> "TextEncoder":
@@ -434,30 +436,114 @@ class TextEncoder(nn.Module):
         out = self.model(input_ids=input_ids.to(device), attention_mask=mask.to(device))
         return out.last_hidden_state[:, 0]  # (B, hidden)
 
+    @contextlib.contextmanager
+    def _last_layer_for_first_token(self, without_gradients: bool):
+        """Passes without gradients through a BERT encoder compute its last layer for the CLS token alone
+        (`FirstTokenLayer`): nothing reads the other tokens' last states, and that layer's queries, attention
+        output and feed-forward for every other token are ~14 % of MiniLM's FLOPs at the prompts' ~400 tokens.
+        Other architectures, and passes with gradients, run whole."""
+        layers = getattr(getattr(self.model, "encoder", None), "layer", None)
+        if not without_gradients or not isinstance(layers, nn.ModuleList) or not _is_bert_layer(layers[-1]):
+            yield
+            return
+        last = layers[-1]
+        layers[-1] = FirstTokenLayer(last)
+        try:
+            yield
+        finally:
+            layers[-1] = last
+
     def frozen_features(self, prompts: Sequence[str]) -> list[torch.Tensor]:
         """Frozen: (hidden,) float32 CLS per prompt (computed without gradients). Trained: token ids."""
         ids = self.tokenize(prompts)
         if not self.config.frozen:
             return ids
         order = sorted(range(len(ids)), key=lambda i: len(ids[i]))  # similar lengths together: less padding
+        batches = [order[s:s + TEXT_FEATURE_BATCH] for s in range(0, len(order), TEXT_FEATURE_BATCH)]
         out: list[torch.Tensor | None] = [None] * len(ids)
-        with torch.inference_mode():
-            batch = 8  # small batches were fastest on 2 CPU cores
-            for s in range(0, len(order), batch):
-                chunk = order[s:s + batch]
-                emb = self.encode_ids([ids[i] for i in chunk]).float().cpu()
-                for j, i in enumerate(chunk):
-                    out[i] = emb[j].clone()
+
+        def encode(batch: list[int]) -> None:
+            with torch.inference_mode():  # thread-local, like the grad mode: entered in the thread that computes
+                emb = self.encode_ids([ids[i] for i in batch]).float().cpu()
+            for j, i in enumerate(batch):
+                out[i] = emb[j].clone()
+
+        with self._last_layer_for_first_token(without_gradients=True), \
+                batches_in_parallel(len(batches), self._device()) as run:
+            run(encode, batches)
         return out  # type: ignore[return-value]
 
     def embed_features(self, batch: Sequence[torch.Tensor]) -> torch.Tensor:
         """list of frozen-part outputs -> (B, hidden)."""
         if self.config.frozen:
             return torch.stack(list(batch)).to(self._device())
-        return self.encode_ids(batch)
+        with self._last_layer_for_first_token(without_gradients=not torch.is_grad_enabled()):
+            return self.encode_ids(batch)
 
     def _device(self) -> torch.device:
         return next(self.model.parameters()).device
+
+
+TEXT_FEATURE_BATCH = 8  # prompts per forward pass: small batches were fastest on 2 CPU cores
+IMAGE_FEATURE_BATCH = 32  # rasters per forward pass of an image encoder's frozen part
+
+
+@contextlib.contextmanager
+def batches_in_parallel(n_batches: int, device: torch.device):
+    """A `run(fn, batches)` that calls fn on every batch. On the CPU with torch's N > 1 intra-op threads and more
+    than one batch, it runs them on N Python threads of one intra-op thread each: whole forward passes side by side
+    use the cores better than each pass's operations split N ways (on 2 cores, MiniLM's prompt features in ~0.7x
+    the wall time and EfficientNet-Lite0's in ~0.4x: docs/results.md "Set-up and test times"); torch's threads
+    are set back afterwards.
+    Elsewhere (one thread, one batch, a GPU) it runs them one after the other."""
+    threads = torch.get_num_threads()
+    if device.type != "cpu" or threads < 2 or n_batches < 2:
+        yield lambda fn, batches: [fn(b) for b in batches]
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    torch.set_num_threads(1)
+    pool = ThreadPoolExecutor(min(threads, n_batches), thread_name_prefix="features")
+    try:
+        yield lambda fn, batches: list(pool.map(fn, batches))
+    finally:  # an interrupt waits for the batches running now, not for those queued behind them
+        pool.shutdown(wait=True, cancel_futures=True)
+        torch.set_num_threads(threads)
+
+
+def _is_bert_layer(layer: nn.Module) -> bool:
+    """Whether `layer` has the parts of a transformers BertLayer that `FirstTokenLayer` computes with."""
+    attention = getattr(layer, "attention", None)
+    own = getattr(attention, "self", None)
+    return (all(hasattr(own, n) for n in ("query", "key", "value", "num_attention_heads", "attention_head_size"))
+            and hasattr(attention, "output") and hasattr(layer, "feed_forward_chunk")
+            and not getattr(layer, "add_cross_attention", False) and not getattr(own, "is_causal", False))
+
+
+class FirstTokenLayer(nn.Module):
+    """A BertLayer (with its weights) that outputs the first token's state alone: (B, 1, hidden), the same as the
+    whole layer's [:, :1] up to float rounding (the keys and values are every token's, the query the first's)."""
+
+    def __init__(self, layer: nn.Module) -> None:
+        super().__init__()
+        self.layer = layer
+
+    def forward(self, hidden_states: torch.Tensor, attention_mask: torch.Tensor | None = None, *args: Any,
+                **kwargs: Any) -> torch.Tensor:
+        attention = self.layer.attention
+        own = attention.self
+        batch = hidden_states.shape[0]
+        first = hidden_states[:, :1]
+
+        def heads(x: torch.Tensor) -> torch.Tensor:  # (B, L, H * d) -> (B, H, L, d)
+            return x.view(batch, -1, own.num_attention_heads, own.attention_head_size).transpose(1, 2)
+
+        # the first query's row of the mask: (B, 1, L, L) where the model expands it, (B, 1, 1, L) where it does not
+        mask = None if attention_mask is None else attention_mask[..., :1, :]
+        context = nn.functional.scaled_dot_product_attention(heads(own.query(first)), heads(own.key(hidden_states)),
+                                                             heads(own.value(hidden_states)), attn_mask=mask)
+        context = context.transpose(1, 2).reshape(batch, 1, -1)
+        return self.layer.feed_forward_chunk(attention.output(context, first))
 
 
 # --- image ----------------------------------------------------------------------------------------
@@ -581,12 +667,15 @@ class ImageEncoder(nn.Module):
         """Frozen layers applied (float16 features, no gradients), or the normalized input when nothing is frozen."""
         if self.config.frozen_blocks == 0:
             return [torch.from_numpy(resize_raster(r, self.config.image_size)) for r in rasters]  # uint8, small
-        out = []
-        with torch.inference_mode():
-            for s in range(0, len(rasters), 32):
-                f = self._frozen_part(self.normalize(rasters[s:s + 32])).half().cpu()
-                out.extend(t.clone() for t in f)
-        return out
+        starts = list(range(0, len(rasters), IMAGE_FEATURE_BATCH))
+
+        def encode(start: int) -> list[torch.Tensor]:
+            with torch.inference_mode():  # thread-local: entered in the thread that computes
+                f = self._frozen_part(self.normalize(rasters[start:start + IMAGE_FEATURE_BATCH])).half().cpu()
+            return [t.clone() for t in f]
+
+        with batches_in_parallel(len(starts), self._device()) as run:
+            return [t for part in run(encode, starts) for t in part]
 
     def embed_features(self, batch: Sequence[torch.Tensor]) -> torch.Tensor:
         """list of frozen-part outputs -> (B, dim)."""
