@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -132,11 +132,13 @@ class Comparison:
     correlations: one per (environment, metric), environments in run order, metrics in the files' order.
     predictors:   {environment: the compared predictors, in name order}.
     unmatched:    {environment: names only one side has (open-loop rows and closed-loop labels), sorted}.
+    skipped:      {environment: why it was not compared} for those with fewer than MIN_PREDICTORS in common.
     """
 
     correlations: tuple[Correlation, ...]
     predictors: dict[str, tuple[str, ...]]
     unmatched: dict[str, tuple[str, ...]]
+    skipped: dict[str, str] = field(default_factory=dict)
 
 
 def _shared(keys: Sequence[set], what: str, environment: str, names: Sequence[str]) -> list:
@@ -151,20 +153,22 @@ def compare(open_loop: OpenLoop, closed_loop: Sequence[ClosedLoop], exclude: Seq
             metrics: Sequence[str] | None = None, bootstrap: int = 1000, permutations: int = 10_000,
             seed: int = 0) -> Comparison:
     """Correlations of each open-loop metric (default: all of them) with the closed-loop score, per environment,
-    over the predictors both sides have (less `exclude`); UserError when an environment has fewer than
-    MIN_PREDICTORS of them, or they share no sample or episode."""
+    over the predictors both sides have (less `exclude`). An environment with fewer than MIN_PREDICTORS of them
+    is skipped (`Comparison.skipped` says why: a run of many predictors still being filled, say); UserError when
+    every environment is, or the predictors of one share no sample or episode."""
     metrics = list(open_loop.metrics if metrics is None else metrics)
     unknown = [m for m in metrics if m not in open_loop.metrics]
     if unknown:
         raise UserError(f"--metrics {unknown[0]}: not an open-loop metric of these runs ({', '.join(open_loop.metrics)})")
-    correlations, predictors, unmatched = [], {}, {}
+    correlations, predictors, unmatched, skipped = [], {}, {}, {}
     for env in closed_loop:
         names = sorted((open_loop.values.keys() & env.scores.keys()) - set(exclude))
         unmatched[env.environment] = tuple(sorted((open_loop.values.keys() ^ env.scores.keys()) - set(exclude)))
         if len(names) < MIN_PREDICTORS:
             have = f"only {', '.join(names)}" if names else "none"
-            raise UserError(f"{env.environment}: {len(names)} predictor(s) in both the open- and the closed-loop runs "
-                            f"({have}); a rank correlation needs at least {MIN_PREDICTORS}")
+            skipped[env.environment] = (f"{len(names)} predictor(s) in both the open- and the closed-loop runs "
+                                        f"({have}); a rank correlation needs at least {MIN_PREDICTORS}")
+            continue
         predictors[env.environment] = tuple(names)
         tokens = _shared([set(open_loop.values[n]) for n in names], "sample", env.environment, names)
         episodes = _shared([set(env.scores[n]) for n in names], "episode", env.environment, names)
@@ -173,7 +177,10 @@ def compare(open_loop: OpenLoop, closed_loop: Sequence[ClosedLoop], exclude: Seq
                       for m in metrics}
         correlations += correlate_metrics(per_sample, env.environment, names, per_episode, bootstrap, permutations,
                                           seed)
-    return Comparison(tuple(correlations), predictors, unmatched)
+    if not predictors:
+        env, why = next(iter(skipped.items()))
+        raise UserError(f"{env}: {why}")
+    return Comparison(tuple(correlations), predictors, unmatched, skipped)
 
 
 def compare_runs(folders: Sequence[Path], renames: Sequence[tuple[str, str, str]] = (), **options: Any) -> Comparison:
@@ -207,6 +214,7 @@ def comparison_table(result: Comparison) -> str:
                      f"episode(s) each; scores " + ", ".join(f"{n} {s:.2f}" for n, s in zip(c.predictors, c.scores)))
         if result.unmatched.get(env):
             notes.append(f"  not compared (only one side has them): {', '.join(result.unmatched[env])}")
+    notes += [f"{env}: not compared: {why}" for env, why in result.skipped.items()]
     how = (f"tau, rho: of the metric (lower is better) with the score (higher is better), so a negative value is "
            f"agreement; intervals: {first.bootstrap} bootstrap resamples of the samples and of the episodes (seed "
            f"{first.seed}); p: two-sided permutation test of tau, "
@@ -230,6 +238,7 @@ def write_comparison(out: Path, result: Comparison, settings: dict[str, Any]) ->
     out.mkdir(parents=True, exist_ok=True)
     json_path = write_json_atomic(out / "compare.json", {
         "settings": settings, "predictors": result.predictors, "unmatched": result.unmatched,
+        "skipped": result.skipped,
         "correlations": [_record(c) for c in result.correlations]}, indent=2)
     csv_path = out / "compare.csv"
     with replacing(csv_path) as tmp, tmp.open("w", newline="") as f:

@@ -86,6 +86,20 @@ def test_compare_prints_and_writes_the_rank_statistics_of_both_environments(runs
     assert len(rows) == 18 and float(rows[0]["tau"]) == pytest.approx(result["correlations"][0]["tau"])
 
 
+def test_an_environment_with_too_few_predictors_is_skipped_and_said_so(runs, tmp_path, capsys):
+    """Without cv, highway has 2 predictors in common and replay 4: replay is compared, highway named as skipped."""
+    out = tmp_path / "cmp"
+    assert main(["compare", *_open_runs(runs), str(runs / "replay"), str(runs / "highway"), "--exclude", "cv",
+                 "--bootstrap", "50", "--out", str(out)]) == 0
+    stdout = capsys.readouterr().out
+    result = json.loads((out / "compare.json").read_text())
+    assert set(result["predictors"]) == {"nuscenes-replay"}
+    assert {c["environment"] for c in result["correlations"]} == {"nuscenes-replay"}
+    assert result["skipped"] == {"highway-fast-v0": "2 predictor(s) in both the open- and the closed-loop runs "
+                                                    "(only lane-cv, lane-idm); a rank correlation needs at least 3"}
+    assert "highway-fast-v0: not compared: 2 predictor(s)" in stdout
+
+
 def test_the_same_seed_writes_the_same_intervals_and_metrics_narrow_it(runs, tmp_path):
     argv = ["compare", *_open_runs(runs), str(runs / "replay"), "--bootstrap", "100", "--metrics", "minADE_5",
             "MissRate_5"]

@@ -30,15 +30,17 @@ def paper_figures() -> PaperFigures:
 
 def correlations_of(folders: Sequence[Path]) -> tuple[tuple[Correlation, ...], list[str]]:
     """simeval compare's correlations of the runs (none without an open- and a closed-loop run), and why those
-    left out could not be compared. All closed-loop runs together first; when that fails (one environment has
-    fewer than three predictors in common, say), each closed-loop run with the open-loop runs on its own."""
+    left out could not be compared. All closed-loop runs together first (an environment with fewer than three
+    predictors in common is left out); when that fails (two runs of one environment share no episode, say), each
+    closed-loop run with the open-loop runs on its own."""
     kinds = {f: kind_of(f) for f in folders}
     opened = [f for f, k in kinds.items() if k == "open"]
     closed = [f for f, k in kinds.items() if k == "closed"]
     if not opened or not closed:
         return (), []
     try:
-        return compare_runs(opened + closed, bootstrap=REPORT_BOOTSTRAP).correlations, []
+        result = compare_runs(opened + closed, bootstrap=REPORT_BOOTSTRAP)
+        return result.correlations, [f"{env}: {why}" for env, why in result.skipped.items()]
     except UserError:
         pass
     correlations: list[Correlation] = []
