@@ -489,26 +489,41 @@ IMAGE_FEATURE_BATCH = 32  # rasters per forward pass of an image encoder's froze
 
 
 @contextlib.contextmanager
-def batches_in_parallel(n_batches: int, device: torch.device):
+def one_torch_thread():
+    """torch's intra-op threads at 1 within, then as before (a few hundred nanoseconds each way)."""
+    threads = torch.get_num_threads()
+    if threads == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+@contextlib.contextmanager
+def batches_in_parallel(n_batches: int, device: torch.device, one_thread_each: bool = False):
     """A `run(fn, batches)` that calls fn on every batch. On the CPU with torch's N > 1 intra-op threads and more
     than one batch, it runs them on N Python threads of one intra-op thread each: whole forward passes side by side
     use the cores better than each pass's operations split N ways (on 2 cores, MiniLM's prompt features in ~0.7x
-    the wall time and EfficientNet-Lite0's in ~0.4x: docs/results.md "Set-up and test times"); torch's threads
-    are set back afterwards.
-    Elsewhere (one thread, one batch, a GPU) it runs them one after the other."""
+    the wall time and EfficientNet-Lite0's in ~0.4x: docs/results.md "Set-up and test times"). Elsewhere (one
+    thread, one batch, a GPU) it runs them one after the other, on one torch thread on the CPU if
+    `one_thread_each` (an encoder whose sums depend on torch's thread count: then every process, whatever its
+    threads, computes the same bits). torch's threads are set back afterwards."""
     threads = torch.get_num_threads()
     if device.type != "cpu" or threads < 2 or n_batches < 2:
-        yield lambda fn, batches: [fn(b) for b in batches]
+        with one_torch_thread() if one_thread_each and device.type == "cpu" else contextlib.nullcontext():
+            yield lambda fn, batches: [fn(b) for b in batches]
         return
     from concurrent.futures import ThreadPoolExecutor
 
-    torch.set_num_threads(1)
-    pool = ThreadPoolExecutor(min(threads, n_batches), thread_name_prefix="features")
-    try:
-        yield lambda fn, batches: list(pool.map(fn, batches))
-    finally:  # an interrupt waits for the batches running now, not for those queued behind them
-        pool.shutdown(wait=True, cancel_futures=True)
-        torch.set_num_threads(threads)
+    with one_torch_thread():
+        pool = ThreadPoolExecutor(min(threads, n_batches), thread_name_prefix="features")
+        try:
+            yield lambda fn, batches: list(pool.map(fn, batches))
+        finally:  # an interrupt waits for the batches running now, not for those queued behind them
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _is_bert_layer(layer: nn.Module) -> bool:
@@ -540,10 +555,12 @@ class FirstTokenLayer(nn.Module):
 
         # the first query's row of the mask: (B, 1, L, L) where the model expands it, (B, 1, 1, L) where it does not
         mask = None if attention_mask is None else attention_mask[..., :1, :]
-        context = nn.functional.scaled_dot_product_attention(heads(own.query(first)), heads(own.key(hidden_states)),
-                                                             heads(own.value(hidden_states)), attn_mask=mask)
-        context = context.transpose(1, 2).reshape(batch, 1, -1)
-        return self.layer.feed_forward_chunk(attention.output(context, first))
+        keys, values = heads(own.key(hidden_states)), heads(own.value(hidden_states))
+        with one_torch_thread():  # one query's attention sums in an order that depends on torch's thread count
+            # (its whole layer's does not): on one thread every process gets the same bits, whatever its threads
+            context = nn.functional.scaled_dot_product_attention(heads(own.query(first)), keys, values, attn_mask=mask)
+            context = context.transpose(1, 2).reshape(batch, 1, -1)
+            return self.layer.feed_forward_chunk(attention.output(context, first))
 
 
 # --- image ----------------------------------------------------------------------------------------
@@ -674,7 +691,8 @@ class ImageEncoder(nn.Module):
                 f = self._frozen_part(self.normalize(rasters[start:start + IMAGE_FEATURE_BATCH])).half().cpu()
             return [t.clone() for t in f]
 
-        with batches_in_parallel(len(starts), self._device()) as run:
+        # a convolution's sums depend on torch's thread count: one thread for each batch, the same bits everywhere
+        with batches_in_parallel(len(starts), self._device(), one_thread_each=True) as run:
             return [t for part in run(encode, starts) for t in part]
 
     def embed_features(self, batch: Sequence[torch.Tensor]) -> torch.Tensor:

@@ -173,13 +173,18 @@ def test_transformers_image_models_from_a_local_folder(tmp_path, kind):
     assert emb.shape == (2, dim) == (2, enc.dim)
 
 
-def test_image_features_on_two_threads_are_those_of_one_pass_after_another(two_torch_threads):
-    """EfficientNet-Lite0's frozen blocks, their batches on two threads of one intra-op thread each, give the
-    features of the batches run one after the other (float16, as cached)."""
+def test_features_are_the_same_bits_whatever_torchs_threads(minilm, two_torch_threads):
+    """What a worker process of one torch thread computes is what the caller of two computes, batches on two
+    threads or one batch alone: EfficientNet-Lite0's frozen blocks (float16, as cached; its convolutions' sums
+    depend on the thread count) and MiniLM's CLS states (its last layer for the CLS token alone)."""
     encoder = ImageEncoder(ImageEncoderConfig(model="efficientnet-lite0", image_size=64, frozen_blocks=15))
     rasters = list(np.random.default_rng(0).integers(0, 256, size=(40, 64, 64, 3), dtype=np.uint8))
-    threaded = torch.stack(encoder.frozen_features(rasters))  # 2 batches: 32 + 8
-    torch.set_num_threads(1)  # one thread: the batches one after the other
-    one_after_another = torch.stack(encoder.frozen_features(rasters))
-    torch.testing.assert_close(threaded.float(), one_after_another.float(), atol=2e-3, rtol=2e-3)
-    assert threaded.dtype == torch.float16 and threaded.shape[0] == 40
+    prompts = [f"Current Speed: {i}.20[m/s]\n" + "Lane: 1.25 -3.50\n" * (i % 5) for i in range(12)]
+    image_two, image_alone_two = torch.stack(encoder.frozen_features(rasters)), encoder.frozen_features(rasters[:3])
+    text_two, text_alone_two = torch.stack(minilm.frozen_features(prompts)), minilm.frozen_features(prompts[:1])
+    torch.set_num_threads(1)  # a worker's
+    assert torch.equal(image_two, torch.stack(encoder.frozen_features(rasters)))  # 2 batches: 32 + 8
+    assert torch.equal(torch.stack(image_alone_two), torch.stack(encoder.frozen_features(rasters[:3])))
+    assert torch.equal(text_two, torch.stack(minilm.frozen_features(prompts)))  # 2 batches: 8 + 4
+    assert torch.equal(text_alone_two[0], minilm.frozen_features(prompts[:1])[0])
+    assert image_two.dtype == torch.float16 and image_two.shape[0] == 40
