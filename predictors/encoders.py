@@ -408,8 +408,6 @@ class TextEncoder(nn.Module):
         """Identity of the frozen part when it is worth caching (a frozen encoder), else None."""
         if not self.config.frozen:
             return None
-        # the same identity with or without `FirstTokenLayer`: the states agree to float rounding (~1e-6), as the
-        # checkpoints trained on either do
         return f"text|{self.config.model}|{self.base_digest}|{self.config.max_length}|cls"
 
     def train(self, mode: bool = True) -> "TextEncoder":
@@ -436,23 +434,6 @@ class TextEncoder(nn.Module):
         out = self.model(input_ids=input_ids.to(device), attention_mask=mask.to(device))
         return out.last_hidden_state[:, 0]  # (B, hidden)
 
-    @contextlib.contextmanager
-    def _last_layer_for_first_token(self, without_gradients: bool):
-        """Passes without gradients through a BERT encoder compute its last layer for the CLS token alone
-        (`FirstTokenLayer`): nothing reads the other tokens' last states, and that layer's queries, attention
-        output and feed-forward for every other token are ~14 % of MiniLM's FLOPs at the prompts' ~400 tokens.
-        Other architectures, and passes with gradients, run whole."""
-        layers = getattr(getattr(self.model, "encoder", None), "layer", None)
-        if not without_gradients or not isinstance(layers, nn.ModuleList) or not _is_bert_layer(layers[-1]):
-            yield
-            return
-        last = layers[-1]
-        layers[-1] = FirstTokenLayer(last)
-        try:
-            yield
-        finally:
-            layers[-1] = last
-
     def frozen_features(self, prompts: Sequence[str]) -> list[torch.Tensor]:
         """Frozen: (hidden,) float32 CLS per prompt (computed without gradients). Trained: token ids."""
         ids = self.tokenize(prompts)
@@ -468,8 +449,7 @@ class TextEncoder(nn.Module):
             for j, i in enumerate(batch):
                 out[i] = emb[j].clone()
 
-        with self._last_layer_for_first_token(without_gradients=True), \
-                batches_in_parallel(len(batches), self._device()) as run:
+        with batches_in_parallel(len(batches), self._device()) as run:
             run(encode, batches)
         return out  # type: ignore[return-value]
 
@@ -477,8 +457,7 @@ class TextEncoder(nn.Module):
         """list of frozen-part outputs -> (B, hidden)."""
         if self.config.frozen:
             return torch.stack(list(batch)).to(self._device())
-        with self._last_layer_for_first_token(without_gradients=not torch.is_grad_enabled()):
-            return self.encode_ids(batch)
+        return self.encode_ids(batch)
 
     def _device(self) -> torch.device:
         return next(self.model.parameters()).device
@@ -524,43 +503,6 @@ def batches_in_parallel(n_batches: int, device: torch.device, one_thread_each: b
             yield lambda fn, batches: list(pool.map(fn, batches))
         finally:  # an interrupt waits for the batches running now, not for those queued behind them
             pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _is_bert_layer(layer: nn.Module) -> bool:
-    """Whether `layer` has the parts of a transformers BertLayer that `FirstTokenLayer` computes with."""
-    attention = getattr(layer, "attention", None)
-    own = getattr(attention, "self", None)
-    return (all(hasattr(own, n) for n in ("query", "key", "value", "num_attention_heads", "attention_head_size"))
-            and hasattr(attention, "output") and hasattr(layer, "feed_forward_chunk")
-            and not getattr(layer, "add_cross_attention", False) and not getattr(own, "is_causal", False))
-
-
-class FirstTokenLayer(nn.Module):
-    """A BertLayer (with its weights) that outputs the first token's state alone: (B, 1, hidden), the same as the
-    whole layer's [:, :1] up to float rounding (the keys and values are every token's, the query the first's)."""
-
-    def __init__(self, layer: nn.Module) -> None:
-        super().__init__()
-        self.layer = layer
-
-    def forward(self, hidden_states: torch.Tensor, attention_mask: torch.Tensor | None = None, *args: Any,
-                **kwargs: Any) -> torch.Tensor:
-        attention = self.layer.attention
-        own = attention.self
-        batch = hidden_states.shape[0]
-        first = hidden_states[:, :1]
-
-        def heads(x: torch.Tensor) -> torch.Tensor:  # (B, L, H * d) -> (B, H, L, d)
-            return x.view(batch, -1, own.num_attention_heads, own.attention_head_size).transpose(1, 2)
-
-        # the first query's row of the mask: (B, 1, L, L) where the model expands it, (B, 1, 1, L) where it does not
-        mask = None if attention_mask is None else attention_mask[..., :1, :]
-        keys, values = heads(own.key(hidden_states)), heads(own.value(hidden_states))
-        with one_torch_thread():  # one query's attention sums in an order that depends on torch's thread count
-            # (its whole layer's does not): on one thread every process gets the same bits, whatever its threads
-            context = nn.functional.scaled_dot_product_attention(heads(own.query(first)), keys, values, attn_mask=mask)
-            context = context.transpose(1, 2).reshape(batch, 1, -1)
-            return self.layer.feed_forward_chunk(attention.output(context, first))
 
 
 # --- image ----------------------------------------------------------------------------------------

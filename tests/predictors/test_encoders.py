@@ -76,14 +76,6 @@ def test_text_cls_embedding_with_dynamic_padding(minilm):
     assert ids[0][0] == minilm.tokenizer.cls_token_id and len(ids[0]) < len(ids[1])
 
 
-def _whole_model_cls(encoder: TextEncoder, ids: list[torch.Tensor]) -> torch.Tensor:
-    """The CLS state of every layer run for every token: the model's own forward, padded and masked."""
-    input_ids = torch.nn.utils.rnn.pad_sequence(ids, batch_first=True, padding_value=encoder.tokenizer.pad_token_id)
-    mask = torch.nn.utils.rnn.pad_sequence([torch.ones_like(t) for t in ids], batch_first=True)
-    with torch.inference_mode():
-        return encoder.model(input_ids=input_ids, attention_mask=mask).last_hidden_state[:, 0]
-
-
 @pytest.fixture
 def two_torch_threads():
     """torch's intra-op threads at 2 for the test (the parallel feature path needs more than one), then as before."""
@@ -91,44 +83,6 @@ def two_torch_threads():
     torch.set_num_threads(2)
     yield
     torch.set_num_threads(before)
-
-
-@pytest.mark.parametrize("lora", [False, True])
-def test_features_without_gradients_are_the_whole_models_cls_states(minilm, lora, monkeypatch, two_torch_threads):
-    """The short cuts of passes without gradients -- the last layer for the CLS token alone, the batches on two
-    threads -- give the CLS states of the whole model run on the padded batch."""
-    from predictors import encoders
-    from predictors.encoders import LoraSettings
-
-    short_cuts = []  # the passes that took the last-layer short cut: every pass without gradients
-    last_layer = encoders.FirstTokenLayer.forward
-    monkeypatch.setattr(encoders.FirstTokenLayer, "forward",
-                        lambda self, *a, **k: short_cuts.append(1) or last_layer(self, *a, **k))
-    prompts = [f"Current Speed: {i}.20[m/s]\n" + "Lane: 1.25 -3.50\n" * (i % 4) for i in range(11)]
-    prompts[5] = "Category: vehicle.car\nCurrent Speed: 12.00[m/s]\nLane: 1.25 -3.50\n" * 3
-    if lora:  # a fine-tuned encoder at evaluation; B starts at zero, so perturb it to make the adapters count
-        encoder = TextEncoder(TextEncoderConfig(frozen=False, lora=LoraSettings()))
-        with torch.no_grad():
-            for name, p in encoder.model.named_parameters():
-                if "lora_B" in name:
-                    p.normal_(0.0, 0.02, generator=torch.Generator().manual_seed(len(name)))
-    else:
-        encoder = minilm
-    ids = encoder.tokenize(prompts)
-    keys = list(encoder.state_dict())
-    whole = _whole_model_cls(encoder, ids)
-    if lora:
-        with torch.inference_mode():
-            fast, alone = encoder.embed_features(ids), encoder.embed_features(ids[5:6])[0]
-    else:  # 2 batches of 8 on 2 threads; then one prompt alone (the model may pass no mask)
-        fast, alone = torch.stack(encoder.frozen_features(prompts)), encoder.frozen_features(prompts[5:6])[0]
-    torch.testing.assert_close(fast, whole, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(alone, whole[5], atol=1e-5, rtol=1e-5)
-    assert len(short_cuts) == (2 if lora else 3)
-    assert list(encoder.state_dict()) == keys and torch.get_num_threads() == 2  # the layer and threads put back
-    if lora:  # with gradients (fine-tuning) the whole model runs, to the same states
-        torch.testing.assert_close(encoder.embed_features(ids).detach(), whole, atol=1e-5, rtol=1e-5)
-        assert len(short_cuts) == 2
 
 
 def test_text_is_truncated_at_max_length(minilm):
@@ -176,7 +130,7 @@ def test_transformers_image_models_from_a_local_folder(tmp_path, kind):
 def test_features_are_the_same_bits_whatever_torchs_threads(minilm, two_torch_threads):
     """What a worker process of one torch thread computes is what the caller of two computes, batches on two
     threads or one batch alone: EfficientNet-Lite0's frozen blocks (float16, as cached; its convolutions' sums
-    depend on the thread count) and MiniLM's CLS states (its last layer for the CLS token alone)."""
+    depend on the thread count) and MiniLM's CLS states."""
     encoder = ImageEncoder(ImageEncoderConfig(model="efficientnet-lite0", image_size=64, frozen_blocks=15))
     rasters = list(np.random.default_rng(0).integers(0, 256, size=(40, 64, 64, 3), dtype=np.uint8))
     prompts = [f"Current Speed: {i}.20[m/s]\n" + "Lane: 1.25 -3.50\n" * (i % 5) for i in range(12)]
