@@ -6,9 +6,10 @@ raises (or whose worker dies) is run once more; when it fails again `map` yields
 goes on with the others, so a caller decides what a failure means (an episode error row, or a stopped run).
 
 Backends (`--backend`): `local` runs in this process; `processes` in a forkserver process pool on this machine,
-started only when the work is worth its start (`workers_pay_off`: the caller runs items itself, one at a time,
-until the items left, at the CPU time of the last one, outweigh POOL_START_S); `ray` in Ray actors on a Ray cluster
-(`--ray-address`, or a local cluster started for the run). A worker binds the
+started in the background only when the work is worth its start (`workers_pay_off`: the caller runs items itself,
+one at a time; once the items left, at the CPU time of the last one, outweigh POOL_START_S, the pool starts in a
+thread while the caller runs on, and takes the items not yet begun when its workers are ready); `ray` in Ray
+actors on a Ray cluster (`--ray-address`, or a local cluster started for the run). A worker binds the
 function once (a process-pool initializer, an actor method), then is fed items: a predictor that the function
 loads through `simeval.app.zoo.load_predictor` is loaded once per worker and kept there. Each worker limits torch
 to its share of the cores, `worker_threads(cores, workers)`.
@@ -65,10 +66,11 @@ class TaskFailed:
 
 
 def workers_pay_off(items_left: int, item_s: float, workers: int, pool_start_s: float) -> bool:
-    """Whether `workers` processes, started now at a cost of `pool_start_s` [s], finish `items_left` items of
-    `item_s` [s] (CPU time) each sooner than this process alone: the time they save,
-    items_left * item_s * (1 - 1 / workers), exceeds their start."""
-    return workers > 1 and items_left * item_s * (1.0 - 1.0 / workers) > pool_start_s
+    """Whether `workers` processes, started now in the background and ready after `pool_start_s` [s], would still
+    find work: this process alone, meanwhile running on, would take longer than their start to run `items_left`
+    items of `item_s` [s] (CPU time) each. Until they are ready nothing waits for them, so their start costs this
+    process only the CPU it takes; what they take on is then done `workers` times as fast."""
+    return workers > 1 and items_left * item_s > pool_start_s
 
 
 def worker_threads(cores: int, workers: int) -> int:
@@ -148,9 +150,6 @@ def _attempt(fn, item):
     raise AssertionError("unreachable")
 
 
-STARTED = object()  # what `_Scheduler.run(announce=True)` yields first: the workers have their first items
-
-
 class _Scheduler:
     """Keeps every worker busy with one task, retries failures once and yields results in item order.
 
@@ -162,8 +161,8 @@ class _Scheduler:
         self.n = n_items
         self.slots = slots
 
-    def run(self, submit, wait, outcome, announce: bool = False) -> Iterator[Any]:
-        """The results in item order; announce: first yield STARTED once the first items are submitted."""
+    def run(self, submit, wait, outcome) -> Iterator[Any]:
+        """The results in item order."""
         results: dict[int, Any] = {}
         attempts = [0] * self.n
         queue = list(range(self.n))
@@ -174,9 +173,6 @@ class _Scheduler:
             while queue and len(running) < self.slots:
                 i = queue.pop()
                 running[submit(i)] = i
-            if announce:
-                announce = False
-                yield STARTED
             if running:
                 for handle in wait(list(running)):
                     i = running.pop(handle)
@@ -251,24 +247,222 @@ def _stop_pools(pools) -> None:
 
 # what a worker process imports once, in the forkserver it forks from
 PRELOAD = ["simeval.app.episodes", "simeval.app.replay", "scenarios.highway", "highway_env", "nuscenes", "torch"]
+STOP_POLL_S = 0.05  # [s] how often a stop ends the forkserver again while the starter thread still waits on it
+
+
+def _ready() -> bool:
+    """The probe a worker answers once it has started (forked, bound): from then on it takes items at once."""
+    return True
+
+
+def _start_forkserver() -> None:
+    """Start the forkserver (which then imports PRELOAD for seconds) with SIGINT ignored, which it and its workers
+    inherit: a Ctrl-C to the process group while it imports, as this process runs items, must not print its
+    KeyboardInterrupt (this process stops it). SIGINT is blocked meanwhile, so one sent now is not lost."""
+    import signal
+    from multiprocessing import forkserver
+
+    if threading.current_thread() is not threading.main_thread():  # no handler can be set: started as it is
+        forkserver.ensure_running()
+        return
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        forkserver.ensure_running()
+    finally:
+        signal.signal(signal.SIGINT, handler)
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+
+
+def _end_forkserver() -> None:
+    """Kill the forkserver's children and terminate it: a worker's start waiting on it then fails at once."""
+    import psutil
+    from multiprocessing import forkserver
+
+    pid = forkserver._forkserver._forkserver_pid
+    if pid is None:
+        return
+    kill_children(pid)
+    try:  # the server ends when the last holder of its "alive" pipe (this process, its children) is gone
+        psutil.Process(pid).terminate()
+    except psutil.Error:
+        pass
+
+
+class _PoolStart:
+    """The workers of one `map`, started by a thread of their own while the caller runs items itself.
+
+    The caller claims items in order (`claim`). The starter thread creates `count` pools of one process each
+    (the first waits seconds for the forkserver's imports), waits until every worker has answered a probe, then,
+    holding the lock the claims take, hands the items not yet claimed to the workers (`handover`) and gives each
+    ready worker its first one at once, while the caller may still be running its last. A start that fails (no
+    worker answers: a function that does not pickle, workers dying as they bind) leaves every item to the caller.
+    `stop` ends a start under way: the forkserver is ended until the starter thread gives up (a process whose
+    start is cut short is the forkserver's child, killed with it), then every pool's process is stopped.
+    """
+
+    def __init__(self, fn: Callable[[Any], Any], items: Sequence[Any], workers: int) -> None:
+        self.fn, self.items, self.workers = fn, items, workers
+        self.lock = threading.Lock()  # guards everything below between the caller and the starter thread
+        self.claimed = 0  # items [0, claimed) are the caller's
+        self.handover: int | None = None  # items [handover, n) are the workers' (None: not handed over)
+        self.stopped = False
+        self.error: str | None = None  # why the start failed (None: it has not)
+        self.settled = threading.Event()  # the workers are ready, or the start failed
+        self.pools: list[Any] = []  # every pool of this map, the replacements of workers that died included
+        self.idle: list[Any] = []  # ready pools without an item
+        self.owner: dict[Any, Any] = {}  # future -> its pool
+        self.first: dict[int, Any] = {}  # item index -> the future the starter gave it at the handover
+        self.thread: threading.Thread | None = None
+
+    @property
+    def begun(self) -> bool:
+        return self.thread is not None
+
+    def claim(self) -> int | None:
+        """The next item for the caller to run, or None: every item is claimed, or the workers took the rest."""
+        with self.lock:
+            if self.handover is not None or self.claimed >= len(self.items):
+                return None
+            self.claimed += 1
+            return self.claimed - 1
+
+    def begin(self) -> None:
+        """Start the workers in the background (the forkserver first, from this thread, with SIGINT ignored)."""
+        import multiprocessing as mp
+
+        self.ctx = mp.get_context("forkserver")
+        self.ctx.set_forkserver_preload(PRELOAD)
+        self.threads = worker_threads(os.cpu_count() or 1, self.workers)
+        with interrupts_deferred():
+            _start_forkserver()
+            self.thread = threading.Thread(target=self._start, daemon=True, name="simeval-pool-start")
+            self.thread.start()
+
+    def new_pool(self):
+        from concurrent.futures import ProcessPoolExecutor
+
+        pool = ProcessPoolExecutor(max_workers=1, mp_context=self.ctx, initializer=_bind_worker,
+                                   initargs=(self.fn, self.threads))
+        self.pools.append(pool)
+        return pool
+
+    def _start(self) -> None:
+        from concurrent.futures import wait as wait_futures
+
+        probes: dict[Any, Any] = {}
+        error = None
+        try:
+            for _ in range(self.workers):
+                with self.lock:
+                    if self.stopped:
+                        return
+                    pool = self.new_pool()
+                probes[pool.submit(_ready)] = pool  # starts its process (outside the lock: it waits on the forkserver)
+            wait_futures(list(probes))
+        except BaseException as exc:  # noqa: BLE001 -- a start that fails leaves the items to the caller
+            error = _describe(exc)
+        with self.lock:
+            if self.stopped:
+                return
+            ready = [pool for probe, pool in probes.items()
+                     if error is None and not probe.cancelled() and probe.exception() is None]
+            if not ready:
+                failed = [probe.exception() for probe in probes if probe.done() and not probe.cancelled()]
+                self.error = error or (_describe(next(e for e in failed if e)) if any(failed) else "no worker started")
+            else:
+                self.handover = self.claimed
+                self.idle = ready
+                for i in range(self.handover, min(len(self.items), self.handover + len(ready))):
+                    self.first[i] = self.submit(i)
+        self.settled.set()
+
+    def submit(self, i: int):
+        """items[i] on an idle ready worker (the one the handover gave it, for a worker's first item)."""
+        if i in self.first:
+            return self.first.pop(i)
+        pool = self.idle.pop()
+        future = pool.submit(_call_bound, self.items[i])
+        self.owner[future] = pool
+        return future
+
+    def run_handed_over(self) -> Iterator[Any]:
+        """The results of items [handover, n) on the ready workers, in item order."""
+        from concurrent.futures import FIRST_COMPLETED
+        from concurrent.futures import wait as wait_futures
+        from concurrent.futures.process import BrokenProcessPool
+
+        start = self.handover
+
+        def submit(i):
+            with interrupts_deferred():  # a replacement's submit starts its process
+                return self.submit(start + i)
+
+        def wait(handles):
+            return wait_futures(handles, return_when=FIRST_COMPLETED).done
+
+        def outcome(future):
+            pool = self.owner.pop(future)
+            exc = future.exception()
+            if isinstance(exc, BrokenProcessPool):  # the worker died: a fresh one takes its place
+                with interrupts_deferred():
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    self.pools.remove(pool)
+                    self.idle.append(self.new_pool())
+                return False, "WorkerDied: the worker process running it exited"
+            self.idle.append(pool)
+            if exc is None:
+                return True, future.result()
+            if isinstance(exc, UserError):
+                raise exc
+            return False, _describe(exc)
+
+        slots = len(self.idle) + len(self.first)
+        yield from _Scheduler(len(self.items) - start, slots).run(submit, wait, outcome)
+
+    def wait_settled(self) -> None:
+        while not self.settled.wait(STOP_POLL_S):  # a timed wait: a signal's handler runs meanwhile
+            if self.thread is None or not self.thread.is_alive():
+                break
+
+    def shutdown(self) -> None:
+        """Let the started workers exit (they have no item left)."""
+        with interrupts_deferred():
+            for pool in self.pools:
+                pool.shutdown()
+            self.pools.clear()
+
+    def stop(self) -> None:
+        """Stop every worker of this map now, a start under way included (see the class)."""
+        with interrupts_deferred():  # a second Ctrl-C must not cut the stop short
+            with self.lock:
+                self.stopped = True
+            deadline = time.monotonic() + KILL_GRACE_S
+            while self.thread is not None and self.thread.is_alive() and time.monotonic() < deadline:
+                _end_forkserver()
+                self.thread.join(timeout=STOP_POLL_S)
+            _stop_pools(self.pools)
+            self.pools.clear()
 
 
 class ProcessExecutor(Executor):
     """Worker processes on this machine, started per `map` from a forkserver (one clean process that imported the
     harness once: a plain fork of a parent whose torch thread pool runs can deadlock, spawn would re-import
     everything per worker). Each worker is a pool of one process, so a worker that dies takes only its own task
-    down. Workers start and stop with SIGINT / SIGTERM deferred (`interrupts_deferred`); an interrupted `map`, or
-    `close` while one runs, stops every worker.
+    down. An interrupted `map`, or `close` while one runs, stops every worker, those still starting included.
 
-    The default backend never loses to one process: `map` runs the items in this process, one after another, until
-    the items left, at the CPU time of the last one, would take longer here than the pool's start plus their share
-    on the workers (`workers_pay_off` with `pool_start_s`); then the workers start and take the rest. A few cheap items
-    (2 cv episodes, a short test) so never start a process; a study of learned models starts them after its first
-    episode. The pool is started only once it is needed and runs to the end of the map: no pool is ever stopped while
-    its workers still start (a forkserver child whose start is cut short is what made the next pool take minutes
-    to start, docs/closed-loop.md). One worker, or a single item, runs in this process.
+    The default backend never loses to one process: `map` runs the items in this process, one after another; once
+    the items left, at the CPU time of the last one, would keep this process busy longer than the pool takes to
+    start (`workers_pay_off` with `pool_start_s`), the workers start in the background (`_PoolStart`) while this
+    process goes on running items. When every worker is ready, the workers take the items not yet begun here (each
+    its first at once) and this process waits for their results. Until then nothing waits for the workers: a few
+    cheap items (2 cv episodes, a short test) never start a process, and items that run out before the workers are
+    ready cost only the start's CPU, then the workers still starting are stopped. A start that fails leaves the
+    items to this process (said on stderr). One worker, or a single item, runs in this process. This process is
+    not one more worker beside them: the workers hold the cores' torch threads between them (`worker_threads`).
 
-    pool_start_s: [s] the start weighed against the work (None: POOL_START_S); 0 starts the workers at once.
+    pool_start_s: [s] the start weighed against the work (None: POOL_START_S); 0 starts the workers at once and
+    waits for them (this process runs an item only when the start fails).
     """
 
     backend = "processes"
@@ -276,109 +470,46 @@ class ProcessExecutor(Executor):
     def __init__(self, workers: int, pool_start_s: float | None = None) -> None:
         self.workers = workers
         self.pool_start_s = pool_start_s
-        self._running: list[list[Any]] = []  # the pools of each map that runs now
+        self._running: list[_PoolStart] = []  # the workers of each map that runs now
 
     def map(self, fn, items):
         pool_start_s = POOL_START_S if self.pool_start_s is None else self.pool_start_s
-        here = 0  # the items run in this process, first
-        while here < len(items) and (pool_start_s > 0 or self.workers <= 1):
-            t0 = time.process_time()  # this process's CPU time, all its threads: what the workers would share
-            result = _attempt(fn, items[here])
-            item_s = time.process_time() - t0
-            here += 1
-            left = len(items) - here
-            if not workers_pay_off(left, item_s, min(self.workers, left), pool_start_s):
-                yield result
-                continue
-            # the workers start and take their first items before this result goes to the caller (who writes it
-            # meanwhile): an interrupt from then on finds a pool that has started, as at any later item
-            rest = self._map_on_workers(fn, items[here:])
-            try:
-                next(rest)  # STARTED
-            except BaseException:  # interrupted while the workers start: the caller still gets this result first
-                yield result
-                raise
-            try:
-                yield result
-                yield from rest
-            finally:
-                rest.close()
-            return
-        if here < len(items):
-            rest = self._map_on_workers(fn, items[here:])
-            next(rest)  # STARTED
-            yield from rest
-
-    def _map_on_workers(self, fn, items):
-        """Yields STARTED once the workers have their first items, then the results in item order."""
-        if len(items) <= 1:
-            yield STARTED
+        n = len(items)
+        if self.workers <= 1 or n <= 1:
             yield from LocalExecutor().map(fn, items)
             return
-        import multiprocessing as mp
-        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor
-        from concurrent.futures import wait as wait_futures
-        from concurrent.futures.process import BrokenProcessPool
-
-        ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(PRELOAD)
-        workers = min(self.workers, len(items))
-        threads = worker_threads(os.cpu_count() or 1, workers)
-        pools: list[Any] = []  # this map's
-        self._running.append(pools)
-        idle: list[Any] = []
-        owner: dict[Any, Any] = {}
-
-        def new_pool():
-            pool = ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_bind_worker, initargs=(fn, threads))
-            pools.append(pool)
-            return pool
-
-        def submit(i):
-            with interrupts_deferred():  # submit starts the pool's process (and the forkserver, the first time)
-                pool = idle.pop()
-                future = pool.submit(_call_bound, items[i])
-                owner[future] = pool
-            return future
-
-        def wait(handles):
-            return wait_futures(handles, return_when=FIRST_COMPLETED).done
-
-        def outcome(future):
-            pool = owner.pop(future)
-            exc = future.exception()
-            if isinstance(exc, BrokenProcessPool):  # the worker died: a fresh one takes its place
-                with interrupts_deferred():
-                    pool.shutdown(wait=False, cancel_futures=True)
-                    pools.remove(pool)
-                    idle.append(new_pool())
-                return False, "WorkerDied: the worker process running it exited"
-            idle.append(pool)
-            if exc is None:
-                return True, future.result()
-            if isinstance(exc, UserError):
-                raise exc
-            return False, _describe(exc)
-
+        start = _PoolStart(fn, items, min(self.workers, n))
+        self._running.append(start)
         try:
-            with interrupts_deferred():
-                idle.extend(new_pool() for _ in range(workers))
-            yield from _Scheduler(len(items), workers).run(submit, wait, outcome, announce=True)
-            with interrupts_deferred():
-                for pool in idle:
-                    pool.shutdown()
-                pools.clear()
+            if pool_start_s <= 0:
+                start.begin()
+                start.wait_settled()
+            while (i := start.claim()) is not None:
+                raise_if_interrupted()
+                t0 = time.process_time()  # this process's CPU time, all its threads: what the workers would share
+                result = _attempt(fn, items[i])
+                item_s = time.process_time() - t0
+                if not start.begun and workers_pay_off(n - i - 1, item_s, min(self.workers, n - i - 1), pool_start_s):
+                    start.workers = min(self.workers, n - i - 1)
+                    start.begin()
+                yield result
+            if start.handover is None:  # every item ran here: workers still starting are stopped
+                if start.error is not None:
+                    print(f"simeval: the worker processes did not start ({start.error}); the items ran in this "
+                          "process", file=sys.stderr)
+                start.stop()
+                return
+            yield from start.run_handed_over()
+            start.shutdown()
         except BaseException:  # interrupted (SIGINT / SIGTERM), failed or closed early: leave no process behind
-            _stop_pools(pools)
-            pools.clear()
+            start.stop()
             raise
         finally:
-            self._running.remove(pools)
+            self._running.remove(start)
 
     def close(self) -> None:
-        for pools in self._running:
-            _stop_pools(pools)
-            pools.clear()
+        for start in list(self._running):
+            start.stop()
 
 
 # ------------------------------------------------------------------------------------------- ray

@@ -207,19 +207,99 @@ def test_two_cv_episodes_on_the_default_backend_start_no_worker_process(tmp_path
     assert not [c for c in started if "multiprocessing" in c], started  # no forkserver, worker or resource tracker
 
 
-def test_the_workers_start_once_the_work_left_outweighs_their_start():
-    # items of 0.3 s CPU against a 0.2 s start: the first runs here, then 3 left * 0.3 s * (1 - 1/2) = 0.45 s > 0.2 s
+def busy_here_then_pid(item: tuple[float, int]) -> int:
+    """In the calling process (the item's pid) `busy_then_pid` and a second more of wall time: the items there
+    outlast any pool's start; in a worker only its pid (a worker imports this module: PARENT is its own pid)."""
+    cpu_s, caller = item
+    if os.getpid() != caller:
+        return os.getpid()
+    busy_then_pid(cpu_s)
+    time.sleep(1.0)
+    return caller
+
+
+def _worker_processes() -> list[str]:
+    """The command lines of this process's multiprocessing children (forkserver, workers, resource tracker)."""
+    import psutil
+
+    found = []
+    for child in psutil.Process().children(recursive=True):
+        with contextlib.suppress(psutil.Error):
+            if "multiprocessing" in " ".join(child.cmdline()) and child.status() != psutil.STATUS_ZOMBIE:
+                found.append(" ".join(child.cmdline()))
+    return found
+
+
+@pytest.fixture
+def cold_forkserver():
+    """No forkserver runs (an earlier map's is ended): a pool's start then waits seconds for its imports."""
+    executors._stop_pools([])
+    yield
+    executors._stop_pools([])
+
+
+def test_the_workers_start_in_the_background_and_take_the_items_not_begun(cold_forkserver):
+    # 0.3 s CPU each against a 0.2 s start: after the first, 59 left * 0.3 s > 0.2 s: the pool starts in the
+    # background while this process runs on (each item here lasts 1.3 s), then the workers take what is left
     with ProcessExecutor(2, pool_start_s=0.2) as executor:
-        pids = list(executor.map(busy_then_pid, [0.3] * 4))
-    assert pids[0] == os.getpid() and os.getpid() not in pids[1:] and len(set(pids[1:])) == 2
-    # cheap items against the same start: all here
+        pids = list(executor.map(busy_here_then_pid, [(0.3, os.getpid())] * 60))
+    here = next(i for i, pid in enumerate(pids) if pid != os.getpid())
+    assert here >= 2  # the caller went on while the pool started (it waited for it before)
+    assert os.getpid() not in pids[here:] and len(set(pids[here:])) == 2  # then only the two workers
+    # cheap items against the same start: all here, no process started
     with ProcessExecutor(2, pool_start_s=0.2) as executor:
         assert list(executor.map(busy_then_pid, [0.01] * 4)) == [os.getpid()] * 4
 
 
-def test_workers_pay_off_when_the_time_they_save_exceeds_their_start():
-    assert workers_pay_off(items_left=10, item_s=2.0, workers=2, pool_start_s=6.0)  # saves 10 s
-    assert not workers_pay_off(items_left=5, item_s=2.0, workers=2, pool_start_s=6.0)  # saves 5 s
+def test_items_that_run_out_before_the_workers_are_ready_stop_them_and_the_next_pool_starts(cold_forkserver):
+    # the start begins after the first item (2 left * 0.3 s > 0.1 s) but the forkserver's imports outlast the rest
+    with ProcessExecutor(2, pool_start_s=0.1) as executor:
+        assert list(executor.map(busy_then_pid, [0.3] * 3)) == [os.getpid()] * 3
+        assert _worker_processes() == []  # stopped, the forkserver and the processes it was forking included
+        # the next map's workers start (a child cut short once kept the forkserver, and the next pool, waiting)
+        pids = list(ProcessExecutor(2, pool_start_s=0.0).map(busy_then_pid, [0.05] * 4))
+    assert os.getpid() not in pids and len(set(pids)) == 2
+
+
+def raise_interrupt_on_the_third(item: tuple[int, int]) -> int:
+    """Computes 0.2 s; the third item raises KeyboardInterrupt in the calling process (the item's pid), as a
+    SIGINT handler does."""
+    index, caller = item
+    busy_then_pid(0.2)
+    if index == 2 and os.getpid() == caller:
+        raise KeyboardInterrupt
+    return index
+
+
+def test_an_interrupt_while_the_pool_starts_in_the_background_stops_every_process(cold_forkserver):
+    executor = ProcessExecutor(2, pool_start_s=0.1)
+    results = executor.map(raise_interrupt_on_the_third, [(i, os.getpid()) for i in range(20)])
+    assert [next(results), next(results)] == [0, 1]  # the pool is starting now (its forkserver imports)
+    assert _worker_processes() != []
+    stopping = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        next(results)
+    assert time.monotonic() - stopping < 10.0  # the promise of an interrupted run (test_signals)
+    assert _worker_processes() == []
+    assert executor._running == []
+
+
+def test_a_pool_whose_start_fails_leaves_every_item_to_the_caller(capsys):
+    def local_square(x: int) -> int:  # a local function does not pickle: no worker can bind it
+        time.sleep(0.2)  # the items outlast the start's failure
+        return x * x
+
+    for pool_start_s in (0.0, 1e-9):  # started at once, and in the background after the first item
+        with ProcessExecutor(2, pool_start_s=pool_start_s) as executor:
+            assert list(executor.map(local_square, [1, 2, 3, 4])) == [1, 4, 9, 16]
+        err = capsys.readouterr().err
+        assert "the worker processes did not start" in err and len(err.strip().splitlines()) == 1, err
+    assert _worker_processes() == []
+
+
+def test_workers_pay_off_when_they_start_before_the_work_here_runs_out():
+    assert workers_pay_off(items_left=5, item_s=2.0, workers=2, pool_start_s=6.0)  # 10 s of work here > 6 s
+    assert not workers_pay_off(items_left=2, item_s=2.0, workers=2, pool_start_s=6.0)  # done here in 4 s
     assert not workers_pay_off(items_left=100, item_s=2.0, workers=1, pool_start_s=0.0)  # one worker saves nothing
     assert workers_pay_off(items_left=2, item_s=0.01, workers=2, pool_start_s=0.0)  # a start that costs nothing
 
