@@ -61,7 +61,8 @@ def _written(out: Path) -> bool:
 MOMENTS: dict[str, Callable[[subprocess.Popen, Path], bool]] = {
     # while the command tree is still being imported
     "handler installed": lambda p, out: _catches_sigterm(p.pid),
-    # the forkserver preloads the harness while the first worker waits to be forked: the hang of issue 22
+    # the forkserver preloads the harness while the first worker waits to be forked (the hang of issue 22) and the
+    # caller runs episodes: the pool starts in the background
     "forkserver started": lambda p, out: _started(p.pid, "multiprocessing.forkserver"),
     "first episode written": lambda p, out: _written(out),
     "ray cluster started": lambda p, out: _started(p.pid, "raylet"),
@@ -71,6 +72,8 @@ MOMENTS: dict[str, Callable[[subprocess.Popen, Path], bool]] = {
 @pytest.mark.parametrize("moment, delay_s, signum, to_group, backend", [
     ("handler installed", 0.0, signal.SIGTERM, False, "processes"),
     ("forkserver started", 0.0, signal.SIGTERM, False, "processes"),
+    # the pool starts in the background while the caller runs episodes: Ctrl-C reaches the importing forkserver too
+    ("forkserver started", 0.0, signal.SIGINT, True, "processes"),
     ("first episode written", 0.0, signal.SIGINT, True, "processes"),  # Ctrl-C reaches the whole group
     ("ray cluster started", 0.0, signal.SIGTERM, False, "ray"),
     ("first episode written", 0.0, signal.SIGTERM, False, "ray"),
