@@ -7,8 +7,8 @@ goes on with the others, so a caller decides what a failure means (an episode er
 
 Backends (`--backend`): `local` runs in this process; `processes` in a forkserver process pool on this machine,
 started in the background only when the work is worth its start (`workers_pay_off`: the caller runs items itself,
-one at a time; once the items left, at the CPU time of the last one, outweigh POOL_START_S, the pool starts in a
-thread while the caller runs on, and takes the items not yet begun when its workers are ready); `ray` in Ray
+one at a time; once the items not yet begun, at its CPU time per item so far, outweigh POOL_START_S, the pool
+starts in a thread while the caller runs on, and takes the items not yet begun when its workers are ready); `ray` in Ray
 actors on a Ray cluster (`--ray-address`, or a local cluster started for the run). A worker binds the
 function once (a process-pool initializer, an actor method), then is fed items: a predictor that the function
 loads through `simeval.app.zoo.load_predictor` is loaded once per worker and kept there. Each worker limits torch
@@ -247,31 +247,12 @@ def _stop_pools(pools) -> None:
 
 # what a worker process imports once, in the forkserver it forks from
 PRELOAD = ["simeval.app.episodes", "simeval.app.replay", "scenarios.highway", "highway_env", "nuscenes", "torch"]
-STOP_POLL_S = 0.05  # [s] how often a stop ends the forkserver again while the starter thread still waits on it
+WATCH_S = 0.1  # [s] how often the pool's thread looks at the caller's pace (and a stop, at the thread)
 
 
 def _ready() -> bool:
     """The probe a worker answers once it has started (forked, bound): from then on it takes items at once."""
     return True
-
-
-def _start_forkserver() -> None:
-    """Start the forkserver (which then imports PRELOAD for seconds) with SIGINT ignored, which it and its workers
-    inherit: a Ctrl-C to the process group while it imports, as this process runs items, must not print its
-    KeyboardInterrupt (this process stops it). SIGINT is blocked meanwhile, so one sent now is not lost."""
-    import signal
-    from multiprocessing import forkserver
-
-    if threading.current_thread() is not threading.main_thread():  # no handler can be set: started as it is
-        forkserver.ensure_running()
-        return
-    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        forkserver.ensure_running()
-    finally:
-        signal.signal(signal.SIGINT, handler)
-        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
 
 
 def _end_forkserver() -> None:
@@ -292,32 +273,37 @@ def _end_forkserver() -> None:
 class _PoolStart:
     """The workers of one `map`, started by a thread of their own while the caller runs items itself.
 
-    The caller claims items in order (`claim`). The starter thread creates `count` pools of one process each
-    (the first waits seconds for the forkserver's imports), waits until every worker has answered a probe, then,
-    holding the lock the claims take, hands the items not yet claimed to the workers (`handover`) and gives each
-    ready worker its first one at once, while the caller may still be running its last. A start that fails (no
-    worker answers: a function that does not pickle, workers dying as they bind) leaves every item to the caller.
-    `stop` ends a start under way: the forkserver is ended until the starter thread gives up (a process whose
-    start is cut short is the forkserver's child, killed with it), then every pool's process is stopped.
+    The caller claims items in order (`claim`). The thread watches its pace: once the items not yet begun, at the
+    CPU time per item begun so far (the first one's while it runs), would keep the caller busy longer than the
+    pool's start (`workers_pay_off`), it starts the pool, with SIGINT blocked (the forkserver and its workers
+    inherit the mask: a Ctrl-C to the process group while the forkserver imports is this process's alone). It
+    creates `workers` pools of one process each (the first waits seconds for the forkserver's imports), waits until
+    every worker has answered a probe, then, holding the lock the claims take, hands the items not yet claimed to
+    the workers (`handover`) and gives each ready worker its first one at once, while the caller may still be
+    running its last. A start that fails (no worker answers: a function that does not pickle, workers dying as
+    they bind) leaves every item to the caller. `stop` ends a start under way: the forkserver is ended until the
+    thread gives up (a process whose start is cut short is the forkserver's child, killed with it), then every
+    pool's process is stopped.
     """
 
-    def __init__(self, fn: Callable[[Any], Any], items: Sequence[Any], workers: int) -> None:
-        self.fn, self.items, self.workers = fn, items, workers
-        self.lock = threading.Lock()  # guards everything below between the caller and the starter thread
+    def __init__(self, fn: Callable[[Any], Any], items: Sequence[Any], workers: int, pool_start_s: float) -> None:
+        import multiprocessing as mp
+
+        self.fn, self.items, self.workers, self.pool_start_s = fn, items, workers, pool_start_s
+        self.ctx = mp.get_context("forkserver")
+        self.lock = threading.Lock()  # guards everything below between the caller and the thread
         self.claimed = 0  # items [0, claimed) are the caller's
         self.handover: int | None = None  # items [handover, n) are the workers' (None: not handed over)
         self.stopped = False
+        self.starting = False  # the thread has begun to start the pool
         self.error: str | None = None  # why the start failed (None: it has not)
         self.settled = threading.Event()  # the workers are ready, or the start failed
+        self.woken = threading.Event()  # the watch is to end now
         self.pools: list[Any] = []  # every pool of this map, the replacements of workers that died included
         self.idle: list[Any] = []  # ready pools without an item
         self.owner: dict[Any, Any] = {}  # future -> its pool
-        self.first: dict[int, Any] = {}  # item index -> the future the starter gave it at the handover
-        self.thread: threading.Thread | None = None
-
-    @property
-    def begun(self) -> bool:
-        return self.thread is not None
+        self.first: dict[int, Any] = {}  # item index -> the future the thread gave it at the handover
+        self.thread = threading.Thread(target=self._run, daemon=True, name="simeval-pool-start")
 
     def claim(self) -> int | None:
         """The next item for the caller to run, or None: every item is claimed, or the workers took the rest."""
@@ -328,28 +314,43 @@ class _PoolStart:
             return self.claimed - 1
 
     def begin(self) -> None:
-        """Start the workers in the background (the forkserver first, from this thread, with SIGINT ignored)."""
-        import multiprocessing as mp
-
-        self.ctx = mp.get_context("forkserver")
-        self.ctx.set_forkserver_preload(PRELOAD)
-        self.threads = worker_threads(os.cpu_count() or 1, self.workers)
-        with interrupts_deferred():
-            _start_forkserver()
-            self.thread = threading.Thread(target=self._start, daemon=True, name="simeval-pool-start")
-            self.thread.start()
+        self.cpu0 = time.process_time()  # this process's CPU time, all its threads: what the workers would share
+        self.thread.start()
 
     def new_pool(self):
         from concurrent.futures import ProcessPoolExecutor
 
         pool = ProcessPoolExecutor(max_workers=1, mp_context=self.ctx, initializer=_bind_worker,
-                                   initargs=(self.fn, self.threads))
+                                   initargs=(self.fn, worker_threads(os.cpu_count() or 1, self.workers)))
         self.pools.append(pool)
         return pool
 
-    def _start(self) -> None:
+    def _worth_starting(self) -> bool | None:
+        """Whether to start the pool now (None: never, the caller has begun every item or the map is stopped)."""
+        n = len(self.items)
+        with self.lock:
+            if self.stopped or self.claimed >= n:
+                return None
+            begun = self.claimed
+        if self.pool_start_s <= 0:
+            return True
+        if not begun:
+            return False
+        workers = min(self.workers, n - begun)
+        if not workers_pay_off(n - begun, (time.process_time() - self.cpu0) / begun, workers, self.pool_start_s):
+            return False
+        self.workers = workers
+        return True
+
+    def _run(self) -> None:
+        import signal
         from concurrent.futures import wait as wait_futures
 
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})  # this thread's own; what it spawns inherits it
+        while not (worth := self._worth_starting()):
+            if worth is None or self.woken.wait(WATCH_S):
+                return
+        self.ctx.set_forkserver_preload(PRELOAD)
         probes: dict[Any, Any] = {}
         error = None
         try:
@@ -357,6 +358,7 @@ class _PoolStart:
                 with self.lock:
                     if self.stopped:
                         return
+                    self.starting = True
                     pool = self.new_pool()
                 probes[pool.submit(_ready)] = pool  # starts its process (outside the lock: it waits on the forkserver)
             wait_futures(list(probes))
@@ -421,8 +423,8 @@ class _PoolStart:
         yield from _Scheduler(len(self.items) - start, slots).run(submit, wait, outcome)
 
     def wait_settled(self) -> None:
-        while not self.settled.wait(STOP_POLL_S):  # a timed wait: a signal's handler runs meanwhile
-            if self.thread is None or not self.thread.is_alive():
+        while not self.settled.wait(WATCH_S):  # a timed wait: a signal's handler runs meanwhile
+            if not self.thread.is_alive():
                 break
 
     def shutdown(self) -> None:
@@ -437,11 +439,15 @@ class _PoolStart:
         with interrupts_deferred():  # a second Ctrl-C must not cut the stop short
             with self.lock:
                 self.stopped = True
+                starting = self.starting
+            self.woken.set()
             deadline = time.monotonic() + KILL_GRACE_S
-            while self.thread is not None and self.thread.is_alive() and time.monotonic() < deadline:
-                _end_forkserver()
-                self.thread.join(timeout=STOP_POLL_S)
-            _stop_pools(self.pools)
+            while self.thread.is_alive() and time.monotonic() < deadline:
+                if starting:
+                    _end_forkserver()
+                self.thread.join(timeout=WATCH_S)
+            if starting:
+                _stop_pools(self.pools)
             self.pools.clear()
 
 
@@ -451,15 +457,16 @@ class ProcessExecutor(Executor):
     everything per worker). Each worker is a pool of one process, so a worker that dies takes only its own task
     down. An interrupted `map`, or `close` while one runs, stops every worker, those still starting included.
 
-    The default backend never loses to one process: `map` runs the items in this process, one after another; once
-    the items left, at the CPU time of the last one, would keep this process busy longer than the pool takes to
-    start (`workers_pay_off` with `pool_start_s`), the workers start in the background (`_PoolStart`) while this
-    process goes on running items. When every worker is ready, the workers take the items not yet begun here (each
-    its first at once) and this process waits for their results. Until then nothing waits for the workers: a few
-    cheap items (2 cv episodes, a short test) never start a process, and items that run out before the workers are
-    ready cost only the start's CPU, then the workers still starting are stopped. A start that fails leaves the
-    items to this process (said on stderr). One worker, or a single item, runs in this process. This process is
-    not one more worker beside them: the workers hold the cores' torch threads between them (`worker_threads`).
+    The default backend never loses to one process: `map` runs the items in this process, one after another, and
+    a thread watches its pace (`_PoolStart`): once the items not yet begun, at the CPU time per item so far (the
+    first one's while it runs), would keep this process busy longer than the pool takes to start
+    (`workers_pay_off` with `pool_start_s`), the workers start in the background while this process runs on.
+    When every worker is ready, the workers take the items not yet begun here (each its first at once) and this
+    process waits for their results. Until then nothing waits for the workers: a few cheap items (2 cv episodes,
+    a short test) never start a process, and items that run out before the workers are ready cost only the
+    start's CPU, then the workers still starting are stopped. A start that fails leaves the items to this process
+    (said on stderr). One worker, or a single item, runs in this process. This process is not one more worker
+    beside them: the workers hold the cores' torch threads between them (`worker_threads`).
 
     pool_start_s: [s] the start weighed against the work (None: POOL_START_S); 0 starts the workers at once and
     waits for them (this process runs an item only when the start fails).
@@ -478,21 +485,15 @@ class ProcessExecutor(Executor):
         if self.workers <= 1 or n <= 1:
             yield from LocalExecutor().map(fn, items)
             return
-        start = _PoolStart(fn, items, min(self.workers, n))
+        start = _PoolStart(fn, items, min(self.workers, n), pool_start_s)
         self._running.append(start)
         try:
+            start.begin()
             if pool_start_s <= 0:
-                start.begin()
                 start.wait_settled()
             while (i := start.claim()) is not None:
                 raise_if_interrupted()
-                t0 = time.process_time()  # this process's CPU time, all its threads: what the workers would share
-                result = _attempt(fn, items[i])
-                item_s = time.process_time() - t0
-                if not start.begun and workers_pay_off(n - i - 1, item_s, min(self.workers, n - i - 1), pool_start_s):
-                    start.workers = min(self.workers, n - i - 1)
-                    start.begin()
-                yield result
+                yield _attempt(fn, items[i])
             if start.handover is None:  # every item ran here: workers still starting are stopped
                 if start.error is not None:
                     print(f"simeval: the worker processes did not start ({start.error}); the items ran in this "
