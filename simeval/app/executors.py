@@ -346,11 +346,20 @@ class _PoolStart:
         import signal
         from concurrent.futures import wait as wait_futures
 
-        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})  # this thread's own; what it spawns inherits it
+        from multiprocessing import forkserver, resource_tracker
+
         while not (worth := self._worth_starting()):
             if worth is None or self.woken.wait(WATCH_S):
                 return
         self.ctx.set_forkserver_preload(PRELOAD)
+        try:
+            resource_tracker.ensure_running()  # its start unblocks SIGINT in this thread: first, then the block
+            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})  # this thread's; the forkserver inherits it
+            forkserver.ensure_running()
+        except Exception as exc:  # noqa: BLE001 -- a start that fails leaves the items to the caller
+            self.error = _describe(exc)
+            self.settled.set()
+            return
         probes: dict[Any, Any] = {}
         error = None
         try:
