@@ -1,6 +1,7 @@
 """Closed-loop harness cost per 0.1 s policy step as a ratio of highway-env's own step time, the predictor's share,
-episodes per minute in one process, on the default backend (processes, N workers, started only when the work
-outweighs their start) and with the N workers started at once (the default before), the pool's start itself, and
+episodes per minute in one process, on the default backend (processes: N workers started in the background, while
+the caller runs episodes, once the work outweighs their start) and with the N workers started at once and waited
+for, the pool's start itself, and
 the speed-up of stepping M episodes together per worker (--envs-per-worker, one batched predict per replanning
 step) over one at a time, in the same run.
 
