@@ -345,19 +345,23 @@ class _PoolStart:
     def _run(self) -> None:
         import signal
         from concurrent.futures import wait as wait_futures
-
         from multiprocessing import forkserver, resource_tracker
 
         while not (worth := self._worth_starting()):
             if worth is None or self.woken.wait(WATCH_S):
                 return
         self.ctx.set_forkserver_preload(PRELOAD)
+        with self.lock:
+            if self.stopped:
+                return
+            self.starting = True  # from here a stop ends the forkserver
         try:
             resource_tracker.ensure_running()  # its start unblocks SIGINT in this thread: first, then the block
             signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})  # this thread's; the forkserver inherits it
             forkserver.ensure_running()
         except Exception as exc:  # noqa: BLE001 -- a start that fails leaves the items to the caller
-            self.error = _describe(exc)
+            with self.lock:
+                self.error = _describe(exc)
             self.settled.set()
             return
         probes: dict[Any, Any] = {}
@@ -367,7 +371,6 @@ class _PoolStart:
                 with self.lock:
                     if self.stopped:
                         return
-                    self.starting = True
                     pool = self.new_pool()
                 probes[pool.submit(_ready)] = pool  # starts its process (outside the lock: it waits on the forkserver)
             wait_futures(list(probes))
