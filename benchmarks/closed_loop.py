@@ -23,7 +23,9 @@ step at 2 Hz (its map cut from the road's drivable area, built once per network)
 left: the raster 0.13 x, the light frame 0.12 x, the Scene 0.08 x. Earlier the same day, at load 14-25: the default
 backend ran 2 episodes in the calling process (the 1-process code itself), where the 2 workers started at once
 (the default before) ran cv at 0.49 x of 1 process; the pool's start was 10.7-46.0 s at that load, 2-8x
-POOL_START_S, and 6-episode runs that started workers lost to 1 process there.
+POOL_START_S, and 6-episode runs that started workers lost to 1 process there. 13:22-14:27 at load 4-13, with the pool
+started in the background while the caller runs episodes: cv, 6 episodes, default / 1 process, median of 3 runs
+0.74 x (before, the caller waiting for the pool: 0.70 x of 5), the workers started at once 0.43-0.69 x: not shown.
 
     python benchmarks/closed_loop.py [--env highway-fast-v0] [--steps 300] [--replan-hz 2 5 10] [--episodes 6 24]
                                      [--workers N] [--model cv] [--checkpoint DIR] [--envs-per-worker 4] [--max-steps N]
