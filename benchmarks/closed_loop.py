@@ -1,6 +1,7 @@
 """Closed-loop harness cost per 0.1 s policy step as a ratio of highway-env's own step time, the predictor's share,
-episodes per minute in one process, on the default backend (processes, N workers, started only when the work
-outweighs their start) and with the N workers started at once (the default before), the pool's start itself, and
+episodes per minute in one process, on the default backend (processes: N workers started in the background, while
+the caller runs episodes, once the work outweighs their start) and with the N workers started at once and waited
+for, the pool's start itself, and
 the speed-up of stepping M episodes together per worker (--envs-per-worker, one batched predict per replanning
 step) over one at a time, in the same run.
 
@@ -24,7 +25,9 @@ kept per road network would not make the raster cheaper (benchmarks/lane_layer.p
 0.55 x -> 0.42 x (the Scene's map built once per network). At load 14-25: the default
 backend ran 2 episodes in the calling process (the 1-process code itself), where the 2 workers started at once
 (the default before) ran cv at 0.49 x of 1 process; the pool's start was 10.7-46.0 s at that load, 2-8x
-POOL_START_S, and 6-episode runs that started workers lost to 1 process there.
+POOL_START_S, and 6-episode runs that started workers lost to 1 process there. 13:22-14:27 at load 4-13, with the pool
+started in the background while the caller runs episodes: cv, 6 episodes, default / 1 process, median of 3 runs
+0.74 x (before, the caller waiting for the pool: 0.70 x of 5), the workers started at once 0.43-0.69 x: not shown.
 
     python benchmarks/closed_loop.py [--env highway-fast-v0] [--steps 300] [--replan-hz 2 5 10] [--episodes 6 24]
                                      [--workers N] [--model cv] [--checkpoint DIR] [--envs-per-worker 4] [--max-steps N]
