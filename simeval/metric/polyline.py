@@ -6,12 +6,15 @@ import shapely
 from shapely.geometry import LineString
 
 
+def _moved(pts: np.ndarray) -> np.ndarray:
+    """(N,) bool of (N, 2) points: the first, and each one more than 1e-9 m from the point before it."""
+    return np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9])
+
+
 def distinct_points(path_xy) -> np.ndarray:
     """(N, 2) the polyline's points without consecutive repeats (zero-length segments break projections)."""
     pts = np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
-    if len(pts):
-        pts = pts[np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9])]
-    return pts
+    return pts[_moved(pts)] if len(pts) else pts
 
 
 def polyline(path_xy) -> LineString | None:
@@ -29,9 +32,8 @@ def polylines(paths) -> list[LineString | None]:
     sizes = np.array([len(p) for p in pts])
     flat = np.concatenate(pts)  # (sum N_k, 2)
     owner = np.repeat(np.arange(len(pts)), sizes)
-    keep = np.ones(len(flat), bool)
-    keep[1:] = np.linalg.norm(np.diff(flat, axis=0), axis=1) > 1e-9  # distinct_points' test, row by row
-    keep[(np.cumsum(sizes) - sizes)[sizes > 0]] = True  # each path's first point
+    keep = _moved(flat) if len(flat) else np.zeros(0, bool)  # distinct_points' test, across the paths' joins too
+    keep[(np.cumsum(sizes) - sizes)[sizes > 0]] = True  # so each path's first point is set again
     built = np.bincount(owner[keep], minlength=len(pts)) >= 2
     take = keep & built[owner]
     lines = shapely.linestrings(flat[take], indices=(np.cumsum(built) - 1)[owner[take]]) if built.any() else []

@@ -369,9 +369,7 @@ def _joined(p0: np.ndarray, p1: np.ndarray) -> list[np.ndarray]:
     """(M, 2) polylines of the K segments p0 -> p1 ((K, 2) each), a segment joined to the one before where it
     starts at that one's end: OpenCV draws a polyline as its segments with a round cap at every vertex, the pixels
     of the segments drawn one by one in one colour."""
-    if len(p0) == 0:
-        return []
-    breaks = np.concatenate([[0], np.flatnonzero((p1[:-1] != p0[1:]).any(axis=1)) + 1, [len(p0)]]).tolist()
+    breaks = _color_runs(p0, p1)
     return [np.concatenate([p0[a:b], p1[b - 1:b]]) for a, b in zip(breaks[:-1], breaks[1:])]
 
 
@@ -457,12 +455,14 @@ class _DevkitWarp:
         return out.reshape(-1, canvas.shape[2])[:n].astype(np.uint8)
 
 
-def _color_runs(p0: np.ndarray, p1: np.ndarray, colors: np.ndarray) -> list[int]:
-    """Boundaries of the runs of consecutive lane segments that join end to start and share a colour: run k is
-    segments breaks[k] .. breaks[k + 1]."""
+def _color_runs(p0: np.ndarray, p1: np.ndarray, colors: np.ndarray | None = None) -> list[int]:
+    """Boundaries of the runs of consecutive lane segments that join end to start and share a colour (None: all of
+    one colour): run k is segments breaks[k] .. breaks[k + 1]."""
     if len(p0) == 0:
         return []
-    joined = (p1[:-1] == p0[1:]).all(1) & (colors[1:] == colors[:-1]).all(1)
+    joined = (p1[:-1] == p0[1:]).all(1)
+    if colors is not None:
+        joined &= (colors[1:] == colors[:-1]).all(1)
     return np.concatenate([[0], np.flatnonzero(~joined) + 1, [len(p0)]]).astype(int).tolist()
 
 
