@@ -9,7 +9,7 @@ Rows (ROWS, cheapest first): `rules` (cv, lane-cv, lane-idm, driven once; idm, l
 are no points of the question: idm and log have no open-loop row, oracle is left out with --exclude), the cached
 default image / text / joint models, the text variants that train a head over the same cached MiniLM features
 (`--modes 415|2206`, `--head linear`: seconds; `--decoder mtp`: minutes, the devkit's MTPLoss), then those with new
-features (text-discrete, text-agents), an image part that trains (image-* and joint-*: minutes an epoch on a loaded
+features (text-discrete, text-agents, joint-agents), an image part that trains (image-* and joint-*: minutes an epoch on a loaded
 2-core machine) or a text encoder that trains (text-lora, text-full). A row whose settings the closed-loop commands
 cannot name (--modes, --head) evaluates its cached checkpoint by folder (`simeval.app.zoo.ensure_trained`: what
 `simeval train` without --out trains; a joint model's parts are the image and text rows of the same settings); the
@@ -84,6 +84,7 @@ ROWS: dict[str, Row] = {
     "text-mtp": Row("text", "text, --decoder mtp (10 regressed modes)", options=("--decoder", "mtp")),
     "text-discrete": Row("text-discrete", "text-discrete: the discretized prompt"),
     "text-agents": Row("text-agents", "text-agents: + the 5 nearest agents"),
+    "joint-agents": Row("joint-agents", "joint-agents: CoverNet over the image and text-agents parts"),
     # an image model's last block trains at every epoch: minutes, where a head over cached features takes seconds
     "image-415": Row("image", "image, --modes 415", train={"modes": 415}),
     "joint-415": Row("joint", "joint, --modes 415 (its parts image-415, text-415)", train={"modes": 415}),

@@ -464,7 +464,9 @@ class TextEncoder(nn.Module):
 
 
 TEXT_FEATURE_BATCH = 8  # prompts per forward pass: small batches were fastest on 2 CPU cores
-IMAGE_FEATURE_BATCH = 32  # rasters per forward pass of an image encoder's frozen part
+# rasters per forward pass of an image encoder's frozen part: 16, so that the evaluation's batches of 32 make two
+# passes side by side on 2 cores (each on one torch thread; the same bits as 32 a pass: docs/results.md)
+IMAGE_FEATURE_BATCH = 16
 
 
 @contextlib.contextmanager
