@@ -9,8 +9,8 @@ Rows (ROWS, cheapest first): `rules` (cv, lane-cv, lane-idm, driven once; idm, l
 are no points of the question: idm and log have no open-loop row, oracle is left out with --exclude), the cached
 default image / text / joint models, the text variants that train a head over the same cached MiniLM features
 (`--modes 415|2206`, `--head linear`: seconds; `--decoder mtp`: minutes, the devkit's MTPLoss), then those with new
-features (text-discrete, text-agents, joint-agents), an image part that trains (image-* and joint-*: minutes an epoch on a loaded
-2-core machine) or a text encoder that trains (text-lora, text-full). A row whose settings the closed-loop commands
+features (text-discrete, text-agents, joint-agents), an image part that trains (image-* and joint-*: minutes an
+epoch on a loaded 2-core machine) or a text encoder that trains (text-lora, text-full). A row whose settings the closed-loop commands
 cannot name (--modes, --head) evaluates its cached checkpoint by folder (`simeval.app.zoo.ensure_trained`: what
 `simeval train` without --out trains; a joint model's parts are the image and text rows of the same settings); the
 others are the commands' first-use defaults. Each row runs, each into OUT/<row>/<step> (a finished one kept, an
