@@ -34,17 +34,19 @@ TINY_TRAINING = {  # per model kind: a few samples and epochs, enough to see the
     "text-discrete": {"epochs": 2, "batch_size": 16, "lr": 3e-3, "max_train": 8, "max_val": 8},
     "joint": {"epochs": 3, "batch_size": 16, "lr": 3e-3, "max_train": 16, "max_val": 8},
 }
+# a fine-tuning stage (--finetune lora|full) runs MiniLM's backward pass at every step: two epochs show the loss move
+TINY_FINETUNING = {**TINY_TRAINING["text"], "epochs": 2}
 
 
 def tiny_training_profile(**settings):
-    """The default training profile shrunk for tests: TINY_TRAINING (`settings` override it for every model kind),
-    64 px rasters, one trainable image block."""
+    """The default training profile shrunk for tests: TINY_TRAINING and TINY_FINETUNING (`settings` override them
+    for every model kind), 64 px rasters, one trainable image block."""
     from dataclasses import replace
 
     import predictors.train as T
 
     prof = T.PROFILES["default"]
-    tiny_text = T.TrainConfig(**{**TINY_TRAINING["text"], **settings})
+    tiny_text = T.TrainConfig(**{**TINY_FINETUNING, **settings})
     return replace(prof, image=replace(prof.image, image_size=64, frozen_blocks=14),
                    train={kind: T.TrainConfig(**{**tiny, **settings}) for kind, tiny in TINY_TRAINING.items()},
                    finetune={mode: replace(stage, train=tiny_text) for mode, stage in prof.finetune.items()})

@@ -437,6 +437,12 @@ def validate(args: argparse.Namespace) -> None:
         raise UserError("--decoder mtp regresses its trajectories and has no trajectory set: leave out --modes, "
                         "--epsilon and --trajectory-set (its number of modes is --mtp-modes)")
     check_finetune_options(args)
+    model = getattr(args, "model", None)
+    if model in predictor_names():  # a registered rule-based predictor (cv, lane-idm, ...): before its data is made
+        from simeval.app.zoo import check_trained_options
+
+        check_trained_options(model, {name: getattr(args, name) for name in ("decoder", "mtp_modes", "finetune")
+                                      if getattr(args, name, None) is not None})
     if getattr(args, "seed", None) is not None and args.seed < 0:
         raise UserError(f"--seed {args.seed}: must be 0 or more (environment and dataset seeds are non-negative)")
     address = getattr(args, "ray_address", None)

@@ -141,11 +141,17 @@ def _trained_variant(model: str, request: ModelRequest) -> dict[str, Any]:
     UserError when `model` is not a trained one, which has none of them."""
     variant = {k: v for k, v in (("decoder", request.decoder), ("mtp_modes", request.mtp_modes),
                                  ("finetune", request.finetune), ("lora", request.lora)) if v is not None}
+    check_trained_options(model, variant)
+    return variant
+
+
+def check_trained_options(model: str, variant: dict[str, Any]) -> None:
+    """UserError when decoder or fine-tuning options (`variant`: those given, by field name) come with a `model`
+    that is not a trained one (neither a trainable kind nor a checkpoint folder): it has neither."""
     if variant and model not in TRAINABLE and not Path(model).expanduser().is_dir():
         option = "--decoder" if "decoder" in variant or "mtp_modes" in variant else "--finetune"
         raise UserError(f"{option}: predictor {model!r} is not trained and has no "
                         f"{'decoder' if option == '--decoder' else 'encoder to fine-tune'}; use it with {', '.join(TRAINABLE)}")
-    return variant
 
 
 def _load(req: ModelRequest, variant: dict[str, Any]) -> Predictor:

@@ -84,3 +84,13 @@ def test_bad_finetune_options_are_one_line_and_exit_2(argv, message, capsys, no_
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert message in err[-1] and sum("error" in line for line in err) == 1
+
+
+def test_options_a_rule_based_predictor_cannot_take_are_refused_before_any_data_is_made(tmp_path, monkeypatch, capsys):
+    home = tmp_path / "home"  # an empty cache: the embedded dataset would be generated into it first (~1 min)
+    monkeypatch.setenv("SIMEVAL_HOME", str(home))
+    assert main(["nuscenes", "--model", "cv", "--finetune", "lora", "--open-loop-only"]) == 2
+    assert "has no encoder to fine-tune" in capsys.readouterr().err
+    assert main(["highway", "--model", "lane-cv", "--decoder", "mtp"]) == 2
+    assert "has no decoder" in capsys.readouterr().err
+    assert not home.exists()

@@ -12,7 +12,7 @@ import torch
 from safetensors.torch import load_file
 
 import predictors.train as T
-from conftest import TINY_TRAINING, dry_run, tiny_training_profile
+from conftest import TINY_FINETUNING, dry_run, tiny_training_profile
 from predictors.encoders import LoraSettings, is_lora_tensor
 from predictors.models import CoverNetModel, CoverNetPredictor, ModelConfig, load_checkpoint, load_model
 from simeval.app import zoo
@@ -40,7 +40,7 @@ def val_scenes(val_source):
 def test_lora_training_trains_only_adapters_and_head(lora_run):
     cfg = json.loads((lora_run / "config.json").read_text())
     hist = cfg["training"]["history"]
-    assert len(hist) == 3 and hist[-1]["train_loss"] < hist[0]["train_loss"]
+    assert len(hist) == TINY_FINETUNING["epochs"] and hist[-1]["train_loss"] < hist[0]["train_loss"]
     assert cfg["text"]["lora"] == {"rank": 8, "alpha": 16.0, "targets": ["query", "value"]}
     assert cfg["text"]["frozen"] is False  # the encoder runs at every step: its embeddings are not cached
     model, _ = load_model(lora_run)
@@ -88,7 +88,7 @@ def test_lora_stage_starts_at_the_frozen_checkpoint_exactly(lora_run, val_scenes
     assert start_name.startswith("text-default") and T.is_finished(start)
     assert digest == T.weights_digest(start)
     frozen_cfg = json.loads((start / "config.json").read_text())
-    assert frozen_cfg["text"]["frozen"] is True and cfg["train_config"] == asdict(T.TrainConfig(**TINY_TRAINING["text"]))
+    assert frozen_cfg["text"]["frozen"] is True and cfg["train_config"] == asdict(T.TrainConfig(**TINY_FINETUNING))
     assert cfg["text"]["dropout"] == 0.0  # the stage's: the frozen encoder's embeddings, fused attention on CPU
     untrained = CoverNetModel(ModelConfig.from_json({k: cfg[k] for k in ModelConfig.__dataclass_fields__ if k in cfg}),
                               torch.as_tensor(load_file(str(lora_run / "model.safetensors"))["trajectory_set"]))
