@@ -409,6 +409,26 @@ def test_comfort_turning_too_fast():
     assert res.score == 0.0 and set(res.failed_checks) == {"ego_lat_acceleration", "ego_yaw_rate"}
 
 
+def _braking_pulse(first: int, frames: int, n: int = 80, speed: float = 25.0) -> list[Scene]:
+    """n frames at `speed` along +x, braking at -2 m/s^2 (nuPlan IDM's decel_max) over `frames` frames from `first`."""
+    accel = np.zeros(n)
+    accel[first:first + frames] = -2.0
+    v = speed + np.concatenate([[0.0], np.cumsum(accel[:-1]) * DT])
+    x = np.concatenate([[0.0], np.cumsum(v[:-1]) * DT])
+    return [_scene(float(x[i]), 0.0, speed=float(v[i]), accel=float(accel[i])) for i in range(n)]
+
+
+def test_comfort_counts_a_braking_pulse_at_the_first_frames_as_jerk_and_the_same_pulse_later_not():
+    """nuPlan's lon jerk is the Savitzky-Golay derivative (window 15, order 2, scipy's 'interp' ends) of the
+    smoothed acceleration: at the episode's start it is the slope of a parabola fitted to the first 15 frames, so a
+    1.1 s pulse at -2 m/s^2 from frame 1 reads -4.7 m/s^3 at frame 0 (bound 4.13: fails), a 1.5 s one -2.8, and
+    the 1.1 s pulse mid-episode at most 2.0. highway-env's lane-idm seed 1 at 5 / 10 Hz against 2 Hz
+    (docs/results.md "Replanning rate and tracker")."""
+    assert ego_is_comfortable(episode_trace(_braking_pulse(1, 11), DT)).failed_checks == ("ego_lon_jerk",)
+    assert ego_is_comfortable(episode_trace(_braking_pulse(1, 15), DT)).score == 1.0
+    assert ego_is_comfortable(episode_trace(_braking_pulse(40, 11), DT)).score == 1.0
+
+
 def test_comfort_needs_four_frames():
     assert ego_is_comfortable(_drive(3, 10.0)) is None
     assert ego_is_comfortable(_drive(4, 10.0)).score == 1.0
