@@ -149,12 +149,54 @@ def plan_from_trajectory(trajectory, pose: Pose, speed_mps: float, hz: float = H
     """
     traj = np.asarray(trajectory, dtype=np.float64).reshape(-1, 2)
     world = agent_to_world(traj, pose)
-    t = np.concatenate([[0.0], prediction_times_s(len(traj), hz)])
+    times = prediction_times_s(len(traj), hz)
     origin = pose if start is None else start
+    if course_rad is None and length_m is not None:  # a plan from the body: it joins its path where the car can
+        first = join_knot(times, world, origin, speed_mps)
+        times, world = times[first:], world[first:]
+    t = np.concatenate([[0.0], times])
     xy = np.concatenate([[[origin.x_m, origin.y_m]], world])
     if course_rad is None:
         course_rad = origin.yaw_rad if length_m is None else body_course_rad(t, xy, origin.yaw_rad, speed_mps, length_m)
     return make_plan(t, xy, course_rad, speed_mps)
+
+
+def join_knot(times_s, xy, start: Pose, speed_mps: float,
+              max_steering_rate_radps: float = MAX_STEERING_RATE_RADPS) -> int:
+    """The index of the first of the predicted points `xy` (N, 2) [m] world at `times_s` (N,) [s] that a plan from
+    `start` at `speed_mps` [m/s] may pass through: the first at or after `join_time_s` of the start's offset from
+    the path of the points (their not-a-knot spline, extrapolated to t = 0); 0 where that is at most the first
+    point's time, the last point at most, and 0 below CURVATURE_MIN_SPEED_MPS (where a plan's curvature is 0 and
+    no steering moves the car sideways).
+
+    Why: the plan's spline joins the path at its first point, 0.5 s ahead, which is 1 m at 2 m/s; from 0.1 m beside
+    the path that join asks for more lateral acceleration than the steering rate builds, the tracker falls behind
+    it, the next replan starts from a steering angle 0.3-0.5 s late and at 2 Hz the ego swung about its lane
+    (docs/closed-loop.md, "Tracker and vehicle options")."""
+    t = np.asarray(times_s, dtype=np.float64)
+    pts = np.asarray(xy, dtype=np.float64)
+    if len(t) < 2 or speed_mps < CURVATURE_MIN_SPEED_MPS:
+        return 0
+    path = CubicSpline(t, pts, axis=0)  # not-a-knot: the path the points lie on, back to t = 0
+    p0, d0 = path(0.0), path(0.0, 1)
+    norm = math.hypot(float(d0[0]), float(d0[1]))
+    if norm < HEADING_MIN_SPEED_MPS:
+        return 0
+    offset = (-(start.x_m - p0[0]) * d0[1] + (start.y_m - p0[1]) * d0[0]) / norm  # [m] left of the path
+    join = join_time_s(offset, speed_mps, max_steering_rate_radps)
+    return min(int(np.searchsorted(t, join - 1e-9)), len(t) - 1)
+
+
+def join_time_s(offset_m: float, speed_mps: float, max_steering_rate_radps: float = MAX_STEERING_RATE_RADPS) -> float:
+    """[s] the shortest join onto a path from `offset_m` [m] beside it at `speed_mps` [m/s] that the steering rate
+    can follow with half its rate, leaving the other half to the tracker's feedback.
+
+    A join y(t) = offset (1 - 3 u^2 + 2 u^3), u = t / T, starts with the lateral acceleration 6 offset / T^2. The
+    bicycle's centre moves sideways at v sin(beta) (beta the slip angle, tan beta = tan(steering) / 2), so the
+    lateral acceleration it builds at once is v beta' <= v steering_rate / 2; with half that rate,
+    T = sqrt(24 |offset| / (v steering_rate)): 1.7 s for 0.1 m at 1 m/s, 0.5 s at 10 m/s for 0.08 m, at 25 m/s for
+    0.21 m."""
+    return math.sqrt(24.0 * abs(offset_m) / (max(speed_mps, 1e-9) * max_steering_rate_radps))
 
 
 def body_course_rad(t_s, xy, body_yaw_rad: float, speed_mps: float, length_m: float,

@@ -352,3 +352,13 @@ def test_a_slow_lane_is_followed_as_closely_replanning_at_10_hz_as_at_2_hz(radiu
     for replan_hz in (2.0, 10.0):  # before, 2.7 m off at 2 Hz, 9.8 m at 10 Hz
         offsets = _lane_offsets(radius_m, replan_hz)
         assert offsets.max() < 0.2 and offsets[-20:].max() < 0.01, replan_hz  # never further off, then on the lane
+
+
+@pytest.mark.parametrize("radius_m", [math.inf, 25.0])
+@pytest.mark.parametrize("speed_mps", [1.0, 1.5, 2.0])
+def test_a_slow_plan_from_beside_its_lane_joins_it_without_swinging_at_2_hz(radius_m, speed_mps):
+    """The plan joins its path no sooner than the steering rate can follow (simeval.tracking.join_time_s): a plan
+    whose spline reached the lane at its first point, 0.5 s (1 m at 2 m/s) ahead, asked for more than the steering
+    rate gives, and replanned at 2 Hz the ego swung about the lane."""
+    offsets = _lane_offsets(radius_m, 2.0, speed_mps=speed_mps, seconds=12.0)
+    assert offsets.max() < 0.15 and offsets[-20:].max() < 0.1  # before: 0.6-1.9 m, still swinging after 12 s
