@@ -91,7 +91,8 @@ TRACE_FIELDS: dict[str, tuple[str, str, str]] = {
     "replan_step": ("(R,)", "int", "the step index (into the T arrays) at which the plan was made"),
     "replan_time_s": ("(R,)", "float", "[s] its time"),
     "plan_xy_m": ("(R, N, 2)", "float", "[m] the plan's knots, world frame: the ego's position, then the chosen "
-                  "trajectory's 12 points at 0.5 .. 6 s"),
+                  "trajectory's 12 points at 0.5 .. 6 s (NaN: a point the plan's join skips, "
+                  "simeval.tracking.join_knot)"),
     "plan_t_s": ("(N,)", "float", "[s] the knots' times since the replan"),
     "replan_mode": ("(R,)", "int", "the chosen mode (index into mode_probabilities), -1 for `expected` (a mean)"),
     "replan_argmax_mode": ("(R,)", "int", "the most probable mode"),
@@ -140,8 +141,8 @@ _KINDS = {"int": "iu", "float": "f", "str": "U", "bool": "b"}
 class Replan:
     """One replanning step of a plan-following policy (simeval.app.policy.PredictorPolicy).
 
-    step: the step index (the act's, = the frame's); plan_xy_m: (N, 2) [m] the plan's world-frame knots (the ego
-    position first); mode: the chosen mode (-1: a mean of modes); argmax_mode: the most probable; probabilities:
+    step: the step index (the act's, = the frame's); plan_xy_m: (N, 2) [m] the plan's world-frame knots at 0, 0.5 ..
+    6 s (the ego position first; NaN where the plan's join skips a point); mode: the chosen mode (-1: a mean of modes); argmax_mode: the most probable; probabilities:
     (K,) of each mode; top_modes: (J,) the J <= TRACE_TOP_MODES most probable modes, most probable first, and
     top_modes_xy_m: (J, 12, 2) [m] their trajectories, world frame.
     """

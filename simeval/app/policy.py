@@ -394,7 +394,9 @@ class PredictorPolicy:
                 self.reference = reference_from_plan(self.plan, ego.length_m, start.yaw_rad, self.lqr_settings)
             self._plan_step = self.steps
             top, _ = top_k(self.prediction, TRACE_TOP_MODES)
-            self.replan_log.append(Replan(self.steps, self.plan.xy, choice.mode, choice.best,
+            knots = np.full((len(traj) + 1, 2), np.nan)  # (13, 2): the knots the plan's join skips stay NaN
+            knots[np.round(self.plan.t_s * HISTORY_HZ).astype(int)] = self.plan.xy
+            self.replan_log.append(Replan(self.steps, knots, choice.mode, choice.best,
                                           choice.prediction.probabilities, top, self._modes_world(top)))
             if self.meta_actions is not None:
                 name = meta_action(traj, ego.speed_mps)
