@@ -3,7 +3,8 @@
 A predictor's trajectory (agent frame, 12 points at 0.5 .. 6 s) becomes a `Plan`: a C2 cubic spline in time
 through the current position (t = 0, its slope a start velocity: a policy's plan starts at the ego's speed and body
 heading, leaving in the course that body moves in on the plan's own initial curvature, `body_course_rad`) and the
-12 points, in the world frame. `plan_state` gives its position, heading, speed
+12 points, in the world frame; such a plan from the body joins the points' path no sooner than half the steering
+rate can follow from the ego's offset to it (`join_knot`: the points before are skipped). `plan_state` gives its position, heading, speed
 and curvature at any t (past its end the plan goes on straight at its last speed).
 
 `track` is one control step on a plan, after nuPlan's LQR tracker (`lqr.py`; differences: docs/closed-loop.md rows
@@ -143,7 +144,8 @@ def plan_from_trajectory(trajectory, pose: Pose, speed_mps: float, hz: float = H
     course_rad: [rad] the world direction the plan leaves its start in (default the start's heading). Pass
     Pose(0, 0, pi / 2) for a plan in the agent frame itself.
     length_m: [m] given (and no course_rad), the plan starts at the body heading of a bicycle of this length: it
-    leaves in `body_course_rad`, the direction that body moves in when it steers the plan's own initial curvature.
+    leaves in `body_course_rad`, the direction that body moves in when it steers the plan's own initial curvature,
+    and passes through the points from `join_knot` on (those before ask for more than the steering rate gives).
     start: where the plan starts (default `pose`): the trajectory stays in `pose`'s frame, its first knot moves
     (nuPlan's log-future planner starts at the logged state, not at the ego).
     """
