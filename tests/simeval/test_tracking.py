@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from simeval.dynamics import ACCELERATION_RANGE_MPS2, bicycle_step
+from simeval.geometry import world_to_agent
 from simeval.scene import Pose
-from simeval.tracking import (CONTROL_DT_S, MAX_STEERING_RATE_RADPS, TrackerGains, lqr_gain, make_plan, plan_array,
-                              plan_from_trajectory, plan_state, track, tracking_errors)
+from simeval.tracking import (CONTROL_DT_S, MAX_STEERING_RATE_RADPS, TrackerGains, join_knot, join_time_s, lqr_gain,
+                              make_plan, plan_array, plan_from_trajectory, plan_state, track, tracking_errors)
 
 LENGTH_M = 5.0
 T = np.arange(13) * 0.5  # the plan's knots: now and the 12 predicted points
@@ -131,3 +132,16 @@ def test_a_plan_from_the_body_heading_starts_without_a_heading_error(speed):
     heading_error = tracking_errors(plan_state(plan_from_trajectory(traj, pose, speed), 0.0), pose.x_m, pose.y_m,
                                     pose.yaw_rad, LENGTH_M)[1]
     assert heading_error > 0.01
+
+
+@pytest.mark.parametrize("offset_m, speed, first", [(0.0, 2.0, 0), (0.1, 2.0, 2), (0.1, 25.0, 0), (-0.5, 10.0, 2)])
+def test_a_plan_joins_its_path_where_half_the_steering_rate_can_follow(offset_m, speed, first):
+    """A plan from `offset_m` beside the points' path passes through them from the first at or after
+    sqrt(24 |offset| / (v steering_rate)) (0.1 m at 2 m/s: 1.22 s, the point at 1.5 s; at 25 m/s: 0.24 s, all)."""
+    t = np.arange(1, 13) * 0.5
+    points = np.stack([speed * t, np.zeros_like(t)], axis=1)  # world: along +x
+    start = Pose(0.0, offset_m, 0.0)
+    assert join_knot(t, points, start, speed) == first
+    assert t[first] >= join_time_s(offset_m, speed) and (first == 0 or t[first - 1] < join_time_s(offset_m, speed))
+    plan = plan_from_trajectory(world_to_agent(points, start), start, speed, length_m=LENGTH_M)
+    assert len(plan.t_s) == 13 - first and plan.t_s[1] == t[first]
