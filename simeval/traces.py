@@ -142,8 +142,8 @@ class Replan:
     """One replanning step of a plan-following policy (simeval.app.policy.PredictorPolicy).
 
     step: the step index (the act's, = the frame's); plan_xy_m: (N, 2) [m] the plan's world-frame knots at 0, 0.5 ..
-    6 s (the ego position first; NaN where the plan's join skips a point); mode: the chosen mode (-1: a mean of modes); argmax_mode: the most probable; probabilities:
-    (K,) of each mode; top_modes: (J,) the J <= TRACE_TOP_MODES most probable modes, most probable first, and
+    6 s (the ego position first; NaN where the plan's join skips a point); mode: the chosen mode (-1: a mean of
+    modes); argmax_mode: the most probable; probabilities: (K,) of each mode; top_modes: (J,) the J <= TRACE_TOP_MODES most probable modes, most probable first, and
     top_modes_xy_m: (J, 12, 2) [m] their trajectories, world frame.
     """
 

@@ -4,8 +4,8 @@ A predictor's trajectory (agent frame, 12 points at 0.5 .. 6 s) becomes a `Plan`
 through the current position (t = 0, its slope a start velocity: a policy's plan starts at the ego's speed and body
 heading, leaving in the course that body moves in on the plan's own initial curvature, `body_course_rad`) and the
 12 points, in the world frame; such a plan from the body joins the points' path no sooner than half the steering
-rate can follow from the ego's offset to it (`join_knot`: the points before are skipped). `plan_state` gives its position, heading, speed
-and curvature at any t (past its end the plan goes on straight at its last speed).
+rate can follow from the ego's offset to it (`join_knot`: the points before are skipped). `plan_state` gives its
+position, heading, speed and curvature at any t (past its end the plan goes on straight at its last speed).
 
 `track` is one control step on a plan, after nuPlan's LQR tracker (`lqr.py`; differences: docs/closed-loop.md rows
 10-13), on the kinematic bicycle of `simeval.dynamics` (highway-env's, pivoting on half the vehicle length,
