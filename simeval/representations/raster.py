@@ -540,7 +540,9 @@ def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: Rast
     lanes, agents = _canvases(side)
     int_corners = corners.astype(np.int32)
     pixels = image.reshape(-1).view("V3")  # (rows * cols,) view: one 3-byte item per pixel
-    breaks = _color_runs(starts, ends, colors)
+    # OpenCV writes a colour into the float32 canvas as float32: segments whose float64 colours differ only below
+    # float32's precision (a straight lane's headings differ in their last bits) draw the same values, one run
+    breaks = _color_runs(starts, ends, colors.astype(np.float32))
     drawn = _run_boxes(starts, ends, breaks, thickness, side)
     try:
         _draw_color_runs(lanes, starts, ends, colors, breaks, thickness)
