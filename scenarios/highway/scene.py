@@ -119,7 +119,9 @@ class History:
         if len(times) == 0:
             return np.zeros((0, 2)), np.zeros(0)
         xy = np.stack([np.interp(times, arr[:, 0], arr[:, 1]), np.interp(times, arr[:, 0], arr[:, 2])], axis=1)
-        yaw_unwrapped = np.unwrap(arr[:, 3])
+        yaw_w = arr[:, 3]
+        # np.unwrap changes nothing (but -0.0 into 0.0, which wrap_angle maps alike) without a jump of pi or more
+        yaw_unwrapped = np.unwrap(yaw_w) if len(yaw_w) > 1 and np.abs(np.diff(yaw_w)).max() >= np.pi else yaw_w
         yaw = wrap_angle(np.interp(times, arr[:, 0], yaw_unwrapped))
         return xy, np.atleast_1d(yaw)
 
@@ -244,10 +246,10 @@ def _inside_window(xy: np.ndarray) -> np.ndarray:
     return (np.abs(xy[:, 0]) <= WINDOW_HALF_WIDTH_M) & (xy[:, 1] <= WINDOW_AHEAD_M) & (xy[:, 1] >= -WINDOW_BEHIND_M)
 
 
-def _agent_near_window(xy: np.ndarray) -> np.ndarray:
-    """(...,) bool: agent-frame positions (..., 2) within AGENT_MARGIN_M of the Scene window."""
-    return ((np.abs(xy[..., 0]) <= WINDOW_HALF_WIDTH_M + AGENT_MARGIN_M)
-            & (-WINDOW_BEHIND_M - AGENT_MARGIN_M <= xy[..., 1]) & (xy[..., 1] <= WINDOW_AHEAD_M + AGENT_MARGIN_M))
+def _agent_near_window(xy: np.ndarray, margin_m: float = AGENT_MARGIN_M) -> np.ndarray:
+    """(...,) bool: agent-frame positions (..., 2) within margin_m of the Scene window."""
+    return ((np.abs(xy[..., 0]) <= WINDOW_HALF_WIDTH_M + margin_m)
+            & (-WINDOW_BEHIND_M - margin_m <= xy[..., 1]) & (xy[..., 1] <= WINDOW_AHEAD_M + margin_m))
 
 
 def _runs(mask: np.ndarray) -> list[slice]:
@@ -402,9 +404,12 @@ def vehicle_scene(road, vehicle, history: History | None = None, now_s: float = 
     nearby = [lane for sample in samples for lane in _window_lanes(sample, pose)]
 
     agents = []
-    for obj in list(road.vehicles) + list(road.objects):
-        if obj is vehicle:
-            continue
+    others = [obj for obj in list(road.vehicles) + list(road.objects) if obj is not vehicle]
+    if others:  # the road users that may be near the window, in one array pass with 1 mm to spare; each is then
+        # moved and tested alone, as the Scene always did (a (2,) @ (2, 2) product can round unlike a row of (K, 2))
+        all_xy = world_to_agent(hw_to_world_xy(np.array([obj.position for obj in others], dtype=np.float64)), pose)
+        others = [others[k] for k in np.flatnonzero(_agent_near_window(all_xy, AGENT_MARGIN_M + 1e-3)).tolist()]
+    for obj in others:
         xy = world_to_agent(hw_to_world_xy(obj.position), pose)
         if not _agent_near_window(xy):
             continue

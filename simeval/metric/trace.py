@@ -8,6 +8,7 @@ computation (the collisions, the time to collision, the progress): it runs once 
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 from typing import Callable, Sequence, TypeVar
 
@@ -120,7 +121,7 @@ class EpisodeTrace:
             object.__setattr__(self, name, _array(f"EpisodeTrace.{name}", getattr(self, name), (t,)))
         dist = _array("EpisodeTrace.ego_corner_drivable_distance_m", self.ego_corner_drivable_distance_m, (t, 4),
                       finite=False)
-        if np.any(np.isnan(dist)) or np.any(dist < 0):
+        if not (dist >= 0).all():  # NaN fails it too
             raise ValueError("EpisodeTrace.ego_corner_drivable_distance_m: expected distances >= 0 (inf allowed)")
         object.__setattr__(self, "ego_corner_drivable_distance_m", dist)
         object.__setattr__(self, "ego_within_one_lane", _array("EpisodeTrace.ego_within_one_lane",
@@ -226,18 +227,18 @@ class TraceFrame:
     def __post_init__(self) -> None:
         for name in ("ego_length_m", "ego_width_m"):
             v = float(getattr(self, name))
-            if not (np.isfinite(v) and v > 0):
+            if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"TraceFrame.{name}: expected a positive number, got {getattr(self, name)!r}")
             object.__setattr__(self, name, v)
         for name in ("ego_yaw_rad", "ego_speed_mps", "ego_accel_mps2", "ego_yaw_rate_radps"):
             v = float(getattr(self, name))
-            if not np.isfinite(v):
+            if not math.isfinite(v):
                 raise ValueError(f"TraceFrame.{name}: expected a finite number, got {getattr(self, name)!r}")
             object.__setattr__(self, name, v)
         object.__setattr__(self, "ego_xy_m", _array("TraceFrame.ego_xy_m", self.ego_xy_m, (2,)))
         dist = _array("TraceFrame.ego_corner_drivable_distance_m", self.ego_corner_drivable_distance_m, (4,),
                       finite=False)
-        if np.any(np.isnan(dist)) or np.any(dist < 0):
+        if not (dist >= 0).all():  # NaN fails it too
             raise ValueError(f"TraceFrame.ego_corner_drivable_distance_m: expected distances >= 0 (inf allowed), "
                              f"got {dist.tolist()!r}")
         object.__setattr__(self, "ego_corner_drivable_distance_m", dist)
