@@ -132,6 +132,10 @@ class RasterConfig:
 DEFAULT_CONFIG = RasterConfig()
 
 
+# colorsys.hsv_to_rgb at full saturation and value: which of (one, falling, rising, zero) is R, G, B in each sixth
+_HUE_SECTORS = np.array([[0, 2, 3], [1, 0, 3], [3, 0, 2], [3, 1, 0], [2, 3, 0], [0, 3, 1]])
+
+
 def _lane_colors_float(relative_yaw_rad: np.ndarray) -> np.ndarray:
     """(N,) headings relative to the target [rad] -> (N, 3) float RGB in 0..255, the devkit's `color_by_yaw`."""
     # devkit: angle_diff(agent, lane, 2pi) + pi, with angle_diff in [-pi, pi)
@@ -140,11 +144,8 @@ def _lane_colors_float(relative_yaw_rad: np.ndarray) -> np.ndarray:
     hue6 = (diff + np.pi) * 180 / np.pi / 360 * 6.0  # colorsys: i = int(h * 6), f = h * 6 - i
     i = np.floor(hue6).astype(int) % 6
     f = hue6 - np.floor(hue6)
-    one, falling, rising, zero = np.ones_like(f), 1.0 - f, f, np.zeros_like(f)
-    table = np.stack([np.stack(t, -1) for t in (
-        (one, rising, zero), (falling, one, zero), (zero, one, rising),
-        (zero, falling, one), (rising, zero, one), (one, zero, falling))], 0)  # (6, N, 3)
-    return table[i, np.arange(len(f))] * 255
+    parts = np.stack([np.ones_like(f), 1.0 - f, f, np.zeros_like(f)])  # (4, N): one, falling, rising, zero
+    return parts[_HUE_SECTORS[i], np.arange(len(f))[:, None]] * 255  # (N, 3)
 
 
 def lane_colors(relative_yaw_rad: np.ndarray) -> np.ndarray:
@@ -286,13 +287,18 @@ def _lane_segments(scene: Scene, frame: _Frame) -> tuple[np.ndarray, np.ndarray,
     lanes = scene.nearby_lanes
     if not lanes:
         return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
-    px = frame.snapped_offsets(np.concatenate([lane.points for lane in lanes])) + frame.half  # (N, 2) every pose
+    points = np.concatenate([lane.points for lane in lanes])  # (N, 2) every pose
+    px = frame.snapped_offsets(points) + frame.half
     last = np.cumsum([len(lane.points) for lane in lanes]) - 1  # each lane's last pose: no segment starts there
     first = np.ones(len(px), bool)
     first[last] = False
-    yaws = np.concatenate([lane.yaw_rad[:-1] if lane.yaw_rad is not None else _segment_yaws(lane.points)
-                           for lane in lanes])
     starts = np.flatnonzero(first)
+    if any(lane.yaw_rad is not None for lane in lanes):
+        yaws = np.concatenate([lane.yaw_rad[:-1] if lane.yaw_rad is not None else _segment_yaws(lane.points)
+                               for lane in lanes])
+    else:  # every lane's segment directions in one pass: the differences within lanes, as _segment_yaws takes them
+        d = np.diff(points, axis=0)[starts]
+        yaws = np.arctan2(d[:, 1], d[:, 0])
     return px[starts], px[starts + 1], wrap_angle(yaws - np.pi / 2)
 
 
@@ -374,10 +380,9 @@ def _joined(p0: np.ndarray, p1: np.ndarray) -> list[np.ndarray]:
 
 
 def _visible(pixels: np.ndarray) -> np.ndarray:
-    """(P,) bool of (P, 3) uint8 pixels: grey value > 0 in cv2.COLOR_BGR2GRAY's fixed-point arithmetic,
-    i.e. where the devkit's combinator lets a foreground pixel replace the background."""
-    p = pixels.astype(np.int32)
-    return (p[:, 0] * 1868 + p[:, 1] * 9617 + p[:, 2] * 4899 + 8192) >> 14 > 0
+    """(P,) bool of (P, 3) uint8 pixels: grey value > 0 by the devkit combinator's own cv2.COLOR_BGR2GRAY, i.e.
+    where it lets a foreground pixel replace the background (the pixels as a (P, 1) image: one call)."""
+    return cv2.cvtColor(np.ascontiguousarray(pixels).reshape(-1, 1, 3), cv2.COLOR_BGR2GRAY).reshape(-1) > 0
 
 
 def _draw_crisp_layers(target: np.ndarray, frame: _Frame, starts: np.ndarray, ends: np.ndarray, colors: np.ndarray,
@@ -440,16 +445,26 @@ class _DevkitWarp:
 
     def sample(self, canvas: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """(P, 3) uint8: the devkit's warped, truncated value of `canvas` at raster pixels (rows, cols)."""
-        big_x = (self.x0[rows] + self.adelta[cols]) >> 5
-        big_y = (self.y0[rows] + self.bdelta[cols]) >> 5
+        # the same integer arithmetic in place: no temporary (P,) arrays beyond the two gathers
+        big_x = self.x0[rows]
+        big_x += self.adelta[cols]
+        big_x >>= 5
+        big_y = self.y0[rows]
+        big_y += self.bdelta[cols]
+        big_y >>= 5
         n = len(rows)
         width = 1024  # remap wants maps under 32767 wide: lay the P pixels out as (ceil(P / 1024), 1024)
         padded = n + -n % width
-        xy = np.full((padded, 2), -10, np.int16)  # the padding samples outside the canvas
-        xy[:n, 0] = big_x >> 5
-        xy[:n, 1] = big_y >> 5
+        xy = np.empty((padded, 2), np.int16)
+        xy[n:] = -10  # the padding samples outside the canvas
+        np.right_shift(big_x, 5, out=xy[:n, 0], casting="unsafe")
+        np.right_shift(big_y, 5, out=xy[:n, 1], casting="unsafe")
         alpha = np.zeros(padded, np.uint16)
-        alpha[:n] = (big_y & 31) * 32 + (big_x & 31)
+        big_y &= 31
+        big_y <<= 5
+        big_x &= 31
+        big_y |= big_x  # (y & 31) * 32 + (x & 31)
+        alpha[:n] = big_y
         out = cv2.remap(canvas, xy.reshape(-1, width, 2), alpha.reshape(-1, width), cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         return out.reshape(-1, canvas.shape[2])[:n].astype(np.uint8)
