@@ -9,7 +9,7 @@ from shapely.geometry import Point, Polygon
 from scenarios.highway import (ENV_NAMES, History, SceneTracker, ego_to_idm, make_env, sim_time_s, vehicle_pose,
                                vehicle_scene)
 from simeval.errors import UserError
-from simeval.geometry import agent_to_world
+from simeval.geometry import agent_to_world, wrap_angle
 from simeval.representations import DEFAULT_CONFIG, bezier_prompt, rasterize
 
 
@@ -103,6 +103,20 @@ def test_history_is_resampled_at_2_hz():
         h2.record(float(k), 1, (float(k), 0.0), 0.0)
     assert h2.past(1, 5.0)[0][:, 0] == pytest.approx([3.0, 3.5, 4.0, 4.5])
     assert len(h2.past(1, 0.0)[0]) == 0 and len(h.past(99, 5.0)[0]) == 0
+
+
+@pytest.mark.parametrize("headings", [[3.0, 3.1, -3.1, -3.0, -2.9], [0.1, 0.2, -0.0, 0.3, 0.25]])
+def test_history_headings_are_interpolated_across_pi_and_without_a_jump(headings):
+    """past() unwraps the headings only when one jumps by pi or more (np.unwrap changes nothing otherwise): the
+    headings across +-pi are interpolated the short way round, the others as they are."""
+    h = History()
+    for k, yaw in enumerate(headings):  # one record per second
+        h.record(float(k), 3, (float(k), 0.0), yaw)
+    _, yaw = h.past(3, 4.0)  # at 2, 2.5, 3, 3.5 s
+    unwrapped = np.unwrap(headings)
+    expected = wrap_angle(np.interp([2.0, 2.5, 3.0, 3.5], np.arange(5.0), unwrapped))
+    np.testing.assert_array_equal(yaw, expected)
+    assert np.abs(yaw).max() <= np.pi
 
 
 def test_scene_of_another_vehicle_sees_the_ego():

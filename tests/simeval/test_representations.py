@@ -496,6 +496,25 @@ def test_devkit_canvases_are_handed_back_black():
         assert not any(canvas.any() for canvas in raster._CANVAS_CACHE.canvases)
 
 
+def test_segments_of_one_float32_colour_are_drawn_as_one_line_per_segment_draws_them(monkeypatch):
+    """Lane segments whose colours differ only below float32 precision (a straight lane's headings differ in their
+    last bits) are drawn as one run into the float32 canvas, into which OpenCV writes the colour as float32: the
+    raster of one line per segment (the devkit's drawing), bit for bit."""
+    from simeval.representations import raster
+
+    s = np.arange(0, 80.0)
+    lanes = tuple(Lane(f"lane{k}", np.stack([4.0 * k - 6 + 0.013 * s, s - 12], axis=1)) for k in range(4))
+    scene = Scene(TargetAgent("vehicle.car", 4.0, 0.0, 0.0, 4.6, 2.0), Pose(123.4, -56.7, 0.3), nearby_lanes=lanes)
+    frame = raster._Frame(scene.pose, RasterConfig())
+    starts, ends, yaws = raster._lane_segments(scene, frame)
+    colors = raster._lane_colors_float(yaws)
+    # the float64 colours do break the lanes into more runs than their float32 values: else this shows nothing
+    assert len(raster._color_runs(starts, ends, colors.astype(np.float32))) < len(raster._color_runs(starts, ends, colors))
+    ours = rasterize(scene)
+    monkeypatch.setattr(raster, "_color_runs", lambda p0, p1, colors=None: list(range(len(p0) + 1)))  # a run each
+    np.testing.assert_array_equal(rasterize(scene), ours)
+
+
 @pytest.mark.parametrize("angle_deg", [0.0, 33.3, -71.9, 145.0])
 def test_sparse_warp_is_cv2_warp_affine(angle_deg):
     """The devkit rotates with cv2.warpAffine; our sparse evaluation gives its values bit for bit."""
