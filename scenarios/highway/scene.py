@@ -154,6 +154,12 @@ class LaneSample:
     def token(self) -> str:
         return lane_token(self.index)
 
+    @functools.cached_property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """[m] (min x, min y, max x, max y) of the centreline; computed once per sample."""
+        lo, hi = self.centre.min(axis=0), self.centre.max(axis=0)
+        return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
 
 def lane_token(index: tuple) -> str:
     """simeval's token of a highway-env lane index (from_node, to_node, lane_id)."""
@@ -258,7 +264,15 @@ def _runs(mask: np.ndarray) -> list[slice]:
     return [slice(a, b) for a, b in zip(edges[0::2].tolist(), edges[1::2].tolist())]
 
 
+# [m] the Scene window's farthest point from the agent, plus 1 m: a lane farther than this has no point inside it
+_WINDOW_REACH_M = float(np.hypot(WINDOW_HALF_WIDTH_M, max(WINDOW_AHEAD_M, WINDOW_BEHIND_M))) + 1.0
+
+
 def _window_lanes(sample: LaneSample, pose: Pose) -> list[Lane]:
+    x0, y0, x1, y1 = sample.bounds
+    dx, dy = max(x0 - pose.x_m, 0.0, pose.x_m - x1), max(y0 - pose.y_m, 0.0, pose.y_m - y1)
+    if dx * dx + dy * dy > _WINDOW_REACH_M ** 2:  # its bounding box is out of reach: no point in the window
+        return []
     pts = world_to_agent(sample.centre, pose)
     runs = [r for r in _runs(_inside_window(pts)) if r.stop - r.start >= 2]
     return [Lane(sample.token if len(runs) == 1 else f"{sample.token}#{k}", pts[r], width_m=sample.width_m)

@@ -119,6 +119,22 @@ def test_history_headings_are_interpolated_across_pi_and_without_a_jump(headings
     assert np.abs(yaw).max() <= np.pi
 
 
+def test_a_lane_in_the_window_only_at_its_far_corner_is_kept_and_one_beyond_reach_is_not():
+    """_window_lanes skips a lane whose bounding box is out of the window's reach: the farthest corner of the
+    window still counts, a lane just beyond it gives nothing."""
+    from scenarios.highway.scene import WINDOW_AHEAD_M, WINDOW_HALF_WIDTH_M, LaneSample, _window_lanes
+    from simeval.scene import Pose
+
+    pose = Pose(10.0, -4.0, 0.7)
+    corner = np.array([-WINDOW_HALF_WIDTH_M, WINDOW_AHEAD_M])  # the far left corner, agent frame
+    outward = corner + np.arange(1.0, 20.0)[:, None] * np.array([-1.0, 1.0])  # (19, 2) away from the window
+    for pts, kept in ((np.concatenate([[corner + (0.02, -0.02), corner + (0.01, -0.01)], outward]), 1),
+                      (outward + (-1.0, 1.0), 0)):
+        world = agent_to_world(pts, pose)
+        sample = LaneSample(("a", "b", 0), np.arange(len(world), dtype=float), world, world + (0, 2), world - (0, 2))
+        assert len(_window_lanes(sample, pose)) == kept
+
+
 def test_scene_of_another_vehicle_sees_the_ego():
     env = make_env("highway-fast-v0")
     env.reset(seed=2)
