@@ -17,12 +17,14 @@ simeval.app.executors.POOL_START_S stands for; with the 1-process rate it gives 
 episodes from which the default backend starts its workers.
 
 Measured 2026-12-24 on the shared 2-core machine (docs/results.md, "Closed-loop harness speed", has the tables):
-harness / highway-env step with raster and prompt 0.39 x at 2 Hz and 1.29 x at 10 Hz (medians of 3 runs at load
-7.6-9.8, alternated with 1ad1446's 0.45 x and 1.33 x: the 0.25 x goal is not met); nuPlan's score 0.029 -> 0.013 x
-of the step at 2 Hz (its time to collision and driving direction in fewer GEOS calls, the same values); left: the
-raster 0.145 x, the light frame 0.112 x, the Scene 0.089 x (without the raster the rest is 0.25 x). A lanes layer
-kept per road network would not make the raster cheaper (benchmarks/lane_layer.py). Earlier that day: e2f5181
-0.55 x -> 0.42 x (the Scene's map built once per network). At load 14-25: the default
+harness / highway-env step with raster and prompt 0.377 x at 2 Hz and 1.15 x at 10 Hz (medians of 3 runs at load
+6.8-9.1, 16:51-16:53 UTC, alternated with d2500c2's 0.407 x and 1.31 x: the 0.25 x goal is not met); left at 2 Hz
+(medians): the raster 0.135 x, the light frame 0.121 x, the Scene 0.074 x, the observation history 0.015 x,
+nuPlan's score 0.013 x, the metrics update 0.008 x, the prompt 0.007 x. The raster's highway lanes are drawn as one
+run per float32 colour (3 runs, not ~24), the Scene skips lanes out of the window's reach; every output the same.
+Earlier that day: 1ad1446 0.45 x -> 0.39 x (nuPlan's score 2.2x cheaper), e2f5181 0.55 x -> 0.42 x (the Scene's
+map built once per network); a lanes layer kept per road network would not make the raster cheaper
+(benchmarks/lane_layer.py). At load 14-25: the default
 backend ran 2 episodes in the calling process (the 1-process code itself), where the 2 workers started at once
 (the default before) ran cv at 0.49 x of 1 process; the pool's start was 10.7-46.0 s at that load, 2-8x
 POOL_START_S, and 6-episode runs that started workers lost to 1 process there. 13:22-14:27 at load 4-13, with the pool
