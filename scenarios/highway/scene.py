@@ -34,7 +34,8 @@ from simeval.geometry import (LANE_RESOLUTION_M, agent_to_world, box_corners, po
 from simeval.metric.frames import lane_half_width_m, lane_heading_rad
 from simeval.metric.trace import TraceFrame, TrackBoxes, WorldMap
 from simeval.representations import DEFAULT_CONFIG
-from simeval.scene import HISTORY_HZ, HISTORY_S, Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent
+from simeval.scene import (HISTORY_HZ, HISTORY_S, Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent,
+                           all_finite)
 
 # Scene window [m] in the agent frame: the raster's extent plus a margin, so boxes and lanes at its edge are kept
 WINDOW_MARGIN_M = 5.0
@@ -315,11 +316,17 @@ def _drivable(area, pose: Pose) -> MapLayers:
 
 def category_of(obj) -> str:
     """nuScenes category of a highway-env road object."""
-    from highway_env.vehicle.kinematics import Vehicle
-
-    if isinstance(obj, Vehicle):
+    if isinstance(obj, _vehicle_class()):
         return "vehicle.truck" if obj.LENGTH > 6.0 else "vehicle.car"
     return "movable_object.barrier"
+
+
+@functools.cache
+def _vehicle_class() -> type:
+    """highway-env's Vehicle, imported once (`category_of` runs for every road user at every step)."""
+    from highway_env.vehicle.kinematics import Vehicle
+
+    return Vehicle
 
 
 class SceneTracker:
@@ -546,18 +553,26 @@ class _RoadGeometry:
 
 
 def _tracks(road, vehicle, pose: Pose, token_of) -> TrackBoxes:
-    """Every road user but `vehicle` a Scene seen from it would hold (near its window), world frame."""
+    """Every road user but `vehicle` a Scene seen from it would hold (near its window), world frame: their states
+    read in one loop, checked finite as one array (every box's array is computed from it), converted per element."""
     objs = [obj for obj in list(road.vehicles) + list(road.objects) if obj is not vehicle]
     if not objs:
         return TrackBoxes()
-    xy = hw_to_world_xy(np.array([obj.position for obj in objs], dtype=np.float64))  # (K, 2)
-    near = np.flatnonzero(_agent_near_window(world_to_agent(xy, pose)))
-    objs = [objs[k] for k in near]
-    state = np.array([(obj.heading, obj.speed, obj.LENGTH, obj.WIDTH) for obj in objs], dtype=np.float64).reshape(-1, 4)
-    yaw, speed = np.atleast_1d(hw_to_world_yaw(state[:, 0])), state[:, 1]
-    return TrackBoxes(tokens=tuple(str(token_of(obj)) for obj in objs), categories=tuple(category_of(o) for o in objs),
-                      xy_m=xy[near], yaw_rad=yaw, length_m=state[:, 2], width_m=state[:, 3],
-                      velocity_mps=speed[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], axis=1))
+    # (K, 6): highway-env x, y [m], heading [rad], speed [m/s], length, width [m]
+    state = np.array([(*obj.position.tolist(), obj.heading, obj.speed, obj.LENGTH, obj.WIDTH) for obj in objs],
+                     dtype=np.float64)
+    xy = hw_to_world_xy(state[:, :2])  # (K, 2)
+    near = np.flatnonzero(_agent_near_window(world_to_agent(xy, pose)))  # a NaN position is never near
+    objs = [objs[k] for k in near.tolist()]
+    state = state[near]
+    if not all_finite(state):
+        bad = [str(token_of(objs[k])) for k in np.flatnonzero(~np.isfinite(state).all(axis=1)).tolist()]
+        raise ValueError(f"_tracks: road users {bad} have a non-finite position, heading, speed or size")
+    yaw, speed = np.atleast_1d(hw_to_world_yaw(state[:, 2])), state[:, 3]
+    return TrackBoxes.of_checked_arrays(
+        tokens=tuple(str(token_of(obj)) for obj in objs), categories=tuple(category_of(o) for o in objs),
+        xy_m=xy[near], yaw_rad=yaw, length_m=state[:, 4], width_m=state[:, 5],
+        velocity_mps=speed[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], axis=1))
 
 
 def vehicle_frame(road, vehicle, token_of=None, geometry: _RoadGeometry | None = None,

@@ -51,6 +51,28 @@ class TrackBoxes:
     velocity_mps: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
     def __post_init__(self) -> None:
+        k = self._check_names()
+        for name, shape in (("xy_m", (k, 2)), ("yaw_rad", (k,)), ("length_m", (k,)), ("width_m", (k,)),
+                            ("velocity_mps", (k, 2))):
+            object.__setattr__(self, name, _array(f"TrackBoxes.{name}", getattr(self, name), shape))
+
+    @classmethod
+    def of_checked_arrays(cls, tokens: Sequence, categories: Sequence, xy_m: np.ndarray, yaw_rad: np.ndarray,
+                          length_m: np.ndarray, width_m: np.ndarray, velocity_mps: np.ndarray) -> TrackBoxes:
+        """TrackBoxes of float64 arrays that the caller built in the fields' shapes from arrays it has checked
+        finite (a simulator's road users at every 0.1 s step, its state checked as one stacked array): the names'
+        checks as in the constructor, the arrays kept (made read-only) instead of copied and checked one by one."""
+        boxes = object.__new__(cls)
+        for name, value in (("tokens", tokens), ("categories", categories), ("xy_m", xy_m), ("yaw_rad", yaw_rad),
+                            ("length_m", length_m), ("width_m", width_m), ("velocity_mps", velocity_mps)):
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
+            object.__setattr__(boxes, name, value)
+        boxes._check_names()
+        return boxes
+
+    def _check_names(self) -> int:
+        """The track count K, once tokens and categories are K strings each, the tokens unique."""
         k = len(self.tokens)
         object.__setattr__(self, "tokens", tuple(str(t) for t in self.tokens))
         object.__setattr__(self, "categories", tuple(str(c) for c in self.categories))
@@ -58,9 +80,7 @@ class TrackBoxes:
             raise ValueError(f"TrackBoxes.categories: expected {k} names, got {len(self.categories)}")
         if len(set(self.tokens)) != k:
             raise ValueError(f"TrackBoxes.tokens: tokens must be unique within a frame, got {self.tokens!r}")
-        for name, shape in (("xy_m", (k, 2)), ("yaw_rad", (k,)), ("length_m", (k,)), ("width_m", (k,)),
-                            ("velocity_mps", (k, 2))):
-            object.__setattr__(self, name, _array(f"TrackBoxes.{name}", getattr(self, name), shape))
+        return k
 
     def __len__(self) -> int:
         return len(self.tokens)
