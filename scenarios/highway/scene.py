@@ -501,10 +501,14 @@ class _RoadGeometry:
                         for _id in range(len(lanes))]
         self.order = {idx: k for k, idx in enumerate(self.indices)}
         samples = []
+        # a straight lane's start, direction and zero lateral offset (highway-env's `position(s, 0)` terms) [m]
+        self._straight: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         for idx in self.indices:
             lane = network.get_lane(idx)
             straight = type(lane) is StraightLane  # SineLane is a StraightLane subclass, and curved
             samples.append(sample_lane(lane, idx, step_m=float(lane.length) if straight else LANE_RESOLUTION_M))
+            if straight:
+                self._straight[idx] = (lane.start, lane.direction, 0.0 * lane.direction_lateral)
         self.centrelines = np.array([shapely.LineString(smp.centre) for smp in samples], dtype=object)
         self.polygons = shapely.buffer(self.centrelines, [lane_half_width_m(smp.width_m) for smp in samples],
                                        cap_style="flat")
@@ -524,6 +528,17 @@ class _RoadGeometry:
         """These lanes' centrelines (by lane_token) and drivable area as a WorldMap."""
         return WorldMap(lanes=tuple((lane_token(idx), shapely.get_coordinates(line))
                                     for idx, line in zip(self.indices, self.centrelines)), drivable=self.drivable)
+
+    def lane_centre(self, index: tuple, lane, s_from: float, s_to: float) -> np.ndarray:
+        """`lane_centre(lane, s_from, s_to)` of this network's lane at `index`, for a straight lane from its kept
+        terms in fewer calls: highway-env's `start + s * direction + 0 * direction_lateral`, then y flipped."""
+        terms = self._straight.get(index)
+        if terms is None:
+            return lane_centre(lane, s_from, s_to)
+        start, direction, zero_lateral = terms
+        xy = start + _stations(lane, s_from, s_to, LANE_RESOLUTION_M)[:, None] * direction + zero_lateral  # (N, 2)
+        xy[:, 1] *= -1.0  # hw_to_world_xy
+        return xy
 
     def corner_distances_m(self, corners: np.ndarray) -> np.ndarray:
         """(4,) [m] distance of each corner (4, 2) to the drivable area: 0 inside, inf without one."""
@@ -593,7 +608,8 @@ def vehicle_frame(road, vehicle, token_of=None, geometry: _RoadGeometry | None =
     current, successors, current_xy = None, [], None
     if on_lane is not None:
         current, lane, s0 = on_lane
-        current_xy = lane_centre(lane, s0 - WINDOW_BEHIND_M, s0 + WINDOW_AHEAD_M)  # as the Scene's current lane
+        current_xy = geometry.lane_centre(current, lane, s0 - WINDOW_BEHIND_M,
+                                          s0 + WINDOW_AHEAD_M)  # as the Scene's current lane
         if lane.length - s0 <= OUTGOING_LOOKAHEAD_M:
             successors = [idx for idx, _ in _successors(network, current, lane)]
     within, centre_index = geometry.ego_lanes(xy, corners, dist <= 0.0, current, successors)
@@ -602,7 +618,8 @@ def vehicle_frame(road, vehicle, token_of=None, geometry: _RoadGeometry | None =
         lane_tok, lane_xy = lane_token(current), current_xy
     elif centre_index in successors:
         lane_tok = lane_token(centre_index)
-        lane_xy = lane_centre(network.get_lane(centre_index), 0.0, OUTGOING_LOOKAHEAD_M)  # as a Scene's outgoing lane
+        lane_xy = geometry.lane_centre(centre_index, network.get_lane(centre_index), 0.0,
+                                       OUTGOING_LOOKAHEAD_M)  # as a Scene's outgoing lane
     elif centre_index is not None:
         sample = (lane_cache or _LaneCache()).sample(network, centre_index, network.get_lane(centre_index),
                                                      vehicle.position)

@@ -258,3 +258,27 @@ def test_a_kept_road_is_not_reused_for_another_road():
                 == [lane.points.tolist() for lane in scratch.nearby_lanes])
         np.testing.assert_array_equal(rasterize(kept), rasterize(scratch))
     env.close()
+
+
+def test_a_kept_road_s_straight_lanes_are_not_reused_for_another_network():
+    # the light frame keeps each straight lane's terms per road network: a new network under the same lane indices
+    # (the road turned by 1 mrad) gives the frame of a tracker that never saw the first one
+    from highway_env.road.road import RoadNetwork
+
+    from scenarios.highway.scene import vehicle_frame
+
+    env = make_env("highway-fast-v0")
+    env.reset(seed=0)
+    ego_to_idm(env)
+    tracker = SceneTracker(env)
+    tracker.observe()
+    _drive(env, tracker, 3)
+    first = tracker.frame()
+    u = env.unwrapped
+    u.road.network = RoadNetwork.straight_road_network(u.config["lanes_count"], angle=1e-3)
+    kept, scratch = tracker.frame(), vehicle_frame(u.road, u.vehicle, tracker.token_of)  # scratch: nothing kept
+    assert kept.ego_lane_token == scratch.ego_lane_token == first.ego_lane_token
+    assert not np.array_equal(kept.ego_lane_xy_m, first.ego_lane_xy_m)
+    np.testing.assert_array_equal(kept.ego_lane_xy_m, scratch.ego_lane_xy_m)
+    assert kept.current_lane_heading_rad == scratch.current_lane_heading_rad
+    env.close()
