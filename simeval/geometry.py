@@ -355,6 +355,17 @@ def box_corners(xy, yaw_rad, length_m, width_m) -> np.ndarray:
     return out
 
 
+def one_box_corners(xy: np.ndarray, yaw_rad: float, length_m: float, width_m: float) -> np.ndarray:
+    """(4, 2) [m] `box_corners` of one box (centre xy (2,) [m], scalars), bit for bit, in a third of its calls (the
+    ego's box at every step): the same operations per element without the broadcasting."""
+    lx, ly = (float(length_m) / 2) * _CORNER_LONGITUDINAL, (float(width_m) / 2) * _CORNER_LATERAL  # (4,)
+    c, s = np.cos(float(yaw_rad)), np.sin(float(yaw_rad))
+    out = np.empty((4, 2))
+    out[:, 0] = xy[0] + lx * c - ly * s
+    out[:, 1] = xy[1] + lx * s + ly * c
+    return out
+
+
 def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Separating-axis test of oriented boxes: corners a, b (..., 4, 2) (broadcast) -> (...) bool."""
     overlap = np.ones(np.broadcast_shapes(a.shape[:-2], b.shape[:-2]), dtype=bool)

@@ -29,7 +29,7 @@ from shapely.geometry import Polygon, box
 
 from scenarios.highway.envs import sim_time_s
 from simeval import dynamics
-from simeval.geometry import (LANE_RESOLUTION_M, agent_to_world, box_corners, polyline_lengths, world_to_agent,
+from simeval.geometry import (LANE_RESOLUTION_M, agent_to_world, one_box_corners, polyline_lengths, world_to_agent,
                               wrap_angle, yaw_world_to_agent)
 from simeval.metric.frames import lane_half_width_m, lane_heading_rad
 from simeval.metric.trace import TraceFrame, TrackBoxes, WorldMap
@@ -65,8 +65,8 @@ def hw_to_world_yaw(heading_rad):
 
 def vehicle_pose(vehicle) -> Pose:
     """Pose of a highway-env vehicle in simeval's right-handed world."""
-    x, y = hw_to_world_xy(vehicle.position)
-    return Pose(x, y, float(hw_to_world_yaw(vehicle.heading)))
+    x, y = np.asarray(vehicle.position, dtype=np.float64).tolist()
+    return Pose(x, -y, float(hw_to_world_yaw(vehicle.heading)))  # -y: hw_to_world_xy's y * -1.0, bit for bit
 
 
 def yaw_rate_radps(vehicle) -> float:
@@ -602,7 +602,7 @@ def vehicle_frame(road, vehicle, token_of=None, geometry: _RoadGeometry | None =
     pose = vehicle_pose(vehicle)
     xy = np.array([pose.x_m, pose.y_m])
     length, width = float(vehicle.LENGTH), float(vehicle.WIDTH)
-    corners = box_corners(xy, pose.yaw_rad, length, width)  # (4, 2) front-left, rear-left, rear-right, front-right
+    corners = one_box_corners(xy, pose.yaw_rad, length, width)  # (4, 2) front-left, rear-left, rear-right, front-right
     dist = geometry.corner_distances_m(corners)
     on_lane = _current_s(network, vehicle)
     current, successors, current_xy = None, [], None

@@ -9,7 +9,9 @@ from simeval.geometry import (
     agent_to_world,
     bezier_fit_error,
     bezier_points,
+    box_corners,
     fit_cubic_bezier,
+    one_box_corners,
     resample_polyline,
     world_to_agent,
     wrap_angle,
@@ -155,3 +157,12 @@ def test_a_repeated_fit_is_remembered_and_not_shared(monkeypatch):
     fit_cubic_bezier(lane, refine=False)  # other options are another fit
     fit_cubic_bezier(lane[:-1])  # and other points
     assert len(calls) == 3
+
+
+def test_one_box_corners_are_box_corners_bit_for_bit():
+    # the ego's box at every step of the light frame: its corners must be the broadcasting box_corners' own bits
+    rng = np.random.default_rng(0)
+    for xy, yaw, length, width in zip(rng.normal(0.0, 500.0, (500, 2)), rng.uniform(-4.0, 4.0, 500),
+                                      rng.uniform(1.0, 20.0, 500), rng.uniform(0.5, 3.0, 500)):
+        fast, general = one_box_corners(xy, float(yaw), float(length), float(width)), box_corners(xy, yaw, length, width)
+        assert fast.shape == (4, 2) and fast.tobytes() == general.tobytes()
