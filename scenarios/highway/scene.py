@@ -583,11 +583,13 @@ def _tracks(road, vehicle, pose: Pose, token_of) -> TrackBoxes:
     if not all_finite(state):
         bad = [str(token_of(objs[k])) for k in np.flatnonzero(~np.isfinite(state).all(axis=1)).tolist()]
         raise ValueError(f"_tracks: road users {bad} have a non-finite position, heading, speed or size")
-    yaw, speed = np.atleast_1d(hw_to_world_yaw(state[:, 2])), state[:, 3]
+    yaw = np.atleast_1d(hw_to_world_yaw(state[:, 2]))
+    velocity = np.empty((len(objs), 2))  # (K, 2) [m/s]: speed * (cos, sin), each from a contiguous array as before
+    velocity[:, 0], velocity[:, 1] = np.cos(yaw), np.sin(yaw)
+    velocity *= state[:, 3, None]
     return TrackBoxes.of_checked_arrays(
         tokens=tuple(str(token_of(obj)) for obj in objs), categories=tuple(category_of(o) for o in objs),
-        xy_m=xy[near], yaw_rad=yaw, length_m=state[:, 4], width_m=state[:, 5],
-        velocity_mps=speed[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], axis=1))
+        xy_m=xy[near], yaw_rad=yaw, length_m=state[:, 4], width_m=state[:, 5], velocity_mps=velocity)
 
 
 def vehicle_frame(road, vehicle, token_of=None, geometry: _RoadGeometry | None = None,
