@@ -93,3 +93,22 @@ def test_frame_needs_a_vehicle():
     env.unwrapped.vehicle = None
     with pytest.raises(ValueError, match="no controlled vehicle"):
         SceneTracker(env).frame()
+
+
+@pytest.mark.parametrize("field", ["speed", "heading", "LENGTH"])
+def test_a_road_user_near_the_ego_with_a_non_finite_state_is_refused_and_one_far_away_is_not_read(field):
+    # the frame checks the road users' states once, as one array: a non-finite value of a road user the frame holds
+    # is a ValueError as TrackBoxes' own check gave it; a road user beyond the window is not held, so not checked
+    env = make_env("highway-fast-v0")
+    env.reset(seed=0)
+    tracker = SceneTracker(env)
+    tracker.observe()
+    u = env.unwrapped
+    near, far = min((v for v in u.road.vehicles if v is not u.vehicle),
+                    key=lambda v: np.linalg.norm(v.position - u.vehicle.position)), u.road.vehicles[-1]
+    far.position = u.vehicle.position + np.array([1000.0, 0.0])
+    setattr(far, field, math.nan)
+    assert str(tracker.token_of(far)) not in tracker.frame().tracks.tokens
+    setattr(near, field, math.inf)
+    with pytest.raises(ValueError, match="non-finite"):
+        tracker.frame()
