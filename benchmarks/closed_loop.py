@@ -22,6 +22,10 @@ harness / highway-env step with raster and prompt 0.377 x at 2 Hz and 1.15 x at 
 (medians): the raster 0.135 x, the light frame 0.121 x, the Scene 0.074 x, the observation history 0.015 x,
 nuPlan's score 0.013 x, the metrics update 0.008 x, the prompt 0.007 x. The raster's highway lanes are drawn as one
 run per float32 colour (3 runs, not ~24), the Scene skips lanes out of the window's reach; every output the same.
+Then (17:14-17:22, load 3.4-5.0, alternated with a60a0ba): the light frame 0.78 x of a60a0ba's per call on
+highway-fast-v0 (0.76 x merge-v0, 0.87 x roundabout-v0; in one process, batch by batch), 0.107-0.114 -> 0.092-0.097 x
+of the step at 2 Hz in this benchmark (the road users read and checked as one array, straight lanes' terms kept per
+network, the ego's corners without broadcasting): the goal of half is not met, the whole ratio within noise.
 Earlier that day: 1ad1446 0.45 x -> 0.39 x (nuPlan's score 2.2x cheaper), e2f5181 0.55 x -> 0.42 x (the Scene's
 map built once per network); a lanes layer kept per road network would not make the raster cheaper
 (benchmarks/lane_layer.py). At load 14-25: the default
