@@ -68,7 +68,12 @@ class TrackBoxes:
             if isinstance(value, np.ndarray):
                 value.setflags(write=False)
             object.__setattr__(boxes, name, value)
-        boxes._check_names()
+        k = boxes._check_names()
+        if not (xy_m.shape == velocity_mps.shape == (k, 2)
+                and yaw_rad.shape == length_m.shape == width_m.shape == (k,)):
+            raise ValueError(f"TrackBoxes.of_checked_arrays: expected shapes ({k}, 2) and ({k},), got xy_m "
+                             f"{xy_m.shape}, yaw_rad {yaw_rad.shape}, length_m {length_m.shape}, width_m "
+                             f"{width_m.shape}, velocity_mps {velocity_mps.shape}")
         return boxes
 
     def _check_names(self) -> int:

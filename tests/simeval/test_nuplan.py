@@ -521,5 +521,16 @@ def test_trace_validation():
     with pytest.raises(ValueError, match="categories"):
         TrackBoxes(tokens=("a",), categories=(), xy_m=[[0, 0]], yaw_rad=[0], length_m=[1], width_m=[1],
                    velocity_mps=[[0, 0]])
+    # the per-step constructor of arrays checked by the caller keeps the names' checks and the shapes'
+    one, two = np.zeros(1), np.zeros((1, 2))
+    with pytest.raises(ValueError, match="categories"):
+        TrackBoxes.of_checked_arrays(("a",), (), two, one, one, one, two)
+    with pytest.raises(ValueError, match="unique"):
+        TrackBoxes.of_checked_arrays(("a", "a"), ("c", "c"), np.zeros((2, 2)), np.zeros(2), np.zeros(2), np.zeros(2),
+                                     np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="expected shapes"):
+        TrackBoxes.of_checked_arrays(("a",), ("c",), two, one, one, np.zeros(2), two)
+    boxes = TrackBoxes.of_checked_arrays(("a",), ("c",), two, one, one, one, two)
+    assert len(boxes) == 1 and not boxes.xy_m.flags.writeable
     with pytest.raises(ValueError, match="dt_s"):
         episode_trace([_scene(0.0, 0.0)], 0.0)
