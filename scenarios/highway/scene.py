@@ -29,12 +29,13 @@ from shapely.geometry import Polygon, box
 
 from scenarios.highway.envs import sim_time_s
 from simeval import dynamics
-from simeval.geometry import (LANE_RESOLUTION_M, agent_to_world, box_corners, polyline_lengths, world_to_agent,
+from simeval.geometry import (LANE_RESOLUTION_M, agent_to_world, one_box_corners, polyline_lengths, world_to_agent,
                               wrap_angle, yaw_world_to_agent)
 from simeval.metric.frames import lane_half_width_m, lane_heading_rad
 from simeval.metric.trace import TraceFrame, TrackBoxes, WorldMap
 from simeval.representations import DEFAULT_CONFIG
-from simeval.scene import HISTORY_HZ, HISTORY_S, Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent
+from simeval.scene import (HISTORY_HZ, HISTORY_S, Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent,
+                           all_finite)
 
 # Scene window [m] in the agent frame: the raster's extent plus a margin, so boxes and lanes at its edge are kept
 WINDOW_MARGIN_M = 5.0
@@ -64,8 +65,8 @@ def hw_to_world_yaw(heading_rad):
 
 def vehicle_pose(vehicle) -> Pose:
     """Pose of a highway-env vehicle in simeval's right-handed world."""
-    x, y = hw_to_world_xy(vehicle.position)
-    return Pose(x, y, float(hw_to_world_yaw(vehicle.heading)))
+    x, y = np.asarray(vehicle.position, dtype=np.float64).tolist()
+    return Pose(x, -y, float(hw_to_world_yaw(vehicle.heading)))  # -y: hw_to_world_xy's y * -1.0, bit for bit
 
 
 def yaw_rate_radps(vehicle) -> float:
@@ -119,7 +120,9 @@ class History:
         if len(times) == 0:
             return np.zeros((0, 2)), np.zeros(0)
         xy = np.stack([np.interp(times, arr[:, 0], arr[:, 1]), np.interp(times, arr[:, 0], arr[:, 2])], axis=1)
-        yaw_unwrapped = np.unwrap(arr[:, 3])
+        yaw_w = arr[:, 3]
+        # np.unwrap changes nothing (but -0.0 into 0.0, which wrap_angle maps alike) without a jump of pi or more
+        yaw_unwrapped = np.unwrap(yaw_w) if len(yaw_w) > 1 and np.abs(np.diff(yaw_w)).max() >= np.pi else yaw_w
         yaw = wrap_angle(np.interp(times, arr[:, 0], yaw_unwrapped))
         return xy, np.atleast_1d(yaw)
 
@@ -151,6 +154,12 @@ class LaneSample:
     @property
     def token(self) -> str:
         return lane_token(self.index)
+
+    @functools.cached_property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """[m] (min x, min y, max x, max y) of the centreline; computed once per sample."""
+        lo, hi = self.centre.min(axis=0), self.centre.max(axis=0)
+        return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
 
 
 def lane_token(index: tuple) -> str:
@@ -244,10 +253,10 @@ def _inside_window(xy: np.ndarray) -> np.ndarray:
     return (np.abs(xy[:, 0]) <= WINDOW_HALF_WIDTH_M) & (xy[:, 1] <= WINDOW_AHEAD_M) & (xy[:, 1] >= -WINDOW_BEHIND_M)
 
 
-def _agent_near_window(xy: np.ndarray) -> np.ndarray:
-    """(...,) bool: agent-frame positions (..., 2) within AGENT_MARGIN_M of the Scene window."""
-    return ((np.abs(xy[..., 0]) <= WINDOW_HALF_WIDTH_M + AGENT_MARGIN_M)
-            & (-WINDOW_BEHIND_M - AGENT_MARGIN_M <= xy[..., 1]) & (xy[..., 1] <= WINDOW_AHEAD_M + AGENT_MARGIN_M))
+def _agent_near_window(xy: np.ndarray, margin_m: float = AGENT_MARGIN_M) -> np.ndarray:
+    """(...,) bool: agent-frame positions (..., 2) within margin_m of the Scene window."""
+    return ((np.abs(xy[..., 0]) <= WINDOW_HALF_WIDTH_M + margin_m)
+            & (-WINDOW_BEHIND_M - margin_m <= xy[..., 1]) & (xy[..., 1] <= WINDOW_AHEAD_M + margin_m))
 
 
 def _runs(mask: np.ndarray) -> list[slice]:
@@ -256,7 +265,15 @@ def _runs(mask: np.ndarray) -> list[slice]:
     return [slice(a, b) for a, b in zip(edges[0::2].tolist(), edges[1::2].tolist())]
 
 
+# [m] the Scene window's farthest point from the agent, plus 1 m: a lane farther than this has no point inside it
+_WINDOW_REACH_M = float(np.hypot(WINDOW_HALF_WIDTH_M, max(WINDOW_AHEAD_M, WINDOW_BEHIND_M))) + 1.0
+
+
 def _window_lanes(sample: LaneSample, pose: Pose) -> list[Lane]:
+    x0, y0, x1, y1 = sample.bounds
+    dx, dy = max(x0 - pose.x_m, 0.0, pose.x_m - x1), max(y0 - pose.y_m, 0.0, pose.y_m - y1)
+    if dx * dx + dy * dy > _WINDOW_REACH_M ** 2:  # its bounding box is out of reach: no point in the window
+        return []
     pts = world_to_agent(sample.centre, pose)
     runs = [r for r in _runs(_inside_window(pts)) if r.stop - r.start >= 2]
     return [Lane(sample.token if len(runs) == 1 else f"{sample.token}#{k}", pts[r], width_m=sample.width_m)
@@ -299,11 +316,17 @@ def _drivable(area, pose: Pose) -> MapLayers:
 
 def category_of(obj) -> str:
     """nuScenes category of a highway-env road object."""
-    from highway_env.vehicle.kinematics import Vehicle
-
-    if isinstance(obj, Vehicle):
+    if isinstance(obj, _vehicle_class()):
         return "vehicle.truck" if obj.LENGTH > 6.0 else "vehicle.car"
     return "movable_object.barrier"
+
+
+@functools.cache
+def _vehicle_class() -> type:
+    """highway-env's Vehicle, imported once (`category_of` runs for every road user at every step)."""
+    from highway_env.vehicle.kinematics import Vehicle
+
+    return Vehicle
 
 
 class SceneTracker:
@@ -402,9 +425,12 @@ def vehicle_scene(road, vehicle, history: History | None = None, now_s: float = 
     nearby = [lane for sample in samples for lane in _window_lanes(sample, pose)]
 
     agents = []
-    for obj in list(road.vehicles) + list(road.objects):
-        if obj is vehicle:
-            continue
+    others = [obj for obj in list(road.vehicles) + list(road.objects) if obj is not vehicle]
+    if others:  # the road users that may be near the window, in one array pass with 1 mm to spare; each is then
+        # moved and tested alone, as the Scene always did (a (2,) @ (2, 2) product can round unlike a row of (K, 2))
+        all_xy = world_to_agent(hw_to_world_xy(np.array([obj.position for obj in others], dtype=np.float64)), pose)
+        others = [others[k] for k in np.flatnonzero(_agent_near_window(all_xy, AGENT_MARGIN_M + 1e-3)).tolist()]
+    for obj in others:
         xy = world_to_agent(hw_to_world_xy(obj.position), pose)
         if not _agent_near_window(xy):
             continue
@@ -475,14 +501,22 @@ class _RoadGeometry:
                         for _id in range(len(lanes))]
         self.order = {idx: k for k, idx in enumerate(self.indices)}
         samples = []
+        # a straight lane's start, direction and zero lateral offset (highway-env's `position(s, 0)` terms) [m]
+        self._straight: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         for idx in self.indices:
             lane = network.get_lane(idx)
             straight = type(lane) is StraightLane  # SineLane is a StraightLane subclass, and curved
             samples.append(sample_lane(lane, idx, step_m=float(lane.length) if straight else LANE_RESOLUTION_M))
+            if straight:
+                self._straight[idx] = (lane.start, lane.direction, 0.0 * lane.direction_lateral)
         self.centrelines = np.array([shapely.LineString(smp.centre) for smp in samples], dtype=object)
         self.polygons = shapely.buffer(self.centrelines, [lane_half_width_m(smp.width_m) for smp in samples],
                                        cap_style="flat")
         shapely.prepare(self.polygons)
+        # read-only for good: what shapely's wrappers make them during each call, so the frames call its ufuncs
+        # (shapely.lib) directly, ~5 us less per call at every step
+        self.centrelines.setflags(write=False)
+        self.polygons.setflags(write=False)
         footprints = [f for f in (_footprint(smp.left, smp.right) for smp in samples) if f is not None]
         area = shapely.union_all([shapely.simplify(f, FOOTPRINT_SIMPLIFY_M) for f in footprints]) if footprints else None
         self.drivable = None if area is None or area.is_empty else area
@@ -499,9 +533,21 @@ class _RoadGeometry:
         return WorldMap(lanes=tuple((lane_token(idx), shapely.get_coordinates(line))
                                     for idx, line in zip(self.indices, self.centrelines)), drivable=self.drivable)
 
+    def lane_centre(self, index: tuple, lane, s_from: float, s_to: float) -> np.ndarray:
+        """`lane_centre(lane, s_from, s_to)` of this network's lane at `index`, for a straight lane from its kept
+        terms in fewer calls: highway-env's `start + s * direction + 0 * direction_lateral`, then y flipped."""
+        terms = self._straight.get(index)
+        if terms is None:
+            return lane_centre(lane, s_from, s_to)
+        start, direction, zero_lateral = terms
+        xy = start + _stations(lane, s_from, s_to, LANE_RESOLUTION_M)[:, None] * direction + zero_lateral  # (N, 2)
+        xy[:, 1] *= -1.0  # hw_to_world_xy
+        return xy
+
     def corner_distances_m(self, corners: np.ndarray) -> np.ndarray:
         """(4,) [m] distance of each corner (4, 2) to the drivable area: 0 inside, inf without one."""
-        return np.full(4, np.inf) if self.drivable is None else shapely.distance(shapely.points(corners), self.drivable)
+        return np.full(4, np.inf) if self.drivable is None else shapely.lib.distance(shapely.points(corners),
+                                                                                     self.drivable)
 
     def ego_lanes(self, centre_xy: np.ndarray, corners: np.ndarray, corner_in_drivable: np.ndarray,
                   current: tuple | None, successors: list[tuple]) -> tuple[bool, tuple | None]:
@@ -511,34 +557,44 @@ class _RoadGeometry:
         current lane contains the centre first, else the nearest centreline among the successors, then all lanes."""
         if not self.indices:
             return False, None
-        inside = shapely.intersects_xy(self.polygons[:, None], corners[None, :, 0], corners[None, :, 1])  # (M, 4)
+        inside = shapely.lib.intersects_xy(self.polygons[:, None], corners[None, :, 0], corners[None, :, 1])  # (M, 4)
         inside &= corner_in_drivable[None]
         within = bool(inside.all(axis=1).any())
         if not within and current is not None:
             cur = inside[self.order[current]]
             within = any(bool((cur | inside[self.order[nxt]]).all()) for nxt in successors)
-        holds = shapely.intersects_xy(self.polygons, centre_xy[0], centre_xy[1])  # (M,)
+        holds = shapely.lib.intersects_xy(self.polygons, centre_xy[0], centre_xy[1])  # (M,)
         if current is not None and holds[self.order[current]]:
             return within, current
-        d = shapely.distance(self.centrelines, shapely.Point(centre_xy))  # (M,)
+        d = shapely.lib.distance(self.centrelines, shapely.Point(centre_xy))  # (M,)
         candidates = list(successors) + self.indices  # a Scene's candidate order: outgoing lanes, then nearby ones
         held = [(float(d[self.order[idx]]), k, idx) for k, idx in enumerate(candidates) if holds[self.order[idx]]]
         return within, (min(held)[2] if held else None)
 
 
 def _tracks(road, vehicle, pose: Pose, token_of) -> TrackBoxes:
-    """Every road user but `vehicle` a Scene seen from it would hold (near its window), world frame."""
+    """Every road user but `vehicle` a Scene seen from it would hold (near its window), world frame: their states
+    read in one loop, checked finite as one array (every box's array is computed from it), converted per element."""
     objs = [obj for obj in list(road.vehicles) + list(road.objects) if obj is not vehicle]
     if not objs:
         return TrackBoxes()
-    xy = hw_to_world_xy(np.array([obj.position for obj in objs], dtype=np.float64))  # (K, 2)
-    near = np.flatnonzero(_agent_near_window(world_to_agent(xy, pose)))
-    objs = [objs[k] for k in near]
-    state = np.array([(obj.heading, obj.speed, obj.LENGTH, obj.WIDTH) for obj in objs], dtype=np.float64).reshape(-1, 4)
-    yaw, speed = np.atleast_1d(hw_to_world_yaw(state[:, 0])), state[:, 1]
-    return TrackBoxes(tokens=tuple(str(token_of(obj)) for obj in objs), categories=tuple(category_of(o) for o in objs),
-                      xy_m=xy[near], yaw_rad=yaw, length_m=state[:, 2], width_m=state[:, 3],
-                      velocity_mps=speed[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], axis=1))
+    # (K, 6): highway-env x, y [m], heading [rad], speed [m/s], length, width [m]
+    state = np.array([(*obj.position.tolist(), obj.heading, obj.speed, obj.LENGTH, obj.WIDTH) for obj in objs],
+                     dtype=np.float64)
+    xy = hw_to_world_xy(state[:, :2])  # (K, 2)
+    near = np.flatnonzero(_agent_near_window(world_to_agent(xy, pose)))  # a NaN position is never near
+    objs = [objs[k] for k in near.tolist()]
+    state = state[near]
+    if not all_finite(state):
+        bad = [str(token_of(objs[k])) for k in np.flatnonzero(~np.isfinite(state).all(axis=1)).tolist()]
+        raise ValueError(f"_tracks: road users {bad} have a non-finite position, heading, speed or size")
+    yaw = np.atleast_1d(hw_to_world_yaw(state[:, 2]))
+    velocity = np.empty((len(objs), 2))  # (K, 2) [m/s]: speed * (cos, sin), each from a contiguous array as before
+    velocity[:, 0], velocity[:, 1] = np.cos(yaw), np.sin(yaw)
+    velocity *= state[:, 3, None]
+    return TrackBoxes.of_checked_arrays(
+        tokens=tuple(str(token_of(obj)) for obj in objs), categories=tuple(category_of(o) for o in objs),
+        xy_m=xy[near], yaw_rad=yaw, length_m=state[:, 4], width_m=state[:, 5], velocity_mps=velocity)
 
 
 def vehicle_frame(road, vehicle, token_of=None, geometry: _RoadGeometry | None = None,
@@ -553,13 +609,14 @@ def vehicle_frame(road, vehicle, token_of=None, geometry: _RoadGeometry | None =
     pose = vehicle_pose(vehicle)
     xy = np.array([pose.x_m, pose.y_m])
     length, width = float(vehicle.LENGTH), float(vehicle.WIDTH)
-    corners = box_corners(xy, pose.yaw_rad, length, width)  # (4, 2) front-left, rear-left, rear-right, front-right
+    corners = one_box_corners(xy, pose.yaw_rad, length, width)  # (4, 2) front-left, rear-left, rear-right, front-right
     dist = geometry.corner_distances_m(corners)
     on_lane = _current_s(network, vehicle)
     current, successors, current_xy = None, [], None
     if on_lane is not None:
         current, lane, s0 = on_lane
-        current_xy = lane_centre(lane, s0 - WINDOW_BEHIND_M, s0 + WINDOW_AHEAD_M)  # as the Scene's current lane
+        current_xy = geometry.lane_centre(current, lane, s0 - WINDOW_BEHIND_M,
+                                          s0 + WINDOW_AHEAD_M)  # as the Scene's current lane
         if lane.length - s0 <= OUTGOING_LOOKAHEAD_M:
             successors = [idx for idx, _ in _successors(network, current, lane)]
     within, centre_index = geometry.ego_lanes(xy, corners, dist <= 0.0, current, successors)
@@ -568,7 +625,8 @@ def vehicle_frame(road, vehicle, token_of=None, geometry: _RoadGeometry | None =
         lane_tok, lane_xy = lane_token(current), current_xy
     elif centre_index in successors:
         lane_tok = lane_token(centre_index)
-        lane_xy = lane_centre(network.get_lane(centre_index), 0.0, OUTGOING_LOOKAHEAD_M)  # as a Scene's outgoing lane
+        lane_xy = geometry.lane_centre(centre_index, network.get_lane(centre_index), 0.0,
+                                       OUTGOING_LOOKAHEAD_M)  # as a Scene's outgoing lane
     elif centre_index is not None:
         sample = (lane_cache or _LaneCache()).sample(network, centre_index, network.get_lane(centre_index),
                                                      vehicle.position)

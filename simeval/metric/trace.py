@@ -8,6 +8,7 @@ computation (the collisions, the time to collision, the progress): it runs once 
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 from typing import Callable, Sequence, TypeVar
 
@@ -50,6 +51,33 @@ class TrackBoxes:
     velocity_mps: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
     def __post_init__(self) -> None:
+        k = self._check_names()
+        for name, shape in (("xy_m", (k, 2)), ("yaw_rad", (k,)), ("length_m", (k,)), ("width_m", (k,)),
+                            ("velocity_mps", (k, 2))):
+            object.__setattr__(self, name, _array(f"TrackBoxes.{name}", getattr(self, name), shape))
+
+    @classmethod
+    def of_checked_arrays(cls, tokens: Sequence, categories: Sequence, xy_m: np.ndarray, yaw_rad: np.ndarray,
+                          length_m: np.ndarray, width_m: np.ndarray, velocity_mps: np.ndarray) -> TrackBoxes:
+        """TrackBoxes of float64 arrays that the caller built in the fields' shapes from arrays it has checked
+        finite (a simulator's road users at every 0.1 s step, its state checked as one stacked array): the names'
+        checks as in the constructor, the arrays kept (made read-only) instead of copied and checked one by one."""
+        boxes = object.__new__(cls)
+        for name, value in (("tokens", tokens), ("categories", categories), ("xy_m", xy_m), ("yaw_rad", yaw_rad),
+                            ("length_m", length_m), ("width_m", width_m), ("velocity_mps", velocity_mps)):
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
+            object.__setattr__(boxes, name, value)
+        k = boxes._check_names()
+        if not (xy_m.shape == velocity_mps.shape == (k, 2)
+                and yaw_rad.shape == length_m.shape == width_m.shape == (k,)):
+            raise ValueError(f"TrackBoxes.of_checked_arrays: expected shapes ({k}, 2) and ({k},), got xy_m "
+                             f"{xy_m.shape}, yaw_rad {yaw_rad.shape}, length_m {length_m.shape}, width_m "
+                             f"{width_m.shape}, velocity_mps {velocity_mps.shape}")
+        return boxes
+
+    def _check_names(self) -> int:
+        """The track count K, once tokens and categories are K strings each, the tokens unique."""
         k = len(self.tokens)
         object.__setattr__(self, "tokens", tuple(str(t) for t in self.tokens))
         object.__setattr__(self, "categories", tuple(str(c) for c in self.categories))
@@ -57,9 +85,7 @@ class TrackBoxes:
             raise ValueError(f"TrackBoxes.categories: expected {k} names, got {len(self.categories)}")
         if len(set(self.tokens)) != k:
             raise ValueError(f"TrackBoxes.tokens: tokens must be unique within a frame, got {self.tokens!r}")
-        for name, shape in (("xy_m", (k, 2)), ("yaw_rad", (k,)), ("length_m", (k,)), ("width_m", (k,)),
-                            ("velocity_mps", (k, 2))):
-            object.__setattr__(self, name, _array(f"TrackBoxes.{name}", getattr(self, name), shape))
+        return k
 
     def __len__(self) -> int:
         return len(self.tokens)
@@ -120,7 +146,7 @@ class EpisodeTrace:
             object.__setattr__(self, name, _array(f"EpisodeTrace.{name}", getattr(self, name), (t,)))
         dist = _array("EpisodeTrace.ego_corner_drivable_distance_m", self.ego_corner_drivable_distance_m, (t, 4),
                       finite=False)
-        if np.any(np.isnan(dist)) or np.any(dist < 0):
+        if not (dist >= 0).all():  # NaN fails it too
             raise ValueError("EpisodeTrace.ego_corner_drivable_distance_m: expected distances >= 0 (inf allowed)")
         object.__setattr__(self, "ego_corner_drivable_distance_m", dist)
         object.__setattr__(self, "ego_within_one_lane", _array("EpisodeTrace.ego_within_one_lane",
@@ -226,18 +252,18 @@ class TraceFrame:
     def __post_init__(self) -> None:
         for name in ("ego_length_m", "ego_width_m"):
             v = float(getattr(self, name))
-            if not (np.isfinite(v) and v > 0):
+            if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"TraceFrame.{name}: expected a positive number, got {getattr(self, name)!r}")
             object.__setattr__(self, name, v)
         for name in ("ego_yaw_rad", "ego_speed_mps", "ego_accel_mps2", "ego_yaw_rate_radps"):
             v = float(getattr(self, name))
-            if not np.isfinite(v):
+            if not math.isfinite(v):
                 raise ValueError(f"TraceFrame.{name}: expected a finite number, got {getattr(self, name)!r}")
             object.__setattr__(self, name, v)
         object.__setattr__(self, "ego_xy_m", _array("TraceFrame.ego_xy_m", self.ego_xy_m, (2,)))
         dist = _array("TraceFrame.ego_corner_drivable_distance_m", self.ego_corner_drivable_distance_m, (4,),
                       finite=False)
-        if np.any(np.isnan(dist)) or np.any(dist < 0):
+        if not (dist >= 0).all():  # NaN fails it too
             raise ValueError(f"TraceFrame.ego_corner_drivable_distance_m: expected distances >= 0 (inf allowed), "
                              f"got {dist.tolist()!r}")
         object.__setattr__(self, "ego_corner_drivable_distance_m", dist)

@@ -9,7 +9,7 @@ from shapely.geometry import Point, Polygon
 from scenarios.highway import (ENV_NAMES, History, SceneTracker, ego_to_idm, make_env, sim_time_s, vehicle_pose,
                                vehicle_scene)
 from simeval.errors import UserError
-from simeval.geometry import agent_to_world
+from simeval.geometry import agent_to_world, wrap_angle
 from simeval.representations import DEFAULT_CONFIG, bezier_prompt, rasterize
 
 
@@ -103,6 +103,36 @@ def test_history_is_resampled_at_2_hz():
         h2.record(float(k), 1, (float(k), 0.0), 0.0)
     assert h2.past(1, 5.0)[0][:, 0] == pytest.approx([3.0, 3.5, 4.0, 4.5])
     assert len(h2.past(1, 0.0)[0]) == 0 and len(h.past(99, 5.0)[0]) == 0
+
+
+@pytest.mark.parametrize("headings", [[3.0, 3.1, -3.1, -3.0, -2.9], [0.1, 0.2, -0.0, 0.3, 0.25]])
+def test_history_headings_are_interpolated_across_pi_and_without_a_jump(headings):
+    """past() unwraps the headings only when one jumps by pi or more (np.unwrap changes nothing otherwise): the
+    headings across +-pi are interpolated the short way round, the others as they are."""
+    h = History()
+    for k, yaw in enumerate(headings):  # one record per second
+        h.record(float(k), 3, (float(k), 0.0), yaw)
+    _, yaw = h.past(3, 4.0)  # at 2, 2.5, 3, 3.5 s
+    unwrapped = np.unwrap(headings)
+    expected = wrap_angle(np.interp([2.0, 2.5, 3.0, 3.5], np.arange(5.0), unwrapped))
+    np.testing.assert_array_equal(yaw, expected)
+    assert np.abs(yaw).max() <= np.pi
+
+
+def test_a_lane_in_the_window_only_at_its_far_corner_is_kept_and_one_beyond_reach_is_not():
+    """_window_lanes skips a lane whose bounding box is out of the window's reach: the farthest corner of the
+    window still counts, a lane just beyond it gives nothing."""
+    from scenarios.highway.scene import WINDOW_AHEAD_M, WINDOW_HALF_WIDTH_M, LaneSample, _window_lanes
+    from simeval.scene import Pose
+
+    pose = Pose(10.0, -4.0, 0.7)
+    corner = np.array([-WINDOW_HALF_WIDTH_M, WINDOW_AHEAD_M])  # the far left corner, agent frame
+    outward = corner + np.arange(1.0, 20.0)[:, None] * np.array([-1.0, 1.0])  # (19, 2) away from the window
+    for pts, kept in ((np.concatenate([[corner + (0.02, -0.02), corner + (0.01, -0.01)], outward]), 1),
+                      (outward + (-1.0, 1.0), 0)):
+        world = agent_to_world(pts, pose)
+        sample = LaneSample(("a", "b", 0), np.arange(len(world), dtype=float), world, world + (0, 2), world - (0, 2))
+        assert len(_window_lanes(sample, pose)) == kept
 
 
 def test_scene_of_another_vehicle_sees_the_ego():
@@ -227,4 +257,28 @@ def test_a_kept_road_is_not_reused_for_another_road():
         assert ([lane.points.tolist() for lane in kept.nearby_lanes]
                 == [lane.points.tolist() for lane in scratch.nearby_lanes])
         np.testing.assert_array_equal(rasterize(kept), rasterize(scratch))
+    env.close()
+
+
+def test_a_kept_road_s_straight_lanes_are_not_reused_for_another_network():
+    # the light frame keeps each straight lane's terms per road network: a new network under the same lane indices
+    # (the road turned by 1 mrad) gives the frame of a tracker that never saw the first one
+    from highway_env.road.road import RoadNetwork
+
+    from scenarios.highway.scene import vehicle_frame
+
+    env = make_env("highway-fast-v0")
+    env.reset(seed=0)
+    ego_to_idm(env)
+    tracker = SceneTracker(env)
+    tracker.observe()
+    _drive(env, tracker, 3)
+    first = tracker.frame()
+    u = env.unwrapped
+    u.road.network = RoadNetwork.straight_road_network(u.config["lanes_count"], angle=1e-3)
+    kept, scratch = tracker.frame(), vehicle_frame(u.road, u.vehicle, tracker.token_of)  # scratch: nothing kept
+    assert kept.ego_lane_token == scratch.ego_lane_token == first.ego_lane_token
+    assert not np.array_equal(kept.ego_lane_xy_m, first.ego_lane_xy_m)
+    np.testing.assert_array_equal(kept.ego_lane_xy_m, scratch.ego_lane_xy_m)
+    assert kept.current_lane_heading_rad == scratch.current_lane_heading_rad
     env.close()
