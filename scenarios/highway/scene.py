@@ -513,10 +513,6 @@ class _RoadGeometry:
         self.polygons = shapely.buffer(self.centrelines, [lane_half_width_m(smp.width_m) for smp in samples],
                                        cap_style="flat")
         shapely.prepare(self.polygons)
-        # read-only for good: what shapely's wrappers make them during each call, so the frames call its ufuncs
-        # (shapely.lib) directly, ~5 us less per call at every step
-        self.centrelines.setflags(write=False)
-        self.polygons.setflags(write=False)
         footprints = [f for f in (_footprint(smp.left, smp.right) for smp in samples) if f is not None]
         area = shapely.union_all([shapely.simplify(f, FOOTPRINT_SIMPLIFY_M) for f in footprints]) if footprints else None
         self.drivable = None if area is None or area.is_empty else area
@@ -546,8 +542,7 @@ class _RoadGeometry:
 
     def corner_distances_m(self, corners: np.ndarray) -> np.ndarray:
         """(4,) [m] distance of each corner (4, 2) to the drivable area: 0 inside, inf without one."""
-        return np.full(4, np.inf) if self.drivable is None else shapely.lib.distance(shapely.points(corners),
-                                                                                     self.drivable)
+        return np.full(4, np.inf) if self.drivable is None else shapely.distance(shapely.points(corners), self.drivable)
 
     def ego_lanes(self, centre_xy: np.ndarray, corners: np.ndarray, corner_in_drivable: np.ndarray,
                   current: tuple | None, successors: list[tuple]) -> tuple[bool, tuple | None]:
@@ -557,16 +552,16 @@ class _RoadGeometry:
         current lane contains the centre first, else the nearest centreline among the successors, then all lanes."""
         if not self.indices:
             return False, None
-        inside = shapely.lib.intersects_xy(self.polygons[:, None], corners[None, :, 0], corners[None, :, 1])  # (M, 4)
+        inside = shapely.intersects_xy(self.polygons[:, None], corners[None, :, 0], corners[None, :, 1])  # (M, 4)
         inside &= corner_in_drivable[None]
         within = bool(inside.all(axis=1).any())
         if not within and current is not None:
             cur = inside[self.order[current]]
             within = any(bool((cur | inside[self.order[nxt]]).all()) for nxt in successors)
-        holds = shapely.lib.intersects_xy(self.polygons, centre_xy[0], centre_xy[1])  # (M,)
+        holds = shapely.intersects_xy(self.polygons, centre_xy[0], centre_xy[1])  # (M,)
         if current is not None and holds[self.order[current]]:
             return within, current
-        d = shapely.lib.distance(self.centrelines, shapely.Point(centre_xy))  # (M,)
+        d = shapely.distance(self.centrelines, shapely.Point(centre_xy))  # (M,)
         candidates = list(successors) + self.indices  # a Scene's candidate order: outgoing lanes, then nearby ones
         held = [(float(d[self.order[idx]]), k, idx) for k, idx in enumerate(candidates) if holds[self.order[idx]]]
         return within, (min(held)[2] if held else None)
