@@ -99,9 +99,18 @@ class LaneGeom:
 
     def pose_at(self, s: float) -> tuple[float, float, float]:
         """(x, y, yaw) at arc length s [m] (clamped to the lane)."""
-        s_list = self._s_list
-        s = min(max(s, 0.0), self.length_m)
-        i = min(max(bisect.bisect_right(s_list, s) - 1, 0), len(s_list) - 2)
+        s_list, length_m = self._s_list, self.length_m
+        # min(max(s, 0.0), length_m), min(max(i, 0), n - 2) spelled out: this runs per vehicle per step
+        if 0.0 > s:
+            s = 0.0
+        if length_m < s:
+            s = length_m
+        i = bisect.bisect_right(s_list, s) - 1
+        if 0 > i:
+            i = 0
+        last = len(s_list) - 2
+        if last < i:
+            i = last
         ds = s_list[i + 1] - s_list[i]
         f = 0.0 if ds <= 0 else (s - s_list[i]) / ds
         a, b = self._pose_list[i], self._pose_list[i + 1]

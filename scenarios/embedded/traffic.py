@@ -12,7 +12,9 @@ parking strips. The model is integrated at 10 Hz and recorded at 2 Hz.
 from __future__ import annotations
 
 import bisect
+import functools
 import math
+import operator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,7 +42,7 @@ class VehicleType:
     max_accel_mps2: float  # IDM maximum acceleration a
     comfort_decel_mps2: float  # IDM comfortable deceleration b
 
-    @property
+    @functools.cached_property
     def idm(self) -> IDMParameters:
         """This kind's IDM driver (simeval.idm, the one law): a, b of the kind, the shared s0 and T; unclipped
         (MOBIL weighs raw accelerations; a step brakes at most EMERGENCY_BRAKE_MPS2)."""
@@ -68,6 +70,9 @@ MERGE_LOOKAHEAD_M = 30.0  # [m] vehicles this close to a merge point take turns 
 LATERAL_ACCEL_MPS2 = 2.5  # [m/s^2] lateral acceleration drivers accept in a curve
 CURVE_DECEL_MPS2 = 1.5  # [m/s^2] braking drivers use to slow down before a curve
 CURVE_BIN_M = 5.0  # [m] bin length of the curve speed profile
+# [m] each kind's length, for the per-step loops (a plain dict read, not a property call per vehicle pair)
+_LENGTH_M = {kind: vtype.length_m for kind, vtype in VEHICLE_TYPES.items()}
+_BY_S = operator.attrgetter("s_m")
 
 
 def curve_speed2_profile(lane: LaneGeom) -> list[float]:
@@ -181,6 +186,8 @@ class Traffic:
         self._path_cum = [np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
                           for p in world.ped_paths]
         self.crossing_busy = np.zeros(len(world.crossings), dtype=bool)
+        self._crossing_busy_list: list[bool] = self.crossing_busy.tolist()  # the same, for per-vehicle reads
+        self._lane_length_m = {tok: lane.length_m for tok, lane in world.lanes.items()}
         self._index()
 
     def prepopulate(self) -> None:
@@ -225,62 +232,68 @@ class Traffic:
             if veh.lc_from is not None and veh.lc_elapsed_s < 0.6 * LANE_CHANGE_S:
                 self.ghosts.setdefault(veh.lc_from, []).append(veh)
         for lst in self.on_lane.values():
-            lst.sort(key=lambda v: v.s_m)
+            lst.sort(key=_BY_S)
 
     def _extend_route(self, veh: Vehicle, horizon_m: float = 160.0) -> None:
-        lanes = self.world.lanes
-        ahead = lanes[veh.lane].length_m - veh.s_m
-        last = veh.lane
-        for tok in veh.route:
-            ahead += lanes[tok].length_m
-            last = tok
+        lanes, length_m = self.world.lanes, self._lane_length_m
+        ahead = length_m[veh.lane] - veh.s_m
+        route = veh.route
+        for tok in route:
+            ahead += length_m[tok]
+        last = route[-1] if route else veh.lane
         while ahead < horizon_m:
             outs = lanes[last].outgoing
             if not outs:
                 break
             nxt = outs[0] if len(outs) == 1 else outs[int(self.rng.integers(len(outs)))]
-            veh.route.append(nxt)
-            ahead += lanes[nxt].length_m
+            route.append(nxt)
+            ahead += length_m[nxt]
             last = nxt
 
     # ------------------------------------------------------------------ perception
     def _leader(self, veh: Vehicle, lane: str, s_m: float, route: list[str], horizon_m: float,
                 ignore: int | None = None) -> tuple[float, float]:
         """(gap [m], leader speed [m/s]) ahead of arc length s_m on `lane` then `route`; (inf, 0) when free."""
-        lanes = self.world.lanes
+        lanes, ghosts, on_lane, length_m = self.world.lanes, self.ghosts, self.on_lane, _LENGTH_M
+        me, my_length = veh.vid, length_m[veh.kind]
         offset = -s_m  # arc length from us to the start of the lane being searched
         tokens = [lane] + route
         best_gap, best_v = math.inf, 0.0
         for n, tok in enumerate(tokens):
-            for other in self.ghosts.get(tok, ()):
-                ghost_s = other.s_m + other.lc_ds_m
-                if other.vid in (veh.vid, ignore) or (n == 0 and ghost_s <= s_m):
-                    continue
-                gap = offset + ghost_s - (other.length_m + veh.length_m) / 2
-                if gap < best_gap:
-                    best_gap, best_v = gap, other.speed_mps
-            for other in self.on_lane.get(tok, ()):
-                if other.vid in (veh.vid, ignore):
-                    continue
-                if n == 0 and other.s_m <= s_m:
-                    continue
-                gap = offset + other.s_m - (other.length_m + veh.length_m) / 2
-                return (gap, other.speed_mps) if gap < best_gap else (best_gap, best_v)
+            if tok in ghosts:
+                for other in ghosts[tok]:
+                    ghost_s = other.s_m + other.lc_ds_m
+                    vid = other.vid
+                    if vid == me or vid == ignore or (n == 0 and ghost_s <= s_m):
+                        continue
+                    gap = offset + ghost_s - (length_m[other.kind] + my_length) / 2
+                    if gap < best_gap:
+                        best_gap, best_v = gap, other.speed_mps
+            if tok in on_lane:
+                for other in on_lane[tok]:
+                    vid = other.vid
+                    if vid == me or vid == ignore:
+                        continue
+                    if n == 0 and other.s_m <= s_m:
+                        continue
+                    gap = offset + other.s_m - (length_m[other.kind] + my_length) / 2
+                    return (gap, other.speed_mps) if gap < best_gap else (best_gap, best_v)
             offset += lanes[tok].length_m
-            if n + 1 < len(tokens):
+            if n + 1 < len(tokens) and offset < MERGE_LOOKAHEAD_M:
                 # a merge: whoever is closer to the merge point goes first (zipper), the other follows it
                 nxt = lanes[tokens[n + 1]]
-                if len(nxt.incoming) > 1 and offset < MERGE_LOOKAHEAD_M:
+                if len(nxt.incoming) > 1:
                     for other_lane in nxt.incoming:
                         if other_lane == tok:
                             continue
                         other_length = lanes[other_lane].length_m
-                        for other in self.on_lane.get(other_lane, ()):
+                        for other in on_lane.get(other_lane, ()):
                             d_other = other_length - other.s_m
-                            if other.vid in (veh.vid, ignore) or d_other > MERGE_LOOKAHEAD_M:
+                            vid = other.vid
+                            if vid == me or vid == ignore or d_other > MERGE_LOOKAHEAD_M:
                                 continue
-                            if (d_other, other.vid) < (offset, veh.vid):
-                                gap = offset - d_other - (other.length_m + veh.length_m) / 2
+                            if (d_other, vid) < (offset, me):
+                                gap = offset - d_other - (length_m[other.kind] + my_length) / 2
                                 if gap < best_gap:
                                     best_gap, best_v = gap, other.speed_mps
             if offset > horizon_m:
@@ -299,63 +312,77 @@ class Traffic:
 
     def _obstacles(self, veh: Vehicle, horizon_m: float) -> tuple[float, float]:
         """Distance [m] to the nearest place ahead where veh must stop, and the curve-limited desired speed."""
-        lanes = self.world.lanes
-        v_des = veh.speed_factor * lanes[veh.lane].speed_limit_mps
-        factor = min(1.0, veh.speed_factor)
+        lanes, curve_speed2 = self.world.lanes, self.curve_speed2
+        s_m, speed_factor, granted = veh.s_m, veh.speed_factor, veh.granted
+        half_length_m = _LENGTH_M[veh.kind] / 2
+        v_des = speed_factor * lanes[veh.lane].speed_limit_mps
+        factor = speed_factor if speed_factor < 1.0 else 1.0  # min(1.0, speed_factor)
         stop = math.inf
-        offset = -veh.s_m
+        offset = -s_m
         tokens = [veh.lane] + veh.route
         last = len(tokens) - 1
-        busy = self.crossing_busy
+        busy = self._crossing_busy_list
         for n, tok in enumerate(tokens):
             lane = lanes[tok]
             # curve speed: what still allows every curve ahead with comfortable braking
             if n == 0:
-                v2 = self._anticipated_speed2(tok, veh.s_m)
+                profile = curve_speed2[tok]  # _anticipated_speed2(tok, s_m)
+                k = int(s_m / CURVE_BIN_M)
+                if k < 0:
+                    k = 0
+                v2 = profile[k if k < len(profile) - 1 else len(profile) - 1]
             else:
-                v2 = self.curve_speed2[tok][0] + 2 * CURVE_DECEL_MPS2 * (offset - 2.0 if offset > 2.0 else 0.0)
+                v2 = curve_speed2[tok][0] + 2 * CURVE_DECEL_MPS2 * (offset - 2.0 if offset > 2.0 else 0.0)
             v_lim = math.sqrt(v2) * factor
             if v_lim < v_des:
                 v_des = v_lim
             for s_in, _s_out, ci in lane.crossings:
-                if busy[ci] and offset + s_in - veh.length_m / 2 > 0.5 and offset + s_in - 1.5 < stop:
+                if busy[ci] and offset + s_in - half_length_m > 0.5 and offset + s_in - 1.5 < stop:
                     stop = offset + s_in - 1.5
-            if lane.stop != "none":
+            lane_stop = lane.stop
+            if lane_stop != "none":
                 if n == last:
-                    if lane.stop == "end" and offset + lane.length_m < stop:
+                    if lane_stop == "end" and offset + lane.length_m < stop:
                         stop = offset + lane.length_m
                 else:
                     nxt = tokens[n + 1]
-                    if lanes[nxt].kind == "connector" and veh.granted != nxt and offset + lane.stop_s < stop:
+                    if lanes[nxt].kind == "connector" and granted != nxt and offset + lane.stop_s < stop:
                         stop = offset + lane.stop_s
             offset += lane.length_m
             if offset > horizon_m:
                 break
-        return stop - veh.length_m / 2, v_des
+        return stop - half_length_m, v_des
 
     # ------------------------------------------------------------------ one step
     def step(self) -> None:
         lanes = self.world.lanes
         self._update_pedestrians()
+        extend_route, leader, obstacles = self._extend_route, self._leader, self._obstacles
         for veh in self.vehicles.values():
-            self._extend_route(veh)
-            vtype = veh.type
+            extend_route(veh)
+            vtype = VEHICLE_TYPES[veh.kind]
             idm = vtype.idm
-            horizon = max(60.0, veh.speed_mps * 5 + 30)
-            gap, v_lead = self._leader(veh, veh.lane, veh.s_m, veh.route, horizon)
-            stop, v_des = self._obstacles(veh, horizon)
-            acc = idm_acceleration_mps2(veh.speed_mps, v_des, gap, v_lead, idm)
+            speed = veh.speed_mps
+            horizon = speed * 5 + 30
+            if not horizon > 60.0:  # max(60.0, speed * 5 + 30)
+                horizon = 60.0
+            route = veh.route
+            gap, v_lead = leader(veh, veh.lane, veh.s_m, route, horizon)
+            stop, v_des = obstacles(veh, horizon)
+            acc = idm_acceleration_mps2(speed, v_des, gap, v_lead, idm)
             if stop < math.inf:
-                acc = min(acc, idm_acceleration_mps2(veh.speed_mps, v_des, stop + MIN_GAP_M - 0.5, 0.0, idm))
-            veh.accel_mps2 = max(acc, -EMERGENCY_BRAKE_MPS2)
+                acc = min(acc, idm_acceleration_mps2(speed, v_des, stop + MIN_GAP_M - 0.5, 0.0, idm))
+            veh.accel_mps2 = -EMERGENCY_BRAKE_MPS2 if -EMERGENCY_BRAKE_MPS2 > acc else acc  # max(acc, -EMERGENCY_...)
             # junction entry: ask for the movement once close to the stop position
+            if not route:
+                continue
+            nxt = route[0]
             cur = lanes[veh.lane]
-            nxt = veh.route[0] if veh.route else None
-            if nxt and lanes[nxt].kind == "connector" and cur.stop != "none" and veh.granted != nxt:
+            if lanes[nxt].kind == "connector" and cur.stop != "none" and veh.granted != nxt:
                 to_line = cur.stop_s - veh.s_m - veh.length_m / 2
-                if cur.stop == "stop" and to_line < 4.0 and veh.speed_mps < 0.5:
+                if cur.stop == "stop" and to_line < 4.0 and speed < 0.5:
                     veh.stopped_at_line = True
-                ask = to_line < max(6.0, veh.speed_mps**2 / (2 * vtype.comfort_decel_mps2) + 4.0)
+                ask = to_line < max(6.0, speed**2 / (2 * vtype.comfort_decel_mps2) + 4.0)
                 if ask and (cur.stop != "stop" or veh.stopped_at_line) and self._zones_free(nxt, veh.vid):
                     veh.granted = nxt
                     self.reserved[nxt] = self.reserved.get(nxt, 0) + 1
@@ -366,14 +393,17 @@ class Traffic:
                 self._consider_lane_change(veh)
         # integrate
         gone = []
+        vehicle_pose = self._vehicle_pose
         for veh in self.vehicles.values():
-            veh.speed_mps = max(0.0, veh.speed_mps + veh.accel_mps2 * DT_S)
-            veh.s_m += veh.speed_mps * DT_S
+            speed = veh.speed_mps + veh.accel_mps2 * DT_S
+            veh.speed_mps = speed = speed if speed > 0.0 else 0.0  # max(0.0, ...)
+            veh.s_m += speed * DT_S
             veh.lc_elapsed_s += DT_S
             veh.lc_cooldown_s -= DT_S
-            while veh.s_m > lanes[veh.lane].length_m:
-                veh.s_m -= lanes[veh.lane].length_m
-                if lanes[veh.lane].kind == "connector" and veh.granted == veh.lane:
+            lane = lanes[veh.lane]
+            while veh.s_m > lane.length_m:
+                veh.s_m -= lane.length_m
+                if lane.kind == "connector" and veh.granted == veh.lane:
                     veh.granted = None
                 if not veh.route:
                     gone.append(veh.vid)
@@ -382,9 +412,10 @@ class Traffic:
                 if veh.granted == new:
                     self.reserved[new] -= 1
                 veh.lane = new
+                lane = lanes[new]
                 veh.lc_from = None  # the old lane's arc lengths no longer apply
                 veh.stopped_at_line = False
-            veh.pose = self._vehicle_pose(veh)
+            veh.pose = vehicle_pose(veh)
         for vid in gone:
             veh = self.vehicles.pop(vid)
             if veh.granted and veh.granted != veh.lane and self.reserved.get(veh.granted):
@@ -404,18 +435,23 @@ class Traffic:
 
     def _vehicle_pose(self, veh: Vehicle) -> tuple[float, float, float]:
         x, y, h = self.world.lanes[veh.lane].pose_at(veh.s_m)
-        amp = veh.wobble_m * min(1.0, veh.speed_mps / 5.0)  # a stopped car does not weave
+        speed = veh.speed_mps
+        ratio = speed / 5.0
+        amp = veh.wobble_m * (ratio if ratio < 1.0 else 1.0)  # a stopped car does not weave
+        speed_floor = 1.0 if 1.0 > speed else speed  # max(speed, 1.0)
         if amp > 0:
-            arg = veh.wobble_radps * self.time_s + veh.wobble_phase
+            wobble_radps = veh.wobble_radps
+            arg = wobble_radps * self.time_s + veh.wobble_phase
             d = amp * math.sin(arg)
             x, y = x - d * math.sin(h), y + d * math.cos(h)
-            h = h + math.atan2(amp * veh.wobble_radps * math.cos(arg), max(veh.speed_mps, 1.0))
-        if veh.lc_elapsed_s < LANE_CHANGE_S:
-            f = veh.lc_elapsed_s / LANE_CHANGE_S
+            h = h + math.atan2(amp * wobble_radps * math.cos(arg), speed_floor)
+        lc_elapsed_s = veh.lc_elapsed_s
+        if lc_elapsed_s < LANE_CHANGE_S:
+            f = lc_elapsed_s / LANE_CHANGE_S
             d = veh.lc_offset0_m * 0.5 * (1 + math.cos(math.pi * f))
             dd = -veh.lc_offset0_m * 0.5 * math.pi / LANE_CHANGE_S * math.sin(math.pi * f)  # [m/s]
             x, y = x - d * math.sin(h), y + d * math.cos(h)
-            h = h + math.atan2(dd, max(veh.speed_mps, 1.0))
+            h = h + math.atan2(dd, speed_floor)
         return (x, y, h)
 
     def _consider_lane_change(self, veh: Vehicle) -> None:
@@ -565,6 +601,7 @@ class Traffic:
                 busy[ci] = True
             ped.pose = self._ped_pose(ped)
         self.crossing_busy = busy
+        self._crossing_busy_list = busy.tolist()
 
     # ------------------------------------------------------------------ output
     def snapshot(self) -> list[AgentState]:
