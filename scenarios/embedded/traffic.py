@@ -95,7 +95,7 @@ def curve_speed2_profile(lane: LaneGeom) -> list[float]:
     return v2.tolist()
 
 
-@dataclass
+@dataclass(slots=True)
 class Vehicle:
     """A simulated vehicle on a lane: arc length s_m along it, its speed, lateral offset during a lane change."""
 
@@ -188,6 +188,10 @@ class Traffic:
         self.crossing_busy = np.zeros(len(world.crossings), dtype=bool)
         self._crossing_busy_list: list[bool] = self.crossing_busy.tolist()  # the same, for per-vehicle reads
         self._lane_length_m = {tok: lane.length_m for tok, lane in world.lanes.items()}
+        # lane -> what _obstacles reads of it, once per world: (length [m], crossings, stop rule, stop_s [m],
+        # curve speed profile, whether it is a connector)
+        self._obstacle_info = {tok: (lane.length_m, lane.crossings, lane.stop, lane.stop_s, self.curve_speed2[tok],
+                                     lane.kind == "connector") for tok, lane in world.lanes.items()}
         self._index()
 
     def prepopulate(self) -> None:
@@ -312,10 +316,10 @@ class Traffic:
 
     def _obstacles(self, veh: Vehicle, horizon_m: float) -> tuple[float, float]:
         """Distance [m] to the nearest place ahead where veh must stop, and the curve-limited desired speed."""
-        lanes, curve_speed2 = self.world.lanes, self.curve_speed2
+        info = self._obstacle_info
         s_m, speed_factor, granted = veh.s_m, veh.speed_factor, veh.granted
         half_length_m = _LENGTH_M[veh.kind] / 2
-        v_des = speed_factor * lanes[veh.lane].speed_limit_mps
+        v_des = speed_factor * self.world.lanes[veh.lane].speed_limit_mps
         factor = speed_factor if speed_factor < 1.0 else 1.0  # min(1.0, speed_factor)
         stop = math.inf
         offset = -s_m
@@ -323,32 +327,30 @@ class Traffic:
         last = len(tokens) - 1
         busy = self._crossing_busy_list
         for n, tok in enumerate(tokens):
-            lane = lanes[tok]
+            length_m, crossings, lane_stop, stop_s, profile, _ = info[tok]
             # curve speed: what still allows every curve ahead with comfortable braking
             if n == 0:
-                profile = curve_speed2[tok]  # _anticipated_speed2(tok, s_m)
-                k = int(s_m / CURVE_BIN_M)
+                k = int(s_m / CURVE_BIN_M)  # _anticipated_speed2(tok, s_m)
                 if k < 0:
                     k = 0
                 v2 = profile[k if k < len(profile) - 1 else len(profile) - 1]
             else:
-                v2 = curve_speed2[tok][0] + 2 * CURVE_DECEL_MPS2 * (offset - 2.0 if offset > 2.0 else 0.0)
+                v2 = profile[0] + 2 * CURVE_DECEL_MPS2 * (offset - 2.0 if offset > 2.0 else 0.0)
             v_lim = math.sqrt(v2) * factor
             if v_lim < v_des:
                 v_des = v_lim
-            for s_in, _s_out, ci in lane.crossings:
+            for s_in, _s_out, ci in crossings:
                 if busy[ci] and offset + s_in - half_length_m > 0.5 and offset + s_in - 1.5 < stop:
                     stop = offset + s_in - 1.5
-            lane_stop = lane.stop
             if lane_stop != "none":
                 if n == last:
-                    if lane_stop == "end" and offset + lane.length_m < stop:
-                        stop = offset + lane.length_m
+                    if lane_stop == "end" and offset + length_m < stop:
+                        stop = offset + length_m
                 else:
                     nxt = tokens[n + 1]
-                    if lanes[nxt].kind == "connector" and granted != nxt and offset + lane.stop_s < stop:
-                        stop = offset + lane.stop_s
-            offset += lane.length_m
+                    if info[nxt][5] and granted != nxt and offset + stop_s < stop:
+                        stop = offset + stop_s
+            offset += length_m
             if offset > horizon_m:
                 break
         return stop - half_length_m, v_des
