@@ -356,6 +356,8 @@ class Traffic:
         return stop - half_length_m, v_des
 
     # ------------------------------------------------------------------ one step
+    # The per-vehicle code below is written for speed (lookups hoisted, min / max spelled out as the comparisons
+    # they make) but keeps every float operation and its order: the embedded dataset's bytes depend on them.
     def step(self) -> None:
         lanes = self.world.lanes
         self._update_pedestrians()
