@@ -34,6 +34,8 @@ backend ran 2 episodes in the calling process (the 1-process code itself), where
 POOL_START_S, and 6-episode runs that started workers lost to 1 process there. 13:22-14:27 at load 4-13, with the pool
 started in the background while the caller runs episodes: cv, 6 episodes, default / 1 process, median of 3 runs
 0.74 x (before, the caller waiting for the pool: 0.70 x of 5), the workers started at once 0.43-0.69 x: not shown.
+On an idle machine (18:14-18:21, load 0.9-1.5, three runs): default / 1 process 1.01-1.33 x at 2 episodes (median
+1.13), 1.20-1.37 x at 6 (1.32): the default never lost; the workers started at once lost at 2 (median 0.74 x).
 
     python benchmarks/closed_loop.py [--env highway-fast-v0] [--steps 300] [--replan-hz 2 5 10] [--episodes 6 24]
                                      [--workers N] [--model cv] [--checkpoint DIR] [--envs-per-worker 4] [--max-steps N]
