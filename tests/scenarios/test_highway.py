@@ -220,15 +220,21 @@ def _drive(env, tracker, steps: int) -> None:
         tracker.observe()
 
 
-def test_the_scene_map_holds_every_lane_in_the_window():
-    # intersection-v0, seed 0, 4.1 s: a union of the Scene's 20 rotated lane footprints once lost two lanes (2730 of
-    # the road's 3530 m^2); the Scene's map is now the road's drivable area (the frames' own) cut to the window
-    env = make_env("intersection-v0")
+def _driven(env_name: str, steps: int):
+    """(env, its SceneTracker) after seed 0's reset, the ego handed to IDM and `steps` steps observed."""
+    env = make_env(env_name)
     env.reset(seed=0)
     ego_to_idm(env)
     tracker = SceneTracker(env)
     tracker.observe()
-    _drive(env, tracker, 41)
+    _drive(env, tracker, steps)
+    return env, tracker
+
+
+def test_the_scene_map_holds_every_lane_in_the_window():
+    # intersection-v0, seed 0, 4.1 s: a union of the Scene's 20 rotated lane footprints once lost two lanes (2730 of
+    # the road's 3530 m^2); the Scene's map is now the road's drivable area (the frames' own) cut to the window
+    env, tracker = _driven("intersection-v0", 41)
     scene = tracker.scene()
     window = shapely.box(-29.0, -14.0, 29.0, 44.0)
     # each lane's footprint, a little narrower than the lane (the centreline buffered): all of it drivable
@@ -267,12 +273,7 @@ def test_a_kept_road_s_straight_lanes_are_not_reused_for_another_network():
 
     from scenarios.highway.scene import vehicle_frame
 
-    env = make_env("highway-fast-v0")
-    env.reset(seed=0)
-    ego_to_idm(env)
-    tracker = SceneTracker(env)
-    tracker.observe()
-    _drive(env, tracker, 3)
+    env, tracker = _driven("highway-fast-v0", 3)
     first = tracker.frame()
     u = env.unwrapped
     u.road.network = RoadNetwork.straight_road_network(u.config["lanes_count"], angle=1e-3)
