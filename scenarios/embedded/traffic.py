@@ -185,8 +185,8 @@ class Traffic:
                                             float(rng.uniform(1.1, 1.6))))
         self._path_cum = [np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
                           for p in world.ped_paths]
-        self.crossing_busy = np.zeros(len(world.crossings), dtype=bool)
-        self._crossing_busy_list: list[bool] = self.crossing_busy.tolist()  # the same, for per-vehicle reads
+        # per crossing: a pedestrian on it (a list: read per vehicle per step)
+        self.crossing_busy: list[bool] = [False] * len(world.crossings)
         self._lane_length_m = {tok: lane.length_m for tok, lane in world.lanes.items()}
         # lane -> what _obstacles reads of it, once per world: (length [m], crossings, stop rule, stop_s [m],
         # curve speed profile, whether it is a connector)
@@ -325,7 +325,7 @@ class Traffic:
         offset = -s_m
         tokens = [veh.lane] + veh.route
         last = len(tokens) - 1
-        busy = self._crossing_busy_list
+        busy = self.crossing_busy
         for n, tok in enumerate(tokens):
             length_m, crossings, lane_stop, stop_s, profile, _ = info[tok]
             # curve speed: what still allows every curve ahead with comfortable braking
@@ -604,8 +604,7 @@ class Traffic:
             if s_in < ped.s_m < s_out:  # on the crossing (one waiting at the curb does not block it)
                 busy[ci] = True
             ped.pose = self._ped_pose(ped)
-        self.crossing_busy = busy
-        self._crossing_busy_list = busy.tolist()
+        self.crossing_busy = busy.tolist()
 
     # ------------------------------------------------------------------ output
     def snapshot(self) -> list[AgentState]:
