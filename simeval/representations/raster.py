@@ -296,9 +296,8 @@ def _lane_segments(scene: Scene, frame: _Frame) -> tuple[np.ndarray, np.ndarray,
     if any(lane.yaw_rad is not None for lane in lanes):
         yaws = np.concatenate([lane.yaw_rad[:-1] if lane.yaw_rad is not None else _segment_yaws(lane.points)
                                for lane in lanes])
-    else:  # every lane's segment directions in one pass: the differences within lanes, as _segment_yaws takes them
-        d = np.diff(points, axis=0)[starts]
-        yaws = np.arctan2(d[:, 1], d[:, 0])
+    else:  # every lane's segment directions in one pass (those across two lanes' joins left out by `starts`)
+        yaws = _segment_yaws(points)[starts]
     return px[starts], px[starts + 1], wrap_angle(yaws - np.pi / 2)
 
 
