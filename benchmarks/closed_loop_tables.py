@@ -31,8 +31,10 @@ LEARNED = ("joint", "text", "image")
 OPEN_LOOP = LEARNED + ("lane-cv", "lane-idm", "cv")  # idm has no open-loop prediction, log is the ground truth
 
 
-def _min_ade5(out: Path) -> float:
-    return json.loads((out / "metrics.json").read_text())["models"][0]["metrics"]["MinADEK_5"]
+def _min_ade5(out: Path, model: str) -> float:
+    """The model's minADE_5 in its run's metrics.json (whose cv and oracle rows come first)."""
+    models = json.loads((out / "metrics.json").read_text())["models"]
+    return next(m for m in models if m["method"] == model)["metrics"]["MinADEK_5"]
 
 
 def main() -> None:
@@ -68,7 +70,7 @@ def main() -> None:
     from simeval.app.runs import read_episodes
     from simeval.closed_loop import row_label, summarize_by_label, summary_table
 
-    ade = {m: _min_ade5(a.out / "open" / m) for m in OPEN_LOOP}
+    ade = {m: _min_ade5(a.out / "open" / m, m) for m in OPEN_LOOP}
     print("minADE_5: " + ", ".join(f"{m} {ade[m]:.2f}" for m in OPEN_LOOP) + "\n")
     for env in ("highway", "replay"):
         episodes = [r for folder in runs if folder.startswith(env) for r in read_episodes(a.out / folder / "episodes.jsonl")]
