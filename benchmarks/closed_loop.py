@@ -5,10 +5,11 @@ for, the pool's start itself, and
 the speed-up of stepping M episodes together per worker (--envs-per-worker, one batched predict per replanning
 step) over one at a time, in the same run.
 
-What `simeval highway` does per step (simeval.app.episodes.drive_highway): record the state (SceneTracker.observe)
-and build the light metrics frame (SceneTracker.frame) at every step; the full Scene only at replanning steps,
-where a model that reads them (predictor.uses_image / uses_text) also builds its raster and prompt; nuPlan's score
-once per episode. The raster and prompt are timed at every replan here, as for a model that uses both.
+What `simeval highway` does per step (simeval.app.episodes.drive_highway): record the state and copy what the
+light metrics frame reads (SceneTracker.observe_frame, one read of every road user: "observe") at every step; the
+episode's light frames are built once, in one pass, when the metrics first read them ("light frame", per episode);
+the full Scene only at replanning steps, where a model that reads them (predictor.uses_image / uses_text) also
+builds its raster and prompt; nuPlan's score once per episode. The raster and prompt are timed at every replan here, as for a model that uses both.
 
 Each episodes/minute count runs in a fresh Python process that has imported the harness (as `simeval highway`
 has), so 1 worker and N pay the same: the predictor's load, each seed's IDM expert, and for N the workers' start.
@@ -76,9 +77,8 @@ def per_step_costs(env_name: str, steps: int, model: str | None, replan_every: i
         env.reset(seed=episode)
         ego_to_idm(env)  # IDM drives so the episode lasts; the harness cost does not depend on who drives
         tracker = SceneTracker(env)
-        tracker.observe()
         metrics = MetricsAccumulator(dt_s=0.1)
-        metrics.start(tracker.frame())
+        metrics.start(tracker.observe_frame())
         for k in range(steps - n):
             marks = [time.perf_counter()]
             if k % replan_every == 0:  # what the policy reads before this step's action
@@ -96,10 +96,8 @@ def per_step_costs(env_name: str, steps: int, model: str | None, replan_every: i
             t0 = time.perf_counter()
             _, _, term, trunc, _ = env.step(action)
             t1 = time.perf_counter()
-            tracker.observe()
-            t2 = time.perf_counter()
-            frame = tracker.frame()
-            t3 = time.perf_counter()
+            frame = tracker.observe_frame()  # the history, and the frame's state copied
+            t2 = t3 = time.perf_counter()
             metrics.update(frame, collided=bool(env.unwrapped.vehicle.crashed))
             t4 = time.perf_counter()
             for part, dt in zip(("env_step", "observe", "frame", "metrics"), (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
@@ -108,8 +106,11 @@ def per_step_costs(env_name: str, steps: int, model: str | None, replan_every: i
             if term or trunc:
                 break
         t0 = time.perf_counter()
+        metrics.frames  # noqa: B018 -- the episode's light frames built in one pass (what `result` would do first)
+        t1 = time.perf_counter()
         metrics.result()
-        t["score"] += time.perf_counter() - t0
+        t["frame"] += t1 - t0
+        t["score"] += time.perf_counter() - t1
         episode += 1
     env.close()
     return {k: v / n for k, v in t.items()}
@@ -212,7 +213,8 @@ def main() -> None:
         harness = plain + c["raster"] + c["prompt"]  # a model that uses both
         print(f"{args.env}: per policy step (0.1 s simulated, one substep at {POLICY_HZ} Hz), mean of {args.steps} "
               f"steps, replanning every {every} steps ({hz:g} Hz); [ms]")
-        rows = [("highway-env step", env_step), ("observe (history)", c["observe"]), ("light frame", c["frame"]),
+        rows = [("highway-env step", env_step), ("observe (history, frame state)", c["observe"]),
+                ("light frames (per episode)", c["frame"]),
                 ("metrics update", c["metrics"]), ("nuPlan score (per episode)", c["score"]),
                 ("Scene at replans", c["scene"]), ("raster at replans", c["raster"]), ("prompt at replans", c["prompt"]),
                 (f"{args.model} predict at replans", c["predict"])]

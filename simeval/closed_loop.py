@@ -35,8 +35,8 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from simeval.errors import UserError
-from simeval.metric import (EpisodeTrace, Metric, Multiplier, TraceFrame, WorldMap, metrics_for, role_of, scene_frame,
-                            scene_world_map, score_episode, trace_from_frames)
+from simeval.metric import (EpisodeTrace, Metric, Multiplier, PendingFrame, TraceFrame, WorldMap, build_frames,
+                            metrics_for, role_of, scene_frame, scene_world_map, score_episode, trace_from_frames)
 from simeval.metric.frames import scene_corner_drivable_distances_m
 from simeval.metric.no_at_fault_collisions import ego_collisions
 from simeval.metric.time_to_collision import time_to_collision_per_frame
@@ -130,8 +130,10 @@ def episode_metrics(paths: Sequence[str] = ()) -> tuple[Metric, ...]:
 
 
 class MetricsAccumulator:
-    """Collects one episode's metrics from the state after each step: a `simeval.metric.TraceFrame`, or a Scene
-    (turned into its frame by `simeval.metric.scene_frame`: frames are the one input of the metrics).
+    """Collects one episode's metrics from the state after each step: a `simeval.metric.TraceFrame`, a
+    `simeval.metric.PendingFrame` (a simulator's raw state, built into its frame when first read: `frames`,
+    `progress_m`, `distance_m`, `offroad`, `speeds` or `result` build every pending frame so far, in one pass), or a
+    Scene (turned into its frame by `simeval.metric.scene_frame`: frames are the one input of the metrics).
     metrics: import paths `pkg.mod:factory` of metrics beyond the registry's (`--metric`)."""
 
     def __init__(self, dt_s: float, speed_range_mps: tuple[float, float] | None = None,
@@ -142,11 +144,12 @@ class MetricsAccumulator:
         self.steps = 0
         self.collision = False
         self.first_collision_s: float | None = None
-        self.offroad = False
-        self.progress_m = 0.0
-        self.speeds: list[float] = []
-        self.distance_m = 0.0
-        self.frames: list[TraceFrame] = []  # every frame, for the metrics (simeval.metric)
+        self._offroad = False
+        self._progress_m = 0.0
+        self._speeds: list[float] = []
+        self._distance_m = 0.0
+        self._frames: list[TraceFrame] = []  # every frame built, for the metrics (simeval.metric)
+        self._pending: list[tuple[PendingFrame, bool]] = []  # the frames after them, not built yet; a step's (speed)?
         # per frame, for the episode's trace file (simeval.traces): the simulator's collision verdict of the step
         # into the frame, the distance to the logged ego there (NaN: not measured, e.g. at reset or in highway-env)
         self.collided_per_frame: list[bool] = [False]
@@ -170,29 +173,74 @@ class MetricsAccumulator:
         else:
             self._last_scene = scene
 
-    def _add(self, state: Scene | TraceFrame) -> TraceFrame:
+    @property
+    def frames(self) -> list[TraceFrame]:
+        """Every frame so far, the reset's first (pending ones built now); not to be changed by the caller."""
+        self._settle()
+        return self._frames
+
+    @property
+    def progress_m(self) -> float:
+        """[m] driven along the current lane's direction so far."""
+        self._settle()
+        return self._progress_m
+
+    @property
+    def distance_m(self) -> float:
+        """[m] path length driven so far."""
+        self._settle()
+        return self._distance_m
+
+    @property
+    def offroad(self) -> bool:
+        """A corner of the ego box left the drivable area by more than OFFROAD_TOLERANCE_M at a frame so far."""
+        self._settle()
+        return self._offroad
+
+    @property
+    def speeds(self) -> list[float]:
+        """[m/s] the ego's speed after each step so far."""
+        self._settle()
+        return self._speeds
+
+    def _add(self, state: Scene | TraceFrame | PendingFrame, after_step: bool) -> None:
+        if isinstance(state, PendingFrame):
+            self._pending.append((state, after_step))
+            return
+        self._settle()  # the frames in order: progress sums them one by one
         frame = state if isinstance(state, TraceFrame) else scene_frame(state)
         if not isinstance(state, TraceFrame):
             self._sample_map(state, frame)
-        if self.frames:
-            step = frame.ego_xy_m - self.frames[-1].ego_xy_m
+        self._count(frame, after_step)
+
+    def _count(self, frame: TraceFrame, after_step: bool) -> None:
+        if self._frames:
+            step = frame.ego_xy_m - self._frames[-1].ego_xy_m
             heading = frame.ego_yaw_rad if frame.current_lane_heading_rad is None else frame.current_lane_heading_rad
-            self.progress_m += float(step @ (math.cos(heading), math.sin(heading)))
-            self.distance_m += float(np.hypot(*step))
-        self.offroad |= bool(np.any(frame.ego_corner_drivable_distance_m > OFFROAD_TOLERANCE_M))
-        self.frames.append(frame)
-        return frame
+            self._progress_m += float(step @ (math.cos(heading), math.sin(heading)))
+            self._distance_m += float(np.hypot(*step))
+        self._offroad |= bool(np.any(frame.ego_corner_drivable_distance_m > OFFROAD_TOLERANCE_M))
+        self._frames.append(frame)
+        if after_step:
+            self._speeds.append(frame.ego_speed_mps)
 
-    def start(self, state: Scene | TraceFrame) -> None:
+    def _settle(self) -> None:
+        """Build the pending frames (one `build` call per run of them) and count them, in order."""
+        if self._pending:
+            pending, self._pending = self._pending, []
+            for frame, (_, after_step) in zip(build_frames([p for p, _ in pending]), pending):
+                self._count(frame, after_step)
+
+    def start(self, state: Scene | TraceFrame | PendingFrame) -> None:
         """The state at reset (t = 0): the origin of progress."""
-        self._add(state)
+        self._add(state, after_step=False)
 
-    def update(self, state: Scene | TraceFrame, collided: bool, log_distance_m: float | None = None) -> None:
+    def update(self, state: Scene | TraceFrame | PendingFrame, collided: bool, log_distance_m: float | None = None
+               ) -> None:
         """The state after one policy step; `collided` is the simulator's verdict for that step,
         `log_distance_m` [m] the distance to the logged ego at that time (replay only)."""
         self.steps += 1
-        frame = self._add(state)
-        self.speeds.append(frame.ego_speed_mps)
+        self._add(state, after_step=True)
         self.collided_per_frame.append(bool(collided))
         self.log_distance_per_frame_m.append(math.nan if log_distance_m is None else float(log_distance_m))
         if collided and not self.collision:

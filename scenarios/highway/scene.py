@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 import shapely
@@ -29,10 +30,10 @@ from shapely.geometry import Polygon, box
 
 from scenarios.highway.envs import sim_time_s
 from simeval import dynamics
-from simeval.geometry import (LANE_RESOLUTION_M, agent_to_world, one_box_corners, polyline_lengths, world_to_agent,
+from simeval.geometry import (LANE_RESOLUTION_M, agent_to_world, box_corners, polyline_lengths, world_to_agent,
                               wrap_angle, yaw_world_to_agent)
 from simeval.metric.frames import lane_half_width_m, lane_heading_rad
-from simeval.metric.trace import TraceFrame, TrackBoxes, WorldMap
+from simeval.metric.trace import PendingFrame, TraceFrame, TrackBoxes, WorldMap
 from simeval.representations import DEFAULT_CONFIG
 from simeval.scene import (HISTORY_HZ, HISTORY_S, Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent,
                            all_finite)
@@ -345,6 +346,7 @@ class SceneTracker:
         self._geometry: _RoadGeometry | None = None  # world-frame lanes of the current network, for `frame`
         self._tokens: dict[object, int] = {}
         self._last_t: float | None = None
+        self._observed: tuple[list, np.ndarray, list] | None = None  # the last observe's objects, states, tokens
 
     def token_of(self, obj) -> int:
         """A stable integer id per object, in order of first appearance (deterministic for a seed)."""
@@ -361,19 +363,20 @@ class SceneTracker:
             self._tokens.clear()
         self._last_t = t
         objs = list(u.road.vehicles) + list(u.road.objects)
+        state = road_users_state(objs)  # (N, 6), which `observe_frame`'s frame shares
+        keys = [self.token_of(obj) for obj in objs]
+        self._observed = objs, state, keys
         if not objs:
             return
         # every object's world pose in one array operation (the conversions are per element: the same values)
-        world_xy = hw_to_world_xy(np.array([obj.position for obj in objs], dtype=np.float64))  # (N, 2)
-        world_yaw = hw_to_world_yaw(np.array([obj.heading for obj in objs], dtype=np.float64))  # (N,)
-        for obj, xy, yaw in zip(objs, world_xy, world_yaw.tolist()):
-            key = self.token_of(obj)
+        world_xy = hw_to_world_xy(state[:, :2])  # (N, 2)
+        world_yaw = hw_to_world_yaw(state[:, 2])  # (N,)
+        for obj, key, xy, yaw, speed in zip(objs, keys, world_xy, world_yaw.tolist(), state[:, 3].tolist()):
             if reset and self.backfill:
                 # highway-env spawns vehicles already moving but without a past: assume they drove the last
                 # HISTORY_S at their current speed and heading (constant velocity), so the first policy steps
                 # see a full 2 s history instead of a vehicle that seems to have just appeared
                 back = HISTORY_S + 0.5
-                speed = float(getattr(obj, "speed", 0.0))
                 self.history.record(t - back, key, xy - back * speed * np.array([np.cos(yaw), np.sin(yaw)]), yaw)
             self.history.record(t, key, xy, yaw)
 
@@ -386,10 +389,28 @@ class SceneTracker:
     def frame(self, vehicle=None) -> TraceFrame:
         """The TraceFrame of the ego (default) or any vehicle now: `simeval.metric.scene_frame(self.scene(vehicle))`
         without building the Scene (no history, raster window or map polygons), for the metrics at every step."""
-        road = self.env.unwrapped.road
         vehicle = self._vehicle(vehicle, "frame")
-        self._geometry = _RoadGeometry.of(road.network, self._geometry)
-        return vehicle_frame(road, vehicle, self.token_of, self._geometry, self._lanes)
+        return self.build_frames([frame_state(self.env.unwrapped.road, vehicle, self.token_of)])[0]
+
+    def observe_frame(self) -> PendingFrame:
+        """`observe()`, and the ego's TraceFrame of this instant as a `simeval.metric.PendingFrame`: its state copied
+        now (sharing observe's read of every road user), the frame built when first read, with the episode's other
+        pending frames in one pass (`build_frames`); the same frame as `frame()` now."""
+        self.observe()
+        vehicle = self._vehicle(None, "observe_frame")
+        return PendingFrame(frame_state(self.env.unwrapped.road, vehicle, observed=self._observed), self.build_frames)
+
+    def build_frames(self, states: Sequence[FrameState]) -> list[TraceFrame]:
+        """The TraceFrames of FrameStates (`vehicle_frames`, one pass per run of states on one road network), with
+        the lanes kept for the current network."""
+        frames: list[TraceFrame] = []
+        start = 0
+        for stop in range(1, len(states) + 1):
+            if stop == len(states) or states[stop].network is not states[start].network:
+                self._geometry = _RoadGeometry.of(states[start].network, self._geometry)
+                frames.extend(vehicle_frames(states[start:stop], self._geometry, self._lanes))
+                start = stop
+        return frames
 
     def world_map(self) -> WorldMap:
         """The road the frames are measured against (`frame`'s lanes and drivable area), world frame."""
@@ -503,6 +524,7 @@ class _RoadGeometry:
         samples = []
         # a straight lane's start, direction and zero lateral offset (highway-env's `position(s, 0)` terms) [m]
         self._straight: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._successors: dict[tuple, list[tuple]] = {}  # `successors`, found when first asked
         for idx in self.indices:
             lane = network.get_lane(idx)
             straight = type(lane) is StraightLane  # SineLane is a StraightLane subclass, and curved
@@ -541,95 +563,237 @@ class _RoadGeometry:
         return xy
 
     def corner_distances_m(self, corners: np.ndarray) -> np.ndarray:
-        """(4,) [m] distance of each corner (4, 2) to the drivable area: 0 inside, inf without one."""
-        return np.full(4, np.inf) if self.drivable is None else shapely.distance(shapely.points(corners), self.drivable)
+        """(..., 4) [m] distance of each corner (..., 4, 2) to the drivable area: 0 inside, inf without one."""
+        if self.drivable is None:
+            return np.full(corners.shape[:-1], np.inf)
+        return shapely.distance(shapely.points(corners), self.drivable)
 
-    def ego_lanes(self, centre_xy: np.ndarray, corners: np.ndarray, corner_in_drivable: np.ndarray,
-                  current: tuple | None, successors: list[tuple]) -> tuple[bool, tuple | None]:
-        """(the ego box is within one lane, the index of the lane containing its centre or None), by
-        simeval/metric/frames.py's rule for a Scene (deviations 1-2): all corners (that lie in the drivable area) in one lane,
-        or each in the current lane or in one of its `successors` (given only near the current lane's end); the
-        current lane contains the centre first, else the nearest centreline among the successors, then all lanes."""
+    def successors(self, index: tuple) -> list[tuple]:
+        """The indices of the lanes continuing this network's lane at `index` (`_successors`), found once per lane."""
+        if index not in self._successors:
+            self._successors[index] = [idx for idx, _ in _successors(self.network, index, self.network.get_lane(index))]
+        return self._successors[index]
+
+    def ego_lanes(self, centres_xy: np.ndarray, corners: np.ndarray, corner_in_drivable: np.ndarray,
+                  currents: Sequence[tuple | None], successors: Sequence[Sequence[tuple]]
+                  ) -> tuple[list[bool], list[tuple | None]]:
+        """Per frame of T (centres (T, 2) [m], corners (T, 4, 2) [m], corner_in_drivable (T, 4), each frame's current
+        lane and its successors): the ego box is within one lane, and the index of the lane containing its centre
+        or None, by simeval/metric/frames.py's rule for a Scene (deviations 1-2): all corners (that lie in the
+        drivable area) in one lane, or each in the current lane or in one of its `successors` (given only near the
+        current lane's end); the current lane contains the centre first, else the nearest centreline among the
+        successors, then all lanes. One GEOS call per test for all T frames (each element computed alone)."""
+        t = len(centres_xy)
         if not self.indices:
-            return False, None
-        inside = shapely.intersects_xy(self.polygons[:, None], corners[None, :, 0], corners[None, :, 1])  # (M, 4)
+            return [False] * t, [None] * t
+        inside = shapely.intersects_xy(self.polygons[:, None], corners[None, ..., 0].reshape(1, -1),
+                                       corners[None, ..., 1].reshape(1, -1)).reshape(-1, t, 4)  # (M, T, 4)
         inside &= corner_in_drivable[None]
-        within = bool(inside.all(axis=1).any())
-        if not within and current is not None:
-            cur = inside[self.order[current]]
-            within = any(bool((cur | inside[self.order[nxt]]).all()) for nxt in successors)
-        holds = shapely.intersects_xy(self.polygons, centre_xy[0], centre_xy[1])  # (M,)
-        if current is not None and holds[self.order[current]]:
-            return within, current
-        d = shapely.distance(self.centrelines, shapely.Point(centre_xy))  # (M,)
-        candidates = list(successors) + self.indices  # a Scene's candidate order: outgoing lanes, then nearby ones
-        held = [(float(d[self.order[idx]]), k, idx) for k, idx in enumerate(candidates) if holds[self.order[idx]]]
-        return within, (min(held)[2] if held else None)
+        within = inside.all(axis=2).any(axis=0).tolist()  # (T,)
+        holds = shapely.intersects_xy(self.polygons[:, None], centres_xy[None, :, 0], centres_xy[None, :, 1])  # (M, T)
+        lanes: list[tuple | None] = [None] * t
+        off_current = []  # the frames whose current lane does not hold the centre
+        for k, current in enumerate(currents):
+            if not within[k] and current is not None:
+                cur = inside[self.order[current], k]
+                within[k] = any(bool((cur | inside[self.order[nxt], k]).all()) for nxt in successors[k])
+            if current is not None and holds[self.order[current], k]:
+                lanes[k] = current
+            else:
+                off_current.append(k)
+        if off_current:
+            d = shapely.distance(self.centrelines[:, None], shapely.points(centres_xy[off_current])[None])  # (M, T')
+            for j, k in enumerate(off_current):
+                candidates = list(successors[k]) + self.indices  # a Scene's order: outgoing lanes, then nearby ones
+                held = [(float(d[self.order[idx], j]), n, idx) for n, idx in enumerate(candidates)
+                        if holds[self.order[idx], k]]
+                lanes[k] = min(held)[2] if held else None
+        return within, lanes
 
 
-def _tracks(road, vehicle, pose: Pose, token_of) -> TrackBoxes:
-    """Every road user but `vehicle` a Scene seen from it would hold (near its window), world frame: their states
-    read in one loop, checked finite as one array (every box's array is computed from it), converted per element."""
-    objs = [obj for obj in list(road.vehicles) + list(road.objects) if obj is not vehicle]
-    if not objs:
-        return TrackBoxes()
-    # (K, 6): highway-env x, y [m], heading [rad], speed [m/s], length, width [m]
-    state = np.array([(*obj.position.tolist(), obj.heading, obj.speed, obj.LENGTH, obj.WIDTH) for obj in objs],
-                     dtype=np.float64)
-    xy = hw_to_world_xy(state[:, :2])  # (K, 2)
-    near = np.flatnonzero(_agent_near_window(world_to_agent(xy, pose)))  # a NaN position is never near
-    objs = [objs[k] for k in near.tolist()]
-    state = state[near]
+def road_users_state(objs: Sequence) -> np.ndarray:
+    """(N, 6) highway-env x, y [m] (y down the screen), heading [rad], speed [m/s], length, width [m] of N road
+    objects, read in one loop (the position as floats: `tolist`)."""
+    return np.array([(*obj.position.tolist(), obj.heading, obj.speed, obj.LENGTH, obj.WIDTH) for obj in objs],
+                    dtype=np.float64).reshape(-1, 6)
+
+
+@dataclass(frozen=True)
+class FrameState:
+    """What the light TraceFrame of one vehicle reads from highway-env at one instant, copied then (`frame_state`):
+    `vehicle_frames` builds the frames of many instants from these in one pass, at any later time.
+
+    network:        the road network then (highway-env builds a new one at each reset).
+    position_hw:    (2,) [m] the vehicle's highway-env position (y down the screen).
+    heading_rad:    [rad] its highway-env heading (clockwise on screen).
+    speed_mps, accel_mps2, yaw_rate_radps: [m/s], [m/s^2], [rad/s] (counter-clockwise): its speed, the acceleration
+                    it applies (`accel_mps2`) and its yaw rate (`yaw_rate_radps`).
+    length_m, width_m: [m] its box.
+    lane_index:     its highway-env lane index, None without one.
+    others:         (K,) every other road user (highway-env objects: their categories).
+    others_state:   (K, 6) their `road_users_state`.
+    others_tokens:  (K,) their tokens.
+    """
+
+    network: object
+    position_hw: np.ndarray
+    heading_rad: float
+    speed_mps: float
+    accel_mps2: float
+    yaw_rate_radps: float
+    length_m: float
+    width_m: float
+    lane_index: tuple | None
+    others: tuple
+    others_state: np.ndarray
+    others_tokens: tuple
+
+
+def frame_state(road, vehicle, token_of=None, observed: tuple[list, np.ndarray, list] | None = None) -> FrameState:
+    """The FrameState of `vehicle` on a highway-env `road` now; observed: (every road object, their
+    `road_users_state`, their tokens) read at this instant already (`SceneTracker.observe`), else read here."""
+    if observed is None:
+        token_of = token_of or (lambda obj: id(obj))
+        objs = list(road.vehicles) + list(road.objects)
+        observed = objs, road_users_state(objs), [token_of(obj) for obj in objs]
+    objs, state, tokens = observed
+    others = [k for k, obj in enumerate(objs) if obj is not vehicle]
+    if len(others) < len(objs):
+        objs, state, tokens = [objs[k] for k in others], state[others], [tokens[k] for k in others]
+    return FrameState(
+        network=road.network, position_hw=np.array(vehicle.position, dtype=np.float64),
+        heading_rad=float(vehicle.heading), speed_mps=float(vehicle.speed), accel_mps2=accel_mps2(vehicle),
+        yaw_rate_radps=yaw_rate_radps(vehicle), length_m=float(vehicle.LENGTH), width_m=float(vehicle.WIDTH),
+        lane_index=getattr(vehicle, "lane_index", None), others=tuple(objs), others_state=state,
+        others_tokens=tuple(tokens))
+
+
+# [m] the near-window test of all frames' road users in one pass is decided alone where it is this far from the edge
+_NEAR_MARGIN_SPARE_M = 1e-3
+
+
+def _near_window(world_xy: np.ndarray, frame_of: np.ndarray, bounds: np.ndarray, ego_xy: np.ndarray,
+                 ego_yaw: np.ndarray) -> np.ndarray:
+    """(N,) bool: the road users at world positions (N, 2) [m] near the Scene window of their frame's ego (frame_of
+    (N,), each frame's rows bounds[k]:bounds[k + 1]; ego_xy (T, 2) [m], ego_yaw (T,) [rad]), as
+    `_agent_near_window(world_to_agent(xy, pose))` decides for one frame's (K, 2) rows: in one pass for all frames,
+    with world_to_agent's rotation written out per element; a frame with a road user within 1 mm of the edge on
+    that pass (where a matrix product's rounding could decide) is tested by world_to_agent itself."""
+    theta = np.pi / 2 - ego_yaw  # (T,) world_to_agent's rotation angle
+    c, s = np.cos(theta)[frame_of], np.sin(theta)[frame_of]  # (N,)
+    d = world_xy - ego_xy[frame_of]  # (N, 2)
+    agent = np.empty_like(d)
+    agent[:, 0], agent[:, 1] = d[:, 0] * c - d[:, 1] * s, d[:, 0] * s + d[:, 1] * c
+    near = _agent_near_window(agent, AGENT_MARGIN_M - _NEAR_MARGIN_SPARE_M)
+    unsure = near != _agent_near_window(agent, AGENT_MARGIN_M + _NEAR_MARGIN_SPARE_M)
+    for k in np.unique(frame_of[unsure]).tolist():
+        rows = slice(bounds[k], bounds[k + 1])
+        pose = Pose(float(ego_xy[k, 0]), float(ego_xy[k, 1]), float(ego_yaw[k]))
+        near[rows] = _agent_near_window(world_to_agent(world_xy[rows], pose))
+    return near
+
+
+def _tracks(states: Sequence[FrameState], ego_xy: np.ndarray, ego_yaw: np.ndarray) -> list[TrackBoxes]:
+    """Per frame, every road user but the ego a Scene seen from it would hold (near its window), world frame: all
+    frames' road users in one array pass (the near-window test, the finite check, the conversions: each per
+    element, as for one frame), then split into each frame's TrackBoxes."""
+    counts = [len(st.others) for st in states]
+    bounds = np.concatenate([[0], np.cumsum(counts)])  # frame k's rows: bounds[k]:bounds[k + 1]
+    if not bounds[-1]:
+        return [TrackBoxes() for _ in states]
+    state = np.concatenate([st.others_state for st in states])  # (N, 6)
+    frame_of = np.repeat(np.arange(len(states)), counts)  # (N,)
+    xy = hw_to_world_xy(state[:, :2])  # (N, 2)
+    held = np.flatnonzero(_near_window(xy, frame_of, bounds, ego_xy, ego_yaw))  # a NaN position is never near
+    state, held_frame = state[held], frame_of[held]  # (H, 6), (H,)
+    row = held - bounds[held_frame]  # (H,) each held row's index in its frame
     if not all_finite(state):
-        bad = [str(token_of(objs[k])) for k in np.flatnonzero(~np.isfinite(state).all(axis=1)).tolist()]
-        raise ValueError(f"_tracks: road users {bad} have a non-finite position, heading, speed or size")
-    yaw = np.atleast_1d(hw_to_world_yaw(state[:, 2]))
-    velocity = np.empty((len(objs), 2))  # (K, 2) [m/s]: speed * (cos, sin), each from a contiguous array as before
+        bad = np.flatnonzero(~np.isfinite(state).all(axis=1))
+        k = int(held_frame[bad[0]])
+        tokens = [str(states[k].others_tokens[r]) for r in row[bad[held_frame[bad] == k]].tolist()]
+        raise ValueError(f"_tracks: road users {tokens} have a non-finite position, heading, speed or size")
+    yaw = np.atleast_1d(hw_to_world_yaw(state[:, 2]))  # (H,)
+    velocity = np.empty((len(state), 2))  # (H, 2) [m/s]: speed * (cos, sin), each from a contiguous array as before
     velocity[:, 0], velocity[:, 1] = np.cos(yaw), np.sin(yaw)
     velocity *= state[:, 3, None]
-    return TrackBoxes.of_checked_arrays(
-        tokens=tuple(str(token_of(obj)) for obj in objs), categories=tuple(category_of(o) for o in objs),
-        xy_m=xy[near], yaw_rad=yaw, length_m=state[:, 4], width_m=state[:, 5], velocity_mps=velocity)
+    xy = xy[held]
+    cuts = np.searchsorted(held_frame, np.arange(len(states) + 1)).tolist()  # frame k's held rows: cuts[k]:cuts[k + 1]
+    out = []
+    for k, st in enumerate(states):
+        if not counts[k]:
+            out.append(TrackBoxes())
+            continue
+        a, b = cuts[k], cuts[k + 1]
+        rows = row[a:b].tolist()
+        out.append(TrackBoxes.of_checked_arrays(
+            tokens=tuple(str(st.others_tokens[r]) for r in rows), categories=tuple(category_of(st.others[r]) for r in rows),
+            xy_m=xy[a:b], yaw_rad=yaw[a:b], length_m=state[a:b, 4], width_m=state[a:b, 5], velocity_mps=velocity[a:b]))
+    return out
+
+
+def vehicle_frames(states: Sequence[FrameState], geometry: _RoadGeometry | None = None,
+                   lane_cache: _LaneCache | None = None) -> list[TraceFrame]:
+    """The TraceFrames of FrameStates on one road network (T of them, any instants), without a Scene: each equal (to
+    float rounding) to `simeval.metric.scene_frame(vehicle_scene(...))` at its instant, and bit for bit the frame
+    built from its state alone (every array operation is per element; the GEOS tests and distances of all T frames
+    are one call each). Its lane centreline is the one the Scene would hold: the current lane's or a successor's
+    stretch as `_current_and_outgoing` samples it, or for another lane its piece inside the Scene window (from
+    `lane_cache`'s sample, "#k"-suffixed tokens included)."""
+    if not states:
+        return []
+    network = states[0].network
+    if any(st.network is not network for st in states):
+        raise ValueError("vehicle_frames: the states are of more than one road network; build each network's apart")
+    geometry = _RoadGeometry.of(network, geometry)
+    t = len(states)
+    xy = hw_to_world_xy(np.array([st.position_hw for st in states]))  # (T, 2)
+    yaw = hw_to_world_yaw(np.array([st.heading_rad for st in states]))  # (T,)
+    length = np.array([st.length_m for st in states])  # (T,)
+    width = np.array([st.width_m for st in states])
+    corners = box_corners(xy, yaw, length, width)  # (T, 4, 2) front-left, rear-left, rear-right, front-right
+    dist = geometry.corner_distances_m(corners)  # (T, 4)
+    currents: list[tuple | None] = [None] * t
+    successors: list[list[tuple]] = [[] for _ in range(t)]
+    current_xy: list[np.ndarray | None] = [None] * t
+    for k, st in enumerate(states):
+        if st.lane_index is None:
+            continue
+        lane = network.get_lane(st.lane_index)
+        s0 = float(lane.local_coordinates(st.position_hw)[0])
+        currents[k] = st.lane_index
+        current_xy[k] = geometry.lane_centre(st.lane_index, lane, s0 - WINDOW_BEHIND_M,
+                                             s0 + WINDOW_AHEAD_M)  # as the Scene's current lane
+        if lane.length - s0 <= OUTGOING_LOOKAHEAD_M:
+            successors[k] = geometry.successors(st.lane_index)
+    within, centre_index = geometry.ego_lanes(xy, corners, dist <= 0.0, currents, successors)
+    tracks = _tracks(states, xy, yaw)
+    frames = []
+    for k, st in enumerate(states):
+        current, index = currents[k], centre_index[k]
+        lane_tok, lane_xy = None, None
+        if index is not None and index == current:
+            lane_tok, lane_xy = lane_token(current), current_xy[k]
+        elif index in successors[k]:
+            lane_tok = lane_token(index)
+            lane_xy = geometry.lane_centre(index, network.get_lane(index), 0.0,
+                                           OUTGOING_LOOKAHEAD_M)  # as a Scene's outgoing lane
+        elif index is not None:
+            pose = Pose(float(xy[k, 0]), float(xy[k, 1]), float(yaw[k]))
+            sample = (lane_cache or _LaneCache()).sample(network, index, network.get_lane(index), st.position_hw)
+            piece = min(_window_lanes(sample, pose),
+                        key=lambda ln: shapely.LineString(ln.points).distance(shapely.Point(0, 0)))
+            lane_tok, lane_xy = piece.token, agent_to_world(piece.points, pose)
+        frames.append(TraceFrame(
+            ego_length_m=st.length_m, ego_width_m=st.width_m, ego_xy_m=xy[k], ego_yaw_rad=float(yaw[k]),
+            ego_speed_mps=st.speed_mps, ego_accel_mps2=st.accel_mps2, ego_yaw_rate_radps=st.yaw_rate_radps,
+            tracks=tracks[k], ego_corner_drivable_distance_m=dist[k], ego_within_one_lane=within[k],
+            ego_lane_token=lane_tok, ego_lane_xy_m=lane_xy,
+            current_lane_heading_rad=None if current_xy[k] is None else lane_heading_rad(current_xy[k], xy[k])))
+    return frames
 
 
 def vehicle_frame(road, vehicle, token_of=None, geometry: _RoadGeometry | None = None,
                   lane_cache: _LaneCache | None = None) -> TraceFrame:
-    """The TraceFrame of `vehicle` on a highway-env `road`, without a Scene: equal (to float rounding) to
-    `simeval.metric.scene_frame(vehicle_scene(road, vehicle, ...))`. Its lane centreline is the one the Scene would
-    hold: the current lane's or a successor's stretch as `_current_and_outgoing` samples it, or for another lane its
-    piece inside the Scene window (from `lane_cache`'s sample, "#k"-suffixed tokens included)."""
-    token_of = token_of or (lambda obj: id(obj))
-    network = road.network
-    geometry = _RoadGeometry.of(network, geometry)
-    pose = vehicle_pose(vehicle)
-    xy = np.array([pose.x_m, pose.y_m])
-    length, width = float(vehicle.LENGTH), float(vehicle.WIDTH)
-    corners = one_box_corners(xy, pose.yaw_rad, length, width)  # (4, 2) front-left, rear-left, rear-right, front-right
-    dist = geometry.corner_distances_m(corners)
-    on_lane = _current_s(network, vehicle)
-    current, successors, current_xy = None, [], None
-    if on_lane is not None:
-        current, lane, s0 = on_lane
-        current_xy = geometry.lane_centre(current, lane, s0 - WINDOW_BEHIND_M,
-                                          s0 + WINDOW_AHEAD_M)  # as the Scene's current lane
-        if lane.length - s0 <= OUTGOING_LOOKAHEAD_M:
-            successors = [idx for idx, _ in _successors(network, current, lane)]
-    within, centre_index = geometry.ego_lanes(xy, corners, dist <= 0.0, current, successors)
-    lane_tok, lane_xy = None, None
-    if centre_index is not None and centre_index == current:
-        lane_tok, lane_xy = lane_token(current), current_xy
-    elif centre_index in successors:
-        lane_tok = lane_token(centre_index)
-        lane_xy = geometry.lane_centre(centre_index, network.get_lane(centre_index), 0.0,
-                                       OUTGOING_LOOKAHEAD_M)  # as a Scene's outgoing lane
-    elif centre_index is not None:
-        sample = (lane_cache or _LaneCache()).sample(network, centre_index, network.get_lane(centre_index),
-                                                     vehicle.position)
-        piece = min(_window_lanes(sample, pose), key=lambda ln: shapely.LineString(ln.points).distance(shapely.Point(0, 0)))
-        lane_tok, lane_xy = piece.token, agent_to_world(piece.points, pose)
-    return TraceFrame(
-        ego_length_m=length, ego_width_m=width, ego_xy_m=xy, ego_yaw_rad=pose.yaw_rad,
-        ego_speed_mps=float(vehicle.speed), ego_accel_mps2=accel_mps2(vehicle),
-        ego_yaw_rate_radps=yaw_rate_radps(vehicle), tracks=_tracks(road, vehicle, pose, token_of),
-        ego_corner_drivable_distance_m=dist, ego_within_one_lane=within, ego_lane_token=lane_tok, ego_lane_xy_m=lane_xy,
-        current_lane_heading_rad=None if current_xy is None else lane_heading_rad(current_xy, xy))
+    """The TraceFrame of `vehicle` on a highway-env `road` now, without a Scene: `vehicle_frames` of its
+    `frame_state`."""
+    return vehicle_frames([frame_state(road, vehicle, token_of)], geometry, lane_cache)[0]

@@ -215,8 +215,7 @@ class HighwayDrive(PolicyDrive):
 
     def _first_frame(self):
         self.tracker = SceneTracker(env=self.env)  # after the policy's reset: IdmPolicy replaces the ego vehicle
-        self.tracker.observe()
-        frame = self.tracker.frame()
+        frame = self.tracker.observe_frame()  # built when the metrics first read it, with the episode's others
         self.metrics.add_map(self.tracker.world_map())  # the road the frames are measured against, for the trace
         return frame
 
@@ -236,8 +235,7 @@ class HighwayDrive(PolicyDrive):
         _, _, terminated, truncated, _ = self.env.step(self.action(prediction))
         self._scene = None
         self.steps += 1
-        self.tracker.observe()
-        self.metrics.update(self.tracker.frame(), collided=bool(u.vehicle.crashed))
+        self.metrics.update(self.tracker.observe_frame(), collided=bool(u.vehicle.crashed))
         self.speed_limits.append(lane_speed_limit_mps(u.vehicle))
         self.keep_frame()
         self.done = bool(terminated or truncated) or self.steps >= self.max_steps

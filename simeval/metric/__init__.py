@@ -83,7 +83,8 @@ from simeval.metric.base import DEFAULT_METRIC_WEIGHT, Metric, MetricResult, Mul
 from simeval.metric.frames import episode_trace, scene_frame, scene_world_map
 from simeval.metric.registry import ENTRY_POINT_GROUP, metrics_for, names, register, registered
 from simeval.metric.score import ClosedLoopScore, closed_loop_score, score_episode
-from simeval.metric.trace import EpisodeTrace, TraceFrame, TrackBoxes, WorldMap, trace_from_frames
+from simeval.metric.trace import (EpisodeTrace, PendingFrame, TraceFrame, TrackBoxes, WorldMap, build_frames,
+                                  trace_from_frames)
 
 # nuPlan's metrics: a new one is a module with its METRIC and a line here
 for _module in (no_at_fault_collisions, drivable_area_compliance, driving_direction_compliance, making_progress,
@@ -91,6 +92,6 @@ for _module in (no_at_fault_collisions, drivable_area_compliance, driving_direct
     register(_module.METRIC)
 
 __all__ = ["DEFAULT_METRIC_WEIGHT", "ENTRY_POINT_GROUP", "ClosedLoopScore", "EpisodeTrace", "Metric", "MetricResult",
-           "Multiplier", "Role", "TraceFrame", "TrackBoxes", "Weighted", "WorldMap", "closed_loop_score", "episode_trace",
-           "metrics_for", "names", "register", "registered", "role_of", "scene_frame", "scene_world_map", "score_episode",
-           "trace_from_frames"]
+           "Multiplier", "PendingFrame", "Role", "TraceFrame", "TrackBoxes", "Weighted", "WorldMap", "build_frames",
+           "closed_loop_score", "episode_trace", "metrics_for", "names", "register", "registered", "role_of",
+           "scene_frame", "scene_world_map", "score_episode", "trace_from_frames"]

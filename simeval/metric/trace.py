@@ -10,7 +10,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Sequence, TypeVar
+from typing import Any, Callable, Sequence, TypeVar
 
 import numpy as np
 
@@ -278,6 +278,43 @@ class TraceFrame:
             object.__setattr__(self, "ego_lane_xy_m", _array("TraceFrame.ego_lane_xy_m", self.ego_lane_xy_m, (None, 2)))
         if self.current_lane_heading_rad is not None:
             object.__setattr__(self, "current_lane_heading_rad", float(self.current_lane_heading_rad))
+
+
+@dataclass(frozen=True)
+class PendingFrame:
+    """A step's TraceFrame, not built yet: the simulator's raw state of that step, built when first read together
+    with the episode's other pending frames (`simeval.closed_loop.MetricsAccumulator`; a simulator:
+    `scenarios.highway.SceneTracker.observe_frame`), in one pass over them all instead of ~70 small calls per step.
+
+    state: what the simulator copied at that step (the same frame whenever it is built).
+    build: [state, ...] -> their TraceFrames in order: the same frames as built one by one; pending frames that
+           share it (==) are built by one call.
+    """
+
+    state: Any
+    build: Callable[[Sequence[Any]], list[TraceFrame]]
+
+
+def build_frames(frames: Sequence[TraceFrame | PendingFrame]) -> list[TraceFrame]:
+    """The TraceFrames of TraceFrames and PendingFrames in order: each run of pending frames of one `build` built by
+    one call to it."""
+    out: list[TraceFrame] = []
+    k = 0
+    while k < len(frames):
+        f = frames[k]
+        if not isinstance(f, PendingFrame):
+            out.append(f)
+            k += 1
+            continue
+        stop = k + 1
+        while stop < len(frames) and isinstance(frames[stop], PendingFrame) and frames[stop].build == f.build:
+            stop += 1
+        built = f.build([p.state for p in frames[k:stop]])
+        if len(built) != stop - k:
+            raise ValueError(f"PendingFrame.build: expected {stop - k} frames, got {len(built)}")
+        out.extend(built)
+        k = stop
+    return out
 
 
 def trace_from_frames(frames: Sequence[TraceFrame], dt_s: float, expert_xy_m=None, speed_limit_mps=None
