@@ -32,7 +32,7 @@ from scenarios.highway.envs import sim_time_s
 from simeval import dynamics
 from simeval.geometry import (LANE_RESOLUTION_M, agent_to_world, box_corners, polyline_lengths, world_to_agent,
                               wrap_angle, yaw_world_to_agent)
-from simeval.metric.frames import lane_half_width_m, lane_heading_rad
+from simeval.metric.frames import lane_half_width_m, lane_headings_rad
 from simeval.metric.trace import PendingFrame, TraceFrame, TrackBoxes, WorldMap
 from simeval.representations import DEFAULT_CONFIG
 from simeval.scene import (HISTORY_HZ, HISTORY_S, Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent,
@@ -178,16 +178,23 @@ def _positions(lane, s: np.ndarray, lateral: np.ndarray) -> np.ndarray:
     return np.array([lane.position(si, li) for si, li in zip(s, lateral)], dtype=np.float64)
 
 
-def _stations(lane, s_from: float | None, s_to: float | None, step_m: float) -> np.ndarray:
-    """(N >= 2,) highway-env longitudinal coordinates every `step_m` of arc length between s_from and s_to
-    (default: the whole lane), as `sample_lane` places its samples."""
-    from highway_env.road.lane import CircularLane, StraightLane
-
+def _station_range(lane, s_from: float | None, s_to: float | None, step_m: float) -> tuple[float, float]:
+    """[m] the first and last of `_stations` (lane coordinates): s_from and s_to (default: the lane's ends) within
+    the lane, at least one step apart where the lane is that long."""
     lo = 0.0 if s_from is None else max(0.0, s_from)
     hi = float(lane.length) if s_to is None else min(float(lane.length), s_to)
     if hi <= lo:
         hi = min(float(lane.length), lo + step_m)
         lo = max(0.0, hi - step_m)
+    return lo, hi
+
+
+def _stations(lane, s_from: float | None, s_to: float | None, step_m: float) -> np.ndarray:
+    """(N >= 2,) highway-env longitudinal coordinates every `step_m` of arc length between s_from and s_to
+    (default: the whole lane), as `sample_lane` places its samples."""
+    from highway_env.road.lane import CircularLane, StraightLane
+
+    lo, hi = _station_range(lane, s_from, s_to, step_m)
     if type(lane) in (StraightLane, CircularLane):
         return np.append(np.arange(lo, hi, step_m), hi)
     dense_s = np.append(np.arange(lo, hi, step_m / 8), hi)
@@ -551,16 +558,32 @@ class _RoadGeometry:
         return WorldMap(lanes=tuple((lane_token(idx), shapely.get_coordinates(line))
                                     for idx, line in zip(self.indices, self.centrelines)), drivable=self.drivable)
 
+    def lane_centres(self, stretches: Sequence[tuple[tuple, object, float, float]]) -> list[np.ndarray]:
+        """`lane_centre(lane, s_from, s_to)` (N, 2) [m] of each (index, lane, s_from, s_to) of this network's lanes;
+        the straight lanes' from their kept terms in one array pass: highway-env's `start + s * direction +
+        0 * direction_lateral` per element, then y flipped."""
+        pieces: list[np.ndarray | None] = [None] * len(stretches)
+        straight, stations = [], []
+        for k, (index, lane, s_from, s_to) in enumerate(stretches):
+            if index in self._straight:  # `_stations` of a StraightLane
+                lo, hi = _station_range(lane, s_from, s_to, LANE_RESOLUTION_M)
+                straight.append(k)
+                stations += [np.arange(lo, hi, LANE_RESOLUTION_M), np.array([hi])]
+            else:
+                pieces[k] = lane_centre(lane, s_from, s_to)
+        if straight:
+            n = [len(a) + 1 for a in stations[0::2]]
+            start, direction, zero_lateral = (np.repeat([self._straight[stretches[k][0]][i] for k in straight], n, axis=0)
+                                              for i in range(3))  # (N', 2) each
+            xy = start + np.concatenate(stations)[:, None] * direction + zero_lateral  # (N', 2)
+            xy[:, 1] *= -1.0  # hw_to_world_xy
+            for k, part in zip(straight, np.split(xy, np.cumsum(n)[:-1])):
+                pieces[k] = part
+        return pieces
+
     def lane_centre(self, index: tuple, lane, s_from: float, s_to: float) -> np.ndarray:
-        """`lane_centre(lane, s_from, s_to)` of this network's lane at `index`, for a straight lane from its kept
-        terms in fewer calls: highway-env's `start + s * direction + 0 * direction_lateral`, then y flipped."""
-        terms = self._straight.get(index)
-        if terms is None:
-            return lane_centre(lane, s_from, s_to)
-        start, direction, zero_lateral = terms
-        xy = start + _stations(lane, s_from, s_to, LANE_RESOLUTION_M)[:, None] * direction + zero_lateral  # (N, 2)
-        xy[:, 1] *= -1.0  # hw_to_world_xy
-        return xy
+        """`lane_centre(lane, s_from, s_to)` of this network's lane at `index` (`lane_centres` of one)."""
+        return self.lane_centres([(index, lane, s_from, s_to)])[0]
 
     def corner_distances_m(self, corners: np.ndarray) -> np.ndarray:
         """(..., 4) [m] distance of each corner (..., 4, 2) to the drivable area: 0 inside, inf without one."""
@@ -754,42 +777,47 @@ def vehicle_frames(states: Sequence[FrameState], geometry: _RoadGeometry | None 
     dist = geometry.corner_distances_m(corners)  # (T, 4)
     currents: list[tuple | None] = [None] * t
     successors: list[list[tuple]] = [[] for _ in range(t)]
-    current_xy: list[np.ndarray | None] = [None] * t
+    stretches = []  # each current lane's stretch, as the Scene's current lane
     for k, st in enumerate(states):
         if st.lane_index is None:
             continue
         lane = network.get_lane(st.lane_index)
         s0 = float(lane.local_coordinates(st.position_hw)[0])
         currents[k] = st.lane_index
-        current_xy[k] = geometry.lane_centre(st.lane_index, lane, s0 - WINDOW_BEHIND_M,
-                                             s0 + WINDOW_AHEAD_M)  # as the Scene's current lane
+        stretches.append((st.lane_index, lane, s0 - WINDOW_BEHIND_M, s0 + WINDOW_AHEAD_M))
         if lane.length - s0 <= OUTGOING_LOOKAHEAD_M:
             successors[k] = geometry.successors(st.lane_index)
+    on_lane = [k for k in range(t) if currents[k] is not None]
+    current_xy: list[np.ndarray | None] = [None] * t
+    heading: list[float | None] = [None] * t
+    if on_lane:
+        centres = geometry.lane_centres(stretches)
+        bounds = np.concatenate([[0], np.cumsum([len(c) for c in centres])])
+        for k, c, h in zip(on_lane, centres, lane_headings_rad(np.concatenate(centres), bounds, xy[on_lane])):
+            current_xy[k], heading[k] = c, h
     within, centre_index = geometry.ego_lanes(xy, corners, dist <= 0.0, currents, successors)
-    tracks = _tracks(states, xy, yaw)
-    frames = []
+    lane_tokens: list[str | None] = [None] * t
+    lane_xy: list[np.ndarray | None] = [None] * t
     for k, st in enumerate(states):
         current, index = currents[k], centre_index[k]
-        lane_tok, lane_xy = None, None
         if index is not None and index == current:
-            lane_tok, lane_xy = lane_token(current), current_xy[k]
+            lane_tokens[k], lane_xy[k] = lane_token(current), current_xy[k]
         elif index in successors[k]:
-            lane_tok = lane_token(index)
-            lane_xy = geometry.lane_centre(index, network.get_lane(index), 0.0,
-                                           OUTGOING_LOOKAHEAD_M)  # as a Scene's outgoing lane
+            lane_tokens[k] = lane_token(index)
+            lane_xy[k] = geometry.lane_centre(index, network.get_lane(index), 0.0,
+                                              OUTGOING_LOOKAHEAD_M)  # as a Scene's outgoing lane
         elif index is not None:
             pose = Pose(float(xy[k, 0]), float(xy[k, 1]), float(yaw[k]))
             sample = (lane_cache or _LaneCache()).sample(network, index, network.get_lane(index), st.position_hw)
             piece = min(_window_lanes(sample, pose),
                         key=lambda ln: shapely.LineString(ln.points).distance(shapely.Point(0, 0)))
-            lane_tok, lane_xy = piece.token, agent_to_world(piece.points, pose)
-        frames.append(TraceFrame(
-            ego_length_m=st.length_m, ego_width_m=st.width_m, ego_xy_m=xy[k], ego_yaw_rad=float(yaw[k]),
-            ego_speed_mps=st.speed_mps, ego_accel_mps2=st.accel_mps2, ego_yaw_rate_radps=st.yaw_rate_radps,
-            tracks=tracks[k], ego_corner_drivable_distance_m=dist[k], ego_within_one_lane=within[k],
-            ego_lane_token=lane_tok, ego_lane_xy_m=lane_xy,
-            current_lane_heading_rad=None if current_xy[k] is None else lane_heading_rad(current_xy[k], xy[k])))
-    return frames
+            lane_tokens[k], lane_xy[k] = piece.token, agent_to_world(piece.points, pose)
+    return TraceFrame.many(
+        ego_length_m=length, ego_width_m=width, ego_xy_m=xy, ego_yaw_rad=yaw,
+        ego_speed_mps=[st.speed_mps for st in states], ego_accel_mps2=[st.accel_mps2 for st in states],
+        ego_yaw_rate_radps=[st.yaw_rate_radps for st in states], tracks=_tracks(states, xy, yaw),
+        ego_corner_drivable_distance_m=dist, ego_within_one_lane=within, ego_lane_token=lane_tokens,
+        ego_lane_xy_m=lane_xy, current_lane_heading_rad=heading)
 
 
 def vehicle_frame(road, vehicle, token_of=None, geometry: _RoadGeometry | None = None,

@@ -14,7 +14,7 @@ from shapely.geometry import LineString, Point
 
 from simeval.geometry import agent_to_world, box_corners, drivable_geometry, yaw_agent_to_world
 from simeval.metric.trace import EpisodeTrace, TraceFrame, TrackBoxes, WorldMap, trace_from_frames
-from simeval.scene import Lane, Scene
+from simeval.scene import Lane, Scene, all_finite
 
 LANE_HALF_WIDTH_M = 1.75  # [m] a lane polygon's half width where its source gives none: half nuScenes' typical 3.5 m lane (deviation 1)
 
@@ -29,9 +29,25 @@ def lane_heading_rad(lane_xy: np.ndarray, xy) -> float | None:
     from the lane's point nearest xy to the next one (the last segment at the last point); None when that segment
     has no length."""
     pts = np.asarray(lane_xy, dtype=np.float64)
-    j = min(int(np.argmin(((pts - np.asarray(xy, dtype=np.float64)) ** 2).sum(1))) + 1, len(pts) - 1)
-    d = pts[j] - pts[j - 1]
-    return float(np.arctan2(d[1], d[0])) if float(np.hypot(*d)) >= 1e-9 else None
+    return lane_headings_rad(pts, np.array([0, len(pts)]), np.asarray(xy, dtype=np.float64).reshape(1, 2))[0]
+
+
+def lane_headings_rad(lanes_xy: np.ndarray, bounds: np.ndarray, xy: np.ndarray) -> list[float | None]:
+    """`lane_heading_rad(lanes_xy[bounds[k]:bounds[k + 1]], xy[k])` of T polylines (each N >= 2 points) stacked in
+    lanes_xy (sum N, 2) [m] and T points xy (T, 2) [m], in one array pass (each element's operations as for one
+    lane alone)."""
+    counts = np.diff(bounds)  # (T,)
+    sq = ((lanes_xy - np.repeat(xy, counts, axis=0)) ** 2).sum(1)  # (sum N,) squared distances
+    if all_finite(sq):  # each lane's first nearest point, as argmin finds it
+        nearest = np.flatnonzero(sq == np.repeat(np.minimum.reduceat(sq, bounds[:-1]), counts))
+        lane_of = np.searchsorted(bounds, nearest, side="right") - 1
+        first = nearest[np.concatenate([[True], lane_of[1:] != lane_of[:-1]])]  # (T,)
+    else:  # argmin's rule for NaN, lane by lane
+        first = np.array([a + int(np.argmin(sq[a:b])) for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist())])
+    j = np.minimum(first + 1, bounds[1:] - 1)
+    d = lanes_xy[j] - lanes_xy[j - 1]  # (T, 2)
+    heading, length = np.arctan2(d[:, 1], d[:, 0]).tolist(), np.hypot(d[:, 0], d[:, 1]).tolist()
+    return [h if n >= 1e-9 else None for h, n in zip(heading, length)]
 
 
 def scene_corner_drivable_distances_m(scene: Scene) -> np.ndarray:

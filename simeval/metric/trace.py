@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, Callable, Sequence, TypeVar
 
 import numpy as np
@@ -278,6 +278,56 @@ class TraceFrame:
             object.__setattr__(self, "ego_lane_xy_m", _array("TraceFrame.ego_lane_xy_m", self.ego_lane_xy_m, (None, 2)))
         if self.current_lane_heading_rad is not None:
             object.__setattr__(self, "current_lane_heading_rad", float(self.current_lane_heading_rad))
+
+    @classmethod
+    def many(cls, *, ego_length_m, ego_width_m, ego_xy_m, ego_yaw_rad, ego_speed_mps, ego_accel_mps2,
+             ego_yaw_rate_radps, tracks: Sequence[TrackBoxes], ego_corner_drivable_distance_m, ego_within_one_lane,
+             ego_lane_token: Sequence[str | None], ego_lane_xy_m: Sequence[np.ndarray | None],
+             current_lane_heading_rad: Sequence[float | None]) -> list[TraceFrame]:
+        """T TraceFrames from their fields stacked (a simulator's frames of an episode built in one pass): the
+        floats (T,), ego_xy_m (T, 2) [m], ego_corner_drivable_distance_m (T, 4) [m], T-long sequences of the rest.
+        Checked as arrays at once by the constructor's rules; where one fails, the frames are made one by one, so
+        the error is the constructor's. Each frame's arrays are read-only rows of stacked copies."""
+        given = dict(ego_length_m=ego_length_m, ego_width_m=ego_width_m, ego_xy_m=ego_xy_m, ego_yaw_rad=ego_yaw_rad,
+                     ego_speed_mps=ego_speed_mps, ego_accel_mps2=ego_accel_mps2,
+                     ego_yaw_rate_radps=ego_yaw_rate_radps, tracks=tracks,
+                     ego_corner_drivable_distance_m=ego_corner_drivable_distance_m,
+                     ego_within_one_lane=ego_within_one_lane, ego_lane_token=ego_lane_token,
+                     ego_lane_xy_m=ego_lane_xy_m, current_lane_heading_rad=current_lane_heading_rad)
+        t = len(tracks)
+        if any(len(v) != t for v in given.values()):
+            raise ValueError(f"TraceFrame.many: expected {t} entries of each field, got "
+                             f"{ {k: len(v) for k, v in given.items()} }")
+        floats = np.array([ego_length_m, ego_width_m, ego_yaw_rad, ego_speed_mps, ego_accel_mps2, ego_yaw_rate_radps],
+                          dtype=np.float64).reshape(6, t)
+        xy = np.array(ego_xy_m, dtype=np.float64).reshape(t, -1)
+        dist = np.array(ego_corner_drivable_distance_m, dtype=np.float64).reshape(t, -1)
+        lanes = [None if p is None else np.asarray(p, dtype=np.float64) for p in ego_lane_xy_m]
+        held = [p for p in lanes if p is not None]
+        stacked = np.concatenate(held) if held and all(p.ndim == 2 for p in held) else None  # every lane, one copy
+        ok = (xy.shape == (t, 2) and dist.shape == (t, 4) and all_finite(floats) and bool((floats[:2] > 0).all())
+              and all_finite(xy) and bool((dist >= 0).all()) and all(isinstance(f, TrackBoxes) for f in tracks)
+              and all((k is None) == (p is None) for k, p in zip(ego_lane_token, lanes))
+              and all(p.ndim == 2 and p.shape[1] == 2 for p in held) and (not held or all_finite(stacked)))
+        if not ok:
+            return [cls(**{name: value[k] for name, value in given.items()}) for k in range(t)]
+        for arr in (xy, dist):
+            arr.setflags(write=False)
+        if held:
+            stacked.setflags(write=False)
+            pieces = iter(np.split(stacked, np.cumsum([len(p) for p in held])[:-1]))
+            lanes = [None if p is None else next(pieces) for p in lanes]
+        names = [f.name for f in fields(cls)]
+        columns = [*floats[:2].tolist(), xy, *floats[2:].tolist(), tracks, dist,
+                   [bool(w) for w in ego_within_one_lane], [None if k is None else str(k) for k in ego_lane_token],
+                   lanes, [None if h is None else float(h) for h in current_lane_heading_rad]]
+        out = []
+        for values in zip(*columns):
+            frame = object.__new__(cls)
+            for name, value in zip(names, values):
+                object.__setattr__(frame, name, value)
+            out.append(frame)
+        return out
 
 
 @dataclass(frozen=True)
