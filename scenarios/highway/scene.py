@@ -647,19 +647,21 @@ class FrameState:
     `vehicle_frames` builds the frames of many instants from these in one pass, at any later time.
 
     network:        the road network then (highway-env builds a new one at each reset).
-    position_hw:    (2,) [m] the vehicle's highway-env position (y down the screen).
+    x_m, y_m:       [m] the vehicle's highway-env position (y down the screen).
     heading_rad:    [rad] its highway-env heading (clockwise on screen).
     speed_mps, accel_mps2, yaw_rate_radps: [m/s], [m/s^2], [rad/s] (counter-clockwise): its speed, the acceleration
                     it applies (`accel_mps2`) and its yaw rate (`yaw_rate_radps`).
     length_m, width_m: [m] its box.
     lane_index:     its highway-env lane index, None without one.
-    others:         (K,) every other road user (highway-env objects: their categories).
-    others_state:   (K, 6) their `road_users_state`.
-    others_tokens:  (K,) their tokens.
+    objects:        (K,) every road object (highway-env's: their categories), the vehicle's own row included.
+    objects_state:  (K, 6) their `road_users_state`.
+    objects_tokens: (K,) their tokens.
+    own_row:        the vehicle's own row in them, -1 where it is none of them.
     """
 
     network: object
-    position_hw: np.ndarray
+    x_m: float
+    y_m: float
     heading_rad: float
     speed_mps: float
     accel_mps2: float
@@ -667,28 +669,28 @@ class FrameState:
     length_m: float
     width_m: float
     lane_index: tuple | None
-    others: tuple
-    others_state: np.ndarray
-    others_tokens: tuple
+    objects: Sequence
+    objects_state: np.ndarray
+    objects_tokens: Sequence
+    own_row: int
 
 
 def frame_state(road, vehicle, token_of=None, observed: tuple[list, np.ndarray, list] | None = None) -> FrameState:
     """The FrameState of `vehicle` on a highway-env `road` now; observed: (every road object, their
-    `road_users_state`, their tokens) read at this instant already (`SceneTracker.observe`), else read here."""
+    `road_users_state`, their tokens) read at this instant already (`SceneTracker.observe`; kept, not copied),
+    else read here."""
     if observed is None:
         token_of = token_of or (lambda obj: id(obj))
         objs = list(road.vehicles) + list(road.objects)
         observed = objs, road_users_state(objs), [token_of(obj) for obj in objs]
     objs, state, tokens = observed
-    others = [k for k, obj in enumerate(objs) if obj is not vehicle]
-    if len(others) < len(objs):
-        objs, state, tokens = [objs[k] for k in others], state[others], [tokens[k] for k in others]
+    x, y = np.asarray(vehicle.position, dtype=np.float64).tolist()
     return FrameState(
-        network=road.network, position_hw=np.array(vehicle.position, dtype=np.float64),
-        heading_rad=float(vehicle.heading), speed_mps=float(vehicle.speed), accel_mps2=accel_mps2(vehicle),
-        yaw_rate_radps=yaw_rate_radps(vehicle), length_m=float(vehicle.LENGTH), width_m=float(vehicle.WIDTH),
-        lane_index=getattr(vehicle, "lane_index", None), others=tuple(objs), others_state=state,
-        others_tokens=tuple(tokens))
+        network=road.network, x_m=x, y_m=y, heading_rad=float(vehicle.heading), speed_mps=float(vehicle.speed),
+        accel_mps2=accel_mps2(vehicle), yaw_rate_radps=yaw_rate_radps(vehicle),
+        length_m=float(vehicle.LENGTH), width_m=float(vehicle.WIDTH), lane_index=getattr(vehicle, "lane_index", None),
+        objects=objs, objects_state=state, objects_tokens=tokens,
+        own_row=next((k for k, obj in enumerate(objs) if obj is vehicle), -1))
 
 
 # [m] the near-window test of all frames' road users in one pass is decided alone where it is this far from the edge
@@ -720,20 +722,23 @@ def _tracks(states: Sequence[FrameState], ego_xy: np.ndarray, ego_yaw: np.ndarra
     """Per frame, every road user but the ego a Scene seen from it would hold (near its window), world frame: all
     frames' road users in one array pass (the near-window test, the finite check, the conversions: each per
     element, as for one frame), then split into each frame's TrackBoxes."""
-    counts = [len(st.others) for st in states]
+    counts = [len(st.objects) for st in states]
     bounds = np.concatenate([[0], np.cumsum(counts)])  # frame k's rows: bounds[k]:bounds[k + 1]
-    if not bounds[-1]:
+    own = np.array([bounds[k] + st.own_row for k, st in enumerate(states) if st.own_row >= 0], dtype=np.intp)
+    if bounds[-1] == len(own):  # no road user but the vehicles themselves
         return [TrackBoxes() for _ in states]
-    state = np.concatenate([st.others_state for st in states])  # (N, 6)
+    state = np.concatenate([st.objects_state for st in states])  # (N, 6)
     frame_of = np.repeat(np.arange(len(states)), counts)  # (N,)
     xy = hw_to_world_xy(state[:, :2])  # (N, 2)
-    held = np.flatnonzero(_near_window(xy, frame_of, bounds, ego_xy, ego_yaw))  # a NaN position is never near
+    near = _near_window(xy, frame_of, bounds, ego_xy, ego_yaw)  # a NaN position is never near
+    near[own] = False  # the vehicle's own row
+    held = np.flatnonzero(near)
     state, held_frame = state[held], frame_of[held]  # (H, 6), (H,)
     row = held - bounds[held_frame]  # (H,) each held row's index in its frame
     if not all_finite(state):
         bad = np.flatnonzero(~np.isfinite(state).all(axis=1))
         k = int(held_frame[bad[0]])
-        tokens = [str(states[k].others_tokens[r]) for r in row[bad[held_frame[bad] == k]].tolist()]
+        tokens = [str(states[k].objects_tokens[r]) for r in row[bad[held_frame[bad] == k]].tolist()]
         raise ValueError(f"_tracks: road users {tokens} have a non-finite position, heading, speed or size")
     yaw = np.atleast_1d(hw_to_world_yaw(state[:, 2]))  # (H,)
     velocity = np.empty((len(state), 2))  # (H, 2) [m/s]: speed * (cos, sin), each from a contiguous array as before
@@ -743,13 +748,14 @@ def _tracks(states: Sequence[FrameState], ego_xy: np.ndarray, ego_yaw: np.ndarra
     cuts = np.searchsorted(held_frame, np.arange(len(states) + 1)).tolist()  # frame k's held rows: cuts[k]:cuts[k + 1]
     out = []
     for k, st in enumerate(states):
-        if not counts[k]:
+        if counts[k] == (st.own_row >= 0):  # no road user but the vehicle
             out.append(TrackBoxes())
             continue
         a, b = cuts[k], cuts[k + 1]
         rows = row[a:b].tolist()
         out.append(TrackBoxes.of_checked_arrays(
-            tokens=tuple(str(st.others_tokens[r]) for r in rows), categories=tuple(category_of(st.others[r]) for r in rows),
+            tokens=tuple(str(st.objects_tokens[r]) for r in rows),
+            categories=tuple(category_of(st.objects[r]) for r in rows),
             xy_m=xy[a:b], yaw_rad=yaw[a:b], length_m=state[a:b, 4], width_m=state[a:b, 5], velocity_mps=velocity[a:b]))
     return out
 
@@ -769,7 +775,8 @@ def vehicle_frames(states: Sequence[FrameState], geometry: _RoadGeometry | None 
         raise ValueError("vehicle_frames: the states are of more than one road network; build each network's apart")
     geometry = _RoadGeometry.of(network, geometry)
     t = len(states)
-    xy = hw_to_world_xy(np.array([st.position_hw for st in states]))  # (T, 2)
+    position_hw = np.array([(st.x_m, st.y_m) for st in states])  # (T, 2)
+    xy = hw_to_world_xy(position_hw)  # (T, 2)
     yaw = hw_to_world_yaw(np.array([st.heading_rad for st in states]))  # (T,)
     length = np.array([st.length_m for st in states])  # (T,)
     width = np.array([st.width_m for st in states])
@@ -782,7 +789,7 @@ def vehicle_frames(states: Sequence[FrameState], geometry: _RoadGeometry | None 
         if st.lane_index is None:
             continue
         lane = network.get_lane(st.lane_index)
-        s0 = float(lane.local_coordinates(st.position_hw)[0])
+        s0 = float(lane.local_coordinates(position_hw[k])[0])
         currents[k] = st.lane_index
         stretches.append((st.lane_index, lane, s0 - WINDOW_BEHIND_M, s0 + WINDOW_AHEAD_M))
         if lane.length - s0 <= OUTGOING_LOOKAHEAD_M:
@@ -808,7 +815,7 @@ def vehicle_frames(states: Sequence[FrameState], geometry: _RoadGeometry | None 
                                               OUTGOING_LOOKAHEAD_M)  # as a Scene's outgoing lane
         elif index is not None:
             pose = Pose(float(xy[k, 0]), float(xy[k, 1]), float(yaw[k]))
-            sample = (lane_cache or _LaneCache()).sample(network, index, network.get_lane(index), st.position_hw)
+            sample = (lane_cache or _LaneCache()).sample(network, index, network.get_lane(index), position_hw[k])
             piece = min(_window_lanes(sample, pose),
                         key=lambda ln: shapely.LineString(ln.points).distance(shapely.Point(0, 0)))
             lane_tokens[k], lane_xy[k] = piece.token, agent_to_world(piece.points, pose)
