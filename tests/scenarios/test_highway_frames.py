@@ -1,13 +1,15 @@
 """SceneTracker.frame(): the light TraceFrame straight from highway-env equals the one built from the full Scene."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 from scenarios.highway import SceneTracker, ego_to_idm, make_env
-from simeval.metric import TraceFrame, registered, scene_frame, score_episode, trace_from_frames
+from simeval.metric import (TraceFrame, TrackBoxes, build_frames, registered, scene_frame, score_episode,
+                            trace_from_frames)
 
 FLOAT_ATOL = 1e-6  # the two paths differ by world <-> agent frame round trips only (~1e-14 m)
 
@@ -112,3 +114,75 @@ def test_a_road_user_near_the_ego_with_a_non_finite_state_is_refused_and_one_far
     setattr(near, field, math.inf)
     with pytest.raises(ValueError, match="non-finite"):
         tracker.frame()
+
+
+def _assert_identical(a: TraceFrame, b: TraceFrame, where: str) -> None:
+    """Every field of two frames bit for bit (np.array_equal of the arrays, their dtypes and shapes too)."""
+    for f in dataclasses.fields(TraceFrame):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if f.name == "tracks":
+            for g in dataclasses.fields(TrackBoxes):
+                u, v = getattr(x, g.name), getattr(y, g.name)
+                if isinstance(v, np.ndarray):
+                    assert u.dtype == v.dtype and np.array_equal(u, v), (where, g.name)
+                else:
+                    assert u == v, (where, g.name)
+        elif isinstance(y, np.ndarray):
+            assert x.dtype == y.dtype and np.array_equal(x, y), (where, f.name)
+        else:
+            assert type(x) is type(y) and (x == y or (x != x and y != y)), (where, f.name)  # NaN never occurs here
+
+
+@pytest.mark.parametrize("env_name", ["highway-fast-v0", "merge-v0", "roundabout-v0"])
+def test_frames_built_in_one_batch_are_the_frames_built_step_by_step(env_name):
+    """SceneTracker.observe_frame's pending frames, built together when first read (one GEOS call per test, one
+    array pass over every road user of every step), equal frame() at each step bit for bit; highway-fast-v0 with a
+    forced lane change (frames off the current lane), roundabout-v0 with curved lanes and successors; a reset in the
+    middle puts two road networks into one batch."""
+    env = make_env(env_name)
+    env.reset(seed=1)
+    ego_to_idm(env)
+    u = env.unwrapped
+    tracker = SceneTracker(env)
+    pending, alone = [tracker.observe_frame()], [tracker.frame()]
+    for step in range(40):
+        if env_name == "highway-fast-v0" and step == 5:
+            _from, _to, lane_id = u.vehicle.lane_index
+            u.vehicle.target_lane_index = (_from, _to, lane_id + 1 if lane_id == 0 else lane_id - 1)
+        _, _, terminated, truncated, _ = env.step(np.zeros(2, dtype=np.float32))
+        if step == 30 or terminated or truncated:
+            env.reset(seed=2)
+            ego_to_idm(env)
+        pending.append(tracker.observe_frame())
+        alone.append(tracker.frame())
+    assert {id(p.state.network) for p in pending} == {id(pending[0].state.network), id(pending[-1].state.network)}
+    batch = build_frames(pending)
+    assert len(batch) == len(alone) == 41
+    for step, (a, b) in enumerate(zip(batch, alone)):
+        _assert_identical(a, b, f"{env_name} step {step}")
+    assert sum(len(f.tracks) for f in batch) > 40  # road users were held
+    assert any(f.ego_lane_token is not None for f in batch)
+    if env_name == "highway-fast-v0":
+        assert not all(f.ego_within_one_lane for f in batch)  # the lane change
+    env.close()
+
+
+def test_a_reader_in_the_middle_of_an_episode_sees_the_frames_so_far():
+    """HighwayDrive hands the metrics pending frames; the bird's-eye video reads the trail (metrics.frames) and the
+    running progress at every step: each read builds the frames so far, which are the frames of those steps."""
+    from simeval.app.episodes import HighwayDrive, IdmPolicy
+
+    env = make_env("highway-fast-v0")
+    env.reset(seed=0)
+    drive = HighwayDrive(env, IdmPolicy(env), max_steps=6, frames=[], video_view="birdseye")
+    assert len(drive.frames) == 1 and len(drive.metrics.frames) == 1  # the reset's frame, read by the first drawing
+    xs = []
+    while not drive.done:
+        drive.step()
+        frames = drive.metrics.frames
+        assert len(frames) == drive.steps + 1 == len(drive.frames)
+        _assert_identical(frames[-1], drive.tracker.frame(), f"step {drive.steps}")
+        xs.append(frames[-1].ego_xy_m[0])
+    assert drive.metrics.progress_m > 10.0 and np.all(np.diff(xs) > 0)
+    assert drive.result().steps == 6
+    env.close()
