@@ -218,18 +218,46 @@ def sample_lane(lane, index: tuple, s_from: float | None = None, s_to: float | N
     PolyLane, ...) the longitudinal coordinate is not arc length, so the centreline is traced densely
     first and the samples are placed every `step_m` along it.
     """
+    return sample_lanes([(lane, index, s_from, s_to)], step_m)[0]
+
+
+def sample_lanes(stretches: Sequence[tuple[object, tuple, float | None, float | None]],
+                 step_m: float = LANE_RESOLUTION_M) -> list[LaneSample]:
+    """`sample_lane(lane, index, s_from, s_to, step_m)` of each (lane, index, s_from, s_to): the straight lanes of a
+    constant width (highway-env's `position` is numpy arithmetic on them) in one array pass, each element's
+    arithmetic as in `lane.position`: start + s * direction + lateral * direction_lateral."""
     from highway_env.road.lane import StraightLane
 
-    s = _stations(lane, s_from, s_to, step_m)
-    if type(lane).width_at is StraightLane.width_at:  # a constant width: the same values without a call per sample
-        half = np.full(len(s), float(lane.width_at(0.0))) / 2.0
-    else:
-        half = np.array([lane.width_at(si) for si in s]) / 2.0
-    # highway-env's lateral axis points right of travel: -half is the left border; the centre and both borders
-    # in one `_positions` call (its arithmetic is per point: the same values as three calls)
-    centre, left, right = np.split(hw_to_world_xy(_positions(lane, np.concatenate([s, s, s]),
-                                                             np.concatenate([np.zeros_like(s), -half, half]))), 3)
-    return LaneSample(index, s, centre, left, right)
+    out: list[LaneSample | None] = [None] * len(stretches)
+    straight: list[tuple[int, np.ndarray]] = []  # (k, stations) of the straight lanes
+    s_parts, lateral_parts, terms = [], [], []
+    for k, (lane, index, s_from, s_to) in enumerate(stretches):
+        s = _stations(lane, s_from, s_to, step_m)
+        if type(lane).width_at is StraightLane.width_at:  # a constant width: the same values without a call per sample
+            half = np.full(len(s), float(lane.width_at(0.0))) / 2.0
+        else:
+            half = np.array([lane.width_at(si) for si in s]) / 2.0
+        # highway-env's lateral axis points right of travel: -half is the left border; the centre and both borders
+        # in one `_positions` call (its arithmetic is per point: the same values as three calls)
+        s3, lateral = np.concatenate([s, s, s]), np.concatenate([np.zeros_like(s), -half, half])
+        if type(lane) is StraightLane:
+            straight.append((k, s))
+            s_parts.append(s3)
+            lateral_parts.append(lateral)
+            terms.append((lane.start, lane.direction, lane.direction_lateral))
+        else:
+            centre, left, right = np.split(hw_to_world_xy(_positions(lane, s3, lateral)), 3)
+            out[k] = LaneSample(index, s, centre, left, right)
+    if straight:
+        n = [len(p) for p in s_parts]
+        start, direction, lateral_dir = (np.repeat(np.array([t[i] for t in terms], dtype=np.float64), n, axis=0)
+                                         for i in range(3))  # (N, 2) each
+        xy = hw_to_world_xy(start + np.concatenate(s_parts)[:, None] * direction
+                            + np.concatenate(lateral_parts)[:, None] * lateral_dir)  # (N, 2)
+        for (k, s), part in zip(straight, np.split(xy, np.cumsum(n)[:-1])):
+            centre, left, right = np.split(part, 3)
+            out[k] = LaneSample(stretches[k][1], s, centre, left, right)
+    return out
 
 
 class _LaneCache:
@@ -240,21 +268,33 @@ class _LaneCache:
         self._samples: dict[tuple, LaneSample] = {}
 
     def lanes(self, network, position_hw: np.ndarray) -> list[LaneSample]:
-        return [self.sample(network, (_from, _to, _id), lane, position_hw)
-                for _from, to_dict in network.graph.items() for _to, lanes in to_dict.items()
-                for _id, lane in enumerate(lanes)]
+        """Every lane's `sample`, the long lanes' stretches sampled in one pass (`sample_lanes`)."""
+        indexed = [((_from, _to, _id), lane) for _from, to_dict in network.graph.items()
+                   for _to, lanes in to_dict.items() for _id, lane in enumerate(lanes)]
+        long_lanes = [k for k, (_, lane) in enumerate(indexed) if lane.length > LONG_LANE_M]
+        out = [None if lane.length > LONG_LANE_M else self.sample(network, index, lane, position_hw)
+               for index, lane in indexed]
+        for k, smp in zip(long_lanes, sample_lanes([self._stretch(*indexed[k][::-1], position_hw)
+                                                    for k in long_lanes])):
+            out[k] = smp
+        return out
 
     def sample(self, network, index: tuple, lane, position_hw: np.ndarray) -> LaneSample:
         """The lane's sample: the whole lane (cached), or for a long lane the stretch around position_hw."""
         if network is not self._network:
             self._network, self._samples = network, {}
         if lane.length > LONG_LANE_M:
-            s0 = lane.local_coordinates(position_hw)[0]
-            reach = WINDOW_AHEAD_M + WINDOW_HALF_WIDTH_M + 10.0
-            return sample_lane(lane, index, s0 - reach, s0 + reach)
+            return sample_lane(*self._stretch(lane, index, position_hw))
         if index not in self._samples:
             self._samples[index] = sample_lane(lane, index)
         return self._samples[index]
+
+    @staticmethod
+    def _stretch(lane, index: tuple, position_hw: np.ndarray) -> tuple[object, tuple, float, float]:
+        """(lane, index, s_from, s_to) of a long lane's stretch sampled around position_hw."""
+        s0 = lane.local_coordinates(position_hw)[0]
+        reach = WINDOW_AHEAD_M + WINDOW_HALF_WIDTH_M + 10.0
+        return lane, index, s0 - reach, s0 + reach
 
 
 def _inside_window(xy: np.ndarray) -> np.ndarray:
@@ -378,14 +418,15 @@ class SceneTracker:
         # every object's world pose in one array operation (the conversions are per element: the same values)
         world_xy = hw_to_world_xy(state[:, :2])  # (N, 2)
         world_yaw = hw_to_world_yaw(state[:, 2])  # (N,)
-        for obj, key, xy, yaw, speed in zip(objs, keys, world_xy, world_yaw.tolist(), state[:, 3].tolist()):
+        record = self.history.record
+        for key, xy, yaw, speed in zip(keys, world_xy.tolist(), world_yaw.tolist(), state[:, 3].tolist()):
             if reset and self.backfill:
                 # highway-env spawns vehicles already moving but without a past: assume they drove the last
                 # HISTORY_S at their current speed and heading (constant velocity), so the first policy steps
                 # see a full 2 s history instead of a vehicle that seems to have just appeared
                 back = HISTORY_S + 0.5
-                self.history.record(t - back, key, xy - back * speed * np.array([np.cos(yaw), np.sin(yaw)]), yaw)
-            self.history.record(t, key, xy, yaw)
+                record(t - back, key, np.array(xy) - back * speed * np.array([np.cos(yaw), np.sin(yaw)]), yaw)
+            record(t, key, xy, yaw)
 
     def scene(self, vehicle=None) -> Scene:
         u = self.env.unwrapped
