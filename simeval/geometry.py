@@ -8,6 +8,8 @@ highway-env's y-down screen axis) and then calls these.
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import shapely
 from shapely.geometry import Polygon
@@ -18,9 +20,14 @@ LANE_RESOLUTION_M = 1.0  # [m] the paper's lane discretization
 MAX_RESAMPLED_POINTS = 1_000_000  # a resampled polyline longer than this is a wrong step_m, not a lane
 
 
+@functools.lru_cache(maxsize=64)
 def _rotation(theta: float) -> np.ndarray:
+    """(2, 2) read-only rotation by theta [rad], kept for the last angles: a Scene, its raster and its prompt turn
+    dozens of arrays by one pose's angle."""
     c, s = np.cos(theta), np.sin(theta)
-    return np.array([[c, -s], [s, c]])
+    rot = np.array([[c, -s], [s, c]])
+    rot.setflags(write=False)
+    return rot
 
 
 def world_to_agent(xy, pose: Pose) -> np.ndarray:

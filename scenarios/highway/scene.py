@@ -96,6 +96,7 @@ class History:
     def __init__(self, seconds: float = HISTORY_S, hz: float = HISTORY_HZ) -> None:
         self.seconds, self.hz = seconds, hz
         self._tracks: dict[int, list[tuple[float, float, float, float]]] = {}
+        self._times: tuple[float | None, np.ndarray] = (None, np.zeros(0))  # (now [s], the sample times [s] then)
 
     def clear(self) -> None:
         self._tracks.clear()
@@ -116,11 +117,14 @@ class History:
         if not track:
             return np.zeros((0, 2)), np.zeros(0)
         arr = np.array(track)  # (N, 4): t, x, y, yaw
-        times = now_s - np.arange(int(round(self.seconds * self.hz)), 0, -1) / self.hz  # oldest first
+        if self._times[0] != now_s:  # the same for every object of a Scene
+            self._times = now_s, now_s - np.arange(int(round(self.seconds * self.hz)), 0, -1) / self.hz  # oldest first
+        times = self._times[1]
         times = times[times >= arr[0, 0] - 1e-6]
         if len(times) == 0:
             return np.zeros((0, 2)), np.zeros(0)
-        xy = np.stack([np.interp(times, arr[:, 0], arr[:, 1]), np.interp(times, arr[:, 0], arr[:, 2])], axis=1)
+        xy = np.empty((len(times), 2))
+        xy[:, 0], xy[:, 1] = np.interp(times, arr[:, 0], arr[:, 1]), np.interp(times, arr[:, 0], arr[:, 2])
         yaw_w = arr[:, 3]
         # np.unwrap changes nothing (but -0.0 into 0.0, which wrap_angle maps alike) without a jump of pi or more
         yaw_unwrapped = np.unwrap(yaw_w) if len(yaw_w) > 1 and np.abs(np.diff(yaw_w)).max() >= np.pi else yaw_w
@@ -246,18 +250,33 @@ def sample_lanes(stretches: Sequence[tuple[object, tuple, float | None, float | 
             lateral_parts.append(lateral)
             terms.append((lane.start, lane.direction, lane.direction_lateral))
         else:
-            centre, left, right = np.split(hw_to_world_xy(_positions(lane, s3, lateral)), 3)
-            out[k] = LaneSample(index, s, centre, left, right)
+            out[k] = LaneSample(index, s, *_thirds(hw_to_world_xy(_positions(lane, s3, lateral))))
     if straight:
         n = [len(p) for p in s_parts]
         start, direction, lateral_dir = (np.repeat(np.array([t[i] for t in terms], dtype=np.float64), n, axis=0)
                                          for i in range(3))  # (N, 2) each
         xy = hw_to_world_xy(start + np.concatenate(s_parts)[:, None] * direction
                             + np.concatenate(lateral_parts)[:, None] * lateral_dir)  # (N, 2)
-        for (k, s), part in zip(straight, np.split(xy, np.cumsum(n)[:-1])):
-            centre, left, right = np.split(part, 3)
-            out[k] = LaneSample(stretches[k][1], s, centre, left, right)
+        offsets = np.concatenate([[0], np.cumsum(n)])
+        thirds = [_thirds(xy[a:b]) for a, b in zip(offsets[:-1].tolist(), offsets[1:].tolist())]
+        # their widths and centreline bounds (LaneSample's cached properties) in one pass too: the same
+        # reductions of each lane's rows
+        widths = np.linalg.norm(np.concatenate([left for _, left, _ in thirds])
+                                - np.concatenate([right for _, _, right in thirds]), axis=1)  # (sum N,)
+        centres = np.concatenate([centre for centre, _, _ in thirds])
+        cuts = np.concatenate([[0], np.cumsum([len(c) for c, _, _ in thirds])])
+        lo, hi = np.minimum.reduceat(centres, cuts[:-1]).tolist(), np.maximum.reduceat(centres, cuts[:-1]).tolist()
+        for j, ((k, s), parts) in enumerate(zip(straight, thirds)):
+            out[k] = sample = LaneSample(stretches[k][1], s, *parts)
+            sample.__dict__.update(width_m=float(widths[cuts[j]:cuts[j + 1]].mean()),  # the cached properties' slots
+                                   bounds=(lo[j][0], lo[j][1], hi[j][0], hi[j][1]))
     return out
+
+
+def _thirds(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The centre, left and right (N, 2) stacked in `sample_lanes`' (3N, 2) rows, as views."""
+    n = len(xy) // 3
+    return xy[:n], xy[n:2 * n], xy[2 * n:]
 
 
 class _LaneCache:

@@ -283,3 +283,26 @@ def test_a_kept_road_s_straight_lanes_are_not_reused_for_another_network():
     np.testing.assert_array_equal(kept.ego_lane_xy_m, scratch.ego_lane_xy_m)
     assert kept.current_lane_heading_rad == scratch.current_lane_heading_rad
     env.close()
+
+
+@pytest.mark.parametrize("env_name", ["highway-fast-v0", "roundabout-v0"])
+def test_lanes_sampled_together_are_the_lanes_sampled_alone(env_name):
+    # sample_lanes samples the straight lanes in one array pass (and their width and bounds): every lane of the
+    # network (roundabout-v0: straight, sine and circular ones) bit for bit as sampled alone, with the
+    # LaneSample's width and bounds as computed from its own borders
+    from scenarios.highway.scene import LaneSample, sample_lanes
+
+    env = make_env(env_name)
+    env.reset(seed=0)
+    net = env.unwrapped.road.network
+    stretches = [(net.get_lane(idx), idx, 3.7 * k, 3.7 * k + 60.2) for k, idx in
+                 enumerate((a, b, i) for a, tos in net.graph.items() for b, lanes in tos.items() for i in range(len(lanes)))]
+    together = sample_lanes(stretches)
+    for (lane, idx, s_from, s_to), smp in zip(stretches, together):
+        alone = sample_lanes([(lane, idx, s_from, s_to)])[0]
+        fresh = LaneSample(smp.index, smp.s_m, smp.centre, smp.left, smp.right)  # nothing cached
+        for name in ("s_m", "centre", "left", "right"):
+            assert np.array_equal(getattr(smp, name), getattr(alone, name)), (idx, name)
+        assert smp.width_m == alone.width_m == fresh.width_m and smp.bounds == alone.bounds == fresh.bounds, idx
+    assert len(together) >= 3
+    env.close()
