@@ -174,11 +174,17 @@ def lane_token(index: tuple) -> str:
 
 def _positions(lane, s: np.ndarray, lateral: np.ndarray) -> np.ndarray:
     """(N, 2) highway-env positions of (s, lateral) pairs on a lane."""
-    from highway_env.road.lane import StraightLane
+    from highway_env.road.lane import CircularLane, StraightLane
 
     if isinstance(lane, StraightLane):
         # StraightLane / SineLane.position is numpy arithmetic on (s, lateral): one call for all samples
         return np.asarray(lane.position(s[:, None], lateral[:, None]), dtype=np.float64)
+    if type(lane) is CircularLane:
+        # CircularLane.position's arithmetic, per element in its order (np.cos / np.sin of a contiguous array
+        # round as of each scalar): centre + (radius - lateral * direction) * (cos phi, sin phi)
+        phi = lane.direction * s / lane.radius + lane.start_phase  # (N,) [rad]
+        return np.asarray(lane.center + (lane.radius - lateral * lane.direction)[:, None]
+                          * np.stack([np.cos(phi), np.sin(phi)], axis=1), dtype=np.float64)
     return np.array([lane.position(si, li) for si, li in zip(s, lateral)], dtype=np.float64)
 
 

@@ -306,3 +306,25 @@ def test_lanes_sampled_together_are_the_lanes_sampled_alone(env_name):
         assert smp.width_m == alone.width_m == fresh.width_m and smp.bounds == alone.bounds == fresh.bounds, idx
     assert len(together) >= 3
     env.close()
+
+
+@pytest.mark.parametrize("env_name", ["roundabout-v0", "racetrack-v0"])
+def test_circular_lanes_are_placed_as_their_own_position_bit_for_bit(env_name):
+    # _positions restates CircularLane.position's arithmetic for all points at once (array cos / sin): every
+    # circular lane's points, centre and off it, equal highway-env's own per-point calls bit for bit
+    from highway_env.road.lane import CircularLane
+
+    from scenarios.highway.scene import _positions
+
+    env = make_env(env_name)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    circular = [lane for tos in env.unwrapped.road.network.graph.values() for lanes in tos.values() for lane in lanes
+                if type(lane) is CircularLane]
+    assert circular
+    for lane in circular:
+        s, lateral = rng.uniform(-5.0, lane.length + 5.0, 200), rng.uniform(-3.0, 3.0, 200)
+        lateral[:20] = 0.0
+        own = np.array([lane.position(a, b) for a, b in zip(s, lateral)], dtype=np.float64)
+        assert np.array_equal(_positions(lane, s, lateral), own)
+    env.close()
