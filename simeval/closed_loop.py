@@ -1,8 +1,9 @@
 """Closed-loop metrics: per-episode metrics from the states an episode passes through, and their summaries.
 
 An episode is scored from one `simeval.metric.TraceFrame` per step (the reset state first): a simulator gives
-them directly (`scenarios.highway.SceneTracker.frame`, cheap at every 0.1 s step) or `MetricsAccumulator` makes
-them from Scenes (`simeval.metric.scene_frame`). Metrics follow nuPlan's names where they match:
+them directly (`scenarios.highway.SceneTracker.frame`), or as `simeval.metric.PendingFrame`s that the accumulator
+builds when first read, all in one pass (`SceneTracker.observe_frame`), or `MetricsAccumulator` makes them from
+Scenes (`simeval.metric.scene_frame`). Metrics follow nuPlan's names where they match:
 - `score` and every metric of the registry (`simeval.metric`: nuPlan's `no_ego_at_fault_collisions`,
   `time_to_collision_within_bound`, ..., installed plugins, and the run's `--metric` import paths): each a field
   of the row under its name; `score` is the one they compose by their roles (`simeval.metric.score_episode`).

@@ -17,6 +17,9 @@ and cut to each Scene's window. The past positions come from a
 `SceneTracker.frame()` gives the ego's `simeval.metric.TraceFrame` (what the closed-loop metrics read at every
 0.1 s step) straight from the highway-env state, without building a Scene: the same numbers as
 `simeval.metric.scene_frame(tracker.scene())`, from world-frame lane geometry built once per road network.
+`SceneTracker.observe_frame()` copies that state at each step (a `FrameState`) and defers the frame: an episode's
+frames are built when first read, in one pass over all its steps (`vehicle_frames`), bit for bit the frames
+built one by one.
 """
 from __future__ import annotations
 
@@ -407,7 +410,8 @@ class SceneTracker:
 
     Call `observe()` once after each reset and step (it is cheap when called twice at the same time),
     then `scene(vehicle)` for the ego (default) or any other vehicle of the road, or `frame(vehicle)` for its
-    light TraceFrame (what the closed-loop metrics need, without a Scene).
+    light TraceFrame (what the closed-loop metrics need, without a Scene); or `observe_frame()` instead of
+    `observe()` for the ego's frame of that step, built later with the episode's others.
     """
 
     def __init__(self, env, backfill: bool = True) -> None:
@@ -639,8 +643,8 @@ class _RoadGeometry:
                 pieces[k] = lane_centre(lane, s_from, s_to)
         if straight:
             n = [len(a) + 1 for a in stations[0::2]]
-            start, direction, zero_lateral = (np.repeat([self._straight[stretches[k][0]][i] for k in straight], n, axis=0)
-                                              for i in range(3))  # (N', 2) each
+            kept = [self._straight[stretches[k][0]] for k in straight]
+            start, direction, zero_lateral = (np.repeat([t[i] for t in kept], n, axis=0) for i in range(3))  # (N', 2)
             xy = start + np.concatenate(stations)[:, None] * direction + zero_lateral  # (N', 2)
             xy[:, 1] *= -1.0  # hw_to_world_xy
             for k, part in zip(straight, np.split(xy, np.cumsum(n)[:-1])):

@@ -177,8 +177,8 @@ def drive_highway(env, policy: Policy, max_steps: int | None = None, frames: lis
     """Drive a reset highway-env environment until it terminates or truncates; returns the episode's metrics.
 
     policy: a `simeval.policy.Policy` (a PredictorPolicy, `IdmPolicy(env)`); it gets the full Scene only at the
-    steps where it `replans_next` and an `simeval.app.policy.EgoState` between; the metrics read the light
-    `SceneTracker.frame()` at every step.
+    steps where it `replans_next` and an `simeval.app.policy.EgoState` between; the metrics get the light frame
+    of every step (`SceneTracker.observe_frame()`: built when first read, the episode's in one pass).
     frames: a list to append the env's rgb_array frames to (the env must render rgb_array), or None.
     expert_xy_m: (M, 2) [m] world path of the expert for nuPlan's progress metrics (`highway_expert_path`), or
     None to leave them out.

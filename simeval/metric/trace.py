@@ -1,8 +1,9 @@
 """The input of every closed-loop metric: `EpisodeTrace`, one episode in the world frame, built from `TraceFrame`s.
 
-A simulator gives one `TraceFrame` per step (`scenarios.highway.SceneTracker.frame`), or `simeval.metric.frames`
-makes it from a Scene; `trace_from_frames` stacks them, with the episode's context (the expert's path, the speed
-limits), into the `EpisodeTrace` a `simeval.metric.Metric` computes on. `per_trace` lets metrics share a costly
+A simulator gives one `TraceFrame` per step (`scenarios.highway.SceneTracker.frame`; or a `PendingFrame`, built
+later with the episode's others), or `simeval.metric.frames` makes it from a Scene; `trace_from_frames` stacks
+them, with the episode's context (the expert's path, the speed limits), into the `EpisodeTrace` a
+`simeval.metric.Metric` computes on. `per_trace` lets metrics share a costly
 computation (the collisions, the time to collision, the progress): it runs once per trace.
 """
 from __future__ import annotations

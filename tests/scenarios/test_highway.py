@@ -295,8 +295,8 @@ def test_lanes_sampled_together_are_the_lanes_sampled_alone(env_name):
     env = make_env(env_name)
     env.reset(seed=0)
     net = env.unwrapped.road.network
-    stretches = [(net.get_lane(idx), idx, 3.7 * k, 3.7 * k + 60.2) for k, idx in
-                 enumerate((a, b, i) for a, tos in net.graph.items() for b, lanes in tos.items() for i in range(len(lanes)))]
+    indices = [(a, b, i) for a, tos in net.graph.items() for b, lanes in tos.items() for i in range(len(lanes))]
+    stretches = [(net.get_lane(idx), idx, 3.7 * k, 3.7 * k + 60.2) for k, idx in enumerate(indices)]
     together = sample_lanes(stretches)
     for (lane, idx, s_from, s_to), smp in zip(stretches, together):
         alone = sample_lanes([(lane, idx, s_from, s_to)])[0]

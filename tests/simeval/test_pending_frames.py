@@ -1,4 +1,4 @@
-"""MetricsAccumulator with PendingFrames: built when first read, in one call per run, counted as frames given at once."""
+"""MetricsAccumulator with PendingFrames: built when first read, one call per run, counted as frames given at once."""
 from __future__ import annotations
 
 import numpy as np
