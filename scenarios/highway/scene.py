@@ -93,18 +93,42 @@ class History:
     """Timestamped world states of every tracked object, resampled to 2 Hz on demand.
 
     Records arrive at each observation (any rate); `past(key, now)` interpolates the
-    positions at now - 0.5 s, now - 1 s, ... now - 2 s that lie inside the record.
+    positions at now - 0.5 s, now - 1 s, ... now - 2 s that lie inside the record. `record_all` keeps a whole
+    observation and records it when the history is next read or written (a replan's Scene reads it, not
+    every 0.1 s step): the same records in the same order, in one loop.
     """
+
+    MAX_PENDING = 50  # observations kept unrecorded at most (a history nobody reads stays bounded)
 
     def __init__(self, seconds: float = HISTORY_S, hz: float = HISTORY_HZ) -> None:
         self.seconds, self.hz = seconds, hz
         self._tracks: dict[int, list[tuple[float, float, float, float]]] = {}
         self._times: tuple[float | None, np.ndarray] = (None, np.zeros(0))  # (now [s], the sample times [s] then)
+        self._pending: list[tuple[float, Sequence, Sequence, Sequence]] = []  # record_all's, not recorded yet
 
     def clear(self) -> None:
+        self._pending.clear()
         self._tracks.clear()
 
+    def record_all(self, t_s: float, keys: Sequence[int], xy: Sequence, yaw_rad: Sequence[float]) -> None:
+        """`record(t_s, key, xy, yaw)` of each key, xy (2,) [m] and yaw [rad] of one observation, done when the
+        history is next read or written."""
+        self._pending.append((t_s, keys, xy, yaw_rad))
+        if len(self._pending) > self.MAX_PENDING:
+            self._settle()
+
+    def _settle(self) -> None:
+        if self._pending:
+            pending, self._pending = self._pending, []
+            for t_s, keys, xys, yaws in pending:
+                for key, xy, yaw in zip(keys, xys, yaws):
+                    self._record(t_s, key, xy, yaw)
+
     def record(self, t_s: float, key: int, xy, yaw_rad: float) -> None:
+        self._settle()
+        self._record(t_s, key, xy, yaw_rad)
+
+    def _record(self, t_s: float, key: int, xy, yaw_rad: float) -> None:
         track = self._tracks.setdefault(key, [])
         if track and t_s <= track[-1][0] + 1e-9:
             track[-1] = (t_s, float(xy[0]), float(xy[1]), float(yaw_rad))
@@ -116,6 +140,7 @@ class History:
 
     def past(self, key: int, now_s: float) -> tuple[np.ndarray, np.ndarray]:
         """World positions (T, 2) [m] and headings (T,) [rad] at 2 Hz before now, oldest first."""
+        self._settle()
         track = self._tracks.get(key)
         if not track:
             return np.zeros((0, 2)), np.zeros(0)
@@ -447,15 +472,17 @@ class SceneTracker:
         # every object's world pose in one array operation (the conversions are per element: the same values)
         world_xy = hw_to_world_xy(state[:, :2])  # (N, 2)
         world_yaw = hw_to_world_yaw(state[:, 2])  # (N,)
-        record = self.history.record
+        if not (reset and self.backfill):
+            self.history.record_all(t, keys, world_xy.tolist(), world_yaw.tolist())
+            return
         for key, xy, yaw, speed in zip(keys, world_xy.tolist(), world_yaw.tolist(), state[:, 3].tolist()):
-            if reset and self.backfill:
-                # highway-env spawns vehicles already moving but without a past: assume they drove the last
-                # HISTORY_S at their current speed and heading (constant velocity), so the first policy steps
-                # see a full 2 s history instead of a vehicle that seems to have just appeared
-                back = HISTORY_S + 0.5
-                record(t - back, key, np.array(xy) - back * speed * np.array([np.cos(yaw), np.sin(yaw)]), yaw)
-            record(t, key, xy, yaw)
+            # highway-env spawns vehicles already moving but without a past: assume they drove the last
+            # HISTORY_S at their current speed and heading (constant velocity), so the first policy steps
+            # see a full 2 s history instead of a vehicle that seems to have just appeared
+            back = HISTORY_S + 0.5
+            back_xy = np.array(xy) - back * speed * np.array([np.cos(yaw), np.sin(yaw)])
+            self.history.record(t - back, key, back_xy, yaw)
+            self.history.record(t, key, xy, yaw)
 
     def scene(self, vehicle=None) -> Scene:
         u = self.env.unwrapped

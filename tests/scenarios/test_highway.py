@@ -328,3 +328,28 @@ def test_circular_lanes_are_placed_as_their_own_position_bit_for_bit(env_name):
         own = np.array([lane.position(a, b) for a, b in zip(s, lateral)], dtype=np.float64)
         assert np.array_equal(_positions(lane, s, lateral), own)
     env.close()
+
+
+def test_history_records_a_whole_observation_when_next_read():
+    # record_all keeps observations until the history is read (past) or written (record): the same tracks as
+    # recording each object at once, also across the bound on kept observations and a clear
+    rng = np.random.default_rng(0)
+    at_once, kept = History(), History()
+    for step in range(3 * History.MAX_PENDING):
+        t = 0.1 * step
+        keys = [0, 1, 2] if step % 7 else [0, 2]  # an object missing from some observations
+        xy, yaw = rng.normal(size=(len(keys), 2)).tolist(), rng.normal(size=len(keys)).tolist()
+        for key, p, h in zip(keys, xy, yaw):
+            at_once.record(t, key, p, h)
+        kept.record_all(t, keys, xy, yaw)
+        assert len(kept._pending) <= History.MAX_PENDING
+        if step % 40 == 39:
+            for key in (0, 1, 2):
+                a, b = at_once.past(key, t), kept.past(key, t)
+                assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    assert kept._pending and kept._tracks != at_once._tracks  # the last observations are not recorded yet
+    kept.past(0, t)
+    assert not kept._pending and kept._tracks == at_once._tracks
+    kept.record_all(99.0, [5], [(1.0, 2.0)], [0.0])
+    kept.clear()
+    assert kept.past(5, 99.0)[0].shape == (0, 2)  # a clear drops what was not recorded yet
