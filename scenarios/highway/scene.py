@@ -267,6 +267,7 @@ def sample_lanes(stretches: Sequence[tuple[object, tuple, float | None, float | 
     from highway_env.road.lane import StraightLane
 
     out: list[LaneSample | None] = [None] * len(stretches)
+    batched = sum(type(lane) is StraightLane for lane, *_ in stretches) > 1  # one lane alone: its own `position`
     straight: list[tuple[int, np.ndarray]] = []  # (k, stations) of the straight lanes
     s_parts, lateral_parts, terms = [], [], []
     for k, (lane, index, s_from, s_to) in enumerate(stretches):
@@ -278,7 +279,7 @@ def sample_lanes(stretches: Sequence[tuple[object, tuple, float | None, float | 
         # highway-env's lateral axis points right of travel: -half is the left border; the centre and both borders
         # in one `_positions` call (its arithmetic is per point: the same values as three calls)
         s3, lateral = np.concatenate([s, s, s]), np.concatenate([np.zeros_like(s), -half, half])
-        if type(lane) is StraightLane:
+        if batched and type(lane) is StraightLane:
             straight.append((k, s))
             s_parts.append(s3)
             lateral_parts.append(lateral)
