@@ -321,17 +321,19 @@ class _LaneCache:
         self._network = None
         self._samples: dict[tuple, LaneSample] = {}
 
-    def lanes(self, network, position_hw: np.ndarray) -> list[LaneSample]:
-        """Every lane's `sample`, the long lanes' stretches sampled in one pass (`sample_lanes`)."""
+    def lanes(self, network, position_hw: np.ndarray, extra: Sequence[tuple[object, tuple, float, float]] = ()
+              ) -> list[LaneSample]:
+        """Every lane's `sample`, then those of the `extra` stretches (lane, index, s_from, s_to), the long lanes' and
+        the extra ones sampled in one pass (`sample_lanes`)."""
         indexed = [((_from, _to, _id), lane) for _from, to_dict in network.graph.items()
                    for _to, lanes in to_dict.items() for _id, lane in enumerate(lanes)]
         long_lanes = [k for k, (_, lane) in enumerate(indexed) if lane.length > LONG_LANE_M]
         out = [None if lane.length > LONG_LANE_M else self.sample(network, index, lane, position_hw)
                for index, lane in indexed]
-        for k, smp in zip(long_lanes, sample_lanes([self._stretch(*indexed[k][::-1], position_hw)
-                                                    for k in long_lanes])):
+        fresh = sample_lanes([self._stretch(*indexed[k][::-1], position_hw) for k in long_lanes] + list(extra))
+        for k, smp in zip(long_lanes, fresh):
             out[k] = smp
-        return out
+        return out + fresh[len(long_lanes):]
 
     def sample(self, network, index: tuple, lane, position_hw: np.ndarray) -> LaneSample:
         """The lane's sample: the whole lane (cached), or for a long lane the stretch around position_hw."""
@@ -538,7 +540,11 @@ def vehicle_scene(road, vehicle, history: History | None = None, now_s: float = 
     history = history or History()
     pose = vehicle_pose(vehicle)
     network = road.network
-    samples = (lane_cache or _LaneCache()).lanes(network, vehicle.position)
+    on_lane = _current_s(network, vehicle)
+    current_stretch = [] if on_lane is None else [(on_lane[1], on_lane[0], on_lane[2] - WINDOW_BEHIND_M,
+                                                   on_lane[2] + WINDOW_AHEAD_M)]  # sampled with the long lanes
+    samples = (lane_cache or _LaneCache()).lanes(network, vehicle.position, current_stretch)
+    cur = samples.pop() if current_stretch else None
 
     past_w, past_yaw_w = history.past(token_of(vehicle), now_s)
     target = TargetAgent(
@@ -547,7 +553,7 @@ def vehicle_scene(road, vehicle, history: History | None = None, now_s: float = 
         past_xy=world_to_agent(past_w, pose).reshape(-1, 2), past_yaw_rad=np.atleast_1d(yaw_world_to_agent(past_yaw_w, pose)),
     )
 
-    current, outgoing = _current_and_outgoing(network, vehicle, pose)
+    current, outgoing = _current_and_outgoing(network, on_lane, cur, pose)
     nearby = [lane for sample in samples for lane in _window_lanes(sample, pose)]
 
     agents = []
@@ -590,12 +596,13 @@ def _current_s(network, vehicle) -> tuple[tuple, object, float] | None:
     return index, lane, float(lane.local_coordinates(vehicle.position)[0])
 
 
-def _current_and_outgoing(network, vehicle, pose: Pose) -> tuple[Lane | None, list[Lane]]:
-    on_lane = _current_s(network, vehicle)
+def _current_and_outgoing(network, on_lane: tuple[tuple, object, float] | None, cur: LaneSample | None, pose: Pose
+                          ) -> tuple[Lane | None, list[Lane]]:
+    """The Scene's current lane (`cur`: the stretch s0 - WINDOW_BEHIND_M .. s0 + WINDOW_AHEAD_M of the vehicle's lane,
+    `on_lane` = `_current_s`) and the lanes continuing it when its end is near."""
     if on_lane is None:
         return None, []
     index, lane, s0 = on_lane
-    cur = sample_lane(lane, index, s0 - WINDOW_BEHIND_M, s0 + WINDOW_AHEAD_M)
     current = Lane(cur.token, world_to_agent(cur.centre, pose), width_m=cur.width_m) if len(cur.centre) >= 2 else None
     outgoing: list[Lane] = []
     if lane.length - s0 > OUTGOING_LOOKAHEAD_M:
