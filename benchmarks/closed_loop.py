@@ -19,10 +19,11 @@ episodes from which the default backend starts its workers.
 
 Measured 2026-12-24 on the shared 2-core machine (docs/results.md, "Closed-loop harness speed", has the tables):
 with the light frames deferred and built once per episode in one pass (SceneTracker.observe_frame), the history
-recorded at replans and fewer calls per Scene, harness / highway-env step with raster and prompt at 2 Hz 0.253 x
-(median of 5 runs at load 3.7-4.1, 20:10-20:12 UTC, alternated with 8905020's 0.356 x; 2.62 -> 1.81 ms per step):
-the 0.25 x goal is not met (2 of the 5 runs under it); left (medians): the raster 0.127 x, the Scene 0.073 x,
-observe with the frame's state 0.020 x, nuPlan's score 0.012 x, the light frames 0.009 x, the prompt 0.009 x.
+recorded at replans and fewer calls per Scene, harness / highway-env step with raster and prompt at 2 Hz 0.257 x
+(median of 5 runs at load 2.7-3.7, 20:17-20:19 UTC, alternated with 8905020's 0.346 x; 2.21 -> 1.84 ms per step;
+0.253 x against 0.356 x in the set before): the 0.25 x goal is not met (2 of the 5 runs under it); left (medians):
+the raster 0.133 x, the Scene 0.072 x, observe with the frame's state 0.017 x, nuPlan's score 0.013 x, the light
+frames 0.011 x, the prompt 0.008 x.
 Before that:
 harness / highway-env step with raster and prompt 0.377 x at 2 Hz and 1.15 x at 10 Hz (medians of 3 runs at load
 6.8-9.1, 16:51-16:53 UTC, alternated with d2500c2's 0.407 x and 1.31 x: the 0.25 x goal is not met); left at 2 Hz
