@@ -380,8 +380,9 @@ def _joined(p0: np.ndarray, p1: np.ndarray) -> list[np.ndarray]:
 
 def _visible(pixels: np.ndarray) -> np.ndarray:
     """(P,) bool of (P, 3) uint8 pixels: grey value > 0 by the devkit combinator's own cv2.COLOR_BGR2GRAY, i.e.
-    where it lets a foreground pixel replace the background (the pixels as a (P, 1) image: one call)."""
-    return cv2.cvtColor(np.ascontiguousarray(pixels).reshape(-1, 1, 3), cv2.COLOR_BGR2GRAY).reshape(-1) > 0
+    where it lets a foreground pixel replace the background (the pixels as one (1, P) row: one call, ~10x a
+    (P, 1) column, whose rows OpenCV converts one by one; each pixel's grey is the same either way)."""
+    return cv2.cvtColor(np.ascontiguousarray(pixels).reshape(1, -1, 3), cv2.COLOR_BGR2GRAY).reshape(-1) > 0
 
 
 def _draw_crisp_layers(target: np.ndarray, frame: _Frame, starts: np.ndarray, ends: np.ndarray, colors: np.ndarray,
