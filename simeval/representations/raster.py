@@ -29,7 +29,8 @@ boxes, by default (`devkit_resampling=True`), are rendered the devkit's way: int
 its world-aligned 800 x 800 float canvas, rotated with its bilinear
 interpolation (evaluated only near what is drawn, with OpenCV's own fixed-point
 maps, see `_DevkitWarp`; lanes and boxes that cannot reach the raster are not
-drawn at all) and truncated -- the devkit's lane and box drawing code
+drawn at all; the lanes' pixels are kept per thread and reused while their segments and the rotation repeat)
+and truncated -- the devkit's lane and box drawing code
 bit for bit but for ~1 pixel in a million (float32 canvases where it has
 float64), including the ~1 px blurred outlines and the corners its canvas
 does not cover at diagonal headings. `devkit_resampling=False` draws them crisp,
@@ -506,20 +507,34 @@ def _run_boxes(p0: np.ndarray, p1: np.ndarray, breaks: list[int], thickness: int
 
 
 _REACH = np.ones((7, 7), np.uint8)  # [px] crisp footprint -> every pixel the bilinear rotation can reach
+LANE_LAYERS_KEPT = 4  # lane layers kept per thread, by everything they are drawn from: a highway episode repeats one
 
 
-def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConfig) -> None:
-    """Lanes and agents exactly as the devkit renders them: drawn into its world-aligned 800 x 800 float
-    canvas, rotated bilinearly (evaluated where the crisp drawing, grown by 3 px, says something can be),
-    truncated to uint8, each layer laid over the image by the devkit's combinator."""
-    warp = _DevkitWarp(frame)
-    side = warp.side
-    thickness = int(config.lane_thickness_px)
-    starts, ends, yaws = _lane_segments(scene, frame)
-    corners, box_colors = _agent_boxes(scene, frame, config)
-    # Pixels the rotation can make non-zero: for lanes, the crisp drawing on a canvas 3 px larger all
-    # round (a line just outside the raster still blurs into it) grown by 3 px; for boxes, each box's
-    # bounding rectangle in the raster grown by 3 px.
+def _lane_layer(frame: _Frame, warp: _DevkitWarp, lanes: np.ndarray, starts: np.ndarray, ends: np.ndarray,
+                yaws: np.ndarray, thickness: int) -> tuple[np.ndarray, np.ndarray]:
+    """The lanes as the devkit renders them, as what the combinator writes: (Q,) flat raster pixel indices and
+    their (Q,) 3-byte values. The pixels depend only on the segments, their headings, the rotation and the
+    raster geometry: a replan whose segments and rotation are those of one drawn before (an ego driving straight
+    along a straight road, its lanes snapped to the same pixels) takes that one's, the same bytes."""
+    key = (frame.rows, frame.cols, frame.agent_row, frame.agent_col, frame.half, frame.angle_deg, thickness,
+           starts.tobytes(), ends.tobytes(), yaws.tobytes())
+    kept = getattr(_CANVAS_CACHE, "lane_layers", None)
+    if kept is None:
+        kept = _CANVAS_CACHE.lane_layers = {}
+    layer = kept.pop(key, None)
+    if layer is None:
+        layer = _draw_lanes(frame, warp, lanes, starts, ends, yaws, thickness)
+        while len(kept) >= LANE_LAYERS_KEPT:
+            kept.pop(next(iter(kept)))  # the least recently drawn
+    kept[key] = layer  # most recently drawn last
+    return layer
+
+
+def _draw_lanes(frame: _Frame, warp: _DevkitWarp, lanes: np.ndarray, starts: np.ndarray, ends: np.ndarray,
+                yaws: np.ndarray, thickness: int) -> tuple[np.ndarray, np.ndarray]:
+    """`_lane_layer` drawn: into the world-aligned float canvas `lanes` (handed back black), rotated bilinearly
+    where the crisp drawing, on a canvas 3 px larger all round (a line just outside the raster still blurs into
+    it) grown by 3 px, says something can be."""
     margin = _REACH.shape[0] // 2
     shifted = frame.shifted(margin)
     # lane segments that cannot reach that larger canvas cannot change a sampled pixel: not drawn at all
@@ -540,7 +555,44 @@ def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: Rast
     if x1 > x0 and y1 > y0:
         grown[y0:y1, x0:x1] = cv2.dilate(mask[y0:y1, x0:x1], _REACH)
     grown[:margin], grown[-margin:], grown[:, :margin], grown[:, -margin:] = 0, 0, 0, 0
-    lane_reach = _nonzero(grown[y0:y1, x0:x1], margin - x0, margin - y0)
+    rows, cols = _nonzero(grown[y0:y1, x0:x1], margin - x0, margin - y0)
+    # OpenCV writes a colour into the float32 canvas as float32: segments whose float64 colours differ only below
+    # float32's precision (a straight lane's headings differ in their last bits) draw the same values, one run
+    breaks = _color_runs(starts, ends, colors.astype(np.float32))
+    try:
+        _draw_color_runs(lanes, starts, ends, colors, breaks, thickness)
+        return _shown(warp, lanes, rows, cols, frame.cols)
+    finally:  # hand the canvas back black, clearing only what was drawn
+        for x0, y0, x1, y1 in _run_boxes(starts, ends, breaks, thickness, warp.side):
+            lanes[y0:y1, x0:x1] = 0
+
+
+def _shown(warp: _DevkitWarp, canvas: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+           width: int) -> tuple[np.ndarray, np.ndarray]:
+    """What the devkit's combinator writes of the warped `canvas` at raster pixels (rows, cols) of a raster `width`
+    columns wide: (Q,) flat pixel indices and their (Q,) 3-byte values (a void view), the pixels whose grey is not 0."""
+    if not len(rows):
+        return np.zeros(0, np.int64), np.zeros(0, "V3")
+    values = warp.sample(canvas, rows, cols)  # (P, 3)
+    shown = _visible(values)  # the combinator's test, on these pixels only
+    # one 3-byte item per pixel, picked by np.compress (written by np.put): ~3x faster than a boolean index and a
+    # fancy assignment of (P, 3) rows
+    return np.compress(shown, rows * width + cols), np.compress(shown, values.view("V3")[:, 0])
+
+
+def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: RasterConfig) -> None:
+    """Lanes and agents exactly as the devkit renders them: drawn into its world-aligned 800 x 800 float
+    canvas, rotated bilinearly (evaluated where the crisp drawing, grown by 3 px, says something can be),
+    truncated to uint8, each layer laid over the image by the devkit's combinator."""
+    warp = _DevkitWarp(frame)
+    side = warp.side
+    starts, ends, yaws = _lane_segments(scene, frame)
+    corners, box_colors = _agent_boxes(scene, frame, config)
+    lanes, agents = _canvases(side)
+    pixels = image.reshape(-1).view("V3")  # (rows * cols,) view: one 3-byte item per pixel
+    np.put(pixels, *_lane_layer(frame, warp, lanes, starts, ends, yaws, int(config.lane_thickness_px)))
+    # Pixels the rotation can make non-zero for boxes: each box's bounding rectangle in the raster grown by 3 px.
+    margin = _REACH.shape[0] // 2
     box_px = frame.to_image(corners.reshape(-1, 2) - frame.half).reshape(-1, 4, 2) / _ONE  # (B, 4, 2) x, y
     lo = np.clip(np.floor(box_px.min(axis=1)).astype(int) - margin, 0, (frame.cols, frame.rows))
     hi = np.clip(np.ceil(box_px.max(axis=1)).astype(int) + margin + 1, 0, (frame.cols, frame.rows))
@@ -551,28 +603,13 @@ def _draw_resampled(image: np.ndarray, scene: Scene, frame: _Frame, config: Rast
     for (x0, y0), (x1, y1) in zip(lo.tolist(), hi.tolist()):
         mask[y0:y1, x0:x1] = 1
     (x0, y0), (x1, y1) = (lo.min(axis=0), hi.max(axis=0)) if len(lo) else ((0, 0), (0, 0))
-    box_reach = _nonzero(mask[y0:y1, x0:x1], -x0, -y0)  # the boxes' rectangles only
-    lanes, agents = _canvases(side)
+    rows, cols = _nonzero(mask[y0:y1, x0:x1], -x0, -y0)  # the boxes' rectangles only
     int_corners = corners.astype(np.int32)
-    pixels = image.reshape(-1).view("V3")  # (rows * cols,) view: one 3-byte item per pixel
-    # OpenCV writes a colour into the float32 canvas as float32: segments whose float64 colours differ only below
-    # float32's precision (a straight lane's headings differ in their last bits) draw the same values, one run
-    breaks = _color_runs(starts, ends, colors.astype(np.float32))
-    drawn = _run_boxes(starts, ends, breaks, thickness, side)
     try:
-        _draw_color_runs(lanes, starts, ends, colors, breaks, thickness)
         for poly, color in zip(int_corners, box_colors):
             cv2.fillPoly(agents, [poly], color)
-        for canvas, (rows, cols) in ((lanes, lane_reach), (agents, box_reach)):
-            if len(rows):
-                values = warp.sample(canvas, rows, cols)  # (P, 3)
-                shown = _visible(values)  # the combinator's test, on these pixels only
-                # one 3-byte item per pixel (a void view), picked by np.compress and written by np.put:
-                # ~3x faster than a boolean index and a fancy assignment of (P, 3) rows
-                np.put(pixels, np.compress(shown, rows * frame.cols + cols), np.compress(shown, values.view("V3")[:, 0]))
-    finally:  # hand the canvases back black, clearing only what was drawn
-        for x0, y0, x1, y1 in drawn:
-            lanes[y0:y1, x0:x1] = 0
+        np.put(pixels, *_shown(warp, agents, rows, cols, frame.cols))
+    finally:  # hand the canvas back black, clearing only what was drawn
         for (x0, y0), (x1, y1) in zip(np.clip(int_corners.min(axis=1), 0, side).tolist(),
                                       np.clip(int_corners.max(axis=1) + 1, 0, side).tolist()):
             agents[y0:y1, x0:x1] = 0

@@ -1,5 +1,6 @@
-"""The raster's kept map layers (issue 23): a raster drawn after others, reusing a map layer kept from them, is the
-raster drawn from scratch pixel for pixel, over the replans of a highway-env episode and of a replay episode."""
+"""The raster's kept map and lane layers (issue 23): a raster drawn after others, reusing a map or lane layer kept
+from them, is the raster drawn from scratch pixel for pixel, over the replans of a highway-env episode and of a
+replay episode."""
 from __future__ import annotations
 
 import numpy as np
@@ -11,8 +12,13 @@ REPLANS = 6
 STEPS_PER_REPLAN = 5  # 2 Hz at 10 Hz steps, the default replanning rate
 
 
-def _from_scratch(scene) -> np.ndarray:
+def _forget_layers() -> None:
     raster._map_layers().clear()
+    raster._CANVAS_CACHE.__dict__.pop("lane_layers", None)
+
+
+def _from_scratch(scene) -> np.ndarray:
+    _forget_layers()
     return rasterize(scene)
 
 
@@ -48,13 +54,17 @@ def _replay_scenes(source) -> list:
 
 
 @pytest.mark.parametrize("where", ["highway-fast-v0", "merge-v0", "replay"])
-def test_kept_map_layers_give_the_raster_drawn_from_scratch(where, request):
+def test_kept_layers_give_the_raster_drawn_from_scratch(where, request, monkeypatch):
     scenes = _replay_scenes(request.getfixturevalue("val_source")) if where == "replay" else _highway_scenes(where)
     fresh = [_from_scratch(scene) for scene in scenes]
-    raster._map_layers().clear()
+    _forget_layers()
+    drawn_lanes = []
+    draw_lanes = raster._draw_lanes
+    monkeypatch.setattr(raster, "_draw_lanes", lambda *args: drawn_lanes.append(1) or draw_lanes(*args))
     for _ in range(2):  # the second time round, every layer may come from those kept
         for scene, expected in zip(scenes, fresh):
             np.testing.assert_array_equal(rasterize(scene), expected)
     assert all(img.any() for img in fresh)
-    if where == "highway-fast-v0":  # the ego drives along a straight road: one map layer for the episode
-        assert len(raster._map_layers()) == 1
+    if where == "highway-fast-v0":  # the ego drives straight along a straight road: one map layer for the episode,
+        assert len(raster._map_layers()) == 1  # and its lanes repeat
+        assert len(drawn_lanes) < REPLANS
