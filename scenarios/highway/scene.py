@@ -410,7 +410,9 @@ def _drivable(area, pose: Pose) -> MapLayers:
             continue
         # a shapely ring repeats its first vertex last; a Scene's map rings do not
         exteriors.append(shapely.get_coordinates(geom.exterior)[:-1])
-        holes.extend(shapely.get_coordinates(r)[:-1] for r in geom.interiors)
+        # the holes by index: shapely's `interiors` sequence costs ~3x this count on a road without holes
+        holes.extend(shapely.get_coordinates(shapely.get_interior_ring(geom, k))[:-1]
+                     for k in range(shapely.get_num_interior_rings(geom)))
     return MapLayers(drivable_area=tuple(e for e in exteriors if len(e) >= 3),
                      drivable_holes=tuple(h for h in holes if len(h) >= 3))
 
