@@ -18,6 +18,12 @@ simeval.app.executors.POOL_START_S stands for; with the 1-process rate it gives 
 episodes from which the default backend starts its workers.
 
 Measured 2026-12-24 on the shared 2-core machine (docs/results.md, "Closed-loop harness speed", has the tables):
+with the raster's lanes layer kept per thread while its segments and rotation repeat (32 of highway-fast-v0's 39
+replans), harness / highway-env step with raster and prompt at 2 Hz 0.191 x (median of 5 runs at load 2.8-3.0,
+20:34-20:35 UTC, alternated with 8905020's 0.325 x; every run under 0.20): the 0.25 x goal is met; left (medians):
+the raster 0.070 x, the Scene 0.069 x, observe 0.016 x, nuPlan's score 0.014 x, the light frames 0.012 x, the
+prompt 0.007 x.
+Before that:
 with the light frames deferred and built once per episode in one pass (SceneTracker.observe_frame), the history
 recorded at replans and fewer calls per Scene, harness / highway-env step with raster and prompt at 2 Hz 0.257 x
 (median of 5 runs at load 2.7-3.7, 20:17-20:19 UTC, alternated with 8905020's 0.346 x; 2.21 -> 1.84 ms per step;
