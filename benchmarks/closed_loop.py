@@ -5,10 +5,11 @@ for, the pool's start itself, and
 the speed-up of stepping M episodes together per worker (--envs-per-worker, one batched predict per replanning
 step) over one at a time, in the same run.
 
-What `simeval highway` does per step (simeval.app.episodes.drive_highway): record the state (SceneTracker.observe)
-and build the light metrics frame (SceneTracker.frame) at every step; the full Scene only at replanning steps,
-where a model that reads them (predictor.uses_image / uses_text) also builds its raster and prompt; nuPlan's score
-once per episode. The raster and prompt are timed at every replan here, as for a model that uses both.
+What `simeval highway` does per step (simeval.app.episodes.drive_highway): record the state and copy what the
+light metrics frame reads (SceneTracker.observe_frame, one read of every road user: "observe") at every step; the
+episode's light frames are built once, in one pass, when the metrics first read them ("light frame", per episode);
+the full Scene only at replanning steps, where a model that reads them (predictor.uses_image / uses_text) also
+builds its raster and prompt; nuPlan's score once per episode. The raster and prompt are timed at every replan here, as for a model that uses both.
 
 Each episodes/minute count runs in a fresh Python process that has imported the harness (as `simeval highway`
 has), so 1 worker and N pay the same: the predictor's load, each seed's IDM expert, and for N the workers' start.
@@ -17,6 +18,19 @@ simeval.app.executors.POOL_START_S stands for; with the 1-process rate it gives 
 episodes from which the default backend starts its workers.
 
 Measured 2026-12-24 on the shared 2-core machine (docs/results.md, "Closed-loop harness speed", has the tables):
+with the raster's lanes layer kept per thread while its segments and rotation repeat (32 of highway-fast-v0's 39
+replans), harness / highway-env step with raster and prompt at 2 Hz 0.191 x (median of 5 runs at load 2.8-3.0,
+20:34-20:35 UTC, alternated with 8905020's 0.325 x; every run under 0.20): the 0.25 x goal is met; left (medians):
+the raster 0.070 x, the Scene 0.069 x, observe 0.016 x, nuPlan's score 0.014 x, the light frames 0.012 x, the
+prompt 0.007 x.
+Before that:
+with the light frames deferred and built once per episode in one pass (SceneTracker.observe_frame), the history
+recorded at replans and fewer calls per Scene, harness / highway-env step with raster and prompt at 2 Hz 0.257 x
+(median of 5 runs at load 2.7-3.7, 20:17-20:19 UTC, alternated with 8905020's 0.346 x; 2.21 -> 1.84 ms per step;
+0.253 x against 0.356 x in the set before): the 0.25 x goal is not met (2 of the 5 runs under it); left (medians):
+the raster 0.133 x, the Scene 0.072 x, observe with the frame's state 0.017 x, nuPlan's score 0.013 x, the light
+frames 0.011 x, the prompt 0.008 x.
+Before that:
 harness / highway-env step with raster and prompt 0.377 x at 2 Hz and 1.15 x at 10 Hz (medians of 3 runs at load
 6.8-9.1, 16:51-16:53 UTC, alternated with d2500c2's 0.407 x and 1.31 x: the 0.25 x goal is not met); left at 2 Hz
 (medians): the raster 0.135 x, the light frame 0.121 x, the Scene 0.074 x, the observation history 0.015 x,
@@ -76,9 +90,8 @@ def per_step_costs(env_name: str, steps: int, model: str | None, replan_every: i
         env.reset(seed=episode)
         ego_to_idm(env)  # IDM drives so the episode lasts; the harness cost does not depend on who drives
         tracker = SceneTracker(env)
-        tracker.observe()
         metrics = MetricsAccumulator(dt_s=0.1)
-        metrics.start(tracker.frame())
+        metrics.start(tracker.observe_frame())
         for k in range(steps - n):
             marks = [time.perf_counter()]
             if k % replan_every == 0:  # what the policy reads before this step's action
@@ -96,10 +109,8 @@ def per_step_costs(env_name: str, steps: int, model: str | None, replan_every: i
             t0 = time.perf_counter()
             _, _, term, trunc, _ = env.step(action)
             t1 = time.perf_counter()
-            tracker.observe()
-            t2 = time.perf_counter()
-            frame = tracker.frame()
-            t3 = time.perf_counter()
+            frame = tracker.observe_frame()  # the history, and the frame's state copied
+            t2 = t3 = time.perf_counter()
             metrics.update(frame, collided=bool(env.unwrapped.vehicle.crashed))
             t4 = time.perf_counter()
             for part, dt in zip(("env_step", "observe", "frame", "metrics"), (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
@@ -108,8 +119,11 @@ def per_step_costs(env_name: str, steps: int, model: str | None, replan_every: i
             if term or trunc:
                 break
         t0 = time.perf_counter()
+        metrics.frames  # noqa: B018 -- the episode's light frames built in one pass (what `result` would do first)
+        t1 = time.perf_counter()
         metrics.result()
-        t["score"] += time.perf_counter() - t0
+        t["frame"] += t1 - t0
+        t["score"] += time.perf_counter() - t1
         episode += 1
     env.close()
     return {k: v / n for k, v in t.items()}
@@ -212,7 +226,8 @@ def main() -> None:
         harness = plain + c["raster"] + c["prompt"]  # a model that uses both
         print(f"{args.env}: per policy step (0.1 s simulated, one substep at {POLICY_HZ} Hz), mean of {args.steps} "
               f"steps, replanning every {every} steps ({hz:g} Hz); [ms]")
-        rows = [("highway-env step", env_step), ("observe (history)", c["observe"]), ("light frame", c["frame"]),
+        rows = [("highway-env step", env_step), ("observe (history, frame state)", c["observe"]),
+                ("light frames (per episode)", c["frame"]),
                 ("metrics update", c["metrics"]), ("nuPlan score (per episode)", c["score"]),
                 ("Scene at replans", c["scene"]), ("raster at replans", c["raster"]), ("prompt at replans", c["prompt"]),
                 (f"{args.model} predict at replans", c["predict"])]

@@ -17,11 +17,15 @@ and cut to each Scene's window. The past positions come from a
 `SceneTracker.frame()` gives the ego's `simeval.metric.TraceFrame` (what the closed-loop metrics read at every
 0.1 s step) straight from the highway-env state, without building a Scene: the same numbers as
 `simeval.metric.scene_frame(tracker.scene())`, from world-frame lane geometry built once per road network.
+`SceneTracker.observe_frame()` copies that state at each step (a `FrameState`) and defers the frame: an episode's
+frames are built when first read, in one pass over all its steps (`vehicle_frames`), bit for bit the frames
+built one by one.
 """
 from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 import shapely
@@ -29,10 +33,10 @@ from shapely.geometry import Polygon, box
 
 from scenarios.highway.envs import sim_time_s
 from simeval import dynamics
-from simeval.geometry import (LANE_RESOLUTION_M, agent_to_world, one_box_corners, polyline_lengths, world_to_agent,
+from simeval.geometry import (LANE_RESOLUTION_M, agent_to_world, box_corners, polyline_lengths, world_to_agent,
                               wrap_angle, yaw_world_to_agent)
-from simeval.metric.frames import lane_half_width_m, lane_heading_rad
-from simeval.metric.trace import TraceFrame, TrackBoxes, WorldMap
+from simeval.metric.frames import lane_half_width_m, lane_headings_rad
+from simeval.metric.trace import PendingFrame, TraceFrame, TrackBoxes, WorldMap
 from simeval.representations import DEFAULT_CONFIG
 from simeval.scene import (HISTORY_HZ, HISTORY_S, Lane, MapLayers, OtherAgent, Pose, Scene, TargetAgent,
                            all_finite)
@@ -89,17 +93,42 @@ class History:
     """Timestamped world states of every tracked object, resampled to 2 Hz on demand.
 
     Records arrive at each observation (any rate); `past(key, now)` interpolates the
-    positions at now - 0.5 s, now - 1 s, ... now - 2 s that lie inside the record.
+    positions at now - 0.5 s, now - 1 s, ... now - 2 s that lie inside the record. `record_all` keeps a whole
+    observation and records it when the history is next read or written (a replan's Scene reads it, not
+    every 0.1 s step): the same records in the same order, in one loop.
     """
+
+    MAX_PENDING = 50  # observations kept unrecorded at most (a history nobody reads stays bounded)
 
     def __init__(self, seconds: float = HISTORY_S, hz: float = HISTORY_HZ) -> None:
         self.seconds, self.hz = seconds, hz
         self._tracks: dict[int, list[tuple[float, float, float, float]]] = {}
+        self._times: tuple[float | None, np.ndarray] = (None, np.zeros(0))  # (now [s], the sample times [s] then)
+        self._pending: list[tuple[float, Sequence, Sequence, Sequence]] = []  # record_all's, not recorded yet
 
     def clear(self) -> None:
+        self._pending.clear()
         self._tracks.clear()
 
+    def record_all(self, t_s: float, keys: Sequence[int], xy: Sequence, yaw_rad: Sequence[float]) -> None:
+        """`record(t_s, key, xy, yaw)` of each key, xy (2,) [m] and yaw [rad] of one observation, done when the
+        history is next read or written."""
+        self._pending.append((t_s, keys, xy, yaw_rad))
+        if len(self._pending) > self.MAX_PENDING:
+            self._settle()
+
+    def _settle(self) -> None:
+        if self._pending:
+            pending, self._pending = self._pending, []
+            for t_s, keys, xys, yaws in pending:
+                for key, xy, yaw in zip(keys, xys, yaws):
+                    self._record(t_s, key, xy, yaw)
+
     def record(self, t_s: float, key: int, xy, yaw_rad: float) -> None:
+        self._settle()
+        self._record(t_s, key, xy, yaw_rad)
+
+    def _record(self, t_s: float, key: int, xy, yaw_rad: float) -> None:
         track = self._tracks.setdefault(key, [])
         if track and t_s <= track[-1][0] + 1e-9:
             track[-1] = (t_s, float(xy[0]), float(xy[1]), float(yaw_rad))
@@ -111,15 +140,19 @@ class History:
 
     def past(self, key: int, now_s: float) -> tuple[np.ndarray, np.ndarray]:
         """World positions (T, 2) [m] and headings (T,) [rad] at 2 Hz before now, oldest first."""
+        self._settle()
         track = self._tracks.get(key)
         if not track:
             return np.zeros((0, 2)), np.zeros(0)
         arr = np.array(track)  # (N, 4): t, x, y, yaw
-        times = now_s - np.arange(int(round(self.seconds * self.hz)), 0, -1) / self.hz  # oldest first
+        if self._times[0] != now_s:  # the same for every object of a Scene
+            self._times = now_s, now_s - np.arange(int(round(self.seconds * self.hz)), 0, -1) / self.hz  # oldest first
+        times = self._times[1]
         times = times[times >= arr[0, 0] - 1e-6]
         if len(times) == 0:
             return np.zeros((0, 2)), np.zeros(0)
-        xy = np.stack([np.interp(times, arr[:, 0], arr[:, 1]), np.interp(times, arr[:, 0], arr[:, 2])], axis=1)
+        xy = np.empty((len(times), 2))
+        xy[:, 0], xy[:, 1] = np.interp(times, arr[:, 0], arr[:, 1]), np.interp(times, arr[:, 0], arr[:, 2])
         yaw_w = arr[:, 3]
         # np.unwrap changes nothing (but -0.0 into 0.0, which wrap_angle maps alike) without a jump of pi or more
         yaw_unwrapped = np.unwrap(yaw_w) if len(yaw_w) > 1 and np.abs(np.diff(yaw_w)).max() >= np.pi else yaw_w
@@ -169,12 +202,29 @@ def lane_token(index: tuple) -> str:
 
 def _positions(lane, s: np.ndarray, lateral: np.ndarray) -> np.ndarray:
     """(N, 2) highway-env positions of (s, lateral) pairs on a lane."""
-    from highway_env.road.lane import StraightLane
+    from highway_env.road.lane import CircularLane, StraightLane
 
     if isinstance(lane, StraightLane):
         # StraightLane / SineLane.position is numpy arithmetic on (s, lateral): one call for all samples
         return np.asarray(lane.position(s[:, None], lateral[:, None]), dtype=np.float64)
+    if type(lane) is CircularLane:
+        # CircularLane.position's arithmetic, per element in its order (np.cos / np.sin of a contiguous array
+        # round as of each scalar): centre + (radius - lateral * direction) * (cos phi, sin phi)
+        phi = lane.direction * s / lane.radius + lane.start_phase  # (N,) [rad]
+        return np.asarray(lane.center + (lane.radius - lateral * lane.direction)[:, None]
+                          * np.stack([np.cos(phi), np.sin(phi)], axis=1), dtype=np.float64)
     return np.array([lane.position(si, li) for si, li in zip(s, lateral)], dtype=np.float64)
+
+
+def _station_range(lane, s_from: float | None, s_to: float | None, step_m: float) -> tuple[float, float]:
+    """[m] the first and last of `_stations` (lane coordinates): s_from and s_to (default: the lane's ends) within
+    the lane, at least one step apart where the lane is that long."""
+    lo = 0.0 if s_from is None else max(0.0, s_from)
+    hi = float(lane.length) if s_to is None else min(float(lane.length), s_to)
+    if hi <= lo:
+        hi = min(float(lane.length), lo + step_m)
+        lo = max(0.0, hi - step_m)
+    return lo, hi
 
 
 def _stations(lane, s_from: float | None, s_to: float | None, step_m: float) -> np.ndarray:
@@ -182,11 +232,7 @@ def _stations(lane, s_from: float | None, s_to: float | None, step_m: float) -> 
     (default: the whole lane), as `sample_lane` places its samples."""
     from highway_env.road.lane import CircularLane, StraightLane
 
-    lo = 0.0 if s_from is None else max(0.0, s_from)
-    hi = float(lane.length) if s_to is None else min(float(lane.length), s_to)
-    if hi <= lo:
-        hi = min(float(lane.length), lo + step_m)
-        lo = max(0.0, hi - step_m)
+    lo, hi = _station_range(lane, s_from, s_to, step_m)
     if type(lane) in (StraightLane, CircularLane):
         return np.append(np.arange(lo, hi, step_m), hi)
     dense_s = np.append(np.arange(lo, hi, step_m / 8), hi)
@@ -210,18 +256,62 @@ def sample_lane(lane, index: tuple, s_from: float | None = None, s_to: float | N
     PolyLane, ...) the longitudinal coordinate is not arc length, so the centreline is traced densely
     first and the samples are placed every `step_m` along it.
     """
+    return sample_lanes([(lane, index, s_from, s_to)], step_m)[0]
+
+
+def sample_lanes(stretches: Sequence[tuple[object, tuple, float | None, float | None]],
+                 step_m: float = LANE_RESOLUTION_M) -> list[LaneSample]:
+    """`sample_lane(lane, index, s_from, s_to, step_m)` of each (lane, index, s_from, s_to): the straight lanes of a
+    constant width (highway-env's `position` is numpy arithmetic on them) in one array pass, each element's
+    arithmetic as in `lane.position`: start + s * direction + lateral * direction_lateral."""
     from highway_env.road.lane import StraightLane
 
-    s = _stations(lane, s_from, s_to, step_m)
-    if type(lane).width_at is StraightLane.width_at:  # a constant width: the same values without a call per sample
-        half = np.full(len(s), float(lane.width_at(0.0))) / 2.0
-    else:
-        half = np.array([lane.width_at(si) for si in s]) / 2.0
-    # highway-env's lateral axis points right of travel: -half is the left border; the centre and both borders
-    # in one `_positions` call (its arithmetic is per point: the same values as three calls)
-    centre, left, right = np.split(hw_to_world_xy(_positions(lane, np.concatenate([s, s, s]),
-                                                             np.concatenate([np.zeros_like(s), -half, half]))), 3)
-    return LaneSample(index, s, centre, left, right)
+    out: list[LaneSample | None] = [None] * len(stretches)
+    batched = sum(type(lane) is StraightLane for lane, *_ in stretches) > 1  # one lane alone: its own `position`
+    straight: list[tuple[int, np.ndarray]] = []  # (k, stations) of the straight lanes
+    s_parts, lateral_parts, terms = [], [], []
+    for k, (lane, index, s_from, s_to) in enumerate(stretches):
+        s = _stations(lane, s_from, s_to, step_m)
+        if type(lane).width_at is StraightLane.width_at:  # a constant width: the same values without a call per sample
+            half = np.full(len(s), float(lane.width_at(0.0))) / 2.0
+        else:
+            half = np.array([lane.width_at(si) for si in s]) / 2.0
+        # highway-env's lateral axis points right of travel: -half is the left border; the centre and both borders
+        # in one `_positions` call (its arithmetic is per point: the same values as three calls)
+        s3, lateral = np.concatenate([s, s, s]), np.concatenate([np.zeros_like(s), -half, half])
+        if batched and type(lane) is StraightLane:
+            straight.append((k, s))
+            s_parts.append(s3)
+            lateral_parts.append(lateral)
+            terms.append((lane.start, lane.direction, lane.direction_lateral))
+        else:
+            out[k] = LaneSample(index, s, *_thirds(hw_to_world_xy(_positions(lane, s3, lateral))))
+    if straight:
+        n = [len(p) for p in s_parts]
+        start, direction, lateral_dir = (np.repeat(np.array([t[i] for t in terms], dtype=np.float64), n, axis=0)
+                                         for i in range(3))  # (N, 2) each
+        xy = hw_to_world_xy(start + np.concatenate(s_parts)[:, None] * direction
+                            + np.concatenate(lateral_parts)[:, None] * lateral_dir)  # (N, 2)
+        offsets = np.concatenate([[0], np.cumsum(n)])
+        thirds = [_thirds(xy[a:b]) for a, b in zip(offsets[:-1].tolist(), offsets[1:].tolist())]
+        # their widths and centreline bounds (LaneSample's cached properties) in one pass too: the same
+        # reductions of each lane's rows
+        widths = np.linalg.norm(np.concatenate([left for _, left, _ in thirds])
+                                - np.concatenate([right for _, _, right in thirds]), axis=1)  # (sum N,)
+        centres = np.concatenate([centre for centre, _, _ in thirds])
+        cuts = np.concatenate([[0], np.cumsum([len(c) for c, _, _ in thirds])])
+        lo, hi = np.minimum.reduceat(centres, cuts[:-1]).tolist(), np.maximum.reduceat(centres, cuts[:-1]).tolist()
+        for j, ((k, s), parts) in enumerate(zip(straight, thirds)):
+            out[k] = sample = LaneSample(stretches[k][1], s, *parts)
+            sample.__dict__.update(width_m=float(widths[cuts[j]:cuts[j + 1]].mean()),  # the cached properties' slots
+                                   bounds=(lo[j][0], lo[j][1], hi[j][0], hi[j][1]))
+    return out
+
+
+def _thirds(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The centre, left and right (N, 2) stacked in `sample_lanes`' (3N, 2) rows, as views."""
+    n = len(xy) // 3
+    return xy[:n], xy[n:2 * n], xy[2 * n:]
 
 
 class _LaneCache:
@@ -231,22 +321,36 @@ class _LaneCache:
         self._network = None
         self._samples: dict[tuple, LaneSample] = {}
 
-    def lanes(self, network, position_hw: np.ndarray) -> list[LaneSample]:
-        return [self.sample(network, (_from, _to, _id), lane, position_hw)
-                for _from, to_dict in network.graph.items() for _to, lanes in to_dict.items()
-                for _id, lane in enumerate(lanes)]
+    def lanes(self, network, position_hw: np.ndarray, extra: Sequence[tuple[object, tuple, float, float]] = ()
+              ) -> list[LaneSample]:
+        """Every lane's `sample`, then those of the `extra` stretches (lane, index, s_from, s_to), the long lanes' and
+        the extra ones sampled in one pass (`sample_lanes`)."""
+        indexed = [((_from, _to, _id), lane) for _from, to_dict in network.graph.items()
+                   for _to, lanes in to_dict.items() for _id, lane in enumerate(lanes)]
+        long_lanes = [k for k, (_, lane) in enumerate(indexed) if lane.length > LONG_LANE_M]
+        out = [None if lane.length > LONG_LANE_M else self.sample(network, index, lane, position_hw)
+               for index, lane in indexed]
+        fresh = sample_lanes([self._stretch(*indexed[k][::-1], position_hw) for k in long_lanes] + list(extra))
+        for k, smp in zip(long_lanes, fresh):
+            out[k] = smp
+        return out + fresh[len(long_lanes):]
 
     def sample(self, network, index: tuple, lane, position_hw: np.ndarray) -> LaneSample:
         """The lane's sample: the whole lane (cached), or for a long lane the stretch around position_hw."""
         if network is not self._network:
             self._network, self._samples = network, {}
         if lane.length > LONG_LANE_M:
-            s0 = lane.local_coordinates(position_hw)[0]
-            reach = WINDOW_AHEAD_M + WINDOW_HALF_WIDTH_M + 10.0
-            return sample_lane(lane, index, s0 - reach, s0 + reach)
+            return sample_lane(*self._stretch(lane, index, position_hw))
         if index not in self._samples:
             self._samples[index] = sample_lane(lane, index)
         return self._samples[index]
+
+    @staticmethod
+    def _stretch(lane, index: tuple, position_hw: np.ndarray) -> tuple[object, tuple, float, float]:
+        """(lane, index, s_from, s_to) of a long lane's stretch sampled around position_hw."""
+        s0 = lane.local_coordinates(position_hw)[0]
+        reach = WINDOW_AHEAD_M + WINDOW_HALF_WIDTH_M + 10.0
+        return lane, index, s0 - reach, s0 + reach
 
 
 def _inside_window(xy: np.ndarray) -> np.ndarray:
@@ -306,7 +410,9 @@ def _drivable(area, pose: Pose) -> MapLayers:
             continue
         # a shapely ring repeats its first vertex last; a Scene's map rings do not
         exteriors.append(shapely.get_coordinates(geom.exterior)[:-1])
-        holes.extend(shapely.get_coordinates(r)[:-1] for r in geom.interiors)
+        # the holes by index: shapely's `interiors` sequence costs ~3x this count on a road without holes
+        holes.extend(shapely.get_coordinates(shapely.get_interior_ring(geom, k))[:-1]
+                     for k in range(shapely.get_num_interior_rings(geom)))
     return MapLayers(drivable_area=tuple(e for e in exteriors if len(e) >= 3),
                      drivable_holes=tuple(h for h in holes if len(h) >= 3))
 
@@ -334,7 +440,8 @@ class SceneTracker:
 
     Call `observe()` once after each reset and step (it is cheap when called twice at the same time),
     then `scene(vehicle)` for the ego (default) or any other vehicle of the road, or `frame(vehicle)` for its
-    light TraceFrame (what the closed-loop metrics need, without a Scene).
+    light TraceFrame (what the closed-loop metrics need, without a Scene); or `observe_frame()` instead of
+    `observe()` for the ego's frame of that step, built later with the episode's others.
     """
 
     def __init__(self, env, backfill: bool = True) -> None:
@@ -345,6 +452,7 @@ class SceneTracker:
         self._geometry: _RoadGeometry | None = None  # world-frame lanes of the current network, for `frame`
         self._tokens: dict[object, int] = {}
         self._last_t: float | None = None
+        self._observed: tuple[list, np.ndarray, list] | None = None  # the last observe's objects, states, tokens
 
     def token_of(self, obj) -> int:
         """A stable integer id per object, in order of first appearance (deterministic for a seed)."""
@@ -361,20 +469,24 @@ class SceneTracker:
             self._tokens.clear()
         self._last_t = t
         objs = list(u.road.vehicles) + list(u.road.objects)
+        state = road_users_state(objs)  # (N, 6), which `observe_frame`'s frame shares
+        keys = [self.token_of(obj) for obj in objs]
+        self._observed = objs, state, keys
         if not objs:
             return
         # every object's world pose in one array operation (the conversions are per element: the same values)
-        world_xy = hw_to_world_xy(np.array([obj.position for obj in objs], dtype=np.float64))  # (N, 2)
-        world_yaw = hw_to_world_yaw(np.array([obj.heading for obj in objs], dtype=np.float64))  # (N,)
-        for obj, xy, yaw in zip(objs, world_xy, world_yaw.tolist()):
-            key = self.token_of(obj)
-            if reset and self.backfill:
-                # highway-env spawns vehicles already moving but without a past: assume they drove the last
-                # HISTORY_S at their current speed and heading (constant velocity), so the first policy steps
-                # see a full 2 s history instead of a vehicle that seems to have just appeared
-                back = HISTORY_S + 0.5
-                speed = float(getattr(obj, "speed", 0.0))
-                self.history.record(t - back, key, xy - back * speed * np.array([np.cos(yaw), np.sin(yaw)]), yaw)
+        world_xy = hw_to_world_xy(state[:, :2])  # (N, 2)
+        world_yaw = hw_to_world_yaw(state[:, 2])  # (N,)
+        if not (reset and self.backfill):
+            self.history.record_all(t, keys, world_xy.tolist(), world_yaw.tolist())
+            return
+        for key, xy, yaw, speed in zip(keys, world_xy.tolist(), world_yaw.tolist(), state[:, 3].tolist()):
+            # highway-env spawns vehicles already moving but without a past: assume they drove the last
+            # HISTORY_S at their current speed and heading (constant velocity), so the first policy steps
+            # see a full 2 s history instead of a vehicle that seems to have just appeared
+            back = HISTORY_S + 0.5
+            back_xy = np.array(xy) - back * speed * np.array([np.cos(yaw), np.sin(yaw)])
+            self.history.record(t - back, key, back_xy, yaw)
             self.history.record(t, key, xy, yaw)
 
     def scene(self, vehicle=None) -> Scene:
@@ -386,10 +498,28 @@ class SceneTracker:
     def frame(self, vehicle=None) -> TraceFrame:
         """The TraceFrame of the ego (default) or any vehicle now: `simeval.metric.scene_frame(self.scene(vehicle))`
         without building the Scene (no history, raster window or map polygons), for the metrics at every step."""
-        road = self.env.unwrapped.road
         vehicle = self._vehicle(vehicle, "frame")
-        self._geometry = _RoadGeometry.of(road.network, self._geometry)
-        return vehicle_frame(road, vehicle, self.token_of, self._geometry, self._lanes)
+        return self.build_frames([frame_state(self.env.unwrapped.road, vehicle, self.token_of)])[0]
+
+    def observe_frame(self) -> PendingFrame:
+        """`observe()`, and the ego's TraceFrame of this instant as a `simeval.metric.PendingFrame`: its state copied
+        now (sharing observe's read of every road user), the frame built when first read, with the episode's other
+        pending frames in one pass (`build_frames`); the same frame as `frame()` now."""
+        self.observe()
+        vehicle = self._vehicle(None, "observe_frame")
+        return PendingFrame(frame_state(self.env.unwrapped.road, vehicle, observed=self._observed), self.build_frames)
+
+    def build_frames(self, states: Sequence[FrameState]) -> list[TraceFrame]:
+        """The TraceFrames of FrameStates (`vehicle_frames`, one pass per run of states on one road network), with
+        the lanes kept for the current network."""
+        frames: list[TraceFrame] = []
+        start = 0
+        for stop in range(1, len(states) + 1):
+            if stop == len(states) or states[stop].network is not states[start].network:
+                self._geometry = _RoadGeometry.of(states[start].network, self._geometry)
+                frames.extend(vehicle_frames(states[start:stop], self._geometry, self._lanes))
+                start = stop
+        return frames
 
     def world_map(self) -> WorldMap:
         """The road the frames are measured against (`frame`'s lanes and drivable area), world frame."""
@@ -412,7 +542,11 @@ def vehicle_scene(road, vehicle, history: History | None = None, now_s: float = 
     history = history or History()
     pose = vehicle_pose(vehicle)
     network = road.network
-    samples = (lane_cache or _LaneCache()).lanes(network, vehicle.position)
+    on_lane = _current_s(network, vehicle)
+    current_stretch = [] if on_lane is None else [(on_lane[1], on_lane[0], on_lane[2] - WINDOW_BEHIND_M,
+                                                   on_lane[2] + WINDOW_AHEAD_M)]  # sampled with the long lanes
+    samples = (lane_cache or _LaneCache()).lanes(network, vehicle.position, current_stretch)
+    cur = samples.pop() if current_stretch else None
 
     past_w, past_yaw_w = history.past(token_of(vehicle), now_s)
     target = TargetAgent(
@@ -421,7 +555,7 @@ def vehicle_scene(road, vehicle, history: History | None = None, now_s: float = 
         past_xy=world_to_agent(past_w, pose).reshape(-1, 2), past_yaw_rad=np.atleast_1d(yaw_world_to_agent(past_yaw_w, pose)),
     )
 
-    current, outgoing = _current_and_outgoing(network, vehicle, pose)
+    current, outgoing = _current_and_outgoing(network, on_lane, cur, pose)
     nearby = [lane for sample in samples for lane in _window_lanes(sample, pose)]
 
     agents = []
@@ -464,12 +598,13 @@ def _current_s(network, vehicle) -> tuple[tuple, object, float] | None:
     return index, lane, float(lane.local_coordinates(vehicle.position)[0])
 
 
-def _current_and_outgoing(network, vehicle, pose: Pose) -> tuple[Lane | None, list[Lane]]:
-    on_lane = _current_s(network, vehicle)
+def _current_and_outgoing(network, on_lane: tuple[tuple, object, float] | None, cur: LaneSample | None, pose: Pose
+                          ) -> tuple[Lane | None, list[Lane]]:
+    """The Scene's current lane (`cur`: the stretch s0 - WINDOW_BEHIND_M .. s0 + WINDOW_AHEAD_M of the vehicle's lane,
+    `on_lane` = `_current_s`) and the lanes continuing it when its end is near."""
     if on_lane is None:
         return None, []
     index, lane, s0 = on_lane
-    cur = sample_lane(lane, index, s0 - WINDOW_BEHIND_M, s0 + WINDOW_AHEAD_M)
     current = Lane(cur.token, world_to_agent(cur.centre, pose), width_m=cur.width_m) if len(cur.centre) >= 2 else None
     outgoing: list[Lane] = []
     if lane.length - s0 > OUTGOING_LOOKAHEAD_M:
@@ -503,6 +638,7 @@ class _RoadGeometry:
         samples = []
         # a straight lane's start, direction and zero lateral offset (highway-env's `position(s, 0)` terms) [m]
         self._straight: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._successors: dict[tuple, list[tuple]] = {}  # `successors`, found when first asked
         for idx in self.indices:
             lane = network.get_lane(idx)
             straight = type(lane) is StraightLane  # SineLane is a StraightLane subclass, and curved
@@ -529,107 +665,277 @@ class _RoadGeometry:
         return WorldMap(lanes=tuple((lane_token(idx), shapely.get_coordinates(line))
                                     for idx, line in zip(self.indices, self.centrelines)), drivable=self.drivable)
 
+    def lane_centres(self, stretches: Sequence[tuple[tuple, object, float, float]]) -> list[np.ndarray]:
+        """`lane_centre(lane, s_from, s_to)` (N, 2) [m] of each (index, lane, s_from, s_to) of this network's lanes;
+        the straight lanes' from their kept terms in one array pass: highway-env's `start + s * direction +
+        0 * direction_lateral` per element, then y flipped."""
+        pieces: list[np.ndarray | None] = [None] * len(stretches)
+        straight, stations = [], []
+        for k, (index, lane, s_from, s_to) in enumerate(stretches):
+            if index in self._straight:  # `_stations` of a StraightLane
+                lo, hi = _station_range(lane, s_from, s_to, LANE_RESOLUTION_M)
+                straight.append(k)
+                stations += [np.arange(lo, hi, LANE_RESOLUTION_M), np.array([hi])]
+            else:
+                pieces[k] = lane_centre(lane, s_from, s_to)
+        if straight:
+            n = [len(a) + 1 for a in stations[0::2]]
+            kept = [self._straight[stretches[k][0]] for k in straight]
+            start, direction, zero_lateral = (np.repeat([t[i] for t in kept], n, axis=0) for i in range(3))  # (N', 2)
+            xy = start + np.concatenate(stations)[:, None] * direction + zero_lateral  # (N', 2)
+            xy[:, 1] *= -1.0  # hw_to_world_xy
+            for k, part in zip(straight, np.split(xy, np.cumsum(n)[:-1])):
+                pieces[k] = part
+        return pieces
+
     def lane_centre(self, index: tuple, lane, s_from: float, s_to: float) -> np.ndarray:
-        """`lane_centre(lane, s_from, s_to)` of this network's lane at `index`, for a straight lane from its kept
-        terms in fewer calls: highway-env's `start + s * direction + 0 * direction_lateral`, then y flipped."""
-        terms = self._straight.get(index)
-        if terms is None:
-            return lane_centre(lane, s_from, s_to)
-        start, direction, zero_lateral = terms
-        xy = start + _stations(lane, s_from, s_to, LANE_RESOLUTION_M)[:, None] * direction + zero_lateral  # (N, 2)
-        xy[:, 1] *= -1.0  # hw_to_world_xy
-        return xy
+        """`lane_centre(lane, s_from, s_to)` of this network's lane at `index` (`lane_centres` of one)."""
+        return self.lane_centres([(index, lane, s_from, s_to)])[0]
 
     def corner_distances_m(self, corners: np.ndarray) -> np.ndarray:
-        """(4,) [m] distance of each corner (4, 2) to the drivable area: 0 inside, inf without one."""
-        return np.full(4, np.inf) if self.drivable is None else shapely.distance(shapely.points(corners), self.drivable)
+        """(..., 4) [m] distance of each corner (..., 4, 2) to the drivable area: 0 inside, inf without one."""
+        if self.drivable is None:
+            return np.full(corners.shape[:-1], np.inf)
+        return shapely.distance(shapely.points(corners), self.drivable)
 
-    def ego_lanes(self, centre_xy: np.ndarray, corners: np.ndarray, corner_in_drivable: np.ndarray,
-                  current: tuple | None, successors: list[tuple]) -> tuple[bool, tuple | None]:
-        """(the ego box is within one lane, the index of the lane containing its centre or None), by
-        simeval/metric/frames.py's rule for a Scene (deviations 1-2): all corners (that lie in the drivable area) in one lane,
-        or each in the current lane or in one of its `successors` (given only near the current lane's end); the
-        current lane contains the centre first, else the nearest centreline among the successors, then all lanes."""
+    def successors(self, index: tuple) -> list[tuple]:
+        """The indices of the lanes continuing this network's lane at `index` (`_successors`), found once per lane."""
+        if index not in self._successors:
+            self._successors[index] = [idx for idx, _ in _successors(self.network, index, self.network.get_lane(index))]
+        return self._successors[index]
+
+    def ego_lanes(self, centres_xy: np.ndarray, corners: np.ndarray, corner_in_drivable: np.ndarray,
+                  currents: Sequence[tuple | None], successors: Sequence[Sequence[tuple]]
+                  ) -> tuple[list[bool], list[tuple | None]]:
+        """Per frame of T (centres (T, 2) [m], corners (T, 4, 2) [m], corner_in_drivable (T, 4), each frame's current
+        lane and its successors): the ego box is within one lane, and the index of the lane containing its centre
+        or None, by simeval/metric/frames.py's rule for a Scene (deviations 1-2): all corners (that lie in the
+        drivable area) in one lane, or each in the current lane or in one of its `successors` (given only near the
+        current lane's end); the current lane contains the centre first, else the nearest centreline among the
+        successors, then all lanes. One GEOS call per test for all T frames (each element computed alone)."""
+        t = len(centres_xy)
         if not self.indices:
-            return False, None
-        inside = shapely.intersects_xy(self.polygons[:, None], corners[None, :, 0], corners[None, :, 1])  # (M, 4)
+            return [False] * t, [None] * t
+        inside = shapely.intersects_xy(self.polygons[:, None], corners[None, ..., 0].reshape(1, -1),
+                                       corners[None, ..., 1].reshape(1, -1)).reshape(-1, t, 4)  # (M, T, 4)
         inside &= corner_in_drivable[None]
-        within = bool(inside.all(axis=1).any())
-        if not within and current is not None:
-            cur = inside[self.order[current]]
-            within = any(bool((cur | inside[self.order[nxt]]).all()) for nxt in successors)
-        holds = shapely.intersects_xy(self.polygons, centre_xy[0], centre_xy[1])  # (M,)
-        if current is not None and holds[self.order[current]]:
-            return within, current
-        d = shapely.distance(self.centrelines, shapely.Point(centre_xy))  # (M,)
-        candidates = list(successors) + self.indices  # a Scene's candidate order: outgoing lanes, then nearby ones
-        held = [(float(d[self.order[idx]]), k, idx) for k, idx in enumerate(candidates) if holds[self.order[idx]]]
-        return within, (min(held)[2] if held else None)
+        within = inside.all(axis=2).any(axis=0).tolist()  # (T,)
+        holds = shapely.intersects_xy(self.polygons[:, None], centres_xy[None, :, 0], centres_xy[None, :, 1])  # (M, T)
+        lanes: list[tuple | None] = [None] * t
+        off_current = []  # the frames whose current lane does not hold the centre
+        for k, current in enumerate(currents):
+            if not within[k] and current is not None:
+                cur = inside[self.order[current], k]
+                within[k] = any(bool((cur | inside[self.order[nxt], k]).all()) for nxt in successors[k])
+            if current is not None and holds[self.order[current], k]:
+                lanes[k] = current
+            else:
+                off_current.append(k)
+        if off_current:
+            d = shapely.distance(self.centrelines[:, None], shapely.points(centres_xy[off_current])[None])  # (M, T')
+            for j, k in enumerate(off_current):
+                candidates = list(successors[k]) + self.indices  # a Scene's order: outgoing lanes, then nearby ones
+                held = [(float(d[self.order[idx], j]), n, idx) for n, idx in enumerate(candidates)
+                        if holds[self.order[idx], k]]
+                lanes[k] = min(held)[2] if held else None
+        return within, lanes
 
 
-def _tracks(road, vehicle, pose: Pose, token_of) -> TrackBoxes:
-    """Every road user but `vehicle` a Scene seen from it would hold (near its window), world frame: their states
-    read in one loop, checked finite as one array (every box's array is computed from it), converted per element."""
-    objs = [obj for obj in list(road.vehicles) + list(road.objects) if obj is not vehicle]
-    if not objs:
-        return TrackBoxes()
-    # (K, 6): highway-env x, y [m], heading [rad], speed [m/s], length, width [m]
-    state = np.array([(*obj.position.tolist(), obj.heading, obj.speed, obj.LENGTH, obj.WIDTH) for obj in objs],
-                     dtype=np.float64)
-    xy = hw_to_world_xy(state[:, :2])  # (K, 2)
-    near = np.flatnonzero(_agent_near_window(world_to_agent(xy, pose)))  # a NaN position is never near
-    objs = [objs[k] for k in near.tolist()]
-    state = state[near]
+def road_users_state(objs: Sequence) -> np.ndarray:
+    """(N, 6) highway-env x, y [m] (y down the screen), heading [rad], speed [m/s], length, width [m] of N road
+    objects, read in one loop (the position as floats: `tolist`)."""
+    return np.array([(*obj.position.tolist(), obj.heading, obj.speed, obj.LENGTH, obj.WIDTH) for obj in objs],
+                    dtype=np.float64).reshape(-1, 6)
+
+
+@dataclass(frozen=True)
+class FrameState:
+    """What the light TraceFrame of one vehicle reads from highway-env at one instant, copied then (`frame_state`):
+    `vehicle_frames` builds the frames of many instants from these in one pass, at any later time.
+
+    network:        the road network then (highway-env builds a new one at each reset).
+    x_m, y_m:       [m] the vehicle's highway-env position (y down the screen).
+    heading_rad:    [rad] its highway-env heading (clockwise on screen).
+    speed_mps, accel_mps2, yaw_rate_radps: [m/s], [m/s^2], [rad/s] (counter-clockwise): its speed, the acceleration
+                    it applies (`accel_mps2`) and its yaw rate (`yaw_rate_radps`).
+    length_m, width_m: [m] its box.
+    lane_index:     its highway-env lane index, None without one.
+    objects:        (K,) every road object (highway-env's: their categories), the vehicle's own row included.
+    objects_state:  (K, 6) their `road_users_state`.
+    objects_tokens: (K,) their tokens.
+    own_row:        the vehicle's own row in them, -1 where it is none of them.
+    """
+
+    network: object
+    x_m: float
+    y_m: float
+    heading_rad: float
+    speed_mps: float
+    accel_mps2: float
+    yaw_rate_radps: float
+    length_m: float
+    width_m: float
+    lane_index: tuple | None
+    objects: Sequence
+    objects_state: np.ndarray
+    objects_tokens: Sequence
+    own_row: int
+
+
+def frame_state(road, vehicle, token_of=None, observed: tuple[list, np.ndarray, list] | None = None) -> FrameState:
+    """The FrameState of `vehicle` on a highway-env `road` now; observed: (every road object, their
+    `road_users_state`, their tokens) read at this instant already (`SceneTracker.observe`; kept, not copied),
+    else read here."""
+    if observed is None:
+        token_of = token_of or (lambda obj: id(obj))
+        objs = list(road.vehicles) + list(road.objects)
+        observed = objs, road_users_state(objs), [token_of(obj) for obj in objs]
+    objs, state, tokens = observed
+    x, y = np.asarray(vehicle.position, dtype=np.float64).tolist()
+    return FrameState(
+        network=road.network, x_m=x, y_m=y, heading_rad=float(vehicle.heading), speed_mps=float(vehicle.speed),
+        accel_mps2=accel_mps2(vehicle), yaw_rate_radps=yaw_rate_radps(vehicle),
+        length_m=float(vehicle.LENGTH), width_m=float(vehicle.WIDTH), lane_index=getattr(vehicle, "lane_index", None),
+        objects=objs, objects_state=state, objects_tokens=tokens,
+        own_row=next((k for k, obj in enumerate(objs) if obj is vehicle), -1))
+
+
+# [m] the near-window test of all frames' road users in one pass is decided alone where it is this far from the edge
+_NEAR_MARGIN_SPARE_M = 1e-3
+
+
+def _near_window(world_xy: np.ndarray, frame_of: np.ndarray, bounds: np.ndarray, ego_xy: np.ndarray,
+                 ego_yaw: np.ndarray) -> np.ndarray:
+    """(N,) bool: the road users at world positions (N, 2) [m] near the Scene window of their frame's ego (frame_of
+    (N,), each frame's rows bounds[k]:bounds[k + 1]; ego_xy (T, 2) [m], ego_yaw (T,) [rad]), as
+    `_agent_near_window(world_to_agent(xy, pose))` decides for one frame's (K, 2) rows: in one pass for all frames,
+    with world_to_agent's rotation written out per element; a frame with a road user within 1 mm of the edge on
+    that pass (where a matrix product's rounding could decide) is tested by world_to_agent itself."""
+    theta = np.pi / 2 - ego_yaw  # (T,) world_to_agent's rotation angle
+    c, s = np.cos(theta)[frame_of], np.sin(theta)[frame_of]  # (N,)
+    d = world_xy - ego_xy[frame_of]  # (N, 2)
+    agent = np.empty_like(d)
+    agent[:, 0], agent[:, 1] = d[:, 0] * c - d[:, 1] * s, d[:, 0] * s + d[:, 1] * c
+    near = _agent_near_window(agent, AGENT_MARGIN_M - _NEAR_MARGIN_SPARE_M)
+    unsure = near != _agent_near_window(agent, AGENT_MARGIN_M + _NEAR_MARGIN_SPARE_M)
+    for k in np.unique(frame_of[unsure]).tolist():
+        rows = slice(bounds[k], bounds[k + 1])
+        pose = Pose(float(ego_xy[k, 0]), float(ego_xy[k, 1]), float(ego_yaw[k]))
+        near[rows] = _agent_near_window(world_to_agent(world_xy[rows], pose))
+    return near
+
+
+def _tracks(states: Sequence[FrameState], ego_xy: np.ndarray, ego_yaw: np.ndarray) -> list[TrackBoxes]:
+    """Per frame, every road user but the ego a Scene seen from it would hold (near its window), world frame: all
+    frames' road users in one array pass (the near-window test, the finite check, the conversions: each per
+    element, as for one frame), then split into each frame's TrackBoxes."""
+    counts = [len(st.objects) for st in states]
+    bounds = np.concatenate([[0], np.cumsum(counts)])  # frame k's rows: bounds[k]:bounds[k + 1]
+    own = np.array([bounds[k] + st.own_row for k, st in enumerate(states) if st.own_row >= 0], dtype=np.intp)
+    if bounds[-1] == len(own):  # no road user but the vehicles themselves
+        return [TrackBoxes() for _ in states]
+    state = np.concatenate([st.objects_state for st in states])  # (N, 6)
+    frame_of = np.repeat(np.arange(len(states)), counts)  # (N,)
+    xy = hw_to_world_xy(state[:, :2])  # (N, 2)
+    near = _near_window(xy, frame_of, bounds, ego_xy, ego_yaw)  # a NaN position is never near
+    near[own] = False  # the vehicle's own row
+    held = np.flatnonzero(near)
+    state, held_frame = state[held], frame_of[held]  # (H, 6), (H,)
+    row = held - bounds[held_frame]  # (H,) each held row's index in its frame
     if not all_finite(state):
-        bad = [str(token_of(objs[k])) for k in np.flatnonzero(~np.isfinite(state).all(axis=1)).tolist()]
-        raise ValueError(f"_tracks: road users {bad} have a non-finite position, heading, speed or size")
-    yaw = np.atleast_1d(hw_to_world_yaw(state[:, 2]))
-    velocity = np.empty((len(objs), 2))  # (K, 2) [m/s]: speed * (cos, sin), each from a contiguous array as before
+        bad = np.flatnonzero(~np.isfinite(state).all(axis=1))
+        k = int(held_frame[bad[0]])
+        tokens = [str(states[k].objects_tokens[r]) for r in row[bad[held_frame[bad] == k]].tolist()]
+        raise ValueError(f"_tracks: road users {tokens} have a non-finite position, heading, speed or size")
+    yaw = np.atleast_1d(hw_to_world_yaw(state[:, 2]))  # (H,)
+    velocity = np.empty((len(state), 2))  # (H, 2) [m/s]: speed * (cos, sin), each from a contiguous array as before
     velocity[:, 0], velocity[:, 1] = np.cos(yaw), np.sin(yaw)
     velocity *= state[:, 3, None]
-    return TrackBoxes.of_checked_arrays(
-        tokens=tuple(str(token_of(obj)) for obj in objs), categories=tuple(category_of(o) for o in objs),
-        xy_m=xy[near], yaw_rad=yaw, length_m=state[:, 4], width_m=state[:, 5], velocity_mps=velocity)
+    xy = xy[held]
+    cuts = np.searchsorted(held_frame, np.arange(len(states) + 1)).tolist()  # frame k's held rows: cuts[k]:cuts[k + 1]
+    out = []
+    for k, st in enumerate(states):
+        if counts[k] == (st.own_row >= 0):  # no road user but the vehicle
+            out.append(TrackBoxes())
+            continue
+        a, b = cuts[k], cuts[k + 1]
+        rows = row[a:b].tolist()
+        out.append(TrackBoxes.of_checked_arrays(
+            tokens=tuple(str(st.objects_tokens[r]) for r in rows),
+            categories=tuple(category_of(st.objects[r]) for r in rows),
+            xy_m=xy[a:b], yaw_rad=yaw[a:b], length_m=state[a:b, 4], width_m=state[a:b, 5], velocity_mps=velocity[a:b]))
+    return out
+
+
+def vehicle_frames(states: Sequence[FrameState], geometry: _RoadGeometry | None = None,
+                   lane_cache: _LaneCache | None = None) -> list[TraceFrame]:
+    """The TraceFrames of FrameStates on one road network (T of them, any instants), without a Scene: each equal (to
+    float rounding) to `simeval.metric.scene_frame(vehicle_scene(...))` at its instant, and bit for bit the frame
+    built from its state alone (every array operation is per element; the GEOS tests and distances of all T frames
+    are one call each). Its lane centreline is the one the Scene would hold: the current lane's or a successor's
+    stretch as `_current_and_outgoing` samples it, or for another lane its piece inside the Scene window (from
+    `lane_cache`'s sample, "#k"-suffixed tokens included)."""
+    if not states:
+        return []
+    network = states[0].network
+    if any(st.network is not network for st in states):
+        raise ValueError("vehicle_frames: the states are of more than one road network; build each network's apart")
+    geometry = _RoadGeometry.of(network, geometry)
+    t = len(states)
+    position_hw = np.array([(st.x_m, st.y_m) for st in states])  # (T, 2)
+    xy = hw_to_world_xy(position_hw)  # (T, 2)
+    yaw = hw_to_world_yaw(np.array([st.heading_rad for st in states]))  # (T,)
+    length = np.array([st.length_m for st in states])  # (T,)
+    width = np.array([st.width_m for st in states])
+    corners = box_corners(xy, yaw, length, width)  # (T, 4, 2) front-left, rear-left, rear-right, front-right
+    dist = geometry.corner_distances_m(corners)  # (T, 4)
+    currents: list[tuple | None] = [None] * t
+    successors: list[list[tuple]] = [[] for _ in range(t)]
+    stretches = []  # each current lane's stretch, as the Scene's current lane
+    for k, st in enumerate(states):
+        if st.lane_index is None:
+            continue
+        lane = network.get_lane(st.lane_index)
+        s0 = float(lane.local_coordinates(position_hw[k])[0])
+        currents[k] = st.lane_index
+        stretches.append((st.lane_index, lane, s0 - WINDOW_BEHIND_M, s0 + WINDOW_AHEAD_M))
+        if lane.length - s0 <= OUTGOING_LOOKAHEAD_M:
+            successors[k] = geometry.successors(st.lane_index)
+    on_lane = [k for k in range(t) if currents[k] is not None]
+    current_xy: list[np.ndarray | None] = [None] * t
+    heading: list[float | None] = [None] * t
+    if on_lane:
+        centres = geometry.lane_centres(stretches)
+        bounds = np.concatenate([[0], np.cumsum([len(c) for c in centres])])
+        for k, c, h in zip(on_lane, centres, lane_headings_rad(np.concatenate(centres), bounds, xy[on_lane])):
+            current_xy[k], heading[k] = c, h
+    within, centre_index = geometry.ego_lanes(xy, corners, dist <= 0.0, currents, successors)
+    lane_tokens: list[str | None] = [None] * t
+    lane_xy: list[np.ndarray | None] = [None] * t
+    for k, st in enumerate(states):
+        current, index = currents[k], centre_index[k]
+        if index is not None and index == current:
+            lane_tokens[k], lane_xy[k] = lane_token(current), current_xy[k]
+        elif index in successors[k]:
+            lane_tokens[k] = lane_token(index)
+            lane_xy[k] = geometry.lane_centre(index, network.get_lane(index), 0.0,
+                                              OUTGOING_LOOKAHEAD_M)  # as a Scene's outgoing lane
+        elif index is not None:
+            pose = Pose(float(xy[k, 0]), float(xy[k, 1]), float(yaw[k]))
+            sample = (lane_cache or _LaneCache()).sample(network, index, network.get_lane(index), position_hw[k])
+            piece = min(_window_lanes(sample, pose),
+                        key=lambda ln: shapely.LineString(ln.points).distance(shapely.Point(0, 0)))
+            lane_tokens[k], lane_xy[k] = piece.token, agent_to_world(piece.points, pose)
+    return TraceFrame.many(
+        ego_length_m=length, ego_width_m=width, ego_xy_m=xy, ego_yaw_rad=yaw,
+        ego_speed_mps=[st.speed_mps for st in states], ego_accel_mps2=[st.accel_mps2 for st in states],
+        ego_yaw_rate_radps=[st.yaw_rate_radps for st in states], tracks=_tracks(states, xy, yaw),
+        ego_corner_drivable_distance_m=dist, ego_within_one_lane=within, ego_lane_token=lane_tokens,
+        ego_lane_xy_m=lane_xy, current_lane_heading_rad=heading)
 
 
 def vehicle_frame(road, vehicle, token_of=None, geometry: _RoadGeometry | None = None,
                   lane_cache: _LaneCache | None = None) -> TraceFrame:
-    """The TraceFrame of `vehicle` on a highway-env `road`, without a Scene: equal (to float rounding) to
-    `simeval.metric.scene_frame(vehicle_scene(road, vehicle, ...))`. Its lane centreline is the one the Scene would
-    hold: the current lane's or a successor's stretch as `_current_and_outgoing` samples it, or for another lane its
-    piece inside the Scene window (from `lane_cache`'s sample, "#k"-suffixed tokens included)."""
-    token_of = token_of or (lambda obj: id(obj))
-    network = road.network
-    geometry = _RoadGeometry.of(network, geometry)
-    pose = vehicle_pose(vehicle)
-    xy = np.array([pose.x_m, pose.y_m])
-    length, width = float(vehicle.LENGTH), float(vehicle.WIDTH)
-    corners = one_box_corners(xy, pose.yaw_rad, length, width)  # (4, 2) front-left, rear-left, rear-right, front-right
-    dist = geometry.corner_distances_m(corners)
-    on_lane = _current_s(network, vehicle)
-    current, successors, current_xy = None, [], None
-    if on_lane is not None:
-        current, lane, s0 = on_lane
-        current_xy = geometry.lane_centre(current, lane, s0 - WINDOW_BEHIND_M,
-                                          s0 + WINDOW_AHEAD_M)  # as the Scene's current lane
-        if lane.length - s0 <= OUTGOING_LOOKAHEAD_M:
-            successors = [idx for idx, _ in _successors(network, current, lane)]
-    within, centre_index = geometry.ego_lanes(xy, corners, dist <= 0.0, current, successors)
-    lane_tok, lane_xy = None, None
-    if centre_index is not None and centre_index == current:
-        lane_tok, lane_xy = lane_token(current), current_xy
-    elif centre_index in successors:
-        lane_tok = lane_token(centre_index)
-        lane_xy = geometry.lane_centre(centre_index, network.get_lane(centre_index), 0.0,
-                                       OUTGOING_LOOKAHEAD_M)  # as a Scene's outgoing lane
-    elif centre_index is not None:
-        sample = (lane_cache or _LaneCache()).sample(network, centre_index, network.get_lane(centre_index),
-                                                     vehicle.position)
-        piece = min(_window_lanes(sample, pose), key=lambda ln: shapely.LineString(ln.points).distance(shapely.Point(0, 0)))
-        lane_tok, lane_xy = piece.token, agent_to_world(piece.points, pose)
-    return TraceFrame(
-        ego_length_m=length, ego_width_m=width, ego_xy_m=xy, ego_yaw_rad=pose.yaw_rad,
-        ego_speed_mps=float(vehicle.speed), ego_accel_mps2=accel_mps2(vehicle),
-        ego_yaw_rate_radps=yaw_rate_radps(vehicle), tracks=_tracks(road, vehicle, pose, token_of),
-        ego_corner_drivable_distance_m=dist, ego_within_one_lane=within, ego_lane_token=lane_tok, ego_lane_xy_m=lane_xy,
-        current_lane_heading_rad=None if current_xy is None else lane_heading_rad(current_xy, xy))
+    """The TraceFrame of `vehicle` on a highway-env `road` now, without a Scene: `vehicle_frames` of its
+    `frame_state`."""
+    return vehicle_frames([frame_state(road, vehicle, token_of)], geometry, lane_cache)[0]

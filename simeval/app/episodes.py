@@ -177,8 +177,8 @@ def drive_highway(env, policy: Policy, max_steps: int | None = None, frames: lis
     """Drive a reset highway-env environment until it terminates or truncates; returns the episode's metrics.
 
     policy: a `simeval.policy.Policy` (a PredictorPolicy, `IdmPolicy(env)`); it gets the full Scene only at the
-    steps where it `replans_next` and an `simeval.app.policy.EgoState` between; the metrics read the light
-    `SceneTracker.frame()` at every step.
+    steps where it `replans_next` and an `simeval.app.policy.EgoState` between; the metrics get the light frame
+    of every step (`SceneTracker.observe_frame()`: built when first read, the episode's in one pass).
     frames: a list to append the env's rgb_array frames to (the env must render rgb_array), or None.
     expert_xy_m: (M, 2) [m] world path of the expert for nuPlan's progress metrics (`highway_expert_path`), or
     None to leave them out.
@@ -215,8 +215,7 @@ class HighwayDrive(PolicyDrive):
 
     def _first_frame(self):
         self.tracker = SceneTracker(env=self.env)  # after the policy's reset: IdmPolicy replaces the ego vehicle
-        self.tracker.observe()
-        frame = self.tracker.frame()
+        frame = self.tracker.observe_frame()  # built when the metrics first read it, with the episode's others
         self.metrics.add_map(self.tracker.world_map())  # the road the frames are measured against, for the trace
         return frame
 
@@ -236,8 +235,7 @@ class HighwayDrive(PolicyDrive):
         _, _, terminated, truncated, _ = self.env.step(self.action(prediction))
         self._scene = None
         self.steps += 1
-        self.tracker.observe()
-        self.metrics.update(self.tracker.frame(), collided=bool(u.vehicle.crashed))
+        self.metrics.update(self.tracker.observe_frame(), collided=bool(u.vehicle.crashed))
         self.speed_limits.append(lane_speed_limit_mps(u.vehicle))
         self.keep_frame()
         self.done = bool(terminated or truncated) or self.steps >= self.max_steps

@@ -283,3 +283,73 @@ def test_a_kept_road_s_straight_lanes_are_not_reused_for_another_network():
     np.testing.assert_array_equal(kept.ego_lane_xy_m, scratch.ego_lane_xy_m)
     assert kept.current_lane_heading_rad == scratch.current_lane_heading_rad
     env.close()
+
+
+@pytest.mark.parametrize("env_name", ["highway-fast-v0", "roundabout-v0"])
+def test_lanes_sampled_together_are_the_lanes_sampled_alone(env_name):
+    # sample_lanes samples the straight lanes in one array pass (and their width and bounds): every lane of the
+    # network (roundabout-v0: straight, sine and circular ones) bit for bit as sampled alone, with the
+    # LaneSample's width and bounds as computed from its own borders
+    from scenarios.highway.scene import LaneSample, sample_lanes
+
+    env = make_env(env_name)
+    env.reset(seed=0)
+    net = env.unwrapped.road.network
+    indices = [(a, b, i) for a, tos in net.graph.items() for b, lanes in tos.items() for i in range(len(lanes))]
+    stretches = [(net.get_lane(idx), idx, 3.7 * k, 3.7 * k + 60.2) for k, idx in enumerate(indices)]
+    together = sample_lanes(stretches)
+    for (lane, idx, s_from, s_to), smp in zip(stretches, together):
+        alone = sample_lanes([(lane, idx, s_from, s_to)])[0]
+        fresh = LaneSample(smp.index, smp.s_m, smp.centre, smp.left, smp.right)  # nothing cached
+        for name in ("s_m", "centre", "left", "right"):
+            assert np.array_equal(getattr(smp, name), getattr(alone, name)), (idx, name)
+        assert smp.width_m == alone.width_m == fresh.width_m and smp.bounds == alone.bounds == fresh.bounds, idx
+    assert len(together) >= 3
+    env.close()
+
+
+@pytest.mark.parametrize("env_name", ["roundabout-v0", "racetrack-v0"])
+def test_circular_lanes_are_placed_as_their_own_position_bit_for_bit(env_name):
+    # _positions restates CircularLane.position's arithmetic for all points at once (array cos / sin): every
+    # circular lane's points, centre and off it, equal highway-env's own per-point calls bit for bit
+    from highway_env.road.lane import CircularLane
+
+    from scenarios.highway.scene import _positions
+
+    env = make_env(env_name)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    circular = [lane for tos in env.unwrapped.road.network.graph.values() for lanes in tos.values() for lane in lanes
+                if type(lane) is CircularLane]
+    assert circular
+    for lane in circular:
+        s, lateral = rng.uniform(-5.0, lane.length + 5.0, 200), rng.uniform(-3.0, 3.0, 200)
+        lateral[:20] = 0.0
+        own = np.array([lane.position(a, b) for a, b in zip(s, lateral)], dtype=np.float64)
+        assert np.array_equal(_positions(lane, s, lateral), own)
+    env.close()
+
+
+def test_history_records_a_whole_observation_when_next_read():
+    # record_all keeps observations until the history is read (past) or written (record): the same tracks as
+    # recording each object at once, also across the bound on kept observations and a clear
+    rng = np.random.default_rng(0)
+    at_once, kept = History(), History()
+    for step in range(3 * History.MAX_PENDING):
+        t = 0.1 * step
+        keys = [0, 1, 2] if step % 7 else [0, 2]  # an object missing from some observations
+        xy, yaw = rng.normal(size=(len(keys), 2)).tolist(), rng.normal(size=len(keys)).tolist()
+        for key, p, h in zip(keys, xy, yaw):
+            at_once.record(t, key, p, h)
+        kept.record_all(t, keys, xy, yaw)
+        assert len(kept._pending) <= History.MAX_PENDING
+        if step % 40 == 39:
+            for key in (0, 1, 2):
+                a, b = at_once.past(key, t), kept.past(key, t)
+                assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    assert kept._pending and kept._tracks != at_once._tracks  # the last observations are not recorded yet
+    kept.past(0, t)
+    assert not kept._pending and kept._tracks == at_once._tracks
+    kept.record_all(99.0, [5], [(1.0, 2.0)], [0.0])
+    kept.clear()
+    assert kept.past(5, 99.0)[0].shape == (0, 2)  # a clear drops what was not recorded yet
