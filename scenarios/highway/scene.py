@@ -216,23 +216,16 @@ def _positions(lane, s: np.ndarray, lateral: np.ndarray) -> np.ndarray:
     return np.array([lane.position(si, li) for si, li in zip(s, lateral)], dtype=np.float64)
 
 
-def _station_range(lane, s_from: float | None, s_to: float | None, step_m: float) -> tuple[float, float]:
-    """[m] the first and last of `_stations` (lane coordinates): s_from and s_to (default: the lane's ends) within
-    the lane, at least one step apart where the lane is that long."""
-    lo = 0.0 if s_from is None else max(0.0, s_from)
-    hi = float(lane.length) if s_to is None else min(float(lane.length), s_to)
-    if hi <= lo:
-        hi = min(float(lane.length), lo + step_m)
-        lo = max(0.0, hi - step_m)
-    return lo, hi
-
-
 def _stations(lane, s_from: float | None, s_to: float | None, step_m: float) -> np.ndarray:
     """(N >= 2,) highway-env longitudinal coordinates every `step_m` of arc length between s_from and s_to
     (default: the whole lane), as `sample_lane` places its samples."""
     from highway_env.road.lane import CircularLane, StraightLane
 
-    lo, hi = _station_range(lane, s_from, s_to, step_m)
+    lo = 0.0 if s_from is None else max(0.0, s_from)
+    hi = float(lane.length) if s_to is None else min(float(lane.length), s_to)
+    if hi <= lo:
+        hi = min(float(lane.length), lo + step_m)
+        lo = max(0.0, hi - step_m)
     if type(lane) in (StraightLane, CircularLane):
         return np.append(np.arange(lo, hi, step_m), hi)
     dense_s = np.append(np.arange(lo, hi, step_m / 8), hi)
@@ -288,10 +281,7 @@ def sample_lanes(stretches: Sequence[tuple[object, tuple, float | None, float | 
             out[k] = LaneSample(index, s, *_thirds(hw_to_world_xy(_positions(lane, s3, lateral))))
     if straight:
         n = [len(p) for p in s_parts]
-        start, direction, lateral_dir = (np.repeat(np.array([t[i] for t in terms], dtype=np.float64), n, axis=0)
-                                         for i in range(3))  # (N, 2) each
-        xy = hw_to_world_xy(start + np.concatenate(s_parts)[:, None] * direction
-                            + np.concatenate(lateral_parts)[:, None] * lateral_dir)  # (N, 2)
+        xy = _straight_positions(terms, s_parts, lateral_parts)  # (N, 2)
         offsets = np.concatenate([[0], np.cumsum(n)])
         thirds = [_thirds(xy[a:b]) for a, b in zip(offsets[:-1].tolist(), offsets[1:].tolist())]
         # their widths and centreline bounds (LaneSample's cached properties) in one pass too: the same
@@ -306,6 +296,18 @@ def sample_lanes(stretches: Sequence[tuple[object, tuple, float | None, float | 
             sample.__dict__.update(width_m=float(widths[cuts[j]:cuts[j + 1]].mean()),  # the cached properties' slots
                                    bounds=(lo[j][0], lo[j][1], hi[j][0], hi[j][1]))
     return out
+
+
+def _straight_positions(terms: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], s: Sequence[np.ndarray],
+                        lateral: Sequence[np.ndarray]) -> np.ndarray:
+    """(sum N, 2) [m] world positions of straight lanes' stations s[k] (N_k,) at lateral offsets lateral[k] (N_k,),
+    terms[k] = the lane's (start, direction, direction_lateral): highway-env's StraightLane.position per element,
+    start + s * direction + lateral * direction_lateral, for every lane in one array pass, then y flipped."""
+    n = [len(p) for p in s]
+    start, direction, lateral_dir = (np.repeat(np.array([t[i] for t in terms], dtype=np.float64), n, axis=0)
+                                     for i in range(3))  # (sum N, 2) each
+    return hw_to_world_xy(start + np.concatenate(s)[:, None] * direction
+                          + np.concatenate(lateral)[:, None] * lateral_dir)
 
 
 def _thirds(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -636,7 +638,7 @@ class _RoadGeometry:
                         for _id in range(len(lanes))]
         self.order = {idx: k for k, idx in enumerate(self.indices)}
         samples = []
-        # a straight lane's start, direction and zero lateral offset (highway-env's `position(s, 0)` terms) [m]
+        # a straight lane's start, direction and lateral direction (highway-env's `position` terms) [m]
         self._straight: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._successors: dict[tuple, list[tuple]] = {}  # `successors`, found when first asked
         for idx in self.indices:
@@ -644,7 +646,7 @@ class _RoadGeometry:
             straight = type(lane) is StraightLane  # SineLane is a StraightLane subclass, and curved
             samples.append(sample_lane(lane, idx, step_m=float(lane.length) if straight else LANE_RESOLUTION_M))
             if straight:
-                self._straight[idx] = (lane.start, lane.direction, 0.0 * lane.direction_lateral)
+                self._straight[idx] = (lane.start, lane.direction, lane.direction_lateral)
         self.centrelines = np.array([shapely.LineString(smp.centre) for smp in samples], dtype=object)
         self.polygons = shapely.buffer(self.centrelines, [lane_half_width_m(smp.width_m) for smp in samples],
                                        cap_style="flat")
@@ -667,24 +669,18 @@ class _RoadGeometry:
 
     def lane_centres(self, stretches: Sequence[tuple[tuple, object, float, float]]) -> list[np.ndarray]:
         """`lane_centre(lane, s_from, s_to)` (N, 2) [m] of each (index, lane, s_from, s_to) of this network's lanes;
-        the straight lanes' from their kept terms in one array pass: highway-env's `start + s * direction +
-        0 * direction_lateral` per element, then y flipped."""
+        the straight lanes' from their kept terms in one array pass (`_straight_positions`, lateral offset 0)."""
         pieces: list[np.ndarray | None] = [None] * len(stretches)
-        straight, stations = [], []
-        for k, (index, lane, s_from, s_to) in enumerate(stretches):
-            if index in self._straight:  # `_stations` of a StraightLane
-                lo, hi = _station_range(lane, s_from, s_to, LANE_RESOLUTION_M)
-                straight.append(k)
-                stations += [np.arange(lo, hi, LANE_RESOLUTION_M), np.array([hi])]
-            else:
+        straight = [k for k, (index, *_) in enumerate(stretches) if index in self._straight]
+        for k, (_, lane, s_from, s_to) in enumerate(stretches):
+            if k not in straight:
                 pieces[k] = lane_centre(lane, s_from, s_to)
         if straight:
-            n = [len(a) + 1 for a in stations[0::2]]
-            kept = [self._straight[stretches[k][0]] for k in straight]
-            start, direction, zero_lateral = (np.repeat([t[i] for t in kept], n, axis=0) for i in range(3))  # (N', 2)
-            xy = start + np.concatenate(stations)[:, None] * direction + zero_lateral  # (N', 2)
-            xy[:, 1] *= -1.0  # hw_to_world_xy
-            for k, part in zip(straight, np.split(xy, np.cumsum(n)[:-1])):
+            stations = [_stations(lane, s_from, s_to, LANE_RESOLUTION_M) for _, lane, s_from, s_to in
+                        (stretches[k] for k in straight)]
+            xy = _straight_positions([self._straight[stretches[k][0]] for k in straight], stations,
+                                     [np.zeros_like(st) for st in stations])  # (N', 2)
+            for k, part in zip(straight, np.split(xy, np.cumsum([len(st) for st in stations])[:-1])):
                 pieces[k] = part
         return pieces
 
