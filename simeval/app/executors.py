@@ -7,8 +7,9 @@ goes on with the others, so a caller decides what a failure means (an episode er
 
 Backends (`--backend`): `local` runs in this process; `processes` in a forkserver process pool on this machine,
 started in the background only when the work is worth its start (`workers_pay_off`: the caller runs items itself,
-one at a time; once the items not yet begun, at its CPU time per item so far, outweigh POOL_START_S, the pool
-starts in a thread while the caller runs on, and takes the items not yet begun when its workers are ready); `ray` in Ray
+one at a time; once the items not yet begun, at its pace per item so far, would take it longer than the workers
+take to start and then run them, the pool starts in a thread while the caller runs on, and takes the items not yet
+begun when its workers are ready; the start is POOL_START_S and every load each worker repeats, `worker_setup`); `ray` in Ray
 actors on a Ray cluster (`--ray-address`, or a local cluster started for the run). A worker binds the
 function once (a process-pool initializer, an actor method), then is fed items: a predictor that the function
 loads through `simeval.app.zoo.load_predictor` is loaded once per worker and kept there. Each worker limits torch
@@ -47,10 +48,12 @@ DEFAULT_WORKERS = max(1, min(MAX_DEFAULT_WORKERS, os.cpu_count() or 1))  # the C
 ATTEMPTS = 2  # a failing task is run once more before it is recorded as failed
 # [s] what starting a pool of 2 workers costs before their first item runs (the forkserver importing the harness,
 # torch and highway-env, then forking and binding each worker) on an otherwise idle 2-core machine (docs/results.md,
-# "Closed-loop harness speed"); a predictor that each worker loads is the first item's and not counted here. It is
-# weighed against the items' CPU time, not their wall time: on a busy machine both stretch alike, and the choice
-# stays one of the work's size
+# "Closed-loop harness speed"); what each worker then loads once (a predictor, a dataset: `worker_setup`) is added
+# to it as this process measured it
 POOL_START_S = 6.0
+# [fraction] of its own pace this process keeps while the workers start: on 2 cores the start's processes (the
+# forkserver's imports, then each worker's fork, bind and loads) hold about a core of the two
+CALLER_PACE_WHILE_STARTING = 0.5
 # the packages whose versions must match between the driver and every Ray node
 PINNED_PACKAGES = ("simeval", "torch", "numpy", "nuscenes-devkit", "highway-env", "gymnasium", "transformers", "ray")
 # the environment a Ray worker needs from the driver's (offline hub, headless rendering, the cache folder)
@@ -65,12 +68,55 @@ class TaskFailed:
     error: str
 
 
-def workers_pay_off(items_left: int, item_s: float, workers: int, pool_start_s: float) -> bool:
-    """Whether `workers` processes, started now in the background and ready after `pool_start_s` [s], would still
-    find work: this process alone, meanwhile running on, would take longer than their start to run `items_left`
-    items of `item_s` [s] (CPU time) each. Until they are ready nothing waits for them, so their start costs this
-    process only the CPU it takes; what they take on is then done `workers` times as fast."""
-    return workers > 1 and items_left * item_s > pool_start_s
+def workers_pay_off(items_left: int, item_cpu_s: float, item_wall_s: float, workers: int, start_s: float) -> bool:
+    """Whether `workers` processes, started now in the background and ready after `start_s` [s], would finish
+    `items_left` items sooner than this process alone, whose items took `item_cpu_s` of CPU time (all its threads)
+    and `item_wall_s` of wall time each so far.
+
+    This process alone takes L * w, w = min(item_cpu_s, item_wall_s): the CPU time where the item is one thread's
+    (on a busy machine the items and the start stretch alike, and the choice stays one of the work's size), the
+    wall time where it runs on several (torch's threads). A worker runs on its share of the cores (one of two), so
+    it takes an item in about item_cpu_s: `workers` of them take one every r * w, r = item_cpu_s / (workers * w).
+    While they start, this process runs on at CALLER_PACE_WHILE_STARTING (f) of its pace and nothing waits for
+    them; then they take what is left: start_s + (L * w - f * start_s) * r < L * w, i.e.
+    L * w * (1 - r) > start_s * (1 - f * r). Items that keep every core busy here (r >= 1) gain nothing."""
+    if workers <= 1 or item_cpu_s <= 0.0:
+        return False
+    item_s = min(item_cpu_s, item_wall_s) if item_wall_s > 0.0 else item_cpu_s
+    ratio = item_cpu_s / (workers * item_s)
+    if ratio >= 1.0:
+        return False
+    return items_left * item_s * (1.0 - ratio) > start_s * (1.0 - CALLER_PACE_WHILE_STARTING * ratio)
+
+
+_SETUP_LOCK = threading.Lock()
+_SETUP_S = [0.0, 0.0]  # [s] CPU and wall time of this process's `worker_setup`s so far
+_SETUP_DEPTH = threading.local()  # a setup within a setup (a joint model loading its parts) is counted once
+
+
+@contextmanager
+def worker_setup() -> Iterator[None]:
+    """Marks work this process does once and keeps (a predictor's or a dataset's load, cached per process) that
+    each worker process would do once too: its time is a cost of starting workers, not of the items that ran
+    first here (`ProcessExecutor` adds this process's setups so far to POOL_START_S and leaves them out of the
+    items' pace). Training a missing checkpoint is not one: the workers find it trained."""
+    depth = getattr(_SETUP_DEPTH, "n", 0)
+    _SETUP_DEPTH.n = depth + 1
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    try:
+        yield
+    finally:
+        _SETUP_DEPTH.n = depth
+        if depth == 0:
+            with _SETUP_LOCK:
+                _SETUP_S[0] += time.process_time() - cpu0
+                _SETUP_S[1] += time.perf_counter() - wall0
+
+
+def setup_seconds() -> tuple[float, float]:
+    """(CPU, wall) seconds of this process's `worker_setup`s so far."""
+    with _SETUP_LOCK:
+        return _SETUP_S[0], _SETUP_S[1]
 
 
 def worker_threads(cores: int, workers: int) -> int:
@@ -274,8 +320,9 @@ class _PoolStart:
     """The workers of one `map`, started by a thread of their own while the caller runs items itself.
 
     The caller claims items in order (`claim`). The thread watches its pace: once the items not yet begun, at the
-    CPU time per item begun so far (the first one's while it runs), would keep the caller busy longer than the
-    pool's start (`workers_pay_off`), it starts the pool, with SIGINT blocked (the forkserver and its workers
+    CPU and wall time per item begun so far (the first one's while it runs; the `worker_setup`s meanwhile left
+    out), would keep the caller busy longer than the workers take to start and run them (`workers_pay_off`), it
+    starts the pool, with SIGINT blocked (the forkserver and its workers
     inherit the mask: a Ctrl-C to the process group while the forkserver imports is this process's alone). It
     creates `workers` pools of one process each (the first waits seconds for the forkserver's imports), waits until
     every worker has answered a probe, then, holding the lock the claims take, hands the items not yet claimed to
@@ -284,12 +331,17 @@ class _PoolStart:
     they bind) leaves every item to the caller. `stop` ends a start under way: the forkserver is ended until the
     thread gives up (a process whose start is cut short is the forkserver's child, killed with it), then every
     pool's process is stopped.
+
+    pool_start_s: the pool's start [s]; with_setups: this process's `worker_setup`s so far are added to it (each
+    worker repeats them).
     """
 
-    def __init__(self, fn: Callable[[Any], Any], items: Sequence[Any], workers: int, pool_start_s: float) -> None:
+    def __init__(self, fn: Callable[[Any], Any], items: Sequence[Any], workers: int, pool_start_s: float,
+                 with_setups: bool = False) -> None:
         import multiprocessing as mp
 
         self.fn, self.items, self.workers, self.pool_start_s = fn, items, workers, pool_start_s
+        self.with_setups = with_setups
         self.ctx = mp.get_context("forkserver")
         self.lock = threading.Lock()  # guards everything below between the caller and the thread
         self.claimed = 0  # items [0, claimed) are the caller's
@@ -315,6 +367,8 @@ class _PoolStart:
 
     def begin(self) -> None:
         self.cpu0 = time.process_time()  # this process's CPU time, all its threads: what the workers would share
+        self.wall0 = time.perf_counter()
+        self.setup0 = setup_seconds()
         self.thread.start()
 
     def new_pool(self):
@@ -337,7 +391,11 @@ class _PoolStart:
         if not begun:
             return False
         workers = min(self.workers, n - begun)
-        if not workers_pay_off(n - begun, (time.process_time() - self.cpu0) / begun, workers, self.pool_start_s):
+        setup_cpu, setup_wall = setup_seconds()
+        item_cpu = (time.process_time() - self.cpu0 - (setup_cpu - self.setup0[0])) / begun
+        item_wall = (time.perf_counter() - self.wall0 - (setup_wall - self.setup0[1])) / begun
+        start_s = self.pool_start_s + (setup_cpu if self.with_setups else 0.0)  # a worker's loads: one core each
+        if not workers_pay_off(n - begun, item_cpu, item_wall, workers, start_s):
             return False
         self.workers = workers
         return True
@@ -470,18 +528,21 @@ class ProcessExecutor(Executor):
     down. An interrupted `map`, or `close` while one runs, stops every worker, those still starting included.
 
     The default backend never loses to one process: `map` runs the items in this process, one after another, and
-    a thread watches its pace (`_PoolStart`): once the items not yet begun, at the CPU time per item so far (the
-    first one's while it runs), would keep this process busy longer than the pool takes to start
-    (`workers_pay_off` with `pool_start_s`), the workers start in the background while this process runs on.
+    a thread watches its pace (`_PoolStart`): once the items not yet begun, at its pace per item so far (the
+    first one's while it runs, its loads left out), would keep this process busy longer than the workers take to
+    start (`pool_start_s` and the loads each repeats, `worker_setup`) and then run them (`workers_pay_off`), the
+    workers start in the background while this process runs on.
     When every worker is ready, the workers take the items not yet begun here (each its first at once) and this
     process waits for their results. Until then nothing waits for the workers: a few cheap items (2 cv episodes,
-    a short test) never start a process, and items that run out before the workers are ready cost only the
+    a short test, short episodes of a learned predictor that each worker would load first, items that already
+    use every core here) never start a process, and items that run out before the workers are ready cost only the
     start's CPU, then the workers still starting are stopped. A start that fails leaves the items to this process
     (said on stderr). One worker, or a single item, runs in this process. This process is not one more worker
     beside them: the workers hold the cores' torch threads between them (`worker_threads`).
 
-    pool_start_s: [s] the start weighed against the work (None: POOL_START_S); 0 starts the workers at once and
-    waits for them (this process runs an item only when the start fails).
+    pool_start_s: [s] the start weighed against the work (None: POOL_START_S plus this process's `worker_setup`s
+    so far; a number is the whole start); 0 starts the workers at once and waits for them (this process runs an
+    item only when the start fails).
     """
 
     backend = "processes"
@@ -497,7 +558,7 @@ class ProcessExecutor(Executor):
         if self.workers <= 1 or n <= 1:
             yield from LocalExecutor().map(fn, items)
             return
-        start = _PoolStart(fn, items, min(self.workers, n), pool_start_s)
+        start = _PoolStart(fn, items, min(self.workers, n), pool_start_s, with_setups=self.pool_start_s is None)
         self._running.append(start)
         try:
             start.begin()

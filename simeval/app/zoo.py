@@ -19,12 +19,26 @@ from predictors.train import (check_finetune, data_fingerprint, decoder_modes, d
 from predictors.trajectory_sets import TrajectorySet, select_trajectory_set
 from scenarios.embedded import embedded_root
 from scenarios.nuscenes import NuScenesSource, open_split, version_splits
+from simeval.app.executors import worker_setup
 from simeval.app.request import ModelRequest, PredictorRequest
 from simeval.errors import UserError
 from simeval.predictor import Predictor, accepts, is_import_path, make, names, resolve
 
 _SOURCES: dict[tuple, NuScenesSource] = {}
 _LOADED: dict[Any, Predictor] = {}  # ModelRequest (or a Table I row's key) -> its predictor
+
+
+def _loaded_checkpoint(folder: str | Path, **options: Any) -> CoverNetPredictor:
+    """load_checkpoint, as a load each worker process repeats (`worker_setup`; the training of a missing
+    checkpoint before it is not one)."""
+    with worker_setup():
+        return load_checkpoint(folder, **options)
+
+
+def _made(model: str, **options: Any) -> Predictor:
+    """simeval.predictor.make, as a load each worker process repeats (`worker_setup`)."""
+    with worker_setup():
+        return make(model, **options)
 
 
 def open_source(dataroot: str | None = None, version: str | None = None, split: str | None = None) -> NuScenesSource:
@@ -37,7 +51,8 @@ def open_source(dataroot: str | None = None, version: str | None = None, split: 
     # the embedded dataset by where it lives: another SIMEVAL_HOME is another dataset (and an unwritable one is said)
     key = (str(dataroot) if dataroot else str(embedded_root()), version, split)
     if key not in _SOURCES:
-        _SOURCES[key] = open_split(dataroot, version, split)
+        with worker_setup():  # each worker opens the split too
+            _SOURCES[key] = open_split(dataroot, version, split)
     return _SOURCES[key]
 
 
@@ -160,7 +175,7 @@ def _load(req: ModelRequest, variant: dict[str, Any]) -> Predictor:
         raise UserError(f"--checkpoint {checkpoint}: no such checkpoint folder")
     if model not in names() and not is_import_path(model):
         if Path(model).expanduser().is_dir():
-            return load_checkpoint(Path(model).expanduser(), device=device, batch_size=batch_size, **variant)
+            return _loaded_checkpoint(Path(model).expanduser(), device=device, batch_size=batch_size, **variant)
         resolve(model)  # raises the unknown-name error
     if model in TRAINABLE:
         if checkpoint is not None:
@@ -168,12 +183,12 @@ def _load(req: ModelRequest, variant: dict[str, Any]) -> Predictor:
             given = req.modes is not None or req.trajectory_set is not None
             expect = ({"trajectory_set": requested_trajectory_set(req.dataroot, req.version, req.modes, req.trajectory_set)}
                       if given else {})
-            return load_checkpoint(checkpoint, device=device, batch_size=batch_size, model=model, **expect, **variant)
-        return load_checkpoint(ensure_trained(req), device=device, batch_size=batch_size, model=model)
+            return _loaded_checkpoint(checkpoint, device=device, batch_size=batch_size, model=model, **expect, **variant)
+        return _loaded_checkpoint(ensure_trained(req), device=device, batch_size=batch_size, model=model)
     if checkpoint is not None and not accepts(resolve(model), "checkpoint"):
         raise UserError(f"--checkpoint: predictor {model!r} takes no checkpoint (it is not trained); "
                         f"leave --checkpoint out, or use it with {', '.join(TRAINABLE)}")
-    return make(model, checkpoint=checkpoint, dataroot=req.dataroot, version=req.version, modes=req.modes,
+    return _made(model, checkpoint=checkpoint, dataroot=req.dataroot, version=req.version, modes=req.modes,
                 trajectory_set=req.trajectory_set, device=device, batch_size=batch_size)
 
 
@@ -213,7 +228,7 @@ def _load_trained_row(row, profile: str, checkpoint_dir: str | Path | None, requ
                       "profile) there now", flush=True)
             train_model(row.model, dataroot=request.dataroot, version=request.version, out=folder, **options,
                         **request.training_options())
-    return load_checkpoint(folder, device=request.load_device, batch_size=request.batch_size, model=row.model, **variant)
+    return _loaded_checkpoint(folder, device=request.load_device, batch_size=request.batch_size, model=row.model, **variant)
 
 
 def _trained(kind: str):

@@ -297,11 +297,46 @@ def test_a_pool_whose_start_fails_leaves_every_item_to_the_caller(capsys):
     assert _worker_processes() == []
 
 
-def test_workers_pay_off_when_they_start_before_the_work_here_runs_out():
-    assert workers_pay_off(items_left=5, item_s=2.0, workers=2, pool_start_s=6.0)  # 10 s of work here > 6 s
-    assert not workers_pay_off(items_left=2, item_s=2.0, workers=2, pool_start_s=6.0)  # done here in 4 s
-    assert not workers_pay_off(items_left=100, item_s=2.0, workers=1, pool_start_s=0.0)  # one worker saves nothing
-    assert workers_pay_off(items_left=2, item_s=0.01, workers=2, pool_start_s=0.0)  # a start that costs nothing
+def test_workers_pay_off_when_they_start_and_finish_before_the_work_here_runs_out():
+    # items of one thread (2 s CPU and wall), 2 workers, a 6 s start: 5 left take 10 s here; the workers are ready
+    # at 6 s (1.5 items done here meanwhile at half pace), then take the other 3.5 at 1 s each: 9.5 s
+    assert workers_pay_off(items_left=5, item_cpu_s=2.0, item_wall_s=2.0, workers=2, start_s=6.0)
+    assert not workers_pay_off(items_left=4, item_cpu_s=2.0, item_wall_s=2.0, workers=2, start_s=6.0)  # 8 s: 8.5 s
+    assert not workers_pay_off(items_left=100, item_cpu_s=2.0, item_wall_s=2.0, workers=1, start_s=0.0)  # one worker
+    assert workers_pay_off(items_left=2, item_cpu_s=0.01, item_wall_s=0.01, workers=2, start_s=0.0)  # a free start
+    # on a busy machine the items' wall time stretches with the start's: the choice is the idle one's
+    assert workers_pay_off(5, 2.0, 4.0, 2, 6.0) and not workers_pay_off(2, 2.0, 4.0, 2, 6.0)
+
+
+def test_workers_do_not_pay_off_for_items_that_use_every_core_here():
+    # torch on both threads here (CPU = 2 x wall): two workers of one thread each are no faster, whatever the work
+    assert not workers_pay_off(items_left=10_000, item_cpu_s=4.0, item_wall_s=2.0, workers=2, start_s=0.5)
+    # 1.5 cores (a learned predictor's episode: torch and Python): a worker item costs 0.75 of one here, and the
+    # 6 s start pays from 8 items (2 s each: 16 s here, 6 + (16 - 3) * 0.75 = 15.75 s with the workers)
+    assert not workers_pay_off(items_left=7, item_cpu_s=3.0, item_wall_s=2.0, workers=2, start_s=6.0)
+    assert workers_pay_off(items_left=8, item_cpu_s=3.0, item_wall_s=2.0, workers=2, start_s=6.0)
+
+
+def test_a_load_each_worker_repeats_counts_as_the_start_not_as_the_items():
+    def pool(with_setups: bool, pool_start_s: float) -> "executors._PoolStart":
+        start = executors._PoolStart(abs, list(range(21)), 2, pool_start_s, with_setups=with_setups)
+        start.cpu0, start.wall0, start.setup0 = time.process_time(), time.perf_counter(), executors.setup_seconds()
+        start.claimed = 1  # the caller's first item, below
+        return start
+
+    before = executors.setup_seconds()[0]
+    starts = [pool(False, 0.05), pool(False, 0.5), pool(True, 0.05)]
+    with executors.worker_setup():  # the first item loads its predictor (a joint model its parts: counted once)
+        with executors.worker_setup():
+            busy_then_pid(0.5)
+    busy_then_pid(0.01)  # then runs: 20 items left of 0.01 s
+    assert 0.45 < executors.setup_seconds()[0] - before < 0.75
+    # the item's pace leaves the load out: 20 x 0.01 s outweighs a 0.05 s start, not a 0.5 s one (with the load
+    # in the pace, 20 x 0.51 s outweighed both)
+    assert starts[0]._worth_starting() is True
+    assert starts[1]._worth_starting() is False
+    # and each worker repeats the load: the default's start is 0.05 s + this process's loads (>= 0.5 s)
+    assert starts[2]._worth_starting() is False
 
 
 def test_each_worker_gets_its_share_of_the_cores():
