@@ -143,14 +143,15 @@ def _in_fresh_process(function: str, **settings) -> dict:
 
 def episodes_per_minute(env_name: str, episodes: int, workers: int, policy: str, envs_per_worker: int = 1,
                         checkpoint: str | None = None, max_steps: int | None = None,
-                        pool_start_s: float | None = None) -> float:
-    """Episodes per minute of `run_episodes` on ProcessExecutor(workers, pool_start_s) (1: this process; None: the
-    default backend's choice, 0: the workers started at once), in a fresh Python process that has imported the
+                        pool_start_s: float | None = None) -> dict[str, float]:
+    """{"episodes_per_minute", "cpu_s_per_episode" / "wall_s_per_episode" (this process's, its loads left out:
+    `worker_setup`), "load_cpu_s" (its loads)} of `run_episodes` on ProcessExecutor(workers, pool_start_s) (1: this process; None:
+    the default backend's choice, 0: the workers started at once), in a fresh Python process that has imported the
     harness, as `simeval highway` has when it starts them: every count pays what a run pays (loading the
     predictor, the IDM expert of each seed, the workers' start), none reads another's caches."""
     return _in_fresh_process("timed_run", env_name=env_name, episodes=episodes, workers=workers, policy=policy,
                              envs_per_worker=envs_per_worker, checkpoint=checkpoint, max_steps=max_steps,
-                             pool_start_s=pool_start_s)["episodes_per_minute"]
+                             pool_start_s=pool_start_s)
 
 
 def pool_start_seconds(workers: int) -> float:
@@ -178,27 +179,29 @@ def timed_run(env_name: str, episodes: int, workers: int, policy: str, envs_per_
     import json
 
     from simeval.app.episodes import EpisodeSpec
-    from simeval.app.executors import ProcessExecutor
+    from simeval.app.executors import ProcessExecutor, setup_seconds
     from simeval.app.request import ModelRequest
     from simeval.app.runs import run_episodes
 
     specs = [EpisodeSpec(ModelRequest(policy, checkpoint=checkpoint), env=env_name, seed=s, max_steps=max_steps)
              for s in range(episodes)]
     with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
+        t0, cpu0, (load0, load_wall0) = time.perf_counter(), time.process_time(), setup_seconds()
         rows = run_episodes(specs, Path(tmp) / "episodes.jsonl", ProcessExecutor(workers, pool_start_s), progress=False,
                             envs_per_worker=envs_per_worker)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+        load, load_wall = (now - before for now, before in zip(setup_seconds(), (load0, load_wall0)))
     errors = [r for r in rows if r.get("error")]
     if errors:
         raise RuntimeError(f"{len(errors)} benchmark episodes failed, e.g. {errors[0]['error']}")
-    print(json.dumps({"episodes_per_minute": episodes / wall * 60.0}))
+    print(json.dumps({"episodes_per_minute": episodes / wall * 60.0, "cpu_s_per_episode": (cpu - load) / episodes,
+                      "wall_s_per_episode": (wall - load_wall) / episodes, "load_cpu_s": load}))
 
 
 def main() -> None:
     from scenarios.highway import POLICY_HZ
     from simeval.app.episodes import EpisodeSpec
-    from simeval.app.executors import DEFAULT_WORKERS, POOL_START_S
+    from simeval.app.executors import DEFAULT_WORKERS, POOL_START_S, workers_pay_off
     from simeval.app.policy import replan_every
 
     default_replan_hz = next(f.default for f in dataclasses.fields(EpisodeSpec) if f.name == "replan_hz")
@@ -244,22 +247,30 @@ def main() -> None:
         print(f"  pool start ({args.workers} workers started at once, trivial items): {start_s:.1f} s "
               f"(POOL_START_S {POOL_START_S:g} s)")
     for episodes in args.episodes:
-        one = episodes_per_minute(args.env, episodes, 1, args.model, checkpoint=args.checkpoint, max_steps=args.max_steps)
-        print(f"  episodes/minute ({args.model}, {episodes} episodes, 1 process): {one:.1f}")
+        alone = episodes_per_minute(args.env, episodes, 1, args.model, checkpoint=args.checkpoint,
+                                    max_steps=args.max_steps)
+        one = alone["episodes_per_minute"]
+        print(f"  episodes/minute ({args.model}, {episodes} episodes, 1 process): {one:.1f} "
+              f"({alone['cpu_s_per_episode']:.2f} s CPU an episode, the predictor's load {alone['load_cpu_s']:.1f} s)")
         if args.envs_per_worker > 1:
             batched = episodes_per_minute(args.env, episodes, 1, args.model, args.envs_per_worker,
-                                          checkpoint=args.checkpoint, max_steps=args.max_steps)
+                                          checkpoint=args.checkpoint, max_steps=args.max_steps)["episodes_per_minute"]
             print(f"  episodes/minute ({args.model}, {episodes} episodes, 1 process, {args.envs_per_worker} envs "
                   f"stepped together): {batched:.1f} ({batched / one:.2f} x one at a time)")
         if args.workers <= 1:
             continue
-        item_s = 60.0 / one
-        print(f"  break-even: the workers pay off from {1 + start_s / (item_s * (1 - 1 / args.workers)):.1f} "
-              f"episodes of {item_s:.2f} s (the measured start; POOL_START_S gives "
-              f"{1 + POOL_START_S / (item_s * (1 - 1 / args.workers)):.1f})")
+        item_s, item_cpu_s = alone["wall_s_per_episode"], alone["cpu_s_per_episode"]
+
+        def break_even(start: float) -> str:  # the fewest episodes left after the first that start the workers
+            left = next((n for n in range(1, 10_000) if workers_pay_off(n, item_cpu_s, item_s, args.workers, start)), None)
+            return "never" if left is None else f"{left + 1}"
+
+        print(f"  break-even (simeval.app.executors.workers_pay_off, episodes of {item_s:.2f} s wall, {item_cpu_s:.2f} s "
+              f"CPU): the workers pay off from {break_even(start_s + alone['load_cpu_s'])} episodes with the measured "
+              f"start and load, {break_even(POOL_START_S + alone['load_cpu_s'])} with POOL_START_S and the load")
         for label, pool_start_s in (("default backend", None), ("workers started at once", 0.0)):
             epm = episodes_per_minute(args.env, episodes, args.workers, args.model, checkpoint=args.checkpoint,
-                                      max_steps=args.max_steps, pool_start_s=pool_start_s)
+                                      max_steps=args.max_steps, pool_start_s=pool_start_s)["episodes_per_minute"]
             print(f"  episodes/minute ({args.model}, {episodes} episodes, {label}, {args.workers} workers): {epm:.1f} "
                   f"({epm / one:.2f} x 1 process)")
 
