@@ -367,6 +367,51 @@ def _dropout_settings(config: TextEncoderConfig) -> dict[str, float]:
     return {n: config.dropout for n in names}
 
 
+def has_cls_row_only_pass(model_config: Any) -> bool:
+    """True for the encoders `bert_cls_state` computes: BERT-family (MiniLM) bidirectional encoders with absolute
+    positions and transformers' sdpa or eager attention (both are softmax(q k^T / sqrt(d) + mask) v)."""
+    return (model_config.model_type == "bert" and not getattr(model_config, "is_decoder", False)
+            and getattr(model_config, "position_embedding_type", "absolute") == "absolute"
+            and getattr(model_config, "_attn_implementation", "eager") in ("sdpa", "eager"))
+
+
+def _key_padding_bias(mask: torch.Tensor, dtype: torch.dtype) -> torch.Tensor | None:
+    """(B, L) 1/0 attention mask -> (B, 1, 1, L) additive bias (0, or dtype's minimum on padding); None without
+    padding. BERT's attention layers of transformers 4.40 to 5.x all take this form (4.x's
+    get_extended_attention_mask builds it; 5.x's eager mask is additive too and its sdpa hands a mask to torch)."""
+    if bool(mask.all()):
+        return None
+    return torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill(mask == 0, torch.finfo(dtype).min)[:, None, None, :]
+
+
+def bert_cls_state(bert: nn.Module, input_ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B, L) token ids and 1/0 mask -> (B, hidden): a transformers BertModel's last_hidden_state[:, 0], with the
+    last layer computed for the CLS row alone.
+
+    In the last layer only the keys and values need every token; the query, the attention output, its LayerNorm and
+    the feed-forward are needed at the CLS row only: ~14 % of MiniLM's pass (426 tokens) is saved, within 1e-6 of
+    the full pass (GEMM sums of one row differ in the last bits). The embeddings and layers are the model's own
+    modules (peft's LoRA layers and dropout included); attention-probability dropout in training is torch's
+    scaled_dot_product_attention's, as transformers' sdpa layer applies it."""
+    h = bert.embeddings(input_ids=input_ids)  # (B, L, D)
+    bias = _key_padding_bias(mask, h.dtype)  # (B, 1, 1, L) or None
+    *layers, last = bert.encoder.layer
+    for layer in layers:
+        out = layer(h, bias)
+        h = out[0] if isinstance(out, tuple) else out  # (B, L, D); transformers 4.x's layers return a tuple
+    sa = last.attention.self
+    b, length, _ = h.shape
+    heads, head_dim = sa.num_attention_heads, sa.attention_head_size
+    cls = h[:, :1]  # (B, 1, D)
+    q = sa.query(cls).view(b, 1, heads, head_dim).transpose(1, 2)  # (B, heads, 1, hd)
+    k = sa.key(h).view(b, length, heads, head_dim).transpose(1, 2)  # (B, heads, L, hd)
+    v = sa.value(h).view(b, length, heads, head_dim).transpose(1, 2)  # (B, heads, L, hd)
+    a = nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=bias, scale=head_dim ** -0.5,
+                                                   dropout_p=sa.dropout.p if sa.training else 0.0)  # (B, heads, 1, hd)
+    x = last.attention.output(a.transpose(1, 2).reshape(b, 1, heads * head_dim), cls)  # (B, 1, D)
+    return last.output(last.intermediate(x), x)[:, 0]  # (B, D)
+
+
 class TextEncoder(nn.Module):
     """Prompts -> (B, hidden) first-token embeddings of a BERT-style transformers encoder.
 
@@ -390,6 +435,7 @@ class TextEncoder(nn.Module):
             self.model = AutoModel.from_config(arch)
         self.dim = int(self.model.config.hidden_size)
         self.classifier_layout = _classifier_layout(self.model.config)  # Hugging Face's classifier head on it
+        self._cls_row_only = has_cls_row_only_pass(self.model.config)  # encode_ids: bert_cls_state, not the full pass
         if config.frozen:
             self.model.requires_grad_(False)
         # identity of the pre-trained weights, for caches
@@ -408,7 +454,10 @@ class TextEncoder(nn.Module):
         """Identity of the frozen part when it is worth caching (a frozen encoder), else None."""
         if not self.config.frozen:
             return None
-        return f"text|{self.config.model}|{self.base_digest}|{self.config.max_length}|cls"
+        # "cls-row": BERT's last layer computed for the CLS row alone (bert_cls_state), whose sums differ from the full
+        # pass's in the last bits; the features of the full pass (keyed "cls") are never mixed with them
+        last = "cls-row" if self._cls_row_only else "cls"
+        return f"text|{self.config.model}|{self.base_digest}|{self.config.max_length}|{last}"
 
     def train(self, mode: bool = True) -> "TextEncoder":
         super().train(mode)
@@ -431,8 +480,11 @@ class TextEncoder(nn.Module):
         for i, t in enumerate(ids):
             input_ids[i, : len(t)] = t
             mask[i, : len(t)] = 1
-        out = self.model(input_ids=input_ids.to(device), attention_mask=mask.to(device))
-        return out.last_hidden_state[:, 0]  # (B, hidden)
+        input_ids, mask = input_ids.to(device), mask.to(device)
+        if self._cls_row_only:
+            bert = self.model.get_base_model() if self.config.lora is not None else self.model  # peft wraps it
+            return bert_cls_state(bert, input_ids, mask)
+        return self.model(input_ids=input_ids, attention_mask=mask).last_hidden_state[:, 0]  # (B, hidden)
 
     def frozen_features(self, prompts: Sequence[str]) -> list[torch.Tensor]:
         """Frozen: (hidden,) float32 CLS per prompt (computed without gradients). Trained: token ids."""
