@@ -8,8 +8,8 @@ import torch
 from PIL import Image
 
 from predictors import efficientnet_lite as lite
-from predictors.encoders import (ImageEncoder, ImageEncoderConfig, TextEncoder, TextEncoderConfig, resize_raster,
-                                 resolve_pretrained)
+from predictors.encoders import (ImageEncoder, ImageEncoderConfig, LoraSettings, TextEncoder, TextEncoderConfig,
+                                 has_cls_row_only_pass, resize_raster, resolve_pretrained)
 from simeval.errors import UserError
 
 MILITARY_UNIFORM = 652  # ImageNet class of the Grace Hopper portrait (the classic torchvision sample)
@@ -142,3 +142,80 @@ def test_features_are_the_same_bits_whatever_torchs_threads(minilm, two_torch_th
     assert torch.equal(text_two, torch.stack(minilm.frozen_features(prompts)))  # 2 batches: 8 + 4
     assert torch.equal(text_alone_two[0], minilm.frozen_features(prompts[:1])[0])
     assert image_two.dtype == torch.float16 and image_two.shape[0] == 40
+
+
+# prompts of 6 to ~150 tokens: one batch pads all but the longest
+PROMPTS_OF_LENGTHS = ["Current Speed: 3.20[m/s]", "Category: vehicle.car\nCurrent Speed: 12.00[m/s]\n" * 8,
+                      "Lane: 1.25 -3.50 2.00 -4.75\n" * 12]
+
+
+def _full_model_cls(encoder: TextEncoder, ids: list[torch.Tensor]) -> torch.Tensor:
+    """The reference: the whole transformers model's (peft's, with LoRA) last_hidden_state[:, 0], padded by hand."""
+    input_ids = torch.nn.utils.rnn.pad_sequence(ids, batch_first=True, padding_value=encoder.tokenizer.pad_token_id)
+    mask = torch.nn.utils.rnn.pad_sequence([torch.ones_like(t) for t in ids], batch_first=True)
+    return encoder.model(input_ids=input_ids, attention_mask=mask).last_hidden_state[:, 0]  # (B, hidden)
+
+
+def _lora_with_trained_adapters() -> TextEncoder:
+    """MiniLM with LoRA adapters whose B is not peft's initial zero (a zero B adds nothing to compare)."""
+    encoder = TextEncoder(TextEncoderConfig(lora=LoraSettings(), dropout=0.0))
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for name, p in encoder.model.named_parameters():
+            if "lora_B" in name:
+                p.copy_(torch.randn(p.shape, generator=generator) * 0.05)
+    return encoder
+
+
+@pytest.mark.parametrize("case", ["frozen", "dropout-0.3-eval", "dropout-0-train", "lora-train"])
+def test_minilm_cls_row_only_last_layer_is_the_full_models_cls(minilm, case):
+    """encode_ids computes MiniLM's last layer at the CLS row alone; the CLS state is the full model's within 1e-5,
+    padded in one batch or alone, with a non-zero dropout in eval mode, in training with dropout 0 and with LoRA."""
+    if case == "frozen":
+        encoder = minilm
+    elif case == "lora-train":
+        encoder = _lora_with_trained_adapters().train()
+    else:
+        encoder = TextEncoder(TextEncoderConfig(dropout=0.3 if case == "dropout-0.3-eval" else 0.0))
+        encoder.train(case.endswith("train"))
+    assert has_cls_row_only_pass(encoder.model.config)
+    ids = encoder.tokenize(PROMPTS_OF_LENGTHS)
+    assert len({len(t) for t in ids}) == 3
+    with torch.no_grad():
+        for batch in (ids, ids[1:2]):
+            full = _full_model_cls(encoder, batch)
+            assert (encoder.encode_ids(batch) - full).abs().max() <= 1e-5
+    if case == "frozen":
+        assert minilm.cache_identity.endswith("|cls-row")  # never the full pass's cached features ("|cls")
+
+
+def test_fine_tuning_step_through_the_cls_row_only_pass_trains_the_last_and_an_earlier_layer():
+    encoder = TextEncoder(TextEncoderConfig(dropout=0.0)).train()
+    layers = encoder.model.encoder.layer
+    watched = {"last query": layers[-1].attention.self.query.weight, "last key": layers[-1].attention.self.key.weight,
+               "first feed-forward": layers[0].intermediate.dense.weight}
+    before = {name: w.detach().clone() for name, w in watched.items()}
+    optimizer = torch.optim.SGD(encoder.parameters(), lr=1.0)
+    target = torch.randn(2, encoder.dim, generator=torch.Generator().manual_seed(0))
+    loss = (encoder.embed_features(encoder.tokenize(PROMPTS_OF_LENGTHS[:2])) - target).square().sum()
+    loss.backward()
+    optimizer.step()
+    for name, w in watched.items():
+        assert not torch.equal(w, before[name]), name
+
+
+def test_a_non_bert_encoder_keeps_the_full_pass(tmp_path, minilm):
+    """A DistilBERT (tiny, random, saved with MiniLM's uncased vocabulary) has no CLS-row-only pass: its CLS is the
+    full model's and its features keep the full pass's cache identity."""
+    from transformers import DistilBertConfig, DistilBertModel
+
+    DistilBertModel(DistilBertConfig(vocab_size=minilm.tokenizer.vocab_size, dim=32, n_layers=2, n_heads=2,
+                                     hidden_dim=64)).save_pretrained(tmp_path / "distilbert")
+    minilm.tokenizer.save_pretrained(tmp_path / "distilbert")
+    encoder = TextEncoder(TextEncoderConfig(model=str(tmp_path / "distilbert"), frozen=True))
+    assert not has_cls_row_only_pass(encoder.model.config)
+    ids = encoder.tokenize(PROMPTS_OF_LENGTHS)
+    with torch.no_grad():
+        assert torch.equal(encoder.encode_ids(ids), _full_model_cls(encoder, ids))
+    assert torch.equal(torch.stack(encoder.frozen_features(PROMPTS_OF_LENGTHS[:1])), _full_model_cls(encoder, ids[:1]))
+    assert encoder.cache_identity.endswith("|cls")
