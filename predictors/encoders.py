@@ -381,7 +381,8 @@ def _key_padding_bias(mask: torch.Tensor, dtype: torch.dtype) -> torch.Tensor | 
     get_extended_attention_mask builds it; 5.x's eager mask is additive too and its sdpa hands a mask to torch)."""
     if bool(mask.all()):
         return None
-    return torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill(mask == 0, torch.finfo(dtype).min)[:, None, None, :]
+    bias = torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill(mask == 0, torch.finfo(dtype).min)
+    return bias[:, None, None, :]  # (B, 1, 1, L)
 
 
 def bert_cls_state(bert: nn.Module, input_ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -406,9 +407,13 @@ def bert_cls_state(bert: nn.Module, input_ids: torch.Tensor, mask: torch.Tensor)
     q = sa.query(cls).view(b, 1, heads, head_dim).transpose(1, 2)  # (B, heads, 1, hd)
     k = sa.key(h).view(b, length, heads, head_dim).transpose(1, 2)  # (B, heads, L, hd)
     v = sa.value(h).view(b, length, heads, head_dim).transpose(1, 2)  # (B, heads, L, hd)
-    a = nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=bias, scale=head_dim ** -0.5,
-                                                   dropout_p=sa.dropout.p if sa.training else 0.0)  # (B, heads, 1, hd)
-    x = last.attention.output(a.transpose(1, 2).reshape(b, 1, heads * head_dim), cls)  # (B, 1, D)
+    # torch's CPU attention of one query splits the keys' sums over its threads: on one, the same bits whatever
+    # torch's thread count (as the full pass's, whose CLS sums do not depend on it)
+    with one_torch_thread() if q.device.type == "cpu" else contextlib.nullcontext():
+        a = nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=bias, scale=head_dim ** -0.5,
+                                                       dropout_p=sa.dropout.p if sa.training else 0.0)
+    a = a.transpose(1, 2).reshape(b, 1, heads * head_dim)  # (B, heads, 1, hd) -> (B, 1, D)
+    x = last.attention.output(a, cls)  # (B, 1, D)
     return last.output(last.intermediate(x), x)[:, 0]  # (B, D)
 
 

@@ -1,0 +1,56 @@
+"""MiniLM's prompt features with the last layer at the CLS row only (`predictors.encoders.bert_cls_state`) against
+the full pass, in one process on the real prompts of the embedded val split, the two alternating.
+
+    SIMEVAL_HOME=... python benchmarks/text_last_layer.py [--prompts 96] [--prompt bezier] [--rounds 3]
+
+Both run `TextEncoder.frozen_features` as the evaluation does (batches of 8 sorted by length, on torch's threads
+as `batches_in_parallel` splits them); each round times the full pass and the CLS-row pass on the same prompts and
+prints prompts/s both ways, their ratio and the largest difference between the two CLS embeddings.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+import warnings
+
+import numpy as np
+import torch
+
+from predictors.encoders import PROMPT_TYPES, TextEncoder, TextEncoderConfig
+from predictors.inputs import prompt_function
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--prompts", type=int, default=96, help="embedded val tokens whose prompts are encoded (default 96)")
+    p.add_argument("--prompt", choices=PROMPT_TYPES, default="bezier")
+    p.add_argument("--rounds", type=int, default=3)
+    a = p.parse_args()
+    warnings.filterwarnings("ignore")
+    from scenarios import NuScenesSource
+
+    source = NuScenesSource(split="val")
+    write = prompt_function(a.prompt)
+    prompts = [write(source.scene(t)) for t in source.tokens[:a.prompts]]
+    text = TextEncoder(TextEncoderConfig(frozen=True, prompt=a.prompt))
+    tokens = [len(t) for t in text.tokenize(prompts)]
+    print(f"{len(prompts)} {a.prompt} prompts of the embedded val split, {np.mean(tokens):.0f} tokens on average "
+          f"({min(tokens)}..{max(tokens)}), {torch.get_num_threads()} torch threads")
+    rates: dict[bool, list[float]] = {False: [], True: []}
+    for _ in range(a.rounds):
+        out = {}
+        for cls_row_only in (False, True):
+            text._cls_row_only = cls_row_only
+            t0 = time.perf_counter()
+            out[cls_row_only] = torch.stack(text.frozen_features(prompts))
+            rates[cls_row_only].append(len(prompts) / (time.perf_counter() - t0))
+        diff = float((out[True] - out[False]).abs().max())
+        print(f"full pass {rates[False][-1]:5.2f} prompts/s, CLS row only {rates[True][-1]:5.2f} prompts/s: "
+              f"time ratio new/old {rates[False][-1] / rates[True][-1]:.3f}, max |difference| {diff:.1e}", flush=True)
+    old, new = np.median(rates[False]), np.median(rates[True])
+    print(f"median of {a.rounds}: full pass {old:.2f} prompts/s, CLS row only {new:.2f} prompts/s, "
+          f"time ratio new/old {old / new:.3f}")
+
+
+if __name__ == "__main__":
+    main()
