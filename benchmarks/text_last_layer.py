@@ -1,11 +1,12 @@
 """MiniLM's prompt features with the last layer at the CLS row only (`predictors.encoders.bert_cls_state`) against
 the full pass, in one process on the real prompts of the embedded val split, the two alternating.
 
-    SIMEVAL_HOME=... python benchmarks/text_last_layer.py [--prompts 96] [--prompt bezier] [--rounds 3]
+    SIMEVAL_HOME=... python benchmarks/text_last_layer.py [--prompts 96] [--prompt bezier] [--rounds 4]
 
 Both run `TextEncoder.frozen_features` as the evaluation does (batches of 8 sorted by length, on torch's threads
-as `batches_in_parallel` splits them); each round times the full pass and the CLS-row pass on the same prompts and
-prints prompts/s both ways, their ratio and the largest difference between the two CLS embeddings.
+as `batches_in_parallel` splits them); after a warm-up pass of each, every round times the full pass and the CLS-row pass on the same prompts (each in
+turn first) and prints prompts/s both ways, their time ratio and the largest difference between the two CLS
+embeddings; then the medians.
 """
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--prompts", type=int, default=96, help="embedded val tokens whose prompts are encoded (default 96)")
     p.add_argument("--prompt", choices=PROMPT_TYPES, default="bezier")
-    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--rounds", type=int, default=4)
     a = p.parse_args()
     warnings.filterwarnings("ignore")
     from scenarios import NuScenesSource
@@ -36,10 +37,13 @@ def main() -> None:
     tokens = [len(t) for t in text.tokenize(prompts)]
     print(f"{len(prompts)} {a.prompt} prompts of the embedded val split, {np.mean(tokens):.0f} tokens on average "
           f"({min(tokens)}..{max(tokens)}), {torch.get_num_threads()} torch threads")
+    for cls_row_only in (False, True):  # warm-up: the first passes of a process allocate
+        text._cls_row_only = cls_row_only
+        text.frozen_features(prompts[:16])
     rates: dict[bool, list[float]] = {False: [], True: []}
-    for _ in range(a.rounds):
+    for round_ in range(a.rounds):
         out = {}
-        for cls_row_only in (False, True):
+        for cls_row_only in (False, True) if round_ % 2 == 0 else (True, False):  # ABBA: a load's drift evens out
             text._cls_row_only = cls_row_only
             t0 = time.perf_counter()
             out[cls_row_only] = torch.stack(text.frozen_features(prompts))
@@ -47,9 +51,9 @@ def main() -> None:
         diff = float((out[True] - out[False]).abs().max())
         print(f"full pass {rates[False][-1]:5.2f} prompts/s, CLS row only {rates[True][-1]:5.2f} prompts/s: "
               f"time ratio new/old {rates[False][-1] / rates[True][-1]:.3f}, max |difference| {diff:.1e}", flush=True)
-    old, new = np.median(rates[False]), np.median(rates[True])
-    print(f"median of {a.rounds}: full pass {old:.2f} prompts/s, CLS row only {new:.2f} prompts/s, "
-          f"time ratio new/old {old / new:.3f}")
+    ratio = np.median(np.array(rates[False]) / np.array(rates[True]))
+    print(f"median of {a.rounds}: full pass {np.median(rates[False]):.2f} prompts/s, CLS row only "
+          f"{np.median(rates[True]):.2f} prompts/s, time ratio new/old {ratio:.3f}")
 
 
 if __name__ == "__main__":

@@ -385,6 +385,17 @@ def _key_padding_bias(mask: torch.Tensor, dtype: torch.dtype) -> torch.Tensor | 
     return bias[:, None, None, :]  # (B, 1, 1, L)
 
 
+def _in_aligned_memory(model: nn.Module) -> nn.Module:
+    """`model` with its parameters copied into torch's own (64-byte aligned) memory. The CLS row's matrix products
+    (bert_cls_state: a few rows) take other sums for weights at another alignment, and from_pretrained leaves them
+    where the safetensors file has them (24 bytes past it for MiniLM) while a pickled copy, a Ray worker's, is
+    aligned: copied, every process computes the same bits."""
+    with torch.no_grad():
+        for p in model.parameters():
+            p.data = p.data.clone()
+    return model
+
+
 def bert_cls_state(bert: nn.Module, input_ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """(B, L) token ids and 1/0 mask -> (B, hidden): a transformers BertModel's last_hidden_state[:, 0], with the
     last layer computed for the CLS row alone.
@@ -431,7 +442,7 @@ class TextEncoder(nn.Module):
         dropout = _dropout_settings(config)
         if pretrained:
             self.tokenizer = _from_pretrained(AutoTokenizer, config.model)
-            self.model = _from_pretrained(AutoModel, config.model, **dropout)
+            self.model = _in_aligned_memory(_from_pretrained(AutoModel, config.model, **dropout))
         else:
             self.tokenizer = None
             arch = architecture_config(config.model)

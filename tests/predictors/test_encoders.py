@@ -219,3 +219,13 @@ def test_a_non_bert_encoder_keeps_the_full_pass(tmp_path, minilm):
         assert torch.equal(encoder.encode_ids(ids), _full_model_cls(encoder, ids))
     assert torch.equal(torch.stack(encoder.frozen_features(PROMPTS_OF_LENGTHS[:1])), _full_model_cls(encoder, ids[:1]))
     assert encoder.cache_identity.endswith("|cls")
+
+
+def test_a_pickled_encoder_computes_the_same_bits(minilm):
+    """A Ray worker's copy (pickled: its weights in freshly allocated memory) computes the caller's CLS bits: the
+    CLS row's few-row matrix products take other sums at another alignment of the weights."""
+    import pickle
+
+    prompts = PROMPTS_OF_LENGTHS * 3  # 2 batches: 8 + 1
+    assert torch.equal(torch.stack(pickle.loads(pickle.dumps(minilm)).frozen_features(prompts)),
+                       torch.stack(minilm.frozen_features(prompts)))
