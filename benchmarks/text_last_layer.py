@@ -4,9 +4,10 @@ the full pass, in one process on the real prompts of the embedded val split, the
     SIMEVAL_HOME=... python benchmarks/text_last_layer.py [--prompts 96] [--prompt bezier] [--rounds 4]
 
 Both run `TextEncoder.frozen_features` as the evaluation does (batches of 8 sorted by length, on torch's threads
-as `batches_in_parallel` splits them); after a warm-up pass of each, every round times the full pass and the CLS-row pass on the same prompts (each in
-turn first) and prints prompts/s both ways, their time ratio and the largest difference between the two CLS
-embeddings; then the medians.
+as `batches_in_parallel` splits them); after a warm-up pass of each, every round times the full pass and the
+CLS-row pass on the same prompts (each in turn first) and prints prompts/s both ways, their time ratio and the
+largest difference between the two CLS embeddings; then the medians. Then the CPU time (`time.thread_time`, less moved by other jobs than the wall time)
+of each batch of 8 on one torch thread, the two passes alternating batch by batch, summed over the batches.
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ import warnings
 import numpy as np
 import torch
 
-from predictors.encoders import PROMPT_TYPES, TextEncoder, TextEncoderConfig
+from predictors.encoders import PROMPT_TYPES, TEXT_FEATURE_BATCH, TextEncoder, TextEncoderConfig, one_torch_thread
 from predictors.inputs import prompt_function
 
 
@@ -54,6 +55,25 @@ def main() -> None:
     ratio = np.median(np.array(rates[False]) / np.array(rates[True]))
     print(f"median of {a.rounds}: full pass {np.median(rates[False]):.2f} prompts/s, CLS row only "
           f"{np.median(rates[True]):.2f} prompts/s, time ratio new/old {ratio:.3f}")
+    cpu = cpu_seconds_per_batch(text, prompts)
+    print(f"CPU time on one torch thread, batches of {TEXT_FEATURE_BATCH} alternating: full pass {cpu[False]:.1f} s "
+          f"({len(prompts) / cpu[False]:.2f} prompts/s), CLS row only {cpu[True]:.1f} s "
+          f"({len(prompts) / cpu[True]:.2f} prompts/s): ratio new/old {cpu[True] / cpu[False]:.3f}")
+
+
+def cpu_seconds_per_batch(text: TextEncoder, prompts: list[str]) -> dict[bool, float]:
+    """CPU seconds of the full pass (False) and the CLS-row pass (True) over `prompts`' batches (sorted by length as
+    frozen_features sorts them), on one torch thread, the two in turn first batch by batch."""
+    ids = sorted(text.tokenize(prompts), key=len)
+    spent = {False: 0.0, True: 0.0}
+    with one_torch_thread(), torch.inference_mode():
+        for n, start in enumerate(range(0, len(ids), TEXT_FEATURE_BATCH)):
+            for cls_row_only in (False, True) if n % 2 == 0 else (True, False):
+                text._cls_row_only = cls_row_only
+                t0 = time.thread_time()
+                text.encode_ids(ids[start:start + TEXT_FEATURE_BATCH])
+                spent[cls_row_only] += time.thread_time() - t0
+    return spent
 
 
 if __name__ == "__main__":
