@@ -401,8 +401,8 @@ def bert_cls_state(bert: nn.Module, input_ids: torch.Tensor, mask: torch.Tensor)
     last layer computed for the CLS row alone.
 
     In the last layer only the keys and values need every token; the query, the attention output, its LayerNorm and
-    the feed-forward are needed at the CLS row only: ~14 % of MiniLM's pass (426 tokens) is saved, within 1e-6 of
-    the full pass (GEMM sums of one row differ in the last bits). The embeddings and layers are the model's own
+    the feed-forward are needed at the CLS row only: ~15 % of MiniLM's CPU time at ~415 tokens is saved
+    (benchmarks/text_last_layer.py), within 1e-6 of the full pass (GEMM sums of one row differ in the last bits). The embeddings and layers are the model's own
     modules (peft's LoRA layers and dropout included); attention-probability dropout in training is torch's
     scaled_dot_product_attention's, as transformers' sdpa layer applies it."""
     h = bert.embeddings(input_ids=input_ids)  # (B, L, D)
