@@ -402,9 +402,10 @@ def bert_cls_state(bert: nn.Module, input_ids: torch.Tensor, mask: torch.Tensor)
 
     In the last layer only the keys and values need every token; the query, the attention output, its LayerNorm and
     the feed-forward are needed at the CLS row only: ~15 % of MiniLM's CPU time at ~415 tokens is saved
-    (benchmarks/text_last_layer.py), within 1e-6 of the full pass (GEMM sums of one row differ in the last bits). The embeddings and layers are the model's own
-    modules (peft's LoRA layers and dropout included); attention-probability dropout in training is torch's
-    scaled_dot_product_attention's, as transformers' sdpa layer applies it."""
+    (benchmarks/text_last_layer.py), within 1e-6 of the full pass (GEMM sums of one row differ in the last bits).
+    The embeddings and layers are the model's own modules (peft's LoRA layers and dropout included); the mask is
+    the additive one every BERT attention of transformers 4.40-5.x takes (`_key_padding_bias`); attention-probability
+    dropout in training is torch's scaled_dot_product_attention's, as transformers' sdpa layer applies it."""
     h = bert.embeddings(input_ids=input_ids)  # (B, L, D)
     bias = _key_padding_bias(mask, h.dtype)  # (B, 1, 1, L) or None
     *layers, last = bert.encoder.layer
