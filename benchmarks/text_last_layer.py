@@ -6,8 +6,9 @@ the full pass, in one process on the real prompts of the embedded val split, the
 Both run `TextEncoder.frozen_features` as the evaluation does (batches of 8 sorted by length, on torch's threads
 as `batches_in_parallel` splits them); after a warm-up pass of each, every round times the full pass and the
 CLS-row pass on the same prompts (each in turn first) and prints prompts/s both ways, their time ratio and the
-largest difference between the two CLS embeddings; then the medians. Then the CPU time (`time.thread_time`, less moved by other jobs than the wall time)
-of each batch of 8 on one torch thread, the two passes alternating batch by batch, summed over the batches.
+largest difference between the two CLS embeddings; then the medians. Then the CPU time (`time.thread_time`, less
+moved by other jobs than the wall time) of each batch of 8 on one torch thread, the two passes alternating batch
+by batch, summed over the batches.
 """
 from __future__ import annotations
 
