@@ -90,7 +90,9 @@ def workers_pay_off(items_left: int, item_cpu_s: float, item_wall_s: float, work
 
 
 _SETUP_LOCK = threading.Lock()
-_SETUP_S = [0.0, 0.0]  # [s] CPU and wall time of this process's `worker_setup`s so far
+# [s] this process's `worker_setup` time: CPU and wall time of those done, how many run now (on any thread), and
+# since when (CPU, wall) one has run without a break: setups that overlap count once
+_SETUP: dict[str, Any] = {"cpu_s": 0.0, "wall_s": 0.0, "running": 0, "since": (0.0, 0.0)}
 _SETUP_DEPTH = threading.local()  # a setup within a setup (a joint model loading its parts) is counted once
 
 
@@ -99,24 +101,41 @@ def worker_setup() -> Iterator[None]:
     """Marks work this process does once and keeps (a predictor's or a dataset's load, cached per process) that
     each worker process would do once too: its time is a cost of starting workers, not of the items that ran
     first here (`ProcessExecutor` adds this process's setups so far to POOL_START_S and leaves them out of the
-    items' pace). Training a missing checkpoint is not one: the workers find it trained."""
+    items' pace, the one running now included). Training a missing checkpoint is not one: the workers find it
+    trained."""
     depth = getattr(_SETUP_DEPTH, "n", 0)
     _SETUP_DEPTH.n = depth + 1
-    cpu0, wall0 = time.process_time(), time.perf_counter()
+    if depth == 0:
+        with _SETUP_LOCK:
+            if not _SETUP["running"]:
+                _SETUP["since"] = (time.process_time(), time.perf_counter())
+            _SETUP["running"] += 1
     try:
         yield
     finally:
         _SETUP_DEPTH.n = depth
         if depth == 0:
             with _SETUP_LOCK:
-                _SETUP_S[0] += time.process_time() - cpu0
-                _SETUP_S[1] += time.perf_counter() - wall0
+                if _SETUP["running"] == 1:  # the last one running ends: its stretch is done
+                    cpu_s, wall_s = _setup_running_s()
+                    _SETUP["cpu_s"] += cpu_s
+                    _SETUP["wall_s"] += wall_s
+                _SETUP["running"] -= 1
+
+
+def _setup_running_s() -> tuple[float, float]:
+    """(CPU, wall) seconds since the setups running now began (0, 0 when none runs); the caller holds the lock."""
+    if not _SETUP["running"]:
+        return 0.0, 0.0
+    cpu0, wall0 = _SETUP["since"]
+    return time.process_time() - cpu0, time.perf_counter() - wall0
 
 
 def setup_seconds() -> tuple[float, float]:
-    """(CPU, wall) seconds of this process's `worker_setup`s so far."""
+    """(CPU, wall) seconds of this process's `worker_setup`s so far, the one running now included."""
     with _SETUP_LOCK:
-        return _SETUP_S[0], _SETUP_S[1]
+        cpu_s, wall_s = _setup_running_s()
+        return _SETUP["cpu_s"] + cpu_s, _SETUP["wall_s"] + wall_s
 
 
 def worker_threads(cores: int, workers: int) -> int:

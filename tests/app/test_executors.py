@@ -339,6 +339,19 @@ def test_a_load_each_worker_repeats_counts_as_the_start_not_as_the_items():
     assert starts[2]._worth_starting() is False
 
 
+def test_a_load_still_running_is_not_the_items_pace():
+    # the pool's thread looks every 0.1 s, so it sees the first item while it loads its predictor (seconds): the
+    # CPU time of that load is not the item's, though the load has not ended yet
+    start = executors._PoolStart(abs, list(range(21)), 2, 0.05)
+    start.cpu0, start.wall0, start.setup0 = time.process_time(), time.perf_counter(), executors.setup_seconds()
+    start.claimed = 1
+    with executors.worker_setup():
+        busy_then_pid(0.3)
+        assert start._worth_starting() is False  # 20 items x 0.3 s would outweigh the start
+    busy_then_pid(0.05)
+    assert start._worth_starting() is True  # 20 x 0.05 s does
+
+
 def test_each_worker_gets_its_share_of_the_cores():
     assert [worker_threads(2, w) for w in (1, 2, 3)] == [2, 1, 1]
     assert worker_threads(16, 4) == 4
