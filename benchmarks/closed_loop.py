@@ -18,6 +18,10 @@ simeval.app.executors.POOL_START_S stands for; with the 1-process rate it gives 
 episodes from which the default backend starts its workers.
 
 Measured 2026-12-24 on the shared 2-core machine (docs/results.md, "Closed-loop harness speed", has the tables):
+with each worker's load of the predictor counted (eighth session, idle, `--steps 0 --episodes 2 6 --envs-per-worker
+1 --model joint --max-steps 40`): joint's break-even 16-25 episodes (1.6-2.0 s wall, 2.4-3.5 s CPU each, a 5 s
+load), so 2 and 6 episodes run in the calling process (before: 6 started the workers, 0.60-0.65x); cv 1.10x /
+1.09x at 2 / 6 episodes.
 with the raster's lanes layer kept per thread while its segments and rotation repeat (32 of highway-fast-v0's 39
 replans), harness / highway-env step with raster and prompt at 2 Hz 0.191 x (median of 5 runs at load 2.8-3.0,
 20:34-20:35 UTC, alternated with 8905020's 0.325 x; every run under 0.20): the 0.25 x goal is met; left (medians):
