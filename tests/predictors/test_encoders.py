@@ -167,17 +167,7 @@ def _lora_with_trained_adapters() -> TextEncoder:
     return encoder
 
 
-@pytest.mark.parametrize("case", ["frozen", "dropout-0.3-eval", "dropout-0-train", "lora-train"])
-def test_minilm_cls_row_only_last_layer_is_the_full_models_cls(minilm, case):
-    """encode_ids computes MiniLM's last layer at the CLS row alone; the CLS state is the full model's within 1e-5,
-    padded in one batch or alone, with a non-zero dropout in eval mode, in training with dropout 0 and with LoRA."""
-    if case == "frozen":
-        encoder = minilm
-    elif case == "lora-train":
-        encoder = _lora_with_trained_adapters().train()
-    else:
-        encoder = TextEncoder(TextEncoderConfig(dropout=0.3 if case == "dropout-0.3-eval" else 0.0))
-        encoder.train(case.endswith("train"))
+def _assert_cls_row_only_pass_is_the_full_models(encoder: TextEncoder) -> None:
     assert has_cls_row_only_pass(encoder.model.config)
     ids = encoder.tokenize(PROMPTS_OF_LENGTHS)
     assert len({len(t) for t in ids}) == 3
@@ -185,8 +175,25 @@ def test_minilm_cls_row_only_last_layer_is_the_full_models_cls(minilm, case):
         for batch in (ids, ids[1:2]):
             full = _full_model_cls(encoder, batch)
             assert (encoder.encode_ids(batch) - full).abs().max() <= 1e-5
+
+
+@pytest.mark.parametrize("case", ["frozen", "dropout", "lora-train"])
+def test_minilm_cls_row_only_last_layer_is_the_full_models_cls(minilm, case):
+    """encode_ids computes MiniLM's last layer at the CLS row alone; the CLS state is the full model's within 1e-5,
+    padded in one batch or alone, with a non-zero dropout in eval mode, in training with dropout 0 and with LoRA."""
     if case == "frozen":
+        _assert_cls_row_only_pass_is_the_full_models(minilm)
         assert minilm.cache_identity.endswith("|cls-row")  # never the full pass's cached features ("|cls")
+    elif case == "lora-train":
+        _assert_cls_row_only_pass_is_the_full_models(_lora_with_trained_adapters().train())
+    else:  # one encoder (one load): dropout 0.3 in eval mode, then 0 in training mode
+        encoder = TextEncoder(TextEncoderConfig(dropout=0.3)).eval()
+        _assert_cls_row_only_pass_is_the_full_models(encoder)
+        for module in encoder.model.modules():
+            if isinstance(module, torch.nn.Dropout):
+                module.p = 0.0
+        encoder.train()
+        _assert_cls_row_only_pass_is_the_full_models(encoder)
 
 
 def test_fine_tuning_step_through_the_cls_row_only_pass_trains_the_last_and_an_earlier_layer():
