@@ -671,9 +671,11 @@ class _RoadGeometry:
         """`lane_centre(lane, s_from, s_to)` (N, 2) [m] of each (index, lane, s_from, s_to) of this network's lanes;
         the straight lanes' from their kept terms in one array pass (`_straight_positions`, lateral offset 0)."""
         pieces: list[np.ndarray | None] = [None] * len(stretches)
-        straight = [k for k, (index, *_) in enumerate(stretches) if index in self._straight]
-        for k, (_, lane, s_from, s_to) in enumerate(stretches):
-            if k not in straight:
+        straight = []  # the stretches of straight lanes, computed together below
+        for k, (index, lane, s_from, s_to) in enumerate(stretches):
+            if index in self._straight:
+                straight.append(k)
+            else:
                 pieces[k] = lane_centre(lane, s_from, s_to)
         if straight:
             stations = [_stations(lane, s_from, s_to, LANE_RESOLUTION_M) for _, lane, s_from, s_to in

@@ -45,7 +45,9 @@ from __future__ import annotations
 
 import functools
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -253,25 +255,40 @@ def _draw_map(scene: Scene, frame: _Frame, config: RasterConfig) -> np.ndarray:
                                      (layers.ped_crossings, config.ped_crossing_color), (layers.walkways, config.walkway_color))
                 for ring in rings]
     key = (config.shape, tuple((tuple(color), poly.shape, poly.tobytes()) for color, poly in polygons))
-    kept = _map_layers()
-    layer = kept.pop(key, None)
-    if layer is None:
+
+    def draw() -> np.ndarray:
         canvas = np.zeros(config.shape, np.uint8)
         for color, poly in polygons:  # one call each: a multi-contour fillPoly is even-odd and would empty overlaps
             cv2.fillPoly(canvas, [poly], color)
-        layer = canvas[::-1].copy()
-        while len(kept) >= MAP_LAYERS_KEPT:
-            kept.pop(next(iter(kept)))  # the least recently drawn
-    kept[key] = layer  # most recently drawn last
-    return layer.copy()
+        return canvas[::-1].copy()
+
+    return _kept_layer(_map_layers(), key, draw, MAP_LAYERS_KEPT).copy()
+
+
+def _kept_layers(name: str) -> dict:
+    """This thread's kept layers of one kind (`name`), least recently drawn first."""
+    kept = getattr(_CANVAS_CACHE, name, None)
+    if kept is None:
+        kept = {}
+        setattr(_CANVAS_CACHE, name, kept)
+    return kept
 
 
 def _map_layers() -> dict:
     """This thread's kept map layers, least recently drawn first."""
-    kept = getattr(_CANVAS_CACHE, "map_layers", None)
-    if kept is None:
-        kept = _CANVAS_CACHE.map_layers = {}
-    return kept
+    return _kept_layers("map_layers")
+
+
+def _kept_layer(kept: dict, key: tuple, draw: Callable[[], Any], limit: int) -> Any:
+    """The layer kept in `kept` under `key`, else `draw()`'s, kept there; at most `limit` kept, the least recently
+    drawn dropped first."""
+    layer = kept.pop(key, None)
+    if layer is None:
+        layer = draw()
+        while len(kept) >= limit:
+            kept.pop(next(iter(kept)))  # the least recently drawn
+    kept[key] = layer  # most recently drawn last
+    return layer
 
 
 def _segment_yaws(points: np.ndarray) -> np.ndarray:
@@ -518,16 +535,8 @@ def _lane_layer(frame: _Frame, warp: _DevkitWarp, lanes: np.ndarray, starts: np.
     along a straight road, its lanes snapped to the same pixels) takes that one's, the same bytes."""
     key = (frame.rows, frame.cols, frame.agent_row, frame.agent_col, frame.half, frame.angle_deg, thickness,
            starts.tobytes(), ends.tobytes(), yaws.tobytes())
-    kept = getattr(_CANVAS_CACHE, "lane_layers", None)
-    if kept is None:
-        kept = _CANVAS_CACHE.lane_layers = {}
-    layer = kept.pop(key, None)
-    if layer is None:
-        layer = _draw_lanes(frame, warp, lanes, starts, ends, yaws, thickness)
-        while len(kept) >= LANE_LAYERS_KEPT:
-            kept.pop(next(iter(kept)))  # the least recently drawn
-    kept[key] = layer  # most recently drawn last
-    return layer
+    return _kept_layer(_kept_layers("lane_layers"), key,
+                       lambda: _draw_lanes(frame, warp, lanes, starts, ends, yaws, thickness), LANE_LAYERS_KEPT)
 
 
 def _draw_lanes(frame: _Frame, warp: _DevkitWarp, lanes: np.ndarray, starts: np.ndarray, ends: np.ndarray,
