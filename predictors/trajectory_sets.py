@@ -105,13 +105,19 @@ def greedy_cover(futures: np.ndarray, epsilon_m: float) -> np.ndarray:
     from scipy import sparse
 
     chunk = max(8, 1_000_000 // n)  # rows per distance block: ~100 MB of temporaries
+    last = futures[:, -1]  # (N, 2)
 
     rows, cols = [], []
     for start in range(0, n, chunk):  # the cover relation is symmetric; store it sparse
-        block = max_pointwise_distance(futures[start:start + chunk], futures) < epsilon_m  # (c, N)
-        r, c = np.nonzero(block)
-        rows.append(r + start)
-        cols.append(c)
+        # the last step's distance first: it is one of the max's terms, computed as max_pointwise_distance computes
+        # it, so a pair it puts at epsilon or more is uncovered there too; only the pairs left (a few % at 8 m) get
+        # every step (the same bits as the whole block, in ~1/5 of the time)
+        a = futures[start:start + chunk]
+        near = np.sqrt(((last[start:start + chunk, None] - last[None]) ** 2).sum(-1)) < epsilon_m  # (c, N)
+        r, c = np.nonzero(near)
+        within = np.sqrt(((a[r] - futures[c]) ** 2).sum(-1)).max(-1) < epsilon_m
+        rows.append(r[within] + start)
+        cols.append(c[within])
     r, c = np.concatenate(rows), np.concatenate(cols)
     cover = sparse.csr_matrix((np.ones(len(r), dtype=np.int32), (r, c)), shape=(n, n))
     counts = np.asarray(cover.sum(axis=1)).ravel().astype(np.int64)  # uncovered futures each candidate covers
