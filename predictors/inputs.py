@@ -67,15 +67,39 @@ def prompt_function(prompt: str) -> Callable[[Scene], str]:
 
 
 def raster_features(encoder: ImageEncoder, scenes: Sequence[Scene], use_cache: bool,
-                    cache_root: Path | None) -> list[torch.Tensor]:
-    """The image encoder's frozen stage on each Scene's raster, cached per (stage, Scene, drawing code) when frozen."""
+                    cache_root: Path | None, digests: Sequence[str] | None = None) -> list[torch.Tensor]:
+    """The image encoder's frozen stage on each Scene's raster, cached per (stage, Scene, drawing code) when frozen.
+    digests: the scenes' `scene_digest`s, when the caller has them."""
     from simeval.representations import rasterize
 
     ident = encoder.cache_identity if use_cache else None
     if ident is None:
         return encoder.frozen_features([rasterize(s) for s in scenes])
-    keys = [digest(ident, scene_digest(s), inputs_code_digest()) for s in scenes]
+    digests = [scene_digest(s) for s in scenes] if digests is None else digests
+    keys = [digest(ident, d, inputs_code_digest()) for d in digests]
     return feature_cache(ident, cache_root).fetch(keys, lambda idx: encoder.frozen_features([rasterize(scenes[i]) for i in idx]))
+
+
+# prompts written in this process, by (prompt type, scene_digest): the joint model's training reads the prompts of the
+# scenes its text part's training wrote moments before (2,500 Bézier fits, ~12 s of the README's first command)
+_WRITTEN: dict[tuple[str, str], str] = {}
+MAX_WRITTEN = 50_000  # prompts kept (~2 kB each) before the memo starts over
+
+
+def scene_prompts(prompt: str, scenes: Sequence[Scene], digests: Sequence[str] | None = None) -> list[str]:
+    """The text of prompt type `prompt` for each Scene, each Scene's content written once per process (the
+    code that writes it does not change within one). digests: the scenes' `scene_digest`s, when the caller has them."""
+    write = prompt_function(prompt)
+    digests = [scene_digest(s) for s in scenes] if digests is None else digests
+    out = []
+    for scene, d in zip(scenes, digests):
+        text = _WRITTEN.get((prompt, d))
+        if text is None:
+            if len(_WRITTEN) >= MAX_WRITTEN:
+                _WRITTEN.clear()
+            text = _WRITTEN[prompt, d] = write(scene)
+        out.append(text)
+    return out
 
 
 def prompt_features(encoder: TextEncoder, prompts: Sequence[str], use_cache: bool,
@@ -175,8 +199,7 @@ class TextInput(ModelInput):
 
     def features(self, model: Any, scenes: Sequence[Scene], use_cache: bool = True,
                  cache_root: Path | None = None) -> list[torch.Tensor]:
-        write = prompt_function(self.prompt)
-        return prompt_features(model.text, [write(s) for s in scenes], use_cache, cache_root)
+        return prompt_features(model.text, scene_prompts(self.prompt, scenes), use_cache, cache_root)
 
 
 @dataclass(frozen=True)
@@ -216,15 +239,17 @@ class JointInput(ModelInput):
         ident = model.frozen_identity() if use_cache else None
         if ident is None:
             return self._embeddings(model, scenes, use_cache, cache_root)
-        keys = [digest(ident, scene_digest(s), inputs_code_digest()) for s in scenes]
+        digests = [scene_digest(s) for s in scenes]
+        keys = [digest(ident, d, inputs_code_digest()) for d in digests]
         return feature_cache(ident, cache_root).fetch(
-            keys, lambda idx: self._embeddings(model, [scenes[i] for i in idx], use_cache, cache_root))
+            keys, lambda idx: self._embeddings(model, [scenes[i] for i in idx], use_cache, cache_root,
+                                               [digests[i] for i in idx]))
 
     def _embeddings(self, model: Any, scenes: Sequence[Scene], use_cache: bool,
-                    cache_root: Path | None) -> list[torch.Tensor]:
-        img_feats = raster_features(model.image, scenes, use_cache, cache_root)
-        write = prompt_function(self.prompt)
-        txt_feats = prompt_features(model.text, [write(s) for s in scenes], use_cache, cache_root)
+                    cache_root: Path | None, digests: Sequence[str] | None = None) -> list[torch.Tensor]:
+        digests = [scene_digest(s) for s in scenes] if digests is None else digests
+        img_feats = raster_features(model.image, scenes, use_cache, cache_root, digests)
+        txt_feats = prompt_features(model.text, scene_prompts(self.prompt, scenes, digests), use_cache, cache_root)
         out = []
         with torch.inference_mode():
             for s in range(0, len(scenes), 64):

@@ -12,6 +12,7 @@ import predictors.models
 import predictors.train as T
 from simeval.app import zoo
 from predictors.encoders import ImageEncoder, TextEncoder
+from predictors.kinds import AGENTS_PROMPT_NEIGHBOURS
 from predictors.models import CoverNetModel, ModelConfig, load_checkpoint, save_checkpoint
 from predictors.trajectory_sets import TrajectorySet
 from simeval.app.cli import main
@@ -209,3 +210,26 @@ def test_checkpoint_folder_depends_on_the_settings_of_that_model_only(monkeypatc
     monkeypatch.setitem(T.PROFILES, "default", replace(prof, image=replace(prof.image, image_size=96)))
     changed = {k: T.default_folder(k, "default", "s", "f") for k in ("image", "text", "joint")}
     assert changed["image"] != before["image"] and changed["joint"] != before["joint"] and changed["text"] == before["text"]
+
+
+def test_a_scenes_prompt_is_written_once_per_process(monkeypatch, val_scenes):
+    """The joint model's training reads the prompts its text part's training wrote: each Scene's prompt is
+    written once (the same text as its writer gives), the repeat is read back."""
+    import predictors.inputs
+    import simeval.representations as R
+    from predictors.inputs import scene_prompts
+
+    written = []
+
+    def counting(scene, *a, **k):
+        written.append(scene.token)
+        return real(scene, *a, **k)
+
+    real = R.bezier_prompt
+    monkeypatch.setattr(R, "bezier_prompt", counting)
+    monkeypatch.setattr(predictors.inputs, "_WRITTEN", {})  # this process's earlier tests wrote none of them
+    scenes = val_scenes[:4]
+    first = scene_prompts("bezier-agents", scenes)
+    assert first == [real(s, neighbours=AGENTS_PROMPT_NEIGHBOURS) for s in scenes] and len(written) == 4
+    assert scene_prompts("bezier-agents", scenes) == first and len(written) == 4  # read back, not written
+    assert scene_prompts("bezier", scenes[:1]) == [real(scenes[0])]  # another type: its own text
