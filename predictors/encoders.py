@@ -509,7 +509,8 @@ class TextEncoder(nn.Module):
         if not self.config.frozen:
             return ids
         order = sorted(range(len(ids)), key=lambda i: len(ids[i]))  # similar lengths together: less padding
-        batches = [order[s:s + TEXT_FEATURE_BATCH] for s in range(0, len(order), TEXT_FEATURE_BATCH)]
+        device = self._device()
+        batches = even_batches(order, TEXT_FEATURE_BATCH, torch.get_num_threads() if device.type == "cpu" else 1)
         out: list[torch.Tensor | None] = [None] * len(ids)
 
         def encode(batch: list[int]) -> None:
@@ -518,7 +519,7 @@ class TextEncoder(nn.Module):
             for j, i in enumerate(batch):
                 out[i] = emb[j].clone()
 
-        with batches_in_parallel(len(batches), self._device()) as run:
+        with batches_in_parallel(len(batches), device) as run:
             run(encode, batches)
         return out  # type: ignore[return-value]
 
@@ -533,9 +534,21 @@ class TextEncoder(nn.Module):
 
 
 TEXT_FEATURE_BATCH = 8  # prompts per forward pass: small batches were fastest on 2 CPU cores
-# rasters per forward pass of an image encoder's frozen part: 16, so that the evaluation's batches of 32 make two
-# passes side by side on 2 cores (each on one torch thread; the same bits as 32 a pass: docs/results.md)
+# rasters per forward pass of an image encoder's frozen part: 16, so that the evaluation's batches (128, a multiple
+# of 32) make passes two by two side by side on 2 cores (each on one torch thread; the same bits as 32 a pass:
+# docs/results.md)
 IMAGE_FEATURE_BATCH = 16
+
+
+def even_batches(items: Sequence[int], size: int, threads: int) -> list[list[int]]:
+    """`items` cut in order into batches of at most `size`, as many as a multiple of `threads` (while there are
+    items enough) and of sizes within one of each other: `batches_in_parallel` then ends with every thread busy.
+    (21 prompts on 2 threads: 6, 5, 5, 5, not 8, 8, 5, whose last batch ran on one core while the other idled.)"""
+    n = -(-len(items) // size)
+    if threads > 1 and n > 1:
+        n = min(-(-n // threads) * threads, len(items))
+    bounds = [k * len(items) // n for k in range(n + 1)] if n else [0]
+    return [list(items[bounds[k]:bounds[k + 1]]) for k in range(n)]
 
 
 @contextlib.contextmanager

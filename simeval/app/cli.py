@@ -208,7 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
     _finetune_options(p)
     p.add_argument("--out", metavar="DIR", help="output folder for metrics.json, metrics.csv and the submission (default runs/<timestamp>)")
     p.add_argument("--limit", type=int, metavar="N", help="evaluate only the first N tokens of the split")
-    p.add_argument("--batch-size", type=int, default=32, metavar="B", help="prediction batch size (default 32)")
+    # 128: a batch's ~85 distinct prompts make 12 even passes of MiniLM on 2 cores (32 made 3 of 8, 8, 5: one core
+    # idled through the last), and 8 passes of IMAGE_FEATURE_BATCH rasters
+    p.add_argument("--batch-size", type=int, default=128, metavar="B", help="prediction batch size (default 128)")
     p.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default cpu)")
     p.add_argument("--offroad", action="store_true", help="also compute the devkit's OffRoadRate (slow: rasterizes whole maps)")
     p.add_argument("--open-loop-only", action="store_true", help="skip the closed-loop nuScenes-replay table")

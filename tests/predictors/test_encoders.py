@@ -236,3 +236,16 @@ def test_a_pickled_encoder_computes_the_same_bits(minilm):
     prompts = PROMPTS_OF_LENGTHS * 3  # 2 batches: 8 + 1
     assert torch.equal(torch.stack(pickle.loads(pickle.dumps(minilm)).frozen_features(prompts)),
                        torch.stack(minilm.frozen_features(prompts)))
+
+
+@pytest.mark.parametrize("n, threads, sizes", [
+    (21, 2, [5, 5, 5, 6]),  # 8, 8, 5 left one of 2 cores idle through the last pass
+    (16, 2, [8, 8]), (9, 2, [4, 5]), (8, 2, [8]), (1, 2, [1]), (0, 2, []),
+    (21, 1, [7, 7, 7]), (3, 4, [3]), (17, 4, [4, 4, 4, 5]),
+])
+def test_prompt_batches_are_even_and_a_multiple_of_the_threads(n, threads, sizes):
+    from predictors.encoders import even_batches
+
+    batches = even_batches(list(range(n)), 8, threads)
+    assert [len(b) for b in batches] == sizes
+    assert [i for b in batches for i in b] == list(range(n))  # in order: sorted prompts stay side by side
