@@ -111,13 +111,15 @@ def test_the_readme_has_what_it_must():
 
 
 def test_the_setup_commands_are_the_ones_ci_runs():
-    """The test command is `.ci/run`'s TEST_CMD verbatim; the main command is its install without the test extra,
-    then `simeval nuscenes --model joint` (run below, by its quick variant)."""
+    """The test command is `.ci/run`'s TEST_CMD verbatim; the main command is its install without the test extra
+    and without compiling every installed module up front (`--no-compile`: Python compiles the ones simeval imports
+    when it first does), then `simeval nuscenes --model joint` (run below, by its quick variant)."""
     ci = (ROOT / ".ci" / "run").read_text()
     test_cmd = re.search(r'^TEST_CMD="(.*)"$', ci, re.M).group(1)
     install, _, pytest_cmd = test_cmd.rpartition(" && ")
     assert pytest_cmd == "python -m pytest -q"
-    main_install = install.replace("pip install -e '.[test]'", "pip install -e .")
+    main_install = install.replace("pip install -e '.[test]'", "pip install --no-compile -e .").replace(
+        "pip install torch", "pip install --no-compile torch")
     assert [s.written for s in SETUP] == [f"{main_install} && simeval nuscenes --model joint", test_cmd]
     main_run = [s for s in RUNNABLE if s.written.split("#")[0].split() == ["simeval", "nuscenes", "--model", "joint"]]
     assert main_run, "the main command is among the README's usage commands, so it is run"
