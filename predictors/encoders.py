@@ -34,7 +34,7 @@ import torch
 from torch import nn
 
 from predictors.covernet import ClassifierLayout
-from predictors.kinds import LORA_ALPHA, LORA_RANK, LORA_TARGETS
+from predictors.kinds import LORA_ALPHA, LORA_RANK, LORA_TARGETS, LORA_TARGETS_OF_TRANSFORMERS_4
 from simeval.errors import UserError
 from simeval.storage import sha256_hex
 
@@ -80,7 +80,21 @@ def lora_targets(settings: LoraSettings, model_config: Any) -> tuple[str, ...]:
     if model_config.model_type not in LORA_TARGETS:
         raise UserError(f"--finetune lora: no default --lora-targets for a {model_config.model_type} model (known: "
                         f"{', '.join(LORA_TARGETS)}); name its attention projections with --lora-targets")
-    return LORA_TARGETS[model_config.model_type]
+    names = LORA_TARGETS[model_config.model_type]
+    older = LORA_TARGETS_OF_TRANSFORMERS_4.get(model_config.model_type)
+    if older and not set(names) <= _linear_layer_names(model_config):
+        return older
+    return names
+
+
+def _linear_layer_names(model_config: Any) -> set[str]:
+    """The last name parts of the nn.Linear modules of a `model_config` model as the installed transformers builds
+    it (on the meta device: no weights allocated)."""
+    from transformers import AutoModel
+
+    with torch.device("meta"):
+        model = AutoModel.from_config(model_config)
+    return {name.rsplit(".", 1)[-1] for name, m in model.named_modules() if isinstance(m, nn.Linear)}
 
 
 def with_lora(model: nn.Module, settings: LoraSettings) -> nn.Module:

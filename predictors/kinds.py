@@ -17,6 +17,8 @@ LORA_ALPHA = 16.0  # --lora-alpha default: the update is scaled by alpha / r
 # --lora-targets default per architecture (transformers model_type): the attention query / value projections, by
 # their module names in the installed transformers (its BEiT names them q_proj / v_proj, older ones query / value)
 LORA_TARGETS = {"bert": ("query", "value"), "distilbert": ("q_lin", "v_lin"), "beit": ("q_proj", "v_proj")}
+# the names of transformers 4.x, taken when the model has those and not the ones above (its BEiT: query / value)
+LORA_TARGETS_OF_TRANSFORMERS_4 = {"beit": ("query", "value")}
 DECODER_NAMES = ("covernet", "mtp")  # predictors.decoders.DECODERS, in this order (--decoder)
 # MTP's M (--mtp-modes): the devkit's MTP class takes num_modes without a default and its own runs use 1
 # (nuscenes/prediction/tests/run_mtp.py --num_modes); 10 gives minADE_5 / minADE_10 something to choose from

@@ -192,6 +192,8 @@ def test_minilm_cls_row_only_last_layer_is_the_full_models_cls(minilm, case):
         for module in encoder.model.modules():
             if isinstance(module, torch.nn.Dropout):
                 module.p = 0.0
+            if hasattr(module, "dropout_prob"):  # transformers 4.x's sdpa attention reads its own copy
+                module.dropout_prob = 0.0
         encoder.train()
         _assert_cls_row_only_pass_is_the_full_models(encoder)
 
