@@ -89,11 +89,14 @@ def lora_targets(settings: LoraSettings, model_config: Any) -> tuple[str, ...]:
 
 def _linear_layer_names(model_config: Any) -> set[str]:
     """The last name parts of the nn.Linear modules of a `model_config` model as the installed transformers builds
-    it (on the meta device: no weights allocated)."""
+    it (one layer deep: every layer has the same)."""
+    import copy
+
     from transformers import AutoModel
 
-    with torch.device("meta"):
-        model = AutoModel.from_config(model_config)
+    one_layer = copy.deepcopy(model_config)
+    one_layer.num_hidden_layers = 1
+    model = AutoModel.from_config(one_layer)
     return {name.rsplit(".", 1)[-1] for name, m in model.named_modules() if isinstance(m, nn.Linear)}
 
 
