@@ -95,16 +95,16 @@ def test_open_loop_submissions_and_metrics_are_byte_identical_on_every_backend(r
         assert got == outputs["local", 1], key
 
 
-def test_data_generate_writes_the_same_bytes_on_ray_and_locally(ray_cluster, tmp_path, capsys):
-    from scenarios.embedded.generate import dataset_digest, least_scenes
+def test_data_generate_writes_the_same_bytes_on_ray_and_locally(ray_cluster, small_dataroot, tmp_path, capsys):
+    # locally: the session's dataroot, generate_dataset's own bytes of these scenes and seed (the local backend's,
+    # test_generate.test_same_seed_same_bytes_parallel_or_not); generating them again here would only repeat it
+    from conftest import SMALL_DATAROOT_SCENES
+    from scenarios.embedded.generate import dataset_digest
 
-    digests = []
-    for backend in ("local", "ray"):
-        out = tmp_path / backend
-        assert main(["data", "generate", "--out", str(out), "--scenes", str(least_scenes()), "--backend", backend,
-                     "--workers", "2"]) == 0
-        digests.append(dataset_digest(out))
-    assert digests[0] == digests[1]
+    out = tmp_path / "ray"
+    assert main(["data", "generate", "--out", str(out), "--scenes", str(SMALL_DATAROOT_SCENES), "--seed", "0",
+                 "--backend", "ray", "--workers", "2"]) == 0
+    assert dataset_digest(out) == dataset_digest(small_dataroot)
 
 
 def test_frozen_features_are_the_same_on_ray_and_locally(ray_cluster, text_checkpoint, train_source):
@@ -443,9 +443,14 @@ def test_a_port_that_is_open_but_no_rays_is_one_line_and_exit_2(tmp_path):
         listener.bind(("127.0.0.1", 0))
         listener.listen()  # connections are accepted by the kernel, nothing answers them
         port = listener.getsockname()[1]
-        done = subprocess.run([sys.executable, "-m", "simeval", "highway", "--model", "cv", "--episodes", "1",
-                               "--backend", "ray", "--ray-address", f"127.0.0.1:{port}", "--out", str(tmp_path / "x")],
-                              capture_output=True, text=True, timeout=60)
-        assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
-        assert "no Ray cluster answers there" in done.stderr
-        assert not _reachable(f"ray://127.0.0.1:{port}")  # Ray Client: a minute, then a UserWarning, otherwise
+        command = subprocess.Popen([sys.executable, "-m", "simeval", "highway", "--model", "cv", "--episodes", "1",
+                                    "--backend", "ray", "--ray-address", f"127.0.0.1:{port}", "--out", str(tmp_path / "x")],
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:  # meanwhile the same port as Ray Client's (both wait out RAY_CONNECT_TIMEOUT_S for an answer)
+            assert not _reachable(f"ray://127.0.0.1:{port}")  # Ray Client: a minute, then a UserWarning, otherwise
+            _, stderr = command.communicate(timeout=60)
+        finally:
+            command.kill()
+            command.wait()
+        assert command.returncode == 2 and len(stderr.strip().splitlines()) == 1, stderr
+        assert "no Ray cluster answers there" in stderr
