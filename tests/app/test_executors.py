@@ -85,10 +85,10 @@ def test_open_loop_submissions_and_metrics_are_byte_identical_on_every_backend(r
         return json.dumps(models), json.dumps(rows)
 
     outputs = {}
-    for backend, workers in BACKENDS:
+    for backend, workers in BACKENDS:  # three batches: each worker's first, and a second for one of them
         out = tmp_path / f"nu-{backend}-{workers}"
         assert main(["nuscenes", "--model", "text", "--checkpoint", str(text_checkpoint), "--dataroot", str(small_dataroot),
-                     "--version", VERSION, "--limit", "24", "--batch-size", "8", "--open-loop-only", "--out", str(out)]
+                     "--version", VERSION, "--limit", "12", "--batch-size", "4", "--open-loop-only", "--out", str(out)]
                     + _backend_args(backend, workers)) == 0
         outputs[backend, workers] = ((out / "submission_text.json").read_bytes(), stable_metrics(out))
     for key, got in outputs.items():
@@ -111,10 +111,10 @@ def test_frozen_features_are_the_same_on_ray_and_locally(ray_cluster, text_check
     import torch
 
     model = zoo.load_predictor("text", str(text_checkpoint)).model
-    tokens = train_source.tokens[:20]
-    local = T.collect(model, train_source, tokens, "features", progress=False, chunk=8)
+    tokens = train_source.tokens[:12]  # three chunks: each actor's first, and a second for one of them
+    local = T.collect(model, train_source, tokens, "features", progress=False, chunk=4)
     with RayExecutor(2) as executor:
-        remote = T.collect(model, train_source, tokens, "features", progress=False, chunk=8,
+        remote = T.collect(model, train_source, tokens, "features", progress=False, chunk=4,
                            map_chunks=executor.map_or_raise)
     assert remote.tokens == local.tokens and len(local.tokens) > 0
     assert all(torch.equal(a, b) for a, b in zip(remote.features, local.features))
