@@ -29,7 +29,7 @@ VERSION = "v1.0-trainval"
 # each kind of worker once (processes with 1 worker is local; one Ray actor is two less the spreading)
 BACKENDS = [("local", 1), ("processes", 2), ("ray", 2)]
 # replay with a learned model on each kind of worker; highway's rows on Ray are test_resume_continues_a_processes_run_on_ray's
-# (local vs processes then ray, byte for byte), in worker processes test_closed_loop.test_workers_give_the_same_rows_as_serial's
+# (processes, then processes and ray, byte for byte), in worker processes test_closed_loop.test_workers_give_the_same_rows_as_serial's
 REPLAY_BACKENDS = BACKENDS
 
 
@@ -154,18 +154,22 @@ def test_a_failing_task_is_retried_once_then_recorded_and_the_rest_go_on(backend
 
 
 def test_resume_continues_a_processes_run_on_ray(ray_cluster, tmp_path, workers_always):
+    # the whole processes run is the reference (its rows are serial ones: test_closed_loop's
+    # test_workers_give_the_same_rows_as_serial), then that run cut after its first episode is resumed on Ray
     base = ["highway", "--model", "cv", "--baselines", "--episodes", "2"]
-    assert main(base + ["--backend", "local", "--out", str(tmp_path / "full")]) == 0
     cut = tmp_path / "cut"
     assert main(base + ["--backend", "processes", "--workers", "2", "--out", str(cut)]) == 0
-    lines = (cut / "episodes.jsonl").read_text().splitlines()
+    whole = (cut / "episodes.jsonl").read_bytes()
+    whole_traces = {p.name: p.read_bytes() for p in sorted((cut / "traces").iterdir())}
+    lines = whole.decode().splitlines()
+    second_trace = cut / json.loads(lines[1])["trace"]
     (cut / "episodes.jsonl").write_text(lines[0] + "\n" + lines[1][:20])  # interrupted after one episode, mid-write
+    second_trace.unlink()  # and before the second one's trace was written: Ray's actor must write it
     assert main(base + ["--backend", "ray", "--workers", "2", "--out", str(cut), "--resume"]) == 0
-    assert (cut / "episodes.jsonl").read_bytes() == (tmp_path / "full" / "episodes.jsonl").read_bytes()
-    # the traces too, one per row: the local run's, the processes run's kept one, the Ray actor's new one
+    assert (cut / "episodes.jsonl").read_bytes() == whole
+    # the traces too, one per row: the processes run's kept one, the Ray actor's new one
     traces = {p.name: p.read_bytes() for p in sorted((cut / "traces").iterdir())}
-    assert traces == {p.name: p.read_bytes() for p in sorted((tmp_path / "full" / "traces").iterdir())}
-    assert len(traces) == 2
+    assert traces == whole_traces and len(traces) == 2
 
 
 def busy_then_pid(cpu_s: float) -> int:
