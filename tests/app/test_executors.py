@@ -111,10 +111,10 @@ def test_frozen_features_are_the_same_on_ray_and_locally(ray_cluster, text_check
     import torch
 
     model = zoo.load_predictor("text", str(text_checkpoint)).model
-    tokens = train_source.tokens[:12]  # three chunks: each actor's first, and a second for one of them
-    local = T.collect(model, train_source, tokens, "features", progress=False, chunk=4)
+    tokens = train_source.tokens[:20]
+    local = T.collect(model, train_source, tokens, "features", progress=False, chunk=8)
     with RayExecutor(2) as executor:
-        remote = T.collect(model, train_source, tokens, "features", progress=False, chunk=4,
+        remote = T.collect(model, train_source, tokens, "features", progress=False, chunk=8,
                            map_chunks=executor.map_or_raise)
     assert remote.tokens == local.tokens and len(local.tokens) > 0
     assert all(torch.equal(a, b) for a, b in zip(remote.features, local.features))
