@@ -29,7 +29,7 @@ VERSION = "v1.0-trainval"
 # each kind of worker once (processes with 1 worker is local; one Ray actor is two less the spreading)
 BACKENDS = [("local", 1), ("processes", 2), ("ray", 2)]
 # replay with a learned model on each kind of worker; highway's rows on Ray are test_resume_continues_a_processes_run_on_ray's
-# (local vs processes then ray, byte for byte), in worker processes test_closed_loop.test_workers_give_the_same_rows_as_serial's
+# (processes, then processes and ray, byte for byte), in worker processes test_closed_loop.test_workers_give_the_same_rows_as_serial's
 REPLAY_BACKENDS = BACKENDS
 
 
@@ -85,26 +85,26 @@ def test_open_loop_submissions_and_metrics_are_byte_identical_on_every_backend(r
         return json.dumps(models), json.dumps(rows)
 
     outputs = {}
-    for backend, workers in BACKENDS:
+    for backend, workers in BACKENDS:  # three batches: each worker's first, and a second for one of them
         out = tmp_path / f"nu-{backend}-{workers}"
         assert main(["nuscenes", "--model", "text", "--checkpoint", str(text_checkpoint), "--dataroot", str(small_dataroot),
-                     "--version", VERSION, "--limit", "24", "--batch-size", "8", "--open-loop-only", "--out", str(out)]
+                     "--version", VERSION, "--limit", "12", "--batch-size", "4", "--open-loop-only", "--out", str(out)]
                     + _backend_args(backend, workers)) == 0
         outputs[backend, workers] = ((out / "submission_text.json").read_bytes(), stable_metrics(out))
     for key, got in outputs.items():
         assert got == outputs["local", 1], key
 
 
-def test_data_generate_writes_the_same_bytes_on_ray_and_locally(ray_cluster, tmp_path, capsys):
-    from scenarios.embedded.generate import dataset_digest, least_scenes
+def test_data_generate_writes_the_same_bytes_on_ray_and_locally(ray_cluster, small_dataroot, tmp_path, capsys):
+    # locally: the session's dataroot, generate_dataset's own bytes of these scenes and seed (the local backend's,
+    # test_generate.test_same_seed_same_bytes_parallel_or_not); generating them again here would only repeat it
+    from conftest import SMALL_DATAROOT_SCENES
+    from scenarios.embedded.generate import dataset_digest
 
-    digests = []
-    for backend in ("local", "ray"):
-        out = tmp_path / backend
-        assert main(["data", "generate", "--out", str(out), "--scenes", str(least_scenes()), "--backend", backend,
-                     "--workers", "2"]) == 0
-        digests.append(dataset_digest(out))
-    assert digests[0] == digests[1]
+    out = tmp_path / "ray"
+    assert main(["data", "generate", "--out", str(out), "--scenes", str(SMALL_DATAROOT_SCENES), "--seed", "0",
+                 "--backend", "ray", "--workers", "2"]) == 0
+    assert dataset_digest(out) == dataset_digest(small_dataroot)
 
 
 def test_frozen_features_are_the_same_on_ray_and_locally(ray_cluster, text_checkpoint, train_source):
@@ -154,18 +154,22 @@ def test_a_failing_task_is_retried_once_then_recorded_and_the_rest_go_on(backend
 
 
 def test_resume_continues_a_processes_run_on_ray(ray_cluster, tmp_path, workers_always):
+    # the whole processes run is the reference (its rows are serial ones: test_closed_loop's
+    # test_workers_give_the_same_rows_as_serial), then that run cut after its first episode is resumed on Ray
     base = ["highway", "--model", "cv", "--baselines", "--episodes", "2"]
-    assert main(base + ["--backend", "local", "--out", str(tmp_path / "full")]) == 0
     cut = tmp_path / "cut"
     assert main(base + ["--backend", "processes", "--workers", "2", "--out", str(cut)]) == 0
-    lines = (cut / "episodes.jsonl").read_text().splitlines()
+    whole = (cut / "episodes.jsonl").read_bytes()
+    whole_traces = {p.name: p.read_bytes() for p in sorted((cut / "traces").iterdir())}
+    lines = whole.decode().splitlines()
+    second_trace = cut / json.loads(lines[1])["trace"]
     (cut / "episodes.jsonl").write_text(lines[0] + "\n" + lines[1][:20])  # interrupted after one episode, mid-write
+    second_trace.unlink()  # and before the second one's trace was written: Ray's actor must write it
     assert main(base + ["--backend", "ray", "--workers", "2", "--out", str(cut), "--resume"]) == 0
-    assert (cut / "episodes.jsonl").read_bytes() == (tmp_path / "full" / "episodes.jsonl").read_bytes()
-    # the traces too, one per row: the local run's, the processes run's kept one, the Ray actor's new one
+    assert (cut / "episodes.jsonl").read_bytes() == whole
+    # the traces too, one per row: the processes run's kept one, the Ray actor's new one
     traces = {p.name: p.read_bytes() for p in sorted((cut / "traces").iterdir())}
-    assert traces == {p.name: p.read_bytes() for p in sorted((tmp_path / "full" / "traces").iterdir())}
-    assert len(traces) == 2
+    assert traces == whole_traces and len(traces) == 2
 
 
 def busy_then_pid(cpu_s: float) -> int:
@@ -443,9 +447,14 @@ def test_a_port_that_is_open_but_no_rays_is_one_line_and_exit_2(tmp_path):
         listener.bind(("127.0.0.1", 0))
         listener.listen()  # connections are accepted by the kernel, nothing answers them
         port = listener.getsockname()[1]
-        done = subprocess.run([sys.executable, "-m", "simeval", "highway", "--model", "cv", "--episodes", "1",
-                               "--backend", "ray", "--ray-address", f"127.0.0.1:{port}", "--out", str(tmp_path / "x")],
-                              capture_output=True, text=True, timeout=60)
-        assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
-        assert "no Ray cluster answers there" in done.stderr
-        assert not _reachable(f"ray://127.0.0.1:{port}")  # Ray Client: a minute, then a UserWarning, otherwise
+        command = subprocess.Popen([sys.executable, "-m", "simeval", "highway", "--model", "cv", "--episodes", "1",
+                                    "--backend", "ray", "--ray-address", f"127.0.0.1:{port}", "--out", str(tmp_path / "x")],
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:  # meanwhile the same port as Ray Client's (both wait out RAY_CONNECT_TIMEOUT_S for an answer)
+            assert not _reachable(f"ray://127.0.0.1:{port}")  # Ray Client: a minute, then a UserWarning, otherwise
+            _, stderr = command.communicate(timeout=60)
+        finally:
+            command.kill()
+            command.wait()
+        assert command.returncode == 2 and len(stderr.strip().splitlines()) == 1, stderr
+        assert "no Ray cluster answers there" in stderr
