@@ -88,8 +88,9 @@ def test_open_loop_submissions_and_metrics_are_byte_identical_on_every_backend(r
     for backend, workers in BACKENDS:  # three batches: each worker's first, and a second for one of them
         out = tmp_path / f"nu-{backend}-{workers}"
         assert main(["nuscenes", "--model", "text", "--checkpoint", str(text_checkpoint), "--dataroot", str(small_dataroot),
-                     "--version", VERSION, "--limit", "12", "--batch-size", "4", "--open-loop-only", "--out", str(out)]
-                    + _backend_args(backend, workers)) == 0
+                     "--version", VERSION, "--limit", "12", "--batch-size", "4", "--open-loop-only",
+                     "--no-baselines",  # the learned model's rows: cv and oracle would start two more pools each
+                     "--out", str(out)] + _backend_args(backend, workers)) == 0
         outputs[backend, workers] = ((out / "submission_text.json").read_bytes(), stable_metrics(out))
     for key, got in outputs.items():
         assert got == outputs["local", 1], key
