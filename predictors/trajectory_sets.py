@@ -88,13 +88,14 @@ def max_pointwise_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return d.max(-1)
 
 
-def greedy_cover(futures: np.ndarray, epsilon_m: float) -> np.ndarray:
+def greedy_cover(futures: np.ndarray, epsilon_m: float, pruned: bool = True) -> np.ndarray:
     """Indices of a greedy epsilon-cover of `futures` (N, T, 2) under the max pointwise distance.
 
     Candidates are the futures themselves. A future l is covered by k when
     max_t |k_t - l_t| < epsilon. Each step takes the candidate covering the most
     uncovered futures (lowest index on ties), so the result is deterministic.
-    Returns (K,) int64 indices in selection order.
+    Returns (K,) int64 indices in selection order. pruned=False computes every pair's distance at every step (the
+    reference `benchmarks/trajectory_sets.py` times the pruned cover against: the same indices).
     """
     futures = np.asarray(futures, dtype=np.float32)
     if futures.ndim != 3 or futures.shape[-1] != 2 or len(futures) == 0:
@@ -113,6 +114,11 @@ def greedy_cover(futures: np.ndarray, epsilon_m: float) -> np.ndarray:
         # it, so a pair it puts at epsilon or more is uncovered there too; only the pairs left (a few % at 8 m) get
         # every step (the same bits as the whole block, in ~1/5 of the time)
         a = futures[start:start + chunk]
+        if not pruned:
+            r, c = np.nonzero(max_pointwise_distance(a, futures) < epsilon_m)
+            rows.append(r + start)
+            cols.append(c)
+            continue
         near = np.sqrt(((last[start:start + chunk, None] - last[None]) ** 2).sum(-1)) < epsilon_m  # (c, N)
         r, c = np.nonzero(near)
         within = np.sqrt(((a[r] - futures[c]) ** 2).sum(-1)).max(-1) < epsilon_m

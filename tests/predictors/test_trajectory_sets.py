@@ -37,6 +37,7 @@ def test_greedy_cover_covers_and_equals_the_textbook_greedy(eps):
     fut = _futures(400)
     idx = greedy_cover(fut, eps)
     assert idx.tolist() == _naive_greedy(fut.astype(np.float32), eps)
+    assert greedy_cover(fut, eps, pruned=False).tolist() == idx.tolist()  # the benchmark's reference
     tset = TrajectorySet(fut[idx], eps)
     assert covers(tset, fut).all()
     assert len(set(idx.tolist())) == len(idx)
