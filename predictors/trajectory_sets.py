@@ -82,10 +82,14 @@ def set_label(source: str, epsilon_m: float | None, official: bool) -> str:
     return "greedy cover" if epsilon_m is None else f"greedy cover {epsilon_m:g} m"
 
 
+def _lengths(d: np.ndarray) -> np.ndarray:
+    """(..., 2) differences -> (...) [m] their Euclidean lengths (one formula: greedy_cover's pruning relies on it)."""
+    return np.sqrt((d ** 2).sum(-1))
+
+
 def max_pointwise_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(N, T, 2), (M, T, 2) -> (N, M) [m]: max over time of the Euclidean distance."""
-    d = np.sqrt(((a[:, None] - b[None]) ** 2).sum(-1))  # (N, M, T)
-    return d.max(-1)
+    return _lengths(a[:, None] - b[None]).max(-1)  # (N, M, T) -> (N, M)
 
 
 def greedy_cover(futures: np.ndarray, epsilon_m: float, pruned: bool = True) -> np.ndarray:
@@ -110,20 +114,18 @@ def greedy_cover(futures: np.ndarray, epsilon_m: float, pruned: bool = True) -> 
 
     rows, cols = [], []
     for start in range(0, n, chunk):  # the cover relation is symmetric; store it sparse
-        # the last step's distance first: it is one of the max's terms, computed as max_pointwise_distance computes
-        # it, so a pair it puts at epsilon or more is uncovered there too; only the pairs left (a few % at 8 m) get
-        # every step (the same bits as the whole block, in ~1/5 of the time)
         a = futures[start:start + chunk]
-        if not pruned:
+        if pruned:
+            # the last step's distance first: one of the max's terms, computed by the same `_lengths`, so a pair it
+            # puts at epsilon or more is uncovered in the whole block too; only the pairs left get every step (the
+            # same cover in ~1/3 of the time: benchmarks/trajectory_sets.py)
+            r, c = np.nonzero(_lengths(last[start:start + chunk, None] - last[None]) < epsilon_m)  # (c, N) pairs
+            within = _lengths(a[r] - futures[c]).max(-1) < epsilon_m
+            r, c = r[within], c[within]
+        else:
             r, c = np.nonzero(max_pointwise_distance(a, futures) < epsilon_m)
-            rows.append(r + start)
-            cols.append(c)
-            continue
-        near = np.sqrt(((last[start:start + chunk, None] - last[None]) ** 2).sum(-1)) < epsilon_m  # (c, N)
-        r, c = np.nonzero(near)
-        within = np.sqrt(((a[r] - futures[c]) ** 2).sum(-1)).max(-1) < epsilon_m
-        rows.append(r[within] + start)
-        cols.append(c[within])
+        rows.append(r + start)
+        cols.append(c)
     r, c = np.concatenate(rows), np.concatenate(cols)
     cover = sparse.csr_matrix((np.ones(len(r), dtype=np.int32), (r, c)), shape=(n, n))
     counts = np.asarray(cover.sum(axis=1)).ravel().astype(np.int64)  # uncovered futures each candidate covers
