@@ -127,15 +127,17 @@ def interrupts_raised(hard_exit_after_s: float | None = None) -> Iterator[None]:
     if _State.raising or not _in_main_thread():
         yield
         return
-    previous = {s: signal.signal(s, _raise_interrupt) for s in SIGNALS}
-    _State.raising = True
     sockets, previous_wakeup = None, -1
-    if hard_exit_after_s is not None:
+    if hard_exit_after_s is not None:  # the watchdog first: a signal once the handlers are in finds it running
         sockets = socket.socketpair()
         sockets[1].setblocking(False)
         previous_wakeup = signal.set_wakeup_fd(sockets[1].fileno())
         threading.Thread(target=_watchdog, args=(sockets[0], hard_exit_after_s), daemon=True,
                          name="simeval-interrupt-watchdog").start()
+    # then the handlers, last before the block: a signal the moment they are in (a run's start) is raised in the
+    # block, not while the watchdog thread starts (KeyboardInterrupt out of this __enter__: a traceback, not 130)
+    previous = {s: signal.signal(s, _raise_interrupt) for s in SIGNALS}
+    _State.raising = True
     try:
         yield
     finally:
